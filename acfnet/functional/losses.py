@@ -1,0 +1,294 @@
+"""The paper's losses in torch (Eq. 2–3, 6, 7, 8); the oracle is :mod:`acfnet.reference.losses`.
+
+Every loss is the mean over the valid pixels of the whole batch (:func:`valid_mask`), computed in float32
+(float64 for float64 inputs) with autocast off; a batch without a valid pixel gives 0 with zero gradients.
+
+The stereo focal loss (Eq. 6) has two implementations with the same value and gradients:
+
+* :func:`stereo_focal_loss` — the production one: a custom autograd function that works on horizontal bands
+  of rows, saves only its inputs and computes the gradients in closed form band by band. Beyond its inputs
+  it holds the cost gradient (one ``[B, D, H, W]`` volume) and one band's temporaries.
+* :func:`stereo_focal_loss_composed` — the straightforward composition of torch ops, kept as the baseline
+  for the benchmark (``python -m acfnet.bench losses``) and as a second check in the tests.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
+
+from acfnet.functional._precision import compute_dtype, no_autocast, upcast
+from acfnet.functional.disparity import disparity_candidates, soft_argmin, valid_mask
+from acfnet.functional.labels import adaptive_sigma, unimodal_labels
+
+#: elements of one band of the fused focal loss (B × D × rows × W); ~4 MB in float32.
+DEFAULT_BAND_ELEMENTS = 1 << 20
+
+
+def _sigma_map(sigma: float | torch.Tensor, like: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """σ as a ``[B, H, W]`` tensor (an expanded view for a scalar), keeping its autograd graph."""
+    if not isinstance(sigma, torch.Tensor):
+        sigma = torch.tensor(float(sigma), device=like.device, dtype=dtype)
+    sigma = upcast(sigma, dtype)
+    return sigma.expand_as(like) if sigma.shape != like.shape else sigma
+
+
+def _band_quantities(
+    cost: torch.Tensor, gt: torch.Tensor, sigma: torch.Tensor, alpha: float
+) -> dict[str, torch.Tensor]:
+    """Everything Eq. 6 needs on one band, shapes ``[B, D, h, W]`` / ``[B, h, W]``, ``gt`` already safe.
+
+    The label peak sits at ``k = clamp(round(d_gt))``; with ``e_d = exp(l_d − l_k)`` and ``R = Σ_{d≠k} e_d``
+    we get ``P_d = e_d / (1 + R)``, ``P_k = 1 / (1 + R)`` and ``1 − P_k = R / (1 + R)`` with no cancellation.
+    """
+    max_disp = cost.shape[1]
+    d = disparity_candidates(max_disp, cost.device, cost.dtype)
+    dist = (d - gt.unsqueeze(1)).abs()
+    sig = sigma.unsqueeze(1)
+    logits = -dist / sig
+    k = gt.round().clamp(0, max_disp - 1).long().unsqueeze(1)
+    e = torch.exp(logits - logits.gather(1, k))
+    e.scatter_(1, k, 0.0)
+    rest = e.sum(1, keepdim=True)  # R
+    denom = 1.0 + rest
+    prob = e / denom
+    prob.scatter_(1, k, 1.0 / denom)
+    log_one_minus = torch.log1p(-prob)
+    log_one_minus.scatter_(1, k, torch.log(rest) - torch.log1p(rest))
+    weight = torch.exp(-alpha * log_one_minus) if alpha != 0 else torch.ones_like(prob)
+    target = prob * weight  # A_d = w_d P_d
+    shifted = cost.amin(1, keepdim=True) - cost  # ≤ 0
+    lse = torch.log(torch.exp(shifted).sum(1, keepdim=True))
+    neg_log_prob = lse - shifted  # −log P̂_d
+    return {
+        "dist": dist,
+        "prob": prob,
+        "log_one_minus": log_one_minus,
+        "weight": weight,
+        "target": target,
+        "shifted": shifted,
+        "lse": lse,
+        "neg_log_prob": neg_log_prob,
+    }
+
+
+class _StereoFocalLoss(torch.autograd.Function):
+    """Eq. 6 summed over valid pixels (divided by ``count`` outside), banded over rows, closed-form backward.
+
+    Gradients per pixel (``A = w·P``, ``S = Σ_d A_d``, ``t_d = |d − d_gt| / σ²``,
+    ``g_d = −log P̂_d · w_d · (1 + α P_d / (1 − P_d))``):
+    ``∂L/∂c_d = A_d − P̂_d · S`` and ``∂L/∂σ = Σ_d g_d P_d t_d − (Σ_d g_d P_d)(Σ_d P_d t_d)``.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx,
+        cost: torch.Tensor,
+        gt: torch.Tensor,
+        sigma: torch.Tensor,
+        weight_px: torch.Tensor,
+        alpha: float,
+        rows: int,
+    ) -> torch.Tensor:
+        dtype = sigma.dtype
+        total = torch.zeros((), device=cost.device, dtype=dtype)
+        for r0 in range(0, cost.shape[2], rows):
+            r1 = r0 + rows
+            q = _band_quantities(upcast(cost[:, :, r0:r1], dtype), gt[:, r0:r1], sigma[:, r0:r1], alpha)
+            per_pixel = (q["target"] * q["neg_log_prob"]).sum(1)
+            total = total + (per_pixel * weight_px[:, r0:r1]).sum()
+        ctx.save_for_backward(cost, gt, sigma, weight_px)
+        ctx.alpha = alpha
+        ctx.rows = rows
+        return total
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
+        cost, gt, sigma, weight_px = ctx.saved_tensors
+        alpha, rows = ctx.alpha, ctx.rows
+        need_cost, _, need_sigma = ctx.needs_input_grad[:3]
+        dtype = sigma.dtype
+        grad_cost = torch.empty_like(cost) if need_cost else None
+        grad_sigma = torch.empty(sigma.shape, device=sigma.device, dtype=dtype) if need_sigma else None
+        for r0 in range(0, cost.shape[2], rows):
+            r1 = r0 + rows
+            q = _band_quantities(upcast(cost[:, :, r0:r1], dtype), gt[:, r0:r1], sigma[:, r0:r1], alpha)
+            scale = (weight_px[:, r0:r1] * grad_out).unsqueeze(1)  # [B, 1, h, W]
+            if grad_cost is not None:
+                target_sum = q["target"].sum(1, keepdim=True)
+                pred = torch.exp(q["shifted"] - q["lse"])
+                grad_cost[:, :, r0:r1] = ((q["target"] - pred * target_sum) * scale).to(cost.dtype)
+            if grad_sigma is not None:
+                prob = q["prob"]
+                # P / (1 − P) = exp(log P − log(1 − P)); finite wherever the weight is.
+                ratio = torch.exp(torch.log(prob) - q["log_one_minus"])
+                g_prob = q["neg_log_prob"] * q["weight"] * (1.0 + alpha * ratio) * prob
+                t = q["dist"] / sigma[:, r0:r1].unsqueeze(1) ** 2
+                g1 = (g_prob * t).sum(1, keepdim=True)
+                g2 = g_prob.sum(1, keepdim=True)
+                pt = (prob * t).sum(1, keepdim=True)
+                grad_sigma[:, r0:r1] = ((g1 - g2 * pt) * scale).squeeze(1)
+        return grad_cost, None, grad_sigma, None, None, None
+
+
+def _prepare(
+    cost: torch.Tensor, disp_gt: torch.Tensor, sigma: float | torch.Tensor, mask: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.dtype]:
+    tensors = [cost] + ([sigma] if isinstance(sigma, torch.Tensor) else [])
+    dtype = compute_dtype(*tensors)
+    valid = valid_mask(disp_gt, cost.shape[1], mask)
+    gt = torch.where(valid, upcast(disp_gt, dtype), torch.zeros((), dtype=dtype, device=cost.device))
+    sig = _sigma_map(sigma, gt, dtype)
+    # Invalid pixels get σ = 1 so that nothing there can overflow; their weight is 0 anyway.
+    sig = torch.where(valid, sig, torch.ones((), dtype=dtype, device=cost.device))
+    return valid, gt, sig, dtype
+
+
+def stereo_focal_loss(
+    cost: torch.Tensor,
+    disp_gt: torch.Tensor,
+    sigma: float | torch.Tensor,
+    alpha: float,
+    mask: torch.Tensor | None = None,
+    *,
+    band_elements: int = DEFAULT_BAND_ELEMENTS,
+) -> torch.Tensor:
+    """Eq. 6, the stereo focal loss, memory-lean: ``1/|P| Σ_p Σ_d (1 − P_p(d))^(−α) · (−P_p(d) log P̂_p(d))``.
+
+    Args:
+        cost: ``[B, D, H, W]`` cost volume (``P̂ = softmax_d(−cost)``); any float dtype, computed in float32
+            (float64 stays float64). Differentiable.
+        disp_gt: ``[B, H, W]`` ground truth, NaN = unknown; pixels outside ``[0, D − 1]`` are ignored.
+        sigma: scalar or ``[B, H, W]`` σ of the labels (Eq. 4); a tensor σ receives gradients (not detached).
+        alpha: ``α ≥ 0``; 0 is cross-entropy.
+        mask: optional bool ``[B, H, W]`` excluding more pixels.
+        band_elements: work size of one band of rows (memory/speed trade-off only; the result is the same).
+
+    Returns:
+        scalar loss (0 with zero gradients when no pixel is valid).
+    """
+    with no_autocast(cost.device.type):
+        valid, gt, sig, dtype = _prepare(cost, disp_gt, sigma, mask)
+        count = valid.sum()
+        batch, max_disp, _, width = cost.shape
+        rows = max(1, band_elements // max(1, batch * max_disp * width))
+        total = _StereoFocalLoss.apply(cost, gt, sig, valid.to(dtype), float(alpha), rows)
+        return total / count.clamp(min=1).to(dtype)
+
+
+def stereo_focal_loss_composed(
+    cost: torch.Tensor,
+    disp_gt: torch.Tensor,
+    sigma: float | torch.Tensor,
+    alpha: float,
+    mask: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Eq. 6 as the straightforward composition of torch ops (labels, log-softmax, weights, mean).
+
+    Same arguments and value as :func:`stereo_focal_loss`; autograd keeps about ten ``[B, D, H, W]``
+    volumes. The benchmark's baseline. ``1 − P`` is computed as ``1 − P`` (the naive way).
+    """
+    with no_autocast(cost.device.type):
+        valid, _, sig, dtype = _prepare(cost, disp_gt, sigma, mask)
+        safe_gt = torch.where(valid, disp_gt.to(dtype), torch.zeros((), dtype=dtype, device=cost.device))
+        labels = unimodal_labels(safe_gt, sig, cost.shape[1])
+        log_prob = F.log_softmax(-upcast(cost, dtype), dim=1)
+        weight = (1.0 - labels).clamp_min(torch.finfo(dtype).tiny).pow(-alpha)
+        per_pixel = (weight * labels * -log_prob).sum(1)
+        return (per_pixel * valid).sum() / valid.sum().clamp(min=1).to(dtype)
+
+
+def smooth_l1_loss(
+    disp: torch.Tensor, disp_gt: torch.Tensor, max_disp: int, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Eq. 2–3: mean over valid pixels of ``smooth_L1(d̂ − d_gt)`` (β = 1); ``[B, H, W]`` inputs."""
+    with no_autocast(disp.device.type):
+        dtype = compute_dtype(disp)
+        valid = valid_mask(disp_gt, max_disp, mask)
+        gt = torch.where(valid, upcast(disp_gt, dtype), torch.zeros((), dtype=dtype, device=disp.device))
+        per_pixel = F.smooth_l1_loss(upcast(disp, dtype), gt, reduction="none", beta=1.0)
+        return (per_pixel * valid).sum() / valid.sum().clamp(min=1).to(dtype)
+
+
+def confidence_loss(
+    confidence_logit: torch.Tensor, disp_gt: torch.Tensor, max_disp: int, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Eq. 8: mean over valid pixels of ``−log f_p``, ``f = sigmoid(logit)``, via log-sigmoid; ``[B, H, W]``."""
+    with no_autocast(confidence_logit.device.type):
+        dtype = compute_dtype(confidence_logit)
+        valid = valid_mask(disp_gt, max_disp, mask)
+        per_pixel = -F.logsigmoid(upcast(confidence_logit, dtype))
+        return (per_pixel * valid).sum() / valid.sum().clamp(min=1).to(dtype)
+
+
+def output_loss(
+    cost: torch.Tensor,
+    disp_gt: torch.Tensor,
+    *,
+    variant: str,
+    alpha: float,
+    sigma: float | torch.Tensor = 1.2,
+    s: float = 1.0,
+    eps: float = 1.0,
+    lambda_reg: float = 0.1,
+    lambda_conf: float = 8.0,
+    confidence_logit: torch.Tensor | None = None,
+    disp: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """Eq. 7 for one output: ``L_SF + λ_reg · L_reg + λ_conf · L_conf``; same contract as the oracle.
+
+    ``variant``: ``"adaptive"`` (σ = s(1 − sigmoid(logit)) + ε, Eq. 5, not detached), ``"uniform"`` (fixed
+    ``sigma``, no confidence term) or ``"baseline"`` (smooth L1 only, weight 1, as PSMNet). ``cost`` is
+    ``[B, D, H, W]``; ``disp`` defaults to its soft argmin. Returns the terms and ``total``.
+    """
+    max_disp = cost.shape[1]
+    disp = soft_argmin(cost) if disp is None else disp
+    reg = smooth_l1_loss(disp, disp_gt, max_disp, mask)
+    if variant == "baseline":
+        return {"reg": reg, "total": reg}
+    terms: dict[str, torch.Tensor] = {"reg": reg}
+    if variant == "adaptive":
+        if confidence_logit is None:
+            raise ValueError("variant 'adaptive' needs confidence_logit")
+        with no_autocast(cost.device.type):
+            logit = upcast(confidence_logit, compute_dtype(confidence_logit))
+            sig: float | torch.Tensor = adaptive_sigma(torch.sigmoid(logit), s, eps)
+        terms["conf"] = confidence_loss(confidence_logit, disp_gt, max_disp, mask)
+    elif variant == "uniform":
+        sig = sigma
+    else:
+        raise ValueError(f"unknown variant {variant!r}; use 'baseline', 'uniform' or 'adaptive'")
+    terms["focal"] = stereo_focal_loss(cost, disp_gt, sig, alpha, mask)
+    total = terms["focal"] + lambda_reg * reg
+    if "conf" in terms:
+        total = total + lambda_conf * terms["conf"]
+    terms["total"] = total
+    return terms
+
+
+def multi_level_loss(
+    outputs: Sequence[dict[str, torch.Tensor]],
+    disp_gt: torch.Tensor,
+    level_weights: Sequence[float],
+    **kwargs: object,
+) -> torch.Tensor:
+    """Σ_i level_weights[i] · Eq. 7 over the outputs (first → last), as in the oracle."""
+    if len(outputs) != len(level_weights):
+        raise ValueError(f"{len(outputs)} outputs but {len(level_weights)} level weights")
+    total: torch.Tensor | float = 0.0
+    for weight, out in zip(level_weights, outputs):
+        terms = output_loss(
+            out["cost"],
+            disp_gt,
+            confidence_logit=out.get("confidence_logit"),
+            disp=out.get("disp"),
+            **kwargs,  # type: ignore[arg-type]
+        )
+        total = total + weight * terms["total"]
+    assert isinstance(total, torch.Tensor)
+    return total
