@@ -36,51 +36,66 @@ def _sigma_map(sigma: float | torch.Tensor, like: torch.Tensor, dtype: torch.dty
     return sigma.expand_as(like) if sigma.shape != like.shape else sigma
 
 
-def _band_quantities(
-    cost: torch.Tensor, gt: torch.Tensor, sigma: torch.Tensor, alpha: float
-) -> dict[str, torch.Tensor]:
-    """Everything Eq. 6 needs on one band, shapes ``[B, D, h, W]`` / ``[B, h, W]``, ``gt`` already safe.
+def _band_loss_and_grads(
+    cost: torch.Tensor,
+    gt: torch.Tensor,
+    sigma: torch.Tensor,
+    alpha: float,
+    need_cost_grad: bool,
+    need_sigma_grad: bool,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """Eq. 6 on one band of rows and, on request, its gradients in closed form.
 
-    The label peak sits at ``k = clamp(round(d_gt))``; with ``e_d = exp(l_d − l_k)`` and ``R = Σ_{d≠k} e_d``
-    we get ``P_d = e_d / (1 + R)``, ``P_k = 1 / (1 + R)`` and ``1 − P_k = R / (1 + R)`` with no cancellation.
+    Shapes: ``cost`` ``[B, D, h, W]`` in the compute dtype, ``gt`` (already made safe) and ``sigma``
+    ``[B, h, W]``. Returns the per-pixel loss ``[B, h, W]``, ``∂/∂cost`` ``[B, D, h, W]`` and ``∂/∂σ``
+    ``[B, h, W]`` of that per-pixel loss.
+
+    The label peak sits at ``k = clamp(round(d_gt))``; with ``e_d = exp(l_d − l_k)`` (``l_d = −|d − d_gt|/σ``)
+    and ``R = Σ_{d≠k} e_d`` we get ``P_d = e_d / (1 + R)``, ``P_k = 1 / (1 + R)`` and ``1 − P_k = R / (1 + R)``
+    without cancellation. With ``w = (1 − P)^(−α)``, ``A = w·P``, ``S = Σ_d A_d``, ``t_d = |d − d_gt| / σ²`` and
+    ``g_d = −log P̂_d · A_d · (1 + α P_d / (1 − P_d))``:
+    ``∂L/∂c_d = A_d − P̂_d · S`` and ``∂L/∂σ = Σ_d g_d t_d − (Σ_d g_d)(Σ_d P_d t_d)``.
     """
     max_disp = cost.shape[1]
     d = disparity_candidates(max_disp, cost.device, cost.dtype)
-    dist = (d - gt.unsqueeze(1)).abs()
+    dist = (d - gt.unsqueeze(1)).abs_()
+    k = gt.round().clamp_(0, max_disp - 1).long().unsqueeze(1)
     sig = sigma.unsqueeze(1)
-    logits = -dist / sig
-    k = gt.round().clamp(0, max_disp - 1).long().unsqueeze(1)
-    e = torch.exp(logits - logits.gather(1, k))
-    e.scatter_(1, k, 0.0)
-    rest = e.sum(1, keepdim=True)  # R
-    denom = 1.0 + rest
-    prob = e / denom
-    prob.scatter_(1, k, 1.0 / denom)
-    log_one_minus = torch.log1p(-prob)
-    log_one_minus.scatter_(1, k, torch.log(rest) - torch.log1p(rest))
-    weight = torch.exp(-alpha * log_one_minus) if alpha != 0 else torch.ones_like(prob)
-    target = prob * weight  # A_d = w_d P_d
-    shifted = cost.amin(1, keepdim=True) - cost  # ≤ 0
-    lse = torch.log(torch.exp(shifted).sum(1, keepdim=True))
-    neg_log_prob = lse - shifted  # −log P̂_d
-    return {
-        "dist": dist,
-        "prob": prob,
-        "log_one_minus": log_one_minus,
-        "weight": weight,
-        "target": target,
-        "shifted": shifted,
-        "lse": lse,
-        "neg_log_prob": neg_log_prob,
-    }
+    # log e_d = l_d − l_k = (|k − d_gt| − |d − d_gt|) / σ
+    log_e = (dist.gather(1, k) - dist).div_(sig)
+    prob = log_e.exp()
+    prob.scatter_(1, k, 0.0)
+    rest = prob.sum(1, keepdim=True)  # R
+    log_norm = torch.log1p(rest)  # log(1 + R)
+    prob.div_(1.0 + rest)
+    prob.scatter_(1, k, torch.exp(-log_norm))
+    log_one_minus = prob.neg().log1p_()
+    log_one_minus.scatter_(1, k, torch.log(rest) - log_norm)
+    target = log_one_minus.mul(-alpha).exp_().mul_(prob) if alpha != 0 else prob.clone()  # A = w·P
+    neg_log_pred = cost - cost.amin(1, keepdim=True)  # c − min c ≥ 0
+    pred = neg_log_pred.neg().exp_()  # unnormalised P̂
+    norm = pred.sum(1, keepdim=True)
+    neg_log_pred.add_(torch.log(norm))  # −log P̂
+    per_pixel = (target * neg_log_pred).sum(1)
+    grad_cost = grad_sigma = None
+    if need_cost_grad:
+        target_sum = target.sum(1, keepdim=True)
+        grad_cost = pred.mul_(target_sum / norm).neg_().add_(target)  # A − P̂·S, in pred's buffer
+    if need_sigma_grad:
+        # P/(1 − P) = exp(log P − log(1 − P)) with log P = log e − log(1 + R) (log P_k = −log(1 + R)).
+        log_e.scatter_(1, k, 0.0)
+        ratio = log_e.sub_(log_norm).sub_(log_one_minus).exp_()
+        g = ratio.mul_(alpha).add_(1.0).mul_(target).mul_(neg_log_pred)
+        t = dist.div_(sig * sig)
+        grad_sigma = ((g * t).sum(1) - g.sum(1) * (prob * t).sum(1))
+    return per_pixel, grad_cost, grad_sigma
 
 
 class _StereoFocalLoss(torch.autograd.Function):
-    """Eq. 6 summed over valid pixels (divided by ``count`` outside), banded over rows, closed-form backward.
+    """Σ over valid pixels of Eq. 6 (the caller divides by the count), banded over rows.
 
-    Gradients per pixel (``A = w·P``, ``S = Σ_d A_d``, ``t_d = |d − d_gt| / σ²``,
-    ``g_d = −log P̂_d · w_d · (1 + α P_d / (1 − P_d))``):
-    ``∂L/∂c_d = A_d − P̂_d · S`` and ``∂L/∂σ = Σ_d g_d P_d t_d − (Σ_d g_d P_d)(Σ_d P_d t_d)``.
+    One pass computes the loss and, when needed, the gradients in closed form (see
+    :func:`_band_loss_and_grads`); the cost gradient is the only full volume kept (backward scales it).
     """
 
     @staticmethod
@@ -93,45 +108,40 @@ class _StereoFocalLoss(torch.autograd.Function):
         alpha: float,
         rows: int,
     ) -> torch.Tensor:
+        need_cost, _, need_sigma = ctx.needs_input_grad[:3]
         dtype = sigma.dtype
         total = torch.zeros((), device=cost.device, dtype=dtype)
+        ctx.cost_dtype = cost.dtype
+        grad_cost = torch.empty(cost.shape, device=cost.device, dtype=dtype) if need_cost else None
+        grad_sigma = torch.empty(sigma.shape, device=sigma.device, dtype=dtype) if need_sigma else None
         for r0 in range(0, cost.shape[2], rows):
             r1 = r0 + rows
-            q = _band_quantities(upcast(cost[:, :, r0:r1], dtype), gt[:, r0:r1], sigma[:, r0:r1], alpha)
-            per_pixel = (q["target"] * q["neg_log_prob"]).sum(1)
-            total = total + (per_pixel * weight_px[:, r0:r1]).sum()
-        ctx.save_for_backward(cost, gt, sigma, weight_px)
-        ctx.alpha = alpha
-        ctx.rows = rows
+            w_px = weight_px[:, r0:r1]
+            per_pixel, g_cost, g_sigma = _band_loss_and_grads(
+                upcast(cost[:, :, r0:r1], dtype), gt[:, r0:r1], sigma[:, r0:r1], alpha, need_cost, need_sigma
+            )
+            total = total + (per_pixel * w_px).sum()
+            if grad_cost is not None and g_cost is not None:
+                grad_cost[:, :, r0:r1] = g_cost.mul_(w_px.unsqueeze(1))
+            if grad_sigma is not None and g_sigma is not None:
+                grad_sigma[:, r0:r1] = g_sigma.mul_(w_px)
+        # Saved tensors are released as soon as backward has run (unless retain_graph), so the gradient volume
+        # is handed on without a copy and is not kept alive during the rest of the backward pass.
+        ctx.has_grads = (grad_cost is not None, grad_sigma is not None)
+        ctx.save_for_backward(*(g for g in (grad_cost, grad_sigma) if g is not None))
         return total
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
-        cost, gt, sigma, weight_px = ctx.saved_tensors
-        alpha, rows = ctx.alpha, ctx.rows
-        need_cost, _, need_sigma = ctx.needs_input_grad[:3]
-        dtype = sigma.dtype
-        grad_cost = torch.empty_like(cost) if need_cost else None
-        grad_sigma = torch.empty(sigma.shape, device=sigma.device, dtype=dtype) if need_sigma else None
-        for r0 in range(0, cost.shape[2], rows):
-            r1 = r0 + rows
-            q = _band_quantities(upcast(cost[:, :, r0:r1], dtype), gt[:, r0:r1], sigma[:, r0:r1], alpha)
-            scale = (weight_px[:, r0:r1] * grad_out).unsqueeze(1)  # [B, 1, h, W]
-            if grad_cost is not None:
-                target_sum = q["target"].sum(1, keepdim=True)
-                pred = torch.exp(q["shifted"] - q["lse"])
-                grad_cost[:, :, r0:r1] = ((q["target"] - pred * target_sum) * scale).to(cost.dtype)
-            if grad_sigma is not None:
-                prob = q["prob"]
-                # P / (1 − P) = exp(log P − log(1 − P)); finite wherever the weight is.
-                ratio = torch.exp(torch.log(prob) - q["log_one_minus"])
-                g_prob = q["neg_log_prob"] * q["weight"] * (1.0 + alpha * ratio) * prob
-                t = q["dist"] / sigma[:, r0:r1].unsqueeze(1) ** 2
-                g1 = (g_prob * t).sum(1, keepdim=True)
-                g2 = g_prob.sum(1, keepdim=True)
-                pt = (prob * t).sum(1, keepdim=True)
-                grad_sigma[:, r0:r1] = ((g1 - g2 * pt) * scale).squeeze(1)
+        saved = list(ctx.saved_tensors)
+        grad_cost = saved.pop(0) if ctx.has_grads[0] else None
+        grad_sigma = saved.pop(0) if ctx.has_grads[1] else None
+        unit = bool(grad_out == 1)
+        if grad_cost is not None:
+            grad_cost = (grad_cost if unit else grad_cost * grad_out).to(ctx.cost_dtype)
+        if grad_sigma is not None:
+            grad_sigma = grad_sigma if unit else grad_sigma * grad_out
         return grad_cost, None, grad_sigma, None, None, None
 
 

@@ -1,0 +1,22 @@
+"""``python -m acfnet.bench {losses,model} [options]`` — benchmarks that print what they measured, on what."""
+
+from __future__ import annotations
+
+import sys
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in {"losses", "model"}:
+        print("usage: python -m acfnet.bench {losses,model} [options]  (--help after the name for options)")
+        raise SystemExit(2)
+    name, rest = argv[0], argv[1:]
+    if name == "losses":
+        from acfnet.bench.losses import main as run
+    else:
+        from acfnet.bench.model import main_model as run
+    run(rest)
+
+
+if __name__ == "__main__":
+    main()
