@@ -1,0 +1,560 @@
+"""Benchmark-exact aggregation of the per-pixel metrics of :mod:`acfnet.functional.metrics`.
+
+The per-pixel math (EPE, bad-τ, D1) lives in ``acfnet.functional.metrics`` (torch) with the NumPy oracle in
+``acfnet.reference.metrics``; this module only decides **which pixels** are scored and **how images are
+averaged**, per benchmark protocol (SPEC "Metrics"; see docs/evaluation.md for the full table):
+
+============  ==================================  =============  =========================================
+benchmark     scored ground truth                 official avg.  headline metrics
+============  ==================================  =============  =========================================
+sceneflow     finite, ``0 ≤ d_gt < D``            per image      EPE, 3PE for ALL / NOC / OCC
+kitti2015     every finite gt pixel (no D cap)    pixel-pooled   D1-all, D1-noc, EPE
+kitti2012     every finite gt pixel (no D cap)    per image      Out-Noc / Out-All at 2–5 px, EPE
+middlebury    every finite gt pixel (no D cap)    per image      EPE, bad-0.5 … bad-5
+synthetic     SPEC validity ``0 ≤ d_gt ≤ D − 1``  per image      EPE, bad-1 … bad-5
+============  ==================================  =============  =========================================
+
+* **pixel-pooled**: ``Σ_images Σ_pixels value / Σ_images n_pixels`` (every pixel of the split weighs the
+  same; KITTI 2015's devkit sums outlier and pixel counts over the split).
+* **per-image**: the metric of each image, then the unweighted mean over the images that have at least one
+  scored pixel in that region (SPEC's rule for KITTI 2012 and Scene Flow; PSMNet's test loop averages per batch).
+
+Keys of :meth:`MetricAccumulator.compute` (rates are fractions in ``[0, 1]``, EPE in pixels):
+
+* ``{region}{metric}/per_image`` and ``{region}{metric}/pixel_pooled`` for ``metric`` in ``epe``,
+  ``bad{τ}`` (strict ``|e| > τ``), ``d1`` (``|e| > 3`` and ``|e| > 0.05·|d_gt|``), and region prefix ``""``
+  (ALL scored pixels), ``"noc/"``, ``"occ/"`` (when an occlusion mask was given);
+* the same without the suffix (``epe``, ``noc/bad3``, …) = the benchmark's **official** averaging;
+* ``density/per_image``, ``density/pixel_pooled``, ``density``: the share of pixels with scored gt;
+* benchmark aliases (official averaging): Scene Flow ``3pe``, ``noc/3pe``, ``occ/3pe``; KITTI
+  ``out_noc/{τ}px``, ``out_all/{τ}px`` for τ = 2…5, ``out_noc`` / ``out_all`` (3 px), ``d1_all``, ``d1_noc``;
+* counts: ``num_images``, ``num_pixels``, ``noc/num_pixels``, ``occ/num_pixels``, ``occ/share``
+  (occluded share of the pixels whose occlusion is known, pooled; the paper reports 16 % on Scene Flow);
+* ``sparsification/*`` when σ maps were given (see :mod:`acfnet.evaluation.sparsification`).
+
+Memory: only per-image scalar rows (a few dozen floats per image) and per-split sums are kept, plus the
+bounded (σ, error) reservoir of :class:`~acfnet.evaluation.sparsification.SparsificationAccumulator`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from acfnet.evaluation.sparsification import (
+    DEFAULT_MAX_PIXELS,
+    SparsificationAccumulator,
+    SparsificationResult,
+)
+from acfnet.functional.metrics import bad_pixel_rate, d1_rate, epe
+
+Averaging = Literal["per_image", "pixel_pooled"]
+GtRange = Literal["below_max_disp", "within_max_disp", "all_known"]
+AVERAGINGS: tuple[Averaging, ...] = ("per_image", "pixel_pooled")
+REGIONS = ("", "noc/", "occ/")
+
+
+@dataclass(frozen=True)
+class BenchmarkProtocol:
+    """How one benchmark scores: which gt counts, the official averaging, thresholds and headline keys."""
+
+    name: str
+    averaging: Averaging
+    gt_range: GtRange
+    """``below_max_disp``: finite and ``0 ≤ d_gt < D``; ``within_max_disp``: ``0 ≤ d_gt ≤ D − 1`` (SPEC
+    validity); ``all_known``: every finite ``d_gt ≥ 0`` whatever D (the benchmark's own devkit)."""
+    thresholds: tuple[float, ...]
+    headline: tuple[tuple[str, str], ...]
+    """``(display name, metric key)`` in the order of the paper's tables."""
+
+
+PROTOCOLS: dict[str, BenchmarkProtocol] = {
+    "sceneflow": BenchmarkProtocol(
+        name="sceneflow",
+        averaging="per_image",
+        gt_range="below_max_disp",
+        thresholds=(1.0, 2.0, 3.0, 4.0, 5.0),
+        headline=(
+            ("ALL EPE [px]", "epe"),
+            ("NOC EPE [px]", "noc/epe"),
+            ("OCC EPE [px]", "occ/epe"),
+            ("ALL 3PE [%]", "3pe"),
+            ("NOC 3PE [%]", "noc/3pe"),
+            ("OCC 3PE [%]", "occ/3pe"),
+        ),
+    ),
+    "kitti2015": BenchmarkProtocol(
+        name="kitti2015",
+        averaging="pixel_pooled",
+        gt_range="all_known",
+        thresholds=(1.0, 2.0, 3.0, 4.0, 5.0),
+        headline=(
+            ("D1-all (All) [%]", "d1_all"),
+            ("D1-all (Noc) [%]", "d1_noc"),
+            ("EPE (All) [px]", "epe"),
+            ("EPE (Noc) [px]", "noc/epe"),
+        ),
+    ),
+    "kitti2012": BenchmarkProtocol(
+        name="kitti2012",
+        averaging="per_image",
+        gt_range="all_known",
+        thresholds=(1.0, 2.0, 3.0, 4.0, 5.0),
+        headline=(
+            ("EPE (All) [px]", "epe"),
+            ("EPE (Noc) [px]", "noc/epe"),
+            ("2px Out-Noc [%]", "out_noc/2px"),
+            ("2px Out-All [%]", "out_all/2px"),
+            ("3px Out-Noc [%]", "out_noc/3px"),
+            ("3px Out-All [%]", "out_all/3px"),
+            ("4px Out-Noc [%]", "out_noc/4px"),
+            ("4px Out-All [%]", "out_all/4px"),
+            ("5px Out-Noc [%]", "out_noc/5px"),
+            ("5px Out-All [%]", "out_all/5px"),
+        ),
+    ),
+    "middlebury": BenchmarkProtocol(
+        name="middlebury",
+        averaging="per_image",
+        gt_range="all_known",
+        thresholds=(0.5, 1.0, 2.0, 3.0, 4.0, 5.0),
+        headline=(
+            ("EPE (avgerr) [px]", "epe"),
+            ("bad-0.5 [%]", "bad0.5"),
+            ("bad-1 [%]", "bad1"),
+            ("bad-2 [%]", "bad2"),
+            ("bad-4 [%]", "bad4"),
+        ),
+    ),
+    "synthetic": BenchmarkProtocol(
+        name="synthetic",
+        averaging="per_image",
+        gt_range="within_max_disp",
+        thresholds=(1.0, 2.0, 3.0, 4.0, 5.0),
+        headline=(("EPE [px]", "epe"), ("bad-1 [%]", "bad1"), ("bad-3 [%]", "bad3"), ("D1 [%]", "d1")),
+    ),
+}
+BENCHMARKS = tuple(PROTOCOLS)
+
+
+def get_protocol(benchmark: str) -> BenchmarkProtocol:
+    """The protocol of ``benchmark``; a ValueError names the valid choices."""
+    try:
+        return PROTOCOLS[benchmark]
+    except KeyError:
+        raise ValueError(
+            f"unknown benchmark {benchmark!r}; use one of {', '.join(BENCHMARKS)} (data.benchmark / "
+            "evaluate --benchmark)"
+        ) from None
+
+
+def threshold_name(tau: float) -> str:
+    """``bad{τ}`` key of a threshold: 3.0 → ``bad3``, 0.5 → ``bad0.5``."""
+    return f"bad{tau:g}"
+
+
+def _as_tensor(array: np.ndarray | torch.Tensor | None, name: str) -> torch.Tensor | None:
+    if array is None:
+        return None
+    if isinstance(array, torch.Tensor):
+        return array.detach()
+    return torch.from_numpy(np.ascontiguousarray(array))
+
+
+def _batched(tensor: torch.Tensor, name: str) -> torch.Tensor:
+    if tensor.dim() == 2:
+        return tensor.unsqueeze(0)
+    if tensor.dim() == 3:
+        return tensor
+    raise ValueError(f"MetricAccumulator.update: {name} must be [H, W] or [B, H, W], got {tuple(tensor.shape)}")
+
+
+class MetricAccumulator:
+    """Accumulate per-image metric rows and split-level sums for one benchmark protocol.
+
+    ``MetricAccumulator(benchmark, max_disp)`` with ``benchmark`` in :data:`BENCHMARKS` and ``max_disp``
+    the number of disparity candidates D (used by the Scene Flow and synthetic gt ranges).
+    ``sparsification_max_pixels`` bounds the pooled (σ, error) sample (None = keep all, exact).
+    """
+
+    def __init__(
+        self,
+        benchmark: str,
+        max_disp: int,
+        *,
+        thresholds: Sequence[float] | None = None,
+        sparsification_max_pixels: int | None = DEFAULT_MAX_PIXELS,
+        seed: int = 0,
+    ) -> None:
+        self.protocol = get_protocol(benchmark)
+        if max_disp < 1:
+            raise ValueError(f"MetricAccumulator(max_disp={max_disp}): need at least one disparity candidate")
+        self.benchmark = benchmark
+        self.max_disp = int(max_disp)
+        self.thresholds = tuple(float(t) for t in (thresholds or self.protocol.thresholds))
+        self._rows: dict[str, dict[str, float]] = {}
+        self._image_pixels: dict[str, int] = {}  # H·W of each image (for the pooled density)
+        self._sparsification = SparsificationAccumulator(sparsification_max_pixels, seed=seed)
+        self._has_sigma = False
+        self._sparsification_cache: SparsificationResult | None = None
+
+    # ------------------------------------------------------------------ scoring mask
+    def scored_mask(self, disp_gt: torch.Tensor) -> torch.Tensor:
+        """bool ``[B, H, W]``: pixels whose ground truth this benchmark scores (class docstring table)."""
+        finite = torch.isfinite(disp_gt)
+        gt = torch.where(finite, disp_gt, torch.full_like(disp_gt, -1.0))
+        nonnegative = finite & (gt >= 0)
+        if self.protocol.gt_range == "below_max_disp":
+            return nonnegative & (gt < self.max_disp)
+        if self.protocol.gt_range == "within_max_disp":
+            return nonnegative & (gt <= self.max_disp - 1)
+        return nonnegative
+
+    # ------------------------------------------------------------------ update
+    def update(
+        self,
+        pred: np.ndarray | torch.Tensor,
+        gt: np.ndarray | torch.Tensor,
+        *,
+        noc_mask: np.ndarray | torch.Tensor | None = None,
+        occ_mask: np.ndarray | torch.Tensor | None = None,
+        sigma: np.ndarray | torch.Tensor | None = None,
+        name: str | Sequence[str] | None = None,
+    ) -> list[dict[str, float]]:
+        """Score one image ``[H, W]`` or a batch ``[B, H, W]``; returns the new per-image rows.
+
+        ``pred``/``gt``: disparity (gt NaN = unknown), same shape, already cropped to the original size.
+        ``noc_mask``: bool, True = non-occluded (KITTI's ``disp_noc`` support, or the left-right check).
+        ``occ_mask``: bool, True = occluded. With only one of the two, the other region is its complement;
+        with both (the left-right check gives both, unknown pixels in neither), each defines its region.
+        ``sigma``: per-pixel uncertainty (AcfNet's σ) for the pooled sparsification analysis.
+        ``name``: a unique sample name (a list of B names for a batch); default ``"{index:06d}"``.
+        """
+        pred_t = _batched(_as_tensor(pred, "pred"), "pred")
+        gt_t = _batched(_as_tensor(gt, "gt"), "gt")
+        if pred_t.shape != gt_t.shape:
+            raise ValueError(
+                f"MetricAccumulator.update: pred {tuple(pred_t.shape)} and gt {tuple(gt_t.shape)} differ; crop "
+                "the prediction back to the ground truth's size (undo the test-time padding) first"
+            )
+        extras = {}
+        for key, value in (("noc_mask", noc_mask), ("occ_mask", occ_mask), ("sigma", sigma)):
+            tensor = _as_tensor(value, key)
+            if tensor is not None:
+                tensor = _batched(tensor, key).to(gt_t.device)
+                if tensor.shape != gt_t.shape:
+                    raise ValueError(
+                        f"MetricAccumulator.update: {key} {tuple(tensor.shape)} does not match gt {tuple(gt_t.shape)}"
+                    )
+            extras[key] = tensor
+        pred_t = pred_t.to(gt_t.device)
+        batch = gt_t.shape[0]
+        names = self._names(name, batch)
+        rows = []
+        for index in range(batch):
+            rows.append(
+                self._update_one(
+                    pred_t[index : index + 1],
+                    gt_t[index : index + 1],
+                    noc=None if extras["noc_mask"] is None else extras["noc_mask"][index : index + 1].bool(),
+                    occ=None if extras["occ_mask"] is None else extras["occ_mask"][index : index + 1].bool(),
+                    sigma=None if extras["sigma"] is None else extras["sigma"][index : index + 1],
+                    name=names[index],
+                )
+            )
+        return rows
+
+    def _names(self, name: str | Sequence[str] | None, batch: int) -> list[str]:
+        if name is None:
+            names = [f"{len(self._rows) + i:06d}" for i in range(batch)]
+        elif isinstance(name, str):
+            if batch != 1:
+                raise ValueError(f"MetricAccumulator.update: one name {name!r} for a batch of {batch}")
+            names = [name]
+        else:
+            names = [str(n) for n in name]
+            if len(names) != batch:
+                raise ValueError(f"MetricAccumulator.update: {len(names)} names for a batch of {batch}")
+        for n in names:
+            if n in self._rows or names.count(n) > 1:
+                raise ValueError(
+                    f"MetricAccumulator.update: sample name {n!r} was scored twice; sample names must be "
+                    "unique within a split (check the split list for duplicates)"
+                )
+        return names
+
+    def _update_one(
+        self,
+        pred: torch.Tensor,
+        gt: torch.Tensor,
+        *,
+        noc: torch.Tensor | None,
+        occ: torch.Tensor | None,
+        sigma: torch.Tensor | None,
+        name: str,
+    ) -> dict[str, float]:
+        scored = self.scored_mask(gt)
+        regions: dict[str, torch.Tensor] = {"": scored}
+        if noc is not None or occ is not None:
+            regions["noc/"] = scored & (noc if noc is not None else ~occ)
+            regions["occ/"] = scored & (occ if occ is not None else ~noc)
+        counts = {prefix: int(mask.sum().item()) for prefix, mask in regions.items()}
+
+        keys: list[str] = []
+        values: list[torch.Tensor] = []
+        for prefix, mask in regions.items():
+            if counts[prefix] == 0:
+                continue
+            # Compact the region once; the metric functions then scan only its pixels (all selected).
+            region_pred, region_gt = pred[mask], gt[mask]
+            everything = torch.ones_like(region_gt, dtype=torch.bool)
+            keys.append(f"{prefix}epe")
+            values.append(epe(region_pred, region_gt, everything))
+            for tau in self.thresholds:
+                keys.append(f"{prefix}{threshold_name(tau)}")
+                values.append(bad_pixel_rate(region_pred, region_gt, everything, tau))
+            keys.append(f"{prefix}d1")
+            values.append(d1_rate(region_pred, region_gt, everything))
+        metric_values = torch.stack([v.to(torch.float64) for v in values]).cpu().tolist() if values else []
+
+        row: dict[str, float] = dict(zip(keys, metric_values))
+        row["num_pixels"] = float(counts[""])
+        row["density"] = counts[""] / float(gt.numel())
+        if "noc/" in counts:
+            row["noc/num_pixels"] = float(counts["noc/"])
+            row["occ/num_pixels"] = float(counts["occ/"])
+        self._rows[name] = row
+        self._image_pixels[name] = int(gt.numel())
+
+        if sigma is not None and counts[""] > 0:
+            self._has_sigma = True
+            self._sparsification_cache = None
+            errors = (pred[scored].double() - gt[scored].double()).abs()
+            self._sparsification.update(errors, sigma[scored])
+        return row
+
+    # ------------------------------------------------------------------ results
+    @property
+    def num_images(self) -> int:
+        return len(self._rows)
+
+    def per_sample(self) -> dict[str, dict[str, float]]:
+        """Per-image rows ``name → {metric: value}`` (the metrics of that image alone; regions it lacks are
+        absent), in update order."""
+        return {name: dict(row) for name, row in self._rows.items()}
+
+    def metric_names(self) -> list[str]:
+        """Per-image metric keys (without averaging suffix) in a stable order."""
+        base = ["epe", *(threshold_name(t) for t in self.thresholds), "d1"]
+        return [f"{prefix}{metric}" for prefix in REGIONS for metric in base]
+
+    def compute(self) -> dict[str, float]:
+        """The split's metrics (flat ``str → float``; module docstring for the keys). NaN where undefined."""
+        rows = list(self._rows.values())
+        results: dict[str, float] = {"num_images": float(len(rows))}
+        for key in self.metric_names():
+            prefix = key.rsplit("/", 1)[0] + "/" if "/" in key else ""
+            count_key = f"{prefix}num_pixels"
+            present = [row for row in rows if key in row]
+            if not present and prefix:
+                continue  # no image had this region
+            per_image = float(np.mean([row[key] for row in present])) if present else math.nan
+            total = sum(row[count_key] for row in present)
+            pooled = sum(row[key] * row[count_key] for row in present) / total if total > 0 else math.nan
+            results[f"{key}/per_image"] = per_image
+            results[f"{key}/pixel_pooled"] = pooled
+            results[key] = per_image if self.protocol.averaging == "per_image" else pooled
+
+        total_pixels = sum(self._image_pixels.values())
+        results["density/per_image"] = float(np.mean([row["density"] for row in rows])) if rows else math.nan
+        results["density/pixel_pooled"] = (
+            sum(row["num_pixels"] for row in rows) / total_pixels if total_pixels > 0 else math.nan
+        )
+        results["density"] = results[f"density/{self.protocol.averaging}"]
+        results["num_pixels"] = float(sum(row["num_pixels"] for row in rows))
+        if any("noc/num_pixels" in row for row in rows):
+            noc_pixels = sum(row.get("noc/num_pixels", 0.0) for row in rows)
+            occ_pixels = sum(row.get("occ/num_pixels", 0.0) for row in rows)
+            results["noc/num_pixels"] = noc_pixels
+            results["occ/num_pixels"] = occ_pixels
+            known = noc_pixels + occ_pixels
+            results["occ/share"] = occ_pixels / known if known > 0 else math.nan
+        results.update(self._aliases(results))
+        if self._has_sigma:
+            results.update(self.sparsification().as_metrics())
+        return results
+
+    def _aliases(self, results: Mapping[str, float]) -> dict[str, float]:
+        aliases: dict[str, float] = {}
+        name = self.protocol.name
+        if name == "sceneflow":
+            for prefix in REGIONS:
+                if f"{prefix}bad3" in results:
+                    aliases[f"{prefix}3pe"] = results[f"{prefix}bad3"]
+        if name in ("kitti2012", "kitti2015"):
+            for tau in (2.0, 3.0, 4.0, 5.0):
+                key = threshold_name(tau)
+                if key in results:
+                    aliases[f"out_all/{tau:g}px"] = results[key]
+                if f"noc/{key}" in results:
+                    aliases[f"out_noc/{tau:g}px"] = results[f"noc/{key}"]
+            if "out_all/3px" in aliases:
+                aliases["out_all"] = aliases["out_all/3px"]
+            if "out_noc/3px" in aliases:
+                aliases["out_noc"] = aliases["out_noc/3px"]
+            aliases["d1_all"] = results["d1"]
+            if "noc/d1" in results:
+                aliases["d1_noc"] = results["noc/d1"]
+        return aliases
+
+    def sparsification(self) -> SparsificationResult:
+        """Pooled sparsification analysis of every scored pixel with a σ (raises if no σ was given)."""
+        if not self._has_sigma:
+            raise ValueError("MetricAccumulator.sparsification: no sigma map was passed to update()")
+        if self._sparsification_cache is None:  # sorting a 2M-pair sample takes seconds: compute once
+            self._sparsification_cache = self._sparsification.compute()
+        return self._sparsification_cache
+
+    def sigma_sample(self) -> np.ndarray:
+        """The pooled uniform sample of σ over scored pixels (for the σ histogram, Fig. 7)."""
+        return self._sparsification.pairs()[1]
+
+    def to_json_dict(self) -> dict[str, object]:
+        """Everything for ``results.json``: protocol, metrics, per-sample rows, sparsification curves."""
+        return {
+            "benchmark": self.benchmark,
+            "max_disp": self.max_disp,
+            "official_averaging": self.protocol.averaging,
+            "scored_ground_truth": self.protocol.gt_range,
+            "metrics": self.compute(),
+            "per_sample": self.per_sample(),
+            "sparsification": self.sparsification().as_dict() if self._has_sigma else None,
+        }
+
+
+# ---------------------------------------------------------------------- reporting
+_RATE_PREFIXES = ("bad", "d1", "3pe", "out_noc", "out_all", "density", "share")
+
+
+def _is_rate(key: str) -> bool:
+    leaf = key.split("/")
+    return any(part.startswith(_RATE_PREFIXES) for part in leaf) and not key.endswith("num_pixels")
+
+
+def _format_value(key: str, value: float) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    if key.endswith("num_pixels") or key == "num_images" or key.endswith("num_pixels_seen"):
+        return f"{int(value):d}"
+    if _is_rate(key):
+        return f"{100.0 * value:.2f} %"
+    if "fraction_to_halve" in key:
+        return f"{100.0 * value:.2f} %"
+    return f"{value:.4f}"
+
+
+def format_table(results: Mapping[str, object], *, benchmark: str | None = None, title: str | None = None) -> str:
+    """Markdown report of a metrics dict (the output of :meth:`MetricAccumulator.compute`, or a dict with a
+    ``"metrics"`` entry such as :meth:`MetricAccumulator.to_json_dict`).
+
+    With ``benchmark`` known (argument or the dict's ``"benchmark"``) the headline table of the paper comes
+    first, and every table states the official averaging. Rates are shown in %, EPE in px.
+    """
+    metrics = results.get("metrics", results)
+    if not isinstance(metrics, Mapping):
+        raise ValueError("format_table: expected a flat metrics dict or a dict with a 'metrics' mapping")
+    benchmark = benchmark or (results.get("benchmark") if isinstance(results.get("benchmark"), str) else None)
+    protocol = get_protocol(benchmark) if benchmark else None
+    lines: list[str] = []
+    if title:
+        lines += [f"## {title}", ""]
+    if protocol is not None:
+        lines += [
+            f"Benchmark **{protocol.name}** — official averaging: **{protocol.averaging.replace('_', '-')}**; "
+            f"scored ground truth: `{protocol.gt_range}`; images: {int(metrics.get('num_images', 0))}.",
+            "",
+            "| metric | value | averaging |",
+            "|---|---|---|",
+        ]
+        for display, key in protocol.headline:
+            if key in metrics:
+                lines.append(f"| {display} | {_format_value(key, metrics[key])} | {protocol.averaging} |")
+        lines.append("")
+
+    base_keys = [k[: -len("/per_image")] for k in metrics if isinstance(k, str) and k.endswith("/per_image")]
+    if base_keys:
+        lines += ["| metric | official | per-image | pixel-pooled |", "|---|---|---|---|"]
+        for key in base_keys:
+            lines.append(
+                f"| {key} | {_format_value(key, metrics.get(key, math.nan))} "
+                f"| {_format_value(key, metrics[f'{key}/per_image'])} "
+                f"| {_format_value(key, metrics.get(f'{key}/pixel_pooled', math.nan))} |"
+            )
+        lines.append("")
+    other = [
+        k
+        for k in metrics
+        if isinstance(k, str)
+        and not k.endswith(("/per_image", "/pixel_pooled"))
+        and k not in base_keys
+        and isinstance(metrics[k], (int, float))
+    ]
+    if other:
+        lines += ["| quantity | value |", "|---|---|"]
+        lines += [f"| {k} | {_format_value(k, float(metrics[k]))} |" for k in other]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _json_ready(value: object) -> object:
+    """Convert numpy / torch scalars and arrays to JSON types; NaN and ±inf become ``null``."""
+    if isinstance(value, Mapping):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, torch.Tensor):
+        return _json_ready(value.detach().cpu().tolist())
+    if isinstance(value, np.ndarray):
+        return _json_ready(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        number = float(value)
+        return number if math.isfinite(number) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def write_text_atomic(text: str, path: str | os.PathLike[str]) -> Path:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, target)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return target
+
+
+def write_json(results: Mapping[str, object], path: str | os.PathLike[str]) -> Path:
+    """Write ``results`` as strict JSON (NaN → null), atomically (temporary file + rename). Returns the path."""
+    text = json.dumps(_json_ready(results), indent=2, allow_nan=False) + "\n"
+    return write_text_atomic(text, path)

@@ -1,0 +1,317 @@
+"""The paper's figures as PNG files (matplotlib's Agg canvas, imported lazily; pyplot is never touched).
+
+* :func:`plot_cost_distributions` — Fig. 1: at a few pixels, the predicted distribution
+  ``P̂(d) = softmax_d(−C_d)`` (Eq. 1) against the unimodal label ``P(d) = softmax_d(−|d − d_gt| / σ)`` (Eq. 4)
+  at the ground truth, with ``d̂`` (soft argmin) and ``d_gt`` marked.
+* :func:`plot_sigma_histogram` — Fig. 7: histogram of σ over the scored pixels of a split.
+* :func:`plot_sparsification` — Fig. 8: σ, oracle and random sparsification curves, AUSE and the share of
+  removed pixels that halves the EPE annotated.
+* :func:`plot_sample` — Fig. 9: left image / ground truth / prediction / error map / σ map of one sample,
+  disparities with the KITTI colour map, the error with the KITTI log-colour error map, σ gray (bright =
+  small σ, as in the paper).
+
+Every function takes NumPy arrays or tensors (layouts in each docstring) and an output path, writes the PNG
+atomically (temporary file in the same folder, then ``os.replace``) and returns the path.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from acfnet.evaluation.colormaps import disp_error_image, disp_to_color, sigma_to_gray
+from acfnet.evaluation.sparsification import SparsificationResult
+from acfnet.reference.disparity import softmax
+from acfnet.reference.labels import unimodal_labels
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])
+IMAGENET_STD = np.array([0.229, 0.224, 0.225])
+
+
+def _numpy(array: np.ndarray | torch.Tensor) -> np.ndarray:
+    if isinstance(array, torch.Tensor):
+        return array.detach().float().cpu().numpy()
+    return np.asarray(array)
+
+
+def _map2d(array: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
+    values = _numpy(array).astype(np.float64)
+    while values.ndim > 2 and values.shape[0] == 1:
+        values = values[0]
+    if values.ndim != 2:
+        raise ValueError(f"{name}: expected a map [H, W] (or [1, H, W]), got shape {values.shape}")
+    return values
+
+
+def image_to_uint8(image: np.ndarray | torch.Tensor, *, imagenet_normalised: bool | None = None) -> np.ndarray:
+    """An image for display as ``uint8 [H, W, 3]`` RGB.
+
+    Accepts ``uint8 [H, W, 3]`` (returned as is), or float ``[3, H, W]`` / ``[1, 3, H, W]`` / ``[H, W, 3]``.
+    Floats are taken as ImageNet-normalised (the loaders' output) when ``imagenet_normalised`` is True, or
+    when it is None and the image has negative values; otherwise as ``[0, 1]`` (or ``[0, 255]`` if larger).
+    """
+    values = _numpy(image)
+    while values.ndim > 3 and values.shape[0] == 1:
+        values = values[0]
+    if values.ndim != 3:
+        raise ValueError(f"image: expected [3, H, W] or [H, W, 3], got shape {values.shape}")
+    if values.shape[0] == 3 and values.shape[-1] != 3:
+        values = np.transpose(values, (1, 2, 0))
+    if values.dtype == np.uint8:
+        return values
+    values = values.astype(np.float64)
+    if imagenet_normalised is None:
+        imagenet_normalised = bool(np.nanmin(values) < 0)
+    if imagenet_normalised:
+        values = values * IMAGENET_STD + IMAGENET_MEAN
+    elif np.nanmax(values) > 1.0:
+        values = values / 255.0
+    return (np.clip(np.nan_to_num(values), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def _new_figure(width: float, height: float) -> Figure:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(width, height), dpi=100)
+    FigureCanvasAgg(figure)
+    return figure
+
+
+def _save_figure(figure: Figure, path: str | os.PathLike[str]) -> Path:
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=".png", dir=target.parent)
+    os.close(handle)
+    try:
+        figure.savefig(temporary, format="png")
+        os.replace(temporary, target)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return target
+
+
+def choose_pixels(
+    disp: np.ndarray | torch.Tensor, disp_gt: np.ndarray | torch.Tensor, count: int = 3
+) -> list[tuple[int, int]]:
+    """Pixels ``(y, x)`` worth looking at: the worst, a median and the best error among known gt."""
+    pred = _map2d(disp, "disp")
+    gt = _map2d(disp_gt, "disp_gt")
+    known = np.flatnonzero(np.isfinite(gt).reshape(-1))
+    if known.size == 0:
+        return []
+    errors = np.abs(pred.reshape(-1)[known] - gt.reshape(-1)[known])
+    order = known[np.argsort(-errors, kind="stable")]
+    picks = np.unique(np.linspace(0, order.size - 1, num=max(1, count)).round().astype(np.int64))
+    width = gt.shape[1]
+    return [(int(order[i] // width), int(order[i] % width)) for i in picks]
+
+
+def plot_cost_distributions(
+    cost: np.ndarray | torch.Tensor,
+    disp_gt: np.ndarray | torch.Tensor,
+    path: str | os.PathLike[str],
+    *,
+    pixels: Sequence[tuple[int, int]] | None = None,
+    disp: np.ndarray | torch.Tensor | None = None,
+    sigma: float | np.ndarray | torch.Tensor = 1.0,
+    title: str | None = None,
+) -> Path:
+    """Fig. 1: ``P̂(d) = softmax(−cost)`` vs the unimodal label ``P(d)`` at the gt, one panel per pixel.
+
+    ``cost``: ``[D, H, W]`` or ``[1, D, H, W]`` (low = good match; only the chosen pixels' columns are
+    copied off the device). ``disp_gt``: ``[H, W]``. ``pixels``: ``(y, x)`` list; by default the worst /
+    median / best error pixel (:func:`choose_pixels`) of ``disp`` (the prediction ``[H, W]``; computed from
+    the whole cost by soft argmin when not given). ``sigma``: the label's σ, a scalar or a ``[H, W]`` map
+    (AcfNet's own σ; default 1).
+    """
+    if cost.ndim == 4 and cost.shape[0] == 1:
+        cost = cost[0]
+    if cost.ndim != 3:
+        raise ValueError(f"plot_cost_distributions: cost must be [D, H, W] or [1, D, H, W], got {tuple(cost.shape)}")
+    gt = _map2d(disp_gt, "disp_gt")
+    candidates = int(cost.shape[0])
+    if gt.shape != tuple(cost.shape[1:]):
+        raise ValueError(f"plot_cost_distributions: cost {tuple(cost.shape)} and disp_gt {gt.shape} differ in H, W")
+    sigma_values = _numpy(sigma).astype(np.float64)
+    sigma_map = None if sigma_values.ndim == 0 else _map2d(sigma_values, "sigma")
+    if sigma_map is not None and sigma_map.shape != gt.shape:
+        raise ValueError(f"plot_cost_distributions: sigma {sigma_map.shape} and disp_gt {gt.shape} differ")
+    if pixels is None:
+        if disp is None:
+            volume = _numpy(cost).astype(np.float64)
+            disp = np.einsum("d,dhw->hw", np.arange(candidates, dtype=np.float64), softmax(-volume, axis=0))
+        pixels = choose_pixels(disp, gt, count=3)
+    pixels = [(int(y), int(x)) for y, x in pixels]
+    if not pixels:
+        raise ValueError("plot_cost_distributions: no pixel with known ground truth to show")
+    ys = [y for y, _ in pixels]
+    xs = [x for _, x in pixels]
+    if isinstance(cost, torch.Tensor):
+        columns = cost[:, torch.tensor(ys, device=cost.device), torch.tensor(xs, device=cost.device)]
+    else:
+        columns = np.asarray(cost)[:, ys, xs]
+    probability = softmax(-_numpy(columns).astype(np.float64), axis=0)  # [D, number of pixels]
+    d = np.arange(candidates, dtype=np.float64)
+    estimate = d @ probability  # soft argmin (Eq. 1) at each pixel
+
+    figure = _new_figure(4.0 * len(pixels), 3.2)
+    for index, (y, x) in enumerate(pixels):
+        axes = figure.add_subplot(1, len(pixels), index + 1)
+        axes.plot(d, probability[:, index], color="tab:blue", label=r"$\hat{P}(d)$ = softmax(−C)")
+        truth = gt[y, x]
+        if np.isfinite(truth):
+            sig = float(sigma_map[y, x]) if sigma_map is not None else float(sigma_values)
+            label = unimodal_labels(np.array([[[truth]]]), sig, candidates)[0, :, 0, 0]
+            axes.plot(d, label, color="tab:orange", linestyle="--", label=f"P(d), σ = {sig:.2f}")
+            axes.axvline(truth, color="tab:green", linewidth=0.8, label=f"d_gt = {truth:.1f}")
+        axes.axvline(
+            estimate[index],
+            color="tab:red",
+            linewidth=0.8,
+            linestyle=":",
+            label=rf"$\hat{{d}}$ = {estimate[index]:.1f}",
+        )
+        axes.set_title(f"pixel (y={y}, x={x})", fontsize=9)
+        axes.set_xlabel("disparity d")
+        axes.set_ylabel("probability")
+        axes.legend(fontsize=7)
+    if title:
+        figure.suptitle(title)
+    figure.tight_layout()
+    return _save_figure(figure, path)
+
+
+def plot_sigma_histogram(
+    sigma: np.ndarray | torch.Tensor,
+    path: str | os.PathLike[str],
+    *,
+    bins: int = 50,
+    value_range: tuple[float, float] | None = None,
+    title: str | None = "σ over the scored pixels",
+) -> Path:
+    """Fig. 7: histogram (share of pixels per bin) of σ values (any shape; non-finite dropped)."""
+    values = _numpy(sigma).astype(np.float64).reshape(-1)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        raise ValueError("plot_sigma_histogram: no finite σ value to plot")
+    figure = _new_figure(5.0, 3.5)
+    axes = figure.add_subplot(1, 1, 1)
+    weights = np.full(values.shape, 100.0 / values.size)
+    axes.hist(values, bins=bins, range=value_range, weights=weights, color="tab:blue")
+    axes.set_xlabel("σ")
+    axes.set_ylabel("pixels [%]")
+    axes.set_title(f"{title} (n = {values.size:,})" if title else f"n = {values.size:,}", fontsize=9)
+    figure.tight_layout()
+    return _save_figure(figure, path)
+
+
+def plot_sparsification(
+    result: SparsificationResult,
+    path: str | os.PathLike[str],
+    *,
+    label: str = "AcfNet",
+    title: str | None = None,
+) -> Path:
+    """Fig. 8: normalised EPE vs removed share for the σ, oracle and random curves; AUSE and the share
+    removed (by σ) that halves the EPE are annotated."""
+    figure = _new_figure(5.5, 4.0)
+    axes = figure.add_subplot(1, 1, 1)
+    fractions = 100.0 * result.sigma.fractions
+    axes.plot(fractions, result.sigma.values, color="tab:blue", label=label)
+    axes.plot(fractions, result.oracle.values, color="tab:green", linestyle="--", label=f"{label} Oracle")
+    axes.plot(fractions, result.random.values, color="tab:gray", linestyle=":", label=f"{label} Random")
+    axes.axhline(0.5, color="black", linewidth=0.5)
+    half = result.fraction_to_halve_epe
+    if np.isfinite(half):
+        axes.axvline(100.0 * half, color="tab:red", linewidth=0.8)
+        axes.annotate(
+            f"EPE halved at {100.0 * half:.1f} % removed",
+            xy=(100.0 * half, 0.5),
+            xytext=(100.0 * half + 5.0, 0.62),
+            fontsize=8,
+            arrowprops={"arrowstyle": "->", "linewidth": 0.6},
+        )
+    axes.text(
+        0.98,
+        0.95,
+        f"AUSE = {result.ause:.4f}\nfull EPE = {result.full_epe:.3f} px\nn = {result.num_pixels:,}",
+        transform=axes.transAxes,
+        ha="right",
+        va="top",
+        fontsize=8,
+    )
+    axes.set_xlabel("removed pixels [%]")
+    axes.set_ylabel("normalised EPE")
+    axes.set_xlim(0.0, 100.0)
+    axes.set_ylim(bottom=0.0)
+    axes.legend(fontsize=8, loc="lower left")
+    if title:
+        axes.set_title(title, fontsize=9)
+    figure.tight_layout()
+    return _save_figure(figure, path)
+
+
+def plot_sample(
+    left: np.ndarray | torch.Tensor,
+    disp_gt: np.ndarray | torch.Tensor,
+    disp: np.ndarray | torch.Tensor,
+    path: str | os.PathLike[str],
+    *,
+    sigma: np.ndarray | torch.Tensor | None = None,
+    max_disp: float | None = None,
+    noc_mask: np.ndarray | torch.Tensor | None = None,
+    sigma_range: tuple[float, float] | None = None,
+    dilate_radius: int = 0,
+    title: str | None = None,
+) -> Path:
+    """Fig. 9: one row ``left | gt | prediction | error | σ`` (σ only when given).
+
+    ``left``: the left image (``uint8 [H, W, 3]`` or ImageNet-normalised float ``[3, H, W]``); ``disp_gt``,
+    ``disp``, ``sigma``: ``[H, W]``. Disparities use :func:`disp_to_color` with a common scale (``max_disp``,
+    default the largest finite gt or prediction); the error uses :func:`disp_error_image` (D1 log colours;
+    ``dilate_radius=1`` helps with KITTI's sparse gt).
+    """
+    gt = _map2d(disp_gt, "disp_gt")
+    pred = _map2d(disp, "disp")
+    if pred.shape != gt.shape:
+        raise ValueError(f"plot_sample: disp {pred.shape} and disp_gt {gt.shape} differ; crop the padding first")
+    image = image_to_uint8(left)
+    if image.shape[:2] != gt.shape:
+        raise ValueError(f"plot_sample: left image {image.shape[:2]} and disp_gt {gt.shape} differ")
+    if max_disp is None:
+        finite = np.concatenate([gt[np.isfinite(gt)], pred[np.isfinite(pred)]])
+        max_disp = float(finite.max()) if finite.size else 1.0
+    panels = [
+        ("left", image),
+        ("ground truth", disp_to_color(gt, max_disp)),
+        ("prediction", disp_to_color(pred, max_disp)),
+        ("error (D1 log colours)", disp_error_image(pred, gt, noc_mask=noc_mask, dilate_radius=dilate_radius)),
+    ]
+    if sigma is not None:
+        sigma_map = _map2d(sigma, "sigma")
+        low, high = sigma_range if sigma_range is not None else (None, None)
+        panels.append(("σ (bright = small)", sigma_to_gray(sigma_map, low=low, high=high)))
+    height, width = gt.shape
+    panel_width = 3.0
+    panel_height = max(1.0, panel_width * height / max(width, 1)) + 0.4
+    figure = _new_figure(panel_width * len(panels), panel_height)
+    for index, (name, picture) in enumerate(panels):
+        axes = figure.add_subplot(1, len(panels), index + 1)
+        axes.imshow(picture, interpolation="nearest")
+        axes.set_title(name, fontsize=8)
+        axes.axis("off")
+    if title:
+        figure.suptitle(title, fontsize=9)
+    figure.tight_layout()
+    return _save_figure(figure, path)

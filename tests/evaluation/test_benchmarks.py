@@ -1,0 +1,210 @@
+"""Benchmark aggregation: per-image rows against the NumPy oracle, hand cases, averaging, reports."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from acfnet.evaluation.benchmarks import (
+    BENCHMARKS,
+    MetricAccumulator,
+    format_table,
+    get_protocol,
+    write_json,
+)
+from acfnet.reference import metrics as oracle
+
+
+def _random_pair(rng: np.random.Generator, shape: tuple[int, ...], max_disp: int) -> tuple[np.ndarray, np.ndarray]:
+    gt = rng.uniform(0, max_disp * 1.2, size=shape)
+    gt[rng.random(shape) < 0.15] = np.nan
+    pred = gt + rng.normal(0, 4.0, size=shape) * (rng.random(shape) < 0.5)
+    pred = np.where(np.isfinite(pred), pred, rng.uniform(0, max_disp, size=shape))
+    return pred, gt
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), benchmark=st.sampled_from(BENCHMARKS))
+def test_rows_match_the_numpy_oracle(seed: int, benchmark: str) -> None:
+    rng = np.random.default_rng(seed)
+    max_disp = 32
+    pred, gt = _random_pair(rng, (3, 6, 7), max_disp)
+    noc = rng.random(gt.shape) < 0.8
+    accumulator = MetricAccumulator(benchmark, max_disp)
+    accumulator.update(pred, gt, noc_mask=noc, name=["a", "b", "c"])
+    protocol = get_protocol(benchmark)
+    rows = accumulator.per_sample()
+    for index, name in enumerate(["a", "b", "c"]):
+        finite = np.isfinite(gt[index])
+        g = np.where(finite, gt[index], -1.0)
+        upper = {"below_max_disp": g < max_disp, "within_max_disp": g <= max_disp - 1, "all_known": True}
+        scored = finite & (g >= 0) & upper[protocol.gt_range]
+        for prefix, mask in [("", scored), ("noc/", scored & noc[index]), ("occ/", scored & ~noc[index])]:
+            if not mask.any():
+                assert f"{prefix}epe" not in rows[name]
+                continue
+            row = rows[name]
+            assert row[f"{prefix}epe"] == pytest.approx(oracle.epe(pred[index], gt[index], mask), rel=1e-12)
+            assert row[f"{prefix}d1"] == pytest.approx(oracle.d1_rate(pred[index], gt[index], mask), rel=1e-12)
+            for tau in protocol.thresholds:
+                expected = oracle.bad_pixel_rate(pred[index], gt[index], mask, tau)
+                assert row[f"{prefix}bad{tau:g}"] == pytest.approx(expected, rel=1e-12)
+        assert rows[name]["density"] == pytest.approx(scored.mean())
+
+
+def test_d1_five_percent_rule_and_strict_thresholds() -> None:
+    gt = np.array([[100.0, 100.0, 10.0, 10.0, 50.0]])
+    pred = np.array([[104.0, 106.0, 13.0, 13.5, 51.0]])
+    accumulator = MetricAccumulator("kitti2015", 192)
+    accumulator.update(pred, gt)
+    result = accumulator.compute()
+    # errors 4, 6, 3, 3.5, 1 → bad3 counts 4, 6, 3.5 (3.0 is not > 3); D1 needs > 5 % too: 6 and 3.5 only
+    assert result["bad3"] == pytest.approx(3 / 5)
+    assert result["d1"] == pytest.approx(2 / 5)
+    assert result["d1_all"] == result["d1"]
+    assert result["bad1"] == pytest.approx(4 / 5)  # 1.0 is not > 1
+    assert result["bad4"] == pytest.approx(1 / 5)  # 4.0 is not > 4: only the 6 counts
+    assert result["epe"] == pytest.approx((4 + 6 + 3 + 3.5 + 1) / 5)
+
+
+def _two_image_case(benchmark: str) -> dict[str, float]:
+    """Image A: one scored pixel with error 10. Image B: three scored pixels with error 0."""
+    accumulator = MetricAccumulator(benchmark, 192)
+    gt_a = np.array([[20.0, np.nan], [np.nan, np.nan]])
+    accumulator.update(gt_a + 10.0, gt_a, name="A")
+    gt_b = np.array([[20.0, 30.0], [40.0, np.nan]])
+    accumulator.update(gt_b, gt_b, name="B")
+    return accumulator.compute()
+
+
+def test_per_image_and_pixel_pooled_give_the_documented_numbers() -> None:
+    result = _two_image_case("kitti2015")
+    assert result["epe/per_image"] == pytest.approx(5.0)  # (10 + 0) / 2 images
+    assert result["epe/pixel_pooled"] == pytest.approx(2.5)  # 10 / 4 pixels
+    assert result["bad3/per_image"] == pytest.approx(0.5)
+    assert result["bad3/pixel_pooled"] == pytest.approx(0.25)
+    assert result["density/per_image"] == pytest.approx((0.25 + 0.75) / 2)
+    assert result["density/pixel_pooled"] == pytest.approx(4 / 8)
+    # the official (plain) key follows each benchmark's protocol
+    assert result["epe"] == pytest.approx(2.5) and result["d1_all"] == pytest.approx(0.25)
+    for per_image_benchmark in ("kitti2012", "sceneflow", "middlebury", "synthetic"):
+        other = _two_image_case(per_image_benchmark)
+        assert other["epe"] == pytest.approx(5.0) and other["bad3"] == pytest.approx(0.5)
+    assert _two_image_case("kitti2012")["out_all"] == pytest.approx(0.5)
+
+
+def test_scored_ground_truth_range_per_benchmark() -> None:
+    gt = np.array([[3.5, 4.0, 250.0, -1.0, 0.0]])
+    pred = np.zeros_like(gt)
+    counts = {}
+    for benchmark in ("sceneflow", "synthetic", "kitti2015"):
+        accumulator = MetricAccumulator(benchmark, 4)
+        accumulator.update(pred, gt)
+        counts[benchmark] = accumulator.compute()["num_pixels"]
+    assert counts == {"sceneflow": 2.0, "synthetic": 1.0, "kitti2015": 4.0}  # d < D | d ≤ D−1 | all ≥ 0
+
+
+def test_occlusion_regions_and_aliases() -> None:
+    gt = np.array([[10.0, 20.0, 30.0, 40.0]])
+    pred = gt + np.array([[0.0, 5.0, 0.0, 5.0]])
+    occ = np.array([[False, True, False, False]])
+    noc = np.array([[True, False, False, True]])  # column 2: occlusion unknown → in neither region
+    accumulator = MetricAccumulator("sceneflow", 192)
+    accumulator.update(pred, gt, occ_mask=occ, noc_mask=noc)
+    result = accumulator.compute()
+    assert result["num_pixels"] == 4 and result["noc/num_pixels"] == 2 and result["occ/num_pixels"] == 1
+    assert result["occ/share"] == pytest.approx(1 / 3)
+    assert result["epe"] == pytest.approx(2.5)
+    assert result["noc/epe"] == pytest.approx(2.5) and result["occ/epe"] == pytest.approx(5.0)
+    assert result["3pe"] == result["bad3"] == pytest.approx(0.5)
+    assert result["occ/3pe"] == pytest.approx(1.0) and result["noc/3pe"] == pytest.approx(0.5)
+
+    kitti = MetricAccumulator("kitti2012", 192)
+    kitti.update(pred, gt, noc_mask=noc)  # only noc given: occ is its complement
+    result = kitti.compute()
+    assert result["occ/num_pixels"] == 2
+    assert result["out_noc"] == result["out_noc/3px"] == result["noc/bad3"] == pytest.approx(0.5)
+    assert result["out_all/2px"] == pytest.approx(0.5) and result["d1_noc"] == result["noc/d1"]
+
+
+def test_batches_tensors_and_single_images_agree() -> None:
+    rng = np.random.default_rng(7)
+    pred, gt = _random_pair(rng, (4, 5, 6), 40)
+    sigma = rng.random(gt.shape)
+    batched = MetricAccumulator("sceneflow", 40)
+    batched.update(torch.from_numpy(pred).float(), torch.from_numpy(gt).float(), sigma=torch.from_numpy(sigma))
+    single = MetricAccumulator("sceneflow", 40)
+    for index in range(4):
+        single.update(pred[index].astype(np.float32), gt[index].astype(np.float32), sigma=sigma[index])
+    a, b = batched.compute(), single.compute()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key] == pytest.approx(b[key], rel=1e-9, nan_ok=True), key
+    assert "sparsification/ause" in a and list(batched.per_sample()) == ["000000", "000001", "000002", "000003"]
+
+
+def test_sparsification_pools_scored_pixels_only() -> None:
+    gt = np.array([[1.0, 2.0, np.nan, 500.0]])
+    pred = np.array([[1.5, 4.0, 3.0, 0.0]])
+    accumulator = MetricAccumulator("sceneflow", 192)
+    accumulator.update(pred, gt, sigma=np.array([[1.0, 2.0, 3.0, 4.0]]))
+    result = accumulator.sparsification()
+    assert result.num_pixels == 2 and result.full_epe == pytest.approx((0.5 + 2.0) / 2)
+    assert result.ause == pytest.approx(0.0, abs=1e-12)  # σ ranks these two errors correctly
+
+
+def test_bad_input_is_named() -> None:
+    accumulator = MetricAccumulator("kitti2015", 192)
+    with pytest.raises(ValueError, match="padding"):
+        accumulator.update(np.zeros((4, 5)), np.zeros((4, 6)))
+    with pytest.raises(ValueError, match="noc_mask"):
+        accumulator.update(np.zeros((4, 5)), np.zeros((4, 5)), noc_mask=np.zeros((4, 6), bool))
+    accumulator.update(np.zeros((2, 2)), np.ones((2, 2)), name="x")
+    with pytest.raises(ValueError, match="'x' was scored twice"):
+        accumulator.update(np.zeros((2, 2)), np.ones((2, 2)), name="x")
+    with pytest.raises(ValueError, match="sceneflow"):
+        MetricAccumulator("kitti", 192)
+    with pytest.raises(ValueError, match="no sigma"):
+        accumulator.sparsification()
+
+
+def test_empty_split_gives_nan_not_an_error() -> None:
+    result = MetricAccumulator("sceneflow", 192).compute()
+    assert result["num_images"] == 0 and math.isnan(result["epe"])
+
+
+def test_format_table_and_json(tmp_path) -> None:
+    rng = np.random.default_rng(8)
+    pred, gt = _random_pair(rng, (2, 4, 5), 40)
+    accumulator = MetricAccumulator("kitti2015", 40)
+    accumulator.update(pred, gt, noc_mask=rng.random(gt.shape) < 0.7, sigma=rng.random(gt.shape), name=["p", "q"])
+    report = accumulator.to_json_dict()
+    table = format_table(report, title="KITTI test")
+    assert "## KITTI test" in table and "official averaging: **pixel-pooled**" in table
+    assert "| D1-all (Noc) [%] |" in table and "| metric | official | per-image | pixel-pooled |" in table
+    d1 = report["metrics"]["d1_noc"]
+    assert f"{100 * d1:.2f} %" in table
+    report["metrics"]["not_a_number"] = float("nan")
+    path = write_json(report, tmp_path / "out" / "metrics.json")
+    loaded = json.loads(path.read_text())  # strict JSON: NaN written as null
+    assert loaded["metrics"]["not_a_number"] is None
+    assert loaded["official_averaging"] == "pixel_pooled" and set(loaded["per_sample"]) == {"p", "q"}
+    assert loaded["metrics"]["epe"] == pytest.approx(report["metrics"]["epe"])
+    assert len(loaded["sparsification"]["sigma_curve"]) == 100
+    assert sorted(p.name for p in path.parent.iterdir()) == ["metrics.json"]  # no temporary left behind
+
+
+def test_sparsification_result_is_refreshed_after_more_updates() -> None:
+    accumulator = MetricAccumulator("synthetic", 64)
+    gt = np.linspace(1, 50, 20).reshape(4, 5)
+    accumulator.update(gt + 1.0, gt, sigma=np.ones_like(gt))
+    first = accumulator.compute()["sparsification/num_pixels"]
+    assert accumulator.sparsification() is accumulator.sparsification()  # cached between updates
+    accumulator.update(gt + 2.0, gt, sigma=np.ones_like(gt))
+    assert first == 20 and accumulator.compute()["sparsification/num_pixels"] == 40
