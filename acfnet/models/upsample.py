@@ -1,0 +1,585 @@
+"""Upsampling of 1/4-resolution cost volumes to full resolution: ``[B, 1, d, h, w] -> [B, 1, D, H, W]``.
+
+AcfNet (paper Table B; SPEC "Architecture") upsamples every 1/4-resolution cost volume with a learned
+``nn.ConvTranspose3d(1, 1, kernel_size=8, stride=4, padding=2, bias=False)``; the PSMNet baseline uses trilinear
+interpolation. Both live here behind one call signature so that the model composer treats them alike::
+
+    upsampler(x, size=None, chunk_rows=None) -> [B, 1, D, H, W]          (contiguous, D = 4d, H = 4h, W = 4w)
+    upsampler.iter_bands(x, chunk_rows, halo=0) -> Iterator[UpsampledBand] (horizontal bands over H)
+
+``x.squeeze(1)`` of the result is the cost volume ``[B, D, H, W]`` of SPEC "Layouts".
+
+Why not ``nn.ConvTranspose3d``: on CPU PyTorch runs this 1-channel fp32 3D transposed convolution through
+``slow_conv_transpose3d``, a GEMM into a column buffer of 8³ = 512 values per input voxel (8× the *output*)
+followed by col2vol; measured peak ≈ 17× the output (≈ 6 GB, seconds, at 192×384×1248).
+:class:`FastDeconvUpsample` computes the same function with a polyphase decomposition (below); see
+``docs/performance.md`` for measured figures (``python -m acfnet.models.upsample --bench``).
+
+Polyphase decomposition (per axis; the 3D kernel is the outer combination of three axes). With stride
+``s = 4``, kernel ``k = 2s = 8``, padding ``p = s/2 = 2`` and input length ``n``, the transposed convolution is
+``y[o] = Σ_{i, j : s·i + j = o + p} x[i]·w[j]`` for ``o ∈ [0, s·n)``. Write ``o = s·q + r`` (output *phase*
+``r ∈ [0, s)``) and zero-pad ``x`` by one sample each side (``xp[a] = x[a − 1]``). Then every output sample is a
+2-tap correlation of ``xp``::
+
+    y[s·q + r] = xp[a]·w[r' + s] + xp[a + 1]·w[r'],   r' = (r + s/2) mod s,   a = q + [r ≥ s/2]
+
+so in 3D each of the s³ = 64 phases is a dense 2×2×2 correlation of the padded input with a sub-kernel of ``w``.
+All 64 sub-kernels are stacked as the output channels of **one** ``conv3d`` (weight ``[64, 1, 2, 2, 2]``, built
+from ``self.weight`` by reshape/flip/roll inside ``forward`` so that autograd reaches the parameter), giving a
+phase tensor ``Z [B, 64, d+1, h+1, w+1]`` (one row more per axis because the phases ``r ≥ s/2`` read position
+``a = q + 1``). A 3D pixel shuffle with the crop folded in (eight strided block copies, one pass over the output)
+interleaves ``Z`` into the contiguous output. The work runs in horizontal bands (over H, with the one-row halo the
+2-tap correlation needs), so ``Z`` only ever exists for one band (≤ 16 MiB by default): less memory and, measured,
+faster than one whole-volume ``Z`` (no fresh pages to fault in, warm caches). Work: 8 multiply-adds per output
+voxel, one write of ``Z`` and one of the output, forward; backward is the mirror image (gather the output gradient
+into phase order, then ``convolution_backward`` per band). Peak extra memory ≈ the output plus one band, forward
+and backward.
+
+Precision: fp64 and fp32 inputs are computed in their own dtype. bf16/fp16 inputs, and fp32 inputs under
+``torch.autocast`` (where ``nn.ConvTranspose3d`` would return the autocast dtype), are computed in fp32 and
+rounded once to the low-precision output dtype: on CPU oneDNN's bf16 path for a 1-input-channel conv is about
+3× slower than fp32, and one rounding is more accurate than a bf16 convolution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Iterator, Sequence
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "CostUpsampler",
+    "FastDeconvUpsample",
+    "TrilinearUpsample",
+    "UpsampledBand",
+    "benchmark_upsample",
+    "iter_bands",
+]
+
+_LOW_PRECISION = (torch.bfloat16, torch.float16)
+
+
+class UpsampledBand(NamedTuple):
+    """One horizontal band of an upsampled cost volume, as yielded by :meth:`CostUpsampler.iter_bands`.
+
+    ``rows``: the full-resolution rows this band is responsible for (``slice(start, stop)`` over H; the bands
+    of one call tile ``[0, H)`` without overlap). ``output``: ``[B, 1, D, rows + halo, W]``, the upsampled rows
+    ``[start - halo, stop + halo)`` clipped to ``[0, H)``; identical (to float tolerance) to the same rows of the
+    unchunked ``forward``. It may be a non-contiguous view along H. ``core``: the slice of ``output``'s H axis
+    that holds ``rows`` (drop the halo of a result with ``result[..., band.core, :]``).
+    """
+
+    rows: slice
+    output: torch.Tensor
+    core: slice
+
+
+def _check_volume(x: torch.Tensor, who: str) -> None:
+    if not isinstance(x, torch.Tensor) or x.dim() != 5 or x.shape[1] != 1:
+        got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+        raise ValueError(
+            f"{who}: expected a 1/4-resolution cost volume [B, 1, d, h, w] (one channel; unsqueeze(1) a "
+            f"[B, d, h, w] volume), got {got}"
+        )
+    if min(x.shape[2:]) < 1 or x.shape[0] < 1:
+        raise ValueError(f"{who}: every dimension of the input must be >= 1, got {tuple(x.shape)}")
+
+
+def _check_chunk_rows(chunk_rows: int | None, who: str) -> None:
+    if chunk_rows is not None and (isinstance(chunk_rows, bool) or not isinstance(chunk_rows, int)
+                                   or chunk_rows < 1):
+        raise ValueError(f"{who}: chunk_rows must be a positive int (full-resolution rows) or None, "
+                         f"got {chunk_rows!r}")
+
+
+class CostUpsampler(nn.Module):
+    """Common interface of the cost-volume upsamplers: ``[B, 1, d, h, w] -> [B, 1, D, H, W]``.
+
+    Subclasses implement :meth:`output_size` and :meth:`upsample_rows` (full-resolution rows
+    ``[start, stop)`` of the output, exactly as the unchunked result); :meth:`forward` and
+    :meth:`iter_bands` are built on them.
+    """
+
+    def output_size(self, x: torch.Tensor, size: Sequence[int] | None = None) -> tuple[int, int, int]:
+        """The full-resolution ``(D, H, W)`` of the output for input ``x`` ``[B, 1, d, h, w]``."""
+        raise NotImplementedError
+
+    def upsample_rows(self, x: torch.Tensor, start: int, stop: int,
+                      size: Sequence[int] | None = None) -> torch.Tensor:
+        """Full-resolution rows ``[start, stop)`` of the output: ``[B, 1, D, stop - start, W]``."""
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, size: Sequence[int] | None = None,
+                chunk_rows: int | None = None) -> torch.Tensor:
+        """Upsample ``x`` ``[B, 1, d, h, w]`` to a contiguous ``[B, 1, D, H, W]``."""
+        raise NotImplementedError
+
+    def iter_bands(self, x: torch.Tensor, chunk_rows: int, halo: int = 0,
+                   size: Sequence[int] | None = None) -> Iterator[UpsampledBand]:
+        """Yield the upsampled volume in horizontal bands of ``chunk_rows`` full-resolution rows.
+
+        Lets a consumer run per-pixel heads band by band without ever materialising the full
+        ``[B, 1, D, H, W]`` volume. ``halo`` extra rows above and below each band (clipped at the image
+        border, where the consumer's own zero padding then matches the full-image computation) are
+        included in ``band.output``: a 3×3 spatial kernel such as CENet's needs ``halo=1``; a per-pixel op
+        such as the soft argmin (Eq. 1) needs ``halo=0``. Bands are differentiable (autograd works through
+        each). See :class:`UpsampledBand` for the fields. Rows of a band that is not aligned to the stride
+        (4) are computed from the enclosing aligned rows, so a ``chunk_rows`` that is a multiple of 4 with
+        ``halo=0`` wastes nothing; each halo row costs up to one aligned group (4 rows) of extra work.
+        """
+        _check_volume(x, type(self).__name__)
+        _check_chunk_rows(chunk_rows, f"{type(self).__name__}.iter_bands")
+        if chunk_rows is None:
+            raise ValueError(f"{type(self).__name__}.iter_bands: chunk_rows is required (got None)")
+        if isinstance(halo, bool) or not isinstance(halo, int) or halo < 0:
+            raise ValueError(f"{type(self).__name__}.iter_bands: halo must be an int >= 0, got {halo!r}")
+        full_rows = self.output_size(x, size)[1]
+        for start in range(0, full_rows, chunk_rows):
+            stop = min(start + chunk_rows, full_rows)
+            lo, hi = max(start - halo, 0), min(stop + halo, full_rows)
+            yield UpsampledBand(rows=slice(start, stop), output=self.upsample_rows(x, lo, hi, size),
+                                core=slice(start - lo, stop - lo))
+
+
+def iter_bands(upsampler: CostUpsampler, x: torch.Tensor, chunk_rows: int, halo: int = 0,
+               size: Sequence[int] | None = None) -> Iterator[UpsampledBand]:
+    """Function form of :meth:`CostUpsampler.iter_bands` (same arguments and result)."""
+    return upsampler.iter_bands(x, chunk_rows, halo=halo, size=size)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Learned transposed convolution, polyphase form
+# --------------------------------------------------------------------------------------------------------
+
+
+def phase_kernels(weight: torch.Tensor, stride: int = 4) -> torch.Tensor:
+    """The ``stride³`` 2×2×2 phase sub-kernels of a transposed-conv weight, as one conv3d weight.
+
+    ``weight``: ``[1, 1, 2s, 2s, 2s]`` (``nn.ConvTranspose3d(1, 1, 2s, stride=s, padding=s/2)`` layout).
+    Returns ``[s³, 1, 2, 2, 2]``; output channel ``c = (r_d·s + r_h)·s + r_w`` is the output phase
+    ``(r_d, r_h, r_w)`` and, per axis, tap ``m ∈ {0, 1}`` holds ``w[(r + s/2) mod s + s·(1 − m)]``
+    (module docstring). Differentiable in ``weight``.
+    """
+    s = stride
+    taps = weight.reshape(2, s, 2, s, 2, s)  # per axis j = s·m' + r'
+    taps = taps.flip(0, 2, 4)  # m = 1 − m'
+    taps = taps.roll(shifts=(-(s // 2),) * 3, dims=(1, 3, 5))  # index r ↦ r' = (r + s/2) mod s
+    return taps.permute(1, 3, 5, 0, 2, 4).reshape(s**3, 1, 2, 2, 2)
+
+
+def _phase_blocks(stride: int, d: int, h: int, w: int) -> Iterator[tuple[tuple[slice, ...], tuple[slice, ...]]]:
+    """The eight (output-view index, phase-tensor index) pairs of the pixel shuffle with the crop folded in.
+
+    Output view: ``[B, d, s, h, s, w, s]`` (``q_d, r_d, q_h, r_h, q_w, r_w``); phase view:
+    ``[B, s, s, s, d+1, h+1, w+1]`` (``r_d, r_h, r_w, a_d, a_h, a_w``) permuted to the output order. Per
+    axis the phases ``r < s/2`` read positions ``a = q`` and the phases ``r ≥ s/2`` read ``a = q + 1``.
+    """
+    half = stride // 2
+    for upper_d in (0, 1):
+        for upper_h in (0, 1):
+            for upper_w in (0, 1):
+                r_d, r_h, r_w = (slice(u * half, (u + 1) * half) for u in (upper_d, upper_h, upper_w))
+                out_index = (slice(None), slice(None), r_d, slice(None), r_h, slice(None), r_w)
+                phase_index = (slice(None), r_d, r_h, r_w, slice(upper_d, upper_d + d),
+                               slice(upper_h, upper_h + h), slice(upper_w, upper_w + w))
+                yield out_index, phase_index
+
+
+def _interleave_into(phases: torch.Tensor, out: torch.Tensor, stride: int) -> None:
+    """Write the phase tensor ``[B, s³, d+1, h+1, w+1]`` into ``out`` ``[B, 1, s·d, s·h, s·w]`` (any strides
+    with H-rows addressable as a view; dtype conversion included). One pass over ``out``."""
+    s = stride
+    _, _, d1, h1, w1 = phases.shape
+    d, h, w = d1 - 1, h1 - 1, w1 - 1
+    out7 = out.squeeze(1).unflatten(1, (d, s)).unflatten(3, (h, s)).unflatten(5, (w, s))
+    phase7 = phases.unflatten(1, (s, s, s))
+    for out_index, phase_index in _phase_blocks(s, d, h, w):
+        out7[out_index].copy_(phase7[phase_index].permute(0, 4, 1, 5, 2, 6, 3))
+
+
+def _deinterleave(grad_out: torch.Tensor, like: torch.Tensor, stride: int) -> torch.Tensor:
+    """Adjoint of :func:`_interleave_into`: gather ``grad_out`` ``[B, 1, s·d, s·h, s·w]`` into a tensor shaped
+    (and strided) like the phase tensor ``like``; entries no output sample reads are zero."""
+    s = stride
+    _, _, d1, h1, w1 = like.shape
+    d, h, w = d1 - 1, h1 - 1, w1 - 1
+    grad_phases = torch.empty_like(like)
+    grad7 = grad_out.squeeze(1).unflatten(1, (d, s)).unflatten(3, (h, s)).unflatten(5, (w, s))
+    phase7 = grad_phases.unflatten(1, (s, s, s))
+    for out_index, phase_index in _phase_blocks(s, d, h, w):
+        phase7[phase_index].permute(0, 4, 1, 5, 2, 6, 3).copy_(grad7[out_index])
+        # Zero only the one slab per axis that this block's phases do not read (a = d below, a = 0 above).
+        block = phase7[phase_index[:4]]
+        for axis, used in zip((4, 5, 6), phase_index[4:]):
+            unused = used.stop if used.start == 0 else 0
+            block.narrow(axis, unused, 1).zero_()
+    return grad_phases
+
+
+def _padded_rows(x: torch.Tensor, first: int, last: int) -> torch.Tensor:
+    """Input rows ``first - 1 .. last`` of ``x`` ``[B, 1, d, h, w]`` with the one-sample zero padding of the
+    polyphase form (D and W: both sides; H: only at the image border, elsewhere the real neighbour rows):
+    ``[B, 1, d + 2, (last - first) + 2, w + 2]``."""
+    h = x.shape[3]
+    rows = x[:, :, :, max(first - 1, 0):min(last + 1, h), :]
+    return F.pad(rows, (1, 1, 1 if first == 0 else 0, 1 if last == h else 0, 1, 1))
+
+
+def _band_starts(first: int, last: int, band: int) -> Iterator[tuple[int, int]]:
+    for q in range(first, last, band):
+        yield q, min(q + band, last)
+
+
+class _BandedPolyphaseDeconv(torch.autograd.Function):
+    """Output rows ``[s·first, s·last)`` of the transposed convolution, computed band by band.
+
+    ``forward(x, kernels, stride, first, last, band, out_dtype)``: ``x`` ``[B, 1, d, h, w]`` and ``kernels``
+    ``[s³, 1, 2, 2, 2]`` (:func:`phase_kernels`) in the compute dtype; every band of ``band`` input rows is one
+    ``conv3d`` to a phase tensor ``[B, s³, d+1, band+1, w+1]`` that is interleaved straight into the contiguous output
+    (dtype ``out_dtype``) and freed, so the peak is the output plus one band. Backward mirrors it: per band, gather the
+    output gradient into phase order (the adjoint of the interleave) and call ``aten.convolution_backward``; the
+    input gradient accumulates the bands' (overlapping, one-row halo) contributions. Only ``x`` and ``kernels`` are
+    saved. Written as a Function because in-place copies into views of one output would make autograd clone the
+    whole gradient once per block (CopySlices). Not twice differentiable.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, kernels: torch.Tensor, stride: int, first: int, last: int, band: int,
+                out_dtype: torch.dtype) -> torch.Tensor:
+        s = stride
+        batch, _, d, _, w = x.shape
+        out = x.new_empty((batch, 1, s * d, s * (last - first), s * w), dtype=out_dtype)
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            for q, q_end in _band_starts(first, last, band):
+                phases = F.conv3d(_padded_rows(x, q, q_end), kernels)
+                _interleave_into(phases, out[:, :, :, s * (q - first):s * (q_end - first), :], s)
+        ctx.save_for_backward(x, kernels)
+        ctx.config = (stride, first, last, band)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        x, kernels = ctx.saved_tensors
+        s, first, last, band = ctx.config
+        need_x, need_kernels = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        h = x.shape[3]
+        grad_x = torch.zeros_like(x) if need_x else None
+        grad_kernels = torch.zeros_like(kernels) if need_kernels else None
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            for q, q_end in _band_starts(first, last, band):
+                padded = _padded_rows(x, q, q_end)
+                batch, _, d2, n2, w2 = padded.shape
+                like = x.new_empty((batch, kernels.shape[0], d2 - 1, n2 - 1, w2 - 1))
+                grad_phases = _deinterleave(grad_out[:, :, :, s * (q - first):s * (q_end - first), :], like, s)
+                grad_padded, grad_k, _ = torch.ops.aten.convolution_backward(
+                    grad_phases, padded, kernels, None, [1, 1, 1], [0, 0, 0], [1, 1, 1], False, [0, 0, 0], 1,
+                    [need_x, need_kernels, False])
+                if need_kernels:
+                    grad_kernels += grad_k
+                if need_x:
+                    top = 1 if q == 0 else 0
+                    lo, hi = max(q - 1, 0), min(q_end + 1, h)
+                    grad_x[:, :, :, lo:hi, :] += grad_padded[:, :, 1:-1, top:top + hi - lo, 1:-1]
+        return grad_x, grad_kernels, None, None, None, None, None
+
+
+class FastDeconvUpsample(CostUpsampler):
+    """``nn.ConvTranspose3d(1, 1, 8, stride=4, padding=2, bias=False)`` computed as one 64-phase conv3d.
+
+    Same parameter (``weight`` ``[1, 1, 8, 8, 8]``, state-dict key ``weight``), same default initialisation
+    (consumes the RNG exactly like ``nn.ConvTranspose3d``, so the same seed gives the same tensor) and the same
+    function, forward and backward: ``forward(x) == F.conv_transpose3d(x, weight, stride=4, padding=2)`` to
+    float tolerance. State dicts load into each other both ways. See the module docstring for the maths,
+    precision policy and memory.
+
+    Input ``x``: ``[B, 1, d, h, w]`` (any memory format, channels_last_3d included). Output: contiguous
+    ``[B, 1, 4d, 4h, 4w]`` (so ``out.squeeze(1)`` is the contiguous cost ``[B, D, H, W]``). ``stride`` (even)
+    generalises to ``ConvTranspose3d(1, 1, 2·stride, stride, stride/2)``; AcfNet uses 4.
+    """
+
+    def __init__(self, stride: int = 4, device: torch.device | str | None = None,
+                 dtype: torch.dtype | None = None) -> None:
+        super().__init__()
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 2 or stride % 2:
+            raise ValueError(f"FastDeconvUpsample: stride must be an even int >= 2 (AcfNet uses 4), "
+                             f"got {stride!r}")
+        self.stride = stride
+        self.kernel_size = 2 * stride
+        self.padding = stride // 2
+        self.weight = nn.Parameter(torch.empty((1, 1, *(self.kernel_size,) * 3), device=device, dtype=dtype))
+        #: Upper bound of one band's phase tensor when ``chunk_rows`` is None (bytes; a plain attribute, not
+        #: part of the state dict).
+        self.auto_band_bytes = 16 * 2**20
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """``nn.ConvTranspose3d.reset_parameters`` (bias-free): kaiming-uniform with ``a = √5`` on the same
+        ``[in, out, k, k, k]`` tensor, i.e. U(−1/√512, 1/√512) for k = 8."""
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+
+    def extra_repr(self) -> str:
+        k, s, p = self.kernel_size, self.stride, self.padding
+        return f"1, 1, kernel_size=({k}, {k}, {k}), stride=({s}, {s}, {s}), padding=({p}, {p}, {p}), bias=False"
+
+    # --- shapes and dtypes ---------------------------------------------------------------------------------
+
+    def output_size(self, x: torch.Tensor, size: Sequence[int] | None = None) -> tuple[int, int, int]:
+        _check_volume(x, "FastDeconvUpsample")
+        s = self.stride
+        full = (s * x.shape[2], s * x.shape[3], s * x.shape[4])
+        if size is not None and tuple(int(v) for v in size) != full:
+            raise ValueError(
+                f"FastDeconvUpsample: a stride-{s} transposed convolution of a {tuple(x.shape[2:])} input "
+                f"gives {full}; size={tuple(size)} was requested. Pad the 1/4-resolution volume so that "
+                f"{s}·(d, h, w) equals the full size, or pass size=None"
+            )
+        return full
+
+    def _dtypes(self, x: torch.Tensor) -> tuple[torch.dtype, torch.dtype]:
+        """(compute dtype, output dtype) for input ``x`` under the current autocast state."""
+        if not x.dtype.is_floating_point:
+            raise TypeError(f"FastDeconvUpsample: the input must be a floating-point cost volume, got {x.dtype}")
+        device_type = x.device.type
+        # Autocast casts fp32 and half inputs (not fp64) of conv_transpose3d to its dtype: follow it.
+        if torch.is_autocast_enabled(device_type) and x.dtype != torch.float64:
+            out_dtype = torch.get_autocast_dtype(device_type)
+        else:
+            if x.dtype != self.weight.dtype:
+                raise TypeError(
+                    f"FastDeconvUpsample: input dtype {x.dtype} differs from weight dtype {self.weight.dtype}; "
+                    f"convert the module (.to({x.dtype})) or the input, or run under torch.autocast"
+                )
+            out_dtype = x.dtype
+        compute_dtype = torch.float32 if out_dtype in _LOW_PRECISION else out_dtype
+        return compute_dtype, out_dtype
+
+    # --- core ---------------------------------------------------------------------------------------------
+
+    def _rows_per_band(self, x: torch.Tensor, chunk_rows: int | None, compute_dtype: torch.dtype) -> int:
+        """Input rows per band: ``chunk_rows / 4`` rounded up, or (``None``) the most rows whose phase tensor
+        fits :attr:`auto_band_bytes` (measured: small bands are faster than one whole-volume phase tensor,
+        which would be written to fresh pages and read back from DRAM)."""
+        s = self.stride
+        if chunk_rows is not None:
+            return max(1, -(-chunk_rows // s))
+        batch, _, d, _, w = x.shape
+        per_row = batch * s**3 * (d + 1) * (w + 1) * torch.empty((), dtype=compute_dtype).element_size()
+        return max(1, self.auto_band_bytes // per_row - 1)
+
+    def _aligned_rows(self, x: torch.Tensor, first: int, last: int, chunk_rows: int | None) -> torch.Tensor:
+        """Output rows ``[s·first, s·last)`` (input rows ``[first, last)``), contiguous, differentiable."""
+        compute_dtype, out_dtype = self._dtypes(x)
+        kernels = phase_kernels(self.weight.to(compute_dtype), self.stride)
+        band = self._rows_per_band(x, chunk_rows, compute_dtype)
+        return _BandedPolyphaseDeconv.apply(x.to(compute_dtype), kernels, self.stride, first, last, band,
+                                            out_dtype)
+
+    def upsample_rows(self, x: torch.Tensor, start: int, stop: int,
+                      size: Sequence[int] | None = None) -> torch.Tensor:
+        """Output rows ``[start, stop)`` (full resolution) as ``[B, 1, 4d, stop - start, 4w]``."""
+        full_rows = self.output_size(x, size)[1]
+        if not 0 <= start < stop <= full_rows:
+            raise ValueError(f"FastDeconvUpsample.upsample_rows: need 0 <= start < stop <= {full_rows}, "
+                             f"got [{start}, {stop})")
+        s = self.stride
+        first, last = start // s, -(-stop // s)
+        band = self._aligned_rows(x, first, last, None)
+        offset = first * s
+        return band if (start, stop) == (offset, last * s) else band[:, :, :, start - offset:stop - offset, :]
+
+    def forward(self, x: torch.Tensor, size: Sequence[int] | None = None,
+                chunk_rows: int | None = None) -> torch.Tensor:
+        """``F.conv_transpose3d(x, self.weight, stride=4, padding=2)``: ``[B, 1, d, h, w] -> [B, 1, 4d, 4h, 4w]``.
+
+        ``size``: optional ``(D, H, W)``, checked against ``4·(d, h, w)`` (the deconv's size is fixed).
+        ``chunk_rows``: height of the bands (full-resolution rows, rounded up to a multiple of 4) in which
+        the output is computed, forward and backward; the result is the same for every value. ``None`` (the
+        default) picks bands whose phase tensor is at most :attr:`auto_band_bytes`, which is both the fastest
+        choice measured and bounds the peak memory to the output plus one band (with or without autograd).
+        To hand bands to a consumer without building the whole volume, use :meth:`iter_bands`.
+        """
+        _check_chunk_rows(chunk_rows, "FastDeconvUpsample")
+        self.output_size(x, size)
+        return self._aligned_rows(x, 0, x.shape[3], chunk_rows)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Trilinear interpolation (PSMNet baseline)
+# --------------------------------------------------------------------------------------------------------
+
+
+def _linear_source(out_index: torch.Tensor, in_size: int, out_size: int,
+                   align_corners: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """PyTorch's linear-interpolation source indices and weight for output positions ``out_index`` along one
+    axis (``area_pixel_compute_source_index`` with sizes, no scale factor): returns ``(i0, i1, lambda1)``."""
+    pos = out_index.to(torch.float64)
+    if align_corners:
+        src = pos * ((in_size - 1) / (out_size - 1)) if out_size > 1 else torch.zeros_like(pos)
+    else:
+        src = ((pos + 0.5) * (in_size / out_size) - 0.5).clamp_min(0.0)
+    i0 = src.floor().long().clamp_max(in_size - 1)
+    i1 = (i0 + 1).clamp_max(in_size - 1)
+    return i0, i1, src - i0.to(torch.float64)
+
+
+class TrilinearUpsample(CostUpsampler):
+    """Trilinear interpolation ``[B, 1, d, h, w] -> [B, 1, D, H, W]`` (PSMNet's upsampling), no parameters.
+
+    ``forward(x, size=None, chunk_rows=None)`` is ``F.interpolate(x, size or 4·(d, h, w), mode="trilinear",
+    align_corners=align_corners)``; PSMNet's released weights need ``align_corners=True``. It has no
+    intermediates, so ``chunk_rows`` is accepted for signature uniformity and does not change the work;
+    :meth:`iter_bands` computes each band exactly (linear along H on the small input, then ``F.interpolate``
+    along D and W) to float tolerance of the unchunked result. Output dtype follows ``F.interpolate``
+    (under CPU autocast, float32).
+    """
+
+    def __init__(self, align_corners: bool, scale: int = 4) -> None:
+        super().__init__()
+        if not isinstance(align_corners, bool):
+            raise ValueError(f"TrilinearUpsample: align_corners must be a bool, got {align_corners!r}")
+        self.align_corners = align_corners
+        self.scale = scale
+
+    def extra_repr(self) -> str:
+        return f"scale={self.scale}, align_corners={self.align_corners}"
+
+    def output_size(self, x: torch.Tensor, size: Sequence[int] | None = None) -> tuple[int, int, int]:
+        _check_volume(x, "TrilinearUpsample")
+        if size is None:
+            return (self.scale * x.shape[2], self.scale * x.shape[3], self.scale * x.shape[4])
+        full = tuple(int(v) for v in size)
+        if len(full) != 3 or min(full) < 1:
+            raise ValueError(f"TrilinearUpsample: size must be (D, H, W) of positive ints, got {size!r}")
+        return full  # type: ignore[return-value]
+
+    def forward(self, x: torch.Tensor, size: Sequence[int] | None = None,
+                chunk_rows: int | None = None) -> torch.Tensor:
+        _check_chunk_rows(chunk_rows, "TrilinearUpsample")
+        full = self.output_size(x, size)
+        return F.interpolate(x, size=full, mode="trilinear", align_corners=self.align_corners).contiguous()
+
+    def upsample_rows(self, x: torch.Tensor, start: int, stop: int,
+                      size: Sequence[int] | None = None) -> torch.Tensor:
+        """Output rows ``[start, stop)`` as ``[B, 1, D, stop - start, W]``."""
+        depth, full_rows, width = self.output_size(x, size)
+        if not 0 <= start < stop <= full_rows:
+            raise ValueError(f"TrilinearUpsample.upsample_rows: need 0 <= start < stop <= {full_rows}, "
+                             f"got [{start}, {stop})")
+        if (start, stop) == (0, full_rows):
+            return self.forward(x, size)
+        h = x.shape[3]
+        i0, i1, lam = _linear_source(torch.arange(start, stop), h, full_rows, self.align_corners)
+        lo, hi = int(i0.min()), int(i1.max()) + 1
+        # Linear along H on the (small) input rows, in at least fp32 ...
+        work_dtype = torch.promote_types(x.dtype, torch.float32)
+        rows = x[:, :, :, lo:hi, :].to(work_dtype)
+        near, far = rows[:, :, :, (i0 - lo).to(x.device), :], rows[:, :, :, (i1 - lo).to(x.device), :]
+        along_h = torch.lerp(near, far, lam.to(device=x.device, dtype=work_dtype).view(1, 1, 1, -1, 1))
+        # ... then D and W (identity along H: in == out gives source index = output index, weight 0).
+        band = F.interpolate(along_h, size=(depth, stop - start, width), mode="trilinear",
+                             align_corners=self.align_corners)
+        return band.to(x.dtype)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Micro-benchmark: python -m acfnet.models.upsample --bench
+# --------------------------------------------------------------------------------------------------------
+
+
+def _bench_one(impl: str, shape: Sequence[int], precision: str, backward: bool, repeat: int) -> dict:
+    """Time one configuration in this process; returns seconds (best and median) and peak RSS growth."""
+    import resource
+    import statistics
+    import time
+
+    torch.manual_seed(0)
+    module: nn.Module = (nn.ConvTranspose3d(1, 1, 8, stride=4, padding=2, bias=False) if impl == "ConvTranspose3d"
+                         else FastDeconvUpsample())
+    x = torch.randn(*shape, requires_grad=backward)
+    baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    times = []
+    for _ in range(repeat + 1):  # first run is warm-up
+        t0 = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"), \
+                torch.set_grad_enabled(backward):
+            out = module(x)
+        if backward:
+            out.float().sum().backward()
+        times.append(time.perf_counter() - t0)
+        del out
+    peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - baseline) / 1024  # ru_maxrss: KiB (Linux)
+    return {"best_s": min(times[1:]), "median_s": statistics.median(times[1:]), "peak_rss_growth_mib": peak_mib}
+
+
+def benchmark_upsample(shape: Sequence[int] = (1, 1, 48, 64, 128), repeat: int = 3, backward: bool = False,
+                       precisions: Sequence[str] = ("fp32", "bf16"), threads: int | None = None) -> list[dict]:
+    """Time ``FastDeconvUpsample`` against ``nn.ConvTranspose3d`` on an input of ``shape`` ``[B, 1, d, h, w]``.
+
+    Each (implementation, precision) runs in its own subprocess so that the peak-RSS figure (growth of
+    ``ru_maxrss`` over the process baseline, i.e. the run's peak extra memory) is its own. ``backward``: time
+    forward + backward (of ``out.sum()``) instead of forward under ``no_grad``. Prints a table with the
+    ratios ConvTranspose3d / Fast and returns the rows. Timings on a shared CPU are indicative; the ratios
+    from one run are what count.
+    """
+    import json
+    import subprocess
+    import sys
+
+    rows = []
+    for precision in precisions:
+        pair = {}
+        for impl in ("FastDeconvUpsample", "ConvTranspose3d"):
+            code = (
+                "import json, torch\n"
+                + (f"torch.set_num_threads({int(threads)})\n" if threads else "")
+                + "from acfnet.models.upsample import _bench_one\n"
+                + f"print(json.dumps(_bench_one({impl!r}, {list(shape)!r}, {precision!r}, {backward!r}, "
+                f"{int(repeat)!r})))\n"
+            )
+            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+            if done.returncode != 0:
+                raise RuntimeError(f"benchmark subprocess for {impl} ({precision}) failed:\n{done.stderr}")
+            pair[impl] = json.loads(done.stdout.strip().splitlines()[-1])
+        fast, ref = pair["FastDeconvUpsample"], pair["ConvTranspose3d"]
+        row = {"shape": list(shape), "precision": precision, "mode": "fwd+bwd" if backward else "fwd",
+               "fast": fast, "ConvTranspose3d": ref,
+               "time_ratio": ref["best_s"] / fast["best_s"],
+               "memory_ratio": ref["peak_rss_growth_mib"] / max(fast["peak_rss_growth_mib"], 1e-9)}
+        rows.append(row)
+        print(f"{row['mode']:8s} {precision:5s} in={list(shape)}  fast {fast['best_s']:.3f}s "
+              f"{fast['peak_rss_growth_mib']:.0f} MiB | ConvTranspose3d {ref['best_s']:.3f}s "
+              f"{ref['peak_rss_growth_mib']:.0f} MiB | ×{row['time_ratio']:.1f} time, "
+              f"×{row['memory_ratio']:.1f} memory", flush=True)
+    return rows
+
+
+def _main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m acfnet.models.upsample",
+                                     description="Micro-benchmark FastDeconvUpsample vs nn.ConvTranspose3d.")
+    parser.add_argument("--bench", action="store_true", help="run the benchmark")
+    parser.add_argument("--shape", type=int, nargs=5, default=None, metavar=("B", "C", "d", "h", "w"),
+                        help="one input shape [B, 1, d, h, w]; default: the two documented cases")
+    parser.add_argument("--backward", action="store_true", help="with --shape: time forward + backward")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads in each run")
+    args = parser.parse_args(argv)
+    if not args.bench:
+        parser.print_help()
+        return
+    if args.shape is not None:
+        benchmark_upsample(args.shape, args.repeat, args.backward, threads=args.threads)
+        return
+    print("inference, full 192x384x1248 output (forward, no_grad):")
+    benchmark_upsample((1, 1, 48, 96, 312), args.repeat, backward=False, threads=args.threads)
+    print("training crop 192x256x512 output (forward + backward):")
+    benchmark_upsample((1, 1, 48, 64, 128), args.repeat, backward=True, threads=args.threads)
+
+
+if __name__ == "__main__":
+    _main()
