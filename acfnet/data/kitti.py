@@ -1,0 +1,204 @@
+"""KITTI 2012 and KITTI 2015 stereo (the official ``data_stereo_flow`` / ``data_scene_flow`` layouts).
+
+Layout (``root`` is the folder that holds ``training/`` and ``testing/``)::
+
+    KITTI 2015                         KITTI 2012
+    training/image_2/000000_10.png     training/colored_0/000000_10.png     left image
+    training/image_3/000000_10.png     training/colored_1/000000_10.png     right image
+    training/disp_occ_0/000000_10.png  training/disp_occ/000000_10.png      gt, all pixels ("occ")
+    training/disp_noc_0/000000_10.png  training/disp_noc/000000_10.png      gt, non-occluded ("noc")
+    testing/image_2, testing/image_3   testing/colored_0, testing/colored_1 (no ground truth)
+
+Only the ``_10`` frames (the annotated ones) are used. ``root`` may also point straight at ``training/``.
+Ground truth is sparse uint16 PNG (``d = v/256``, 0 = unknown → NaN). ``disp`` is the ``occ`` map by default
+(``gt="noc"`` selects the other); ``noc_mask`` is False exactly where ``disp_occ`` has a value and
+``disp_noc`` has none (KITTI's occluded pixels), True elsewhere. The test split has no ground truth: its
+``disp`` is all NaN.
+
+Splits: ``train`` / ``val`` (the PSMNet-style lists ``splits/kitti20XX_psmnet_{train,val}.txt``: sorted
+names, first 160 train, the rest val — 40 for 2015, 34 for 2012), ``all`` (every training pair), ``test``
+(``testing/``), any other shipped list by name, or a path to a ``.txt`` list of names.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acfnet.data.io import read_image, read_kitti_disparity
+from acfnet.data.sample import StereoDataset, StereoSample, select_names
+from acfnet.data.split_files import available_splits, find_split_file, read_split_file
+from acfnet.errors import DataError
+
+__all__ = ["KITTI_FOLDERS", "Kitti2012Dataset", "Kitti2015Dataset", "KittiDataset"]
+
+#: (left, right, gt all pixels, gt non-occluded) folder names per year.
+KITTI_FOLDERS: dict[int, tuple[str, str, str, str]] = {
+    2015: ("image_2", "image_3", "disp_occ_0", "disp_noc_0"),
+    2012: ("colored_0", "colored_1", "disp_occ", "disp_noc"),
+}
+_SPLIT_ALIASES = {"train": "psmnet_train", "val": "psmnet_val"}
+_FRAME_SUFFIX = "_10"
+
+
+def _stems(folder: Path) -> set[str]:
+    """Stems of the annotated-frame PNGs (``*_10.png``) in ``folder`` (empty set when it does not exist)."""
+    if not folder.is_dir():
+        return set()
+    return {
+        entry.name[:-4]
+        for entry in os.scandir(folder)
+        if entry.name.endswith(f"{_FRAME_SUFFIX}.png") and entry.is_file()
+    }
+
+
+def _describe(folder: Path) -> str:
+    try:
+        entries = sorted(os.listdir(folder))
+    except OSError:
+        return "nothing (cannot list it)"
+    if not entries:
+        return "an empty folder"
+    shown = ", ".join(entries[:8]) + (" …" if len(entries) > 8 else "")
+    return f"{len(entries)} entries: {shown}"
+
+
+class KittiDataset(StereoDataset):
+    """KITTI stereo pairs of one split, as :class:`StereoSample` (``name`` = ``"000012_10"``).
+
+    Args:
+        root: folder holding ``training/`` (and ``testing/`` for the test split).
+        year: 2012 or 2015 (selects the folder names).
+        split: ``train`` | ``val`` | ``all`` | ``test`` | a shipped list name | a path to a ``.txt`` list.
+        gt: ``"occ"`` (all annotated pixels, the default) or ``"noc"`` (non-occluded only) for ``disp``.
+        transform: applied to each :class:`StereoSample` (None returns the sample).
+
+    Raises:
+        DataError: at construction, when ``root`` or a folder is missing, a listed sample has no file, or the
+            split is unknown — naming the expected path and what was found.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        *,
+        year: int,
+        split: str = "train",
+        gt: str = "occ",
+        transform: Callable[[StereoSample], Any] | None = None,
+    ) -> None:
+        super().__init__(transform)
+        if year not in KITTI_FOLDERS:
+            raise DataError(f"KITTI year must be 2012 or 2015, got {year!r}")
+        if gt not in ("occ", "noc"):
+            raise DataError(f"KITTI gt must be 'occ' or 'noc', got {gt!r}")
+        self.year = year
+        self.dataset_name = f"kitti{year}"
+        self.split = split
+        self.gt = gt
+        self.root = Path(root).expanduser()
+        left_dir, right_dir, occ_dir, noc_dir = KITTI_FOLDERS[year]
+        if not self.root.is_dir():
+            raise DataError(
+                f"KITTI {year} root {self.root} does not exist; expected the folder holding training/{left_dir} "
+                f"(set data.root)"
+            )
+        has_truth = split != "test"
+        folder = self._split_folder(has_truth, left_dir)
+        self.folder = folder
+        left_names = _stems(folder / left_dir)
+        if not left_names:
+            raise DataError(
+                f"KITTI {year}: expected *_10.png images in {folder / left_dir}, found "
+                f"{_describe(folder / left_dir) if (folder / left_dir).is_dir() else 'no such folder'}"
+                f" (root {self.root} holds {_describe(self.root)})"
+            )
+        every = sorted(left_names)
+        names = every if split in ("all", "test") else self._split_names(split)
+        select_names(every, names, f"KITTI {year} split '{split}' in {folder / left_dir}")
+
+        required = [right_dir]
+        if has_truth:
+            required.append(occ_dir if gt == "occ" else noc_dir)
+        for sub in required:
+            present = _stems(folder / sub)
+            missing = [n for n in names if n not in present]
+            if missing:
+                where = folder / sub
+                found = _describe(where) if where.is_dir() else "no such folder"
+                raise DataError(
+                    f"KITTI {year}: {len(missing)} file(s) missing in {where} (e.g. {missing[0]}.png); found {found}"
+                )
+        self.has_noc = has_truth and all(n in _stems(folder / noc_dir) for n in names)
+        self.has_occ = has_truth and all(n in _stems(folder / occ_dir) for n in names)
+        self.names = list(names)
+
+    def _split_folder(self, has_truth: bool, left_dir: str) -> Path:
+        sub = "training" if has_truth else "testing"
+        if (self.root / sub).is_dir():
+            return self.root / sub
+        if has_truth and (self.root / left_dir).is_dir():
+            return self.root  # root points straight at training/
+        raise DataError(
+            f"KITTI {self.year}: expected {self.root / sub}/{left_dir}/ (split '{self.split}'), "
+            f"found {_describe(self.root)} in {self.root}"
+        )
+
+    def _split_names(self, split: str) -> list[str]:
+        path = find_split_file(self.dataset_name, split, _SPLIT_ALIASES)
+        if path is None:
+            known = ["train", "val", "all", "test", *available_splits(self.dataset_name)]
+            raise DataError(
+                f"KITTI {self.year}: unknown split '{split}'; use one of {', '.join(known)} or a path to a "
+                ".txt list of names such as 000012_10"
+            )
+        return read_split_file(path)
+
+    def files(self, index: int) -> dict[str, Path]:
+        """The files of sample ``index`` (``left``, ``right`` and, where present, ``disp_occ``/``disp_noc``)."""
+        left_dir, right_dir, occ_dir, noc_dir = KITTI_FOLDERS[self.year]
+        name = self.names[index]
+        files = {"left": self.folder / left_dir / f"{name}.png", "right": self.folder / right_dir / f"{name}.png"}
+        if self.has_occ:
+            files["disp_occ"] = self.folder / occ_dir / f"{name}.png"
+        if self.has_noc:
+            files["disp_noc"] = self.folder / noc_dir / f"{name}.png"
+        return files
+
+    def load(self, index: int) -> StereoSample:
+        files = self.files(index)
+        left = read_image(files["left"])
+        right = read_image(files["right"])
+        occ = read_kitti_disparity(files["disp_occ"]) if "disp_occ" in files else None
+        noc = read_kitti_disparity(files["disp_noc"]) if "disp_noc" in files else None
+        disp = occ if self.gt == "occ" else noc
+        if disp is None:
+            disp = np.full(left.shape[:2], np.nan, dtype=np.float32)
+        noc_mask = None
+        if occ is not None and noc is not None and occ.shape == noc.shape:
+            noc_mask = ~(np.isfinite(occ) & ~np.isfinite(noc))
+        elif occ is not None and noc is not None:
+            raise DataError(
+                f"KITTI {self.year} sample '{self.names[index]}': {files['disp_occ']} is "
+                f"{occ.shape[0]}x{occ.shape[1]} but {files['disp_noc']} is {noc.shape[0]}x{noc.shape[1]}"
+            )
+        sample = StereoSample(left=left, right=right, disp=disp, noc_mask=noc_mask, name=self.names[index])
+        return sample.validate(source=", ".join(str(p) for p in files.values()))
+
+
+class Kitti2015Dataset(KittiDataset):
+    """KITTI 2015 (``image_2``, ``image_3``, ``disp_occ_0``, ``disp_noc_0``); see :class:`KittiDataset`."""
+
+    def __init__(self, root: str | os.PathLike[str], **kwargs: Any) -> None:
+        super().__init__(root, year=2015, **kwargs)
+
+
+class Kitti2012Dataset(KittiDataset):
+    """KITTI 2012 (``colored_0``, ``colored_1``, ``disp_occ``, ``disp_noc``); see :class:`KittiDataset`."""
+
+    def __init__(self, root: str | os.PathLike[str], **kwargs: Any) -> None:
+        super().__init__(root, year=2012, **kwargs)

@@ -1,0 +1,150 @@
+"""A DataLoader whose worker errors name the sample, with seeded workers.
+
+An exception raised while loading item ``i`` (a corrupt file, a shape mismatch, a bug in a transform) is
+re-raised as :class:`acfnet.errors.DataError` ``"<dataset>[i] (sample '<name>'): <Type>: <message>"``. In a
+worker process PyTorch re-raises it in the main process as a ``DataError`` whose message carries the worker
+traceback, so the sample name reaches the user instead of a bare "worker exited" error. (A worker killed by
+the OS — out of memory, a segfault — still shows as PyTorch's ``RuntimeError``; nothing runs to name it.)
+
+Reproducibility: the loader's ``torch.Generator`` is seeded with ``seed``; it decides the shuffling order
+and PyTorch's per-worker seeds (``base_seed + worker_id``, a new base per epoch). Each worker then seeds
+``random`` and ``numpy`` from its torch seed, so the random crops (drawn from torch) and any numpy / random
+use in a transform repeat exactly for the same ``seed``, ``batch_size`` and ``num_workers``.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from acfnet.data.transforms import collate
+from acfnet.errors import DataError
+
+__all__ = ["NamedErrorDataset", "make_loader", "seed_worker"]
+
+
+def _dataset_name(dataset: Any) -> str:
+    name = getattr(dataset, "dataset_name", None)
+    return str(name) if name else type(dataset).__name__
+
+
+def _sample_name(dataset: Any, index: int) -> str:
+    """Best-effort name of item ``index`` without loading it."""
+    try:
+        getter = getattr(dataset, "sample_name", None)
+        if getter is not None:
+            return str(getter(index))
+        names = getattr(dataset, "names", None)
+        if names is not None:
+            return str(names[index])
+    except Exception:  # naming must never mask the original error
+        pass
+    return "?"
+
+
+class NamedErrorDataset(Dataset):
+    """Wraps ``dataset`` so that any exception in ``__getitem__`` becomes a DataError naming the sample.
+
+    ``IndexError`` passes through unchanged (plain iteration over a Dataset relies on it).
+    """
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+        self.dataset_name = _dataset_name(dataset)
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def sample_name(self, index: int) -> str:
+        return _sample_name(self.dataset, index)
+
+    def __getitem__(self, index: int) -> Any:
+        try:
+            return self.dataset[index]
+        except IndexError:
+            raise
+        except Exception as exc:
+            name = _sample_name(self.dataset, index)
+            raise DataError(f"{self.dataset_name}[{index}] (sample '{name}'): {type(exc).__name__}: {exc}") from exc
+
+    def __getattr__(self, attribute: str) -> Any:
+        # Forward dataset attributes (names, root, …) so callers can treat the wrapper as the dataset.
+        if attribute == "dataset":
+            raise AttributeError(attribute)
+        return getattr(self.dataset, attribute)
+
+
+class _Loader(DataLoader):
+    """A DataLoader that stops its workers as soon as a batch fails.
+
+    PyTorch otherwise leaves them running until the iterator is garbage-collected, and then waits up to
+    5 s per worker (``MP_STATUS_CHECK_INTERVAL``) for them to join: a 10 s pause before the error surfaces.
+    """
+
+    def __iter__(self) -> Iterator[Any]:
+        iterator = super().__iter__()
+        try:
+            yield from iterator
+        except Exception:
+            shutdown = getattr(iterator, "_shutdown_workers", None)
+            if shutdown is not None:
+                shutdown()
+                if getattr(self, "_iterator", None) is iterator:  # persistent workers: start afresh next time
+                    self._iterator = None
+            raise
+
+
+def seed_worker(worker_id: int) -> None:
+    """``worker_init_fn``: seed ``random`` and ``numpy`` from the worker's torch seed."""
+    seed = torch.initial_seed() % 2**32
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 - transforms may use the legacy global RNG
+
+
+def make_loader(
+    dataset: Dataset,
+    batch_size: int,
+    shuffle: bool,
+    num_workers: int,
+    seed: int,
+    *,
+    drop_last: bool = False,
+    pin_memory: bool = False,
+    persistent_workers: bool = False,
+) -> DataLoader:
+    """A ``DataLoader`` over ``dataset`` with :func:`acfnet.data.transforms.collate`, named errors and seeds.
+
+    Args:
+        dataset: a Dataset of item dicts (``build_dataset`` output).
+        batch_size: items per batch ``B``.
+        shuffle: reshuffle every epoch (order fixed by ``seed``).
+        num_workers: worker processes (0 loads in the main process).
+        seed: seeds the shuffling and the workers.
+        drop_last: drop the last incomplete batch (training).
+        pin_memory: pin batches for faster host-to-GPU copies.
+        persistent_workers: keep workers alive between epochs (only with ``num_workers > 0``).
+    """
+    if batch_size < 1:
+        raise DataError(f"make_loader: batch_size must be ≥ 1, got {batch_size}")
+    if num_workers < 0:
+        raise DataError(f"make_loader: num_workers must be ≥ 0, got {num_workers}")
+    generator = torch.Generator()
+    generator.manual_seed(int(seed))
+    wrapped = dataset if isinstance(dataset, NamedErrorDataset) else NamedErrorDataset(dataset)
+    return _Loader(
+        wrapped,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=num_workers,
+        collate_fn=collate,
+        worker_init_fn=seed_worker,
+        generator=generator,
+        drop_last=drop_last,
+        pin_memory=pin_memory,
+        persistent_workers=persistent_workers and num_workers > 0,
+    )

@@ -1,0 +1,152 @@
+"""Middlebury 2014 stereo (MiddEval3 layout, any resolution F / H / Q).
+
+Layout: ``root`` is either ``MiddEval3/`` (then ``training<res>/`` is used) or a folder of scenes directly::
+
+    MiddEval3/trainingH/Adirondack/im0.png        left image
+    MiddEval3/trainingH/Adirondack/im1.png        right image
+    MiddEval3/trainingH/Adirondack/disp0GT.pfm    left gt, inf = unknown → NaN
+    MiddEval3/trainingH/Adirondack/mask0nocc.png  255 = not occluded, 128 = occluded, 0 = no gt
+    MiddEval3/trainingH/Adirondack/calib.txt      ndisp, doffs, baseline, …
+    MiddEval3/trainingH/Adirondack/disp1GT.pfm    right gt (optional, not in every release)
+
+The full-size 2014 scene archives (``Adirondack-perfect/`` with ``disp0.pfm`` / ``disp1.pfm``) are read too.
+Sample names are the scene folder names (``Adirondack``). Middlebury is used for evaluation here: the splits
+``train``, ``val``, ``test`` and ``all`` all give every scene that has ground truth; a ``.txt`` list of scene
+names selects some. ``ndisp`` (``calib(i)["ndisp"]``) can exceed a model's ``D = 192`` at F and H resolution;
+such pixels are excluded from metrics by the usual ``0 ≤ d < D`` rule.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from acfnet.data.io import read_image, read_middlebury_calib, read_middlebury_disparity, read_middlebury_nocc_mask
+from acfnet.data.sample import StereoDataset, StereoSample, select_names
+from acfnet.data.split_files import find_split_file, read_split_file
+from acfnet.errors import DataError
+
+__all__ = ["MIDDLEBURY_RESOLUTIONS", "MiddleburyDataset"]
+
+MIDDLEBURY_RESOLUTIONS = ("F", "H", "Q")
+_DISP_LEFT = ("disp0GT.pfm", "disp0.pfm")
+_DISP_RIGHT = ("disp1GT.pfm", "disp1.pfm")
+
+
+def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
+    for name in names:
+        if (folder / name).is_file():
+            return folder / name
+    return None
+
+
+def _scene_dirs(folder: Path) -> list[Path]:
+    try:
+        return sorted(p for p in folder.iterdir() if p.is_dir() and (p / "im0.png").is_file())
+    except OSError:
+        return []
+
+
+class MiddleburyDataset(StereoDataset):
+    """Middlebury 2014 scenes as :class:`StereoSample` (``noc_mask`` from ``mask0nocc.png`` when present).
+
+    Args:
+        root: ``MiddEval3/`` or a folder of scene folders.
+        resolution: ``"F"``, ``"H"`` or ``"Q"`` — picks ``training<res>/`` under a MiddEval3 root.
+        split: ``train`` | ``val`` | ``test`` | ``all`` (every scene with gt) or a path to a ``.txt`` list.
+        load_right_disparity: read ``disp1GT.pfm`` / ``disp1.pfm`` into ``disp_right`` when present.
+        transform: applied to each :class:`StereoSample` (None returns the sample).
+    """
+
+    dataset_name = "middlebury"
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        *,
+        resolution: str = "H",
+        split: str = "all",
+        load_right_disparity: bool = True,
+        transform: Callable[[StereoSample], Any] | None = None,
+    ) -> None:
+        super().__init__(transform)
+        if resolution not in MIDDLEBURY_RESOLUTIONS:
+            raise DataError(f"Middlebury resolution must be one of F, H, Q; got {resolution!r}")
+        self.root = Path(root).expanduser()
+        self.resolution = resolution
+        self.load_right_disparity = load_right_disparity
+        if not self.root.is_dir():
+            raise DataError(
+                f"Middlebury root {self.root} does not exist; expected MiddEval3/ (holding training{resolution}/) "
+                "or a folder of scene folders with im0.png, im1.png, disp0GT.pfm; set data.root"
+            )
+        folder = self.root
+        scenes = _scene_dirs(folder)
+        if not scenes:
+            for candidate in (self.root / f"training{resolution}", self.root / "MiddEval3" / f"training{resolution}"):
+                scenes = _scene_dirs(candidate)
+                if scenes:
+                    folder = candidate
+                    break
+        if not scenes:
+            found = sorted(os.listdir(self.root))
+            raise DataError(
+                f"Middlebury: expected scene folders with im0.png in {self.root} or "
+                f"{self.root / f'training{resolution}'}; found {len(found)} entries: {', '.join(found[:8])}"
+            )
+        self.folder = folder
+        scenes = [s for s in scenes if _first_existing(s, _DISP_LEFT) is not None]
+        if not scenes:
+            raise DataError(f"Middlebury: no scene in {folder} has ground truth ({' or '.join(_DISP_LEFT)})")
+        for scene in scenes:
+            if not (scene / "im1.png").is_file():
+                raise DataError(f"Middlebury scene {scene}: right image {scene / 'im1.png'} is missing")
+        names = [s.name for s in scenes]
+        if split not in ("train", "val", "test", "all"):
+            list_path = find_split_file("middlebury", split)
+            if list_path is None:
+                raise DataError(
+                    f"Middlebury: unknown split '{split}'; use train, val, test, all or a path to a .txt list of "
+                    "scene names"
+                )
+            order = select_names(names, read_split_file(list_path), f"Middlebury split '{split}' in {folder}")
+            scenes = [scenes[i] for i in order]
+        self._scenes = scenes
+        self.names = [s.name for s in scenes]
+
+    def files(self, index: int) -> dict[str, Path]:
+        scene = self._scenes[index]
+        files = {"left": scene / "im0.png", "right": scene / "im1.png"}
+        files["disp"] = _first_existing(scene, _DISP_LEFT)  # type: ignore[assignment]
+        right = _first_existing(scene, _DISP_RIGHT)
+        if right is not None:
+            files["disp_right"] = right
+        if (scene / "mask0nocc.png").is_file():
+            files["noc_mask"] = scene / "mask0nocc.png"
+        if (scene / "calib.txt").is_file():
+            files["calib"] = scene / "calib.txt"
+        return files
+
+    def calib(self, index: int) -> dict[str, Any]:
+        """The parsed ``calib.txt`` of scene ``index`` (``ndisp``, ``doffs``, ``baseline``, …)."""
+        files = self.files(index)
+        if "calib" not in files:
+            raise DataError(f"Middlebury scene {self._scenes[index]} has no calib.txt")
+        return read_middlebury_calib(files["calib"])
+
+    def load(self, index: int) -> StereoSample:
+        files = self.files(index)
+        disp_right = None
+        if self.load_right_disparity and "disp_right" in files:
+            disp_right = read_middlebury_disparity(files["disp_right"])
+        sample = StereoSample(
+            left=read_image(files["left"]),
+            right=read_image(files["right"]),
+            disp=read_middlebury_disparity(files["disp"]),
+            disp_right=disp_right,
+            noc_mask=read_middlebury_nocc_mask(files["noc_mask"]) if "noc_mask" in files else None,
+            name=self.names[index],
+        )
+        return sample.validate(source=", ".join(str(p) for k, p in files.items() if k != "calib"))

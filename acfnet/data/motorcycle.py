@@ -1,0 +1,91 @@
+"""The real Middlebury 2014 "Motorcycle" pair shipped inside scikit-image, as a one-sample evaluation set.
+
+``skimage.data.stereo_motorcycle()`` (the files ship inside the scikit-image wheel: no download)
+returns, as checked against scikit-image 0.26:
+
+* ``left``, ``right``: ``uint8 (500, 741, 3)`` RGB — the Middlebury 2014 Motorcycle pair (default exposure)
+  down-sampled by 4 with ``downscale_local_mean``;
+* ``disp``: ``float32 (500, 741)``, the **left-view** ground truth at that resolution, with ``inf`` for the
+  27,226 pixels (7.3 %) without ground truth; finite values 7.19 … 59.91 px. There is no right-view
+  disparity and no occlusion mask.
+
+scikit-image's docstring differs from what the function returns: it announces ``disp`` as ``(500, 741, 3)``
+with NaN for unknown pixels (it is 2-D with ``inf``) and writes the correspondence as
+``left[y, x + d] ↔ right[y, x]``; the data follow the usual convention ``left[y, x] ↔ right[y, x − d]``
+(warping the right image with ``x − d`` matches the left image; with ``x + d`` it does not).
+
+Here ``inf`` becomes NaN (SPEC), ``noc_mask`` and ``disp_right`` are None, and the sample is named
+``"Motorcycle"``. 741 is not a multiple of 16: the test transform pads it to 512×752 (top 12, right 11).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from acfnet.data.sample import StereoDataset, StereoSample
+from acfnet.errors import DataError
+
+__all__ = ["MOTORCYCLE_MAX_DISP", "MOTORCYCLE_SHAPE", "MotorcycleDataset", "load_motorcycle"]
+
+MOTORCYCLE_SHAPE = (500, 741)
+"""``(H, W)`` of the scikit-image Motorcycle pair."""
+MOTORCYCLE_MAX_DISP = 60.0
+"""Upper bound of its finite ground truth (59.91 px): any ``D ≥ 61`` covers every pixel."""
+
+
+def load_motorcycle() -> StereoSample:
+    """The Motorcycle pair as a :class:`StereoSample` (``disp`` NaN where scikit-image has ``inf``).
+
+    Raises:
+        DataError: scikit-image is not installed (with the install command), or returned something else
+            than the documented arrays.
+    """
+    try:
+        from skimage import data as skimage_data
+    except ImportError:
+        raise DataError(
+            "the Motorcycle sample needs scikit-image: pip install 'acfnet[data]' (or pip install 'scikit-image>=0.22')"
+        ) from None
+    try:
+        left, right, disp = skimage_data.stereo_motorcycle()
+    except Exception as exc:  # report any scikit-image failure with its cause
+        raise DataError(f"skimage.data.stereo_motorcycle() failed: {type(exc).__name__}: {exc}") from exc
+    for label, array, shape in (
+        ("left", left, (*MOTORCYCLE_SHAPE, 3)),
+        ("right", right, (*MOTORCYCLE_SHAPE, 3)),
+        ("disp", disp, MOTORCYCLE_SHAPE),
+    ):
+        if np.shape(array) != shape:
+            raise DataError(
+                f"skimage.data.stereo_motorcycle() returned {label} of shape {np.shape(array)}, expected "
+                f"{shape}; this scikit-image version ships a different sample"
+            )
+    disp = np.array(disp, dtype=np.float32)
+    disp[~np.isfinite(disp)] = np.nan
+    sample = StereoSample(
+        left=np.ascontiguousarray(left, dtype=np.uint8),
+        right=np.ascontiguousarray(right, dtype=np.uint8),
+        disp=disp,
+        name="Motorcycle",
+    )
+    return sample.validate(source="skimage.data.stereo_motorcycle()")
+
+
+class MotorcycleDataset(StereoDataset):
+    """A one-sample dataset holding :func:`load_motorcycle` (loaded once, then cached)."""
+
+    dataset_name = "motorcycle"
+
+    def __init__(self, transform: Callable[[StereoSample], Any] | None = None) -> None:
+        super().__init__(transform)
+        self._sample = load_motorcycle()  # fails at construction if scikit-image is missing
+        self.names = [self._sample.name]
+
+    def load(self, index: int) -> StereoSample:
+        sample = self._sample
+        return StereoSample(
+            left=sample.left.copy(), right=sample.right.copy(), disp=sample.disp.copy(), name=sample.name
+        )

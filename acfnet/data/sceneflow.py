@@ -1,0 +1,277 @@
+"""Scene Flow (Mayer et al. 2016): FlyingThings3D, Monkaa and Driving, in the official download layout.
+
+Each subset's archives extract to ``frames_cleanpass/`` (or ``frames_finalpass/``) and ``disparity/``. Keep
+them either in one folder per subset or merged into one tree — both are found::
+
+    root/FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png      (also right/)
+    root/FlyingThings3D/disparity/TRAIN/A/0000/left/0006.pfm             (also right/)
+    root/Monkaa/frames_cleanpass/a_rain_of_stones_x2/left/0000.png
+    root/Monkaa/disparity/a_rain_of_stones_x2/left/0000.pfm
+    root/Driving/frames_cleanpass/15mm_focallength/scene_backwards/fast/left/0001.png
+    root/Driving/disparity/15mm_focallength/scene_backwards/fast/left/0001.pfm
+    # or merged: root/frames_cleanpass/{TRAIN,TEST,<monkaa scenes>,15mm_focallength,35mm_focallength}/…
+
+Subset folder names are matched case-insensitively (``flyingthings3d``, ``monkaa``, ``driving``). Images may
+be ``.png`` or ``.webp``. Sample names: ``TRAIN/A/0000/0006`` (FlyingThings3D),
+``monkaa/a_rain_of_stones_x2/0000``, ``driving/15mm_focallength/scene_backwards/fast/0001``.
+
+Splits:
+
+* ``train`` — FlyingThings3D TRAIN + Monkaa + Driving (the paper's 35,454 pairs). FlyingThings3D TRAIN is
+  required; a missing Monkaa or Driving gives a warning and is skipped.
+* ``test`` (and ``val``) — FlyingThings3D TEST (4,370 pairs), the paper's test set.
+* ``flyingthings3d_train``, ``flyingthings3d_test``, ``monkaa``, ``driving`` — one subset.
+* a path to a ``.txt`` list of sample names (searched over every subset found).
+
+Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value (SPEC). The right-view disparity
+(``disparity/…/right``) is loaded into ``disp_right`` when present and ``load_right_disparity`` is True.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from acfnet.data.io import read_disparity, read_image
+from acfnet.data.sample import StereoDataset, StereoSample, select_names
+from acfnet.data.split_files import find_split_file, read_split_file
+from acfnet.errors import DataError
+
+__all__ = ["SCENEFLOW_PASSES", "SCENEFLOW_SPLITS", "SceneFlowDataset"]
+
+SCENEFLOW_PASSES = ("cleanpass", "finalpass")
+SCENEFLOW_SPLITS = ("train", "test", "val", "flyingthings3d_train", "flyingthings3d_test", "monkaa", "driving")
+_IMAGE_SUFFIXES = (".png", ".webp")
+_FT3D_PARTS = ("TRAIN", "TEST")
+_DRIVING_FOCALS = ("15mm_focallength", "35mm_focallength")
+_SUBSET_FOLDERS = {"flyingthings3d": "flyingthings3d", "monkaa": "monkaa", "driving": "driving"}
+
+
+#: One pair: (name, left image, right image, left disparity, right disparity or None).
+_Entry = tuple[str, str, str, str, "str | None"]
+_SPLIT_SUBSETS: dict[str, list[tuple[str, str]]] = {
+    "train": [("flyingthings3d", "TRAIN"), ("monkaa", ""), ("driving", "")],
+    "test": [("flyingthings3d", "TEST")],
+    "val": [("flyingthings3d", "TEST")],
+    "flyingthings3d_train": [("flyingthings3d", "TRAIN")],
+    "flyingthings3d_test": [("flyingthings3d", "TEST")],
+    "monkaa": [("monkaa", "")],
+    "driving": [("driving", "")],
+}
+_ALL_SUBSETS = [("flyingthings3d", "TRAIN"), ("flyingthings3d", "TEST"), ("monkaa", ""), ("driving", "")]
+
+
+def _listdir(folder: Path) -> list[str]:
+    try:
+        return sorted(os.listdir(folder))
+    except OSError:
+        return []
+
+
+def _subdirs(folder: Path) -> list[str]:
+    try:
+        return sorted(e.name for e in os.scandir(folder) if e.is_dir())
+    except OSError:
+        return []
+
+
+def _describe(folder: Path) -> str:
+    entries = _listdir(folder)
+    if not entries:
+        return "an empty folder" if folder.is_dir() else "no such folder"
+    return f"{len(entries)} entries: " + ", ".join(entries[:8]) + (" …" if len(entries) > 8 else "")
+
+
+class SceneFlowDataset(StereoDataset):
+    """Scene Flow stereo pairs of one split, as :class:`StereoSample` with ``disp`` and ``disp_right``.
+
+    Args:
+        root: the Scene Flow folder (see the module docstring for the accepted layouts).
+        split: ``train`` | ``test`` | ``val`` | ``flyingthings3d_train`` | ``flyingthings3d_test`` |
+            ``monkaa`` | ``driving`` | a path to a ``.txt`` list of sample names.
+        pass_name: ``"cleanpass"`` (default, as in the paper) or ``"finalpass"``.
+        load_right_disparity: also read ``disparity/…/right/*.pfm`` into ``disp_right``.
+        transform: applied to each :class:`StereoSample` (None returns the sample).
+
+    Raises:
+        DataError: at construction, naming the expected folder and what was found there.
+    """
+
+    dataset_name = "sceneflow"
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        *,
+        split: str = "train",
+        pass_name: str = "cleanpass",
+        load_right_disparity: bool = True,
+        transform: Callable[[StereoSample], Any] | None = None,
+    ) -> None:
+        super().__init__(transform)
+        if pass_name not in SCENEFLOW_PASSES:
+            raise DataError(f"Scene Flow pass must be one of {SCENEFLOW_PASSES}, got {pass_name!r}")
+        self.root = Path(root).expanduser()
+        self.split = split
+        self.pass_name = pass_name
+        self.load_right_disparity = load_right_disparity
+        if not self.root.is_dir():
+            raise DataError(
+                f"Scene Flow root {self.root} does not exist; expected a folder holding frames_{pass_name}/ "
+                "and disparity/ (directly or under FlyingThings3D/, Monkaa/, Driving/); set data.root"
+            )
+        self._frames = f"frames_{pass_name}"
+        list_path = None if split in _SPLIT_SUBSETS else find_split_file("sceneflow", split)
+        if split not in _SPLIT_SUBSETS and list_path is None:
+            raise DataError(
+                f"Scene Flow: unknown split '{split}'; use one of {', '.join(SCENEFLOW_SPLITS)} or a path to a "
+                ".txt list of sample names such as TEST/A/0000/0006"
+            )
+        wanted = _SPLIT_SUBSETS.get(split, _ALL_SUBSETS)
+        entries: list[_Entry] = []
+        found: dict[str, int] = {}
+        for subset, part in wanted:
+            subset_entries = self._scan(subset, part)
+            found[f"{subset}{'/' + part if part else ''}"] = len(subset_entries)
+            entries.extend(subset_entries)
+        self._check_found(split, found)
+        if list_path is not None:
+            listed = read_split_file(list_path)
+            order = select_names([e[0] for e in entries], listed, f"Scene Flow split list '{split}'")
+            entries = [entries[i] for i in order]
+        self._entries = entries
+        self.names = [e[0] for e in entries]
+        self.subset_counts = found
+
+    # ----------------------------------------------------------------------------------------- discovery
+    def _subset_base(self, subset: str) -> Path | None:
+        """The folder holding ``frames_<pass>/`` and ``disparity/`` of ``subset``, or None."""
+        candidates = [self.root / name for name in _subdirs(self.root) if name.lower() == _SUBSET_FOLDERS[subset]]
+        candidates.append(self.root)
+        for base in candidates:
+            frames = base / self._frames
+            if not (frames.is_dir() and (base / "disparity").is_dir()):
+                continue
+            top = set(_subdirs(frames))
+            if subset == "flyingthings3d" and top & set(_FT3D_PARTS):
+                return base
+            if subset == "driving" and top & set(_DRIVING_FOCALS):
+                return base
+            if subset == "monkaa" and top - set(_FT3D_PARTS) - set(_DRIVING_FOCALS):
+                return base
+        return None
+
+    def _sequences(self, subset: str, frames: Path, part: str) -> list[tuple[str, ...]]:
+        """Relative sequence folders (as path parts) that contain ``left/`` images."""
+        if subset == "flyingthings3d":
+            return [
+                (part, letter, seq) for letter in _subdirs(frames / part) for seq in _subdirs(frames / part / letter)
+            ]
+        if subset == "driving":
+            return [
+                (focal, direction, speed)
+                for focal in _DRIVING_FOCALS
+                for direction in _subdirs(frames / focal)
+                for speed in _subdirs(frames / focal / direction)
+            ]
+        excluded = set(_FT3D_PARTS) | set(_DRIVING_FOCALS)
+        return [(scene,) for scene in _subdirs(frames) if scene not in excluded]
+
+    def _scan(self, subset: str, part: str) -> list[_Entry]:
+        base = self._subset_base(subset)
+        if base is None:
+            return []
+        frames, disparity = base / self._frames, base / "disparity"
+        if subset == "flyingthings3d" and not (frames / part).is_dir():
+            return []
+        entries: list[_Entry] = []
+        missing: list[Path] = []
+        for rel in self._sequences(subset, frames, part):
+            image_dir = frames.joinpath(*rel)
+            disp_dir = disparity.joinpath(*rel)
+            lefts = [n for n in _listdir(image_dir / "left") if n.endswith(_IMAGE_SUFFIXES)]
+            if not lefts:
+                continue
+            rights = set(_listdir(image_dir / "right"))
+            disp_lefts = set(_listdir(disp_dir / "left"))
+            disp_rights = set(_listdir(disp_dir / "right"))
+            prefix = "/".join(rel) if subset == "flyingthings3d" else f"{subset}/{'/'.join(rel)}"
+            for image_name in lefts:
+                stem = image_name.rsplit(".", 1)[0]
+                pfm = f"{stem}.pfm"
+                if image_name not in rights:
+                    missing.append(image_dir / "right" / image_name)
+                    continue
+                if pfm not in disp_lefts:
+                    missing.append(disp_dir / "left" / pfm)
+                    continue
+                disp_right = str(disp_dir / "right" / pfm) if pfm in disp_rights else None
+                entries.append(
+                    (
+                        f"{prefix}/{stem}",
+                        str(image_dir / "left" / image_name),
+                        str(image_dir / "right" / image_name),
+                        str(disp_dir / "left" / pfm),
+                        disp_right,
+                    )
+                )
+        if missing:
+            shown = ", ".join(str(p) for p in missing[:3])
+            raise DataError(
+                f"Scene Flow {subset}{' ' + part if part else ''}: {len(missing)} left image(s) have no "
+                f"matching right image or disparity; first missing: {shown}"
+            )
+        return entries
+
+    def _check_found(self, split: str, found: dict[str, int]) -> None:
+        layout = (
+            f"expected {self.root}/[FlyingThings3D/]{self._frames}/TRAIN|TEST/A|B|C/<seq>/left/*.png with "
+            f"disparity/ beside {self._frames}/; found in {self.root}: {_describe(self.root)}"
+        )
+        if split in ("train", "flyingthings3d_train") and not found.get("flyingthings3d/TRAIN"):
+            raise DataError(f"Scene Flow split '{split}': no FlyingThings3D TRAIN pairs; {layout}")
+        if split in ("test", "val", "flyingthings3d_test") and not found.get("flyingthings3d/TEST"):
+            raise DataError(f"Scene Flow split '{split}': no FlyingThings3D TEST pairs; {layout}")
+        for subset in ("monkaa", "driving"):
+            if split == subset and not found.get(subset):
+                raise DataError(
+                    f"Scene Flow split '{split}': no {subset} pairs; expected {self.root}/"
+                    f"{subset.capitalize()}/{self._frames}/… and …/disparity/…; found in {self.root}: "
+                    f"{_describe(self.root)}"
+                )
+            if split == "train" and not found.get(subset):
+                warnings.warn(
+                    f"Scene Flow 'train' in {self.root}: no {subset.capitalize()} pairs found, training on the "
+                    "other subsets only (the paper trains on FlyingThings3D TRAIN + Monkaa + Driving, 35,454 "
+                    "pairs)",
+                    UserWarning,
+                    stacklevel=3,
+                )
+        if sum(found.values()) == 0:
+            raise DataError(f"Scene Flow split '{split}': no pairs found; {layout}")
+
+    # --------------------------------------------------------------------------------------------- loading
+    def files(self, index: int) -> dict[str, str]:
+        """The files of sample ``index``: ``left``, ``right``, ``disp`` and (if present) ``disp_right``."""
+        _, left, right, disp, disp_right = self._entries[index]
+        files = {"left": left, "right": right, "disp": disp}
+        if disp_right is not None:
+            files["disp_right"] = disp_right
+        return files
+
+    def load(self, index: int) -> StereoSample:
+        files = self.files(index)
+        disp_right = None
+        if self.load_right_disparity and "disp_right" in files:
+            disp_right = read_disparity(files["disp_right"])
+        sample = StereoSample(
+            left=read_image(files["left"]),
+            right=read_image(files["right"]),
+            disp=read_disparity(files["disp"]),
+            disp_right=disp_right,
+            name=self.names[index],
+        )
+        return sample.validate(source=", ".join(files.values()))

@@ -1,0 +1,62 @@
+"""Named train/val splits, kept as text lists in ``acfnet/data/splits/<dataset>_<name>.txt``.
+
+A split list holds one sample name per line (``000160_10``, ``TEST/A/0000/0006``); ``#`` starts a comment
+and blank lines are ignored. A split can be named three ways:
+
+* an alias of the dataset (``"train"`` → ``kitti2015_psmnet_train.txt``),
+* the bare name of a shipped list (``"psmnet_val"`` → ``splits/kitti2015_psmnet_val.txt``),
+* a path to your own ``.txt`` list (anything ending in ``.txt`` or containing a path separator).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from acfnet.errors import DataError
+
+__all__ = ["SPLITS_DIR", "available_splits", "find_split_file", "read_split_file"]
+
+SPLITS_DIR = Path(__file__).resolve().parent / "splits"
+
+
+def read_split_file(path: str | os.PathLike[str]) -> list[str]:
+    """Read a split list: one name per line, ``#`` comments, duplicates rejected."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"split list {path} does not exist") from None
+    except OSError as exc:
+        raise DataError(f"cannot read split list {path}: {exc}") from exc
+    names: list[str] = []
+    seen: set[str] = set()
+    for number, line in enumerate(text.splitlines(), start=1):
+        name = line.split("#", 1)[0].strip()
+        if not name:
+            continue
+        if name in seen:
+            raise DataError(f"split list {path}, line {number}: '{name}' is listed twice")
+        seen.add(name)
+        names.append(name)
+    if not names:
+        raise DataError(f"split list {path} names no samples")
+    return names
+
+
+def available_splits(dataset: str) -> list[str]:
+    """Names of the lists shipped for ``dataset`` (``"kitti2015"`` → ``["psmnet_train", "psmnet_val"]``)."""
+    prefix = f"{dataset}_"
+    return sorted(p.stem[len(prefix) :] for p in SPLITS_DIR.glob(f"{prefix}*.txt"))
+
+
+def find_split_file(dataset: str, split: str, aliases: dict[str, str] | None = None) -> Path | None:
+    """The list file for ``split``, or None when ``split`` is not a list (a built-in rule such as ``all``)."""
+    if split.endswith(".txt") or os.sep in split or "/" in split:
+        path = Path(split).expanduser()
+        if not path.is_file():
+            raise DataError(f"split list {path} does not exist (data split given as a path)")
+        return path
+    stem = (aliases or {}).get(split, split)
+    candidate = SPLITS_DIR / f"{dataset}_{stem}.txt"
+    return candidate if candidate.is_file() else None

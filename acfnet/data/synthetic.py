@@ -1,0 +1,751 @@
+"""Synthetic stereo scenes with exact ground truth — no download needed.
+
+A scene is a stack of planar layers, back to front: a (usually slanted) background plane that fills the
+view, then a few shapes (rotated rectangles — some of them thin bars —, ellipses / discs and star-shaped
+polygons), each fronto-parallel or slanted. Every layer ``k`` has
+
+* an analytic left-view disparity plane ``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers),
+* a support (its outline) and a texture, both functions of **left-view** coordinates ``(x_l, y)``.
+
+Rendering is back-to-front compositing in each view. The left view shows, at pixel ``(x, y)``, the front-most
+layer whose support contains ``(x, y)``. The right view shows at ``(x_r, y)`` the front-most layer whose
+support contains the point ``x_l`` that solves ``x_r = x_l − d_k(x_l, y)``, i.e.
+``x_l = (x_r + a + b_y·y) / (1 − b_x)``; its right disparity is ``x_l − x_r``. Both views sample the same
+texture function at the same surface point, so warping the right image by the left ground truth reproduces
+the left image on non-occluded pixels (up to interpolation of the band-limited textures and uint8 rounding).
+
+Disparity bands keep the painter's order physical: the background lies in ``[0, b]``, each shape (in drawing
+order) in its own band above the previous one, at least ``margin`` (2 px, less for tiny ``max_disp``) apart,
+so a layer in front always has the larger disparity and the SPEC left-right check recovers the occlusion mask.
+All ground truth lies in ``[0, max_disp − 1]``. A left pixel is occluded (``noc_mask`` False) when its surface
+point leaves the right image (``x − d < 0``, as in SPEC) or is covered there by a layer in front — computed
+analytically, not by the left-right check.
+
+Textures: smooth multi-octave value noise, (soft) stripes — repetitive, ambiguous —, soft checkerboards,
+linear gradients and constant colour (textureless). They are band-limited (noise cells ≥ 3 px, periods ≥ 6 px)
+so that sub-pixel sampling is well defined.
+
+Every sample is deterministic in ``(index, seed, stream)`` (``numpy.random.SeedSequence([seed, stream, index])``;
+the train / val / test splits use streams 0 / 1 / 2).
+
+Command line::
+
+    python -m acfnet.data.synthetic write --layout sceneflow --out DIR --num 20 [--num-test 5]
+    python -m acfnet.data.synthetic write --layout kitti --out DIR --num 20 [--density 0.3]
+    python -m acfnet.data.synthetic bench [--height 256 --width 512 --num 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acfnet.data.io import _atomic_write_bytes, write_image, write_kitti_disparity, write_pfm
+from acfnet.data.sample import StereoDataset, StereoSample
+from acfnet.errors import DataError
+
+__all__ = [
+    "SPLIT_STREAMS",
+    "SyntheticStereoDataset",
+    "generate_stereo_sample",
+    "main",
+    "write_kitti_layout",
+    "write_sceneflow_layout",
+]
+
+#: Random stream of each split, so that val / test scenes never repeat training scenes.
+SPLIT_STREAMS: dict[str, int] = {"train": 0, "val": 1, "test": 2}
+_MIN_SIZE = 8
+
+
+# ------------------------------------------------------------------------------------------------ geometry
+@dataclass(frozen=True)
+class _Plane:
+    """Left-view disparity plane ``d(x, y) = a + bx·x + by·y``."""
+
+    a: float
+    bx: float
+    by: float
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return self.a + self.bx * x + self.by * y
+
+    def left_x(self, x_right: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The left-view ``x_l`` that maps to ``x_right`` (solves ``x_r = x_l − d(x_l, y)``)."""
+        return (x_right + self.a + self.by * y) / (1.0 - self.bx)
+
+    def range_over(self, box: tuple[float, float, float, float]) -> tuple[float, float]:
+        x0, x1, y0, y1 = box
+        values = [self.a + self.bx * x + self.by * y for x in (x0, x1) for y in (y0, y1)]
+        return min(values), max(values)
+
+
+def _fit_plane(
+    rng: np.random.Generator, box: tuple[float, float, float, float], lo: float, hi: float, slanted: bool
+) -> _Plane:
+    """A random plane whose values over ``box`` lie in ``[lo, hi]`` (fronto-parallel when not ``slanted``)."""
+    x0, x1, y0, y1 = box
+    width, height = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
+    room = max(hi - lo, 0.0)
+    bx = by = 0.0
+    if slanted and room > 0:
+        span = room * rng.uniform(0.3, 1.0)
+        angle = rng.uniform(0, 2 * math.pi)
+        cx, cy = math.cos(angle), math.sin(angle)
+        norm = abs(cx) + abs(cy)
+        bx = float(np.clip(span * cx / norm / width, -0.25, 0.25))
+        by = float(np.clip(span * cy / norm / height, -0.25, 0.25))
+    base = _Plane(0.0, bx, by)
+    cmin, cmax = base.range_over(box)
+    span = cmax - cmin
+    target_min = rng.uniform(lo, max(lo, hi - span))
+    return _Plane(float(target_min - cmin), bx, by)
+
+
+class _Shape:
+    """A region of the left-view plane: ``contains(x, y)`` on arrays, and a bounding box."""
+
+    bbox: tuple[float, float, float, float]  # x0, x1, y0, y1
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class _Everywhere(_Shape):
+    def __init__(self, bbox: tuple[float, float, float, float]) -> None:
+        self.bbox = bbox
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.ones(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
+
+
+class _Ellipse(_Shape):
+    def __init__(self, cx: float, cy: float, rx: float, ry: float, angle: float) -> None:
+        self.cx, self.cy, self.rx, self.ry = cx, cy, rx, ry
+        self.cos, self.sin = math.cos(angle), math.sin(angle)
+        r = max(rx, ry)
+        self.bbox = (cx - r, cx + r, cy - r, cy + r)
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        dx, dy = x - self.cx, y - self.cy
+        u = (dx * self.cos + dy * self.sin) / self.rx
+        v = (dy * self.cos - dx * self.sin) / self.ry
+        return u * u + v * v <= 1.0
+
+
+class _Rectangle(_Shape):
+    def __init__(self, cx: float, cy: float, half_w: float, half_h: float, angle: float) -> None:
+        self.cx, self.cy, self.half_w, self.half_h = cx, cy, half_w, half_h
+        self.cos, self.sin = math.cos(angle), math.sin(angle)
+        ex = abs(half_w * self.cos) + abs(half_h * self.sin)
+        ey = abs(half_w * self.sin) + abs(half_h * self.cos)
+        self.bbox = (cx - ex, cx + ex, cy - ey, cy + ey)
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        dx, dy = x - self.cx, y - self.cy
+        u = dx * self.cos + dy * self.sin
+        v = dy * self.cos - dx * self.sin
+        return (np.abs(u) <= self.half_w) & (np.abs(v) <= self.half_h)
+
+
+class _Polygon(_Shape):
+    """A star-shaped polygon (vertices at sorted angles around a centre), tested by the crossing rule."""
+
+    def __init__(self, xs: np.ndarray, ys: np.ndarray) -> None:
+        self.xs, self.ys = xs, ys
+        self.bbox = (float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max()))
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        inside = np.zeros(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
+        n = len(self.xs)
+        for i in range(n):
+            x1, y1 = self.xs[i], self.ys[i]
+            x2, y2 = self.xs[(i + 1) % n], self.ys[(i + 1) % n]
+            if y1 == y2:
+                continue
+            crosses = (y1 > y) != (y2 > y)
+            x_cross = x1 + (y - y1) * ((x2 - x1) / (y2 - y1))
+            inside ^= crosses & (x < x_cross)
+        return inside
+
+
+# ------------------------------------------------------------------------------------------------ textures
+def _smoothstep(t: np.ndarray) -> np.ndarray:
+    return t * t * (3.0 - 2.0 * t)
+
+
+class _Texture:
+    """Colour as a function of left-view coordinates: ``texture(x, y) -> float32 [N, 3]`` in [0, 255]."""
+
+    def __init__(self, c0: np.ndarray, c1: np.ndarray) -> None:
+        self.c0 = c0.astype(np.float32)
+        self.c1 = c1.astype(np.float32)
+
+    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray | None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        p = self.pattern(x, y)
+        if p is None:
+            return np.broadcast_to(self.c0, (x.shape[0], 3))
+        p = p.astype(np.float32)[:, None]
+        return self.c0 + p * (self.c1 - self.c0)
+
+
+class _Constant(_Texture):
+    def pattern(self, x: np.ndarray, y: np.ndarray) -> None:
+        return None
+
+
+class _ValueNoise(_Texture):
+    """Multi-octave value noise on a lattice (cells ≥ 3 px) with smoothstep interpolation (C¹)."""
+
+    def __init__(
+        self, rng: np.random.Generator, box: tuple[float, float, float, float], c0: np.ndarray, c1: np.ndarray
+    ) -> None:
+        super().__init__(c0, c1)
+        self.x0, self.y0 = box[0] - 2.0, box[2] - 2.0
+        width, height = box[1] - box[0] + 4.0, box[3] - box[2] + 4.0
+        cell = rng.uniform(3.0, 10.0)
+        octaves = int(rng.integers(1, 4))
+        self.levels: list[tuple[float, float, np.ndarray]] = []
+        for octave in range(octaves):
+            scale = cell * 2.0**octave
+            grid = rng.random((int(height / scale) + 3, int(width / scale) + 3)).astype(np.float32)
+            self.levels.append((scale, 0.5**octave, grid))
+        self.gain = float(rng.uniform(1.2, 2.0)) * (1.0 if octaves == 1 else 1.3)
+
+    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        total = np.zeros(x.shape, dtype=np.float32)
+        weight_sum = 0.0
+        for scale, weight, grid in self.levels:
+            fx = (x - self.x0) / scale
+            fy = (y - self.y0) / scale
+            ix = np.clip(np.floor(fx).astype(np.int64), 0, grid.shape[1] - 2)
+            iy = np.clip(np.floor(fy).astype(np.int64), 0, grid.shape[0] - 2)
+            tx = _smoothstep(np.clip(fx - ix, 0.0, 1.0)).astype(np.float32)
+            ty = _smoothstep(np.clip(fy - iy, 0.0, 1.0)).astype(np.float32)
+            top = grid[iy, ix] + tx * (grid[iy, ix + 1] - grid[iy, ix])
+            bottom = grid[iy + 1, ix] + tx * (grid[iy + 1, ix + 1] - grid[iy + 1, ix])
+            total += weight * (top + ty * (bottom - top))
+            weight_sum += weight
+        return np.clip((total / weight_sum - 0.5) * self.gain + 0.5, 0.0, 1.0)
+
+
+class _Stripes(_Texture):
+    """Soft square-wave stripes: a repetitive (ambiguous) texture. Period 6–32 px, any direction."""
+
+    def __init__(self, rng: np.random.Generator, c0: np.ndarray, c1: np.ndarray) -> None:
+        super().__init__(c0, c1)
+        angle = rng.uniform(0, math.pi)
+        period = rng.uniform(6.0, 32.0)
+        self.kx = 2 * math.pi * math.cos(angle) / period
+        self.ky = 2 * math.pi * math.sin(angle) / period
+        self.phase = rng.uniform(0, 2 * math.pi)
+        self.sharpness = rng.uniform(0.5, 2.0)
+
+    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        wave = np.sin(self.kx * x + self.ky * y + self.phase)
+        return 0.5 + 0.5 * np.tanh(self.sharpness * wave) / math.tanh(self.sharpness)
+
+
+class _Checker(_Texture):
+    """A soft checkerboard (squares of 6–24 px), rotated."""
+
+    def __init__(self, rng: np.random.Generator, c0: np.ndarray, c1: np.ndarray) -> None:
+        super().__init__(c0, c1)
+        angle = rng.uniform(0, math.pi / 2)
+        size = rng.uniform(6.0, 24.0)
+        self.cos, self.sin = math.cos(angle), math.sin(angle)
+        self.freq = math.pi / size
+        self.offset = rng.uniform(0, 2 * size, 2)
+        self.sharpness = rng.uniform(1.5, 3.0)
+
+    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        u = (x * self.cos + y * self.sin + self.offset[0]) * self.freq
+        v = (y * self.cos - x * self.sin + self.offset[1]) * self.freq
+        return 0.5 + 0.5 * np.tanh(self.sharpness * np.sin(u) * np.sin(v)) / math.tanh(self.sharpness)
+
+
+class _Gradient(_Texture):
+    """A smooth linear ramp between two colours across the layer (weak texture)."""
+
+    def __init__(
+        self, rng: np.random.Generator, box: tuple[float, float, float, float], c0: np.ndarray, c1: np.ndarray
+    ) -> None:
+        super().__init__(c0, c1)
+        angle = rng.uniform(0, 2 * math.pi)
+        self.cos, self.sin = math.cos(angle), math.sin(angle)
+        cx, cy = (box[0] + box[1]) / 2, (box[2] + box[3]) / 2
+        length = max(box[1] - box[0], box[3] - box[2], 1.0) * rng.uniform(0.5, 1.5)
+        self.origin = cx * self.cos + cy * self.sin - length / 2
+        self.length = length
+
+    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.clip((x * self.cos + y * self.sin - self.origin) / self.length, 0.0, 1.0)
+
+
+_TEXTURE_KINDS = ("noise", "stripes", "checker", "gradient", "constant")
+_TEXTURE_PROBS = (0.45, 0.15, 0.12, 0.13, 0.15)
+_BACKGROUND_TEXTURE_PROBS = (0.6, 0.12, 0.12, 0.1, 0.06)  # a textureless background is rare but exists
+
+
+def _random_colours(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    c0 = rng.uniform(10, 245, 3)
+    for _ in range(8):
+        c1 = rng.uniform(0, 255, 3)
+        if np.abs(c1 - c0).mean() >= 50:
+            break
+    return c0, c1
+
+
+def _random_texture(
+    rng: np.random.Generator, box: tuple[float, float, float, float], background: bool = False
+) -> tuple[str, _Texture]:
+    kind = str(rng.choice(_TEXTURE_KINDS, p=_BACKGROUND_TEXTURE_PROBS if background else _TEXTURE_PROBS))
+    c0, c1 = _random_colours(rng)
+    if kind == "noise":
+        return kind, _ValueNoise(rng, box, c0, c1)
+    if kind == "stripes":
+        return kind, _Stripes(rng, c0, c1)
+    if kind == "checker":
+        return kind, _Checker(rng, c0, c1)
+    if kind == "gradient":
+        return kind, _Gradient(rng, box, c0, c1)
+    return kind, _Constant(c0, c1)
+
+
+# ------------------------------------------------------------------------------------------------- scenes
+@dataclass
+class _Layer:
+    plane: _Plane
+    shape: _Shape
+    texture: _Texture
+    texture_kind: str
+    shape_kind: str
+
+
+def _random_shape(rng: np.random.Generator, height: int, width: int) -> tuple[str, _Shape]:
+    cx = rng.uniform(-0.1, 1.1) * width
+    cy = rng.uniform(-0.1, 1.1) * height
+    size = min(height, width) * math.exp(rng.uniform(math.log(0.07), math.log(0.45)))
+    angle = rng.uniform(0, math.pi)
+    kind = str(rng.choice(("rectangle", "bar", "ellipse", "polygon"), p=(0.3, 0.12, 0.3, 0.28)))
+    if kind == "rectangle":
+        return kind, _Rectangle(cx, cy, size * rng.uniform(0.4, 1.0), size * rng.uniform(0.4, 1.0), angle)
+    if kind == "bar":  # thin structure, 3-8 px wide
+        return kind, _Rectangle(cx, cy, size * rng.uniform(1.0, 2.5), rng.uniform(1.5, 4.0), angle)
+    if kind == "ellipse":
+        rx = size * rng.uniform(0.5, 1.0)
+        ry = rx if rng.random() < 0.4 else size * rng.uniform(0.4, 1.0)  # discs and ellipses
+        return kind, _Ellipse(cx, cy, rx, ry, angle)
+    n = int(rng.integers(3, 9))
+    angles = np.sort(rng.uniform(0, 2 * math.pi, n))
+    radii = size * rng.uniform(0.45, 1.0, n)
+    return kind, _Polygon(cx + radii * np.cos(angles), cy + radii * np.sin(angles))
+
+
+def _build_scene(
+    rng: np.random.Generator, height: int, width: int, max_disp: int, min_shapes: int, max_shapes: int
+) -> list[_Layer]:
+    d_top = float(max_disp - 1)
+    # Background: fills the (extended) view; its right-view points have x_l up to W - 1 + d.
+    bg_hi = d_top * rng.uniform(0.15, 0.5)
+    bg_box = (0.0, width - 1.0 + d_top, 0.0, height - 1.0)
+    bg_plane = _fit_plane(rng, bg_box, 0.0, bg_hi, slanted=rng.random() < 0.8)
+    kind, texture = _random_texture(rng, bg_box, background=True)
+    layers = [_Layer(bg_plane, _Everywhere(bg_box), texture, kind, "background")]
+
+    wanted = int(rng.integers(min_shapes, max_shapes + 1)) if max_shapes > 0 else 0
+    margin = min(2.0, max(1.25, d_top / 16.0))
+    min_band = 0.5
+    start = bg_plane.range_over(bg_box)[1] + margin
+    total = d_top - start
+    count = 0 if total < min_band else min(wanted, int((total + margin) // (min_band + margin)))
+    if count == 0:
+        return layers
+    slack = total - count * min_band - (count - 1) * margin
+    gaps = rng.dirichlet(np.ones(count + 1)) * slack * rng.uniform(0.3, 1.0)
+    widths = rng.dirichlet(np.ones(count)) * (slack - gaps.sum())
+    lo = start + gaps[0]
+    for i in range(count):
+        hi = lo + min_band + widths[i]
+        shape_kind, shape = _random_shape(rng, height, width)
+        plane = _fit_plane(rng, shape.bbox, lo, min(hi, d_top), slanted=rng.random() < 0.55)
+        kind, texture = _random_texture(rng, shape.bbox)
+        layers.append(_Layer(plane, shape, texture, kind, shape_kind))
+        lo = hi + margin + (gaps[i + 1] if i + 1 < count else 0.0)
+    return layers
+
+
+def _right_columns(layer: _Layer, width: int) -> tuple[int, int]:
+    """Right-view column range (inclusive, clipped) that layer's support can reach."""
+    x0, x1, _, _ = layer.shape.bbox
+    dmin, dmax = layer.plane.range_over(layer.shape.bbox)
+    return max(math.floor(x0 - dmax) - 1, 0), min(math.ceil(x1 - dmin) + 1, width - 1)
+
+
+def _rows(layer: _Layer, height: int) -> tuple[int, int]:
+    _, _, y0, y1 = layer.shape.bbox
+    return max(math.floor(y0), 0), min(math.ceil(y1), height - 1)
+
+
+def _render(
+    layers: Sequence[_Layer], height: int, width: int, right: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Composite one view: image uint8 [H, W, 3], disparity float64 [H, W], layer id [H, W], x_l [H, W]."""
+    ys = np.arange(height, dtype=np.float64)[:, None]
+    xs = np.arange(width, dtype=np.float64)[None, :]
+    background = layers[0].plane
+    if right:
+        x_left = np.broadcast_to(background.left_x(xs, ys), (height, width)).copy()
+    else:
+        x_left = np.broadcast_to(xs, (height, width)).copy()
+    layer_id = np.zeros((height, width), dtype=np.int16)
+    for k, layer in enumerate(layers[1:], start=1):
+        r0, r1 = _rows(layer, height)
+        if right:
+            c0, c1 = _right_columns(layer, width)
+        else:
+            c0, c1 = max(math.floor(layer.shape.bbox[0]), 0), min(math.ceil(layer.shape.bbox[1]), width - 1)
+        if r0 > r1 or c0 > c1:
+            continue
+        sub_y = ys[r0 : r1 + 1]
+        sub_x = xs[:, c0 : c1 + 1]
+        sub_xl = layer.plane.left_x(sub_x, sub_y) if right else np.broadcast_to(sub_x, (r1 - r0 + 1, c1 - c0 + 1))
+        inside = layer.shape.contains(sub_xl, sub_y)
+        if not inside.any():
+            continue
+        layer_id[r0 : r1 + 1, c0 : c1 + 1][inside] = k
+        x_left[r0 : r1 + 1, c0 : c1 + 1][inside] = np.broadcast_to(sub_xl, inside.shape)[inside]
+    y_full = np.broadcast_to(ys, (height, width))
+    disparity = np.empty((height, width), dtype=np.float64)
+    image = np.empty((height, width, 3), dtype=np.float32)
+    flat_id = layer_id.ravel()
+    order = np.argsort(flat_id, kind="stable")
+    bounds = np.searchsorted(flat_id[order], np.arange(len(layers) + 1))
+    flat_xl, flat_y = x_left.ravel(), y_full.ravel()
+    flat_disp, flat_image = disparity.reshape(-1), image.reshape(-1, 3)
+    for k, layer in enumerate(layers):
+        idx = order[bounds[k] : bounds[k + 1]]
+        if idx.size == 0:
+            continue
+        px, py = flat_xl[idx], flat_y[idx]
+        if not right:
+            flat_disp[idx] = layer.plane(px, py)
+        flat_image[idx] = layer.texture(px, py)
+    if right:  # x_l - x_r: the same number as d_k(x_l) for the visible layer k
+        disparity = x_left - np.broadcast_to(xs, (height, width))
+    rgb = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    return rgb, disparity, layer_id, x_left
+
+
+def _left_occlusion(layers: Sequence[_Layer], left_id: np.ndarray, left_disp: np.ndarray, width: int) -> np.ndarray:
+    """bool [H, W]: left pixels whose surface point is outside the right view or hidden there by a front layer."""
+    height = left_id.shape[0]
+    xs = np.arange(width, dtype=np.float64)[None, :]
+    x_right = xs - left_disp
+    occluded = x_right < 0
+    for j, layer in enumerate(layers[1:], start=1):
+        r0, r1 = _rows(layer, height)
+        c0, c1 = _right_columns(layer, width)
+        if r0 > r1:
+            continue
+        band_xr = x_right[r0 : r1 + 1]
+        candidates = (left_id[r0 : r1 + 1] < j) & (band_xr >= c0 - 1) & (band_xr <= c1 + 1)
+        if not candidates.any():
+            continue
+        rows, cols = np.nonzero(candidates)
+        y = (rows + r0).astype(np.float64)
+        x_left_j = layer.plane.left_x(band_xr[rows, cols], y)
+        covered = layer.shape.contains(x_left_j, y)
+        occluded[rows[covered] + r0, cols[covered]] = True
+    return occluded
+
+
+def generate_stereo_sample(
+    index: int,
+    *,
+    seed: int = 0,
+    height: int = 256,
+    width: int = 512,
+    max_disp: int = 64,
+    stream: int = 0,
+    min_shapes: int = 4,
+    max_shapes: int = 10,
+    name: str | None = None,
+) -> StereoSample:
+    """Render one synthetic stereo pair with exact left / right disparity and the left occlusion mask.
+
+    Returns a :class:`StereoSample`: ``left``/``right`` uint8 ``[H, W, 3]``, ``disp``/``disp_right`` float32
+    ``[H, W]`` (dense, all in ``[0, max_disp − 1]``), ``noc_mask`` bool ``[H, W]`` (True = visible in the right
+    view). Deterministic in ``(index, seed, stream)``.
+    """
+    if height < _MIN_SIZE or width < _MIN_SIZE:
+        raise DataError(f"synthetic scenes need height and width ≥ {_MIN_SIZE}, got {height}x{width}")
+    if max_disp < 2:
+        raise DataError(f"synthetic max_disp must be ≥ 2 (disparities lie in [0, max_disp-1]), got {max_disp}")
+    if min(index, seed, stream) < 0:
+        raise DataError(f"synthetic index, seed and stream must be ≥ 0, got {index}, {seed}, {stream}")
+    if not 0 <= min_shapes <= max_shapes:
+        raise DataError(f"synthetic shapes: need 0 ≤ min_shapes ≤ max_shapes, got {min_shapes}, {max_shapes}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, stream, index]))
+    layers = _build_scene(rng, height, width, max_disp, min_shapes, max_shapes)
+    left, disp_left, left_id, _ = _render(layers, height, width, right=False)
+    right, disp_right, _, _ = _render(layers, height, width, right=True)
+    occluded = _left_occlusion(layers, left_id, disp_left, width)
+    top = np.float32(max_disp - 1)
+    return StereoSample(
+        left=left,
+        right=right,
+        disp=np.clip(disp_left.astype(np.float32), 0, top),
+        disp_right=np.clip(disp_right.astype(np.float32), 0, top),
+        noc_mask=~occluded,
+        name=name if name is not None else f"{index:06d}",
+    )
+
+
+# ------------------------------------------------------------------------------------------------ dataset
+class SyntheticStereoDataset(StereoDataset):
+    """``num_samples`` generated scenes as a torch ``Dataset`` of :class:`StereoSample` (or transformed dicts).
+
+    Sample ``i`` is ``generate_stereo_sample(i, seed=seed, stream=SPLIT_STREAMS[split], …)`` named
+    ``"<split>/<i:06d>"``; nothing is cached, so workers generate in parallel.
+    """
+
+    dataset_name = "synthetic"
+
+    def __init__(
+        self,
+        num_samples: int,
+        *,
+        height: int = 256,
+        width: int = 512,
+        max_disp: int = 64,
+        seed: int = 0,
+        split: str = "train",
+        min_shapes: int = 4,
+        max_shapes: int = 10,
+        transform: Callable[[StereoSample], Any] | None = None,
+    ) -> None:
+        super().__init__(transform)
+        if split not in SPLIT_STREAMS:
+            raise DataError(f"synthetic split must be one of {', '.join(SPLIT_STREAMS)}, got {split!r}")
+        if num_samples < 0:
+            raise DataError(f"synthetic num_samples must be ≥ 0, got {num_samples}")
+        # Check the parameters once, here, instead of failing later inside a worker.
+        if height < _MIN_SIZE or width < _MIN_SIZE or max_disp < 2 or seed < 0 or not 0 <= min_shapes <= max_shapes:
+            raise DataError(
+                f"synthetic dataset: invalid parameters height={height}, width={width}, max_disp={max_disp}, "
+                f"seed={seed}, shapes={min_shapes}..{max_shapes} (need H, W ≥ {_MIN_SIZE}, max_disp ≥ 2, seed ≥ 0, "
+                "0 ≤ min_shapes ≤ max_shapes)"
+            )
+        self.height, self.width, self.max_disp, self.seed = height, width, max_disp, seed
+        self.split, self.stream = split, SPLIT_STREAMS[split]
+        self.min_shapes, self.max_shapes = min_shapes, max_shapes
+        self.names = [f"{split}/{i:06d}" for i in range(num_samples)]
+
+    def load(self, index: int) -> StereoSample:
+        return generate_stereo_sample(
+            index,
+            seed=self.seed,
+            height=self.height,
+            width=self.width,
+            max_disp=self.max_disp,
+            stream=self.stream,
+            min_shapes=self.min_shapes,
+            max_shapes=self.max_shapes,
+            name=self.names[index],
+        )
+
+
+# ------------------------------------------------------------------------------------------------- writers
+def _sceneflow_location(split: str, i: int) -> tuple[str, str, str]:
+    """(subset, sequence path relative to frames_<pass>/, frame stem) for generated pair ``i``."""
+    if split == "test":
+        j = i // 3
+        return "FlyingThings3D", f"TEST/{'ABC'[i % 3]}/{j // 10:04d}", f"{6 + j % 10:04d}"
+    slot, j = i % 5, i // 5
+    if slot < 3:
+        return "FlyingThings3D", f"TRAIN/{'ABC'[slot]}/{j // 10:04d}", f"{6 + j % 10:04d}"
+    if slot == 3:
+        return "Monkaa", f"synthetic_scene_{j // 10:02d}", f"{j % 10:04d}"
+    return "Driving", "15mm_focallength/scene_forwards/fast", f"{j + 1:04d}"
+
+
+def write_sceneflow_layout(
+    out: str | Path,
+    num_train: int,
+    num_test: int,
+    *,
+    pass_name: str = "cleanpass",
+    merged: bool = False,
+    progress: Callable[[str], None] | None = None,
+    **generator: Any,
+) -> dict[str, Any]:
+    """Write generated pairs in the Scene Flow layout (PNG images, PFM left + right disparity).
+
+    Training pair ``i`` goes round-robin to FlyingThings3D ``TRAIN/A``, ``TRAIN/B``, ``TRAIN/C``, Monkaa and
+    Driving; test pairs to FlyingThings3D ``TEST/A|B|C``. ``merged`` writes every subset into one
+    ``frames_<pass>/`` + ``disparity/`` tree instead of one folder per subset. ``generator`` holds keyword
+    arguments of :func:`generate_stereo_sample` (``seed``, ``height``, ``width``, ``max_disp``, …).
+    Returns the manifest (also written to ``out/synthetic_manifest.json``).
+    """
+    out = Path(out)
+    names: dict[str, list[str]] = {"train": [], "test": []}
+    for split, count in (("train", num_train), ("test", num_test)):
+        for i in range(count):
+            sample = generate_stereo_sample(i, stream=SPLIT_STREAMS[split], **generator)
+            subset, sequence, stem = _sceneflow_location(split, i)
+            base = out if merged else out / subset
+            for view, image, disp in (("left", sample.left, sample.disp), ("right", sample.right, sample.disp_right)):
+                write_image(base / f"frames_{pass_name}" / sequence / view / f"{stem}.png", image)
+                write_pfm(base / "disparity" / sequence / view / f"{stem}.pfm", disp)
+            prefix = "" if subset == "FlyingThings3D" else f"{subset.lower()}/"
+            names[split].append(f"{prefix}{sequence}/{stem}")
+            if progress is not None:
+                progress(f"{split} {i + 1}/{count}")
+    manifest = {"layout": "sceneflow", "pass": pass_name, "merged": merged, "generator": generator, "names": names}
+    _write_manifest(out, manifest)
+    return manifest
+
+
+def write_kitti_layout(
+    out: str | Path,
+    num_train: int,
+    num_test: int,
+    *,
+    density: float = 0.3,
+    val_fraction: float = 0.2,
+    progress: Callable[[str], None] | None = None,
+    **generator: Any,
+) -> dict[str, Any]:
+    """Write generated pairs in the KITTI 2015 layout with sparse uint16 PNG ground truth.
+
+    ``training/image_2``, ``image_3``, ``disp_occ_0`` (a random ``density`` share of the pixels, like LiDAR),
+    ``disp_noc_0`` (the same pixels minus the occluded ones) and ``testing/image_2``, ``image_3`` (no gt).
+    Also writes ``splits/train.txt`` and ``splits/val.txt`` (the last ``val_fraction`` of the names), usable as
+    ``data.train_split`` / ``data.val_split`` paths. Returns the manifest (``out/synthetic_manifest.json``).
+    """
+    if not 0.0 < density <= 1.0:
+        raise DataError(f"KITTI density must be in (0, 1], got {density}")
+    out = Path(out)
+    train_names = []
+    seed = int(generator.get("seed", 0))
+    for i in range(num_train):
+        sample = generate_stereo_sample(i, stream=SPLIT_STREAMS["train"], **generator)
+        name = f"{i:06d}_10"
+        keep = np.random.default_rng(np.random.SeedSequence([seed, 99, i])).random(sample.disp.shape) < density
+        occ = np.where(keep, sample.disp, np.nan)
+        noc = np.where(keep & sample.noc_mask, sample.disp, np.nan)
+        folder = out / "training"
+        write_image(folder / "image_2" / f"{name}.png", sample.left)
+        write_image(folder / "image_3" / f"{name}.png", sample.right)
+        write_kitti_disparity(folder / "disp_occ_0" / f"{name}.png", occ)
+        write_kitti_disparity(folder / "disp_noc_0" / f"{name}.png", noc)
+        train_names.append(name)
+        if progress is not None:
+            progress(f"train {i + 1}/{num_train}")
+    test_names = []
+    for i in range(num_test):
+        sample = generate_stereo_sample(i, stream=SPLIT_STREAMS["test"], **generator)
+        name = f"{i:06d}_10"
+        write_image(out / "testing" / "image_2" / f"{name}.png", sample.left)
+        write_image(out / "testing" / "image_3" / f"{name}.png", sample.right)
+        test_names.append(name)
+    num_val = round(len(train_names) * val_fraction) if len(train_names) > 1 else 0
+    splits = {"train": train_names[: len(train_names) - num_val], "val": train_names[len(train_names) - num_val :]}
+    for split, names in splits.items():
+        if names:
+            header = f"# synthetic KITTI 2015 layout, split '{split}' (last {val_fraction:.0%} of the names = val)\n"
+            text = header + "".join(f"{n}\n" for n in names)
+            _atomic_write_bytes(out / "splits" / f"{split}.txt", text.encode())
+    manifest = {
+        "layout": "kitti2015",
+        "density": density,
+        "generator": generator,
+        "names": {"train": train_names, "test": test_names, **{f"split_{k}": v for k, v in splits.items()}},
+    }
+    _write_manifest(out, manifest)
+    return manifest
+
+
+def _write_manifest(out: Path, manifest: dict[str, Any]) -> None:
+    _atomic_write_bytes(out / "synthetic_manifest.json", json.dumps(manifest, indent=1).encode())
+
+
+# ---------------------------------------------------------------------------------------------------- CLI
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m acfnet.data.synthetic", description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    def scene_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--height", type=int, default=256, help="image height (default 256)")
+        p.add_argument("--width", type=int, default=512, help="image width (default 512)")
+        p.add_argument("--max-disp", type=int, default=64, help="all gt lies in [0, max_disp-1] (default 64)")
+        p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+        p.add_argument("--min-shapes", type=int, default=4)
+        p.add_argument("--max-shapes", type=int, default=10)
+
+    write = commands.add_parser("write", help="write a small dataset to disk in a real dataset's layout")
+    write.add_argument("--layout", choices=("sceneflow", "kitti"), required=True)
+    write.add_argument("--out", type=Path, required=True, help="output folder (becomes data.root)")
+    write.add_argument("--num", type=int, required=True, help="number of training pairs")
+    write.add_argument("--num-test", type=int, default=None, help="number of test pairs (default num//4, ≥ 1)")
+    write.add_argument("--pass", dest="pass_name", choices=("cleanpass", "finalpass"), default="cleanpass")
+    write.add_argument("--merged", action="store_true", help="sceneflow: one merged tree, not a folder per subset")
+    write.add_argument("--density", type=float, default=0.3, help="kitti: share of pixels with gt (default 0.3)")
+    scene_options(write)
+
+    bench = commands.add_parser("bench", help="time the generator on this machine (one core)")
+    bench.add_argument("--num", type=int, default=10)
+    scene_options(bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    generator = {
+        "seed": args.seed,
+        "height": args.height,
+        "width": args.width,
+        "max_disp": args.max_disp,
+        "min_shapes": args.min_shapes,
+        "max_shapes": args.max_shapes,
+    }
+    try:
+        if args.command == "bench":
+            generate_stereo_sample(0, **generator)  # warm-up
+            start = time.perf_counter()
+            for i in range(args.num):
+                generate_stereo_sample(i + 1, **generator)
+            per_sample = (time.perf_counter() - start) / max(args.num, 1)
+            print(f"{args.height}x{args.width}, max_disp {args.max_disp}: {per_sample * 1000:.1f} ms per sample")
+            return 0
+        num_test = args.num_test if args.num_test is not None else max(1, args.num // 4)
+        if args.num < 0 or num_test < 0:
+            raise DataError("--num and --num-test must be ≥ 0")
+        if args.layout == "sceneflow":
+            write_sceneflow_layout(
+                args.out, args.num, num_test, pass_name=args.pass_name, merged=args.merged, **generator
+            )
+        else:
+            write_kitti_layout(args.out, args.num, num_test, density=args.density, **generator)
+    except DataError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.num} training and {num_test} test pairs ({args.layout} layout) to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
