@@ -2,7 +2,10 @@
 
 The per-pixel math (EPE, bad-τ, D1) lives in ``acfnet.functional.metrics`` (torch) with the NumPy oracle in
 ``acfnet.reference.metrics``; this module only decides **which pixels** are scored and **how images are
-averaged**, per benchmark protocol (SPEC "Metrics"; see docs/evaluation.md for the full table):
+averaged**, per benchmark protocol (SPEC "Metrics"; see docs/evaluation.md for the full table). An image's
+rows come from one pass over its maps (:func:`acfnet.evaluation.pixel_stats.region_statistics`: per-region
+counts and float64 error sums, with the same per-pixel predicates), tested equal to the direct per-metric calls
+kept in ``_reference_region_metrics``:
 
 ============  ==================================  =============  =========================================
 benchmark     scored ground truth                 official avg.  headline metrics
@@ -50,6 +53,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from acfnet.evaluation.pixel_stats import absolute_error, region_statistics
 from acfnet.evaluation.sparsification import (
     DEFAULT_MAX_PIXELS,
     SparsificationAccumulator,
@@ -176,6 +180,31 @@ def _batched(tensor: torch.Tensor, name: str) -> torch.Tensor:
     if tensor.dim() == 3:
         return tensor
     raise ValueError(f"MetricAccumulator.update: {name} must be [H, W] or [B, H, W], got {tuple(tensor.shape)}")
+
+
+def _reference_region_metrics(
+    pred: torch.Tensor, gt: torch.Tensor, regions: Mapping[str, torch.Tensor], thresholds: Sequence[float]
+) -> tuple[dict[str, int], dict[str, float]]:
+    """The direct (slow) path: one :mod:`acfnet.functional.metrics` call per (region, metric) on the
+    boolean-indexed region. Kept as the reference that :meth:`MetricAccumulator._region_metrics` (one pass,
+    :mod:`.pixel_stats`) is tested against, and as the baseline of its timing; same return values."""
+    counts = {prefix: int(mask.sum().item()) for prefix, mask in regions.items()}
+    keys: list[str] = []
+    values: list[torch.Tensor] = []
+    for prefix, mask in regions.items():
+        if counts[prefix] == 0:
+            continue
+        region_pred, region_gt = pred[mask], gt[mask]
+        everything = torch.ones_like(region_gt, dtype=torch.bool)
+        keys.append(f"{prefix}epe")
+        values.append(epe(region_pred, region_gt, everything))
+        for tau in thresholds:
+            keys.append(f"{prefix}{threshold_name(tau)}")
+            values.append(bad_pixel_rate(region_pred, region_gt, everything, tau))
+        keys.append(f"{prefix}d1")
+        values.append(d1_rate(region_pred, region_gt, everything))
+    metric_values = torch.stack([v.to(torch.float64) for v in values]).cpu().tolist() if values else []
+    return counts, dict(zip(keys, metric_values))
 
 
 class MetricAccumulator:
@@ -307,26 +336,10 @@ class MetricAccumulator:
         if noc is not None or occ is not None:
             regions["noc/"] = scored & (noc if noc is not None else ~occ)
             regions["occ/"] = scored & (occ if occ is not None else ~noc)
-        counts = {prefix: int(mask.sum().item()) for prefix, mask in regions.items()}
+        error = absolute_error(pred, gt)  # float64 [1, H, W], shared with the sparsification pairs
+        counts, metrics = self._region_metrics(pred, gt, regions, error)
 
-        keys: list[str] = []
-        values: list[torch.Tensor] = []
-        for prefix, mask in regions.items():
-            if counts[prefix] == 0:
-                continue
-            # Compact the region once; the metric functions then scan only its pixels (all selected).
-            region_pred, region_gt = pred[mask], gt[mask]
-            everything = torch.ones_like(region_gt, dtype=torch.bool)
-            keys.append(f"{prefix}epe")
-            values.append(epe(region_pred, region_gt, everything))
-            for tau in self.thresholds:
-                keys.append(f"{prefix}{threshold_name(tau)}")
-                values.append(bad_pixel_rate(region_pred, region_gt, everything, tau))
-            keys.append(f"{prefix}d1")
-            values.append(d1_rate(region_pred, region_gt, everything))
-        metric_values = torch.stack([v.to(torch.float64) for v in values]).cpu().tolist() if values else []
-
-        row: dict[str, float] = dict(zip(keys, metric_values))
+        row: dict[str, float] = dict(metrics)
         row["num_pixels"] = float(counts[""])
         row["density"] = counts[""] / float(gt.numel())
         if "noc/" in counts:
@@ -338,9 +351,22 @@ class MetricAccumulator:
         if sigma is not None and counts[""] > 0:
             self._has_sigma = True
             self._sparsification_cache = None
-            errors = (pred[scored].double() - gt[scored].double()).abs()
-            self._sparsification.update(errors, sigma[scored])
+            # masked_select = error[scored] (same row-major order), about 2× faster on CPU
+            self._sparsification.update(torch.masked_select(error, scored), torch.masked_select(sigma, scored))
         return row
+
+    def _region_metrics(
+        self, pred: torch.Tensor, gt: torch.Tensor, regions: Mapping[str, torch.Tensor], error: torch.Tensor
+    ) -> tuple[dict[str, int], dict[str, float]]:
+        """Pixel counts per region and the row's metrics ``{prefix}epe``, ``{prefix}bad{τ}`` …, ``{prefix}d1``
+        for every non-empty region, from one pass over the ``[1, H, W]`` maps (:mod:`.pixel_stats`)."""
+        statistics = region_statistics(pred, gt, regions, self.thresholds, abs_error=error)
+        counts = {prefix: stats.num_pixels for prefix, stats in statistics.items()}
+        metrics: dict[str, float] = {}
+        for prefix, stats in statistics.items():
+            if stats.num_pixels > 0:
+                metrics.update(stats.metrics(self.thresholds, prefix))
+        return counts, metrics
 
     # ------------------------------------------------------------------ results
     @property

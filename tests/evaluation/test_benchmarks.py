@@ -14,10 +14,13 @@ from hypothesis import strategies as st
 from acfnet.evaluation.benchmarks import (
     BENCHMARKS,
     MetricAccumulator,
+    _reference_region_metrics,
     format_table,
     get_protocol,
     write_json,
 )
+from acfnet.evaluation.pixel_stats import absolute_error, bad_pixel_mask, d1_outlier_mask, region_statistics
+from acfnet.functional import metrics as torch_metrics
 from acfnet.reference import metrics as oracle
 
 
@@ -208,3 +211,163 @@ def test_sparsification_result_is_refreshed_after_more_updates() -> None:
     assert accumulator.sparsification() is accumulator.sparsification()  # cached between updates
     accumulator.update(gt + 2.0, gt, sigma=np.ones_like(gt))
     assert first == 20 and accumulator.compute()["sparsification/num_pixels"] == 40
+
+
+# ---------------------------------------------------------------------- one-pass statistics (pixel_stats)
+
+
+class _ReferenceAccumulator(MetricAccumulator):
+    """The accumulator with the direct per-(region, metric) path: the numbers before the one-pass rewrite."""
+
+    def _region_metrics(self, pred, gt, regions, error):  # type: ignore[override]
+        return _reference_region_metrics(pred, gt, regions, self.thresholds)
+
+
+# Offsets that land exactly on the thresholds (1…5, 0.5) and on the D1 5 % boundary (gt 60 → 3, gt 80 → 4).
+_BOUNDARY_OFFSETS = np.array([0.0, 0.5, -0.5, 1.0, -1.0, 2.0, 3.0, -3.0, 3.5, 4.0, -4.0, 5.0, 6.0, 100.0])
+_BOUNDARY_GT = np.array([0.0, 1.0, 20.0, 60.0, 70.0, 80.0, 100.0, 120.0, 191.0, 191.5, 192.0, 250.0])
+
+
+def _adversarial_image(
+    rng: np.random.Generator, shape: tuple[int, ...], max_disp: int, dtype: type
+) -> tuple[np.ndarray, np.ndarray]:
+    """gt with NaN / negative / out-of-range pixels; errors on the threshold and D1 boundaries; a few
+    non-finite predictions (their semantics must be kept too)."""
+    gt = np.where(rng.random(shape) < 0.5, rng.choice(_BOUNDARY_GT, shape), rng.uniform(-2, max_disp * 1.3, shape))
+    gt[rng.random(shape) < 0.1] = np.nan
+    offsets = np.where(rng.random(shape) < 0.6, rng.choice(_BOUNDARY_OFFSETS, shape), rng.normal(0, 4, shape))
+    pred = np.where(np.isfinite(gt), gt, 10.0) + offsets
+    special = rng.random(shape)
+    pred[special < 0.01] = np.nan
+    pred[(special >= 0.01) & (special < 0.015)] = np.inf
+    return pred.astype(dtype), gt.astype(dtype)
+
+
+def _assert_same_results(new: dict[str, float], reference: dict[str, float]) -> None:
+    """Same keys in the same order; EPE-based keys within 1e-12 (summation order), everything else exact."""
+    assert list(new) == list(reference)
+    for key, expected in reference.items():
+        value = new[key]
+        if math.isnan(expected):
+            assert math.isnan(value), key
+        elif "epe" in key.split("/"):  # epe, noc/epe/per_image, …
+            assert math.isclose(value, expected, rel_tol=1e-12, abs_tol=1e-12), (key, value, expected)
+        else:
+            assert value == expected, (key, value, expected)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    benchmark=st.sampled_from(BENCHMARKS),
+    masks=st.sampled_from(["none", "noc", "occ", "both"]),
+    dtype=st.sampled_from([np.float32, np.float64]),
+    with_sigma=st.booleans(),
+)
+def test_one_pass_statistics_give_the_reference_numbers(
+    seed: int, benchmark: str, masks: str, dtype: type, with_sigma: bool
+) -> None:
+    """Every key of compute() and every per-image row equals the direct per-metric path (the oracle-tested
+    functions of acfnet.functional.metrics applied per image and region)."""
+    rng = np.random.default_rng(seed)
+    max_disp = 192
+    shape = (3, int(rng.integers(1, 9)), int(rng.integers(1, 11)))
+    pred, gt = _adversarial_image(rng, shape, max_disp, dtype)
+    occ = rng.random(shape) < 0.3
+    noc = rng.random(shape) < 0.7  # "both": overlapping and uncovered pixels on purpose
+    kwargs = {
+        "none": {},
+        "noc": {"noc_mask": noc},
+        "occ": {"occ_mask": occ},
+        "both": {"noc_mask": noc, "occ_mask": occ},
+    }[masks]
+    if with_sigma:
+        kwargs["sigma"] = rng.random(shape).astype(dtype)
+    fast = MetricAccumulator(benchmark, max_disp, thresholds=(3.0, 0.5, 1.0, 3.0) if seed % 3 == 0 else None)
+    reference = _ReferenceAccumulator(benchmark, max_disp, thresholds=fast.thresholds)
+    for accumulator in (fast, reference):
+        accumulator.update(pred[:2], gt[:2], **{k: v[:2] for k, v in kwargs.items()})
+        accumulator.update(pred[2], gt[2], **{k: v[2] for k, v in kwargs.items()})
+    assert fast.per_sample().keys() == reference.per_sample().keys()
+    for name, row in reference.per_sample().items():
+        _assert_same_results(fast.per_sample()[name], row)
+    _assert_same_results(fast.compute(), reference.compute())
+    if with_sigma:  # the sparsification reservoir saw bit-identical (error, σ) pairs in the same order
+        for a, b in zip(fast._sparsification.pairs(), reference._sparsification.pairs()):
+            np.testing.assert_array_equal(a, b)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), dtype=st.sampled_from([np.float32, np.float64]))
+def test_region_statistics_against_the_numpy_oracle(seed: int, dtype: type) -> None:
+    """Counts and sums reproduce acfnet.reference.metrics per region, for overlapping and empty regions and
+    unsorted / duplicate thresholds."""
+    rng = np.random.default_rng(seed)
+    shape = (1, int(rng.integers(1, 12)), int(rng.integers(1, 12)))
+    pred, gt = _adversarial_image(rng, shape, 192, dtype)
+    finite = np.isfinite(gt)
+    regions = {
+        "all": finite,
+        "left": finite & (rng.random(shape) < 0.5),
+        "right": finite & (rng.random(shape) < 0.5),
+        "empty": np.zeros(shape, bool),
+    }
+    thresholds = (3.0, 0.5, 5.0, 1.0, 3.0, 2.0)
+    stats = region_statistics(
+        torch.from_numpy(pred), torch.from_numpy(gt), {k: torch.from_numpy(v) for k, v in regions.items()}, thresholds
+    )
+    assert list(stats) == list(regions)
+    for name, mask in regions.items():
+        assert stats[name].num_pixels == int(mask.sum())
+        row = stats[name].metrics(thresholds)
+        expected = {"epe": oracle.epe(pred, gt, mask)}
+        expected.update({f"bad{tau:g}": oracle.bad_pixel_rate(pred, gt, mask, tau) for tau in thresholds})
+        expected["d1"] = oracle.d1_rate(pred, gt, mask)
+        assert list(row) == list(expected)
+        for key, value in expected.items():
+            if math.isnan(value):
+                assert math.isnan(row[key]), (name, key)
+            elif key == "epe":
+                assert math.isclose(row[key], value, rel_tol=1e-12, abs_tol=1e-12), (name, key)
+            else:
+                assert row[key] == value, (name, key, row[key], value)
+
+
+def test_predicates_are_those_of_the_metric_functions() -> None:
+    """bad-τ and D1 predicates give bit-identical rates to acfnet.functional.metrics and the NumPy oracle on
+    values exactly at the thresholds and at the 5 % boundary (float32 and float64 inputs)."""
+    gt_values = np.repeat(_BOUNDARY_GT, _BOUNDARY_OFFSETS.size)
+    pred_values = gt_values + np.tile(_BOUNDARY_OFFSETS, _BOUNDARY_GT.size)
+    for dtype in (np.float32, np.float64):
+        pred, gt = pred_values.astype(dtype), gt_values.astype(dtype)
+        pred_t, gt_t = torch.from_numpy(pred), torch.from_numpy(gt)
+        everything = torch.ones_like(gt_t, dtype=torch.bool)
+        error = absolute_error(pred_t, gt_t)
+        for tau in (0.5, 1.0, 2.0, 3.0, 4.0, 5.0):
+            for subset in (slice(None), slice(0, 40), slice(40, None)):
+                rate = bad_pixel_mask(error[subset], tau).double().mean().item()
+                assert rate == torch_metrics.bad_pixel_rate(pred_t[subset], gt_t[subset], everything[subset], tau)
+                assert rate == oracle.bad_pixel_rate(pred[subset], gt[subset], np.ones(gt[subset].shape, bool), tau)
+        outlier = d1_outlier_mask(error, gt_t)
+        assert outlier.double().mean().item() == torch_metrics.d1_rate(pred_t, gt_t, everything).item()
+        assert outlier.double().mean().item() == oracle.d1_rate(pred, gt, np.ones(gt.shape, bool))
+        # the 5 % rule decides these: |e| = 4 > 3 but 4 ≤ 0.05 · 80; |e| = 4 > 0.05 · 70 = 3.5
+        assert not outlier[(gt_t == 80) & (pred_t == 84)].any() and outlier[(gt_t == 70) & (pred_t == 74)].all()
+
+
+def test_region_statistics_many_thresholds_and_bad_masks() -> None:
+    """More thresholds than a uint8 code holds (the int32 path) and masks that are not bool name the region."""
+    gt = torch.linspace(0, 100, 60, dtype=torch.float64).reshape(1, 6, 10)
+    pred = gt + torch.linspace(-12, 12, 60, dtype=torch.float64).reshape(1, 6, 10)
+    thresholds = tuple(0.5 * k for k in range(40))
+    regions = {"a": torch.ones_like(gt, dtype=torch.bool), "b": gt > 50, "c": gt < 20}
+    stats = region_statistics(pred, gt, regions, thresholds)
+    error = (pred - gt).abs()
+    for name, mask in regions.items():
+        assert stats[name].num_bad == tuple(int(((error > tau) & mask).sum()) for tau in thresholds)
+        assert stats[name].num_d1 == int((d1_outlier_mask(error, gt) & mask).sum())
+        assert stats[name].abs_error_sum == pytest.approx(float(error[mask].sum()), rel=1e-12)
+    with pytest.raises(ValueError, match="region 'b' must be a bool mask"):
+        region_statistics(pred, gt, {"a": regions["a"], "b": regions["b"].double()}, thresholds)
+    with pytest.raises(ValueError, match="thresholds"):
+        stats["a"].metrics((1.0, 2.0))
