@@ -15,7 +15,8 @@ def main(argv: list[str] | None = None) -> None:
         from acfnet.bench.losses import main as run
     else:
         from acfnet.bench.model import main_model as run
-    run(rest)
+    status = run(rest)
+    raise SystemExit(status if isinstance(status, int) else 0)
 
 
 if __name__ == "__main__":

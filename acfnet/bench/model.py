@@ -1,0 +1,340 @@
+"""``python -m acfnet.bench model``: latency, training-step time, peak memory, parameters and FLOPs.
+
+Cases (``--cases``, default all): variant ∈ {baseline, uniform, adaptive} × precision ∈ {fp32, bf16} ×
+mode ∈ {``infer`` at 384×1248 batch 1, ``train1`` / ``train3`` at 256×512 batch 1 / 3}, PSMNet backbone,
+paper widths, ``max_disp`` 192 (``--quick``: a tiny model at tiny sizes, for CI smoke tests).
+
+Measurement, per case in a **fresh subprocess** (so that one case's allocations cannot hide another's):
+
+- time: ``--warmup`` untimed runs, then the median (and min) of ``--repeat`` timed runs; on CUDA with
+  ``torch.cuda.synchronize()`` around CUDA events, on CPU with ``time.perf_counter``.
+  ``infer``: ``model.eval()`` forward under ``torch.no_grad`` (last output only). ``train*``: forward +
+  backward + ``RMSprop.step`` with the memory-saving path ``model.forward_train_loss`` (``--train-path plain``:
+  ``AcfLoss(model(...))`` then ``backward``).
+- peak memory: CUDA: ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats`` (the model and
+  optimizer state are allocated before the reset, so it is the step's peak including them). CPU: growth of
+  the process's resident-set high-water mark (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just
+  before the first warm-up run to the end — the case's peak extra memory over the built model and inputs.
+- FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one extra untimed run (forward, or forward +
+  backward for training — on the plain path, which runs the same operations as ``forward_train_loss``;
+  counts matmul/conv-class ops, i.e. what dominates). ``--no-flops`` skips it.
+- parameters: ``count_parameters(model)``.
+
+Also measured (in its own subprocess): the concatenation cost volume, vectorised vs the official
+per-disparity loop, at the inference case's 1/4 resolution (``[1, 32, H/4, W/4]``, ``D/4`` candidates).
+
+The table prints the ratios adaptive/baseline and uniform/baseline (time and memory) and bf16/fp32 of the
+same run. ``--json PATH`` writes every number. Timings on a shared machine are indicative; compare ratios
+from one run, on one device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+VARIANTS = ("baseline", "uniform", "adaptive")
+PRECISIONS = ("fp32", "bf16")
+MODES = ("infer", "train1", "train3")
+FULL_SIZES = {"infer": (384, 1248), "train": (256, 512)}
+QUICK_SIZES = {"infer": (32, 64), "train": (32, 64)}
+#: --quick's default cases (every variant in fp32, adaptive in bf16: all ratios have both of their terms).
+QUICK_CASES = "*:fp32:infer,*:fp32:train1,baseline:bf16:infer,adaptive:bf16:infer,adaptive:bf16:train1"
+QUICK_MODEL = {"max_disp": 16, "feature_channels": 4, "agg_channels": 4, "cenet_channels": 4,
+               "spp_pools": [4, 2, 1], "res_blocks": [1, 1, 1, 1]}
+
+
+# ------------------------------------------------------------------------------------------------ one case
+def _sync(device: Any) -> None:
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def run_case(spec: dict[str, Any]) -> dict[str, Any]:
+    """Run one case in this process (called in the subprocess); returns its measurements."""
+    import resource
+
+    import torch
+
+    from acfnet.losses import AcfLoss, LossConfig
+    from acfnet.models.config import ModelConfig
+    from acfnet.models.stereo import build_model, count_parameters, prepare_model
+    from acfnet.precision import autocast
+
+    if spec.get("threads"):
+        torch.set_num_threads(int(spec["threads"]))
+    device = torch.device(spec["device"])
+    torch.manual_seed(0)
+    model_values = dict(spec["model"], variant=spec["variant"])
+    cfg = ModelConfig(**model_values)
+    model = build_model(cfg)
+    model = prepare_model(model, device)
+    loss_fn = AcfLoss(LossConfig(), cfg)
+    mode, precision = spec["mode"], spec["precision"]
+    batch = 1 if mode == "infer" else int(mode[len("train"):])
+    height, width = spec["size"]
+    gen = torch.Generator().manual_seed(0)
+    left = torch.randn(batch, 3, height, width, generator=gen).to(device)
+    right = torch.randn(batch, 3, height, width, generator=gen).to(device)
+    gt = (torch.rand(batch, height, width, generator=gen) * (cfg.max_disp - 1)).to(device)
+    optimizer = torch.optim.RMSprop(model.parameters(), lr=1e-3)
+    plain = spec.get("train_path", "eager") == "plain"
+
+    def step() -> None:
+        nonlocal plain
+        if mode == "infer":
+            with torch.no_grad(), autocast(precision, device.type):
+                model(left, right, keep_cost=False)
+            return
+        optimizer.zero_grad(set_to_none=True)
+        with autocast(precision, device.type):
+            if plain:
+                total, _ = loss_fn(model(left, right), gt)
+            else:
+                total, _, _ = model.forward_train_loss(left, right, gt, loss_fn)
+        total.backward()
+        optimizer.step()
+
+    model.train(mode != "infer")
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for _ in range(spec["warmup"]):
+        step()
+    _sync(device)
+    times = []
+    for _ in range(spec["repeat"]):
+        if device.type == "cuda":
+            start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            _sync(device)
+            start.record()
+            step()
+            stop.record()
+            _sync(device)
+            times.append(start.elapsed_time(stop) / 1000.0)
+        else:
+            t0 = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - t0)
+    if device.type == "cuda":
+        peak_mib = torch.cuda.max_memory_allocated(device) / 2**20
+        memory_kind = "cuda max_memory_allocated"
+    else:
+        peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024.0  # KiB on Linux
+        memory_kind = "cpu ru_maxrss growth"
+    flops = None
+    if spec.get("flops", True):
+        from torch.utils.flop_counter import FlopCounterMode
+
+        # FlopCounterMode's module hooks cannot run inside the autograd.grad of forward_train_loss; the plain
+        # path executes the same operations, so training FLOPs are counted on it.
+        plain = True
+        counter = FlopCounterMode(display=False)
+        with counter:
+            step()
+        flops = int(counter.get_total_flops())
+    return {
+        "variant": spec["variant"], "precision": precision, "mode": mode, "batch": batch,
+        "size": [height, width], "device": str(device), "median_s": statistics.median(times),
+        "min_s": min(times), "times_s": times, "peak_mib": peak_mib, "memory_kind": memory_kind,
+        "parameters": count_parameters(model), "flops": flops, "upsample": cfg.upsample_mode,
+        "train_path": None if mode == "infer" else ("plain" if plain else "eager"),
+    }
+
+
+def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
+    """Vectorised vs per-disparity-loop cost volume at 1/4 resolution (forward, no grad)."""
+    import torch
+
+    from acfnet.models.cost_volume import concat_cost_volume, concat_cost_volume_loop
+
+    if spec.get("threads"):
+        torch.set_num_threads(int(spec["threads"]))
+    device = torch.device(spec["device"])
+    height, width = spec["size"]
+    channels, num_disp = spec["channels"], spec["max_disp"] // 4
+    left = torch.randn(1, channels, height // 4, width // 4, device=device)
+    right = torch.randn_like(left)
+    result: dict[str, Any] = {"shape": [1, channels, height // 4, width // 4], "num_disp": num_disp}
+    for name, fn in (("vectorised", concat_cost_volume), ("loop", concat_cost_volume_loop)):
+        with torch.no_grad():
+            for _ in range(spec["warmup"]):
+                fn(left, right, num_disp)
+            times = []
+            for _ in range(spec["repeat"]):
+                _sync(device)
+                t0 = time.perf_counter()
+                fn(left, right, num_disp)
+                _sync(device)
+                times.append(time.perf_counter() - t0)
+        result[f"{name}_s"] = statistics.median(times)
+    result["loop_over_vectorised"] = result["loop_s"] / max(result["vectorised_s"], 1e-12)
+    return result
+
+
+def _in_subprocess(function: str, spec: dict[str, Any], timeout: float | None) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "result.json"
+        code = (f"import json; from acfnet.bench.model import {function}; "
+                f"spec = json.loads({json.dumps(json.dumps(spec))}); "
+                f"open({str(out)!r}, 'w').write(json.dumps({function}(spec)))")
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
+                              check=False)
+        if done.returncode != 0 or not out.is_file():
+            lines = done.stderr.strip().splitlines() or ["(no output)"]
+            return {"error": f"subprocess failed (rc {done.returncode}): {lines[-1]}", "stderr_tail": lines[-12:],
+                    **spec}
+        return json.loads(out.read_text())
+
+
+# ------------------------------------------------------------------------------------------------ driver
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 384x1248, got {text!r}") from None
+    return height, width
+
+
+def _parse_cases(text: str) -> list[tuple[str, str, str]]:
+    """``variant:precision:mode`` items, comma separated, ``*`` as a wildcard (``adaptive:*:infer``)."""
+    cases = []
+    for item in text.split(","):
+        parts = item.strip().split(":")
+        if len(parts) != 3:
+            raise argparse.ArgumentTypeError(f"case {item!r}: use variant:precision:mode, e.g. adaptive:bf16:train1")
+        choices = (VARIANTS, PRECISIONS, MODES)
+        picked = []
+        for part, allowed in zip(parts, choices):
+            if part != "*" and part not in allowed:
+                raise argparse.ArgumentTypeError(f"case {item!r}: {part!r} not in {', '.join(allowed)} (or *)")
+            picked.append(allowed if part == "*" else (part,))
+        cases += [(v, p, m) for v in picked[0] for p in picked[1] for m in picked[2]]
+    return list(dict.fromkeys(cases))
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None or b <= 0 else a / b
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Ratios adaptive/baseline, uniform/baseline (per precision and mode) and bf16/fp32 (per variant, mode)."""
+    index = {(r["variant"], r["precision"], r["mode"]): r for r in results if "error" not in r}
+    ratios: dict[str, Any] = {}
+    for (variant, precision, mode), row in index.items():
+        base = index.get(("baseline", precision, mode))
+        if variant != "baseline" and base is not None:
+            ratios[f"{variant}/baseline {precision} {mode}"] = {
+                "time": _ratio(row["median_s"], base["median_s"]), "memory": _ratio(row["peak_mib"], base["peak_mib"])}
+        fp32 = index.get((variant, "fp32", mode))
+        if precision == "bf16" and fp32 is not None:
+            ratios[f"{variant} bf16/fp32 {mode}"] = {
+                "time": _ratio(row["median_s"], fp32["median_s"]), "memory": _ratio(row["peak_mib"], fp32["peak_mib"])}
+    return ratios
+
+
+def _format_table(results: list[dict[str, Any]], ratios: dict[str, Any], cost_volume: dict[str, Any] | None
+                  ) -> str:
+    lines = [f"{'variant':9s} {'prec':5s} {'mode':6s} {'size':>9s} {'B':>2s} {'median s':>9s} {'min s':>8s} "
+             f"{'peak MiB':>9s} {'params':>10s} {'GFLOP':>9s}"]
+    for r in results:
+        if "error" in r:
+            lines.append(f"{r['variant']:9s} {r['precision']:5s} {r['mode']:6s} ERROR {r['error']}")
+            continue
+        gflop = "-" if r["flops"] is None else f"{r['flops'] / 1e9:.3f}"
+        lines.append(f"{r['variant']:9s} {r['precision']:5s} {r['mode']:6s} {r['size'][0]:>4d}x{r['size'][1]:<4d} "
+                     f"{r['batch']:>2d} {r['median_s']:9.4f} {r['min_s']:8.4f} {r['peak_mib']:9.1f} "
+                     f"{r['parameters']:>10,d} {gflop:>9s}")
+    if ratios:
+        lines.append("")
+        lines.append("ratios (same run): time, memory")
+        for key, value in sorted(ratios.items()):
+            t = "-" if value["time"] is None else f"{value['time']:.3f}"
+            m = "-" if value["memory"] is None else f"{value['memory']:.3f}"
+            lines.append(f"  {key:34s} {t:>7s} {m:>7s}")
+    if cost_volume is not None and "error" not in cost_volume:
+        lines.append("")
+        lines.append(f"cost volume {cost_volume['shape']} × {cost_volume['num_disp']} candidates: vectorised "
+                     f"{cost_volume['vectorised_s'] * 1e3:.2f} ms, loop {cost_volume['loop_s'] * 1e3:.2f} ms "
+                     f"(loop / vectorised = {cost_volume['loop_over_vectorised']:.2f})")
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m acfnet.bench model", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=_parse_size, nargs=2, metavar=("INFER", "TRAIN"), default=None,
+                        help="inference and training sizes HxW (default 384x1248 256x512; --quick 32x64 32x64)")
+    parser.add_argument("--cases", type=_parse_cases, default=None,
+                        help="comma list of variant:precision:mode with * wildcards (default all: *:*:*; "
+                        f"--quick: {QUICK_CASES})")
+    parser.add_argument("--repeat", type=int, default=None, help="timed runs per case (default 5; --quick 2)")
+    parser.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 2; --quick 1)")
+    parser.add_argument("--quick", action="store_true", help="tiny model and sizes (CI smoke test)")
+    parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads in each case")
+    parser.add_argument("--train-path", choices=("eager", "plain"), default="eager",
+                        help="training step via forward_train_loss (eager, default) or loss(model(...))")
+    parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
+    parser.add_argument("--timeout", type=float, default=None, help="seconds per case subprocess")
+    parser.add_argument("--json", type=Path, default=None, help="write all results to this JSON file")
+    return parser
+
+
+def main_model(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m acfnet.bench model``; returns the exit code (1 if a case failed)."""
+    args = _parser().parse_args(argv)
+    if args.device is None:
+        import torch
+
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
+    sizes = dict(QUICK_SIZES if args.quick else FULL_SIZES)
+    if args.sizes is not None:
+        sizes = {"infer": args.sizes[0], "train": args.sizes[1]}
+    repeat = args.repeat if args.repeat is not None else (2 if args.quick else 5)
+    warmup = args.warmup if args.warmup is not None else (1 if args.quick else 2)
+    model_values: dict[str, Any] = dict(QUICK_MODEL) if args.quick else {}
+    default_cases = QUICK_CASES if args.quick else "*:*:*"
+    cases = args.cases if args.cases is not None else _parse_cases(default_cases)
+    results = []
+    for variant, precision, mode in cases:
+        if precision == "fp16" and args.device == "cpu":
+            continue
+        spec = {"variant": variant, "precision": precision, "mode": mode, "device": args.device,
+                "size": list(sizes["infer" if mode == "infer" else "train"]), "model": model_values,
+                "repeat": repeat, "warmup": warmup, "threads": args.threads, "flops": not args.no_flops,
+                "train_path": args.train_path}
+        result = _in_subprocess("run_case", spec, args.timeout)
+        results.append(result)
+        status = result.get("error") or f"{result['median_s']:.4f} s, {result['peak_mib']:.1f} MiB"
+        print(f"  {variant}:{precision}:{mode}: {status}", file=sys.stderr, flush=True)
+    cv_spec = {"device": args.device, "size": list(sizes["infer"]),
+               "channels": model_values.get("feature_channels", 32), "max_disp": model_values.get("max_disp", 192),
+               "repeat": repeat, "warmup": warmup, "threads": args.threads}
+    cost_volume = _in_subprocess("run_cost_volume", cv_spec, args.timeout)
+    ratios = summarise(results)
+    print(_format_table(results, ratios, cost_volume))
+    if args.json is not None:
+        payload = {"device": args.device, "quick": args.quick, "sizes": sizes, "repeat": repeat, "warmup": warmup,
+                   "cases": results, "ratios": ratios, "cost_volume": cost_volume,
+                   "host": {"cpu_count": os.cpu_count(), "python": sys.version.split()[0]}}
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.json.with_name(f".{args.json.name}.tmp")
+        tmp.write_text(json.dumps(payload, indent=2))
+        os.replace(tmp, args.json)
+    return 1 if any("error" in r for r in results) else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main_model())

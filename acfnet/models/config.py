@@ -1,0 +1,167 @@
+"""``ModelConfig``: the typed description of a stereo network (backbone × variant × widths × runtime options).
+
+The field names are fixed: sweep files and YAML configs refer to them as ``model.<field>``. ``validate()``
+raises :class:`acfnet.errors.ConfigError` naming the dotted key and what would be valid; ``build_model`` calls
+it, so a bad config fails at construction, never at step 10,000.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from acfnet.errors import ConfigError
+
+BACKBONES = ("psmnet", "gcnet")
+VARIANTS = ("baseline", "uniform", "adaptive")
+UPSAMPLE_MODES = ("auto", "deconv", "trilinear")
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+
+
+@dataclass
+class ModelConfig:
+    """Architecture and runtime options of a :class:`acfnet.models.stereo.StereoModel`.
+
+    Architecture (the defaults are the paper's AcfNet, Table B, with the official PSMNet widths):
+
+    - ``backbone``: ``"psmnet"`` (stacked hourglass, three cumulative outputs) or ``"gcnet"`` (GC-Net,
+      Kendall et al. 2017, one output; paper appendix A).
+    - ``variant``: ``"baseline"`` (soft argmin + smooth L1 only, as PSMNet / GC-Net), ``"uniform"`` (stereo
+      focal loss with a fixed σ, no CENet) or ``"adaptive"`` (CENet predicts σ per pixel, Eq. 5).
+    - ``max_disp``: ``D``, the number of full-resolution disparity candidates ``0 … D-1``. PSMNet needs a
+      multiple of 16 (``D/4`` goes through two stride-2 levels of the hourglass), GC-Net a multiple of 4.
+    - ``feature_channels``: width of the 2D features fed to the cost volume (PSMNet 32: residual layers use
+      ``c, 2c, 4c, 4c``; GC-Net 32). The concatenation volume has ``2·feature_channels`` channels.
+    - ``agg_channels``: base width of the 3D aggregation (PSMNet 32, hourglass inner width ``2·agg``;
+      GC-Net 32 at 1/2, ``2·agg`` at 1/4 … 1/16, ``4·agg`` at 1/32).
+    - ``cenet_channels``: hidden width of the CENet (paper 48; the authors' code 64).
+    - ``spp_pools``: PSMNet SPP branch average-pool sizes at 1/4 resolution (official 64/32/16/8). The
+      feature map (``H/4 × W/4``) must be at least the largest pool; scale them down for small inputs.
+    - ``res_blocks``: number of residual blocks of PSMNet's conv1_x … conv4_x (official 3, 16, 3, 3).
+    - ``gcnet_res_blocks``: residual blocks of GC-Net's unary features (8, i.e. layers 2–17).
+    - ``upsample``: cost volume upsampling to ``[D, H, W]``. ``"auto"``: PSMNet uniform/adaptive use the
+      learned ``ConvTranspose3d(1→1, kernel 8, stride 4, padding 2, no bias)`` (paper), PSMNet baseline
+      trilinear interpolation (PSMNet); GC-Net always its own learned final 3D transposed convolution
+      (layer 38 of Kendall et al.). ``"deconv"`` / ``"trilinear"`` force one.
+    - ``align_corners``: for every interpolation of the model (trilinear upsampling and PSMNet's bilinear
+      SPP upsampling). PSMNet's released weights were trained with the old ``align_corners=True`` behaviour.
+
+    Runtime (no effect on the parameters, so checkpoints move freely between settings):
+
+    - ``channels_last``: keep 3D activations in ``torch.channels_last_3d`` (helps cuDNN / oneDNN 3D convs
+      on tensor-core GPUs; leave off on CPU unless measured).
+    - ``inference_chunk_rows``: in eval mode, run the full-resolution stage (upsampling, CENet, soft
+      argmin) over bands of this many image rows; the result equals the unchunked one. ``None``: one band.
+    - ``compile`` / ``compile_mode``: wrap the model with ``torch.compile`` in
+      :func:`acfnet.models.stereo.prepare_model` (skipped with a warning where unsupported).
+    - ``cudnn_benchmark``: set ``torch.backends.cudnn.benchmark`` in ``prepare_model`` (CUDA only).
+    """
+
+    backbone: str = "psmnet"
+    variant: str = "adaptive"
+    max_disp: int = 192
+    feature_channels: int = 32
+    agg_channels: int = 32
+    cenet_channels: int = 48
+    spp_pools: tuple[int, ...] = (64, 32, 16, 8)
+    res_blocks: tuple[int, int, int, int] = (3, 16, 3, 3)
+    gcnet_res_blocks: int = 8
+    upsample: str = "auto"
+    align_corners: bool = False
+    channels_last: bool = False
+    inference_chunk_rows: int | None = None
+    compile: bool = False
+    compile_mode: str = "default"
+    cudnn_benchmark: bool = True
+
+    def __post_init__(self) -> None:
+        # YAML / JSON give lists; the architecture fields are tuples (hashable, comparable).
+        self.spp_pools = tuple(self.spp_pools)
+        self.res_blocks = tuple(self.res_blocks)  # type: ignore[assignment]
+
+    # ------------------------------------------------------------------ derived values
+    @property
+    def upsample_mode(self) -> str:
+        """The effective upsampling mode: ``"deconv"`` or ``"trilinear"`` (``"auto"`` resolved)."""
+        if self.upsample != "auto":
+            return self.upsample
+        if self.backbone == "gcnet":
+            return "deconv"
+        return "trilinear" if self.variant == "baseline" else "deconv"
+
+    @property
+    def num_outputs(self) -> int:
+        """Outputs in training mode: 3 for PSMNet's stacked hourglass, 1 for GC-Net."""
+        return 3 if self.backbone == "psmnet" else 1
+
+    @property
+    def has_cenet(self) -> bool:
+        """Whether the model carries a CENet per output (adaptive variant only)."""
+        return self.variant == "adaptive"
+
+    # ------------------------------------------------------------------ (de)serialisation
+    @classmethod
+    def from_dict(cls, values: dict, prefix: str = "model", source: str | None = None) -> ModelConfig:
+        """Build from a mapping (YAML section); unknown keys raise ConfigError naming the key."""
+        names = {f.name for f in dataclasses.fields(cls) if not f.name.startswith("_")}
+        for key in values:
+            if key not in names:
+                raise ConfigError(
+                    f"{prefix}.{key}", f"unknown model field; valid fields: {', '.join(sorted(names))}", source
+                )
+        cfg = cls(**values)
+        cfg.validate(prefix, source)
+        return cfg
+
+    def to_dict(self) -> dict:
+        """Plain-Python dict (tuples as lists) for YAML / JSON / MLflow params."""
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    # ------------------------------------------------------------------ validation
+    def validate(self, prefix: str = "model", source: str | None = None) -> None:
+        """Raise ConfigError(``prefix.field``, message) for the first invalid field."""
+
+        def fail(key: str, message: str) -> None:
+            raise ConfigError(f"{prefix}.{key}", message, source)
+
+        def positive_int(key: str, value: object) -> None:
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                fail(key, f"must be a positive integer, got {value!r}")
+
+        if self.backbone not in BACKBONES:
+            fail("backbone", f"unknown backbone {self.backbone!r}; use one of {', '.join(BACKBONES)}")
+        if self.variant not in VARIANTS:
+            fail("variant", f"unknown variant {self.variant!r}; use one of {', '.join(VARIANTS)}")
+        if self.upsample not in UPSAMPLE_MODES:
+            fail("upsample", f"unknown upsampling {self.upsample!r}; use one of {', '.join(UPSAMPLE_MODES)}")
+        positive_int("max_disp", self.max_disp)
+        if self.max_disp % 4 != 0:
+            fail("max_disp", f"must be divisible by 4 (the cost volume has max_disp/4 candidates), got "
+                 f"{self.max_disp}; e.g. {max(4, self.max_disp // 4 * 4)}")
+        if self.backbone == "psmnet" and self.max_disp % 16 != 0:
+            fail("max_disp", f"PSMNet needs a multiple of 16 (max_disp/4 goes through two stride-2 hourglass "
+                 f"levels), got {self.max_disp}; e.g. {max(16, self.max_disp // 16 * 16)}")
+        for key in ("feature_channels", "agg_channels", "cenet_channels", "gcnet_res_blocks"):
+            positive_int(key, getattr(self, key))
+        if len(self.spp_pools) == 0:
+            fail("spp_pools", "needs at least one pool size, e.g. [64, 32, 16, 8]")
+        for pool in self.spp_pools:
+            if isinstance(pool, bool) or not isinstance(pool, int) or pool <= 0:
+                fail("spp_pools", f"pool sizes must be positive integers, got {list(self.spp_pools)}")
+        if len(self.res_blocks) != 4:
+            fail("res_blocks", f"needs 4 block counts (conv1_x … conv4_x), got {list(self.res_blocks)}")
+        for blocks in self.res_blocks:
+            if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks <= 0:
+                fail("res_blocks", f"block counts must be positive integers, got {list(self.res_blocks)}")
+        for key in ("align_corners", "channels_last", "compile", "cudnn_benchmark"):
+            if not isinstance(getattr(self, key), bool):
+                fail(key, f"must be true or false, got {getattr(self, key)!r}")
+        rows = self.inference_chunk_rows
+        if rows is not None and (isinstance(rows, bool) or not isinstance(rows, int) or rows <= 0):
+            fail("inference_chunk_rows", f"must be a positive integer or null, got {rows!r}")
+        if self.compile_mode not in COMPILE_MODES:
+            fail("compile_mode", f"unknown mode {self.compile_mode!r}; use one of {', '.join(COMPILE_MODES)}")

@@ -1,0 +1,225 @@
+"""Import official PSMNet (``stackhourglass``) checkpoints into our models.
+
+The official files are ``torch.save({"state_dict": model.state_dict(), ...})`` of an ``nn.DataParallel``
+model, so every key starts with ``module.`` (layout: ``acfnet/models/psmnet_stackhourglass_state_dict.tsv``,
+a copy of SPEC.md's tsv, 5,224,768 parameters). Our PSMNet modules use the official names, so the mapping is one to one:
+
+    module.feature_extraction.<rest>  →  feature_extraction.<rest>
+    module.<rest>   (dres*, classif*) →  aggregation.<rest>
+
+with one change of sign: the official network outputs a **score** (``softmax(+score)``), ours a **cost**
+(``softmax(−cost)``), so the last 3D convolution of ``classif1/2/3`` (``classif{k}.2.weight``, no bias) is
+negated. Every output being a sum of those convolutions, our cost equals minus their score and the
+disparity is the same (BatchNorm ``num_batches_tracked`` counters, absent from old files, are left as they are).
+
+To reproduce the released model exactly use :func:`psmnet_baseline_config` (baseline variant, trilinear
+upsampling, ``align_corners=True`` — the behaviour of the PyTorch 0.4 the weights were trained with — for both
+the SPP bilinear and the cost trilinear interpolation). The same weights initialise uniform / adaptive AcfNet
+models: :func:`load_psmnet_into` fills the backbone and leaves the new layers (learned upsampling, CENet)
+with their own initialisation.
+
+Command line: ``python -m acfnet.models.psmnet_import IN.tar OUT.pt [--max-disp 192]`` (also wired as
+``python -m acfnet convert``) writes our checkpoint of the baseline model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+import tempfile
+import zipfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from acfnet.errors import CheckpointError
+from acfnet.models.config import ModelConfig
+from acfnet.models.stereo import StereoModel, build_model
+
+#: parameter elements of the official PSMNet stackhourglass model (the tsv's total).
+OFFICIAL_PARAMETER_COUNT = 5_224_768
+#: the official keys whose tensors are negated (score → cost).
+SCORE_KEYS = ("classif1.2.weight", "classif2.2.weight", "classif3.2.weight")
+#: format tag of the files written by :func:`convert_psmnet_checkpoint`.
+CONVERTED_FORMAT = "acfnet-model"
+
+
+def psmnet_baseline_config(max_disp: int = 192, **overrides: Any) -> ModelConfig:
+    """The config that reproduces the released PSMNet: baseline, trilinear, ``align_corners=True``."""
+    values: dict[str, Any] = {"backbone": "psmnet", "variant": "baseline", "max_disp": max_disp,
+                              "upsample": "trilinear", "align_corners": True}
+    values.update(overrides)
+    cfg = ModelConfig(**values)
+    cfg.validate()
+    return cfg
+
+
+def _strip_wrappers(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    out = {}
+    for key, value in state.items():
+        while key.startswith(("module.", "_orig_mod.")):
+            key = key.split(".", 1)[1]
+        out[key] = value
+    return out
+
+
+def official_to_ours(key: str) -> str:
+    """Map an official key (``module.`` already stripped) to ours; see the module docstring."""
+    return key if key.startswith("feature_extraction.") else f"aggregation.{key}"
+
+
+def _state_dict_of(payload: Any, source: str) -> dict[str, torch.Tensor]:
+    if isinstance(payload, Mapping) and "state_dict" in payload and isinstance(payload["state_dict"], Mapping):
+        payload = payload["state_dict"]
+    elif isinstance(payload, Mapping) and "model" in payload and isinstance(payload["model"], Mapping):
+        payload = payload["model"]
+    if not isinstance(payload, Mapping) or not payload or \
+            not all(isinstance(v, torch.Tensor) for v in payload.values()):
+        raise CheckpointError(f"{source}: no state dict found (expected {{'state_dict': {{...}}}} as written by "
+                              "the official PSMNet code, or a plain state dict)")
+    return _strip_wrappers(payload)
+
+
+def is_official_layout(state: Mapping[str, torch.Tensor]) -> bool:
+    """True for the official key layout (``dres0…`` at top level), False for ours (``aggregation.dres0…``)."""
+    keys = list(_strip_wrappers(state))
+    return any(k.startswith(("dres", "classif")) for k in keys) and not any(k.startswith("aggregation.")
+                                                                           for k in keys)
+
+
+@dataclass
+class ImportReport:
+    """What :func:`load_psmnet_into` did: tensors loaded, negated, and model tensors it left alone."""
+
+    loaded: list[str] = field(default_factory=list)
+    negated: list[str] = field(default_factory=list)
+    kept_own_init: list[str] = field(default_factory=list)
+
+    @property
+    def parameters_loaded(self) -> int:
+        return len(self.loaded)
+
+
+def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: str = "PSMNet checkpoint"
+                     ) -> ImportReport:
+    """Load PSMNet weights into ``model``'s ``feature_extraction`` and ``aggregation``; every key must be used.
+
+    ``state_dict``: the official file's content (``{"state_dict": {...}}`` with ``module.`` prefixes, or the
+    state dict itself), or a state dict / checkpoint of ours (``aggregation.…`` keys; no negation then).
+    ``model``: a PSMNet-backbone :class:`StereoModel` with the official widths (``feature_channels = 32``,
+    ``agg_channels = 32``, ``res_blocks = (3, 16, 3, 3)``, four SPP pools) of any variant; ``max_disp`` is
+    free (no parameter depends on it). The upsampling and CENet layers keep their initialisation.
+    Raises CheckpointError naming the mismatching keys if anything does not map one to one.
+    """
+    if model.cfg.backbone != "psmnet":
+        raise CheckpointError(f"{source}: PSMNet weights need a model with backbone 'psmnet', got "
+                              f"{model.cfg.backbone!r}")
+    raw = _state_dict_of(state_dict, source)
+    official = is_official_layout(raw)
+    if official:
+        mapped = {official_to_ours(k): v for k, v in raw.items()}
+    else:
+        mapped = {k: v for k, v in raw.items() if k.startswith(("feature_extraction.", "aggregation."))}
+    target = model.state_dict()
+    backbone_keys = [k for k in target if k.startswith(("feature_extraction.", "aggregation."))]
+    unexpected = sorted(k for k in mapped if k not in target)
+    missing = sorted(k for k in backbone_keys if k not in mapped and not k.endswith("num_batches_tracked"))
+    shapes = sorted(f"{k}: file {list(v.shape)} vs model {list(target[k].shape)}" for k, v in mapped.items()
+                    if k in target and tuple(v.shape) != tuple(target[k].shape))
+    if unexpected or missing or shapes:
+        def some(items: list[str]) -> str:
+            return ", ".join(items[:6]) + (f", … ({len(items) - 6} more)" if len(items) > 6 else "")
+        parts = [f"{len(items)} {what}: {some(items)}" for what, items in
+                 (("keys the model lacks", unexpected), ("model tensors missing in the file", missing),
+                  ("shape mismatches", shapes)) if items]
+        raise CheckpointError(
+            f"{source}: does not match our PSMNet ({'; '.join(parts)}). The model needs the official widths: "
+            "model.feature_channels=32, agg_channels=32, res_blocks=[3, 16, 3, 3], four spp_pools"
+        )
+    report = ImportReport()
+    with torch.no_grad():
+        for key, value in mapped.items():
+            tensor = value.to(dtype=target[key].dtype)
+            if official and key.removeprefix("aggregation.") in SCORE_KEYS:
+                tensor = -tensor
+                report.negated.append(key)
+            target[key].copy_(tensor)
+            report.loaded.append(key)
+    report.kept_own_init = [k for k in target if k not in mapped and not k.endswith("num_batches_tracked")]
+    return report
+
+
+def count_official_parameters(model: nn.Module) -> int:
+    """Parameter elements of ``model``'s PSMNet part (``feature_extraction`` + ``aggregation``)."""
+    return sum(p.numel() for name, p in model.named_parameters()
+               if name.startswith(("feature_extraction.", "aggregation.")))
+
+
+def _load_file(path: Path) -> Any:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: file not found")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: cannot read it as a torch checkpoint with weights_only=True "
+                              f"(truncated, or holding objects other than tensors): {first}") from None
+
+
+def _atomic_torch_save(payload: Mapping[str, Any], dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
+    try:
+        with os.fdopen(handle, "wb") as out:
+            torch.save(dict(payload), out)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, dst)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, max_disp: int = 192
+                              ) -> Path:
+    """Convert an official PSMNet file to our checkpoint of the baseline model; returns ``dst``.
+
+    Writes (atomically) ``{"format": "acfnet-model", "version": 1, "model": state_dict,
+    "model_config": psmnet_baseline_config(max_disp).to_dict(), "imported_from": src}``, which
+    ``acfnet.engine.checkpoint.extract_model_state`` and :func:`load_psmnet_into` both read.
+    """
+    src_path, dst_path = Path(src), Path(dst)
+    payload = _load_file(src_path)
+    cfg = psmnet_baseline_config(max_disp)
+    model = build_model(cfg)
+    report = load_psmnet_into(model, payload, str(src_path))
+    if report.kept_own_init:
+        raise CheckpointError(f"{src_path}: the baseline model kept tensors without weights: {report.kept_own_init}")
+    _atomic_torch_save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
+                        "model_config": cfg.to_dict(), "imported_from": str(src_path)}, dst_path)
+    return dst_path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m acfnet.models.psmnet_import",
+                                     description="Convert an official PSMNet stackhourglass checkpoint.")
+    parser.add_argument("src", help="official checkpoint ({'state_dict': ...} with module. prefixes)")
+    parser.add_argument("dst", help="output file (our checkpoint of the PSMNet baseline)")
+    parser.add_argument("--max-disp", type=int, default=192, help="model.max_disp of the written config")
+    args = parser.parse_args(argv)
+    try:
+        out = convert_psmnet_checkpoint(args.src, args.dst, max_disp=args.max_disp)
+    except CheckpointError as err:
+        parser.exit(2, f"error: {err}\n")
+    print(f"wrote {out} (PSMNet baseline, trilinear, align_corners=True, max_disp={args.max_disp})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

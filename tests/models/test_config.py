@@ -1,0 +1,70 @@
+"""ModelConfig: defaults are the paper's model; bad values fail at construction naming the key."""
+
+from __future__ import annotations
+
+import pytest
+
+from acfnet.errors import ConfigError
+from acfnet.models.config import ModelConfig
+from acfnet.models.stereo import build_model, count_parameters
+
+from .helpers import tiny_config
+
+
+def test_defaults_are_the_paper_model() -> None:
+    cfg = ModelConfig()
+    assert (cfg.backbone, cfg.variant, cfg.max_disp) == ("psmnet", "adaptive", 192)
+    assert cfg.spp_pools == (64, 32, 16, 8) and cfg.res_blocks == (3, 16, 3, 3)
+    assert cfg.cenet_channels == 48 and cfg.upsample_mode == "deconv" and cfg.num_outputs == 3
+
+
+@pytest.mark.parametrize(("variant", "backbone", "mode"), [
+    ("baseline", "psmnet", "trilinear"), ("uniform", "psmnet", "deconv"), ("adaptive", "psmnet", "deconv"),
+    ("baseline", "gcnet", "deconv"), ("adaptive", "gcnet", "deconv"),
+])
+def test_auto_upsampling(variant: str, backbone: str, mode: str) -> None:
+    assert ModelConfig(variant=variant, backbone=backbone, max_disp=64).upsample_mode == mode
+
+
+@pytest.mark.parametrize(("field", "value", "needle"), [
+    ("max_disp", 30, "divisible by 4"),
+    ("max_disp", 40, "multiple of 16"),
+    ("max_disp", 0, "positive integer"),
+    ("feature_channels", 0, "positive integer"),
+    ("agg_channels", -1, "positive integer"),
+    ("cenet_channels", 0, "positive integer"),
+    ("backbone", "resnet", "unknown backbone"),
+    ("variant", "fancy", "unknown variant"),
+    ("upsample", "nearest", "unknown upsampling"),
+    ("spp_pools", (8, 0), "positive integers"),
+    ("spp_pools", (), "at least one pool"),
+    ("res_blocks", (1, 2, 3), "needs 4 block counts"),
+    ("inference_chunk_rows", 0, "positive integer or null"),
+    ("align_corners", "yes", "true or false"),
+])
+def test_bad_config_fails_at_construction(field: str, value: object, needle: str) -> None:
+    cfg = tiny_config(**{field: value})
+    with pytest.raises(ConfigError, match=needle) as info:
+        build_model(cfg)
+    assert info.value.key == f"model.{field}"
+    assert str(info.value).startswith(f"model.{field}")
+
+
+def test_gcnet_accepts_a_multiple_of_4() -> None:
+    build_model(tiny_config(backbone="gcnet", max_disp=20))
+
+
+def test_from_dict_rejects_unknown_keys_and_roundtrips() -> None:
+    with pytest.raises(ConfigError, match="unknown model field") as info:
+        ModelConfig.from_dict({"max_disparity": 192}, source="exp.yaml")
+    assert info.value.key == "model.max_disparity" and "exp.yaml" in str(info.value)
+    cfg = tiny_config(variant="uniform")
+    again = ModelConfig.from_dict(cfg.to_dict())
+    assert again == cfg and isinstance(again.spp_pools, tuple)
+
+
+def test_paper_model_parameter_count() -> None:
+    """The adaptive model = official PSMNet (5,224,768) + 3 deconvs (512 each) + 3 CENets."""
+    model = build_model(ModelConfig())
+    cenet = 192 * 48 * 9 + 2 * 48 + 48 + 1
+    assert count_parameters(model) == 5_224_768 + 3 * 512 + 3 * cenet

@@ -1,0 +1,199 @@
+"""The composer: outputs for every backbone × variant, eval mode, chunked inference, the memory-saving
+training path, gradients, channels-last and bf16."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from acfnet.losses import AcfLoss, LossConfig
+from acfnet.models.config import ModelConfig
+from acfnet.models.stereo import StereoModel, build_model, prepare_model
+
+from .helpers import BACKBONES, VARIANTS, stereo_pair, tiny_config
+
+
+def _expected_keys(variant: str) -> set[str]:
+    return {"cost", "disp", "confidence_logit", "sigma"} if variant == "adaptive" else {"cost", "disp"}
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_output_shapes_and_keys(backbone: str, variant: str) -> None:
+    """The brief's tiny config on a 64×128 input: training = all outputs, eval = the last one only."""
+    cfg = ModelConfig(backbone=backbone, variant=variant, max_disp=32, feature_channels=4, agg_channels=4,
+                      cenet_channels=4, spp_pools=(8, 4, 2, 1), res_blocks=(1, 1, 1, 1), gcnet_res_blocks=1)
+    model = build_model(cfg)
+    left, right, _ = stereo_pair(2, 64, 128)
+    outputs = model(left, right)
+    assert len(outputs) == (3 if backbone == "psmnet" else 1)
+    for out in outputs:
+        assert set(out) == _expected_keys(variant)
+        assert out["cost"].shape == (2, 32, 64, 128)
+        for key in set(out) - {"cost"}:
+            assert out[key].shape == (2, 64, 128) and out[key].dtype == torch.float32
+    if variant == "adaptive":
+        sigma = outputs[-1]["sigma"]
+        assert float(sigma.detach().min()) >= 1.0 and float(sigma.detach().max()) <= 2.0   # s = 1, eps = 1
+    model.eval()
+    with torch.no_grad():
+        evaluated = model(left, right)
+    assert len(evaluated) == 1 and set(evaluated[0]) == _expected_keys(variant)
+    torch.testing.assert_close(evaluated[0]["disp"].shape, outputs[-1]["disp"].shape)
+
+
+def test_eval_builds_only_the_last_full_resolution_volume() -> None:
+    model = build_model(tiny_config(variant="adaptive")).eval()
+    calls: list[int] = []
+    for index, upsampler in enumerate(model.upsample):
+        upsampler.register_forward_hook(lambda *_args, index=index: calls.append(index))
+    left, right, _ = stereo_pair()
+    with torch.no_grad():
+        out = model(left, right, keep_cost=False)
+    assert calls == [2]
+    assert "cost" not in out[0] and set(out[0]) == {"disp", "confidence_logit", "sigma"}
+
+
+def test_disparity_is_the_soft_argmin_of_the_cost() -> None:
+    model = build_model(tiny_config(variant="uniform"))
+    left, right, _ = stereo_pair()
+    out = model(left, right)[-1]
+    prob = torch.softmax(-out["cost"].double(), dim=1)
+    expected = (prob * torch.arange(16, dtype=torch.float64).view(1, -1, 1, 1)).sum(1)
+    torch.testing.assert_close(out["disp"].double(), expected, rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize(("backbone", "variant", "upsample", "align_corners"), [
+    ("psmnet", "adaptive", "deconv", False),
+    ("psmnet", "adaptive", "trilinear", True),
+    ("psmnet", "baseline", "trilinear", False),
+    ("gcnet", "adaptive", "deconv", False),
+    ("gcnet", "uniform", "trilinear", False),
+])
+def test_chunked_inference_equals_one_pass(backbone: str, variant: str, upsample: str, align_corners: bool
+                                           ) -> None:
+    cfg = tiny_config(backbone=backbone, variant=variant, upsample=upsample, align_corners=align_corners)
+    model = build_model(cfg).eval()
+    left, right, _ = stereo_pair()
+    with torch.no_grad():
+        reference = model(left, right)[0]
+        for rows in (1, 5, 8):   # one row, bands not aligned to the stride, aligned bands
+            model.cfg.inference_chunk_rows = rows
+            chunked = model(left, right)[0]
+            assert set(chunked) == set(reference)
+            for key in reference:
+                torch.testing.assert_close(chunked[key], reference[key], rtol=1e-4, atol=1e-4,
+                                           msg=f"{key}, rows={rows}")
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_forward_train_loss_equals_the_plain_path(backbone: str, variant: str) -> None:
+    """Same total, terms and gradient of every parameter as loss_fn(model(...)) + backward."""
+    cfg = tiny_config(backbone=backbone, variant=variant)
+    model = build_model(cfg)
+    loss_fn = AcfLoss(LossConfig(), cfg)
+    left, right, gt = stereo_pair()
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+
+    total, terms = loss_fn(model(left, right), gt)
+    total.backward()
+    plain = {n: p.grad.clone() for n, p in model.named_parameters()}
+    plain_state = {k: v.clone() for k, v in model.state_dict().items()}
+
+    model.load_state_dict(state)
+    model.zero_grad(set_to_none=True)
+    eager_total, eager_terms, summaries = model.forward_train_loss(left, right, gt, loss_fn)
+    eager_total.backward()
+    torch.testing.assert_close(eager_total, total, rtol=1e-5, atol=1e-6)
+    assert set(eager_terms) == set(terms)
+    for key in terms:
+        torch.testing.assert_close(eager_terms[key], terms[key], rtol=1e-5, atol=1e-6)
+    for name, param in model.named_parameters():
+        torch.testing.assert_close(param.grad, plain[name], rtol=1e-4, atol=1e-6, msg=name)
+    # BatchNorm running statistics were updated exactly once (no recomputation)
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(value, plain_state[key], msg=key)
+    assert len(summaries) == model.num_outputs and all("cost" not in s for s in summaries)
+    # the same through forward(...) (what DDP / torch.compile wrappers call)
+    model.zero_grad(set_to_none=True)
+    via_forward, _, _ = model(left, right, disp_gt=gt, loss_fn=loss_fn)
+    assert via_forward.requires_grad
+
+
+def test_gradients_reach_every_parameter_adaptive() -> None:
+    cfg = tiny_config(variant="adaptive")
+    model = build_model(cfg)
+    left, right, gt = stereo_pair()
+    # lambda_conf = 0: the CENet still trains, through σ in the focal loss (σ is not detached)
+    loss_fn = AcfLoss(LossConfig(lambda_conf=0.0), cfg)
+    total, _ = loss_fn(model(left, right), gt)
+    total.backward()
+    for name, param in model.named_parameters():
+        assert param.grad is not None, name
+        assert torch.isfinite(param.grad).all(), name
+        assert float(param.grad.abs().max()) > 0, name
+
+
+def test_no_valid_pixel_gives_zero_loss_and_zero_gradients() -> None:
+    cfg = tiny_config(variant="adaptive")
+    model = build_model(cfg)
+    left, right, gt = stereo_pair()
+    gt = torch.full_like(gt, float("nan"))
+    total, _, _ = model.forward_train_loss(left, right, gt, AcfLoss(LossConfig(), cfg))
+    total.backward()
+    assert float(total.detach()) == 0.0
+    for param in model.parameters():
+        assert param.grad is None or float(param.grad.abs().max()) == 0.0
+
+
+def test_channels_last_gives_the_same_result() -> None:
+    model = build_model(tiny_config(variant="adaptive")).eval()
+    left, right, _ = stereo_pair()
+    with torch.no_grad():
+        reference = model(left, right)[0]["disp"]
+        model.cfg.channels_last = True
+        prepared = prepare_model(model)
+        assert isinstance(prepared, StereoModel)
+        result = prepared(left, right)[0]["disp"]
+    torch.testing.assert_close(result, reference, rtol=1e-4, atol=1e-4)
+
+
+def test_bf16_step_is_close_to_fp32() -> None:
+    """bf16 autocast on CPU: outputs fp32 (losses and soft argmin run in float32), total within 5 %."""
+    from acfnet.precision import autocast
+
+    cfg = tiny_config(variant="adaptive")
+    model = build_model(cfg)
+    loss_fn = AcfLoss(LossConfig(), cfg)
+    left, right, gt = stereo_pair()
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    fp32_total, _, _ = model.forward_train_loss(left, right, gt, loss_fn)
+    model.load_state_dict(state)
+    with autocast("bf16", "cpu"):
+        outputs = model(left, right)
+        bf16_total, _ = loss_fn(outputs, gt)
+    assert outputs[-1]["disp"].dtype == torch.float32 and bf16_total.dtype == torch.float32
+    bf16_total.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    bf16_value, fp32_value = float(bf16_total.detach()), float(fp32_total.detach())
+    assert abs(bf16_value - fp32_value) <= 0.05 * abs(fp32_value)
+
+
+def test_psmnet_input_size_must_be_a_multiple_of_16() -> None:
+    model = build_model(tiny_config())
+    with pytest.raises(ValueError, match="multiples of 16"):
+        model(torch.zeros(1, 3, 36, 64), torch.zeros(1, 3, 36, 64))
+
+
+def test_spp_pool_larger_than_features_is_named() -> None:
+    model = build_model(tiny_config(spp_pools=(64, 8)))
+    with pytest.raises(ValueError, match="spp_pools"):
+        model(*stereo_pair()[:2])
+
+
+def test_gcnet_odd_sizes() -> None:
+    model = build_model(tiny_config(backbone="gcnet", variant="adaptive")).eval()
+    with torch.no_grad():
+        out = model(torch.randn(1, 3, 33, 47), torch.randn(1, 3, 33, 47))[0]
+    assert out["cost"].shape == (1, 16, 33, 47) and out["sigma"].shape == (1, 33, 47)
