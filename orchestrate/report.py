@@ -1,0 +1,289 @@
+"""Sweep summaries: a table sorted by the metric (mean ± std over seeds), Markdown + CSV files and PNG plots.
+
+Files written under ``<storage>/report/`` (atomically):
+
+- ``summary.md``  — one table of grid points (mean ± sample std over seeds, number of seeds, best trial) sorted by
+  the metric (best first), then one table of trials (value, status, checkpoint path, MLflow run id);
+- ``summary.csv`` — one row per trial with the grid values, seed, value, its point's mean / std / rank, status,
+  checkpoint, run id, error;
+- ``metric_vs_<axis>.png`` — the metric against each grid axis (every trial as a dot, the mean over the other
+  axes and seeds as a line; categorical axes on evenly spaced ticks);
+- ``learning_curves.png`` — the metric against the training step for every trial.
+
+A trial's value is its **last** evaluation (the final model, as the paper reports), which is also the latest value
+of that metric in its MLflow child run. matplotlib is imported inside the plotting functions (Agg backend).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import statistics
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from orchestrate.spec import SweepSpec
+
+
+@dataclass
+class TrialRow:
+    """One trial's outcome, as the summary shows it."""
+
+    trial_id: str
+    group_id: str
+    point: dict[str, Any]
+    seed: int
+    status: str  # finished | failed | interrupted | pending
+    value: float | None = None
+    checkpoint: str | None = None
+    run_id: str | None = None
+    error: str | None = None
+    curve: list[tuple[int, float]] = field(default_factory=list)
+
+
+@dataclass
+class GroupRow:
+    """A grid point over its seeds."""
+
+    group_id: str
+    point: dict[str, Any]
+    values: list[float]
+    trials: list[TrialRow]
+
+    @property
+    def mean(self) -> float:
+        return statistics.fmean(self.values) if self.values else math.nan
+
+    @property
+    def std(self) -> float:
+        """Sample standard deviation over seeds (0 with one seed, NaN with none)."""
+        if len(self.values) >= 2:
+            return statistics.stdev(self.values)
+        return 0.0 if self.values else math.nan
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w", encoding="utf-8", newline="") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def _sort_key(mode: str):
+    def key(value: float) -> tuple[int, float]:
+        if value is None or math.isnan(value):
+            return (1, 0.0)
+        return (0, value if mode == "min" else -value)
+
+    return key
+
+
+def group_rows(spec: SweepSpec, rows: Sequence[TrialRow]) -> list[GroupRow]:
+    """Grid points in metric order (best first; points without a finished trial last)."""
+    groups: dict[str, GroupRow] = {}
+    for row in rows:
+        group = groups.setdefault(row.group_id, GroupRow(row.group_id, row.point, [], []))
+        group.trials.append(row)
+        if row.status == "finished" and row.value is not None and math.isfinite(row.value):
+            group.values.append(row.value)
+    key = _sort_key(spec.metric.mode)
+    return sorted(groups.values(), key=lambda g: key(g.mean))
+
+
+def _fmt(value: float | None, digits: int = 4) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "—"
+    return f"{value:.{digits}f}"
+
+
+def _cell(value: Any) -> str:
+    return str(value).replace("|", "\\|").replace("\n", " ")
+
+
+def _value_text(value: Any) -> str:
+    return ",".join(map(str, value)) if isinstance(value, list) else str(value)
+
+
+def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
+    """The Markdown summary (grid points, then trials), sorted by the metric."""
+    metric, mode = spec.metric.name, spec.metric.mode
+    keys = spec.grid_keys
+    groups = group_rows(spec, rows)
+    out = io.StringIO()
+    out.write(f"# Sweep `{spec.name}`{' (smoke)' if spec.smoke else ''}\n\n")
+    out.write(f"Metric: `{metric}` ({mode}; last evaluation of each trial), mean ± sample std over seeds "
+              f"{list(spec.seeds)}. Sweep file: `{spec.source}`. Storage: `{spec.storage}`.\n\n")
+    header = ["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"]
+    out.write("| " + " | ".join(header) + " |\n" + "|" + "---|" * len(header) + "\n")
+    pick = min if mode == "min" else max
+    for rank, group in enumerate(groups, 1):
+        done = [t for t in group.trials if t.status == "finished" and t.value is not None]
+        best = pick(done, key=lambda t: t.value).trial_id if done else "—"
+        cells = [str(rank), *(_value_text(group.point.get(k)) for k in keys), _fmt(group.mean), _fmt(group.std),
+                 f"{len(group.values)}/{len(group.trials)}", best]
+        out.write("| " + " | ".join(_cell(c) for c in cells) + " |\n")
+    out.write("\n## Trials\n\n")
+    header = ["trial", "seed", metric, "status", "checkpoint", "MLflow run"]
+    out.write("| " + " | ".join(header) + " |\n" + "|" + "---|" * len(header) + "\n")
+    for group in groups:
+        for trial in sorted(group.trials, key=lambda t: t.seed):
+            cells = [trial.trial_id, str(trial.seed), _fmt(trial.value), trial.status,
+                     f"`{trial.checkpoint}`" if trial.checkpoint else "—", trial.run_id or "—"]
+            out.write("| " + " | ".join(_cell(c) for c in cells) + " |\n")
+    failed = [r for r in rows if r.error]
+    if failed:
+        out.write("\n## Errors\n\n")
+        for row in failed:
+            out.write(f"- `{row.trial_id}`: {_cell((row.error or '').strip().splitlines()[-1][:500])}\n")
+    return out.getvalue()
+
+
+def summary_csv(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
+    """One row per trial, in summary order."""
+    keys = spec.grid_keys
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(["rank", "trial_id", "group_id", *keys, "seed", spec.metric.name, "group_mean", "group_std",
+                     "group_seeds", "status", "checkpoint", "mlflow_run_id", "error"])
+    for rank, group in enumerate(group_rows(spec, rows), 1):
+        for trial in sorted(group.trials, key=lambda t: t.seed):
+            writer.writerow([rank, trial.trial_id, trial.group_id, *(_value_text(trial.point.get(k)) for k in keys),
+                             trial.seed, "" if trial.value is None else repr(trial.value),
+                             "" if math.isnan(group.mean) else repr(group.mean),
+                             "" if math.isnan(group.std) else repr(group.std), len(group.values), trial.status,
+                             trial.checkpoint or "", trial.run_id or "", (trial.error or "")[-2000:]])
+    return out.getvalue()
+
+
+def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
+    """A compact plain-text version of the grid-point table for the terminal."""
+    keys = spec.grid_keys
+    groups = group_rows(spec, rows)
+    header = ["rank", *(k.rsplit(".", 1)[-1] for k in keys), spec.metric.name, "± std", "seeds"]
+    table = [[str(i), *(_value_text(g.point.get(k)) for k in keys), _fmt(g.mean), _fmt(g.std),
+              f"{len(g.values)}/{len(g.trials)}"] for i, g in enumerate(groups, 1)]
+    widths = [max(len(r[c]) for r in [header, *table]) for c in range(len(header))]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths))]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in table]
+    return "\n".join(lines)
+
+
+def write_summary(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> list[Path]:
+    """Write summary.md and summary.csv; returns their paths."""
+    folder = out_dir or spec.report_dir
+    md, csv_path = folder / "summary.md", folder / "summary.csv"
+    _atomic_write(md, summary_markdown(spec, rows))
+    _atomic_write(csv_path, summary_csv(spec, rows))
+    return [md, csv_path]
+
+
+def _axis_positions(values: Sequence[Any]) -> tuple[list[float], list[str] | None]:
+    """Numeric axes plot at their values; others (strings, lists, zipped tuples) at 0, 1, 2 … with labels."""
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return [float(v) for v in values], None
+    labels = [str(v) for v in values]
+    return list(range(len(labels))), labels
+
+
+def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> list[Path]:
+    """One PNG per grid axis: every finished trial as a dot, the mean per axis value as a line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = out_dir or spec.report_dir
+    folder.mkdir(parents=True, exist_ok=True)
+    done = [r for r in rows if r.status == "finished" and r.value is not None]
+    paths = []
+    for axis in spec.axes:
+        keys = axis.keys
+        values = [v[0] if len(keys) == 1 else "/".join(map(str, v)) for v in axis.values]
+        xs, labels = _axis_positions(values)
+
+        def axis_value(row: TrialRow, keys: tuple[str, ...] = keys) -> Any:
+            picked = [row.point.get(k) for k in keys]
+            return picked[0] if len(keys) == 1 else "/".join(map(str, picked))
+
+        fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
+        means_x, means_y = [], []
+        for x, value in zip(xs, values):
+            ys = [r.value for r in done if str(axis_value(r)) == str(value)]
+            ax.scatter([x] * len(ys), ys, color="tab:blue", alpha=0.6, s=18)
+            if ys:
+                means_x.append(x)
+                means_y.append(statistics.fmean(ys))
+        ax.plot(means_x, means_y, color="tab:orange", marker="o", label="mean")
+        if labels is not None:
+            ax.set_xticks(xs, labels, rotation=20 if max(map(len, labels)) > 8 else 0)
+        ax.set_xlabel(axis.label)
+        ax.set_ylabel(f"{spec.metric.name} ({spec.metric.mode})")
+        ax.set_title(f"{spec.name}: {spec.metric.name} vs {axis.label}")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in axis.label)
+        path = folder / f"metric_vs_{safe}.png"
+        _save_figure(fig, path)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def plot_learning_curves(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> Path:
+    """The metric against the training step for every trial (one line each)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = out_dir or spec.report_dir
+    folder.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6.5, 4.2), dpi=110)
+    for row in rows:
+        if row.curve:
+            steps, values = zip(*row.curve)
+            ax.plot(steps, values, marker=".", label=row.trial_id, linewidth=1)
+    ax.set_xlabel("step")
+    ax.set_ylabel(spec.metric.name)
+    ax.set_title(f"{spec.name}: learning curves")
+    ax.grid(alpha=0.3)
+    if 0 < sum(1 for r in rows if r.curve) <= 12:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = folder / "learning_curves.png"
+    _save_figure(fig, path)
+    plt.close(fig)
+    return path
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_report(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, Any]:
+    """Summary files and plots; returns ``{"summary": [md, csv], "plots": [png, ...]}``."""
+    files = write_summary(spec, rows)
+    plots = plot_metric_vs_axes(spec, rows) if spec.axes else []
+    plots.append(plot_learning_curves(spec, rows))
+    return {"summary": files, "plots": plots}
+
+
+def read_summary_csv(path: Path) -> list[Mapping[str, str]]:
+    with path.open(newline="") as handle:
+        return list(csv.DictReader(handle))

@@ -1,0 +1,192 @@
+"""MLflow bookkeeping of a sweep: one parent run, one child run per trial, never duplicated.
+
+Run ids are stored in ``<storage>/state/mlflow_runs.json`` keyed by trial id; when that file is missing (or
+names a run the store no longer has) runs are looked up by tag before a new one is created:
+
+    parent: orchestrate.role=parent, orchestrate.sweep=<name>, orchestrate.storage=<abs storage>,
+            orchestrate.sweep_uid=<id in state/sweep.json> (a --fresh start gets a new id, hence new runs)
+    child:  orchestrate.role=trial,  orchestrate.trial_id=<id>, mlflow.parentRunId=<parent run id>
+
+So retries (Ray restarts the trial process) and resumes (the same command run again) log into the same runs.
+Children are created ``SCHEDULED`` before Ray starts; the acfnet trainer attaches to its child (``tracking.run_id``)
+and logs params (the flattened resolved config) and metrics per evaluation; at the end of the sweep the driver
+sets every child to ``FINISHED`` (trial done), ``FAILED`` with tag ``orchestrate.error`` (retries exhausted) or
+``KILLED`` (interrupted; resumed later), so no run stays ``RUNNING``.
+
+MLflow is imported inside the functions (``orchestrate.spec`` and ``--dry-run`` never import it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from orchestrate.spec import SweepSpec
+
+TAG_ROLE = "orchestrate.role"
+TAG_SWEEP = "orchestrate.sweep"
+TAG_STORAGE = "orchestrate.storage"
+TAG_TRIAL = "orchestrate.trial_id"
+TAG_UID = "orchestrate.sweep_uid"
+TAG_GROUP = "orchestrate.group"
+TAG_ERROR = "orchestrate.error"
+TAG_PARENT = "mlflow.parentRunId"
+MAX_TAG_CHARS = 5000
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    """Write JSON to ``path`` atomically (temp file in the same folder, fsync, rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            json.dump(data, handle, indent=2, sort_keys=True, default=str)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def read_json(path: Path, default: Any) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return default
+
+
+class SweepRuns:
+    """The MLflow runs of one sweep (a parent and its children), via ``MlflowClient`` (no global state)."""
+
+    def __init__(self, spec: SweepSpec, uid: str = "") -> None:
+        from mlflow.tracking import MlflowClient
+
+        self.spec = spec
+        self.uid = uid  # the sweep state's id: a --fresh start (new state) never reuses the old runs
+        spec.storage.mkdir(parents=True, exist_ok=True)
+        self.client = MlflowClient(tracking_uri=spec.mlflow.tracking_uri)
+        self.ids_path = spec.state_dir / "mlflow_runs.json"
+        self.ids: dict[str, Any] = read_json(self.ids_path, {"parent": None, "trials": {}})
+        self.experiment_id = self._experiment()
+
+    # --------------------------------------------------------------------------------------- lookup
+    def _experiment(self) -> str:
+        experiment = self.client.get_experiment_by_name(self.spec.mlflow.experiment)
+        if experiment is not None:
+            if experiment.lifecycle_stage == "deleted":
+                self.client.restore_experiment(experiment.experiment_id)
+            return experiment.experiment_id
+        return self.client.create_experiment(self.spec.mlflow.experiment,
+                                             artifact_location=self.spec.mlflow.artifact_location)
+
+    def _save_ids(self) -> None:
+        atomic_write_json(self.ids_path, self.ids)
+
+    def _alive(self, run_id: str | None) -> bool:
+        if not run_id:
+            return False
+        try:
+            run = self.client.get_run(run_id)
+        except Exception:
+            return False
+        return run.info.lifecycle_stage == "active" and run.info.experiment_id == self.experiment_id
+
+    def _search(self, filters: Mapping[str, str]) -> list[Any]:
+        clause = " and ".join(f"tags.`{k}` = '{v}'" for k, v in filters.items())
+        return self.client.search_runs([self.experiment_id], filter_string=clause, max_results=50,
+                                       order_by=["attributes.start_time ASC"])
+
+    # --------------------------------------------------------------------------------------- parent
+    def parent(self, *, description: str = "") -> str:
+        """The sweep's parent run id (created once); its status is set to RUNNING."""
+        run_id = self.ids.get("parent")
+        if not self._alive(run_id):
+            found = self._search({TAG_ROLE: "parent", TAG_SWEEP: self.spec.name,
+                                  TAG_STORAGE: str(self.spec.storage), TAG_UID: self.uid})
+            run_id = found[0].info.run_id if found else None
+        if run_id is None:
+            run = self.client.create_run(
+                self.experiment_id, run_name=self.spec.name,
+                tags={TAG_ROLE: "parent", TAG_SWEEP: self.spec.name, TAG_STORAGE: str(self.spec.storage),
+                      TAG_UID: self.uid,
+                      "orchestrate.sweep_file": str(self.spec.source), "orchestrate.smoke": str(self.spec.smoke),
+                      "mlflow.note.content": description or self.spec.description},
+            )
+            run_id = run.info.run_id
+            self.client.log_param(run_id, "sweep.metric", self.spec.metric.name)
+            self.client.log_param(run_id, "sweep.mode", self.spec.metric.mode)
+            self.client.log_param(run_id, "sweep.axes", ",".join(a.label for a in self.spec.axes))
+            self.client.log_param(run_id, "sweep.seeds", json.dumps(list(self.spec.seeds)))
+        self.client.update_run(run_id, status="RUNNING")
+        self.ids["parent"] = run_id
+        self._save_ids()
+        return run_id
+
+    # --------------------------------------------------------------------------------------- children
+    def child(self, trial_id: str, group_id: str, *, point: Mapping[str, Any], seed: int) -> str:
+        """The child run of ``trial_id`` (created SCHEDULED on first use, then reused)."""
+        parent_id = self.ids.get("parent") or self.parent()
+        run_id = self.ids["trials"].get(trial_id)
+        if not self._alive(run_id):
+            found = self._search({TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_PARENT: parent_id})
+            run_id = found[0].info.run_id if found else None
+        if run_id is None:
+            tags = {TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_GROUP: group_id, TAG_PARENT: parent_id,
+                    TAG_SWEEP: self.spec.name, "orchestrate.seed": str(seed)}
+            tags.update({f"grid.{k}": json.dumps(v) if isinstance(v, list) else str(v) for k, v in point.items()})
+            run = self.client.create_run(self.experiment_id, run_name=trial_id, tags=tags)
+            run_id = run.info.run_id
+            self.client.update_run(run_id, status="SCHEDULED")
+        self.ids["trials"][trial_id] = run_id
+        self._save_ids()
+        return run_id
+
+    def log_params_once(self, run_id: str, params: Mapping[str, str]) -> None:
+        """Log params not yet on the run (the trainer may have logged them; identical values are skipped)."""
+        from mlflow.entities import Param
+
+        have = self.client.get_run(run_id).data.params
+        todo = [Param(k, str(v)[:6000]) for k, v in params.items() if k not in have]
+        for start in range(0, len(todo), 100):
+            self.client.log_batch(run_id, params=todo[start:start + 100])
+
+    def set_status(self, run_id: str, status: str, *, error: str | None = None) -> None:
+        """Terminal (FINISHED / FAILED / KILLED) or SCHEDULED; an error text goes into a tag."""
+        if error:
+            self.client.set_tag(run_id, TAG_ERROR, error[-MAX_TAG_CHARS:])
+        elif status == "FINISHED":
+            try:
+                self.client.delete_tag(run_id, TAG_ERROR)
+            except Exception:
+                pass
+        if status in ("FINISHED", "FAILED", "KILLED"):
+            self.client.set_terminated(run_id, status=status)
+        else:
+            self.client.update_run(run_id, status=status)
+
+    def log_artifacts(self, run_id: str, paths: list[Path], artifact_path: str | None = None) -> None:
+        for path in paths:
+            if path.is_file():
+                self.client.log_artifact(run_id, str(path), artifact_path=artifact_path)
+
+    def run_info(self, run_id: str) -> dict[str, Any]:
+        """status, metrics (latest values), params and tags of a run, as plain dicts."""
+        run = self.client.get_run(run_id)
+        return {"status": run.info.status, "metrics": dict(run.data.metrics), "params": dict(run.data.params),
+                "tags": dict(run.data.tags)}
+
+    def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
+        return [(m.step, m.value) for m in self.client.get_metric_history(run_id, key)]
+
+    def children(self) -> list[Any]:
+        """Every child run of the parent in the store (for checks: no duplicates)."""
+        parent_id = self.ids.get("parent")
+        if not parent_id:
+            return []
+        return self.client.search_runs([self.experiment_id], filter_string=f"tags.`{TAG_PARENT}` = '{parent_id}'",
+                                       max_results=10_000)

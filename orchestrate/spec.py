@@ -1,0 +1,695 @@
+"""Sweep files: schema, validation and expansion into trials. Never imports Ray (``--dry-run`` is instant).
+
+A sweep file is YAML (``yaml.safe_load``)::
+
+    name: sigma                                  # [A-Za-z0-9_.-]+, names the storage folder and experiment
+    base: sceneflow_acfnet_uniform.yaml          # a training config: path relative to this file, or a
+                                                 # shipped config name under acfnet/configs
+    overrides: {loss.s: 0}                       # dotted keys applied to every trial
+    grid: {loss.sigma: [0.8, 1.0, 1.2, 1.5, 2.0]}  # dotted key -> list; cartesian product of all axes
+    zip:                                         # optional: keys varied together (equal lengths); one
+      model.backbone: [psmnet, gcnet]            # mapping, or a list of mappings (each is one axis)
+      model.variant: [baseline, adaptive]
+    seeds: [0, 1]                                # train.seed; each grid point runs once per seed
+    metric: {name: val/epe, mode: min}
+    resources: {cpu: 1, gpu: 0.5, workers: 1}    # per trial; workers > 1 = data-parallel (per worker)
+    retries: 2                                   # Ray retries of a crashed trial (resumes from checkpoint)
+    checkpoint: {keep: 2, every: 1000}           # Ray keeps N; train.checkpoint_every
+    storage: ../runs/sigma                       # default: runs/<name> next to this file
+    mlflow: {tracking_uri: ..., experiment: ...} # default sqlite:///<storage>/mlflow.db, acfnet-<name>
+    smoke:                                       # applied by --smoke (same code path, tiny budget)
+      base: synthetic_acfnet_uniform.yaml        # optional: another base (tiny model on synthetic data)
+      overrides: {data.dataset: synthetic, ...}
+      grid: {loss.sigma: [0.8, 1.2, 1.5, 2.0]}  # replaces these grid axes' values
+      seeds: [0]
+      resources: {cpu: 1}
+      retries: 1
+      storage: ...                               # default: <storage>-smoke
+
+Every relative path (``base``, ``storage``, a relative ``sqlite:///`` URI, override values of path-like
+keys such as ``data.root``) is resolved against the sweep file's folder and made absolute here, before any
+trial starts (Ray trials run in another working directory). Errors are :class:`SweepError` (a
+:class:`acfnet.errors.ConfigError`) naming the key path, the file and the fix.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from acfnet.errors import ConfigError
+
+SHIPPED_CONFIGS = Path(__file__).resolve().parent.parent / "acfnet" / "configs"
+TOP_LEVEL_KEYS = (
+    "name", "description", "base", "overrides", "grid", "zip", "seeds", "metric", "resources", "retries",
+    "checkpoint", "storage", "mlflow", "smoke",
+)
+SMOKE_KEYS = ("base", "overrides", "grid", "zip", "seeds", "resources", "retries", "storage", "checkpoint")
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+_DOTTED_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
+# Override keys whose (string) values are file-system paths: resolved against the sweep file's folder.
+_PATH_KEY_RE = re.compile(r"(^|\.)(root|.*_root|.*_dir|.*_path|path|checkpoint|pretrained|init_from|out_dir)$")
+# Keys the orchestrator sets itself for every trial; a sweep file must not set them.
+RESERVED_KEYS = ("out_dir", "tracking.run_id", "tracking.parent_run_id", "tracking.tracking_uri",
+                 "tracking.experiment", "tracking.enabled", "train.seed")
+
+
+class SweepError(ConfigError):
+    """A sweep file (or one of its trials' configs) is invalid. ``key`` is the dotted key path in the file."""
+
+
+@dataclass(frozen=True)
+class MetricSpec:
+    """The metric the sweep is judged by (as reported by the trainer's ``on_eval``), and its direction."""
+
+    name: str
+    mode: str  # "min" | "max"
+
+
+@dataclass(frozen=True)
+class Resources:
+    """Resources of one trial. With ``workers > 1`` the cpu/gpu amounts are per worker (Ray Train DDP)."""
+
+    cpu: float = 1.0
+    gpu: float = 0.0
+    workers: int = 1
+
+    def describe(self) -> str:
+        text = f"cpu={self.cpu:g}"
+        if self.gpu:
+            text += f" gpu={self.gpu:g}"
+        if self.workers > 1:
+            text += f" x{self.workers} workers"
+        return text
+
+    @property
+    def total_cpu(self) -> float:
+        return self.cpu * self.workers
+
+    @property
+    def total_gpu(self) -> float:
+        return self.gpu * self.workers
+
+
+@dataclass(frozen=True)
+class CheckpointPolicy:
+    """``keep``: checkpoints Ray Tune keeps per trial; ``every``: ``train.checkpoint_every`` (None = base's)."""
+
+    keep: int = 2
+    every: int | None = None
+
+
+@dataclass(frozen=True)
+class MlflowSpec:
+    """MLflow store of the sweep: a tracking URI, an experiment name and (for local stores) artifacts."""
+
+    tracking_uri: str
+    experiment: str
+    artifact_location: str | None = None
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One axis of the grid: a single key (``grid``) or several keys varied together (``zip``)."""
+
+    keys: tuple[str, ...]
+    values: tuple[tuple[Any, ...], ...]  # one tuple per position, aligned with ``keys``
+    source_key: str  # where it was declared, e.g. "grid.loss.sigma" or "zip[0]"
+
+    @property
+    def label(self) -> str:
+        return "+".join(self.keys)
+
+
+@dataclass(frozen=True)
+class TrialPlan:
+    """One trial: a grid point and a seed, with its stable id and every override that makes its config."""
+
+    trial_id: str
+    index: int
+    point: dict[str, Any]  # dotted key -> grid value (all axes)
+    seed: int
+    overrides: dict[str, Any]  # sweep overrides + smoke overrides + grid point + seed (not the run wiring)
+    out_dir: Path
+
+    @property
+    def group_id(self) -> str:
+        """The grid point without the seed: trials sharing it are averaged in the summary."""
+        return point_slug(self.point) or "base"
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A validated sweep file, with every path absolute and the smoke section applied when ``smoke``."""
+
+    name: str
+    source: Path
+    base: Path
+    overrides: dict[str, Any]
+    axes: tuple[Axis, ...]
+    seeds: tuple[int, ...]
+    metric: MetricSpec
+    resources: Resources
+    retries: int
+    checkpoint: CheckpointPolicy
+    storage: Path
+    mlflow: MlflowSpec
+    smoke: bool = False
+    description: str = ""
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def grid_keys(self) -> list[str]:
+        return [k for axis in self.axes for k in axis.keys]
+
+    @property
+    def state_dir(self) -> Path:
+        return self.storage / "state"
+
+    @property
+    def trials_dir(self) -> Path:
+        return self.storage / "trials"
+
+    @property
+    def report_dir(self) -> Path:
+        return self.storage / "report"
+
+
+# ---------------------------------------------------------------------------------------------- parsing
+
+
+def _err(key: str, message: str, source: Path) -> SweepError:
+    return SweepError(key, message, str(source))
+
+
+def _expect_mapping(value: Any, key: str, source: Path) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise _err(key, f"expected a mapping (key: value), got {type(value).__name__} {value!r}", source)
+    return dict(value)
+
+
+def _check_dotted(key: Any, where: str, source: Path) -> str:
+    if not isinstance(key, str) or not _DOTTED_RE.match(key):
+        raise _err(where, f"{key!r} is not a dotted config key such as 'loss.sigma'", source)
+    if key in RESERVED_KEYS:
+        raise _err(where, f"{key!r} is set by the orchestrator for every trial; remove it (seeds go in "
+                   "'seeds', storage in 'storage', tracking in 'mlflow')", source)
+    return key
+
+
+def _check_scalar(value: Any, where: str, source: Path) -> Any:
+    """Override / grid values are YAML scalars or (flat) lists of scalars, e.g. level_weights."""
+    scalar = (str, int, float, bool, type(None))
+    if isinstance(value, scalar):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise _err(where, f"value {value!r} is not finite", source)
+        return value
+    if isinstance(value, list) and all(isinstance(v, scalar) for v in value):
+        return list(value)
+    raise _err(where, f"value {value!r} must be a number, string, bool, null or a flat list of those", source)
+
+
+def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
+    """``base`` relative to the sweep file, else a shipped config name under acfnet/configs."""
+    if not isinstance(base, str) or not base:
+        raise _err(key, "missing: name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
+                   "under acfnet/configs, or a path relative to the sweep file)", source)
+    candidates = [(source.parent / base).resolve(), (SHIPPED_CONFIGS / base).resolve()]
+    if not base.endswith((".yaml", ".yml")):
+        candidates.append((SHIPPED_CONFIGS / f"{base}.yaml").resolve())
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    shipped = ", ".join(sorted(p.name for p in SHIPPED_CONFIGS.glob("*.yaml"))) or "none found"
+    raise _err(key, f"config {base!r} not found; looked at {', '.join(map(str, candidates))}. "
+               f"Shipped configs: {shipped}", source)
+
+
+def _resolve_path_value(key: str, value: Any, source: Path) -> Any:
+    if isinstance(value, str) and value and _PATH_KEY_RE.search(key) and "://" not in value:
+        path = Path(value).expanduser()
+        return str(path if path.is_absolute() else (source.parent / path).resolve())
+    return value
+
+
+def _parse_overrides(raw: Any, where: str, source: Path) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in _expect_mapping(raw, where, source).items():
+        full = f"{where}.{key}" if isinstance(key, str) else where
+        _check_dotted(key, full, source)
+        out[key] = _resolve_path_value(key, _check_scalar(value, full, source), source)
+    return out
+
+
+def _parse_grid(raw: Any, where: str, source: Path) -> list[Axis]:
+    axes = []
+    for key, values in _expect_mapping(raw, where, source).items():
+        full = f"{where}.{key}" if isinstance(key, str) else where
+        _check_dotted(key, full, source)
+        if not isinstance(values, list) or not values:
+            raise _err(full, f"expected a non-empty list of values, got {values!r}", source)
+        checked = [_resolve_path_value(key, _check_scalar(v, f"{full}[{i}]", source), source)
+                   for i, v in enumerate(values)]
+        _check_unique(checked, full, source)
+        axes.append(Axis(keys=(key,), values=tuple((v,) for v in checked), source_key=full))
+    return axes
+
+
+def _check_unique(values: Sequence[Any], where: str, source: Path) -> None:
+    seen: dict[str, int] = {}
+    for i, v in enumerate(values):
+        token = json.dumps(v, sort_keys=True)
+        if token in seen:
+            raise _err(f"{where}[{i}]", f"value {v!r} repeats {where}[{seen[token]}]; each grid value once "
+                       "(use 'seeds' for repetitions)", source)
+        seen[token] = i
+
+
+def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
+    if raw is None:
+        return []
+    groups = raw if isinstance(raw, list) else [raw]
+    axes = []
+    for gi, group in enumerate(groups):
+        gwhere = f"{where}[{gi}]" if isinstance(raw, list) else where
+        mapping = _expect_mapping(group, gwhere, source)
+        if len(mapping) < 1:
+            raise _err(gwhere, "a zip group needs at least one key -> list", source)
+        lengths = {}
+        columns = {}
+        for key, values in mapping.items():
+            full = f"{gwhere}.{key}" if isinstance(key, str) else gwhere
+            _check_dotted(key, full, source)
+            if not isinstance(values, list) or not values:
+                raise _err(full, f"expected a non-empty list of values, got {values!r}", source)
+            columns[key] = [_resolve_path_value(key, _check_scalar(v, f"{full}[{i}]", source), source)
+                            for i, v in enumerate(values)]
+            lengths[key] = len(values)
+        if len(set(lengths.values())) != 1:
+            desc = ", ".join(f"{k}: {n}" for k, n in lengths.items())
+            raise _err(gwhere, f"zipped lists must have equal lengths, got {desc}", source)
+        keys = tuple(columns)
+        rows = [tuple(columns[k][i] for k in keys) for i in range(next(iter(lengths.values())))]
+        _check_unique([list(r) for r in rows], gwhere, source)
+        axes.append(Axis(keys=keys, values=tuple(rows), source_key=gwhere))
+    return axes
+
+
+def _parse_seeds(raw: Any, where: str, source: Path) -> tuple[int, ...]:
+    if raw is None:
+        return (0,)
+    if isinstance(raw, int) and not isinstance(raw, bool):
+        raw = [raw]
+    if not isinstance(raw, list) or not raw or not all(isinstance(s, int) and not isinstance(s, bool)
+                                                      and s >= 0 for s in raw):
+        raise _err(where, f"expected a non-empty list of non-negative integers, got {raw!r}", source)
+    if len(set(raw)) != len(raw):
+        raise _err(where, f"seeds repeat: {raw!r}", source)
+    return tuple(raw)
+
+
+def _parse_metric(raw: Any, source: Path) -> MetricSpec:
+    if raw is None:
+        raise _err("metric", "missing: e.g. 'metric: {name: val/epe, mode: min}'", source)
+    if isinstance(raw, str):
+        raw = {"name": raw}
+    mapping = _expect_mapping(raw, "metric", source)
+    _unknown(mapping, ("name", "mode"), "metric", source)
+    name = mapping.get("name")
+    if not isinstance(name, str) or not name:
+        raise _err("metric.name", f"expected the metric's name (e.g. val/epe), got {name!r}", source)
+    mode = mapping.get("mode", "min")
+    if mode not in ("min", "max"):
+        raise _err("metric.mode", f"must be 'min' or 'max', got {mode!r}", source)
+    return MetricSpec(name=name, mode=mode)
+
+
+def _number(value: Any, where: str, source: Path, *, minimum: float, integer: bool = False,
+            strict: bool = False) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and integer and not float(value).is_integer():
+        ok = False
+    if ok and (value < minimum or (strict and value == minimum)):
+        ok = False
+    if not ok:
+        kind = "an integer" if integer else "a number"
+        bound = f"> {minimum:g}" if strict else f">= {minimum:g}"
+        raise _err(where, f"expected {kind} {bound}, got {value!r}", source)
+    return int(value) if integer else float(value)
+
+
+def _parse_resources(raw: Any, where: str, source: Path, default: Resources | None = None) -> Resources:
+    base = default or Resources()
+    mapping = _expect_mapping(raw, where, source)
+    _unknown(mapping, ("cpu", "gpu", "workers"), where, source)
+    cpu = _number(mapping.get("cpu", base.cpu), f"{where}.cpu", source, minimum=0, strict=True)
+    gpu = _number(mapping.get("gpu", base.gpu), f"{where}.gpu", source, minimum=0)
+    workers = int(_number(mapping.get("workers", base.workers), f"{where}.workers", source, minimum=1,
+                          integer=True))
+    if gpu > 1 and not float(gpu).is_integer():
+        raise _err(f"{where}.gpu", f"fractional GPUs must be <= 1 (packing trials on one GPU), got {gpu:g}; "
+                   "for several GPUs use an integer or 'workers'", source)
+    if workers > 1 and gpu and not float(gpu).is_integer():
+        raise _err(f"{where}.gpu", f"with workers > 1 each worker needs whole GPUs (DDP/NCCL), got {gpu:g}",
+                   source)
+    return Resources(cpu=cpu, gpu=gpu, workers=workers)
+
+
+def _parse_checkpoint(raw: Any, where: str, source: Path, default: CheckpointPolicy | None = None
+                      ) -> CheckpointPolicy:
+    base = default or CheckpointPolicy()
+    mapping = _expect_mapping(raw, where, source)
+    _unknown(mapping, ("keep", "every"), where, source)
+    keep = int(_number(mapping.get("keep", base.keep), f"{where}.keep", source, minimum=1, integer=True))
+    every = mapping.get("every", base.every)
+    if every is not None:
+        every = int(_number(every, f"{where}.every", source, minimum=1, integer=True))
+    return CheckpointPolicy(keep=keep, every=every)
+
+
+def _unknown(mapping: Mapping[str, Any], allowed: Sequence[str], where: str, source: Path) -> None:
+    for key in mapping:
+        if key not in allowed:
+            prefix = f"{where}." if where else ""
+            raise _err(f"{prefix}{key}", f"unknown key; allowed here: {', '.join(allowed)}", source)
+
+
+def _resolve_storage(raw: Any, where: str, source: Path, default: Path) -> Path:
+    if raw is None:
+        return default
+    if not isinstance(raw, str) or not raw:
+        raise _err(where, f"expected a folder path, got {raw!r}", source)
+    path = Path(raw).expanduser()
+    return path if path.is_absolute() else (source.parent / path).resolve()
+
+
+def _parse_mlflow(raw: Any, source: Path, storage: Path, name: str) -> MlflowSpec:
+    mapping = _expect_mapping(raw, "mlflow", source)
+    _unknown(mapping, ("tracking_uri", "experiment", "artifact_location"), "mlflow", source)
+    uri = mapping.get("tracking_uri")
+    artifacts = mapping.get("artifact_location")
+    if uri is None:
+        uri = f"sqlite:///{storage / 'mlflow.db'}"
+        artifacts = artifacts or (storage / "mlartifacts").as_uri()
+    elif not isinstance(uri, str) or not uri:
+        raise _err("mlflow.tracking_uri", f"expected a URI (sqlite:///path.db, http://host:5000), got {uri!r}",
+                   source)
+    elif uri.startswith("sqlite:///"):
+        db = Path(uri[len("sqlite:///"):]).expanduser()
+        if not db.is_absolute():
+            db = (source.parent / db).resolve()
+        uri = f"sqlite:///{db}"
+        artifacts = artifacts or (db.parent / "mlartifacts").as_uri()
+    elif "://" not in uri:
+        raise _err("mlflow.tracking_uri", f"{uri!r} is not a URI; use sqlite:///path/to/mlflow.db or an "
+                   "MLflow server's http(s)://host:port", source)
+    if artifacts is not None:
+        if not isinstance(artifacts, str):
+            raise _err("mlflow.artifact_location", f"expected a URI or folder, got {artifacts!r}", source)
+        if "://" not in artifacts:
+            path = Path(artifacts).expanduser()
+            artifacts = (path if path.is_absolute() else (source.parent / path).resolve()).as_uri()
+    experiment = mapping.get("experiment", f"acfnet-{name}")
+    if not isinstance(experiment, str) or not experiment:
+        raise _err("mlflow.experiment", f"expected a name, got {experiment!r}", source)
+    return MlflowSpec(tracking_uri=uri, experiment=experiment, artifact_location=artifacts)
+
+
+def load_sweep(path: str | Path, *, smoke: bool = False) -> SweepSpec:
+    """Read and validate a sweep file; with ``smoke`` apply its ``smoke`` section. Raises SweepError."""
+    source = Path(path).expanduser().resolve()
+    if not source.is_file():
+        raise SweepError("<file>", f"sweep file not found: {source}", str(source))
+    try:
+        raw = yaml.safe_load(source.read_text())
+    except yaml.YAMLError as exc:
+        raise SweepError("<file>", f"not valid YAML: {exc}", str(source)) from exc
+    if not isinstance(raw, Mapping):
+        raise SweepError("<file>", f"expected a mapping at the top level, got {type(raw).__name__}",
+                         str(source))
+    raw = dict(raw)
+    _unknown(raw, TOP_LEVEL_KEYS, "", source)
+
+    name = raw.get("name")
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise _err("name", f"expected a name of letters, digits, '_', '.', '-', got {name!r}", source)
+    base = resolve_base(raw.get("base"), source)
+    overrides = _parse_overrides(raw.get("overrides"), "overrides", source)
+    axes = _parse_grid(raw.get("grid"), "grid", source) + _parse_zip(raw.get("zip"), "zip", source)
+    seeds = _parse_seeds(raw.get("seeds"), "seeds", source)
+    metric = _parse_metric(raw.get("metric"), source)
+    resources = _parse_resources(raw.get("resources"), "resources", source)
+    retries = int(_number(raw.get("retries", 2), "retries", source, minimum=0, integer=True))
+    checkpoint = _parse_checkpoint(raw.get("checkpoint"), "checkpoint", source)
+    storage = _resolve_storage(raw.get("storage"), "storage", source, source.parent / "runs" / name)
+    description = raw.get("description") or ""
+    if not isinstance(description, str):
+        raise _err("description", "expected text", source)
+
+    smoke_raw = _expect_mapping(raw.get("smoke"), "smoke", source)
+    _unknown(smoke_raw, SMOKE_KEYS, "smoke", source)
+    smoke_overrides = _parse_overrides(smoke_raw.get("overrides"), "smoke.overrides", source)
+    smoke_axes = _parse_grid(smoke_raw.get("grid"), "smoke.grid", source)
+    smoke_zip = _parse_zip(smoke_raw.get("zip"), "smoke.zip", source)
+    grid_keys = {a.keys[0] for a in axes if a.source_key.startswith("grid.")}
+    for axis in smoke_axes:
+        if axis.keys[0] not in grid_keys:
+            raise _err(axis.source_key, f"smoke.grid may only narrow existing grid axes "
+                       f"({', '.join(sorted(grid_keys)) or 'none'}); put fixed values in smoke.overrides",
+                       source)
+    smoke_seeds = _parse_seeds(smoke_raw["seeds"], "smoke.seeds", source) if "seeds" in smoke_raw else None
+    smoke_resources = (_parse_resources(smoke_raw["resources"], "smoke.resources", source, resources)
+                       if "resources" in smoke_raw else None)
+    smoke_retries = (int(_number(smoke_raw["retries"], "smoke.retries", source, minimum=0, integer=True))
+                     if "retries" in smoke_raw else None)
+    smoke_checkpoint = (_parse_checkpoint(smoke_raw["checkpoint"], "smoke.checkpoint", source, checkpoint)
+                        if "checkpoint" in smoke_raw else None)
+    smoke_storage = _resolve_storage(smoke_raw.get("storage"), "smoke.storage", source,
+                                     storage.with_name(storage.name + "-smoke"))
+
+    mlflow_raw = raw.get("mlflow")
+    if smoke:
+        if "base" in smoke_raw:
+            base = resolve_base(smoke_raw["base"], source, "smoke.base")
+        overrides = {**overrides, **smoke_overrides}
+        replaced = {a.keys[0]: a for a in smoke_axes}
+        grid_axes = [replaced.get(a.keys[0], a) for a in axes if a.source_key.startswith("grid.")]
+        zip_axes = smoke_zip if "zip" in smoke_raw else [a for a in axes if not a.source_key.startswith("grid.")]
+        axes = grid_axes + zip_axes
+        seeds = smoke_seeds or seeds
+        resources = smoke_resources or resources
+        retries = retries if smoke_retries is None else smoke_retries
+        checkpoint = smoke_checkpoint or checkpoint
+        storage = smoke_storage
+        mlflow_map = _expect_mapping(mlflow_raw, "mlflow", source)
+        # A smoke run never writes into the real sweep's store: only a server URI is shared (new experiment).
+        mlflow_raw = {"experiment": f"{mlflow_map.get('experiment', f'acfnet-{name}')}-smoke"}
+        if isinstance(mlflow_map.get("tracking_uri"), str) and mlflow_map["tracking_uri"].startswith("http"):
+            mlflow_raw["tracking_uri"] = mlflow_map["tracking_uri"]
+    mlflow_spec = _parse_mlflow(mlflow_raw, source, storage, name)
+
+    keys_seen: dict[str, str] = {}
+    for axis in axes:
+        for key in axis.keys:
+            if key in keys_seen:
+                raise _err(axis.source_key, f"key {key!r} is varied twice (also in {keys_seen[key]})", source)
+            keys_seen[key] = axis.source_key
+
+    return SweepSpec(
+        name=name, source=source, base=base, overrides=overrides, axes=tuple(axes), seeds=seeds,
+        metric=metric, resources=resources, retries=retries, checkpoint=checkpoint, storage=storage,
+        mlflow=mlflow_spec, smoke=smoke, description=description, raw=raw,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- trials
+
+
+def _slug_value(value: Any) -> str:
+    if isinstance(value, list):
+        text = ",".join(_slug_value(v) for v in value)
+    elif isinstance(value, float):
+        text = f"{value:g}"
+    else:
+        text = str(value)
+    return re.sub(r"[^A-Za-z0-9.,+-]", "-", text)
+
+
+def point_slug(point: Mapping[str, Any]) -> str:
+    """A readable, file-name-safe text for a grid point: ``sigma=1.2_variant=uniform``.
+
+    Keys are shortened to their last component unless that is ambiguous within the point.
+    """
+    last = [k.rsplit(".", 1)[-1] for k in point]
+    parts = []
+    for key, short in zip(point, last):
+        label = short if last.count(short) == 1 else key.replace(".", "-")
+        parts.append(f"{label}={_slug_value(point[key])}")
+    return "_".join(parts)
+
+
+def trial_id_for(point: Mapping[str, Any], seed: int) -> str:
+    """The stable id of a trial: depends only on its grid point and seed (never on its position)."""
+    slug = point_slug(point)
+    slug = f"{slug}_seed={seed}" if slug else f"seed={seed}"
+    if len(slug) > 80:
+        digest = hashlib.sha1(json.dumps([point, seed], sort_keys=True, default=str).encode()).hexdigest()
+        slug = f"{slug[:70]}-{digest[:8]}"
+    return slug
+
+
+def expand_trials(spec: SweepSpec) -> list[TrialPlan]:
+    """The cartesian product of the axes (zip groups count as one axis) times the seeds, in file order."""
+    trials: list[TrialPlan] = []
+    seen: dict[str, dict[str, Any]] = {}
+    positions = [range(len(axis.values)) for axis in spec.axes]
+    for combo in itertools.product(*positions):
+        point: dict[str, Any] = {}
+        for axis, pos in zip(spec.axes, combo):
+            point.update(dict(zip(axis.keys, axis.values[pos])))
+        for seed in spec.seeds:
+            trial_id = trial_id_for(point, seed)
+            if trial_id in seen:
+                raise _err("grid", f"grid points {seen[trial_id]} and {point} give the same trial id "
+                           f"{trial_id!r}; make the values distinct", spec.source)
+            seen[trial_id] = point
+            overrides = {**spec.overrides, **point}
+            if spec.checkpoint.every is not None:
+                overrides.setdefault("train.checkpoint_every", spec.checkpoint.every)
+            trials.append(TrialPlan(trial_id=trial_id, index=len(trials), point=dict(point), seed=seed,
+                                    overrides=overrides, out_dir=spec.trials_dir / trial_id))
+    return trials
+
+
+def format_override(key: str, value: Any) -> str:
+    """``key=value`` with the value in YAML flow style, as ``acfnet.config.load_config`` parses it."""
+    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
+    if text.endswith("\n..."):
+        text = text[: -len("\n...")]
+    elif text.endswith("..."):
+        text = text[:-3].strip()
+    return f"{key}={text}"
+
+
+def override_strings(overrides: Mapping[str, Any]) -> list[str]:
+    return [format_override(k, v) for k, v in overrides.items()]
+
+
+# ---------------------------------------------------------------------------------------------- configs
+
+
+@dataclass
+class ResolvedTrial:
+    """A trial whose config ``acfnet.config.load_config`` accepted: the override strings and the flat config."""
+
+    plan: TrialPlan
+    overrides: dict[str, Any]  # every override given to load_config (trial + wiring), before the run ids
+    flat: dict[str, str]  # acfnet.config.flatten of the resolved config
+
+    def override_strings(self, extra: Mapping[str, Any] | None = None) -> list[str]:
+        return override_strings({**self.overrides, **(extra or {})})
+
+
+def wiring_overrides(spec: SweepSpec, plan: TrialPlan) -> dict[str, Any]:
+    """What the orchestrator sets on every trial: absolute out_dir, seed, device, threads, checkpoint keep.
+
+    ``train.device`` / ``train.num_threads`` / ``train.keep_last`` / ``train.progress`` are defaults: a value in
+    the sweep's overrides wins. Tracking keys (the MLflow run ids) are added when the runs exist.
+    """
+    wiring: dict[str, Any] = {
+        "train.device": "cuda" if spec.resources.gpu > 0 else "cpu",
+        "train.num_threads": max(1, int(spec.resources.cpu)),
+        "train.keep_last": spec.checkpoint.keep,
+        "train.progress": False,
+    }
+    wiring = {k: v for k, v in wiring.items() if k not in plan.overrides}
+    wiring.update({"out_dir": str(plan.out_dir), "train.seed": plan.seed})
+    return wiring
+
+
+def tracking_overrides(spec: SweepSpec, plan: TrialPlan, run_id: str | None, parent_run_id: str | None
+                       ) -> dict[str, Any]:
+    """The MLflow wiring of a trial: log into the pre-created child run of the sweep's parent run."""
+    return {
+        "tracking.enabled": True,
+        "tracking.tracking_uri": spec.mlflow.tracking_uri,
+        "tracking.experiment": spec.mlflow.experiment,
+        "tracking.run_name": plan.trial_id,
+        "tracking.run_id": run_id,
+        "tracking.parent_run_id": parent_run_id,
+    }
+
+
+def _relative_path_fixes(flat: Mapping[str, str]) -> dict[str, str]:
+    """Config values that are relative paths (relative to the working directory, as acfnet reads them): made
+    absolute against the driver's working directory, since Ray trials run elsewhere."""
+    fixes = {}
+    for key, value in flat.items():
+        if key == "out_dir" or key.startswith("tracking."):
+            continue
+        if _PATH_KEY_RE.search(key) and value not in ("", "null") and "://" not in value:
+            path = Path(value).expanduser()
+            if not path.is_absolute():
+                fixes[key] = str(path.resolve())
+    return fixes
+
+
+def _dataset_problem(flat: Mapping[str, str]) -> str | None:
+    """None if the trial's dataset is synthetic or its root folder exists; else what is missing."""
+    dataset = flat.get("data.dataset", flat.get("data.name", ""))
+    if dataset in ("synthetic", "motorcycle"):
+        return None
+    roots = {k: v for k, v in flat.items() if k.startswith("data.") and re.search(r"(^|\.|_)root$", k)
+             and v not in ("", "null")}
+    for key, value in roots.items():
+        if not Path(value).exists():
+            return f"{key} = {value} does not exist (dataset {dataset or '?'})"
+    return None
+
+
+def resolve_trial_configs(spec: SweepSpec, trials: Sequence[TrialPlan], *, check_data: bool = True
+                          ) -> list[ResolvedTrial]:
+    """Validate every trial's config with ``acfnet.config.load_config`` before anything starts.
+
+    Raises SweepError naming the sweep file, the trial and the config key. With ``check_data`` (real runs) the
+    dataset folder must exist.
+    """
+    from acfnet.config import flatten, load_config
+
+    resolved = []
+    for plan in trials:
+        overrides = {**plan.overrides, **wiring_overrides(spec, plan)}
+        probe = {**overrides, **tracking_overrides(spec, plan, None, None)}
+        for attempt in range(2):
+            try:
+                cfg = load_config(spec.base, override_strings(probe))
+            except ConfigError as exc:
+                message = str(exc)
+                where = f"trial {plan.trial_id!r}: {exc.key}"
+                raise SweepError(where, f"{message}. The value comes from the grid point {plan.point}, the "
+                                 f"sweep overrides or the base config {spec.base}", str(spec.source)) from None
+            flat = flatten(cfg)
+            fixes = _relative_path_fixes(flat)
+            if not fixes or attempt == 1:
+                break
+            overrides.update(fixes)
+            probe.update(fixes)
+        if check_data:
+            problem = _dataset_problem(flat)
+            if problem:
+                raise SweepError(f"trial {plan.trial_id!r}: data", f"{problem}. Download the dataset there, point "
+                                 "the sweep's overrides (data.root) at it, or run the pipeline on synthetic data "
+                                 "with --smoke", str(spec.source))
+        resolved.append(ResolvedTrial(plan=plan, overrides=overrides, flat=flat))
+    return resolved

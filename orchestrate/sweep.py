@@ -1,0 +1,465 @@
+"""``python -m orchestrate.sweep FILE [--smoke] [--dry-run] [--fresh] [--address ADDR]`` — run a sweep on Ray Tune.
+
+Flow: validate the sweep file and every trial's config (no Ray yet) → ``--dry-run`` stops here and prints the
+trials → create / reuse the MLflow parent and child runs → start Ray (local, or ``--address`` / ``RAY_ADDRESS``)
+→ run the unfinished trials with a live progress table → record finished / failed trials in the state file →
+write the summary (Markdown, CSV), plots, and log them to the parent run.
+
+Resume (the same command again): the state file ``<storage>/state/sweep.json`` records finished trials; they are
+kept. Every other trial runs again with ``resume=True`` in its stable, absolute ``out_dir``
+(``<storage>/trials/<trial id>``, the id derived from its grid point and seed), so the acfnet trainer continues
+from its latest checkpoint. A new Tune experiment (``<storage>/tune/<timestamp>``) is made per invocation; Tune's
+own restore is not used. ``--fresh`` deletes the storage folder (local store included) and starts over.
+Ctrl+C stops the trials (Tune stopper), marks the unfinished runs KILLED, and prints the command to resume.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from acfnet.errors import ConfigError
+from orchestrate.report import TrialRow, console_table, write_report
+from orchestrate.runs import atomic_write_json, read_json
+from orchestrate.spec import (
+    ResolvedTrial,
+    SweepSpec,
+    expand_trials,
+    format_override,
+    load_sweep,
+    resolve_trial_configs,
+    tracking_overrides,
+)
+from orchestrate.trial import read_evals, read_result
+
+STATE_VERSION = 1
+#: CPU share reserved by a DDP trial's Tune process (it only relays rank 0's reports); its workers ask for
+#: ``cpu - DDP_COORDINATOR_CPU / workers`` each, so a trial's total stays ``cpu × workers`` and fits the cluster.
+DDP_COORDINATOR_CPU = 0.01
+
+
+@dataclass
+class SweepOutcome:
+    """What :func:`run_sweep` did: rows per trial, files written, whether it was interrupted."""
+
+    spec: SweepSpec
+    rows: list[TrialRow]
+    files: dict[str, Any] = field(default_factory=dict)
+    parent_run_id: str | None = None
+    interrupted: bool = False
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.interrupted and all(r.status == "finished" for r in self.rows)
+
+
+# ------------------------------------------------------------------------------------------------ state
+
+
+class SweepState:
+    """``<storage>/state/sweep.json``: which trials finished (with value / checkpoint), and their configs."""
+
+    def __init__(self, spec: SweepSpec) -> None:
+        self.spec = spec
+        self.path = spec.state_dir / "sweep.json"
+        self.data: dict[str, Any] = read_json(self.path, {})
+        if not self.data:
+            self.data = {"version": STATE_VERSION, "sweep": spec.name, "uid": uuid.uuid4().hex,
+                         "sweep_file": str(spec.source), "trials": {}}
+
+    @property
+    def trials(self) -> dict[str, dict[str, Any]]:
+        return self.data["trials"]
+
+    def finished(self, trial_id: str) -> bool:
+        return self.trials.get(trial_id, {}).get("status") == "finished"
+
+    def check_configs(self, resolved: Sequence[ResolvedTrial]) -> None:
+        """Refuse to resume a trial whose config changed since it ran (its checkpoints belong to the old one)."""
+        for item in resolved:
+            old = self.trials.get(item.plan.trial_id, {}).get("config")
+            if not old:
+                continue
+            changed = sorted(k for k in set(old) | set(item.flat) if old.get(k) != item.flat.get(k))
+            if changed:
+                details = "; ".join(f"{k}: {old.get(k)!r} -> {item.flat.get(k)!r}" for k in changed[:5])
+                raise ConfigError(
+                    f"trial {item.plan.trial_id!r}",
+                    f"its config changed since it ran in {self.spec.storage} ({details}). Run with --fresh to "
+                    "start the sweep over, or set a new 'storage' folder",
+                    str(self.spec.source),
+                )
+
+    def record(self, trial_id: str, **fields: Any) -> None:
+        self.trials.setdefault(trial_id, {}).update(fields)
+
+    def save(self) -> None:
+        atomic_write_json(self.path, self.data)
+
+
+# ------------------------------------------------------------------------------------------------ printing
+
+
+def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], state: SweepState | None = None) -> str:
+    """The ``--dry-run`` listing: every trial with its grid overrides and resources, and the total."""
+    lines = [f"sweep {spec.name!r}{' (smoke)' if spec.smoke else ''}: {spec.source}",
+             f"  base config: {spec.base}",
+             f"  metric: {spec.metric.name} ({spec.metric.mode})   retries: {spec.retries}   "
+             f"checkpoints kept: {spec.checkpoint.keep}",
+             f"  storage: {spec.storage}",
+             f"  mlflow: {spec.mlflow.tracking_uri} (experiment {spec.mlflow.experiment!r})"]
+    if spec.overrides:
+        lines.append("  overrides (all trials): " + " ".join(format_override(k, v) for k, v in spec.overrides.items()))
+    lines.append("")
+    width = max((len(r.plan.trial_id) for r in resolved), default=5)
+    for item in resolved:
+        plan = item.plan
+        grid = " ".join(format_override(k, v) for k, v in plan.point.items()) or "(base)"
+        status = ""
+        if state is not None and state.finished(plan.trial_id):
+            status = "  [finished]"
+        lines.append(f"  {plan.index + 1:>3}. {plan.trial_id:<{width}}  {grid} train.seed={plan.seed}  "
+                     f"[{spec.resources.describe()}]{status}")
+    lines.append("")
+    lines.append(f"{len(resolved)} trials ({len(resolved) // max(1, len(spec.seeds))} grid points × "
+                 f"{len(spec.seeds)} seeds), {spec.resources.describe()} each")
+    return "\n".join(lines)
+
+
+def _resume_command(spec: SweepSpec, argv: Sequence[str] | None = None) -> str:
+    parts = ["python", "-m", "orchestrate.sweep", str(spec.source)]
+    if spec.smoke:
+        parts.append("--smoke")
+    return " ".join(parts)
+
+
+# ------------------------------------------------------------------------------------------------ Ray glue
+
+
+def _ray_resources(spec: SweepSpec) -> dict[str, float]:
+    """Resources of the Tune trial itself. A DDP trial only coordinates (its workers ask for their own)."""
+    if spec.resources.workers > 1:
+        return {"cpu": DDP_COORDINATOR_CPU}
+    resources = {"cpu": spec.resources.cpu}
+    if spec.resources.gpu:
+        resources["gpu"] = spec.resources.gpu
+    return resources
+
+
+def _max_concurrent(spec: SweepSpec, cluster: Mapping[str, float], n_trials: int) -> int:
+    limits = [n_trials]
+    if spec.resources.total_cpu:
+        limits.append(int(cluster.get("CPU", 1) // spec.resources.total_cpu))
+    if spec.resources.total_gpu:
+        limits.append(int(cluster.get("GPU", 0) // spec.resources.total_gpu + 1e-9))
+    return max(1, min(limits))
+
+
+def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None, verbose: bool) -> bool:
+    """Connect to a cluster or start a local Ray; returns True if this call started it (and must stop it)."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        ray.init(address=address, log_to_driver=verbose)
+    else:
+        # address="local": always a new local instance, never a cluster someone else started on this machine.
+        kwargs: dict[str, Any] = {"address": "local", "num_cpus": num_cpus or os.cpu_count() or 1,
+                                  "include_dashboard": False, "log_to_driver": verbose}
+        if num_gpus is not None:
+            kwargs["num_gpus"] = num_gpus
+        ray.init(**kwargs)
+    return True
+
+
+def _error_text(error: Any) -> str:
+    text = str(error) if error is not None else "unknown error"
+    return text.strip()[-4000:]
+
+
+# ------------------------------------------------------------------------------------------------ sweep
+
+
+def prepare(path: str | Path, *, smoke: bool = False) -> tuple[SweepSpec, list[ResolvedTrial]]:
+    """Validate the sweep file and every trial config (no Ray, no MLflow). Raises ConfigError."""
+    spec = load_sweep(path, smoke=smoke)
+    trials = expand_trials(spec)
+    resolved = resolve_trial_configs(spec, trials, check_data=not smoke)
+    return spec, resolved
+
+
+def _fresh_start(spec: SweepSpec) -> None:
+    storage = spec.storage
+    if not storage.exists():
+        return
+    ours = (storage / "state").is_dir() or not any(storage.iterdir())
+    if not ours:
+        raise ConfigError("storage", f"--fresh would delete {storage}, which is not a sweep storage folder "
+                          "(no state/ inside); delete it yourself or choose another 'storage'", str(spec.source))
+    shutil.rmtree(storage)
+
+
+def run_sweep(
+    spec: SweepSpec,
+    resolved: Sequence[ResolvedTrial],
+    *,
+    fresh: bool = False,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    num_gpus: float | None = None,
+    progress_interval_s: float = 10.0,
+    verbose: bool = False,
+    kill_after_checkpoint: Sequence[str] = (),
+    stream: Any = None,
+    argv: Sequence[str] | None = None,
+) -> SweepOutcome:
+    """Run (or resume) the sweep; returns its outcome. ``kill_after_checkpoint``: trial ids that SIGKILL
+    themselves once after their first checkpoint (fault-injection for tests)."""
+    stream = stream or sys.stdout
+    timings: dict[str, float] = {}
+    t0 = time.time()
+    if fresh:
+        _fresh_start(spec)
+    spec.storage.mkdir(parents=True, exist_ok=True)
+    state = SweepState(spec)
+    state.check_configs(resolved)
+
+    from orchestrate.runs import SweepRuns
+
+    runs = SweepRuns(spec, uid=state.data["uid"])
+    parent_id = runs.parent()
+    payloads = []
+    for item in resolved:
+        plan = item.plan
+        run_id = runs.child(plan.trial_id, plan.group_id, point=plan.point, seed=plan.seed)
+        state.record(plan.trial_id, run_id=run_id, config=item.flat, out_dir=str(plan.out_dir),
+                     point=plan.point, seed=plan.seed, group=plan.group_id)
+        if state.finished(plan.trial_id):
+            continue
+        runs.set_status(run_id, "SCHEDULED")
+        payloads.append({
+            "trial_id": plan.trial_id, "base": str(spec.base), "sweep_file": str(spec.source),
+            "overrides": item.override_strings(tracking_overrides(spec, plan, run_id, parent_id)),
+            "out_dir": str(plan.out_dir), "metric": spec.metric.name, "mode": spec.metric.mode,
+            "run_id": run_id, "parent_run_id": parent_id, "cpu": spec.resources.cpu, "gpu": spec.resources.gpu,
+            "workers": spec.resources.workers, "coordinator_cpu": DDP_COORDINATOR_CPU,
+            "kill_after_checkpoint": plan.trial_id in set(kill_after_checkpoint),
+        })
+    state.save()
+    timings["prepare_tracking_s"] = time.time() - t0
+
+    interrupted = threading.Event()
+    errors: dict[str, str] = {}
+    if payloads:
+        errors = _run_tune(spec, payloads, interrupted, address=address, num_cpus=num_cpus, num_gpus=num_gpus,
+                           interval_s=progress_interval_s, verbose=verbose, stream=stream, timings=timings)
+
+    t_end = time.time()
+    rows = []
+    for item in resolved:
+        plan = item.plan
+        record = state.trials[plan.trial_id]
+        result = read_result(plan.out_dir)
+        run_id = record["run_id"]
+        if result is not None:
+            was_finished = state.finished(plan.trial_id)
+            state.record(plan.trial_id, status="finished", value=result.get("value"),
+                         checkpoint=result.get("checkpoint"), error=None)
+            if not was_finished:
+                best = (result.get("train_result") or {}).get("best_checkpoint")
+                if best and Path(best).is_file():
+                    runs.log_artifacts(run_id, [Path(best)], artifact_path="checkpoints/best")
+                runs.set_status(run_id, "FINISHED")
+        elif interrupted.is_set() or plan.trial_id not in errors:
+            state.record(plan.trial_id, status="interrupted")
+            runs.set_status(run_id, "KILLED")
+        else:
+            state.record(plan.trial_id, status="failed", error=errors[plan.trial_id])
+            runs.set_status(run_id, "FAILED", error=errors[plan.trial_id])
+        record = state.trials[plan.trial_id]
+        curve = [(e["step"], e["metrics"][spec.metric.name]) for e in read_evals(plan.out_dir)
+                 if spec.metric.name in e["metrics"]]
+        rows.append(TrialRow(trial_id=plan.trial_id, group_id=plan.group_id, point=plan.point, seed=plan.seed,
+                             status=record["status"], value=record.get("value"), checkpoint=record.get("checkpoint"),
+                             run_id=run_id, error=record.get("error"), curve=curve))
+    state.save()
+
+    files = write_report(spec, rows)
+    runs.log_artifacts(parent_id, list(files["summary"]) + list(files["plots"]), artifact_path="report")
+    _log_parent_metrics(runs, parent_id, spec, rows)
+    if interrupted.is_set():
+        runs.set_status(parent_id, "KILLED")
+    elif all(r.status == "finished" for r in rows):
+        runs.set_status(parent_id, "FINISHED")
+    else:
+        runs.set_status(parent_id, "FAILED", error=f"{sum(r.status == 'failed' for r in rows)} trial(s) failed")
+    timings["report_s"] = time.time() - t_end
+    timings["total_s"] = time.time() - t0
+    outcome = SweepOutcome(spec=spec, rows=rows, files=files, parent_run_id=parent_id,
+                           interrupted=interrupted.is_set(), timings=timings)
+    _print_outcome(outcome, stream, argv)
+    return outcome
+
+
+def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequence[TrialRow]) -> None:
+    """The parent run gets each trial's value (``trial/<id>``) and the best grid point's mean (``best/<metric>``)."""
+    import re
+
+    from orchestrate.report import group_rows
+
+    for row in rows:
+        if row.status == "finished" and row.value is not None:
+            key = re.sub(r"[^A-Za-z0-9_\-./: ]", ":", f"trial/{row.trial_id}")
+            runs.client.log_metric(parent_id, key, row.value)
+    groups = [g for g in group_rows(spec, rows) if g.values]
+    if groups:
+        runs.client.log_metric(parent_id, f"best/{spec.metric.name}", groups[0].mean)
+        runs.client.set_tag(parent_id, "orchestrate.best_point", groups[0].group_id)
+
+
+def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: threading.Event, *, address: str | None,
+              num_cpus: int | None, num_gpus: float | None, interval_s: float, verbose: bool, stream: Any,
+              timings: dict[str, float]) -> dict[str, str]:
+    """Run the payloads as one Tune experiment; returns {trial_id: error text} of trials that failed."""
+    t0 = time.time()
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+    import ray
+    from ray import tune
+
+    from orchestrate.trial import run_trial
+    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, ProgressTable, StopOnInterrupt
+
+    INTERRUPTED.clear()
+    OUTPUT["stream"] = stream
+    started_ray = _init_ray(address, num_cpus, num_gpus, verbose)
+    timings["ray_init_s"] = time.time() - t0
+    previous = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        if interrupted.is_set():
+            signal.signal(signal.SIGINT, previous if callable(previous) else signal.default_int_handler)
+            raise KeyboardInterrupt
+        interrupted.set()
+        INTERRUPTED.set()
+        print(f"\n[{spec.name}] Ctrl+C: stopping the trials (press again to abort at once) ...", file=stream,
+              flush=True)
+
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        signal.signal(signal.SIGINT, on_sigint)
+    try:
+        cluster = ray.cluster_resources()
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+        tuner = tune.Tuner(
+            tune.with_resources(run_trial, _ray_resources(spec)),
+            param_space={"trial": tune.grid_search(payloads)},
+            tune_config=tune.TuneConfig(
+                max_concurrent_trials=_max_concurrent(spec, cluster, len(payloads)), reuse_actors=False,
+                trial_name_creator=lambda t: t.config["trial"]["trial_id"],
+                trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
+            ),
+            run_config=tune.RunConfig(
+                name=f"tune-{stamp}", storage_path=str(spec.storage / "tune"),
+                failure_config=tune.FailureConfig(max_failures=spec.retries),
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep),
+                stop=StopOnInterrupt(), verbose=0,
+                callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode, len(payloads), interval_s)],
+            ),
+        )
+        timings["tune_setup_s"] = time.time() - t0 - timings["ray_init_s"]
+        t_fit = time.time()
+        grid = tuner.fit()
+        timings["fit_s"] = time.time() - t_fit
+        errors = {}
+        for result in grid:
+            trial_id = result.config["trial"]["trial_id"] if result.config else None
+            if trial_id and result.error is not None:
+                errors[trial_id] = _error_text(result.error)
+        return errors
+    finally:
+        if in_main:
+            signal.signal(signal.SIGINT, previous)
+        os.environ.pop("TUNE_DISABLE_SIGINT_HANDLER", None)
+        if started_ray:
+            t_stop = time.time()
+            ray.shutdown()
+            timings["ray_shutdown_s"] = time.time() - t_stop
+
+
+def _print_outcome(outcome: SweepOutcome, stream: Any, argv: Sequence[str] | None) -> None:
+    spec = outcome.spec
+    print(f"\n[{spec.name}] summary ({spec.metric.name}, {spec.metric.mode}; mean ± std over seeds):", file=stream)
+    print(console_table(spec, outcome.rows), file=stream)
+    for path in outcome.files.get("summary", []):
+        print(f"  wrote {path}", file=stream)
+    for path in outcome.files.get("plots", []):
+        print(f"  plot  {path}", file=stream)
+    print(f"  MLflow: {spec.mlflow.tracking_uri} experiment {spec.mlflow.experiment!r}, parent run "
+          f"{outcome.parent_run_id}; browse with: python -m orchestrate.ui {spec.source}"
+          f"{' --smoke' if spec.smoke else ''}", file=stream)
+    failed = [r for r in outcome.rows if r.status == "failed"]
+    for row in failed:
+        last = (row.error or "").strip().splitlines()[-1:] or [""]
+        print(f"  FAILED {row.trial_id}: {last[0][:300]}", file=stream)
+    if outcome.interrupted or any(r.status == "interrupted" for r in outcome.rows):
+        print(f"\nInterrupted. Finished trials are kept; resume with:\n  {_resume_command(spec, argv)}", file=stream)
+    elif failed:
+        print(f"\n{len(failed)} trial(s) failed after {spec.retries} retries; fix the cause and run the same "
+              f"command again to retry them:\n  {_resume_command(spec, argv)}", file=stream)
+    stream.flush()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m orchestrate.sweep", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("sweep_file", help="the sweep YAML file, e.g. sweeps/sigma.yaml")
+    parser.add_argument("--smoke", action="store_true",
+                        help="apply the file's smoke section: synthetic data, tiny model and budget (CPU)")
+    parser.add_argument("--dry-run", action="store_true", help="print the trials and exit (no Ray, no MLflow)")
+    parser.add_argument("--fresh", action="store_true", help="delete the storage folder and start over")
+    parser.add_argument("--address", default=None, help="join an existing Ray cluster (default: $RAY_ADDRESS, "
+                        "else a local Ray)")
+    parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    parser.add_argument("--num-gpus", type=float, default=None, help="GPUs of the local Ray (default: detected)")
+    parser.add_argument("--progress-interval", type=float, default=10.0, help="seconds between progress tables")
+    parser.add_argument("--verbose", action="store_true", help="show the trials' own output (Ray log_to_driver)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        spec, resolved = prepare(args.sweep_file, smoke=args.smoke)
+        if args.dry_run:
+            state = None if args.fresh else SweepState(spec) if (spec.state_dir / "sweep.json").is_file() else None
+            print(describe_trials(spec, resolved, state))
+            return 0
+        outcome = run_sweep(spec, resolved, fresh=args.fresh, address=args.address, num_cpus=args.num_cpus,
+                            num_gpus=args.num_gpus, progress_interval_s=args.progress_interval, verbose=args.verbose,
+                            argv=argv)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if outcome.interrupted:
+        return 130
+    return 0 if outcome.ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,350 @@
+"""The Ray Tune function trainable: one trial = one acfnet training, reported to Tune from the trainer's callbacks.
+
+A trial receives a *payload* (``config["trial"]``, built by :mod:`orchestrate.sweep`): its stable id, the base
+config path, the full list of ``key=value`` overrides (grid point, seed, absolute ``out_dir``, tracking wiring
+with the pre-created MLflow child run id, device and threads), the metric, and its resources. It
+
+1. loads and validates the config with :func:`acfnet.config.load_config` (already checked before Ray started);
+2. calls :func:`acfnet.engine.trainer.train` with ``resume=True`` — so a retried trial (Ray restarts it after a
+   crash / SIGKILL) or a resumed sweep continues from the latest checkpoint in its ``out_dir``;
+3. forwards ``on_eval`` metrics to ``ray.tune.report`` (with the checkpoint written at the same step attached,
+   so Ray's checkpoint bookkeeping follows the trainer's), and appends them to ``<out_dir>/orchestrate_evals.jsonl``
+   (one JSON object per evaluation: ``{"step": ..., "metrics": {...}, "time": ...}``);
+4. on success writes ``<out_dir>/orchestrate_result.json`` atomically: the marker the driver reads to record the
+   trial as finished.
+
+With ``workers > 1`` the trial runs a Ray Train ``TorchTrainer`` (DDP: gloo on CPU, NCCL on GPU) inside the Tune
+trial; the rank-0 worker's callbacks (the trainer calls them on rank 0 only) send their events through a Ray queue
+to the trial, which reports them to Tune: one set of metrics per trial, not one per worker.
+
+Fault injection for tests: ``payload["kill_after_checkpoint"]`` makes the trial SIGKILL its own process right after
+its first checkpoint, once (a marker file in ``out_dir`` records that it happened).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+RESULT_FILE = "orchestrate_result.json"
+EVALS_FILE = "orchestrate_evals.jsonl"
+INTERVALS_FILE = "orchestrate_intervals.jsonl"
+KILL_MARKER = ".orchestrate_killed_once"
+
+
+def _atomic_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w", encoding="utf-8") as handle:
+        json.dump(data, handle, indent=2, default=str)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def _append_jsonl(path: Path, record: Mapping[str, Any]) -> None:
+    with path.open("a", encoding="utf-8") as handle:
+        handle.write(json.dumps(record, default=float) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def read_evals(out_dir: Path) -> list[dict[str, Any]]:
+    """Evaluations recorded by a trial, one per step (a step evaluated twice across a resume keeps the last)."""
+    path = Path(out_dir) / EVALS_FILE
+    by_step: dict[int, dict[str, Any]] = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by a SIGKILL
+            by_step[int(record["step"])] = record
+    return [by_step[s] for s in sorted(by_step)]
+
+
+def read_result(out_dir: Path) -> dict[str, Any] | None:
+    path = Path(out_dir) / RESULT_FILE
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+class TrialEvents:
+    """The trainer's callbacks (``on_step``, ``on_eval``, ``on_checkpoint``, ``should_stop``) for one trial.
+
+    ``report(metrics, checkpoint_path)`` is where events go: ``ray.tune.report`` in a single-process trial, a
+    Ray queue in a DDP worker. An evaluation is held until the trainer moves on (next step / checkpoint / end)
+    so that a checkpoint saved at the same step travels with it.
+    """
+
+    def __init__(self, payload: Mapping[str, Any], report: Callable[[dict[str, float], str | None], None]) -> None:
+        self.payload = payload
+        self.out_dir = Path(payload["out_dir"])
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.metric = payload["metric"]
+        self._report = report
+        self._pending: tuple[int, dict[str, float]] | None = None
+        self._pending_ckpt: tuple[int, str] | None = None
+        self.last_metrics: dict[str, float] = {}
+        self.last_checkpoint: str | None = None
+        self.stop_requested = False
+
+    # ----------------------------------------------------------------------------------- trainer API
+    def on_step(self, step: int, terms: Mapping[str, Any] | None = None) -> None:
+        if self._pending is not None and step > self._pending[0]:
+            self.flush()
+
+    def on_eval(self, step: int, metrics: Mapping[str, Any]) -> None:
+        if self._pending is not None:
+            self.flush()
+        # Same names as the trainer's MLflow metrics: validation metrics under "val/" (val/epe, val/d1 ...).
+        clean = {(str(k) if str(k).startswith("val/") else f"val/{k}"): float(v)
+                 for k, v in metrics.items() if _is_number(v)}
+        if self.metric not in clean:
+            raise KeyError(
+                f"trial {self.payload['trial_id']}: the sweep's metric {self.metric!r} is not among the "
+                f"evaluation metrics {sorted(clean)}; fix 'metric.name' in {self.payload['sweep_file']}"
+            )
+        _append_jsonl(self.out_dir / EVALS_FILE, {"step": int(step), "metrics": clean, "time": time.time()})
+        self.last_metrics = clean
+        self._pending = (int(step), clean)
+        if self._pending_ckpt is not None and self._pending_ckpt[0] == step:
+            self.flush()
+
+    def on_checkpoint(self, step: int, path: str | os.PathLike[str]) -> None:
+        self.last_checkpoint = str(path)
+        if self._pending is not None and self._pending[0] == step:
+            self._pending_ckpt = (int(step), str(path))
+            self.flush()
+        else:
+            if self._pending is not None:
+                self.flush()
+            self._pending_ckpt = (int(step), str(path))
+        self._maybe_kill_self()
+
+    def should_stop(self) -> bool:
+        return self.stop_requested
+
+    # ----------------------------------------------------------------------------------- internals
+    def flush(self) -> None:
+        if self._pending is None:
+            return
+        step, metrics = self._pending
+        ckpt = self._pending_ckpt[1] if self._pending_ckpt and self._pending_ckpt[0] == step else None
+        self._pending = None
+        if ckpt is not None:
+            self._pending_ckpt = None
+        self._report({**metrics, "step": float(step)}, ckpt)
+
+    def _maybe_kill_self(self) -> None:
+        if not self.payload.get("kill_after_checkpoint"):
+            return
+        marker = self.out_dir / KILL_MARKER
+        if marker.exists():
+            return
+        marker.write_text(f"killed at {time.time()}\n")
+        with marker.open("a") as handle:
+            os.fsync(handle.fileno())
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _is_number(value: Any) -> bool:
+    try:
+        float(value)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def _tune_report(metrics: dict[str, float], checkpoint_path: str | None) -> None:
+    """``ray.tune.report`` with the trainer's checkpoint file (hard-linked, else copied) as a Tune checkpoint."""
+    from ray import tune
+
+    if checkpoint_path is None or not Path(checkpoint_path).exists():
+        tune.report(metrics)
+        return
+    source = Path(checkpoint_path)
+    with tempfile.TemporaryDirectory(prefix="orchestrate-ckpt-") as tmp:
+        if source.is_dir():
+            shutil.copytree(source, Path(tmp) / source.name)
+        else:
+            try:
+                os.link(source, Path(tmp) / source.name)
+            except OSError:
+                shutil.copy2(source, Path(tmp) / source.name)
+        (Path(tmp) / "orchestrate_checkpoint.json").write_text(
+            json.dumps({"source": str(source), "step": metrics.get("step")}))
+        tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(tmp))
+
+
+def _record_interval(out_dir: Path, start: float, end: float) -> None:
+    _append_jsonl(out_dir / INTERVALS_FILE, {"start": start, "end": end, "pid": os.getpid(),
+                                             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES")})
+
+
+def _result_fields(result: Any) -> dict[str, Any]:
+    """The TrainResult's public fields as plain data (written into the result marker)."""
+    fields: dict[str, Any] = {}
+    for name in ("steps", "step", "global_step", "epochs", "best_checkpoint", "last_checkpoint", "checkpoint",
+                 "best_metric", "best_step", "final_metrics", "metrics", "best_metrics", "out_dir", "run_id",
+                 "resumed_from", "stopped_early"):
+        if hasattr(result, name):
+            value = getattr(result, name)
+            fields[name] = str(value) if isinstance(value, Path) else value
+    return json.loads(json.dumps(fields, default=str))
+
+
+def _load_trial_config(payload: Mapping[str, Any]) -> Any:
+    from acfnet.config import load_config
+
+    return load_config(payload["base"], payload["overrides"])
+
+
+def _finish(payload: Mapping[str, Any], events: TrialEvents, result: Any, started: float) -> None:
+    fields = _result_fields(result)
+    best = fields.get("best_checkpoint") or fields.get("last_checkpoint") or fields.get("checkpoint")
+    _atomic_json(Path(payload["out_dir"]) / RESULT_FILE, {
+        "trial_id": payload["trial_id"], "metric": payload["metric"],
+        "value": events.last_metrics.get(payload["metric"]), "final_metrics": events.last_metrics,
+        "checkpoint": best or events.last_checkpoint, "last_checkpoint": events.last_checkpoint,
+        "run_id": payload.get("run_id"), "train_result": fields, "finished_at": time.time(),
+        "started_at": started,
+    })
+
+
+def run_trial(config: dict[str, Any]) -> None:
+    """Ray Tune function trainable (``config["trial"]`` is the payload)."""
+    payload = config["trial"]
+    out_dir = Path(payload["out_dir"])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    started = time.time()
+    if int(payload.get("workers", 1)) > 1:
+        events = _run_ddp(payload)
+        result = events.train_result
+    else:
+        from acfnet.engine.trainer import train
+
+        events = TrialEvents(payload, _tune_report)
+        cfg = _load_trial_config(payload)
+        try:
+            result = train(cfg, out_dir, resume=True, callbacks=events)
+        finally:
+            _record_interval(out_dir, started, time.time())
+        events.flush()
+    if not events.last_metrics:
+        raise RuntimeError(f"trial {payload['trial_id']}: training ended without an evaluation; set "
+                           "train.eval_every or make sure the trainer evaluates at the end")
+    _finish(payload, events, result, started)
+
+
+# ------------------------------------------------------------------------------------------------ DDP
+
+
+class _QueueEvents(TrialEvents):
+    """Rank-0 callbacks inside a Ray Train worker: events go through a Ray queue to the Tune trial."""
+
+    def __init__(self, payload: Mapping[str, Any], queue: Any) -> None:
+        super().__init__(payload, lambda metrics, ckpt: queue.put(("report", metrics, ckpt)))
+        self.queue = queue
+
+
+def _ddp_worker_loop(loop_config: dict[str, Any]) -> None:
+    """``train_loop_per_worker`` of the TorchTrainer: every rank trains; rank 0's callbacks report."""
+    import torch.distributed as dist
+
+    from acfnet.engine.trainer import train
+
+    payload, queue = loop_config["payload"], loop_config["queue"]
+    events = _QueueEvents(payload, queue)
+    cfg = _load_trial_config(payload)
+    result = train(cfg, Path(payload["out_dir"]), resume=True, callbacks=events)
+    events.flush()
+    rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+    if rank == 0:
+        queue.put(("done", _result_fields(result), events.last_checkpoint))
+
+
+def _run_ddp(payload: Mapping[str, Any]) -> Any:
+    """Run a data-parallel training (Ray Train TorchTrainer) inside this Tune trial and relay rank 0's reports."""
+    import ray
+    from ray.train import FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+    from ray.util.queue import Empty, Queue
+
+    workers = int(payload["workers"])
+    use_gpu = float(payload.get("gpu", 0)) > 0
+    queue = Queue(actor_options={"num_cpus": 0})
+    # The Tune trial itself holds a sliver of CPU (orchestrate.sweep.DDP_COORDINATOR_CPU): the workers take the
+    # rest, so the whole trial needs exactly cpu × workers (e.g. 2 workers × 1 CPU on a 2-CPU machine).
+    coordinator = float(payload.get("coordinator_cpu", 0.0))
+    resources = {"CPU": max(0.01, float(payload.get("cpu", 1)) - coordinator / workers)}
+    if use_gpu:
+        resources["GPU"] = float(payload["gpu"])
+    trainer = TorchTrainer(
+        _ddp_worker_loop,
+        train_loop_config={"payload": dict(payload), "queue": queue},
+        scaling_config=ScalingConfig(num_workers=workers, use_gpu=use_gpu, resources_per_worker=resources),
+        torch_config=TorchConfig(backend="nccl" if use_gpu else "gloo"),
+        run_config=RunConfig(name=f"ddp-{payload['trial_id']}",
+                             storage_path=str(Path(payload["out_dir"]) / "ray_train"),
+                             failure_config=FailureConfig(max_failures=0)),
+    )
+    events = TrialEvents(payload, _tune_report)
+    events.train_result = None  # type: ignore[attr-defined]
+    failure: list[BaseException] = []
+    started = time.time()
+
+    def fit() -> None:
+        try:
+            trainer.fit()
+        except BaseException as exc:
+            failure.append(exc)
+
+    thread = threading.Thread(target=fit, name=f"ddp-{payload['trial_id']}", daemon=True)
+    thread.start()
+    done: tuple[dict[str, Any], str | None] | None = None
+    while True:
+        try:
+            kind, data, ckpt = queue.get(timeout=0.5)
+        except Empty:
+            if not thread.is_alive():
+                if queue.empty():
+                    break
+            continue
+        if kind == "report":
+            events.last_metrics = {k: v for k, v in data.items() if k != "step"}
+            if ckpt:
+                events.last_checkpoint = ckpt
+            _tune_report(data, ckpt)
+        elif kind == "done":
+            done = (data, ckpt)
+    thread.join()
+    _record_interval(Path(payload["out_dir"]), started, time.time())
+    try:
+        ray.kill(queue.actor)
+    except Exception:
+        pass
+    if failure:
+        raise RuntimeError(f"trial {payload['trial_id']}: data-parallel training failed: {failure[0]}") from failure[0]
+    if done is None:
+        raise RuntimeError(f"trial {payload['trial_id']}: data-parallel training ended without rank 0's result")
+    events.train_result = _DictResult(done[0])  # type: ignore[attr-defined]
+    return events
+
+
+class _DictResult:
+    """A TrainResult-like view of the fields rank 0 sent back."""
+
+    def __init__(self, fields: Mapping[str, Any]) -> None:
+        for key, value in fields.items():
+            setattr(self, key, value)

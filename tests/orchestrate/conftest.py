@@ -1,0 +1,44 @@
+"""Fixtures of the orchestrator tests: one local Ray per session (2 CPUs, 1 *declared* GPU), tiny sweeps."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import yaml
+
+TINY_BASE = {
+    "name": "tiny",
+    "model": {"backbone": "psmnet", "variant": "uniform", "max_disp": 16, "feature_channels": 4, "agg_channels": 4,
+              "cenet_channels": 8, "spp_pools": [8, 4, 2, 1], "res_blocks": [1, 1, 1, 1]},
+    "data": {"dataset": "synthetic", "crop": [32, 64], "num_workers": 0,
+             "synthetic": {"height": 32, "width": 64, "num_train": 8, "num_val": 2, "num_test": 2}},
+    "train": {"max_steps": 4, "batch_size": 1, "eval_every": 2, "checkpoint_every": 2, "log_every": 1,
+              "progress": False},
+    "eval": {"max_samples": 2, "plots": False},
+}
+
+
+def write_tiny_sweep(folder: Path, name: str = "tiny", **fields) -> Path:
+    """A sweep over the tiny synthetic config (base.yaml beside it); ``fields`` override the sweep's keys."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "base.yaml").write_text(yaml.safe_dump(TINY_BASE))
+    sweep = {"name": name, "base": "base.yaml", "grid": {"loss.sigma": [0.8, 1.2]}, "seeds": [0],
+             "metric": {"name": "val/epe", "mode": "min"}, "resources": {"cpu": 1}, "retries": 1,
+             "checkpoint": {"keep": 2}, **fields}
+    path = folder / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(sweep))
+    return path
+
+
+@pytest.fixture(scope="session")
+def ray_session():
+    """A local Ray started once for the whole test session (2 CPUs, 1 fake GPU; trials never touch CUDA)."""
+    os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
+    ray = pytest.importorskip("ray")
+    if not ray.is_initialized():
+        ray.init(address="local", num_cpus=2, num_gpus=1, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    yield ray
+    ray.shutdown()

@@ -1,0 +1,237 @@
+"""End-to-end sweeps on Ray with the real acfnet trainer (tiny model, synthetic data, CPU).
+
+Ray is started once per session (``ray_session``: 2 CPUs, 1 declared GPU). Each sweep writes into tmp_path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from orchestrate.report import read_summary_csv
+from orchestrate.runs import TAG_PARENT, TAG_ROLE, TAG_TRIAL
+from orchestrate.sweep import prepare, run_sweep
+from orchestrate.trial import KILL_MARKER, RESULT_FILE, read_evals, read_result
+from tests.orchestrate.conftest import write_tiny_sweep
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+
+def mlflow_runs(spec):
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=spec.mlflow.tracking_uri)
+    experiment = client.get_experiment_by_name(spec.mlflow.experiment)
+    runs = client.search_runs([experiment.experiment_id], max_results=1000)
+    parents = [r for r in runs if r.data.tags.get(TAG_ROLE) == "parent"]
+    children = [r for r in runs if r.data.tags.get(TAG_ROLE) == "trial"]
+    return parents, children
+
+
+def test_smoke_sweep_four_trials_tracked_and_summarised(ray_session, tmp_path):
+    path = write_tiny_sweep(tmp_path, seeds=[0, 1])
+    spec, resolved = prepare(path, smoke=True)
+    assert len(resolved) == 4
+    outcome = run_sweep(spec, resolved, progress_interval_s=60)
+    assert outcome.ok, [(r.trial_id, r.status, r.error) for r in outcome.rows]
+
+    parents, children = mlflow_runs(spec)
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    assert len(children) == 4
+    assert {c.data.tags[TAG_PARENT] for c in children} == {parents[0].info.run_id}
+    assert {c.info.status for c in children} == {"FINISHED"}
+    by_trial = {c.data.tags[TAG_TRIAL]: c for c in children}
+    assert set(by_trial) == {r.plan.trial_id for r in resolved}
+    for item in resolved:
+        child = by_trial[item.plan.trial_id]
+        assert child.data.params["loss.sigma"] == item.flat["loss.sigma"]
+        assert child.data.params["train.seed"] == str(item.plan.seed)
+        assert child.data.params["out_dir"] == str(item.plan.out_dir)
+        assert "val/epe" in child.data.metrics
+
+    md, csv_path = outcome.files["summary"]
+    assert md.is_file() and csv_path.is_file()
+    table = read_summary_csv(csv_path)
+    assert len(table) == 4
+    for line in table:
+        child = by_trial[line["trial_id"]]
+        assert float(line["val/epe"]) == pytest.approx(child.data.metrics["val/epe"], rel=1e-9)
+        assert line["mlflow_run_id"] == child.info.run_id
+        assert Path(line["checkpoint"]).is_file()
+    assert all(p.is_file() for p in outcome.files["plots"])
+    from mlflow.tracking import MlflowClient
+
+    artifacts = MlflowClient(spec.mlflow.tracking_uri).list_artifacts(parents[0].info.run_id, "report")
+    assert {Path(a.path).name for a in artifacts} >= {"summary.md", "summary.csv", "learning_curves.png"}
+
+
+def test_killed_trial_is_retried_from_its_checkpoint(ray_session, tmp_path):
+    path = write_tiny_sweep(tmp_path, name="fault", grid={"loss.sigma": [1.2]})
+    spec, resolved = prepare(path)
+    victim = resolved[0].plan
+    outcome = run_sweep(spec, resolved, kill_after_checkpoint=[victim.trial_id], progress_interval_s=60)
+    assert outcome.ok, [(r.trial_id, r.status, r.error) for r in outcome.rows]
+    assert (victim.out_dir / KILL_MARKER).is_file()  # it really was SIGKILLed once
+    result = read_result(victim.out_dir)
+    resumed = result["train_result"]["resumed_from"]
+    assert resumed and resumed.endswith("step-00000002.pt"), result["train_result"]
+    assert [e["step"] for e in read_evals(victim.out_dir)] == [2, 4]
+    parents, children = mlflow_runs(spec)
+    assert len(parents) == 1 and len(children) == 1 and children[0].info.status == "FINISHED"
+
+
+def test_interrupted_sweep_resumes_without_rerunning_or_duplicating(ray_session, tmp_path):
+    path = write_tiny_sweep(tmp_path, name="resume", grid={"loss.sigma": [0.8, 1.2, 2.0]})
+    spec, resolved = prepare(path)
+    outs = [r.plan.out_dir for r in resolved]
+
+    def interrupt_after_first_finished() -> None:
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            if any((o / RESULT_FILE).is_file() for o in outs):
+                os.kill(os.getpid(), signal.SIGINT)  # what Ctrl+C does to the driver
+                return
+            time.sleep(0.2)
+
+    watcher = threading.Thread(target=interrupt_after_first_finished, daemon=True)
+    watcher.start()
+    first = run_sweep(spec, resolved, progress_interval_s=60)
+    watcher.join()
+    assert first.interrupted
+    finished = {r.trial_id for r in first.rows if r.status == "finished"}
+    assert 1 <= len(finished) < 3
+    _, children = mlflow_runs(spec)
+    status = {c.data.tags[TAG_TRIAL]: c.info.status for c in children}
+    assert "RUNNING" not in status.values()
+    assert all(status[t] == "FINISHED" for t in finished)
+    stamps = {r.plan.trial_id: (r.plan.out_dir / RESULT_FILE).stat().st_mtime_ns for r in resolved
+              if r.plan.trial_id in finished}
+
+    spec, resolved = prepare(path)
+    second = run_sweep(spec, resolved, progress_interval_s=60)
+    assert second.ok
+    for r in resolved:
+        if r.plan.trial_id in stamps:  # not re-run
+            assert (r.plan.out_dir / RESULT_FILE).stat().st_mtime_ns == stamps[r.plan.trial_id]
+    parents, children = mlflow_runs(spec)
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    assert sorted(c.data.tags[TAG_TRIAL] for c in children) == sorted(r.plan.trial_id for r in resolved)
+    assert {c.info.status for c in children} == {"FINISHED"}
+
+
+def test_fractional_gpu_packs_two_trials_per_gpu(ray_session, tmp_path):
+    path = write_tiny_sweep(tmp_path, name="gpu", resources={"cpu": 1, "gpu": 0.5},
+                            overrides={"train.device": "cpu"})
+    spec, resolved = prepare(path)
+    assert ray_session.cluster_resources().get("GPU") == 1
+    outcome = run_sweep(spec, resolved, progress_interval_s=60)
+    assert outcome.ok, [(r.trial_id, r.status, r.error) for r in outcome.rows]
+    intervals = []
+    for item in resolved:
+        lines = (item.plan.out_dir / "orchestrate_intervals.jsonl").read_text().splitlines()
+        record = json.loads(lines[-1])
+        intervals.append((record["start"], record["end"]))
+        assert record["cuda_visible_devices"] == "0"  # Ray gave both trials the one (fake) GPU
+    (a0, a1), (b0, b1) = intervals
+    assert max(a0, b0) < min(a1, b1), f"trials did not overlap: {intervals}"
+
+
+def test_ddp_trial_with_two_gloo_workers_reports_once(ray_session, tmp_path):
+    path = write_tiny_sweep(tmp_path, name="ddp", grid={"loss.sigma": [1.2]}, resources={"cpu": 1, "workers": 2})
+    spec, resolved = prepare(path)
+    outcome = run_sweep(spec, resolved, progress_interval_s=60)
+    assert outcome.ok, [(r.trial_id, r.status, r.error) for r in outcome.rows]
+    out_dir = resolved[0].plan.out_dir
+    import torch
+
+    ckpt = torch.load(read_result(out_dir)["last_checkpoint"], weights_only=False, map_location="cpu")
+    assert ckpt["world_size"] == 2
+    # one set of metrics per evaluation (rank 0), not one per worker
+    results = list((spec.storage / "tune").rglob("result.json"))
+    assert len(results) == 1
+    reported = [json.loads(line) for line in results[0].read_text().splitlines() if line.strip()]
+    assert [int(r["step"]) for r in reported] == [2, 4]
+    _, children = mlflow_runs(spec)
+    assert len(children) == 1 and children[0].data.tags.get("acfnet.world_size") == "2"
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_joins_an_existing_cluster(tmp_path):
+    port = _free_port()
+    ray_bin = Path(sys.executable).parent / "ray"
+    temp_dir = Path("/tmp") / f"ray-orch-{port}"
+    head = subprocess.Popen(
+        [str(ray_bin), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--num-cpus", "1",
+         "--include-dashboard=false", f"--temp-dir={temp_dir}", "--block"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+    )
+    try:
+        path = write_tiny_sweep(tmp_path, name="cluster", grid={"loss.sigma": [1.2]})
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+        env.pop("RAY_ADDRESS", None)
+        deadline = time.time() + 120
+        proc = None
+        while time.time() < deadline:
+            proc = subprocess.run([sys.executable, "-m", "orchestrate.sweep", str(path), "--address",
+                                   f"127.0.0.1:{port}", "--progress-interval", "60"],
+                                  capture_output=True, text=True, timeout=400, env=env)
+            if proc.returncode == 0 or "Could not" not in proc.stderr + proc.stdout:
+                break
+            time.sleep(2)  # the head node was not up yet
+        assert proc is not None and proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        _spec, resolved = prepare(path)
+        assert read_result(resolved[0].plan.out_dir) is not None
+        assert "Connecting to existing Ray cluster" in proc.stderr + proc.stdout or "127.0.0.1" in proc.stderr
+    finally:
+        # stop the cluster we started: its process group only (never `ray stop`, which would stop every Ray)
+        try:
+            os.killpg(head.pid, signal.SIGTERM)
+            head.wait(timeout=60)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            try:
+                os.killpg(head.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session, tmp_path):
+    """2 gloo workers × batch 1 == 1 process × batch 2 when batch statistics are frozen (BN in eval mode).
+
+    Needs a trainer switch that keeps BatchNorm in eval mode during training (``train.freeze_bn``); without it
+    per-rank batch statistics differ from the global batch's and no equality can hold.
+    """
+    from acfnet.config import TrainConfig, load_config
+    from acfnet.engine.trainer import train
+
+    if "freeze_bn" not in {f.name for f in __import__("dataclasses").fields(TrainConfig)}:
+        pytest.skip("acfnet's TrainConfig has no freeze_bn switch yet (BN in eval mode during training)")
+    import torch
+
+    fixed = {"train.freeze_bn": True, "train.max_steps": 2, "train.eval_every": 0, "train.checkpoint_every": 2}
+    path = write_tiny_sweep(tmp_path / "ddp", name="ddp_eq", grid={"loss.sigma": [1.2]},
+                            resources={"cpu": 1, "workers": 2}, overrides=fixed)
+    spec, resolved = prepare(path)
+    assert run_sweep(spec, resolved, progress_interval_s=60).ok
+    ddp_ckpt = read_result(resolved[0].plan.out_dir)["last_checkpoint"]
+
+    single = load_config(spec.base, [*resolved[0].override_strings(), "train.batch_size=2", "tracking.enabled=false",
+                                     f"out_dir={tmp_path / 'single'}"])
+    result = train(single, tmp_path / "single", resume=False)
+    a = torch.load(ddp_ckpt, weights_only=False, map_location="cpu")["model"]
+    b = torch.load(result.last_checkpoint, weights_only=False, map_location="cpu")["model"]
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
