@@ -1,0 +1,311 @@
+"""Command line: ``python -m acfnet train | evaluate | predict | kitti-submit | convert-psmnet``.
+
+    python -m acfnet train CONFIG [key=value ...] [--out DIR] [--fresh]
+    python -m acfnet evaluate CONFIG --checkpoint C [key=value ...] [--split val|test|train] [--out DIR]
+    python -m acfnet predict --checkpoint C LEFT RIGHT --out DIR [--device cpu|cuda] [--precision fp32|bf16|fp16]
+    python -m acfnet kitti-submit CONFIG --checkpoint C --out DIR [key=value ...] [--no-zip]
+    python -m acfnet convert-psmnet IN OUT [--max-disp 192]
+
+``CONFIG`` is a YAML file or the name of a shipped config (``synthetic_acfnet_adaptive``); ``key=value``
+overrides use dotted keys (``train.lr=5e-4``). Errors the user can fix (a bad config, a missing or foreign
+checkpoint, images of different sizes, a diverged run) print one line ``error: …`` and exit with code 2;
+``--debug`` shows the traceback instead. See docs/training.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from acfnet.errors import AcfnetError, ConfigError, DataError
+
+EXIT_USER_ERROR = 2
+
+#: 8-bit PNG encodings written by ``predict`` (also recorded in prediction.json).
+CONFIDENCE_PNG = "confidence.png: value v = round(255 * f), f = sigmoid(CENet logit) in [0, 1] (bright = confident)"
+SIGMA_PNG = "sigma.png: value v = round(255 * (sigma - eps) / s), i.e. sigma = eps + s * v / 255 (bright = uncertain)"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Sub-commands
+# ----------------------------------------------------------------------------------------------------------
+def _overrides(values: Sequence[str]) -> list[str]:
+    for value in values:
+        if "=" not in value:
+            message = f"expected a key=value override (e.g. train.lr=5e-4), got {value!r}"
+            raise ConfigError(value, message, "command line")
+    return list(values)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from acfnet.config import load_config
+    from acfnet.engine.trainer import train
+
+    cfg = load_config(args.config, _overrides(args.overrides))
+    result = train(cfg, args.out, resume=not args.fresh)
+    summary = {
+        "out_dir": str(result.out_dir),
+        "steps": result.steps,
+        "last_checkpoint": str(result.last_checkpoint) if result.last_checkpoint else None,
+        "best_checkpoint": str(result.best_checkpoint) if result.best_checkpoint else None,
+        "best_metric": result.best_metric,
+        "final_metrics": {k: v for k, v in result.final_metrics.items() if "/" not in k},
+        "stopped_early": result.stopped_early,
+    }
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from acfnet.config import load_config
+    from acfnet.engine.evaluate import evaluate
+    from acfnet.evaluation.benchmarks import format_table
+
+    cfg = load_config(args.config, _overrides(args.overrides))
+    metrics = evaluate(cfg, args.checkpoint, args.out, split=args.split)
+    from acfnet.engine.trainer import default_benchmark
+
+    print(format_table(metrics, benchmark=default_benchmark(cfg), title=f"{cfg.name}: {args.checkpoint}"))
+    return 0
+
+
+def _pair_item(left_path: Path, right_path: Path, multiple: int) -> dict[str, Any]:
+    """The test-time batch of one image pair (normalised, padded top/right to ``multiple``)."""
+    import numpy as np
+
+    from acfnet.data import EvalTransform, StereoSample, collate, read_image
+
+    left, right = read_image(left_path), read_image(right_path)
+    if left.shape != right.shape:
+        raise DataError(
+            f"{left_path} is {left.shape[0]}x{left.shape[1]} but {right_path} is {right.shape[0]}x{right.shape[1]} "
+            "(H x W); a rectified stereo pair must have one size"
+        )
+    disp = np.full(left.shape[:2], np.nan, dtype=np.float32)
+    sample = StereoSample(left=left, right=right, disp=disp, name=left_path.stem)
+    return collate([EvalTransform(multiple)(sample)])
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from acfnet.data import unpad, write_image, write_kitti_disparity, write_pfm
+    from acfnet.engine.evaluate import load_trained_model
+    from acfnet.evaluation.colormaps import disp_to_color
+    from acfnet.precision import autocast
+
+    loaded = load_trained_model(args.checkpoint, device=args.device)
+    pad_multiple = loaded.config.data.pad_multiple if loaded.config is not None else 16
+    batch = _pair_item(Path(args.left), Path(args.right), pad_multiple)
+    model_cfg = loaded.model_config
+    if model_cfg.backbone == "psmnet":
+        # PSMNet's SPP average-pools the 1/4-resolution features: refuse a too small pair with a clear message.
+        need = 4 * max(model_cfg.spp_pools)
+        height, width = batch["left"].shape[-2:]
+        if min(height, width) < need:
+            raise DataError(
+                f"{args.left}: the pair is {height}x{width} (padded), but this model (model.spp_pools="
+                f"{list(model_cfg.spp_pools)}) needs at least {need} pixels per side; use larger images"
+            )
+    start = time.perf_counter()
+    with torch.inference_mode(), autocast(args.precision, loaded.device.type):
+        output = loaded.model(batch["left"].to(loaded.device), batch["right"].to(loaded.device))[-1]
+    seconds = time.perf_counter() - start
+    pad = batch["pad"][0]
+    disp = unpad(output["disp"][0].float().cpu(), pad).numpy()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    max_disp = loaded.model_config.max_disp
+    write_pfm(out / "disparity.pfm", disp.astype(np.float32))
+    write_kitti_disparity(out / "disparity.png", np.clip(disp, 0.0, None))
+    write_image(out / "disparity_color.png", disp_to_color(disp, max_disp=float(max_disp - 1)))
+    files = ["disparity.pfm", "disparity.png", "disparity_color.png"]
+    encodings = {
+        "disparity.pfm": "float32 disparity in pixels (x_right = x_left - d), rows as PFM stores them",
+        "disparity.png": "KITTI 16-bit PNG: d = v / 256 (0 = unknown)",
+        "disparity_color.png": f"KITTI colour map, black = 0 px, white = {max_disp - 1} px (max_disp - 1)",
+    }
+    if "confidence_logit" in output:
+        confidence = torch.sigmoid(unpad(output["confidence_logit"][0].float().cpu(), pad)).numpy()
+        write_image(out / "confidence.png", np.rint(confidence * 255.0).astype(np.uint8))
+        files.append("confidence.png")
+        encodings["confidence.png"] = CONFIDENCE_PNG.split(": ", 1)[1]
+    if "sigma" in output and loaded.s > 0:
+        sigma = unpad(output["sigma"][0].float().cpu(), pad).numpy()
+        scaled = np.clip((sigma - loaded.eps) / loaded.s, 0.0, 1.0)
+        write_image(out / "sigma.png", np.rint(scaled * 255.0).astype(np.uint8))
+        files.append("sigma.png")
+        encodings["sigma.png"] = SIGMA_PNG.split(": ", 1)[1]
+    info = {
+        "left": str(args.left),
+        "right": str(args.right),
+        "checkpoint": str(args.checkpoint),
+        "step": loaded.step,
+        "model": {
+            "backbone": loaded.model_config.backbone,
+            "variant": loaded.model_config.variant,
+            "max_disp": max_disp,
+        },
+        "s": loaded.s,
+        "eps": loaded.eps,
+        "size": list(disp.shape),
+        "disparity_range": [float(np.nanmin(disp)), float(np.nanmax(disp))],
+        "device": str(loaded.device),
+        "precision": args.precision,
+        "seconds": seconds,
+        "files": encodings,
+    }
+    from acfnet.config import atomic_write_text
+
+    atomic_write_text(out / "prediction.json", json.dumps(info, indent=2) + "\n")
+    print(f"wrote {', '.join(files)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
+    return 0
+
+
+def cmd_kitti_submit(args: argparse.Namespace) -> int:
+    import torch
+
+    from acfnet.config import load_config
+    from acfnet.data import build_dataset, make_loader, unpad_each, write_kitti_disparity
+    from acfnet.engine.evaluate import model_from_checkpoint
+    from acfnet.engine.trainer import setup_runtime
+    from acfnet.precision import autocast
+
+    cfg = load_config(args.config, _overrides(args.overrides))
+    if cfg.data.dataset not in ("kitti2015", "kitti2012"):
+        raise ConfigError("data.dataset", f"kitti-submit needs kitti2015 or kitti2012, got {cfg.data.dataset!r}")
+    runtime = setup_runtime(cfg.train)
+    model = model_from_checkpoint(cfg, args.checkpoint, runtime.device)
+    dataset = build_dataset(cfg.data, "test", max_disp=cfg.model.max_disp)
+    loader = make_loader(dataset, batch_size=1, shuffle=False, num_workers=cfg.data.num_workers, seed=0)
+    out = Path(args.out)
+    folder = out / "disp_0"
+    folder.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for batch in loader:
+        with torch.inference_mode(), autocast(cfg.train.precision, runtime.device.type):
+            disp = model(batch["left"].to(runtime.device), batch["right"].to(runtime.device))[-1]["disp"]
+        for name, pred in zip(batch["name"], unpad_each(disp.float().cpu(), batch["pad"])):
+            path = folder / f"{name}.png"
+            write_kitti_disparity(path, pred.clamp(min=0).numpy())
+            written.append(path)
+    if not written:
+        raise DataError(f"{cfg.data.root}: no test images found for {cfg.data.dataset} (split {cfg.data.test_split!r})")
+    message = f"wrote {len(written)} disparity maps to {folder}"
+    if not args.no_zip:
+        archive = out / f"{cfg.data.dataset}_submission.zip"
+        tmp = archive.with_suffix(".zip.tmp")
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as bundle:
+            for path in sorted(written):
+                bundle.write(path, f"disp_0/{path.name}")
+        tmp.replace(archive)
+        message += f" and {archive} (disp_0/ at the archive root, as the KITTI server expects)"
+    print(message)
+    return 0
+
+
+def cmd_convert_psmnet(args: argparse.Namespace) -> int:
+    from acfnet.models.psmnet_import import convert_psmnet_checkpoint
+
+    out = convert_psmnet_checkpoint(args.src, args.dst, max_disp=args.max_disp)
+    print(f"wrote {out} (PSMNet baseline, max_disp={args.max_disp}); fine-tune with train.init_checkpoint={out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Parser and entry point
+# ----------------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m acfnet", description="AcfNet: train, evaluate, predict.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(sub: argparse.ArgumentParser) -> None:
+        sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+
+    train = commands.add_parser("train", help="train a config (resumes from the latest checkpoint of --out)")
+    train.add_argument("config", help="YAML file or shipped config name")
+    train.add_argument("overrides", nargs="*", metavar="key=value", help="dotted config overrides")
+    train.add_argument("--out", default=None, help="run folder (default: the config's out_dir, runs/<name>)")
+    train.add_argument(
+        "--fresh",
+        "--no-resume",
+        dest="fresh",
+        action="store_true",
+        help="start from step 0 (previous checkpoints are moved to checkpoints.old-*)",
+    )
+    common(train)
+    train.set_defaults(func=cmd_train)
+
+    evaluate = commands.add_parser("evaluate", help="evaluate a checkpoint on a split of the config's dataset")
+    evaluate.add_argument("config")
+    evaluate.add_argument("overrides", nargs="*", metavar="key=value")
+    evaluate.add_argument("--checkpoint", required=True)
+    evaluate.add_argument("--split", choices=("train", "val", "test"), default=None, help="default: eval.split")
+    evaluate.add_argument("--out", default=None, help="default: <out_dir>/eval/<split>-<checkpoint>")
+    common(evaluate)
+    evaluate.set_defaults(func=cmd_evaluate)
+
+    predict = commands.add_parser("predict", help="disparity (+ confidence, sigma) of one image pair")
+    predict.add_argument("--checkpoint", required=True, help="a training checkpoint (it stores its config)")
+    predict.add_argument("left")
+    predict.add_argument("right")
+    predict.add_argument("--out", required=True, help="output folder")
+    predict.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    predict.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
+    common(predict)
+    predict.set_defaults(func=cmd_predict)
+
+    submit = commands.add_parser("kitti-submit", help="KITTI test-server submission (disp_0/*.png + zip)")
+    submit.add_argument("config")
+    submit.add_argument("overrides", nargs="*", metavar="key=value")
+    submit.add_argument("--checkpoint", required=True)
+    submit.add_argument("--out", required=True)
+    submit.add_argument("--no-zip", action="store_true", help="write only the disp_0/ folder")
+    common(submit)
+    submit.set_defaults(func=cmd_kitti_submit)
+
+    convert = commands.add_parser(
+        "convert-psmnet", aliases=["convert"], help="import an official PSMNet checkpoint (alias: convert)"
+    )
+    convert.add_argument("src", help="official stackhourglass checkpoint ({'state_dict': ...})")
+    convert.add_argument("dst", help="output checkpoint of our PSMNet baseline")
+    convert.add_argument("--max-disp", type=int, default=192)
+    common(convert)
+    convert.set_defaults(func=cmd_convert_psmnet)
+    return parser
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (0 ok, 2 user error)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except (AcfnetError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        if args.debug:
+            raise
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

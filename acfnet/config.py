@@ -1,0 +1,785 @@
+"""Experiment configuration: YAML files with ``base:`` inheritance, dotted overrides, typed validation.
+
+An experiment is one :class:`ExperimentConfig`: ``name``, ``model`` (:class:`acfnet.models.config.ModelConfig`),
+``loss`` (:class:`acfnet.losses.LossConfig`), ``data`` (:class:`acfnet.data.config.DataConfig`), ``train``
+(:class:`TrainConfig`), ``eval`` (:class:`EvalConfig`), ``tracking`` (:class:`TrackingConfig`) and ``out_dir``.
+
+Loading (:func:`load_config`) goes
+
+1. read the YAML file with ``yaml.safe_load`` (the top level must be a mapping);
+2. follow ``base: other.yaml`` (a path relative to the file, or the name of a shipped config in
+   ``acfnet/configs/``; a list of bases is merged left to right; chains are followed, cycles refused), deep
+   merging mappings (the child wins; lists and scalars are replaced, not merged);
+3. apply command-line overrides ``key.sub=value`` (the value is parsed as a YAML scalar / list, so
+   ``train.lr=5e-4``, ``data.crop=[128,256]`` and ``train.grad_clip=null`` work);
+4. convert into the dataclasses field by field (nested dataclasses, ``X | None``, ``tuple[int, ...]``,
+   ``dict[str, str]``, ``Literal``), refusing unknown keys (with the closest valid name) and wrong types;
+5. validate: each sub-config's ``validate()`` and the cross-field rules of :meth:`ExperimentConfig.validate`.
+
+Every problem is raised as ONE :class:`acfnet.errors.ConfigError` naming the dotted key, the file (or the
+command-line override) the value came from, and what would be valid. Nothing runs before the whole config is
+valid.
+
+Importing this module is cheap: the model / loss / data configs are imported only when an
+:class:`ExperimentConfig` is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import os
+import re
+import tempfile
+import types
+import typing
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from acfnet.errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover - imported lazily at runtime (see _experiment_namespace)
+    from acfnet.data.config import DataConfig
+    from acfnet.losses import LossConfig
+    from acfnet.models.config import ModelConfig
+
+__all__ = [
+    "SHIPPED_CONFIG_DIR",
+    "EvalConfig",
+    "ExperimentConfig",
+    "TrackingConfig",
+    "TrainConfig",
+    "config_from_dict",
+    "dump_yaml",
+    "flatten",
+    "from_dict",
+    "load_config",
+    "load_yaml_tree",
+    "parse_override",
+    "shipped_configs",
+    "to_dict",
+]
+
+#: Folder of the configs shipped with the package (``acfnet/configs/*.yaml``).
+SHIPPED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+OPTIMIZERS = ("rmsprop", "adam")
+PRECISIONS = ("fp32", "bf16", "fp16")  # kept equal to acfnet.precision.PRECISIONS (checked by a test)
+EVAL_SPLITS = ("train", "val", "test")
+_DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The engine's own sections
+# ----------------------------------------------------------------------------------------------------------
+@dataclass
+class TrainConfig:
+    """How to optimise (paper, "Implementation details": RMSprop, lr 1e-3, batch 3).
+
+    ``epochs`` and ``max_steps`` bound the run; at least one is set, and training stops at whichever comes
+    first. One *step* is one optimizer update of ``batch_size`` samples per process (global batch =
+    ``batch_size × world_size`` under DistributedDataParallel). ``lr_milestones`` are in **epochs** and
+    converted to steps with the number of steps per epoch; at each milestone the lr is multiplied by
+    ``lr_gamma`` (KITTI fine-tuning: milestones (100, 300), gamma 1/3). ``checkpoint_every`` /
+    ``eval_every`` are in steps; 0 means "only at the end of training".
+    """
+
+    epochs: int | None = None
+    max_steps: int | None = None
+    batch_size: int = 3
+    optimizer: str = "rmsprop"
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    lr_milestones: tuple[int, ...] = ()
+    lr_gamma: float = 1.0 / 3.0
+    warmup_steps: int = 0
+    grad_clip: float | None = None
+    precision: str = "fp32"
+    seed: int = 0
+    checkpoint_every: int = 1000
+    keep_last: int = 3
+    eval_every: int = 0
+    log_every: int = 10
+    best_metric: str = "epe"
+    best_mode: str = "min"
+    device: str = "auto"
+    deterministic: bool = False
+    num_threads: int | None = None
+    init_checkpoint: str | None = None
+    init_strict: bool = True
+    memory_efficient: bool = True
+    progress: bool = True
+
+    def validate(self) -> None:
+        """Raise ConfigError (key relative to ``train``) for an out-of-range or inconsistent value."""
+        if self.epochs is None and self.max_steps is None:
+            raise ConfigError("epochs", "set train.epochs or train.max_steps (training needs an end)")
+        for name in ("epochs", "max_steps"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ConfigError(name, f"must be >= 1 (or null), got {value}")
+        _require(self.batch_size >= 1, "batch_size", f"must be >= 1, got {self.batch_size}")
+        _require_choice(self.optimizer, OPTIMIZERS, "optimizer")
+        _require(self.lr > 0 and math.isfinite(self.lr), "lr", f"must be a finite number > 0, got {self.lr}")
+        _require(self.weight_decay >= 0, "weight_decay", f"must be >= 0, got {self.weight_decay}")
+        if any(m < 1 for m in self.lr_milestones) or list(self.lr_milestones) != sorted(set(self.lr_milestones)):
+            raise ConfigError(
+                "lr_milestones", f"must be strictly increasing epochs >= 1, got {list(self.lr_milestones)}"
+            )
+        if self.lr_milestones and self.epochs is not None and self.lr_milestones[-1] > self.epochs:
+            raise ConfigError(
+                "lr_milestones",
+                f"milestone {self.lr_milestones[-1]} lies after the last epoch ({self.epochs}); it would "
+                "never take effect",
+            )
+        _require(0 < self.lr_gamma <= 1, "lr_gamma", f"must be in (0, 1], got {self.lr_gamma}")
+        _require(self.warmup_steps >= 0, "warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ConfigError("grad_clip", f"must be > 0 (or null for no clipping), got {self.grad_clip}")
+        _require_choice(self.precision, PRECISIONS, "precision")
+        if self.precision == "fp16" and self.device == "cpu":
+            raise ConfigError("precision", "fp16 autocast needs CUDA; on CPU use 'bf16' or 'fp32'")
+        _require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+        for name in ("checkpoint_every", "eval_every"):
+            value = getattr(self, name)
+            _require(value >= 0, name, f"must be >= 0 steps (0 = only at the end), got {value}")
+        _require(self.keep_last >= 1, "keep_last", f"must be >= 1, got {self.keep_last}")
+        _require(self.log_every >= 1, "log_every", f"must be >= 1 step, got {self.log_every}")
+        _require_choice(self.best_mode, ("min", "max"), "best_mode")
+        _require(bool(self.best_metric), "best_metric", "must name a validation metric, e.g. 'epe'")
+        _require(
+            bool(_DEVICE_RE.match(self.device)),
+            "device",
+            f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}",
+        )
+        if self.num_threads is not None and self.num_threads < 1:
+            raise ConfigError("num_threads", f"must be >= 1 (or null for torch's default), got {self.num_threads}")
+
+
+@dataclass
+class EvalConfig:
+    """Validation / test evaluation (``acfnet.evaluation.run.evaluate_model``).
+
+    ``benchmark`` selects the metric protocol (averaging, OCC/NOC, D1 …); ``None`` takes it from the dataset
+    (``data`` section). ``max_samples`` bounds the number of evaluated pairs (``None`` = the whole split).
+    """
+
+    benchmark: str | None = None
+    split: str = "val"
+    max_samples: int | None = None
+    batch_size: int = 1
+    plots: bool = True
+
+    def validate(self) -> None:
+        """Raise ConfigError (key relative to ``eval``)."""
+        if self.benchmark is not None and not self.benchmark:
+            raise ConfigError("benchmark", "must be a benchmark name or null (= from the dataset)")
+        _require_choice(self.split, EVAL_SPLITS, "split")
+        if self.max_samples is not None and self.max_samples < 1:
+            raise ConfigError("max_samples", f"must be >= 1 (or null for the whole split), got {self.max_samples}")
+        _require(self.batch_size >= 1, "batch_size", f"must be >= 1, got {self.batch_size}")
+
+
+@dataclass
+class TrackingConfig:
+    """MLflow tracking of one run (``acfnet.tracking``); tracking failures never stop training.
+
+    ``tracking_uri``: ``None`` → the environment variable ``MLFLOW_TRACKING_URI`` if set, else a local
+    SQLite store ``sqlite:///<abs path of the parent of out_dir>/mlflow.db`` (with the default
+    ``out_dir = runs/<name>`` that is ``runs/mlflow.db``), artifacts in ``mlartifacts/`` beside it.
+    ``run_id`` attaches to an existing run (the orchestrator pre-creates them); ``parent_run_id`` nests the
+    new run under a parent.
+    """
+
+    enabled: bool = True
+    tracking_uri: str | None = None
+    experiment: str = "acfnet"
+    run_name: str | None = None
+    run_id: str | None = None
+    parent_run_id: str | None = None
+    tags: dict[str, str] = field(default_factory=dict)
+    log_checkpoint: bool = True
+
+    def validate(self) -> None:
+        """Raise ConfigError (key relative to ``tracking``)."""
+        _require(bool(self.experiment), "experiment", "must be a non-empty experiment name")
+        for key in self.tags:
+            _require(len(key) <= 250, f"tags.{key[:40]}", "tag names must be at most 250 characters")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The experiment
+# ----------------------------------------------------------------------------------------------------------
+def _default_model_config() -> Any:
+    return _experiment_namespace()["ModelConfig"]()
+
+
+def _default_loss_config() -> Any:
+    return _experiment_namespace()["LossConfig"]()
+
+
+def _default_data_config() -> Any:
+    return _experiment_namespace()["DataConfig"]()
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything one training / evaluation run needs; stored (as :func:`to_dict`) in every checkpoint.
+
+    ``out_dir`` may contain ``{name}``; relative paths are relative to the working directory. It holds
+    ``checkpoints/``, ``config.yaml`` (the resolved config), ``metrics.jsonl`` and evaluation outputs.
+    """
+
+    name: str = ""
+    model: ModelConfig = field(default_factory=_default_model_config)
+    loss: LossConfig = field(default_factory=_default_loss_config)
+    data: DataConfig = field(default_factory=_default_data_config)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    out_dir: str = "runs/{name}"
+
+    def validate(self) -> None:
+        """Cross-field rules (keys are full dotted paths)."""
+        if not self.name or not re.match(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$", self.name):
+            raise ConfigError("name", f"must be a non-empty name of letters, digits, '_', '-', '.', got {self.name!r}")
+        try:
+            self.out_dir.format(name=self.name)
+        except (KeyError, IndexError, ValueError) as exc:
+            raise ConfigError("out_dir", f"may only use the placeholder {{name}}: {exc}") from None
+        _validate_cross_fields(self)
+
+    def resolved_out_dir(self) -> Path:
+        """``out_dir`` with ``{name}`` filled in (not resolved against the filesystem)."""
+        return Path(self.out_dir.format(name=self.name))
+
+
+def _validate_cross_fields(cfg: ExperimentConfig) -> None:
+    """Rules that involve two sections (keys are full dotted paths)."""
+    model, data, loss = cfg.model, cfg.data, cfg.loss
+    if data.max_disp is not None and data.max_disp != model.max_disp:
+        raise ConfigError(
+            "data.max_disp",
+            f"is {data.max_disp} but model.max_disp is {model.max_disp}; they must be equal (ground truth "
+            "outside [0, D-1] is excluded with the model's D); remove data.max_disp to use the model's",
+        )
+    if model.num_outputs > 1 and len(loss.level_weights) != model.num_outputs:
+        raise ConfigError(
+            "loss.level_weights",
+            f"the {model.backbone} model has {model.num_outputs} outputs but {len(loss.level_weights)} weights "
+            f"were given: {list(loss.level_weights)}",
+        )
+    if model.backbone == "psmnet":
+        # PSMNet's SPP average-pools the 1/4-resolution features: the largest pool must fit the crop.
+        largest = max(model.spp_pools)
+        sizes = {"data.crop": tuple(data.crop)}
+        if data.dataset == "synthetic":
+            sizes["data.synthetic"] = (data.synthetic.height, data.synthetic.width)
+        for key, (height, width) in sizes.items():
+            if min(height, width) // 4 < largest:
+                raise ConfigError(
+                    "model.spp_pools",
+                    f"the largest SPP pool ({largest}) exceeds the 1/4-resolution features of {key} "
+                    f"({height}x{width} → {height // 4}x{width // 4}); use pools ≤ {min(height, width) // 4}",
+                )
+    if cfg.eval.benchmark is not None:
+        from acfnet.evaluation.benchmarks import BENCHMARKS
+
+        _require_choice(cfg.eval.benchmark, BENCHMARKS, "eval.benchmark")
+    # The focal weight (1 - P)^(-alpha) must not overflow for the variant's smallest sigma with this D
+    # (SPEC "Losses": say so at configuration time, not as a NaN at step 10,000).
+    if model.variant != "baseline":
+        from acfnet.functional import validate_loss_hyperparameters
+
+        if model.variant == "uniform":
+            kwargs = {"sigma": loss.sigma}
+        else:
+            kwargs = {"s": loss.s, "eps": loss.eps}
+        validate_loss_hyperparameters(**kwargs, alpha=loss.alpha, max_disp=model.max_disp, dtype="float32")
+
+
+def _experiment_namespace() -> dict[str, Any]:
+    """The section classes defined by other packages, imported on first use (keeps ``import`` cheap)."""
+    from acfnet.data.config import DataConfig
+    from acfnet.losses import LossConfig
+    from acfnet.models.config import ModelConfig
+
+    return {"ModelConfig": ModelConfig, "LossConfig": LossConfig, "DataConfig": DataConfig}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Small helpers
+# ----------------------------------------------------------------------------------------------------------
+def _require(condition: bool, key: str, message: str) -> None:
+    if not condition:
+        raise ConfigError(key, message)
+
+
+def _require_choice(value: Any, choices: Sequence[Any], key: str) -> None:
+    if value not in choices:
+        hint = _suggest(str(value), [str(c) for c in choices])
+        raise ConfigError(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}")
+
+
+def _suggest(word: str, candidates: Iterable[str]) -> str:
+    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _message_of(exc: ConfigError) -> str:
+    """The bare message of a ConfigError (its str() is ``key (in source): message``)."""
+    message = getattr(exc, "message", None)
+    if isinstance(message, str):
+        return message
+    text = str(exc)
+    prefix = f"{exc.key} (in {exc.source}): " if exc.source else f"{exc.key}: "
+    return text[len(prefix) :] if text.startswith(prefix) else text
+
+
+class _Sources:
+    """Where each dotted key's value came from (a file path or a command-line override)."""
+
+    def __init__(self, default: str | None) -> None:
+        self.default = default
+        self.by_key: dict[str, str] = {}
+
+    def record_tree(self, tree: Mapping[str, Any], source: str, prefix: str = "") -> None:
+        for key, value in tree.items():
+            dotted = f"{prefix}{key}"
+            self.by_key[dotted] = source
+            if isinstance(value, Mapping):
+                self.record_tree(value, source, f"{dotted}.")
+
+    def of(self, key: str) -> str | None:
+        parts = key.split(".")
+        while parts:
+            found = self.by_key.get(".".join(parts))
+            if found is not None:
+                return found
+            parts.pop()
+        return self.default
+
+
+# ----------------------------------------------------------------------------------------------------------
+# YAML files, inheritance, overrides
+# ----------------------------------------------------------------------------------------------------------
+def _read_yaml_mapping(path: Path) -> dict[str, Any]:
+    import yaml
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError("<file>", f"cannot read the config file: {exc.strerror or exc}", str(path)) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError("<yaml>", f"invalid YAML{where}: {problem}", str(path)) from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError("<yaml>", f"the top level must be a mapping of keys, got {type(data).__name__}", str(path))
+    for key in data:
+        if not isinstance(key, str):
+            raise ConfigError(str(key), "keys must be strings", str(path))
+    return data
+
+
+def _resolve_base(base: Any, child: Path) -> Path:
+    if not isinstance(base, str) or not base:
+        raise ConfigError("base", f"must be a file name (or a list of them), got {base!r}", str(child))
+    candidate = (child.parent / base).resolve()
+    if candidate.is_file():
+        return candidate
+    shipped = SHIPPED_CONFIG_DIR / base
+    if "/" not in base and shipped.is_file():
+        return shipped.resolve()
+    raise ConfigError(
+        "base",
+        f"base config {base!r} not found (looked for {candidate}"
+        + ("" if "/" in base else f" and the shipped {shipped}")
+        + ")",
+        str(child),
+    )
+
+
+def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """Merge ``override`` into a copy of ``base``: mappings recursively, everything else replaced."""
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _load_tree(path: Path, sources: _Sources, chain: tuple[Path, ...]) -> dict[str, Any]:
+    path = path.resolve()
+    if path in chain:
+        cycle = " -> ".join(str(p.name) for p in (*chain, path))
+        raise ConfigError("base", f"inheritance cycle: {cycle}", str(chain[-1]))
+    data = _read_yaml_mapping(path)
+    bases = data.pop("base", None)
+    tree: dict[str, Any] = {}
+    if bases is not None:
+        for base in bases if isinstance(bases, list) else [bases]:
+            tree = deep_merge(tree, _load_tree(_resolve_base(base, path), sources, (*chain, path)))
+    sources.record_tree(data, str(path))
+    return deep_merge(tree, data)
+
+
+def resolve_config_path(path: str | os.PathLike[str]) -> Path:
+    """``path`` if it exists, else the shipped config of that name (``.yaml`` optional)."""
+    candidate = Path(path)
+    if candidate.is_file():
+        return candidate.resolve()
+    name = candidate.name if candidate.suffix in (".yaml", ".yml") else f"{candidate.name}.yaml"
+    shipped = SHIPPED_CONFIG_DIR / name
+    if candidate.parent == Path(".") and shipped.is_file():
+        return shipped
+    available = ", ".join(p.stem for p in shipped_configs())
+    raise ConfigError(
+        "<file>",
+        f"config file not found; give a path or the name of a shipped config ({available})",
+        str(candidate),
+    )
+
+
+def load_yaml_tree(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The merged plain dict of ``path`` and its bases (no overrides, no conversion)."""
+    resolved = resolve_config_path(path)
+    return _load_tree(resolved, _Sources(str(resolved)), ())
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"train.lr=5e-4"`` → ``(["train", "lr"], 5e-4)``; the value is parsed as YAML (``null`` → None)."""
+    import yaml
+
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(
+            key or text, f"override {text!r} must look like key.sub=value (e.g. train.lr=5e-4)", "command line"
+        )
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError as exc:
+        raise ConfigError(key, f"cannot parse the value {raw!r} as YAML: {exc}", "command line") from None
+    return key.split("."), value
+
+
+def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: str) -> None:
+    if parts[0] == "base":
+        raise ConfigError("base", "cannot be overridden on the command line; edit the file", origin)
+    node = tree
+    for depth, part in enumerate(parts[:-1]):
+        child = node.get(part)
+        if child is None:
+            child = node[part] = {}
+        if not isinstance(child, dict):
+            prefix = ".".join(parts[: depth + 1])
+            raise ConfigError(prefix, f"is a value ({child!r}), not a section; cannot set {'.'.join(parts)}", origin)
+        node = child
+    node[parts[-1]] = value
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Typed conversion of plain data into dataclasses
+# ----------------------------------------------------------------------------------------------------------
+_NUMBER_RE = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+
+
+def _maybe_number(text: str) -> Any:
+    """PyYAML reads ``1e-3`` (no dot) as a string; turn such strings into numbers."""
+    stripped = text.strip()
+    if _NUMBER_RE.match(stripped):
+        number = float(stripped)
+        if re.match(r"^[+-]?\d+$", stripped):
+            return int(stripped)
+        return number
+    return text
+
+
+def _type_name(tp: Any) -> str:
+    if isinstance(tp, type):
+        return tp.__name__
+    return str(tp).replace("typing.", "")
+
+
+def _is_dataclass_type(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+_hints_cache: dict[type, dict[str, Any]] = {}
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    if cls not in _hints_cache:
+        namespace: dict[str, Any] = {}
+        if cls is ExperimentConfig:
+            namespace = _experiment_namespace()
+        _hints_cache[cls] = typing.get_type_hints(cls, localns=namespace)
+    return _hints_cache[cls]
+
+
+def _convert(value: Any, tp: Any, key: str, sources: _Sources) -> Any:
+    """Convert plain YAML data ``value`` to type ``tp``; ``key`` is the dotted path for messages."""
+
+    def fail(expected: str) -> ConfigError:
+        return ConfigError(key, f"expected {expected}, got {value!r} ({type(value).__name__})", sources.of(key))
+
+    if tp is Any:
+        return value
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            if type(None) in args:
+                return None
+            raise fail(" or ".join(_type_name(a) for a in args))
+        options = [a for a in args if a is not type(None)]
+        errors: list[ConfigError] = []
+        for option in options:
+            try:
+                return _convert(value, option, key, sources)
+            except ConfigError as exc:
+                errors.append(exc)
+        if len(errors) == 1:
+            raise errors[0]
+        raise fail(" or ".join(_type_name(a) for a in args))
+    if origin is typing.Literal:
+        if value in args:
+            return value
+        hint = _suggest(str(value), [str(a) for a in args])
+        raise ConfigError(key, f"must be one of {', '.join(map(repr, args))}, got {value!r}{hint}", sources.of(key))
+    if _is_dataclass_type(tp):
+        if not isinstance(value, Mapping):
+            raise fail(f"a mapping of {tp.__name__} fields")
+        return _build_dataclass(tp, value, key, sources)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise fail("a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{key}[{i}]", sources) for i, v in enumerate(value))
+        if args and len(args) != len(value):
+            raise fail(f"a list of {len(args)} values")
+        if not args:
+            return tuple(value)
+        return tuple(_convert(v, a, f"{key}[{i}]", sources) for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (list, Sequence):
+        if not isinstance(value, (list, tuple)):
+            raise fail("a list")
+        item = args[0] if args else Any
+        return [_convert(v, item, f"{key}[{i}]", sources) for i, v in enumerate(value)]
+    if origin in (dict, Mapping):
+        if not isinstance(value, Mapping):
+            raise fail("a mapping")
+        key_tp, value_tp = args if args else (Any, Any)
+        converted = {}
+        for k, v in value.items():
+            sub = f"{key}.{k}"
+            if value_tp is str and isinstance(v, (int, float, bool)):
+                v = str(v).lower() if isinstance(v, bool) else str(v)  # tags: 3 → "3"
+            converted[_convert(k if key_tp is not str else str(k), key_tp, sub, sources)] = _convert(
+                v, value_tp, sub, sources
+            )
+        return converted
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise fail("true or false")
+    if tp is int:
+        if isinstance(value, str):
+            value = _maybe_number(value)
+        if isinstance(value, bool):
+            raise fail("an integer")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise fail("an integer")
+    if tp is float:
+        if isinstance(value, str):
+            value = _maybe_number(value)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise fail("a number")
+        return float(value)
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)
+        raise fail("a string")
+    if tp is Path:
+        if isinstance(value, (str, Path)):
+            return Path(value)
+        raise fail("a path")
+    if isinstance(tp, type) and isinstance(value, tp):
+        return value
+    raise fail(_type_name(tp))
+
+
+def _build_dataclass(cls: type, data: Mapping[str, Any], prefix: str, sources: _Sources) -> Any:
+    hints = _field_types(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    dotted = f"{prefix}." if prefix else ""
+    for name in data:
+        if name not in fields:
+            hint = _suggest(str(name), fields)
+            section = prefix or "the top level"
+            raise ConfigError(
+                f"{dotted}{name}",
+                f"unknown key in {section}{hint}; valid keys: {', '.join(fields)}",
+                sources.of(f"{dotted}{name}"),
+            )
+    kwargs = {}
+    for name, fld in fields.items():
+        if name in data:
+            kwargs[name] = _convert(data[name], hints[name], f"{dotted}{name}", sources)
+        elif fld.default is dataclasses.MISSING and fld.default_factory is dataclasses.MISSING:
+            where = sources.of(prefix) if prefix else sources.default
+            raise ConfigError(f"{dotted}{name}", "required key is missing", where)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(prefix or cls.__name__, str(exc), sources.of(prefix)) from None
+
+
+def _validate_tree(obj: Any, prefix: str, sources: _Sources) -> None:
+    """Validate nested dataclasses bottom-up, then ``obj`` itself; re-raise with full keys and sources."""
+    for fld in dataclasses.fields(obj):
+        value = getattr(obj, fld.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            _validate_tree(value, f"{prefix}{fld.name}.", sources)
+    validate = getattr(obj, "validate", None)
+    if not callable(validate):
+        return
+    try:
+        validate()
+    except ConfigError as exc:
+        key = exc.key
+        if prefix and not key.startswith(prefix):
+            key = f"{prefix}{key}"
+        raise ConfigError(key, _message_of(exc), exc.source or sources.of(key)) from None
+    except (ValueError, TypeError) as exc:
+        key = prefix.rstrip(".") or type(obj).__name__
+        raise ConfigError(key, str(exc), sources.of(key)) from None
+
+
+def from_dict(cls: type, data: Mapping[str, Any], *, source: str | None = None, validate: bool = True) -> Any:
+    """Build dataclass ``cls`` from plain ``data`` (generic: works for any nested dataclass)."""
+    sources = _Sources(source)
+    obj = _build_dataclass(cls, data, "", sources)
+    if validate:
+        _validate_tree(obj, "", sources)
+    return obj
+
+
+def config_from_dict(d: Mapping[str, Any], source: str | None = None) -> ExperimentConfig:
+    """An :class:`ExperimentConfig` from a plain dict (e.g. the one stored in a checkpoint), validated."""
+    return from_dict(ExperimentConfig, d, source=source)
+
+
+def load_config(path: str | os.PathLike[str], overrides: Iterable[str] = ()) -> ExperimentConfig:
+    """Load, merge, override, convert and validate a YAML experiment config.
+
+    ``path`` is a file or the name of a shipped config (``sceneflow_acfnet_adaptive``). ``overrides`` are
+    ``key.sub=value`` strings applied after inheritance. ``name`` defaults to the file's stem.
+    Raises :class:`acfnet.errors.ConfigError` naming the key and the file on any problem.
+    """
+    resolved = resolve_config_path(path)
+    sources = _Sources(str(resolved))
+    tree = _load_tree(resolved, sources, ())
+    for text in overrides:
+        parts, value = parse_override(text)
+        origin = f"command-line override {text!r}"
+        _apply_override(tree, parts, value, origin)
+        sources.by_key[".".join(parts)] = origin
+        if isinstance(value, Mapping):
+            sources.record_tree(value, origin, ".".join(parts) + ".")
+    tree.setdefault("name", resolved.stem)
+    cfg = _build_dataclass(ExperimentConfig, tree, "", sources)
+    _validate_tree(cfg, "", sources)
+    return cfg
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Output
+# ----------------------------------------------------------------------------------------------------------
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return value
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A nested plain dict (lists for tuples), JSON / YAML serialisable, that :func:`config_from_dict` reads."""
+    return _plain(cfg)
+
+
+def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
+    """Dotted keys → string values (lists as JSON), e.g. ``{"train.lr": "0.001"}`` — for MLflow params."""
+    tree = to_dict(cfg) if not isinstance(cfg, Mapping) else cfg
+    flat: dict[str, str] = {}
+    for key, value in tree.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, Mapping) and value:
+            flat.update(flatten(value, f"{dotted}."))
+        elif isinstance(value, (list, dict)):
+            flat[dotted] = json.dumps(value)
+        elif value is None:
+            flat[dotted] = "null"
+        elif isinstance(value, bool):
+            flat[dotted] = "true" if value else "false"
+        else:
+            flat[dotted] = str(value)
+    return flat
+
+
+def dump_yaml(cfg: Any, path: str | os.PathLike[str]) -> Path:
+    """Write the resolved config as YAML, atomically (temp file in the same folder, fsync, rename)."""
+    import yaml
+
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    text = yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None)
+    atomic_write_text(target, text)
+    return target
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder, fsync and rename."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def shipped_configs() -> list[Path]:
+    """The shipped experiment configs (``acfnet/configs/*.yaml`` without the ``_base_*`` building blocks)."""
+    return sorted(p for p in SHIPPED_CONFIG_DIR.glob("*.yaml") if not p.name.startswith("_"))

@@ -1,0 +1,29 @@
+"""acfnet.engine — training and evaluation of every model from an :class:`acfnet.config.ExperimentConfig`.
+
+    from acfnet.config import load_config
+    from acfnet.engine import train, evaluate
+
+    cfg = load_config("synthetic_acfnet_adaptive", ["train.max_steps=100"])
+    result = train(cfg, "runs/demo")                 # TrainResult: checkpoints, final metrics, history
+    metrics = evaluate(cfg, result.best_checkpoint)  # metrics of the eval split
+
+Modules: ``trainer`` (the loop, resume, DDP, NaN guard), ``checkpoint`` (atomic, verified files),
+``schedules`` (lr milestones in epochs, warm-up), ``evaluate`` (checkpoint → metrics). Importing this package
+imports torch, never MLflow or Ray.
+"""
+
+from acfnet.engine.checkpoint import load_checkpoint, save_checkpoint
+from acfnet.engine.evaluate import evaluate, load_trained_model
+from acfnet.engine.trainer import Callback, NonFiniteLossError, Trainer, TrainResult, train
+
+__all__ = [
+    "Callback",
+    "NonFiniteLossError",
+    "TrainResult",
+    "Trainer",
+    "evaluate",
+    "load_checkpoint",
+    "load_trained_model",
+    "save_checkpoint",
+    "train",
+]

@@ -1,0 +1,60 @@
+"""Learning-rate schedules: step decay at epoch milestones (converted to steps) with an optional linear warm-up.
+
+The paper's schedules (Implementation details):
+
+* Scene Flow: constant lr 1e-3 for 10 epochs → ``lr_milestones = ()``;
+* KITTI fine-tuning: 600 epochs, lr 1e-3 divided by 3 at epochs 100 and 300 →
+  ``lr_milestones = (100, 300)``, ``lr_gamma = 1/3``.
+
+The scheduler steps once per optimizer step (not per epoch), so the factor for optimizer step ``t``
+(0-based: the update that turns the weights of step ``t`` into those of step ``t + 1``) is
+
+    factor(t) = warmup(t) · gamma ** #{m : milestone_step(m) <= t},   warmup(t) = min(1, (t + 1) / warmup_steps)
+
+with ``milestone_step(m) = m · steps_per_epoch``: the decay applies from the first step of epoch ``m``
+(epochs counted from 0), as PyTorch's ``MultiStepLR`` does when stepped per epoch.
+"""
+
+from __future__ import annotations
+
+import bisect
+import functools
+from collections.abc import Sequence
+
+import torch
+
+
+def milestone_steps(milestones_epochs: Sequence[int], steps_per_epoch: int) -> tuple[int, ...]:
+    """Epoch milestones → optimizer-step milestones (``epoch · steps_per_epoch``)."""
+    if steps_per_epoch < 1:
+        raise ValueError(f"steps_per_epoch must be >= 1, got {steps_per_epoch}")
+    return tuple(int(m) * steps_per_epoch for m in milestones_epochs)
+
+
+def lr_factor(step: int, milestones: Sequence[int], gamma: float, warmup_steps: int = 0) -> float:
+    """Multiplier of the base lr at 0-based optimizer step ``step`` (see the module docstring)."""
+    decays = bisect.bisect_right(list(milestones), step)
+    factor = gamma**decays
+    if warmup_steps > 0:
+        factor *= min(1.0, (step + 1) / warmup_steps)
+    return factor
+
+
+def build_scheduler(
+    optimizer: torch.optim.Optimizer,
+    *,
+    lr_milestones: Sequence[int],
+    lr_gamma: float,
+    warmup_steps: int,
+    steps_per_epoch: int,
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """A per-step ``LambdaLR`` implementing :func:`lr_factor` with milestones given in epochs."""
+    # A partial (not a plain function, not an object with state): LambdaLR stores nothing of it in its
+    # state_dict, so a resumed run always follows the schedule of its current config.
+    schedule = functools.partial(
+        lr_factor,
+        milestones=milestone_steps(lr_milestones, steps_per_epoch),
+        gamma=float(lr_gamma),
+        warmup_steps=int(warmup_steps),
+    )
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda=schedule)

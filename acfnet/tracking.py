@@ -1,0 +1,364 @@
+"""MLflow tracking for one run — never fatal.
+
+:class:`Tracker` records the resolved config (flattened into params), the git commit (tag), metrics per
+training step and per evaluation, plots, metrics JSON and the final checkpoint (artifacts).
+
+* **Where**: ``TrackingConfig.tracking_uri``, else the environment variable ``MLFLOW_TRACKING_URI``, else a
+  local SQLite store ``sqlite:///<abs parent of out_dir>/mlflow.db`` (``runs/mlflow.db`` for the default
+  ``out_dir = runs/<name>``). MLflow 3 refuses the plain file store, hence SQLite. For any SQLite store the
+  experiment's artifacts go to ``mlartifacts/`` beside the database file. Browse with
+  ``mlflow ui --backend-store-uri sqlite:///ABS/PATH/runs/mlflow.db``.
+* **Which run**: ``run_id`` attaches to an existing run (the orchestrator pre-creates child runs); otherwise a
+  run resumed from a checkpoint continues the MLflow run recorded in ``<out_dir>/tracking.json``; otherwise a
+  new run is created in ``experiment``, nested under ``parent_run_id`` if given (tag ``mlflow.parentRunId``).
+* **Never fatal**: all MLflow calls run on one background thread, so a slow or unreachable server never blocks
+  a training step. The first failure issues ONE ``RuntimeWarning`` naming the URI and the error; after that
+  the tracker is a no-op. ``close()`` waits at most ``flush_timeout_s`` for pending calls.
+
+``mlflow`` is imported on the background thread, on first use, so ``import acfnet`` stays cheap.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import socket
+import subprocess
+import threading
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+from acfnet.config import TrackingConfig, atomic_write_text
+
+# MLflow's limits (mlflow.utils.validation, 3.x): param values ≤ 6000 chars, keys ≤ 250, 100 params and 1000
+# metrics per log_batch call.
+MAX_PARAM_VALUE_LENGTH = 6000
+MAX_KEY_LENGTH = 250
+PARAMS_PER_BATCH = 100
+METRICS_PER_BATCH = 1000
+TRACKING_STATE_FILE = "tracking.json"
+_TRUNCATION_MARK = "…[truncated]"
+
+
+def resolve_tracking_uri(cfg: TrackingConfig, out_dir: str | os.PathLike[str]) -> tuple[str, str | None]:
+    """``(tracking_uri, artifact_location)`` for a run writing to ``out_dir`` (see the module docstring).
+
+    ``artifact_location`` is a ``file://`` URI beside the database for SQLite stores, else None (the
+    server's default).
+    """
+    uri = cfg.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or ""
+    if not uri:
+        root = Path(out_dir).resolve().parent
+        uri = f"sqlite:///{root / 'mlflow.db'}"
+    artifact_location = None
+    if uri.startswith("sqlite:///"):
+        db_path = Path(uri[len("sqlite:///") :])
+        if db_path.is_absolute():
+            artifact_location = (db_path.parent / "mlartifacts").as_uri()
+    return uri, artifact_location
+
+
+def truncate_params(params: Mapping[str, Any]) -> dict[str, str]:
+    """Params made safe for MLflow: keys ≤ 250 chars, values ≤ 6000 chars (cut with a visible mark)."""
+    safe: dict[str, str] = {}
+    for key, value in params.items():
+        text = str(value)
+        if len(text) > MAX_PARAM_VALUE_LENGTH:
+            text = text[: MAX_PARAM_VALUE_LENGTH - len(_TRUNCATION_MARK)] + _TRUNCATION_MARK
+        name = str(key)
+        if len(name) > MAX_KEY_LENGTH:
+            name = name[: MAX_KEY_LENGTH - 9] + "~" + format(abs(hash(name)) % 16**8, "08x")
+        safe[name] = text
+    return safe
+
+
+def git_commit_tags(start: str | os.PathLike[str] | None = None) -> dict[str, str]:
+    """``{"mlflow.source.git.commit": sha, "acfnet.git_dirty": "true"|"false"}`` of the repository holding
+    ``start`` (default: this package), or ``{}`` outside a git checkout."""
+    folder = Path(start) if start is not None else Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(
+            ["git", "-C", str(folder), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(folder), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    if not sha:
+        return {}
+    return {"mlflow.source.git.commit": sha, "acfnet.git_dirty": "true" if dirty else "false"}
+
+
+class Tracker:
+    """MLflow for one run (see the module docstring). Every public method returns at once and never raises.
+
+    Use as ``tracker.start(params)`` … ``tracker.log_metrics({...}, step)`` … ``tracker.close("FINISHED")``,
+    or as a context manager (``close`` with ``FAILED`` if the block raised). ``out_dir`` receives
+    ``tracking.json`` (the run id, for resuming); ``uri_base`` (default ``out_dir``) is the run folder whose
+    parent holds the default SQLite store.
+    """
+
+    def __init__(
+        self,
+        cfg: TrackingConfig,
+        *,
+        out_dir: str | os.PathLike[str],
+        run_name: str | None = None,
+        enabled: bool | None = None,
+        resume: bool = True,
+        flush_timeout_s: float = 60.0,
+        uri_base: str | os.PathLike[str] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.out_dir = Path(out_dir)
+        self.run_name = cfg.run_name or run_name
+        self.enabled = cfg.enabled if enabled is None else enabled
+        self.resume = resume
+        self.flush_timeout_s = flush_timeout_s
+        # The default store lives beside the training run folder; `uri_base` lets an evaluation written
+        # elsewhere use the same store as its training run.
+        self.uri, self.artifact_location = resolve_tracking_uri(cfg, uri_base if uri_base is not None else out_dir)
+        self.run_id: str | None = None
+        self.failed = False
+        self.failure: str | None = None
+        self._client: Any = None
+        self._queue: queue.Queue[tuple[Callable[[], None], str] | None] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self._lock = threading.Lock()
+
+    # -- public API ------------------------------------------------------------------------------------
+    @property
+    def active(self) -> bool:
+        """True while calls are still being recorded (enabled, not failed, not closed)."""
+        return self.enabled and not self.failed and not self._closed
+
+    def start(self, params: Mapping[str, Any] | None = None, tags: Mapping[str, str] | None = None) -> None:
+        """Create or attach to the run, then record ``params`` (flattened config) and ``tags``."""
+        self._submit(lambda: self._start(dict(params or {}), dict(tags or {})), "starting the run")
+
+    def log_metrics(self, metrics: Mapping[str, Any], step: int) -> None:
+        """Record scalar ``metrics`` (floats, ints or 0-d tensors) at ``step``; non-numbers are dropped."""
+        values = {}
+        for key, value in metrics.items():
+            number = _as_float(value)
+            if number is not None:
+                values[str(key)] = number
+        if values:
+            self._submit(lambda: self._log_metrics(values, int(step)), f"logging metrics at step {step}")
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        """Set run tags (values turned into strings)."""
+        clean = {str(k): str(v) for k, v in tags.items()}
+        if clean:
+            self._submit(lambda: self._set_tags(clean), "setting tags")
+
+    def log_artifact(self, path: str | os.PathLike[str], artifact_path: str | None = None) -> None:
+        """Copy file or folder ``path`` into the run's artifacts (under ``artifact_path``). Missing paths are
+        skipped."""
+        local = Path(path)
+        self._submit(lambda: self._log_artifact(local, artifact_path), f"logging artifact {local.name}")
+
+    def log_dict(self, data: Mapping[str, Any], artifact_file: str) -> None:
+        """Store ``data`` as a JSON / YAML artifact file (``metrics.json``)."""
+        payload = json.loads(json.dumps(dict(data), default=str))
+        self._submit(lambda: self._client.log_dict(self.run_id, payload, artifact_file), f"logging {artifact_file}")
+
+    def flush(self, timeout_s: float | None = None) -> bool:
+        """Wait until queued calls are done (at most ``timeout_s``); True if everything was processed."""
+        if self._thread is None or not self._thread.is_alive():
+            return True
+        done = threading.Event()
+        self._queue.put((done.set, "flushing"))
+        return done.wait(self.flush_timeout_s if timeout_s is None else timeout_s)
+
+    def close(self, status: str = "FINISHED", timeout_s: float | None = None) -> None:
+        """End the run with ``status`` (FINISHED | FAILED | KILLED), flush, stop the background thread."""
+        if self._closed:
+            return
+        self._submit(lambda: self._end(status), "ending the run")
+        finished = self.flush(timeout_s)
+        if not finished and self.active:
+            self._warn_once("closing the run", TimeoutError("pending MLflow calls not done after the timeout"))
+        self._closed = True
+        if self._thread is not None:
+            self._queue.put(None)
+
+    def __enter__(self) -> Tracker:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        self.close("FINISHED" if exc_type is None else ("KILLED" if exc_type is KeyboardInterrupt else "FAILED"))
+
+    # -- background machinery --------------------------------------------------------------------------
+    def _submit(self, job: Callable[[], None], what: str) -> None:
+        if not self.active:
+            return
+        with self._lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._work, name="acfnet-mlflow", daemon=True)
+                self._thread.start()
+        self._queue.put((job, what))
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            job, what = item
+            if self.failed and what != "flushing":
+                continue
+            try:
+                job()
+            except Exception as exc:  # an MLflow outage must never reach the training loop
+                self._warn_once(what, exc)
+
+    def _warn_once(self, what: str, exc: BaseException) -> None:
+        if self.failed:
+            return
+        self.failed = True
+        first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+        self.failure = f"{type(exc).__name__}: {first_line}"
+        warnings.warn(
+            f"MLflow tracking disabled after a failure while {what} (tracking URI {self.uri}): {self.failure}. "
+            "Training goes on without tracking.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+
+    # -- jobs (run on the background thread) -----------------------------------------------------------
+    def _start(self, params: dict[str, Any], tags: dict[str, str]) -> None:
+        _check_reachable(self.uri)
+        import logging
+
+        for chatty in ("alembic", "mlflow.store.db.utils"):  # SQLite schema creation / migration messages
+            logging.getLogger(chatty).setLevel(logging.WARNING)
+        from mlflow.tracking import MlflowClient
+
+        client = MlflowClient(tracking_uri=self.uri)
+        self._client = client
+        run_id = self.cfg.run_id or (self._recorded_run_id() if self.resume else None)
+        all_tags = {**git_commit_tags(), **{str(k): str(v) for k, v in self.cfg.tags.items()}, **tags}
+        if self.cfg.parent_run_id:
+            all_tags["mlflow.parentRunId"] = self.cfg.parent_run_id
+        experiment_id: str | None = None
+        if run_id:
+            client.get_run(run_id)  # raises if it does not exist
+            client.update_run(run_id, status="RUNNING")
+        else:
+            experiment_id = self._experiment_id(client)
+            run = client.create_run(experiment_id, run_name=self.run_name, tags=all_tags)
+            run_id = run.info.run_id
+        self.run_id = run_id
+        self._record_run_id(run_id)
+        if experiment_id is None:  # attached to an existing run: add our tags to it
+            self._set_tags(all_tags)
+        self._log_params(params)
+
+    def _experiment_id(self, client: Any) -> str:
+        experiment = client.get_experiment_by_name(self.cfg.experiment)
+        if experiment is not None:
+            return experiment.experiment_id
+        try:
+            return client.create_experiment(self.cfg.experiment, artifact_location=self.artifact_location)
+        except Exception:
+            experiment = client.get_experiment_by_name(self.cfg.experiment)  # created concurrently
+            if experiment is None:
+                raise
+            return experiment.experiment_id
+
+    def _set_tags(self, tags: Mapping[str, str]) -> None:
+        from mlflow.entities import RunTag
+
+        items = [RunTag(k, v[:MAX_PARAM_VALUE_LENGTH]) for k, v in tags.items()]
+        for start in range(0, len(items), PARAMS_PER_BATCH):
+            self._client.log_batch(self.run_id, tags=items[start : start + PARAMS_PER_BATCH])
+
+    def _log_params(self, params: Mapping[str, Any]) -> None:
+        from mlflow.entities import Param
+
+        safe = truncate_params(params)
+        existing = self._client.get_run(self.run_id).data.params
+        conflicts = sorted(k for k, v in safe.items() if k in existing and existing[k] != v)
+        if conflicts:
+            warnings.warn(
+                f"MLflow run {self.run_id} already has different values for params {', '.join(conflicts[:5])}"
+                f"{' …' if len(conflicts) > 5 else ''}; kept the recorded values (params are immutable)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        todo = [Param(k, v) for k, v in safe.items() if k not in existing]
+        for start in range(0, len(todo), PARAMS_PER_BATCH):
+            self._client.log_batch(self.run_id, params=todo[start : start + PARAMS_PER_BATCH])
+
+    def _log_metrics(self, values: Mapping[str, float], step: int) -> None:
+        import time
+
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        metrics = [Metric(key, value, now, step) for key, value in values.items()]
+        for start in range(0, len(metrics), METRICS_PER_BATCH):
+            self._client.log_batch(self.run_id, metrics=metrics[start : start + METRICS_PER_BATCH])
+
+    def _log_artifact(self, local: Path, artifact_path: str | None) -> None:
+        if local.is_dir():
+            self._client.log_artifacts(self.run_id, str(local), artifact_path)
+        elif local.is_file():
+            self._client.log_artifact(self.run_id, str(local), artifact_path)
+
+    def _end(self, status: str) -> None:
+        if self.run_id is not None:
+            self._client.set_terminated(self.run_id, status=status)
+
+    def _recorded_run_id(self) -> str | None:
+        state = self.out_dir / TRACKING_STATE_FILE
+        try:
+            data = json.loads(state.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        if data.get("tracking_uri") != self.uri:
+            return None
+        run_id = data.get("run_id")
+        return run_id if isinstance(run_id, str) and run_id else None
+
+    def _record_run_id(self, run_id: str) -> None:
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(
+                self.out_dir / TRACKING_STATE_FILE,
+                json.dumps({"tracking_uri": self.uri, "run_id": run_id, "experiment": self.cfg.experiment}) + "\n",
+            )
+        except OSError:
+            pass
+
+
+def _as_float(value: Any) -> float | None:
+    try:
+        if hasattr(value, "item"):
+            value = value.item()
+        if isinstance(value, bool):
+            return float(value)
+        number = float(value)
+    except (TypeError, ValueError):
+        return None
+    return number  # NaN / inf are recorded as such (MLflow stores them), so a divergence is visible
+
+
+def _check_reachable(uri: str, timeout_s: float = 3.0) -> None:
+    """For http(s) URIs, fail fast (one TCP connect) instead of waiting through MLflow's HTTP retries."""
+    parsed = urlparse(uri)
+    if parsed.scheme not in ("http", "https"):
+        return
+    port = parsed.port or (443 if parsed.scheme == "https" else 80)
+    with socket.create_connection((parsed.hostname or "localhost", port), timeout=timeout_s):
+        pass

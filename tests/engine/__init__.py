@@ -1,0 +1,1 @@
+"""Tests of acfnet.engine (trainer, checkpoints, schedules, evaluation CLI glue)."""

@@ -1,0 +1,135 @@
+"""Checkpoint I/O: atomic write, SHA-256 sidecar, truncation detection, RNG round trip, mismatch messages."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from acfnet.engine.checkpoint import (
+    capture_rng_state,
+    describe_state_mismatch,
+    extract_model_state,
+    latest_valid_checkpoint,
+    list_step_checkpoints,
+    load_checkpoint,
+    load_model_state,
+    prune_step_checkpoints,
+    restore_rng_state,
+    save_checkpoint,
+    sidecar_path,
+    step_checkpoint_name,
+    verify_checkpoint,
+)
+from acfnet.errors import CheckpointError
+
+
+def _payload() -> dict:
+    model = torch.nn.Linear(3, 2)
+    return {
+        "format": "acfnet-checkpoint",
+        "step": 3,
+        "model": model.state_dict(),
+        "config": {"name": "x"},
+        "rng": capture_rng_state(),
+    }
+
+
+def test_round_trip_with_weights_only_and_sidecar(tmp_path):
+    path = save_checkpoint(tmp_path / "a.pt", _payload())
+    assert sidecar_path(path).read_text().split()[1] == "a.pt"
+    assert verify_checkpoint(path) is True
+    loaded = load_checkpoint(path)
+    assert loaded["step"] == 3 and loaded["config"] == {"name": "x"}
+    assert torch.load(path, weights_only=True)["step"] == 3  # a plain torch file
+    assert not list(tmp_path.glob(".*.tmp"))  # no temp files left behind
+
+
+@pytest.mark.parametrize("keep_sidecar", [True, False])
+def test_truncated_checkpoint_is_detected_not_loaded(tmp_path, keep_sidecar):
+    path = save_checkpoint(tmp_path / "a.pt", _payload())
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    if not keep_sidecar:
+        sidecar_path(path).unlink()
+    with pytest.raises(CheckpointError, match=r"a\.pt") as info:
+        load_checkpoint(path)
+    assert ("truncated" in str(info.value)) or ("cannot read" in str(info.value))
+
+
+def test_flipped_byte_fails_the_hash(tmp_path):
+    path = save_checkpoint(tmp_path / "a.pt", _payload())
+    data = bytearray(path.read_bytes())
+    data[-100] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        load_checkpoint(path)
+
+
+def test_missing_checkpoint_names_the_file(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        load_checkpoint(tmp_path / "nope.pt")
+
+
+class Custom:
+    """An arbitrary class: weights_only=True must refuse to unpickle it."""
+
+
+def test_non_tensor_objects_are_refused_by_weights_only(tmp_path):
+    path = tmp_path / "evil.pt"
+    torch.save({"obj": Custom()}, path)
+    with pytest.raises(CheckpointError, match="cannot read"):
+        load_checkpoint(path)
+
+
+def test_latest_valid_skips_a_corrupt_newest(tmp_path):
+    for step in (1, 2, 3):
+        save_checkpoint(tmp_path / step_checkpoint_name(step), {**_payload(), "step": step})
+    newest = tmp_path / step_checkpoint_name(3)
+    newest.write_bytes(newest.read_bytes()[:100])
+    with pytest.warns(RuntimeWarning, match="step-00000003"):
+        path, payload = latest_valid_checkpoint(tmp_path)
+    assert payload["step"] == 2 and path.name == step_checkpoint_name(2)
+
+
+def test_prune_keeps_the_newest(tmp_path):
+    for step in range(1, 6):
+        save_checkpoint(tmp_path / step_checkpoint_name(step), {"step": step})
+    removed = prune_step_checkpoints(tmp_path, keep_last=2)
+    assert [p.name for p in removed] == [step_checkpoint_name(s) for s in (1, 2, 3)]
+    assert [s for s, _ in list_step_checkpoints(tmp_path)] == [4, 5]
+    assert not sidecar_path(tmp_path / step_checkpoint_name(1)).exists()
+
+
+def test_rng_state_round_trip_through_a_checkpoint(tmp_path):
+    random.seed(1)
+    np.random.seed(2)  # noqa: NPY002
+    torch.manual_seed(3)
+    save_checkpoint(tmp_path / "r.pt", {"rng": capture_rng_state()})
+    expected = (random.random(), np.random.rand(), torch.rand(1).item())  # noqa: NPY002
+    random.seed(9)
+    np.random.seed(9)  # noqa: NPY002
+    torch.manual_seed(9)
+    restore_rng_state(load_checkpoint(tmp_path / "r.pt")["rng"])
+    assert (random.random(), np.random.rand(), torch.rand(1).item()) == expected  # noqa: NPY002
+
+
+def test_architecture_mismatch_names_the_tensors():
+    model = torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.Linear(2, 1))
+    other = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Linear(4, 1), torch.nn.Linear(1, 1))
+    with pytest.raises(CheckpointError) as info:
+        load_model_state(model, other.state_dict(), "other.pt")
+    message = str(info.value)
+    assert "other.pt" in message
+    assert "2.weight" in message and "unexpected" in message
+    assert "0.weight: checkpoint [4, 3] vs model [2, 3]" in message
+    assert describe_state_mismatch(model.state_dict(), model.state_dict()) is None
+
+
+def test_extract_strips_wrapper_prefixes():
+    state = {"module.conv.weight": torch.zeros(1), "module._orig_mod.bias": torch.ones(1)}
+    assert sorted(extract_model_state({"state_dict": state})) == ["bias", "conv.weight"]
+    with pytest.raises(CheckpointError, match="no model state"):
+        extract_model_state({"model": {"a": 1}})

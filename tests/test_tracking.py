@@ -1,0 +1,146 @@
+"""MLflow tracking: a run in a temporary SQLite store records params, metrics, tags and artifacts; an
+unreachable server warns once and never stops training."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import warnings
+
+import pytest
+
+from acfnet.config import TrackingConfig
+from acfnet.tracking import (
+    MAX_PARAM_VALUE_LENGTH,
+    Tracker,
+    resolve_tracking_uri,
+    truncate_params,
+)
+
+
+def _client(uri):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=uri)
+
+
+def test_import_acfnet_tracking_does_not_import_mlflow():
+    # Checked in a fresh interpreter: other tests may have imported mlflow already.
+    import subprocess
+
+    code = "import acfnet.tracking, acfnet.config, sys; print('mlflow' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_default_uri_is_sqlite_beside_the_runs(tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    uri, artifacts = resolve_tracking_uri(TrackingConfig(), tmp_path / "runs" / "exp1")
+    assert uri == f"sqlite:///{tmp_path / 'runs' / 'mlflow.db'}"
+    assert artifacts == (tmp_path / "runs" / "mlartifacts").as_uri()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://example:5000")
+    assert resolve_tracking_uri(TrackingConfig(), tmp_path)[0] == "http://example:5000"
+    assert resolve_tracking_uri(TrackingConfig(tracking_uri="sqlite:///x.db"), tmp_path)[0] == "sqlite:///x.db"
+
+
+def test_long_params_are_truncated_safely():
+    safe = truncate_params({"a": "x" * 10_000, "k" * 300: 1})
+    assert len(safe["a"]) == MAX_PARAM_VALUE_LENGTH and safe["a"].endswith("[truncated]")
+    assert all(len(k) <= 250 for k in safe)
+
+
+@pytest.fixture
+def store(tmp_path):
+    return f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+
+def test_run_records_params_metrics_tags_and_artifacts(tmp_path, store):
+    artifact = tmp_path / "out" / "note.txt"
+    artifact.parent.mkdir()
+    artifact.write_text("hello")
+    cfg = TrackingConfig(tracking_uri=store, experiment="unit", tags={"sweep": "sigma"})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no failure warning may be issued
+        tracker = Tracker(cfg, out_dir=tmp_path / "out", run_name="r1")
+        tracker.start({"loss.sigma": "1.2", "train.lr": "0.001"})
+        for step in (1, 2, 3):
+            tracker.log_metrics({"train/total": 1.0 / step, "train/lr": 1e-3}, step)
+        tracker.log_metrics({"val/epe": 0.5}, 3)
+        tracker.log_artifact(artifact)
+        tracker.log_dict({"epe": 0.5}, "metrics.json")
+        tracker.close("FINISHED")
+    assert not tracker.failed and tracker.run_id
+    client = _client(store)
+    run = client.get_run(tracker.run_id)
+    assert run.data.params == {"loss.sigma": "1.2", "train.lr": "0.001"}
+    assert run.data.tags["sweep"] == "sigma" and run.info.run_name == "r1"
+    assert run.info.status == "FINISHED"
+    history = client.get_metric_history(tracker.run_id, "train/total")
+    assert [(m.step, m.value) for m in history] == [(1, 1.0), (2, 0.5), (3, pytest.approx(1 / 3))]
+    assert run.data.metrics["val/epe"] == 0.5
+    names = sorted(a.path for a in client.list_artifacts(tracker.run_id))
+    assert names == ["metrics.json", "note.txt"]
+    experiment = client.get_experiment(run.info.experiment_id)
+    assert experiment.artifact_location == (tmp_path / "mlartifacts").as_uri()
+    state = json.loads((tmp_path / "out" / "tracking.json").read_text())
+    assert state["run_id"] == tracker.run_id
+
+
+def test_attach_to_existing_run_and_nest_under_parent(tmp_path, store):
+    client = _client(store)
+    experiment = client.create_experiment("orchestrated")
+    parent = client.create_run(experiment).info.run_id
+    child = client.create_run(experiment, tags={"mlflow.parentRunId": parent}).info.run_id
+    tracker = Tracker(TrackingConfig(tracking_uri=store, run_id=child, parent_run_id=parent), out_dir=tmp_path)
+    tracker.start({"a": 1})
+    tracker.log_metrics({"m": 2.0}, 1)
+    tracker.close("FINISHED")
+    assert tracker.run_id == child and not tracker.failed
+    run = client.get_run(child)
+    assert run.data.params == {"a": "1"} and run.data.metrics == {"m": 2.0}
+    assert run.data.tags["mlflow.parentRunId"] == parent
+
+    # A new run nested under the parent.
+    nested = Tracker(
+        TrackingConfig(tracking_uri=store, experiment="orchestrated", parent_run_id=parent),
+        out_dir=tmp_path / "n",
+        run_name="child2",
+    )
+    nested.start({})
+    nested.close()
+    assert client.get_run(nested.run_id).data.tags["mlflow.parentRunId"] == parent
+
+
+def test_resumed_run_continues_the_recorded_run(tmp_path, store):
+    cfg = TrackingConfig(tracking_uri=store)
+    first = Tracker(cfg, out_dir=tmp_path)
+    first.start({"p": 1})
+    first.close("KILLED")
+    second = Tracker(cfg, out_dir=tmp_path, resume=True)
+    second.start({"p": 1})
+    second.close()
+    assert second.run_id == first.run_id and not second.failed
+    fresh = Tracker(cfg, out_dir=tmp_path, resume=False)
+    fresh.start({"p": 1})
+    fresh.close()
+    assert fresh.run_id != first.run_id
+
+
+def test_unreachable_server_warns_once_and_goes_on(tmp_path):
+    tracker = Tracker(TrackingConfig(tracking_uri="http://127.0.0.1:9"), out_dir=tmp_path, flush_timeout_s=20)
+    with pytest.warns(RuntimeWarning, match="MLflow tracking disabled") as record:
+        tracker.start({"a": 1})
+        for step in range(5):
+            tracker.log_metrics({"loss": 1.0}, step)  # returns at once, never raises
+        tracker.close("FINISHED")
+    assert tracker.failed and "127.0.0.1:9" in str(record[0].message)
+    assert sum("MLflow tracking disabled" in str(w.message) for w in record) == 1
+
+
+def test_disabled_tracker_is_a_no_op(tmp_path):
+    tracker = Tracker(dataclasses.replace(TrackingConfig(), enabled=False), out_dir=tmp_path)
+    tracker.start({"a": 1})
+    tracker.log_metrics({"m": 1.0}, 1)
+    tracker.close()
+    assert tracker.run_id is None and not (tmp_path / "tracking.json").exists()
