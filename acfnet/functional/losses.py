@@ -50,44 +50,48 @@ def _band_loss_and_grads(
     ``[B, h, W]``. Returns the per-pixel loss ``[B, h, W]``, ``∂/∂cost`` ``[B, D, h, W]`` and ``∂/∂σ``
     ``[B, h, W]`` of that per-pixel loss.
 
-    The label peak sits at ``k = clamp(round(d_gt))``; with ``e_d = exp(l_d − l_k)`` (``l_d = −|d − d_gt|/σ``)
-    and ``R = Σ_{d≠k} e_d`` we get ``P_d = e_d / (1 + R)``, ``P_k = 1 / (1 + R)`` and ``1 − P_k = R / (1 + R)``
-    without cancellation. With ``w = (1 − P)^(−α)``, ``A = w·P``, ``S = Σ_d A_d``, ``t_d = |d − d_gt| / σ²`` and
-    ``g_d = −log P̂_d · A_d · (1 + α P_d / (1 − P_d))``:
-    ``∂L/∂c_d = A_d − P̂_d · S`` and ``∂L/∂σ = Σ_d g_d t_d − (Σ_d g_d)(Σ_d P_d t_d)``.
+    Labels: the peak sits at ``k = clamp(round(d_gt))``; with ``e_d = exp((|k − d_gt| − |d − d_gt|)/σ)`` and
+    ``R = Σ_{d≠k} e_d``: ``P_d = e_d / (1 + R)``, ``P_k = 1 / (1 + R)`` and ``1 − P_k = R / (1 + R)`` without
+    cancellation. With ``w = (1 − P)^(−α)``, ``A = w·P``, ``S = Σ_d A_d``, ``P̂ = softmax(−c)``,
+    ``m = min_d c``, ``Z = Σ_d exp(m − c_d)`` (so ``−log P̂_d = c_d − m + log Z``):
+
+    * loss ``= Σ_d A_d c_d + S (log Z − m)``
+    * ``∂/∂c_d = A_d − P̂_d S``
+    * ``∂/∂σ = (Σ_d g_d δ_d − (Σ_d g_d)(Σ_d P_d δ_d)) / σ²`` with ``δ_d = |d − d_gt|`` and
+      ``g_d = −log P̂_d · u_d``, ``u_d = A_d (1 + α P_d / (1 − P_d))``.
+
+    Reductions are written so that ``−log P̂`` is never materialised (fewer passes over the band).
     """
     max_disp = cost.shape[1]
     d = disparity_candidates(max_disp, cost.device, cost.dtype)
     dist = (d - gt.unsqueeze(1)).abs_()
     k = gt.round().clamp_(0, max_disp - 1).long().unsqueeze(1)
-    sig = sigma.unsqueeze(1)
-    # log e_d = l_d − l_k = (|k − d_gt| − |d − d_gt|) / σ
-    log_e = (dist.gather(1, k) - dist).div_(sig)
-    prob = log_e.exp()
+    inv_sigma = sigma.reciprocal().unsqueeze(1)
+    prob = (dist.gather(1, k) - dist).mul_(inv_sigma).exp_()
     prob.scatter_(1, k, 0.0)
     rest = prob.sum(1, keepdim=True)  # R
-    log_norm = torch.log1p(rest)  # log(1 + R)
-    prob.div_(1.0 + rest)
-    prob.scatter_(1, k, torch.exp(-log_norm))
-    log_one_minus = prob.neg().log1p_()
-    log_one_minus.scatter_(1, k, torch.log(rest) - log_norm)
-    target = log_one_minus.mul(-alpha).exp_().mul_(prob) if alpha != 0 else prob.clone()  # A = w·P
-    neg_log_pred = cost - cost.amin(1, keepdim=True)  # c − min c ≥ 0
-    pred = neg_log_pred.neg().exp_()  # unnormalised P̂
-    norm = pred.sum(1, keepdim=True)
-    neg_log_pred.add_(torch.log(norm))  # −log P̂
-    per_pixel = (target * neg_log_pred).sum(1)
+    inv_norm = (1.0 + rest).reciprocal_()
+    prob.mul_(inv_norm)
+    prob.scatter_(1, k, inv_norm)
+    one_minus = torch.rsub(prob, 1.0)
+    one_minus.scatter_(1, k, rest * inv_norm)
+    target = one_minus.pow(-alpha).mul_(prob) if alpha != 0 else prob.clone()  # A = w·P
+    c_min = cost.amin(1, keepdim=True)
+    pred = torch.sub(c_min, cost).exp_()  # Z · P̂
+    z = pred.sum(1, keepdim=True)
+    log_z_minus_m = torch.log(z).sub_(c_min)  # log Z − m
+    target_sum = target.sum(1, keepdim=True)  # S
+    per_pixel = (target * cost).sum(1, keepdim=True).addcmul_(target_sum, log_z_minus_m).squeeze(1)
     grad_cost = grad_sigma = None
-    if need_cost_grad:
-        target_sum = target.sum(1, keepdim=True)
-        grad_cost = pred.mul_(target_sum / norm).neg_().add_(target)  # A − P̂·S, in pred's buffer
     if need_sigma_grad:
-        # P/(1 − P) = exp(log P − log(1 − P)) with log P = log e − log(1 + R) (log P_k = −log(1 + R)).
-        log_e.scatter_(1, k, 0.0)
-        ratio = log_e.sub_(log_norm).sub_(log_one_minus).exp_()
-        g = ratio.mul_(alpha).add_(1.0).mul_(target).mul_(neg_log_pred)
-        t = dist.div_(sig * sig)
-        grad_sigma = ((g * t).sum(1) - g.sum(1) * (prob * t).sum(1))
+        u = torch.addcdiv(target, target * prob, one_minus, value=alpha) if alpha != 0 else target
+        u_dist = u * dist
+        sum_g = (u * cost).sum(1, keepdim=True).addcmul_(u.sum(1, keepdim=True), log_z_minus_m)
+        sum_g_dist = (u_dist * cost).sum(1, keepdim=True).addcmul_(u_dist.sum(1, keepdim=True), log_z_minus_m)
+        sum_p_dist = (prob * dist).sum(1, keepdim=True)
+        grad_sigma = ((sum_g_dist - sum_g * sum_p_dist) * inv_sigma * inv_sigma).squeeze(1)
+    if need_cost_grad:
+        grad_cost = torch.addcmul(target, pred, target_sum / z, value=-1.0)  # A − P̂·S
     return per_pixel, grad_cost, grad_sigma
 
 
