@@ -287,6 +287,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--train-path", choices=("eager", "plain"), default="eager",
                         help="training step via forward_train_loss (eager, default) or loss(model(...))")
     parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
+    parser.add_argument("--memory-format", choices=["channels_last", "contiguous"], default="channels_last",
+                        help="3D weights/activations layout for every variant (default channels_last: faster on CPU "
+                             "in fp32 and bf16)")
     parser.add_argument("--timeout", type=float, default=None, help="seconds per case subprocess")
     parser.add_argument("--json", type=Path, default=None, help="write all results to this JSON file")
     return parser
@@ -305,6 +308,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     repeat = args.repeat if args.repeat is not None else (2 if args.quick else 5)
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else 2)
     model_values: dict[str, Any] = dict(QUICK_MODEL) if args.quick else {}
+    model_values["channels_last"] = args.memory_format == "channels_last"
     default_cases = QUICK_CASES if args.quick else "*:*:*"
     cases = args.cases if args.cases is not None else _parse_cases(default_cases)
     results = []
@@ -326,7 +330,8 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     ratios = summarise(results)
     print(_format_table(results, ratios, cost_volume))
     if args.json is not None:
-        payload = {"device": args.device, "quick": args.quick, "sizes": sizes, "repeat": repeat, "warmup": warmup,
+        payload = {"device": args.device, "quick": args.quick, "memory_format": args.memory_format,
+                   "sizes": sizes, "repeat": repeat, "warmup": warmup,
                    "cases": results, "ratios": ratios, "cost_volume": cost_volume,
                    "host": {"cpu_count": os.cpu_count(), "python": sys.version.split()[0]}}
         args.json.parent.mkdir(parents=True, exist_ok=True)

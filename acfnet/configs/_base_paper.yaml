@@ -5,6 +5,7 @@
 model:
   backbone: psmnet
   max_disp: 192
+  channels_last: true    # channels_last_3d: faster 3D convs on CPU (AVX-512/AMX) and with cuDNN; same results
 loss:
   sigma: 1.2
   s: 1.0
