@@ -86,6 +86,11 @@ class TrainConfig:
     converted to steps with the number of steps per epoch; at each milestone the lr is multiplied by
     ``lr_gamma`` (KITTI fine-tuning: milestones (100, 300), gamma 1/3). ``checkpoint_every`` /
     ``eval_every`` are in steps; 0 means "only at the end of training".
+
+    ``freeze_bn``: every BatchNorm layer stays in eval mode while training (normalises with its running
+    statistics, which are not updated; its affine weight and bias still train). Useful for fine-tuning with
+    tiny per-process batches and for checking that DDP over N ranks × batch b equals one process × batch N·b
+    (with batch statistics per rank, no such equality holds).
     """
 
     epochs: int | None = None
@@ -113,6 +118,7 @@ class TrainConfig:
     init_strict: bool = True
     memory_efficient: bool = True
     progress: bool = True
+    freeze_bn: bool = False
 
     def validate(self) -> None:
         """Raise ConfigError (key relative to ``train``) for an out-of-range or inconsistent value."""

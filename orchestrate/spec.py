@@ -18,13 +18,16 @@ A sweep file is YAML (``yaml.safe_load``)::
     storage: ../runs/sigma                       # default: runs/<name> next to this file
     mlflow: {tracking_uri: ..., experiment: ...} # default sqlite:///<storage>/mlflow.db, acfnet-<name>
     smoke:                                       # applied by --smoke (same code path, tiny budget)
-      base: synthetic_acfnet_uniform.yaml        # optional: another base (tiny model on synthetic data)
+      base: smoke.yaml                           # optional: another base; the shipped acfnet/configs/smoke.yaml
+                                                 # holds the shared smoke budget (tiny model, synthetic data)
       overrides: {data.dataset: synthetic, ...}
       grid: {loss.sigma: [0.8, 1.2, 1.5, 2.0]}  # replaces these grid axes' values
       seeds: [0]
       resources: {cpu: 1}
       retries: 1
       storage: ...                               # default: <storage>-smoke
+      checkpoint: {every: 100}                   # default: the sweep's; with a smoke base, 'every' is the
+                                                 # base's train.checkpoint_every (its budget, not the real one)
 
 Every relative path (``base``, ``storage``, a relative ``sqlite:///`` URI, override values of path-like
 keys such as ``data.root``) is resolved against the sweep file's folder and made absolute here, before any
@@ -490,7 +493,12 @@ def load_sweep(path: str | Path, *, smoke: bool = False) -> SweepSpec:
         seeds = smoke_seeds or seeds
         resources = smoke_resources or resources
         retries = retries if smoke_retries is None else smoke_retries
-        checkpoint = smoke_checkpoint or checkpoint
+        if smoke_checkpoint is not None:
+            checkpoint = smoke_checkpoint
+        elif "base" in smoke_raw:
+            # checkpoint.every is in steps of the real budget: a smoke base brings its own budget and its own
+            # train.checkpoint_every (e.g. 100 of 400 steps), which 'every: 5000' would silently switch off.
+            checkpoint = CheckpointPolicy(keep=checkpoint.keep, every=None)
         storage = smoke_storage
         mlflow_map = _expect_mapping(mlflow_raw, "mlflow", source)
         # A smoke run never writes into the real sweep's store: only a server URI is shared (new experiment).

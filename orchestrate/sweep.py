@@ -167,22 +167,43 @@ def _max_concurrent(spec: SweepSpec, cluster: Mapping[str, float], n_trials: int
     return max(1, min(limits))
 
 
+def trial_worker_env() -> dict[str, str]:
+    """Environment of the trial processes: ``OMP_WAIT_POLICY=PASSIVE`` (unless set here already), so that
+    OpenMP threads of trials sharing cores sleep instead of spinning against each other (measured: 20 tiny
+    steps 3.4 s on 1 thread, 106 s on 2 spinning threads on 2 busy cores). The torch thread count of a trial
+    is ``train.num_threads`` (= its ``resources.cpu``), set by the trainer."""
+    return {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+
+
 def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None, verbose: bool) -> bool:
-    """Connect to a cluster or start a local Ray; returns True if this call started it (and must stop it)."""
+    """Connect to a cluster or start a local Ray; returns True if this call started it (and must stop it).
+
+    Trial processes get :func:`trial_worker_env`: on a cluster through the job's ``runtime_env``; on a local Ray
+    through the environment the raylet is started with (no runtime env, so pre-started workers stay usable)."""
     import ray
 
     if ray.is_initialized():
         return False
     address = address or os.environ.get("RAY_ADDRESS") or None
+    env = trial_worker_env()
     if address:
-        ray.init(address=address, log_to_driver=verbose)
-    else:
-        # address="local": always a new local instance, never a cluster someone else started on this machine.
-        kwargs: dict[str, Any] = {"address": "local", "num_cpus": num_cpus or os.cpu_count() or 1,
-                                  "include_dashboard": False, "log_to_driver": verbose}
-        if num_gpus is not None:
-            kwargs["num_gpus"] = num_gpus
+        ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env})
+        return True
+    # address="local": always a new local instance, never a cluster someone else started on this machine.
+    kwargs: dict[str, Any] = {"address": "local", "num_cpus": num_cpus or os.cpu_count() or 1,
+                              "include_dashboard": False, "log_to_driver": verbose}
+    if num_gpus is not None:
+        kwargs["num_gpus"] = num_gpus
+    saved = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)
+    try:
         ray.init(**kwargs)
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
     return True
 
 

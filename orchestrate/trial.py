@@ -188,8 +188,25 @@ def _tune_report(metrics: dict[str, float], checkpoint_path: str | None) -> None
 
 
 def _record_interval(out_dir: Path, start: float, end: float) -> None:
-    _append_jsonl(out_dir / INTERVALS_FILE, {"start": start, "end": end, "pid": os.getpid(),
-                                             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES")})
+    import sys
+
+    torch = sys.modules.get("torch")
+    _append_jsonl(out_dir / INTERVALS_FILE, {
+        "start": start, "end": end, "pid": os.getpid(), "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
+        "torch_threads": torch.get_num_threads() if torch is not None else None,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+    })
+
+
+def _passive_openmp() -> None:
+    """``OMP_WAIT_POLICY=PASSIVE`` for this trial process if nobody chose a policy: OpenMP reads it when torch
+    loads, so it only helps before the first ``import torch`` (the driver also passes it through Ray's
+    environment, :func:`orchestrate.sweep.trial_worker_env`). Spinning OpenMP threads of trials sharing cores
+    slow each other down many times over."""
+    import sys
+
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def _result_fields(result: Any) -> dict[str, Any]:
@@ -224,6 +241,7 @@ def _finish(payload: Mapping[str, Any], events: TrialEvents, result: Any, starte
 
 def run_trial(config: dict[str, Any]) -> None:
     """Ray Tune function trainable (``config["trial"]`` is the payload)."""
+    _passive_openmp()
     payload = config["trial"]
     out_dir = Path(payload["out_dir"])
     out_dir.mkdir(parents=True, exist_ok=True)

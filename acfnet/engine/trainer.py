@@ -21,7 +21,8 @@ so it never perturbs training. A checkpoint holds model, optimizer, scheduler, G
 uninterrupted run (tested on CPU, bitwise).
 
 **Distributed.** When ``torch.distributed`` is initialised (the orchestrator's Ray Train / DDP workers), the
-model is wrapped in ``DistributedDataParallel`` (BatchNorm → SyncBatchNorm on CUDA; gloo works on CPU), each
+model is wrapped in ``DistributedDataParallel`` (BatchNorm → SyncBatchNorm on CUDA unless ``train.freeze_bn``
+keeps BatchNorm in eval mode; gloo works on CPU), each
 rank reads its shard of the same seeded permutation, and only rank 0 evaluates, writes checkpoints, tracks to
 MLflow and calls the callbacks. ``train.batch_size`` is per process: the global batch is
 ``batch_size × world_size`` (the paper: batch 3 = 1 per GPU × 3 GPUs).
@@ -435,7 +436,7 @@ class Trainer:
             return self.forward_model
         from torch.nn.parallel import DistributedDataParallel
 
-        if self.device.type == "cuda":
+        if self.device.type == "cuda" and not self.tcfg.freeze_bn:  # frozen BN has no batch statistics to sync
             self.raw_model = nn.SyncBatchNorm.convert_sync_batchnorm(self.raw_model)
             wrapped = DistributedDataParallel(
                 self.raw_model, device_ids=[self.device.index], output_device=self.device.index
@@ -443,6 +444,17 @@ class Trainer:
         else:
             wrapped = DistributedDataParallel(self.raw_model)
         return torch.compile(wrapped) if self.compiled else wrapped
+
+    def _set_train_mode(self) -> None:
+        """``model.train()``; with ``train.freeze_bn`` every BatchNorm layer is then put back in eval mode
+        (running statistics used and not updated, affine parameters still trained). Called at the start of
+        the loop and after every evaluation, which switches the whole model to eval and back."""
+        self.raw_model.train()
+        self.model.train()
+        if self.tcfg.freeze_bn:
+            for module in self.raw_model.modules():
+                if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                    module.eval()
 
     def _barrier(self) -> None:
         if self.runtime.distributed:
@@ -573,7 +585,7 @@ class Trainer:
                 metrics = _scalar_metrics(self.evaluate_fn(self.raw_model, self.step, folder, final))
             finally:
                 restore_rng_state(rng)
-                self.raw_model.train()
+                self._set_train_mode()
             self.last_metrics = metrics
             self.last_eval_step = self.step
             self._append_log({"kind": "eval", "step": self.step, **metrics})
@@ -710,8 +722,7 @@ class Trainer:
         global_batch = self.tcfg.batch_size * self.runtime.world_size
         stopped = False
         speed: float | None = None
-        self.raw_model.train()
-        self.model.train()
+        self._set_train_mode()
         try:
             while self.step < self.total_steps and not stopped:
                 if self.batch_in_epoch >= self.steps_per_epoch:

@@ -168,7 +168,29 @@ def test_shipped_sweeps_validate_every_trial(path, capsys):
     n = len(expand_trials(spec))
     assert f"{n} trials" in out and out.count("train.seed=") == n
     assert spec.metric.name == "val/epe" and spec.metric.mode == "min"
-    assert "data.dataset=synthetic" in out and spec.storage.name.endswith("-smoke")
+    assert spec.storage.name.endswith("-smoke") and spec.base.name == "smoke.yaml" and "smoke.yaml" in out
+    from orchestrate.spec import resolve_trial_configs
+
+    for item in resolve_trial_configs(spec, expand_trials(spec), check_data=False):
+        flat = item.flat  # the shared smoke budget (acfnet/configs/smoke.yaml), not the real sweep's
+        assert flat["data.dataset"] == "synthetic" and flat["train.device"] == "cpu", item.plan.trial_id
+        assert flat["train.num_threads"] == "1" and int(flat["train.max_steps"]) <= 1000
+        assert 0 < int(flat["train.checkpoint_every"]) < int(flat["train.max_steps"])  # not the real 'every'
+        if flat["model.backbone"] == "gcnet":
+            assert flat["model.gcnet_res_blocks"] == "1"  # the tiny GC-Net, not the paper's 8 blocks
+
+
+def test_smoke_base_brings_its_own_checkpoint_interval(tmp_path):
+    (tmp_path / "tiny.yaml").write_text("train: {max_steps: 40, checkpoint_every: 10}\n")
+    path = write_sweep(tmp_path, {**GOOD, "checkpoint": {"keep": 3, "every": 5000},
+                                  "smoke": {"base": "tiny.yaml"}})
+    assert load_sweep(path).checkpoint.every == 5000
+    smoke = load_sweep(path, smoke=True)
+    assert smoke.checkpoint.every is None and smoke.checkpoint.keep == 3
+    assert all("train.checkpoint_every" not in t.overrides for t in expand_trials(smoke))
+    path = write_sweep(tmp_path, {**GOOD, "checkpoint": {"every": 5000},
+                                  "smoke": {"base": "tiny.yaml", "checkpoint": {"every": 20}}})
+    assert {t.overrides["train.checkpoint_every"] for t in expand_trials(load_sweep(path, smoke=True))} == {20}
 
 
 def test_paper_setting_fails_at_once_without_the_dataset(capsys):

@@ -213,6 +213,13 @@ def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session
 
     Needs a trainer switch that keeps BatchNorm in eval mode during training (``train.freeze_bn``); without it
     per-rank batch statistics differ from the global batch's and no equality can hold.
+
+    lr 1e-4, not the paper's 1e-3: RMSprop's first steps are ``lr · g / (sqrt(0.01 g²) + 1e-8)`` ≈ ``10 lr ·
+    sign(g)``, so for the few weights whose gradient is ~1e-7 (cancellation; the largest is ~70) the fp32
+    round-off between a batch-2 and two batch-1 backward passes (2 % of such a gradient, measured; the step-1
+    gradients agree to 1e-6 of their scale) becomes ``~0.04 lr`` in the weight: 4e-5 at lr 1e-3. The
+    difference scales with lr; at 1e-4 it is 4e-6 while every weight still moves by ~1e-3 (checked below), so
+    a sharding, averaging or BatchNorm error (differences of the order of the step) cannot pass.
     """
     from acfnet.config import TrainConfig, load_config
     from acfnet.engine.trainer import train
@@ -221,7 +228,8 @@ def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session
         pytest.skip("acfnet's TrainConfig has no freeze_bn switch yet (BN in eval mode during training)")
     import torch
 
-    fixed = {"train.freeze_bn": True, "train.max_steps": 2, "train.eval_every": 0, "train.checkpoint_every": 2}
+    fixed = {"train.freeze_bn": True, "train.max_steps": 2, "train.eval_every": 0, "train.checkpoint_every": 2,
+             "train.lr": 1e-4}
     path = write_tiny_sweep(tmp_path / "ddp", name="ddp_eq", grid={"loss.sigma": [1.2]},
                             resources={"cpu": 1, "workers": 2}, overrides=fixed)
     spec, resolved = prepare(path)
@@ -235,3 +243,14 @@ def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session
     b = torch.load(result.last_checkpoint, weights_only=False, map_location="cpu")["model"]
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
+
+    from acfnet.engine.trainer import seed_everything
+    from acfnet.models.stereo import build_model
+
+    seed_everything(single.train.seed)  # the initial weights, as train() builds them
+    initial = build_model(single.model, s=single.loss.s, eps=single.loss.eps).state_dict()
+    weights = [k for k, v in initial.items() if k.endswith("weight") and v.dim() > 1]
+    moved = [k for k in weights if float((b[k] - initial[k]).abs().max()) > 1e-4]
+    assert len(moved) == len(weights), sorted(set(weights) - set(moved))[:5]  # the comparison is not vacuous
+    running = [k for k in initial if k.endswith("running_mean")]
+    assert running and all(torch.equal(a[k], initial[k]) and torch.equal(b[k], initial[k]) for k in running)
