@@ -913,12 +913,29 @@ def _prepare(model: nn.Module, cfg: ExperimentConfig, runtime: Runtime) -> nn.Mo
     return prepared
 
 
+def _is_converted_psmnet(payload: Mapping[str, Any]) -> bool:
+    """Whether ``payload`` is the output of :func:`acfnet.models.psmnet_import.convert_psmnet_checkpoint`."""
+    from acfnet.models.psmnet_import import CONVERTED_FORMAT
+
+    return payload.get("format") == CONVERTED_FORMAT and "imported_from" in payload and "model" in payload
+
+
 def load_initial_weights(model: nn.Module, path: str, *, strict: bool = True) -> None:
     """Initialise ``model`` from checkpoint ``path`` (``train.init_checkpoint``): any acfnet checkpoint or a
     converted PSMNet file. ``strict``: every tensor must match (else CheckpointError naming them); not
     strict: tensors of equal name and shape are loaded, the rest keep their initialisation (logged)."""
     source = f"train.init_checkpoint {path}"
-    state = extract_model_state(load_checkpoint(path), source)
+    payload = load_checkpoint(path)
+    if _is_converted_psmnet(payload) and getattr(getattr(model, "cfg", None), "backbone", None) == "psmnet":
+        # PSMNet weights (``python -m acfnet convert-psmnet``) initialise the backbone one to one, whatever the
+        # variant; the upsampling and CENet layers of uniform/adaptive keep their own initialisation.
+        from acfnet.models.psmnet_import import load_psmnet_into
+
+        report = load_psmnet_into(model, payload["model"], source=source)  # type: ignore[arg-type]
+        LOGGER.info("%s: PSMNet backbone loaded (%d tensors, %d negated); %d tensors keep their initialisation",
+                    source, len(report.loaded), len(report.negated), len(report.kept_own_init))
+        return
+    state = extract_model_state(payload, source)
     if strict:
         load_model_state(model, state, source)
         return
