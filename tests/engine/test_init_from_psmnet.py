@@ -19,7 +19,8 @@ def official_file(path: Path) -> dict[str, torch.Tensor]:
     state = {}
     for key, value in baseline.state_dict().items():
         name = key.removeprefix("aggregation.")
-        state[f"module.{name}"] = torch.randn_like(value.float()).to(value.dtype) if value.is_floating_point() else value
+        random = torch.randn_like(value.float()).to(value.dtype)
+        state[f"module.{name}"] = random if value.is_floating_point() else value
     torch.save({"state_dict": state}, path)
     return state
 
