@@ -179,7 +179,20 @@ def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
                 _sync(device)
                 times.append(time.perf_counter() - t0)
         result[f"{name}_s"] = statistics.median(times)
+        # forward + backward (training): the gradient flows back into both feature maps
+        feats = [left.clone().requires_grad_(True), right.clone().requires_grad_(True)]
+        grad = torch.randn(1, 2 * channels, num_disp, height // 4, width // 4, device=device)
+        times = []
+        for i in range(spec["warmup"] + spec["repeat"]):
+            _sync(device)
+            t0 = time.perf_counter()
+            fn(*feats, num_disp).backward(grad)
+            _sync(device)
+            if i >= spec["warmup"]:
+                times.append(time.perf_counter() - t0)
+        result[f"{name}_train_s"] = statistics.median(times)
     result["loop_over_vectorised"] = result["loop_s"] / max(result["vectorised_s"], 1e-12)
+    result["loop_over_vectorised_train"] = result["loop_train_s"] / max(result["vectorised_train_s"], 1e-12)
     return result
 
 
@@ -267,7 +280,10 @@ def _format_table(results: list[dict[str, Any]], ratios: dict[str, Any], cost_vo
         lines.append("")
         lines.append(f"cost volume {cost_volume['shape']} × {cost_volume['num_disp']} candidates: vectorised "
                      f"{cost_volume['vectorised_s'] * 1e3:.2f} ms, loop {cost_volume['loop_s'] * 1e3:.2f} ms "
-                     f"(loop / vectorised = {cost_volume['loop_over_vectorised']:.2f})")
+                     f"(loop / vectorised = {cost_volume['loop_over_vectorised']:.2f}); forward + backward: "
+                     f"vectorised {cost_volume['vectorised_train_s'] * 1e3:.2f} ms, loop "
+                     f"{cost_volume['loop_train_s'] * 1e3:.2f} ms "
+                     f"(loop / vectorised = {cost_volume['loop_over_vectorised_train']:.2f})")
     return "\n".join(lines)
 
 

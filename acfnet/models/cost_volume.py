@@ -5,9 +5,9 @@ column ``x − d``; columns with ``x < d`` (no right pixel) are zero in both hal
 code. Layouts: features ``[B, C, H', W']`` → volume ``[B, 2C, D', H', W']`` with ``D'`` candidates
 (``D/4`` for PSMNet at 1/4 resolution, ``D/2`` for GC-Net at 1/2).
 
-:func:`concat_cost_volume` is vectorised (no Python loop over disparities: one strided window view of the
-zero-padded right features, one broadcast copy of the left ones, one mask). :func:`concat_cost_volume_loop`
-is the official per-disparity loop, kept as the reference for tests and the benchmark.
+:func:`concat_cost_volume` is vectorised (no Python loop over disparities: one gather from the zero-padded
+left and right features). :func:`concat_cost_volume_loop` is the official per-disparity loop, kept as the
+reference for tests and the benchmark.
 """
 
 from __future__ import annotations
@@ -29,24 +29,25 @@ def concat_cost_volume(left: torch.Tensor, right: torch.Tensor, num_disp: int,
     """Vectorised concatenation volume ``[B, 2C, num_disp, H, W]`` from features ``[B, C, H, W]``.
 
     ``volume[:, :C, d, :, x] = left[..., x]`` and ``volume[:, C:, d, :, x] = right[..., x - d]`` for
-    ``x ≥ d``; zero for ``x < d``. Peak extra memory: the output plus one half-volume temporary (the
-    disparity-ordered window copy). ``memory_format`` may be ``torch.channels_last_3d``.
+    ``x ≥ d``; zero for ``x < d``. One ``gather`` along W from the zero-padded ``[left, right]`` features
+    (expanded, not copied, over the candidates) writes the whole volume in one pass, with index
+    ``x`` (left; the zero column where ``x < d``) or ``x − d`` (right; the zero padding where ``x < d``); its
+    backward is one scatter-add into the small feature tensors. ``memory_format`` may be
+    ``torch.channels_last_3d`` (one more pass to change the layout).
     """
     _check(left, right, num_disp)
     batch, channels, height, width = left.shape
-    volume = torch.empty((batch, 2 * channels, num_disp, height, width), dtype=left.dtype, device=left.device,
-                         memory_format=memory_format)
-    # Right half: windows over the right features padded with num_disp-1 zero columns on the left.
-    # windows[..., k, x] = padded[..., k + x] = right[..., x - (num_disp - 1 - k)]  → disparity d = D'-1-k.
-    padded = F.pad(right, (num_disp - 1, 0))
-    windows = padded.unfold(3, width, 1)                  # [B, C, H, D', W]
-    volume[:, channels:] = windows.permute(0, 1, 3, 2, 4).flip(2)
-    # Left half: the same left features for every d, zeroed where x < d.
-    volume[:, :channels] = left.unsqueeze(2)
-    disparities = torch.arange(num_disp, device=left.device).view(num_disp, 1, 1)
-    columns = torch.arange(width, device=left.device).view(1, 1, width)
-    keep = (columns >= disparities).to(left.dtype)        # [D', 1, W]
-    volume[:, :channels] *= keep
+    source = F.pad(torch.cat([left, right], 1), (num_disp - 1, 0))  # [B, 2C, H, D' − 1 + W], zeros first
+    disparities = torch.arange(num_disp, device=left.device).view(num_disp, 1)
+    columns = torch.arange(width, device=left.device).view(1, width)
+    left_index = torch.where(columns >= disparities, columns + num_disp - 1, 0)  # [D', W]
+    right_index = columns - disparities + num_disp - 1
+    index = torch.stack([left_index, right_index]).repeat_interleave(channels, 0)  # [2C, D', W]
+    index = index.view(1, 2 * channels, num_disp, 1, width).expand(batch, -1, -1, height, -1)
+    expanded = source.unsqueeze(2).expand(-1, -1, num_disp, -1, -1)
+    volume = torch.gather(expanded, 4, index)
+    if memory_format != torch.contiguous_format:
+        volume = volume.contiguous(memory_format=memory_format)
     return volume
 
 
