@@ -19,12 +19,11 @@ MLflow is imported inside the functions (``orchestrate.spec`` and ``--dry-run`` 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from acfnet.atomic import atomic_write_json as _atomic_json
 from orchestrate.spec import SweepSpec
 
 TAG_ROLE = "orchestrate.role"
@@ -39,18 +38,8 @@ MAX_TAG_CHARS = 5000
 
 
 def atomic_write_json(path: Path, data: Any) -> None:
-    """Write JSON to ``path`` atomically (temp file in the same folder, fsync, rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            json.dump(data, handle, indent=2, sort_keys=True, default=str)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write JSON to ``path`` atomically (see :mod:`acfnet.atomic`)."""
+    _atomic_json(path, data, indent=2, sort_keys=True, default=str)
 
 
 def read_json(path: Path, default: Any) -> Any:

@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from acfnet.atomic import atomic_write_bytes as _atomic_write_bytes
 from acfnet.errors import DataError
 
 __all__ = [
@@ -70,23 +70,6 @@ def _read_bytes(path: str | os.PathLike[str], what: str) -> bytes:
     if not data:
         raise DataError(f"{what} {path} is empty (0 bytes); re-download or regenerate it")
     return data
-
-
-def _atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _encode_png(array: np.ndarray, path: Path) -> bytes:

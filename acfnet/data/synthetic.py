@@ -49,7 +49,8 @@ from typing import Any
 
 import numpy as np
 
-from acfnet.data.io import _atomic_write_bytes, write_image, write_kitti_disparity, write_pfm
+from acfnet.atomic import atomic_write_bytes as _atomic_write_bytes
+from acfnet.data.io import write_image, write_kitti_disparity, write_pfm
 from acfnet.data.sample import StereoDataset, StereoSample
 from acfnet.errors import DataError
 

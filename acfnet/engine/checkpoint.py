@@ -31,7 +31,6 @@ import os
 import pickle
 import random
 import re
-import tempfile
 import warnings
 import zipfile
 from collections.abc import Mapping
@@ -41,6 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from acfnet.atomic import atomic_write_bytes
 from acfnet.errors import CheckpointError
 
 CHECKPOINT_FORMAT = "acfnet-checkpoint"
@@ -54,37 +54,6 @@ _WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 # ----------------------------------------------------------------------------------------------------------
 # Atomic file I/O with a SHA-256 sidecar
 # ----------------------------------------------------------------------------------------------------------
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically: temp file in the same folder, fsync, rename, fsync folder."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(target.parent)
-    return target
-
-
 def sidecar_path(path: str | os.PathLike[str]) -> Path:
     """The ``.sha256`` file that belongs to checkpoint ``path``."""
     return Path(f"{os.fspath(path)}{SIDECAR_SUFFIX}")

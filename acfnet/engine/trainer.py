@@ -47,7 +47,8 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from acfnet.config import ExperimentConfig, TrainConfig, atomic_write_text, dump_yaml, flatten, to_dict
+from acfnet.atomic import atomic_write_text
+from acfnet.config import ExperimentConfig, TrainConfig, dump_yaml, flatten, to_dict
 from acfnet.engine.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,

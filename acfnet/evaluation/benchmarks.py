@@ -44,7 +44,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +52,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from acfnet.atomic import atomic_write_text
 from acfnet.evaluation.pixel_stats import absolute_error, region_statistics
 from acfnet.evaluation.sparsification import (
     DEFAULT_MAX_PIXELS,
@@ -564,20 +564,8 @@ def _json_ready(value: object) -> object:
 
 
 def write_text_atomic(text: str, path: str | os.PathLike[str]) -> Path:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, target)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return target
+    """Write ``text`` to ``path`` atomically (see :mod:`acfnet.atomic`)."""
+    return atomic_write_text(path, text)
 
 
 def write_json(results: Mapping[str, object], path: str | os.PathLike[str]) -> Path:
