@@ -24,6 +24,7 @@ import torch
 
 import acfnet.functional as AF
 from acfnet.errors import ConfigError
+from acfnet.functional.fused_loss import fused_output_loss
 from acfnet.models.config import ModelConfig
 
 
@@ -98,6 +99,10 @@ class AcfLoss:
     (unweighted Eq. 7) and ``total``. ``D`` is the cost's channel count (the model's ``max_disp``).
     """
 
+    #: an output given without ``disp`` gets its soft argmin from the loss (``StereoModel.forward_train_loss``
+    #: then skips the model's own disparity head).
+    computes_disparity = True
+
     def __init__(self, loss_cfg: LossConfig, model_cfg: ModelConfig) -> None:
         loss_cfg.validate(max_disp=model_cfg.max_disp)
         model_cfg.validate()
@@ -116,7 +121,13 @@ class AcfLoss:
 
     def output_loss(self, output: dict[str, torch.Tensor], disp_gt: torch.Tensor, level: int,
                     mask: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``level_weights[level] ·`` Eq. 7 for one output, and its detached terms (``level{level}/…``)."""
+        """``level_weights[level] ·`` Eq. 7 for one output, and its detached terms (``level{level}/…``).
+
+        With a ``disp`` in ``output`` the terms are composed from it (:func:`acfnet.functional.output_loss`).
+        Without one the disparity is the soft argmin of ``cost``, and :func:`acfnet.functional.fused_output_loss`
+        computes it together with the loss in one pass over the volume (same values and gradients); it is
+        stored, detached, as ``output["disp"]``. :meth:`StereoModel.forward_train_loss` takes that path.
+        """
         if not 0 <= level < self.num_levels:
             raise ValueError(f"AcfLoss: level {level} out of range for {self.num_levels} outputs")
         cost = output["cost"]
@@ -124,13 +135,17 @@ class AcfLoss:
             raise ValueError(f"AcfLoss: the cost has {cost.shape[1]} disparity candidates, the model config "
                              f"says max_disp={self.max_disp}")
         cfg = self.cfg
-        terms = AF.output_loss(
-            cost, disp_gt, variant=self.variant, alpha=cfg.alpha, sigma=cfg.sigma, s=cfg.s, eps=cfg.eps,
-            lambda_reg=cfg.lambda_reg, lambda_conf=cfg.lambda_conf,
-            confidence_logit=output.get("confidence_logit"), disp=output.get("disp"), mask=mask,
-        )
+        hyper = dict(variant=self.variant, alpha=cfg.alpha, sigma=cfg.sigma, s=cfg.s, eps=cfg.eps,
+                     lambda_reg=cfg.lambda_reg, lambda_conf=cfg.lambda_conf,
+                     confidence_logit=output.get("confidence_logit"), mask=mask)
+        if "disp" in output:  # the output's own disparity (any head): the composed Eq. 7
+            terms = AF.output_loss(cost, disp_gt, disp=output["disp"], **hyper)  # type: ignore[arg-type]
+            weighted = self.weights[level] * terms["total"]
+        else:  # disparity = soft argmin of the cost: one fused pass computes it with the loss
+            weighted, terms, output["disp"] = fused_output_loss(
+                cost, disp_gt, weight=self.weights[level], **hyper)  # type: ignore[arg-type]
         named = {f"level{level}/{key}": value.detach() for key, value in terms.items()}
-        return self.weights[level] * terms["total"], named
+        return weighted, named
 
     def __call__(self, outputs: Sequence[dict[str, torch.Tensor]], disp_gt: torch.Tensor,
                  mask: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

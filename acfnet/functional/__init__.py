@@ -5,6 +5,7 @@ Layouts: cost ``[B, D, H, W]``; disparity / confidence / σ ``[B, H, W]``.
 """
 
 from acfnet.functional.disparity import soft_argmin, valid_mask
+from acfnet.functional.fused_loss import fused_output_loss
 from acfnet.functional.hyper import max_focal_weight, validate_loss_hyperparameters
 from acfnet.functional.labels import adaptive_sigma, unimodal_labels
 from acfnet.functional.losses import (
@@ -23,6 +24,7 @@ __all__ = [
     "confidence_loss",
     "d1_rate",
     "epe",
+    "fused_output_loss",
     "max_focal_weight",
     "multi_level_loss",
     "output_loss",

@@ -15,6 +15,7 @@ The stereo focal loss (Eq. 6) has two implementations with the same value and gr
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -24,8 +25,9 @@ from acfnet.functional._precision import compute_dtype, no_autocast, upcast
 from acfnet.functional.disparity import disparity_candidates, soft_argmin, valid_mask
 from acfnet.functional.labels import adaptive_sigma, unimodal_labels
 
-#: elements of one band of the fused focal loss (B × D × rows × W); ~4 MB in float32.
-DEFAULT_BAND_ELEMENTS = 1 << 20
+#: elements of one band of the banded losses (B × D × rows × W); ~1 MB in float32 (the fastest of 2^15 … 2^20
+#: measured on the dev CPU).
+DEFAULT_BAND_ELEMENTS = 1 << 18
 
 
 def _sigma_map(sigma: float | torch.Tensor, like: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -34,6 +36,87 @@ def _sigma_map(sigma: float | torch.Tensor, like: torch.Tensor, dtype: torch.dty
         sigma = torch.tensor(float(sigma), device=like.device, dtype=dtype)
     sigma = upcast(sigma, dtype)
     return sigma.expand_as(like) if sigma.shape != like.shape else sigma
+
+
+#: Floor of the exponent of every ``exp`` in the band math, per compute dtype. Arguments below it are raised to
+#: it: on x86, ``exp`` of an argument whose result is subnormal (below ``e^-87`` in float32) is ~100× slower
+#: than a normal ``exp``, and products of subnormals ~15× slower than normal products (measured on the dev
+#: CPU: 20 ms against 0.2 ms per 10⁶ values). Labels and softmax terms below the floor are at most
+#: ``D·e^-40 ≈ 8e-16`` of their sums in float32, i.e. far below float32 resolution (``2^-23 ≈ 1.2e-7``), so
+#: no value changes; ``e^-40`` keeps products of two such terms normal. float64 keeps its subnormals out at
+#: ``e^-600`` (``≈ 1e-261``).
+EXP_FLOOR = {torch.float32: -40.0, torch.float64: -600.0}
+
+
+def exp_floor(dtype: torch.dtype) -> float:
+    """The exponent floor of :data:`EXP_FLOOR` for a compute dtype (float32's for anything but float64)."""
+    return EXP_FLOOR.get(dtype, EXP_FLOOR[torch.float32])
+
+
+class BandLabels(NamedTuple):
+    """The unimodal labels (Eq. 4) of one band and the focal weights (Eq. 6), all ``[B, D, h, W]``.
+
+    ``prob`` = ``P``; ``one_minus`` = ``1 − P`` without cancellation; ``target`` = ``A = (1 − P)^(−α)·P``;
+    ``dist`` = ``|d − d_gt|``; ``inv_sigma`` ``[B, 1, h, W]``.
+    """
+
+    prob: torch.Tensor
+    one_minus: torch.Tensor
+    target: torch.Tensor
+    dist: torch.Tensor
+    inv_sigma: torch.Tensor
+
+
+def band_labels(gt: torch.Tensor, sigma: torch.Tensor, max_disp: int, alpha: float) -> BandLabels:
+    """Eq. 4 and the focal weights on one band: ``gt`` (made safe) and ``sigma`` ``[B, h, W]``.
+
+    The peak sits at ``k = clamp(round(d_gt))``; with ``e_d = exp((|k − d_gt| − |d − d_gt|)/σ)`` and
+    ``R = Σ_{d≠k} e_d``: ``P_d = e_d / (1 + R)``, ``P_k = 1 / (1 + R)`` and ``1 − P_k = R / (1 + R)``.
+    """
+    d = disparity_candidates(max_disp, gt.device, gt.dtype)
+    dist = (d - gt.unsqueeze(1)).abs_()
+    k = gt.round().clamp_(0, max_disp - 1).long().unsqueeze(1)
+    inv_sigma = sigma.reciprocal().unsqueeze(1)
+    prob = (dist.gather(1, k) - dist).mul_(inv_sigma).clamp_min_(exp_floor(gt.dtype)).exp_()
+    prob.scatter_(1, k, 0.0)
+    rest = prob.sum(1, keepdim=True)  # R
+    inv_norm = (1.0 + rest).reciprocal_()
+    prob.mul_(inv_norm)
+    prob.scatter_(1, k, inv_norm)
+    one_minus = torch.rsub(prob, 1.0)
+    one_minus.scatter_(1, k, rest * inv_norm)
+    target = one_minus.pow(-alpha).mul_(prob) if alpha != 0 else prob.clone()  # A = w·P
+    return BandLabels(prob, one_minus, target, dist, inv_sigma)
+
+
+class BandSoftmax(NamedTuple):
+    """``P̂ = softmax_d(−c)`` of one band, unnormalised: ``exp_m_c = exp(m − c)`` ``[B, D, h, W]`` with
+    ``m = min_d c``; ``z = Σ_d exp(m − c_d)`` and ``log_z_minus_m = log Z − m`` ``[B, 1, h, W]`` (so that
+    ``−log P̂_d = c_d + log Z − m``)."""
+
+    exp_m_c: torch.Tensor
+    z: torch.Tensor
+    log_z_minus_m: torch.Tensor
+
+
+def band_softmax(cost: torch.Tensor) -> BandSoftmax:
+    """The soft-argmin distribution of a band ``[B, D, h, W]`` (compute dtype) without normalising it."""
+    c_min = cost.amin(1, keepdim=True)
+    exp_m_c = torch.sub(c_min, cost).clamp_min_(exp_floor(cost.dtype)).exp_()
+    z = exp_m_c.sum(1, keepdim=True)
+    return BandSoftmax(exp_m_c, z, torch.log(z).sub_(c_min))
+
+
+def focal_sigma_grad(labels: BandLabels, soft: BandSoftmax, cost: torch.Tensor, alpha: float) -> torch.Tensor:
+    """``∂/∂σ`` ``[B, h, W]`` of the per-pixel Eq. 6 on a band (see :func:`_band_loss_and_grads`)."""
+    target, prob, dist = labels.target, labels.prob, labels.dist
+    u = torch.addcdiv(target, target * prob, labels.one_minus, value=alpha) if alpha != 0 else target
+    u_dist = u * dist
+    lzm = soft.log_z_minus_m
+    sum_g = (u * cost).sum(1, keepdim=True).addcmul_(u.sum(1, keepdim=True), lzm)
+    sum_g_dist = (u_dist * cost).sum(1, keepdim=True).addcmul_(u_dist.sum(1, keepdim=True), lzm)
+    sum_p_dist = (prob * dist).sum(1, keepdim=True)
+    return ((sum_g_dist - sum_g * sum_p_dist) * labels.inv_sigma * labels.inv_sigma).squeeze(1)
 
 
 def _band_loss_and_grads(
@@ -50,10 +133,8 @@ def _band_loss_and_grads(
     ``[B, h, W]``. Returns the per-pixel loss ``[B, h, W]``, ``∂/∂cost`` ``[B, D, h, W]`` and ``∂/∂σ``
     ``[B, h, W]`` of that per-pixel loss.
 
-    Labels: the peak sits at ``k = clamp(round(d_gt))``; with ``e_d = exp((|k − d_gt| − |d − d_gt|)/σ)`` and
-    ``R = Σ_{d≠k} e_d``: ``P_d = e_d / (1 + R)``, ``P_k = 1 / (1 + R)`` and ``1 − P_k = R / (1 + R)`` without
-    cancellation. With ``w = (1 − P)^(−α)``, ``A = w·P``, ``S = Σ_d A_d``, ``P̂ = softmax(−c)``,
-    ``m = min_d c``, ``Z = Σ_d exp(m − c_d)`` (so ``−log P̂_d = c_d − m + log Z``):
+    With the labels ``P`` (:func:`band_labels`), ``w = (1 − P)^(−α)``, ``A = w·P``, ``S = Σ_d A_d``,
+    ``P̂ = softmax(−c)``, ``m = min_d c``, ``Z = Σ_d exp(m − c_d)`` (so ``−log P̂_d = c_d − m + log Z``):
 
     * loss ``= Σ_d A_d c_d + S (log Z − m)``
     * ``∂/∂c_d = A_d − P̂_d S``
@@ -62,36 +143,15 @@ def _band_loss_and_grads(
 
     Reductions are written so that ``−log P̂`` is never materialised (fewer passes over the band).
     """
-    max_disp = cost.shape[1]
-    d = disparity_candidates(max_disp, cost.device, cost.dtype)
-    dist = (d - gt.unsqueeze(1)).abs_()
-    k = gt.round().clamp_(0, max_disp - 1).long().unsqueeze(1)
-    inv_sigma = sigma.reciprocal().unsqueeze(1)
-    prob = (dist.gather(1, k) - dist).mul_(inv_sigma).exp_()
-    prob.scatter_(1, k, 0.0)
-    rest = prob.sum(1, keepdim=True)  # R
-    inv_norm = (1.0 + rest).reciprocal_()
-    prob.mul_(inv_norm)
-    prob.scatter_(1, k, inv_norm)
-    one_minus = torch.rsub(prob, 1.0)
-    one_minus.scatter_(1, k, rest * inv_norm)
-    target = one_minus.pow(-alpha).mul_(prob) if alpha != 0 else prob.clone()  # A = w·P
-    c_min = cost.amin(1, keepdim=True)
-    pred = torch.sub(c_min, cost).exp_()  # Z · P̂
-    z = pred.sum(1, keepdim=True)
-    log_z_minus_m = torch.log(z).sub_(c_min)  # log Z − m
+    labels = band_labels(gt, sigma, cost.shape[1], alpha)
+    soft = band_softmax(cost)
+    target = labels.target
     target_sum = target.sum(1, keepdim=True)  # S
-    per_pixel = (target * cost).sum(1, keepdim=True).addcmul_(target_sum, log_z_minus_m).squeeze(1)
-    grad_cost = grad_sigma = None
-    if need_sigma_grad:
-        u = torch.addcdiv(target, target * prob, one_minus, value=alpha) if alpha != 0 else target
-        u_dist = u * dist
-        sum_g = (u * cost).sum(1, keepdim=True).addcmul_(u.sum(1, keepdim=True), log_z_minus_m)
-        sum_g_dist = (u_dist * cost).sum(1, keepdim=True).addcmul_(u_dist.sum(1, keepdim=True), log_z_minus_m)
-        sum_p_dist = (prob * dist).sum(1, keepdim=True)
-        grad_sigma = ((sum_g_dist - sum_g * sum_p_dist) * inv_sigma * inv_sigma).squeeze(1)
+    per_pixel = (target * cost).sum(1, keepdim=True).addcmul_(target_sum, soft.log_z_minus_m).squeeze(1)
+    grad_sigma = focal_sigma_grad(labels, soft, cost, alpha) if need_sigma_grad else None
+    grad_cost = None
     if need_cost_grad:
-        grad_cost = torch.addcmul(target, pred, target_sum / z, value=-1.0)  # A − P̂·S
+        grad_cost = torch.addcmul(target, soft.exp_m_c, target_sum / soft.z, value=-1.0)  # A − P̂·S
     return per_pixel, grad_cost, grad_sigma
 
 

@@ -1,0 +1,194 @@
+"""Everything a training output needs from its full-resolution cost, in one banded pass (Eq. 1, 2–3, 6, 7).
+
+:func:`fused_output_loss` has the contract of :func:`acfnet.functional.output_loss` (same terms, same values
+and gradients; the oracle is :func:`acfnet.reference.output_loss`) for an output whose disparity is the soft
+argmin of its cost. Instead of composing the soft argmin (Eq. 1), the smooth L1 (Eq. 2–3) and the stereo focal
+loss (Eq. 6) — each a pass over the ``[B, D, H, W]`` volume with its own full-size temporaries, upcasts and
+autograd buffers — one custom autograd function walks the cost in bands of rows and, per band, in float32:
+
+* ``P̂ = softmax_d(−c)`` (unnormalised, :func:`~acfnet.functional.losses.band_softmax`) and ``d̂ = Σ_d d P̂_d``;
+* ``L_reg`` per pixel and its gradient ``∂d̂/∂c_d = −P̂_d (d − d̂)``;
+* (``uniform`` / ``adaptive``) the labels, ``L_SF`` per pixel, ``∂L_SF/∂c_d = A_d − P̂_d S`` and ``∂L_SF/∂σ``
+  (:func:`~acfnet.functional.losses._band_loss_and_grads`);
+
+and writes the weighted cost gradient of that band straight into one preallocated volume in the cost's own
+dtype (bf16 under autocast). Beyond its input it holds that gradient volume and one band's temporaries; the
+gradient needs no extra pass in backward when the incoming gradient is 1 (the level weight is folded in).
+The confidence term (Eq. 8) and σ = s(1 − f) + ε (Eq. 5) are ``[B, H, W]`` and stay ordinary autograd.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from acfnet.functional._precision import compute_dtype, no_autocast, upcast
+from acfnet.functional.disparity import disparity_candidates, valid_mask
+from acfnet.functional.labels import adaptive_sigma
+from acfnet.functional.losses import (
+    DEFAULT_BAND_ELEMENTS,
+    _sigma_map,
+    band_labels,
+    band_softmax,
+    confidence_loss,
+    focal_sigma_grad,
+)
+
+VARIANTS = ("baseline", "uniform", "adaptive")
+
+
+class _FusedCostLoss(torch.autograd.Function):
+    """``Σ_p w_f[p]·L_SF(p) + w_r[p]·L_reg(p)`` over a cost ``[B, D, H, W]``, banded; closed-form gradients.
+
+    Outputs ``(loss, focal_sum, reg_sum, disp)``: ``loss`` is differentiable (w.r.t. the cost and σ); the
+    unweighted per-term sums over the valid pixels and ``disp`` ``[B, H, W]`` are not.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: torch.autograd.function.FunctionCtx,
+        cost: torch.Tensor,
+        gt: torch.Tensor,
+        sigma: torch.Tensor | None,
+        valid: torch.Tensor,
+        weight_focal: float,
+        weight_reg: float,
+        alpha: float,
+        rows: int,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        need_cost = ctx.needs_input_grad[0]
+        need_sigma = sigma is not None and ctx.needs_input_grad[2]
+        dtype = gt.dtype
+        batch, max_disp, height, width = cost.shape
+        d = disparity_candidates(max_disp, cost.device, dtype)
+        focal_sum = torch.zeros((), device=cost.device, dtype=dtype)
+        reg_sum = torch.zeros((), device=cost.device, dtype=dtype)
+        disp = torch.empty((batch, height, width), device=cost.device, dtype=dtype)
+        grad_cost = torch.empty(cost.shape, device=cost.device, dtype=cost.dtype) if need_cost else None
+        grad_sigma = torch.empty(gt.shape, device=cost.device, dtype=dtype) if need_sigma else None
+        for r0 in range(0, height, rows):
+            r1 = min(r0 + rows, height)
+            c = upcast(cost[:, :, r0:r1], dtype)
+            v = valid[:, r0:r1].unsqueeze(1)                                   # [B, 1, h, W] 0/1
+            g = gt[:, r0:r1]
+            soft = band_softmax(c)
+            inv_z = soft.z.reciprocal()
+            band_disp = (soft.exp_m_c * d).sum(1, keepdim=True).mul_(inv_z)  # Eq. 1, [B, 1, h, W]
+            disp[:, r0:r1] = band_disp.squeeze(1)
+            # Eq. 2–3, smooth L1 (β = 1): value and d/dd̂ = clamp(r, −1, 1)
+            r = band_disp - g.unsqueeze(1)
+            abs_r = r.abs()
+            reg_px = torch.where(abs_r < 1.0, 0.5 * r * r, abs_r - 0.5)
+            reg_sum = reg_sum + (reg_px * v).sum()
+            # ∂(w_r L_reg)/∂c_d = −b·e_d·(d − d̂) with e = exp(m − c), b = w_r · clamp(r) / Z
+            b = r.clamp_(-1.0, 1.0).mul_(v).mul_(inv_z).mul_(weight_reg)
+            if sigma is not None:
+                labels = band_labels(g, sigma[:, r0:r1], max_disp, alpha)
+                target = labels.target
+                target_sum = target.sum(1, keepdim=True)                            # S
+                focal_px = (target * c).sum(1, keepdim=True).addcmul_(target_sum, soft.log_z_minus_m)
+                focal_sum = focal_sum + (focal_px * v).sum()
+                if grad_sigma is not None:
+                    grad_sigma[:, r0:r1] = focal_sigma_grad(labels, soft, c, alpha).mul_(v.squeeze(1) * weight_focal)
+                if grad_cost is not None:
+                    # w_f·v·(A − P̂ S) − b·e·(d − d̂) = w_f·v·A − e·(a + b·d), a = w_f·v·S/Z − b·d̂
+                    wf = v * weight_focal
+                    a = (target_sum * inv_z).mul_(wf).sub_(b * band_disp)
+                    grad = target.mul_(wf).addcmul_(soft.exp_m_c, torch.addcmul(a, d, b), value=-1.0)
+                    grad_cost[:, :, r0:r1] = grad
+            elif grad_cost is not None:
+                grad_cost[:, :, r0:r1] = soft.exp_m_c.mul_(torch.addcmul(-b * band_disp, d, b)).neg_()
+        loss = weight_focal * focal_sum + weight_reg * reg_sum
+        ctx.has_grads = (grad_cost is not None, grad_sigma is not None)
+        ctx.save_for_backward(*(t for t in (grad_cost, grad_sigma) if t is not None))
+        ctx.mark_non_differentiable(focal_sum, reg_sum, disp)
+        return loss, focal_sum, reg_sum, disp
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_loss: torch.Tensor, *_: torch.Tensor):  # type: ignore[override]
+        saved = list(ctx.saved_tensors)
+        grad_cost = saved.pop(0) if ctx.has_grads[0] else None
+        grad_sigma = saved.pop(0) if ctx.has_grads[1] else None
+        unit = bool(grad_loss == 1)
+        if grad_cost is not None and not unit:
+            grad_cost = grad_cost * grad_loss.to(grad_cost.dtype)
+        if grad_sigma is not None and not unit:
+            grad_sigma = grad_sigma * grad_loss
+        return grad_cost, None, grad_sigma, None, None, None, None, None
+
+
+def fused_output_loss(
+    cost: torch.Tensor,
+    disp_gt: torch.Tensor,
+    *,
+    variant: str,
+    alpha: float,
+    sigma: float | torch.Tensor = 1.2,
+    s: float = 1.0,
+    eps: float = 1.0,
+    lambda_reg: float = 0.1,
+    lambda_conf: float = 8.0,
+    confidence_logit: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+    weight: float = 1.0,
+    band_elements: int = DEFAULT_BAND_ELEMENTS,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
+    """Eq. 7 for one output whose disparity is ``soft_argmin(cost)``, in one banded pass over ``cost``.
+
+    Arguments as :func:`acfnet.functional.output_loss` (``cost`` ``[B, D, H, W]`` of any float dtype;
+    ``disp_gt``, ``confidence_logit``, ``mask`` ``[B, H, W]``), plus ``weight`` (the output's level weight,
+    folded into the gradient so that backward needs no pass over the volume) and ``band_elements`` (work size
+    of a band; the result does not depend on it).
+
+    Returns:
+        ``(weighted_total, terms, disp)``: ``weight ·`` Eq. 7 (differentiable w.r.t. ``cost``, and through σ
+        and the confidence term w.r.t. ``confidence_logit``); the detached terms of ``output_loss``
+        (``reg``, ``focal``, ``conf``, ``total``, unweighted); and the detached disparity ``[B, H, W]``
+        (Eq. 1, float32; float64 for float64 inputs).
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; use 'baseline', 'uniform' or 'adaptive'")
+    if variant == "adaptive" and confidence_logit is None:
+        raise ValueError("variant 'adaptive' needs confidence_logit")
+    device_type = cost.device.type
+    with no_autocast(device_type):
+        extra = [t for t in (confidence_logit, sigma) if isinstance(t, torch.Tensor)]
+        dtype = compute_dtype(cost, *extra)
+        batch, max_disp, _, width = cost.shape
+        valid = valid_mask(disp_gt, max_disp, mask)
+        count = valid.sum().clamp(min=1).to(dtype)
+        gt = torch.where(valid, upcast(disp_gt, dtype), torch.zeros((), dtype=dtype, device=cost.device))
+        sig: torch.Tensor | None = None
+        conf: torch.Tensor | None = None
+        if variant == "adaptive":
+            assert confidence_logit is not None
+            # σ in the logit's own compute dtype, as output_loss does (then upcast by the band math)
+            logit = upcast(confidence_logit, compute_dtype(confidence_logit))
+            sig = upcast(adaptive_sigma(torch.sigmoid(logit), s, eps), dtype)
+            conf = confidence_loss(confidence_logit, disp_gt, max_disp, mask)
+        elif variant == "uniform":
+            sig = _sigma_map(sigma, gt, dtype)
+        if sig is not None:  # invalid pixels get σ = 1 so that nothing there can overflow; their weight is 0
+            sig = torch.where(valid, sig, torch.ones((), dtype=dtype, device=cost.device))
+        inv_count = 1.0 / float(count)
+        reg_weight = 1.0 if variant == "baseline" else float(lambda_reg)
+        rows = max(1, band_elements // max(1, batch * max_disp * width))
+        loss, focal_sum, reg_sum, disp = _FusedCostLoss.apply(
+            cost, gt, sig, valid.to(dtype), weight * inv_count, weight * reg_weight * inv_count, float(alpha), rows)
+        reg = reg_sum / count
+        terms: dict[str, torch.Tensor] = {"reg": reg}
+        total = reg
+        if variant == "baseline":
+            weighted = loss
+        else:
+            focal = focal_sum / count
+            total = focal + lambda_reg * reg
+            if conf is not None:
+                terms["conf"] = conf.detach()
+                total = total + lambda_conf * terms["conf"]
+                loss = loss + (weight * lambda_conf) * conf
+            terms["focal"] = focal
+            weighted = loss
+        terms["total"] = total
+        return weighted, terms, disp
