@@ -167,7 +167,16 @@ def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
     left = torch.randn(1, channels, height // 4, width // 4, device=device)
     right = torch.randn_like(left)
     result: dict[str, Any] = {"shape": [1, channels, height // 4, width // 4], "num_disp": num_disp}
-    for name, fn in (("vectorised", concat_cost_volume), ("loop", concat_cost_volume_loop)):
+    def vectorised_cl(a: torch.Tensor, b: torch.Tensor, n: int) -> torch.Tensor:
+        return concat_cost_volume(a, b, n, memory_format=torch.channels_last_3d)
+
+    def loop_cl(a: torch.Tensor, b: torch.Tensor, n: int) -> torch.Tensor:
+        return concat_cost_volume_loop(a, b, n).contiguous(memory_format=torch.channels_last_3d)
+
+    # contiguous volumes, and the channels_last_3d volume the paper configuration builds (the loop then
+    # needs a layout change)
+    for name, fn in (("vectorised", concat_cost_volume), ("loop", concat_cost_volume_loop),
+                     ("vectorised_cl", vectorised_cl), ("loop_cl", loop_cl)):
         with torch.no_grad():
             for _ in range(spec["warmup"]):
                 fn(left, right, num_disp)
@@ -193,6 +202,8 @@ def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
         result[f"{name}_train_s"] = statistics.median(times)
     result["loop_over_vectorised"] = result["loop_s"] / max(result["vectorised_s"], 1e-12)
     result["loop_over_vectorised_train"] = result["loop_train_s"] / max(result["vectorised_train_s"], 1e-12)
+    result["loop_over_vectorised_cl"] = result["loop_cl_s"] / max(result["vectorised_cl_s"], 1e-12)
+    result["loop_over_vectorised_cl_train"] = result["loop_cl_train_s"] / max(result["vectorised_cl_train_s"], 1e-12)
     return result
 
 
@@ -278,12 +289,15 @@ def _format_table(results: list[dict[str, Any]], ratios: dict[str, Any], cost_vo
             lines.append(f"  {key:34s} {t:>7s} {m:>7s}")
     if cost_volume is not None and "error" not in cost_volume:
         lines.append("")
-        lines.append(f"cost volume {cost_volume['shape']} × {cost_volume['num_disp']} candidates: vectorised "
-                     f"{cost_volume['vectorised_s'] * 1e3:.2f} ms, loop {cost_volume['loop_s'] * 1e3:.2f} ms "
-                     f"(loop / vectorised = {cost_volume['loop_over_vectorised']:.2f}); forward + backward: "
-                     f"vectorised {cost_volume['vectorised_train_s'] * 1e3:.2f} ms, loop "
-                     f"{cost_volume['loop_train_s'] * 1e3:.2f} ms "
-                     f"(loop / vectorised = {cost_volume['loop_over_vectorised_train']:.2f})")
+        lines.append(f"cost volume {cost_volume['shape']} × {cost_volume['num_disp']} candidates "
+                     "(loop / vectorised in parentheses):")
+        for suffix, layout in (("", "contiguous"), ("_cl", "channels_last_3d")):
+            lines.append(
+                f"  {layout:17s} forward: vectorised {cost_volume[f'vectorised{suffix}_s'] * 1e3:.2f} ms, loop "
+                f"{cost_volume[f'loop{suffix}_s'] * 1e3:.2f} ms ({cost_volume[f'loop_over_vectorised{suffix}']:.2f}); "
+                f"forward + backward: vectorised {cost_volume[f'vectorised{suffix}_train_s'] * 1e3:.2f} ms, loop "
+                f"{cost_volume[f'loop{suffix}_train_s'] * 1e3:.2f} ms "
+                f"({cost_volume[f'loop_over_vectorised{suffix}_train']:.2f})")
     return "\n".join(lines)
 
 

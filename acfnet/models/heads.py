@@ -100,8 +100,23 @@ class ConfidenceNet(nn.Module):
         self.conv1 = nn.Conv2d(max_disp, channels, kernel_size=3, padding=1, bias=False)
         self.bn = nn.BatchNorm2d(channels)
         self.conv2 = nn.Conv2d(channels, 1, kernel_size=1)
+        #: run the convolutions in ``torch.channels_last`` (set by :meth:`use_channels_last`).
+        self.channels_last = False
+
+    def use_channels_last(self) -> ConfidenceNet:
+        """Weights and activations in ``torch.channels_last`` (``prepare_model`` with ``model.channels_last``).
+
+        The cost arrives as a contiguous ``[B, D, H, W]``; one layout change up front lets oneDNN run both
+        convolutions and their backward without reordering. Measured on the dev CPU (bf16 autocast,
+        D = 192, 256×512, forward + backward): 0.18 s against 0.25 s contiguous.
+        """
+        self.to(memory_format=torch.channels_last)
+        self.channels_last = True
+        return self
 
     def forward(self, cost: torch.Tensor) -> torch.Tensor:
+        if self.channels_last:
+            cost = cost.contiguous(memory_format=torch.channels_last)
         hidden = F.relu(self.bn(self.conv1(cost)))
         return self.conv2(hidden).squeeze(1).float()
 

@@ -152,12 +152,13 @@ class StereoModel(nn.Module):
     def _full_size(self, left: torch.Tensor) -> tuple[int, int, int]:
         return (self.max_disp, left.shape[-2], left.shape[-1])
 
-    def head(self, index: int, low: torch.Tensor, size: tuple[int, int, int], *, keep_cost: bool = True
-             ) -> Output:
+    def head(self, index: int, low: torch.Tensor, size: tuple[int, int, int], *, keep_cost: bool = True,
+             compute_disp: bool = True) -> Output:
         """Output ``index``'s full-resolution stage on its low-resolution tensor ``low``.
 
         Returns ``{"cost", "disp"[, "confidence_logit", "sigma"]}`` (``cost`` dropped when ``keep_cost`` is
-        False). In eval mode with ``cfg.inference_chunk_rows`` the stage runs over bands of rows.
+        False; ``disp`` left out with ``compute_disp=False``, for a loss that computes the soft argmin itself).
+        In eval mode with ``cfg.inference_chunk_rows`` the stage runs over bands of rows.
         """
         rows = self.cfg.inference_chunk_rows
         if not self.training and rows is not None and rows < size[1]:
@@ -168,7 +169,8 @@ class StereoModel(nn.Module):
             logit = self.cenet[index](cost)
             out["confidence_logit"] = logit
             out["sigma"] = confidence_to_sigma(logit, self.s, self.eps)
-        out["disp"] = disparity_head(cost)
+        if compute_disp:
+            out["disp"] = disparity_head(cost)
         if not keep_cost:
             del out["cost"]
         return out
@@ -250,7 +252,8 @@ class StereoModel(nn.Module):
             info: dict[str, Any] = {}
 
             def run_head(leaf: torch.Tensor, i: int = i, info: dict[str, Any] = info) -> torch.Tensor:
-                out = self.head(i, leaf, size)
+                # The soft argmin is left to the loss: AcfLoss computes it in the same pass as Eq. 7.
+                out = self.head(i, leaf, size, compute_disp=not getattr(loss_fn, "computes_disparity", False))
                 loss, level_terms = loss_fn.output_loss(out, disp_gt, level=i, mask=mask)
                 info["terms"] = {k: v.detach() for k, v in level_terms.items()}
                 info["summary"] = {k: out[k].detach() for k in SUMMARY_KEYS if k in out}
@@ -339,7 +342,7 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
 
     - moves the model to ``device``;
     - ``channels_last``: 5D weights (3D convs) in ``torch.channels_last_3d`` (the cost volume is built in
-      that format by the model itself);
+      that format by the model itself) and the CENets in ``torch.channels_last``;
     - ``cudnn_benchmark``: ``torch.backends.cudnn.benchmark`` on CUDA (input sizes of a run are fixed);
     - ``compile``: ``torch.compile(model, mode=cfg.compile_mode)``; skipped with a warning where unsupported.
       The compiled module forwards to the same parameters (checkpoints save ``model``, not the wrapper).
@@ -349,6 +352,9 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
     model = model.to(device)
     if cfg.channels_last:
         _to_channels_last_3d(model)
+        if model.cenet is not None:
+            for cenet in model.cenet:
+                cenet.use_channels_last()
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
     if cfg.compile:

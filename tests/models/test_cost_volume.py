@@ -19,7 +19,9 @@ def test_vectorised_equals_loop(batch: int, channels: int, height: int, width: i
     right = torch.randn(batch, channels, height, width, generator=gen)
     expected = concat_cost_volume_loop(left, right, num_disp)
     assert torch.equal(concat_cost_volume(left, right, num_disp), expected)
-    assert torch.equal(concat_cost_volume(left, right, num_disp, torch.channels_last_3d), expected)
+    channels_last = concat_cost_volume(left, right, num_disp, torch.channels_last_3d)
+    assert torch.equal(channels_last, expected)
+    assert channels_last.is_contiguous(memory_format=torch.channels_last_3d)  # built in that layout, not converted
 
 
 def test_layout_and_zero_region() -> None:
@@ -37,8 +39,20 @@ def test_gradients_equal_loop() -> None:
     right = torch.randn(2, 3, 4, 7, requires_grad=True)
     weight = torch.randn(2, 6, 5, 4, 7)
     grads = []
-    for fn in (concat_cost_volume, concat_cost_volume_loop):
+    channels_last = lambda a, b, n: concat_cost_volume(a, b, n, torch.channels_last_3d)  # noqa: E731
+    for fn in (concat_cost_volume_loop, concat_cost_volume, channels_last):
         (fn(left, right, 5) * weight).sum().backward()
         grads.append((left.grad.clone(), right.grad.clone()))
         left.grad = right.grad = None
-    assert torch.allclose(grads[0][0], grads[1][0]) and torch.allclose(grads[0][1], grads[1][1])
+    for got in grads[1:]:
+        assert torch.allclose(got[0], grads[0][0]) and torch.allclose(got[1], grads[0][1])
+
+
+def test_unsupported_memory_format_is_refused() -> None:
+    left = torch.randn(1, 2, 3, 4)
+    try:
+        concat_cost_volume(left, left, 2, torch.channels_last)
+    except ValueError as err:
+        assert "memory_format" in str(err)
+    else:
+        raise AssertionError("channels_last (2D) was accepted for a 5D volume")

@@ -109,8 +109,11 @@ def test_forward_train_loss_equals_the_plain_path(backbone: str, variant: str) -
     assert set(eager_terms) == set(terms)
     for key in terms:
         torch.testing.assert_close(eager_terms[key], terms[key], rtol=1e-5, atol=1e-6)
+    # The eager path computes the soft argmin and the loss in one fused pass (other float32 rounding than the
+    # composed ops of the plain path): compare each gradient to 1e-5 of its own scale.
     for name, param in model.named_parameters():
-        torch.testing.assert_close(param.grad, plain[name], rtol=1e-4, atol=1e-6, msg=name)
+        scale = float(plain[name].abs().max())
+        torch.testing.assert_close(param.grad, plain[name], rtol=1e-4, atol=1e-5 * scale + 1e-12, msg=name)
     # BatchNorm running statistics were updated exactly once (no recomputation)
     for key, value in model.state_dict().items():
         torch.testing.assert_close(value, plain_state[key], msg=key)
@@ -157,6 +160,27 @@ def test_channels_last_gives_the_same_result() -> None:
         assert isinstance(prepared, StereoModel)
         result = prepared(left, right)[0]["disp"]
     torch.testing.assert_close(result, reference, rtol=1e-4, atol=1e-4)
+    assert model.cenet is not None and model.cenet[0].channels_last
+    assert model.cenet[0].conv1.weight.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_channels_last_training_step_has_the_same_gradients() -> None:
+    """channels_last_3d volume (index_select build) and channels_last CENets: same loss and gradients."""
+    cfg = tiny_config(variant="adaptive")
+    left, right, gt = stereo_pair()
+    grads = []
+    for channels_last in (False, True):
+        torch.manual_seed(0)
+        model = build_model(tiny_config(variant="adaptive", channels_last=channels_last))
+        model = prepare_model(model)
+        total, _, _ = model.forward_train_loss(left, right, gt, AcfLoss(LossConfig(), cfg))
+        total.backward()
+        grads.append((total.detach(), {n: p.grad.clone() for n, p in model.named_parameters()}))
+    torch.testing.assert_close(grads[1][0], grads[0][0], rtol=1e-5, atol=1e-6)
+    for name, grad in grads[0][1].items():
+        scale = float(grad.abs().max())
+        torch.testing.assert_close(grads[1][1][name].contiguous(), grad, rtol=1e-4, atol=1e-5 * scale + 1e-12,
+                                   msg=name)
 
 
 def test_bf16_step_is_close_to_fp32() -> None:
