@@ -1,8 +1,10 @@
-"""``python -m acfnet.bench losses``: the stereo focal loss with its labels, forward + backward.
+"""``python -m acfnet.bench losses``: the stereo focal loss with its labels, and one output's Eq. 7.
 
-Compares the production :func:`acfnet.functional.stereo_focal_loss` (banded, closed-form backward) with the
-straightforward composition of torch ops :func:`acfnet.functional.stereo_focal_loss_composed`, in the same
-run, at D = 192, 256×512, batch 1 and 3 (CPU, and CUDA when present). Each case runs in a fresh subprocess;
+Compares, in the same run, the production :func:`acfnet.functional.stereo_focal_loss` (banded, closed-form
+backward) with the straightforward composition of torch ops :func:`acfnet.functional.stereo_focal_loss_composed`
+(``focal``), and the training path's :func:`acfnet.functional.fused_output_loss` with the composed
+:func:`acfnet.functional.output_loss` of the adaptive variant (``output``; the σ map is then a confidence
+logit), at D = 192, 256×512, batch 1 and 3 (CPU, and CUDA when present). Each case runs in a fresh subprocess;
 peak memory beyond the inputs is the resident-set high-water mark (CPU) or ``max_memory_allocated`` (CUDA)
 after the inputs exist, reported in bytes and in volumes (one volume = B×D×H×W float32), the cost gradient
 included. Prints a Markdown table and writes JSON.
@@ -27,7 +29,22 @@ from acfnet.bench.common import (
     write_json,
 )
 
-IMPLS = {"fused": F.stereo_focal_loss, "composed": F.stereo_focal_loss_composed}
+
+def _output_composed(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
+    return F.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
+
+
+def _output_fused(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
+    return F.fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
+
+
+#: (loss, implementation) → callable(cost, gt, sigma-or-logit, alpha). "focal": Eq. 6 with a σ map; "output":
+#: the adaptive Eq. 7 of one output (soft argmin, smooth L1, focal loss with σ from the logit, confidence).
+IMPLS = {
+    ("focal", "fused"): F.stereo_focal_loss, ("focal", "composed"): F.stereo_focal_loss_composed,
+    ("output", "fused"): _output_fused, ("output", "composed"): _output_composed,
+}
+LOSSES = ("focal", "output")
 
 
 def run_case(case: dict[str, Any]) -> dict[str, Any]:
@@ -35,8 +52,10 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
     torch.manual_seed(0)
     torch.set_num_threads(case.get("threads") or torch.get_num_threads())
     device, b, d, h, w = case["device"], case["batch"], case["max_disp"], case["height"], case["width"]
-    fn = IMPLS[case["impl"]]
-    cost = (3 * torch.randn(b, d, h, w, device=device)).requires_grad_(True)
+    fn = IMPLS[(case.get("loss", "focal"), case["impl"])]
+    # In place: a temporary volume here would raise the resident-set high-water mark before the baseline is
+    # read and hide up to one volume of the case's own peak.
+    cost = torch.randn(b, d, h, w, device=device).mul_(3).requires_grad_(True)
     gt = torch.rand(b, h, w, device=device) * (d - 1)
     gt[:, : h // 8] = float("nan")  # some unknown pixels, as in real data
     sigma = (1.0 + torch.rand(b, h, w, device=device)).requires_grad_(True)  # adaptive σ ∈ [1, 2]
@@ -75,6 +94,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--threads", type=int, default=None, help="torch threads on CPU (default: torch's)")
     parser.add_argument("--quick", action="store_true", help="tiny sizes: checks the benchmark runs")
     parser.add_argument("--json", default="bench-losses.json", help="where to write the results")
+    parser.add_argument("--losses", nargs="*", choices=LOSSES, default=list(LOSSES),
+                        help="focal: Eq. 6 fused vs composed; output: fused_output_loss vs composed output_loss")
     args = parser.parse_args(argv)
     if args.case:
         print(json.dumps(run_case(json.loads(args.case))))
@@ -85,10 +106,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         d, h, w, args.repeat = 48, 32, 64, 1
     rows = []
     for device in devices:
-        for b in args.batches:
+        for loss, b in ((loss, b) for loss in args.losses for b in args.batches):
             for impl in ("composed", "fused"):
-                case = {"impl": impl, "device": device, "batch": b, "max_disp": d, "height": h, "width": w,
-                        "alpha": args.alpha, "repeat": args.repeat, "threads": args.threads}
+                case = {"loss": loss, "impl": impl, "device": device, "batch": b, "max_disp": d, "height": h,
+                        "width": w, "alpha": args.alpha, "repeat": args.repeat, "threads": args.threads}
                 rows.append(run_case_subprocess("acfnet.bench.losses", case))
             composed, fused = rows[-2], rows[-1]
             if "error" not in composed and "error" not in fused:
@@ -96,12 +117,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 fused["memory_ratio_vs_composed"] = fused["peak_extra_bytes"] / max(1, composed["peak_extra_bytes"])
     for r in rows:
         r["peak_extra_mb"] = r.get("peak_extra_bytes", 0) / 2**20
-    payload = {"benchmark": "stereo_focal_loss fwd+bwd with labels", "machine": machine_info(devices[0]),
+    payload = {"benchmark": "stereo focal loss (Eq. 6) and adaptive per-output loss (Eq. 7), fwd+bwd with labels",
+               "machine": machine_info(devices[0]),
                "results": rows}
-    cols = [("device", "device"), ("batch", "B"), ("impl", "impl"), ("median_s", "time [s]"),
+    cols = [("device", "device"), ("loss", "loss"), ("batch", "B"), ("impl", "impl"), ("median_s", "time [s]"),
             ("peak_extra_mb", "peak extra [MB]"), ("peak_extra_volumes", "peak extra [volumes]"),
             ("speedup_vs_composed", "speed-up"), ("memory_ratio_vs_composed", "memory ratio"), ("error", "error")]
-    print(f"stereo focal loss + labels, forward + backward, D={d}, {h}x{w}, alpha={args.alpha}")
+    print(f"focal = stereo focal loss + labels (Eq. 6, σ map); output = adaptive Eq. 7 of one output (soft argmin, "
+          f"smooth L1, focal, confidence); forward + backward, D={d}, {h}x{w}, alpha={args.alpha}")
     print(f"machine: {payload['machine']['cpu']}, {payload['machine']['torch_threads']} torch threads, "
           f"torch {payload['machine']['torch']}" + (f", GPU {payload['machine'].get('gpu')}" if "gpu" in
                                                     payload["machine"] else ""))

@@ -156,7 +156,7 @@ def _band_loss_and_grads(
 
 
 class _StereoFocalLoss(torch.autograd.Function):
-    """Σ over valid pixels of Eq. 6 (the caller divides by the count), banded over rows.
+    """``Σ_p weight_px[p] · Eq. 6(p)`` (the caller passes ``valid / |P|``), banded over rows.
 
     One pass computes the loss and, when needed, the gradients in closed form (see
     :func:`_band_loss_and_grads`); the cost gradient is the only full volume kept (backward scales it).
@@ -247,11 +247,12 @@ def stereo_focal_loss(
     """
     with no_autocast(cost.device.type):
         valid, gt, sig, dtype = _prepare(cost, disp_gt, sigma, mask)
-        count = valid.sum()
+        count = valid.sum().clamp(min=1).to(dtype)
         batch, max_disp, _, width = cost.shape
         rows = max(1, band_elements // max(1, batch * max_disp * width))
-        total = _StereoFocalLoss.apply(cost, gt, sig, valid.to(dtype), float(alpha), rows)
-        return total / count.clamp(min=1).to(dtype)
+        # 1/|P| is folded into the per-pixel weights: the incoming gradient is then 1 and backward hands the
+        # stored cost gradient on without another full-volume multiply (measured: one volume less at the peak).
+        return _StereoFocalLoss.apply(cost, gt, sig, valid.to(dtype) / count, float(alpha), rows)
 
 
 def stereo_focal_loss_composed(

@@ -25,6 +25,7 @@ def test_cases_and_ratios() -> None:
     cv = run_cost_volume({"device": "cpu", "size": [32, 64], "channels": 4, "max_disp": 16, "repeat": 1,
                           "warmup": 0, "threads": None})
     assert cv["loop_over_vectorised"] > 0 and cv["num_disp"] == 4
+    assert cv["loop_over_vectorised_cl"] > 0 and cv["vectorised_cl_train_s"] > 0
 
 
 def test_case_parsing() -> None:
