@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from acfnet.functional._precision import compute_dtype, no_autocast, upcast
@@ -20,17 +22,69 @@ def disparity_candidates(max_disp: int, device: torch.device, dtype: torch.dtype
     return torch.arange(max_disp, device=device, dtype=dtype).view(1, max_disp, 1, 1)
 
 
-def soft_argmin(cost: torch.Tensor) -> torch.Tensor:
+#: Floor of the exponent of every ``exp`` in the banded soft-argmin and loss math, per compute dtype. Arguments below
+#: it are raised to it: on x86, ``exp`` of an argument whose result is subnormal (below ``e^-87`` in float32) is
+#: ~100× slower than a normal ``exp``, and products of subnormals ~15× slower than normal products (measured on the
+#: dev CPU: 20 ms against 0.2 ms per 10⁶ values). Labels and softmax terms below the floor are at most ``D·e^-40 ≈
+#: 8e-16`` of their sums in float32, i.e. far below float32 resolution (``2^-23 ≈ 1.2e-7``), so no value changes;
+#: ``e^-40`` keeps products of two such terms normal. float64 keeps its subnormals out at ``e^-600`` (``≈ 1e-261``).
+EXP_FLOOR = {torch.float32: -40.0, torch.float64: -600.0}
+
+
+def exp_floor(dtype: torch.dtype) -> float:
+    """The exponent floor of :data:`EXP_FLOOR` for a compute dtype (float32's for anything but float64)."""
+    return EXP_FLOOR.get(dtype, EXP_FLOOR[torch.float32])
+
+
+class BandSoftmax(NamedTuple):
+    """``P̂ = softmax_d(−c)`` of one band, unnormalised: ``exp_m_c = exp(m − c)`` ``[B, D, h, W]`` with
+    ``m = min_d c``; ``z = Σ_d exp(m − c_d)`` and ``log_z_minus_m = log Z − m`` ``[B, 1, h, W]`` (so that
+    ``−log P̂_d = c_d + log Z − m``)."""
+
+    exp_m_c: torch.Tensor
+    z: torch.Tensor
+    log_z_minus_m: torch.Tensor
+
+
+def band_softmax(cost: torch.Tensor) -> BandSoftmax:
+    """The soft-argmin distribution of a band ``[B, D, h, W]`` (compute dtype) without normalising it."""
+    c_min = cost.amin(1, keepdim=True)
+    exp_m_c = torch.sub(c_min, cost).clamp_min_(exp_floor(cost.dtype)).exp_()
+    z = exp_m_c.sum(1, keepdim=True)
+    return BandSoftmax(exp_m_c, z, torch.log(z).sub_(c_min))
+
+
+#: elements of one band (B × D × rows × W) of the banded soft argmin and losses; ~1 MB in float32 (the fastest of
+#: 2^15 … 2^20 measured on the dev CPU). Results do not depend on it.
+DEFAULT_BAND_ELEMENTS = 1 << 18
+
+
+def soft_argmin(cost: torch.Tensor, *, band_elements: int = DEFAULT_BAND_ELEMENTS) -> torch.Tensor:
     """Eq. 1: ``d̂ = Σ_d d · softmax_d(−c_d)``.
 
     Args:
         cost: ``[B, D, H, W]`` (low = good match); bf16/fp16 is computed in float32, autocast is off inside.
+        band_elements: work size of a band when no gradient is needed (the result does not depend on it).
 
     Returns:
         disparity ``[B, H, W]`` in float32 (float64 for a float64 cost).
+
+    With autograd (``cost.requires_grad`` and grad mode on) this is the composition ``softmax`` → weighted sum.
+    Without (inference, evaluation) it runs over bands of rows (:func:`band_softmax`, with the exponent floor),
+    upcasting one band at a time: no full-size float32 copy, negation or softmax of the volume (measured on
+    the dev CPU at D = 192, 384×1248, bf16 cost: the composed form spent ≈ 0.8 s in upcast, neg and softmax).
     """
     dtype = compute_dtype(cost)
     with no_autocast(cost.device.type):
-        prob = torch.softmax(-upcast(cost, dtype), dim=1)
         d = torch.arange(cost.shape[1], device=cost.device, dtype=dtype)
-        return torch.einsum("bdhw,d->bhw", prob, d)
+        if torch.is_grad_enabled() and cost.requires_grad:
+            prob = torch.softmax(-upcast(cost, dtype), dim=1)
+            return torch.einsum("bdhw,d->bhw", prob, d)
+        batch, max_disp, height, width = cost.shape
+        rows = max(1, band_elements // max(1, batch * max_disp * width))
+        out = torch.empty((batch, height, width), device=cost.device, dtype=dtype)
+        d = d.view(1, max_disp, 1, 1)
+        for r0 in range(0, height, rows):
+            soft = band_softmax(upcast(cost[:, :, r0:r0 + rows].detach(), dtype))
+            out[:, r0:r0 + rows] = (soft.exp_m_c * d).sum(1).div_(soft.z.squeeze(1))
+        return out

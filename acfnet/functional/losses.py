@@ -22,12 +22,17 @@ import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
 from acfnet.functional._precision import compute_dtype, no_autocast, upcast
-from acfnet.functional.disparity import disparity_candidates, soft_argmin, valid_mask
+from acfnet.functional.disparity import (  # noqa: F401  (re-exported: EXP_FLOOR, DEFAULT_BAND_ELEMENTS)
+    DEFAULT_BAND_ELEMENTS,
+    EXP_FLOOR,
+    BandSoftmax,
+    band_softmax,
+    disparity_candidates,
+    exp_floor,
+    soft_argmin,
+    valid_mask,
+)
 from acfnet.functional.labels import adaptive_sigma, unimodal_labels
-
-#: elements of one band of the banded losses (B × D × rows × W); ~1 MB in float32 (the fastest of 2^15 … 2^20
-#: measured on the dev CPU).
-DEFAULT_BAND_ELEMENTS = 1 << 18
 
 
 def _sigma_map(sigma: float | torch.Tensor, like: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -36,21 +41,6 @@ def _sigma_map(sigma: float | torch.Tensor, like: torch.Tensor, dtype: torch.dty
         sigma = torch.tensor(float(sigma), device=like.device, dtype=dtype)
     sigma = upcast(sigma, dtype)
     return sigma.expand_as(like) if sigma.shape != like.shape else sigma
-
-
-#: Floor of the exponent of every ``exp`` in the band math, per compute dtype. Arguments below it are raised to
-#: it: on x86, ``exp`` of an argument whose result is subnormal (below ``e^-87`` in float32) is ~100× slower
-#: than a normal ``exp``, and products of subnormals ~15× slower than normal products (measured on the dev
-#: CPU: 20 ms against 0.2 ms per 10⁶ values). Labels and softmax terms below the floor are at most
-#: ``D·e^-40 ≈ 8e-16`` of their sums in float32, i.e. far below float32 resolution (``2^-23 ≈ 1.2e-7``), so
-#: no value changes; ``e^-40`` keeps products of two such terms normal. float64 keeps its subnormals out at
-#: ``e^-600`` (``≈ 1e-261``).
-EXP_FLOOR = {torch.float32: -40.0, torch.float64: -600.0}
-
-
-def exp_floor(dtype: torch.dtype) -> float:
-    """The exponent floor of :data:`EXP_FLOOR` for a compute dtype (float32's for anything but float64)."""
-    return EXP_FLOOR.get(dtype, EXP_FLOOR[torch.float32])
 
 
 class BandLabels(NamedTuple):
@@ -87,24 +77,6 @@ def band_labels(gt: torch.Tensor, sigma: torch.Tensor, max_disp: int, alpha: flo
     one_minus.scatter_(1, k, rest * inv_norm)
     target = one_minus.pow(-alpha).mul_(prob) if alpha != 0 else prob.clone()  # A = w·P
     return BandLabels(prob, one_minus, target, dist, inv_sigma)
-
-
-class BandSoftmax(NamedTuple):
-    """``P̂ = softmax_d(−c)`` of one band, unnormalised: ``exp_m_c = exp(m − c)`` ``[B, D, h, W]`` with
-    ``m = min_d c``; ``z = Σ_d exp(m − c_d)`` and ``log_z_minus_m = log Z − m`` ``[B, 1, h, W]`` (so that
-    ``−log P̂_d = c_d + log Z − m``)."""
-
-    exp_m_c: torch.Tensor
-    z: torch.Tensor
-    log_z_minus_m: torch.Tensor
-
-
-def band_softmax(cost: torch.Tensor) -> BandSoftmax:
-    """The soft-argmin distribution of a band ``[B, D, h, W]`` (compute dtype) without normalising it."""
-    c_min = cost.amin(1, keepdim=True)
-    exp_m_c = torch.sub(c_min, cost).clamp_min_(exp_floor(cost.dtype)).exp_()
-    z = exp_m_c.sum(1, keepdim=True)
-    return BandSoftmax(exp_m_c, z, torch.log(z).sub_(c_min))
 
 
 def focal_sigma_grad(labels: BandLabels, soft: BandSoftmax, cost: torch.Tensor, alpha: float) -> torch.Tensor:

@@ -140,6 +140,9 @@ class StereoModel(nn.Module):
         self._check_inputs(left, right)
         # Two calls with shared weights, as the official PSMNet: in training the BN batch statistics cover
         # the left and the right images separately (one call on the concatenated batch would mix them).
+        if self.cfg.channels_last:  # the 2D feature network runs in channels_last too (prepare_model)
+            left = left.contiguous(memory_format=torch.channels_last)
+            right = right.contiguous(memory_format=torch.channels_last)
         left_features = self.feature_extraction(left)
         right_features = self.feature_extraction(right)
         memory_format = torch.channels_last_3d if self.cfg.channels_last else torch.contiguous_format
@@ -342,7 +345,7 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
 
     - moves the model to ``device``;
     - ``channels_last``: 5D weights (3D convs) in ``torch.channels_last_3d`` (the cost volume is built in
-      that format by the model itself) and the CENets in ``torch.channels_last``;
+      that format by the model itself), the 2D feature network and the CENets in ``torch.channels_last``;
     - ``cudnn_benchmark``: ``torch.backends.cudnn.benchmark`` on CUDA (input sizes of a run are fixed);
     - ``compile``: ``torch.compile(model, mode=cfg.compile_mode)``; skipped with a warning where unsupported.
       The compiled module forwards to the same parameters (checkpoints save ``model``, not the wrapper).
@@ -352,6 +355,7 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
     model = model.to(device)
     if cfg.channels_last:
         _to_channels_last_3d(model)
+        model.feature_extraction.to(memory_format=torch.channels_last)
         if model.cenet is not None:
             for cenet in model.cenet:
                 cenet.use_channels_last()

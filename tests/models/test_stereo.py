@@ -165,22 +165,24 @@ def test_channels_last_gives_the_same_result() -> None:
 
 
 def test_channels_last_training_step_has_the_same_gradients() -> None:
-    """channels_last_3d volume (index_select build) and channels_last CENets: same loss and gradients."""
+    """channels_last 2D features, channels_last_3d volume (index_select build) and aggregation, channels_last
+    CENets: same loss and every gradient as the contiguous model. In float64, so that the comparison is not
+    limited by float32 rounding through two differently ordered networks."""
     cfg = tiny_config(variant="adaptive")
-    left, right, gt = stereo_pair()
+    left, right, gt = (t.double() for t in stereo_pair())
     grads = []
     for channels_last in (False, True):
         torch.manual_seed(0)
-        model = build_model(tiny_config(variant="adaptive", channels_last=channels_last))
+        model = build_model(tiny_config(variant="adaptive", channels_last=channels_last)).double()
         model = prepare_model(model)
+        assert model.feature_extraction.firstconv[0][0].weight.is_contiguous(
+            memory_format=torch.channels_last if channels_last else torch.contiguous_format)
         total, _, _ = model.forward_train_loss(left, right, gt, AcfLoss(LossConfig(), cfg))
         total.backward()
         grads.append((total.detach(), {n: p.grad.clone() for n, p in model.named_parameters()}))
-    torch.testing.assert_close(grads[1][0], grads[0][0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grads[1][0], grads[0][0], rtol=1e-10, atol=1e-12)
     for name, grad in grads[0][1].items():
-        scale = float(grad.abs().max())
-        torch.testing.assert_close(grads[1][1][name].contiguous(), grad, rtol=1e-4, atol=1e-5 * scale + 1e-12,
-                                   msg=name)
+        torch.testing.assert_close(grads[1][1][name].contiguous(), grad, rtol=1e-8, atol=1e-10, msg=name)
 
 
 def test_bf16_step_is_close_to_fp32() -> None:

@@ -165,3 +165,20 @@ def test_property_fused_equals_composed(batch, max_disp, h, w, band, seed, varia
     composed.backward()
     torch.testing.assert_close(fused, composed, rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(c1.grad, c2.grad, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16])
+def test_banded_soft_argmin_without_grad_equals_the_autograd_form(dtype: torch.dtype) -> None:
+    """Without autograd the soft argmin runs over bands (with the exponent floor); it equals the composed
+    softmax form and the oracle, for peaky costs too, whatever the band size."""
+    cost, _, _ = make_inputs(39, dtype=torch.float32)
+    cost = (cost * 40).to(dtype)  # spreads of a few hundred: the floor applies
+    expected = R.soft_argmin(np_(cost))
+    with_grad = F.soft_argmin(cost.clone().requires_grad_(True)).detach()
+    tol = dict(rtol=1e-10, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(np_(with_grad), expected, **tol)
+    for band in (1, 50, 1 << 20):
+        with torch.no_grad():
+            banded = F.soft_argmin(cost, band_elements=band)
+        assert banded.dtype == (torch.float64 if dtype == torch.float64 else torch.float32)
+        np.testing.assert_allclose(np_(banded), expected, **tol)
