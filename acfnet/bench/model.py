@@ -6,6 +6,8 @@ paper widths, ``max_disp`` 192 (``--quick``: a tiny model at tiny sizes, for CI 
 
 Measurement, per case in a **fresh subprocess** (so that one case's allocations cannot hide another's):
 
+- order: grouped by mode and precision (the variants a ratio compares run back to back); ``--rounds N``
+  repeats the whole list N times, interleaved, and merges each case's runs (median of all, highest peak).
 - time: ``--warmup`` untimed runs, then the median (and min) of ``--repeat`` timed runs; on CUDA with
   ``torch.cuda.synchronize()`` around CUDA events, on CPU with ``time.perf_counter``.
   ``infer``: ``model.eval()`` forward under ``torch.no_grad`` (last output only). ``train*``: forward +
@@ -248,6 +250,19 @@ def _parse_cases(text: str) -> list[tuple[str, str, str]]:
     return list(dict.fromkeys(cases))
 
 
+def merge_rounds(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One case's results over ``--rounds``: the median and min of all timed runs, the highest peak."""
+    good = [r for r in runs if "error" not in r]
+    if not good:
+        return runs[0]
+    merged = dict(good[0])
+    times = [t for r in good for t in r["times_s"]]
+    merged.update(times_s=times, median_s=statistics.median(times), min_s=min(times),
+                  peak_mib=max(r["peak_mib"] for r in good), rounds=len(good),
+                  round_medians_s=[r["median_s"] for r in good])
+    return merged
+
+
 def _ratio(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None or b <= 0 else a / b
 
@@ -312,6 +327,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--repeat", type=int, default=None, help="timed runs per case (default 5; --quick 2)")
     parser.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 2; --quick 1)")
     parser.add_argument("--quick", action="store_true", help="tiny model and sizes (CI smoke test)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="run the whole list of cases this many times, interleaved; each case reports the "
+                             "median of all its timed runs (robust to drifting machine conditions)")
     parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads in each case")
     parser.add_argument("--train-path", choices=("eager", "plain"), default="eager",
@@ -341,18 +359,24 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     model_values["channels_last"] = args.memory_format == "channels_last"
     default_cases = QUICK_CASES if args.quick else "*:*:*"
     cases = args.cases if args.cases is not None else _parse_cases(default_cases)
-    results = []
-    for variant, precision, mode in cases:
-        if precision == "fp16" and args.device == "cpu":
-            continue
-        spec = {"variant": variant, "precision": precision, "mode": mode, "device": args.device,
-                "size": list(sizes["infer" if mode == "infer" else "train"]), "model": model_values,
-                "repeat": repeat, "warmup": warmup, "threads": args.threads, "flops": not args.no_flops,
-                "train_path": args.train_path}
-        result = _in_subprocess("run_case", spec, args.timeout)
-        results.append(result)
-        status = result.get("error") or f"{result['median_s']:.4f} s, {result['peak_mib']:.1f} MiB"
-        print(f"  {variant}:{precision}:{mode}: {status}", file=sys.stderr, flush=True)
+    # Grouped by mode and precision, so that the variants a ratio compares run back to back (on a shared or
+    # virtual machine, conditions drift over the minutes a full run takes).
+    cases = sorted(cases, key=lambda c: (MODES.index(c[2]), PRECISIONS.index(c[1]), VARIANTS.index(c[0])))
+    rounds: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for round_index in range(args.rounds):
+        for variant, precision, mode in cases:
+            if precision == "fp16" and args.device == "cpu":
+                continue
+            spec = {"variant": variant, "precision": precision, "mode": mode, "device": args.device,
+                    "size": list(sizes["infer" if mode == "infer" else "train"]), "model": model_values,
+                    "repeat": repeat, "warmup": warmup, "threads": args.threads,
+                    "flops": not args.no_flops and round_index == 0, "train_path": args.train_path}
+            result = _in_subprocess("run_case", spec, args.timeout)
+            rounds.setdefault((variant, precision, mode), []).append(result)
+            status = result.get("error") or f"{result['median_s']:.4f} s, {result['peak_mib']:.1f} MiB"
+            print(f"  [{round_index + 1}/{args.rounds}] {variant}:{precision}:{mode}: {status}", file=sys.stderr,
+                  flush=True)
+    results = [merge_rounds(runs) for runs in rounds.values()]
     cv_spec = {"device": args.device, "size": list(sizes["infer"]),
                "channels": model_values.get("feature_channels", 32), "max_disp": model_values.get("max_disp", 192),
                "repeat": repeat, "warmup": warmup, "threads": args.threads}
@@ -361,7 +385,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     print(_format_table(results, ratios, cost_volume))
     if args.json is not None:
         payload = {"device": args.device, "quick": args.quick, "memory_format": args.memory_format,
-                   "sizes": sizes, "repeat": repeat, "warmup": warmup,
+                   "rounds": args.rounds, "sizes": sizes, "repeat": repeat, "warmup": warmup,
                    "cases": results, "ratios": ratios, "cost_volume": cost_volume,
                    "host": {"cpu_count": os.cpu_count(), "python": sys.version.split()[0]}}
         args.json.parent.mkdir(parents=True, exist_ok=True)

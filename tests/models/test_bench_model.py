@@ -34,3 +34,15 @@ def test_case_parsing() -> None:
         ("adaptive", "bf16", "train1"), ("adaptive", "fp32", "train1")]
     with pytest.raises(argparse.ArgumentTypeError, match="not in"):
         _parse_cases("fancy:fp32:infer")
+
+
+def test_rounds_are_merged_per_case() -> None:
+    from acfnet.bench.model import merge_rounds
+
+    runs = [{"variant": "adaptive", "times_s": [3.0, 1.0], "median_s": 2.0, "peak_mib": 10.0},
+            {"variant": "adaptive", "times_s": [5.0, 4.0], "median_s": 4.5, "peak_mib": 12.0},
+            {"variant": "adaptive", "error": "killed"}]
+    merged = merge_rounds(runs)
+    assert merged["median_s"] == 3.5 and merged["min_s"] == 1.0 and merged["peak_mib"] == 12.0
+    assert merged["rounds"] == 2 and merged["round_medians_s"] == [2.0, 4.5]
+    assert merge_rounds([{"error": "x"}]) == {"error": "x"}
