@@ -54,6 +54,12 @@ def band_softmax(cost: torch.Tensor) -> BandSoftmax:
     return BandSoftmax(exp_m_c, z, torch.log(z).sub_(c_min))
 
 
+def band_soft_argmin(soft: BandSoftmax, d: torch.Tensor, inv_z: torch.Tensor) -> torch.Tensor:
+    """Eq. 1 on a band: ``d̂ = Σ_d d · exp(m − c_d) / Z`` ``[B, 1, h, W]`` from :func:`band_softmax`, with
+    candidates ``d`` ``[1, D, 1, 1]`` and ``inv_z = 1 / Z``."""
+    return (soft.exp_m_c * d).sum(1, keepdim=True).mul_(inv_z)
+
+
 #: elements of one band (B × D × rows × W) of the banded soft argmin and losses; ~1 MB in float32 (the fastest of
 #: 2^15 … 2^20 measured on the dev CPU). Results do not depend on it.
 DEFAULT_BAND_ELEMENTS = 1 << 18
@@ -85,6 +91,6 @@ def soft_argmin(cost: torch.Tensor, *, band_elements: int = DEFAULT_BAND_ELEMENT
         out = torch.empty((batch, height, width), device=cost.device, dtype=dtype)
         d = d.view(1, max_disp, 1, 1)
         for r0 in range(0, height, rows):
-            soft = band_softmax(upcast(cost[:, :, r0:r0 + rows].detach(), dtype))
-            out[:, r0:r0 + rows] = (soft.exp_m_c * d).sum(1).div_(soft.z.squeeze(1))
+            soft = band_softmax(upcast(cost[:, :, r0:r0 + rows], dtype))
+            out[:, r0:r0 + rows] = band_soft_argmin(soft, d, soft.z.reciprocal()).squeeze(1)
         return out

@@ -6,10 +6,10 @@ argmin of its cost. Instead of composing the soft argmin (Eq. 1), the smooth L1 
 loss (Eq. 6) — each a pass over the ``[B, D, H, W]`` volume with its own full-size temporaries, upcasts and
 autograd buffers — one custom autograd function walks the cost in bands of rows and, per band, in float32:
 
-* ``P̂ = softmax_d(−c)`` (unnormalised, :func:`~acfnet.functional.losses.band_softmax`) and ``d̂ = Σ_d d P̂_d``;
+* ``P̂ = softmax_d(−c)`` (unnormalised, :func:`~acfnet.functional.disparity.band_softmax`) and ``d̂ = Σ_d d P̂_d``;
 * ``L_reg`` per pixel and its gradient ``∂d̂/∂c_d = −P̂_d (d − d̂)``;
 * (``uniform`` / ``adaptive``) the labels, ``L_SF`` per pixel, ``∂L_SF/∂c_d = A_d − P̂_d S`` and ``∂L_SF/∂σ``
-  (:func:`~acfnet.functional.losses._band_loss_and_grads`);
+  (:func:`~acfnet.functional.losses.band_labels`, :func:`~acfnet.functional.losses.focal_sigma_grad`);
 
 and writes the weighted cost gradient of that band straight into one preallocated volume in the cost's own
 dtype (bf16 under autocast). Beyond its input it holds that gradient volume and one band's temporaries; the
@@ -23,15 +23,16 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from acfnet.functional._precision import compute_dtype, no_autocast, upcast
-from acfnet.functional.disparity import disparity_candidates, valid_mask
+from acfnet.functional.disparity import band_soft_argmin, band_softmax, disparity_candidates
 from acfnet.functional.labels import adaptive_sigma
 from acfnet.functional.losses import (
     DEFAULT_BAND_ELEMENTS,
-    _sigma_map,
+    _prepare,
     band_labels,
-    band_softmax,
     confidence_loss,
     focal_sigma_grad,
+    stash_grads,
+    take_grads,
 )
 
 VARIANTS = ("baseline", "uniform", "adaptive")
@@ -73,7 +74,7 @@ class _FusedCostLoss(torch.autograd.Function):
             g = gt[:, r0:r1]
             soft = band_softmax(c)
             inv_z = soft.z.reciprocal()
-            band_disp = (soft.exp_m_c * d).sum(1, keepdim=True).mul_(inv_z)  # Eq. 1, [B, 1, h, W]
+            band_disp = band_soft_argmin(soft, d, inv_z)                       # Eq. 1, [B, 1, h, W]
             disp[:, r0:r1] = band_disp.squeeze(1)
             # Eq. 2–3, smooth L1 (β = 1): value and d/dd̂ = clamp(r, −1, 1)
             r = band_disp - g.unsqueeze(1)
@@ -99,22 +100,14 @@ class _FusedCostLoss(torch.autograd.Function):
             elif grad_cost is not None:
                 grad_cost[:, :, r0:r1] = soft.exp_m_c.mul_(torch.addcmul(-b * band_disp, d, b)).neg_()
         loss = weight_focal * focal_sum + weight_reg * reg_sum
-        ctx.has_grads = (grad_cost is not None, grad_sigma is not None)
-        ctx.save_for_backward(*(t for t in (grad_cost, grad_sigma) if t is not None))
+        stash_grads(ctx, grad_cost, grad_sigma)
         ctx.mark_non_differentiable(focal_sum, reg_sum, disp)
         return loss, focal_sum, reg_sum, disp
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_loss: torch.Tensor, *_: torch.Tensor):  # type: ignore[override]
-        saved = list(ctx.saved_tensors)
-        grad_cost = saved.pop(0) if ctx.has_grads[0] else None
-        grad_sigma = saved.pop(0) if ctx.has_grads[1] else None
-        unit = bool(grad_loss == 1)
-        if grad_cost is not None and not unit:
-            grad_cost = grad_cost * grad_loss.to(grad_cost.dtype)
-        if grad_sigma is not None and not unit:
-            grad_sigma = grad_sigma * grad_loss
+        grad_cost, grad_sigma = take_grads(ctx, grad_loss)
         return grad_cost, None, grad_sigma, None, None, None, None, None
 
 
@@ -153,24 +146,17 @@ def fused_output_loss(
         raise ValueError("variant 'adaptive' needs confidence_logit")
     device_type = cost.device.type
     with no_autocast(device_type):
-        extra = [t for t in (confidence_logit, sigma) if isinstance(t, torch.Tensor)]
-        dtype = compute_dtype(cost, *extra)
         batch, max_disp, _, width = cost.shape
-        valid = valid_mask(disp_gt, max_disp, mask)
-        count = valid.sum().clamp(min=1).to(dtype)
-        gt = torch.where(valid, upcast(disp_gt, dtype), torch.zeros((), dtype=dtype, device=cost.device))
-        sig: torch.Tensor | None = None
         conf: torch.Tensor | None = None
         if variant == "adaptive":
             assert confidence_logit is not None
             # σ in the logit's own compute dtype, as output_loss does (then upcast by the band math)
             logit = upcast(confidence_logit, compute_dtype(confidence_logit))
-            sig = upcast(adaptive_sigma(torch.sigmoid(logit), s, eps), dtype)
+            sigma = adaptive_sigma(torch.sigmoid(logit), s, eps)
             conf = confidence_loss(confidence_logit, disp_gt, max_disp, mask)
-        elif variant == "uniform":
-            sig = _sigma_map(sigma, gt, dtype)
-        if sig is not None:  # invalid pixels get σ = 1 so that nothing there can overflow; their weight is 0
-            sig = torch.where(valid, sig, torch.ones((), dtype=dtype, device=cost.device))
+        valid, gt, sig_map, dtype = _prepare(cost, disp_gt, sigma, mask)  # the focal loss's own preparation
+        sig = None if variant == "baseline" else sig_map
+        count = valid.sum().clamp(min=1).to(dtype)
         inv_count = 1.0 / float(count)
         reg_weight = 1.0 if variant == "baseline" else float(lambda_reg)
         rows = max(1, band_elements // max(1, batch * max_disp * width))

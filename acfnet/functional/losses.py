@@ -22,9 +22,8 @@ import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
 from acfnet.functional._precision import compute_dtype, no_autocast, upcast
-from acfnet.functional.disparity import (  # noqa: F401  (re-exported: EXP_FLOOR, DEFAULT_BAND_ELEMENTS)
+from acfnet.functional.disparity import (
     DEFAULT_BAND_ELEMENTS,
-    EXP_FLOOR,
     BandSoftmax,
     band_softmax,
     disparity_candidates,
@@ -127,6 +126,26 @@ def _band_loss_and_grads(
     return per_pixel, grad_cost, grad_sigma
 
 
+def stash_grads(ctx: torch.autograd.function.FunctionCtx, grad_cost: torch.Tensor | None,
+                grad_sigma: torch.Tensor | None) -> None:
+    """Keep the gradients a banded loss computed in forward for its backward (:func:`take_grads`)."""
+    ctx.has_grads = (grad_cost is not None, grad_sigma is not None)
+    ctx.save_for_backward(*(g for g in (grad_cost, grad_sigma) if g is not None))
+
+
+def take_grads(ctx: torch.autograd.function.FunctionCtx, grad_out: torch.Tensor
+               ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """The stashed ``(∂/∂cost, ∂/∂σ)`` times the incoming scalar gradient; handed on as they are when it is 1
+    (the callers fold their weights into the forward, so that no full-volume multiply is needed)."""
+    saved = list(ctx.saved_tensors)
+    grad_cost = saved.pop(0) if ctx.has_grads[0] else None
+    grad_sigma = saved.pop(0) if ctx.has_grads[1] else None
+    if not bool(grad_out == 1):
+        grad_cost = None if grad_cost is None else grad_cost * grad_out.to(grad_cost.dtype)
+        grad_sigma = None if grad_sigma is None else grad_sigma * grad_out
+    return grad_cost, grad_sigma
+
+
 class _StereoFocalLoss(torch.autograd.Function):
     """``Σ_p weight_px[p] · Eq. 6(p)`` (the caller passes ``valid / |P|``), banded over rows.
 
@@ -163,21 +182,15 @@ class _StereoFocalLoss(torch.autograd.Function):
                 grad_sigma[:, r0:r1] = g_sigma.mul_(w_px)
         # Saved tensors are released as soon as backward has run (unless retain_graph), so the gradient volume
         # is handed on without a copy and is not kept alive during the rest of the backward pass.
-        ctx.has_grads = (grad_cost is not None, grad_sigma is not None)
-        ctx.save_for_backward(*(g for g in (grad_cost, grad_sigma) if g is not None))
+        stash_grads(ctx, grad_cost, grad_sigma)
         return total
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
-        saved = list(ctx.saved_tensors)
-        grad_cost = saved.pop(0) if ctx.has_grads[0] else None
-        grad_sigma = saved.pop(0) if ctx.has_grads[1] else None
-        unit = bool(grad_out == 1)
+        grad_cost, grad_sigma = take_grads(ctx, grad_out)
         if grad_cost is not None:
-            grad_cost = (grad_cost if unit else grad_cost * grad_out).to(ctx.cost_dtype)
-        if grad_sigma is not None:
-            grad_sigma = grad_sigma if unit else grad_sigma * grad_out
+            grad_cost = grad_cost.to(ctx.cost_dtype)
         return grad_cost, None, grad_sigma, None, None, None
 
 

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from acfnet import functional as F
 from acfnet import reference as R
-from acfnet.functional.losses import EXP_FLOOR
+from acfnet.functional.disparity import EXP_FLOOR
 from tests.reference_vs_torch.test_losses_equivalence import D, make_inputs, np_
 
 VARIANTS = ("baseline", "uniform", "adaptive")
