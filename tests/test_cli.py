@@ -70,7 +70,11 @@ def test_predict_outputs_read_back_to_the_same_disparity(tmp_path, capsys):
     from acfnet.__main__ import _pair_item
     from acfnet.data import unpad
 
+    from acfnet.models.stereo import prepare_model
+
     batch = _pair_item(left, right, 16)
+    # prepared as the CLI prepares it: the memory layouts (model.channels_last) change float rounding
+    model = prepare_model(model, "cpu")
     model.eval()
     with torch.inference_mode():
         output = model(batch["left"], batch["right"])[-1]

@@ -65,7 +65,7 @@ class _FusedCostLoss(torch.autograd.Function):
         focal_sum = torch.zeros((), device=cost.device, dtype=dtype)
         reg_sum = torch.zeros((), device=cost.device, dtype=dtype)
         disp = torch.empty((batch, height, width), device=cost.device, dtype=dtype)
-        grad_cost = torch.empty(cost.shape, device=cost.device, dtype=cost.dtype) if need_cost else None
+        grad_cost = torch.empty_like(cost) if need_cost else None  # the cost's layout (channels_last included)
         grad_sigma = torch.empty(gt.shape, device=cost.device, dtype=dtype) if need_sigma else None
         for r0 in range(0, height, rows):
             r1 = min(r0 + rows, height)

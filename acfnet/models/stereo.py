@@ -345,7 +345,9 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
 
     - moves the model to ``device``;
     - ``channels_last``: 5D weights (3D convs) in ``torch.channels_last_3d`` (the cost volume is built in
-      that format by the model itself), the 2D feature network and the CENets in ``torch.channels_last``;
+      that format by the model itself), the 2D feature network and the CENets in ``torch.channels_last``, and
+      the learned upsamplers write the full-resolution cost ``[B, D, H, W]`` in ``torch.channels_last``
+      (D innermost), which the CENet reads and the banded loss walks without a layout copy;
     - ``cudnn_benchmark``: ``torch.backends.cudnn.benchmark`` on CUDA (input sizes of a run are fixed);
     - ``compile``: ``torch.compile(model, mode=cfg.compile_mode)``; skipped with a warning where unsupported.
       The compiled module forwards to the same parameters (checkpoints save ``model``, not the wrapper).
@@ -359,6 +361,9 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
         if model.cenet is not None:
             for cenet in model.cenet:
                 cenet.use_channels_last()
+        for upsampler in model.upsample:  # the learned upsampling writes the cost in the CENet's layout
+            if isinstance(upsampler, FastDeconvUpsample):
+                upsampler.use_channels_last()
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
     if cfg.compile:

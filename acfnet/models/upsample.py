@@ -157,136 +157,243 @@ def iter_bands(upsampler: CostUpsampler, x: torch.Tensor, chunk_rows: int, halo:
 # --------------------------------------------------------------------------------------------------------
 
 
-def phase_kernels(weight: torch.Tensor, stride: int = 4) -> torch.Tensor:
-    """The ``stride³`` 2×2×2 phase sub-kernels of a transposed-conv weight, as one conv3d weight.
+def axis_taps(stride: int) -> list[list[int]]:
+    """Per axis, ``taps[r][t]``: the kernel index ``j`` that joins output phase ``r`` to window offset ``t``.
 
-    ``weight``: ``[1, 1, 2s, 2s, 2s]`` (``nn.ConvTranspose3d(1, 1, 2s, stride=s, padding=s/2)`` layout).
-    Returns ``[s³, 1, 2, 2, 2]``; output channel ``c = (r_d·s + r_h)·s + r_w`` is the output phase
-    ``(r_d, r_h, r_w)`` and, per axis, tap ``m ∈ {0, 1}`` holds ``w[(r + s/2) mod s + s·(1 − m)]``
-    (module docstring). Differentiable in ``weight``.
-    """
-    s = stride
-    taps = weight.reshape(2, s, 2, s, 2, s)  # per axis j = s·m' + r'
-    taps = taps.flip(0, 2, 4)  # m = 1 − m'
-    taps = taps.roll(shifts=(-(s // 2),) * 3, dims=(1, 3, 5))  # index r ↦ r' = (r + s/2) mod s
-    return taps.permute(1, 3, 5, 0, 2, 4).reshape(s**3, 1, 2, 2, 2)
-
-
-def _phase_blocks(stride: int, d: int, h: int, w: int) -> Iterator[tuple[tuple[slice, ...], tuple[slice, ...]]]:
-    """The eight (output-view index, phase-tensor index) pairs of the pixel shuffle with the crop folded in.
-
-    Output view: ``[B, d, s, h, s, w, s]`` (``q_d, r_d, q_h, r_h, q_w, r_w``); phase view:
-    ``[B, s, s, s, d+1, h+1, w+1]`` (``r_d, r_h, r_w, a_d, a_h, a_w``) permuted to the output order. Per
-    axis the phases ``r < s/2`` read positions ``a = q`` and the phases ``r ≥ s/2`` read ``a = q + 1``.
+    With the input zero-padded by one sample each side (``xp[a] = x[a − 1]``), output ``o = s·q + r`` of the
+    transposed convolution (stride ``s``, kernel ``2s``, padding ``s/2``) reads ``xp[q + t]`` for ``t ∈ {0, 1, 2}``
+    with ``j = s(1 − t) + r + s/2`` when that lies in ``[0, 2s)``, and ``−1`` (no tap) otherwise: for ``s = 4``,
+    ``t = 0`` only for ``r < 2`` (``j = r + 6``), ``t = 1`` always (``j = r + 2``), ``t = 2`` only for ``r ≥ 2``
+    (``j = r − 2``). Every output sample therefore has two taps per axis, eight in 3D.
     """
     half = stride // 2
-    for upper_d in (0, 1):
-        for upper_h in (0, 1):
-            for upper_w in (0, 1):
-                r_d, r_h, r_w = (slice(u * half, (u + 1) * half) for u in (upper_d, upper_h, upper_w))
-                out_index = (slice(None), slice(None), r_d, slice(None), r_h, slice(None), r_w)
-                phase_index = (slice(None), r_d, r_h, r_w, slice(upper_d, upper_d + d),
-                               slice(upper_h, upper_h + h), slice(upper_w, upper_w + w))
-                yield out_index, phase_index
+    table = []
+    for r in range(stride):
+        row = []
+        for t in range(3):
+            j = stride * (1 - t) + r + half
+            row.append(j if 0 <= j < 2 * stride else -1)
+        table.append(row)
+    return table
 
 
-def _interleave_into(phases: torch.Tensor, out: torch.Tensor, stride: int) -> None:
-    """Write the phase tensor ``[B, s³, d+1, h+1, w+1]`` into ``out`` ``[B, 1, s·d, s·h, s·w]`` (any strides
-    with H-rows addressable as a view; dtype conversion included). One pass over ``out``."""
-    s = stride
-    _, _, d1, h1, w1 = phases.shape
-    d, h, w = d1 - 1, h1 - 1, w1 - 1
-    out7 = out.squeeze(1).unflatten(1, (d, s)).unflatten(3, (h, s)).unflatten(5, (w, s))
-    phase7 = phases.unflatten(1, (s, s, s))
-    for out_index, phase_index in _phase_blocks(s, d, h, w):
-        out7[out_index].copy_(phase7[phase_index].permute(0, 4, 1, 5, 2, 6, 3))
+def _chunk_length(n: int) -> int:
+    """Input samples of the innermost output axis per matmul row: the largest divisor of ``n`` up to 4."""
+    return max(e for e in (4, 3, 2, 1) if n % e == 0)
 
 
-def _deinterleave(grad_out: torch.Tensor, like: torch.Tensor, stride: int) -> torch.Tensor:
-    """Adjoint of :func:`_interleave_into`: gather ``grad_out`` ``[B, 1, s·d, s·h, s·w]`` into a tensor shaped
-    (and strided) like the phase tensor ``like``; entries no output sample reads are zero."""
-    s = stride
-    _, _, d1, h1, w1 = like.shape
-    d, h, w = d1 - 1, h1 - 1, w1 - 1
-    grad_phases = torch.empty_like(like)
-    grad7 = grad_out.squeeze(1).unflatten(1, (d, s)).unflatten(3, (h, s)).unflatten(5, (w, s))
-    phase7 = grad_phases.unflatten(1, (s, s, s))
-    for out_index, phase_index in _phase_blocks(s, d, h, w):
-        phase7[phase_index].permute(0, 4, 1, 5, 2, 6, 3).copy_(grad7[out_index])
-        # Zero only the one slab per axis that this block's phases do not read (a = d below, a = 0 above).
-        block = phase7[phase_index[:4]]
-        for axis, used in zip((4, 5, 6), phase_index[4:]):
-            unused = used.stop if used.start == 0 else 0
-            block.narrow(axis, unused, 1).zero_()
-    return grad_phases
+def window_matrix_index(stride: int, chunk: int) -> torch.Tensor:
+    """``[9·(chunk + 2), s²·chunk·s]`` indices into the flattened kernel ``[k1, k2, k3]`` (``k = 2s``), or ``(2s)³``
+    (a zero appended to it) where there is no tap.
+
+    Row ``(t1, t2, u)``: the input window sample at offsets ``t1, t2 ∈ {0, 1, 2}`` on the two outer axes and
+    ``u ∈ [0, chunk + 2)`` on the innermost axis. Column ``(r1, r2, e, r3)``: the output at phases ``r1, r2`` of
+    the outer axes and at position ``s·e + r3`` of the chunk's ``s·chunk`` innermost outputs. The entry is the
+    weight ``w[j1, j2, j3]`` with ``j = taps[r][t]`` (:func:`axis_taps`) and ``t3 = u − e``.
+    """
+    taps = axis_taps(stride)
+    k = 2 * stride
+    none = k**3
+    index = torch.full((3, 3, chunk + 2, stride, stride, chunk, stride), none, dtype=torch.long)
+    for t1 in range(3):
+        for t2 in range(3):
+            for u in range(chunk + 2):
+                for r1 in range(stride):
+                    for r2 in range(stride):
+                        for e in range(chunk):
+                            t3 = u - e
+                            if not 0 <= t3 <= 2:
+                                continue
+                            for r3 in range(stride):
+                                j1, j2, j3 = taps[r1][t1], taps[r2][t2], taps[r3][t3]
+                                if min(j1, j2, j3) >= 0:
+                                    index[t1, t2, u, r1, r2, e, r3] = (j1 * k + j2) * k + j3
+    return index.reshape(9 * (chunk + 2), stride**3 * chunk)
 
 
-def _padded_rows(x: torch.Tensor, first: int, last: int) -> torch.Tensor:
-    """Input rows ``first - 1 .. last`` of ``x`` ``[B, 1, d, h, w]`` with the one-sample zero padding of the
-    polyphase form (D and W: both sides; H: only at the image border, elsewhere the real neighbour rows):
-    ``[B, 1, d + 2, (last - first) + 2, w + 2]``."""
-    h = x.shape[3]
-    rows = x[:, :, :, max(first - 1, 0):min(last + 1, h), :]
-    return F.pad(rows, (1, 1, 1 if first == 0 else 0, 1 if last == h else 0, 1, 1))
+_WINDOW_INDEX: dict[tuple[int, int, str], torch.Tensor] = {}
 
 
-def _band_starts(first: int, last: int, band: int) -> Iterator[tuple[int, int]]:
-    for q in range(first, last, band):
-        yield q, min(q + band, last)
+def window_matrix(weight: torch.Tensor, stride: int, chunk: int, axes: Sequence[int]) -> torch.Tensor:
+    """The transposed convolution as one dense matrix from an input window to a block of outputs.
+
+    ``weight``: ``[1, 1, 2s, 2s, 2s]`` (``nn.ConvTranspose3d(1, 1, 2s, stride=s, padding=s/2)`` layout, axes
+    D, H, W). ``axes``: the order ``(outer, middle, inner)`` of the spatial axes (0 = D, 1 = H, 2 = W) in the
+    memory of the output; the innermost one is the one chunked. Returns ``[9·(chunk + 2), s³·chunk]``, rows and
+    columns as in :func:`window_matrix_index`. Differentiable in ``weight`` (an indexing of it).
+    """
+    key = (stride, chunk, str(weight.device))
+    if key not in _WINDOW_INDEX:
+        # a normal tensor even when first built under torch.inference_mode (evaluation), so that training
+        # can save it for backward later
+        with torch.inference_mode(False):
+            _WINDOW_INDEX[key] = window_matrix_index(stride, chunk).to(weight.device)
+    index = _WINDOW_INDEX[key]
+    flat = weight.reshape(weight.shape[-3:]).permute(*axes).reshape(-1)
+    return torch.cat([flat, flat.new_zeros(1)])[index]
 
 
-class _BandedPolyphaseDeconv(torch.autograd.Function):
-    """Output rows ``[s·first, s·last)`` of the transposed convolution, computed band by band.
+#: memory orders of the output's spatial axes (D = 0, H = 1, W = 2), outer to inner, by output memory format
+_AXES = {"contiguous": (0, 1, 2), "channels_last": (1, 2, 0)}
 
-    ``forward(x, kernels, stride, first, last, band, out_dtype)``: ``x`` ``[B, 1, d, h, w]`` and ``kernels``
-    ``[s³, 1, 2, 2, 2]`` (:func:`phase_kernels`) in the compute dtype; every band of ``band`` input rows is one
-    ``conv3d`` to a phase tensor ``[B, s³, d+1, band+1, w+1]`` that is interleaved straight into the contiguous output
-    (dtype ``out_dtype``) and freed, so the peak is the output plus one band. Backward mirrors it: per band, gather the
-    output gradient into phase order (the adjoint of the interleave) and call ``aten.convolution_backward``; the
-    input gradient accumulates the bands' (overlapping, one-row halo) contributions. Only ``x`` and ``kernels`` are
-    saved. Written as a Function because in-place copies into views of one output would make autograd clone the
-    whole gradient once per block (CopySlices). Not twice differentiable.
+
+def _band_pieces(chunk: int) -> list[tuple[int, int]]:
+    """Pieces ``[u0, u1)`` of the window's innermost offsets whose scatter targets do not overlap
+    (consecutive chunks' windows overlap by two samples)."""
+    return [(u, min(u + chunk, chunk + 2)) for u in range(0, chunk + 2, chunk)]
+
+
+class _WindowMatmulDeconv(torch.autograd.Function):
+    """Output rows ``[s·first, s·last)`` (H) of the transposed convolution as banded matmuls.
+
+    ``forward(xt, matrix, stride, chunk, axes, first, last, band, out_dtype)``:
+
+    * ``xt``: the input zero-padded by one sample on every side, in the output's axis order ``axes``,
+      contiguous ``[B, n1 + 2, n2 + 2, n3 + 2]`` in the compute dtype; ``matrix``: :func:`window_matrix`.
+    * Rows of the matmul are ``(b, q1, q2, c)``: one outer position each and a chunk ``c`` of ``chunk`` inner
+      positions. Its window ``[3, 3, chunk + 2]`` is a strided view of ``xt`` (copied by the reshape; it is
+      ``9(chunk + 2) / (s³·chunk)`` of the outputs it yields, 0.21 for ``s = chunk = 4``), and its
+      ``s²·chunk·s`` outputs are the two outer phases times ``s·chunk`` consecutive inner outputs.
+    * One permute-copy per band interleaves ``[B, q1, q2, c, r1, r2, s·chunk]`` into the output
+      ``[B, q1, r1, q2, r2, (c, s·chunk)]``: its innermost runs are ``s·chunk`` elements long (16), so the
+      3D pixel shuffle runs at the speed of a plain copy.
+
+    The output ``[B, 1, D, rows, W]`` is allocated in the memory order ``axes`` (channels_last: D innermost,
+    so that ``squeeze(1)`` is a ``channels_last`` ``[B, D, rows, W]``). H is banded (``band`` input rows per
+    matmul), whichever axis it is in memory, so the matmul output exists for one band only. Backward is the
+    mirror image: per band, gather the output gradient into matmul order, ``grad_window = G·Mᵀ`` scattered back
+    onto ``xt`` (``9·⌈(chunk + 2)/chunk⌉`` non-overlapping strided adds) and ``grad_M += windowᵀ·G``.
+    Only ``xt`` and ``matrix`` are saved. Not twice differentiable.
     """
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, kernels: torch.Tensor, stride: int, first: int, last: int, band: int,
-                out_dtype: torch.dtype) -> torch.Tensor:
+    def forward(ctx, xt: torch.Tensor, matrix: torch.Tensor, stride: int, chunk: int, axes: tuple[int, ...],
+                first: int, last: int, band: int, out_dtype: torch.dtype) -> torch.Tensor:
         s = stride
-        batch, _, d, _, w = x.shape
-        out = x.new_empty((batch, 1, s * d, s * (last - first), s * w), dtype=out_dtype)
-        with torch.autocast(device_type=x.device.type, enabled=False):
+        out, out_view = _allocate_output(xt, s, axes, first, last, out_dtype)
+        buffers = _BandBuffers(xt, matrix, chunk, axes, min(band, last - first))
+        with torch.autocast(device_type=xt.device.type, enabled=False):
             for q, q_end in _band_starts(first, last, band):
-                phases = F.conv3d(_padded_rows(x, q, q_end), kernels)
-                _interleave_into(phases, out[:, :, :, s * (q - first):s * (q_end - first), :], s)
-        ctx.save_for_backward(x, kernels)
-        ctx.config = (stride, first, last, band)
+                window, lead = buffers.window(xt, q, q_end)
+                phases = buffers.product(lead)
+                torch.mm(window, matrix, out=phases)
+                target = _target(out_view, s, chunk, axes, q - first, q_end - first)
+                target.copy_(phases.view(*lead, s, s, s * chunk).permute(0, 1, 4, 2, 5, 3, 6))
+        ctx.save_for_backward(xt, matrix)
+        ctx.config = (stride, chunk, axes, first, last, band)
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        x, kernels = ctx.saved_tensors
-        s, first, last, band = ctx.config
-        need_x, need_kernels = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        h = x.shape[3]
-        grad_x = torch.zeros_like(x) if need_x else None
-        grad_kernels = torch.zeros_like(kernels) if need_kernels else None
-        with torch.autocast(device_type=x.device.type, enabled=False):
+        xt, matrix = ctx.saved_tensors
+        s, chunk, axes, first, last, band = ctx.config
+        need_x, need_matrix = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_xt = torch.zeros_like(xt) if need_x else None
+        grad_matrix = torch.zeros_like(matrix) if need_matrix else None
+        grad_view = _order(grad_out.squeeze(1), axes)
+        buffers = _BandBuffers(xt, matrix, chunk, axes, min(band, last - first))
+        with torch.autocast(device_type=xt.device.type, enabled=False):
             for q, q_end in _band_starts(first, last, band):
-                padded = _padded_rows(x, q, q_end)
-                batch, _, d2, n2, w2 = padded.shape
-                like = x.new_empty((batch, kernels.shape[0], d2 - 1, n2 - 1, w2 - 1))
-                grad_phases = _deinterleave(grad_out[:, :, :, s * (q - first):s * (q_end - first), :], like, s)
-                grad_padded, grad_k, _ = torch.ops.aten.convolution_backward(
-                    grad_phases, padded, kernels, None, [1, 1, 1], [0, 0, 0], [1, 1, 1], False, [0, 0, 0], 1,
-                    [need_x, need_kernels, False])
-                if need_kernels:
-                    grad_kernels += grad_k
+                window, lead = buffers.window(xt, q, q_end)
+                source = _target(grad_view, s, chunk, axes, q - first, q_end - first)
+                grad_phases = buffers.product(lead)
+                grad_phases.view(*lead, s, s, s * chunk).permute(0, 1, 4, 2, 5, 3, 6).copy_(source)
+                if need_matrix:
+                    grad_matrix.addmm_(window.t(), grad_phases)
                 if need_x:
-                    top = 1 if q == 0 else 0
-                    lo, hi = max(q - 1, 0), min(q_end + 1, h)
-                    grad_x[:, :, :, lo:hi, :] += grad_padded[:, :, 1:-1, top:top + hi - lo, 1:-1]
-        return grad_x, grad_kernels, None, None, None, None, None
+                    grad_window = torch.mm(grad_phases, matrix.t(), out=buffers.window_grad(lead))
+                    grad_window = grad_window.view(*lead, 3, 3, chunk + 2)
+                    for t1 in range(3):
+                        for t2 in range(3):
+                            for u0, u1 in _band_pieces(chunk):
+                                part = _window(grad_xt, chunk, axes, q, q_end, offset=(t1, t2, u0), inner=u1 - u0)
+                                part.add_(grad_window[:, :, :, :, t1, t2, u0:u1])
+        return grad_xt, grad_matrix, None, None, None, None, None, None, None
+
+
+class _BandBuffers:
+    """The per-band work tensors of :class:`_WindowMatmulDeconv`, allocated once per call and reused by every
+    band: the copied windows ``[M, 9(chunk + 2)]``, the matmul product ``[M, s³·chunk]`` and (backward) the
+    window gradient. Fresh allocations of this size per band were measured to fault their pages in again each
+    time (about 3 s of a batch-3 bf16 training step on the dev CPU)."""
+
+    def __init__(self, xt: torch.Tensor, matrix: torch.Tensor, chunk: int, axes: Sequence[int], band: int) -> None:
+        self.chunk, self.axes = chunk, axes
+        lead = _window(xt, chunk, axes, 0, band).shape[:4]
+        rows = math.prod(lead)
+        self._window = xt.new_empty((rows, matrix.shape[0]))
+        self._product = xt.new_empty((rows, matrix.shape[1]))
+        self._window_grad: torch.Tensor | None = None
+
+    def window(self, xt: torch.Tensor, q: int, q_end: int) -> tuple[torch.Tensor, torch.Size]:
+        """The windows of input rows ``[q, q_end)`` copied into the buffer: ``([M, K], lead shape)``."""
+        view = _window(xt, self.chunk, self.axes, q, q_end)
+        lead = view.shape[:4]
+        rows = math.prod(lead)
+        flat = self._window[:rows]
+        flat.view(view.shape).copy_(view)
+        return flat, lead
+
+    def product(self, lead: torch.Size) -> torch.Tensor:
+        return self._product[:math.prod(lead)]
+
+    def window_grad(self, lead: torch.Size) -> torch.Tensor:
+        if self._window_grad is None:
+            self._window_grad = torch.empty_like(self._window)
+        return self._window_grad[:math.prod(lead)]
+
+
+def _order(volume: torch.Tensor, axes: Sequence[int]) -> torch.Tensor:
+    """``[B, D, H, W]`` → a view ``[B, n1, n2, n3]`` in the axis order ``axes`` (0 = D, 1 = H, 2 = W)."""
+    return volume.permute(0, *(1 + a for a in axes))
+
+
+def _allocate_output(xt: torch.Tensor, s: int, axes: Sequence[int], first: int, last: int,
+                     dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """The output ``[B, 1, D, s·(last − first), W]`` laid out in the memory order ``axes``, and its view in that
+    order (contiguous ``[B, n1, n2, n3]``)."""
+    batch = xt.shape[0]
+    sizes = [s * (n - 2) for n in xt.shape[1:]]           # full-resolution sizes in `axes` order
+    sizes[axes.index(1)] = s * (last - first)
+    ordered = xt.new_empty((batch, *sizes), dtype=dtype)
+    inverse = [axes.index(a) for a in range(3)]
+    return ordered.permute(0, *(1 + i for i in inverse)).unsqueeze(1), ordered
+
+
+def _window(xt: torch.Tensor, chunk: int, axes: Sequence[int], q: int, q_end: int,
+            offset: tuple[int, int, int] = (0, 0, 0), inner: int | None = None) -> torch.Tensor:
+    """The matmul windows of input rows ``[q, q_end)``: a strided view ``[B, m1, m2, C, 3, 3, chunk + 2]`` of ``xt``
+    (``m`` = the band's row count on the H axis, the full size on the other; ``C`` chunks on the inner axis).
+
+    With ``offset`` and ``inner``: the view ``[B, m1, m2, C, inner]`` of the samples at window offsets
+    ``(t1, t2, u0 … u0 + inner)`` (the scatter targets of backward)."""
+    batch, p1, p2, p3 = xt.shape
+    st_b, st_1, st_2, _ = xt.stride()
+    rows = [p1 - 2, p2 - 2]
+    start = [0, 0]
+    h_axis = axes.index(1)
+    rows[h_axis], start[h_axis] = q_end - q, q
+    base = xt.storage_offset() + start[0] * st_1 + start[1] * st_2
+    chunks = (p3 - 2) // chunk
+    if inner is None:
+        return xt.as_strided((batch, rows[0], rows[1], chunks, 3, 3, chunk + 2),
+                             (st_b, st_1, st_2, chunk, st_1, st_2, 1), base)
+    t1, t2, u0 = offset
+    return xt.as_strided((batch, rows[0], rows[1], chunks, inner), (st_b, st_1, st_2, chunk, 1),
+                         base + t1 * st_1 + t2 * st_2 + u0)
+
+
+def _target(ordered: torch.Tensor, s: int, chunk: int, axes: Sequence[int], lo: int, hi: int) -> torch.Tensor:
+    """Output rows ``[s·lo, s·hi)`` (H) of the ordered output view as ``[B, m1, s, m2, s, C, s·chunk]``."""
+    h_axis = axes.index(1)
+    band = ordered.narrow(1 + h_axis, s * lo, s * (hi - lo))
+    return band.unflatten(1, (-1, s)).unflatten(3, (-1, s)).unflatten(5, (-1, s * chunk))
+
+
+def _band_starts(first: int, last: int, band: int) -> Iterator[tuple[int, int]]:
+    for q in range(first, last, band):
+        yield q, min(q + band, last)
 
 
 class FastDeconvUpsample(CostUpsampler):
@@ -316,6 +423,9 @@ class FastDeconvUpsample(CostUpsampler):
         #: Upper bound of one band's phase tensor when ``chunk_rows`` is None (bytes; a plain attribute, not
         #: part of the state dict).
         self.auto_band_bytes = 16 * 2**20
+        #: memory layout of the output: ``"contiguous"`` (``[B, 1, D, H, W]``, W innermost) or ``"channels_last"``
+        #: (D innermost; :meth:`use_channels_last`). A plain attribute: the function does not depend on it.
+        self.memory_format = "contiguous"
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -362,23 +472,33 @@ class FastDeconvUpsample(CostUpsampler):
     # --- core ---------------------------------------------------------------------------------------------
 
     def _rows_per_band(self, x: torch.Tensor, chunk_rows: int | None, compute_dtype: torch.dtype) -> int:
-        """Input rows per band: ``chunk_rows / 4`` rounded up, or (``None``) the most rows whose phase tensor
-        fits :attr:`auto_band_bytes` (measured: small bands are faster than one whole-volume phase tensor,
-        which would be written to fresh pages and read back from DRAM)."""
+        """Input rows per band: ``chunk_rows / 4`` rounded up, or (``None``) the most rows whose matmul output
+        fits :attr:`auto_band_bytes` (measured: small bands are faster than one whole-volume product, which
+        would be written to fresh pages and read back from DRAM)."""
         s = self.stride
         if chunk_rows is not None:
             return max(1, -(-chunk_rows // s))
         batch, _, d, _, w = x.shape
-        per_row = batch * s**3 * (d + 1) * (w + 1) * torch.empty((), dtype=compute_dtype).element_size()
-        return max(1, self.auto_band_bytes // per_row - 1)
+        per_row = batch * s**3 * d * w * torch.empty((), dtype=compute_dtype).element_size()
+        return max(1, self.auto_band_bytes // per_row)
 
     def _aligned_rows(self, x: torch.Tensor, first: int, last: int, chunk_rows: int | None) -> torch.Tensor:
-        """Output rows ``[s·first, s·last)`` (input rows ``[first, last)``), contiguous, differentiable."""
+        """Output rows ``[s·first, s·last)`` (input rows ``[first, last)``) in :attr:`memory_format`,
+        differentiable."""
         compute_dtype, out_dtype = self._dtypes(x)
-        kernels = phase_kernels(self.weight.to(compute_dtype), self.stride)
+        axes = _AXES[self.memory_format]
+        inner = x.shape[2 + axes[2]]
+        chunk = _chunk_length(inner)
+        matrix = window_matrix(self.weight.to(compute_dtype), self.stride, chunk, axes)
+        xt = F.pad(_order(x.squeeze(1).to(compute_dtype), axes), (1, 1, 1, 1, 1, 1)).contiguous()
         band = self._rows_per_band(x, chunk_rows, compute_dtype)
-        return _BandedPolyphaseDeconv.apply(x.to(compute_dtype), kernels, self.stride, first, last, band,
-                                            out_dtype)
+        return _WindowMatmulDeconv.apply(xt, matrix, self.stride, chunk, axes, first, last, band, out_dtype)
+
+    def use_channels_last(self) -> FastDeconvUpsample:
+        """Produce the cost in ``torch.channels_last`` (``squeeze(1)`` is ``[B, D, H, W]`` with D innermost), the
+        layout the CENet's convolution reads without a copy (``prepare_model`` with ``model.channels_last``)."""
+        self.memory_format = "channels_last"
+        return self
 
     def upsample_rows(self, x: torch.Tensor, start: int, stop: int,
                       size: Sequence[int] | None = None) -> torch.Tensor:

@@ -15,10 +15,10 @@ from acfnet.models.upsample import (
     TrilinearUpsample,
     UpsampledBand,
     _bench_one,
-    _deinterleave,
-    _interleave_into,
+    axis_taps,
     iter_bands,
-    phase_kernels,
+    window_matrix,
+    window_matrix_index,
 )
 
 SHAPES = [(2, 1, 3, 5, 7), (1, 1, 1, 1, 1), (1, 1, 2, 1, 3), (3, 1, 4, 6, 2), (1, 1, 5, 8, 9)]
@@ -88,18 +88,37 @@ def test_float32_forward_backward_match_conv_transpose(shape):
     assert rel_err(gw, rgw) < 1e-5
 
 
-def test_phase_kernels_are_the_weight_entries_in_the_documented_order():
-    """Channel (r_d, r_h, r_w), tap (m_d, m_h, m_w) holds w[j(r_d, m_d), j(r_h, m_h), j(r_w, m_w)] with
-    j(r, m) = (r + 2) mod 4 + 4(1 − m)."""
-    weight = torch.arange(512, dtype=torch.float64).reshape(1, 1, 8, 8, 8)
-    kernels = phase_kernels(weight).reshape(4, 4, 4, 2, 2, 2)
+def test_axis_taps_give_two_taps_per_phase_and_use_every_kernel_index_once():
+    """Per axis: output phase r reads window offsets t with kernel index j = s(1 − t) + r + s/2 (SPEC: stride s,
+    kernel 2s, padding s/2); each phase has exactly two taps and the 2s kernel indices are each used once."""
+    for s in (2, 4, 6):
+        taps = axis_taps(s)
+        used = [j for row in taps for j in row if j >= 0]
+        assert all(sum(j >= 0 for j in row) == 2 for row in taps)
+        assert sorted(used) == list(range(2 * s))
+    assert axis_taps(4) == [[6, 2, -1], [7, 3, -1], [-1, 4, 0], [-1, 5, 1]]
 
-    def j(r: int, m: int) -> int:
-        return (r + 2) % 4 + 4 * (1 - m)
 
-    for r_d, r_h, r_w, m_d, m_h, m_w in [(0, 0, 0, 0, 0, 0), (3, 1, 2, 1, 0, 1), (2, 3, 0, 0, 1, 1)]:
-        assert kernels[r_d, r_h, r_w, m_d, m_h, m_w] == weight[0, 0, j(r_d, m_d), j(r_h, m_h), j(r_w, m_w)]
-    assert sorted(kernels.flatten().tolist()) == list(range(512))  # every entry used exactly once
+@pytest.mark.parametrize("chunk", [1, 2, 3, 4])
+def test_window_matrix_holds_each_weight_entry_in_the_documented_place(chunk):
+    """Entry ((t1, t2, u), (r1, r2, e, r3)) is w[j1, j2, j3] (axes permuted to the memory order), j = taps[r][t]
+    with t3 = u − e; every output column has 8 taps; every weight entry appears chunk times (once per e)."""
+    s = 4
+    weight = torch.arange(1, 513, dtype=torch.float64).reshape(1, 1, 8, 8, 8)
+    taps = axis_taps(s)
+    for axes in [(0, 1, 2), (1, 2, 0)]:
+        matrix = window_matrix(weight, s, chunk, axes).reshape(3, 3, chunk + 2, s, s, chunk, s)
+        permuted = weight[0, 0].permute(*axes)
+        assert ((matrix != 0).sum(dim=(0, 1, 2)) == 8).all()
+        values, counts = matrix[matrix != 0].unique(return_counts=True)
+        assert values.tolist() == list(range(1, 513)) and (counts == chunk).all()
+        entries = [(1, 1, 1, 0, 0, 0, 0), (0, 2, min(3, chunk + 1), 1, 3, 1 % chunk, 2), (2, 0, 2, 3, 0, 0, 3)]
+        for t1, t2, u, r1, r2, e, r3 in entries:
+            t3 = u - e
+            j = [taps[r1][t1], taps[r2][t2], taps[r3][t3] if 0 <= t3 <= 2 else -1]
+            expected = permuted[j[0], j[1], j[2]] if min(j) >= 0 else 0.0
+            assert matrix[t1, t2, u, r1, r2, e, r3] == expected
+    assert window_matrix_index(s, chunk).shape == (9 * (chunk + 2), s**3 * chunk)
 
 
 def test_stride_2_generalisation_matches():
@@ -365,18 +384,33 @@ def test_bench_one_runs_tiny(impl):
     assert row["best_s"] > 0 and row["median_s"] >= row["best_s"] and row["peak_rss_growth_mib"] >= 0
 
 
-def test_interleave_and_deinterleave_are_adjoint():
-    """<interleave(Z), G> == <Z, deinterleave(G)>: the backward gather is exact and zeroes every phase entry
-    that no output sample reads (a NaN-filled block is freed first so that stale memory would show up)."""
-    gen = torch.Generator().manual_seed(12)
-    phases = torch.randn(2, 64, 3, 4, 5, dtype=torch.float64, generator=gen)
-    grad = torch.randn(2, 1, 8, 12, 16, dtype=torch.float64, generator=gen)
-    out = torch.empty_like(grad)
-    _interleave_into(phases, out, 4)
-    stale = torch.full_like(phases, float("nan"))
-    del stale
-    back = _deinterleave(grad, phases, 4)
-    assert torch.isfinite(back).all()
-    assert abs((out * grad).sum() - (phases * back).sum()) < 1e-10
-    # Each phase reads d·h·w of its (d+1)(h+1)(w+1) positions; the rest must be exactly zero.
-    assert (back != 0).sum() == 2 * 64 * 2 * 3 * 4
+@pytest.mark.parametrize("shape", [(2, 1, 4, 3, 5), (1, 1, 3, 2, 2), (1, 1, 5, 3, 1), (2, 1, 6, 4, 3)])
+@pytest.mark.parametrize("chunk_rows", [None, 4, 7])
+def test_channels_last_output_is_the_same_function_in_the_other_layout(module64: FastDeconvUpsample, shape,
+                                                                       chunk_rows):
+    """use_channels_last(): squeeze(1) of the output is a channels_last [B, D, H, W] (D innermost) with the
+    values and gradients of ConvTranspose3d, for D chunk lengths 4, 3, 5 → 1, 6 → 3 of the innermost axis."""
+    gen = torch.Generator().manual_seed(13)
+    x = torch.randn(shape, dtype=torch.float64, generator=gen)
+    grad = torch.randn(shape[0], 1, *(4 * n for n in shape[2:]), dtype=torch.float64, generator=gen)
+    ref, rgx, rgw = reference_and_grads(module64.weight, x, grad)
+    module64.use_channels_last()
+    out, gx, gw = forward_and_grads(module64, x, grad, chunk_rows=chunk_rows)
+    assert out.squeeze(1).is_contiguous(memory_format=torch.channels_last) and out.stride(2) == 1
+    assert rel_err(out, ref) < 1e-12 and rel_err(gx, rgx) < 1e-12 and rel_err(gw, rgw) < 1e-12
+    bands = list(module64.iter_bands(x, 5, halo=1))
+    assert rel_err(torch.cat([b.output[:, :, :, b.core] for b in bands], 3), ref) < 1e-12
+
+
+def test_first_call_under_inference_mode_does_not_break_training_later():
+    """The cached window-matrix index built during an inference_mode evaluation is a normal tensor."""
+    from acfnet.models import upsample
+
+    upsample._WINDOW_INDEX.clear()
+    module = FastDeconvUpsample()
+    x = torch.randn(1, 1, 4, 2, 3)
+    with torch.inference_mode():
+        module(x)
+    out = module(x.requires_grad_())
+    out.sum().backward()
+    assert x.grad is not None and module.weight.grad is not None
