@@ -69,7 +69,6 @@ def test_predict_outputs_read_back_to_the_same_disparity(tmp_path, capsys):
     # The same prediction computed directly.
     from acfnet.__main__ import _pair_item
     from acfnet.data import unpad
-
     from acfnet.models.stereo import prepare_model
 
     batch = _pair_item(left, right, 16)

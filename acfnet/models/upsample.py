@@ -4,41 +4,45 @@ AcfNet (paper Table B; SPEC "Architecture") upsamples every 1/4-resolution cost 
 ``nn.ConvTranspose3d(1, 1, kernel_size=8, stride=4, padding=2, bias=False)``; the PSMNet baseline uses trilinear
 interpolation. Both live here behind one call signature so that the model composer treats them alike::
 
-    upsampler(x, size=None, chunk_rows=None) -> [B, 1, D, H, W]          (contiguous, D = 4d, H = 4h, W = 4w)
+    upsampler(x, size=None, chunk_rows=None) -> [B, 1, D, H, W]          (D = 4d, H = 4h, W = 4w)
     upsampler.iter_bands(x, chunk_rows, halo=0) -> Iterator[UpsampledBand] (horizontal bands over H)
 
-``x.squeeze(1)`` of the result is the cost volume ``[B, D, H, W]`` of SPEC "Layouts".
+``x.squeeze(1)`` of the result is the cost volume ``[B, D, H, W]`` of SPEC "Layouts": contiguous, or, for a
+:class:`FastDeconvUpsample` after ``use_channels_last()`` (``prepare_model`` with ``model.channels_last``), a
+``channels_last`` ``[B, D, H, W]`` (D innermost in memory; same values).
 
 Why not ``nn.ConvTranspose3d``: on CPU PyTorch runs this 1-channel fp32 3D transposed convolution through
 ``slow_conv_transpose3d``, a GEMM into a column buffer of 8³ = 512 values per input voxel (8× the *output*)
 followed by col2vol; measured peak ≈ 17× the output (≈ 6 GB, seconds, at 192×384×1248).
-:class:`FastDeconvUpsample` computes the same function with a polyphase decomposition (below); see
+:class:`FastDeconvUpsample` computes the same function as banded matrix products (below); see
 ``docs/performance.md`` for measured figures (``python -m acfnet.models.upsample --bench``).
 
-Polyphase decomposition (per axis; the 3D kernel is the outer combination of three axes). With stride
-``s = 4``, kernel ``k = 2s = 8``, padding ``p = s/2 = 2`` and input length ``n``, the transposed convolution is
+The decomposition (per axis; the 3D kernel combines three axes). With stride ``s = 4``, kernel ``k = 2s = 8``,
+padding ``p = s/2 = 2`` and input length ``n``, the transposed convolution is
 ``y[o] = Σ_{i, j : s·i + j = o + p} x[i]·w[j]`` for ``o ∈ [0, s·n)``. Write ``o = s·q + r`` (output *phase*
-``r ∈ [0, s)``) and zero-pad ``x`` by one sample each side (``xp[a] = x[a − 1]``). Then every output sample is a
-2-tap correlation of ``xp``::
+``r ∈ [0, s)``) and zero-pad ``x`` by one sample each side (``xp[a] = x[a − 1]``). Then output ``s·q + r`` reads
+``xp[q + t]`` at window offsets ``t ∈ {0, 1, 2}`` with kernel index ``j = s(1 − t) + r + s/2`` where that lies in
+``[0, 2s)`` (:func:`axis_taps`): two taps per axis, eight per output voxel.
 
-    y[s·q + r] = xp[a]·w[r' + s] + xp[a + 1]·w[r'],   r' = (r + s/2) mod s,   a = q + [r ≥ s/2]
-
-so in 3D each of the s³ = 64 phases is a dense 2×2×2 correlation of the padded input with a sub-kernel of ``w``.
-All 64 sub-kernels are stacked as the output channels of **one** ``conv3d`` (weight ``[64, 1, 2, 2, 2]``, built
-from ``self.weight`` by reshape/flip/roll inside ``forward`` so that autograd reaches the parameter), giving a
-phase tensor ``Z [B, 64, d+1, h+1, w+1]`` (one row more per axis because the phases ``r ≥ s/2`` read position
-``a = q + 1``). A 3D pixel shuffle with the crop folded in (eight strided block copies, one pass over the output)
-interleaves ``Z`` into the contiguous output. The work runs in horizontal bands (over H, with the one-row halo the
-2-tap correlation needs), so ``Z`` only ever exists for one band (≤ 16 MiB by default): less memory and, measured,
-faster than one whole-volume ``Z`` (no fresh pages to fault in, warm caches). Work: 8 multiply-adds per output
-voxel, one write of ``Z`` and one of the output, forward; backward is the mirror image (gather the output gradient
-into phase order, then ``convolution_backward`` per band). Peak extra memory ≈ the output plus one band, forward
-and backward.
+So the s³ outputs of one input position ``(q1, q2, q3)`` are a linear function of its 3×3×3 window, and the
+``s³·E`` outputs of ``E`` consecutive positions along the innermost memory axis (``E`` = 4 for D = 192) are a
+linear function of a ``3 × 3 × (E + 2)`` window. :func:`window_matrix` is that function as a dense
+``[9(E + 2), s³·E]`` matrix (an indexing of ``self.weight``, so autograd reaches the parameter). Per band of
+rows, the windows (a strided view of the padded input, copied: 0.21× the size of the outputs they give) times
+the matrix give every output of the band in the order ``[B, q1, q2, chunk, r1, r2, (e, r3)]``; one copy then
+interleaves them into the output ``[B, q1, r1, q2, r2, (chunk, e, r3)]``, with runs of ``s·E`` = 16 contiguous
+elements — the 3D pixel shuffle at the speed of a plain copy. The innermost memory axis is W for a contiguous
+output and D for a channels_last one; the bands are over H either way, so the matmul product exists for one
+band at a time (≤ 16 MiB by default, in buffers reused across bands). Backward mirrors it: gather the output
+gradient into matmul order, ``grad_window = G·Mᵀ`` scattered back onto the padded input (18 strided adds per
+band), ``grad_M += windowᵀ·G``. The matrix is 15 % dense: 54 multiply-adds per output instead of 8, which an
+fp32 GEMM runs faster than any 1-channel convolution we measured. Peak extra memory ≈ the output plus one band,
+forward and backward.
 
 Precision: fp64 and fp32 inputs are computed in their own dtype. bf16/fp16 inputs, and fp32 inputs under
 ``torch.autocast`` (where ``nn.ConvTranspose3d`` would return the autocast dtype), are computed in fp32 and
-rounded once to the low-precision output dtype: on CPU oneDNN's bf16 path for a 1-input-channel conv is about
-3× slower than fp32, and one rounding is more accurate than a bf16 convolution.
+rounded once to the low-precision output dtype: one rounding is more accurate than a bf16 convolution, and the
+fp32 GEMM is not the bottleneck (the copies are).
 """
 
 from __future__ import annotations
@@ -153,7 +157,7 @@ def iter_bands(upsampler: CostUpsampler, x: torch.Tensor, chunk_rows: int, halo:
 
 
 # --------------------------------------------------------------------------------------------------------
-# Learned transposed convolution, polyphase form
+# Learned transposed convolution, banded window matmuls
 # --------------------------------------------------------------------------------------------------------
 
 
@@ -397,7 +401,7 @@ def _band_starts(first: int, last: int, band: int) -> Iterator[tuple[int, int]]:
 
 
 class FastDeconvUpsample(CostUpsampler):
-    """``nn.ConvTranspose3d(1, 1, 8, stride=4, padding=2, bias=False)`` computed as one 64-phase conv3d.
+    """``nn.ConvTranspose3d(1, 1, 8, stride=4, padding=2, bias=False)`` computed as banded window matmuls.
 
     Same parameter (``weight`` ``[1, 1, 8, 8, 8]``, state-dict key ``weight``), same default initialisation
     (consumes the RNG exactly like ``nn.ConvTranspose3d``, so the same seed gives the same tensor) and the same
@@ -405,8 +409,10 @@ class FastDeconvUpsample(CostUpsampler):
     float tolerance. State dicts load into each other both ways. See the module docstring for the maths,
     precision policy and memory.
 
-    Input ``x``: ``[B, 1, d, h, w]`` (any memory format, channels_last_3d included). Output: contiguous
-    ``[B, 1, 4d, 4h, 4w]`` (so ``out.squeeze(1)`` is the contiguous cost ``[B, D, H, W]``). ``stride`` (even)
+    Input ``x``: ``[B, 1, d, h, w]`` (any memory format, channels_last_3d included). Output
+    ``[B, 1, 4d, 4h, 4w]``: contiguous by default (``out.squeeze(1)`` is the contiguous cost ``[B, D, H, W]``);
+    after :meth:`use_channels_last`, ``out.squeeze(1)`` is ``channels_last`` (D innermost). The two layouts give
+    the same values to float rounding (the matmuls chunk different axes). ``stride`` (even)
     generalises to ``ConvTranspose3d(1, 1, 2·stride, stride, stride/2)``; AcfNet uses 4.
     """
 
@@ -420,7 +426,7 @@ class FastDeconvUpsample(CostUpsampler):
         self.kernel_size = 2 * stride
         self.padding = stride // 2
         self.weight = nn.Parameter(torch.empty((1, 1, *(self.kernel_size,) * 3), device=device, dtype=dtype))
-        #: Upper bound of one band's phase tensor when ``chunk_rows`` is None (bytes; a plain attribute, not
+        #: Upper bound of one band's matmul product when ``chunk_rows`` is None (bytes; a plain attribute, not
         #: part of the state dict).
         self.auto_band_bytes = 16 * 2**20
         #: memory layout of the output: ``"contiguous"`` (``[B, 1, D, H, W]``, W innermost) or ``"channels_last"``
@@ -520,7 +526,7 @@ class FastDeconvUpsample(CostUpsampler):
         ``size``: optional ``(D, H, W)``, checked against ``4·(d, h, w)`` (the deconv's size is fixed).
         ``chunk_rows``: height of the bands (full-resolution rows, rounded up to a multiple of 4) in which
         the output is computed, forward and backward; the result is the same for every value. ``None`` (the
-        default) picks bands whose phase tensor is at most :attr:`auto_band_bytes`, which is both the fastest
+        default) picks bands whose matmul product is at most :attr:`auto_band_bytes`, which is both the fastest
         choice measured and bounds the peak memory to the output plus one band (with or without autograd).
         To hand bands to a consumer without building the whole volume, use :meth:`iter_bands`.
         """

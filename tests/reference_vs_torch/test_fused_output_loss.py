@@ -72,6 +72,29 @@ def test_gradients_equal_the_composed_loss_float64(variant: str, scale: float | 
         assert fused[4] is None and composed[4] is None  # the logit is not used
 
 
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_channels_last_cost_gives_the_same_loss_and_a_gradient_in_its_layout(variant: str,
+                                                                             dtype: torch.dtype) -> None:
+    """The learned upsampler writes a channels_last cost (D innermost): same values and gradients as the
+    contiguous cost, and the cost gradient keeps the channels_last layout (no copy back in backward)."""
+    cost, gt, _ = make_inputs(33)
+    cost = cost.to(dtype)
+    logit = _logit(gt.shape, 3)
+    cost_cl = cost.contiguous(memory_format=torch.channels_last)
+    assert not cost_cl.is_contiguous()
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    for band in (1, 1 << 20):
+        flat = _fused_and_grads(cost, gt, logit, variant, weight=0.7, band=band)
+        last = _fused_and_grads(cost_cl, gt, logit, variant, weight=0.7, band=band)
+        assert last[3].is_contiguous(memory_format=torch.channels_last)
+        assert last[0].item() == pytest.approx(flat[0].item(), rel=tol)
+        torch.testing.assert_close(last[2], flat[2], rtol=tol, atol=tol)
+        torch.testing.assert_close(last[3].double(), flat[3].double(), rtol=tol, atol=tol)
+        if flat[4] is not None:
+            torch.testing.assert_close(last[4], flat[4], rtol=tol, atol=tol)
+
+
 def test_gradcheck_float64() -> None:
     cost, gt, _ = make_inputs(33, batch=1, max_disp=8, h=3, w=4)
     logit = _logit(gt.shape, 4).requires_grad_(True)
