@@ -84,7 +84,7 @@ class _FusedCostLoss(torch.autograd.Function):
             # ∂(w_r L_reg)/∂c_d = −b·e_d·(d − d̂) with e = exp(m − c), b = w_r · clamp(r) / Z
             b = r.clamp_(-1.0, 1.0).mul_(v).mul_(inv_z).mul_(weight_reg)
             if sigma is not None:
-                labels = band_labels(g, sigma[:, r0:r1], max_disp, alpha, like=c)  # c's layout
+                labels = band_labels(g, sigma[:, r0:r1], c, alpha)
                 target = labels.target
                 target_sum = target.sum(1, keepdim=True)                            # S
                 focal_px = (target * c).sum(1, keepdim=True).addcmul_(target_sum, soft.log_z_minus_m)

@@ -56,20 +56,17 @@ class BandLabels(NamedTuple):
     inv_sigma: torch.Tensor
 
 
-def band_labels(gt: torch.Tensor, sigma: torch.Tensor, max_disp: int, alpha: float,
-                like: torch.Tensor | None = None) -> BandLabels:
-    """Eq. 4 and the focal weights on one band: ``gt`` (made safe) and ``sigma`` ``[B, h, W]``; ``like``: a band
-    ``[B, D, h, W]`` whose memory layout the labels take (e.g. a channels_last cost's), so that the band math
-    does not mix layouts.
+def band_labels(gt: torch.Tensor, sigma: torch.Tensor, cost: torch.Tensor, alpha: float) -> BandLabels:
+    """Eq. 4 and the focal weights on one band: ``gt`` (made safe) and ``sigma`` ``[B, h, W]``; ``cost``: the
+    band ``[B, D, h, W]`` they are for, whose D and memory layout the labels take (a channels_last cost's
+    included, so that the band math does not mix layouts).
 
     The peak sits at ``k = clamp(round(d_gt))``; with ``e_d = exp((|k − d_gt| − |d − d_gt|)/σ)`` and
     ``R = Σ_{d≠k} e_d``: ``P_d = e_d / (1 + R)``, ``P_k = 1 / (1 + R)`` and ``1 − P_k = R / (1 + R)``.
     """
+    max_disp = cost.shape[1]
     d = disparity_candidates(max_disp, gt.device, gt.dtype)
-    if like is None:
-        dist = (d - gt.unsqueeze(1)).abs_()
-    else:
-        dist = torch.sub(d, gt.unsqueeze(1), out=torch.empty_like(like, dtype=gt.dtype)).abs_()
+    dist = torch.sub(d, gt.unsqueeze(1), out=torch.empty_like(cost, dtype=gt.dtype)).abs_()
     k = gt.round().clamp_(0, max_disp - 1).long().unsqueeze(1)
     inv_sigma = sigma.reciprocal().unsqueeze(1)
     prob = (dist.gather(1, k) - dist).mul_(inv_sigma).clamp_min_(exp_floor(gt.dtype)).exp_()
@@ -120,7 +117,7 @@ def _band_loss_and_grads(
 
     Reductions are written so that ``−log P̂`` is never materialised (fewer passes over the band).
     """
-    labels = band_labels(gt, sigma, cost.shape[1], alpha)
+    labels = band_labels(gt, sigma, cost, alpha)
     soft = band_softmax(cost)
     target = labels.target
     target_sum = target.sum(1, keepdim=True)  # S

@@ -195,23 +195,19 @@ def window_matrix_index(stride: int, chunk: int) -> torch.Tensor:
     the outer axes and at position ``s·e + r3`` of the chunk's ``s·chunk`` innermost outputs. The entry is the
     weight ``w[j1, j2, j3]`` with ``j = taps[r][t]`` (:func:`axis_taps`) and ``t3 = u − e``.
     """
-    taps = axis_taps(stride)
+    taps = torch.tensor(axis_taps(stride))                   # [r, t], −1 where there is no tap
     k = 2 * stride
-    none = k**3
-    index = torch.full((3, 3, chunk + 2, stride, stride, chunk, stride), none, dtype=torch.long)
-    for t1 in range(3):
-        for t2 in range(3):
-            for u in range(chunk + 2):
-                for r1 in range(stride):
-                    for r2 in range(stride):
-                        for e in range(chunk):
-                            t3 = u - e
-                            if not 0 <= t3 <= 2:
-                                continue
-                            for r3 in range(stride):
-                                j1, j2, j3 = taps[r1][t1], taps[r2][t2], taps[r3][t3]
-                                if min(j1, j2, j3) >= 0:
-                                    index[t1, t2, u, r1, r2, e, r3] = (j1 * k + j2) * k + j3
+
+    def axis(size: int, dim: int) -> torch.Tensor:           # arange along one of the 7 index dimensions
+        return torch.arange(size).view([size if i == dim else 1 for i in range(7)])
+
+    t1, t2, u = axis(3, 0), axis(3, 1), axis(chunk + 2, 2)
+    r1, r2, e, r3 = axis(stride, 3), axis(stride, 4), axis(chunk, 5), axis(stride, 6)
+    t3 = u - e
+    j1, j2 = taps[r1, t1], taps[r2, t2]
+    j3 = torch.where((t3 >= 0) & (t3 <= 2), taps[r3, t3.clamp(0, 2)], -1)
+    tap = (j1 >= 0) & (j2 >= 0) & (j3 >= 0)
+    index = torch.where(tap, (j1 * k + j2) * k + j3, k**3)
     return index.reshape(9 * (chunk + 2), stride**3 * chunk)
 
 
@@ -278,9 +274,10 @@ class _WindowMatmulDeconv(torch.autograd.Function):
         buffers = _BandBuffers(xt, matrix, chunk, axes, min(band, last - first))
         with torch.autocast(device_type=xt.device.type, enabled=False):
             for q, q_end in _band_starts(first, last, band):
-                window, lead = buffers.window(xt, q, q_end)
+                view = _window(xt, chunk, axes, q, q_end)
+                lead = view.shape[:4]
                 phases = buffers.product(lead)
-                torch.mm(window, matrix, out=phases)
+                torch.mm(buffers.window(view), matrix, out=phases)
                 target = _target(out_view, s, chunk, axes, q - first, q_end - first)
                 target.copy_(phases.view(*lead, s, s, s * chunk).permute(0, 1, 4, 2, 5, 3, 6))
         ctx.save_for_backward(xt, matrix)
@@ -299,12 +296,13 @@ class _WindowMatmulDeconv(torch.autograd.Function):
         buffers = _BandBuffers(xt, matrix, chunk, axes, min(band, last - first))
         with torch.autocast(device_type=xt.device.type, enabled=False):
             for q, q_end in _band_starts(first, last, band):
-                window, lead = buffers.window(xt, q, q_end)
+                view = _window(xt, chunk, axes, q, q_end)
+                lead = view.shape[:4]
                 source = _target(grad_view, s, chunk, axes, q - first, q_end - first)
                 grad_phases = buffers.product(lead)
                 grad_phases.view(*lead, s, s, s * chunk).permute(0, 1, 4, 2, 5, 3, 6).copy_(source)
                 if need_matrix:
-                    grad_matrix.addmm_(window.t(), grad_phases)
+                    grad_matrix.addmm_(buffers.window(view).t(), grad_phases)
                 if need_x:
                     grad_window = torch.mm(grad_phases, matrix.t(), out=buffers.window_grad(lead))
                     grad_window = grad_window.view(*lead, 3, 3, chunk + 2)
@@ -323,21 +321,16 @@ class _BandBuffers:
     time (about 3 s of a batch-3 bf16 training step on the dev CPU)."""
 
     def __init__(self, xt: torch.Tensor, matrix: torch.Tensor, chunk: int, axes: Sequence[int], band: int) -> None:
-        self.chunk, self.axes = chunk, axes
-        lead = _window(xt, chunk, axes, 0, band).shape[:4]
-        rows = math.prod(lead)
+        rows = math.prod(_window(xt, chunk, axes, 0, band).shape[:4])   # the largest band's matmul rows
         self._window = xt.new_empty((rows, matrix.shape[0]))
         self._product = xt.new_empty((rows, matrix.shape[1]))
         self._window_grad: torch.Tensor | None = None
 
-    def window(self, xt: torch.Tensor, q: int, q_end: int) -> tuple[torch.Tensor, torch.Size]:
-        """The windows of input rows ``[q, q_end)`` copied into the buffer: ``([M, K], lead shape)``."""
-        view = _window(xt, self.chunk, self.axes, q, q_end)
-        lead = view.shape[:4]
-        rows = math.prod(lead)
-        flat = self._window[:rows]
+    def window(self, view: torch.Tensor) -> torch.Tensor:
+        """A band's windows (the strided view of :func:`_window`) copied into the buffer: ``[M, K]``."""
+        flat = self._window[:math.prod(view.shape[:4])]
         flat.view(view.shape).copy_(view)
-        return flat, lead
+        return flat
 
     def product(self, lead: torch.Size) -> torch.Tensor:
         return self._product[:math.prod(lead)]
