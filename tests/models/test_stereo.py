@@ -185,18 +185,21 @@ def test_channels_last_training_step_has_the_same_gradients() -> None:
         torch.testing.assert_close(grads[1][1][name].contiguous(), grad, rtol=1e-8, atol=1e-10, msg=name)
 
 
-def test_bf16_step_is_close_to_fp32() -> None:
-    """bf16 autocast on CPU: outputs fp32 (losses and soft argmin run in float32), total within 5 %."""
+@pytest.mark.parametrize("device", [
+    "cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_bf16_step_is_close_to_fp32(device: str) -> None:
+    """bf16 autocast (CPU, and CUDA where present): outputs fp32 (losses and soft argmin run in float32), total
+    within 5 %."""
     from acfnet.precision import autocast
 
     cfg = tiny_config(variant="adaptive")
-    model = build_model(cfg)
+    model = build_model(cfg).to(device)
     loss_fn = AcfLoss(LossConfig(), cfg)
-    left, right, gt = stereo_pair()
+    left, right, gt = (t.to(device) for t in stereo_pair())
     state = {k: v.clone() for k, v in model.state_dict().items()}
     fp32_total, _, _ = model.forward_train_loss(left, right, gt, loss_fn)
     model.load_state_dict(state)
-    with autocast("bf16", "cpu"):
+    with autocast("bf16", device):
         outputs = model(left, right)
         bf16_total, _ = loss_fn(outputs, gt)
     assert outputs[-1]["disp"].dtype == torch.float32 and bf16_total.dtype == torch.float32
