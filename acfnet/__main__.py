@@ -67,9 +67,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from acfnet.config import load_config
     from acfnet.engine.evaluate import evaluate
     from acfnet.evaluation.benchmarks import format_table
+    from acfnet.models.record import overridden_keys
 
-    cfg = load_config(args.config, _overrides(args.overrides))
-    metrics = evaluate(cfg, args.checkpoint, args.out, split=args.split)
+    overrides = _overrides(args.overrides)
+    cfg = load_config(args.config, overrides)
+    # The model is the checkpoint's; only keys given here may change its recorded options (acfnet.models.record).
+    metrics = evaluate(
+        cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(overrides),
+        config_name=f"the config {args.config}",
+    )
     from acfnet.engine.trainer import default_benchmark
 
     print(format_table(metrics, benchmark=default_benchmark(cfg), title=f"{cfg.name}: {args.checkpoint}"))
@@ -175,15 +181,21 @@ def cmd_kitti_submit(args: argparse.Namespace) -> int:
 
     from acfnet.config import load_config
     from acfnet.data import build_dataset, make_loader, unpad_each, write_kitti_disparity
-    from acfnet.engine.evaluate import model_from_checkpoint
+    from acfnet.engine.evaluate import build_checkpoint_model
     from acfnet.engine.trainer import setup_runtime
+    from acfnet.models.record import overridden_keys
     from acfnet.precision import autocast
 
-    cfg = load_config(args.config, _overrides(args.overrides))
+    overrides = _overrides(args.overrides)
+    cfg = load_config(args.config, overrides)
     if cfg.data.dataset not in ("kitti2015", "kitti2012"):
         raise ConfigError("data.dataset", f"kitti-submit needs kitti2015 or kitti2012, got {cfg.data.dataset!r}")
     runtime = setup_runtime(cfg.train)
-    model = model_from_checkpoint(cfg, args.checkpoint, runtime.device)
+    built = build_checkpoint_model(
+        cfg, args.checkpoint, runtime.device, overridden=overridden_keys(overrides),
+        config_name=f"the config {args.config}",
+    )
+    model, cfg = built.model, built.config
     dataset = build_dataset(cfg.data, "test", max_disp=cfg.model.max_disp)
     loader = make_loader(dataset, batch_size=1, shuffle=False, num_workers=cfg.data.num_workers, seed=0)
     out = Path(args.out)
@@ -216,7 +228,10 @@ def cmd_convert_psmnet(args: argparse.Namespace) -> int:
     from acfnet.models.psmnet_import import convert_psmnet_checkpoint
 
     out = convert_psmnet_checkpoint(args.src, args.dst, max_disp=args.max_disp)
-    print(f"wrote {out} (PSMNet baseline, max_disp={args.max_disp}); fine-tune with train.init_checkpoint={out}")
+    print(
+        f"wrote {out} (PSMNet baseline, max_disp={args.max_disp}, model.upsample=trilinear, model.align_corners=true, "
+        f"recorded in the file); fine-tune with train.init_checkpoint={out} model.align_corners=true"
+    )
     return 0
 
 

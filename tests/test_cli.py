@@ -110,19 +110,15 @@ def test_missing_checkpoint_is_one_line_exit_2(tmp_path, capsys):
 
 def test_checkpoint_of_another_architecture_names_the_tensors(tmp_path, capsys):
     _, _, uniform_ckpt = _checkpoint(tmp_path, "synthetic_acfnet_uniform")
-    code = main(
-        [
-            "evaluate",
-            "synthetic_acfnet_adaptive",
-            *TINY,
-            "--checkpoint",
-            str(uniform_ckpt),
-            "--out",
-            str(tmp_path / "e"),
-        ]
-    )
+    options = ["--checkpoint", str(uniform_ckpt), "--out", str(tmp_path)]
+    # The checkpoint records its variant: the adaptive config is refused before any tensor is compared ...
+    assert main(["evaluate", "synthetic_acfnet_adaptive", *TINY, *options]) == 2
     err = capsys.readouterr().err
-    assert code == 2 and "does not match the model architecture" in err
+    assert err.startswith("error: model.variant") and "checkpoint uniform, config adaptive" in err
+    # ... and forcing the variant on the command line leaves the tensors to disagree, named one by one.
+    assert main(["evaluate", "synthetic_acfnet_adaptive", *TINY, "model.variant=adaptive", *options]) == 2
+    err = capsys.readouterr().err
+    assert "does not match the model architecture" in err
     assert "missing in the checkpoint" in err and "cenet." in err
 
 

@@ -10,10 +10,18 @@ Reproducibility: the loader's ``torch.Generator`` is seeded with ``seed``; it de
 and PyTorch's per-worker seeds (``base_seed + worker_id``, a new base per epoch). Each worker then seeds
 ``random`` and ``numpy`` from its torch seed, so the random crops (drawn from torch) and any numpy / random
 use in a transform repeat exactly for the same ``seed``, ``batch_size`` and ``num_workers``.
+
+Workers: a loader never starts more worker processes than the cores this process may run on
+(:func:`available_cpus`: ``os.sched_getaffinity`` where the OS has it, which honours ``taskset``, cgroups'
+cpusets and SLURM allocations; else ``os.cpu_count``). ``num_workers`` above that is lowered to it
+(:func:`cap_num_workers`, logged at INFO): more processes than cores only compete for them, and PyTorch warns
+about it on every loader.
 """
 
 from __future__ import annotations
 
+import logging
+import os
 import random
 from collections.abc import Iterator
 from typing import Any
@@ -25,7 +33,30 @@ from torch.utils.data import DataLoader, Dataset
 from acfnet.data.transforms import collate
 from acfnet.errors import DataError
 
-__all__ = ["NamedErrorDataset", "make_loader", "seed_worker"]
+__all__ = ["NamedErrorDataset", "available_cpus", "cap_num_workers", "make_loader", "seed_worker"]
+
+LOGGER = logging.getLogger(__name__)
+
+
+def available_cpus() -> int:
+    """The number of CPU cores this process may use: ``len(os.sched_getaffinity(0))`` where available (Linux),
+    else ``os.cpu_count()``; at least 1."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    if affinity is not None:
+        try:
+            return max(1, len(affinity(0)))
+        except OSError:
+            pass
+    return max(1, os.cpu_count() or 1)
+
+
+def cap_num_workers(requested: int) -> int:
+    """``requested`` DataLoader workers, lowered to :func:`available_cpus` (logged at INFO when lowered)."""
+    cores = available_cpus()
+    if requested > cores:
+        LOGGER.info("data.num_workers=%d lowered to %d: this process may use %d CPU cores", requested, cores, cores)
+        return cores
+    return requested
 
 
 def _dataset_name(dataset: Any) -> str:
@@ -123,7 +154,7 @@ def make_loader(
         dataset: a Dataset of item dicts (``build_dataset`` output).
         batch_size: items per batch ``B``.
         shuffle: reshuffle every epoch (order fixed by ``seed``).
-        num_workers: worker processes (0 loads in the main process).
+        num_workers: worker processes (0 loads in the main process); at most :func:`available_cpus`.
         seed: seeds the shuffling and the workers.
         drop_last: drop the last incomplete batch (training).
         pin_memory: pin batches for faster host-to-GPU copies.
@@ -133,6 +164,7 @@ def make_loader(
         raise DataError(f"make_loader: batch_size must be ≥ 1, got {batch_size}")
     if num_workers < 0:
         raise DataError(f"make_loader: num_workers must be ≥ 0, got {num_workers}")
+    num_workers = cap_num_workers(num_workers)
     generator = torch.Generator()
     generator.manual_seed(int(seed))
     wrapped = dataset if isinstance(dataset, NamedErrorDataset) else NamedErrorDataset(dataset)

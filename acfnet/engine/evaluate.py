@@ -1,15 +1,19 @@
 """Evaluate a checkpoint on a dataset split: :func:`evaluate` (config + checkpoint → metrics, files, MLflow).
 
-Also the model-loading helpers shared by the CLI (``predict``, ``kitti-submit``): :func:`load_trained_model`
-builds the model of a checkpoint's own config (so ``predict`` needs no config file) and
-:func:`model_from_checkpoint` loads a checkpoint into a given config's model, naming the mismatching tensors
-when the checkpoint belongs to another architecture.
+Also the model-loading helpers shared by the CLI (``predict``, ``kitti-submit``). Both build the model that
+the checkpoint records (``acfnet.models.record``), never another one that merely has tensors of the same
+shapes: :func:`load_trained_model` from the checkpoint alone (so ``predict`` needs no config file), and
+:func:`build_checkpoint_model` under a config, refusing a config that disagrees with the record on an option
+that changes what the weights compute (unless the user overrode that key on the command line) and naming the
+mismatching tensors when the checkpoint belongs to another architecture.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,10 +21,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from acfnet.config import ExperimentConfig, config_from_dict, flatten, from_dict
+from acfnet.config import ExperimentConfig, config_from_dict, flatten
 from acfnet.engine.checkpoint import extract_model_state, load_checkpoint, load_model_state
 from acfnet.engine.trainer import CHECKPOINT_DIR, build_eval_loader, default_benchmark, setup_runtime
 from acfnet.errors import CheckpointError, ConfigError
+from acfnet.models.config import ModelConfig
+from acfnet.models.record import RUNTIME_FIELDS, ResolvedModel, format_value, read_model_record, resolve_model
 from acfnet.tracking import TRACKING_STATE_FILE
 
 
@@ -37,28 +43,62 @@ class LoadedModel:
     eps: float
 
 
-def model_from_checkpoint(cfg: ExperimentConfig, checkpoint: str | os.PathLike[str], device: torch.device) -> nn.Module:
-    """``cfg``'s model with the weights of ``checkpoint``, in eval mode on ``device``.
+@dataclass
+class CheckpointModel:
+    """A checkpoint's model built under a config: ``model`` (eval mode, on the device), ``config`` (the given
+    config with the model actually built: its ``model`` section and ``loss.s`` / ``loss.eps`` as resolved by
+    :func:`acfnet.models.record.resolve_model`), the loaded ``payload`` and the ``resolution``."""
 
-    Raises CheckpointError for a missing / truncated file or a checkpoint of another architecture (naming the
-    missing, unexpected and shape-mismatched tensors).
+    model: nn.Module
+    config: ExperimentConfig
+    payload: dict[str, Any]
+    resolution: ResolvedModel
+
+
+def build_checkpoint_model(
+    cfg: ExperimentConfig,
+    checkpoint: str | os.PathLike[str],
+    device: torch.device,
+    *,
+    overridden: Collection[str] = (),
+    config_name: str | None = None,
+) -> CheckpointModel:
+    """The model of ``checkpoint``, built from the checkpoint's model record, with ``cfg``'s runtime options.
+
+    A recorded option (``acfnet.models.record``) on which ``cfg`` disagrees raises ConfigError naming the keys,
+    both values and the fix, unless its key is in ``overridden`` (the command line's keys): then ``cfg``'s
+    value is used, with a warning. A checkpoint without a record is built from ``cfg`` (with a warning).
+    Raises CheckpointError for a missing / truncated file or tensors that do not fit (naming them).
     """
     from acfnet.models.stereo import build_model, prepare_model
 
     payload = load_checkpoint(checkpoint)
-    model = build_model(cfg.model, s=cfg.loss.s, eps=cfg.loss.eps)
+    resolution = resolve_model(
+        read_model_record(payload, str(checkpoint)),
+        cfg.model,
+        s=cfg.loss.s,
+        eps=cfg.loss.eps,
+        overridden=overridden,
+        checkpoint=str(checkpoint),
+        config_name=config_name or (f"the config {cfg.name!r}" if cfg.name else "the config"),
+    )
+    model = build_model(resolution.model_config, s=resolution.s, eps=resolution.eps)
     load_model_state(model, extract_model_state(payload, str(checkpoint)), str(checkpoint))
     model = prepare_model(model, device)
     model.eval()
-    return model
+    loss = dataclasses.replace(cfg.loss, s=resolution.s, eps=resolution.eps)
+    built = dataclasses.replace(cfg, model=resolution.model_config, loss=loss)
+    return CheckpointModel(model, built, payload, resolution)
 
 
 def load_trained_model(
     checkpoint: str | os.PathLike[str], *, device: str = "auto", overrides: dict[str, Any] | None = None
 ) -> LoadedModel:
-    """Build the model described by ``checkpoint`` itself (its stored ``config``, or ``model_config`` for a
-    converted PSMNet file) and load its weights; eval mode on ``device`` (``auto`` = CUDA if available)."""
-    from acfnet.models.config import ModelConfig
+    """Build the model recorded in ``checkpoint`` itself (:func:`acfnet.models.record.read_model_record`: its
+    ``model_options``, else its stored ``config`` or a converted file's ``model_config``) and load its weights;
+    eval mode on ``device`` (``auto`` = CUDA if available). The runtime options (``channels_last``,
+    ``inference_chunk_rows``…) come from the stored config when there is one; ``overrides`` sets
+    ``ModelConfig`` fields on top."""
     from acfnet.models.stereo import build_model, prepare_model
 
     path = Path(checkpoint)
@@ -66,25 +106,25 @@ def load_trained_model(
     cfg: ExperimentConfig | None = None
     if isinstance(payload.get("config"), dict):
         cfg = config_from_dict(payload["config"], source=f"the config stored in {path}")
-        model_cfg, s, eps = cfg.model, cfg.loss.s, cfg.loss.eps
-    elif isinstance(payload.get("model_config"), dict):
-        model_cfg = from_dict(ModelConfig, payload["model_config"], source=f"the model_config stored in {path}")
-        s, eps = 1.0, 1.0
-    else:
+    record = read_model_record(payload, str(path))
+    if record is None:
         raise CheckpointError(
-            f"{path}: the checkpoint stores no config ('config' or 'model_config'); use "
+            f"{path}: the checkpoint records no model ('model_options', 'config' or 'model_config'); use "
             "`python -m acfnet evaluate CONFIG --checkpoint` with the config it was trained with"
         )
-    for key, value in (overrides or {}).items():
-        setattr(model_cfg, key, value)
+    values = dataclasses.asdict(record.model_config)
+    if cfg is not None:
+        values.update({name: getattr(cfg.model, name) for name in RUNTIME_FIELDS})
+    values.update(overrides or {})
+    model_cfg = ModelConfig(**values)
     model_cfg.validate()
-    model = build_model(model_cfg, s=s, eps=eps)
+    model = build_model(model_cfg, s=record.s, eps=record.eps)
     load_model_state(model, extract_model_state(payload, str(path)), str(path))
     resolved = _resolve_device(device)
     model = prepare_model(model, resolved)
     model.eval()
     step = payload.get("step")
-    return LoadedModel(model, cfg, model_cfg, resolved, int(step) if step is not None else None, s, eps)
+    return LoadedModel(model, cfg, model_cfg, resolved, int(step) if step is not None else None, record.s, record.eps)
 
 
 def _recorded_run_id(run_dir: Path) -> str | None:
@@ -111,8 +151,16 @@ def evaluate(
     *,
     split: str | None = None,
     track: bool = True,
+    overridden: Collection[str] = (),
+    config_name: str | None = None,
 ) -> dict[str, Any]:
-    """Evaluate ``checkpoint`` with ``cfg``'s model on ``split`` (default ``eval.split``) of ``cfg.data``.
+    """Evaluate ``checkpoint``'s model on ``split`` (default ``eval.split``) of ``cfg.data``.
+
+    The model is the one the checkpoint records (:func:`build_checkpoint_model`): ``cfg`` contributes its
+    runtime options, and a ``cfg`` that disagrees with the record on an option that defines the model's
+    function raises ConfigError, unless that key is in ``overridden`` (the dotted keys given on the command
+    line, :func:`acfnet.models.record.overridden_keys`): then ``cfg``'s value is used and a warning says so.
+    ``config_name`` names ``cfg`` in that message (e.g. the config file).
 
     Writes ``metrics.json``, ``metrics.md`` and ``plots/`` (``eval.plots``) to ``out_dir`` (default
     ``<run>/eval/<split>-<checkpoint stem>``, where ``<run>`` is the run folder holding the checkpoint, else the
@@ -130,8 +178,9 @@ def evaluate(
     if not ckpt.is_file():
         raise CheckpointError(f"{ckpt}: checkpoint not found")
     runtime = setup_runtime(cfg.train)
-    model = model_from_checkpoint(cfg, ckpt, runtime.device)
-    step = int(load_checkpoint(ckpt).get("step") or 0)
+    built = build_checkpoint_model(cfg, ckpt, runtime.device, overridden=overridden, config_name=config_name)
+    model, cfg = built.model, built.config
+    step = int(built.payload.get("step") or 0)
     # A checkpoint inside a run folder (<run>/checkpoints/x.pt) evaluates into that run folder and tracks to
     # the same MLflow store as its training; otherwise the config's out_dir is used.
     run_dir = ckpt.resolve().parent.parent if ckpt.resolve().parent.name == CHECKPOINT_DIR else cfg.resolved_out_dir()
@@ -159,6 +208,10 @@ def evaluate(
         train_run = _recorded_run_id(run_dir)
         if train_run:
             tags["acfnet.train_run_id"] = train_run
+        if built.resolution.overridden:  # recorded options the command line replaced (key=value used)
+            tags["acfnet.model_overrides"] = " ".join(
+                f"{key}={format_value(value)}" for key, _, value in built.resolution.overridden
+            )
         tracker.start({**flatten(cfg), "eval.checkpoint": str(ckpt.resolve()), "eval.split_used": split}, tags=tags)
         scalars = {f"{split}/{k}": v for k, v in metrics.items() if isinstance(v, (int, float))}
         tracker.log_metrics(scalars, step)

@@ -49,6 +49,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from acfnet.atomic import atomic_write_text
 from acfnet.config import ExperimentConfig, TrainConfig, dump_yaml, flatten, to_dict
+from acfnet.data.loader import cap_num_workers
 from acfnet.engine.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -64,6 +65,7 @@ from acfnet.engine.checkpoint import (
 )
 from acfnet.engine.schedules import build_scheduler
 from acfnet.errors import AcfnetError, CheckpointError, ConfigError
+from acfnet.models.record import MODEL_OPTIONS_KEY, record_for
 from acfnet.precision import autocast, check_precision
 
 LOGGER = logging.getLogger(__name__)
@@ -361,9 +363,11 @@ class Trainer:
         elif not isinstance(callbacks, (list, tuple)):
             callbacks = [callbacks]
         self.callbacks = list(callbacks) if self.runtime.is_main else []
-        self.num_workers = num_workers
+        self.num_workers = num_workers = cap_num_workers(num_workers)
         self.tracker = tracker
         self.config_dict = to_dict(cfg)
+        # What the weights compute beyond their shapes (acfnet.models.record): every checkpoint carries it.
+        self.model_record = record_for(self.raw_model, cfg)
 
         self.sampler = ResumableSampler(
             len(train_dataset),  # type: ignore[arg-type]
@@ -486,6 +490,7 @@ class Trainer:
             "scaler": self.scaler.state_dict() if self.scaler is not None else None,
             "rng": capture_rng_state(),
             "config": self.config_dict,
+            MODEL_OPTIONS_KEY: self.model_record,
             "metrics": dict(self.last_metrics),
             "best": best,
             "world_size": self.runtime.world_size,
@@ -921,12 +926,35 @@ def _is_converted_psmnet(payload: Mapping[str, Any]) -> bool:
     return payload.get("format") == CONVERTED_FORMAT and "imported_from" in payload and "model" in payload
 
 
+def _warn_if_function_changes(payload: Mapping[str, Any], model: nn.Module, source: str) -> None:
+    """Warn (naming each key and both values) where ``model`` would make the imported weights compute something
+    else than they were trained for, e.g. PSMNet weights of ``align_corners: true`` in a model with ``false``."""
+    from acfnet.models.config import ModelConfig
+    from acfnet.models.record import format_value, import_differences, read_model_record
+
+    target = getattr(model, "cfg", None)
+    record = read_model_record(payload, source)
+    if not isinstance(target, ModelConfig) or record is None:
+        return
+    differences = import_differences(record, target, s=float(getattr(model, "s", 1.0)),
+                                     eps=float(getattr(model, "eps", 1.0)))
+    if differences:
+        pairs = "; ".join(f"{key}: weights {format_value(a)}, model {format_value(b)}" for key, a, b in differences)
+        agree = " ".join(f"{key}={format_value(a)}" for key, a, _ in differences)
+        LOGGER.warning(
+            "%s: fine-tuning changes what the imported weights compute (%s); they start from a function they were "
+            "not trained for. To keep it, set %s (on the command line or in the config)",
+            source, pairs, agree,
+        )
+
+
 def load_initial_weights(model: nn.Module, path: str, *, strict: bool = True) -> None:
     """Initialise ``model`` from checkpoint ``path`` (``train.init_checkpoint``): any acfnet checkpoint or a
     converted PSMNet file. ``strict``: every tensor must match (else CheckpointError naming them); not
     strict: tensors of equal name and shape are loaded, the rest keep their initialisation (logged)."""
     source = f"train.init_checkpoint {path}"
     payload = load_checkpoint(path)
+    _warn_if_function_changes(payload, model, source)
     if _is_converted_psmnet(payload) and getattr(getattr(model, "cfg", None), "backbone", None) == "psmnet":
         # PSMNet weights (``python -m acfnet convert-psmnet``) initialise the backbone one to one, whatever the
         # variant; the upsampling and CENet layers of uniform/adaptive keep their own initialisation.

@@ -39,6 +39,7 @@ from torch import nn
 
 from acfnet.errors import CheckpointError
 from acfnet.models.config import ModelConfig
+from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
 
 #: parameter elements of the official PSMNet stackhourglass model (the tsv's total).
@@ -191,8 +192,11 @@ def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLik
     """Convert an official PSMNet file to our checkpoint of the baseline model; returns ``dst``.
 
     Writes (atomically) ``{"format": "acfnet-model", "version": 1, "model": state_dict,
-    "model_config": psmnet_baseline_config(max_disp).to_dict(), "imported_from": src}``, which
-    ``acfnet.engine.checkpoint.extract_model_state`` and :func:`load_psmnet_into` both read.
+    "model_options": acfnet.models.record.model_record(...), "model_config":
+    psmnet_baseline_config(max_disp).to_dict(), "imported_from": src}``, which
+    ``acfnet.engine.checkpoint.extract_model_state`` and :func:`load_psmnet_into` both read. The record says
+    what the weights need (``model.upsample: trilinear``, ``model.align_corners: true``), so ``evaluate`` /
+    ``kitti-submit`` build that model and ``train.init_checkpoint`` warns when fine-tuning changes it.
     """
     src_path, dst_path = Path(src), Path(dst)
     payload = _load_file(src_path)
@@ -202,6 +206,7 @@ def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLik
     if report.kept_own_init:
         raise CheckpointError(f"{src_path}: the baseline model kept tensors without weights: {report.kept_own_init}")
     _atomic_torch_save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
+                        MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps),
                         "model_config": cfg.to_dict(), "imported_from": str(src_path)}, dst_path)
     return dst_path
 

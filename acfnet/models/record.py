@@ -1,0 +1,322 @@
+"""The model record of a checkpoint: the options that define what its weights compute, beyond their shapes.
+
+A state dict only fixes tensor shapes. Several :class:`~acfnet.models.config.ModelConfig` fields change the
+function of the same tensors without changing a shape: ``align_corners`` (PSMNet's SPP bilinear upsampling
+and every trilinear upsampling), ``upsample`` (the baseline's trilinear cost upsampling), the values of
+``spp_pools``, ``max_disp`` (the soft-argmin candidates ``0 … D-1``), and, for the adaptive variant, the
+``s`` / ``ε`` of Eq. 5 (``σ = s(1 − f) + ε``, i.e. ``loss.s`` / ``loss.eps``, which set the model's σ map).
+Loading weights into a model built with other values runs without an error and reports wrong numbers, so
+every checkpoint we write carries a record of them and every command that scores a checkpoint builds its
+model from that record.
+
+The record (payload key ``model_options``, written by the trainer and by ``convert-psmnet``)::
+
+    {"version": 1, "options": {"model.backbone": "psmnet", "model.variant": "baseline",
+                               "model.align_corners": true, "model.upsample": "trilinear", ...}}
+
+Its keys are the dotted config keys, so they compare directly with a config and with command-line
+overrides. Which keys it holds (:func:`model_options`):
+
+- every ``ModelConfig`` field except the runtime ones of :data:`RUNTIME_FIELDS` (memory layout, chunking,
+  ``torch.compile``, cuDNN autotuning: the same function, so checkpoints move freely between settings). A
+  field added to ``ModelConfig`` later is recorded automatically;
+- only the fields the model uses: ``spp_pools`` / ``res_blocks`` for PSMNet, ``gcnet_res_blocks`` for GC-Net,
+  ``cenet_channels`` and ``loss.s`` / ``loss.eps`` for the adaptive variant, ``align_corners`` for PSMNet
+  and for a GC-Net with trilinear upsampling;
+- ``model.upsample`` resolved (``"deconv"`` or ``"trilinear"``, never ``"auto"``).
+
+Checkpoints written before the record existed are read as follows (:func:`read_model_record`): a training
+checkpoint's stored ``config`` (its ``model`` section and ``loss.s`` / ``loss.eps``), a converted PSMNet
+file's ``model_config``. A record that lacks a field that ``ModelConfig`` has now was written before the field
+existed: the field's default (the behaviour before it became an option) is assumed. A checkpoint with none of
+these (a bare state dict) has no record; the commands say so and build the model from the config.
+
+Using a record (:func:`resolve_model`): the model is built from the record. Where the config disagrees on a
+recorded option, the config is refused (:class:`acfnet.errors.ConfigError` naming each key, both values and
+the fix) unless the user gave that key on the command line: then the user's value is used and the run says
+so. ``train.init_checkpoint`` compares the record with the model being fine-tuned
+(:func:`import_differences`) and warns where the imported tensors will compute something else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from collections.abc import Collection, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from acfnet.errors import CheckpointError, ConfigError
+from acfnet.models.config import ModelConfig
+
+LOGGER = logging.getLogger(__name__)
+
+__all__ = [
+    "HEAD_KEYS",
+    "MODEL_OPTIONS_KEY",
+    "RECORD_VERSION",
+    "RUNTIME_FIELDS",
+    "ModelRecord",
+    "ResolvedModel",
+    "import_differences",
+    "is_overridden",
+    "model_options",
+    "model_record",
+    "overridden_keys",
+    "read_model_record",
+    "record_for",
+    "resolve_model",
+]
+
+#: payload key of the record in every checkpoint we write.
+MODEL_OPTIONS_KEY = "model_options"
+#: version of the record's layout.
+RECORD_VERSION = 1
+#: ``ModelConfig`` fields that change how the model runs, never what it computes (not recorded).
+RUNTIME_FIELDS = ("channels_last", "inference_chunk_rows", "compile", "compile_mode", "cudnn_benchmark")
+#: fields only the PSMNet backbone uses, only GC-Net uses, only the adaptive variant (CENet) uses.
+PSMNET_FIELDS = ("spp_pools", "res_blocks")
+GCNET_FIELDS = ("gcnet_res_blocks",)
+ADAPTIVE_FIELDS = ("cenet_channels",)
+#: Eq. 5's s and ε (loss section): the adaptive model's σ map.
+SIGMA_KEYS = ("loss.s", "loss.eps")
+#: recorded keys that fine-tuning changes on purpose: they select new heads (variant, upsampling layer) or the
+#: disparity range, and leave what the imported trunk computes alone (``import_differences`` ignores them).
+HEAD_KEYS = ("model.variant", "model.upsample", "model.max_disp")
+
+
+def _plain(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def model_options(model_cfg: ModelConfig, *, s: float, eps: float) -> dict[str, Any]:
+    """The record's options of ``model_cfg`` (dotted key → plain value); see the module docstring."""
+    options: dict[str, Any] = {}
+    for fld in dataclasses.fields(model_cfg):
+        name = fld.name
+        if name in RUNTIME_FIELDS or name.startswith("_"):
+            continue
+        if name in PSMNET_FIELDS and model_cfg.backbone != "psmnet":
+            continue
+        if name in GCNET_FIELDS and model_cfg.backbone != "gcnet":
+            continue
+        if name in ADAPTIVE_FIELDS and not model_cfg.has_cenet:
+            continue
+        if name == "align_corners" and model_cfg.backbone != "psmnet" and model_cfg.upsample_mode != "trilinear":
+            continue
+        value = model_cfg.upsample_mode if name == "upsample" else getattr(model_cfg, name)
+        options[f"model.{name}"] = _plain(value)
+    if model_cfg.has_cenet:
+        options["loss.s"], options["loss.eps"] = float(s), float(eps)
+    return options
+
+
+def model_record(model_cfg: ModelConfig, *, s: float, eps: float) -> dict[str, Any]:
+    """The ``model_options`` payload entry: ``{"version": 1, "options": model_options(...)}``."""
+    return {"version": RECORD_VERSION, "options": model_options(model_cfg, s=s, eps=eps)}
+
+
+def record_for(model: Any, cfg: Any = None) -> dict[str, Any] | None:
+    """The record of ``model`` (a :class:`~acfnet.models.stereo.StereoModel`: its ``cfg``, ``s``, ``eps``), else of
+    ``cfg``'s ``model`` / ``loss`` sections; None when neither describes a stereo model (a test's stand-in)."""
+    own = getattr(model, "cfg", None)
+    if isinstance(own, ModelConfig):
+        return model_record(own, s=float(getattr(model, "s", 1.0)), eps=float(getattr(model, "eps", 1.0)))
+    section = getattr(cfg, "model", None)
+    if isinstance(section, ModelConfig):
+        loss = getattr(cfg, "loss", None)
+        return model_record(section, s=float(getattr(loss, "s", 1.0)), eps=float(getattr(loss, "eps", 1.0)))
+    return None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Reading a checkpoint's record
+# ----------------------------------------------------------------------------------------------------------
+@dataclass
+class ModelRecord:
+    """The model a checkpoint's weights belong to.
+
+    ``model_config``: the recorded architecture (runtime fields at their defaults); ``s`` / ``eps``: Eq. 5
+    (1, 1 where not recorded: only the adaptive variant uses them); ``options``: :func:`model_options` of it;
+    ``origin``: which payload entry it came from (``model_options``, ``config`` or ``model_config``).
+    """
+
+    model_config: ModelConfig
+    s: float
+    eps: float
+    origin: str
+    options: dict[str, Any] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.options = model_options(self.model_config, s=self.s, eps=self.eps)
+
+
+def _model_config_from(values: Mapping[str, Any], where: str) -> ModelConfig:
+    from acfnet.config import from_dict
+
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise CheckpointError(
+            f"{where}: unknown model option(s) {', '.join(unknown)}: the checkpoint was written by another version "
+            "of acfnet; use that version"
+        )
+    try:
+        return from_dict(ModelConfig, dict(values), source=where)
+    except ConfigError as exc:
+        raise CheckpointError(f"{where}: the recorded model options are invalid: {exc}") from None
+
+
+def read_model_record(payload: Mapping[str, Any], checkpoint: str) -> ModelRecord | None:
+    """The record of checkpoint ``payload`` (file ``checkpoint``, for messages), or None if it has none.
+
+    Looks at ``model_options`` (current), then the stored training ``config``, then ``model_config`` (converted
+    PSMNet files before the record existed). Raises CheckpointError for an unreadable record.
+    """
+    entry = payload.get(MODEL_OPTIONS_KEY)
+    if isinstance(entry, Mapping):
+        where = f"{checkpoint} ({MODEL_OPTIONS_KEY})"
+        version = entry.get("version")
+        options = entry.get("options")
+        if version != RECORD_VERSION or not isinstance(options, Mapping):
+            raise CheckpointError(
+                f"{where}: unsupported model record (version {version!r}; this acfnet reads version "
+                f"{RECORD_VERSION}); use the acfnet version that wrote the checkpoint"
+            )
+        model_values = {k.split(".", 1)[1]: v for k, v in options.items() if k.startswith("model.")}
+        return ModelRecord(
+            _model_config_from(model_values, where),
+            s=float(options.get("loss.s", 1.0)),
+            eps=float(options.get("loss.eps", 1.0)),
+            origin=MODEL_OPTIONS_KEY,
+        )
+    config = payload.get("config")
+    if isinstance(config, Mapping) and isinstance(config.get("model"), Mapping):
+        loss = config.get("loss") if isinstance(config.get("loss"), Mapping) else {}
+        return ModelRecord(
+            _model_config_from(config["model"], f"{checkpoint} (config.model)"),
+            s=float(loss.get("s", 1.0)),
+            eps=float(loss.get("eps", 1.0)),
+            origin="config",
+        )
+    converted = payload.get("model_config")
+    if isinstance(converted, Mapping):
+        return ModelRecord(_model_config_from(converted, f"{checkpoint} (model_config)"), 1.0, 1.0, "model_config")
+    return None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Command-line overrides
+# ----------------------------------------------------------------------------------------------------------
+def overridden_keys(overrides: Iterable[str]) -> frozenset[str]:
+    """The dotted keys set by command-line overrides (``["model.align_corners=true"]`` → that key)."""
+    from acfnet.config import parse_override
+
+    return frozenset(".".join(parse_override(text)[0]) for text in overrides)
+
+
+def is_overridden(key: str, overridden: Collection[str]) -> bool:
+    """Whether ``key`` or a section above it (``model={...}``) was given on the command line."""
+    parts = key.split(".")
+    return any(".".join(parts[:n]) in overridden for n in range(1, len(parts) + 1))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Building the model of a checkpoint under a config
+# ----------------------------------------------------------------------------------------------------------
+def format_value(value: Any) -> str:
+    """A value as one would type it in a ``key=value`` override (``true``, ``[8, 4]``, ``trilinear``)."""
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def _config_options(model_cfg: ModelConfig, s: float, eps: float) -> dict[str, Any]:
+    """Every recordable option of ``model_cfg`` whether its model uses it or not (for comparisons)."""
+    values = {f"model.{f.name}": _plain(getattr(model_cfg, f.name)) for f in dataclasses.fields(model_cfg)
+              if f.name not in RUNTIME_FIELDS}
+    values["model.upsample"] = model_cfg.upsample_mode
+    values["loss.s"], values["loss.eps"] = float(s), float(eps)
+    return values
+
+
+@dataclass
+class ResolvedModel:
+    """What to build for a checkpoint: ``model_config`` (the record's options, the config's runtime fields and
+    the command line's overrides), Eq. 5's ``s`` / ``eps``, the record (None: the checkpoint has none) and
+    ``overridden``: ``(key, checkpoint value, value used)`` for each recorded option the command line changed."""
+
+    model_config: ModelConfig
+    s: float
+    eps: float
+    record: ModelRecord | None
+    overridden: list[tuple[str, Any, Any]]
+
+
+def resolve_model(
+    record: ModelRecord | None,
+    model_cfg: ModelConfig,
+    *,
+    s: float,
+    eps: float,
+    overridden: Collection[str] = (),
+    checkpoint: str = "checkpoint",
+    config_name: str = "the config",
+) -> ResolvedModel:
+    """The model to build for a checkpoint with record ``record`` under a config (``model_cfg``, ``s``, ``eps``).
+
+    ``overridden``: dotted keys the user gave on the command line (:func:`overridden_keys`); their values win
+    over the record (logged as a warning). Any other disagreement raises ConfigError naming every key with
+    both values and the fix. ``record=None`` (a checkpoint without one) builds ``model_cfg`` with a warning.
+    """
+    if record is None:
+        LOGGER.warning(
+            "%s records no model options (no %r, 'config' or 'model_config' entry): the model is built from the "
+            "model section of %s, and options that change no tensor shape (model.align_corners, model.upsample, "
+            "model.max_disp, loss.s, loss.eps) cannot be checked against the weights",
+            checkpoint, MODEL_OPTIONS_KEY, config_name,
+        )
+        return ResolvedModel(model_cfg, float(s), float(eps), None, [])
+    ours = _config_options(model_cfg, s, eps)
+    conflicts: list[tuple[str, Any, Any]] = []
+    used: list[tuple[str, Any, Any]] = []
+    for key, recorded in record.options.items():
+        if ours[key] == recorded:
+            continue
+        (used if is_overridden(key, overridden) else conflicts).append((key, recorded, ours[key]))
+    if conflicts:
+        keys = ", ".join(key for key, _, _ in conflicts)
+        pairs = "; ".join(f"{k}: checkpoint {format_value(a)}, config {format_value(b)}" for k, a, b in conflicts)
+        agree = " ".join(f"{k}={format_value(a)}" for k, a, _ in conflicts)
+        raise ConfigError(
+            keys,
+            f"{checkpoint} was trained with other model options than {config_name} sets ({pairs}). The weights "
+            f"would load and compute something else, so nothing was evaluated. Fix: add `{agree}` to the command "
+            f"line (or set these values in the config's model/loss section); to score the weights under the "
+            f"config's values on purpose, give those on the command line instead",
+        )
+    for key, recorded, value in used:
+        LOGGER.warning(
+            "%s: %s=%s from the command line replaces the checkpoint's %s (the weights were trained with it)",
+            checkpoint, key, format_value(value), format_value(recorded),
+        )
+    values = {f.name: getattr(model_cfg, f.name) for f in dataclasses.fields(model_cfg)}
+    for key, recorded in record.options.items():
+        section, name = key.split(".", 1)
+        if section == "model" and not is_overridden(key, overridden):
+            values[name] = tuple(recorded) if isinstance(recorded, list) else recorded
+    built = ModelConfig(**values)
+    built.validate()
+    out_s = s if is_overridden("loss.s", overridden) or "loss.s" not in record.options else record.s
+    out_eps = eps if is_overridden("loss.eps", overridden) or "loss.eps" not in record.options else record.eps
+    return ResolvedModel(built, float(out_s), float(out_eps), record, used)
+
+
+def import_differences(imported: ModelRecord, target_cfg: ModelConfig, *, s: float, eps: float
+                       ) -> list[tuple[str, Any, Any]]:
+    """``(key, imported value, target value)`` for each option under which the imported weights would compute
+    something else in the target model (``train.init_checkpoint``): the options both records hold, except
+    :data:`HEAD_KEYS`. Adaptive-only options (``cenet_channels``, ``loss.s``, ``loss.eps``) count only when both
+    are adaptive, since only then the CENet's weights are imported."""
+    target = model_options(target_cfg, s=s, eps=eps)
+    return [(key, value, target[key]) for key, value in imported.options.items()
+            if key in target and key not in HEAD_KEYS and target[key] != value]
