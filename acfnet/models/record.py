@@ -287,12 +287,13 @@ def resolve_model(
         keys = ", ".join(key for key, _, _ in conflicts)
         pairs = "; ".join(f"{k}: checkpoint {format_value(a)}, config {format_value(b)}" for k, a, b in conflicts)
         agree = " ".join(f"{k}={format_value(a)}" for k, a, _ in conflicts)
+        theirs = " ".join(f"{k}={format_value(b)}" for k, _, b in conflicts)
         raise ConfigError(
             keys,
             f"{checkpoint} was trained with other model options than {config_name} sets ({pairs}). The weights "
-            f"would load and compute something else, so nothing was evaluated. Fix: add `{agree}` to the command "
-            f"line (or set these values in the config's model/loss section); to score the weights under the "
-            f"config's values on purpose, give those on the command line instead",
+            f"would load and compute something else, so the checkpoint was not used. Fix: add `{agree}` to the "
+            f"command line (or set these values in the config); to run the weights under the config's values on "
+            f"purpose, give those on the command line instead (`{theirs}`)",
         )
     for key, recorded, value in used:
         LOGGER.warning(
