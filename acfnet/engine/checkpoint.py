@@ -14,6 +14,7 @@ A checkpoint is a ``torch.save``'d dict of plain data and tensors only, so that
     model, optimizer, scheduler: state dicts; scaler: GradScaler state dict or None
     rng: {"python": [...], "numpy": {...}, "torch": ByteTensor, "cuda": [ByteTensor, ...]}
     config: the ExperimentConfig as a plain dict (acfnet.config.to_dict)
+    model_options: the model record, what the weights compute beyond their shapes (acfnet.models.record)
     metrics: last validation metrics; best: {"metric", "mode", "value", "step"} or None
 
 Writing: the bytes are produced in memory, hashed, written to a temporary file in the same folder, fsync'd and
