@@ -2,13 +2,16 @@
 
 Every writer of results, configs, checkpoints and data files in acfnet and orchestrate goes through these:
 write a temporary file in the target's folder, flush and fsync it, ``os.replace`` it onto the target, then
-fsync the folder (so the rename survives a crash). On any error the temporary file is removed.
+fsync the folder (so the rename survives a crash). On any error the temporary file is removed; only a process
+killed outright (SIGKILL, power loss) leaves one, named ``.<target name>.<8 random characters>.tmp``, which
+:func:`remove_stale_temp_files` deletes on the next start.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -27,11 +30,16 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+#: The temporary file of target ``NAME``: ``.NAME.<tempfile's 8 random characters>.tmp``.
+TEMP_PREFIX, TEMP_SUFFIX = ".", ".tmp"
+_TEMP_RANDOM = r"[a-z0-9_]{8}"
+
+
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (parents are created). Returns the path."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{target.name}.", suffix=TEMP_SUFFIX, dir=target.parent)
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
@@ -54,3 +62,32 @@ def atomic_write_json(path: str | os.PathLike[str], data: Any, **dumps_kwargs: A
     """Write ``json.dumps(data, **dumps_kwargs)`` (default ``indent=2``) to ``path`` atomically."""
     dumps_kwargs.setdefault("indent", 2)
     return atomic_write_text(path, json.dumps(data, **dumps_kwargs) + "\n")
+
+
+def remove_durably(path: str | os.PathLike[str]) -> bool:
+    """Delete ``path`` (if it exists) and fsync its folder, so the deletion is on disk before whatever the
+    caller writes next. Returns whether a file was deleted."""
+    target = Path(path)
+    try:
+        target.unlink()
+    except FileNotFoundError:
+        return False
+    _fsync_dir(target.parent)
+    return True
+
+
+def remove_stale_temp_files(folder: str | os.PathLike[str], target_pattern: str) -> list[Path]:
+    """Delete the temporary files that :func:`atomic_write_bytes` left in ``folder`` when it was killed while
+    writing a file whose name matches the regular expression ``target_pattern`` (full match). Only files of
+    exactly that form are touched. Call it when no writer is active in ``folder`` (e.g. when a run starts).
+    Returns the deleted paths."""
+    root = Path(folder)
+    if not root.is_dir():
+        return []
+    temp = re.compile(rf"{re.escape(TEMP_PREFIX)}(?:{target_pattern})\.{_TEMP_RANDOM}{re.escape(TEMP_SUFFIX)}")
+    removed = []
+    for child in sorted(root.iterdir()):
+        if temp.fullmatch(child.name) and child.is_file() and not child.is_symlink():
+            child.unlink(missing_ok=True)
+            removed.append(child)
+    return removed

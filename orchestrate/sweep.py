@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.errors import ConfigError
+from orchestrate.local_ray import start_local_ray
 from orchestrate.report import TrialRow, console_table, write_report
 from orchestrate.runs import atomic_write_json, read_json
 from orchestrate.spec import (
@@ -179,7 +180,8 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
     """Connect to a cluster or start a local Ray; returns True if this call started it (and must stop it).
 
     Trial processes get :func:`trial_worker_env`: on a cluster through the job's ``runtime_env``; on a local Ray
-    through the environment the raylet is started with (no runtime env, so pre-started workers stay usable)."""
+    through the environment the raylet is started with (no runtime env, so pre-started workers stay usable).
+    A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`)."""
     import ray
 
     if ray.is_initialized():
@@ -189,21 +191,8 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
     if address:
         ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env})
         return True
-    # address="local": always a new local instance, never a cluster someone else started on this machine.
-    kwargs: dict[str, Any] = {"address": "local", "num_cpus": num_cpus or os.cpu_count() or 1,
-                              "include_dashboard": False, "log_to_driver": verbose}
-    if num_gpus is not None:
-        kwargs["num_gpus"] = num_gpus
-    saved = {key: os.environ.get(key) for key in env}
-    os.environ.update(env)
-    try:
-        ray.init(**kwargs)
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+    # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
+    start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose, env=env)
     return True
 
 

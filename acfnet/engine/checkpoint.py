@@ -17,10 +17,19 @@ A checkpoint is a ``torch.save``'d dict of plain data and tensors only, so that
     metrics: last validation metrics; best: {"metric", "mode", "value", "step"} or None
 
 Writing: the bytes are produced in memory, hashed, written to a temporary file in the same folder, fsync'd and
-renamed over the target (then the folder is fsync'd), and the ``.sha256`` sidecar is written the same way. A
-crash leaves either the old file or the new one, never half of one; a file truncated or altered afterwards
-fails the hash check (or, without a sidecar, ``torch.load``) and raises :class:`CheckpointError` instead of
-being loaded.
+renamed over the target (then the folder is fsync'd); nothing half-written ever carries a checkpoint's name.
+The pair (file, sidecar) is replaced in this order: (1) the old sidecar is deleted durably, (2) the new file
+is renamed over the old one, (3) the new sidecar is written. A crash at any point leaves either a file with
+its own digest or a file without a sidecar, never a file beside the other version's digest. A file without a
+sidecar is verified by the CRC-32 that its zip archive (every ``torch.save`` file) records for each of its
+members — the pickle and every tensor's bytes — so the sidecar is optional: a flipped bit or a truncation is
+caught either way and raises :class:`CheckpointError` instead of being loaded. Only a file in torch's legacy
+non-zip format without a sidecar cannot be checked; it is loaded (weights only) with a warning saying so.
+A process killed while writing leaves a ``.<name>.<random>.tmp`` file, which
+:func:`remove_stale_checkpoint_temps` deletes when the next run starts.
+
+Reading never runs code from a file: ``torch.load(weights_only=True)`` only; a file that needs anything else
+is refused (and our message never suggests a way around that).
 """
 
 from __future__ import annotations
@@ -31,22 +40,30 @@ import os
 import pickle
 import random
 import re
+import struct
 import warnings
 import zipfile
+import zlib
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from acfnet.atomic import atomic_write_bytes
+from acfnet.atomic import atomic_write_bytes, remove_durably, remove_stale_temp_files
 from acfnet.errors import CheckpointError
 
 CHECKPOINT_FORMAT = "acfnet-checkpoint"
 CHECKPOINT_VERSION = 1
 SIDECAR_SUFFIX = ".sha256"
 _STEP_FILE = re.compile(r"^step-(\d+)\.pt$")
+#: The files the trainer writes into a checkpoint folder (step files, best.pt, their sidecars).
+_CHECKPOINT_FILES = r"(?:step-\d+|best)\.pt(?:\.sha256)?"
+#: The first bytes of a zip archive's first local file header (torch.save's format since torch 1.6).
+_ZIP_MAGIC = b"PK\x03\x04"
+_ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
 # Prefixes added by nn.DataParallel / DistributedDataParallel ("module.") and torch.compile ("_orig_mod.").
 _WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 
@@ -60,13 +77,19 @@ def sidecar_path(path: str | os.PathLike[str]) -> Path:
 
 
 def save_checkpoint(path: str | os.PathLike[str], payload: Mapping[str, Any]) -> Path:
-    """``torch.save`` ``payload`` to ``path`` atomically and write its SHA-256 sidecar; returns ``path``."""
+    """``torch.save`` ``payload`` to ``path`` atomically with its SHA-256 sidecar; returns ``path``.
+
+    Order (crash safe at every point, see the module docstring): old sidecar deleted, new file renamed in, new
+    sidecar written.
+    """
     buffer = io.BytesIO()
     torch.save(dict(payload), buffer)
     data = buffer.getvalue()
-    target = atomic_write_bytes(path, data)
-    digest = hashlib.sha256(data).hexdigest()
-    atomic_write_bytes(sidecar_path(target), f"{digest}  {target.name}\n".encode())
+    target = Path(path)
+    side = sidecar_path(target)
+    remove_durably(side)
+    atomic_write_bytes(target, data)
+    atomic_write_bytes(side, f"{hashlib.sha256(data).hexdigest()}  {target.name}\n".encode())
     return target
 
 
@@ -78,18 +101,48 @@ def _file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+#: What reading a damaged zip archive can raise (bad headers, sizes, flags, compression or CRC).
+_ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, RuntimeError, ValueError,
+               OSError, EOFError, struct.error, zlib.error, UnicodeDecodeError)
+
+
+def _verify_zip_records(target: Path) -> bool:
+    """Check the CRC-32 of every member of ``target``'s zip archive. False if ``target`` is not a zip (torch's
+    legacy format: nothing to check); raises CheckpointError if the archive is unreadable or a CRC fails."""
+    with target.open("rb") as handle:
+        if handle.read(len(_ZIP_MAGIC)) != _ZIP_MAGIC:
+            return False
+    try:
+        with zipfile.ZipFile(target) as archive:
+            bad_member = archive.testzip()
+    except _ZIP_ERRORS as exc:
+        raise CheckpointError(
+            f"{target}: checkpoint is corrupt or truncated ({target.stat().st_size} bytes; its zip archive cannot "
+            f"be read: {exc}); it was not loaded. Use an earlier checkpoint."
+        ) from None
+    if bad_member is not None:
+        raise CheckpointError(
+            f"{target}: checkpoint is corrupt (its record {bad_member} fails the CRC-32 check); it was not loaded. "
+            "Use an earlier checkpoint."
+        )
+    return True
+
+
 def verify_checkpoint(path: str | os.PathLike[str]) -> bool:
-    """Check ``path`` against its sidecar. True if verified, False if there is no sidecar (e.g. an imported
-    checkpoint); raises CheckpointError if the file is missing or does not match."""
+    """Check ``path``'s integrity: against its ``.sha256`` sidecar if there is one, else by the CRC-32 of every
+    record of its zip archive. True if verified; False if it cannot be verified (no sidecar and torch's legacy
+    non-zip format); raises CheckpointError if the file is missing or fails the check."""
     target = Path(path)
     if not target.is_file():
         raise CheckpointError(f"{target}: checkpoint not found")
     side = sidecar_path(target)
     if not side.is_file():
-        return False
+        return _verify_zip_records(target)
     text = side.read_text(encoding="utf-8", errors="replace").split()
     if not text or not re.fullmatch(r"[0-9a-f]{64}", text[0]):
-        raise CheckpointError(f"{side}: malformed SHA-256 sidecar; delete it to load {target.name} unverified")
+        raise CheckpointError(
+            f"{side}: malformed SHA-256 sidecar; delete it to load {target.name} verified by its zip CRCs only"
+        )
     actual = _file_sha256(target)
     if actual != text[0]:
         raise CheckpointError(
@@ -99,26 +152,55 @@ def verify_checkpoint(path: str | os.PathLike[str]) -> bool:
     return True
 
 
-def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Verify and load a checkpoint with ``torch.load(weights_only=True)``.
+def _load_failure(target: Path, exc: BaseException) -> str:
+    """The message for a checkpoint ``torch.load(weights_only=True)`` could not read. torch's own text for a
+    weights-only refusal explains how to load the file anyway; only its reason (the offending global) is kept."""
+    text = _ANSI_ESCAPE.sub("", str(exc)).strip()
+    if isinstance(exc, pickle.UnpicklingError) and "weights only" in text.lower():
+        match = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\.\s|\.?$)", text, flags=re.MULTILINE)
+        reason = match.group(1).strip() if match else "an object that is not a tensor or plain data"
+        reason = re.sub(r"\s*was not an allowed global by default", "", reason)
+        return (
+            f"{target}: refused: the file holds Python objects other than tensors and plain data ({reason}). "
+            "acfnet reads checkpoints as tensors and plain data only and never runs code from a file, so it was "
+            "not loaded. Use a checkpoint written by acfnet (a training run, or `python -m acfnet convert-psmnet` "
+            "for PSMNet weights)."
+        )
+    first = text.splitlines()[0] if text else type(exc).__name__
+    if re.search(r"weights_only|safe_globals|trust", first):
+        first = type(exc).__name__  # never repeat advice to load unsafely
+    return f"{target}: cannot read the checkpoint (truncated or not a torch file): {first}"
 
-    Raises CheckpointError (naming the file and what to do) if it is missing, fails its hash check, cannot be
-    unpickled (truncated, not a torch file, or holding objects other than plain data and tensors), or is not
-    a dict.
+
+def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Verify (:func:`verify_checkpoint`) and load a checkpoint with ``torch.load(weights_only=True)``.
+
+    Raises CheckpointError (naming the file and what to do) if it is missing, fails its integrity check, cannot
+    be unpickled (truncated, not a torch file), holds objects other than plain data and tensors (refused), or
+    is not a dict. Warns (RuntimeWarning) when the file could not be verified.
     """
     target = Path(path)
-    verify_checkpoint(target)
+    if not verify_checkpoint(target):
+        warnings.warn(
+            f"{target}: integrity unverified (no {SIDECAR_SUFFIX} sidecar, and torch's legacy non-zip format has "
+            "no checksums); loading it as tensors and plain data",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     try:
         payload = torch.load(target, map_location=map_location, weights_only=True)
     except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(
-            f"{target}: cannot read the checkpoint (truncated, not a torch file, or it holds objects other than "
-            f"tensors and plain data): {first}"
-        ) from None
+        raise CheckpointError(_load_failure(target, exc)) from None
     if not isinstance(payload, dict):
         raise CheckpointError(f"{target}: expected a dict checkpoint, found {type(payload).__name__}")
     return payload
+
+
+def remove_stale_checkpoint_temps(folder: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temporary files of checkpoints (and sidecars) that a killed writer left in ``folder``
+    (``.step-00000010.pt.ab12cd34.tmp``, ``.best.pt.sha256.x9y8z7w6.tmp``); nothing else is touched. Call it
+    only while nothing writes into ``folder``. Returns the deleted paths."""
+    return remove_stale_temp_files(folder, _CHECKPOINT_FILES)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -142,17 +224,37 @@ def list_step_checkpoints(folder: str | os.PathLike[str]) -> list[tuple[int, Pat
     return sorted(found)
 
 
+@dataclass
+class CheckpointScan:
+    """What :func:`scan_step_checkpoints` found in a folder."""
+
+    found: tuple[Path, dict[str, Any]] | None
+    """The newest step checkpoint that verifies and loads, as ``(path, payload)``, or None."""
+    rejected: list[tuple[Path, str]] = field(default_factory=list)
+    """Every newer step checkpoint that did not, as ``(path, reason)``, newest first."""
+
+
+def scan_step_checkpoints(folder: str | os.PathLike[str]) -> CheckpointScan:
+    """Try the step checkpoints of ``folder`` newest first until one verifies and loads (none is loaded
+    unverified: a file failing its check is rejected with the reason)."""
+    rejected: list[tuple[Path, str]] = []
+    for _, path in reversed(list_step_checkpoints(folder)):
+        try:
+            return CheckpointScan((path, load_checkpoint(path)), rejected)
+        except CheckpointError as exc:
+            rejected.append((path, str(exc)))
+    return CheckpointScan(None, rejected)
+
+
 def latest_valid_checkpoint(folder: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]] | None:
     """The newest step checkpoint of ``folder`` that verifies and loads, or None.
 
     A corrupt newer file is skipped with a warning naming it (it is never loaded).
     """
-    for _, path in reversed(list_step_checkpoints(folder)):
-        try:
-            return path, load_checkpoint(path)
-        except CheckpointError as exc:
-            warnings.warn(f"skipping unusable checkpoint: {exc}", RuntimeWarning, stacklevel=2)
-    return None
+    scan = scan_step_checkpoints(folder)
+    for _, reason in scan.rejected:
+        warnings.warn(f"skipping unusable checkpoint: {reason}", RuntimeWarning, stacklevel=2)
+    return scan.found
 
 
 def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> list[Path]:

@@ -37,6 +37,7 @@ import os
 import random
 import shutil
 import time
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,12 +55,13 @@ from acfnet.engine.checkpoint import (
     CHECKPOINT_VERSION,
     capture_rng_state,
     extract_model_state,
-    latest_valid_checkpoint,
     load_checkpoint,
     load_model_state,
     prune_step_checkpoints,
+    remove_stale_checkpoint_temps,
     restore_rng_state,
     save_checkpoint,
+    scan_step_checkpoints,
     step_checkpoint_name,
 )
 from acfnet.engine.schedules import build_scheduler
@@ -535,14 +537,61 @@ class Trainer:
         self.last_checkpoint = path
 
     def _prepare_out_dir(self, resume: bool) -> None:
+        """Create ``out_dir``, delete temporaries a killed writer left, move the old run aside for a fresh
+        start (``checkpoints.old-<time>/``, ``metrics.old-<time>.jsonl``), write ``config.yaml``."""
         if self.runtime.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            if not resume and self.ckpt_dir.exists() and any(self.ckpt_dir.iterdir()):
-                stale = self.out_dir / f"{CHECKPOINT_DIR}.old-{time.strftime('%Y%m%d-%H%M%S')}"
-                shutil.move(str(self.ckpt_dir), stale)
-                LOGGER.warning("fresh start: moved the previous checkpoints of %s to %s", self.out_dir, stale)
+            for stale_temp in remove_stale_checkpoint_temps(self.ckpt_dir):
+                LOGGER.warning("deleted %s, the temporary file of a write that was killed", stale_temp)
+            if not resume:
+                stamp = time.strftime("%Y%m%d-%H%M%S")
+                if self.ckpt_dir.exists() and any(self.ckpt_dir.iterdir()):
+                    stale = self.out_dir / f"{CHECKPOINT_DIR}.old-{stamp}"
+                    shutil.move(str(self.ckpt_dir), stale)
+                    LOGGER.warning("fresh start: moved the previous checkpoints of %s to %s", self.out_dir, stale)
+                log = self.out_dir / METRICS_LOG
+                if log.is_file():
+                    old_log = log.with_name(f"{log.stem}.old-{stamp}{log.suffix}")
+                    os.replace(log, old_log)
+                    LOGGER.warning("fresh start: moved the previous metrics log of %s to %s", self.out_dir, old_log)
             dump_yaml(self.cfg, self.out_dir / CONFIG_FILE)
         self._barrier()
+
+    def _resume(self) -> None:
+        """Continue from the newest usable step checkpoint of ``checkpoints/`` (newer unusable ones are skipped
+        with a warning). With no usable one, start at step 0 only if the folder holds no earlier result: if it
+        has step checkpoints (all unusable) or a ``best.pt``, raise CheckpointError naming them and the choices,
+        since starting over would overwrite ``best.pt`` and mix two runs in ``metrics.jsonl``."""
+        scan = scan_step_checkpoints(self.ckpt_dir)
+        for _, reason in scan.rejected:
+            warnings.warn(f"skipping unusable checkpoint: {reason}", RuntimeWarning, stacklevel=3)
+        if scan.found is not None:
+            self._restore(*scan.found)
+            self._truncate_log()
+            LOGGER.info("resumed %s from %s (step %d)", self.out_dir, scan.found[0], self.step)
+            return
+        best = self.ckpt_dir / BEST_CHECKPOINT
+        if scan.rejected or best.is_file():
+            raise CheckpointError(self._cannot_resume_message(scan.rejected, best))
+        self._truncate_log()  # step 0: drop the records of an attempt killed before its first checkpoint
+
+    def _cannot_resume_message(self, rejected: Sequence[tuple[Path, str]], best: Path) -> str:
+        found = "; ".join(reason for _, reason in rejected) or "there is no step checkpoint"
+        if best.is_file():
+            try:
+                best_step = int(load_checkpoint(best)["step"])
+                keep = (f"its {best.name} (step {best_step}) is a finished result that starting over would "
+                        f"overwrite; to resume from it, copy it to {self.ckpt_dir / step_checkpoint_name(best_step)}")
+            except (CheckpointError, KeyError, TypeError, ValueError) as exc:
+                keep = f"its {best.name} is not usable either ({exc})"
+        else:
+            keep = "starting over here would mix two runs in its metrics log"
+        return (
+            f"{self.ckpt_dir}: no usable checkpoint to resume from ({found}). Nothing was changed: {keep}. "
+            f"Either start over with --fresh (train(..., resume=False)), which moves the old checkpoints and "
+            f"metrics log aside, or put a checkpoint to resume from into {self.ckpt_dir} as "
+            f"step-<its step, 8 digits>.pt."
+        )
 
     # -- logging ---------------------------------------------------------------------------------------
     def _append_log(self, record: Mapping[str, Any]) -> None:
@@ -552,17 +601,23 @@ class Trainer:
             handle.write(json.dumps(record) + "\n")
 
     def _truncate_log(self) -> None:
-        """After a resume: drop log records of steps after the checkpoint (they will be redone)."""
+        """After a resume at step k (0: a start): rewrite the log (atomically) without the records that will
+        be written again — steps after k, and at k the final evaluation's if the run is already complete
+        (it runs again) — and without a torn last line of a killed write. Each step then appears once."""
         log = self.out_dir / METRICS_LOG
         if not self.runtime.is_main or not log.is_file():
             return
+        final_eval_again = self.step >= self.total_steps
         kept = []
         for line in log.read_text(encoding="utf-8").splitlines():
             try:
-                if int(json.loads(line).get("step", 0)) <= self.step:
-                    kept.append(line)
-            except (ValueError, AttributeError):
+                record = json.loads(line)
+                step = int(record.get("step", 0))
+            except (ValueError, AttributeError, TypeError):
                 continue
+            if step > self.step or (final_eval_again and step == self.step and record.get("kind") == "eval"):
+                continue
+            kept.append(line)
         atomic_write_text(log, "".join(f"{line}\n" for line in kept))
 
     # -- evaluation ------------------------------------------------------------------------------------
@@ -686,11 +741,7 @@ class Trainer:
         checkpoint of ``out_dir`` when ``resume``."""
         self._prepare_out_dir(resume)
         if resume:
-            found = latest_valid_checkpoint(self.ckpt_dir)
-            if found is not None:
-                self._restore(*found)
-                self._truncate_log()
-                LOGGER.info("resumed %s from %s (step %d)", self.out_dir, found[0], self.step)
+            self._resume()
         if self.tracker is not None:
             self.tracker.start(
                 flatten(self.cfg),

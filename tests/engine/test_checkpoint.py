@@ -80,8 +80,14 @@ class Custom:
 def test_non_tensor_objects_are_refused_by_weights_only(tmp_path):
     path = tmp_path / "evil.pt"
     torch.save({"obj": Custom()}, path)
-    with pytest.raises(CheckpointError, match="cannot read"):
+    with pytest.raises(CheckpointError, match="refused") as info:
         load_checkpoint(path)
+    message = str(info.value)
+    assert "evil.pt" in message and "test_checkpoint.Custom" in message  # what the file is
+    # torch's own text explains how to load the file anyway; none of that may reach the user.
+    for advice in ("weights_only=False", "weights_only` set to `False", "safe_globals", "trust", "can still be"):
+        assert advice not in message
+    assert "\x1b[" not in message
 
 
 def test_latest_valid_skips_a_corrupt_newest(tmp_path):

@@ -34,11 +34,13 @@ def write_tiny_sweep(folder: Path, name: str = "tiny", **fields) -> Path:
 
 @pytest.fixture(scope="session")
 def ray_session():
-    """A local Ray started once for the whole test session (2 CPUs, 1 fake GPU; trials never touch CUDA)."""
+    """A local Ray started once for the whole test session (2 CPUs, 1 fake GPU; trials never touch CUDA), the
+    way the sweep starts it (loopback only)."""
     os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
     ray = pytest.importorskip("ray")
+    from orchestrate.local_ray import start_local_ray
+
     if not ray.is_initialized():
-        ray.init(address="local", num_cpus=2, num_gpus=1, include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
+        start_local_ray(num_cpus=2, num_gpus=1, configure_logging=False)
     yield ray
     ray.shutdown()

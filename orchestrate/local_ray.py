@@ -1,0 +1,85 @@
+"""Start a local Ray whose every server listens on the loopback interface only.
+
+Ray's gRPC servers (GCS, raylet node manager and object manager, the driver's and each worker's core worker)
+accept tasks, i.e. they run code for whoever reaches them. A local sweep must therefore not listen on
+``0.0.0.0`` / ``::``.
+
+How Ray 2.61 chooses the bind address (read from its source): every gRPC server is built with
+``listen_to_localhost_only = (node_ip_address == "127.0.0.1")`` and binds ``127.0.0.1:PORT`` if so, else
+``0.0.0.0:PORT`` (which gRPC opens as the dual-stack ``[::]``); the runtime-env agent binds ``127.0.0.1``
+under the same condition and the node IP otherwise. There is no separate bind-address option. Passing
+``ray.init(_node_ip_address="127.0.0.1")`` alone is not enough: ``ray.init`` replaces a loopback address by
+``services.get_node_ip_address()`` (the address other machines would use) unless
+``ray._private.ray_constants.ENABLE_RAY_CLUSTER`` is false — Ray's single-machine mode, switched by the
+environment variable ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` that is read when Ray is imported.
+
+:func:`start_local_ray` therefore sets that variable (for Ray's child processes), the flag itself (Ray may have
+been imported before, e.g. by Tune), passes ``_node_ip_address="127.0.0.1"`` and no dashboard, and verifies
+afterwards that the node IP Ray recorded is the loopback address — if not, it shuts Ray down and raises.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+LOOPBACK = "127.0.0.1"
+#: Ray's single-machine switch (named for Windows / macOS, honoured on Linux too): loopback as the node IP.
+SINGLE_MACHINE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+@contextlib.contextmanager
+def _environment(values: Mapping[str, str]) -> Iterator[None]:
+    """Set ``values`` in ``os.environ`` for the block (Ray's processes inherit them), then restore."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+@contextlib.contextmanager
+def _single_machine_mode() -> Iterator[None]:
+    """Ray's ``ENABLE_RAY_CLUSTER = False`` for the block, so ``ray.init`` keeps ``127.0.0.1`` as node IP."""
+    from ray._private import ray_constants
+
+    previous = ray_constants.ENABLE_RAY_CLUSTER
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = previous
+
+
+def start_local_ray(
+    *, num_cpus: int, num_gpus: float | None = None, log_to_driver: bool = False,
+    env: Mapping[str, str] | None = None, **init_kwargs: Any,
+) -> None:
+    """``ray.init(address="local", ...)``: a new single-node Ray bound to 127.0.0.1, without dashboard.
+
+    ``env`` is added to the environment the raylet (hence every worker) starts with. Raises RuntimeError
+    (after ``ray.shutdown()``) if Ray did not take 127.0.0.1 as the node IP.
+    """
+    import ray
+
+    kwargs: dict[str, Any] = {"address": "local", "num_cpus": num_cpus, "include_dashboard": False,
+                              "log_to_driver": log_to_driver, "_node_ip_address": LOOPBACK, **init_kwargs}
+    if num_gpus is not None:
+        kwargs["num_gpus"] = num_gpus
+    with _environment({**(env or {}), SINGLE_MACHINE_ENV: "0"}), _single_machine_mode():
+        ray.init(**kwargs)
+    node_ip = ray.util.get_node_ip_address()
+    if node_ip != LOOPBACK:
+        ray.shutdown()
+        raise RuntimeError(
+            f"the local Ray took node IP {node_ip} instead of {LOOPBACK}, so its servers would listen on every "
+            f"interface; it was shut down. This Ray version ({ray.__version__}) may choose the bind address "
+            "differently: see orchestrate/local_ray.py."
+        )

@@ -1,0 +1,160 @@
+"""A local sweep's Ray listens on 127.0.0.1 only: no socket of the Ray session's processes on another address.
+
+The sockets are read from Linux's ``/proc``: ``/proc/net/{tcp,tcp6,udp,udp6}`` (listening TCP sockets, bound
+UDP sockets) joined with the socket inodes that ``/proc/<pid>/fd`` of each process of the session holds. The
+session's processes are the driver and all its descendants (GCS, raylet, agents, workers).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.skipif(not Path("/proc/net/tcp").is_file(), reason="reads Linux's /proc")
+
+TCP_LISTEN = "0A"
+UDP_UNCONNECTED = "07"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def _decode_address(hex_address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
+    """An address of /proc/net/{tcp,udp}{,6}: 32-bit words in host (little-endian) order, as hex."""
+    raw = bytes.fromhex(hex_address)
+    words = b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4))
+    return ipaddress.ip_address(words)
+
+
+def is_loopback(address: ipaddress.IPv4Address | ipaddress.IPv6Address) -> bool:
+    """127.0.0.0/8, ::1, or an IPv4-mapped loopback (``::ffff:127.0.0.1``, how gRPC binds 127.0.0.1)."""
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        return address.ipv4_mapped.is_loopback
+    return address.is_loopback
+
+
+def _bound_sockets() -> dict[int, tuple[str, str, int]]:
+    """inode → (protocol, address, port) of every listening TCP and bound UDP socket of this namespace."""
+    table = {}
+    for protocol, wanted in (("tcp", TCP_LISTEN), ("tcp6", TCP_LISTEN), ("udp", UDP_UNCONNECTED),
+                             ("udp6", UDP_UNCONNECTED)):
+        path = Path("/proc/net") / protocol
+        if not path.is_file():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] != wanted:
+                continue
+            hex_address, hex_port = fields[1].split(":")
+            table[int(fields[9])] = (protocol, str(_decode_address(hex_address)), int(hex_port, 16))
+    return table
+
+
+def process_tree(root: int) -> list[int]:
+    """``root`` and all its descendants (from the parent pid in /proc/<pid>/stat)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(parent, []).append(int(stat.parent.name))
+    found, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        found.append(pid)
+        todo.extend(children.get(pid, []))
+    return found
+
+
+def _socket_inodes(pid: int) -> set[int]:
+    inodes = set()
+    try:
+        entries = list(Path(f"/proc/{pid}/fd").iterdir())
+    except OSError:
+        return inodes
+    for entry in entries:
+        try:
+            match = re.fullmatch(r"socket:\[(\d+)\]", os.readlink(entry))
+        except OSError:
+            continue
+        if match:
+            inodes.add(int(match.group(1)))
+    return inodes
+
+
+def listening_sockets(root: int) -> list[dict]:
+    """Every listening TCP / bound UDP socket held by ``root`` or a descendant: pid, command, address, port."""
+    table = _bound_sockets()
+    rows = []
+    for pid in process_tree(root):
+        try:
+            command = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        for inode in _socket_inodes(pid) & table.keys():
+            protocol, address, port = table[inode]
+            rows.append({"pid": pid, "command": command[:120].strip(), "protocol": protocol, "address": address,
+                         "port": port})
+    return rows
+
+
+def test_the_socket_scan_sees_a_socket_on_every_interface():
+    """The check below can fail: a socket bound to 0.0.0.0 by this process is found and is not loopback."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as server:
+        server.bind(("0.0.0.0", 0))
+        server.listen()
+        port = server.getsockname()[1]
+        mine = [row for row in listening_sockets(os.getpid()) if row["port"] == port]
+    assert mine and mine[0]["address"] == "0.0.0.0"
+    assert not is_loopback(ipaddress.ip_address(mine[0]["address"]))
+    assert is_loopback(ipaddress.ip_address("::ffff:127.0.0.1")) and is_loopback(ipaddress.ip_address("::1"))
+    assert not is_loopback(ipaddress.ip_address("::"))
+
+
+# The sweep's own start of a local Ray, one Tune trial (so a worker runs), then the scan of the session.
+_SESSION_SCRIPT = """
+import json, os, sys
+from orchestrate.sweep import _init_ray
+from tests.orchestrate.test_ray_loopback import listening_sockets
+import ray
+from ray import tune
+
+assert _init_ray(None, 1, None, False)
+
+@ray.remote
+def worker_pid():
+    return os.getpid()
+
+def trainable(config):
+    tune.report({"pid": os.getpid()})
+
+pids = [ray.get(worker_pid.remote())]
+grid = tune.Tuner(trainable, run_config=tune.RunConfig(storage_path=sys.argv[1], verbose=0)).fit()
+pids.append(int(grid[0].metrics["pid"]))
+print("SOCKETS=" + json.dumps({"rows": listening_sockets(os.getpid()), "worker_pids": pids}))
+ray.shutdown()
+"""
+
+
+@pytest.mark.ray
+def test_local_sweep_ray_listens_on_loopback_only(tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])}
+    env.pop("RAY_ADDRESS", None)
+    done = subprocess.run([sys.executable, "-c", _SESSION_SCRIPT, str(tmp_path / "tune")], cwd=REPO_ROOT, env=env,
+                          capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    line = next(text for text in done.stdout.splitlines() if text.startswith("SOCKETS="))
+    found = json.loads(line.removeprefix("SOCKETS="))
+    rows = found["rows"]
+    commands = " ".join(row["command"] for row in rows)
+    assert "gcs_server" in commands and "raylet" in commands, rows  # the scan saw Ray's servers...
+    assert {row["pid"] for row in rows} & set(found["worker_pids"]), rows  # ...and the workers' own
+    exposed = [row for row in rows if not is_loopback(ipaddress.ip_address(row["address"]))]
+    assert not exposed, f"Ray sockets listening beyond the loopback: {exposed}"
