@@ -61,8 +61,9 @@ SIDECAR_SUFFIX = ".sha256"
 _STEP_FILE = re.compile(r"^step-(\d+)\.pt$")
 #: The files the trainer writes into a checkpoint folder (step files, best.pt, their sidecars).
 _CHECKPOINT_FILES = r"(?:step-\d+|best)\.pt(?:\.sha256)?"
-#: The first bytes of a zip archive's first local file header (torch.save's format since torch 1.6).
-_ZIP_MAGIC = b"PK\x03\x04"
+#: The first byte of torch's legacy (pre-1.6, non-zip) format: a pickle's PROTO opcode. Any other file must be
+#: a zip archive (torch.save's format since torch 1.6) and is verified as one.
+_LEGACY_FORMAT_FIRST_BYTE = b"\x80"
 _ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
 # Prefixes added by nn.DataParallel / DistributedDataParallel ("module.") and torch.compile ("_orig_mod.").
 _WRAPPER_PREFIXES = ("module.", "_orig_mod.")
@@ -107,10 +108,10 @@ _ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, Ru
 
 
 def _verify_zip_records(target: Path) -> bool:
-    """Check the CRC-32 of every member of ``target``'s zip archive. False if ``target`` is not a zip (torch's
-    legacy format: nothing to check); raises CheckpointError if the archive is unreadable or a CRC fails."""
+    """Check the CRC-32 of every member of ``target``'s zip archive. False if ``target`` is in torch's legacy
+    pickle format (nothing to check); raises CheckpointError if the archive is unreadable or a CRC fails."""
     with target.open("rb") as handle:
-        if handle.read(len(_ZIP_MAGIC)) != _ZIP_MAGIC:
+        if handle.read(1) == _LEGACY_FORMAT_FIRST_BYTE:
             return False
     try:
         with zipfile.ZipFile(target) as archive:
@@ -169,7 +170,7 @@ def _load_failure(target: Path, exc: BaseException) -> str:
     first = text.splitlines()[0] if text else type(exc).__name__
     if re.search(r"weights_only|safe_globals|trust", first):
         first = type(exc).__name__  # never repeat advice to load unsafely
-    return f"{target}: cannot read the checkpoint (truncated or not a torch file): {first}"
+    return f"{target}: cannot read the checkpoint (corrupt, truncated or not a torch file): {first}"
 
 
 def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
@@ -189,7 +190,7 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
         )
     try:
         payload = torch.load(target, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as exc:
+    except Exception as exc:  # a damaged pickle can raise nearly anything (IndexError, KeyError, struct.error…)
         raise CheckpointError(_load_failure(target, exc)) from None
     if not isinstance(payload, dict):
         raise CheckpointError(f"{target}: expected a dict checkpoint, found {type(payload).__name__}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import torch
@@ -9,6 +10,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from acfnet.config import EvalConfig, TrackingConfig, TrainConfig
+from acfnet.engine.trainer import Trainer, seed_everything
 
 
 @dataclass
@@ -73,3 +75,33 @@ class FakeLoss:
         aux = outputs[-1]["disp"].abs().mean() * 0.0
         total = reg + aux
         return total, {"level0/reg": reg, "level0/aux": aux, "total": total}
+
+
+def fake_cfg(**train) -> FakeExperiment:
+    """A FakeExperiment on CPU: 12 steps of batch 2 (5 steps per epoch of 10 pairs), a checkpoint every 4
+    steps, every step logged; ``train`` overrides TrainConfig fields."""
+    base = FakeExperiment()
+    values = {
+        "max_steps": 12,
+        "batch_size": 2,
+        "checkpoint_every": 4,
+        "log_every": 1,
+        "progress": False,
+        "device": "cpu",
+        **train,
+    }
+    return dataclasses.replace(base, train=dataclasses.replace(base.train, **values))
+
+
+def fake_trainer(cfg, out_dir, *, loss=None, callbacks=None, evaluate_fn=None, dataset=None) -> Trainer:
+    """A Trainer of FakeStereoModel on FakeStereoDataset(10), seeded with ``cfg.train.seed``."""
+    seed_everything(cfg.train.seed)
+    return Trainer(
+        cfg,
+        model=FakeStereoModel(),
+        loss_fn=loss or FakeLoss(),
+        train_dataset=dataset or FakeStereoDataset(10),
+        out_dir=out_dir,
+        evaluate_fn=evaluate_fn,
+        callbacks=callbacks,
+    )

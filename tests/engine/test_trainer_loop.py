@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import pytest
@@ -18,34 +17,9 @@ from acfnet.engine.trainer import (
     seed_everything,
 )
 
-from .fakes import FakeExperiment, FakeLoss, FakeStereoDataset, FakeStereoModel
-
-
-def _cfg(**train):
-    base = FakeExperiment()
-    values = {
-        "max_steps": 12,
-        "batch_size": 2,
-        "checkpoint_every": 4,
-        "log_every": 1,
-        "progress": False,
-        "device": "cpu",
-        **train,
-    }
-    return dataclasses.replace(base, train=dataclasses.replace(base.train, **values))
-
-
-def _trainer(cfg, out_dir, *, loss=None, callbacks=None, evaluate_fn=None, dataset=None):
-    seed_everything(cfg.train.seed)
-    return Trainer(
-        cfg,
-        model=FakeStereoModel(),
-        loss_fn=loss or FakeLoss(),
-        train_dataset=dataset or FakeStereoDataset(10),
-        out_dir=out_dir,
-        evaluate_fn=evaluate_fn,
-        callbacks=callbacks,
-    )
+from .fakes import FakeLoss, FakeStereoDataset, FakeStereoModel
+from .fakes import fake_cfg as _cfg
+from .fakes import fake_trainer as _trainer
 
 
 def _losses(history):
