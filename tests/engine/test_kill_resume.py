@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from acfnet.engine.checkpoint import load_checkpoint
+from acfnet.engine.checkpoint import list_step_checkpoints, load_checkpoint
 from acfnet.engine.trainer import BEST_CHECKPOINT, CHECKPOINT_DIR, METRICS_LOG
 
 from .fakes import fake_cfg, fake_trainer
@@ -83,9 +83,10 @@ def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_p
     rng = random.Random(20240612)
     kills, temps_seen = 0, 0
     for _ in range(KILLS):
+        done_steps = max([step for step, _ in list_step_checkpoints(folder)], default=0)
         child = _start(out)
-        try:
-            time.sleep(rng.uniform(0.0, 0.6 * duration))
+        try:  # a moment within the work left (the resume point is the newest step checkpoint)
+            time.sleep(rng.uniform(0.0, 0.9 * duration * (STEPS - done_steps) / STEPS))
             if child.poll() is not None:
                 break  # it finished before the kill
             child.kill()
