@@ -26,6 +26,8 @@ def make_inputs(
         -0.5,  # out of range
         0.0,  # border, integer
         max_disp - 1.0,  # border, integer
+        max_disp - 0.5,  # above D − 1, below D: out of range (a `< D` test would count it)
+        max_disp - 1e-6,  # just below D: out of range
         7.0,  # integer
         7.5,  # tie between two candidates
         0.25,  # sub-pixel near the border

@@ -88,7 +88,7 @@ def test_losses_invariant_to_constant_added_along_d(
     problem=problems(),
     sigma=sigmas,
     alpha=alphas,
-    bad_gt=st.sampled_from([float("nan"), float("inf"), -float("inf"), -3.0, 12.5, 1e9]),
+    bad_gt=st.sampled_from([float("nan"), float("inf"), -float("inf"), -3.0, 12.5, 1e9, 11.5, 12.0 - 1e-6]),
     junk_seed=st.integers(0, 1000),
 )
 def test_losses_ignore_invalid_pixels(
