@@ -2,7 +2,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup smoke test test-fast lint bench
+.PHONY: setup smoke test test-fast lint bench mutants
 
 setup:
 	bash scripts/setup.sh
@@ -22,3 +22,8 @@ lint: setup
 bench: setup
 	$(PY) -m acfnet.bench losses
 	$(PY) -m acfnet.bench model
+
+# Mutation testing of the numerical core, heads, evaluation, I/O, checkpoints and sweep bookkeeping
+# (about 15 minutes on 2 cores; docs/testing.md, "Mutation testing").
+mutants: setup
+	$(PY) scripts/mutants.py
