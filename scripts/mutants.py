@@ -75,7 +75,8 @@ _FUNCTIONAL_TESTS = ("tests/reference_vs_torch/test_validity_edges.py",
                      "tests/reference_vs_torch/test_properties.py",
                      "tests/reference_vs_torch/test_metrics_and_hyper.py",
                      "tests/models/test_losses.py")
-_HEAD_TESTS = ("tests/models/test_sigma_value.py", "tests/models/test_upsample.py", "tests/models/test_stereo.py")
+_HEAD_TESTS = ("tests/models/test_sigma_value.py", "tests/models/test_upsample_edges.py",
+               "tests/models/test_upsample.py", "tests/models/test_stereo.py")
 _CHECKPOINT_TESTS = ("tests/engine/test_checkpoint.py", "tests/engine/test_resume_rng.py",
                      "tests/engine/test_trainer_loop.py")
 _SWEEP_TESTS = ("tests/orchestrate/test_rerun_failed.py", "tests/orchestrate/test_trial_plan.py",
@@ -118,7 +119,7 @@ TARGETS: tuple[Target, ...] = (
                                          "FastDeconvUpsample.upsample_rows", "FastDeconvUpsample.forward",
                                          "_linear_source", "TrilinearUpsample.output_size",
                                          "TrilinearUpsample.forward", "TrilinearUpsample.upsample_rows"),
-           ("tests/models/test_upsample.py", "tests/models/test_stereo.py")),
+           ("tests/models/test_upsample_edges.py", "tests/models/test_upsample.py", "tests/models/test_stereo.py")),
     Target("acfnet/evaluation/pixel_stats.py", ("absolute_error", "bad_pixel_mask", "d1_outlier_mask",
                                                 "RegionStatistics.metrics", "region_statistics"),
            ("tests/evaluation/test_benchmarks.py",)),
@@ -126,21 +127,24 @@ TARGETS: tuple[Target, ...] = (
                                                "MetricAccumulator.update", "MetricAccumulator._update_one",
                                                "MetricAccumulator._region_metrics", "MetricAccumulator.compute",
                                                "MetricAccumulator._aliases"),
-           ("tests/evaluation/test_benchmarks.py", "tests/evaluation/test_run.py")),
+           ("tests/evaluation/test_metric_edges.py", "tests/evaluation/test_benchmarks.py",
+            "tests/evaluation/test_run.py")),
     Target("acfnet/evaluation/sparsification.py", ("_curve_from_order_keys", "sparsification_curve", "oracle_curve",
                                                    "random_curve", "area_between", "ause", "fraction_to_halve_epe",
                                                    "sparsification", "SparsificationAccumulator.update",
                                                    "SparsificationAccumulator.pairs",
                                                    "SparsificationAccumulator.compute"),
-           ("tests/evaluation/test_sparsification.py", "tests/evaluation/test_benchmarks.py")),
+           ("tests/evaluation/test_metric_edges.py", "tests/evaluation/test_sparsification.py",
+            "tests/evaluation/test_benchmarks.py")),
     Target("acfnet/evaluation/occlusion.py", ("occlusion_from_disparities_np", "occlusion_from_disparities_torch",
                                               "occlusion_from_disparities"), ("tests/evaluation/test_occlusion.py",)),
     Target("acfnet/evaluation/colormaps.py", ("disp_to_color", "d1_normalised_error", "disp_error_image",
-                                              "sigma_to_gray"), ("tests/evaluation/test_colormaps.py",)),
+                                              "sigma_to_gray"),
+           ("tests/evaluation/test_metric_edges.py", "tests/evaluation/test_colormaps.py")),
     Target("acfnet/data/io.py", ("_pfm_tokens", "read_pfm", "write_pfm", "read_kitti_disparity",
                                  "write_kitti_disparity", "read_middlebury_disparity", "read_middlebury_nocc_mask",
                                  "_parse_matrix", "read_middlebury_calib", "read_disparity"),
-           ("tests/data/test_io.py",)),
+           ("tests/data/test_io_edges.py", "tests/data/test_io.py")),
     Target("acfnet/engine/checkpoint.py", ("save_checkpoint", "verify_checkpoint", "load_checkpoint",
                                            "step_checkpoint_name", "list_step_checkpoints", "latest_valid_checkpoint",
                                            "prune_step_checkpoints", "capture_rng_state", "restore_rng_state",
@@ -575,8 +579,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     chosen = sample(mutants, args.max_mutants, args.seed)
     if args.survivors_of:
         earlier = json.loads(args.survivors_of.read_text())["outcomes"]
-        wanted = {o["key"]: o["diff"] for o in earlier if o["status"] == "survived" and o["known"] is None}
-        chosen = [m for m in mutants if wanted.get(m.key) == m.diff]
+        wanted = {(o["key"], o["diff"]) for o in earlier if o["status"] == "survived" and o["known"] is None}
+        chosen = [m for m in mutants if (m.key, m.diff) in wanted]
     try:
         known = [known_mutant(case) for case in KNOWN if not args.only or args.only in case.path]
         known = [] if args.survivors_of else known

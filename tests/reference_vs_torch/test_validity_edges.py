@@ -63,3 +63,18 @@ def test_a_pixel_just_outside_the_range_changes_no_loss(bad_gt: float) -> None:
         ]
 
     np.testing.assert_allclose(losses(outside, None), losses(gt, masked), rtol=1e-12)
+
+
+def test_no_valid_pixel_gives_zero_in_the_oracle_and_in_torch() -> None:
+    """Every pixel just outside ``[0, D − 1]``: each loss is 0.0 (a float), in both implementations."""
+    rng = np.random.default_rng(1)
+    cost = rng.normal(size=(1, D, 1, 4))
+    gt = np.array([[[D - 0.5, -0.5, D - 1.0 + 1e-6, math.nan]]])
+    logit, disp = rng.normal(size=gt.shape), R.soft_argmin(cost)
+    oracle = [R.stereo_focal_loss(cost, gt, 1.2, 2.0), R.smooth_l1_loss(disp, gt, D), R.confidence_loss(logit, gt, D)]
+    assert oracle == [0.0, 0.0, 0.0] and all(isinstance(v, float) for v in oracle)
+    gt_t = torch.from_numpy(gt)
+    torch_values = [F.stereo_focal_loss(torch.from_numpy(cost), gt_t, 1.2, 2.0).item(),
+                    F.smooth_l1_loss(torch.from_numpy(disp), gt_t, D).item(),
+                    F.confidence_loss(torch.from_numpy(logit), gt_t, D).item()]
+    assert torch_values == [0.0, 0.0, 0.0]

@@ -1,0 +1,35 @@
+"""Edges of the disparity I/O that mutation testing found untested: ``[H, W, 1]`` PFM writes and Middlebury
+masks stored as 3-channel grey PNGs."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from acfnet.data.io import read_middlebury_nocc_mask, read_pfm, write_pfm
+from acfnet.errors import DataError
+
+
+def test_single_channel_hwc_pfm_is_written_as_greyscale(tmp_path) -> None:
+    array = np.arange(12, dtype=np.float32).reshape(3, 4, 1)
+    write_pfm(tmp_path / "x.pfm", array)
+    assert (tmp_path / "x.pfm").read_bytes()[:3] == b"Pf\n"
+    back = read_pfm(tmp_path / "x.pfm")
+    assert back.shape == (3, 4)
+    np.testing.assert_array_equal(back, array[..., 0])
+    with pytest.raises(DataError, match=r"\[H, W\] or \[H, W, 3\]"):
+        write_pfm(tmp_path / "y.pfm", np.zeros((3, 4, 2), np.float32))
+
+
+def test_middlebury_mask_in_three_grey_channels(tmp_path) -> None:
+    mask = np.array([[255, 128], [0, 255]], np.uint8)
+    cv2.imwrite(str(tmp_path / "grey3.png"), np.repeat(mask[..., None], 3, axis=-1))
+    back = read_middlebury_nocc_mask(tmp_path / "grey3.png")
+    assert back.shape == (2, 2)
+    np.testing.assert_array_equal(back, mask == 255)
+    colour = np.zeros((2, 2, 3), np.uint8)
+    colour[0, 0] = (255, 0, 0)
+    cv2.imwrite(str(tmp_path / "colour.png"), colour)
+    with pytest.raises(DataError, match="colour"):
+        read_middlebury_nocc_mask(tmp_path / "colour.png")
