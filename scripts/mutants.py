@@ -588,8 +588,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     queue = known + chosen
-    print(f"{len(mutants)} mutants generated in {len(TARGETS)} files; running {len(chosen)} sampled "
-          f"(seed {args.seed}) + {len(known)} known, {args.jobs} at a time", flush=True)
+    what = (f"the {len(chosen)} survivors of {args.survivors_of}" if args.survivors_of
+            else f"{len(chosen)} sampled (seed {args.seed})")
+    print(f"{len(mutants)} mutants generated in {len(TARGETS)} files; running {what} + {len(known)} known, "
+          f"{args.jobs} at a time", flush=True)
     if args.list:
         for mutant in queue:
             print(f"\n{mutant.key}\n{mutant.diff}")
