@@ -70,6 +70,7 @@ class Target:
 
 
 _FUNCTIONAL_TESTS = ("tests/reference_vs_torch/test_validity_edges.py",
+                     "tests/reference_vs_torch/test_band_sizes.py",
                      "tests/reference_vs_torch/test_losses_equivalence.py",
                      "tests/reference_vs_torch/test_fused_output_loss.py",
                      "tests/reference_vs_torch/test_properties.py",
@@ -107,7 +108,8 @@ TARGETS: tuple[Target, ...] = (
     Target("acfnet/reference/metrics.py", ("_errors", "epe", "bad_pixel_rate", "d1_rate"),
            ("tests/reference_vs_torch/test_metrics_and_hyper.py", "tests/evaluation/test_benchmarks.py")),
     Target("acfnet/reference/hyper.py", ("max_focal_weight", "validate_loss_hyperparameters"),
-           ("tests/reference_vs_torch/test_metrics_and_hyper.py", "tests/models/test_losses.py")),
+           ("tests/reference_vs_torch/test_metrics_and_hyper.py", "tests/reference_vs_torch/test_validity_edges.py",
+            "tests/models/test_losses.py")),
     Target("acfnet/models/heads.py", ("_transposed_conv_rows", "bilinear_kernel_", "TransposedConvUpsample.output_size",
                                       "TransposedConvUpsample.upsample_rows", "ConfidenceNet.forward",
                                       "confidence_to_sigma"), _HEAD_TESTS),

@@ -33,3 +33,22 @@ def test_middlebury_mask_in_three_grey_channels(tmp_path) -> None:
     cv2.imwrite(str(tmp_path / "colour.png"), colour)
     with pytest.raises(DataError, match="colour"):
         read_middlebury_nocc_mask(tmp_path / "colour.png")
+
+
+def test_kitti_writer_accepts_its_largest_value(tmp_path) -> None:
+    """65535 / 256 is representable (uint16 65535); anything above is refused."""
+    from acfnet.data.io import KITTI_DISPARITY_SCALE, read_kitti_disparity, write_kitti_disparity
+
+    limit = 65535.0 / KITTI_DISPARITY_SCALE
+    write_kitti_disparity(tmp_path / "max.png", np.array([[limit, 1.0]]))
+    np.testing.assert_array_equal(read_kitti_disparity(tmp_path / "max.png"), np.array([[limit, 1.0]], np.float32))
+    with pytest.raises(DataError, match="outside"):
+        write_kitti_disparity(tmp_path / "over.png", np.array([[limit + 1 / 256, 1.0]]))
+
+
+def test_read_disparity_refuses_a_three_channel_pfm(tmp_path) -> None:
+    from acfnet.data.io import read_disparity
+
+    write_pfm(tmp_path / "rgb.pfm", np.zeros((2, 3, 3), np.float32))
+    with pytest.raises(DataError, match="1-channel"):
+        read_disparity(tmp_path / "rgb.pfm")

@@ -47,3 +47,14 @@ def test_sigma_to_gray_uses_the_given_range() -> None:
     gray = sigma_to_gray(sigma, low=1.0, high=2.0)[..., 0]
     assert gray[0, 0] == 255 and gray[0, 1] == 127
     assert sigma_to_gray(sigma)[0, 1, 0] == 0  # default range: the map's own max is black
+
+
+def test_only_an_occlusion_mask_makes_noc_its_complement() -> None:
+    gt = np.array([[10.0, 20.0, 30.0, 40.0]])
+    pred = gt + np.array([[0.0, 5.0, 0.0, 1.0]])
+    occ = np.array([[False, True, False, False]])
+    accumulator = MetricAccumulator("sceneflow", 192)
+    accumulator.update(pred, gt, occ_mask=occ)
+    result = accumulator.compute()
+    assert result["occ/num_pixels"] == 1 and result["noc/num_pixels"] == 3
+    assert result["occ/epe"] == pytest.approx(5.0) and result["noc/epe"] == pytest.approx(1 / 3)

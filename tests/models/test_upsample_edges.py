@@ -62,3 +62,24 @@ def test_trilinear_refuses_a_volume_with_channels_or_without_depth(bad: torch.Te
         TrilinearUpsample(True)(bad)
     with pytest.raises(ValueError, match=r"\[B, 1, d, h, w\]"):
         TrilinearUpsample(True).output_size(bad)
+
+
+def test_trilinear_upsample_rows_refuse_an_empty_band() -> None:
+    up = TrilinearUpsample(True)
+    x = torch.randn(1, 1, 2, 3, 4)
+    assert up.upsample_rows(x, 2, 3).shape[-2] == 1
+    for start, stop in ((2, 2), (3, 2), (-1, 2), (0, 13)):
+        with pytest.raises(ValueError, match="start < stop"):
+            up.upsample_rows(x, start, stop)
+
+
+def test_bilinear_kernel_has_the_documented_taps_and_sums_to_one_per_phase() -> None:
+    """k = 8, stride 4: taps 1/8, 3/8, 5/8, 7/8, 7/8, 5/8, 3/8, 1/8; the two taps of each output phase sum to 1,
+    so a constant volume stays constant away from the border."""
+    from acfnet.models.heads import bilinear_kernel_
+
+    weight = bilinear_kernel_(torch.empty(1, 1, 8, 8, 8, dtype=torch.float64), stride=4)
+    taps = torch.tensor([1, 3, 5, 7, 7, 5, 3, 1], dtype=torch.float64) / 8
+    torch.testing.assert_close(weight[0, 0], taps[:, None, None] * taps[None, :, None] * taps[None, None, :])
+    out = F.conv_transpose3d(torch.ones(1, 1, 4, 4, 4, dtype=torch.float64), weight, stride=4, padding=2)
+    torch.testing.assert_close(out[..., 2:-2, 2:-2, 2:-2], torch.ones_like(out[..., 2:-2, 2:-2, 2:-2]))

@@ -78,3 +78,17 @@ def test_no_valid_pixel_gives_zero_in_the_oracle_and_in_torch() -> None:
                     F.smooth_l1_loss(torch.from_numpy(disp), gt_t, D).item(),
                     F.confidence_loss(torch.from_numpy(logit), gt_t, D).item()]
     assert torch_values == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("alpha", [3.0, 5.0])
+def test_the_overflow_error_suggests_a_sigma_that_passes(alpha: float) -> None:
+    """The advice ``use sigma >= X`` is honest: X (rounded up a little) validates; the refused σ is below X."""
+    import re
+
+    from acfnet.errors import ConfigError
+
+    with pytest.raises(ConfigError) as info:
+        F.validate_loss_hyperparameters(sigma=0.02, alpha=alpha)
+    safe = float(re.search(r"use sigma >= ([0-9.e+-]+)", str(info.value)).group(1))
+    assert 0.02 < safe < 1.0
+    F.validate_loss_hyperparameters(sigma=safe * 1.01, alpha=alpha)

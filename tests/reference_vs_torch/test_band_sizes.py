@@ -1,0 +1,38 @@
+"""The banded soft argmin and fused loss: bands of the documented size, and empty inputs."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import acfnet.functional.disparity as disparity
+from acfnet import functional as F
+from acfnet.functional.fused_loss import fused_output_loss
+
+
+def test_soft_argmin_bands_hold_band_elements(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without autograd each band is ``band_elements // (B·D·W)`` rows: the memory bound of inference."""
+    batch, max_disp, height, width = 2, 8, 7, 5
+    cost = torch.randn(batch, max_disp, height, width)
+    rows_seen: list[int] = []
+    original = disparity.band_softmax
+
+    def spy(band: torch.Tensor) -> disparity.BandSoftmax:
+        rows_seen.append(band.shape[2])
+        return original(band)
+
+    monkeypatch.setattr(disparity, "band_softmax", spy)
+    out = F.soft_argmin(cost, band_elements=2 * batch * max_disp * width)
+    assert rows_seen == [2, 2, 2, 1]
+    torch.testing.assert_close(out, (torch.softmax(-cost, 1) * torch.arange(8.0).view(1, 8, 1, 1)).sum(1))
+
+
+@pytest.mark.parametrize("shape", [(0, 8, 3, 4), (1, 8, 3, 0)])
+def test_empty_inputs_give_empty_disparities_and_a_zero_loss(shape: tuple[int, ...]) -> None:
+    cost = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
+    gt = torch.rand(shape[0], shape[2], shape[3], dtype=torch.float64) * 7
+    assert F.soft_argmin(cost.detach()).shape == gt.shape
+    loss, terms, disp = fused_output_loss(cost, gt, variant="uniform", alpha=1.0)
+    assert disp.shape == gt.shape and float(loss.detach()) == 0.0 and float(terms["total"]) == 0.0
+    loss.backward()
+    assert cost.grad is not None and cost.grad.shape == cost.shape
