@@ -6,23 +6,33 @@ Conventions (SPEC "Data"):
   ground truth (KITTI's 0 and Middlebury's ``inf`` become NaN here, at load time).
 * Images are returned as ``uint8 [H, W, 3]`` in **RGB** order (OpenCV decodes BGR; we convert).
 * Every reader raises :class:`acfnet.errors.DataError` naming the file when it is missing, empty, truncated,
-  corrupt or of the wrong kind; every writer writes atomically (a temporary file in the same folder, then
-  ``os.replace``), so a crash never leaves a half-written file behind.
+  corrupt or of the wrong kind, and never anything else (no ``cv2.error``, ``OverflowError``, …); every
+  writer writes atomically (a temporary file in the same folder, then ``os.replace``), so a crash never
+  leaves a half-written file behind.
+* Headers are checked before anything is decoded or allocated (:mod:`acfnet.data.image_headers`): an image
+  or PFM above the pixel limit (``W · H`` ≤ 2**25 by default, ``$ACFNET_MAX_IMAGE_PIXELS`` to change it), or
+  whose file cannot hold the pixels its header declares, is refused with a DataError.
+* Non-finite values: :func:`read_pfm` returns the floats as stored (NaN, ±inf); the disparity readers
+  (:func:`read_disparity`, :func:`read_middlebury_disparity`) turn every ``±inf`` into NaN (unknown) and
+  keep NaN as NaN.
 
 Formats:
 
 * **PFM** (Portable Float Map): header ``PF`` (3 channels) or ``Pf`` (1 channel), then width and height
-  (on one line or on two), then a scale whose sign gives the byte order (negative = little-endian), each
-  token followed by whitespace; then ``W·H·C`` 32-bit floats, rows stored **bottom to top**.
+  (on one line or on two, positive decimal integers), then a finite non-zero decimal scale whose sign gives
+  the byte order (negative = little-endian; its magnitude is ignored), each token followed by whitespace;
+  then exactly ``W·H·C`` 32-bit floats, rows stored **bottom to top**.
 * **KITTI disparity PNG**: single-channel uint16, ``d = v / 256``, ``v = 0`` means unknown. The writer stores
   ``max(round(d·256), 1)`` for valid pixels (the devkit truncates; rounding halves the quantisation error to
   ≤ 1/512 px, except that valid disparities below 1/512 px are stored as 1/256 so they stay "known").
 * **Middlebury 2014** (MiddEval3): ``disp0GT.pfm`` (``inf`` = unknown), ``mask0nocc.png`` (255 = not
-  occluded, 128 = occluded, 0 = no ground truth) and ``calib.txt`` (``key=value`` lines, ``ndisp`` among them).
+  occluded, 128 = occluded, 0 = no ground truth) and ``calib.txt`` (``key=value`` lines, ``ndisp`` among them;
+  see :func:`read_middlebury_calib` for the keys and what each must hold).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from pathlib import Path
@@ -31,6 +41,7 @@ import cv2
 import numpy as np
 
 from acfnet.atomic import atomic_write_bytes as _atomic_write_bytes
+from acfnet.data.image_headers import ImageHeader, check_pixel_count, parse_image_header
 from acfnet.errors import DataError
 
 __all__ = [
@@ -50,7 +61,6 @@ __all__ = [
 KITTI_DISPARITY_SCALE = 256.0
 """KITTI stores ``uint16(d · 256)``; 0 marks an unknown pixel."""
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _WHITESPACE = b" \t\r\n"
 _MAX_HEADER_TOKEN = 64
 
@@ -79,15 +89,27 @@ def _encode_png(array: np.ndarray, path: Path) -> bytes:
     return encoded.tobytes()
 
 
-def _decode_png_or_image(data: bytes, path: Path, flags: int, what: str) -> np.ndarray:
-    """Decode with OpenCV; a None result (corrupt / truncated / not an image) becomes a DataError."""
-    if path.suffix.lower() == ".png" and not data.startswith(_PNG_SIGNATURE):
-        raise DataError(f"{what} {path} is not a PNG file (bad signature {data[:8]!r}); the file is corrupt")
-    decoded = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+def _decode_image(header: ImageHeader, path: Path, flags: int, what: str) -> np.ndarray:
+    """Decode a checked image with OpenCV; every failure (None, ``cv2.error``, wrong size) is a DataError."""
+    try:
+        decoded = cv2.imdecode(np.frombuffer(header.data, dtype=np.uint8), flags)
+    except cv2.error as exc:
+        reason = " ".join(str(exc).split())[-200:]
+        raise DataError(
+            f"{what} {path} could not be decoded ({len(header.data)} bytes, OpenCV: {reason}): the file is "
+            "truncated or corrupt; re-download or regenerate it"
+        ) from None
     if decoded is None:
         raise DataError(
-            f"{what} {path} could not be decoded ({len(data)} bytes): the file is truncated or corrupt; "
+            f"{what} {path} could not be decoded ({len(header.data)} bytes): the file is truncated or corrupt; "
             "re-download or regenerate it"
+        )
+    size = (header.height, header.width)
+    # OpenCV turns a JPEG by its EXIF orientation when decoding in colour: W and H may swap.
+    if decoded.shape[:2] != size and not (header.format == "jpeg" and decoded.shape[:2] == size[::-1]):
+        raise DataError(
+            f"{what} {path} decoded to {decoded.shape[0]}x{decoded.shape[1]} but its header declares "
+            f"{header.height}x{header.width} (H x W); the file is corrupt"
         )
     return decoded
 
@@ -118,6 +140,10 @@ def _pfm_tokens(data: bytes, path: Path) -> tuple[list[bytes], int]:
     return tokens, pos + 1
 
 
+_PFM_SIZE = re.compile(rb"[0-9]{1,12}")
+_PFM_SCALE = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
 def read_pfm(path: str | os.PathLike[str]) -> np.ndarray:
     """Read a PFM file.
 
@@ -125,23 +151,28 @@ def read_pfm(path: str | os.PathLike[str]) -> np.ndarray:
     top row first, native byte order. Values are returned as stored (``inf`` / ``NaN`` untouched).
 
     Raises:
-        DataError: missing, empty, truncated or corrupt file, or a data size that does not match the header.
+        DataError: missing, empty, truncated or corrupt file, a width/height that is not a positive decimal
+            integer, a scale that is not a finite non-zero decimal number, a data size that does not match the
+            header, or more pixels than the limit (:func:`acfnet.data.image_headers.max_image_pixels`).
     """
     path = Path(path)
     data = _read_bytes(path, "PFM file")
     tokens, offset = _pfm_tokens(data, path)
     channels = 3 if tokens[0] == b"PF" else 1
-    try:
-        width, height = int(tokens[1]), int(tokens[2])
-        scale = float(tokens[3])
-    except ValueError:
+    if not (_PFM_SIZE.fullmatch(tokens[1]) and _PFM_SIZE.fullmatch(tokens[2]) and _PFM_SCALE.fullmatch(tokens[3])):
         raise DataError(
-            f"PFM file {path} has a corrupt header: width/height/scale {[t[:16] for t in tokens[1:]]!r}"
-        ) from None
+            f"PFM file {path} has a corrupt header: width/height/scale {[t[:16] for t in tokens[1:]]!r} must be "
+            "two positive integers and a non-zero decimal number"
+        )
+    width, height = int(tokens[1]), int(tokens[2])
+    scale = float(tokens[3])
     if width <= 0 or height <= 0:
         raise DataError(f"PFM file {path} declares an invalid size {width}x{height}")
-    if scale == 0.0 or not np.isfinite(scale):
-        raise DataError(f"PFM file {path} has scale {scale}; it must be a non-zero number (sign = byte order)")
+    if scale == 0.0 or not math.isfinite(scale):
+        raise DataError(
+            f"PFM file {path} has scale {tokens[3][:16].decode()!r}; it must be a finite non-zero number "
+            "(its sign gives the byte order: -1 little-endian, 1 big-endian)"
+        )
     expected = width * height * channels * 4
     available = len(data) - offset
     if available != expected:
@@ -150,6 +181,7 @@ def read_pfm(path: str | os.PathLike[str]) -> np.ndarray:
             f"PFM file {path} {problem}: {available} data bytes, header says {width}x{height}x{channels} "
             f"float32 = {expected} bytes"
         )
+    check_pixel_count(width, height, path, "PFM file")
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
     array = np.frombuffer(data, dtype=dtype, count=width * height * channels, offset=offset)
     shape = (height, width, channels) if channels == 3 else (height, width)
@@ -193,16 +225,25 @@ def write_pfm(
 def read_kitti_disparity(path: str | os.PathLike[str]) -> np.ndarray:
     """Read a KITTI disparity PNG (uint16, ``d = v/256``) as ``float32 [H, W]`` with NaN where ``v == 0``."""
     path = Path(path)
-    data = _read_bytes(path, "KITTI disparity PNG")
-    raw = _decode_png_or_image(data, path, cv2.IMREAD_UNCHANGED, "KITTI disparity PNG")
+    what = "KITTI disparity PNG"
+    header = parse_image_header(_read_bytes(path, what), path, what)
+    if header.format != "png" or header.png_colour_type != 0 or header.bit_depth != 16:
+        raise DataError(
+            f"{what} {path} must be a single-channel 16-bit PNG; found a {header.bit_depth}-bit "
+            f"{header.format.upper()} with {header.channels} channel(s) (is this an image instead of a disparity map?)"
+        )
+    raw = _decode_image(header, path, cv2.IMREAD_UNCHANGED, what)
     if raw.ndim != 2 or raw.dtype != np.uint16:
         channels = 1 if raw.ndim == 2 else raw.shape[2]
         raise DataError(
-            f"KITTI disparity PNG {path} must be single-channel 16-bit; found {raw.dtype} with {channels} "
+            f"{what} {path} must be single-channel 16-bit; found {raw.dtype} with {channels} "
             "channel(s) (is this an image instead of a disparity map?)"
         )
-    disp = raw.astype(np.float32) / np.float32(KITTI_DISPARITY_SCALE)
-    disp[raw == 0] = np.nan
+    # v / 256 is exact in float32; converting in place keeps the peak memory at 6 bytes per pixel.
+    disp = raw.astype(np.float32)
+    del raw
+    disp[disp == 0] = np.nan
+    disp *= np.float32(1.0 / KITTI_DISPARITY_SCALE)
     return disp
 
 
@@ -235,9 +276,11 @@ def write_kitti_disparity(path: str | os.PathLike[str], disp: np.ndarray) -> Non
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     """Read an 8-bit image (PNG, JPEG, WebP, …) as ``uint8 [H, W, 3]`` RGB (grey is replicated, alpha dropped)."""
     path = Path(path)
-    data = _read_bytes(path, "image")
-    bgr = _decode_png_or_image(data, path, cv2.IMREAD_COLOR, "image")
-    return np.ascontiguousarray(bgr[..., ::-1])
+    header = parse_image_header(_read_bytes(path, "image"), path, "image")
+    bgr = _decode_image(header, path, cv2.IMREAD_COLOR, "image")
+    if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:  # pragma: no cover - IMREAD_COLOR guarantees it
+        raise DataError(f"image {path} decoded to {bgr.dtype} {bgr.shape}, expected uint8 [H, W, 3]")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)  # in place: no second copy of a large image
 
 
 def write_image(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
@@ -268,8 +311,11 @@ def read_middlebury_nocc_mask(path: str | os.PathLike[str]) -> np.ndarray:
     128 marks occluded pixels and 0 pixels without ground truth; both are False.
     """
     path = Path(path)
-    data = _read_bytes(path, "Middlebury mask")
-    mask = _decode_png_or_image(data, path, cv2.IMREAD_UNCHANGED, "Middlebury mask")
+    what = "Middlebury mask"
+    header = parse_image_header(_read_bytes(path, what), path, what)
+    if header.bit_depth > 8:
+        raise DataError(f"{what} {path} must be 8-bit (0/128/255), found a {header.bit_depth}-bit {header.format}")
+    mask = _decode_image(header, path, cv2.IMREAD_UNCHANGED, what)
     if mask.ndim == 3:
         if not (mask[..., :3] == mask[..., :1]).all():
             raise DataError(f"Middlebury mask {path} must be grey (0/128/255), found a colour image")
@@ -280,42 +326,107 @@ def read_middlebury_nocc_mask(path: str | os.PathLike[str]) -> np.ndarray:
 
 
 _CALIB_LINE = re.compile(r"^\s*([A-Za-z0-9_]+)\s*=\s*(.*?)\s*$")
-_CALIB_INTS = {"width", "height", "ndisp", "isint", "vmin", "vmax"}
+_CALIB_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_CALIB_MATRICES = ("cam0", "cam1")
+#: Integer fields and their smallest valid value (``isint`` is 0 or 1).
+_CALIB_INTS = {"width": 1, "height": 1, "ndisp": 1, "isint": 0, "vmin": 0, "vmax": 0}
+_CALIB_INT_MAX = 2**31 - 1
+_CALIB_EXAMPLE = {
+    "cam0": "cam0=[1758.23 0 953.34; 0 1758.23 552.29; 0 0 1]",
+    "cam1": "cam1=[1758.23 0 953.34; 0 1758.23 552.29; 0 0 1]",
+    "doffs": "doffs=0",
+    "baseline": "baseline=97.99",
+    "width": "width=1920",
+    "height": "height=1080",
+    "ndisp": "ndisp=290",
+    "isint": "isint=0",
+    "vmin": "vmin=75",
+    "vmax": "vmax=262",
+    "dyavg": "dyavg=0",
+    "dymax": "dymax=0",
+}
+#: Every key of a Middlebury 2014 / 2021 ``calib.txt``, in file order.
+_CALIB_KEYS = tuple(_CALIB_EXAMPLE)
 
 
-def _parse_matrix(text: str) -> np.ndarray:
-    rows = [row.split() for row in text.strip().strip("[]").split(";")]
-    return np.array([[float(v) for v in row] for row in rows], dtype=np.float64)
+def _calib_number(text: str) -> float | None:
+    """A finite decimal number, or None (``inf``, ``nan``, ``1e400``, ``0x10``, ``1_0`` are not)."""
+    if not _CALIB_NUMBER.fullmatch(text):
+        return None
+    value = float(text)
+    return value if math.isfinite(value) else None
+
+
+def _parse_calib_value(key: str, text: str) -> tuple[float | int | np.ndarray | None, str]:
+    """Parse one ``calib.txt`` value: ``(value, "")``, or ``(None, what it must be)``."""
+    if key in _CALIB_MATRICES:
+        rows = text[1:-1].split(";", 3) if text.startswith("[") and text.endswith("]") else []
+        numbers = [[_calib_number(v) for v in row.split()] for row in rows] if len(rows) == 3 else []
+        if len(numbers) != 3 or any(len(row) != 3 or None in row for row in numbers):
+            return None, "a 3x3 matrix of finite numbers, rows separated by ';' inside brackets"
+        return np.array(numbers, dtype=np.float64), ""
+    value = _calib_number(text)
+    if key in _CALIB_INTS:
+        low = _CALIB_INTS[key]
+        if value is None or value != int(value) or not low <= value <= _CALIB_INT_MAX:
+            allowed = "0 or 1" if key == "isint" else f"an integer ≥ {low}"
+            return None, allowed
+        if key == "isint" and value > 1:
+            return None, "0 or 1"
+        return int(value), ""
+    if value is None:
+        return None, "a finite decimal number"
+    if key == "baseline" and value <= 0:
+        return None, "a positive number (the camera baseline in mm)"
+    return value, ""
 
 
 def read_middlebury_calib(path: str | os.PathLike[str]) -> dict[str, float | int | np.ndarray]:
     """Parse a Middlebury 2014 ``calib.txt``.
 
-    Returns a dict with ``cam0``/``cam1`` as ``float64 [3, 3]`` matrices, ``ndisp``, ``width``, ``height``,
-    ``isint``, ``vmin``, ``vmax`` as ints (where present) and every other key (``doffs``, ``baseline``,
-    ``dyavg``, ``dymax``, …) as a float. ``ndisp`` is required.
+    Returns a dict with ``cam0``/``cam1`` as ``float64 [3, 3]`` matrices (``[f 0 cx; 0 f cy; 0 0 1]``),
+    ``width``, ``height``, ``ndisp`` (≥ 1), ``isint`` (0 or 1), ``vmin``, ``vmax`` (≥ 0, ``vmin ≤ vmax``) as
+    ints, and ``doffs``, ``baseline`` (> 0), ``dyavg``, ``dymax`` as finite floats — each where present;
+    ``ndisp`` is required. Integer fields may be written ``290`` or ``290.0``.
+
+    Raises:
+        DataError: naming the file, the line and the field, with an example of a valid line, for a line that
+            is not ``key=value``, an unknown or repeated key, a value that is not finite or out of range
+            (``ndisp=inf``, ``ndisp=0``, ``vmax=1e400``), a camera matrix that is not 3x3, or no ``ndisp``.
     """
     path = Path(path)
-    text = _read_bytes(path, "Middlebury calib.txt").decode("utf-8", errors="replace")
+    text = _read_bytes(path, "Middlebury calib.txt").decode("utf-8", errors="replace").removeprefix("\ufeff")
     calib: dict[str, float | int | np.ndarray] = {}
     for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
+        where = f"Middlebury calib {path}, line {number}"
         match = _CALIB_LINE.match(line)
         if match is None:
-            raise DataError(f"Middlebury calib {path}, line {number}: expected 'key=value', found {line!r}")
-        key, value = match.group(1), match.group(2)
-        try:
-            if key.startswith("cam"):
-                calib[key] = _parse_matrix(value)
-            elif key in _CALIB_INTS:
-                calib[key] = round(float(value))
-            else:
-                calib[key] = float(value)
-        except ValueError:
-            raise DataError(f"Middlebury calib {path}, line {number}: cannot parse {key}={value!r}") from None
+            raise DataError(f"{where}: expected 'key=value', found {line[:80]!r}")
+        key, value_text = match.group(1), match.group(2)
+        if key not in _CALIB_KEYS:
+            raise DataError(
+                f"{where}: unknown key {key!r}; a Middlebury calib.txt holds {', '.join(_CALIB_KEYS)} — fix or "
+                "remove the line"
+            )
+        if key in calib:
+            raise DataError(f"{where}: {key} is given twice; keep one line")
+        value, expected = _parse_calib_value(key, value_text)
+        if value is None:
+            raise DataError(
+                f"{where}: {key}={value_text[:80]!r} is invalid; {key} must be {expected}, e.g. {_CALIB_EXAMPLE[key]}"
+            )
+        calib[key] = value
     if "ndisp" not in calib:
-        raise DataError(f"Middlebury calib {path} has no 'ndisp=' line (the disparity search range)")
+        raise DataError(
+            f"Middlebury calib {path} has no 'ndisp=' line (the disparity search range); add one, e.g. ndisp=290"
+        )
+    if "vmin" in calib and "vmax" in calib and calib["vmin"] > calib["vmax"]:  # type: ignore[operator]
+        raise DataError(
+            f"Middlebury calib {path}: vmin={calib['vmin']} exceeds vmax={calib['vmax']}; vmin and vmax bound the "
+            "disparities from below and above"
+        )
     return calib
 
 

@@ -27,6 +27,10 @@ def read_split_file(path: str | os.PathLike[str]) -> list[str]:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise DataError(f"split list {path} does not exist") from None
+    except UnicodeDecodeError as exc:
+        raise DataError(
+            f"split list {path} is not UTF-8 text (byte {exc.start}); it must hold one sample name per line"
+        ) from None
     except OSError as exc:
         raise DataError(f"cannot read split list {path}: {exc}") from exc
     names: list[str] = []
