@@ -24,7 +24,8 @@ Any other format is refused with a message that says to convert the file to PNG.
 Every image, PNG/JPEG/WebP as well as PFM, must also have at most :func:`max_image_pixels` pixels
 (``W · H``): :data:`DEFAULT_MAX_IMAGE_PIXELS` = 2**25 = 33,554,432 (8K UHD, 7680x4320, fits; the largest
 stereo benchmark images, Middlebury 2014 full size, are about 6 Mpx), or the value of the environment
-variable ``ACFNET_MAX_IMAGE_PIXELS``. At that limit a decode needs at most about 200 MB.
+variable ``ACFNET_MAX_IMAGE_PIXELS``. At that limit a PNG, JPEG or WebP read peaks at about 192 MB of
+resident memory (measured, 5792x5792), a PFM at twice its file size.
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ are checked field by field. The bombs that need a separate process (memory, a cr
 from __future__ import annotations
 
 import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -16,7 +17,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from acfnet.data.image_headers import DEFAULT_MAX_IMAGE_PIXELS, MAX_IMAGE_PIXELS_ENV, max_image_pixels
+from acfnet.data.image_headers import (
+    DEFAULT_MAX_IMAGE_PIXELS,
+    MAX_IMAGE_PIXELS_ENV,
+    PNG_SIGNATURE,
+    _png_raw_size,
+    max_image_pixels,
+)
 from acfnet.data.io import (
     read_disparity,
     read_image,
@@ -88,6 +95,23 @@ def test_animated_png_reads_as_its_still_image(tmp_path):
     write_image(tmp_path / "still.png", rgb)
     (tmp_path / "anim.png").write_bytes(apng((tmp_path / "still.png").read_bytes(), frames=3))
     np.testing.assert_array_equal(read_image(tmp_path / "anim.png"), rgb)
+
+
+@pytest.mark.parametrize(("width", "height"), [(1, 1), (3, 5), (9, 9), (17, 4), (2, 13)])
+@pytest.mark.parametrize(("colour", "depth"), [(0, 1), (0, 8), (2, 8), (0, 16), (6, 16)])
+@pytest.mark.parametrize("interlace", [0, 1], ids=["plain", "adam7"])
+def test_png_decompressed_size_is_exact(width, height, colour, depth, interlace):
+    """The size the IDAT check needs is exact: libpng decodes that many bytes and fails on one fewer."""
+    samples = {0: 1, 2: 3, 6: 4}[colour]
+    needed = _png_raw_size(width, height, samples * depth, interlace == 1)
+    ihdr = struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, interlace)
+
+    def decodes(size: int) -> bool:
+        idat = png_chunk(b"IDAT", zlib.compress(b"\x00" * size))
+        data = PNG_SIGNATURE + png_chunk(b"IHDR", ihdr) + idat + png_chunk(b"IEND", b"")
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) is not None
+
+    assert decodes(needed) and not decodes(needed - 1)
 
 
 @pytest.mark.parametrize(
