@@ -1,8 +1,9 @@
 """Cheap checks of an image file's header, run before OpenCV decodes it.
 
-OpenCV sizes its output from the header alone: a 100-byte PNG that claims 32768x32768 pixels makes it
-allocate gigabytes (an animated PNG even zero-fills several full frames) before it finds that the pixel data
-are missing, and a header above OpenCV's own limit raises a raw ``cv2.error``. So every image reader in
+OpenCV sizes its output from the header alone: a 70-byte PNG that claims 32768x32768 pixels makes it
+allocate gigabytes before it finds that the pixel data are missing (a 126-byte animated one made it fill 7 GB
+of frames and return a blank image; another, of 472 bytes, crashed it), and a header above OpenCV's own limit
+raises a raw ``cv2.error``. So every image reader in
 :mod:`acfnet.data.io` first parses the header itself, in Python, from the bytes already read:
 
 * **PNG**: the ``IHDR`` chunk (size, bit depth, colour type, CRC) and a walk over every chunk header up to

@@ -75,7 +75,7 @@ def test_png_whose_header_claims_a_huge_size_is_a_data_error(tmp_path, reader_na
 @pytest.mark.parametrize("reader_name", sorted(PNG_READERS))
 @pytest.mark.parametrize("animated", [False, True], ids=["png", "apng"])
 def test_tiny_png_claiming_gigabytes_is_refused_before_decoding(tmp_path, reader_name, animated):
-    """A ~100-byte PNG claiming 5000x5000 pixels (under the pixel limit) is refused from its header alone.
+    """A PNG of a few hundred bytes claiming 5000x5000 pixels (under the pixel limit) is refused from its header.
 
     OpenCV would allocate the full image first; for an animated PNG it zero-fills whole frames (450 MB and
     5 s for 8192x8192, see test_fuzz_readers). Its IDAT cannot hold 5000x5000 pixels: refused before decoding.
@@ -189,7 +189,7 @@ def _jpeg_frame(data: bytes) -> int:
 
 
 def test_jpeg_header_claiming_more_blocks_than_the_file_holds_is_refused(tmp_path):
-    """A 700-byte JPEG claiming 5792x5792 (just under the pixel limit) made OpenCV allocate and return 200 MB."""
+    """A JPEG of under 1 kB claiming 5792x5792 (just under the pixel limit) made OpenCV return a 200 MB image."""
     data = bytearray(_encode(".jpg", np.zeros((8, 8, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]))
     struct.pack_into(">HH", data, _jpeg_frame(data) + 5, 5792, 5792)
     path = tmp_path / "bomb.jpg"
