@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 import zipfile
@@ -24,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from acfnet.errors import AcfnetError, ConfigError, DataError
+from acfnet.errors import AcfnetError, CheckpointError, ConfigError, DataError
 
 EXIT_USER_ERROR = 2
 
@@ -93,6 +94,75 @@ def _pair_item(left_path: Path, right_path: Path, multiple: int) -> dict[str, An
     return collate([EvalTransform(multiple)(sample)])
 
 
+def check_output_folder(out: Path, flag: str) -> None:
+    """Raise ConfigError (naming ``flag``) unless ``out`` is a writable folder or can be created as one.
+
+    Checked before any work, so that a run does not compute for minutes and then fail to write."""
+    if out.exists():
+        if not out.is_dir():
+            raise ConfigError(flag, f"{out} is an existing file, not a folder; give a folder (created if missing)",
+                              "command line")
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise ConfigError(flag, f"the folder {out} is not writable; give another folder", "command line")
+        return
+    ancestor = next((p for p in out.absolute().parents if p.exists()), None)
+    if ancestor is None or not ancestor.is_dir():
+        raise ConfigError(flag, f"cannot create the folder {out}: {ancestor} is a file, not a folder; give a path "
+                          "under an existing folder", "command line")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ConfigError(flag, f"cannot create the folder {out}: {ancestor} is not writable; give another folder",
+                          "command line")
+
+
+def resolve_device_argument(name: str, flag: str = "--device") -> str:
+    """``auto`` → ``cuda`` if available, else ``cpu``; ``cpu`` / ``cuda`` / ``cuda:N`` checked against this machine.
+
+    Raises ConfigError naming ``flag`` for a malformed name or a device that is not there."""
+    from acfnet.config import DEVICE_RE
+
+    if not DEVICE_RE.match(name):
+        raise ConfigError(flag, f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {name!r}", "command line")
+    if name == "cpu":
+        return name
+    import torch
+
+    available = torch.cuda.is_available()
+    if name == "auto":
+        return "cuda" if available else "cpu"
+    if not available:
+        raise ConfigError(flag, f"{name!r} requested but CUDA is not available here; use --device cpu",
+                          "command line")
+    index = int(name.partition(":")[2] or 0)
+    count = torch.cuda.device_count()
+    if index >= count:
+        raise ConfigError(flag, f"{name!r}: this machine has {count} CUDA device(s) (cuda:0 .. cuda:{count - 1})",
+                          "command line")
+    return name
+
+
+def _check_predict_args(args: argparse.Namespace) -> str:
+    """Validate ``predict``'s arguments before the model is loaded; returns the resolved device name."""
+    from acfnet.precision import check_precision
+
+    for role, value in (("left", args.left), ("right", args.right)):
+        path = Path(value)
+        if not path.is_file():
+            what = "is a folder, not an image file" if path.is_dir() else "does not exist"
+            raise DataError(f"{path}: the {role} image {what}")
+    checkpoint = Path(args.checkpoint)
+    if not checkpoint.is_file():
+        what = " (it is a folder; give the .pt file)" if checkpoint.is_dir() else ""
+        raise CheckpointError(f"{checkpoint}: checkpoint not found{what}")
+    check_output_folder(Path(args.out), "--out")
+    device = resolve_device_argument(args.device)
+    try:
+        check_precision(args.precision, device.partition(":")[0], key="--precision")
+    except ConfigError as exc:
+        raise ConfigError(exc.key, f"{str(exc).partition(': ')[2]} (--device {args.device} is {device})",
+                          "command line") from None
+    return device
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
@@ -102,7 +172,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from acfnet.evaluation.colormaps import disp_to_color
     from acfnet.precision import autocast
 
-    loaded = load_trained_model(args.checkpoint, device=args.device)
+    device = _check_predict_args(args)
+    loaded = load_trained_model(args.checkpoint, device=device)
     pad_multiple = loaded.config.data.pad_multiple if loaded.config is not None else 16
     batch = _pair_item(Path(args.left), Path(args.right), pad_multiple)
     model_cfg = loaded.model_config
@@ -297,13 +368,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (AcfnetError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+    except (AcfnetError, OSError) as exc:  # OSError: a file or folder that cannot be read / written
         if args.debug:
             raise
         print(f"error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        if args.debug:
+            raise
+        print("interrupted (Ctrl+C)", file=sys.stderr)
         return 130
 
 

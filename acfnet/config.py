@@ -6,7 +6,8 @@ An experiment is one :class:`ExperimentConfig`: ``name``, ``model`` (:class:`acf
 
 Loading (:func:`load_config`) goes
 
-1. read the YAML file with ``yaml.safe_load`` (the top level must be a mapping);
+1. read the YAML file with :func:`acfnet.yaml_io.load_yaml` (``yaml.SafeLoader`` refusing duplicate keys and
+   alias bombs; the top level must be a mapping);
 2. follow ``base: other.yaml`` (a path relative to the file, or the name of a shipped config in
    ``acfnet/configs/``; a list of bases is merged left to right; chains are followed, cycles refused), deep
    merging mappings (the child wins; lists and scalars are replaced, not merged);
@@ -62,6 +63,7 @@ __all__ = [
     "parse_override",
     "shipped_configs",
     "to_dict",
+    "tracking_uri_problem",
 ]
 
 #: Folder of the configs shipped with the package (``acfnet/configs/*.yaml``).
@@ -70,7 +72,8 @@ SHIPPED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 OPTIMIZERS = ("rmsprop", "adam")
 PRECISIONS = ("fp32", "bf16", "fp16")  # kept equal to acfnet.precision.PRECISIONS (checked by a test)
 EVAL_SPLITS = ("train", "val", "test")
-_DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+#: Device names a config or the command line may give (``train.device``, ``predict --device``).
+DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -158,7 +161,7 @@ class TrainConfig:
         _require_choice(self.best_mode, ("min", "max"), "best_mode")
         _require(bool(self.best_metric), "best_metric", "must name a validation metric, e.g. 'epe'")
         _require(
-            bool(_DEVICE_RE.match(self.device)),
+            bool(DEVICE_RE.match(self.device)),
             "device",
             f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}",
         )
@@ -213,8 +216,50 @@ class TrackingConfig:
     def validate(self) -> None:
         """Raise ConfigError (key relative to ``tracking``)."""
         _require(bool(self.experiment), "experiment", "must be a non-empty experiment name")
+        if self.tracking_uri is not None:
+            problem = tracking_uri_problem(self.tracking_uri)
+            if problem:
+                raise ConfigError("tracking_uri", problem)
         for key in self.tags:
             _require(len(key) <= 250, f"tags.{key[:40]}", "tag names must be at most 250 characters")
+
+
+#: URI schemes of the MLflow tracking stores (mlflow.tracking._tracking_service.utils): SQLAlchemy databases
+#: (optionally ``+driver``), REST servers, Databricks / Unity Catalog, and the file store.
+TRACKING_URI_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql", "http", "https", "databricks", "databricks-uc",
+                        "uc", "file")
+_URI_SCHEME_RE = re.compile(r"^([A-Za-z][A-Za-z0-9.\-]*)(\+[A-Za-z0-9_]+)?:")
+
+
+def tracking_uri_problem(uri: str) -> str | None:
+    """None if MLflow has a tracking store for ``uri``'s scheme, else what is wrong and how to write it.
+
+    Accepted: ``sqlite:///path.db`` (``sqlite:///`` + an absolute or relative path), ``postgresql://``,
+    ``mysql://``, ``mssql://`` (each optionally ``+driver``), ``http(s)://host:port``, ``databricks`` /
+    ``databricks://profile``, ``databricks-uc``, ``uc:``, ``file:///abs/folder``. A bare word or path is
+    refused (MLflow would read it as a file store, which it no longer creates by default).
+    """
+    fix = ("use sqlite:///path/to/mlflow.db (a local database), http(s)://host:port (an MLflow server), "
+           "or null for the default runs/mlflow.db")
+    if not uri.strip():
+        return f"must be a tracking URI or null, got an empty string; {fix}"
+    if "\x00" in uri:
+        return f"{uri!r} contains a NUL character; {fix}"
+    if uri in ("databricks", "databricks-uc"):
+        return None
+    match = _URI_SCHEME_RE.match(uri)
+    if match is None or len(match.group(1)) == 1:  # "C:\\..." is a Windows path, not a scheme
+        return f"{uri!r} is not a URI (no scheme such as sqlite: or http:); {fix}"
+    scheme = match.group(1).lower()
+    if scheme not in TRACKING_URI_SCHEMES:
+        known = ", ".join(f"{s}:" for s in TRACKING_URI_SCHEMES)
+        hint = _suggest(scheme, TRACKING_URI_SCHEMES)
+        return f"{uri!r} has the scheme {scheme!r}{hint}, which MLflow has no tracking store for ({known}); {fix}"
+    if scheme in ("http", "https") and not uri[match.end():].startswith("//"):
+        return f"{uri!r} is not a server URI; write {scheme}://host:port"
+    if scheme == "sqlite" and not uri.startswith("sqlite:///"):
+        return f"{uri!r}: a SQLite URI is sqlite:/// followed by the database path (sqlite:////abs/mlflow.db)"
+    return None
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -374,19 +419,14 @@ class _Sources:
 # YAML files, inheritance, overrides
 # ----------------------------------------------------------------------------------------------------------
 def _read_yaml_mapping(path: Path) -> dict[str, Any]:
-    import yaml
+    from acfnet.yaml_io import load_yaml
 
     try:
         text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError("<file>", f"cannot read the config file: {exc.strerror or exc}", str(path)) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError("<yaml>", f"invalid YAML{where}: {problem}", str(path)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ConfigError("<file>", f"cannot read the config file: {reason}", str(path)) from None
+    data = load_yaml(text, str(path))
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -397,14 +437,22 @@ def _read_yaml_mapping(path: Path) -> dict[str, Any]:
     return data
 
 
+def is_existing_file(path: Path) -> bool:
+    """``path.is_file()``, but False (not an exception) for a name the OS refuses (too long, a NUL byte)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def _resolve_base(base: Any, child: Path) -> Path:
-    if not isinstance(base, str) or not base:
+    if not isinstance(base, str) or not base or "\x00" in base:
         raise ConfigError("base", f"must be a file name (or a list of them), got {base!r}", str(child))
     candidate = (child.parent / base).resolve()
-    if candidate.is_file():
+    if is_existing_file(candidate):
         return candidate
     shipped = SHIPPED_CONFIG_DIR / base
-    if "/" not in base and shipped.is_file():
+    if "/" not in base and is_existing_file(shipped):
         return shipped.resolve()
     raise ConfigError(
         "base",
@@ -444,11 +492,11 @@ def _load_tree(path: Path, sources: _Sources, chain: tuple[Path, ...]) -> dict[s
 def resolve_config_path(path: str | os.PathLike[str]) -> Path:
     """``path`` if it exists, else the shipped config of that name (``.yaml`` optional)."""
     candidate = Path(path)
-    if candidate.is_file():
+    if is_existing_file(candidate):
         return candidate.resolve()
     name = candidate.name if candidate.suffix in (".yaml", ".yml") else f"{candidate.name}.yaml"
     shipped = SHIPPED_CONFIG_DIR / name
-    if candidate.parent == Path(".") and shipped.is_file():
+    if candidate.parent == Path(".") and is_existing_file(shipped):
         return shipped
     available = ", ".join(p.stem for p in shipped_configs())
     raise ConfigError(
@@ -466,7 +514,7 @@ def load_yaml_tree(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 def parse_override(text: str) -> tuple[list[str], Any]:
     """``"train.lr=5e-4"`` → ``(["train", "lr"], 5e-4)``; the value is parsed as YAML (``null`` → None)."""
-    import yaml
+    from acfnet.yaml_io import load_yaml
 
     key, sep, raw = text.partition("=")
     key = key.strip()
@@ -474,26 +522,32 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         raise ConfigError(
             key or text, f"override {text!r} must look like key.sub=value (e.g. train.lr=5e-4)", "command line"
         )
+    origin = f"command-line override {text!r}"
     try:
-        value = yaml.safe_load(raw) if raw.strip() else None
-    except yaml.YAMLError as exc:
-        raise ConfigError(key, f"cannot parse the value {raw!r} as YAML: {exc}", "command line") from None
+        value = load_yaml(raw, origin, key=key) if raw.strip() else None
+    except ConfigError as exc:
+        raise ConfigError(exc.key, f"cannot parse the value {raw!r} as YAML: {_message_of(exc)}", origin) from None
     return key.split("."), value
 
 
-def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: str) -> None:
+def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: str) -> list[str]:
+    """Set ``parts`` = ``value`` in ``tree``; returns the dotted sections the override created (they come
+    from ``origin`` too: an unknown ``train.bogus.x=1`` is blamed on the override, not on the file)."""
     if parts[0] == "base":
         raise ConfigError("base", "cannot be overridden on the command line; edit the file", origin)
     node = tree
+    created: list[str] = []
     for depth, part in enumerate(parts[:-1]):
         child = node.get(part)
         if child is None:
             child = node[part] = {}
+            created.append(".".join(parts[: depth + 1]))
         if not isinstance(child, dict):
             prefix = ".".join(parts[: depth + 1])
             raise ConfigError(prefix, f"is a value ({child!r}), not a section; cannot set {'.'.join(parts)}", origin)
         node = child
     node[parts[-1]] = value
+    return created
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -679,6 +733,10 @@ def _validate_tree(obj: Any, prefix: str, sources: _Sources) -> None:
     except (ValueError, TypeError) as exc:
         key = prefix.rstrip(".") or type(obj).__name__
         raise ConfigError(key, str(exc), sources.of(key)) from None
+    except ArithmeticError as exc:  # e.g. a rule's formula dividing by a huge value that rounds to 0
+        key = prefix.rstrip(".") or type(obj).__name__
+        raise ConfigError(key, f"a value is far out of range ({type(exc).__name__}: {exc} in its validation); use "
+                          "values of ordinary size", sources.of(key)) from None
 
 
 def from_dict(cls: type, data: Mapping[str, Any], *, source: str | None = None, validate: bool = True) -> Any:
@@ -695,20 +753,34 @@ def config_from_dict(d: Mapping[str, Any], source: str | None = None) -> Experim
     return from_dict(ExperimentConfig, d, source=source)
 
 
-def load_config(path: str | os.PathLike[str], overrides: Iterable[str] = ()) -> ExperimentConfig:
+def load_config(
+    path: str | os.PathLike[str],
+    overrides: Iterable[str] = (),
+    *,
+    override_origins: Mapping[str, str] | None = None,
+) -> ExperimentConfig:
     """Load, merge, override, convert and validate a YAML experiment config.
 
     ``path`` is a file or the name of a shipped config (``sceneflow_acfnet_adaptive``). ``overrides`` are
     ``key.sub=value`` strings applied after inheritance. ``name`` defaults to the file's stem.
+    ``override_origins`` maps an override's dotted key to where it really came from (the orchestrator
+    passes ``"sweeps/sigma.yaml, grid.loss.sigma"``); errors name that instead of "command-line override".
     Raises :class:`acfnet.errors.ConfigError` naming the key and the file on any problem.
     """
     resolved = resolve_config_path(path)
     sources = _Sources(str(resolved))
     tree = _load_tree(resolved, sources, ())
     for text in overrides:
-        parts, value = parse_override(text)
-        origin = f"command-line override {text!r}"
-        _apply_override(tree, parts, value, origin)
+        key = text.partition("=")[0].strip()
+        origin = (override_origins or {}).get(key) or f"command-line override {text!r}"
+        try:
+            parts, value = parse_override(text)
+        except ConfigError as exc:
+            if origin.startswith("command-line override"):
+                raise
+            raise ConfigError(exc.key, _message_of(exc), origin) from None
+        for created in _apply_override(tree, parts, value, origin):
+            sources.by_key[created] = origin
         sources.by_key[".".join(parts)] = origin
         if isinstance(value, Mapping):
             sources.record_tree(value, origin, ".".join(parts) + ".")

@@ -1,6 +1,6 @@
 """Sweep files: schema, validation and expansion into trials. Never imports Ray (``--dry-run`` is instant).
 
-A sweep file is YAML (``yaml.safe_load``)::
+A sweep file is YAML (read by :func:`acfnet.yaml_io.load_yaml`: safe, duplicate keys and alias bombs refused)::
 
     name: sigma                                  # [A-Za-z0-9_.-]+, names the storage folder and experiment
     base: sceneflow_acfnet_uniform.yaml          # a training config: path relative to this file, or a
@@ -17,6 +17,7 @@ A sweep file is YAML (``yaml.safe_load``)::
     checkpoint: {keep: 2, every: 1000}           # Ray keeps N; train.checkpoint_every
     storage: ../runs/sigma                       # default: runs/<name> next to this file
     mlflow: {tracking_uri: ..., experiment: ...} # default sqlite:///<storage>/mlflow.db, acfnet-<name>
+    max_trials: 1000                             # refuse a grid of more trials (default DEFAULT_MAX_TRIALS)
     smoke:                                       # applied by --smoke (same code path, tiny budget)
       base: smoke.yaml                           # optional: another base; the shipped acfnet/configs/smoke.yaml
                                                  # holds the shared smoke budget (tiny model, synthetic data)
@@ -49,13 +50,18 @@ from typing import Any
 
 import yaml
 
+from acfnet.config import is_existing_file, tracking_uri_problem
 from acfnet.errors import ConfigError
+from acfnet.yaml_io import load_yaml
 
 SHIPPED_CONFIGS = Path(__file__).resolve().parent.parent / "acfnet" / "configs"
 TOP_LEVEL_KEYS = (
     "name", "description", "base", "overrides", "grid", "zip", "seeds", "metric", "resources", "retries",
-    "checkpoint", "storage", "mlflow", "smoke",
+    "checkpoint", "storage", "mlflow", "smoke", "max_trials",
 )
+#: Most trials (grid points × seeds) a sweep may have unless its file (``max_trials``) or the command line
+#: (``--max-trials``) says more: the count is checked arithmetically before a single trial is built.
+DEFAULT_MAX_TRIALS = 1000
 SMOKE_KEYS = ("base", "overrides", "grid", "zip", "seeds", "resources", "retries", "storage", "checkpoint")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 _DOTTED_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -225,14 +231,14 @@ def _check_scalar(value: Any, where: str, source: Path) -> Any:
 
 def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
     """``base`` relative to the sweep file, else a shipped config name under acfnet/configs."""
-    if not isinstance(base, str) or not base:
+    if not isinstance(base, str) or not base or "\x00" in base:
         raise _err(key, "missing: name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
                    "under acfnet/configs, or a path relative to the sweep file)", source)
     candidates = [(source.parent / base).resolve(), (SHIPPED_CONFIGS / base).resolve()]
     if not base.endswith((".yaml", ".yml")):
         candidates.append((SHIPPED_CONFIGS / f"{base}.yaml").resolve())
     for candidate in candidates:
-        if candidate.is_file():
+        if is_existing_file(candidate):
             return candidate
     shipped = ", ".join(sorted(p.name for p in SHIPPED_CONFIGS.glob("*.yaml"))) or "none found"
     raise _err(key, f"config {base!r} not found; looked at {', '.join(map(str, candidates))}. "
@@ -240,7 +246,7 @@ def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
 
 
 def _resolve_path_value(key: str, value: Any, source: Path) -> Any:
-    if isinstance(value, str) and value and _PATH_KEY_RE.search(key) and "://" not in value:
+    if isinstance(value, str) and value and _PATH_KEY_RE.search(key) and "://" not in value and "\x00" not in value:
         path = Path(value).expanduser()
         return str(path if path.is_absolute() else (source.parent / path).resolve())
     return value
@@ -340,7 +346,11 @@ def _parse_metric(raw: Any, source: Path) -> MetricSpec:
 
 def _number(value: Any, where: str, source: Path, *, minimum: float, integer: bool = False,
             strict: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    try:
+        ok = ok and math.isfinite(value)
+    except OverflowError:  # an integer too large for a float
+        ok = False
     if ok and integer and not float(value).is_integer():
         ok = False
     if ok and (value < minimum or (strict and value == minimum)):
@@ -391,7 +401,7 @@ def _unknown(mapping: Mapping[str, Any], allowed: Sequence[str], where: str, sou
 def _resolve_storage(raw: Any, where: str, source: Path, default: Path) -> Path:
     if raw is None:
         return default
-    if not isinstance(raw, str) or not raw:
+    if not isinstance(raw, str) or not raw or "\x00" in raw:
         raise _err(where, f"expected a folder path, got {raw!r}", source)
     path = Path(raw).expanduser()
     return path if path.is_absolute() else (source.parent / path).resolve()
@@ -408,17 +418,19 @@ def _parse_mlflow(raw: Any, source: Path, storage: Path, name: str) -> MlflowSpe
     elif not isinstance(uri, str) or not uri:
         raise _err("mlflow.tracking_uri", f"expected a URI (sqlite:///path.db, http://host:5000), got {uri!r}",
                    source)
+    elif "://" not in uri:
+        raise _err("mlflow.tracking_uri", f"{uri!r} is not a URI; use sqlite:///path/to/mlflow.db or an "
+                   "MLflow server's http(s)://host:port", source)
+    elif (problem := tracking_uri_problem(uri)) is not None:
+        raise _err("mlflow.tracking_uri", problem, source)
     elif uri.startswith("sqlite:///"):
         db = Path(uri[len("sqlite:///"):]).expanduser()
         if not db.is_absolute():
             db = (source.parent / db).resolve()
         uri = f"sqlite:///{db}"
         artifacts = artifacts or (db.parent / "mlartifacts").as_uri()
-    elif "://" not in uri:
-        raise _err("mlflow.tracking_uri", f"{uri!r} is not a URI; use sqlite:///path/to/mlflow.db or an "
-                   "MLflow server's http(s)://host:port", source)
     if artifacts is not None:
-        if not isinstance(artifacts, str):
+        if not isinstance(artifacts, str) or not artifacts or "\x00" in artifacts:
             raise _err("mlflow.artifact_location", f"expected a URI or folder, got {artifacts!r}", source)
         if "://" not in artifacts:
             path = Path(artifacts).expanduser()
@@ -429,15 +441,48 @@ def _parse_mlflow(raw: Any, source: Path, storage: Path, name: str) -> MlflowSpe
     return MlflowSpec(tracking_uri=uri, experiment=experiment, artifact_location=artifacts)
 
 
-def load_sweep(path: str | Path, *, smoke: bool = False) -> SweepSpec:
-    """Read and validate a sweep file; with ``smoke`` apply its ``smoke`` section. Raises SweepError."""
+def _message_of(exc: ConfigError) -> str:
+    """The message of a ConfigError without its ``key (in source): `` prefix."""
+    text = str(exc)
+    prefix = f"{exc.key} (in {exc.source}): " if exc.source else f"{exc.key}: "
+    return text[len(prefix):] if text.startswith(prefix) else text
+
+
+def count_trials(axes: Sequence[Axis], seeds: Sequence[int]) -> int:
+    """Trials of a sweep without building them: the product of the axis lengths times the seeds."""
+    return math.prod(len(axis.values) for axis in axes) * len(seeds)
+
+
+def _check_trial_count(axes: Sequence[Axis], seeds: Sequence[int], limit: int, limit_from: str,
+                       source: Path) -> None:
+    count = count_trials(axes, seeds)
+    if count <= limit:
+        return
+    shape = " × ".join(f"{a.label}: {len(a.values):,}" for a in axes) or "no axes"
+    points = count // len(seeds)
+    raise _err("grid", f"{count:,} trials ({points:,} grid points [{shape}] × {len(seeds):,} seed(s)) exceed the "
+               f"limit of {limit:,} ({limit_from}); narrow the grid, or raise the limit with 'max_trials: N' in the "
+               "sweep file or --max-trials N", source)
+
+
+def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None = None) -> SweepSpec:
+    """Read and validate a sweep file; with ``smoke`` apply its ``smoke`` section. Raises SweepError.
+
+    A sweep of more than ``max_trials`` trials (default: the file's ``max_trials``, else
+    :data:`DEFAULT_MAX_TRIALS`) is refused with its count, computed before any trial is built."""
     source = Path(path).expanduser().resolve()
-    if not source.is_file():
+    if not is_existing_file(source):
         raise SweepError("<file>", f"sweep file not found: {source}", str(source))
     try:
-        raw = yaml.safe_load(source.read_text())
-    except yaml.YAMLError as exc:
-        raise SweepError("<file>", f"not valid YAML: {exc}", str(source)) from exc
+        text = source.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SweepError("<file>", f"cannot read the sweep file: {exc}", str(source)) from None
+    try:
+        raw = load_yaml(text, str(source), key="<file>", error_class=SweepError)
+    except SweepError as exc:
+        if exc.key != "<file>":  # a duplicate key or an alias bomb: already names its key and line
+            raise
+        raise SweepError("<file>", f"not valid YAML: {_message_of(exc)}", str(source)) from None
     if not isinstance(raw, Mapping):
         raise SweepError("<file>", f"expected a mapping at the top level, got {type(raw).__name__}",
                          str(source))
@@ -459,6 +504,13 @@ def load_sweep(path: str | Path, *, smoke: bool = False) -> SweepSpec:
     description = raw.get("description") or ""
     if not isinstance(description, str):
         raise _err("description", "expected text", source)
+    if max_trials is not None:
+        limit, limit_from = max_trials, "--max-trials"
+    elif "max_trials" in raw:
+        limit = int(_number(raw["max_trials"], "max_trials", source, minimum=1, integer=True))
+        limit_from = "max_trials in the sweep file"
+    else:
+        limit, limit_from = DEFAULT_MAX_TRIALS, "the default"
 
     smoke_raw = _expect_mapping(raw.get("smoke"), "smoke", source)
     _unknown(smoke_raw, SMOKE_KEYS, "smoke", source)
@@ -507,6 +559,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False) -> SweepSpec:
             mlflow_raw["tracking_uri"] = mlflow_map["tracking_uri"]
     mlflow_spec = _parse_mlflow(mlflow_raw, source, storage, name)
 
+    _check_trial_count(axes, seeds, limit, limit_from, source)
     keys_seen: dict[str, str] = {}
     for axis in axes:
         for key in axis.keys:
@@ -653,6 +706,13 @@ def _relative_path_fixes(flat: Mapping[str, str]) -> dict[str, str]:
     return fixes
 
 
+def _is_folder(path: Path) -> bool:
+    try:
+        return path.is_dir()
+    except (OSError, ValueError):
+        return False
+
+
 def _dataset_problem(flat: Mapping[str, str]) -> str | None:
     """None if the trial's dataset is synthetic or its root folder exists; else what is missing."""
     dataset = flat.get("data.dataset", flat.get("data.name", ""))
@@ -661,9 +721,29 @@ def _dataset_problem(flat: Mapping[str, str]) -> str | None:
     roots = {k: v for k, v in flat.items() if k.startswith("data.") and re.search(r"(^|\.|_)root$", k)
              and v not in ("", "null")}
     for key, value in roots.items():
-        if not Path(value).exists():
+        if not is_existing_file(Path(value)) and not _is_folder(Path(value)):
             return f"{key} = {value} does not exist (dataset {dataset or '?'})"
     return None
+
+
+def override_origins(spec: SweepSpec, overrides: Mapping[str, Any]) -> dict[str, str]:
+    """Where each of a trial's overrides comes from: ``"<sweep file>, grid.loss.sigma"``, ``"<sweep file>,
+    overrides.loss.s"`` (``smoke.overrides`` under --smoke), or the orchestrator's own wiring. ``load_config``
+    names it in its errors instead of "command-line override"."""
+    origins = {key: "the orchestrator's settings of every trial (orchestrate.spec.wiring_overrides)"
+               for key in overrides}
+    smoke_overrides = (spec.raw.get("smoke") or {}).get("overrides") or {} if spec.smoke else {}
+    for key in spec.overrides:
+        section = "smoke.overrides" if isinstance(smoke_overrides, Mapping) and key in smoke_overrides \
+            else "overrides"
+        origins[key] = f"{spec.source}, {section}.{key}"
+    if spec.checkpoint.every is not None and "train.checkpoint_every" not in spec.overrides:
+        section = "smoke.checkpoint" if spec.smoke and "checkpoint" in (spec.raw.get("smoke") or {}) else "checkpoint"
+        origins["train.checkpoint_every"] = f"{spec.source}, {section}.every"
+    for axis in spec.axes:
+        for key in axis.keys:
+            origins[key] = f"{spec.source}, {axis.source_key}"
+    return {key: origin for key, origin in origins.items() if key in overrides}
 
 
 def resolve_trial_configs(spec: SweepSpec, trials: Sequence[TrialPlan], *, check_data: bool = True
@@ -679,14 +759,15 @@ def resolve_trial_configs(spec: SweepSpec, trials: Sequence[TrialPlan], *, check
     for plan in trials:
         overrides = {**plan.overrides, **wiring_overrides(spec, plan)}
         probe = {**overrides, **tracking_overrides(spec, plan, None, None)}
+        origins = override_origins(spec, probe)
         for attempt in range(2):
             try:
-                cfg = load_config(spec.base, override_strings(probe))
+                cfg = load_config(spec.base, override_strings(probe), override_origins=origins)
             except ConfigError as exc:
                 message = str(exc)
                 where = f"trial {plan.trial_id!r}: {exc.key}"
-                raise SweepError(where, f"{message}. The value comes from the grid point {plan.point}, the "
-                                 f"sweep overrides or the base config {spec.base}", str(spec.source)) from None
+                raise SweepError(where, f"{message}. The trial's grid point is {plan.point}, its base config "
+                                 f"{spec.base}", str(spec.source)) from None
             flat = flatten(cfg)
             fixes = _relative_path_fixes(flat)
             if not fixes or attempt == 1:

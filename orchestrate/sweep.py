@@ -33,6 +33,7 @@ from acfnet.errors import ConfigError
 from orchestrate.report import TrialRow, console_table, write_report
 from orchestrate.runs import atomic_write_json, read_json
 from orchestrate.spec import (
+    DEFAULT_MAX_TRIALS,
     ResolvedTrial,
     SweepSpec,
     expand_trials,
@@ -44,6 +45,8 @@ from orchestrate.spec import (
 from orchestrate.trial import read_evals, read_result
 
 STATE_VERSION = 1
+#: ``prepare`` says "validating N trial configs ..." from this many trials on.
+ANNOUNCE_TRIALS = 100
 #: CPU share reserved by a DDP trial's Tune process (it only relays rank 0's reports); its workers ask for
 #: ``cpu - DDP_COORDINATOR_CPU / workers`` each, so a trial's total stays ``cpu × workers`` and fits the cluster.
 DDP_COORDINATOR_CPU = 0.01
@@ -215,10 +218,17 @@ def _error_text(error: Any) -> str:
 # ------------------------------------------------------------------------------------------------ sweep
 
 
-def prepare(path: str | Path, *, smoke: bool = False) -> tuple[SweepSpec, list[ResolvedTrial]]:
-    """Validate the sweep file and every trial config (no Ray, no MLflow). Raises ConfigError."""
-    spec = load_sweep(path, smoke=smoke)
+def prepare(path: str | Path, *, smoke: bool = False, max_trials: int | None = None,
+            stream: Any = None) -> tuple[SweepSpec, list[ResolvedTrial]]:
+    """Validate the sweep file and every trial config (no Ray, no MLflow). Raises ConfigError.
+
+    ``max_trials`` replaces the file's limit on the number of trials; ``stream`` (e.g. stderr) gets one line
+    saying how many trial configs are being validated when there are :data:`ANNOUNCE_TRIALS` or more (that
+    takes seconds: about 5 ms per trial)."""
+    spec = load_sweep(path, smoke=smoke, max_trials=max_trials)
     trials = expand_trials(spec)
+    if stream is not None and len(trials) >= ANNOUNCE_TRIALS:
+        print(f"[{spec.name}] validating {len(trials)} trial configs ...", file=stream, flush=True)
     resolved = resolve_trial_configs(spec, trials, check_data=not smoke)
     return spec, resolved
 
@@ -446,6 +456,16 @@ def _print_outcome(outcome: SweepOutcome, stream: Any, argv: Sequence[str] | Non
     stream.flush()
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m orchestrate.sweep", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -454,6 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="apply the file's smoke section: synthetic data, tiny model and budget (CPU)")
     parser.add_argument("--dry-run", action="store_true", help="print the trials and exit (no Ray, no MLflow)")
     parser.add_argument("--fresh", action="store_true", help="delete the storage folder and start over")
+    parser.add_argument("--max-trials", type=_positive_int, default=None, metavar="N",
+                        help="refuse sweeps of more than N trials (default: the file's max_trials, else "
+                        f"{DEFAULT_MAX_TRIALS})")
     parser.add_argument("--address", default=None, help="join an existing Ray cluster (default: $RAY_ADDRESS, "
                         "else a local Ray)")
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
@@ -466,7 +489,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        spec, resolved = prepare(args.sweep_file, smoke=args.smoke)
+        return _main(args, argv)
+    except KeyboardInterrupt:
+        # Ctrl+C outside the Tune run (which handles it itself): validation, MLflow setup, the report.
+        print("interrupted (Ctrl+C); finished trials are kept, run the same command again to go on",
+              file=sys.stderr)
+        return 130
+
+
+def _main(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+    try:
+        spec, resolved = prepare(args.sweep_file, smoke=args.smoke, max_trials=args.max_trials, stream=sys.stderr)
         if args.dry_run:
             state = None if args.fresh else SweepState(spec) if (spec.state_dir / "sweep.json").is_file() else None
             print(describe_trials(spec, resolved, state))
