@@ -9,7 +9,8 @@
 ``CONFIG`` is a YAML file or the name of a shipped config (``synthetic_acfnet_adaptive``); ``key=value``
 overrides use dotted keys (``train.lr=5e-4``). Errors the user can fix (a bad config, a missing or foreign
 checkpoint, images of different sizes, a diverged run) print one line ``error: …`` and exit with code 2;
-``--debug`` shows the traceback instead. See docs/training.md.
+``--debug`` shows the traceback instead; Ctrl+C prints one line and exits with 130. ``predict`` checks its
+arguments (images, ``--out``, ``--device``, ``--precision``) before loading the model. See docs/training.md.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``python -m orchestrate.sweep FILE [--smoke] [--dry-run] [--fresh] [--address ADDR]`` — run a sweep on Ray Tune.
+"""``python -m orchestrate.sweep FILE [--smoke] [--dry-run] [--fresh] [--max-trials N] [--address A]`` — run a sweep.
 
 Flow: validate the sweep file and every trial's config (no Ray yet) → ``--dry-run`` stops here and prints the
 trials → create / reuse the MLflow parent and child runs → start Ray (local, or ``--address`` / ``RAY_ADDRESS``)
@@ -10,7 +10,9 @@ kept. Every other trial runs again with ``resume=True`` in its stable, absolute 
 (``<storage>/trials/<trial id>``, the id derived from its grid point and seed), so the acfnet trainer continues
 from its latest checkpoint. A new Tune experiment (``<storage>/tune/<timestamp>``) is made per invocation; Tune's
 own restore is not used. ``--fresh`` deletes the storage folder (local store included) and starts over.
-Ctrl+C stops the trials (Tune stopper), marks the unfinished runs KILLED, and prints the command to resume.
+Ctrl+C stops the trials (Tune stopper), marks the unfinished runs KILLED, and prints the command to resume;
+before the trials run (validation) it prints one line and exits with 130. A sweep of more than ``max_trials``
+trials (the file's, ``--max-trials``, default 1000) is refused from its count before any trial is built.
 """
 
 from __future__ import annotations

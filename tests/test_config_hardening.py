@@ -7,6 +7,9 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from acfnet.config import TrackingConfig, load_config, parse_override
 from acfnet.errors import ConfigError
@@ -196,3 +199,16 @@ def test_base_with_an_impossible_file_name_is_a_config_error(tmp_path):
         with pytest.raises(ConfigError) as info:
             load_config(path)
         assert info.value.key == "base"
+
+
+_SCALARS = st.none() | st.booleans() | st.integers(-(10**6), 10**6) | st.floats(allow_nan=False) | st.text(max_size=8)
+_DATA = st.recursive(_SCALARS, lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner,
+                                                                                           max_size=4), max_leaves=30)
+
+
+@settings(max_examples=150, deadline=None)
+@given(_DATA)
+def test_the_strict_loader_reads_what_plain_yaml_reads(data):
+    """On documents without duplicate keys and within the limits, load_yaml == yaml.safe_load."""
+    text = yaml.safe_dump(data, allow_unicode=True)
+    assert load_yaml(text, "x.yaml") == yaml.safe_load(text)

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from orchestrate.spec import (
     DEFAULT_MAX_TRIALS,
@@ -220,3 +222,18 @@ def test_shipped_sweeps_have_no_duplicate_keys_and_fit_the_default_limit():
             spec = load_sweep(path, smoke=smoke)
             assert count_trials(spec.axes, spec.seeds) <= DEFAULT_MAX_TRIALS
         assert yaml.safe_load(path.read_text())  # and plain YAML reads them the same way
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lengths=st.lists(st.integers(1, 4), min_size=0, max_size=3), seeds=st.integers(1, 3))
+def test_the_arithmetic_count_equals_the_expanded_trials(tmp_path, lengths, seeds):
+    keys = ["loss.sigma", "loss.alpha", "loss.eps"]
+    grid = {keys[i]: [round(1.0 + 0.1 * j, 2) for j in range(n)] for i, n in enumerate(lengths)}
+    path = write_tiny_sweep(tmp_path, grid=grid, seeds=list(range(seeds)))
+    spec = load_sweep(path)
+    assert count_trials(spec.axes, spec.seeds) == len(expand_trials(spec))
+    count = count_trials(spec.axes, spec.seeds)
+    assert count_trials(load_sweep(path, max_trials=count).axes, spec.seeds) == count  # exactly at the limit: ok
+    if count > 1:
+        with pytest.raises(SweepError, match=f"{count:,} trials .* exceed the limit of {count - 1:,}"):
+            load_sweep(path, max_trials=count - 1)
