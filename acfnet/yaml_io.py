@@ -13,7 +13,8 @@ and the line:
 * **recursive** aliases (``&a [*a]``) and nesting deeper than :data:`MAX_DEPTH` levels (which would end in a
   ``RecursionError`` somewhere downstream);
 * anything PyYAML itself refuses (syntax, a ``!!python/...`` tag: safe loading never builds arbitrary
-  objects), and the values Python refuses to build (an integer of more than 4300 digits).
+  objects), the values Python refuses to build (an integer of more than 4300 digits) and explicitly tagged
+  values PyYAML's constructors crash on (``!!timestamp abc``, ``!!bool abc``).
 
 Every problem is one :class:`acfnet.errors.ConfigError`; the caller chooses the class (``error_class``,
 e.g. the orchestrator's ``SweepError``) and the key prefix of whole-file problems (``<yaml>``).
@@ -144,6 +145,19 @@ class StrictSafeLoader(yaml.SafeLoader):
         node = super().compose_document()
         check_node_graph(node)
         return node
+
+    def construct_object(self, node: Node, deep: bool = False) -> Any:
+        """PyYAML's constructors fail with AttributeError / KeyError / IndexError on some explicitly tagged
+        values (``!!timestamp abc``, ``!!bool abc``, ``!!int ''``): report those as YAML errors at the node."""
+        try:
+            return super().construct_object(node, deep=deep)
+        except (AttributeError, IndexError, KeyError, TypeError, ValueError) as exc:
+            shown = repr(node.value)[:60] if isinstance(node, ScalarNode) else f"a {node.id}"
+            reason = " ".join(str(exc).split(";")[0].split())[:120]
+            raise yaml.constructor.ConstructorError(
+                None, None, f"cannot build the value {shown} as {node.tag} ({type(exc).__name__}: {reason})",
+                node.start_mark,
+            ) from None
 
 
 def load_yaml(

@@ -84,11 +84,14 @@ def test_aliases_of_ordinary_size_still_work():
     [
         ("a: &r [1, *r]\n", "a[1]", "recursive alias at line 1"),
         ("deep: " + "[" * (MAX_DEPTH + 5) + "]" * (MAX_DEPTH + 5) + "\n", "deep", f"nested deeper than {MAX_DEPTH}"),
-        ("x: " + "7" * 5000 + "\n", "<yaml>", "a value Python cannot build"),
+        ("x: " + "7" * 5000 + "\n", "<yaml>", "cannot build the value '7777"),
+        ("x: !!timestamp abc\n", "<yaml>", "cannot build the value 'abc' as tag:yaml.org,2002:timestamp"),
+        ("x: !!bool maybe\n", "<yaml>", "cannot build the value 'maybe' as tag:yaml.org,2002:bool"),
+        ("x: !!int ''\n", "<yaml>", "at line 1, column 4: cannot build the value ''"),
         ("x: !!python/object/apply:os.system ['true']\n", "<yaml>", "could not determine a constructor"),
         ("a: 1\nb: [unclosed\n", "<yaml>", "invalid YAML at line 3"),
     ],
-    ids=["recursive", "deep", "huge-int", "python-tag", "syntax"],
+    ids=["recursive", "deep", "huge-int", "bad-timestamp", "bad-bool", "empty-int", "python-tag", "syntax"],
 )
 def test_loader_refuses_with_a_config_error(text, key, message):
     with pytest.raises(ConfigError) as info:
