@@ -381,8 +381,9 @@ def _suggest(word: str, candidates: Iterable[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _message_of(exc: ConfigError) -> str:
-    """The bare message of a ConfigError (its str() is ``key (in source): message``)."""
+def error_message(exc: ConfigError) -> str:
+    """The bare message of a ConfigError (its str() is ``key (in source): message``), to re-raise it with
+    another key or source."""
     message = getattr(exc, "message", None)
     if isinstance(message, str):
         return message
@@ -526,7 +527,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = load_yaml(raw, origin, key=key) if raw.strip() else None
     except ConfigError as exc:
-        raise ConfigError(exc.key, f"cannot parse the value {raw!r} as YAML: {_message_of(exc)}", origin) from None
+        raise ConfigError(exc.key, f"cannot parse the value {raw!r} as YAML: {error_message(exc)}", origin) from None
     return key.split("."), value
 
 
@@ -729,7 +730,7 @@ def _validate_tree(obj: Any, prefix: str, sources: _Sources) -> None:
         key = exc.key
         if prefix and not key.startswith(prefix):
             key = f"{prefix}{key}"
-        raise ConfigError(key, _message_of(exc), exc.source or sources.of(key)) from None
+        raise ConfigError(key, error_message(exc), exc.source or sources.of(key)) from None
     except (ValueError, TypeError) as exc:
         key = prefix.rstrip(".") or type(obj).__name__
         raise ConfigError(key, str(exc), sources.of(key)) from None
@@ -778,7 +779,7 @@ def load_config(
         except ConfigError as exc:
             if origin.startswith("command-line override"):
                 raise
-            raise ConfigError(exc.key, _message_of(exc), origin) from None
+            raise ConfigError(exc.key, error_message(exc), origin) from None
         for created in _apply_override(tree, parts, value, origin):
             sources.by_key[created] = origin
         sources.by_key[".".join(parts)] = origin

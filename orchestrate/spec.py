@@ -50,7 +50,7 @@ from typing import Any
 
 import yaml
 
-from acfnet.config import is_existing_file, tracking_uri_problem
+from acfnet.config import error_message, is_existing_file, tracking_uri_problem
 from acfnet.errors import ConfigError
 from acfnet.yaml_io import load_yaml
 
@@ -441,13 +441,6 @@ def _parse_mlflow(raw: Any, source: Path, storage: Path, name: str) -> MlflowSpe
     return MlflowSpec(tracking_uri=uri, experiment=experiment, artifact_location=artifacts)
 
 
-def _message_of(exc: ConfigError) -> str:
-    """The message of a ConfigError without its ``key (in source): `` prefix."""
-    text = str(exc)
-    prefix = f"{exc.key} (in {exc.source}): " if exc.source else f"{exc.key}: "
-    return text[len(prefix):] if text.startswith(prefix) else text
-
-
 def count_trials(axes: Sequence[Axis], seeds: Sequence[int]) -> int:
     """Trials of a sweep without building them: the product of the axis lengths times the seeds."""
     return math.prod(len(axis.values) for axis in axes) * len(seeds)
@@ -482,7 +475,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     except SweepError as exc:
         if exc.key != "<file>":  # a duplicate key or an alias bomb: already names its key and line
             raise
-        raise SweepError("<file>", f"not valid YAML: {_message_of(exc)}", str(source)) from None
+        raise SweepError("<file>", f"not valid YAML: {error_message(exc)}", str(source)) from None
     if not isinstance(raw, Mapping):
         raise SweepError("<file>", f"expected a mapping at the top level, got {type(raw).__name__}",
                          str(source))
@@ -504,13 +497,12 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     description = raw.get("description") or ""
     if not isinstance(description, str):
         raise _err("description", "expected text", source)
-    if max_trials is not None:
-        limit, limit_from = max_trials, "--max-trials"
-    elif "max_trials" in raw:
+    limit, limit_from = DEFAULT_MAX_TRIALS, "the default"
+    if "max_trials" in raw:
         limit = int(_number(raw["max_trials"], "max_trials", source, minimum=1, integer=True))
         limit_from = "max_trials in the sweep file"
-    else:
-        limit, limit_from = DEFAULT_MAX_TRIALS, "the default"
+    if max_trials is not None:
+        limit, limit_from = max_trials, "--max-trials"
 
     smoke_raw = _expect_mapping(raw.get("smoke"), "smoke", source)
     _unknown(smoke_raw, SMOKE_KEYS, "smoke", source)

@@ -73,9 +73,10 @@ def test_the_limit_is_set_by_the_file_and_overridden_by_the_caller(tmp_path):
     with pytest.raises(SweepError, match=r"limit of 4 \(--max-trials\)"):
         load_sweep(path, max_trials=4)
     bad = write_tiny_sweep(tmp_path, name="bad", max_trials=0)
-    with pytest.raises(SweepError) as info:
-        load_sweep(bad)
-    assert info.value.key == "max_trials"
+    for flag in (None, 100):  # the file's value is checked even when --max-trials replaces it
+        with pytest.raises(SweepError) as info:
+            load_sweep(bad, max_trials=flag)
+        assert info.value.key == "max_trials"
 
 
 def test_cli_dry_run_of_a_huge_grid_exits_2_at_once_with_one_line(tmp_path):
