@@ -143,6 +143,7 @@ def resolve_device_argument(name: str, flag: str = "--device") -> str:
 
 def _check_predict_args(args: argparse.Namespace) -> str:
     """Validate ``predict``'s arguments before the model is loaded; returns the resolved device name."""
+    from acfnet.config import error_message
     from acfnet.precision import check_precision
 
     for role, value in (("left", args.left), ("right", args.right)):
@@ -159,8 +160,8 @@ def _check_predict_args(args: argparse.Namespace) -> str:
     try:
         check_precision(args.precision, device.partition(":")[0], key="--precision")
     except ConfigError as exc:
-        raise ConfigError(exc.key, f"{str(exc).partition(': ')[2]} (--device {args.device} is {device})",
-                          "command line") from None
+        message = f"{error_message(exc)} (--device {args.device} is {device})"
+        raise ConfigError(exc.key, message, "command line") from None
     return device
 
 
