@@ -138,6 +138,16 @@ def trainable(config):
 pids = [ray.get(worker_pid.remote())]
 grid = tune.Tuner(trainable, run_config=tune.RunConfig(storage_path=sys.argv[1], verbose=0)).fit()
 pids.append(int(grid[0].metrics["pid"]))
+
+# Idle task workers and finished trials' actors may be reaped before the scan: a live actor is a worker that
+# surely exists (and serves its gRPC port) while the sockets are read.
+@ray.remote(num_cpus=0)
+class Alive:
+    def pid(self):
+        return os.getpid()
+
+alive = Alive.remote()
+pids.append(ray.get(alive.pid.remote()))
 print("SOCKETS=" + json.dumps({"rows": listening_sockets(os.getpid()), "worker_pids": pids}))
 ray.shutdown()
 """
