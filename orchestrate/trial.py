@@ -296,8 +296,10 @@ def _run_ddp(payload: Mapping[str, Any]) -> Any:
     """Run a data-parallel training (Ray Train TorchTrainer) inside this Tune trial and relay rank 0's reports."""
     import ray
     from ray.train import FailureConfig, RunConfig, ScalingConfig
-    from ray.train.torch import TorchConfig, TorchTrainer
+    from ray.train.torch import TorchTrainer
     from ray.util.queue import Empty, Queue
+
+    from orchestrate.bound_store import BoundStoreTorchConfig
 
     workers = int(payload["workers"])
     use_gpu = float(payload.get("gpu", 0)) > 0
@@ -312,7 +314,7 @@ def _run_ddp(payload: Mapping[str, Any]) -> Any:
         _ddp_worker_loop,
         train_loop_config={"payload": dict(payload), "queue": queue},
         scaling_config=ScalingConfig(num_workers=workers, use_gpu=use_gpu, resources_per_worker=resources),
-        torch_config=TorchConfig(backend="nccl" if use_gpu else "gloo"),
+        torch_config=BoundStoreTorchConfig(backend="nccl" if use_gpu else "gloo"),
         run_config=RunConfig(name=f"ddp-{payload['trial_id']}",
                              storage_path=str(Path(payload["out_dir"]) / "ray_train"),
                              failure_config=FailureConfig(max_failures=0)),

@@ -168,3 +168,50 @@ def test_local_sweep_ray_listens_on_loopback_only(tmp_path):
     assert {row["pid"] for row in rows} & set(found["worker_pids"]), rows  # ...and the workers' own
     exposed = [row for row in rows if not is_loopback(ipaddress.ip_address(row["address"]))]
     assert not exposed, f"Ray sockets listening beyond the loopback: {exposed}"
+
+
+# Two gloo workers under Ray Train, once with torch's default store and once with ours; rank 0 (which hosts the
+# rendezvous store) writes the listening sockets of its own process, after the process group is up.
+_DDP_SCRIPT = """
+import json, os, sys
+from pathlib import Path
+from orchestrate.sweep import _init_ray
+from orchestrate.bound_store import BoundStoreTorchConfig
+from tests.orchestrate.test_ray_loopback import listening_sockets
+import torch.distributed as dist
+from ray.train import RunConfig, ScalingConfig
+from ray.train.torch import TorchConfig, TorchTrainer
+
+assert _init_ray(None, 2, None, False)
+out = Path(sys.argv[1])
+
+def loop(config):
+    dist.barrier()
+    if dist.get_rank() == 0:
+        port = int(os.environ["MASTER_PORT"])
+        rows = [row for row in listening_sockets(os.getpid()) if row["port"] == port]
+        Path(config["file"]).write_text(json.dumps({"rows": rows, "master": os.environ["MASTER_ADDR"]}))
+    dist.barrier()
+
+for name, torch_config in (("default", TorchConfig(backend="gloo")), ("bound", BoundStoreTorchConfig(backend="gloo"))):
+    TorchTrainer(loop, train_loop_config={"file": str(out / f"{name}.json")}, torch_config=torch_config,
+                 scaling_config=ScalingConfig(num_workers=2, resources_per_worker={"CPU": 0.5}),
+                 run_config=RunConfig(name=name, storage_path=str(out / "train"))).fit()
+"""
+
+
+@pytest.mark.ray
+def test_ddp_rendezvous_store_listens_on_the_master_address_only(tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")])}
+    env.pop("RAY_ADDRESS", None)
+    done = subprocess.run([sys.executable, "-c", _DDP_SCRIPT, str(tmp_path)], cwd=REPO_ROOT, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    default = json.loads((tmp_path / "default.json").read_text())
+    bound = json.loads((tmp_path / "bound.json").read_text())
+    assert default["master"] == bound["master"] == "127.0.0.1"
+    # torch's own store: found, and on the wildcard address (this is what the bound config fixes)...
+    assert default["rows"] and any(not is_loopback(ipaddress.ip_address(r["address"])) for r in default["rows"])
+    # ...ours: the store is there, and every socket on its port is on the loopback.
+    assert bound["rows"], "rank 0 hosts no store on MASTER_PORT"
+    assert all(is_loopback(ipaddress.ip_address(r["address"])) for r in bound["rows"]), bound["rows"]
