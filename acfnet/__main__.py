@@ -48,7 +48,7 @@ def _overrides(values: Sequence[str]) -> list[str]:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from acfnet.config import load_config
-    from acfnet.engine.trainer import train
+    from acfnet.engine.build import train
 
     cfg = load_config(args.config, _overrides(args.overrides))
     result = train(cfg, args.out, resume=not args.fresh)
@@ -78,7 +78,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(overrides),
         config_name=f"the config {args.config}",
     )
-    from acfnet.engine.trainer import default_benchmark
+    from acfnet.engine.build import default_benchmark
 
     print(format_table(metrics, benchmark=default_benchmark(cfg), title=f"{cfg.name}: {args.checkpoint}"))
     return 0
@@ -255,7 +255,7 @@ def cmd_kitti_submit(args: argparse.Namespace) -> int:
     from acfnet.config import load_config
     from acfnet.data import build_dataset, make_loader, unpad_each, write_kitti_disparity
     from acfnet.engine.evaluate import build_checkpoint_model
-    from acfnet.engine.trainer import setup_runtime
+    from acfnet.engine.runtime import setup_runtime
     from acfnet.models.record import overridden_keys
     from acfnet.precision import autocast
 

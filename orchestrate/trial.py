@@ -1,20 +1,21 @@
-"""The Ray Tune function trainable: one trial = one acfnet training, reported to Tune from the trainer's callbacks.
+"""The Ray Tune function trainable: one trial = one acfnet training, reported to Tune by a trainer hook.
 
 A trial receives a *payload* (``config["trial"]``, built by :mod:`orchestrate.sweep`): its stable id, the base
 config path, the full list of ``key=value`` overrides (grid point, seed, absolute ``out_dir``, tracking wiring
 with the pre-created MLflow child run id, device and threads), the metric, and its resources. It
 
 1. loads and validates the config with :func:`acfnet.config.load_config` (already checked before Ray started);
-2. calls :func:`acfnet.engine.trainer.train` with ``resume=True`` — so a retried trial (Ray restarts it after a
+2. calls :func:`acfnet.engine.train` with ``resume=True`` — so a retried trial (Ray restarts it after a
    crash / SIGKILL) or a resumed sweep continues from the latest checkpoint in its ``out_dir``;
-3. forwards ``on_eval`` metrics to ``ray.tune.report`` (with the checkpoint written at the same step attached,
-   so Ray's checkpoint bookkeeping follows the trainer's), and appends them to ``<out_dir>/orchestrate_evals.jsonl``
+3. forwards each evaluation to ``ray.tune.report`` through :class:`orchestrate.tune_glue.TuneReportHook` (with
+   the checkpoint written at the same step attached, so Ray's checkpoint bookkeeping follows the trainer's), and
+   appends them to ``<out_dir>/orchestrate_evals.jsonl``
    (one JSON object per evaluation: ``{"step": ..., "metrics": {...}, "time": ...}``);
 4. on success writes ``<out_dir>/orchestrate_result.json`` atomically: the marker the driver reads to record the
    trial as finished.
 
 With ``workers > 1`` the trial runs a Ray Train ``TorchTrainer`` (DDP: gloo on CPU, NCCL on GPU) inside the Tune
-trial; the rank-0 worker's callbacks (the trainer calls them on rank 0 only) send their events through a Ray queue
+trial; the rank-0 worker's hook (the trainer has hooks on rank 0 only) sends its reports through a Ray queue
 to the trial, which reports them to Tune: one set of metrics per trial, not one per worker.
 
 Fault injection for tests: ``payload["kill_after_checkpoint"]`` makes the trial SIGKILL its own process right after
@@ -26,13 +27,15 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from orchestrate.tune_glue import TuneReportHook
 
 RESULT_FILE = "orchestrate_result.json"
 EVALS_FILE = "orchestrate_evals.jsonl"
@@ -77,93 +80,6 @@ def read_result(out_dir: Path) -> dict[str, Any] | None:
         return json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return None
-
-
-class TrialEvents:
-    """The trainer's callbacks (``on_step``, ``on_eval``, ``on_checkpoint``, ``should_stop``) for one trial.
-
-    ``report(metrics, checkpoint_path)`` is where events go: ``ray.tune.report`` in a single-process trial, a
-    Ray queue in a DDP worker. An evaluation is held until the trainer moves on (next step / checkpoint / end)
-    so that a checkpoint saved at the same step travels with it.
-    """
-
-    def __init__(self, payload: Mapping[str, Any], report: Callable[[dict[str, float], str | None], None]) -> None:
-        self.payload = payload
-        self.out_dir = Path(payload["out_dir"])
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.metric = payload["metric"]
-        self._report = report
-        self._pending: tuple[int, dict[str, float]] | None = None
-        self._pending_ckpt: tuple[int, str] | None = None
-        self.last_metrics: dict[str, float] = {}
-        self.last_checkpoint: str | None = None
-        self.stop_requested = False
-
-    # ----------------------------------------------------------------------------------- trainer API
-    def on_step(self, step: int, terms: Mapping[str, Any] | None = None) -> None:
-        if self._pending is not None and step > self._pending[0]:
-            self.flush()
-
-    def on_eval(self, step: int, metrics: Mapping[str, Any]) -> None:
-        if self._pending is not None:
-            self.flush()
-        # Same names as the trainer's MLflow metrics: validation metrics under "val/" (val/epe, val/d1 ...).
-        clean = {(str(k) if str(k).startswith("val/") else f"val/{k}"): float(v)
-                 for k, v in metrics.items() if _is_number(v)}
-        if self.metric not in clean:
-            raise KeyError(
-                f"trial {self.payload['trial_id']}: the sweep's metric {self.metric!r} is not among the "
-                f"evaluation metrics {sorted(clean)}; fix 'metric.name' in {self.payload['sweep_file']}"
-            )
-        _append_jsonl(self.out_dir / EVALS_FILE, {"step": int(step), "metrics": clean, "time": time.time()})
-        self.last_metrics = clean
-        self._pending = (int(step), clean)
-        if self._pending_ckpt is not None and self._pending_ckpt[0] == step:
-            self.flush()
-
-    def on_checkpoint(self, step: int, path: str | os.PathLike[str]) -> None:
-        self.last_checkpoint = str(path)
-        if self._pending is not None and self._pending[0] == step:
-            self._pending_ckpt = (int(step), str(path))
-            self.flush()
-        else:
-            if self._pending is not None:
-                self.flush()
-            self._pending_ckpt = (int(step), str(path))
-        self._maybe_kill_self()
-
-    def should_stop(self) -> bool:
-        return self.stop_requested
-
-    # ----------------------------------------------------------------------------------- internals
-    def flush(self) -> None:
-        if self._pending is None:
-            return
-        step, metrics = self._pending
-        ckpt = self._pending_ckpt[1] if self._pending_ckpt and self._pending_ckpt[0] == step else None
-        self._pending = None
-        if ckpt is not None:
-            self._pending_ckpt = None
-        self._report({**metrics, "step": float(step)}, ckpt)
-
-    def _maybe_kill_self(self) -> None:
-        if not self.payload.get("kill_after_checkpoint"):
-            return
-        marker = self.out_dir / KILL_MARKER
-        if marker.exists():
-            return
-        marker.write_text(f"killed at {time.time()}\n")
-        with marker.open("a") as handle:
-            os.fsync(handle.fileno())
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-def _is_number(value: Any) -> bool:
-    try:
-        float(value)
-    except (TypeError, ValueError):
-        return False
-    return True
 
 
 def _tune_report(metrics: dict[str, float], checkpoint_path: str | None) -> None:
@@ -227,7 +143,7 @@ def _load_trial_config(payload: Mapping[str, Any]) -> Any:
     return load_config(payload["base"], payload["overrides"])
 
 
-def _finish(payload: Mapping[str, Any], events: TrialEvents, result: Any, started: float) -> None:
+def _finish(payload: Mapping[str, Any], events: TuneReportHook, result: Any, started: float) -> None:
     fields = _result_fields(result)
     best = fields.get("best_checkpoint") or fields.get("last_checkpoint") or fields.get("checkpoint")
     _atomic_json(Path(payload["out_dir"]) / RESULT_FILE, {
@@ -250,12 +166,13 @@ def run_trial(config: dict[str, Any]) -> None:
         events = _run_ddp(payload)
         result = events.train_result
     else:
-        from acfnet.engine.trainer import train
+        from acfnet.engine import train
+        from orchestrate.tune_glue import TuneReportHook
 
-        events = TrialEvents(payload, _tune_report)
+        events = TuneReportHook(payload, _tune_report)
         cfg = _load_trial_config(payload)
         try:
-            result = train(cfg, out_dir, resume=True, callbacks=events)
+            result = train(cfg, out_dir, resume=True, hooks=[events])
         finally:
             _record_interval(out_dir, started, time.time())
         events.flush()
@@ -268,24 +185,17 @@ def run_trial(config: dict[str, Any]) -> None:
 # ------------------------------------------------------------------------------------------------ DDP
 
 
-class _QueueEvents(TrialEvents):
-    """Rank-0 callbacks inside a Ray Train worker: events go through a Ray queue to the Tune trial."""
-
-    def __init__(self, payload: Mapping[str, Any], queue: Any) -> None:
-        super().__init__(payload, lambda metrics, ckpt: queue.put(("report", metrics, ckpt)))
-        self.queue = queue
-
-
 def _ddp_worker_loop(loop_config: dict[str, Any]) -> None:
-    """``train_loop_per_worker`` of the TorchTrainer: every rank trains; rank 0's callbacks report."""
+    """``train_loop_per_worker`` of the TorchTrainer: every rank trains; rank 0's hook reports."""
     import torch.distributed as dist
 
-    from acfnet.engine.trainer import train
+    from acfnet.engine import train
+    from orchestrate.tune_glue import QueueReportHook
 
     payload, queue = loop_config["payload"], loop_config["queue"]
-    events = _QueueEvents(payload, queue)
+    events = QueueReportHook(payload, queue)
     cfg = _load_trial_config(payload)
-    result = train(cfg, Path(payload["out_dir"]), resume=True, callbacks=events)
+    result = train(cfg, Path(payload["out_dir"]), resume=True, hooks=[events])
     events.flush()
     rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
     if rank == 0:
@@ -298,6 +208,8 @@ def _run_ddp(payload: Mapping[str, Any]) -> Any:
     from ray.train import FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
     from ray.util.queue import Empty, Queue
+
+    from orchestrate.tune_glue import TuneReportHook
 
     workers = int(payload["workers"])
     use_gpu = float(payload.get("gpu", 0)) > 0
@@ -317,7 +229,7 @@ def _run_ddp(payload: Mapping[str, Any]) -> Any:
                              storage_path=str(Path(payload["out_dir"]) / "ray_train"),
                              failure_config=FailureConfig(max_failures=0)),
     )
-    events = TrialEvents(payload, _tune_report)
+    events = TuneReportHook(payload, _tune_report)
     events.train_result = None  # type: ignore[attr-defined]
     failure: list[BaseException] = []
     started = time.time()

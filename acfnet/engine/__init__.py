@@ -7,17 +7,23 @@
     result = train(cfg, "runs/demo")                 # TrainResult: checkpoints, final metrics, history
     metrics = evaluate(cfg, result.best_checkpoint)  # metrics of the eval split
 
-Modules: ``trainer`` (the loop, resume, DDP, NaN guard), ``checkpoint`` (atomic, verified files),
-``schedules`` (lr milestones in epochs, warm-up), ``evaluate`` (checkpoint → metrics). Importing this package
-imports torch, never MLflow or Ray.
+Modules: ``trainer`` (the loop, resume, NaN guard), ``hooks`` (what watches the loop: metrics log, progress,
+MLflow tracking), ``build`` (config → components → :func:`train`), ``runtime`` (device, determinism, DDP),
+``data_order`` (seeded resumable sampling), ``init_weights`` (``train.init_checkpoint``, PSMNet import),
+``results`` (TrainResult, the run folder's file names), ``checkpoint`` (atomic, verified files), ``schedules``
+(lr milestones in epochs, warm-up), ``evaluate`` (checkpoint → metrics). Importing this package imports torch,
+never MLflow or Ray.
 """
 
+from acfnet.engine.build import train
 from acfnet.engine.checkpoint import load_checkpoint, save_checkpoint
 from acfnet.engine.evaluate import evaluate, load_trained_model
-from acfnet.engine.trainer import Callback, NonFiniteLossError, Trainer, TrainResult, train
+from acfnet.engine.hooks import HookBase
+from acfnet.engine.results import NonFiniteLossError, TrainResult
+from acfnet.engine.trainer import Trainer
 
 __all__ = [
-    "Callback",
+    "HookBase",
     "NonFiniteLossError",
     "TrainResult",
     "Trainer",

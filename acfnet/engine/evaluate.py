@@ -22,8 +22,10 @@ import torch
 from torch import nn
 
 from acfnet.config import ExperimentConfig, config_from_dict, flatten
+from acfnet.engine.build import build_eval_loader, default_benchmark
 from acfnet.engine.checkpoint import extract_model_state, load_checkpoint, load_model_state
-from acfnet.engine.trainer import CHECKPOINT_DIR, build_eval_loader, default_benchmark, setup_runtime
+from acfnet.engine.results import CHECKPOINT_DIR
+from acfnet.engine.runtime import setup_runtime
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
 from acfnet.models.record import RUNTIME_FIELDS, ResolvedModel, format_value, read_model_record, resolve_model

@@ -1,4 +1,4 @@
-"""One trainer for every model: :func:`train` (config → checkpoints, metrics, MLflow run).
+"""The training loop: :class:`Trainer` runs optimizer steps over given components and calls its hooks.
 
 The loop, per optimizer step ``t`` (``step = t + 1`` after it)::
 
@@ -9,47 +9,42 @@ The loop, per optimizer step ``t`` (``step = t + 1`` after it)::
     NaN / inf guard on the loss terms → NonFiniteLossError (nothing saved)
     backward (GradScaler for fp16) → unscale → clip_grad_norm_(train.grad_clip) → guard on the gradient norm
     optimizer.step()  (RMSprop lr 1e-3 as in the paper, or Adam) → scheduler.step() (per step; schedules.py)
-    log every train.log_every, evaluate every train.eval_every, checkpoint every train.checkpoint_every
+    hooks.after_step → evaluate every train.eval_every (hooks.after_eval) → hooks.should_stop
+    → checkpoint every train.checkpoint_every or when stopping (hooks.on_checkpoint)
+
+The Trainer owns the state a checkpoint holds and the files that make a run resumable (step checkpoints,
+``best.pt``); whatever only watches the run is a hook (:mod:`acfnet.engine.hooks`: the metrics log, the progress
+bar, MLflow tracking, the orchestrator's Tune reporting). :func:`acfnet.engine.build.train` builds the
+components from a config.
 
 **Reproducibility.** Python / NumPy / torch are seeded with ``train.seed`` before the model is built. The
-training order is a seeded permutation per epoch (:class:`ResumableSampler`, which is also the distributed
-sampler); each sample's random augmentation runs with the global RNGs re-seeded from
-``(seed, epoch, index)`` (:class:`EpochSeededDataset`), so the data a step sees depends neither on the number
-of DataLoader workers nor on where a run was interrupted. Evaluation runs inside a saved/restored RNG state,
-so it never perturbs training. A checkpoint holds model, optimizer, scheduler, GradScaler, every RNG state and
-``(epoch, batch_in_epoch)``; a run stopped after step k and resumed yields the same per-step losses as an
-uninterrupted run (tested on CPU, bitwise).
+data order is a pure function of ``(seed, epoch, index)`` (:mod:`acfnet.engine.data_order`). Evaluation runs
+inside a saved/restored RNG state, so it never perturbs training. A checkpoint holds model, optimizer,
+scheduler, GradScaler, every RNG state and ``(epoch, batch_in_epoch)``; a run stopped after step k and resumed
+yields the same per-step losses as an uninterrupted run (tested on CPU, bitwise).
 
-**Distributed.** When ``torch.distributed`` is initialised (the orchestrator's Ray Train / DDP workers), the
-model is wrapped in ``DistributedDataParallel`` (BatchNorm → SyncBatchNorm on CUDA unless ``train.freeze_bn``
-keeps BatchNorm in eval mode; gloo works on CPU), each
-rank reads its shard of the same seeded permutation, and only rank 0 evaluates, writes checkpoints, tracks to
-MLflow and calls the callbacks. ``train.batch_size`` is per process: the global batch is
-``batch_size × world_size`` (the paper: batch 3 = 1 per GPU × 3 GPUs).
+**Distributed.** Under ``torch.distributed`` the model is wrapped in DDP (:mod:`acfnet.engine.runtime`), each
+rank reads its shard of the same seeded permutation, and only rank 0 evaluates, writes checkpoints and has
+hooks (``should_stop`` is combined over the ranks).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
-import random
 import shutil
 import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader, Dataset
 
-from acfnet.atomic import atomic_write_text
-from acfnet.config import ExperimentConfig, TrainConfig, dump_yaml, flatten, to_dict
+from acfnet.config import TrainConfig, dump_yaml, to_dict
 from acfnet.data.loader import cap_num_workers
 from acfnet.engine.checkpoint import (
     CHECKPOINT_FORMAT,
@@ -65,206 +60,26 @@ from acfnet.engine.checkpoint import (
     scan_step_checkpoints,
     step_checkpoint_name,
 )
+from acfnet.engine.data_order import EpochSeededDataset, ResumableSampler, _derive_seed, _seed_worker
+from acfnet.engine.hooks import HookBase, MetricsLog, ProgressBar
+from acfnet.engine.results import (
+    BEST_CHECKPOINT,
+    CHECKPOINT_DIR,
+    CONFIG_FILE,
+    METRICS_LOG,
+    NonFiniteLossError,
+    TrainResult,
+)
+from acfnet.engine.runtime import Runtime, setup_runtime, wrap_for_distributed
 from acfnet.engine.schedules import build_scheduler
-from acfnet.errors import AcfnetError, CheckpointError, ConfigError
+from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.record import MODEL_OPTIONS_KEY, record_for
-from acfnet.precision import autocast, check_precision
+from acfnet.precision import autocast
 
 LOGGER = logging.getLogger(__name__)
 
-CHECKPOINT_DIR = "checkpoints"
-BEST_CHECKPOINT = "best.pt"
-METRICS_LOG = "metrics.jsonl"
-CONFIG_FILE = "config.yaml"
-#: data.dataset → the benchmark protocol used when eval.benchmark is null.
-DATASET_BENCHMARKS = {"motorcycle": "middlebury"}
-
 EvaluateFn = Callable[[nn.Module, int, Path, bool], Mapping[str, Any]]
 """``evaluate_fn(model, step, out_dir, final) -> metrics``: runs validation, returns scalar metrics."""
-
-
-class NonFiniteLossError(AcfnetError, FloatingPointError):
-    """Training produced a NaN / inf loss term or gradient; ``report`` says where (step, term, lr, history)."""
-
-    def __init__(self, report: str, *, step: int, bad_terms: Mapping[str, float]) -> None:
-        super().__init__(report)
-        self.report = report
-        self.step = step
-        self.bad_terms = dict(bad_terms)
-
-
-class Callback(Protocol):
-    """What the trainer calls (every method optional; only rank 0 calls them).
-
-    ``on_step(step, terms)`` after each optimizer step with the float loss terms (and ``lr``);
-    ``on_eval(step, metrics)`` after each validation; ``on_checkpoint(step, path)`` after each checkpoint;
-    ``should_stop() -> bool`` after each step: True ends training cleanly (a checkpoint is written first).
-    """
-
-
-@dataclass
-class TrainResult:
-    """What :func:`train` returns."""
-
-    out_dir: Path
-    last_checkpoint: Path | None
-    best_checkpoint: Path | None
-    final_metrics: dict[str, float]
-    best_metric: float | None
-    steps: int
-    history: list[dict[str, float]] = field(default_factory=list)
-    """Per-step records of this invocation: ``step``, ``epoch``, ``lr``, ``grad_norm``, ``samples_per_s`` and
-    every loss term (``total``, ``level2/focal``, …)."""
-    resumed_from: Path | None = None
-    stopped_early: bool = False
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Data order: a seeded, resumable, distributed sampler and per-sample seeding of augmentation
-# ----------------------------------------------------------------------------------------------------------
-def _derive_seed(*parts: int) -> int:
-    """A 32-bit seed from integers (NumPy's SeedSequence: well mixed, platform independent)."""
-    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(1)[0])
-
-
-class ResumableSampler(Sampler[int]):
-    """Seeded per-epoch permutation, sharded over ``world_size`` ranks, that can start mid-epoch.
-
-    Epoch ``e`` uses ``torch.randperm(n, generator=seed(seed, e))`` (or ``range(n)`` without shuffling),
-    padded by wrap-around to a multiple of ``world_size`` like ``DistributedSampler``; rank ``r`` takes
-    ``perm[r::world_size]``. ``set_epoch(e, skip_samples=k)`` skips the first ``k`` of the rank's samples.
-    It yields ``epoch * n + index`` so that :class:`EpochSeededDataset` knows the epoch of each sample.
-    """
-
-    def __init__(self, num_samples: int, *, seed: int, shuffle: bool = True, rank: int = 0, world_size: int = 1):
-        if num_samples < 1:
-            raise ValueError("the training dataset is empty")
-        self.num_samples = num_samples
-        self.seed = seed
-        self.shuffle = shuffle
-        self.rank = rank
-        self.world_size = world_size
-        self.epoch = 0
-        self.skip = 0
-
-    @property
-    def per_rank(self) -> int:
-        return math.ceil(self.num_samples / self.world_size)
-
-    def set_epoch(self, epoch: int, skip_samples: int = 0) -> None:
-        self.epoch = epoch
-        self.skip = skip_samples
-
-    def indices(self, epoch: int) -> list[int]:
-        if self.shuffle:
-            generator = torch.Generator().manual_seed(_derive_seed(self.seed, epoch, 0x5A3F))
-            order = torch.randperm(self.num_samples, generator=generator).tolist()
-        else:
-            order = list(range(self.num_samples))
-        total = self.per_rank * self.world_size
-        order += order[: total - len(order)]
-        return order[self.rank : total : self.world_size]
-
-    def __iter__(self) -> Iterator[int]:
-        offset = self.epoch * self.num_samples
-        for index in self.indices(self.epoch)[self.skip :]:
-            yield offset + index
-
-    def __len__(self) -> int:
-        return max(0, self.per_rank - self.skip)
-
-
-class EpochSeededDataset(Dataset):
-    """Wraps a dataset so that item ``epoch * n + i`` is ``dataset[i]`` computed with the Python, NumPy and
-    torch global RNGs seeded from ``(seed, epoch, i)``; the caller's RNG states are restored afterwards.
-
-    Random augmentation (crops, flips) drawn from the global RNGs is thereby a pure function of
-    ``(seed, epoch, i)``: identical with 0 or 8 workers, and after a resume.
-    """
-
-    def __init__(self, dataset: Dataset, seed: int) -> None:
-        self.dataset = dataset
-        self.seed = seed
-        self.length = len(dataset)  # type: ignore[arg-type]
-
-    def __len__(self) -> int:
-        return self.length
-
-    def __getitem__(self, key: int) -> Any:
-        epoch, index = divmod(int(key), self.length)
-        sample_seed = _derive_seed(self.seed, epoch, index)
-        saved = capture_rng_state()
-        try:
-            random.seed(sample_seed)
-            np.random.seed(sample_seed)  # noqa: NPY002 - transforms may use the legacy global RNG
-            torch.manual_seed(sample_seed)
-            return self.dataset[index]
-        finally:
-            restore_rng_state(saved)
-
-
-def _seed_worker(worker_id: int) -> None:
-    """DataLoader worker init: seed Python and NumPy from torch's per-worker seed (torch seeds only itself)."""
-    seed = torch.initial_seed() % 2**32
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Runtime set-up
-# ----------------------------------------------------------------------------------------------------------
-@dataclass
-class Runtime:
-    """Device and process-group facts of this process."""
-
-    device: torch.device
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def seed_everything(seed: int) -> None:
-    """Seed Python, NumPy and torch (CPU and every CUDA device)."""
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002
-    torch.manual_seed(seed)
-
-
-def setup_runtime(train_cfg: TrainConfig) -> Runtime:
-    """Threads, determinism, device and distributed facts; raises ConfigError for an unusable device."""
-    if train_cfg.num_threads is not None:
-        torch.set_num_threads(train_cfg.num_threads)
-    rank, world, local_rank = 0, 1, 0
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
-        local_rank = int(os.environ.get("LOCAL_RANK", rank % max(1, torch.cuda.device_count() or 1)))
-    name = train_cfg.device
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError("train.device", f"{train_cfg.device!r} requested but CUDA is not available; use cpu")
-        if name == "cuda":
-            name = f"cuda:{local_rank if world > 1 else torch.cuda.current_device()}"
-        device = torch.device(name)
-        torch.cuda.set_device(device)
-    else:
-        device = torch.device("cpu")
-    check_precision(train_cfg.precision, device.type)
-    if train_cfg.deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        torch.backends.cudnn.deterministic = True
-        torch.backends.cudnn.benchmark = False
-    return Runtime(device=device, rank=rank, world_size=world, local_rank=local_rank)
 
 
 def build_optimizer(params: Sequence[nn.Parameter] | Iterator[nn.Parameter], cfg: TrainConfig) -> torch.optim.Optimizer:
@@ -331,6 +146,8 @@ class Trainer:
     dataclass (it is stored in checkpoints with :func:`acfnet.config.to_dict`). ``model(left, right)``
     returns the output list; ``loss_fn(outputs, disp)`` returns ``(total, terms)``. ``train_dataset`` items
     are dicts of tensors batched by ``collate_fn``. ``evaluate_fn`` (optional) validates the model.
+    ``hooks`` (:class:`acfnet.engine.hooks.HookBase`, rank 0 only) run in the given order, followed by the
+    built-in :class:`MetricsLog` and, with ``train.progress``, :class:`ProgressBar`.
     """
 
     def __init__(
@@ -343,10 +160,9 @@ class Trainer:
         out_dir: str | os.PathLike[str],
         collate_fn: Callable[[list[Any]], Any] | None = None,
         evaluate_fn: EvaluateFn | None = None,
-        callbacks: Sequence[Any] | Any | None = None,
+        hooks: Sequence[HookBase] = (),
         runtime: Runtime | None = None,
         num_workers: int = 0,
-        tracker: Any = None,
     ) -> None:
         self.cfg = cfg
         self.tcfg: TrainConfig = cfg.train
@@ -360,13 +176,8 @@ class Trainer:
         self.forward_model = model
         self.loss_fn = loss_fn
         self.evaluate_fn = evaluate_fn
-        if callbacks is None:
-            callbacks = []
-        elif not isinstance(callbacks, (list, tuple)):
-            callbacks = [callbacks]
-        self.callbacks = list(callbacks) if self.runtime.is_main else []
+        self.hooks = self._hooks(hooks) if self.runtime.is_main else []
         self.num_workers = num_workers = cap_num_workers(num_workers)
-        self.tracker = tracker
         self.config_dict = to_dict(cfg)
         # What the weights compute beyond their shapes (acfnet.models.record): every checkpoint carries it.
         self.model_record = record_for(self.raw_model, cfg)
@@ -399,7 +210,9 @@ class Trainer:
             persistent_workers=False,
         )
 
-        self.model = self._wrap_model()
+        self.raw_model, self.model = wrap_for_distributed(
+            self.raw_model, self.forward_model, self.runtime, freeze_bn=self.tcfg.freeze_bn, compiled=self.compiled
+        )
         self.optimizer = build_optimizer(self.raw_model.parameters(), self.tcfg)
         self.scheduler = build_scheduler(
             self.optimizer,
@@ -428,6 +241,18 @@ class Trainer:
         self.resumed_from: Path | None = None
 
     # -- set-up helpers --------------------------------------------------------------------------------
+    def _hooks(self, hooks: Sequence[HookBase]) -> list[HookBase]:
+        """The given hooks (each a HookBase, else TypeError), then the metrics log and the progress bar."""
+        for hook in hooks:
+            if not isinstance(hook, HookBase):
+                raise TypeError(
+                    f"Trainer hooks must subclass acfnet.engine.hooks.HookBase; got {type(hook).__name__}"
+                )
+        built_in: list[HookBase] = [MetricsLog()]
+        if self.tcfg.progress:
+            built_in.append(ProgressBar())
+        return [*hooks, *built_in]
+
     def _total_steps(self) -> int:
         limits = []
         if self.tcfg.epochs is not None:
@@ -435,22 +260,6 @@ class Trainer:
         if self.tcfg.max_steps is not None:
             limits.append(self.tcfg.max_steps)
         return min(limits)
-
-    def _wrap_model(self) -> nn.Module:
-        """The module the loop calls: the given model, or DDP around it (compiled after wrapping, as
-        PyTorch recommends) when torch.distributed is initialised."""
-        if not self.runtime.distributed:
-            return self.forward_model
-        from torch.nn.parallel import DistributedDataParallel
-
-        if self.device.type == "cuda" and not self.tcfg.freeze_bn:  # frozen BN has no batch statistics to sync
-            self.raw_model = nn.SyncBatchNorm.convert_sync_batchnorm(self.raw_model)
-            wrapped = DistributedDataParallel(
-                self.raw_model, device_ids=[self.device.index], output_device=self.device.index
-            )
-        else:
-            wrapped = DistributedDataParallel(self.raw_model)
-        return torch.compile(wrapped) if self.compiled else wrapped
 
     def _set_train_mode(self) -> None:
         """``model.train()``; with ``train.freeze_bn`` every BatchNorm layer is then put back in eval mode
@@ -462,10 +271,6 @@ class Trainer:
             for module in self.raw_model.modules():
                 if isinstance(module, nn.modules.batchnorm._BatchNorm):
                     module.eval()
-
-    def _barrier(self) -> None:
-        if self.runtime.distributed:
-            torch.distributed.barrier()
 
     # -- checkpoints -----------------------------------------------------------------------------------
     def _payload(self) -> dict[str, Any]:
@@ -505,10 +310,9 @@ class Trainer:
         if self.runtime.is_main:
             save_checkpoint(path, self._payload())
             prune_step_checkpoints(self.ckpt_dir, self.tcfg.keep_last)
-            for callback in self.callbacks:
-                if hasattr(callback, "on_checkpoint"):
-                    callback.on_checkpoint(self.step, path)
-        self._barrier()
+            for hook in self.hooks:
+                hook.on_checkpoint(self, path)
+        self.runtime.barrier()
         self.last_checkpoint = path
         return path
 
@@ -560,7 +364,7 @@ class Trainer:
                     os.replace(log, old_log)
                     LOGGER.warning("fresh start: moved the previous metrics log of %s to %s", self.out_dir, old_log)
             dump_yaml(self.cfg, self.out_dir / CONFIG_FILE)
-        self._barrier()
+        self.runtime.barrier()
 
     def _resume(self) -> None:
         """Continue from the newest usable step checkpoint of ``checkpoints/`` (newer unusable ones are skipped
@@ -572,13 +376,11 @@ class Trainer:
             warnings.warn(f"skipping unusable checkpoint: {reason}", RuntimeWarning, stacklevel=3)
         if scan.found is not None:
             self._restore(*scan.found)
-            self._truncate_log()
             LOGGER.info("resumed %s from %s (step %d)", self.out_dir, scan.found[0], self.step)
             return
         best = self.ckpt_dir / BEST_CHECKPOINT
         if scan.rejected or best.is_file():
             raise CheckpointError(self._cannot_resume_message(scan.rejected, best))
-        self._truncate_log()  # step 0: drop the records of an attempt killed before its first checkpoint
 
     def _cannot_resume_message(self, rejected: Sequence[tuple[Path, str]], best: Path) -> str:
         found = "; ".join(reason for _, reason in rejected) or "there is no step checkpoint"
@@ -597,33 +399,6 @@ class Trainer:
             f"metrics log aside, or put a checkpoint to resume from into {self.ckpt_dir} as "
             f"step-<its step, 8 digits>.pt."
         )
-
-    # -- logging ---------------------------------------------------------------------------------------
-    def _append_log(self, record: Mapping[str, Any]) -> None:
-        if not self.runtime.is_main:
-            return
-        with (self.out_dir / METRICS_LOG).open("a", encoding="utf-8") as handle:
-            handle.write(json.dumps(record) + "\n")
-
-    def _truncate_log(self) -> None:
-        """After a resume at step k (0: a start): rewrite the log (atomically) without the records that will
-        be written again — steps after k, and at k the final evaluation's if the run is already complete
-        (it runs again) — and without a torn last line of a killed write. Each step then appears once."""
-        log = self.out_dir / METRICS_LOG
-        if not self.runtime.is_main or not log.is_file():
-            return
-        final_eval_again = self.step >= self.total_steps
-        kept = []
-        for line in log.read_text(encoding="utf-8").splitlines():
-            try:
-                record = json.loads(line)
-                step = int(record.get("step", 0))
-            except (ValueError, AttributeError, TypeError):
-                continue
-            if step > self.step or (final_eval_again and step == self.step and record.get("kind") == "eval"):
-                continue
-            kept.append(line)
-        atomic_write_text(log, "".join(f"{line}\n" for line in kept))
 
     # -- evaluation ------------------------------------------------------------------------------------
     def _is_better(self, value: float) -> bool:
@@ -649,9 +424,6 @@ class Trainer:
                 self._set_train_mode()
             self.last_metrics = metrics
             self.last_eval_step = self.step
-            self._append_log({"kind": "eval", "step": self.step, **metrics})
-            if self.tracker is not None:
-                self.tracker.log_metrics({f"val/{k}": v for k, v in metrics.items()}, self.step)
             value = metrics.get(self.tcfg.best_metric)
             if value is None:
                 LOGGER.warning(
@@ -662,10 +434,9 @@ class Trainer:
             elif self._is_better(value):
                 self.best_value, self.best_step = value, self.step
                 save_checkpoint(self.ckpt_dir / BEST_CHECKPOINT, self._payload())
-            for callback in self.callbacks:
-                if hasattr(callback, "on_eval"):
-                    callback.on_eval(self.step, metrics)
-        self._barrier()
+            for hook in self.hooks:
+                hook.after_eval(self, metrics)
+        self.runtime.barrier()
         return metrics
 
     # -- the guard -------------------------------------------------------------------------------------
@@ -686,13 +457,6 @@ class Trainer:
             f"train.precision=fp32, or check the data of this batch."
         )
         raise NonFiniteLossError(report, step=self.step + 1, bad_terms=bad)
-
-    def _any_rank(self, flag: bool) -> bool:
-        if not self.runtime.distributed:
-            return flag
-        tensor = torch.tensor([1.0 if flag else 0.0], device=self.device if self.device.type == "cuda" else "cpu")
-        torch.distributed.all_reduce(tensor, op=torch.distributed.ReduceOp.MAX)
-        return bool(tensor.item() > 0)
 
     # -- the loop --------------------------------------------------------------------------------------
     def _forward_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
@@ -717,7 +481,7 @@ class Trainer:
         values = _float_terms(terms)
         values.setdefault("total", float(total.detach().float().item()))
         bad = {k: v for k, v in values.items() if not math.isfinite(v)}
-        if self._any_rank(bool(bad) or not math.isfinite(values["total"])):
+        if self.runtime.any_rank(bool(bad) or not math.isfinite(values["total"])):
             self._non_finite("loss", bad or {"total": values["total"]}, values, lr)
         if self.scaler is not None:
             self.scaler.scale(total).backward()
@@ -738,92 +502,62 @@ class Trainer:
         return {**values, "lr": lr, "grad_norm": grad_norm}
 
     def _should_stop(self) -> bool:
-        stop = any(bool(cb.should_stop()) for cb in self.callbacks if hasattr(cb, "should_stop"))
-        return self._any_rank(stop)
+        stop = any([bool(hook.should_stop(self)) for hook in self.hooks])  # every hook is asked
+        return self.runtime.any_rank(stop)
 
     def run(self, resume: bool = True) -> TrainResult:
-        """Train until ``total_steps`` (or a callback's ``should_stop``); resume from the latest valid
-        checkpoint of ``out_dir`` when ``resume``."""
+        """Train until ``total_steps`` (or a hook's ``should_stop``); resume from the latest valid checkpoint
+        of ``out_dir`` when ``resume``. Hooks see ``before_train``, then ``after_train`` with the result, or
+        ``on_failure`` with the error, which then propagates."""
         self._prepare_out_dir(resume)
         if resume:
             self._resume()
-        if self.tracker is not None:
-            self.tracker.start(
-                flatten(self.cfg),
-                tags={"acfnet.out_dir": str(self.out_dir.resolve()), "acfnet.world_size": str(self.runtime.world_size)},
-            )
-        status = "FAILED"
+        for hook in self.hooks:
+            hook.before_train(self)
         try:
             result = self._loop()
-            status = "KILLED" if result.stopped_early else "FINISHED"
-            return result
-        except KeyboardInterrupt:
-            status = "KILLED"
+        except BaseException as error:
+            for hook in self.hooks:
+                hook.on_failure(self, error)
             raise
-        except NonFiniteLossError as exc:
-            if self.tracker is not None:
-                self.tracker.set_tags({"acfnet.failure": exc.report[:5000]})
-            raise
-        finally:
-            if self.tracker is not None:
-                self.tracker.close(status)
+        for hook in self.hooks:
+            hook.after_train(self, result)
+        return result
 
     def _loop(self) -> TrainResult:
-        progress = None
-        if self.tcfg.progress and self.runtime.is_main:
-            from tqdm.auto import tqdm
-
-            progress = tqdm(
-                total=self.total_steps, initial=self.step, unit="step", dynamic_ncols=True, desc=self.cfg.name
-            )
         global_batch = self.tcfg.batch_size * self.runtime.world_size
         stopped = False
-        speed: float | None = None
         self._set_train_mode()
-        try:
-            while self.step < self.total_steps and not stopped:
-                if self.batch_in_epoch >= self.steps_per_epoch:
-                    self.epoch, self.batch_in_epoch = self.epoch + 1, 0
-                self.sampler.set_epoch(self.epoch, skip_samples=self.batch_in_epoch * self.tcfg.batch_size)
-                self.loader_generator.manual_seed(_derive_seed(self.tcfg.seed, self.epoch, 0xDA7A))
+        while self.step < self.total_steps and not stopped:
+            if self.batch_in_epoch >= self.steps_per_epoch:
+                self.epoch, self.batch_in_epoch = self.epoch + 1, 0
+            self.sampler.set_epoch(self.epoch, skip_samples=self.batch_in_epoch * self.tcfg.batch_size)
+            self.loader_generator.manual_seed(_derive_seed(self.tcfg.seed, self.epoch, 0xDA7A))
+            tick = time.perf_counter()
+            for batch in self.loader:
+                record = self._train_step(batch)
+                self.step += 1
+                self.batch_in_epoch += 1
+                now = time.perf_counter()
+                rate = global_batch / max(now - tick, 1e-9)
+                tick = now
+                record = {"step": float(self.step), "epoch": float(self.epoch), **record, "samples_per_s": rate}
+                self.history.append(record)
+                terms = {k: v for k, v in record.items() if k != "step"}
+                for hook in self.hooks:
+                    hook.after_step(self, self.step, terms)
+                last_step = self.step >= self.total_steps
+                if self.tcfg.eval_every and self.step % self.tcfg.eval_every == 0 and not last_step:
+                    self.evaluate()
+                stopped = self._should_stop() and not last_step
+                if (self.tcfg.checkpoint_every and self.step % self.tcfg.checkpoint_every == 0) or stopped:
+                    if not last_step:
+                        self.save_checkpoint()
+                if last_step or stopped:
+                    break
                 tick = time.perf_counter()
-                for batch in self.loader:
-                    record = self._train_step(batch)
-                    self.step += 1
-                    self.batch_in_epoch += 1
-                    now = time.perf_counter()
-                    rate = global_batch / max(now - tick, 1e-9)
-                    tick = now
-                    speed = rate if speed is None else 0.9 * speed + 0.1 * rate
-                    record = {"step": float(self.step), "epoch": float(self.epoch), **record, "samples_per_s": rate}
-                    self.history.append(record)
-                    for callback in self.callbacks:
-                        if hasattr(callback, "on_step"):
-                            callback.on_step(self.step, {k: v for k, v in record.items() if k != "step"})
-                    if self.step % self.tcfg.log_every == 0 or self.step == self.total_steps:
-                        self._append_log({"kind": "train", **record, "step": self.step})
-                        if self.tracker is not None:
-                            self.tracker.log_metrics(
-                                {f"train/{k}": v for k, v in record.items() if k not in ("step",)}, self.step
-                            )
-                    if progress is not None:
-                        progress.update(1)
-                        progress.set_postfix(loss=f"{record.get('total', float('nan')):.4g}", samples_s=f"{speed:.2f}")
-                    last_step = self.step >= self.total_steps
-                    if self.tcfg.eval_every and self.step % self.tcfg.eval_every == 0 and not last_step:
-                        self.evaluate()
-                    stopped = self._should_stop() and not last_step
-                    if (self.tcfg.checkpoint_every and self.step % self.tcfg.checkpoint_every == 0) or stopped:
-                        if not last_step:
-                            self.save_checkpoint()
-                    if last_step or stopped:
-                        break
-                    tick = time.perf_counter()
-                else:
-                    continue  # epoch exhausted: the while loop moves to the next epoch
-        finally:
-            if progress is not None:
-                progress.close()
+            else:
+                continue  # epoch exhausted: the while loop moves to the next epoch
         try:
             if not stopped:
                 self.evaluate(final=True)
@@ -831,14 +565,6 @@ class Trainer:
             if self.last_checkpoint is None or self.last_checkpoint.name != step_checkpoint_name(self.step):
                 self.save_checkpoint()
         best_path = self.ckpt_dir / BEST_CHECKPOINT
-        if self.tracker is not None and self.runtime.is_main:
-            for name in (CONFIG_FILE, METRICS_LOG):
-                self.tracker.log_artifact(self.out_dir / name)
-            eval_dir = self.out_dir / "eval" / "final"
-            if eval_dir.is_dir():
-                self.tracker.log_artifact(eval_dir, "eval")
-            if getattr(self.cfg.tracking, "log_checkpoint", True) and self.last_checkpoint is not None:
-                self.tracker.log_artifact(self.last_checkpoint, "checkpoints")
         return TrainResult(
             out_dir=self.out_dir,
             last_checkpoint=self.last_checkpoint,
@@ -852,203 +578,11 @@ class Trainer:
         )
 
 
-# ----------------------------------------------------------------------------------------------------------
-# From a config
-# ----------------------------------------------------------------------------------------------------------
-def default_benchmark(cfg: ExperimentConfig) -> str:
-    """``eval.benchmark``, else the dataset's (``data.benchmark`` or the dataset name)."""
-    if cfg.eval.benchmark:
-        return cfg.eval.benchmark
-    dataset = str(getattr(cfg.data, "dataset", "sceneflow"))
-    return DATASET_BENCHMARKS.get(dataset, dataset)
-
-
-def make_evaluator(cfg: ExperimentConfig, device: torch.device) -> EvaluateFn:
-    """``evaluate_fn`` for :class:`Trainer`: ``evaluate_model`` on ``eval.split`` (built on first use; plots
-    only at the final evaluation)."""
-    state: dict[str, Any] = {}
-
-    def run(model: nn.Module, step: int, out_dir: Path, final: bool) -> Mapping[str, Any]:
-        from acfnet.evaluation.run import evaluate_model
-
-        if "loader" not in state:
-            state["loader"] = build_eval_loader(cfg)
-        return evaluate_model(
-            model,
-            state["loader"],
-            benchmark=default_benchmark(cfg),
-            max_disp=cfg.model.max_disp,
-            device=device,
-            precision=cfg.train.precision,
-            out_dir=out_dir,
-            plots=cfg.eval.plots and final,
-        )
-
-    return run
-
-
-def build_eval_loader(cfg: ExperimentConfig, split: str | None = None) -> Any:
-    """The evaluation DataLoader of ``split`` (default ``eval.split``), limited to ``eval.max_samples``."""
-    from torch.utils.data import Subset
-
-    from acfnet.data import build_dataset, make_loader
-
-    dataset = build_dataset(cfg.data, split or cfg.eval.split, max_disp=cfg.model.max_disp)
-    if cfg.eval.max_samples is not None and cfg.eval.max_samples < len(dataset):
-        dataset = Subset(dataset, range(cfg.eval.max_samples))
-    return make_loader(
-        dataset,
-        batch_size=cfg.eval.batch_size,
-        shuffle=False,
-        num_workers=int(getattr(cfg.data, "num_workers", 0)),
-        seed=cfg.train.seed,
-    )
-
-
-def _collate_fn() -> Callable[[list[Any]], Any] | None:
-    try:
-        from acfnet.data import collate
-    except ImportError:
-        return None
-    return collate
-
-
-def train(
-    cfg: ExperimentConfig,
-    out_dir: str | os.PathLike[str] | None = None,
-    *,
-    resume: bool = True,
-    callbacks: Sequence[Any] | Any | None = None,
-) -> TrainResult:
-    """Train ``cfg`` into ``out_dir`` (default ``cfg.out_dir``); resume from its latest valid checkpoint.
-
-    Returns a :class:`TrainResult`. Raises ConfigError before any work for an unusable setting,
-    CheckpointError for a bad ``init_checkpoint`` / resume checkpoint and NonFiniteLossError (with a
-    report) if the loss diverges.
-    """
-    from acfnet.data import NamedErrorDataset, build_dataset
-    from acfnet.losses import AcfLoss
-    from acfnet.models.stereo import build_model
-    from acfnet.tracking import Tracker
-
-    cfg.validate()
-    runtime = setup_runtime(cfg.train)
-    out = Path(out_dir) if out_dir is not None else cfg.resolved_out_dir()
-    seed_everything(cfg.train.seed)
-    model = build_model(cfg.model, s=cfg.loss.s, eps=cfg.loss.eps)
-    if cfg.train.init_checkpoint:
-        load_initial_weights(model, cfg.train.init_checkpoint, strict=cfg.train.init_strict)
-    model = _prepare(model, cfg, runtime)
-    loss_fn = AcfLoss(cfg.loss, cfg.model)
-    train_dataset = NamedErrorDataset(build_dataset(cfg.data, "train", max_disp=cfg.model.max_disp))
-    tracker = None
-    if runtime.is_main and cfg.tracking.enabled:
-        tracker = Tracker(cfg.tracking, out_dir=out, run_name=cfg.name, resume=resume)
-    trainer = Trainer(
-        cfg,
-        model=model,
-        loss_fn=loss_fn,
-        train_dataset=train_dataset,
-        out_dir=out,
-        collate_fn=_collate_fn(),
-        evaluate_fn=make_evaluator(cfg, runtime.device),
-        callbacks=callbacks,
-        runtime=runtime,
-        num_workers=int(getattr(cfg.data, "num_workers", 0)),
-        tracker=tracker,
-    )
-    return trainer.run(resume=resume)
-
-
-def _prepare(model: nn.Module, cfg: ExperimentConfig, runtime: Runtime) -> nn.Module:
-    """Runtime options of the model (channels_last, compile, cudnn.benchmark) via the model package."""
-    from acfnet.models.stereo import prepare_model
-
-    prepared = prepare_model(model, runtime.device)
-    if cfg.train.deterministic:
-        torch.backends.cudnn.benchmark = False
-    return prepared
-
-
-def _is_converted_psmnet(payload: Mapping[str, Any]) -> bool:
-    """Whether ``payload`` is the output of :func:`acfnet.models.psmnet_import.convert_psmnet_checkpoint`."""
-    from acfnet.models.psmnet_import import CONVERTED_FORMAT
-
-    return payload.get("format") == CONVERTED_FORMAT and "imported_from" in payload and "model" in payload
-
-
-def _warn_if_function_changes(payload: Mapping[str, Any], model: nn.Module, source: str) -> None:
-    """Warn (naming each key and both values) where ``model`` would make the imported weights compute something
-    else than they were trained for, e.g. PSMNet weights of ``align_corners: true`` in a model with ``false``."""
-    from acfnet.models.config import ModelConfig
-    from acfnet.models.record import format_value, import_differences, read_model_record
-
-    target = getattr(model, "cfg", None)
-    record = read_model_record(payload, source)
-    if not isinstance(target, ModelConfig) or record is None:
-        return
-    differences = import_differences(record, target, s=float(getattr(model, "s", 1.0)),
-                                     eps=float(getattr(model, "eps", 1.0)))
-    if differences:
-        pairs = "; ".join(f"{key}: weights {format_value(a)}, model {format_value(b)}" for key, a, b in differences)
-        agree = " ".join(f"{key}={format_value(a)}" for key, a, _ in differences)
-        LOGGER.warning(
-            "%s: fine-tuning changes what the imported weights compute (%s); they start from a function they were "
-            "not trained for. To keep it, set %s (on the command line or in the config)",
-            source, pairs, agree,
-        )
-
-
-def load_initial_weights(model: nn.Module, path: str, *, strict: bool = True) -> None:
-    """Initialise ``model`` from checkpoint ``path`` (``train.init_checkpoint``): any acfnet checkpoint or a
-    converted PSMNet file. ``strict``: every tensor must match (else CheckpointError naming them); not
-    strict: tensors of equal name and shape are loaded, the rest keep their initialisation (logged)."""
-    source = f"train.init_checkpoint {path}"
-    payload = load_checkpoint(path)
-    _warn_if_function_changes(payload, model, source)
-    if _is_converted_psmnet(payload) and getattr(getattr(model, "cfg", None), "backbone", None) == "psmnet":
-        # PSMNet weights (``python -m acfnet convert-psmnet``) initialise the backbone one to one, whatever the
-        # variant; the upsampling and CENet layers of uniform/adaptive keep their own initialisation.
-        from acfnet.models.psmnet_import import load_psmnet_into
-
-        report = load_psmnet_into(model, payload["model"], source=source)  # type: ignore[arg-type]
-        LOGGER.info("%s: PSMNet backbone loaded (%d tensors, %d negated); %d tensors keep their initialisation",
-                    source, len(report.loaded), len(report.negated), len(report.kept_own_init))
-        return
-    state = extract_model_state(payload, source)
-    if strict:
-        load_model_state(model, state, source)
-        return
-    own = model.state_dict()
-    usable = {k: v for k, v in state.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
-    if not usable:
-        raise CheckpointError(f"{source}: no tensor of the checkpoint fits the model (wrong architecture?)")
-    model.load_state_dict(usable, strict=False)
-    kept = sorted(set(own) - set(usable))
-    LOGGER.warning(
-        "%s: loaded %d of %d tensors; %d keep their initialisation (%s%s)",
-        source,
-        len(usable),
-        len(own),
-        len(kept),
-        ", ".join(kept[:6]),
-        " …" if len(kept) > 6 else "",
-    )
-
-
 __all__ = [
     "BEST_CHECKPOINT",
     "CHECKPOINT_DIR",
-    "Callback",
-    "EpochSeededDataset",
     "NonFiniteLossError",
-    "ResumableSampler",
     "TrainResult",
     "Trainer",
     "build_optimizer",
-    "default_benchmark",
-    "make_evaluator",
-    "seed_everything",
-    "setup_runtime",
-    "train",
 ]

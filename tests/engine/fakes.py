@@ -10,7 +10,8 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from acfnet.config import EvalConfig, TrackingConfig, TrainConfig
-from acfnet.engine.trainer import Trainer, seed_everything
+from acfnet.engine.runtime import seed_everything
+from acfnet.engine.trainer import Trainer
 
 
 @dataclass
@@ -93,7 +94,7 @@ def fake_cfg(**train) -> FakeExperiment:
     return dataclasses.replace(base, train=dataclasses.replace(base.train, **values))
 
 
-def fake_trainer(cfg, out_dir, *, loss=None, callbacks=None, evaluate_fn=None, dataset=None) -> Trainer:
+def fake_trainer(cfg, out_dir, *, loss=None, hooks=(), evaluate_fn=None, dataset=None) -> Trainer:
     """A Trainer of FakeStereoModel on FakeStereoDataset(10), seeded with ``cfg.train.seed``."""
     seed_everything(cfg.train.seed)
     return Trainer(
@@ -103,5 +104,5 @@ def fake_trainer(cfg, out_dir, *, loss=None, callbacks=None, evaluate_fn=None, d
         train_dataset=dataset or FakeStereoDataset(10),
         out_dir=out_dir,
         evaluate_fn=evaluate_fn,
-        callbacks=callbacks,
+        hooks=hooks,
     )

@@ -22,7 +22,7 @@ from acfnet.engine.checkpoint import (
     step_checkpoint_name,
     verify_checkpoint,
 )
-from acfnet.engine.trainer import BEST_CHECKPOINT, METRICS_LOG
+from acfnet.engine.results import BEST_CHECKPOINT, METRICS_LOG
 from acfnet.errors import CheckpointError
 
 from .fakes import fake_cfg, fake_trainer

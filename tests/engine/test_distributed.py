@@ -13,17 +13,19 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from acfnet.engine.checkpoint import list_step_checkpoints, load_checkpoint
-from acfnet.engine.trainer import Trainer, seed_everything
+from acfnet.engine.hooks import HookBase
+from acfnet.engine.runtime import seed_everything
+from acfnet.engine.trainer import Trainer
 
 from .fakes import FakeExperiment, FakeLoss, FakeStereoDataset, FakeStereoModel
 
 
-class Recorder:
+class Recorder(HookBase):
     def __init__(self, folder: Path, rank: int) -> None:
-        self.path = folder / f"callbacks-rank{rank}.json"
+        self.path = folder / f"hooks-rank{rank}.json"
         self.steps: list[int] = []
 
-    def on_step(self, step, terms):
+    def after_step(self, trainer, step, terms):
         self.steps.append(step)
         self.path.write_text(json.dumps(self.steps))
 
@@ -47,7 +49,7 @@ def _worker(rank: int, world: int, folder: str) -> None:
             loss_fn=FakeLoss(),
             train_dataset=FakeStereoDataset(10),
             out_dir=Path(folder) / "run",
-            callbacks=[Recorder(Path(folder), rank)],
+            hooks=[Recorder(Path(folder), rank)],
         )
         result = trainer.run()
         # Parameters (not BatchNorm buffers: without SyncBatchNorm each rank's running statistics see its own
@@ -72,7 +74,7 @@ def test_ddp_on_cpu_keeps_ranks_in_sync_and_only_rank0_writes(tmp_path):
     assert [json.loads((tmp_path / f"steps-rank{r}.json").read_text()) for r in range(2)] == [4, 4]
     assert [s for s, _ in list_step_checkpoints(tmp_path / "run" / "checkpoints")] == [2, 4]
     assert load_checkpoint(tmp_path / "run" / "checkpoints" / "step-00000004.pt")["world_size"] == 2
-    assert (tmp_path / "callbacks-rank0.json").is_file() and not (tmp_path / "callbacks-rank1.json").exists()
+    assert (tmp_path / "hooks-rank0.json").is_file() and not (tmp_path / "hooks-rank1.json").exists()
 
 
 TINY_REAL = [
@@ -95,7 +97,7 @@ TINY_REAL = [
 
 def _real_worker(rank: int, world: int, folder: str) -> None:
     from acfnet.config import load_config
-    from acfnet.engine.trainer import train
+    from acfnet.engine import train
 
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{folder}/rendezvous", rank=rank, world_size=world)

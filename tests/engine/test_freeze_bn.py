@@ -7,7 +7,9 @@ import dataclasses
 import torch
 from torch import nn
 
-from acfnet.engine.trainer import Trainer, seed_everything
+from acfnet.engine.hooks import HookBase
+from acfnet.engine.runtime import seed_everything
+from acfnet.engine.trainer import Trainer
 
 from .fakes import FakeExperiment, FakeLoss, FakeStereoDataset, FakeStereoModel
 
@@ -19,15 +21,15 @@ def _cfg(**train):
     return dataclasses.replace(base, train=dataclasses.replace(base.train, **values))
 
 
-class ModeProbe:
-    """Callback recording, at every step, the ``training`` flag of each BatchNorm and of the other layers."""
+class ModeProbe(HookBase):
+    """A hook recording, at every step, the ``training`` flag of each BatchNorm and of the other layers."""
 
     def __init__(self, model: nn.Module) -> None:
         self.model = model
         self.bn_modes: dict[int, set[bool]] = {}
         self.other_modes: dict[int, set[bool]] = {}
 
-    def on_step(self, step, terms=None):
+    def after_step(self, trainer, step, terms):
         norms = [m for m in self.model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
         others = [m for m in self.model.modules() if not isinstance(m, nn.modules.batchnorm._BatchNorm)]
         self.bn_modes[step] = {m.training for m in norms}
@@ -48,7 +50,7 @@ def _run(tmp_path, freeze_bn: bool):
 
     trainer = Trainer(cfg, model=model, loss_fn=FakeLoss(), train_dataset=FakeStereoDataset(10),
                       out_dir=tmp_path / ("frozen" if freeze_bn else "plain"), evaluate_fn=evaluate_fn,
-                      callbacks=probe)
+                      hooks=[probe])
     trainer.run(resume=False)
     return model, start, probe, evaluated_in_eval_mode
 

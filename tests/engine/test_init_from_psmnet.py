@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from acfnet.engine.trainer import load_initial_weights
+from acfnet.engine.init_weights import load_initial_weights
 from acfnet.models.config import ModelConfig
 from acfnet.models.psmnet_import import convert_psmnet_checkpoint
 from acfnet.models.stereo import build_model

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from acfnet.engine.checkpoint import list_step_checkpoints, load_checkpoint
-from acfnet.engine.trainer import BEST_CHECKPOINT, CHECKPOINT_DIR, METRICS_LOG
+from acfnet.engine.results import BEST_CHECKPOINT, CHECKPOINT_DIR, METRICS_LOG
 
 from .fakes import fake_cfg, fake_trainer
 

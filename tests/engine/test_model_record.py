@@ -13,7 +13,8 @@ import torch
 
 from acfnet.config import load_config, to_dict
 from acfnet.engine.checkpoint import load_checkpoint, save_checkpoint
-from acfnet.engine.trainer import Trainer, load_initial_weights
+from acfnet.engine.init_weights import load_initial_weights
+from acfnet.engine.trainer import Trainer
 from acfnet.errors import ConfigError
 from acfnet.models.config import BACKBONES, UPSAMPLE_MODES, VARIANTS, ModelConfig
 from acfnet.models.psmnet_import import convert_psmnet_checkpoint

@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 
 from acfnet.config import load_config
-from acfnet.engine.trainer import build_eval_loader, seed_everything, train
+from acfnet.engine.build import build_eval_loader, train
+from acfnet.engine.runtime import seed_everything
 from acfnet.evaluation.run import evaluate_model
 from acfnet.models.stereo import build_model
 

@@ -1,4 +1,4 @@
-"""The training loop on a fake model / dataset: resume exactness, NaN guard, callbacks, checkpoints, best."""
+"""The training loop on a fake model / dataset: resume exactness, NaN guard, hooks, checkpoints, best."""
 
 from __future__ import annotations
 
@@ -8,14 +8,11 @@ import pytest
 import torch
 
 from acfnet.engine.checkpoint import list_step_checkpoints, load_checkpoint, sidecar_path
-from acfnet.engine.trainer import (
-    BEST_CHECKPOINT,
-    EpochSeededDataset,
-    NonFiniteLossError,
-    ResumableSampler,
-    Trainer,
-    seed_everything,
-)
+from acfnet.engine.data_order import EpochSeededDataset, ResumableSampler
+from acfnet.engine.hooks import HookBase
+from acfnet.engine.results import BEST_CHECKPOINT, NonFiniteLossError
+from acfnet.engine.runtime import seed_everything
+from acfnet.engine.trainer import Trainer
 
 from .fakes import FakeLoss, FakeStereoDataset, FakeStereoModel
 from .fakes import fake_cfg as _cfg
@@ -26,30 +23,30 @@ def _losses(history):
     return {int(h["step"]): h["total"] for h in history}
 
 
-class StopAt:
-    """A callback that asks the trainer to stop after ``step`` (like a Ray Tune scheduler)."""
+class StopAt(HookBase):
+    """A hook that asks the trainer to stop after ``step`` (like a Ray Tune scheduler)."""
 
     def __init__(self, step):
         self.step, self.now = step, 0
         self.checkpoints = []
 
-    def on_step(self, step, terms):
+    def after_step(self, trainer, step, terms):
         self.now = step
 
-    def on_checkpoint(self, step, path):
-        self.checkpoints.append((step, path))
+    def on_checkpoint(self, trainer, path):
+        self.checkpoints.append((trainer.step, path))
 
-    def should_stop(self):
+    def should_stop(self, trainer):
         return self.now >= self.step
 
 
-class CrashAt:
-    """A callback that raises at ``step`` (a crash / preemption between checkpoints)."""
+class CrashAt(HookBase):
+    """A hook that raises at ``step`` (a crash / preemption between checkpoints)."""
 
     def __init__(self, step):
         self.step = step
 
-    def on_step(self, step, terms):
+    def after_step(self, trainer, step, terms):
         if step == self.step:
             raise KeyboardInterrupt("simulated crash")
 
@@ -60,7 +57,7 @@ def test_stop_and_resume_gives_the_losses_of_one_run(tmp_path):
     assert reference.steps == 13 and len(reference.history) == 13
 
     stop = StopAt(7)
-    first = _trainer(cfg, tmp_path / "two", callbacks=[stop]).run()
+    first = _trainer(cfg, tmp_path / "two", hooks=[stop]).run()
     assert first.stopped_early and first.steps == 7
     assert stop.checkpoints[-1][0] == 7  # a checkpoint is written when stopping
     second = _trainer(cfg, tmp_path / "two").run(resume=True)
@@ -79,7 +76,7 @@ def test_resume_after_a_crash_redoes_steps_after_the_last_checkpoint(tmp_path):
     cfg = _cfg(max_steps=10, checkpoint_every=5)  # checkpoint at the end of epoch 0
     reference = _losses(_trainer(cfg, tmp_path / "one").run().history)
     with pytest.raises(KeyboardInterrupt):
-        _trainer(cfg, tmp_path / "two", callbacks=[CrashAt(8)]).run()
+        _trainer(cfg, tmp_path / "two", hooks=[CrashAt(8)]).run()
     resumed = _trainer(cfg, tmp_path / "two").run()
     assert resumed.resumed_from.name == "step-00000005.pt"
     assert _losses(resumed.history) == {k: v for k, v in reference.items() if k > 5}
@@ -131,7 +128,7 @@ def test_keep_last_and_sidecars(tmp_path):
     assert all(sidecar_path(p).is_file() for _, p in files)
 
 
-def test_eval_callbacks_and_best_checkpoint(tmp_path):
+def test_eval_hooks_and_best_checkpoint(tmp_path):
     values = iter([3.0, 1.0, 2.0, 5.0])
     seen = []
 
@@ -139,11 +136,11 @@ def test_eval_callbacks_and_best_checkpoint(tmp_path):
         assert not model.training
         return {"epe": next(values), "per_sample": {"a": {"epe": 1.0}}}
 
-    class Recorder:
-        def on_eval(self, step, metrics):
-            seen.append((step, metrics["epe"]))
+    class Recorder(HookBase):
+        def after_eval(self, trainer, metrics):
+            seen.append((trainer.step, metrics["epe"]))
 
-    result = _trainer(_cfg(max_steps=9, eval_every=3), tmp_path, evaluate_fn=evaluate_fn, callbacks=Recorder()).run()
+    result = _trainer(_cfg(max_steps=9, eval_every=3), tmp_path, evaluate_fn=evaluate_fn, hooks=[Recorder()]).run()
     assert seen == [(3, 3.0), (6, 1.0), (9, 2.0)]  # periodic at 3, 6, final at 9
     assert result.best_metric == 1.0 and result.final_metrics == {"epe": 2.0}
     best = load_checkpoint(tmp_path / "checkpoints" / BEST_CHECKPOINT)
@@ -219,7 +216,7 @@ def test_resume_is_exact_with_dataloader_workers(tmp_path):
     """Augmentation is seeded per (seed, epoch, index), so worker processes and the resume point do not matter."""
     cfg = _cfg(max_steps=8, checkpoint_every=3)
 
-    def trainer(out, callbacks=None):
+    def trainer(out, hooks=()):
         seed_everything(0)
         return Trainer(
             cfg,
@@ -227,11 +224,11 @@ def test_resume_is_exact_with_dataloader_workers(tmp_path):
             loss_fn=FakeLoss(),
             train_dataset=FakeStereoDataset(10),
             out_dir=out,
-            callbacks=callbacks,
+            hooks=hooks,
             num_workers=2,
         )
 
     reference = _losses(_trainer(cfg, tmp_path / "no-workers").run().history)  # 0 workers
-    first = trainer(tmp_path / "workers", callbacks=[StopAt(3)]).run()
+    first = trainer(tmp_path / "workers", hooks=[StopAt(3)]).run()
     second = trainer(tmp_path / "workers").run()
     assert {**_losses(first.history), **_losses(second.history)} == reference

@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 
 from acfnet.config import TrackingConfig, TrainConfig
-from acfnet.engine.trainer import Trainer, seed_everything
+from acfnet.engine.hooks import TrackingHook
+from acfnet.engine.runtime import seed_everything
+from acfnet.engine.trainer import Trainer
 from acfnet.tracking import Tracker
 
 from .fakes import FakeExperiment, FakeLoss, FakeStereoDataset, FakeStereoModel
@@ -29,21 +31,21 @@ def _fake_trainer(tmp_path, tracking):
     )
     seed_everything(0)
     tracker = Tracker(tracking, out_dir=tmp_path, run_name="fake", flush_timeout_s=20)
-    return Trainer(
+    return tracker, Trainer(
         cfg,
         model=FakeStereoModel(),
         loss_fn=FakeLoss(),
         train_dataset=FakeStereoDataset(8),
         out_dir=tmp_path,
         evaluate_fn=lambda model, step, out, final: {"epe": 1.0 / step},
-        tracker=tracker,
+        hooks=[TrackingHook(tracker)],
     )
 
 
 def test_training_run_is_recorded(tmp_path, store):
-    trainer = _fake_trainer(tmp_path, TrackingConfig(tracking_uri=store, experiment="train"))
+    tracker, trainer = _fake_trainer(tmp_path, TrackingConfig(tracking_uri=store, experiment="train"))
     result = trainer.run()
-    run = _client(store).get_run(trainer.tracker.run_id)
+    run = _client(store).get_run(tracker.run_id)
     assert run.info.status == "FINISHED"
     assert run.data.params["train.max_steps"] == "4" and run.data.params["name"] == "fake"
     assert run.data.metrics["val/epe"] == 0.25
@@ -55,7 +57,7 @@ def test_training_run_is_recorded(tmp_path, store):
 
 
 def test_broken_tracking_uri_warns_and_training_goes_on(tmp_path):
-    trainer = _fake_trainer(tmp_path, TrackingConfig(tracking_uri="http://127.0.0.1:9"))
+    tracker, trainer = _fake_trainer(tmp_path, TrackingConfig(tracking_uri="http://127.0.0.1:9"))
     with pytest.warns(RuntimeWarning, match="MLflow tracking disabled"):
         result = trainer.run()
-    assert result.steps == 4 and result.last_checkpoint.is_file() and trainer.tracker.failed
+    assert result.steps == 4 and result.last_checkpoint.is_file() and tracker.failed

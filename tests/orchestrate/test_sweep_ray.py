@@ -222,7 +222,7 @@ def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session
     a sharding, averaging or BatchNorm error (differences of the order of the step) cannot pass.
     """
     from acfnet.config import TrainConfig, load_config
-    from acfnet.engine.trainer import train
+    from acfnet.engine import train
 
     if "freeze_bn" not in {f.name for f in __import__("dataclasses").fields(TrainConfig)}:
         pytest.skip("acfnet's TrainConfig has no freeze_bn switch yet (BN in eval mode during training)")
@@ -244,7 +244,7 @@ def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
 
-    from acfnet.engine.trainer import seed_everything
+    from acfnet.engine.runtime import seed_everything
     from acfnet.models.stereo import build_model
 
     seed_everything(single.train.seed)  # the initial weights, as train() builds them

@@ -1,0 +1,111 @@
+"""The process a training runs in: threads, determinism, device, precision check and the DDP wrap.
+
+**Distributed.** When ``torch.distributed`` is initialised (the orchestrator's Ray Train / DDP workers),
+:func:`wrap_for_distributed` wraps the model in ``DistributedDataParallel`` (BatchNorm → SyncBatchNorm on CUDA
+unless ``train.freeze_bn`` keeps BatchNorm in eval mode; gloo works on CPU). ``train.batch_size`` is per
+process: the global batch is ``batch_size × world_size`` (the paper: batch 3 = 1 per GPU × 3 GPUs).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from acfnet.config import TrainConfig
+from acfnet.errors import ConfigError
+from acfnet.precision import check_precision
+
+
+@dataclass
+class Runtime:
+    """Device and process-group facts of this process."""
+
+    device: torch.device
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        """Wait for every rank (a no-op in a single process)."""
+        if self.distributed:
+            torch.distributed.barrier()
+
+    def any_rank(self, flag: bool) -> bool:
+        """True on every rank if ``flag`` is True on any rank (one all-reduce MAX; ``flag`` itself when alone)."""
+        if not self.distributed:
+            return flag
+        device = self.device if self.device.type == "cuda" else torch.device("cpu")
+        tensor = torch.tensor([1.0 if flag else 0.0], device=device)
+        torch.distributed.all_reduce(tensor, op=torch.distributed.ReduceOp.MAX)
+        return bool(tensor.item() > 0)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch (CPU and every CUDA device)."""
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002
+    torch.manual_seed(seed)
+
+
+def setup_runtime(train_cfg: TrainConfig) -> Runtime:
+    """Threads, determinism, device and distributed facts; raises ConfigError for an unusable device."""
+    if train_cfg.num_threads is not None:
+        torch.set_num_threads(train_cfg.num_threads)
+    rank, world, local_rank = 0, 1, 0
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
+        local_rank = int(os.environ.get("LOCAL_RANK", rank % max(1, torch.cuda.device_count() or 1)))
+    name = train_cfg.device
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError("train.device", f"{train_cfg.device!r} requested but CUDA is not available; use cpu")
+        if name == "cuda":
+            name = f"cuda:{local_rank if world > 1 else torch.cuda.current_device()}"
+        device = torch.device(name)
+        torch.cuda.set_device(device)
+    else:
+        device = torch.device("cpu")
+    check_precision(train_cfg.precision, device.type)
+    if train_cfg.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.deterministic = True
+        torch.backends.cudnn.benchmark = False
+    return Runtime(device=device, rank=rank, world_size=world, local_rank=local_rank)
+
+
+def wrap_for_distributed(
+    raw_model: nn.Module, model: nn.Module, runtime: Runtime, *, freeze_bn: bool, compiled: bool
+) -> tuple[nn.Module, nn.Module]:
+    """``(raw_model, module the loop calls)``: ``model`` unchanged in a single process; under torch.distributed
+    DDP around ``raw_model`` (BatchNorm → SyncBatchNorm first on CUDA unless ``freeze_bn``: frozen BN has no
+    batch statistics to sync), compiled after wrapping as PyTorch recommends when ``model`` was compiled."""
+    if not runtime.distributed:
+        return raw_model, model
+    from torch.nn.parallel import DistributedDataParallel
+
+    device = runtime.device
+    if device.type == "cuda" and not freeze_bn:
+        raw_model = nn.SyncBatchNorm.convert_sync_batchnorm(raw_model)
+        wrapped = DistributedDataParallel(raw_model, device_ids=[device.index], output_device=device.index)
+    else:
+        wrapped = DistributedDataParallel(raw_model)
+    return raw_model, (torch.compile(wrapped) if compiled else wrapped)
+
+
+__all__ = ["Runtime", "seed_everything", "setup_runtime", "wrap_for_distributed"]
