@@ -1,0 +1,45 @@
+"""The trial's Tune reporting hook, without Ray running: an evaluation travels with the checkpoint of its step,
+is reported once, and lands in ``orchestrate_evals.jsonl``; a stop request reaches the trainer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from orchestrate.trial import read_evals
+from orchestrate.tune_glue import TuneReportHook
+
+
+def _hook(tmp_path: Path) -> tuple[TuneReportHook, list[tuple[dict, str | None]]]:
+    reports: list[tuple[dict, str | None]] = []
+    payload = {"out_dir": str(tmp_path), "metric": "val/epe", "trial_id": "t0", "sweep_file": "sweep.yaml"}
+    return TuneReportHook(payload, lambda metrics, ckpt: reports.append((metrics, ckpt))), reports
+
+
+def test_an_evaluation_is_reported_with_the_checkpoint_of_its_step(tmp_path):
+    hook, reports = _hook(tmp_path)
+    trainer = SimpleNamespace(step=2)
+    hook.after_eval(trainer, {"epe": 1.5, "d1": 0.2})  # type: ignore[arg-type]
+    assert reports == []  # held: a checkpoint of step 2 may follow
+    hook.on_checkpoint(trainer, tmp_path / "step-00000002.pt")  # type: ignore[arg-type]
+    assert reports == [({"val/epe": 1.5, "val/d1": 0.2, "step": 2.0}, str(tmp_path / "step-00000002.pt"))]
+
+    trainer.step = 4
+    hook.after_eval(trainer, {"epe": 1.0})  # type: ignore[arg-type]
+    hook.after_step(trainer, 5, {"total": 0.1})  # type: ignore[arg-type]
+    assert reports[-1] == ({"val/epe": 1.0, "step": 4.0}, None)  # no checkpoint at step 4
+    hook.flush()
+    assert len(reports) == 2  # reported once
+    assert [e["step"] for e in read_evals(tmp_path)] == [2, 4] and hook.last_metrics == {"val/epe": 1.0}
+
+
+def test_a_missing_sweep_metric_names_the_sweep_file_and_stop_requests_reach_the_trainer(tmp_path):
+    hook, _ = _hook(tmp_path)
+    trainer = SimpleNamespace(step=1)
+    with pytest.raises(KeyError, match=r"'val/epe'.*sweep\.yaml"):
+        hook.after_eval(trainer, {"d1": 0.3})  # type: ignore[arg-type]
+    assert hook.should_stop(trainer) is False  # type: ignore[arg-type]
+    hook.stop_requested = True
+    assert hook.should_stop(trainer) is True  # type: ignore[arg-type]
