@@ -508,15 +508,15 @@ class Trainer:
     def run(self, resume: bool = True) -> TrainResult:
         """Train until ``total_steps`` (or a hook's ``should_stop``); resume from the latest valid checkpoint
         of ``out_dir`` when ``resume``. Hooks see ``before_train``, then ``after_train`` with the result, or
-        ``on_failure`` with the error, which then propagates."""
+        ``on_failure`` with the error (also one raised by a hook's ``before_train``), which then propagates."""
         self._prepare_out_dir(resume)
         if resume:
             self._resume()
-        for hook in self.hooks:
-            hook.before_train(self)
         try:
+            for hook in self.hooks:
+                hook.before_train(self)
             result = self._loop()
-        except BaseException as error:
+        except BaseException as error:  # every hook hears of it (a started MLflow run is closed as FAILED)
             for hook in self.hooks:
                 hook.on_failure(self, error)
             raise

@@ -167,3 +167,14 @@ def test_progress_bar_counts_steps_and_closes(tmp_path, capsys):
     trainer.run()
     assert bar.bar is None and bar.speed is not None and bar.speed > 0
     assert "3/3" in capsys.readouterr().err
+
+
+def test_a_failing_before_train_still_closes_the_started_tracking_run(tmp_path):
+    class Broken(HookBase):
+        def before_train(self, trainer):
+            raise OSError("disk full")
+
+    tracker = FakeTracker()
+    with pytest.raises(OSError, match="disk full"):
+        fake_trainer(fake_cfg(max_steps=2), tmp_path, hooks=[TrackingHook(tracker), Broken()]).run()  # type: ignore[arg-type]
+    assert tracker.calls == [("start", "2", "1"), ("close", "FAILED")]
