@@ -134,6 +134,3 @@ def _prepare(model: nn.Module, cfg: ExperimentConfig, runtime: Runtime) -> nn.Mo
     if cfg.train.deterministic:
         torch.backends.cudnn.benchmark = False
     return prepared
-
-
-__all__ = ["build_eval_loader", "default_benchmark", "make_evaluator", "train"]

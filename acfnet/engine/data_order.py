@@ -106,6 +106,3 @@ def _seed_worker(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002
-
-
-__all__ = ["EpochSeededDataset", "ResumableSampler"]

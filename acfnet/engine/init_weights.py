@@ -86,6 +86,3 @@ def load_initial_weights(model: nn.Module, path: str, *, strict: bool = True) ->
         ", ".join(kept[:6]),
         " …" if len(kept) > 6 else "",
     )
-
-
-__all__ = ["load_initial_weights"]

@@ -106,6 +106,3 @@ def wrap_for_distributed(
     else:
         wrapped = DistributedDataParallel(raw_model)
     return raw_model, (torch.compile(wrapped) if compiled else wrapped)
-
-
-__all__ = ["Runtime", "seed_everything", "setup_runtime", "wrap_for_distributed"]

@@ -55,6 +55,3 @@ class HookBase:
 
     def on_failure(self, trainer: Trainer, error: BaseException) -> None:
         """Training raised ``error`` (a NonFiniteLossError, a KeyboardInterrupt, …); it propagates afterwards."""
-
-
-__all__ = ["HookBase"]

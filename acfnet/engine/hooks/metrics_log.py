@@ -58,6 +58,3 @@ class MetricsLog(HookBase):
     def _append(trainer: Trainer, record: Mapping[str, Any]) -> None:
         with (trainer.out_dir / METRICS_LOG).open("a", encoding="utf-8") as handle:
             handle.write(json.dumps(record) + "\n")
-
-
-__all__ = ["MetricsLog", "is_logged_step"]

@@ -46,6 +46,3 @@ class ProgressBar(HookBase):
         if self.bar is not None:
             self.bar.close()
             self.bar = None
-
-
-__all__ = ["ProgressBar"]

@@ -54,6 +54,3 @@ class TrackingHook(HookBase):
         if isinstance(error, NonFiniteLossError):
             self.tracker.set_tags({"acfnet.failure": error.report[:5000]})
         self.tracker.close("KILLED" if isinstance(error, KeyboardInterrupt) else "FAILED")
-
-
-__all__ = ["TrackingHook"]
