@@ -48,6 +48,23 @@ def _records(out_dir: Path, kind: str) -> list[dict]:
     return [r for r in map(json.loads, lines) if r["kind"] == kind]
 
 
+def _last_logged_step(out_dir: Path) -> int:
+    """The newest training step in the (possibly half-written) log; 0 before the first."""
+    try:
+        lines = (out_dir / METRICS_LOG).read_text().splitlines()
+    except OSError:
+        return 0
+    steps = [0]
+    for line in lines:
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue  # the line being written
+        if record.get("kind") == "train":
+            steps.append(int(record["step"]))
+    return max(steps)
+
+
 def _every_checkpoint_loads(folder: Path) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # "integrity unverified" would be an error too
@@ -85,18 +102,21 @@ def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_p
     for _ in range(KILLS):
         done_steps = max([step for step, _ in list_step_checkpoints(folder)], default=0)
         child = _start(out)
-        try:  # a moment within the work left (the resume point is the newest step checkpoint)
-            time.sleep(rng.uniform(0.0, 0.9 * duration * (STEPS - done_steps) / STEPS))
-            if child.poll() is not None:
-                break  # it finished before the kill
-            child.kill()
-            kills += 1
+        try:  # a moment within the work left: once a random step is logged, a random share of a step later
+            target = rng.randint(done_steps + 1, STEPS - 1)
+            deadline = time.perf_counter() + 300
+            while _last_logged_step(out) < target and child.poll() is None and time.perf_counter() < deadline:
+                time.sleep(0.005)
+            time.sleep(rng.uniform(0.0, duration / STEPS))
+            if child.poll() is None:
+                child.kill()
+                kills += 1
         finally:
             child.kill()
             child.communicate()
         temps_seen += len(list(folder.glob(".*.tmp")))
         _every_checkpoint_loads(folder)  # best.pt and every step file, whatever the moment of the kill
-    assert kills >= 1
+    assert kills == KILLS, f"only {kills} of {KILLS} kills landed before the run ended"
 
     _finish(_start(out))
     resumed = {r["step"]: r["total"] for r in _records(out, "train")}
