@@ -9,6 +9,7 @@ killed outright (SIGKILL, power loss) leaves one, named ``.<target name>.<8 rand
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
@@ -62,6 +63,13 @@ def atomic_write_json(path: str | os.PathLike[str], data: Any, **dumps_kwargs: A
     """Write ``json.dumps(data, **dumps_kwargs)`` (default ``indent=2``) to ``path`` atomically."""
     dumps_kwargs.setdefault("indent", 2)
     return atomic_write_text(path, json.dumps(data, **dumps_kwargs) + "\n")
+
+
+def atomic_write_figure(path: str | os.PathLike[str], figure: Any, fmt: str = "png") -> Path:
+    """Render a matplotlib ``figure`` (``figure.savefig``) as ``fmt`` and write it to ``path`` atomically."""
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format=fmt)
+    return atomic_write_bytes(path, buffer.getvalue())
 
 
 def remove_durably(path: str | os.PathLike[str]) -> bool:

@@ -19,14 +19,13 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import statistics
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from acfnet.atomic import atomic_write_figure, atomic_write_text
 from orchestrate.spec import SweepSpec
 
 
@@ -65,16 +64,6 @@ class GroupRow:
         if len(self.values) >= 2:
             return statistics.stdev(self.values)
         return 0.0 if self.values else math.nan
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8", newline="") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 def _sort_key(mode: str):
@@ -180,8 +169,8 @@ def write_summary(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | Non
     """Write summary.md and summary.csv; returns their paths."""
     folder = out_dir or spec.report_dir
     md, csv_path = folder / "summary.md", folder / "summary.csv"
-    _atomic_write(md, summary_markdown(spec, rows))
-    _atomic_write(csv_path, summary_csv(spec, rows))
+    atomic_write_text(md, summary_markdown(spec, rows))
+    atomic_write_text(csv_path, summary_csv(spec, rows))
     return [md, csv_path]
 
 
@@ -232,7 +221,7 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
         fig.tight_layout()
         safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in axis.label)
         path = folder / f"metric_vs_{safe}.png"
-        _save_figure(fig, path)
+        atomic_write_figure(path, fig)
         plt.close(fig)
         paths.append(path)
     return paths
@@ -260,20 +249,9 @@ def plot_learning_curves(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Pat
         ax.legend(fontsize=7)
     fig.tight_layout()
     path = folder / "learning_curves.png"
-    _save_figure(fig, path)
+    atomic_write_figure(path, fig)
     plt.close(fig)
     return path
-
-
-def _save_figure(fig: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_report(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, Any]:

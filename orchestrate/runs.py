@@ -135,15 +135,6 @@ class SweepRuns:
         self._save_ids()
         return run_id
 
-    def log_params_once(self, run_id: str, params: Mapping[str, str]) -> None:
-        """Log params not yet on the run (the trainer may have logged them; identical values are skipped)."""
-        from mlflow.entities import Param
-
-        have = self.client.get_run(run_id).data.params
-        todo = [Param(k, str(v)[:6000]) for k, v in params.items() if k not in have]
-        for start in range(0, len(todo), 100):
-            self.client.log_batch(run_id, params=todo[start:start + 100])
-
     def set_status(self, run_id: str, status: str, *, error: str | None = None) -> None:
         """Terminal (FINISHED / FAILED / KILLED) or SCHEDULED; an error text goes into a tag."""
         if error:
@@ -162,20 +153,3 @@ class SweepRuns:
         for path in paths:
             if path.is_file():
                 self.client.log_artifact(run_id, str(path), artifact_path=artifact_path)
-
-    def run_info(self, run_id: str) -> dict[str, Any]:
-        """status, metrics (latest values), params and tags of a run, as plain dicts."""
-        run = self.client.get_run(run_id)
-        return {"status": run.info.status, "metrics": dict(run.data.metrics), "params": dict(run.data.params),
-                "tags": dict(run.data.tags)}
-
-    def metric_history(self, run_id: str, key: str) -> list[tuple[int, float]]:
-        return [(m.step, m.value) for m in self.client.get_metric_history(run_id, key)]
-
-    def children(self) -> list[Any]:
-        """Every child run of the parent in the store (for checks: no duplicates)."""
-        parent_id = self.ids.get("parent")
-        if not parent_id:
-            return []
-        return self.client.search_runs([self.experiment_id], filter_string=f"tags.`{TAG_PARENT}` = '{parent_id}'",
-                                       max_results=10_000)

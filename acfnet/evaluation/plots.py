@@ -17,7 +17,6 @@ atomically (temporary file in the same folder, then ``os.replace``) and returns 
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -25,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from acfnet.atomic import atomic_write_figure
 from acfnet.evaluation.colormaps import disp_error_image, disp_to_color, sigma_to_gray
 from acfnet.evaluation.sparsification import SparsificationResult
 from acfnet.reference.disparity import softmax
@@ -88,17 +88,7 @@ def _new_figure(width: float, height: float) -> Figure:
 
 
 def _save_figure(figure: Figure, path: str | os.PathLike[str]) -> Path:
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=".png", dir=target.parent)
-    os.close(handle)
-    try:
-        figure.savefig(temporary, format="png")
-        os.replace(temporary, target)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return target
+    return atomic_write_figure(path, figure)
 
 
 def choose_pixels(

@@ -25,9 +25,9 @@ Command line: ``python -m acfnet.models.psmnet_import IN.tar OUT.pt [--max-disp 
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import pickle
-import tempfile
 import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -37,6 +37,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from acfnet.atomic import atomic_write_bytes
 from acfnet.errors import CheckpointError
 from acfnet.models.config import ModelConfig
 from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
@@ -173,18 +174,9 @@ def _load_file(path: Path) -> Any:
 
 
 def _atomic_torch_save(payload: Mapping[str, Any], dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
-    try:
-        with os.fdopen(handle, "wb") as out:
-            torch.save(dict(payload), out)
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(tmp, dst)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    buffer = io.BytesIO()
+    torch.save(dict(payload), buffer)
+    atomic_write_bytes(dst, buffer.getvalue())
 
 
 def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, max_disp: int = 192
