@@ -10,6 +10,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -72,13 +73,29 @@ def max_rss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def run_case_subprocess(module: str, case: dict[str, Any], timeout: float = 3600) -> dict[str, Any]:
-    """Run ``python -m module --case JSON`` in a fresh process (so peak memory is the case's own)."""
-    cmd = [sys.executable, "-m", module, "--case", json.dumps(case)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
-    if proc.returncode != 0:
-        return {**case, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed"}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+def run_case_subprocess(target: str, case: dict[str, Any], timeout: float | None = None) -> dict[str, Any]:
+    """Run ``function(case)`` of ``target`` = ``"package.module:function"`` in a fresh Python process and return
+    its result (a JSON-serialisable dict), so that the case's peak memory and lazy initialisation are its own.
+
+    The result travels through a temporary JSON file (output the case prints cannot corrupt it). A case that
+    fails or runs past ``timeout`` seconds gives ``{**case, "error": ..., "stderr_tail": [...]}``.
+    """
+    module, function = target.split(":")
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "result.json"
+        code = (f"import json; from {module} import {function}; "
+                f"case = json.loads({json.dumps(json.dumps(case))}); "
+                f"open({str(out)!r}, 'w').write(json.dumps({function}(case)))")
+        try:
+            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
+                                  check=False)
+        except subprocess.TimeoutExpired:
+            return {**case, "error": f"timed out after {timeout} s", "stderr_tail": []}
+        if done.returncode != 0 or not out.is_file():
+            lines = done.stderr.strip().splitlines() or ["(no output)"]
+            return {**case, "error": f"subprocess failed (rc {done.returncode}): {lines[-1]}",
+                    "stderr_tail": lines[-12:]}
+        return json.loads(out.read_text())
 
 
 def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str]]) -> str:

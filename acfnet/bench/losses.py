@@ -13,7 +13,6 @@ included. Prints a Markdown table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 import torch
@@ -84,7 +83,6 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m acfnet.bench losses", description=__doc__.splitlines()[0])
-    parser.add_argument("--case", help=argparse.SUPPRESS)
     parser.add_argument("--devices", nargs="*", default=None, help="default: cpu, and cuda when available")
     parser.add_argument("--batches", nargs="*", type=int, default=[1, 3])
     parser.add_argument("--max-disp", type=int, default=192)
@@ -97,9 +95,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--losses", nargs="*", choices=LOSSES, default=list(LOSSES),
                         help="focal: Eq. 6 fused vs composed; output: fused_output_loss vs composed output_loss")
     args = parser.parse_args(argv)
-    if args.case:
-        print(json.dumps(run_case(json.loads(args.case))))
-        return {}
     devices = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     d, (h, w) = args.max_disp, args.size
     if args.quick:
@@ -110,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             for impl in ("composed", "fused"):
                 case = {"loss": loss, "impl": impl, "device": device, "batch": b, "max_disp": d, "height": h,
                         "width": w, "alpha": args.alpha, "repeat": args.repeat, "threads": args.threads}
-                rows.append(run_case_subprocess("acfnet.bench.losses", case))
+                rows.append(run_case_subprocess("acfnet.bench.losses:run_case", case))
             composed, fused = rows[-2], rows[-1]
             if "error" not in composed and "error" not in fused:
                 fused["speedup_vs_composed"] = composed["median_s"] / fused["median_s"]

@@ -33,16 +33,16 @@ from one run, on one device.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from acfnet.atomic import atomic_write_json
+from acfnet.bench.common import run_case_subprocess
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 PRECISIONS = ("fp32", "bf16")
@@ -209,21 +209,6 @@ def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
     return result
 
 
-def _in_subprocess(function: str, spec: dict[str, Any], timeout: float | None) -> dict[str, Any]:
-    with tempfile.TemporaryDirectory() as folder:
-        out = Path(folder) / "result.json"
-        code = (f"import json; from acfnet.bench.model import {function}; "
-                f"spec = json.loads({json.dumps(json.dumps(spec))}); "
-                f"open({str(out)!r}, 'w').write(json.dumps({function}(spec)))")
-        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
-                              check=False)
-        if done.returncode != 0 or not out.is_file():
-            lines = done.stderr.strip().splitlines() or ["(no output)"]
-            return {"error": f"subprocess failed (rc {done.returncode}): {lines[-1]}", "stderr_tail": lines[-12:],
-                    **spec}
-        return json.loads(out.read_text())
-
-
 # ------------------------------------------------------------------------------------------------ driver
 def _parse_size(text: str) -> tuple[int, int]:
     try:
@@ -371,7 +356,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
                     "size": list(sizes["infer" if mode == "infer" else "train"]), "model": model_values,
                     "repeat": repeat, "warmup": warmup, "threads": args.threads,
                     "flops": not args.no_flops and round_index == 0, "train_path": args.train_path}
-            result = _in_subprocess("run_case", spec, args.timeout)
+            result = run_case_subprocess("acfnet.bench.model:run_case", spec, args.timeout)
             rounds.setdefault((variant, precision, mode), []).append(result)
             status = result.get("error") or f"{result['median_s']:.4f} s, {result['peak_mib']:.1f} MiB"
             print(f"  [{round_index + 1}/{args.rounds}] {variant}:{precision}:{mode}: {status}", file=sys.stderr,
@@ -380,7 +365,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     cv_spec = {"device": args.device, "size": list(sizes["infer"]),
                "channels": model_values.get("feature_channels", 32), "max_disp": model_values.get("max_disp", 192),
                "repeat": repeat, "warmup": warmup, "threads": args.threads}
-    cost_volume = _in_subprocess("run_cost_volume", cv_spec, args.timeout)
+    cost_volume = run_case_subprocess("acfnet.bench.model:run_cost_volume", cv_spec, args.timeout)
     ratios = summarise(results)
     print(_format_table(results, ratios, cost_volume))
     if args.json is not None:
@@ -388,10 +373,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
                    "rounds": args.rounds, "sizes": sizes, "repeat": repeat, "warmup": warmup,
                    "cases": results, "ratios": ratios, "cost_volume": cost_volume,
                    "host": {"cpu_count": os.cpu_count(), "python": sys.version.split()[0]}}
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(payload, indent=2))
-        os.replace(tmp, args.json)
+        atomic_write_json(args.json, payload)
     return 1 if any("error" in r for r in results) else 0
 
 

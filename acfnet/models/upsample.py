@@ -13,9 +13,9 @@ interpolation. Both live here behind one call signature so that the model compos
 
 Why not ``nn.ConvTranspose3d``: on CPU PyTorch runs this 1-channel fp32 3D transposed convolution through
 ``slow_conv_transpose3d``, a GEMM into a column buffer of 8³ = 512 values per input voxel (8× the *output*)
-followed by col2vol; measured peak ≈ 17× the output (≈ 6 GB, seconds, at 192×384×1248).
-:class:`FastDeconvUpsample` computes the same function as banded matrix products (below); see
-``docs/performance.md`` for measured figures (``python -m acfnet.models.upsample --bench``).
+followed by col2vol, whose peak memory is many times the output (figures in ``docs/performance.md``).
+:class:`FastDeconvUpsample` computes the same function as banded matrix products (below); its benchmark is
+``python -m acfnet.bench upsample``.
 
 The decomposition (per axis; the 3D kernel combines three axes). With stride ``s = 4``, kernel ``k = 2s = 8``,
 padding ``p = s/2 = 2`` and input length ``n``, the transposed convolution is
@@ -47,7 +47,6 @@ fp32 GEMM is not the bottleneck (the copies are).
 
 from __future__ import annotations
 
-import argparse
 import math
 from collections.abc import Iterator, Sequence
 from typing import NamedTuple
@@ -61,7 +60,6 @@ __all__ = [
     "FastDeconvUpsample",
     "TrilinearUpsample",
     "UpsampledBand",
-    "benchmark_upsample",
     "iter_bands",
 ]
 
@@ -604,101 +602,3 @@ class TrilinearUpsample(CostUpsampler):
         band = F.interpolate(along_h, size=(depth, stop - start, width), mode="trilinear",
                              align_corners=self.align_corners)
         return band.to(x.dtype)
-
-
-# --------------------------------------------------------------------------------------------------------
-# Micro-benchmark: python -m acfnet.models.upsample --bench
-# --------------------------------------------------------------------------------------------------------
-
-
-def _bench_one(impl: str, shape: Sequence[int], precision: str, backward: bool, repeat: int) -> dict:
-    """Time one configuration in this process; returns seconds (best and median) and peak RSS growth."""
-    import resource
-    import statistics
-    import time
-
-    torch.manual_seed(0)
-    module: nn.Module = (nn.ConvTranspose3d(1, 1, 8, stride=4, padding=2, bias=False) if impl == "ConvTranspose3d"
-                         else FastDeconvUpsample())
-    x = torch.randn(*shape, requires_grad=backward)
-    baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    times = []
-    for _ in range(repeat + 1):  # first run is warm-up
-        t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"), \
-                torch.set_grad_enabled(backward):
-            out = module(x)
-        if backward:
-            out.float().sum().backward()
-        times.append(time.perf_counter() - t0)
-        del out
-    peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - baseline) / 1024  # ru_maxrss: KiB (Linux)
-    return {"best_s": min(times[1:]), "median_s": statistics.median(times[1:]), "peak_rss_growth_mib": peak_mib}
-
-
-def benchmark_upsample(shape: Sequence[int] = (1, 1, 48, 64, 128), repeat: int = 3, backward: bool = False,
-                       precisions: Sequence[str] = ("fp32", "bf16"), threads: int | None = None) -> list[dict]:
-    """Time ``FastDeconvUpsample`` against ``nn.ConvTranspose3d`` on an input of ``shape`` ``[B, 1, d, h, w]``.
-
-    Each (implementation, precision) runs in its own subprocess so that the peak-RSS figure (growth of
-    ``ru_maxrss`` over the process baseline, i.e. the run's peak extra memory) is its own. ``backward``: time
-    forward + backward (of ``out.sum()``) instead of forward under ``no_grad``. Prints a table with the
-    ratios ConvTranspose3d / Fast and returns the rows. Timings on a shared CPU are indicative; the ratios
-    from one run are what count.
-    """
-    import json
-    import subprocess
-    import sys
-
-    rows = []
-    for precision in precisions:
-        pair = {}
-        for impl in ("FastDeconvUpsample", "ConvTranspose3d"):
-            code = (
-                "import json, torch\n"
-                + (f"torch.set_num_threads({int(threads)})\n" if threads else "")
-                + "from acfnet.models.upsample import _bench_one\n"
-                + f"print(json.dumps(_bench_one({impl!r}, {list(shape)!r}, {precision!r}, {backward!r}, "
-                f"{int(repeat)!r})))\n"
-            )
-            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-            if done.returncode != 0:
-                raise RuntimeError(f"benchmark subprocess for {impl} ({precision}) failed:\n{done.stderr}")
-            pair[impl] = json.loads(done.stdout.strip().splitlines()[-1])
-        fast, ref = pair["FastDeconvUpsample"], pair["ConvTranspose3d"]
-        row = {"shape": list(shape), "precision": precision, "mode": "fwd+bwd" if backward else "fwd",
-               "fast": fast, "ConvTranspose3d": ref,
-               "time_ratio": ref["best_s"] / fast["best_s"],
-               "memory_ratio": ref["peak_rss_growth_mib"] / max(fast["peak_rss_growth_mib"], 1e-9)}
-        rows.append(row)
-        print(f"{row['mode']:8s} {precision:5s} in={list(shape)}  fast {fast['best_s']:.3f}s "
-              f"{fast['peak_rss_growth_mib']:.0f} MiB | ConvTranspose3d {ref['best_s']:.3f}s "
-              f"{ref['peak_rss_growth_mib']:.0f} MiB | ×{row['time_ratio']:.1f} time, "
-              f"×{row['memory_ratio']:.1f} memory", flush=True)
-    return rows
-
-
-def _main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m acfnet.models.upsample",
-                                     description="Micro-benchmark FastDeconvUpsample vs nn.ConvTranspose3d.")
-    parser.add_argument("--bench", action="store_true", help="run the benchmark")
-    parser.add_argument("--shape", type=int, nargs=5, default=None, metavar=("B", "C", "d", "h", "w"),
-                        help="one input shape [B, 1, d, h, w]; default: the two documented cases")
-    parser.add_argument("--backward", action="store_true", help="with --shape: time forward + backward")
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads in each run")
-    args = parser.parse_args(argv)
-    if not args.bench:
-        parser.print_help()
-        return
-    if args.shape is not None:
-        benchmark_upsample(args.shape, args.repeat, args.backward, threads=args.threads)
-        return
-    print("inference, full 192x384x1248 output (forward, no_grad):")
-    benchmark_upsample((1, 1, 48, 96, 312), args.repeat, backward=False, threads=args.threads)
-    print("training crop 192x256x512 output (forward + backward):")
-    benchmark_upsample((1, 1, 48, 64, 128), args.repeat, backward=True, threads=args.threads)
-
-
-if __name__ == "__main__":
-    _main()

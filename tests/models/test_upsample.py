@@ -10,11 +10,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
 
+from acfnet.bench.upsample import run_case
 from acfnet.models.upsample import (
     FastDeconvUpsample,
     TrilinearUpsample,
     UpsampledBand,
-    _bench_one,
     axis_taps,
     iter_bands,
     window_matrix,
@@ -380,7 +380,7 @@ def test_trilinear_bands_bf16_input_keep_dtype():
 
 @pytest.mark.parametrize("impl", ["FastDeconvUpsample", "ConvTranspose3d"])
 def test_bench_one_runs_tiny(impl):
-    row = _bench_one(impl, [1, 1, 2, 3, 4], "bf16", backward=True, repeat=1)
+    row = run_case({"impl": impl, "shape": [1, 1, 2, 3, 4], "precision": "bf16", "backward": True, "repeat": 1})
     assert row["best_s"] > 0 and row["median_s"] >= row["best_s"] and row["peak_rss_growth_mib"] >= 0
 
 
