@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from acfnet import functional as F
+from acfnet import functional as AF
 from acfnet.bench.common import (
     format_table,
     machine_info,
@@ -30,17 +30,17 @@ from acfnet.bench.common import (
 
 
 def _output_composed(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return F.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
+    return AF.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
 
 
 def _output_fused(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return F.fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
+    return AF.fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
 
 
 #: (loss, implementation) → callable(cost, gt, sigma-or-logit, alpha). "focal": Eq. 6 with a σ map; "output":
 #: the adaptive Eq. 7 of one output (soft argmin, smooth L1, focal loss with σ from the logit, confidence).
 IMPLS = {
-    ("focal", "fused"): F.stereo_focal_loss, ("focal", "composed"): F.stereo_focal_loss_composed,
+    ("focal", "fused"): AF.stereo_focal_loss, ("focal", "composed"): AF.stereo_focal_loss_composed,
     ("output", "fused"): _output_fused, ("output", "composed"): _output_composed,
 }
 LOSSES = ("focal", "output")

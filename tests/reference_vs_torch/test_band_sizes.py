@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import acfnet.functional.disparity as disparity
-from acfnet import functional as F
+from acfnet import functional as AF
 from acfnet.functional.fused_loss import fused_output_loss
 
 
@@ -22,7 +22,7 @@ def test_soft_argmin_bands_hold_band_elements(monkeypatch: pytest.MonkeyPatch) -
         return original(band)
 
     monkeypatch.setattr(disparity, "band_softmax", spy)
-    out = F.soft_argmin(cost, band_elements=2 * batch * max_disp * width)
+    out = AF.soft_argmin(cost, band_elements=2 * batch * max_disp * width)
     assert rows_seen == [2, 2, 2, 1]
     torch.testing.assert_close(out, (torch.softmax(-cost, 1) * torch.arange(8.0).view(1, 8, 1, 1)).sum(1))
 
@@ -31,7 +31,7 @@ def test_soft_argmin_bands_hold_band_elements(monkeypatch: pytest.MonkeyPatch) -
 def test_empty_inputs_give_empty_disparities_and_a_zero_loss(shape: tuple[int, ...]) -> None:
     cost = torch.randn(*shape, dtype=torch.float64, requires_grad=True)
     gt = torch.rand(shape[0], shape[2], shape[3], dtype=torch.float64) * 7
-    assert F.soft_argmin(cost.detach()).shape == gt.shape
+    assert AF.soft_argmin(cost.detach()).shape == gt.shape
     loss, terms, disp = fused_output_loss(cost, gt, variant="uniform", alpha=1.0)
     assert disp.shape == gt.shape and float(loss.detach()) == 0.0 and float(terms["total"]) == 0.0
     loss.backward()

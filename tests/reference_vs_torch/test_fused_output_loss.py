@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acfnet import functional as F
+from acfnet import functional as AF
 from acfnet import reference as R
 from acfnet.functional.disparity import EXP_FLOOR
 from tests.reference_vs_torch.test_losses_equivalence import D, make_inputs, np_
@@ -25,7 +25,7 @@ def _logit(shape: torch.Size, seed: int, dtype: torch.dtype = torch.float64) -> 
 def _fused_and_grads(cost, gt, logit, variant, weight=1.0, band=1 << 18, mask=None, scale=None):
     c = cost.clone().requires_grad_(True)
     x = logit.clone().requires_grad_(True)
-    weighted, terms, disp = F.fused_output_loss(
+    weighted, terms, disp = AF.fused_output_loss(
         c, gt, variant=variant, confidence_logit=x, weight=weight, band_elements=band, mask=mask, **HYPER)
     (weighted if scale is None else weighted * scale).backward()
     return weighted.detach(), terms, disp, c.grad, x.grad
@@ -34,10 +34,10 @@ def _fused_and_grads(cost, gt, logit, variant, weight=1.0, band=1 << 18, mask=No
 def _composed_and_grads(cost, gt, logit, variant, weight=1.0, mask=None, scale=None):
     c = cost.clone().requires_grad_(True)
     x = logit.clone().requires_grad_(True)
-    terms = F.output_loss(c, gt, variant=variant, confidence_logit=x, mask=mask, **HYPER)
+    terms = AF.output_loss(c, gt, variant=variant, confidence_logit=x, mask=mask, **HYPER)
     total = weight * terms["total"]
     (total if scale is None else total * scale).backward()
-    return total.detach(), terms, F.soft_argmin(cost), c.grad, x.grad
+    return total.detach(), terms, AF.soft_argmin(cost), c.grad, x.grad
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -101,7 +101,7 @@ def test_gradcheck_float64() -> None:
     cost.requires_grad_(True)
     for variant in VARIANTS:
         def f(c: torch.Tensor, x: torch.Tensor, variant: str = variant) -> torch.Tensor:
-            return F.fused_output_loss(c, gt, variant=variant, confidence_logit=x, weight=0.5, band_elements=9,
+            return AF.fused_output_loss(c, gt, variant=variant, confidence_logit=x, weight=0.5, band_elements=9,
                                        **HYPER)[0]
         assert torch.autograd.gradcheck(f, (cost, logit)), variant
 
@@ -129,7 +129,7 @@ def test_exponent_floor_changes_nothing_at_float32_resolution() -> None:
     logit = _logit(gt.shape, 6, torch.float32)
     hyper = dict(HYPER, s=0.3, eps=0.3)
     expected = R.output_loss(np_(cost), np_(gt), variant="adaptive", confidence_logit=np_(logit), **hyper)
-    _, terms, disp = F.fused_output_loss(cost, gt, variant="adaptive", confidence_logit=logit, **hyper)
+    _, terms, disp = AF.fused_output_loss(cost, gt, variant="adaptive", confidence_logit=logit, **hyper)
     for key, value in expected.items():
         assert terms[key].item() == pytest.approx(value, rel=1e-5, abs=1e-6), key
     np.testing.assert_allclose(disp.numpy(), R.soft_argmin(np_(cost)), rtol=1e-5, atol=1e-4)
@@ -165,9 +165,9 @@ def test_no_valid_pixel_gives_zero_and_zero_gradients() -> None:
 def test_bad_arguments_are_refused() -> None:
     cost, gt, _ = make_inputs(38)
     with pytest.raises(ValueError, match="unknown variant"):
-        F.fused_output_loss(cost, gt, variant="psmnet", alpha=5.0)
+        AF.fused_output_loss(cost, gt, variant="psmnet", alpha=5.0)
     with pytest.raises(ValueError, match="needs confidence_logit"):
-        F.fused_output_loss(cost, gt, variant="adaptive", alpha=5.0)
+        AF.fused_output_loss(cost, gt, variant="adaptive", alpha=5.0)
 
 
 @settings(max_examples=25, deadline=None)
@@ -182,8 +182,8 @@ def test_property_fused_equals_composed(batch, max_disp, h, w, band, seed, varia
     logit = _logit(gt.shape, seed + 1)
     hyper = dict(HYPER, alpha=alpha)
     c1, c2 = cost.clone().requires_grad_(True), cost.clone().requires_grad_(True)
-    fused, _, _ = F.fused_output_loss(c1, gt, variant=variant, confidence_logit=logit, band_elements=band, **hyper)
-    composed = F.output_loss(c2, gt, variant=variant, confidence_logit=logit, **hyper)["total"]
+    fused, _, _ = AF.fused_output_loss(c1, gt, variant=variant, confidence_logit=logit, band_elements=band, **hyper)
+    composed = AF.output_loss(c2, gt, variant=variant, confidence_logit=logit, **hyper)["total"]
     fused.backward()
     composed.backward()
     torch.testing.assert_close(fused, composed, rtol=1e-10, atol=1e-12)
@@ -197,11 +197,11 @@ def test_banded_soft_argmin_without_grad_equals_the_autograd_form(dtype: torch.d
     cost, _, _ = make_inputs(39, dtype=torch.float32)
     cost = (cost * 40).to(dtype)  # spreads of a few hundred: the floor applies
     expected = R.soft_argmin(np_(cost))
-    with_grad = F.soft_argmin(cost.clone().requires_grad_(True)).detach()
+    with_grad = AF.soft_argmin(cost.clone().requires_grad_(True)).detach()
     tol = dict(rtol=1e-10, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(np_(with_grad), expected, **tol)
     for band in (1, 50, 1 << 20):
         with torch.no_grad():
-            banded = F.soft_argmin(cost, band_elements=band)
+            banded = AF.soft_argmin(cost, band_elements=band)
         assert banded.dtype == (torch.float64 if dtype == torch.float64 else torch.float32)
         np.testing.assert_allclose(np_(banded), expected, **tol)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from acfnet import functional as F
+from acfnet import functional as AF
 from acfnet import reference as R
 
 D = 24
@@ -49,16 +49,16 @@ def test_focal_loss_value_float64(alpha: float, sigma_kind: str) -> None:
     sigma = 1.2 if sigma_kind == "scalar" else sigma_map
     expected = R.stereo_focal_loss(np_(cost), np_(gt), 1.2 if sigma_kind == "scalar" else np_(sigma_map), alpha)
     for band in (10, 1 << 20):  # many bands and one band give the same value
-        got = F.stereo_focal_loss(cost, gt, sigma, alpha, band_elements=band).item()
+        got = AF.stereo_focal_loss(cost, gt, sigma, alpha, band_elements=band).item()
         assert got == pytest.approx(expected, rel=1e-10)
-    assert F.stereo_focal_loss_composed(cost, gt, sigma, alpha).item() == pytest.approx(expected, rel=1e-10)
+    assert AF.stereo_focal_loss_composed(cost, gt, sigma, alpha).item() == pytest.approx(expected, rel=1e-10)
 
 
 @pytest.mark.parametrize("alpha", [0.0, 5.0])
 def test_focal_loss_value_float32(alpha: float) -> None:
     cost, gt, sigma = make_inputs(2, dtype=torch.float32)
     expected = R.stereo_focal_loss(np_(cost), np_(gt), np_(sigma), alpha)
-    got = F.stereo_focal_loss(cost, gt, sigma, alpha)
+    got = AF.stereo_focal_loss(cost, gt, sigma, alpha)
     assert got.dtype == torch.float32
     assert got.item() == pytest.approx(expected, rel=1e-5)
 
@@ -67,7 +67,7 @@ def test_focal_loss_mask_excludes_pixels() -> None:
     cost, gt, sigma = make_inputs(3)
     mask = torch.rand(gt.shape, generator=torch.Generator().manual_seed(0)) > 0.4
     expected = R.stereo_focal_loss(np_(cost), np_(gt), np_(sigma), 5.0, mask=mask.numpy())
-    assert F.stereo_focal_loss(cost, gt, sigma, 5.0, mask=mask).item() == pytest.approx(expected, rel=1e-10)
+    assert AF.stereo_focal_loss(cost, gt, sigma, 5.0, mask=mask).item() == pytest.approx(expected, rel=1e-10)
 
 
 def numeric_grad(fn, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
@@ -90,7 +90,7 @@ def test_focal_loss_gradients_match_oracle_finite_differences() -> None:
     cost, gt, sigma = make_inputs(4, batch=1, max_disp=10, h=3, w=4)
     cost.requires_grad_(True)
     sigma.requires_grad_(True)
-    loss = F.stereo_focal_loss(cost, gt, sigma, 5.0, band_elements=7)
+    loss = AF.stereo_focal_loss(cost, gt, sigma, 5.0, band_elements=7)
     g_cost, g_sigma = torch.autograd.grad(loss, (cost, sigma))
     c0, s0, gt0 = np_(cost).copy(), np_(sigma).copy(), np_(gt)
     fd_cost = numeric_grad(lambda c: R.stereo_focal_loss(c, gt0, s0, 5.0), c0)
@@ -101,11 +101,11 @@ def test_focal_loss_gradients_match_oracle_finite_differences() -> None:
 
 def test_fused_and_composed_gradients_agree() -> None:
     cost, gt, sigma = make_inputs(5)
-    for impl in (F.stereo_focal_loss, F.stereo_focal_loss_composed):
+    for impl in (AF.stereo_focal_loss, AF.stereo_focal_loss_composed):
         c = cost.clone().requires_grad_(True)
         s = sigma.clone().requires_grad_(True)
         impl(c, gt, s, 5.0).backward()
-        if impl is F.stereo_focal_loss:
+        if impl is AF.stereo_focal_loss:
             ref = (c.grad, s.grad)
         else:
             torch.testing.assert_close(c.grad, ref[0], rtol=1e-9, atol=1e-12)
@@ -116,18 +116,18 @@ def test_gradcheck_every_loss_float64() -> None:
     cost, gt, sigma = make_inputs(6, batch=1, max_disp=8, h=3, w=4)
     cost.requires_grad_(True)
     sigma.requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda c, s: F.stereo_focal_loss(c, gt, s, 5.0, band_elements=9), (cost, sigma))
-    assert torch.autograd.gradcheck(lambda c, s: F.stereo_focal_loss(c, gt, s, 0.0), (cost, sigma))
-    assert torch.autograd.gradcheck(lambda c, s: F.stereo_focal_loss_composed(c, gt, s, 5.0), (cost, sigma))
+    assert torch.autograd.gradcheck(lambda c, s: AF.stereo_focal_loss(c, gt, s, 5.0, band_elements=9), (cost, sigma))
+    assert torch.autograd.gradcheck(lambda c, s: AF.stereo_focal_loss(c, gt, s, 0.0), (cost, sigma))
+    assert torch.autograd.gradcheck(lambda c, s: AF.stereo_focal_loss_composed(c, gt, s, 5.0), (cost, sigma))
     disp = (torch.rand(gt.shape, dtype=torch.float64) * 8).requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda d: F.smooth_l1_loss(d, gt, 8), (disp,))
+    assert torch.autograd.gradcheck(lambda d: AF.smooth_l1_loss(d, gt, 8), (disp,))
     logit = torch.randn(gt.shape, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda x: F.confidence_loss(x, gt, 8), (logit,))
-    assert torch.autograd.gradcheck(F.soft_argmin, (cost,))
-    assert torch.autograd.gradcheck(lambda s: F.unimodal_labels(gt, s, 8), (sigma,))
+    assert torch.autograd.gradcheck(lambda x: AF.confidence_loss(x, gt, 8), (logit,))
+    assert torch.autograd.gradcheck(AF.soft_argmin, (cost,))
+    assert torch.autograd.gradcheck(lambda s: AF.unimodal_labels(gt, s, 8), (sigma,))
 
     def adaptive(c: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        return F.output_loss(c, gt, variant="adaptive", alpha=5.0, confidence_logit=x)["total"]
+        return AF.output_loss(c, gt, variant="adaptive", alpha=5.0, confidence_logit=x)["total"]
 
     assert torch.autograd.gradcheck(adaptive, (cost, logit))
 
@@ -136,16 +136,16 @@ def test_smooth_l1_confidence_soft_argmin_labels_match_oracle() -> None:
     cost, gt, sigma = make_inputs(7)
     disp = torch.rand(gt.shape, dtype=torch.float64) * D
     logit = 3 * torch.randn(gt.shape, dtype=torch.float64)
-    assert F.smooth_l1_loss(disp, gt, D).item() == pytest.approx(R.smooth_l1_loss(np_(disp), np_(gt), D), rel=1e-10)
-    assert F.confidence_loss(logit, gt, D).item() == pytest.approx(
+    assert AF.smooth_l1_loss(disp, gt, D).item() == pytest.approx(R.smooth_l1_loss(np_(disp), np_(gt), D), rel=1e-10)
+    assert AF.confidence_loss(logit, gt, D).item() == pytest.approx(
         R.confidence_loss(np_(logit), np_(gt), D), rel=1e-10
     )
-    np.testing.assert_allclose(np_(F.soft_argmin(cost)), R.soft_argmin(np_(cost)), rtol=1e-10)
-    np.testing.assert_allclose(np_(F.unimodal_labels(gt, sigma, D)), R.unimodal_labels(np_(gt), np_(sigma), D),
+    np.testing.assert_allclose(np_(AF.soft_argmin(cost)), R.soft_argmin(np_(cost)), rtol=1e-10)
+    np.testing.assert_allclose(np_(AF.unimodal_labels(gt, sigma, D)), R.unimodal_labels(np_(gt), np_(sigma), D),
                                rtol=1e-10, atol=1e-300)
-    np.testing.assert_array_equal(F.valid_mask(gt, D).numpy(), R.valid_mask(np_(gt), D))
+    np.testing.assert_array_equal(AF.valid_mask(gt, D).numpy(), R.valid_mask(np_(gt), D))
     f = torch.rand(gt.shape, dtype=torch.float64)
-    np.testing.assert_allclose(np_(F.adaptive_sigma(f, 2.0, 1.0)), R.adaptive_sigma(np_(f), 2.0, 1.0), rtol=1e-12)
+    np.testing.assert_allclose(np_(AF.adaptive_sigma(f, 2.0, 1.0)), R.adaptive_sigma(np_(f), 2.0, 1.0), rtol=1e-12)
 
 
 @pytest.mark.parametrize("variant", ["baseline", "uniform", "adaptive"])
@@ -159,13 +159,13 @@ def test_output_and_multi_level_loss_match_oracle(variant: str) -> None:
         outs_n.append({"cost": np_(cost), "confidence_logit": np_(logit)})
     kw = dict(variant=variant, alpha=5.0, sigma=1.2, s=1.0, eps=1.0, lambda_reg=0.1, lambda_conf=8.0)
     for o_t, o_n in zip(outs_t, outs_n):
-        t = F.output_loss(o_t["cost"], gt, confidence_logit=o_t["confidence_logit"], **kw)
+        t = AF.output_loss(o_t["cost"], gt, confidence_logit=o_t["confidence_logit"], **kw)
         n = R.output_loss(o_n["cost"], np_(gt), confidence_logit=o_n["confidence_logit"], **kw)
         assert set(t) == set(n)
         for key in n:
             assert t[key].item() == pytest.approx(n[key], rel=1e-10)
     weights = (0.5, 0.7, 1.0)
-    total_t = F.multi_level_loss(outs_t, gt, weights, **kw).item()
+    total_t = AF.multi_level_loss(outs_t, gt, weights, **kw).item()
     total_n = R.multi_level_loss(outs_n, np_(gt), weights, **kw)
     assert total_t == pytest.approx(total_n, rel=1e-10)
 
@@ -176,8 +176,8 @@ def test_no_valid_pixel_gives_zero_loss_and_zero_gradients() -> None:
     gt[0, 0, 0] = 1e6  # out of range is invalid too
     cost.requires_grad_(True)
     logit = torch.randn(gt.shape, requires_grad=True)
-    total = F.output_loss(cost, gt, variant="adaptive", alpha=5.0, confidence_logit=logit)["total"]
-    total = total + F.stereo_focal_loss_composed(cost, gt, 1.2, 5.0)
+    total = AF.output_loss(cost, gt, variant="adaptive", alpha=5.0, confidence_logit=logit)["total"]
+    total = total + AF.stereo_focal_loss_composed(cost, gt, 1.2, 5.0)
     total.backward()
     assert total.item() == 0.0
     assert torch.count_nonzero(cost.grad) == 0 and torch.count_nonzero(logit.grad) == 0
@@ -189,14 +189,14 @@ def test_no_valid_pixel_gives_zero_loss_and_zero_gradients() -> None:
 def test_low_precision_inputs_are_computed_in_float32(dtype: torch.dtype) -> None:
     cost, gt, sigma = make_inputs(10, dtype=torch.float32)
     low = cost.to(dtype).requires_grad_(True)
-    loss = F.stereo_focal_loss(low, gt, sigma, 5.0)
+    loss = AF.stereo_focal_loss(low, gt, sigma, 5.0)
     assert loss.dtype == torch.float32
     expected = R.stereo_focal_loss(np_(low), np_(gt), np_(sigma), 5.0)  # same (rounded) inputs
     assert loss.item() == pytest.approx(expected, rel=1e-5)
     loss.backward()
     assert low.grad is not None and low.grad.dtype == dtype and torch.isfinite(low.grad.float()).all()
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        disp = F.soft_argmin(low)
+        disp = AF.soft_argmin(low)
     assert disp.dtype == torch.float32
     np.testing.assert_allclose(disp.detach().numpy(), R.soft_argmin(np_(low)), rtol=1e-5, atol=1e-4)
 
@@ -209,4 +209,4 @@ def test_sharp_peak_does_not_cancel_in_float32() -> None:
     sigma = 0.05
     alpha = 1.0
     expected = R.stereo_focal_loss(np_(cost), np_(gt), sigma, alpha)
-    assert F.stereo_focal_loss(cost, gt, sigma, alpha).item() == pytest.approx(expected, rel=1e-5)
+    assert AF.stereo_focal_loss(cost, gt, sigma, alpha).item() == pytest.approx(expected, rel=1e-5)

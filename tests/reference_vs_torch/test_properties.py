@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acfnet import functional as F
+from acfnet import functional as AF
 from acfnet import reference as R
 
 SETTINGS = settings(max_examples=40, deadline=None)
@@ -31,7 +31,7 @@ def test_labels_sum_to_one_and_peak_at_nearest_integer(gt: float, sigma: float) 
     max_disp = 32
     g = np.full((1, 1, 1), gt)
     labels = R.unimodal_labels(g, sigma, max_disp)[0, :, 0, 0]
-    torch_labels = F.unimodal_labels(torch.from_numpy(g), sigma, max_disp)[0, :, 0, 0].numpy()
+    torch_labels = AF.unimodal_labels(torch.from_numpy(g), sigma, max_disp)[0, :, 0, 0].numpy()
     for lab in (labels, torch_labels):
         assert abs(lab.sum() - 1.0) < 1e-9
         peak = int(np.argmax(lab))
@@ -46,7 +46,7 @@ def test_alpha_zero_is_cross_entropy(problem: tuple[np.ndarray, np.ndarray], sig
     log_prob = -cost - np.log(np.exp(-cost).sum(1, keepdims=True))
     cross_entropy = float(-(labels * log_prob).sum(1).mean())
     assert np.isclose(R.stereo_focal_loss(cost, gt, sigma, 0.0), cross_entropy, rtol=1e-10)
-    got = F.stereo_focal_loss(torch.from_numpy(cost), torch.from_numpy(gt), sigma, 0.0).item()
+    got = AF.stereo_focal_loss(torch.from_numpy(cost), torch.from_numpy(gt), sigma, 0.0).item()
     assert np.isclose(got, cross_entropy, rtol=1e-10)
 
 
@@ -55,7 +55,7 @@ def test_alpha_zero_is_cross_entropy(problem: tuple[np.ndarray, np.ndarray], sig
 def test_focal_loss_is_nonnegative(problem: tuple[np.ndarray, np.ndarray], sigma: float, alpha: float) -> None:
     cost, gt = problem
     assert R.stereo_focal_loss(cost, gt, sigma, alpha) >= 0.0
-    assert F.stereo_focal_loss(torch.from_numpy(cost), torch.from_numpy(gt), sigma, alpha).item() >= 0.0
+    assert AF.stereo_focal_loss(torch.from_numpy(cost), torch.from_numpy(gt), sigma, alpha).item() >= 0.0
 
 
 @SETTINGS
@@ -65,7 +65,7 @@ def test_soft_argmin_of_sharp_peak_returns_that_disparity(disp: int, sharpness: 
     cost = np.full((1, max_disp, 1, 1), sharpness)
     cost[0, disp] = 0.0
     assert abs(R.soft_argmin(cost)[0, 0, 0] - disp) < 1e-6
-    assert abs(F.soft_argmin(torch.from_numpy(cost))[0, 0, 0].item() - disp) < 1e-6
+    assert abs(AF.soft_argmin(torch.from_numpy(cost))[0, 0, 0].item() - disp) < 1e-6
 
 
 @SETTINGS
@@ -77,8 +77,8 @@ def test_losses_invariant_to_constant_added_along_d(
     shifted = cost + shift
     assert np.isclose(R.stereo_focal_loss(cost, gt, sigma, alpha), R.stereo_focal_loss(shifted, gt, sigma, alpha),
                       rtol=1e-9)
-    a = F.stereo_focal_loss(torch.from_numpy(cost), torch.from_numpy(gt), sigma, alpha).item()
-    b = F.stereo_focal_loss(torch.from_numpy(shifted), torch.from_numpy(gt), sigma, alpha).item()
+    a = AF.stereo_focal_loss(torch.from_numpy(cost), torch.from_numpy(gt), sigma, alpha).item()
+    b = AF.stereo_focal_loss(torch.from_numpy(shifted), torch.from_numpy(gt), sigma, alpha).item()
     assert np.isclose(a, b, rtol=1e-9)
     np.testing.assert_allclose(R.soft_argmin(cost), R.soft_argmin(shifted), rtol=1e-9)
 
@@ -107,9 +107,9 @@ def test_losses_ignore_invalid_pixels(
             R.stereo_focal_loss(c, g, sigma, alpha),
             R.smooth_l1_loss(dp, g, c.shape[1]),
             R.confidence_loss(lg, g, c.shape[1]),
-            F.stereo_focal_loss(ct, gt_t, sigma, alpha).item(),
-            F.smooth_l1_loss(torch.from_numpy(dp), gt_t, c.shape[1]).item(),
-            F.confidence_loss(torch.from_numpy(lg), gt_t, c.shape[1]).item(),
+            AF.stereo_focal_loss(ct, gt_t, sigma, alpha).item(),
+            AF.smooth_l1_loss(torch.from_numpy(dp), gt_t, c.shape[1]).item(),
+            AF.confidence_loss(torch.from_numpy(lg), gt_t, c.shape[1]).item(),
         ]
 
     before = all_losses(cost, gt, logit, disp)

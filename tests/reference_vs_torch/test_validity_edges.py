@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from acfnet import functional as F
+from acfnet import functional as AF
 from acfnet import reference as R
 
 D = 12
@@ -33,7 +33,7 @@ def test_valid_mask_truth_table_torch_and_oracle(dtype: torch.dtype) -> None:
         keep = [i for i, (v, _) in enumerate(EDGES) if not math.isfinite(v) or float(np.float32(v)) == v]
         gt, expected = gt[:, keep], [expected[i] for i in keep]
     gt_t = gt.to(dtype).unsqueeze(0)                                      # [1, 1, N]
-    assert F.valid_mask(gt_t, D)[0, 0].tolist() == expected
+    assert AF.valid_mask(gt_t, D)[0, 0].tolist() == expected
     assert R.valid_mask(gt_t.double().numpy(), D)[0, 0].tolist() == expected
 
 
@@ -57,9 +57,9 @@ def test_a_pixel_just_outside_the_range_changes_no_loss(bad_gt: float) -> None:
             R.stereo_focal_loss(cost, g, 1.2, 2.0, mask=mask),
             R.smooth_l1_loss(disp, g, D, mask=mask),
             R.confidence_loss(logit, g, D, mask=mask),
-            F.stereo_focal_loss(ct, gt_t, 1.2, 2.0, mask=mt).item(),
-            F.smooth_l1_loss(torch.from_numpy(disp), gt_t, D, mask=mt).item(),
-            F.confidence_loss(torch.from_numpy(logit), gt_t, D, mask=mt).item(),
+            AF.stereo_focal_loss(ct, gt_t, 1.2, 2.0, mask=mt).item(),
+            AF.smooth_l1_loss(torch.from_numpy(disp), gt_t, D, mask=mt).item(),
+            AF.confidence_loss(torch.from_numpy(logit), gt_t, D, mask=mt).item(),
         ]
 
     np.testing.assert_allclose(losses(outside, None), losses(gt, masked), rtol=1e-12)
@@ -74,9 +74,9 @@ def test_no_valid_pixel_gives_zero_in_the_oracle_and_in_torch() -> None:
     oracle = [R.stereo_focal_loss(cost, gt, 1.2, 2.0), R.smooth_l1_loss(disp, gt, D), R.confidence_loss(logit, gt, D)]
     assert oracle == [0.0, 0.0, 0.0] and all(isinstance(v, float) for v in oracle)
     gt_t = torch.from_numpy(gt)
-    torch_values = [F.stereo_focal_loss(torch.from_numpy(cost), gt_t, 1.2, 2.0).item(),
-                    F.smooth_l1_loss(torch.from_numpy(disp), gt_t, D).item(),
-                    F.confidence_loss(torch.from_numpy(logit), gt_t, D).item()]
+    torch_values = [AF.stereo_focal_loss(torch.from_numpy(cost), gt_t, 1.2, 2.0).item(),
+                    AF.smooth_l1_loss(torch.from_numpy(disp), gt_t, D).item(),
+                    AF.confidence_loss(torch.from_numpy(logit), gt_t, D).item()]
     assert torch_values == [0.0, 0.0, 0.0]
 
 
@@ -88,7 +88,7 @@ def test_the_overflow_error_suggests_a_sigma_that_passes(alpha: float) -> None:
     from acfnet.errors import ConfigError
 
     with pytest.raises(ConfigError) as info:
-        F.validate_loss_hyperparameters(sigma=0.02, alpha=alpha)
+        AF.validate_loss_hyperparameters(sigma=0.02, alpha=alpha)
     safe = float(re.search(r"use sigma >= ([0-9.e+-]+)", str(info.value)).group(1))
     assert 0.02 < safe < 1.0
-    F.validate_loss_hyperparameters(sigma=safe * 1.01, alpha=alpha)
+    AF.validate_loss_hyperparameters(sigma=safe * 1.01, alpha=alpha)
