@@ -5,7 +5,7 @@ The per-pixel math (EPE, bad-τ, D1) lives in ``acfnet.functional.metrics`` (tor
 averaged**, per benchmark protocol (SPEC "Metrics"; see docs/evaluation.md for the full table). An image's
 rows come from one pass over its maps (:func:`acfnet.evaluation.pixel_stats.region_statistics`: per-region
 counts and float64 error sums, with the same per-pixel predicates), tested equal to the direct per-metric calls
-kept in ``_reference_region_metrics``:
+(``tests/evaluation/reference_metrics.py``):
 
 ============  ==================================  =============  =========================================
 benchmark     scored ground truth                 official avg.  headline metrics
@@ -59,7 +59,6 @@ from acfnet.evaluation.sparsification import (
     SparsificationAccumulator,
     SparsificationResult,
 )
-from acfnet.functional.metrics import bad_pixel_rate, d1_rate, epe
 
 Averaging = Literal["per_image", "pixel_pooled"]
 GtRange = Literal["below_max_disp", "within_max_disp", "all_known"]
@@ -180,31 +179,6 @@ def _batched(tensor: torch.Tensor, name: str) -> torch.Tensor:
     if tensor.dim() == 3:
         return tensor
     raise ValueError(f"MetricAccumulator.update: {name} must be [H, W] or [B, H, W], got {tuple(tensor.shape)}")
-
-
-def _reference_region_metrics(
-    pred: torch.Tensor, gt: torch.Tensor, regions: Mapping[str, torch.Tensor], thresholds: Sequence[float]
-) -> tuple[dict[str, int], dict[str, float]]:
-    """The direct (slow) path: one :mod:`acfnet.functional.metrics` call per (region, metric) on the
-    boolean-indexed region. Kept as the reference that :meth:`MetricAccumulator._region_metrics` (one pass,
-    :mod:`.pixel_stats`) is tested against, and as the baseline of its timing; same return values."""
-    counts = {prefix: int(mask.sum().item()) for prefix, mask in regions.items()}
-    keys: list[str] = []
-    values: list[torch.Tensor] = []
-    for prefix, mask in regions.items():
-        if counts[prefix] == 0:
-            continue
-        region_pred, region_gt = pred[mask], gt[mask]
-        everything = torch.ones_like(region_gt, dtype=torch.bool)
-        keys.append(f"{prefix}epe")
-        values.append(epe(region_pred, region_gt, everything))
-        for tau in thresholds:
-            keys.append(f"{prefix}{threshold_name(tau)}")
-            values.append(bad_pixel_rate(region_pred, region_gt, everything, tau))
-        keys.append(f"{prefix}d1")
-        values.append(d1_rate(region_pred, region_gt, everything))
-    metric_values = torch.stack([v.to(torch.float64) for v in values]).cpu().tolist() if values else []
-    return counts, dict(zip(keys, metric_values))
 
 
 class MetricAccumulator:

@@ -5,7 +5,7 @@ AcfNet (paper Table B; SPEC "Architecture") upsamples every 1/4-resolution cost 
 interpolation. Both live here behind one call signature so that the model composer treats them alike::
 
     upsampler(x, size=None, chunk_rows=None) -> [B, 1, D, H, W]          (D = 4d, H = 4h, W = 4w)
-    upsampler.iter_bands(x, chunk_rows, halo=0) -> Iterator[UpsampledBand] (horizontal bands over H)
+    upsampler.upsample_rows(x, start, stop, size=None) -> [B, 1, D, stop - start, W]  (exact output rows)
 
 ``x.squeeze(1)`` of the result is the cost volume ``[B, D, H, W]`` of SPEC "Layouts": contiguous, or, for a
 :class:`FastDeconvUpsample` after ``use_channels_last()`` (``prepare_model`` with ``model.channels_last``), a
@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
-from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -59,26 +58,9 @@ __all__ = [
     "CostUpsampler",
     "FastDeconvUpsample",
     "TrilinearUpsample",
-    "UpsampledBand",
-    "iter_bands",
 ]
 
 _LOW_PRECISION = (torch.bfloat16, torch.float16)
-
-
-class UpsampledBand(NamedTuple):
-    """One horizontal band of an upsampled cost volume, as yielded by :meth:`CostUpsampler.iter_bands`.
-
-    ``rows``: the full-resolution rows this band is responsible for (``slice(start, stop)`` over H; the bands
-    of one call tile ``[0, H)`` without overlap). ``output``: ``[B, 1, D, rows + halo, W]``, the upsampled rows
-    ``[start - halo, stop + halo)`` clipped to ``[0, H)``; identical (to float tolerance) to the same rows of the
-    unchunked ``forward``. It may be a non-contiguous view along H. ``core``: the slice of ``output``'s H axis
-    that holds ``rows`` (drop the halo of a result with ``result[..., band.core, :]``).
-    """
-
-    rows: slice
-    output: torch.Tensor
-    core: slice
 
 
 def _check_volume(x: torch.Tensor, who: str) -> None:
@@ -103,8 +85,8 @@ class CostUpsampler(nn.Module):
     """Common interface of the cost-volume upsamplers: ``[B, 1, d, h, w] -> [B, 1, D, H, W]``.
 
     Subclasses implement :meth:`output_size` and :meth:`upsample_rows` (full-resolution rows
-    ``[start, stop)`` of the output, exactly as the unchunked result); :meth:`forward` and
-    :meth:`iter_bands` are built on them.
+    ``[start, stop)`` of the output, exactly as the unchunked result); :meth:`forward` is built
+    on them, and the model's banded heads call :meth:`upsample_rows` directly.
     """
 
     def output_size(self, x: torch.Tensor, size: Sequence[int] | None = None) -> tuple[int, int, int]:
@@ -120,38 +102,6 @@ class CostUpsampler(nn.Module):
                 chunk_rows: int | None = None) -> torch.Tensor:
         """Upsample ``x`` ``[B, 1, d, h, w]`` to a contiguous ``[B, 1, D, H, W]``."""
         raise NotImplementedError
-
-    def iter_bands(self, x: torch.Tensor, chunk_rows: int, halo: int = 0,
-                   size: Sequence[int] | None = None) -> Iterator[UpsampledBand]:
-        """Yield the upsampled volume in horizontal bands of ``chunk_rows`` full-resolution rows.
-
-        Lets a consumer run per-pixel heads band by band without ever materialising the full
-        ``[B, 1, D, H, W]`` volume. ``halo`` extra rows above and below each band (clipped at the image
-        border, where the consumer's own zero padding then matches the full-image computation) are
-        included in ``band.output``: a 3×3 spatial kernel such as CENet's needs ``halo=1``; a per-pixel op
-        such as the soft argmin (Eq. 1) needs ``halo=0``. Bands are differentiable (autograd works through
-        each). See :class:`UpsampledBand` for the fields. Rows of a band that is not aligned to the stride
-        (4) are computed from the enclosing aligned rows, so a ``chunk_rows`` that is a multiple of 4 with
-        ``halo=0`` wastes nothing; each halo row costs up to one aligned group (4 rows) of extra work.
-        """
-        _check_volume(x, type(self).__name__)
-        _check_chunk_rows(chunk_rows, f"{type(self).__name__}.iter_bands")
-        if chunk_rows is None:
-            raise ValueError(f"{type(self).__name__}.iter_bands: chunk_rows is required (got None)")
-        if isinstance(halo, bool) or not isinstance(halo, int) or halo < 0:
-            raise ValueError(f"{type(self).__name__}.iter_bands: halo must be an int >= 0, got {halo!r}")
-        full_rows = self.output_size(x, size)[1]
-        for start in range(0, full_rows, chunk_rows):
-            stop = min(start + chunk_rows, full_rows)
-            lo, hi = max(start - halo, 0), min(stop + halo, full_rows)
-            yield UpsampledBand(rows=slice(start, stop), output=self.upsample_rows(x, lo, hi, size),
-                                core=slice(start - lo, stop - lo))
-
-
-def iter_bands(upsampler: CostUpsampler, x: torch.Tensor, chunk_rows: int, halo: int = 0,
-               size: Sequence[int] | None = None) -> Iterator[UpsampledBand]:
-    """Function form of :meth:`CostUpsampler.iter_bands` (same arguments and result)."""
-    return upsampler.iter_bands(x, chunk_rows, halo=halo, size=size)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -519,7 +469,7 @@ class FastDeconvUpsample(CostUpsampler):
         the output is computed, forward and backward; the result is the same for every value. ``None`` (the
         default) picks bands whose matmul product is at most :attr:`auto_band_bytes`, which is both the fastest
         choice measured and bounds the peak memory to the output plus one band (with or without autograd).
-        To hand bands to a consumer without building the whole volume, use :meth:`iter_bands`.
+        To hand bands to a consumer without building the whole volume, use :meth:`upsample_rows`.
         """
         _check_chunk_rows(chunk_rows, "FastDeconvUpsample")
         self.output_size(x, size)
@@ -551,7 +501,7 @@ class TrilinearUpsample(CostUpsampler):
     ``forward(x, size=None, chunk_rows=None)`` is ``F.interpolate(x, size or 4·(d, h, w), mode="trilinear",
     align_corners=align_corners)``; PSMNet's released weights need ``align_corners=True``. It has no
     intermediates, so ``chunk_rows`` is accepted for signature uniformity and does not change the work;
-    :meth:`iter_bands` computes each band exactly (linear along H on the small input, then ``F.interpolate``
+    :meth:`upsample_rows` computes each band exactly (linear along H on the small input, then ``F.interpolate``
     along D and W) to float tolerance of the unchunked result. Output dtype follows ``F.interpolate``
     (under CPU autocast, float32).
     """

@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 from acfnet.evaluation.benchmarks import (
     BENCHMARKS,
     MetricAccumulator,
-    _reference_region_metrics,
     format_table,
     get_protocol,
     write_json,
@@ -22,6 +21,7 @@ from acfnet.evaluation.benchmarks import (
 from acfnet.evaluation.pixel_stats import absolute_error, bad_pixel_mask, d1_outlier_mask, region_statistics
 from acfnet.functional import metrics as torch_metrics
 from acfnet.reference import metrics as oracle
+from tests.evaluation.reference_metrics import reference_region_metrics
 
 
 def _random_pair(rng: np.random.Generator, shape: tuple[int, ...], max_disp: int) -> tuple[np.ndarray, np.ndarray]:
@@ -220,7 +220,7 @@ class _ReferenceAccumulator(MetricAccumulator):
     """The accumulator with the direct per-(region, metric) path: the numbers before the one-pass rewrite."""
 
     def _region_metrics(self, pred, gt, regions, error):  # type: ignore[override]
-        return _reference_region_metrics(pred, gt, regions, self.thresholds)
+        return reference_region_metrics(pred, gt, regions, self.thresholds)
 
 
 # Offsets that land exactly on the thresholds (1…5, 0.5) and on the D1 5 % boundary (gt 60 → 3, gt 80 → 4).

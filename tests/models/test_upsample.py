@@ -14,12 +14,11 @@ from acfnet.bench.upsample import run_case
 from acfnet.models.upsample import (
     FastDeconvUpsample,
     TrilinearUpsample,
-    UpsampledBand,
     axis_taps,
-    iter_bands,
     window_matrix,
     window_matrix_index,
 )
+from tests.models.upsample_bands import UpsampledBand, iter_bands
 
 SHAPES = [(2, 1, 3, 5, 7), (1, 1, 1, 1, 1), (1, 1, 2, 1, 3), (3, 1, 4, 6, 2), (1, 1, 5, 8, 9)]
 
@@ -210,13 +209,13 @@ def test_bandwise_3x3_head_equals_full_volume_head(module64: FastDeconvUpsample)
     x = torch.randn(1, 1, 2, 4, 3, dtype=torch.float64)
     head = nn.Conv2d(8, 3, 3, padding=1).double()
     full = head(module64(x).squeeze(1))
-    parts = [head(b.output.squeeze(1))[:, :, b.core, :] for b in module64.iter_bands(x, 5, halo=1)]
+    parts = [head(b.output.squeeze(1))[:, :, b.core, :] for b in iter_bands(module64, x, 5, halo=1)]
     assert rel_err(torch.cat(parts, dim=2), full) < 1e-12
 
 
 def test_bands_are_differentiable(module64: FastDeconvUpsample):
     x = torch.randn(1, 1, 2, 3, 2, dtype=torch.float64, requires_grad=True)
-    total = sum((b.output[:, :, :, b.core, :] ** 2).sum() for b in module64.iter_bands(x, 5, halo=1))
+    total = sum((b.output[:, :, :, b.core, :] ** 2).sum() for b in iter_bands(module64, x, 5, halo=1))
     (gx,) = torch.autograd.grad(total, x)
     (rx,) = torch.autograd.grad((reference(x, module64.weight) ** 2).sum(), x)
     assert rel_err(gx, rx) < 1e-12
@@ -341,7 +340,7 @@ def test_errors_name_the_layout_and_fix():
     with pytest.raises(ValueError, match="even"):
         FastDeconvUpsample(stride=3)
     with pytest.raises(ValueError, match="halo"):
-        next(module.iter_bands(torch.randn(1, 1, 2, 2, 2), 4, halo=-1))
+        next(iter_bands(module, torch.randn(1, 1, 2, 2, 2), 4, halo=-1))
     with pytest.raises(ValueError, match="size must be"):
         TrilinearUpsample(False)(torch.randn(1, 1, 2, 2, 2), size=(8, 8))
 
@@ -362,7 +361,7 @@ def test_trilinear_matches_interpolate(align_corners, size):
     ref = F.interpolate(x, size=size or (12, 20, 28), mode="trilinear", align_corners=align_corners)
     out = up(x, size=size, chunk_rows=3)
     assert out.is_contiguous() and torch.equal(out, ref)
-    band_rows = torch.cat([b.output[:, :, :, b.core, :] for b in up.iter_bands(x, 3, halo=1, size=size)], 3)
+    band_rows = torch.cat([b.output[:, :, :, b.core, :] for b in iter_bands(up, x, 3, halo=1, size=size)], 3)
     assert rel_err(band_rows, ref) < 1e-12
 
 
@@ -370,7 +369,7 @@ def test_trilinear_bands_bf16_input_keep_dtype():
     x = torch.randn(1, 1, 2, 3, 4).to(torch.bfloat16)
     up = TrilinearUpsample(False)
     full = up(x)
-    band = next(up.iter_bands(x, 4))
+    band = next(iter_bands(up, x, 4))
     assert band.output.dtype == full.dtype == torch.bfloat16
     assert rel_err(band.output, full[:, :, :, :4, :]) < 1e-2
 
@@ -398,7 +397,7 @@ def test_channels_last_output_is_the_same_function_in_the_other_layout(module64:
     out, gx, gw = forward_and_grads(module64, x, grad, chunk_rows=chunk_rows)
     assert out.squeeze(1).is_contiguous(memory_format=torch.channels_last) and out.stride(2) == 1
     assert rel_err(out, ref) < 1e-12 and rel_err(gx, rgx) < 1e-12 and rel_err(gw, rgw) < 1e-12
-    bands = list(module64.iter_bands(x, 5, halo=1))
+    bands = list(iter_bands(module64, x, 5, halo=1))
     assert rel_err(torch.cat([b.output[:, :, :, b.core] for b in bands], 3), ref) < 1e-12
 
 
