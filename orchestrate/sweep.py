@@ -175,8 +175,8 @@ def _max_concurrent(spec: SweepSpec, cluster: Mapping[str, float], n_trials: int
 
 def trial_worker_env() -> dict[str, str]:
     """Environment of the trial processes: ``OMP_WAIT_POLICY=PASSIVE`` (unless set here already), so that
-    OpenMP threads of trials sharing cores sleep instead of spinning against each other (measured: 20 tiny
-    steps 3.4 s on 1 thread, 106 s on 2 spinning threads on 2 busy cores). The torch thread count of a trial
+    OpenMP threads of trials sharing cores sleep instead of spinning against each other (spinning threads on
+    busy cores slow a trial by an order of magnitude: ``docs/performance.md``). The torch thread count of a trial
     is ``train.num_threads`` (= its ``resources.cpu``), set by the trainer."""
     return {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
 
@@ -214,8 +214,8 @@ def prepare(path: str | Path, *, smoke: bool = False, max_trials: int | None = N
     """Validate the sweep file and every trial config (no Ray, no MLflow). Raises ConfigError.
 
     ``max_trials`` replaces the file's limit on the number of trials; ``stream`` (e.g. stderr) gets one line
-    saying how many trial configs are being validated when there are :data:`ANNOUNCE_TRIALS` or more (that
-    takes seconds: about 5 ms per trial)."""
+    saying how many trial configs are being validated when there are :data:`ANNOUNCE_TRIALS` or more (then
+    validation takes seconds, so the user knows the command is working)."""
     spec = load_sweep(path, smoke=smoke, max_trials=max_trials)
     trials = expand_trials(spec)
     if stream is not None and len(trials) >= ANNOUNCE_TRIALS:

@@ -20,7 +20,7 @@ data:
     num_val: 8
     num_test: 8
 train:
-  max_steps: 600         # about 3 minutes on 2 idle CPU cores (0.3 s per step of 4 pairs)
+  max_steps: 600         # a few minutes on a CPU (docs/performance.md, "Figures behind design choices")
   batch_size: 4
   checkpoint_every: 150
   eval_every: 150

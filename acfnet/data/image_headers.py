@@ -1,8 +1,8 @@
 """Cheap checks of an image file's header, run before OpenCV decodes it.
 
 OpenCV sizes its output from the header alone: a 70-byte PNG that claims 32768x32768 pixels makes it
-allocate gigabytes before it finds that the pixel data are missing (a 126-byte animated one made it fill 7 GB
-of frames and return a blank image; another, of 472 bytes, crashed it), and a header above OpenCV's own limit
+allocate gigabytes before it finds that the pixel data are missing (a tiny animated one made it fill gigabytes
+of frames and return a blank image; another crashed it), and a header above OpenCV's own limit
 raises a raw ``cv2.error``. So every image reader in
 :mod:`acfnet.data.io` first parses the header itself, in Python, from the bytes already read:
 
@@ -25,8 +25,8 @@ Any other format is refused with a message that says to convert the file to PNG.
 Every image, PNG/JPEG/WebP as well as PFM, must also have at most :func:`max_image_pixels` pixels
 (``W · H``): :data:`DEFAULT_MAX_IMAGE_PIXELS` = 2**25 = 33,554,432 (8K UHD, 7680x4320, fits; the largest
 stereo benchmark images, Middlebury 2014 full size, are about 6 Mpx), or the value of the environment
-variable ``ACFNET_MAX_IMAGE_PIXELS``. At that limit a PNG, JPEG or WebP read peaks at about 192 MB of
-resident memory (measured, 5792x5792), a PFM at twice its file size.
+variable ``ACFNET_MAX_IMAGE_PIXELS``. The limit bounds the resident memory of one read (PFM: twice its
+file size; the measured PNG/JPEG/WebP peak at the limit is in ``docs/performance.md``).
 """
 
 from __future__ import annotations

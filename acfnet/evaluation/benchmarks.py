@@ -325,7 +325,7 @@ class MetricAccumulator:
         if sigma is not None and counts[""] > 0:
             self._has_sigma = True
             self._sparsification_cache = None
-            # masked_select = error[scored] (same row-major order), about 2× faster on CPU
+            # masked_select = error[scored] (same row-major order), faster than boolean indexing on CPU
             self._sparsification.update(torch.masked_select(error, scored), torch.masked_select(sigma, scored))
         return row
 

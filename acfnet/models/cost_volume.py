@@ -39,8 +39,8 @@ def concat_cost_volume(left: torch.Tensor, right: torch.Tensor, num_disp: int,
     * channels_last_3d: the volume's memory is ``[B, D', H, W, 2C]``, i.e. for every ``(d, y, x)`` a left and
       a right run of ``C`` contiguous channels. One ``index_select`` copies those runs from the features laid
       out as rows ``[B, H·(D' + W)·2, C]`` (left/right interleaved, zero columns first); backward is one
-      ``index_add`` into those rows. Measured on the dev CPU at ``[1, 32, 64, 128]``, 48 candidates: 43 ms
-      forward and 50 ms backward, against 75 ms and 246 ms for the gather followed by a layout change.
+      ``index_add`` into those rows, instead of the gather followed by a layout change, whose backward
+      is several times slower (figures: ``docs/performance.md``, "Figures behind design choices").
     """
     _check(left, right, num_disp)
     if memory_format == torch.channels_last_3d:
