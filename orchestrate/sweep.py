@@ -144,7 +144,7 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], state: S
     return "\n".join(lines)
 
 
-def _resume_command(spec: SweepSpec, argv: Sequence[str] | None = None) -> str:
+def _resume_command(spec: SweepSpec) -> str:
     parts = ["python", "-m", "orchestrate.sweep", str(spec.source)]
     if spec.smoke:
         parts.append("--smoke")
@@ -247,7 +247,6 @@ def run_sweep(
     verbose: bool = False,
     kill_after_checkpoint: Sequence[str] = (),
     stream: Any = None,
-    argv: Sequence[str] | None = None,
 ) -> SweepOutcome:
     """Run (or resume) the sweep; returns its outcome. ``kill_after_checkpoint``: trial ids that SIGKILL
     themselves once after their first checkpoint (fault-injection for tests)."""
@@ -333,7 +332,7 @@ def run_sweep(
     timings["total_s"] = time.time() - t0
     outcome = SweepOutcome(spec=spec, rows=rows, files=files, parent_run_id=parent_id,
                            interrupted=interrupted.is_set(), timings=timings)
-    _print_outcome(outcome, stream, argv)
+    _print_outcome(outcome, stream)
     return outcome
 
 
@@ -424,7 +423,7 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: thre
             timings["ray_shutdown_s"] = time.time() - t_stop
 
 
-def _print_outcome(outcome: SweepOutcome, stream: Any, argv: Sequence[str] | None) -> None:
+def _print_outcome(outcome: SweepOutcome, stream: Any) -> None:
     spec = outcome.spec
     print(f"\n[{spec.name}] summary ({spec.metric.name}, {spec.metric.mode}; mean ± std over seeds):", file=stream)
     print(console_table(spec, outcome.rows), file=stream)
@@ -440,10 +439,10 @@ def _print_outcome(outcome: SweepOutcome, stream: Any, argv: Sequence[str] | Non
         last = (row.error or "").strip().splitlines()[-1:] or [""]
         print(f"  FAILED {row.trial_id}: {last[0][:300]}", file=stream)
     if outcome.interrupted or any(r.status == "interrupted" for r in outcome.rows):
-        print(f"\nInterrupted. Finished trials are kept; resume with:\n  {_resume_command(spec, argv)}", file=stream)
+        print(f"\nInterrupted. Finished trials are kept; resume with:\n  {_resume_command(spec)}", file=stream)
     elif failed:
         print(f"\n{len(failed)} trial(s) failed after {spec.retries} retries; fix the cause and run the same "
-              f"command again to retry them:\n  {_resume_command(spec, argv)}", file=stream)
+              f"command again to retry them:\n  {_resume_command(spec)}", file=stream)
     stream.flush()
 
 
@@ -480,7 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return _main(args, argv)
+        return _main(args)
     except KeyboardInterrupt:
         # Ctrl+C outside the Tune run (which handles it itself): validation, MLflow setup, the report.
         print("interrupted (Ctrl+C); finished trials are kept, run the same command again to go on",
@@ -488,7 +487,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-def _main(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+def _main(args: argparse.Namespace) -> int:
     try:
         spec, resolved = prepare(args.sweep_file, smoke=args.smoke, max_trials=args.max_trials, stream=sys.stderr)
         if args.dry_run:
@@ -496,8 +495,7 @@ def _main(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
             print(describe_trials(spec, resolved, state))
             return 0
         outcome = run_sweep(spec, resolved, fresh=args.fresh, address=args.address, num_cpus=args.num_cpus,
-                            num_gpus=args.num_gpus, progress_interval_s=args.progress_interval, verbose=args.verbose,
-                            argv=argv)
+                            num_gpus=args.num_gpus, progress_interval_s=args.progress_interval, verbose=args.verbose)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

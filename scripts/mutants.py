@@ -386,7 +386,7 @@ def generate(path: str, source: str, functions: Sequence[str], tests: tuple[str,
     return mutants
 
 
-def missing_functions(path: str, source: str, functions: Sequence[str]) -> list[str]:
+def missing_functions(source: str, functions: Sequence[str]) -> list[str]:
     return sorted(set(functions) - set(find_functions(ast.parse(source), functions)))
 
 
@@ -427,7 +427,7 @@ def all_mutants(root: Path = ROOT) -> tuple[list[Mutant], list[str]]:
     warnings = []
     for target in TARGETS:
         source = (root / target.path).read_text(encoding="utf-8")
-        for name in missing_functions(target.path, source, target.functions):
+        for name in missing_functions(source, target.functions):
             warnings.append(f"{target.path}: no function {name!r} (update TARGETS in scripts/mutants.py)")
         mutants.extend(generate(target.path, source, target.functions, target.tests))
     return mutants, warnings

@@ -102,7 +102,7 @@ def test_every_listed_function_exists_and_every_known_case_applies() -> None:
     """TARGETS and KNOWN stay in step with the code (a renamed function or an edited line shows up here)."""
     for target in mutants.TARGETS:
         source = (ROOT / target.path).read_text(encoding="utf-8")
-        assert mutants.missing_functions(target.path, source, target.functions) == [], target.path
+        assert mutants.missing_functions(source, target.functions) == [], target.path
         assert all((ROOT / t).is_file() for t in target.tests), target.tests
     for case in mutants.KNOWN:
         mutant = mutants.known_mutant(case, ROOT)

@@ -165,7 +165,7 @@ def threshold_name(tau: float) -> str:
     return f"bad{tau:g}"
 
 
-def _as_tensor(array: np.ndarray | torch.Tensor | None, name: str) -> torch.Tensor | None:
+def _as_tensor(array: np.ndarray | torch.Tensor | None) -> torch.Tensor | None:
     if array is None:
         return None
     if isinstance(array, torch.Tensor):
@@ -242,8 +242,8 @@ class MetricAccumulator:
         ``sigma``: per-pixel uncertainty (AcfNet's σ) for the pooled sparsification analysis.
         ``name``: a unique sample name (a list of B names for a batch); default ``"{index:06d}"``.
         """
-        pred_t = _batched(_as_tensor(pred, "pred"), "pred")
-        gt_t = _batched(_as_tensor(gt, "gt"), "gt")
+        pred_t = _batched(_as_tensor(pred), "pred")
+        gt_t = _batched(_as_tensor(gt), "gt")
         if pred_t.shape != gt_t.shape:
             raise ValueError(
                 f"MetricAccumulator.update: pred {tuple(pred_t.shape)} and gt {tuple(gt_t.shape)} differ; crop "
@@ -251,7 +251,7 @@ class MetricAccumulator:
             )
         extras = {}
         for key, value in (("noc_mask", noc_mask), ("occ_mask", occ_mask), ("sigma", sigma)):
-            tensor = _as_tensor(value, key)
+            tensor = _as_tensor(value)
             if tensor is not None:
                 tensor = _batched(tensor, key).to(gt_t.device)
                 if tensor.shape != gt_t.shape:

@@ -88,7 +88,7 @@ class SparsificationResult:
         }
 
 
-def _as_flat_float64(values: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
+def _as_flat_float64(values: np.ndarray | torch.Tensor) -> np.ndarray:
     if isinstance(values, torch.Tensor):
         values = values.detach().to(torch.float64).cpu().numpy()
     flat = np.asarray(values, dtype=np.float64).reshape(-1)
@@ -131,8 +131,8 @@ def sparsification_curve(
 ) -> SparsificationCurve:
     """σ curve: remove the most uncertain pixels first. ``errors`` and ``uncertainty`` are per-pixel, same
     number of elements (any shape; flattened). Non-finite entries in either are dropped."""
-    err = _as_flat_float64(errors, "errors")
-    unc = _as_flat_float64(uncertainty, "uncertainty")
+    err = _as_flat_float64(errors)
+    unc = _as_flat_float64(uncertainty)
     if err.shape != unc.shape:
         raise ValueError(f"sparsification: {err.size} errors but {unc.size} uncertainties; pass matching maps")
     keep = np.isfinite(err) & np.isfinite(unc)
@@ -141,7 +141,7 @@ def sparsification_curve(
 
 def oracle_curve(errors: np.ndarray | torch.Tensor, fractions: np.ndarray = DEFAULT_FRACTIONS) -> SparsificationCurve:
     """Oracle curve: remove the pixels with the largest true error first (the best any σ can do)."""
-    err = _as_flat_float64(errors, "errors")
+    err = _as_flat_float64(errors)
     err = err[np.isfinite(err)]
     return _curve_from_order_keys(err, err, _check_fractions(fractions))
 
@@ -150,7 +150,7 @@ def random_curve(
     errors: np.ndarray | torch.Tensor, fractions: np.ndarray = DEFAULT_FRACTIONS, *, seed: int = 0
 ) -> SparsificationCurve:
     """Random curve: remove pixels in a seeded random order (expectation 1 at every fraction)."""
-    err = _as_flat_float64(errors, "errors")
+    err = _as_flat_float64(errors)
     err = err[np.isfinite(err)]
     keys = np.random.default_rng(seed).permutation(err.size).astype(np.float64)
     return _curve_from_order_keys(err, keys, _check_fractions(fractions))
@@ -201,8 +201,8 @@ def sparsification(
     num_pixels_seen: int | None = None,
 ) -> SparsificationResult:
     """The full analysis (σ, oracle and random curves, AUSE, halving fractions) of per-pixel pairs."""
-    err = _as_flat_float64(errors, "errors")
-    unc = _as_flat_float64(uncertainty, "uncertainty")
+    err = _as_flat_float64(errors)
+    unc = _as_flat_float64(uncertainty)
     if err.shape != unc.shape:
         raise ValueError(f"sparsification: {err.size} errors but {unc.size} uncertainties; pass matching maps")
     keep = np.isfinite(err) & np.isfinite(unc)
@@ -246,8 +246,8 @@ class SparsificationAccumulator:
 
     def update(self, errors: np.ndarray | torch.Tensor, sigma: np.ndarray | torch.Tensor) -> None:
         """Add the pairs of one image / batch (errors ``|d̂ − d_gt|`` and σ of the scored pixels)."""
-        err = _as_flat_float64(errors, "errors")
-        unc = _as_flat_float64(sigma, "sigma")
+        err = _as_flat_float64(errors)
+        unc = _as_flat_float64(sigma)
         if err.shape != unc.shape:
             raise ValueError(
                 f"SparsificationAccumulator.update: {err.size} errors but {unc.size} σ values; pass the same "
