@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
+from tests.fresh_process import heavy_modules_loaded_by
 
 
 def test_core_imports_do_not_load_heavy_packages() -> None:
-    code = (
-        "import sys\n"
-        "import acfnet, acfnet.reference, acfnet.functional, acfnet.models, acfnet.data, acfnet.engine\n"
-        "import acfnet.evaluation, acfnet.config, acfnet.losses, orchestrate.spec\n"
-        "print(','.join(m for m in ('ray', 'mlflow', 'matplotlib') if m in sys.modules))\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert done.stdout.strip() == "", f"heavy modules imported: {done.stdout.strip()}"
+    modules = ["acfnet", "acfnet.reference", "acfnet.functional", "acfnet.models", "acfnet.data", "acfnet.engine",
+               "acfnet.evaluation", "acfnet.config", "acfnet.losses", "orchestrate.spec"]
+    assert heavy_modules_loaded_by(modules) == []
+
+
+def test_the_fresh_process_check_sees_a_heavy_import() -> None:
+    # The checks above can fail: an import that does pull in matplotlib is reported.
+    assert heavy_modules_loaded_by(["json", "matplotlib"]) == ["matplotlib"]

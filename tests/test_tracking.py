@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import warnings
 
 import pytest
@@ -17,6 +16,7 @@ from acfnet.tracking import (
     resolve_tracking_uri,
     truncate_params,
 )
+from tests.fresh_process import heavy_modules_loaded_by
 
 
 def _client(uri):
@@ -26,12 +26,7 @@ def _client(uri):
 
 
 def test_import_acfnet_tracking_does_not_import_mlflow():
-    # Checked in a fresh interpreter: other tests may have imported mlflow already.
-    import subprocess
-
-    code = "import acfnet.tracking, acfnet.config, sys; print('mlflow' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "False"
+    assert heavy_modules_loaded_by(["acfnet.tracking", "acfnet.config"], heavy=["mlflow"]) == []
 
 
 def test_default_uri_is_sqlite_beside_the_runs(tmp_path, monkeypatch):

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -20,6 +18,7 @@ from acfnet.evaluation.plots import (
     plot_sparsification,
 )
 from acfnet.evaluation.sparsification import sparsification
+from tests.fresh_process import heavy_modules_loaded_by
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -89,8 +88,5 @@ def test_image_to_uint8_inverts_imagenet_normalisation() -> None:
 
 
 def test_importing_evaluation_does_not_import_matplotlib() -> None:
-    code = (
-        "import sys, acfnet.evaluation.plots, acfnet.evaluation.run, acfnet.evaluation.benchmarks;"
-        "assert 'matplotlib' not in sys.modules, 'matplotlib imported eagerly'"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    modules = ["acfnet.evaluation.plots", "acfnet.evaluation.run", "acfnet.evaluation.benchmarks"]
+    assert heavy_modules_loaded_by(modules, heavy=["matplotlib"]) == []
