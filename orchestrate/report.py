@@ -20,7 +20,7 @@ import csv
 import io
 import math
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -260,8 +260,3 @@ def write_report(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, Any]:
     plots = plot_metric_vs_axes(spec, rows) if spec.axes else []
     plots.append(plot_learning_curves(spec, rows))
     return {"summary": files, "plots": plots}
-
-
-def read_summary_csv(path: Path) -> list[Mapping[str, str]]:
-    with path.open(newline="") as handle:
-        return list(csv.DictReader(handle))

@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 
 from acfnet.atomic import atomic_write_bytes
 from acfnet.errors import CheckpointError
@@ -102,10 +101,6 @@ class ImportReport:
     negated: list[str] = field(default_factory=list)
     kept_own_init: list[str] = field(default_factory=list)
 
-    @property
-    def parameters_loaded(self) -> int:
-        return len(self.loaded)
-
 
 def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: str = "PSMNet checkpoint"
                      ) -> ImportReport:
@@ -154,12 +149,6 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
             report.loaded.append(key)
     report.kept_own_init = [k for k in target if k not in mapped and not k.endswith("num_batches_tracked")]
     return report
-
-
-def count_official_parameters(model: nn.Module) -> int:
-    """Parameter elements of ``model``'s PSMNet part (``feature_extraction`` + ``aggregation``)."""
-    return sum(p.numel() for name, p in model.named_parameters()
-               if name.startswith(("feature_extraction.", "aggregation.")))
 
 
 def _load_file(path: Path) -> Any:

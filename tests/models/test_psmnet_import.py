@@ -14,7 +14,6 @@ from acfnet.errors import CheckpointError
 from acfnet.models.psmnet_import import (
     OFFICIAL_PARAMETER_COUNT,
     convert_psmnet_checkpoint,
-    count_official_parameters,
     load_psmnet_into,
     main,
     psmnet_baseline_config,
@@ -26,6 +25,12 @@ from .official_psmnet import official_disparity
 # The official layout (name, shape, dtype of every tensor) ships with the package, copied from SPEC's tsv.
 TSV = Path(acfnet.models.__file__).resolve().parent / "psmnet_stackhourglass_state_dict.tsv"
 POOLS = (8, 4, 2, 1)   # pools have no parameters; 8 fits the 8×16 feature map of a 32×64 input
+
+
+def count_official_parameters(model: torch.nn.Module) -> int:
+    """Parameter elements of ``model``'s PSMNet part (``feature_extraction`` + ``aggregation``)."""
+    return sum(p.numel() for name, p in model.named_parameters()
+               if name.startswith(("feature_extraction.", "aggregation.")))
 
 
 def _official_layout() -> list[tuple[str, list[int]]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import os
 from pathlib import Path
 
@@ -18,6 +19,12 @@ TINY_BASE = {
               "progress": False},
     "eval": {"max_samples": 2, "plots": False},
 }
+
+
+def read_summary_csv(path: Path) -> list[dict[str, str]]:
+    """The rows of a sweep's summary.csv (orchestrate.report writes it), as dicts keyed by the header."""
+    with path.open(newline="") as handle:
+        return list(csv.DictReader(handle))
 
 
 def write_tiny_sweep(folder: Path, name: str = "tiny", **fields) -> Path:

@@ -7,8 +7,9 @@ import statistics
 
 import yaml
 
-from orchestrate.report import TrialRow, group_rows, read_summary_csv, summary_markdown, write_report
+from orchestrate.report import TrialRow, group_rows, summary_markdown, write_report
 from orchestrate.spec import expand_trials, load_sweep
+from tests.orchestrate.conftest import read_summary_csv
 
 
 def make_spec(tmp_path, mode="min"):

@@ -17,11 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from orchestrate.report import read_summary_csv
 from orchestrate.runs import TAG_PARENT, TAG_ROLE, TAG_TRIAL
 from orchestrate.sweep import prepare, run_sweep
 from orchestrate.trial import KILL_MARKER, RESULT_FILE, read_evals, read_result
-from tests.orchestrate.conftest import write_tiny_sweep
+from tests.orchestrate.conftest import read_summary_csv, write_tiny_sweep
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
