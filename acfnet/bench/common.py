@@ -1,5 +1,5 @@
 """Shared benchmark plumbing: machine description, timing with proper synchronisation, peak memory,
-running one case in a fresh subprocess, tables and JSON (written atomically)."""
+running one case in a fresh subprocess, tables."""
 
 from __future__ import annotations
 
@@ -17,8 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
-from acfnet.atomic import atomic_write_json
 
 
 def machine_info(device: str = "cpu") -> dict[str, Any]:
@@ -108,8 +106,3 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, st
     lines = ["| " + " | ".join(h for _, h in columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(fmt(r.get(k)) for k, _ in columns) + " |" for r in rows]
     return "\n".join(lines)
-
-
-def write_json(payload: dict[str, Any], path: str | Path) -> Path:
-    """Write JSON atomically (see :mod:`acfnet.atomic`)."""
-    return atomic_write_json(path, payload)

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from acfnet import functional as AF
+from acfnet.atomic import atomic_write_json
 from acfnet.bench.common import (
     format_table,
     machine_info,
@@ -25,7 +26,6 @@ from acfnet.bench.common import (
     run_case_subprocess,
     synchronize,
     time_fn,
-    write_json,
 )
 
 
@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
           f"torch {payload['machine']['torch']}" + (f", GPU {payload['machine'].get('gpu')}" if "gpu" in
                                                     payload["machine"] else ""))
     print(format_table(rows, cols))
-    print(f"wrote {write_json(payload, args.json)}")
+    print(f"wrote {atomic_write_json(args.json, payload)}")
     return payload
 
 

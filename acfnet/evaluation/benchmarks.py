@@ -537,12 +537,7 @@ def _json_ready(value: object) -> object:
     return value
 
 
-def write_text_atomic(text: str, path: str | os.PathLike[str]) -> Path:
-    """Write ``text`` to ``path`` atomically (see :mod:`acfnet.atomic`)."""
-    return atomic_write_text(path, text)
-
-
 def write_json(results: Mapping[str, object], path: str | os.PathLike[str]) -> Path:
     """Write ``results`` as strict JSON (NaN → null), atomically (temporary file + rename). Returns the path."""
     text = json.dumps(_json_ready(results), indent=2, allow_nan=False) + "\n"
-    return write_text_atomic(text, path)
+    return atomic_write_text(path, text)

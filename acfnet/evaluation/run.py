@@ -33,8 +33,9 @@ from typing import Any
 import torch
 from torch import nn
 
+from acfnet.atomic import atomic_write_text
 from acfnet.data.transforms import unpad
-from acfnet.evaluation.benchmarks import MetricAccumulator, format_table, write_json, write_text_atomic
+from acfnet.evaluation.benchmarks import MetricAccumulator, format_table, write_json
 from acfnet.evaluation.occlusion import occlusion_from_disparities_torch
 from acfnet.precision import autocast, check_precision
 
@@ -182,8 +183,8 @@ def evaluate_model(
         report = accumulator.to_json_dict()
         report.update({"precision": precision, "plots": plot_paths})
         write_json(report, out_path / "metrics.json")
-        write_text_atomic(
-            format_table(metrics, benchmark=benchmark, title=f"{benchmark} evaluation"), out_path / "metrics.md"
+        atomic_write_text(
+            out_path / "metrics.md", format_table(metrics, benchmark=benchmark, title=f"{benchmark} evaluation")
         )
         LOGGER.info("evaluation of %d images written to %s", accumulator.num_images, out_path)
     return {**metrics, PER_SAMPLE_KEY: accumulator.per_sample()}
