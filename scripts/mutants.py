@@ -113,7 +113,7 @@ TARGETS: tuple[Target, ...] = (
     Target("acfnet/models/heads.py", ("_transposed_conv_rows", "bilinear_kernel_", "TransposedConvUpsample.output_size",
                                       "TransposedConvUpsample.upsample_rows", "ConfidenceNet.forward",
                                       "confidence_to_sigma"), _HEAD_TESTS),
-    Target("acfnet/models/upsample.py", ("CostUpsampler.iter_bands", "axis_taps", "_chunk_length",
+    Target("acfnet/models/upsample.py", ("axis_taps", "_chunk_length",
                                          "window_matrix_index", "window_matrix", "_band_pieces",
                                          "_WindowMatmulDeconv.forward", "_WindowMatmulDeconv.backward", "_window",
                                          "_target", "_band_starts", "FastDeconvUpsample.output_size",
@@ -125,7 +125,7 @@ TARGETS: tuple[Target, ...] = (
     Target("acfnet/evaluation/pixel_stats.py", ("absolute_error", "bad_pixel_mask", "d1_outlier_mask",
                                                 "RegionStatistics.metrics", "region_statistics"),
            ("tests/evaluation/test_benchmarks.py",)),
-    Target("acfnet/evaluation/benchmarks.py", ("_reference_region_metrics", "MetricAccumulator.scored_mask",
+    Target("acfnet/evaluation/benchmarks.py", ("MetricAccumulator.scored_mask",
                                                "MetricAccumulator.update", "MetricAccumulator._update_one",
                                                "MetricAccumulator._region_metrics", "MetricAccumulator.compute",
                                                "MetricAccumulator._aliases"),
@@ -386,7 +386,7 @@ def generate(path: str, source: str, functions: Sequence[str], tests: tuple[str,
     return mutants
 
 
-def missing_functions(path: str, source: str, functions: Sequence[str]) -> list[str]:
+def missing_functions(source: str, functions: Sequence[str]) -> list[str]:
     return sorted(set(functions) - set(find_functions(ast.parse(source), functions)))
 
 
@@ -427,7 +427,7 @@ def all_mutants(root: Path = ROOT) -> tuple[list[Mutant], list[str]]:
     warnings = []
     for target in TARGETS:
         source = (root / target.path).read_text(encoding="utf-8")
-        for name in missing_functions(target.path, source, target.functions):
+        for name in missing_functions(source, target.functions):
             warnings.append(f"{target.path}: no function {name!r} (update TARGETS in scripts/mutants.py)")
         mutants.extend(generate(target.path, source, target.functions, target.tests))
     return mutants, warnings

@@ -13,12 +13,12 @@ included. Prints a Markdown table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 import torch
 
-from acfnet import functional as F
+from acfnet import functional as AF
+from acfnet.atomic import atomic_write_json
 from acfnet.bench.common import (
     format_table,
     machine_info,
@@ -26,22 +26,21 @@ from acfnet.bench.common import (
     run_case_subprocess,
     synchronize,
     time_fn,
-    write_json,
 )
 
 
 def _output_composed(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return F.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
+    return AF.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
 
 
 def _output_fused(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return F.fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
+    return AF.fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
 
 
 #: (loss, implementation) → callable(cost, gt, sigma-or-logit, alpha). "focal": Eq. 6 with a σ map; "output":
 #: the adaptive Eq. 7 of one output (soft argmin, smooth L1, focal loss with σ from the logit, confidence).
 IMPLS = {
-    ("focal", "fused"): F.stereo_focal_loss, ("focal", "composed"): F.stereo_focal_loss_composed,
+    ("focal", "fused"): AF.stereo_focal_loss, ("focal", "composed"): AF.stereo_focal_loss_composed,
     ("output", "fused"): _output_fused, ("output", "composed"): _output_composed,
 }
 LOSSES = ("focal", "output")
@@ -84,7 +83,6 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(prog="python -m acfnet.bench losses", description=__doc__.splitlines()[0])
-    parser.add_argument("--case", help=argparse.SUPPRESS)
     parser.add_argument("--devices", nargs="*", default=None, help="default: cpu, and cuda when available")
     parser.add_argument("--batches", nargs="*", type=int, default=[1, 3])
     parser.add_argument("--max-disp", type=int, default=192)
@@ -97,9 +95,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--losses", nargs="*", choices=LOSSES, default=list(LOSSES),
                         help="focal: Eq. 6 fused vs composed; output: fused_output_loss vs composed output_loss")
     args = parser.parse_args(argv)
-    if args.case:
-        print(json.dumps(run_case(json.loads(args.case))))
-        return {}
     devices = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     d, (h, w) = args.max_disp, args.size
     if args.quick:
@@ -110,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             for impl in ("composed", "fused"):
                 case = {"loss": loss, "impl": impl, "device": device, "batch": b, "max_disp": d, "height": h,
                         "width": w, "alpha": args.alpha, "repeat": args.repeat, "threads": args.threads}
-                rows.append(run_case_subprocess("acfnet.bench.losses", case))
+                rows.append(run_case_subprocess("acfnet.bench.losses:run_case", case))
             composed, fused = rows[-2], rows[-1]
             if "error" not in composed and "error" not in fused:
                 fused["speedup_vs_composed"] = composed["median_s"] / fused["median_s"]
@@ -129,7 +124,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
           f"torch {payload['machine']['torch']}" + (f", GPU {payload['machine'].get('gpu')}" if "gpu" in
                                                     payload["machine"] else ""))
     print(format_table(rows, cols))
-    print(f"wrote {write_json(payload, args.json)}")
+    print(f"wrote {atomic_write_json(args.json, payload)}")
     return payload
 
 

@@ -5,7 +5,7 @@ The per-pixel math (EPE, bad-τ, D1) lives in ``acfnet.functional.metrics`` (tor
 averaged**, per benchmark protocol (SPEC "Metrics"; see docs/evaluation.md for the full table). An image's
 rows come from one pass over its maps (:func:`acfnet.evaluation.pixel_stats.region_statistics`: per-region
 counts and float64 error sums, with the same per-pixel predicates), tested equal to the direct per-metric calls
-kept in ``_reference_region_metrics``:
+(``tests/evaluation/reference_metrics.py``):
 
 ============  ==================================  =============  =========================================
 benchmark     scored ground truth                 official avg.  headline metrics
@@ -59,7 +59,6 @@ from acfnet.evaluation.sparsification import (
     SparsificationAccumulator,
     SparsificationResult,
 )
-from acfnet.functional.metrics import bad_pixel_rate, d1_rate, epe
 
 Averaging = Literal["per_image", "pixel_pooled"]
 GtRange = Literal["below_max_disp", "within_max_disp", "all_known"]
@@ -166,7 +165,7 @@ def threshold_name(tau: float) -> str:
     return f"bad{tau:g}"
 
 
-def _as_tensor(array: np.ndarray | torch.Tensor | None, name: str) -> torch.Tensor | None:
+def _as_tensor(array: np.ndarray | torch.Tensor | None) -> torch.Tensor | None:
     if array is None:
         return None
     if isinstance(array, torch.Tensor):
@@ -180,31 +179,6 @@ def _batched(tensor: torch.Tensor, name: str) -> torch.Tensor:
     if tensor.dim() == 3:
         return tensor
     raise ValueError(f"MetricAccumulator.update: {name} must be [H, W] or [B, H, W], got {tuple(tensor.shape)}")
-
-
-def _reference_region_metrics(
-    pred: torch.Tensor, gt: torch.Tensor, regions: Mapping[str, torch.Tensor], thresholds: Sequence[float]
-) -> tuple[dict[str, int], dict[str, float]]:
-    """The direct (slow) path: one :mod:`acfnet.functional.metrics` call per (region, metric) on the
-    boolean-indexed region. Kept as the reference that :meth:`MetricAccumulator._region_metrics` (one pass,
-    :mod:`.pixel_stats`) is tested against, and as the baseline of its timing; same return values."""
-    counts = {prefix: int(mask.sum().item()) for prefix, mask in regions.items()}
-    keys: list[str] = []
-    values: list[torch.Tensor] = []
-    for prefix, mask in regions.items():
-        if counts[prefix] == 0:
-            continue
-        region_pred, region_gt = pred[mask], gt[mask]
-        everything = torch.ones_like(region_gt, dtype=torch.bool)
-        keys.append(f"{prefix}epe")
-        values.append(epe(region_pred, region_gt, everything))
-        for tau in thresholds:
-            keys.append(f"{prefix}{threshold_name(tau)}")
-            values.append(bad_pixel_rate(region_pred, region_gt, everything, tau))
-        keys.append(f"{prefix}d1")
-        values.append(d1_rate(region_pred, region_gt, everything))
-    metric_values = torch.stack([v.to(torch.float64) for v in values]).cpu().tolist() if values else []
-    return counts, dict(zip(keys, metric_values))
 
 
 class MetricAccumulator:
@@ -268,8 +242,8 @@ class MetricAccumulator:
         ``sigma``: per-pixel uncertainty (AcfNet's σ) for the pooled sparsification analysis.
         ``name``: a unique sample name (a list of B names for a batch); default ``"{index:06d}"``.
         """
-        pred_t = _batched(_as_tensor(pred, "pred"), "pred")
-        gt_t = _batched(_as_tensor(gt, "gt"), "gt")
+        pred_t = _batched(_as_tensor(pred), "pred")
+        gt_t = _batched(_as_tensor(gt), "gt")
         if pred_t.shape != gt_t.shape:
             raise ValueError(
                 f"MetricAccumulator.update: pred {tuple(pred_t.shape)} and gt {tuple(gt_t.shape)} differ; crop "
@@ -277,7 +251,7 @@ class MetricAccumulator:
             )
         extras = {}
         for key, value in (("noc_mask", noc_mask), ("occ_mask", occ_mask), ("sigma", sigma)):
-            tensor = _as_tensor(value, key)
+            tensor = _as_tensor(value)
             if tensor is not None:
                 tensor = _batched(tensor, key).to(gt_t.device)
                 if tensor.shape != gt_t.shape:
@@ -351,7 +325,7 @@ class MetricAccumulator:
         if sigma is not None and counts[""] > 0:
             self._has_sigma = True
             self._sparsification_cache = None
-            # masked_select = error[scored] (same row-major order), about 2× faster on CPU
+            # masked_select = error[scored] (same row-major order), faster than boolean indexing on CPU
             self._sparsification.update(torch.masked_select(error, scored), torch.masked_select(sigma, scored))
         return row
 
@@ -563,12 +537,7 @@ def _json_ready(value: object) -> object:
     return value
 
 
-def write_text_atomic(text: str, path: str | os.PathLike[str]) -> Path:
-    """Write ``text`` to ``path`` atomically (see :mod:`acfnet.atomic`)."""
-    return atomic_write_text(path, text)
-
-
 def write_json(results: Mapping[str, object], path: str | os.PathLike[str]) -> Path:
     """Write ``results`` as strict JSON (NaN → null), atomically (temporary file + rename). Returns the path."""
     text = json.dumps(_json_ready(results), indent=2, allow_nan=False) + "\n"
-    return write_text_atomic(text, path)
+    return atomic_write_text(path, text)

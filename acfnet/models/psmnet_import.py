@@ -25,9 +25,9 @@ Command line: ``python -m acfnet.models.psmnet_import IN.tar OUT.pt [--max-disp 
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import pickle
-import tempfile
 import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -35,8 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 
+from acfnet.atomic import atomic_write_bytes
 from acfnet.errors import CheckpointError
 from acfnet.models.config import ModelConfig
 from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
@@ -101,10 +101,6 @@ class ImportReport:
     negated: list[str] = field(default_factory=list)
     kept_own_init: list[str] = field(default_factory=list)
 
-    @property
-    def parameters_loaded(self) -> int:
-        return len(self.loaded)
-
 
 def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: str = "PSMNet checkpoint"
                      ) -> ImportReport:
@@ -155,12 +151,6 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
     return report
 
 
-def count_official_parameters(model: nn.Module) -> int:
-    """Parameter elements of ``model``'s PSMNet part (``feature_extraction`` + ``aggregation``)."""
-    return sum(p.numel() for name, p in model.named_parameters()
-               if name.startswith(("feature_extraction.", "aggregation.")))
-
-
 def _load_file(path: Path) -> Any:
     if not path.is_file():
         raise CheckpointError(f"{path}: file not found")
@@ -173,18 +163,9 @@ def _load_file(path: Path) -> Any:
 
 
 def _atomic_torch_save(payload: Mapping[str, Any], dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
-    try:
-        with os.fdopen(handle, "wb") as out:
-            torch.save(dict(payload), out)
-            out.flush()
-            os.fsync(out.fileno())
-        os.replace(tmp, dst)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    buffer = io.BytesIO()
+    torch.save(dict(payload), buffer)
+    atomic_write_bytes(dst, buffer.getvalue())
 
 
 def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, max_disp: int = 192

@@ -5,7 +5,7 @@ AcfNet (paper Table B; SPEC "Architecture") upsamples every 1/4-resolution cost 
 interpolation. Both live here behind one call signature so that the model composer treats them alike::
 
     upsampler(x, size=None, chunk_rows=None) -> [B, 1, D, H, W]          (D = 4d, H = 4h, W = 4w)
-    upsampler.iter_bands(x, chunk_rows, halo=0) -> Iterator[UpsampledBand] (horizontal bands over H)
+    upsampler.upsample_rows(x, start, stop, size=None) -> [B, 1, D, stop - start, W]  (exact output rows)
 
 ``x.squeeze(1)`` of the result is the cost volume ``[B, D, H, W]`` of SPEC "Layouts": contiguous, or, for a
 :class:`FastDeconvUpsample` after ``use_channels_last()`` (``prepare_model`` with ``model.channels_last``), a
@@ -13,9 +13,9 @@ interpolation. Both live here behind one call signature so that the model compos
 
 Why not ``nn.ConvTranspose3d``: on CPU PyTorch runs this 1-channel fp32 3D transposed convolution through
 ``slow_conv_transpose3d``, a GEMM into a column buffer of 8³ = 512 values per input voxel (8× the *output*)
-followed by col2vol; measured peak ≈ 17× the output (≈ 6 GB, seconds, at 192×384×1248).
-:class:`FastDeconvUpsample` computes the same function as banded matrix products (below); see
-``docs/performance.md`` for measured figures (``python -m acfnet.models.upsample --bench``).
+followed by col2vol, whose peak memory is many times the output (figures in ``docs/performance.md``).
+:class:`FastDeconvUpsample` computes the same function as banded matrix products (below); its benchmark is
+``python -m acfnet.bench upsample``.
 
 The decomposition (per axis; the 3D kernel combines three axes). With stride ``s = 4``, kernel ``k = 2s = 8``,
 padding ``p = s/2 = 2`` and input length ``n``, the transposed convolution is
@@ -47,10 +47,8 @@ fp32 GEMM is not the bottleneck (the copies are).
 
 from __future__ import annotations
 
-import argparse
 import math
 from collections.abc import Iterator, Sequence
-from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -60,27 +58,9 @@ __all__ = [
     "CostUpsampler",
     "FastDeconvUpsample",
     "TrilinearUpsample",
-    "UpsampledBand",
-    "benchmark_upsample",
-    "iter_bands",
 ]
 
 _LOW_PRECISION = (torch.bfloat16, torch.float16)
-
-
-class UpsampledBand(NamedTuple):
-    """One horizontal band of an upsampled cost volume, as yielded by :meth:`CostUpsampler.iter_bands`.
-
-    ``rows``: the full-resolution rows this band is responsible for (``slice(start, stop)`` over H; the bands
-    of one call tile ``[0, H)`` without overlap). ``output``: ``[B, 1, D, rows + halo, W]``, the upsampled rows
-    ``[start - halo, stop + halo)`` clipped to ``[0, H)``; identical (to float tolerance) to the same rows of the
-    unchunked ``forward``. It may be a non-contiguous view along H. ``core``: the slice of ``output``'s H axis
-    that holds ``rows`` (drop the halo of a result with ``result[..., band.core, :]``).
-    """
-
-    rows: slice
-    output: torch.Tensor
-    core: slice
 
 
 def _check_volume(x: torch.Tensor, who: str) -> None:
@@ -105,8 +85,8 @@ class CostUpsampler(nn.Module):
     """Common interface of the cost-volume upsamplers: ``[B, 1, d, h, w] -> [B, 1, D, H, W]``.
 
     Subclasses implement :meth:`output_size` and :meth:`upsample_rows` (full-resolution rows
-    ``[start, stop)`` of the output, exactly as the unchunked result); :meth:`forward` and
-    :meth:`iter_bands` are built on them.
+    ``[start, stop)`` of the output, exactly as the unchunked result); :meth:`forward` is built
+    on them, and the model's banded heads call :meth:`upsample_rows` directly.
     """
 
     def output_size(self, x: torch.Tensor, size: Sequence[int] | None = None) -> tuple[int, int, int]:
@@ -122,38 +102,6 @@ class CostUpsampler(nn.Module):
                 chunk_rows: int | None = None) -> torch.Tensor:
         """Upsample ``x`` ``[B, 1, d, h, w]`` to a contiguous ``[B, 1, D, H, W]``."""
         raise NotImplementedError
-
-    def iter_bands(self, x: torch.Tensor, chunk_rows: int, halo: int = 0,
-                   size: Sequence[int] | None = None) -> Iterator[UpsampledBand]:
-        """Yield the upsampled volume in horizontal bands of ``chunk_rows`` full-resolution rows.
-
-        Lets a consumer run per-pixel heads band by band without ever materialising the full
-        ``[B, 1, D, H, W]`` volume. ``halo`` extra rows above and below each band (clipped at the image
-        border, where the consumer's own zero padding then matches the full-image computation) are
-        included in ``band.output``: a 3×3 spatial kernel such as CENet's needs ``halo=1``; a per-pixel op
-        such as the soft argmin (Eq. 1) needs ``halo=0``. Bands are differentiable (autograd works through
-        each). See :class:`UpsampledBand` for the fields. Rows of a band that is not aligned to the stride
-        (4) are computed from the enclosing aligned rows, so a ``chunk_rows`` that is a multiple of 4 with
-        ``halo=0`` wastes nothing; each halo row costs up to one aligned group (4 rows) of extra work.
-        """
-        _check_volume(x, type(self).__name__)
-        _check_chunk_rows(chunk_rows, f"{type(self).__name__}.iter_bands")
-        if chunk_rows is None:
-            raise ValueError(f"{type(self).__name__}.iter_bands: chunk_rows is required (got None)")
-        if isinstance(halo, bool) or not isinstance(halo, int) or halo < 0:
-            raise ValueError(f"{type(self).__name__}.iter_bands: halo must be an int >= 0, got {halo!r}")
-        full_rows = self.output_size(x, size)[1]
-        for start in range(0, full_rows, chunk_rows):
-            stop = min(start + chunk_rows, full_rows)
-            lo, hi = max(start - halo, 0), min(stop + halo, full_rows)
-            yield UpsampledBand(rows=slice(start, stop), output=self.upsample_rows(x, lo, hi, size),
-                                core=slice(start - lo, stop - lo))
-
-
-def iter_bands(upsampler: CostUpsampler, x: torch.Tensor, chunk_rows: int, halo: int = 0,
-               size: Sequence[int] | None = None) -> Iterator[UpsampledBand]:
-    """Function form of :meth:`CostUpsampler.iter_bands` (same arguments and result)."""
-    return upsampler.iter_bands(x, chunk_rows, halo=halo, size=size)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -521,7 +469,7 @@ class FastDeconvUpsample(CostUpsampler):
         the output is computed, forward and backward; the result is the same for every value. ``None`` (the
         default) picks bands whose matmul product is at most :attr:`auto_band_bytes`, which is both the fastest
         choice measured and bounds the peak memory to the output plus one band (with or without autograd).
-        To hand bands to a consumer without building the whole volume, use :meth:`iter_bands`.
+        To hand bands to a consumer without building the whole volume, use :meth:`upsample_rows`.
         """
         _check_chunk_rows(chunk_rows, "FastDeconvUpsample")
         self.output_size(x, size)
@@ -553,7 +501,7 @@ class TrilinearUpsample(CostUpsampler):
     ``forward(x, size=None, chunk_rows=None)`` is ``F.interpolate(x, size or 4·(d, h, w), mode="trilinear",
     align_corners=align_corners)``; PSMNet's released weights need ``align_corners=True``. It has no
     intermediates, so ``chunk_rows`` is accepted for signature uniformity and does not change the work;
-    :meth:`iter_bands` computes each band exactly (linear along H on the small input, then ``F.interpolate``
+    :meth:`upsample_rows` computes each band exactly (linear along H on the small input, then ``F.interpolate``
     along D and W) to float tolerance of the unchunked result. Output dtype follows ``F.interpolate``
     (under CPU autocast, float32).
     """
@@ -604,101 +552,3 @@ class TrilinearUpsample(CostUpsampler):
         band = F.interpolate(along_h, size=(depth, stop - start, width), mode="trilinear",
                              align_corners=self.align_corners)
         return band.to(x.dtype)
-
-
-# --------------------------------------------------------------------------------------------------------
-# Micro-benchmark: python -m acfnet.models.upsample --bench
-# --------------------------------------------------------------------------------------------------------
-
-
-def _bench_one(impl: str, shape: Sequence[int], precision: str, backward: bool, repeat: int) -> dict:
-    """Time one configuration in this process; returns seconds (best and median) and peak RSS growth."""
-    import resource
-    import statistics
-    import time
-
-    torch.manual_seed(0)
-    module: nn.Module = (nn.ConvTranspose3d(1, 1, 8, stride=4, padding=2, bias=False) if impl == "ConvTranspose3d"
-                         else FastDeconvUpsample())
-    x = torch.randn(*shape, requires_grad=backward)
-    baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    times = []
-    for _ in range(repeat + 1):  # first run is warm-up
-        t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"), \
-                torch.set_grad_enabled(backward):
-            out = module(x)
-        if backward:
-            out.float().sum().backward()
-        times.append(time.perf_counter() - t0)
-        del out
-    peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - baseline) / 1024  # ru_maxrss: KiB (Linux)
-    return {"best_s": min(times[1:]), "median_s": statistics.median(times[1:]), "peak_rss_growth_mib": peak_mib}
-
-
-def benchmark_upsample(shape: Sequence[int] = (1, 1, 48, 64, 128), repeat: int = 3, backward: bool = False,
-                       precisions: Sequence[str] = ("fp32", "bf16"), threads: int | None = None) -> list[dict]:
-    """Time ``FastDeconvUpsample`` against ``nn.ConvTranspose3d`` on an input of ``shape`` ``[B, 1, d, h, w]``.
-
-    Each (implementation, precision) runs in its own subprocess so that the peak-RSS figure (growth of
-    ``ru_maxrss`` over the process baseline, i.e. the run's peak extra memory) is its own. ``backward``: time
-    forward + backward (of ``out.sum()``) instead of forward under ``no_grad``. Prints a table with the
-    ratios ConvTranspose3d / Fast and returns the rows. Timings on a shared CPU are indicative; the ratios
-    from one run are what count.
-    """
-    import json
-    import subprocess
-    import sys
-
-    rows = []
-    for precision in precisions:
-        pair = {}
-        for impl in ("FastDeconvUpsample", "ConvTranspose3d"):
-            code = (
-                "import json, torch\n"
-                + (f"torch.set_num_threads({int(threads)})\n" if threads else "")
-                + "from acfnet.models.upsample import _bench_one\n"
-                + f"print(json.dumps(_bench_one({impl!r}, {list(shape)!r}, {precision!r}, {backward!r}, "
-                f"{int(repeat)!r})))\n"
-            )
-            done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
-            if done.returncode != 0:
-                raise RuntimeError(f"benchmark subprocess for {impl} ({precision}) failed:\n{done.stderr}")
-            pair[impl] = json.loads(done.stdout.strip().splitlines()[-1])
-        fast, ref = pair["FastDeconvUpsample"], pair["ConvTranspose3d"]
-        row = {"shape": list(shape), "precision": precision, "mode": "fwd+bwd" if backward else "fwd",
-               "fast": fast, "ConvTranspose3d": ref,
-               "time_ratio": ref["best_s"] / fast["best_s"],
-               "memory_ratio": ref["peak_rss_growth_mib"] / max(fast["peak_rss_growth_mib"], 1e-9)}
-        rows.append(row)
-        print(f"{row['mode']:8s} {precision:5s} in={list(shape)}  fast {fast['best_s']:.3f}s "
-              f"{fast['peak_rss_growth_mib']:.0f} MiB | ConvTranspose3d {ref['best_s']:.3f}s "
-              f"{ref['peak_rss_growth_mib']:.0f} MiB | ×{row['time_ratio']:.1f} time, "
-              f"×{row['memory_ratio']:.1f} memory", flush=True)
-    return rows
-
-
-def _main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m acfnet.models.upsample",
-                                     description="Micro-benchmark FastDeconvUpsample vs nn.ConvTranspose3d.")
-    parser.add_argument("--bench", action="store_true", help="run the benchmark")
-    parser.add_argument("--shape", type=int, nargs=5, default=None, metavar=("B", "C", "d", "h", "w"),
-                        help="one input shape [B, 1, d, h, w]; default: the two documented cases")
-    parser.add_argument("--backward", action="store_true", help="with --shape: time forward + backward")
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads in each run")
-    args = parser.parse_args(argv)
-    if not args.bench:
-        parser.print_help()
-        return
-    if args.shape is not None:
-        benchmark_upsample(args.shape, args.repeat, args.backward, threads=args.threads)
-        return
-    print("inference, full 192x384x1248 output (forward, no_grad):")
-    benchmark_upsample((1, 1, 48, 96, 312), args.repeat, backward=False, threads=args.threads)
-    print("training crop 192x256x512 output (forward + backward):")
-    benchmark_upsample((1, 1, 48, 64, 128), args.repeat, backward=True, threads=args.threads)
-
-
-if __name__ == "__main__":
-    _main()
