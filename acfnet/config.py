@@ -13,13 +13,15 @@ Loading (:func:`load_config`) goes
    merging mappings (the child wins; lists and scalars are replaced, not merged);
 3. apply command-line overrides ``key.sub=value`` (the value is parsed as a YAML scalar / list, so
    ``train.lr=5e-4``, ``data.crop=[128,256]`` and ``train.grad_clip=null`` work);
-4. convert into the dataclasses field by field (nested dataclasses, ``X | None``, ``tuple[int, ...]``,
-   ``dict[str, str]``, ``Literal``), refusing unknown keys (with the closest valid name) and wrong types;
-5. validate: each sub-config's ``validate()`` and the cross-field rules of :meth:`ExperimentConfig.validate`.
+4. convert into the dataclasses with the schema layer :func:`acfnet.schema.convert` (pydantic v2 against the
+   type hints: nested sections, ``X | None``, ``tuple[int, ...]``, ``dict[str, str]``, ``Literal``), refusing
+   unknown keys (with the closest valid name) and wrong types;
+5. validate: :meth:`ExperimentConfig.validate`, i.e. each section's ``validate(prefix)`` (every section
+   raises full dotted keys, ``prefix.field``) and the cross-field rules.
 
 Every problem is raised as ONE :class:`acfnet.errors.ConfigError` naming the dotted key, the file (or the
-command-line override) the value came from, and what would be valid. Nothing runs before the whole config is
-valid.
+command-line override) the value came from, and what would be valid (pydantic's errors are translated in
+:func:`acfnet.schema.translate`). Nothing runs before the whole config is valid.
 
 Importing this module is cheap: the model / loss / data configs are imported only when an
 :class:`ExperimentConfig` is built.
@@ -27,14 +29,10 @@ Importing this module is cheap: the model / loss / data configs are imported onl
 
 from __future__ import annotations
 
-import dataclasses
-import difflib
 import json
 import math
 import os
 import re
-import types
-import typing
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 from acfnet.atomic import atomic_write_text
 from acfnet.errors import ConfigError
+from acfnet.schema import Sources, convert, error_message, suggest, to_dict
 
 if TYPE_CHECKING:  # pragma: no cover - imported lazily at runtime (see _experiment_namespace)
     from acfnet.data.config import DataConfig
@@ -123,50 +122,52 @@ class TrainConfig:
     progress: bool = True
     freeze_bn: bool = False
 
-    def validate(self) -> None:
-        """Raise ConfigError (key relative to ``train``) for an out-of-range or inconsistent value."""
+    def validate(self, prefix: str = "train") -> None:
+        """Raise ConfigError (``prefix.key``) for an out-of-range or inconsistent value."""
         if self.epochs is None and self.max_steps is None:
-            raise ConfigError("epochs", "set train.epochs or train.max_steps (training needs an end)")
+            raise ConfigError(f"{prefix}.epochs", "set train.epochs or train.max_steps (training needs an end)")
         for name in ("epochs", "max_steps"):
             value = getattr(self, name)
             if value is not None and value < 1:
-                raise ConfigError(name, f"must be >= 1 (or null), got {value}")
-        _require(self.batch_size >= 1, "batch_size", f"must be >= 1, got {self.batch_size}")
-        _require_choice(self.optimizer, OPTIMIZERS, "optimizer")
-        _require(self.lr > 0 and math.isfinite(self.lr), "lr", f"must be a finite number > 0, got {self.lr}")
-        _require(self.weight_decay >= 0, "weight_decay", f"must be >= 0, got {self.weight_decay}")
+                raise ConfigError(f"{prefix}.{name}", f"must be >= 1 (or null), got {value}")
+        _require(self.batch_size >= 1, f"{prefix}.batch_size", f"must be >= 1, got {self.batch_size}")
+        _require_choice(self.optimizer, OPTIMIZERS, f"{prefix}.optimizer")
+        _require(self.lr > 0 and math.isfinite(self.lr), f"{prefix}.lr",
+                 f"must be a finite number > 0, got {self.lr}")
+        _require(self.weight_decay >= 0, f"{prefix}.weight_decay", f"must be >= 0, got {self.weight_decay}")
         if any(m < 1 for m in self.lr_milestones) or list(self.lr_milestones) != sorted(set(self.lr_milestones)):
             raise ConfigError(
-                "lr_milestones", f"must be strictly increasing epochs >= 1, got {list(self.lr_milestones)}"
+                f"{prefix}.lr_milestones", f"must be strictly increasing epochs >= 1, got {list(self.lr_milestones)}"
             )
         if self.lr_milestones and self.epochs is not None and self.lr_milestones[-1] > self.epochs:
             raise ConfigError(
-                "lr_milestones",
+                f"{prefix}.lr_milestones",
                 f"milestone {self.lr_milestones[-1]} lies after the last epoch ({self.epochs}); it would "
                 "never take effect",
             )
-        _require(0 < self.lr_gamma <= 1, "lr_gamma", f"must be in (0, 1], got {self.lr_gamma}")
-        _require(self.warmup_steps >= 0, "warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        _require(0 < self.lr_gamma <= 1, f"{prefix}.lr_gamma", f"must be in (0, 1], got {self.lr_gamma}")
+        _require(self.warmup_steps >= 0, f"{prefix}.warmup_steps", f"must be >= 0, got {self.warmup_steps}")
         if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ConfigError("grad_clip", f"must be > 0 (or null for no clipping), got {self.grad_clip}")
-        _require_choice(self.precision, PRECISIONS, "precision")
+            raise ConfigError(f"{prefix}.grad_clip", f"must be > 0 (or null for no clipping), got {self.grad_clip}")
+        _require_choice(self.precision, PRECISIONS, f"{prefix}.precision")
         if self.precision == "fp16" and self.device == "cpu":
-            raise ConfigError("precision", "fp16 autocast needs CUDA; on CPU use 'bf16' or 'fp32'")
-        _require(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
+            raise ConfigError(f"{prefix}.precision", "fp16 autocast needs CUDA; on CPU use 'bf16' or 'fp32'")
+        _require(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
         for name in ("checkpoint_every", "eval_every"):
             value = getattr(self, name)
-            _require(value >= 0, name, f"must be >= 0 steps (0 = only at the end), got {value}")
-        _require(self.keep_last >= 1, "keep_last", f"must be >= 1, got {self.keep_last}")
-        _require(self.log_every >= 1, "log_every", f"must be >= 1 step, got {self.log_every}")
-        _require_choice(self.best_mode, ("min", "max"), "best_mode")
-        _require(bool(self.best_metric), "best_metric", "must name a validation metric, e.g. 'epe'")
+            _require(value >= 0, f"{prefix}.{name}", f"must be >= 0 steps (0 = only at the end), got {value}")
+        _require(self.keep_last >= 1, f"{prefix}.keep_last", f"must be >= 1, got {self.keep_last}")
+        _require(self.log_every >= 1, f"{prefix}.log_every", f"must be >= 1 step, got {self.log_every}")
+        _require_choice(self.best_mode, ("min", "max"), f"{prefix}.best_mode")
+        _require(bool(self.best_metric), f"{prefix}.best_metric", "must name a validation metric, e.g. 'epe'")
         _require(
             bool(DEVICE_RE.match(self.device)),
-            "device",
+            f"{prefix}.device",
             f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}",
         )
         if self.num_threads is not None and self.num_threads < 1:
-            raise ConfigError("num_threads", f"must be >= 1 (or null for torch's default), got {self.num_threads}")
+            raise ConfigError(f"{prefix}.num_threads",
+                              f"must be >= 1 (or null for torch's default), got {self.num_threads}")
 
 
 @dataclass
@@ -183,14 +184,15 @@ class EvalConfig:
     batch_size: int = 1
     plots: bool = True
 
-    def validate(self) -> None:
-        """Raise ConfigError (key relative to ``eval``)."""
+    def validate(self, prefix: str = "eval") -> None:
+        """Raise ConfigError (``prefix.key``) for an out-of-range value."""
         if self.benchmark is not None and not self.benchmark:
-            raise ConfigError("benchmark", "must be a benchmark name or null (= from the dataset)")
-        _require_choice(self.split, EVAL_SPLITS, "split")
+            raise ConfigError(f"{prefix}.benchmark", "must be a benchmark name or null (= from the dataset)")
+        _require_choice(self.split, EVAL_SPLITS, f"{prefix}.split")
         if self.max_samples is not None and self.max_samples < 1:
-            raise ConfigError("max_samples", f"must be >= 1 (or null for the whole split), got {self.max_samples}")
-        _require(self.batch_size >= 1, "batch_size", f"must be >= 1, got {self.batch_size}")
+            raise ConfigError(f"{prefix}.max_samples",
+                              f"must be >= 1 (or null for the whole split), got {self.max_samples}")
+        _require(self.batch_size >= 1, f"{prefix}.batch_size", f"must be >= 1, got {self.batch_size}")
 
 
 @dataclass
@@ -213,15 +215,15 @@ class TrackingConfig:
     tags: dict[str, str] = field(default_factory=dict)
     log_checkpoint: bool = True
 
-    def validate(self) -> None:
-        """Raise ConfigError (key relative to ``tracking``)."""
-        _require(bool(self.experiment), "experiment", "must be a non-empty experiment name")
+    def validate(self, prefix: str = "tracking") -> None:
+        """Raise ConfigError (``prefix.key``) for an invalid value."""
+        _require(bool(self.experiment), f"{prefix}.experiment", "must be a non-empty experiment name")
         if self.tracking_uri is not None:
             problem = tracking_uri_problem(self.tracking_uri)
             if problem:
-                raise ConfigError("tracking_uri", problem)
+                raise ConfigError(f"{prefix}.tracking_uri", problem)
         for key in self.tags:
-            _require(len(key) <= 250, f"tags.{key[:40]}", "tag names must be at most 250 characters")
+            _require(len(key) <= 250, f"{prefix}.tags.{key[:40]}", "tag names must be at most 250 characters")
 
 
 #: URI schemes of the MLflow tracking stores (mlflow.tracking._tracking_service.utils): SQLAlchemy databases
@@ -253,7 +255,7 @@ def tracking_uri_problem(uri: str) -> str | None:
     scheme = match.group(1).lower()
     if scheme not in TRACKING_URI_SCHEMES:
         known = ", ".join(f"{s}:" for s in TRACKING_URI_SCHEMES)
-        hint = _suggest(scheme, TRACKING_URI_SCHEMES)
+        hint = suggest(scheme, TRACKING_URI_SCHEMES)
         return f"{uri!r} has the scheme {scheme!r}{hint}, which MLflow has no tracking store for ({known}); {fix}"
     if scheme in ("http", "https") and not uri[match.end():].startswith("//"):
         return f"{uri!r} is not a server URI; write {scheme}://host:port"
@@ -295,7 +297,9 @@ class ExperimentConfig:
     out_dir: str = "runs/{name}"
 
     def validate(self) -> None:
-        """Cross-field rules (keys are full dotted paths)."""
+        """Every section's ``validate(prefix)`` (first to last), then the cross-field rules; full dotted keys."""
+        for section in ("model", "loss", "data", "train", "eval", "tracking"):
+            getattr(self, section).validate(prefix=section)
         if not self.name or not re.match(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$", self.name):
             raise ConfigError("name", f"must be a non-empty name of letters, digits, '_', '-', '.', got {self.name!r}")
         try:
@@ -354,12 +358,15 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
 
 
 def _experiment_namespace() -> dict[str, Any]:
-    """The section classes defined by other packages, imported on first use (keeps ``import`` cheap)."""
+    """The section classes defined by other packages, imported on first use (keeps ``import`` cheap) and put
+    into this module's namespace, where the schema (pydantic) resolves the hints of :class:`ExperimentConfig`."""
     from acfnet.data.config import DataConfig
     from acfnet.losses import LossConfig
     from acfnet.models.config import ModelConfig
 
-    return {"ModelConfig": ModelConfig, "LossConfig": LossConfig, "DataConfig": DataConfig}
+    namespace = {"ModelConfig": ModelConfig, "LossConfig": LossConfig, "DataConfig": DataConfig}
+    globals().update(namespace)
+    return namespace
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -372,48 +379,8 @@ def _require(condition: bool, key: str, message: str) -> None:
 
 def _require_choice(value: Any, choices: Sequence[Any], key: str) -> None:
     if value not in choices:
-        hint = _suggest(str(value), [str(c) for c in choices])
+        hint = suggest(str(value), [str(c) for c in choices])
         raise ConfigError(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}")
-
-
-def _suggest(word: str, candidates: Iterable[str]) -> str:
-    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.5)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
-def error_message(exc: ConfigError) -> str:
-    """The bare message of a ConfigError (its str() is ``key (in source): message``), to re-raise it with
-    another key or source."""
-    message = getattr(exc, "message", None)
-    if isinstance(message, str):
-        return message
-    text = str(exc)
-    prefix = f"{exc.key} (in {exc.source}): " if exc.source else f"{exc.key}: "
-    return text[len(prefix) :] if text.startswith(prefix) else text
-
-
-class _Sources:
-    """Where each dotted key's value came from (a file path or a command-line override)."""
-
-    def __init__(self, default: str | None) -> None:
-        self.default = default
-        self.by_key: dict[str, str] = {}
-
-    def record_tree(self, tree: Mapping[str, Any], source: str, prefix: str = "") -> None:
-        for key, value in tree.items():
-            dotted = f"{prefix}{key}"
-            self.by_key[dotted] = source
-            if isinstance(value, Mapping):
-                self.record_tree(value, source, f"{dotted}.")
-
-    def of(self, key: str) -> str | None:
-        parts = key.split(".")
-        while parts:
-            found = self.by_key.get(".".join(parts))
-            if found is not None:
-                return found
-            parts.pop()
-        return self.default
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -475,7 +442,7 @@ def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str
     return merged
 
 
-def _load_tree(path: Path, sources: _Sources, chain: tuple[Path, ...]) -> dict[str, Any]:
+def _load_tree(path: Path, sources: Sources, chain: tuple[Path, ...]) -> dict[str, Any]:
     path = path.resolve()
     if path in chain:
         cycle = " -> ".join(str(p.name) for p in (*chain, path))
@@ -510,7 +477,7 @@ def resolve_config_path(path: str | os.PathLike[str]) -> Path:
 def load_yaml_tree(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The merged plain dict of ``path`` and its bases (no overrides, no conversion)."""
     resolved = resolve_config_path(path)
-    return _load_tree(resolved, _Sources(str(resolved)), ())
+    return _load_tree(resolved, Sources(str(resolved)), ())
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -551,202 +518,15 @@ def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: 
     return created
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Typed conversion of plain data into dataclasses
-# ----------------------------------------------------------------------------------------------------------
-_NUMBER_RE = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+def from_dict(cls: Any, data: Mapping[str, Any], *, source: str | None = None, prefix: str = "",
+              validate: bool = True) -> Any:
+    """Build section ``cls`` (any dataclass or pydantic model) from plain ``data`` with :func:`acfnet.schema.convert`.
 
-
-def _maybe_number(text: str) -> Any:
-    """PyYAML reads ``1e-3`` (no dot) as a string; turn such strings into numbers."""
-    stripped = text.strip()
-    if _NUMBER_RE.match(stripped):
-        number = float(stripped)
-        if re.match(r"^[+-]?\d+$", stripped):
-            return int(stripped)
-        return number
-    return text
-
-
-def _type_name(tp: Any) -> str:
-    if isinstance(tp, type):
-        return tp.__name__
-    return str(tp).replace("typing.", "")
-
-
-def _is_dataclass_type(tp: Any) -> bool:
-    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
-
-
-_hints_cache: dict[type, dict[str, Any]] = {}
-
-
-def _field_types(cls: type) -> dict[str, Any]:
-    if cls not in _hints_cache:
-        namespace: dict[str, Any] = {}
-        if cls is ExperimentConfig:
-            namespace = _experiment_namespace()
-        _hints_cache[cls] = typing.get_type_hints(cls, localns=namespace)
-    return _hints_cache[cls]
-
-
-def _convert(value: Any, tp: Any, key: str, sources: _Sources) -> Any:
-    """Convert plain YAML data ``value`` to type ``tp``; ``key`` is the dotted path for messages."""
-
-    def fail(expected: str) -> ConfigError:
-        return ConfigError(key, f"expected {expected}, got {value!r} ({type(value).__name__})", sources.of(key))
-
-    if tp is Any:
-        return value
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        if value is None:
-            if type(None) in args:
-                return None
-            raise fail(" or ".join(_type_name(a) for a in args))
-        options = [a for a in args if a is not type(None)]
-        errors: list[ConfigError] = []
-        for option in options:
-            try:
-                return _convert(value, option, key, sources)
-            except ConfigError as exc:
-                errors.append(exc)
-        if len(errors) == 1:
-            raise errors[0]
-        raise fail(" or ".join(_type_name(a) for a in args))
-    if origin is typing.Literal:
-        if value in args:
-            return value
-        hint = _suggest(str(value), [str(a) for a in args])
-        raise ConfigError(key, f"must be one of {', '.join(map(repr, args))}, got {value!r}{hint}", sources.of(key))
-    if _is_dataclass_type(tp):
-        if not isinstance(value, Mapping):
-            raise fail(f"a mapping of {tp.__name__} fields")
-        return _build_dataclass(tp, value, key, sources)
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise fail("a list")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(v, args[0], f"{key}[{i}]", sources) for i, v in enumerate(value))
-        if args and len(args) != len(value):
-            raise fail(f"a list of {len(args)} values")
-        if not args:
-            return tuple(value)
-        return tuple(_convert(v, a, f"{key}[{i}]", sources) for i, (v, a) in enumerate(zip(value, args)))
-    if origin in (list, Sequence):
-        if not isinstance(value, (list, tuple)):
-            raise fail("a list")
-        item = args[0] if args else Any
-        return [_convert(v, item, f"{key}[{i}]", sources) for i, v in enumerate(value)]
-    if origin in (dict, Mapping):
-        if not isinstance(value, Mapping):
-            raise fail("a mapping")
-        key_tp, value_tp = args if args else (Any, Any)
-        converted = {}
-        for k, v in value.items():
-            sub = f"{key}.{k}"
-            if value_tp is str and isinstance(v, (int, float, bool)):
-                v = str(v).lower() if isinstance(v, bool) else str(v)  # tags: 3 → "3"
-            converted[_convert(k if key_tp is not str else str(k), key_tp, sub, sources)] = _convert(
-                v, value_tp, sub, sources
-            )
-        return converted
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise fail("true or false")
-    if tp is int:
-        if isinstance(value, str):
-            value = _maybe_number(value)
-        if isinstance(value, bool):
-            raise fail("an integer")
-        if isinstance(value, int):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        raise fail("an integer")
-    if tp is float:
-        if isinstance(value, str):
-            value = _maybe_number(value)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise fail("a number")
-        return float(value)
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return str(value)
-        raise fail("a string")
-    if tp is Path:
-        if isinstance(value, (str, Path)):
-            return Path(value)
-        raise fail("a path")
-    if isinstance(tp, type) and isinstance(value, tp):
-        return value
-    raise fail(_type_name(tp))
-
-
-def _build_dataclass(cls: type, data: Mapping[str, Any], prefix: str, sources: _Sources) -> Any:
-    hints = _field_types(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    dotted = f"{prefix}." if prefix else ""
-    for name in data:
-        if name not in fields:
-            hint = _suggest(str(name), fields)
-            section = prefix or "the top level"
-            raise ConfigError(
-                f"{dotted}{name}",
-                f"unknown key in {section}{hint}; valid keys: {', '.join(fields)}",
-                sources.of(f"{dotted}{name}"),
-            )
-    kwargs = {}
-    for name, fld in fields.items():
-        if name in data:
-            kwargs[name] = _convert(data[name], hints[name], f"{dotted}{name}", sources)
-        elif fld.default is dataclasses.MISSING and fld.default_factory is dataclasses.MISSING:
-            where = sources.of(prefix) if prefix else sources.default
-            raise ConfigError(f"{dotted}{name}", "required key is missing", where)
-    try:
-        return cls(**kwargs)
-    except ConfigError:
-        raise
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(prefix or cls.__name__, str(exc), sources.of(prefix)) from None
-
-
-def _validate_tree(obj: Any, prefix: str, sources: _Sources) -> None:
-    """Validate nested dataclasses bottom-up, then ``obj`` itself; re-raise with full keys and sources."""
-    for fld in dataclasses.fields(obj):
-        value = getattr(obj, fld.name)
-        if dataclasses.is_dataclass(value) and not isinstance(value, type):
-            _validate_tree(value, f"{prefix}{fld.name}.", sources)
-    validate = getattr(obj, "validate", None)
-    if not callable(validate):
-        return
-    try:
-        validate()
-    except ConfigError as exc:
-        key = exc.key
-        if prefix and not key.startswith(prefix):
-            key = f"{prefix}{key}"
-        raise ConfigError(key, error_message(exc), exc.source or sources.of(key)) from None
-    except (ValueError, TypeError) as exc:
-        key = prefix.rstrip(".") or type(obj).__name__
-        raise ConfigError(key, str(exc), sources.of(key)) from None
-    except ArithmeticError as exc:  # e.g. a rule's formula dividing by a huge value that rounds to 0
-        key = prefix.rstrip(".") or type(obj).__name__
-        raise ConfigError(key, f"a value is far out of range ({type(exc).__name__}: {exc} in its validation); use "
-                          "values of ordinary size", sources.of(key)) from None
-
-
-def from_dict(cls: type, data: Mapping[str, Any], *, source: str | None = None, validate: bool = True) -> Any:
-    """Build dataclass ``cls`` from plain ``data`` (generic: works for any nested dataclass)."""
-    sources = _Sources(source)
-    obj = _build_dataclass(cls, data, "", sources)
-    if validate:
-        _validate_tree(obj, "", sources)
-    return obj
+    ``prefix`` is the dotted key of ``data`` (``"model"`` for a model section); ``source`` names where it came
+    from. Raises one ConfigError naming the key, the source and the fix."""
+    if cls is ExperimentConfig:
+        _experiment_namespace()
+    return convert(cls, data, prefix=prefix, sources=Sources(source), validate=validate)
 
 
 def config_from_dict(d: Mapping[str, Any], source: str | None = None) -> ExperimentConfig:
@@ -769,7 +549,7 @@ def load_config(
     Raises :class:`acfnet.errors.ConfigError` naming the key and the file on any problem.
     """
     resolved = resolve_config_path(path)
-    sources = _Sources(str(resolved))
+    sources = Sources(str(resolved))
     tree = _load_tree(resolved, sources, ())
     for text in overrides:
         key = text.partition("=")[0].strip()
@@ -786,35 +566,13 @@ def load_config(
         if isinstance(value, Mapping):
             sources.record_tree(value, origin, ".".join(parts) + ".")
     tree.setdefault("name", resolved.stem)
-    cfg = _build_dataclass(ExperimentConfig, tree, "", sources)
-    _validate_tree(cfg, "", sources)
-    return cfg
+    _experiment_namespace()
+    return convert(ExperimentConfig, tree, sources=sources)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Output
 # ----------------------------------------------------------------------------------------------------------
-def _plain(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, float) and not math.isfinite(value):
-        return value
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    return str(value)
-
-
-def to_dict(cfg: Any) -> dict[str, Any]:
-    """A nested plain dict (lists for tuples), JSON / YAML serialisable, that :func:`config_from_dict` reads."""
-    return _plain(cfg)
-
-
 def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
     """Dotted keys → string values (lists as JSON), e.g. ``{"train.lr": "0.001"}`` — for MLflow params."""
     tree = to_dict(cfg) if not isinstance(cfg, Mapping) else cfg

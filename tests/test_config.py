@@ -33,9 +33,9 @@ class Inner:
     ratio: float = 0.5
     label: str | None = None
 
-    def validate(self) -> None:
+    def validate(self, prefix: str = "inner") -> None:  # the sections' one form: full dotted keys
         if self.ratio > 1:
-            raise ConfigError("ratio", f"must be <= 1, got {self.ratio}")
+            raise ConfigError(f"{prefix}.ratio", f"must be <= 1, got {self.ratio}")
 
 
 @dataclass

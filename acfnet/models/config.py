@@ -1,13 +1,14 @@
 """``ModelConfig``: the typed description of a stereo network (backbone × variant × widths × runtime options).
 
-The field names are fixed: sweep files and YAML configs refer to them as ``model.<field>``. ``validate()``
+The field names are fixed: sweep files and YAML configs refer to them as ``model.<field>``. Plain data (a YAML
+section, a checkpoint's record) becomes a ``ModelConfig`` through the schema layer
+(``acfnet.config.from_dict(ModelConfig, data, prefix="model")``) and back with ``acfnet.config.to_dict``. ``validate()``
 raises :class:`acfnet.errors.ConfigError` naming the dotted key and what would be valid; ``build_model`` calls
 it, so a bad config fails at construction, never at step 10,000.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 from acfnet.errors import ConfigError
@@ -99,34 +100,12 @@ class ModelConfig:
         """Whether the model carries a CENet per output (adaptive variant only)."""
         return self.variant == "adaptive"
 
-    # ------------------------------------------------------------------ (de)serialisation
-    @classmethod
-    def from_dict(cls, values: dict, prefix: str = "model", source: str | None = None) -> ModelConfig:
-        """Build from a mapping (YAML section); unknown keys raise ConfigError naming the key."""
-        names = {f.name for f in dataclasses.fields(cls) if not f.name.startswith("_")}
-        for key in values:
-            if key not in names:
-                raise ConfigError(
-                    f"{prefix}.{key}", f"unknown model field; valid fields: {', '.join(sorted(names))}", source
-                )
-        cfg = cls(**values)
-        cfg.validate(prefix, source)
-        return cfg
-
-    def to_dict(self) -> dict:
-        """Plain-Python dict (tuples as lists) for YAML / JSON / MLflow params."""
-        out = {}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            out[f.name] = list(value) if isinstance(value, tuple) else value
-        return out
-
     # ------------------------------------------------------------------ validation
-    def validate(self, prefix: str = "model", source: str | None = None) -> None:
+    def validate(self, prefix: str = "model") -> None:
         """Raise ConfigError(``prefix.field``, message) for the first invalid field."""
 
         def fail(key: str, message: str) -> None:
-            raise ConfigError(f"{prefix}.{key}", message, source)
+            raise ConfigError(f"{prefix}.{key}", message)
 
         def positive_int(key: str, value: object) -> None:
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:

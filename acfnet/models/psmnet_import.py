@@ -41,6 +41,7 @@ from acfnet.errors import CheckpointError
 from acfnet.models.config import ModelConfig
 from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
+from acfnet.schema import to_dict
 
 #: parameter elements of the official PSMNet stackhourglass model (the tsv's total).
 OFFICIAL_PARAMETER_COUNT = 5_224_768
@@ -193,7 +194,7 @@ def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLik
 
     Writes (atomically) ``{"format": "acfnet-model", "version": 1, "model": state_dict,
     "model_options": acfnet.models.record.model_record(...), "model_config":
-    psmnet_baseline_config(max_disp).to_dict(), "imported_from": src}``, which
+    to_dict(psmnet_baseline_config(max_disp)), "imported_from": src}``, which
     ``acfnet.engine.checkpoint.extract_model_state`` and :func:`load_psmnet_into` both read. The record says
     what the weights need (``model.upsample: trilinear``, ``model.align_corners: true``), so ``evaluate`` /
     ``kitti-submit`` build that model and ``train.init_checkpoint`` warns when fine-tuning changes it.
@@ -207,7 +208,7 @@ def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLik
         raise CheckpointError(f"{src_path}: the baseline model kept tensors without weights: {report.kept_own_init}")
     _atomic_torch_save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
                         MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps),
-                        "model_config": cfg.to_dict(), "imported_from": str(src_path)}, dst_path)
+                        "model_config": to_dict(cfg), "imported_from": str(src_path)}, dst_path)
     return dst_path
 
 

@@ -142,7 +142,7 @@ def test_old_checkpoints_are_read_from_their_config_or_model_config(caplog):
     from_config = read_model_record({"config": to_dict(cfg)}, "old.pt")
     assert from_config is not None and from_config.origin == "config" and from_config.s == 0.5
     assert from_config.options == model_options(cfg.model, s=0.5, eps=cfg.loss.eps)
-    converted = read_model_record({"model_config": ModelConfig(variant="baseline", align_corners=True).to_dict()}, "c")
+    converted = read_model_record({"model_config": to_dict(ModelConfig(variant="baseline", align_corners=True))}, "c")
     assert converted is not None and converted.options["model.align_corners"] is True
     assert read_model_record({"model": {}}, "bare.pt") is None
     with caplog.at_level(logging.WARNING):

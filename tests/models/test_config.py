@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from acfnet.config import from_dict, to_dict
 from acfnet.errors import ConfigError
 from acfnet.models.config import ModelConfig
 from acfnet.models.stereo import build_model, count_parameters
@@ -55,11 +56,11 @@ def test_gcnet_accepts_a_multiple_of_4() -> None:
 
 
 def test_from_dict_rejects_unknown_keys_and_roundtrips() -> None:
-    with pytest.raises(ConfigError, match="unknown model field") as info:
-        ModelConfig.from_dict({"max_disparity": 192}, source="exp.yaml")
+    with pytest.raises(ConfigError, match=r"unknown key in model \(did you mean 'max_disp'\?\)") as info:
+        from_dict(ModelConfig, {"max_disparity": 192}, source="exp.yaml", prefix="model")
     assert info.value.key == "model.max_disparity" and "exp.yaml" in str(info.value)
     cfg = tiny_config(variant="uniform")
-    again = ModelConfig.from_dict(cfg.to_dict())
+    again = from_dict(ModelConfig, to_dict(cfg), prefix="model")
     assert again == cfg and isinstance(again.spp_pools, tuple)
 
 

@@ -1,0 +1,333 @@
+"""The one schema layer of experiment configs and sweep files: pydantic v2 builds typed sections from plain YAML
+data, and its ``ValidationError`` becomes our :class:`acfnet.errors.ConfigError` here, in one place.
+
+A *section* is a dataclass (a stdlib one, so constructing it in code stays free and cheap) or a pydantic
+model. :func:`convert` builds one from plain data (a YAML mapping) in three steps:
+
+1. pydantic validates and converts the data against the section's type hints (nested sections, ``X | None``,
+   ``tuple[int, ...]``, fixed-length tuples, ``dict[str, str]``, ``Literal``, ``Annotated`` bounds such as
+   ``annotated_types.Ge(1)``), with the project's rules applied to every schema by :func:`_project_rules`:
+   unknown keys are refused, booleans are ``true`` / ``false`` only (never ``1`` or ``"yes"``), a boolean is
+   not a number, numbers are accepted for strings (``tags: {seed: 3}`` → ``"3"``), numbers written without a
+   dot (``1e-3``, which YAML reads as a string) are numbers;
+2. the first pydantic error is translated by :func:`translate` into ONE ``ConfigError``: the dotted key
+   (``train.lr``, ``grid.loss.sigma[1]``), the file or command-line override the value came from
+   (:class:`Sources`), what was expected, and for an unknown key or choice the closest valid name
+   ("did you mean");
+3. the value rules: the section's ``validate(prefix)``, which checks its values (and its nested sections)
+   and raises ``ConfigError`` with full dotted keys (``prefix.field``): every section raises in that one form.
+
+Importing this module is cheap: pydantic is imported when the first schema is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+import inspect
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from acfnet.errors import ConfigError
+
+__all__ = ["Sources", "convert", "error_message", "run_validate", "suggest", "to_dict", "translate"]
+
+
+def suggest(word: str, candidates: Iterable[str]) -> str:
+    """`` (did you mean 'batch_size'?)`` for the closest of ``candidates``, or ``""``."""
+    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def error_message(exc: ConfigError) -> str:
+    """The bare message of a ConfigError (its str() is ``key (in source): message``), to re-raise it with
+    another key or source."""
+    text = str(exc)
+    prefix = f"{exc.key} (in {exc.source}): " if exc.source else f"{exc.key}: "
+    return text[len(prefix):] if text.startswith(prefix) else text
+
+
+class Sources:
+    """Where each dotted key's value came from (a file path or a command-line override); the closest
+    recorded parent key answers for keys below it, ``default`` for the rest."""
+
+    def __init__(self, default: str | None) -> None:
+        self.default = default
+        self.by_key: dict[str, str] = {}
+
+    def record_tree(self, tree: Mapping[str, Any], source: str, prefix: str = "") -> None:
+        for key, value in tree.items():
+            dotted = f"{prefix}{key}"
+            self.by_key[dotted] = source
+            if isinstance(value, Mapping):
+                self.record_tree(value, source, f"{dotted}.")
+
+    def of(self, key: str) -> str | None:
+        parts = key.split(".")
+        while parts:
+            found = self.by_key.get(".".join(parts))
+            if found is not None:
+                return found
+            parts.pop()
+        return self.default
+
+
+# ---------------------------------------------------------------------------------------------- building
+
+
+def _refuse_bool(value: Any) -> Any:
+    if isinstance(value, bool):
+        raise ValueError("_bool_")  # translated by translate() into "expected a number"
+    return value
+
+
+def _bool_to_text(value: Any) -> Any:
+    return ("true" if value else "false") if isinstance(value, bool) else value
+
+
+def _project_rules(node: Any) -> Any:
+    """The pydantic core schema ``node`` with the project's conversion rules applied to every part of it."""
+    from pydantic_core import core_schema
+
+    if isinstance(node, list):
+        return [_project_rules(item) for item in node]
+    if not isinstance(node, dict):
+        return node
+    out = {key: _project_rules(value) for key, value in node.items()}
+    kind = out.get("type")
+    if kind == "bool":
+        out["strict"] = True
+    elif kind == "str":
+        out["coerce_numbers_to_str"] = True
+    elif kind in ("dataclass-args", "model-fields"):
+        out["extra_behavior"] = "forbid"
+    elif kind == "dict" and out.get("values_schema", {}).get("type") == "str":  # tags: {x: true} → "true"
+        out["values_schema"] = core_schema.no_info_before_validator_function(_bool_to_text, out["values_schema"])
+    if kind in ("int", "float"):
+        return core_schema.no_info_before_validator_function(_refuse_bool, out)
+    return out
+
+
+@functools.cache
+def _validator(tp: Any) -> Any:
+    from pydantic import TypeAdapter
+    from pydantic_core import SchemaValidator
+
+    adapter = TypeAdapter(tp)
+    return SchemaValidator(_project_rules(adapter.core_schema))
+
+
+def convert(tp: Any, data: Any, *, prefix: str = "", sources: Sources | None = None,
+            error_class: type[ConfigError] = ConfigError, validate: bool = True) -> Any:
+    """``data`` (plain YAML data) as an instance of ``tp``, checked; raises ONE ``error_class``.
+
+    ``prefix`` is the dotted key of ``data`` (``""`` for a whole file, ``"resources"`` for a sweep's
+    resources); ``sources`` says where each key came from. With ``validate`` the result's ``validate(prefix)``
+    runs too (:func:`run_validate`).
+    """
+    from pydantic import ValidationError
+
+    sources = sources or Sources(None)
+    try:
+        obj = _validator(tp).validate_python(data)
+    except ValidationError as exc:
+        raise translate(exc, tp, prefix=prefix, sources=sources, error_class=error_class) from None
+    if validate:
+        run_validate(obj, prefix, sources, error_class)
+    return obj
+
+
+def run_validate(obj: Any, prefix: str, sources: Sources, error_class: type[ConfigError] = ConfigError) -> None:
+    """Run the value rules of ``obj``: its ``validate(prefix)`` (or, without one, those of its dataclass
+    fields); a ConfigError keeps its key and gets the source that key came from. An empty ``prefix`` (a
+    whole document) leaves the section's own default prefix (``ModelConfig.validate`` says ``model.…``)."""
+    validate = getattr(obj, "validate", None)
+    if not callable(validate) or isinstance(obj, type):
+        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            for fld in dataclasses.fields(obj):
+                value = getattr(obj, fld.name)
+                if dataclasses.is_dataclass(value) and not isinstance(value, type):
+                    run_validate(value, _join(prefix, fld.name), sources, error_class)
+        return
+    key = prefix or type(obj).__name__
+    try:
+        if prefix and "prefix" in inspect.signature(validate).parameters:
+            validate(prefix=prefix)
+        else:
+            validate()
+    except ConfigError as exc:
+        raise error_class(exc.key, error_message(exc), exc.source or sources.of(exc.key)) from None
+    except (ValueError, TypeError) as exc:
+        raise error_class(key, str(exc), sources.of(key)) from None
+    except ArithmeticError as exc:  # e.g. a rule's formula dividing by a huge value that rounds to 0
+        raise error_class(key, f"a value is far out of range ({type(exc).__name__}: {exc} in its validation); use "
+                          "values of ordinary size", sources.of(key)) from None
+
+
+def to_dict(section: Any) -> Any:
+    """A section as nested plain data (dicts, lists for tuples, str for paths): JSON / YAML serialisable, and
+    what :func:`convert` reads back into an equal section."""
+    if dataclasses.is_dataclass(section) and not isinstance(section, type):
+        return {f.name: to_dict(getattr(section, f.name)) for f in dataclasses.fields(section)}
+    if hasattr(section, "model_dump") and not isinstance(section, type):
+        return to_dict(section.model_dump())
+    if isinstance(section, Mapping):
+        return {str(k): to_dict(v) for k, v in section.items()}
+    if isinstance(section, (list, tuple)):
+        return [to_dict(v) for v in section]
+    if section is None or isinstance(section, (bool, int, float, str)):
+        return section
+    return str(section)
+
+
+# ---------------------------------------------------------------------------------------------- translating
+
+
+def _join(prefix: str, name: str) -> str:
+    """``prefix`` + ``name`` as a dotted key (``grid.loss.sigma`` + ``[1]`` → ``grid.loss.sigma[1]``)."""
+    if not prefix or not name:
+        return prefix or name
+    return f"{prefix}{name}" if name.startswith("[") else f"{prefix}.{name}"
+
+
+def _unwrap(tp: Any) -> Any:
+    """``Annotated[X, ...]`` → ``X``; ``X | None`` → ``X``."""
+    while True:
+        if typing.get_origin(tp) is typing.Annotated:
+            tp = typing.get_args(tp)[0]
+            continue
+        if typing.get_origin(tp) in (typing.Union, types.UnionType):
+            options = [a for a in typing.get_args(tp) if a is not type(None)]
+            if len(options) == 1:
+                tp = options[0]
+                continue
+        return tp
+
+
+def _fields(tp: Any) -> dict[str, Any]:
+    """Field name → (type, description) of a dataclass or pydantic model, else ``{}``."""
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        hints = typing.get_type_hints(tp, include_extras=True)
+        return {f.name: (hints[f.name], f.metadata.get("doc")) for f in dataclasses.fields(tp) if f.init}
+    model_fields = getattr(tp, "model_fields", None)
+    if isinstance(model_fields, dict):
+        return {name: (info.rebuild_annotation(), info.description) for name, info in model_fields.items()}
+    return {}
+
+
+def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
+    """Follow pydantic's error location ``loc`` through ``tp``: (dotted key, type there, field description).
+
+    pydantic names the branch of a union it tried in ``loc`` (``'list[int]'``); those labels are skipped."""
+    key, description = "", None
+    for part in loc:
+        bare = _unwrap(tp)
+        origin = typing.get_origin(bare)
+        if origin in (typing.Union, types.UnionType):
+            continue  # a union's branch label
+        fields = _fields(bare)
+        if fields and isinstance(part, str):
+            tp, description = fields.get(part, (Any, None))
+            key = _join(key, part)
+        elif isinstance(part, int):
+            args = typing.get_args(bare)
+            if origin is tuple and args and args[-1] is not Ellipsis:
+                tp = args[part] if part < len(args) else Any
+            else:
+                tp = args[0] if args else Any
+            key = _join(key, f"[{part}]")
+        elif origin in (dict, Mapping) or bare is dict:
+            args = typing.get_args(bare)
+            tp = args[1] if len(args) == 2 else Any
+            key = _join(key, str(part))
+        else:
+            tp = Any
+            key = _join(key, str(part))
+    return key, tp, description
+
+
+def _kind(tp: Any) -> str:
+    bare = _unwrap(tp)
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    return names.get(bare, "a valid value")
+
+
+def _bounds(tp: Any) -> str:
+    """`` >= 1`` from ``Annotated[int, Ge(1)]``-style metadata (the fix to say), else ``""``."""
+    text = ""
+    while typing.get_origin(tp) is typing.Annotated:
+        for meta in typing.get_args(tp)[1:]:
+            for attr, sign in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+                bound = getattr(meta, attr, None)
+                if bound is not None:
+                    text += f" {sign} {bound:g}" if isinstance(bound, float) else f" {sign} {bound}"
+        tp = typing.get_args(tp)[0]
+    return text
+
+
+def _got(value: Any) -> str:
+    shown = repr(value)
+    if len(shown) > 80:
+        shown = f"{shown[:60]}…{shown[-15:]}"
+    return f"{shown} ({type(value).__name__})"
+
+
+def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = None,
+              error_class: type[ConfigError] = ConfigError) -> ConfigError:
+    """The first error of pydantic's ``ValidationError`` ``exc`` (raised validating ``tp``) as ONE ConfigError.
+
+    The key is ``prefix`` + pydantic's location written as a dotted key; the source is where that key came
+    from; the message says what was expected and, for an unknown key or choice, the closest valid one.
+    """
+    sources = sources or Sources(None)
+    error = exc.errors(include_url=False)[0]
+    loc, kind, value = tuple(error["loc"]), error["type"], error.get("input")
+    ctx = error.get("ctx") or {}
+    if kind in ("extra_forbidden", "unexpected_keyword_argument"):
+        parent, parent_tp, _ = _walk(tp, loc[:-1])
+        valid = list(_fields(_unwrap(parent_tp)))
+        name = str(loc[-1])
+        dotted = _join(_join(prefix, parent), name)
+        section = _join(prefix, parent) or "the top level"
+        return error_class(dotted, f"unknown key in {section}{suggest(name, valid)}; valid keys: {', '.join(valid)}",
+                           sources.of(dotted))
+    inner, field_tp, description = _walk(tp, loc)
+    key = _join(prefix, inner) or "<top level>"
+    where = sources.of(key)
+    if kind in ("missing", "missing_argument"):
+        hint = f"; {description}" if description else ""
+        return error_class(key, f"required key is missing{hint}", sources.of(key.rpartition(".")[0]) or where)
+    if kind == "value_error" and isinstance(ctx.get("error"), ConfigError):
+        raised = ctx["error"]
+        sub = _join(key, raised.key) if raised.key else key
+        return error_class(sub, error_message(raised), raised.source or sources.of(sub))
+    if kind == "value_error" and str(ctx.get("error")) == "_bool_":
+        return error_class(key, f"expected {_kind(field_tp)}, got {_got(value)}", where)
+    bare = _unwrap(field_tp)
+    if kind == "literal_error":
+        choices = typing.get_args(bare)
+        hint = suggest(str(value), [str(c) for c in choices])
+        return error_class(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}", where)
+    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal", "multiple_of"):
+        return error_class(key, f"expected {_kind(field_tp)}{_bounds(field_tp)}, got {value!r}", where)
+    if kind in ("too_long", "too_short"):
+        args = typing.get_args(bare)
+        if typing.get_origin(bare) is tuple and args and args[-1] is not Ellipsis:
+            return error_class(key, f"expected a list of {len(args)} values, got {_got(value)}", where)
+        wanted = "at most" if kind == "too_long" else "at least"
+        return error_class(key, f"expected a list of {wanted} {ctx.get('max_length', ctx.get('min_length'))} "
+                           f"values, got {_got(value)}", where)
+    if kind in ("tuple_type", "list_type", "iterable_type", "set_type"):
+        return error_class(key, f"expected a list, got {_got(value)}", where)
+    if kind in ("dataclass_type", "model_type", "model_attributes_type", "dataclass_exact_type"):
+        name = getattr(bare, "__name__", "section")
+        return error_class(key, f"expected a mapping of {name} fields, got {_got(value)}", where)
+    if kind == "dict_type":
+        return error_class(key, f"expected a mapping, got {_got(value)}", where)
+    if kind.startswith(("int_", "float_", "bool_", "string_", "finite_number")) or kind in ("bool_type",):
+        return error_class(key, f"expected {_kind(field_tp)}, got {_got(value)}", where)
+    message = error["msg"]
+    return error_class(key, f"{message}, got {_got(value)}", where)
