@@ -26,6 +26,7 @@ import dataclasses
 import difflib
 import functools
 import inspect
+import re
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -50,6 +51,11 @@ def error_message(exc: ConfigError) -> str:
     return text[len(prefix):] if text.startswith(prefix) else text
 
 
+_INDEX_RE = re.compile(r"\[\d+\]")
+_NUMBER_RE = re.compile(r"^\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*$")
+_INTEGER_RE = re.compile(r"^\s*[+-]?\d+\s*$")
+
+
 class Sources:
     """Where each dotted key's value came from (a file path or a command-line override); the closest
     recorded parent key answers for keys below it, ``default`` for the rest."""
@@ -66,7 +72,7 @@ class Sources:
                 self.record_tree(value, source, f"{dotted}.")
 
     def of(self, key: str) -> str | None:
-        parts = key.split(".")
+        parts = _INDEX_RE.sub("", key).split(".")  # an item (data.crop[1]) comes from where its list came from
         while parts:
             found = self.by_key.get(".".join(parts))
             if found is not None:
@@ -78,9 +84,12 @@ class Sources:
 # ---------------------------------------------------------------------------------------------- building
 
 
-def _refuse_bool(value: Any) -> Any:
+def _number_input(value: Any) -> Any:
+    """A boolean is no number; a number written as text (YAML reads ``1e-3`` and ``1e2`` as strings) is one."""
     if isinstance(value, bool):
         raise ValueError("_bool_")  # translated by translate() into "expected a number"
+    if isinstance(value, str) and _NUMBER_RE.match(value):
+        return int(value) if _INTEGER_RE.match(value) else float(value)
     return value
 
 
@@ -107,7 +116,7 @@ def _project_rules(node: Any) -> Any:
     elif kind == "dict" and out.get("values_schema", {}).get("type") == "str":  # tags: {x: true} → "true"
         out["values_schema"] = core_schema.no_info_before_validator_function(_bool_to_text, out["values_schema"])
     if kind in ("int", "float"):
-        return core_schema.no_info_before_validator_function(_refuse_bool, out)
+        return core_schema.no_info_before_validator_function(_number_input, out)
     return out
 
 
@@ -258,6 +267,9 @@ def _kind(tp: Any) -> str:
 def _bounds(tp: Any) -> str:
     """`` >= 1`` from ``Annotated[int, Ge(1)]``-style metadata (the fix to say), else ``""``."""
     text = ""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):  # Annotated[int, Ge(1)] | None
+        options = [a for a in typing.get_args(tp) if a is not type(None)]
+        tp = options[0] if len(options) == 1 else tp
     while typing.get_origin(tp) is typing.Annotated:
         for meta in typing.get_args(tp)[1:]:
             for attr, sign in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
@@ -297,6 +309,10 @@ def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = 
     inner, field_tp, description = _walk(tp, loc)
     key = _join(prefix, inner) or "<top level>"
     where = sources.of(key)
+    if kind == "missing" and loc and isinstance(loc[-1], int):  # a fixed-length list that is too short
+        key, field_tp, _ = _walk(tp, loc[:-1])
+        key = _join(prefix, key)
+        kind = "too_short"  # pydantic gives the whole list as the input
     if kind in ("missing", "missing_argument"):
         hint = f"; {description}" if description else ""
         return error_class(key, f"required key is missing{hint}", sources.of(key.rpartition(".")[0]) or where)

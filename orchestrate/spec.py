@@ -44,25 +44,22 @@ import json
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import yaml
+from annotated_types import Ge, Gt
 
-from acfnet.config import error_message, is_existing_file, tracking_uri_problem
+from acfnet.config import is_existing_file, tracking_uri_problem
 from acfnet.errors import ConfigError
+from acfnet.schema import Sources, convert, error_message
 from acfnet.yaml_io import load_yaml
 
 SHIPPED_CONFIGS = Path(__file__).resolve().parent.parent / "acfnet" / "configs"
-TOP_LEVEL_KEYS = (
-    "name", "description", "base", "overrides", "grid", "zip", "seeds", "metric", "resources", "retries",
-    "checkpoint", "storage", "mlflow", "smoke", "max_trials",
-)
 #: Most trials (grid points × seeds) a sweep may have unless its file (``max_trials``) or the command line
 #: (``--max-trials``) says more: the count is checked arithmetically before a single trial is built.
 DEFAULT_MAX_TRIALS = 1000
-SMOKE_KEYS = ("base", "overrides", "grid", "zip", "seeds", "resources", "retries", "storage", "checkpoint")
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 _DOTTED_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
 # Override keys whose (string) values are file-system paths: resolved against the sweep file's folder.
@@ -81,16 +78,28 @@ class MetricSpec:
     """The metric the sweep is judged by (as reported by the trainer's ``on_eval``), and its direction."""
 
     name: str
-    mode: str  # "min" | "max"
+    mode: Literal["min", "max"] = "min"
+
+    def validate(self, prefix: str = "metric") -> None:
+        if not self.name:
+            raise SweepError(f"{prefix}.name", f"expected the metric's name (e.g. val/epe), got {self.name!r}")
 
 
 @dataclass(frozen=True)
 class Resources:
     """Resources of one trial. With ``workers > 1`` the cpu/gpu amounts are per worker (Ray Train DDP)."""
 
-    cpu: float = 1.0
-    gpu: float = 0.0
-    workers: int = 1
+    cpu: Annotated[float, Gt(0)] = 1.0
+    gpu: Annotated[float, Ge(0)] = 0.0
+    workers: Annotated[int, Ge(1)] = 1
+
+    def validate(self, prefix: str = "resources") -> None:
+        if self.gpu > 1 and not float(self.gpu).is_integer():
+            raise SweepError(f"{prefix}.gpu", f"fractional GPUs must be <= 1 (packing trials on one GPU), got "
+                             f"{self.gpu:g}; for several GPUs use an integer or 'workers'")
+        if self.workers > 1 and self.gpu and not float(self.gpu).is_integer():
+            raise SweepError(f"{prefix}.gpu", f"with workers > 1 each worker needs whole GPUs (DDP/NCCL), got "
+                             f"{self.gpu:g}")
 
     def describe(self) -> str:
         text = f"cpu={self.cpu:g}"
@@ -113,8 +122,8 @@ class Resources:
 class CheckpointPolicy:
     """``keep``: checkpoints Ray Tune keeps per trial; ``every``: ``train.checkpoint_every`` (None = base's)."""
 
-    keep: int = 2
-    every: int | None = None
+    keep: Annotated[int, Ge(1)] = 2
+    every: Annotated[int, Ge(1)] | None = None
 
 
 @dataclass(frozen=True)
@@ -191,6 +200,64 @@ class SweepSpec:
     @property
     def report_dir(self) -> Path:
         return self.storage / "report"
+
+
+# ---------------------------------------------------------------------------------------------- the file's schema
+# What a sweep file may say, as typed sections converted by acfnet.schema (pydantic), like the experiment
+# configs: unknown keys, wrong types and out-of-range numbers are refused there, naming the key and the fix.
+# Axes, overrides and seeds are plain data here; their rules (dotted keys, scalar values, repeats) follow.
+
+_MAPPING = dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class MlflowSection:
+    """``mlflow:``: where the sweep is tracked (defaults: a SQLite store in the sweep's storage)."""
+
+    tracking_uri: str | None = None
+    experiment: str | None = None
+    artifact_location: str | None = None
+
+
+@dataclass(frozen=True)
+class SmokeSection:
+    """``smoke:``: what ``--smoke`` changes (a smaller budget on the same code path)."""
+
+    base: str | None = None
+    overrides: _MAPPING = None
+    grid: _MAPPING = None
+    zip: Any = None
+    seeds: Any = None
+    resources: _MAPPING = None
+    retries: Annotated[int, Ge(0)] | None = None
+    storage: str | None = None
+    checkpoint: _MAPPING = None
+
+
+@dataclass(frozen=True)
+class SweepFile:
+    """The top level of a sweep file (module docstring); sections are checked by :func:`load_sweep`."""
+
+    name: str
+    base: str = field(metadata={"doc": "name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
+                                       "under acfnet/configs, or a path relative to the sweep file)"})
+    metric: Any = field(metadata={"doc": "e.g. 'metric: {name: val/epe, mode: min}'"})
+    description: str | None = None
+    overrides: _MAPPING = None
+    grid: _MAPPING = None
+    zip: Any = None
+    seeds: Any = None
+    resources: _MAPPING = None
+    retries: Annotated[int, Ge(0)] = 2
+    checkpoint: _MAPPING = None
+    storage: str | None = None
+    mlflow: MlflowSection | None = None
+    smoke: SmokeSection | None = None
+    max_trials: Annotated[int, Ge(1)] | None = None
+
+    def validate(self, prefix: str = "") -> None:
+        if not _NAME_RE.match(self.name):
+            raise SweepError("name", f"expected a name of letters, digits, '_', '.', '-', got {self.name!r}")
 
 
 # ---------------------------------------------------------------------------------------------- parsing
@@ -328,74 +395,24 @@ def _parse_seeds(raw: Any, where: str, source: Path) -> tuple[int, ...]:
     return tuple(raw)
 
 
+def _section(tp: type, data: Any, where: str, source: Path) -> Any:
+    """A typed part of the sweep file, converted and checked by the shared schema layer (acfnet.schema)."""
+    return convert(tp, data, prefix=where, sources=Sources(str(source)), error_class=SweepError)
+
+
 def _parse_metric(raw: Any, source: Path) -> MetricSpec:
-    if raw is None:
-        raise _err("metric", "missing: e.g. 'metric: {name: val/epe, mode: min}'", source)
-    if isinstance(raw, str):
-        raw = {"name": raw}
-    mapping = _expect_mapping(raw, "metric", source)
-    _unknown(mapping, ("name", "mode"), "metric", source)
-    name = mapping.get("name")
-    if not isinstance(name, str) or not name:
-        raise _err("metric.name", f"expected the metric's name (e.g. val/epe), got {name!r}", source)
-    mode = mapping.get("mode", "min")
-    if mode not in ("min", "max"):
-        raise _err("metric.mode", f"must be 'min' or 'max', got {mode!r}", source)
-    return MetricSpec(name=name, mode=mode)
+    return _section(MetricSpec, {"name": raw} if isinstance(raw, str) else raw, "metric", source)
 
 
-def _number(value: Any, where: str, source: Path, *, minimum: float, integer: bool = False,
-            strict: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    try:
-        ok = ok and math.isfinite(value)
-    except OverflowError:  # an integer too large for a float
-        ok = False
-    if ok and integer and not float(value).is_integer():
-        ok = False
-    if ok and (value < minimum or (strict and value == minimum)):
-        ok = False
-    if not ok:
-        kind = "an integer" if integer else "a number"
-        bound = f"> {minimum:g}" if strict else f">= {minimum:g}"
-        raise _err(where, f"expected {kind} {bound}, got {value!r}", source)
-    return int(value) if integer else float(value)
+def _parse_resources(raw: Mapping[str, Any] | None, where: str, source: Path,
+                     default: Resources | None = None) -> Resources:
+    """``resources`` (a smoke section's keys replace those of ``default``, the sweep's)."""
+    return _section(Resources, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
 
 
-def _parse_resources(raw: Any, where: str, source: Path, default: Resources | None = None) -> Resources:
-    base = default or Resources()
-    mapping = _expect_mapping(raw, where, source)
-    _unknown(mapping, ("cpu", "gpu", "workers"), where, source)
-    cpu = _number(mapping.get("cpu", base.cpu), f"{where}.cpu", source, minimum=0, strict=True)
-    gpu = _number(mapping.get("gpu", base.gpu), f"{where}.gpu", source, minimum=0)
-    workers = int(_number(mapping.get("workers", base.workers), f"{where}.workers", source, minimum=1,
-                          integer=True))
-    if gpu > 1 and not float(gpu).is_integer():
-        raise _err(f"{where}.gpu", f"fractional GPUs must be <= 1 (packing trials on one GPU), got {gpu:g}; "
-                   "for several GPUs use an integer or 'workers'", source)
-    if workers > 1 and gpu and not float(gpu).is_integer():
-        raise _err(f"{where}.gpu", f"with workers > 1 each worker needs whole GPUs (DDP/NCCL), got {gpu:g}",
-                   source)
-    return Resources(cpu=cpu, gpu=gpu, workers=workers)
-
-
-def _parse_checkpoint(raw: Any, where: str, source: Path, default: CheckpointPolicy | None = None
-                      ) -> CheckpointPolicy:
-    base = default or CheckpointPolicy()
-    mapping = _expect_mapping(raw, where, source)
-    _unknown(mapping, ("keep", "every"), where, source)
-    keep = int(_number(mapping.get("keep", base.keep), f"{where}.keep", source, minimum=1, integer=True))
-    every = mapping.get("every", base.every)
-    if every is not None:
-        every = int(_number(every, f"{where}.every", source, minimum=1, integer=True))
-    return CheckpointPolicy(keep=keep, every=every)
-
-
-def _unknown(mapping: Mapping[str, Any], allowed: Sequence[str], where: str, source: Path) -> None:
-    for key in mapping:
-        if key not in allowed:
-            prefix = f"{where}." if where else ""
-            raise _err(f"{prefix}{key}", f"unknown key; allowed here: {', '.join(allowed)}", source)
+def _parse_checkpoint(raw: Mapping[str, Any] | None, where: str, source: Path,
+                      default: CheckpointPolicy | None = None) -> CheckpointPolicy:
+    return _section(CheckpointPolicy, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
 
 
 def _resolve_storage(raw: Any, where: str, source: Path, default: Path) -> Path:
@@ -407,15 +424,12 @@ def _resolve_storage(raw: Any, where: str, source: Path, default: Path) -> Path:
     return path if path.is_absolute() else (source.parent / path).resolve()
 
 
-def _parse_mlflow(raw: Any, source: Path, storage: Path, name: str) -> MlflowSpec:
-    mapping = _expect_mapping(raw, "mlflow", source)
-    _unknown(mapping, ("tracking_uri", "experiment", "artifact_location"), "mlflow", source)
-    uri = mapping.get("tracking_uri")
-    artifacts = mapping.get("artifact_location")
+def _parse_mlflow(section: MlflowSection, source: Path, storage: Path, name: str) -> MlflowSpec:
+    uri, artifacts = section.tracking_uri, section.artifact_location
     if uri is None:
         uri = f"sqlite:///{storage / 'mlflow.db'}"
         artifacts = artifacts or (storage / "mlartifacts").as_uri()
-    elif not isinstance(uri, str) or not uri:
+    elif not uri:
         raise _err("mlflow.tracking_uri", f"expected a URI (sqlite:///path.db, http://host:5000), got {uri!r}",
                    source)
     elif "://" not in uri:
@@ -430,13 +444,13 @@ def _parse_mlflow(raw: Any, source: Path, storage: Path, name: str) -> MlflowSpe
         uri = f"sqlite:///{db}"
         artifacts = artifacts or (db.parent / "mlartifacts").as_uri()
     if artifacts is not None:
-        if not isinstance(artifacts, str) or not artifacts or "\x00" in artifacts:
+        if not artifacts or "\x00" in artifacts:
             raise _err("mlflow.artifact_location", f"expected a URI or folder, got {artifacts!r}", source)
         if "://" not in artifacts:
             path = Path(artifacts).expanduser()
             artifacts = (path if path.is_absolute() else (source.parent / path).resolve()).as_uri()
-    experiment = mapping.get("experiment", f"acfnet-{name}")
-    if not isinstance(experiment, str) or not experiment:
+    experiment = f"acfnet-{name}" if section.experiment is None else section.experiment
+    if not experiment:
         raise _err("mlflow.experiment", f"expected a name, got {experiment!r}", source)
     return MlflowSpec(tracking_uri=uri, experiment=experiment, artifact_location=artifacts)
 
@@ -480,76 +494,69 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
         raise SweepError("<file>", f"expected a mapping at the top level, got {type(raw).__name__}",
                          str(source))
     raw = dict(raw)
-    _unknown(raw, TOP_LEVEL_KEYS, "", source)
+    top: SweepFile = _section(SweepFile, raw, "", source)
 
-    name = raw.get("name")
-    if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise _err("name", f"expected a name of letters, digits, '_', '.', '-', got {name!r}", source)
-    base = resolve_base(raw.get("base"), source)
-    overrides = _parse_overrides(raw.get("overrides"), "overrides", source)
-    axes = _parse_grid(raw.get("grid"), "grid", source) + _parse_zip(raw.get("zip"), "zip", source)
-    seeds = _parse_seeds(raw.get("seeds"), "seeds", source)
-    metric = _parse_metric(raw.get("metric"), source)
-    resources = _parse_resources(raw.get("resources"), "resources", source)
-    retries = int(_number(raw.get("retries", 2), "retries", source, minimum=0, integer=True))
-    checkpoint = _parse_checkpoint(raw.get("checkpoint"), "checkpoint", source)
-    storage = _resolve_storage(raw.get("storage"), "storage", source, source.parent / "runs" / name)
-    description = raw.get("description") or ""
-    if not isinstance(description, str):
-        raise _err("description", "expected text", source)
+    name = top.name
+    base = resolve_base(top.base, source)
+    overrides = _parse_overrides(top.overrides, "overrides", source)
+    axes = _parse_grid(top.grid, "grid", source) + _parse_zip(top.zip, "zip", source)
+    seeds = _parse_seeds(top.seeds, "seeds", source)
+    metric = _parse_metric(top.metric, source)
+    resources = _parse_resources(top.resources, "resources", source)
+    retries = top.retries
+    checkpoint = _parse_checkpoint(top.checkpoint, "checkpoint", source)
+    storage = _resolve_storage(top.storage, "storage", source, source.parent / "runs" / name)
+    description = top.description or ""
     limit, limit_from = DEFAULT_MAX_TRIALS, "the default"
-    if "max_trials" in raw:
-        limit = int(_number(raw["max_trials"], "max_trials", source, minimum=1, integer=True))
-        limit_from = "max_trials in the sweep file"
+    if top.max_trials is not None:
+        limit, limit_from = top.max_trials, "max_trials in the sweep file"
     if max_trials is not None:
         limit, limit_from = max_trials, "--max-trials"
 
-    smoke_raw = _expect_mapping(raw.get("smoke"), "smoke", source)
-    _unknown(smoke_raw, SMOKE_KEYS, "smoke", source)
-    smoke_overrides = _parse_overrides(smoke_raw.get("overrides"), "smoke.overrides", source)
-    smoke_axes = _parse_grid(smoke_raw.get("grid"), "smoke.grid", source)
-    smoke_zip = _parse_zip(smoke_raw.get("zip"), "smoke.zip", source)
+    smoke_section = top.smoke or SmokeSection()
+    smoke_set = set(raw.get("smoke") or {})  # the keys the smoke section gives (None = not given)
+    smoke_overrides = _parse_overrides(smoke_section.overrides, "smoke.overrides", source)
+    smoke_axes = _parse_grid(smoke_section.grid, "smoke.grid", source)
+    smoke_zip = _parse_zip(smoke_section.zip, "smoke.zip", source)
     grid_keys = {a.keys[0] for a in axes if a.source_key.startswith("grid.")}
     for axis in smoke_axes:
         if axis.keys[0] not in grid_keys:
             raise _err(axis.source_key, f"smoke.grid may only narrow existing grid axes "
                        f"({', '.join(sorted(grid_keys)) or 'none'}); put fixed values in smoke.overrides",
                        source)
-    smoke_seeds = _parse_seeds(smoke_raw["seeds"], "smoke.seeds", source) if "seeds" in smoke_raw else None
-    smoke_resources = (_parse_resources(smoke_raw["resources"], "smoke.resources", source, resources)
-                       if "resources" in smoke_raw else None)
-    smoke_retries = (int(_number(smoke_raw["retries"], "smoke.retries", source, minimum=0, integer=True))
-                     if "retries" in smoke_raw else None)
-    smoke_checkpoint = (_parse_checkpoint(smoke_raw["checkpoint"], "smoke.checkpoint", source, checkpoint)
-                        if "checkpoint" in smoke_raw else None)
-    smoke_storage = _resolve_storage(smoke_raw.get("storage"), "smoke.storage", source,
+    smoke_seeds = _parse_seeds(smoke_section.seeds, "smoke.seeds", source) if "seeds" in smoke_set else None
+    smoke_resources = (_parse_resources(smoke_section.resources, "smoke.resources", source, resources)
+                       if "resources" in smoke_set else None)
+    smoke_checkpoint = (_parse_checkpoint(smoke_section.checkpoint, "smoke.checkpoint", source, checkpoint)
+                        if "checkpoint" in smoke_set else None)
+    smoke_storage = _resolve_storage(smoke_section.storage, "smoke.storage", source,
                                      storage.with_name(storage.name + "-smoke"))
 
-    mlflow_raw = raw.get("mlflow")
+    mlflow_section = top.mlflow or MlflowSection()
     if smoke:
-        if "base" in smoke_raw:
-            base = resolve_base(smoke_raw["base"], source, "smoke.base")
+        if "base" in smoke_set:
+            base = resolve_base(smoke_section.base, source, "smoke.base")
         overrides = {**overrides, **smoke_overrides}
         replaced = {a.keys[0]: a for a in smoke_axes}
         grid_axes = [replaced.get(a.keys[0], a) for a in axes if a.source_key.startswith("grid.")]
-        zip_axes = smoke_zip if "zip" in smoke_raw else [a for a in axes if not a.source_key.startswith("grid.")]
+        zip_axes = smoke_zip if "zip" in smoke_set else [a for a in axes if not a.source_key.startswith("grid.")]
         axes = grid_axes + zip_axes
         seeds = smoke_seeds or seeds
         resources = smoke_resources or resources
-        retries = retries if smoke_retries is None else smoke_retries
+        retries = retries if smoke_section.retries is None else smoke_section.retries
         if smoke_checkpoint is not None:
             checkpoint = smoke_checkpoint
-        elif "base" in smoke_raw:
+        elif "base" in smoke_set:
             # checkpoint.every is in steps of the real budget: a smoke base brings its own budget and its own
             # train.checkpoint_every (e.g. 100 of 400 steps), which 'every: 5000' would silently switch off.
             checkpoint = CheckpointPolicy(keep=checkpoint.keep, every=None)
         storage = smoke_storage
-        mlflow_map = _expect_mapping(mlflow_raw, "mlflow", source)
         # A smoke run never writes into the real sweep's store: only a server URI is shared (new experiment).
-        mlflow_raw = {"experiment": f"{mlflow_map.get('experiment', f'acfnet-{name}')}-smoke"}
-        if isinstance(mlflow_map.get("tracking_uri"), str) and mlflow_map["tracking_uri"].startswith("http"):
-            mlflow_raw["tracking_uri"] = mlflow_map["tracking_uri"]
-    mlflow_spec = _parse_mlflow(mlflow_raw, source, storage, name)
+        shared_uri = mlflow_section.tracking_uri
+        mlflow_section = MlflowSection(
+            experiment=f"{mlflow_section.experiment or f'acfnet-{name}'}-smoke",
+            tracking_uri=shared_uri if shared_uri and shared_uri.startswith("http") else None)
+    mlflow_spec = _parse_mlflow(mlflow_section, source, storage, name)
 
     _check_trial_count(axes, seeds, limit, limit_from, source)
     keys_seen: dict[str, str] = {}
