@@ -1,7 +1,7 @@
 """``DataConfig``: which dataset, where, which splits, and how samples are cropped / padded.
 
-Plain dataclasses with type hints and defaults (the experiment-config loader walks them; no
-``from __future__ import annotations`` here so the hints stay real types). ``validate`` checks values only —
+Plain dataclasses with type hints and defaults: the schema layer (:mod:`acfnet.schema`, pydantic) converts YAML
+data into them from those hints. ``validate(prefix)`` raises full dotted keys (``data.crop``) and checks values only —
 it never touches the file system (configs are validated on machines that may not hold the data);
 :func:`acfnet.data.build_dataset` checks paths when it builds a dataset.
 """

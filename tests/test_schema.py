@@ -1,0 +1,129 @@
+"""The shared schema layer (acfnet/schema.py): pydantic converts configs and sweep files, one translator names
+the key, the source and the fix."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from acfnet.config import TrainConfig, from_dict, load_config
+from acfnet.errors import ConfigError
+from acfnet.schema import Sources, convert, translate
+from orchestrate.spec import SweepError, load_sweep
+from tests.orchestrate.conftest import write_tiny_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Leaf:
+    flag: bool = False
+    count: int = 1
+    ratio: float = 0.5
+    pair: tuple[int, int] = (1, 2)
+
+
+@dataclass
+class Tree:
+    leaf: Leaf = field(default_factory=Leaf)
+    tags: dict[str, str] = field(default_factory=dict)
+
+
+def test_an_item_of_a_list_names_the_override_that_gave_the_list():
+    """data.crop[1] came with the override data.crop=[...]: the error names it, not the base file."""
+    with pytest.raises(ConfigError) as info:
+        load_config("synthetic_psmnet", ["train.lr_milestones=[a]"])
+    assert info.value.key == "train.lr_milestones[0]"
+    assert info.value.source == "command-line override 'train.lr_milestones=[a]'"
+    sources = Sources("base.yaml")
+    sources.by_key["data.crop"] = "override"
+    assert sources.of("data.crop[1]") == "override" and sources.of("data.root") == "base.yaml"
+
+
+def test_a_short_fixed_length_list_says_how_many_values():
+    with pytest.raises(ConfigError, match=r"expected a list of 4 values, got \[1, 2\]") as info:
+        load_config("synthetic_psmnet", ["model.res_blocks=[1,2]"])
+    assert info.value.key == "model.res_blocks" and "command-line override" in str(info.value)
+
+
+def test_numbers_written_as_text_are_numbers_and_fractions_are_not_integers():
+    assert load_config("synthetic_psmnet", ["train.epochs=1e2"]).train.epochs == 100
+    with pytest.raises(ConfigError, match=r"expected an integer, got 1\.5"):
+        load_config("synthetic_psmnet", ["train.epochs=1.5e0"])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(-5, 5))
+def test_an_integer_is_never_a_boolean(number):
+    with pytest.raises(ConfigError, match="expected true or false") as info:
+        convert(Tree, {"leaf": {"flag": number}}, sources=Sources("t.yaml"))
+    assert info.value.key == "leaf.flag" and info.value.source == "t.yaml"
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.booleans(), st.sampled_from(["count", "ratio"]))
+def test_a_boolean_is_never_a_number(flag, name):
+    with pytest.raises(ConfigError, match=r"expected (an integer|a number), got (True|False) \(bool\)") as info:
+        convert(Tree, {"leaf": {name: flag}}, sources=Sources("t.yaml"))
+    assert info.value.key == f"leaf.{name}"
+
+
+def test_tag_values_become_text():
+    tree = convert(Tree, {"tags": {"seed": 3, "on": True}})
+    assert tree.tags == {"seed": "3", "on": "true"}
+
+
+def test_sweep_files_get_the_same_translation_as_configs(tmp_path):
+    """One translator: an unknown key in a sweep file gets the config loader's 'did you mean' and key list."""
+    path = write_tiny_sweep(tmp_path, resources={"gpus": 1})
+    with pytest.raises(SweepError) as info:
+        load_sweep(path)
+    text = str(info.value)
+    assert info.value.key == "resources.gpus" and str(path) in text
+    assert "unknown key in resources (did you mean 'gpu'?); valid keys: cpu, gpu, workers" in text
+    with pytest.raises(ConfigError) as config_info:
+        from_dict(TrainConfig, {"bacth_size": 2}, prefix="train", source="x.yaml")
+    assert "unknown key in train (did you mean 'batch_size'?); valid keys: epochs" in str(config_info.value)
+
+
+@pytest.mark.parametrize(("fields", "key", "fragment"), [
+    ({"max_trials": 0}, "max_trials", "expected an integer >= 1, got 0"),
+    ({"checkpoint": {"keep": 2, "every": 0}}, "checkpoint.every", "expected an integer >= 1, got 0"),
+    ({"resources": {"cpu": 0}}, "resources.cpu", "expected a number > 0, got 0"),
+    ({"retries": True}, "retries", "expected an integer, got True"),
+    ({"metric": 5}, "metric", "expected a mapping of MetricSpec fields"),
+])
+def test_sweep_bounds_and_types_say_the_fix(tmp_path, fields, key, fragment):
+    with pytest.raises(SweepError) as info:
+        load_sweep(write_tiny_sweep(tmp_path, **fields))
+    assert info.value.key == key and fragment in str(info.value)
+
+
+def test_a_missing_sweep_key_says_what_to_write(tmp_path):
+    path = write_tiny_sweep(tmp_path)
+    path.write_text("name: x\nbase: base.yaml\n")
+    with pytest.raises(SweepError, match=r"metric .*required key is missing; e\.g\. 'metric: \{name: val/epe"):
+        load_sweep(path)
+
+
+def test_translate_takes_the_first_pydantic_error():
+    from pydantic import TypeAdapter, ValidationError
+
+    with pytest.raises(ValidationError) as info:
+        TypeAdapter(Leaf).validate_python({"count": "x", "ratio": "y"})
+    error = translate(info.value, Leaf, prefix="leaf", sources=Sources("f.yaml"))
+    assert isinstance(error, ConfigError) and error.key == "leaf.count" and error.source == "f.yaml"
+
+
+def test_importing_the_config_module_does_not_import_pydantic():
+    """pydantic is imported when the first schema is built, so ``import acfnet.config`` stays cheap."""
+    code = "import sys, acfnet.config, acfnet.schema; print('pydantic' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True,
+                         env={"PYTHONPATH": str(ROOT), "PATH": ""})
+    assert out.stdout.strip() == "False"
