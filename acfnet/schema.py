@@ -1,8 +1,8 @@
 """The one schema layer of experiment configs and sweep files: pydantic v2 builds typed sections from plain YAML
 data, and its ``ValidationError`` becomes our :class:`acfnet.errors.ConfigError` here, in one place.
 
-A *section* is a dataclass (a stdlib one, so constructing it in code stays free and cheap) or a pydantic
-model. :func:`convert` builds one from plain data (a YAML mapping) in three steps:
+A *section* is a stdlib dataclass (so constructing one in code stays free and cheap; pydantic reads its type
+hints as they are). :func:`convert` builds one from plain data (a YAML mapping) in three steps:
 
 1. pydantic validates and converts the data against the section's type hints (nested sections, ``X | None``,
    ``tuple[int, ...]``, fixed-length tuples, ``dict[str, str]``, ``Literal``, ``Annotated`` bounds such as
@@ -111,7 +111,7 @@ def _project_rules(node: Any) -> Any:
         out["strict"] = True
     elif kind == "str":
         out["coerce_numbers_to_str"] = True
-    elif kind in ("dataclass-args", "model-fields"):
+    elif kind == "dataclass-args":
         out["extra_behavior"] = "forbid"
     elif kind == "dict" and out.get("values_schema", {}).get("type") == "str":  # tags: {x: true} → "true"
         out["values_schema"] = core_schema.no_info_before_validator_function(_bool_to_text, out["values_schema"])
@@ -181,8 +181,6 @@ def to_dict(section: Any) -> Any:
     what :func:`convert` reads back into an equal section."""
     if dataclasses.is_dataclass(section) and not isinstance(section, type):
         return {f.name: to_dict(getattr(section, f.name)) for f in dataclasses.fields(section)}
-    if hasattr(section, "model_dump") and not isinstance(section, type):
-        return to_dict(section.model_dump())
     if isinstance(section, Mapping):
         return {str(k): to_dict(v) for k, v in section.items()}
     if isinstance(section, (list, tuple)):
@@ -217,13 +215,10 @@ def _unwrap(tp: Any) -> Any:
 
 
 def _fields(tp: Any) -> dict[str, Any]:
-    """Field name → (type, description) of a dataclass or pydantic model, else ``{}``."""
+    """Field name → (type, the fix to say when it is missing: ``field(metadata={"doc": ...})``) of a dataclass."""
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         hints = typing.get_type_hints(tp, include_extras=True)
         return {f.name: (hints[f.name], f.metadata.get("doc")) for f in dataclasses.fields(tp) if f.init}
-    model_fields = getattr(tp, "model_fields", None)
-    if isinstance(model_fields, dict):
-        return {name: (info.rebuild_annotation(), info.description) for name, info in model_fields.items()}
     return {}
 
 
@@ -231,16 +226,23 @@ def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
     """Follow pydantic's error location ``loc`` through ``tp``: (dotted key, type there, field description).
 
     pydantic names the branch of a union it tried in ``loc`` (``'list[int]'``); those labels are skipped."""
-    key, description = "", None
+    key, description, key_tp = "", None, Any
     for part in loc:
         bare = _unwrap(tp)
         origin = typing.get_origin(bare)
         if origin in (typing.Union, types.UnionType):
             continue  # a union's branch label
+        if part == "[key]":  # pydantic's mark of a mapping's key: the key itself is wrong (it is already named)
+            tp = key_tp
+            continue
         fields = _fields(bare)
         if fields and isinstance(part, str):
             tp, description = fields.get(part, (Any, None))
             key = _join(key, part)
+        elif origin in (dict, Mapping) or bare is dict:
+            args = typing.get_args(bare)
+            key_tp, tp = args if len(args) == 2 else (Any, Any)
+            key = _join(key, str(part))
         elif isinstance(part, int):
             args = typing.get_args(bare)
             if origin is tuple and args and args[-1] is not Ellipsis:
@@ -248,10 +250,6 @@ def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
             else:
                 tp = args[0] if args else Any
             key = _join(key, f"[{part}]")
-        elif origin in (dict, Mapping) or bare is dict:
-            args = typing.get_args(bare)
-            tp = args[1] if len(args) == 2 else Any
-            key = _join(key, str(part))
         else:
             tp = Any
             key = _join(key, str(part))
@@ -338,7 +336,7 @@ def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = 
                            f"values, got {_got(value)}", where)
     if kind in ("tuple_type", "list_type", "iterable_type", "set_type"):
         return error_class(key, f"expected a list, got {_got(value)}", where)
-    if kind in ("dataclass_type", "model_type", "model_attributes_type", "dataclass_exact_type"):
+    if kind in ("dataclass_type", "dataclass_exact_type"):
         name = getattr(bare, "__name__", "section")
         return error_class(key, f"expected a mapping of {name} fields, got {_got(value)}", where)
     if kind == "dict_type":

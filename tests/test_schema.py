@@ -127,3 +127,10 @@ def test_importing_the_config_module_does_not_import_pydantic():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True,
                          env={"PYTHONPATH": str(ROOT), "PATH": ""})
     assert out.stdout.strip() == "False"
+
+
+def test_a_wrong_mapping_key_is_reported_as_a_wrong_key():
+    """``true: 1`` under a mapping of names: the key is what is wrong (a string expected), not its value."""
+    with pytest.raises(ConfigError, match=r"expected a string, got True \(bool\)") as info:
+        convert(Tree, {"tags": {True: "x"}}, sources=Sources("t.yaml"))
+    assert info.value.key.startswith("tags.") and "[key]" not in info.value.key
