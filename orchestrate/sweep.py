@@ -218,9 +218,12 @@ def prepare(path: str | Path, *, smoke: bool = False, max_trials: int | None = N
     validation takes seconds, so the user knows the command is working)."""
     spec = load_sweep(path, smoke=smoke, max_trials=max_trials)
     trials = expand_trials(spec)
+    # The first trial's config loads the model, loss and data sections' modules (torch among them): done
+    # before the announcement, so that a Ctrl+C after it lands in plain Python validation, not in an import.
+    resolved = resolve_trial_configs(spec, trials[:1], check_data=not smoke)
     if stream is not None and len(trials) >= ANNOUNCE_TRIALS:
         print(f"[{spec.name}] validating {len(trials)} trial configs ...", file=stream, flush=True)
-    resolved = resolve_trial_configs(spec, trials, check_data=not smoke)
+    resolved += resolve_trial_configs(spec, trials[1:], check_data=not smoke)
     return spec, resolved
 
 
