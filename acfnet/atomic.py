@@ -14,6 +14,7 @@ import json
 import os
 import re
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -36,12 +37,41 @@ TEMP_PREFIX, TEMP_SUFFIX = ".", ".tmp"
 _TEMP_RANDOM = r"[a-z0-9_]{8}"
 
 
+_umask_lock = threading.Lock()
+
+
+def current_umask() -> int:
+    """The process's file-mode creation mask (``umask``), read without changing it where Linux allows."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    with _umask_lock:  # elsewhere: set and restore, under a lock
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+def _final_mode(target: Path) -> int:
+    """The mode ``open(target, "w")`` would give: an existing file's own, else ``0o666`` less the umask.
+    (``mkstemp`` creates its file ``0o600`` whatever the umask, which would hide results from teammates.)"""
+    try:
+        return target.stat().st_mode & 0o7777
+    except OSError:
+        return 0o666 & ~current_umask()
+
+
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (parents are created). Returns the path."""
+    """Write ``data`` to ``path`` atomically (parents are created), with the mode a plain write would give
+    (the umask is honoured; an existing file keeps its mode). Returns the path."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
+    mode = _final_mode(target)
     fd, tmp = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{target.name}.", suffix=TEMP_SUFFIX, dir=target.parent)
     try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
             handle.flush()
