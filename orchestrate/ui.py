@@ -8,10 +8,14 @@ Given a sweep file, the store is the file's ``mlflow.tracking_uri`` (default ``s
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -75,10 +79,47 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(" ".join(cmd))
         return 0
     print(f"MLflow UI for {uri} at http://127.0.0.1:{port} (Ctrl+C to stop)", flush=True)
+    return run_forwarding_signals(cmd)
+
+
+#: Seconds the server gets to stop after SIGTERM before its process group is killed.
+STOP_GRACE_S = 10.0
+
+
+def run_forwarding_signals(cmd: Sequence[str]) -> int:
+    """Run ``cmd`` (a server) until it exits or we are told to stop; never leave it running behind us.
+
+    The server gets its own process group (``mlflow ui`` starts worker processes of its own). SIGINT (Ctrl+C),
+    SIGTERM and SIGHUP sent to us are passed on as SIGTERM to that whole group; whatever has not exited
+    :data:`STOP_GRACE_S` seconds later is killed. Returns the server's exit code, or 0 when we stopped it.
+    """
+    child = subprocess.Popen(list(cmd), start_new_session=True)
+    stopping: list[int] = []
+
+    def stop(signum: int, _frame: object) -> None:
+        stopping.append(signum)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.pid, signal.SIGTERM)
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    deadline: float | None = None
     try:
-        return subprocess.call(cmd)
-    except KeyboardInterrupt:
-        return 0
+        while True:
+            try:
+                code = child.wait(timeout=0.2)
+                break
+            except subprocess.TimeoutExpired:
+                if stopping and deadline is None:
+                    deadline = time.monotonic() + STOP_GRACE_S
+                if deadline is not None and time.monotonic() > deadline:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(child.pid, signal.SIGKILL)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        with contextlib.suppress(ProcessLookupError):  # workers the server left behind
+            os.killpg(child.pid, signal.SIGKILL)
+    return 0 if stopping else code
 
 
 if __name__ == "__main__":
