@@ -45,8 +45,8 @@ from acfnet.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover - imported lazily at runtime (see _experiment_namespace)
     from acfnet.data.config import DataConfig
-    from acfnet.losses import LossConfig
     from acfnet.models.config import ModelConfig
+    from acfnet.objective.config import LossConfig
 
 __all__ = [
     "SHIPPED_CONFIG_DIR",
@@ -356,8 +356,8 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
 def _experiment_namespace() -> dict[str, Any]:
     """The section classes defined by other packages, imported on first use (keeps ``import`` cheap)."""
     from acfnet.data.config import DataConfig
-    from acfnet.losses import LossConfig
     from acfnet.models.config import ModelConfig
+    from acfnet.objective.config import LossConfig
 
     return {"ModelConfig": ModelConfig, "LossConfig": LossConfig, "DataConfig": DataConfig}
 

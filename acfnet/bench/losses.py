@@ -1,9 +1,10 @@
 """``python -m acfnet.bench losses``: the stereo focal loss with its labels, and one output's Eq. 7.
 
 Compares, in the same run, the production :func:`acfnet.functional.stereo_focal_loss` (banded, closed-form
-backward) with the straightforward composition of torch ops :func:`acfnet.functional.stereo_focal_loss_composed`
-(``focal``), and the training path's :func:`acfnet.functional.fused_output_loss` with the composed
-:func:`acfnet.functional.output_loss` of the adaptive variant (``output``; the σ map is then a confidence
+backward) with the straightforward composition of torch ops
+:func:`acfnet.reference.torch_composed.stereo_focal_loss_composed` (``focal``), and the training objective's
+:func:`acfnet.objective.output.fused_output_loss` with the composed
+:func:`acfnet.reference.torch_composed.output_loss` of the adaptive variant (``output``; the σ map is then a confidence
 logit), at D = 192, 256×512, batch 1 and 3 (CPU, and CUDA when present). Each case runs in a fresh subprocess;
 peak memory beyond the inputs is the resident-set high-water mark (CPU) or ``max_memory_allocated`` (CUDA)
 after the inputs exist, reported in bytes and in volumes (one volume = B×D×H×W float32), the cost gradient
@@ -18,7 +19,6 @@ from typing import Any
 
 import torch
 
-from acfnet import functional as F
 from acfnet.bench.common import (
     format_table,
     machine_info,
@@ -28,20 +28,23 @@ from acfnet.bench.common import (
     time_fn,
     write_json,
 )
+from acfnet.functional import stereo_focal_loss
+from acfnet.objective.output import fused_output_loss
+from acfnet.reference import torch_composed
 
 
 def _output_composed(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return F.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
+    return torch_composed.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
 
 
 def _output_fused(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return F.fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
+    return fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
 
 
 #: (loss, implementation) → callable(cost, gt, sigma-or-logit, alpha). "focal": Eq. 6 with a σ map; "output":
 #: the adaptive Eq. 7 of one output (soft argmin, smooth L1, focal loss with σ from the logit, confidence).
 IMPLS = {
-    ("focal", "fused"): F.stereo_focal_loss, ("focal", "composed"): F.stereo_focal_loss_composed,
+    ("focal", "fused"): stereo_focal_loss, ("focal", "composed"): torch_composed.stereo_focal_loss_composed,
     ("output", "fused"): _output_fused, ("output", "composed"): _output_composed,
 }
 LOSSES = ("focal", "output")

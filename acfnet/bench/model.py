@@ -11,14 +11,14 @@ Measurement, per case in a **fresh subprocess** (so that one case's allocations 
 - time: ``--warmup`` untimed runs, then the median (and min) of ``--repeat`` timed runs; on CUDA with
   ``torch.cuda.synchronize()`` around CUDA events, on CPU with ``time.perf_counter``.
   ``infer``: ``model.eval()`` forward under ``torch.no_grad`` (last output only). ``train*``: forward +
-  backward + ``RMSprop.step`` with the memory-saving path ``model.forward_train_loss`` (``--train-path plain``:
-  ``AcfLoss(model(...))`` then ``backward``).
+  backward + ``RMSprop.step`` with the memory-saving training step ``acfnet.engine.step.EagerHeadStep``
+  (``--train-path plain``: ``PlainStep``, ``AcfLoss(model(...))``, then ``backward``).
 - peak memory: CUDA: ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats`` (the model and
   optimizer state are allocated before the reset, so it is the step's peak including them). CPU: growth of
   the process's resident-set high-water mark (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just
   before the first warm-up run to the end — the case's peak extra memory over the built model and inputs.
 - FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one extra untimed run (forward, or forward +
-  backward for training — on the plain path, which runs the same operations as ``forward_train_loss``;
+  backward for training — on the plain path, which runs the same operations as ``EagerHeadStep``;
   counts matmul/conv-class ops, i.e. what dominates). ``--no-flops`` skips it.
 - parameters: ``count_parameters(model)``.
 
@@ -69,9 +69,10 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
 
     import torch
 
-    from acfnet.losses import AcfLoss, LossConfig
+    from acfnet.engine.step import EagerHeadStep, PlainStep
     from acfnet.models.config import ModelConfig
     from acfnet.models.stereo import build_model, count_parameters, prepare_model
+    from acfnet.objective import AcfLoss, LossConfig
     from acfnet.precision import autocast
 
     if spec.get("threads"):
@@ -83,6 +84,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     model = build_model(cfg)
     model = prepare_model(model, device)
     loss_fn = AcfLoss(LossConfig(), cfg)
+    plain_step, eager_step = PlainStep(model, loss_fn), EagerHeadStep(model, loss_fn)  # type: ignore[arg-type]
     mode, precision = spec["mode"], spec["precision"]
     batch = 1 if mode == "infer" else int(mode[len("train"):])
     height, width = spec["size"]
@@ -101,10 +103,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
             return
         optimizer.zero_grad(set_to_none=True)
         with autocast(precision, device.type):
-            if plain:
-                total, _ = loss_fn(model(left, right), gt)
-            else:
-                total, _, _ = model.forward_train_loss(left, right, gt, loss_fn)
+            total, _ = (plain_step if plain else eager_step)(left, right, gt)
         total.backward()
         optimizer.step()
 
@@ -139,7 +138,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     if spec.get("flops", True):
         from torch.utils.flop_counter import FlopCounterMode
 
-        # FlopCounterMode's module hooks cannot run inside the autograd.grad of forward_train_loss; the plain
+        # FlopCounterMode's module hooks cannot run inside the autograd.grad of EagerHeadStep; the plain
         # path executes the same operations, so training FLOPs are counted on it.
         plain = True
         counter = FlopCounterMode(display=False)
@@ -333,7 +332,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default=None, help="cpu | cuda (default: cuda if available)")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads in each case")
     parser.add_argument("--train-path", choices=("eager", "plain"), default="eager",
-                        help="training step via forward_train_loss (eager, default) or loss(model(...))")
+                        help="training step: EagerHeadStep (eager, default) or PlainStep, loss(model(...))")
     parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
     parser.add_argument("--memory-format", choices=["channels_last", "contiguous"], default="channels_last",
                         help="3D weights/activations layout for every variant (default channels_last: faster on CPU "

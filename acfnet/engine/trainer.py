@@ -66,6 +66,7 @@ from acfnet.engine.checkpoint import (
     step_checkpoint_name,
 )
 from acfnet.engine.schedules import build_scheduler
+from acfnet.engine.step import EagerHeadStep, PlainStep, build_step
 from acfnet.errors import AcfnetError, CheckpointError, ConfigError
 from acfnet.models.record import MODEL_OPTIONS_KEY, record_for
 from acfnet.precision import autocast, check_precision
@@ -399,6 +400,14 @@ class Trainer:
             persistent_workers=False,
         )
 
+        # The training step (acfnet.engine.step): the memory-saving EagerHeadStep for a StereoModel with the
+        # AcfLoss and train.memory_efficient, else loss(model(...)). DDP wraps the step, whose forward it runs
+        # (and is compiled after wrapping); without DDP a compiled model's step is compiled here.
+        step: nn.Module = build_step(self.raw_model, loss_fn, memory_efficient=self.tcfg.memory_efficient)
+        self.memory_efficient = isinstance(step, EagerHeadStep)
+        if self.compiled and not self.runtime.distributed:
+            step = torch.compile(step) if self.memory_efficient else PlainStep(self.forward_model, loss_fn)
+        self.train_step = step
         self.model = self._wrap_model()
         self.optimizer = build_optimizer(self.raw_model.parameters(), self.tcfg)
         self.scheduler = build_scheduler(
@@ -407,11 +416,6 @@ class Trainer:
             lr_gamma=self.tcfg.lr_gamma,
             warmup_steps=self.tcfg.warmup_steps,
             steps_per_epoch=self.steps_per_epoch,
-        )
-        self.memory_efficient = bool(
-            getattr(self.tcfg, "memory_efficient", True)
-            and hasattr(self.raw_model, "forward_train_loss")
-            and hasattr(loss_fn, "output_loss")
         )
         self.use_scaler = self.tcfg.precision == "fp16"
         self.scaler = torch.amp.GradScaler("cuda") if self.use_scaler else None
@@ -437,19 +441,19 @@ class Trainer:
         return min(limits)
 
     def _wrap_model(self) -> nn.Module:
-        """The module the loop calls: the given model, or DDP around it (compiled after wrapping, as
+        """The module the loop calls: the training step, or DDP around it (compiled after wrapping, as
         PyTorch recommends) when torch.distributed is initialised."""
         if not self.runtime.distributed:
-            return self.forward_model
+            return self.train_step
         from torch.nn.parallel import DistributedDataParallel
 
         if self.device.type == "cuda" and not self.tcfg.freeze_bn:  # frozen BN has no batch statistics to sync
             self.raw_model = nn.SyncBatchNorm.convert_sync_batchnorm(self.raw_model)
             wrapped = DistributedDataParallel(
-                self.raw_model, device_ids=[self.device.index], output_device=self.device.index
+                self.train_step, device_ids=[self.device.index], output_device=self.device.index
             )
         else:
-            wrapped = DistributedDataParallel(self.raw_model)
+            wrapped = DistributedDataParallel(self.train_step)
         return torch.compile(wrapped) if self.compiled else wrapped
 
     def _set_train_mode(self) -> None:
@@ -696,17 +700,10 @@ class Trainer:
 
     # -- the loop --------------------------------------------------------------------------------------
     def _forward_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
-        """``(total, terms)`` of one batch. Models with ``forward_train_loss`` (StereoModel) and
-        ``train.memory_efficient`` run each output's full-resolution head and loss inside the forward, so only
-        one ``[B, D, H, W]`` volume is alive at a time (same values as the plain path)."""
-        if self.memory_efficient:
-            scale = float(self.scaler.get_scale()) if self.scaler is not None else 1.0
-            total, terms, _ = self.model(
-                batch["left"], batch["right"], disp_gt=batch["disp"], loss_fn=self.loss_fn, grad_scale=scale
-            )
-            return total, terms
-        outputs = self.model(batch["left"], batch["right"])
-        return self.loss_fn(outputs, batch["disp"])
+        """``(total, terms)`` of one batch from the training step (:mod:`acfnet.engine.step`; through DDP when
+        distributed). With fp16 the step gets the loss scale for the gradients it computes in its forward."""
+        scale = float(self.scaler.get_scale()) if self.scaler is not None else 1.0
+        return self.model(batch["left"], batch["right"], batch["disp"], grad_scale=scale)
 
     def _train_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
         batch = _to_device(batch, self.device)
@@ -927,8 +924,8 @@ def train(
     report) if the loss diverges.
     """
     from acfnet.data import NamedErrorDataset, build_dataset
-    from acfnet.losses import AcfLoss
     from acfnet.models.stereo import build_model
+    from acfnet.objective import AcfLoss
     from acfnet.tracking import Tracker
 
     cfg.validate()

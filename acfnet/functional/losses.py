@@ -1,20 +1,19 @@
-"""The paper's losses in torch (Eq. 2–3, 6, 7, 8); the oracle is :mod:`acfnet.reference.losses`.
+"""The paper's losses in torch (Eq. 2–3, 6, 8); the oracle is :mod:`acfnet.reference.losses`.
 
 Every loss is the mean over the valid pixels of the whole batch (:func:`valid_mask`), computed in float32
 (float64 for float64 inputs) with autocast off; a batch without a valid pixel gives 0 with zero gradients.
 
-The stereo focal loss (Eq. 6) has two implementations with the same value and gradients:
-
-* :func:`stereo_focal_loss` — the production one: a custom autograd function that works on horizontal bands
-  of rows, saves only its inputs and computes the gradients in closed form band by band. Beyond its inputs
-  it holds the cost gradient (one ``[B, D, H, W]`` volume) and one band's temporaries.
-* :func:`stereo_focal_loss_composed` — the straightforward composition of torch ops, kept as the baseline
-  for the benchmark (``python -m acfnet.bench losses``) and as a second check in the tests.
+:func:`stereo_focal_loss` (Eq. 6) is a custom autograd function that works on horizontal bands of rows, saves
+only its inputs and computes the gradients in closed form band by band; beyond its inputs it holds the cost
+gradient (one ``[B, D, H, W]`` volume) and one band's temporaries. Its band helpers (:func:`band_labels`,
+:func:`focal_sigma_grad`, :func:`stash_grads` / :func:`take_grads`) and the smooth-L1 value and slope
+(:func:`smooth_l1_value`, :func:`smooth_l1_slope`) are shared with the training objective's fused pass
+(:mod:`acfnet.objective.output`). The plain compositions of torch ops, used as test references and as the
+benchmark's baseline, are in :mod:`acfnet.reference.torch_composed`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -28,10 +27,8 @@ from acfnet.functional.disparity import (
     band_softmax,
     disparity_candidates,
     exp_floor,
-    soft_argmin,
     valid_mask,
 )
-from acfnet.functional.labels import adaptive_sigma, unimodal_labels
 
 
 def _sigma_map(sigma: float | torch.Tensor, like: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -197,9 +194,11 @@ class _StereoFocalLoss(torch.autograd.Function):
         return grad_cost, None, grad_sigma, None, None, None
 
 
-def _prepare(
+def prepare_focal_inputs(
     cost: torch.Tensor, disp_gt: torch.Tensor, sigma: float | torch.Tensor, mask: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.dtype]:
+    """``(valid, gt, sigma, dtype)`` for Eq. 6: the bool validity ``[B, H, W]``, the ground truth made safe (0
+    at invalid pixels) and σ as a ``[B, H, W]`` map (1 at invalid pixels) in the compute ``dtype``."""
     tensors = [cost] + ([sigma] if isinstance(sigma, torch.Tensor) else [])
     dtype = compute_dtype(*tensors)
     valid = valid_mask(disp_gt, cost.shape[1], mask)
@@ -234,7 +233,7 @@ def stereo_focal_loss(
         scalar loss (0 with zero gradients when no pixel is valid).
     """
     with no_autocast(cost.device.type):
-        valid, gt, sig, dtype = _prepare(cost, disp_gt, sigma, mask)
+        valid, gt, sig, dtype = prepare_focal_inputs(cost, disp_gt, sigma, mask)
         count = valid.sum().clamp(min=1).to(dtype)
         batch, max_disp, _, width = cost.shape
         rows = max(1, band_elements // max(1, batch * max_disp * width))
@@ -243,26 +242,15 @@ def stereo_focal_loss(
         return _StereoFocalLoss.apply(cost, gt, sig, valid.to(dtype) / count, float(alpha), rows)
 
 
-def stereo_focal_loss_composed(
-    cost: torch.Tensor,
-    disp_gt: torch.Tensor,
-    sigma: float | torch.Tensor,
-    alpha: float,
-    mask: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """Eq. 6 as the straightforward composition of torch ops (labels, log-softmax, weights, mean).
+def smooth_l1_value(residual: torch.Tensor) -> torch.Tensor:
+    """Eq. 3 (β = 1) elementwise on ``r = d̂ − d_gt``: ``0.5 r²`` where ``|r| < 1``, else ``|r| − 0.5``."""
+    abs_r = residual.abs()
+    return torch.where(abs_r < 1.0, 0.5 * residual * residual, abs_r - 0.5)
 
-    Same arguments and value as :func:`stereo_focal_loss`; autograd keeps about ten ``[B, D, H, W]``
-    volumes. The benchmark's baseline. ``1 − P`` is computed as ``1 − P`` (the naive way).
-    """
-    with no_autocast(cost.device.type):
-        valid, _, sig, dtype = _prepare(cost, disp_gt, sigma, mask)
-        safe_gt = torch.where(valid, disp_gt.to(dtype), torch.zeros((), dtype=dtype, device=cost.device))
-        labels = unimodal_labels(safe_gt, sig, cost.shape[1])
-        log_prob = F.log_softmax(-upcast(cost, dtype), dim=1)
-        weight = (1.0 - labels).clamp_min(torch.finfo(dtype).tiny).pow(-alpha)
-        per_pixel = (weight * labels * -log_prob).sum(1)
-        return (per_pixel * valid).sum() / valid.sum().clamp(min=1).to(dtype)
+
+def smooth_l1_slope(residual: torch.Tensor) -> torch.Tensor:
+    """``∂ smooth_L1(r) / ∂r = clamp(r, −1, 1)`` (β = 1), elementwise; a new tensor."""
+    return residual.clamp(-1.0, 1.0)
 
 
 def smooth_l1_loss(
@@ -273,7 +261,7 @@ def smooth_l1_loss(
         dtype = compute_dtype(disp)
         valid = valid_mask(disp_gt, max_disp, mask)
         gt = torch.where(valid, upcast(disp_gt, dtype), torch.zeros((), dtype=dtype, device=disp.device))
-        per_pixel = F.smooth_l1_loss(upcast(disp, dtype), gt, reduction="none", beta=1.0)
+        per_pixel = smooth_l1_value(upcast(disp, dtype) - gt)
         return (per_pixel * valid).sum() / valid.sum().clamp(min=1).to(dtype)
 
 
@@ -286,72 +274,3 @@ def confidence_loss(
         valid = valid_mask(disp_gt, max_disp, mask)
         per_pixel = -F.logsigmoid(upcast(confidence_logit, dtype))
         return (per_pixel * valid).sum() / valid.sum().clamp(min=1).to(dtype)
-
-
-def output_loss(
-    cost: torch.Tensor,
-    disp_gt: torch.Tensor,
-    *,
-    variant: str,
-    alpha: float,
-    sigma: float | torch.Tensor = 1.2,
-    s: float = 1.0,
-    eps: float = 1.0,
-    lambda_reg: float = 0.1,
-    lambda_conf: float = 8.0,
-    confidence_logit: torch.Tensor | None = None,
-    disp: torch.Tensor | None = None,
-    mask: torch.Tensor | None = None,
-) -> dict[str, torch.Tensor]:
-    """Eq. 7 for one output: ``L_SF + λ_reg · L_reg + λ_conf · L_conf``; same contract as the oracle.
-
-    ``variant``: ``"adaptive"`` (σ = s(1 − sigmoid(logit)) + ε, Eq. 5, not detached), ``"uniform"`` (fixed
-    ``sigma``, no confidence term) or ``"baseline"`` (smooth L1 only, weight 1, as PSMNet). ``cost`` is
-    ``[B, D, H, W]``; ``disp`` defaults to its soft argmin. Returns the terms and ``total``.
-    """
-    max_disp = cost.shape[1]
-    disp = soft_argmin(cost) if disp is None else disp
-    reg = smooth_l1_loss(disp, disp_gt, max_disp, mask)
-    if variant == "baseline":
-        return {"reg": reg, "total": reg}
-    terms: dict[str, torch.Tensor] = {"reg": reg}
-    if variant == "adaptive":
-        if confidence_logit is None:
-            raise ValueError("variant 'adaptive' needs confidence_logit")
-        with no_autocast(cost.device.type):
-            logit = upcast(confidence_logit, compute_dtype(confidence_logit))
-            sig: float | torch.Tensor = adaptive_sigma(torch.sigmoid(logit), s, eps)
-        terms["conf"] = confidence_loss(confidence_logit, disp_gt, max_disp, mask)
-    elif variant == "uniform":
-        sig = sigma
-    else:
-        raise ValueError(f"unknown variant {variant!r}; use 'baseline', 'uniform' or 'adaptive'")
-    terms["focal"] = stereo_focal_loss(cost, disp_gt, sig, alpha, mask)
-    total = terms["focal"] + lambda_reg * reg
-    if "conf" in terms:
-        total = total + lambda_conf * terms["conf"]
-    terms["total"] = total
-    return terms
-
-
-def multi_level_loss(
-    outputs: Sequence[dict[str, torch.Tensor]],
-    disp_gt: torch.Tensor,
-    level_weights: Sequence[float],
-    **kwargs: object,
-) -> torch.Tensor:
-    """Σ_i level_weights[i] · Eq. 7 over the outputs (first → last), as in the oracle."""
-    if len(outputs) != len(level_weights):
-        raise ValueError(f"{len(outputs)} outputs but {len(level_weights)} level weights")
-    total: torch.Tensor | float = 0.0
-    for weight, out in zip(level_weights, outputs):
-        terms = output_loss(
-            out["cost"],
-            disp_gt,
-            confidence_logit=out.get("confidence_logit"),
-            disp=out.get("disp"),
-            **kwargs,  # type: ignore[arg-type]
-        )
-        total = total + weight * terms["total"]
-    assert isinstance(total, torch.Tensor)
-    return total

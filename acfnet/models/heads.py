@@ -91,7 +91,7 @@ class ConfidenceNet(nn.Module):
     """CENet (paper Table B; Eq. 5): cost ``[B, D, H, W]`` (candidates as channels) → logit ``[B, H, W]``.
 
     ``Conv2d(D→w, 3×3, no bias) → BN → ReLU → Conv2d(w→1, 1×1)``; the confidence is ``f = sigmoid(logit)``
-    and ``σ = s·(1 − f) + ε`` (:func:`acfnet.functional.adaptive_sigma`). The logit is returned so that the
+    and ``σ = s·(1 − f) + ε`` (:func:`acfnet.objective.sigma.sigma_from_logit`). The logit is returned so that the
     confidence loss (Eq. 8) can use log-sigmoid; it is float32 whatever the autocast dtype.
     """
 
@@ -124,8 +124,3 @@ class ConfidenceNet(nn.Module):
 def disparity_head(cost: torch.Tensor) -> torch.Tensor:
     """Eq. 1, the soft argmin over a cost ``[B, D, H, W]`` → disparity ``[B, H, W]`` (float32)."""
     return AF.soft_argmin(cost)
-
-
-def confidence_to_sigma(confidence_logit: torch.Tensor, s: float, eps: float) -> torch.Tensor:
-    """Eq. 5: ``σ = s·(1 − sigmoid(logit)) + ε`` ``[B, H, W]`` in float32, not detached."""
-    return AF.adaptive_sigma(torch.sigmoid(confidence_logit.float()), s, eps)

@@ -18,26 +18,23 @@ with the last two only for the adaptive variant. In training mode every output i
 only the last one, and the other outputs' full-resolution volumes are never built (their 1/k-resolution
 costs are needed anyway: PSMNet's outputs are cumulative).
 
-σ and the loss: the model computes ``sigma`` with the ``s`` and ``eps`` given to :func:`build_model`
-(for evaluation, sparsification and logging); the **loss recomputes σ from ``confidence_logit``** with
-``LossConfig.s`` / ``LossConfig.eps`` (``acfnet.functional.output_loss``), not detached, so the loss
-hyper-parameters have one source of truth. Pass the same values to ``build_model`` so that the reported σ
-matches the trained one (``build_model(cfg.model, s=cfg.loss.s, eps=cfg.loss.eps)``).
+σ: the model computes ``sigma`` with the ``s`` and ``eps`` given to :func:`build_model`, through the one
+function that maps a logit to σ (:func:`acfnet.objective.sigma.sigma_from_logit`); the objective applies it
+to ``confidence_logit`` with ``LossConfig.s`` / ``eps``. Their single source is the loss config: the trainer
+and the checkpoint loaders build the model with ``build_model(cfg.model, s=cfg.loss.s, eps=cfg.loss.eps)``.
 
-Memory-saving training (:meth:`StereoModel.forward_train_loss`): each output's full-resolution stage
-(upsampling, CENet, soft argmin, loss) runs, and is differentiated, as soon as its low-resolution cost
-exists; only the gradient with respect to that low-resolution cost (1/k³ of the volume) and the head's
-parameter gradients are kept, so at most one output's full-resolution activations are alive at a time.
-``total.backward()`` then only back-propagates through the trunk. The result (loss and every gradient)
-equals the plain ``loss_fn(model(left, right), disp_gt)`` path; see ``docs/model.md``.
+``forward(left, right)`` is the model's only forward and always returns a list of output dicts (eval: one
+element). Its stages are public so that the memory-saving training step
+(:class:`acfnet.engine.step.EagerHeadStep`) can run each output's full-resolution head and loss as soon as
+that output exists: :meth:`StereoModel.low_resolution_costs`, :meth:`StereoModel.head`,
+:meth:`StereoModel.full_size` and :meth:`StereoModel.head_parameters`; see ``docs/model.md``.
 """
 
 from __future__ import annotations
 
 import shutil
 import warnings
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -51,15 +48,12 @@ from acfnet.models.heads import (
     ConfidenceNet,
     TransposedConvUpsample,
     bilinear_kernel_,
-    confidence_to_sigma,
     disparity_head,
 )
 from acfnet.models.upsample import CostUpsampler, FastDeconvUpsample, TrilinearUpsample
+from acfnet.objective.sigma import sigma_from_logit
 
 Output = dict[str, torch.Tensor]
-
-#: keys of the per-output dicts returned by forward_train_loss (detached; no full-resolution cost).
-SUMMARY_KEYS = ("disp", "confidence_logit", "sigma")
 
 
 class StereoModel(nn.Module):
@@ -152,7 +146,8 @@ class StereoModel(nn.Module):
         return self.aggregation(volume)
 
     # ------------------------------------------------------------------ full-resolution heads
-    def _full_size(self, left: torch.Tensor) -> tuple[int, int, int]:
+    def full_size(self, left: torch.Tensor) -> tuple[int, int, int]:
+        """``(D, H, W)`` of the full-resolution cost for an image batch ``left`` ``[B, 3, H, W]``."""
         return (self.max_disp, left.shape[-2], left.shape[-1])
 
     def head(self, index: int, low: torch.Tensor, size: tuple[int, int, int], *, keep_cost: bool = True,
@@ -171,7 +166,7 @@ class StereoModel(nn.Module):
         if self.cenet is not None:
             logit = self.cenet[index](cost)
             out["confidence_logit"] = logit
-            out["sigma"] = confidence_to_sigma(logit, self.s, self.eps)
+            out["sigma"] = sigma_from_logit(logit, self.s, self.eps)
         if compute_disp:
             out["disp"] = disparity_head(cost)
         if not keep_cost:
@@ -200,120 +195,32 @@ class StereoModel(nn.Module):
             if self.cenet is not None:
                 logit = self.cenet[index](band)[:, core]
                 pieces["confidence_logit"].append(logit)
-                pieces["sigma"].append(confidence_to_sigma(logit, self.s, self.eps))
+                pieces["sigma"].append(sigma_from_logit(logit, self.s, self.eps))
             pieces["disp"].append(disparity_head(band_cost))
             del band, band_cost
         return {key: torch.cat(value, dim=-2) for key, value in pieces.items() if value}
 
     # ------------------------------------------------------------------ forward
-    def forward(self, left: torch.Tensor, right: torch.Tensor, *, keep_cost: bool = True,
-                disp_gt: torch.Tensor | None = None, loss_fn: Any = None, mask: torch.Tensor | None = None,
-                grad_scale: float = 1.0) -> Any:
-        """``left``, ``right`` ``[B, 3, H, W]`` → list of per-output dicts (first → last; eval: last only).
+    def forward(self, left: torch.Tensor, right: torch.Tensor, *, keep_cost: bool = True) -> list[Output]:
+        """``left``, ``right`` ``[B, 3, H, W]`` → list of per-output dicts (first → last; eval: the last only).
 
         ``keep_cost=False`` drops the ``[B, D, H, W]`` cost from the dicts (evaluation that only needs
-        ``disp`` / ``sigma``). With ``loss_fn`` (and ``disp_gt``) this is :meth:`forward_train_loss` — the
-        form to use through ``DistributedDataParallel`` or ``torch.compile`` wrappers, which call ``forward``.
+        ``disp`` / ``sigma``). The loss is not the model's business: see :mod:`acfnet.engine.step`.
         """
-        if loss_fn is not None:
-            if disp_gt is None:
-                raise ValueError("StereoModel.forward: loss_fn given without disp_gt")
-            return self.forward_train_loss(left, right, disp_gt, loss_fn, mask=mask, grad_scale=grad_scale)
         low = self.low_resolution_costs(left, right)
-        size = self._full_size(left)
+        size = self.full_size(left)
         if not self.training:
             last = low[-1]
             del low
             return [self.head(self.num_outputs - 1, last, size, keep_cost=keep_cost)]
         return [self.head(i, x, size, keep_cost=keep_cost) for i, x in enumerate(low)]
 
-    def forward_train_loss(self, left: torch.Tensor, right: torch.Tensor, disp_gt: torch.Tensor,
-                           loss_fn: Any, mask: torch.Tensor | None = None, *, grad_scale: float = 1.0
-                           ) -> tuple[torch.Tensor, dict[str, torch.Tensor], list[Output]]:
-        """Memory-saving training step: ``(total, terms, summaries)`` with the plain path's values.
-
-        ``loss_fn`` is an :class:`acfnet.losses.AcfLoss` (anything with ``output_loss(output, disp_gt,
-        level, mask) -> (weighted_loss, terms)`` and ``num_levels``). Each output's head and loss are
-        computed and differentiated immediately (module docstring); ``total`` is a scalar whose
-        ``backward()`` completes the gradients of every parameter. ``terms`` are detached
-        (``level{i}/focal`` …, ``total``); ``summaries`` are per-output dicts of detached ``disp`` (and
-        ``confidence_logit``, ``sigma``) — no full-resolution cost is kept.
-
-        ``grad_scale``: with fp16 autocast pass ``GradScaler.get_scale()`` and call
-        ``scaler.scale(total).backward()`` as usual: the in-forward head gradients are computed on the
-        loss multiplied by it (so fp16 gradients do not underflow) and stored divided by it.
-        In eval mode (no gradients needed) this evaluates the last output's loss only.
-        """
-        low = self.low_resolution_costs(left, right)
-        size = self._full_size(left)
-        indices = list(range(len(low))) if self.training else [len(low) - 1]
-        total: torch.Tensor | None = None
-        terms: dict[str, torch.Tensor] = {}
-        summaries: list[Output] = []
-        for i in indices:
-            x = low[i]
-            info: dict[str, Any] = {}
-
-            def run_head(leaf: torch.Tensor, i: int = i, info: dict[str, Any] = info) -> torch.Tensor:
-                # The soft argmin is left to the loss: AcfLoss computes it in the same pass as Eq. 7.
-                out = self.head(i, leaf, size, compute_disp=not getattr(loss_fn, "computes_disparity", False))
-                loss, level_terms = loss_fn.output_loss(out, disp_gt, level=i, mask=mask)
-                info["terms"] = {k: v.detach() for k, v in level_terms.items()}
-                info["summary"] = {k: out[k].detach() for k in SUMMARY_KEYS if k in out}
-                return loss
-
-            params = [p for p in self._head_parameters(i) if p.requires_grad]
-            needs_grad = torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params))
-            if needs_grad:
-                loss = _EagerHeadLoss.apply(run_head, float(grad_scale), x, *params)
-            else:
-                loss = run_head(x)
-            total = loss if total is None else total + loss
-            terms.update(info["terms"])
-            summaries.append(info["summary"])
-            del x, info
-        low.clear()
-        assert total is not None
-        terms["total"] = total.detach()
-        return total, terms, summaries
-
-    def _head_parameters(self, index: int) -> list[nn.Parameter]:
+    def head_parameters(self, index: int) -> list[nn.Parameter]:
+        """The parameters of output ``index``'s full-resolution stage (its upsampler and CENet)."""
         params = list(self.upsample[index].parameters())
         if self.cenet is not None:
             params += list(self.cenet[index].parameters())
         return params
-
-
-class _EagerHeadLoss(torch.autograd.Function):
-    """Run a head + its loss and differentiate it at once; keep only the gradients.
-
-    Inputs: ``run_head`` (closure ``leaf -> scalar loss``), ``grad_scale``, the low-resolution tensor and the
-    head's parameters. Forward returns the (detached) loss and stores ``∂loss/∂low`` and ``∂loss/∂params``
-    (computed on ``grad_scale · loss``, stored divided by it); backward multiplies them by the incoming
-    gradient. BatchNorm running statistics are updated once (there is no recomputation). Not twice
-    differentiable.
-    """
-
-    @staticmethod
-    def forward(ctx: Any, run_head: Callable[[torch.Tensor], torch.Tensor], grad_scale: float,
-                low: torch.Tensor, *params: torch.Tensor) -> torch.Tensor:
-        with torch.enable_grad():
-            leaf = low.detach().requires_grad_(True)
-            loss = run_head(leaf)
-            inputs = [leaf, *params]
-            if loss.requires_grad:
-                grads = torch.autograd.grad(loss * grad_scale, inputs, allow_unused=True)
-            else:  # e.g. nothing valid and the loss is a constant 0
-                grads = (None,) * len(inputs)
-        ctx.grads = [None if g is None else g / grad_scale for g in grads]
-        return loss.detach()
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx: Any, grad_loss: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        grads = [None if g is None else g * grad_loss.to(g.dtype) for g in ctx.grads]
-        ctx.grads = None
-        return (None, None, *grads)
 
 
 def build_model(cfg: ModelConfig, *, s: float = 1.0, eps: float = 1.0) -> StereoModel:

@@ -99,6 +99,15 @@ def _real_worker(rank: int, world: int, folder: str) -> None:
 
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{folder}/rendezvous", rank=rank, world_size=world)
+    run = Trainer.run
+
+    def run_and_save_weights(self, *args, **kwargs):  # every rank's trained parameters, for the sync check
+        out = run(self, *args, **kwargs)
+        torch.save({k: v.detach().clone() for k, v in self.raw_model.named_parameters()},
+                   Path(folder) / f"weights-rank{rank}.pt")
+        return out
+
+    Trainer.run = run_and_save_weights  # type: ignore[method-assign]  (a spawned process: no other test sees it)
     try:
         result = train(load_config("synthetic_acfnet_adaptive", TINY_REAL), Path(folder) / "run")
         (Path(folder) / f"result-rank{rank}.json").write_text(
@@ -110,10 +119,16 @@ def _real_worker(rank: int, world: int, folder: str) -> None:
 
 @pytest.mark.slow
 def test_ddp_trains_a_real_model_through_train(tmp_path):
-    """The memory-efficient head path (forward_train_loss) through DDP, rank-0 evaluation and checkpoints."""
+    """The memory-saving training step (EagerHeadStep) through DDP: ranks in sync, rank-0 evaluation and
+    checkpoints."""
     mp.spawn(_real_worker, args=(2, str(tmp_path)), nprocs=2, join=True)
     results = [json.loads((tmp_path / f"result-rank{r}.json").read_text()) for r in range(2)]
     assert [r["steps"] for r in results] == [3, 3]
     assert "epe" in results[0]["metrics"] and results[1]["metrics"] == {}  # only rank 0 evaluates
     payload = load_checkpoint(tmp_path / "run" / "checkpoints" / "step-00000003.pt")
     assert payload["world_size"] == 2 and not any(k.startswith("module.") for k in payload["model"])
+    # DDP wraps the training step itself, so the gradients EagerHeadStep computes are all-reduced: each rank saw
+    # other samples, yet every parameter (trunk and heads) is the same on both
+    weights = [torch.load(tmp_path / f"weights-rank{r}.pt", weights_only=True) for r in range(2)]
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])

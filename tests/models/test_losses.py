@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from acfnet.errors import ConfigError
-from acfnet.losses import AcfLoss, LossConfig
 from acfnet.models.stereo import build_model
+from acfnet.objective import AcfLoss, LossConfig
 from acfnet.reference import losses as oracle
 
 from .helpers import BACKBONES, VARIANTS, stereo_pair, tiny_config
@@ -23,8 +23,7 @@ def _oracle_total(outputs: list[dict[str, torch.Tensor]], gt: torch.Tensor, vari
             out["cost"].detach().double().numpy(), gt.double().numpy(), variant=variant, alpha=cfg.alpha,
             sigma=cfg.sigma, s=cfg.s, eps=cfg.eps, lambda_reg=cfg.lambda_reg, lambda_conf=cfg.lambda_conf,
             confidence_logit=None if logit is None else logit.detach().double().numpy(),
-            disp=out["disp"].detach().double().numpy(),
-        )
+        )  # the disparity is the soft argmin of the cost, in float64 (the objective computes it from the cost)
         per_level.append(terms)
         total += weight * terms["total"]
     return total, per_level
@@ -54,6 +53,19 @@ def test_loss_equals_the_oracle_on_model_outputs(backbone: str, variant: str) ->
         {"conf"} if variant == "adaptive" else set())
     assert {k.split("/")[1] for k in terms if "/" in k} == expected_keys
     assert all(not v.requires_grad for v in terms.values())
+
+
+def test_the_loss_reads_the_outputs_and_never_writes_them() -> None:
+    """The objective computes the soft argmin it needs itself: an output without "disp" stays without one, and
+    a given dict is left exactly as it was (the old loss stored its disparity in output["disp"])."""
+    cfg = tiny_config(variant="adaptive")
+    model = build_model(cfg)
+    left, right, gt = stereo_pair()
+    outputs = [{k: v for k, v in out.items() if k != "disp"} for out in model(left, right)]
+    before = [dict(out) for out in outputs]
+    AcfLoss(LossConfig(), cfg)(outputs, gt)
+    assert [set(out) for out in outputs] == [set(out) for out in before]
+    assert all(out[k] is before[i][k] for i, out in enumerate(outputs) for k in out)
 
 
 def test_single_output_is_scored_as_the_last_level() -> None:

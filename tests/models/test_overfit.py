@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from acfnet.losses import AcfLoss, LossConfig
 from acfnet.models.stereo import build_model
+from acfnet.objective import AcfLoss, LossConfig
 
 from .helpers import tiny_config
 

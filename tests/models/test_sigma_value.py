@@ -11,8 +11,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from acfnet.models.heads import confidence_to_sigma
 from acfnet.models.stereo import build_model
+from acfnet.objective.sigma import sigma_from_logit
 
 from .helpers import BACKBONES, stereo_pair, tiny_config
 
@@ -36,10 +36,10 @@ def assert_eq5(out: dict[str, torch.Tensor]) -> None:
     assert flat_sigma[flat_logit.argmin()] == flat_sigma.max()
 
 
-def test_confidence_to_sigma_hand_values() -> None:
+def test_sigma_from_logit_hand_values() -> None:
     """logit 0 → f = ½ → σ = s/2 + ε; a confident pixel → ε; an unconfident one → s + ε."""
     logit = torch.tensor([[[0.0, 40.0, -40.0, 2.0]]])
-    sigma = confidence_to_sigma(logit, S, EPS)
+    sigma = sigma_from_logit(logit, S, EPS)
     expected = torch.tensor([[[S / 2 + EPS, EPS, S + EPS, S / (1 + torch.e**2) + EPS]]])
     torch.testing.assert_close(sigma, expected.float(), rtol=1e-6, atol=1e-6)
 

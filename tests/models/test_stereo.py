@@ -6,9 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from acfnet.losses import AcfLoss, LossConfig
+from acfnet.engine.step import EagerHeadStep, PlainStep, build_step
+from acfnet.errors import ConfigError
 from acfnet.models.config import ModelConfig
 from acfnet.models.stereo import StereoModel, build_model, prepare_model
+from acfnet.objective import AcfLoss, LossConfig
 
 from .helpers import BACKBONES, VARIANTS, stereo_pair, tiny_config
 
@@ -88,22 +90,22 @@ def test_chunked_inference_equals_one_pass(backbone: str, variant: str, upsample
 
 @pytest.mark.parametrize("backbone", BACKBONES)
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_forward_train_loss_equals_the_plain_path(backbone: str, variant: str) -> None:
-    """Same total, terms and gradient of every parameter as loss_fn(model(...)) + backward."""
+def test_eager_head_step_equals_the_plain_step(backbone: str, variant: str) -> None:
+    """EagerHeadStep: same total, terms and gradient of every parameter as loss_fn(model(...)) + backward."""
     cfg = tiny_config(backbone=backbone, variant=variant)
     model = build_model(cfg)
     loss_fn = AcfLoss(LossConfig(), cfg)
     left, right, gt = stereo_pair()
     state = {k: v.clone() for k, v in model.state_dict().items()}
 
-    total, terms = loss_fn(model(left, right), gt)
+    total, terms = PlainStep(model, loss_fn)(left, right, gt)
     total.backward()
     plain = {n: p.grad.clone() for n, p in model.named_parameters()}
     plain_state = {k: v.clone() for k, v in model.state_dict().items()}
 
     model.load_state_dict(state)
     model.zero_grad(set_to_none=True)
-    eager_total, eager_terms, summaries = model.forward_train_loss(left, right, gt, loss_fn)
+    eager_total, eager_terms = EagerHeadStep(model, loss_fn)(left, right, gt)
     eager_total.backward()
     torch.testing.assert_close(eager_total, total, rtol=1e-5, atol=1e-6)
     assert set(eager_terms) == set(terms)
@@ -117,11 +119,40 @@ def test_forward_train_loss_equals_the_plain_path(backbone: str, variant: str) -
     # BatchNorm running statistics were updated exactly once (no recomputation)
     for key, value in model.state_dict().items():
         torch.testing.assert_close(value, plain_state[key], msg=key)
-    assert len(summaries) == model.num_outputs and all("cost" not in s for s in summaries)
-    # the same through forward(...) (what DDP / torch.compile wrappers call)
+    # the same through the step's forward (what DDP / torch.compile wrappers call)
     model.zero_grad(set_to_none=True)
-    via_forward, _, _ = model(left, right, disp_gt=gt, loss_fn=loss_fn)
+    via_forward, _ = EagerHeadStep(model, loss_fn).forward(left, right, gt)
     assert via_forward.requires_grad
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_forward_returns_one_type_in_training_and_eval(backbone: str) -> None:
+    """forward(left, right) → a list of output dicts: every output in training, the last one in eval."""
+    cfg = tiny_config(backbone=backbone, variant="adaptive")
+    model = build_model(cfg)
+    left, right, _ = stereo_pair()
+    outputs = model(left, right)
+    assert isinstance(outputs, list) and len(outputs) == cfg.num_outputs
+    assert all(set(out) == {"cost", "disp", "confidence_logit", "sigma"} for out in outputs)
+    model.eval()
+    with torch.no_grad():
+        evaluated = model(left, right)
+    assert isinstance(evaluated, list) and len(evaluated) == 1
+    assert set(evaluated[0]) == {"cost", "disp", "confidence_logit", "sigma"}
+
+
+def test_build_step_picks_the_eager_step_and_checks_sigma_source() -> None:
+    """build_step: EagerHeadStep for a StereoModel + AcfLoss with memory_efficient, PlainStep otherwise; a model
+    whose s/eps (its reported σ) differ from the loss's is refused."""
+    cfg = tiny_config(variant="adaptive")
+    loss_fn = AcfLoss(LossConfig(s=2.0, eps=0.5), cfg)
+    model = build_model(cfg, s=2.0, eps=0.5)
+    assert isinstance(build_step(model, loss_fn, memory_efficient=True), EagerHeadStep)
+    assert type(build_step(model, loss_fn, memory_efficient=False)) is PlainStep
+    assert type(build_step(model, lambda outputs, gt: (0, {}), memory_efficient=True)) is PlainStep
+    with pytest.raises(ConfigError, match="build_model") as info:
+        build_step(build_model(cfg), loss_fn, memory_efficient=True)
+    assert info.value.key == "loss.s"
 
 
 def test_gradients_reach_every_parameter_adaptive() -> None:
@@ -143,7 +174,7 @@ def test_no_valid_pixel_gives_zero_loss_and_zero_gradients() -> None:
     model = build_model(cfg)
     left, right, gt = stereo_pair()
     gt = torch.full_like(gt, float("nan"))
-    total, _, _ = model.forward_train_loss(left, right, gt, AcfLoss(LossConfig(), cfg))
+    total, _ = EagerHeadStep(model, AcfLoss(LossConfig(), cfg))(left, right, gt)
     total.backward()
     assert float(total.detach()) == 0.0
     for param in model.parameters():
@@ -177,7 +208,7 @@ def test_channels_last_training_step_has_the_same_gradients() -> None:
         model = prepare_model(model)
         assert model.feature_extraction.firstconv[0][0].weight.is_contiguous(
             memory_format=torch.channels_last if channels_last else torch.contiguous_format)
-        total, _, _ = model.forward_train_loss(left, right, gt, AcfLoss(LossConfig(), cfg))
+        total, _ = EagerHeadStep(model, AcfLoss(LossConfig(), cfg))(left, right, gt)
         total.backward()
         grads.append((total.detach(), {n: p.grad.clone() for n, p in model.named_parameters()}))
     torch.testing.assert_close(grads[1][0], grads[0][0], rtol=1e-10, atol=1e-12)
@@ -197,7 +228,7 @@ def test_bf16_step_is_close_to_fp32(device: str) -> None:
     loss_fn = AcfLoss(LossConfig(), cfg)
     left, right, gt = (t.to(device) for t in stereo_pair())
     state = {k: v.clone() for k, v in model.state_dict().items()}
-    fp32_total, _, _ = model.forward_train_loss(left, right, gt, loss_fn)
+    fp32_total, _ = EagerHeadStep(model, loss_fn)(left, right, gt)
     model.load_state_dict(state)
     with autocast("bf16", device):
         outputs = model(left, right)

@@ -7,7 +7,7 @@ import torch
 
 import acfnet.functional.disparity as disparity
 from acfnet import functional as F
-from acfnet.functional.fused_loss import fused_output_loss
+from acfnet.objective.output import fused_output_loss
 
 
 def test_soft_argmin_bands_hold_band_elements(monkeypatch: pytest.MonkeyPatch) -> None:

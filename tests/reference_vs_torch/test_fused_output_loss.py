@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 from acfnet import functional as F
 from acfnet import reference as R
 from acfnet.functional.disparity import EXP_FLOOR
+from acfnet.objective.output import fused_output_loss
+from acfnet.reference import torch_composed as C
 from tests.reference_vs_torch.test_losses_equivalence import D, make_inputs, np_
 
 VARIANTS = ("baseline", "uniform", "adaptive")
@@ -25,7 +27,7 @@ def _logit(shape: torch.Size, seed: int, dtype: torch.dtype = torch.float64) -> 
 def _fused_and_grads(cost, gt, logit, variant, weight=1.0, band=1 << 18, mask=None, scale=None):
     c = cost.clone().requires_grad_(True)
     x = logit.clone().requires_grad_(True)
-    weighted, terms, disp = F.fused_output_loss(
+    weighted, terms, disp = fused_output_loss(
         c, gt, variant=variant, confidence_logit=x, weight=weight, band_elements=band, mask=mask, **HYPER)
     (weighted if scale is None else weighted * scale).backward()
     return weighted.detach(), terms, disp, c.grad, x.grad
@@ -34,7 +36,7 @@ def _fused_and_grads(cost, gt, logit, variant, weight=1.0, band=1 << 18, mask=No
 def _composed_and_grads(cost, gt, logit, variant, weight=1.0, mask=None, scale=None):
     c = cost.clone().requires_grad_(True)
     x = logit.clone().requires_grad_(True)
-    terms = F.output_loss(c, gt, variant=variant, confidence_logit=x, mask=mask, **HYPER)
+    terms = C.output_loss(c, gt, variant=variant, confidence_logit=x, mask=mask, **HYPER)
     total = weight * terms["total"]
     (total if scale is None else total * scale).backward()
     return total.detach(), terms, F.soft_argmin(cost), c.grad, x.grad
@@ -101,7 +103,7 @@ def test_gradcheck_float64() -> None:
     cost.requires_grad_(True)
     for variant in VARIANTS:
         def f(c: torch.Tensor, x: torch.Tensor, variant: str = variant) -> torch.Tensor:
-            return F.fused_output_loss(c, gt, variant=variant, confidence_logit=x, weight=0.5, band_elements=9,
+            return fused_output_loss(c, gt, variant=variant, confidence_logit=x, weight=0.5, band_elements=9,
                                        **HYPER)[0]
         assert torch.autograd.gradcheck(f, (cost, logit)), variant
 
@@ -129,7 +131,7 @@ def test_exponent_floor_changes_nothing_at_float32_resolution() -> None:
     logit = _logit(gt.shape, 6, torch.float32)
     hyper = dict(HYPER, s=0.3, eps=0.3)
     expected = R.output_loss(np_(cost), np_(gt), variant="adaptive", confidence_logit=np_(logit), **hyper)
-    _, terms, disp = F.fused_output_loss(cost, gt, variant="adaptive", confidence_logit=logit, **hyper)
+    _, terms, disp = fused_output_loss(cost, gt, variant="adaptive", confidence_logit=logit, **hyper)
     for key, value in expected.items():
         assert terms[key].item() == pytest.approx(value, rel=1e-5, abs=1e-6), key
     np.testing.assert_allclose(disp.numpy(), R.soft_argmin(np_(cost)), rtol=1e-5, atol=1e-4)
@@ -165,9 +167,9 @@ def test_no_valid_pixel_gives_zero_and_zero_gradients() -> None:
 def test_bad_arguments_are_refused() -> None:
     cost, gt, _ = make_inputs(38)
     with pytest.raises(ValueError, match="unknown variant"):
-        F.fused_output_loss(cost, gt, variant="psmnet", alpha=5.0)
+        fused_output_loss(cost, gt, variant="psmnet", alpha=5.0)
     with pytest.raises(ValueError, match="needs confidence_logit"):
-        F.fused_output_loss(cost, gt, variant="adaptive", alpha=5.0)
+        fused_output_loss(cost, gt, variant="adaptive", alpha=5.0)
 
 
 @settings(max_examples=25, deadline=None)
@@ -182,8 +184,8 @@ def test_property_fused_equals_composed(batch, max_disp, h, w, band, seed, varia
     logit = _logit(gt.shape, seed + 1)
     hyper = dict(HYPER, alpha=alpha)
     c1, c2 = cost.clone().requires_grad_(True), cost.clone().requires_grad_(True)
-    fused, _, _ = F.fused_output_loss(c1, gt, variant=variant, confidence_logit=logit, band_elements=band, **hyper)
-    composed = F.output_loss(c2, gt, variant=variant, confidence_logit=logit, **hyper)["total"]
+    fused, _, _ = fused_output_loss(c1, gt, variant=variant, confidence_logit=logit, band_elements=band, **hyper)
+    composed = C.output_loss(c2, gt, variant=variant, confidence_logit=logit, **hyper)["total"]
     fused.backward()
     composed.backward()
     torch.testing.assert_close(fused, composed, rtol=1e-10, atol=1e-12)

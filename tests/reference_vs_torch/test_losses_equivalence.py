@@ -8,6 +8,7 @@ import torch
 
 from acfnet import functional as F
 from acfnet import reference as R
+from acfnet.reference import torch_composed as C
 
 D = 24
 
@@ -51,7 +52,7 @@ def test_focal_loss_value_float64(alpha: float, sigma_kind: str) -> None:
     for band in (10, 1 << 20):  # many bands and one band give the same value
         got = F.stereo_focal_loss(cost, gt, sigma, alpha, band_elements=band).item()
         assert got == pytest.approx(expected, rel=1e-10)
-    assert F.stereo_focal_loss_composed(cost, gt, sigma, alpha).item() == pytest.approx(expected, rel=1e-10)
+    assert C.stereo_focal_loss_composed(cost, gt, sigma, alpha).item() == pytest.approx(expected, rel=1e-10)
 
 
 @pytest.mark.parametrize("alpha", [0.0, 5.0])
@@ -101,7 +102,7 @@ def test_focal_loss_gradients_match_oracle_finite_differences() -> None:
 
 def test_fused_and_composed_gradients_agree() -> None:
     cost, gt, sigma = make_inputs(5)
-    for impl in (F.stereo_focal_loss, F.stereo_focal_loss_composed):
+    for impl in (F.stereo_focal_loss, C.stereo_focal_loss_composed):
         c = cost.clone().requires_grad_(True)
         s = sigma.clone().requires_grad_(True)
         impl(c, gt, s, 5.0).backward()
@@ -118,7 +119,7 @@ def test_gradcheck_every_loss_float64() -> None:
     sigma.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda c, s: F.stereo_focal_loss(c, gt, s, 5.0, band_elements=9), (cost, sigma))
     assert torch.autograd.gradcheck(lambda c, s: F.stereo_focal_loss(c, gt, s, 0.0), (cost, sigma))
-    assert torch.autograd.gradcheck(lambda c, s: F.stereo_focal_loss_composed(c, gt, s, 5.0), (cost, sigma))
+    assert torch.autograd.gradcheck(lambda c, s: C.stereo_focal_loss_composed(c, gt, s, 5.0), (cost, sigma))
     disp = (torch.rand(gt.shape, dtype=torch.float64) * 8).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda d: F.smooth_l1_loss(d, gt, 8), (disp,))
     logit = torch.randn(gt.shape, dtype=torch.float64, requires_grad=True)
@@ -127,7 +128,7 @@ def test_gradcheck_every_loss_float64() -> None:
     assert torch.autograd.gradcheck(lambda s: F.unimodal_labels(gt, s, 8), (sigma,))
 
     def adaptive(c: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        return F.output_loss(c, gt, variant="adaptive", alpha=5.0, confidence_logit=x)["total"]
+        return C.output_loss(c, gt, variant="adaptive", alpha=5.0, confidence_logit=x)["total"]
 
     assert torch.autograd.gradcheck(adaptive, (cost, logit))
 
@@ -159,13 +160,13 @@ def test_output_and_multi_level_loss_match_oracle(variant: str) -> None:
         outs_n.append({"cost": np_(cost), "confidence_logit": np_(logit)})
     kw = dict(variant=variant, alpha=5.0, sigma=1.2, s=1.0, eps=1.0, lambda_reg=0.1, lambda_conf=8.0)
     for o_t, o_n in zip(outs_t, outs_n):
-        t = F.output_loss(o_t["cost"], gt, confidence_logit=o_t["confidence_logit"], **kw)
+        t = C.output_loss(o_t["cost"], gt, confidence_logit=o_t["confidence_logit"], **kw)
         n = R.output_loss(o_n["cost"], np_(gt), confidence_logit=o_n["confidence_logit"], **kw)
         assert set(t) == set(n)
         for key in n:
             assert t[key].item() == pytest.approx(n[key], rel=1e-10)
     weights = (0.5, 0.7, 1.0)
-    total_t = F.multi_level_loss(outs_t, gt, weights, **kw).item()
+    total_t = C.multi_level_loss(outs_t, gt, weights, **kw).item()
     total_n = R.multi_level_loss(outs_n, np_(gt), weights, **kw)
     assert total_t == pytest.approx(total_n, rel=1e-10)
 
@@ -176,8 +177,8 @@ def test_no_valid_pixel_gives_zero_loss_and_zero_gradients() -> None:
     gt[0, 0, 0] = 1e6  # out of range is invalid too
     cost.requires_grad_(True)
     logit = torch.randn(gt.shape, requires_grad=True)
-    total = F.output_loss(cost, gt, variant="adaptive", alpha=5.0, confidence_logit=logit)["total"]
-    total = total + F.stereo_focal_loss_composed(cost, gt, 1.2, 5.0)
+    total = C.output_loss(cost, gt, variant="adaptive", alpha=5.0, confidence_logit=logit)["total"]
+    total = total + C.stereo_focal_loss_composed(cost, gt, 1.2, 5.0)
     total.backward()
     assert total.item() == 0.0
     assert torch.count_nonzero(cost.grad) == 0 and torch.count_nonzero(logit.grad) == 0

@@ -1,20 +1,26 @@
-"""Everything a training output needs from its full-resolution cost, in one banded pass (Eq. 1, 2–3, 6, 7).
+"""The production Eq. 7 of one output: everything it needs from the full-resolution cost, in one banded pass.
 
-:func:`fused_output_loss` has the contract of :func:`acfnet.functional.output_loss` (same terms, same values
-and gradients; the oracle is :func:`acfnet.reference.output_loss`) for an output whose disparity is the soft
-argmin of its cost. Instead of composing the soft argmin (Eq. 1), the smooth L1 (Eq. 2–3) and the stereo focal
-loss (Eq. 6) — each a pass over the ``[B, D, H, W]`` volume with its own full-size temporaries, upcasts and
-autograd buffers — one custom autograd function walks the cost in bands of rows and, per band, in float32:
+:func:`fused_output_loss` is the only torch path of the training objective per output (Eq. 1, 2–3, 5–8; the
+oracle is :func:`acfnet.reference.output_loss`, the plain composition of torch ops kept as a test reference
+and benchmark baseline is :func:`acfnet.reference.torch_composed.output_loss`; same terms, values and
+gradients). The output's disparity is the soft argmin of its cost (Eq. 1), as every head of
+:mod:`acfnet.models` computes it.
+
+Instead of composing the soft argmin (Eq. 1), the smooth L1 (Eq. 2–3) and the stereo focal loss (Eq. 6)
+— each a pass over the ``[B, D, H, W]`` volume with its own full-size temporaries, upcasts and autograd
+buffers — one custom autograd function walks the cost in bands of rows and, per band, in float32:
 
 * ``P̂ = softmax_d(−c)`` (unnormalised, :func:`~acfnet.functional.disparity.band_softmax`) and ``d̂ = Σ_d d P̂_d``;
-* ``L_reg`` per pixel and its gradient ``∂d̂/∂c_d = −P̂_d (d − d̂)``;
+* ``L_reg`` per pixel and its gradient ``∂d̂/∂c_d = −P̂_d (d − d̂)`` (value and slope of the smooth L1:
+  :func:`~acfnet.functional.losses.smooth_l1_value`, :func:`~acfnet.functional.losses.smooth_l1_slope`);
 * (``uniform`` / ``adaptive``) the labels, ``L_SF`` per pixel, ``∂L_SF/∂c_d = A_d − P̂_d S`` and ``∂L_SF/∂σ``
   (:func:`~acfnet.functional.losses.band_labels`, :func:`~acfnet.functional.losses.focal_sigma_grad`);
 
 and writes the weighted cost gradient of that band straight into one preallocated volume in the cost's own
 dtype (bf16 under autocast). Beyond its input it holds that gradient volume and one band's temporaries; the
 gradient needs no extra pass in backward when the incoming gradient is 1 (the level weight is folded in).
-The confidence term (Eq. 8) and σ = s(1 − f) + ε (Eq. 5) are ``[B, H, W]`` and stay ordinary autograd.
+The confidence term (Eq. 8) and σ (Eq. 5, :func:`acfnet.objective.sigma.sigma_from_logit`) are ``[B, H, W]``
+and stay ordinary autograd.
 """
 
 from __future__ import annotations
@@ -22,18 +28,19 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from acfnet.functional._precision import compute_dtype, no_autocast, upcast
-from acfnet.functional.disparity import band_soft_argmin, band_softmax, disparity_candidates
-from acfnet.functional.labels import adaptive_sigma
+from acfnet.functional._precision import no_autocast, upcast
+from acfnet.functional.disparity import DEFAULT_BAND_ELEMENTS, band_soft_argmin, band_softmax, disparity_candidates
 from acfnet.functional.losses import (
-    DEFAULT_BAND_ELEMENTS,
-    _prepare,
     band_labels,
     confidence_loss,
     focal_sigma_grad,
+    prepare_focal_inputs,
+    smooth_l1_slope,
+    smooth_l1_value,
     stash_grads,
     take_grads,
 )
+from acfnet.objective.sigma import sigma_from_logit
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 
@@ -78,11 +85,9 @@ class _FusedCostLoss(torch.autograd.Function):
             disp[:, r0:r1] = band_disp.squeeze(1)
             # Eq. 2–3, smooth L1 (β = 1): value and d/dd̂ = clamp(r, −1, 1)
             r = band_disp - g.unsqueeze(1)
-            abs_r = r.abs()
-            reg_px = torch.where(abs_r < 1.0, 0.5 * r * r, abs_r - 0.5)
-            reg_sum = reg_sum + (reg_px * v).sum()
+            reg_sum = reg_sum + (smooth_l1_value(r) * v).sum()
             # ∂(w_r L_reg)/∂c_d = −b·e_d·(d − d̂) with e = exp(m − c), b = w_r · clamp(r) / Z
-            b = r.clamp_(-1.0, 1.0).mul_(v).mul_(inv_z).mul_(weight_reg)
+            b = smooth_l1_slope(r).mul_(v).mul_(inv_z).mul_(weight_reg)
             if sigma is not None:
                 labels = band_labels(g, sigma[:, r0:r1], c, alpha)
                 target = labels.target
@@ -129,7 +134,7 @@ def fused_output_loss(
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
     """Eq. 7 for one output whose disparity is ``soft_argmin(cost)``, in one banded pass over ``cost``.
 
-    Arguments as :func:`acfnet.functional.output_loss` (``cost`` ``[B, D, H, W]`` of any float dtype;
+    Arguments as the oracle's :func:`acfnet.reference.output_loss` (``cost`` ``[B, D, H, W]`` of any float dtype;
     ``disp_gt``, ``confidence_logit``, ``mask`` ``[B, H, W]``), plus ``weight`` (the output's level weight,
     folded into the gradient so that backward needs no pass over the volume) and ``band_elements`` (work size
     of a band; the result does not depend on it).
@@ -150,11 +155,9 @@ def fused_output_loss(
         conf: torch.Tensor | None = None
         if variant == "adaptive":
             assert confidence_logit is not None
-            # σ in the logit's own compute dtype, as output_loss does (then upcast by the band math)
-            logit = upcast(confidence_logit, compute_dtype(confidence_logit))
-            sigma = adaptive_sigma(torch.sigmoid(logit), s, eps)
+            sigma = sigma_from_logit(confidence_logit, s, eps)  # in the logit's compute dtype, then upcast
             conf = confidence_loss(confidence_logit, disp_gt, max_disp, mask)
-        valid, gt, sig_map, dtype = _prepare(cost, disp_gt, sigma, mask)  # the focal loss's own preparation
+        valid, gt, sig_map, dtype = prepare_focal_inputs(cost, disp_gt, sigma, mask)  # the focal loss's own preparation
         sig = None if variant == "baseline" else sig_map
         count = valid.sum().clamp(min=1).to(dtype)
         inv_count = 1.0 / float(count)

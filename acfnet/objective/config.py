@@ -1,0 +1,96 @@
+"""The objective's hyper-parameters: :class:`LossConfig` and their validation, written once.
+
+``LossConfig.validate`` checks each field (σ, ε > 0, s, α ≥ 0, no focal-weight overflow for the model's D,
+λ ≥ 0, level weights finite ≥ 0); :func:`check_against_model` adds the rules that involve the model (one
+weight per output) and resolves the weights the objective applies. :class:`acfnet.objective.levels.AcfLoss`
+calls :func:`check_against_model` once when it is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from acfnet.errors import ConfigError
+from acfnet.functional.hyper import validate_loss_hyperparameters
+
+if TYPE_CHECKING:  # the model package imports the objective (σ), not the other way round
+    from acfnet.models.config import ModelConfig
+
+
+@dataclass
+class LossConfig:
+    """Loss hyper-parameters (names of the paper / SPEC.md).
+
+    ``sigma``: the uniform variant's fixed σ (paper's best 1.2). ``s``, ``eps``: Eq. 5 (σ ∈ [ε, s + ε]).
+    ``alpha``: focal exponent (Eq. 6; 0 = cross-entropy). ``lambda_conf``, ``lambda_reg``: Eq. 7.
+    ``level_weights``: weights of the outputs, first → last (three for PSMNet; GC-Net uses 1.0).
+    """
+
+    sigma: float = 1.2
+    s: float = 1.0
+    eps: float = 1.0
+    alpha: float = 5.0
+    lambda_conf: float = 8.0
+    lambda_reg: float = 0.1
+    level_weights: tuple[float, ...] = (0.5, 0.7, 1.0)
+
+    def __post_init__(self) -> None:
+        self.level_weights = tuple(self.level_weights)
+
+    @classmethod
+    def from_dict(cls, values: dict, prefix: str = "loss", source: str | None = None) -> LossConfig:
+        """Build from a mapping (YAML section); unknown keys raise ConfigError naming the key."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        for key in values:
+            if key not in names:
+                raise ConfigError(f"{prefix}.{key}", f"unknown loss field; valid fields: {', '.join(sorted(names))}",
+                                  source)
+        cfg = cls(**values)
+        cfg.validate(prefix, source)
+        return cfg
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        out["level_weights"] = list(self.level_weights)
+        return out
+
+    def validate(self, prefix: str = "loss", source: str | None = None, max_disp: int = 192) -> None:
+        """Raise ConfigError for an invalid value (σ, ε > 0, s, α ≥ 0, focal weight overflow, λ ≥ 0 …)."""
+        try:
+            validate_loss_hyperparameters(sigma=self.sigma, s=self.s, eps=self.eps, alpha=self.alpha,
+                                          max_disp=max_disp, prefix=prefix)
+        except ConfigError as err:
+            if source is None:
+                raise
+            raise ConfigError(err.key, str(err).split(": ", 1)[-1], source) from None
+        for name in ("lambda_conf", "lambda_reg"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0 \
+                    or value == float("inf"):
+                raise ConfigError(f"{prefix}.{name}", f"must be a finite number >= 0, got {value!r}", source)
+        if len(self.level_weights) == 0:
+            raise ConfigError(f"{prefix}.level_weights", "needs one weight per output, e.g. [0.5, 0.7, 1.0]",
+                              source)
+        for weight in self.level_weights:
+            if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight >= 0 \
+                    or weight == float("inf"):
+                raise ConfigError(f"{prefix}.level_weights",
+                                  f"weights must be finite numbers >= 0, got {list(self.level_weights)}", source)
+
+
+def check_against_model(loss_cfg: LossConfig, model_cfg: ModelConfig) -> tuple[float, ...]:
+    """Validate ``loss_cfg`` for ``model_cfg`` (its fields with the model's D, then one level weight per
+    output) and return the weights of the outputs, first → last (``(1.0,)`` for a single-output model).
+
+    Raises :class:`acfnet.errors.ConfigError` naming the ``loss.*`` key.
+    """
+    loss_cfg.validate(max_disp=model_cfg.max_disp)
+    if model_cfg.num_outputs == 1:
+        return (1.0,)
+    if len(loss_cfg.level_weights) != model_cfg.num_outputs:
+        raise ConfigError("loss.level_weights",
+                          f"the {model_cfg.backbone} model has {model_cfg.num_outputs} outputs but "
+                          f"{len(loss_cfg.level_weights)} weights were given: {list(loss_cfg.level_weights)}")
+    return tuple(float(w) for w in loss_cfg.level_weights)
