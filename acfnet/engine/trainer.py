@@ -404,9 +404,8 @@ class Trainer:
         # AcfLoss and train.memory_efficient, else loss(model(...)). DDP wraps the step, whose forward it runs
         # (and is compiled after wrapping); without DDP a compiled model's step is compiled here.
         step: nn.Module = build_step(self.raw_model, loss_fn, memory_efficient=self.tcfg.memory_efficient)
-        self.memory_efficient = isinstance(step, EagerHeadStep)
         if self.compiled and not self.runtime.distributed:
-            step = torch.compile(step) if self.memory_efficient else PlainStep(self.forward_model, loss_fn)
+            step = torch.compile(step) if isinstance(step, EagerHeadStep) else PlainStep(self.forward_model, loss_fn)
         self.train_step = step
         self.model = self._wrap_model()
         self.optimizer = build_optimizer(self.raw_model.parameters(), self.tcfg)
