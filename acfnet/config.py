@@ -44,8 +44,8 @@ from acfnet.schema import Sources, convert, error_message, suggest, to_dict
 
 if TYPE_CHECKING:  # pragma: no cover - imported lazily at runtime (see _experiment_namespace)
     from acfnet.data.config import DataConfig
-    from acfnet.losses import LossConfig
     from acfnet.models.config import ModelConfig
+    from acfnet.objective.config import LossConfig
 
 __all__ = [
     "SHIPPED_CONFIG_DIR",
@@ -361,8 +361,8 @@ def _experiment_namespace() -> dict[str, Any]:
     """The section classes defined by other packages, imported on first use (keeps ``import`` cheap) and put
     into this module's namespace, where the schema (pydantic) resolves the hints of :class:`ExperimentConfig`."""
     from acfnet.data.config import DataConfig
-    from acfnet.losses import LossConfig
     from acfnet.models.config import ModelConfig
+    from acfnet.objective.config import LossConfig
 
     namespace = {"ModelConfig": ModelConfig, "LossConfig": LossConfig, "DataConfig": DataConfig}
     globals().update(namespace)

@@ -7,7 +7,7 @@ from tests.fresh_process import heavy_modules_loaded_by
 
 def test_core_imports_do_not_load_heavy_packages() -> None:
     modules = ["acfnet", "acfnet.reference", "acfnet.functional", "acfnet.models", "acfnet.data", "acfnet.engine",
-               "acfnet.evaluation", "acfnet.config", "acfnet.losses", "orchestrate.spec"]
+               "acfnet.evaluation", "acfnet.config", "acfnet.objective", "orchestrate.spec"]
     assert heavy_modules_loaded_by(modules) == []
 
 

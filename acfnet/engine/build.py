@@ -94,8 +94,8 @@ def train(
     bad ``init_checkpoint`` / resume checkpoint and NonFiniteLossError (with a report) if the loss diverges.
     """
     from acfnet.data import NamedErrorDataset, build_dataset
-    from acfnet.losses import AcfLoss
     from acfnet.models.stereo import build_model
+    from acfnet.objective import AcfLoss
     from acfnet.tracking import Tracker
 
     cfg.validate()

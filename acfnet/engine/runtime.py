@@ -90,19 +90,21 @@ def setup_runtime(train_cfg: TrainConfig) -> Runtime:
 
 
 def wrap_for_distributed(
-    raw_model: nn.Module, model: nn.Module, runtime: Runtime, *, freeze_bn: bool, compiled: bool
+    raw_model: nn.Module, step: nn.Module, runtime: Runtime, *, freeze_bn: bool, compiled: bool
 ) -> tuple[nn.Module, nn.Module]:
-    """``(raw_model, module the loop calls)``: ``model`` unchanged in a single process; under torch.distributed
-    DDP around ``raw_model`` (BatchNorm → SyncBatchNorm first on CUDA unless ``freeze_bn``: frozen BN has no
-    batch statistics to sync), compiled after wrapping as PyTorch recommends when ``model`` was compiled."""
+    """``(raw_model, module the loop calls)``: the training ``step`` unchanged in a single process; under
+    torch.distributed DDP around ``step`` (DDP synchronises the gradients of what its own forward runs, and the
+    step runs the model and the loss), with ``raw_model``'s BatchNorm → SyncBatchNorm first on CUDA unless
+    ``freeze_bn`` (frozen BN has no batch statistics to sync; the conversion is in place, so the step keeps
+    its model), compiled after wrapping as PyTorch recommends when the model was compiled."""
     if not runtime.distributed:
-        return raw_model, model
+        return raw_model, step
     from torch.nn.parallel import DistributedDataParallel
 
     device = runtime.device
     if device.type == "cuda" and not freeze_bn:
         raw_model = nn.SyncBatchNorm.convert_sync_batchnorm(raw_model)
-        wrapped = DistributedDataParallel(raw_model, device_ids=[device.index], output_device=device.index)
+        wrapped = DistributedDataParallel(step, device_ids=[device.index], output_device=device.index)
     else:
-        wrapped = DistributedDataParallel(raw_model)
+        wrapped = DistributedDataParallel(step)
     return raw_model, (torch.compile(wrapped) if compiled else wrapped)

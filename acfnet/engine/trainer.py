@@ -5,7 +5,7 @@ The loop, per optimizer step ``t`` (``step = t + 1`` after it)::
     batch  = next(loader)                                   # left, right [B, 3, H, W]; disp [B, H, W]
     with autocast(train.precision):                         # acfnet.precision: fp32 | bf16 | fp16 (CUDA)
         outputs = model(left, right)                        # list of {"cost", "disp", ...} (first → last)
-        total, terms = loss(outputs, disp)                  # Eq. 7 over the outputs (acfnet.losses.AcfLoss)
+        total, terms = loss(outputs, disp)                  # Eq. 7 over the outputs (acfnet.objective.AcfLoss)
     NaN / inf guard on the loss terms → NonFiniteLossError (nothing saved)
     backward (GradScaler for fp16) → unscale → clip_grad_norm_(train.grad_clip) → guard on the gradient norm
     optimizer.step()  (RMSprop lr 1e-3 as in the paper, or Adam) → scheduler.step() (per step; schedules.py)
@@ -72,6 +72,7 @@ from acfnet.engine.results import (
 )
 from acfnet.engine.runtime import Runtime, setup_runtime, wrap_for_distributed
 from acfnet.engine.schedules import build_scheduler
+from acfnet.engine.step import EagerHeadStep, PlainStep, build_step
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.record import MODEL_OPTIONS_KEY, record_for
 from acfnet.precision import autocast
@@ -210,8 +211,15 @@ class Trainer:
             persistent_workers=False,
         )
 
+        # The training step (acfnet.engine.step): the memory-saving EagerHeadStep for a StereoModel with the
+        # AcfLoss and train.memory_efficient, else loss(model(...)). DDP wraps the step, whose forward it runs
+        # (and is compiled after wrapping); without DDP a compiled model's step is compiled here.
+        step: nn.Module = build_step(self.raw_model, loss_fn, memory_efficient=self.tcfg.memory_efficient)
+        if self.compiled and not self.runtime.distributed:
+            step = torch.compile(step) if isinstance(step, EagerHeadStep) else PlainStep(self.forward_model, loss_fn)
+        self.train_step = step
         self.raw_model, self.model = wrap_for_distributed(
-            self.raw_model, self.forward_model, self.runtime, freeze_bn=self.tcfg.freeze_bn, compiled=self.compiled
+            self.raw_model, step, self.runtime, freeze_bn=self.tcfg.freeze_bn, compiled=self.compiled
         )
         self.optimizer = build_optimizer(self.raw_model.parameters(), self.tcfg)
         self.scheduler = build_scheduler(
@@ -220,11 +228,6 @@ class Trainer:
             lr_gamma=self.tcfg.lr_gamma,
             warmup_steps=self.tcfg.warmup_steps,
             steps_per_epoch=self.steps_per_epoch,
-        )
-        self.memory_efficient = bool(
-            getattr(self.tcfg, "memory_efficient", True)
-            and hasattr(self.raw_model, "forward_train_loss")
-            and hasattr(loss_fn, "output_loss")
         )
         self.use_scaler = self.tcfg.precision == "fp16"
         self.scaler = torch.amp.GradScaler("cuda") if self.use_scaler else None
@@ -460,17 +463,10 @@ class Trainer:
 
     # -- the loop --------------------------------------------------------------------------------------
     def _forward_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
-        """``(total, terms)`` of one batch. Models with ``forward_train_loss`` (StereoModel) and
-        ``train.memory_efficient`` run each output's full-resolution head and loss inside the forward, so only
-        one ``[B, D, H, W]`` volume is alive at a time (same values as the plain path)."""
-        if self.memory_efficient:
-            scale = float(self.scaler.get_scale()) if self.scaler is not None else 1.0
-            total, terms, _ = self.model(
-                batch["left"], batch["right"], disp_gt=batch["disp"], loss_fn=self.loss_fn, grad_scale=scale
-            )
-            return total, terms
-        outputs = self.model(batch["left"], batch["right"])
-        return self.loss_fn(outputs, batch["disp"])
+        """``(total, terms)`` of one batch from the training step (:mod:`acfnet.engine.step`; through DDP when
+        distributed). With fp16 the step gets the loss scale for the gradients it computes in its forward."""
+        scale = float(self.scaler.get_scale()) if self.scaler is not None else 1.0
+        return self.model(batch["left"], batch["right"], batch["disp"], grad_scale=scale)
 
     def _train_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
         batch = _to_device(batch, self.device)
