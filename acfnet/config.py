@@ -1,7 +1,7 @@
 """Experiment configuration: YAML files with ``base:`` inheritance, dotted overrides, typed validation.
 
 An experiment is one :class:`ExperimentConfig`: ``name``, ``model`` (:class:`acfnet.models.config.ModelConfig`),
-``loss`` (:class:`acfnet.losses.LossConfig`), ``data`` (:class:`acfnet.data.config.DataConfig`), ``train``
+``loss`` (:class:`acfnet.objective.config.LossConfig`), ``data`` (:class:`acfnet.data.config.DataConfig`), ``train``
 (:class:`TrainConfig`), ``eval`` (:class:`EvalConfig`), ``tracking`` (:class:`TrackingConfig`) and ``out_dir``.
 
 Loading (:func:`load_config`) goes
@@ -346,7 +346,7 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
 
         _require_choice(cfg.eval.benchmark, BENCHMARKS, "eval.benchmark")
     # The focal weight (1 - P)^(-alpha) must not overflow for the variant's smallest sigma with this D
-    # (SPEC "Losses": say so at configuration time, not as a NaN at step 10,000).
+    # (docs/conventions.md "Losses": say so at configuration time, not as a NaN at step 10,000).
     if model.variant != "baseline":
         from acfnet.functional import validate_loss_hyperparameters
 

@@ -196,7 +196,7 @@ def test_convert_psmnet_then_predict_without_a_config(tmp_path, capsys):
     loaded = load_trained_model(dst, device="cpu")  # the converted file carries its model config
     assert loaded.model_config == psmnet_baseline_config(192) and loaded.config is None
     state = loaded.model.state_dict()
-    negated = {f"aggregation.{k}" for k in SCORE_KEYS}  # score → cost (SPEC "Importing PSMNet checkpoints")
+    negated = {f"aggregation.{k}" for k in SCORE_KEYS}  # score → cost (conventions "Importing PSMNet checkpoints")
     assert all(torch.equal(state[k], -ours[k] if k in negated else ours[k]) for k in ours)
     left, right = _pair(tmp_path, height=32, width=48)  # smaller than the official SPP pools allow
     assert main(["predict", "--checkpoint", str(dst), str(left), str(right), "--out", str(tmp_path / "p")]) == 2

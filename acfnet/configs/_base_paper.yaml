@@ -1,6 +1,6 @@
 # Shared by every paper config: the optimisation of "Implementation details" (AcfNet, AAAI 2020).
 # RMSprop with standard settings, lr 1e-3, batch 3 (paper: 3 GPUs x 1; here per process, see docs/training.md).
-# Loss hyper-parameters are the paper's best / SPEC defaults: alpha 5, lambda_conf 8, lambda_reg 0.1,
+# Loss hyper-parameters are the paper's best / docs/conventions.md defaults: alpha 5, lambda_conf 8, lambda_reg 0.1,
 # s 1, eps 1 (sigma in [1, 2]), uniform sigma 1.2, level weights 0.5 / 0.7 / 1.0.
 model:
   backbone: psmnet

@@ -12,7 +12,7 @@ __all__ = ["DEFAULT_MAX_DISP", "ROLES", "build_dataset"]
 
 ROLES = ("train", "val", "test")
 DEFAULT_MAX_DISP = 192
-"""SPEC's default ``D``, used for synthetic scenes when neither the config nor the caller gives one."""
+"""The conventions' default ``D``, used for synthetic scenes when neither the config nor the caller gives one."""
 
 
 def build_dataset(cfg: DataConfig, split: str, max_disp: int | None = None) -> Dataset:

@@ -1,6 +1,6 @@
 """File formats of the stereo datasets: PFM, KITTI disparity PNG, Middlebury 2014 files, 8-bit images.
 
-Conventions (SPEC "Data"):
+Conventions (docs/conventions.md "Data"):
 
 * Disparity maps are returned as ``float32 [H, W]`` with the **top row first** and ``NaN`` for unknown
   ground truth (KITTI's 0 and Middlebury's ``inf`` become NaN here, at load time).

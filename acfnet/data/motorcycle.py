@@ -14,7 +14,7 @@ with NaN for unknown pixels (it is 2-D with ``inf``) and writes the corresponden
 ``left[y, x + d] ↔ right[y, x]``; the data follow the usual convention ``left[y, x] ↔ right[y, x − d]``
 (warping the right image with ``x − d`` matches the left image; with ``x + d`` it does not).
 
-Here ``inf`` becomes NaN (SPEC), ``noc_mask`` and ``disp_right`` are None, and the sample is named
+Here ``inf`` becomes NaN (docs/conventions.md), ``noc_mask`` and ``disp_right`` are None, and the sample is named
 ``"Motorcycle"``. 741 is not a multiple of 16: the test transform pads it to 512×752 (top 12, right 11).
 """
 

@@ -23,7 +23,7 @@ Splits:
 * ``flyingthings3d_train``, ``flyingthings3d_test``, ``monkaa``, ``driving`` — one subset.
 * a path to a ``.txt`` list of sample names (searched over every subset found).
 
-Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value (SPEC). The right-view disparity
+Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value (docs/conventions.md). The right-view disparity
 (``disparity/…/right``) is loaded into ``disp_right`` when present and ``load_right_disparity`` is True.
 """
 

@@ -16,9 +16,9 @@ the left image on non-occluded pixels (up to interpolation of the band-limited t
 
 Disparity bands keep the painter's order physical: the background lies in ``[0, b]``, each shape (in drawing
 order) in its own band above the previous one, at least ``margin`` (2 px, less for tiny ``max_disp``) apart,
-so a layer in front always has the larger disparity and the SPEC left-right check recovers the occlusion mask.
+so a layer in front always has the larger disparity and the conventions' left-right check recovers the occlusion mask.
 All ground truth lies in ``[0, max_disp − 1]``. A left pixel is occluded (``noc_mask`` False) when its surface
-point leaves the right image (``x − d < 0``, as in SPEC) or is covered there by a layer in front — computed
+point leaves the right image (``x − d < 0``, as in conventions) or is covered there by a layer in front — computed
 analytically, not by the left-right check.
 
 Textures: smooth multi-octave value noise, (soft) stripes — repetitive, ambiguous —, soft checkerboards,

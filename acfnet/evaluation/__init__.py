@@ -2,7 +2,7 @@
 
 * :mod:`~acfnet.evaluation.benchmarks`: :class:`MetricAccumulator` (per-image rows, pixel-pooled and per-image
   averages, the official one per benchmark), :func:`format_table`, :func:`write_json`.
-* :mod:`~acfnet.evaluation.occlusion`: the SPEC left-right check (NumPy and torch).
+* :mod:`~acfnet.evaluation.occlusion`: the left-right check of docs/conventions.md (NumPy and torch).
 * :mod:`~acfnet.evaluation.sparsification`: σ / oracle / random curves, AUSE, the share that halves the EPE.
 * :mod:`~acfnet.evaluation.colormaps`: the KITTI devkit's disparity and error colour maps.
 * :mod:`~acfnet.evaluation.plots`: Fig. 1, 7, 8, 9 as PNGs (matplotlib is imported only when plotting).

@@ -2,7 +2,7 @@
 
 The per-pixel math (EPE, bad-τ, D1) lives in ``acfnet.functional.metrics`` (torch) with the NumPy oracle in
 ``acfnet.reference.metrics``; this module only decides **which pixels** are scored and **how images are
-averaged**, per benchmark protocol (SPEC "Metrics"; see docs/evaluation.md for the full table). An image's
+averaged**, per benchmark protocol (conventions "Metrics"; see docs/evaluation.md for the full table). An image's
 rows come from one pass over its maps (:func:`acfnet.evaluation.pixel_stats.region_statistics`: per-region
 counts and float64 error sums, with the same per-pixel predicates), tested equal to the direct per-metric calls
 (``tests/evaluation/reference_metrics.py``):
@@ -14,13 +14,13 @@ sceneflow     finite, ``0 ≤ d_gt < D``            per image      EPE, 3PE for 
 kitti2015     every finite gt pixel (no D cap)    pixel-pooled   D1-all, D1-noc, EPE
 kitti2012     every finite gt pixel (no D cap)    per image      Out-Noc / Out-All at 2–5 px, EPE
 middlebury    every finite gt pixel (no D cap)    per image      EPE, bad-0.5 … bad-5
-synthetic     SPEC validity ``0 ≤ d_gt ≤ D − 1``  per image      EPE, bad-1 … bad-5
+synthetic     docs/conventions.md validity ``0 ≤ d_gt ≤ D − 1``  per image      EPE, bad-1 … bad-5
 ============  ==================================  =============  =========================================
 
 * **pixel-pooled**: ``Σ_images Σ_pixels value / Σ_images n_pixels`` (every pixel of the split weighs the
   same; KITTI 2015's devkit sums outlier and pixel counts over the split).
 * **per-image**: the metric of each image, then the unweighted mean over the images that have at least one
-  scored pixel in that region (SPEC's rule for KITTI 2012 and Scene Flow; PSMNet's test loop averages per batch).
+  scored pixel in that region (our rule for KITTI 2012 and Scene Flow; PSMNet's test loop averages per batch).
 
 Keys of :meth:`MetricAccumulator.compute` (rates are fractions in ``[0, 1]``, EPE in pixels):
 
@@ -73,7 +73,7 @@ class BenchmarkProtocol:
     name: str
     averaging: Averaging
     gt_range: GtRange
-    """``below_max_disp``: finite and ``0 ≤ d_gt < D``; ``within_max_disp``: ``0 ≤ d_gt ≤ D − 1`` (SPEC
+    """``below_max_disp``: finite and ``0 ≤ d_gt < D``; ``within_max_disp``: ``0 ≤ d_gt ≤ D − 1`` (docs/conventions.md
     validity); ``all_known``: every finite ``d_gt ≥ 0`` whatever D (the benchmark's own devkit)."""
     thresholds: tuple[float, ...]
     headline: tuple[tuple[str, str], ...]

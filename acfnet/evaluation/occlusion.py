@@ -1,4 +1,4 @@
-"""Occlusion from ground truth: the left-right consistency check of SPEC ("Metrics").
+"""Occlusion from ground truth: the left-right consistency check of docs/conventions.md ("Metrics").
 
 A left pixel ``(y, x)`` with known left disparity ``d_L = disp_left[y, x]`` is
 
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 DEFAULT_THRESHOLD = 1.0
-"""Left-right disagreement (pixels) above which a left pixel is occluded (SPEC)."""
+"""Left-right disagreement (pixels) above which a left pixel is occluded (docs/conventions.md)."""
 
 
 class OcclusionMasks(NamedTuple):

@@ -1,4 +1,4 @@
-"""One-pass per-image pixel statistics behind the benchmark metrics (SPEC "Metrics").
+"""One-pass per-image pixel statistics behind the benchmark metrics (docs/conventions.md "Metrics").
 
 Every per-image metric of :class:`~acfnet.evaluation.benchmarks.MetricAccumulator` is a ratio of a few
 per-region sums over the scored pixels ``p`` of a region ``R`` (ALL / NOC / OCC), with ``e_p = |d̂_p − d_gt,p|``:

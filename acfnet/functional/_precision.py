@@ -22,7 +22,7 @@ def upcast(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
 
 @contextlib.contextmanager
 def no_autocast(device_type: str) -> Iterator[None]:
-    """Disable autocast inside: the losses and the soft argmin are computed in float32 (SPEC.md)."""
+    """Disable autocast inside: the losses and the soft argmin are computed in float32 (docs/conventions.md)."""
     if torch.is_autocast_enabled(device_type):
         with torch.autocast(device_type=device_type, enabled=False):
             yield

@@ -10,7 +10,7 @@ from acfnet.functional._precision import compute_dtype, no_autocast, upcast
 
 
 def valid_mask(disp_gt: torch.Tensor, max_disp: int, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Bool ``[B, H, W]``: ground truth finite and in ``[0, max_disp − 1]`` (SPEC.md), and ``mask``."""
+    """Bool ``[B, H, W]``: ground truth finite and in ``[0, max_disp − 1]`` (docs/conventions.md), and ``mask``."""
     valid = torch.isfinite(disp_gt) & (disp_gt >= 0) & (disp_gt <= max_disp - 1)
     if mask is not None:
         valid = valid & mask.to(torch.bool)

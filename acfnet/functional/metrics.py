@@ -1,4 +1,4 @@
-"""Per-pixel error metrics in torch (SPEC.md "Metrics"); the oracle is :mod:`acfnet.reference.metrics`.
+"""Per-pixel error metrics in torch (docs/conventions.md "Metrics"); the oracle is :mod:`acfnet.reference.metrics`.
 
 Each returns the mean over ``mask`` (and finite ground truth) as a 0-dim float64 tensor; rates are
 fractions in [0, 1]; an empty selection gives NaN.

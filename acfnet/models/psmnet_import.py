@@ -2,7 +2,7 @@
 
 The official files are ``torch.save({"state_dict": model.state_dict(), ...})`` of an ``nn.DataParallel``
 model, so every key starts with ``module.`` (layout: ``acfnet/models/psmnet_stackhourglass_state_dict.tsv``,
-a copy of SPEC.md's tsv, 5,224,768 parameters). Our PSMNet modules use the official names, so the mapping is one to one:
+the official layout, 5,224,768 parameters). Our PSMNet modules use the official names, so the mapping is one to one:
 
     module.feature_extraction.<rest>  →  feature_extraction.<rest>
     module.<rest>   (dres*, classif*) →  aggregation.<rest>

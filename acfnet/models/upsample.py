@@ -1,13 +1,13 @@
 """Upsampling of 1/4-resolution cost volumes to full resolution: ``[B, 1, d, h, w] -> [B, 1, D, H, W]``.
 
-AcfNet (paper Table B; SPEC "Architecture") upsamples every 1/4-resolution cost volume with a learned
+AcfNet (paper Table B; docs/conventions.md "Architecture") upsamples every 1/4-resolution cost volume with a learned
 ``nn.ConvTranspose3d(1, 1, kernel_size=8, stride=4, padding=2, bias=False)``; the PSMNet baseline uses trilinear
 interpolation. Both live here behind one call signature so that the model composer treats them alike::
 
     upsampler(x, size=None, chunk_rows=None) -> [B, 1, D, H, W]          (D = 4d, H = 4h, W = 4w)
     upsampler.upsample_rows(x, start, stop, size=None) -> [B, 1, D, stop - start, W]  (exact output rows)
 
-``x.squeeze(1)`` of the result is the cost volume ``[B, D, H, W]`` of SPEC "Layouts": contiguous, or, for a
+``x.squeeze(1)`` of the result is the cost volume ``[B, D, H, W]`` of conventions "Layouts": contiguous, or, for a
 :class:`FastDeconvUpsample` after ``use_channels_last()`` (``prepare_model`` with ``model.channels_last``), a
 ``channels_last`` ``[B, D, H, W]`` (D innermost in memory; same values).
 

@@ -21,7 +21,7 @@ if TYPE_CHECKING:  # the model package imports the objective (σ), not the other
 
 @dataclass
 class LossConfig:
-    """Loss hyper-parameters (names of the paper / SPEC.md).
+    """Loss hyper-parameters (names of the paper / docs/conventions.md).
 
     ``sigma``: the uniform variant's fixed σ (paper's best 1.2). ``s``, ``eps``: Eq. 5 (σ ∈ [ε, s + ε]).
     ``alpha``: focal exponent (Eq. 6; 0 = cross-entropy). ``lambda_conf``, ``lambda_reg``: Eq. 7.

@@ -1,6 +1,6 @@
 """The NumPy oracle: float64, plain, obviously right.
 
-Every function here is the executable form of one rule of SPEC.md (or one equation of the paper); the torch
+Every function here is the executable form of one rule of docs/conventions.md (or one equation of the paper); the torch
 code in :mod:`acfnet.functional` has the same names and must agree with these to 1e-10 (float64).
 Layouts: cost volumes ``[B, D, H, W]``; disparity, confidence and σ maps ``[B, H, W]``.
 """

@@ -6,7 +6,7 @@ import numpy as np
 
 
 def valid_mask(disp_gt: np.ndarray, max_disp: int, mask: np.ndarray | None = None) -> np.ndarray:
-    """Pixels whose ground truth counts: finite and ``0 <= d_gt <= max_disp - 1`` (SPEC.md), and ``mask``.
+    """Pixels whose ground truth counts: finite and ``0 <= d_gt <= max_disp - 1`` (docs/conventions.md), and ``mask``.
 
     Args:
         disp_gt: ground-truth disparity ``[B, H, W]``, NaN = unknown.

@@ -1,5 +1,5 @@
 """The losses of the paper in NumPy float64: stereo focal (Eq. 6), smooth L1 (Eq. 2–3), confidence (Eq. 8),
-the per-output total (Eq. 7) and the three-level weighted sum (SPEC.md "Losses").
+the per-output total (Eq. 7) and the three-level weighted sum (docs/conventions.md "Losses").
 
 Every loss is a mean over the valid pixels of the whole batch (``valid_mask``); with no valid pixel it is 0.
 """

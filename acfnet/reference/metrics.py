@@ -1,4 +1,4 @@
-"""Per-pixel error metrics (SPEC.md "Metrics"), NumPy float64. Each returns the mean over ``mask``.
+"""Per-pixel error metrics (docs/conventions.md "Metrics"), NumPy float64. Each returns the mean over ``mask``.
 
 Rates are fractions in [0, 1] (multiply by 100 for %). Pixels are scored where ``mask`` is True and the
 ground truth is finite; an empty selection gives NaN. Averaging over images or pixels is the caller's job

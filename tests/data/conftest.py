@@ -30,7 +30,7 @@ def kitti_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def lr_consistency_occlusion(disp_left: np.ndarray, disp_right: np.ndarray) -> np.ndarray:
-    """SPEC: a left pixel is occluded if ``x − d_L < 0`` or ``|d_L(x) − d_R(round(x − d_L(x)))| > 1``."""
+    """docs/conventions.md: a left pixel is occluded if ``x − d_L < 0`` or ``|d_L(x) − d_R(round(x − d_L(x)))| > 1``."""
     height, width = disp_left.shape
     xs = np.arange(width)[None, :]
     target = np.rint(xs - disp_left).astype(np.int64)

@@ -1,4 +1,4 @@
-"""The left-right occlusion check (SPEC "Metrics") on constructed scenes with known occlusions."""
+"""The left-right occlusion check (docs/conventions.md "Metrics") on constructed scenes with known occlusions."""
 
 from __future__ import annotations
 
@@ -111,7 +111,7 @@ def test_numpy_and_torch_agree(seed: int, width: int) -> None:
 
 
 def test_against_the_synthetic_generators_exact_masks() -> None:
-    """The generator computes occlusion analytically; the SPEC check (nearest right pixel, 1 px tolerance)
+    """The generator computes occlusion analytically; the conventions check (nearest right pixel, 1 px tolerance)
     agrees except at depth / occlusion edges, where rounding ``x − d_L`` can land on the other surface."""
     from acfnet.data.synthetic import generate_stereo_sample
 

@@ -22,7 +22,7 @@ from acfnet.models.stereo import build_model, count_parameters
 
 from .official_psmnet import official_disparity
 
-# The official layout (name, shape, dtype of every tensor) ships with the package, copied from SPEC's tsv.
+# The official layout (name, shape, dtype of every tensor) ships with the package, from the official checkpoint.
 TSV = Path(acfnet.models.__file__).resolve().parent / "psmnet_stackhourglass_state_dict.tsv"
 POOLS = (8, 4, 2, 1)   # pools have no parameters; 8 fits the 8×16 feature map of a 32×64 input
 

@@ -88,7 +88,7 @@ def test_float32_forward_backward_match_conv_transpose(shape):
 
 
 def test_axis_taps_give_two_taps_per_phase_and_use_every_kernel_index_once():
-    """Per axis: output phase r reads window offsets t with kernel index j = s(1 − t) + r + s/2 (SPEC: stride s,
+    """Per axis: output phase r reads window offsets t with kernel index j = s(1 − t) + r + s/2 (conventions: stride s,
     kernel 2s, padding s/2); each phase has exactly two taps and the 2s kernel indices are each used once."""
     for s in (2, 4, 6):
         taps = axis_taps(s)
