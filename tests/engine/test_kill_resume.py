@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from acfnet.engine.checkpoint import list_step_checkpoints, load_checkpoint
+from acfnet.engine.checkpoint import load_checkpoint
 from acfnet.engine.results import BEST_CHECKPOINT, CHECKPOINT_DIR, METRICS_LOG
 
 from .fakes import fake_cfg, fake_trainer
@@ -99,11 +99,12 @@ def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_p
     folder = out / CHECKPOINT_DIR
     rng = random.Random(20240612)
     kills, temps_seen = 0, 0
+    # increasing steps after which to kill, each run resuming below its own: every kill lands before the end
+    targets = sorted(rng.sample(range(1, STEPS - 2), KILLS))
     for _ in range(KILLS):
-        done_steps = max([step for step, _ in list_step_checkpoints(folder)], default=0)
         child = _start(out)
-        try:  # a moment within the work left: once a random step is logged, a random share of a step later
-            target = rng.randint(done_steps + 1, STEPS - 1)
+        try:  # once the log shows the target step (or the stale log of the last run does), up to a step later
+            target = targets.pop(0)
             deadline = time.perf_counter() + 300
             while _last_logged_step(out) < target and child.poll() is None and time.perf_counter() < deadline:
                 time.sleep(0.005)
