@@ -33,6 +33,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import shutil
 import time
 import warnings
@@ -44,6 +45,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from acfnet.atomic import remove_stale_temp_files
 from acfnet.config import TrainConfig, dump_yaml, to_dict
 from acfnet.data.loader import cap_num_workers
 from acfnet.engine.checkpoint import (
@@ -353,7 +355,10 @@ class Trainer:
         start (``checkpoints.old-<time>/``, ``metrics.old-<time>.jsonl``), write ``config.yaml``."""
         if self.runtime.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            for stale_temp in remove_stale_checkpoint_temps(self.ckpt_dir):
+            run_files = "|".join(re.escape(name) for name in (CONFIG_FILE, METRICS_LOG))
+            stale_temps = [*remove_stale_checkpoint_temps(self.ckpt_dir),
+                           *remove_stale_temp_files(self.out_dir, run_files)]
+            for stale_temp in stale_temps:
                 LOGGER.warning("deleted %s, the temporary file of a write that was killed", stale_temp)
             if not resume:
                 stamp = time.strftime("%Y%m%d-%H%M%S")

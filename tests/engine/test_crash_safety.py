@@ -160,14 +160,17 @@ def test_a_run_start_deletes_the_temporaries_a_killed_write_left(tmp_path):
     cfg = fake_cfg(max_steps=4)
     fake_trainer(cfg, tmp_path).run()
     folder = tmp_path / "checkpoints"
-    left = [folder / ".step-00000006.pt.ab12cd34.tmp", folder / ".best.pt.sha256.zz99yy88.tmp"]
+    left = [folder / ".step-00000006.pt.ab12cd34.tmp", folder / ".best.pt.sha256.zz99yy88.tmp",
+            tmp_path / ".config.yaml.n6uu_a6l.tmp", tmp_path / ".metrics.jsonl.q1w2e3r4.tmp"]  # found by the kill test
     for path in left:
         path.write_bytes(b"half a checkpoint")
     unrelated = folder / "README.txt"
     unrelated.write_text("mine")
+    someone_elses = tmp_path / ".notes.txt.ab12cd34.tmp"
+    someone_elses.write_text("not ours")
     fake_trainer(fake_cfg(max_steps=6), tmp_path).run()
     assert not any(path.exists() for path in left)
-    assert unrelated.read_text() == "mine"
+    assert unrelated.read_text() == "mine" and someone_elses.read_text() == "not ours"
     assert not list(folder.glob(".*.tmp"))
 
 
