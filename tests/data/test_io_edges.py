@@ -52,3 +52,13 @@ def test_read_disparity_refuses_a_three_channel_pfm(tmp_path) -> None:
     write_pfm(tmp_path / "rgb.pfm", np.zeros((2, 3, 3), np.float32))
     with pytest.raises(DataError, match="1-channel"):
         read_disparity(tmp_path / "rgb.pfm")
+
+
+@pytest.mark.parametrize("scale", [0.5, 1.0, 3.0])
+def test_a_positive_pfm_scale_means_big_endian_whatever_its_size(tmp_path, scale: float) -> None:
+    """The sign of the scale alone picks the byte order: 0 < scale < 1 is big-endian too."""
+    values = np.arange(6, dtype=np.float32).reshape(2, 3) + 0.25
+    path = tmp_path / "big.pfm"
+    rows_bottom_first = values[::-1].astype(">f4").tobytes()
+    path.write_bytes(f"Pf\n3 2\n{scale}\n".encode() + rows_bottom_first)
+    np.testing.assert_array_equal(read_pfm(path), values)

@@ -83,3 +83,15 @@ def test_bilinear_kernel_has_the_documented_taps_and_sums_to_one_per_phase() -> 
     torch.testing.assert_close(weight[0, 0], taps[:, None, None] * taps[None, :, None] * taps[None, None, :])
     out = F.conv_transpose3d(torch.ones(1, 1, 4, 4, 4, dtype=torch.float64), weight, stride=4, padding=2)
     torch.testing.assert_close(out[..., 2:-2, 2:-2, 2:-2], torch.ones_like(out[..., 2:-2, 2:-2, 2:-2]))
+
+
+@pytest.mark.parametrize("stride", [2, 4])
+def test_transposed_conv_output_size_accepts_exactly_the_reachable_sizes(stride: int) -> None:
+    """A stride-s upsampling of ``low`` rows gives between ``s·low − s + 1`` and ``s·low`` rows, no fewer."""
+    up = TransposedConvUpsample(1, kernel=3, stride=stride, padding=1)
+    x = torch.zeros(1, 1, 3, 3, 3)
+    for high in range(stride * 3 - stride + 1, stride * 3 + 1):
+        assert up.output_size(x, (high, high, high)) == (high, high, high)
+    for high in (stride * 3 - stride, stride * 3 + 1):
+        with pytest.raises(ValueError, match="cannot give"):
+            up.output_size(x, (high, 3 * stride, 3 * stride))

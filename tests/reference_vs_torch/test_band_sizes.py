@@ -36,3 +36,19 @@ def test_empty_inputs_give_empty_disparities_and_a_zero_loss(shape: tuple[int, .
     assert disp.shape == gt.shape and float(loss.detach()) == 0.0 and float(terms["total"]) == 0.0
     loss.backward()
     assert cost.grad is not None and cost.grad.shape == cost.shape
+
+
+@pytest.mark.parametrize("band_elements", [1, 2 * 8 * 3, 10**9])
+def test_banded_focal_loss_covers_every_row_of_a_tall_image(band_elements: int) -> None:
+    """Bands run over the rows (H), also when H > W: a loop bounded by W would skip rows of a tall image."""
+    from acfnet import reference
+
+    gen = torch.Generator().manual_seed(5)
+    cost = torch.randn(2, 8, 9, 3, dtype=torch.float64, generator=gen, requires_grad=True)
+    gt = torch.rand(2, 9, 3, dtype=torch.float64, generator=gen) * 7
+    sigma = 0.5 + torch.rand(2, 9, 3, dtype=torch.float64, generator=gen)
+    loss = AF.stereo_focal_loss(cost, gt, sigma, 2.0, band_elements=band_elements)
+    expected = reference.stereo_focal_loss(cost.detach().numpy(), gt.numpy(), sigma.numpy(), 2.0)
+    assert float(loss) == pytest.approx(float(expected), rel=1e-10)
+    loss.backward()
+    assert cost.grad is not None and bool((cost.grad[:, :, 3:].abs().sum((0, 1, 3)) > 0).all())  # rows past W too
