@@ -14,23 +14,13 @@ from pathlib import Path
 
 import pytest
 
+from tests.orchestrate.test_ray_loopback import process_tree
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _descendants(root: int) -> set[int]:
-    children: dict[int, list[int]] = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        children.setdefault(parent, []).append(int(stat.parent.name))
-    found, todo = set(), [root]
-    while todo:
-        for child in children.get(todo.pop(), []):
-            found.add(child)
-            todo.append(child)
-    return found
+    return set(process_tree(root)) - {root}
 
 
 def _alive(pid: int) -> bool:
