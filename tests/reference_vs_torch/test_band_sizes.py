@@ -49,6 +49,6 @@ def test_banded_focal_loss_covers_every_row_of_a_tall_image(band_elements: int) 
     sigma = 0.5 + torch.rand(2, 9, 3, dtype=torch.float64, generator=gen)
     loss = AF.stereo_focal_loss(cost, gt, sigma, 2.0, band_elements=band_elements)
     expected = reference.stereo_focal_loss(cost.detach().numpy(), gt.numpy(), sigma.numpy(), 2.0)
-    assert float(loss) == pytest.approx(float(expected), rel=1e-10)
+    assert float(loss.detach()) == pytest.approx(float(expected), rel=1e-10)
     loss.backward()
     assert cost.grad is not None and bool((cost.grad[:, :, 3:].abs().sum((0, 1, 3)) > 0).all())  # rows past W too
