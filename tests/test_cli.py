@@ -30,12 +30,8 @@ TINY = [
 
 
 @pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One torch thread: multi-threaded tiny convolutions crawl on an oversubscribed CPU (tests/engine/conftest)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+def _one_torch_thread(one_torch_thread):
+    """Every test here runs with one torch thread (tests/conftest.py)."""
 
 
 def _checkpoint(tmp_path, name="synthetic_acfnet_adaptive", overrides=()):
