@@ -61,8 +61,29 @@ def cmd_train(args: argparse.Namespace) -> int:
         "final_metrics": {k: v for k, v in result.final_metrics.items() if "/" not in k},
         "stopped_early": result.stopped_early,
     }
-    print(json.dumps(summary, indent=2))
+    print(json.dumps(summary, indent=2) if args.json else train_summary(cfg, summary))
     return 0
+
+
+def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
+    """The few lines ``train`` ends with: steps, final and best metric, checkpoints, where MLflow logged."""
+    from acfnet.engine.hooks.progress import metrics_line
+    from acfnet.tracking import TRACKING_STATE_FILE
+
+    out = Path(summary["out_dir"])
+    stopped = " (stopped early)" if summary["stopped_early"] else ""
+    lines = [f"trained {cfg.name} to step {summary['steps']}{stopped} in {out}",
+             f"  final validation: {metrics_line(summary['final_metrics']) or 'none'}"]
+    if summary["best_metric"] is not None:
+        lines.append(f"  best {cfg.train.best_metric}: {summary['best_metric']:.4g}  ({summary['best_checkpoint']})")
+    lines.append(f"  last checkpoint: {summary['last_checkpoint']}")
+    try:
+        state = json.loads((out / TRACKING_STATE_FILE).read_text(encoding="utf-8")) if cfg.tracking.enabled else {}
+    except (OSError, ValueError):
+        state = {}
+    lines.append(f"  MLflow: {state['tracking_uri']} run {state['run_id']} (experiment {state.get('experiment')!r})"
+                 if state.get("run_id") else "  MLflow: not logged (tracking.enabled=false or unreachable)")
+    return "\n".join(lines)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -80,7 +101,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     )
     from acfnet.engine.build import default_benchmark
 
-    print(format_table(metrics, benchmark=default_benchmark(cfg), title=f"{cfg.name}: {args.checkpoint}"))
+    table = format_table(metrics, benchmark=default_benchmark(cfg), title=f"{cfg.name}: {args.checkpoint}")
+    print(json.dumps(metrics, indent=2, default=float) if args.json else table)
     return 0
 
 
@@ -212,17 +234,26 @@ def cmd_predict(args: argparse.Namespace) -> int:
         "disparity.png": "KITTI 16-bit PNG: d = v / 256 (0 = unknown)",
         "disparity_color.png": f"KITTI colour map, black = 0 px, white = {max_disp - 1} px (max_disp - 1)",
     }
+    previews = [("disparity", disp, 0.0, float(max_disp - 1))]
     if "confidence_logit" in output:
         confidence = torch.sigmoid(unpad(output["confidence_logit"][0].float().cpu(), pad)).numpy()
         write_image(out / "confidence.png", np.rint(confidence * 255.0).astype(np.uint8))
         files.append("confidence.png")
         encodings["confidence.png"] = CONFIDENCE_PNG.split(": ", 1)[1]
+        previews.append(("confidence", confidence, 0.0, 1.0))
     if "sigma" in output and loaded.s > 0:
         sigma = unpad(output["sigma"][0].float().cpu(), pad).numpy()
         scaled = np.clip((sigma - loaded.eps) / loaded.s, 0.0, 1.0)
         write_image(out / "sigma.png", np.rint(scaled * 255.0).astype(np.uint8))
         files.append("sigma.png")
         encodings["sigma.png"] = SIGMA_PNG.split(": ", 1)[1]
+        previews.append(("sigma", sigma, loaded.eps, loaded.eps + loaded.s))
+    from acfnet.evaluation.plots import plot_map
+
+    for kind, values, low, high in previews:  # for the eye, with a colour bar; the files above hold the values
+        plot_map(values, out / f"{kind}_preview.png", kind, low=low, high=high, title=f"{kind}: {args.left}")
+        files.append(f"{kind}_preview.png")
+        encodings[f"{kind}_preview.png"] = f"a coloured view of {kind} with a colour bar (not for reading back)"
     info = {
         "left": str(args.left),
         "right": str(args.right),
@@ -311,66 +342,93 @@ def cmd_convert_psmnet(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------------------------------------
 # Parser and entry point
 # ----------------------------------------------------------------------------------------------------------
+def _epilog(*examples: str, configs: bool = True) -> str:
+    """A sub-command's help epilog: its examples and, where it takes a CONFIG, the shipped config names."""
+    from acfnet.config import shipped_configs
+
+    text = "examples:\n" + "".join(f"  python -m acfnet {example}\n" for example in examples)
+    names = ", ".join(p.stem for p in shipped_configs())
+    return text + (f"\nshipped configs (CONFIG): {names}\n" if configs else "")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m acfnet", description="AcfNet: train, evaluate, predict.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def common(sub: argparse.ArgumentParser) -> None:
-        sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    def command(name: str, help: str, *examples: str, config: bool = True, **kwargs: Any) -> argparse.ArgumentParser:
+        sub = commands.add_parser(name, help=help, description=help, epilog=_epilog(*examples, configs=config),
+                                  formatter_class=argparse.RawDescriptionHelpFormatter, **kwargs)
+        sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                         help="show tracebacks instead of one-line errors")
+        if config:
+            sub.add_argument("config", help="a YAML file or the name of a shipped config (listed below)")
+            sub.add_argument("overrides", nargs="*", metavar="key=value",
+                             help="dotted config overrides, anywhere on the line (train.lr=5e-4)")
+        return sub
 
-    train = commands.add_parser("train", help="train a config (resumes from the latest checkpoint of --out)")
-    train.add_argument("config", help="YAML file or shipped config name")
-    train.add_argument("overrides", nargs="*", metavar="key=value", help="dotted config overrides")
+    checkpoint_help = "a training checkpoint (.pt; it stores the config it was trained with)"
+    train = command("train", "train a config (resumes from the latest checkpoint of --out)",
+                    "train synthetic_acfnet_adaptive train.max_steps=200 --out runs/try",
+                    "train sceneflow_acfnet_adaptive --fresh train.lr=5e-4")
     train.add_argument("--out", default=None, help="run folder (default: the config's out_dir, runs/<name>)")
-    train.add_argument(
-        "--fresh",
-        "--no-resume",
-        dest="fresh",
-        action="store_true",
-        help="start from step 0 (previous checkpoints are moved to checkpoints.old-*)",
-    )
-    common(train)
+    train.add_argument("--fresh", "--no-resume", dest="fresh", action="store_true",
+                       help="start from step 0 (previous checkpoints are moved to checkpoints.old-*)")
+    train.add_argument("--json", action="store_true", help="print the result as JSON instead of a summary")
     train.set_defaults(func=cmd_train)
 
-    evaluate = commands.add_parser("evaluate", help="evaluate a checkpoint on a split of the config's dataset")
-    evaluate.add_argument("config")
-    evaluate.add_argument("overrides", nargs="*", metavar="key=value")
-    evaluate.add_argument("--checkpoint", required=True)
-    evaluate.add_argument("--split", choices=("train", "val", "test"), default=None, help="default: eval.split")
-    evaluate.add_argument("--out", default=None, help="default: <out_dir>/eval/<split>-<checkpoint>")
-    common(evaluate)
+    evaluate = command("evaluate", "evaluate a checkpoint on a split of the config's dataset",
+                       "evaluate sceneflow_acfnet_adaptive --checkpoint runs/x/checkpoints/best.pt",
+                       "evaluate kitti2015_acfnet_adaptive --checkpoint best.pt --split val eval.max_samples=20")
+    evaluate.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    evaluate.add_argument("--split", choices=("train", "val", "test"), default=None,
+                          help="which split of the config's dataset (default: eval.split)")
+    evaluate.add_argument("--out", default=None,
+                          help="folder for metrics and plots (default: <out_dir>/eval/<split>-<checkpoint>)")
+    evaluate.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
     evaluate.set_defaults(func=cmd_evaluate)
 
-    predict = commands.add_parser("predict", help="disparity (+ confidence, sigma) of one image pair")
-    predict.add_argument("--checkpoint", required=True, help="a training checkpoint (it stores its config)")
-    predict.add_argument("left")
-    predict.add_argument("right")
-    predict.add_argument("--out", required=True, help="output folder")
-    predict.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
-    predict.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"))
-    common(predict)
+    predict = command("predict", "disparity (+ confidence, sigma) of one image pair",
+                      "predict --checkpoint best.pt left.png right.png --out pred/ --device cpu", config=False)
+    predict.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    predict.add_argument("left", help="the left image (PNG, JPEG, PPM ...)")
+    predict.add_argument("right", help="the right image, of the same size")
+    predict.add_argument("--out", required=True, help="output folder (created if missing)")
+    predict.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default: auto)")
+    predict.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"),
+                         help="autocast precision of the forward pass (default: fp32)")
     predict.set_defaults(func=cmd_predict)
 
-    submit = commands.add_parser("kitti-submit", help="KITTI test-server submission (disp_0/*.png + zip)")
-    submit.add_argument("config")
-    submit.add_argument("overrides", nargs="*", metavar="key=value")
-    submit.add_argument("--checkpoint", required=True)
-    submit.add_argument("--out", required=True)
+    submit = command("kitti-submit", "KITTI test-server submission (disp_0/*.png + zip)",
+                     "kitti-submit kitti2015_acfnet_adaptive --checkpoint best.pt --out submit/")
+    submit.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    submit.add_argument("--out", required=True, help="output folder: disp_0/*.png and <dataset>_submission.zip")
     submit.add_argument("--no-zip", action="store_true", help="write only the disp_0/ folder")
-    common(submit)
     submit.set_defaults(func=cmd_kitti_submit)
 
-    convert = commands.add_parser(
-        "convert-psmnet", aliases=["convert"], help="import an official PSMNet checkpoint (alias: convert)"
-    )
+    convert = command("convert-psmnet", "import an official PSMNet checkpoint (alias: convert)",
+                      "convert-psmnet pretrained_sceneflow.tar psmnet.pt --max-disp 192", config=False,
+                      aliases=["convert"])
     convert.add_argument("src", help="official stackhourglass checkpoint ({'state_dict': ...})")
     convert.add_argument("dst", help="output checkpoint of our PSMNet baseline")
-    convert.add_argument("--max-disp", type=int, default=192)
-    common(convert)
+    convert.add_argument("--max-disp", type=int, default=192, help="the checkpoint's max disparity (default: 192)")
     convert.set_defaults(func=cmd_convert_psmnet)
     return parser
+
+
+def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """``parser.parse_args`` that also takes ``key=value`` overrides after options (``--out D a.b=1``).
+
+    argparse stops filling the ``overrides`` positional at the first option; what follows comes back as
+    unrecognised and is appended here, in command-line order (a later override of a key wins)."""
+    args, extra = parser.parse_known_args(argv)
+    stray = [a for a in extra if a.startswith("-") or "=" not in a or not hasattr(args, "overrides")]
+    if stray:
+        parser.error(f"unrecognized arguments: {' '.join(stray)}")
+    if extra:
+        args.overrides = [*args.overrides, *extra]
+    return args
 
 
 def _one_line(exc: BaseException) -> str:
@@ -381,7 +439,7 @@ def _one_line(exc: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (0 ok, 2 user error)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse_args(parser, argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
         return int(args.func(args) or 0)

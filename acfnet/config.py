@@ -466,12 +466,10 @@ def resolve_config_path(path: str | os.PathLike[str]) -> Path:
     shipped = SHIPPED_CONFIG_DIR / name
     if candidate.parent == Path(".") and is_existing_file(shipped):
         return shipped
-    available = ", ".join(p.stem for p in shipped_configs())
-    raise ConfigError(
-        "<file>",
-        f"config file not found; give a path or the name of a shipped config ({available})",
-        str(candidate),
-    )
+    names = [p.stem for p in shipped_configs()]
+    hint = suggest(Path(name).stem, names) if candidate.parent == Path(".") else ""
+    raise ConfigError("<file>", f"config file not found{hint}; give a path or the name of a shipped config "
+                      f"({', '.join(names)})", str(candidate))
 
 
 def load_yaml_tree(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -60,10 +60,8 @@ class GroupRow:
 
     @property
     def std(self) -> float:
-        """Sample standard deviation over seeds (0 with one seed, NaN with none)."""
-        if len(self.values) >= 2:
-            return statistics.stdev(self.values)
-        return 0.0 if self.values else math.nan
+        """Sample standard deviation over seeds (NaN, shown as "—", with fewer than two: there is no spread)."""
+        return statistics.stdev(self.values) if len(self.values) >= 2 else math.nan
 
 
 def _sort_key(mode: str):
@@ -95,6 +93,12 @@ def _fmt(value: float | None, digits: int = 4) -> str:
 
 def _cell(value: Any) -> str:
     return str(value).replace("|", "\\|").replace("\n", " ")
+
+
+def metric_axis_label(name: str, mode: str | None = None) -> str:
+    """An axis label for a metric: its name, ``[px]`` for an end-point error (``val/epe``), the mode if given."""
+    unit = " [px]" if name.rsplit("/", 1)[-1].startswith("epe") else ""
+    return f"{name}{unit}" + (f" ({mode})" if mode else "")
 
 
 def _value_text(value: Any) -> str:
@@ -203,21 +207,24 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
             return picked[0] if len(keys) == 1 else "/".join(map(str, picked))
 
         fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
-        means_x, means_y = [], []
+        means_x, means_y, averaged = [], [], False
         for x, value in zip(xs, values):
             ys = [r.value for r in done if str(axis_value(r)) == str(value)]
             ax.scatter([x] * len(ys), ys, color="tab:blue", alpha=0.6, s=18)
             if ys:
                 means_x.append(x)
                 means_y.append(statistics.fmean(ys))
-        ax.plot(means_x, means_y, color="tab:orange", marker="o", label="mean")
+                averaged |= len(ys) > 1
+        # One trial per axis value (one seed, one axis): the line joins the dots, a "mean" would be no mean.
+        ax.plot(means_x, means_y, color="tab:orange", marker="o", label="mean" if averaged else None)
         if labels is not None:
             ax.set_xticks(xs, labels, rotation=20 if max(map(len, labels)) > 8 else 0)
         ax.set_xlabel(axis.label)
-        ax.set_ylabel(f"{spec.metric.name} ({spec.metric.mode})")
+        ax.set_ylabel(metric_axis_label(spec.metric.name, spec.metric.mode))
         ax.set_title(f"{spec.name}: {spec.metric.name} vs {axis.label}")
         ax.grid(alpha=0.3)
-        ax.legend()
+        if averaged:
+            ax.legend()
         fig.tight_layout()
         safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in axis.label)
         path = folder / f"metric_vs_{safe}.png"
@@ -242,7 +249,7 @@ def plot_learning_curves(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Pat
             steps, values = zip(*row.curve)
             ax.plot(steps, values, marker=".", label=row.trial_id, linewidth=1)
     ax.set_xlabel("step")
-    ax.set_ylabel(spec.metric.name)
+    ax.set_ylabel(metric_axis_label(spec.metric.name))
     ax.set_title(f"{spec.name}: learning curves")
     ax.grid(alpha=0.3)
     if 0 < sum(1 for r in rows if r.curve) <= 12:

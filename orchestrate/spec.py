@@ -53,7 +53,7 @@ from annotated_types import Ge, Gt
 
 from acfnet.config import is_existing_file, tracking_uri_problem
 from acfnet.errors import ConfigError
-from acfnet.schema import Sources, convert, error_message
+from acfnet.schema import Sources, convert, error_message, suggest
 from acfnet.yaml_io import load_yaml
 
 SHIPPED_CONFIGS = Path(__file__).resolve().parent.parent / "acfnet" / "configs"
@@ -479,7 +479,11 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     :data:`DEFAULT_MAX_TRIALS`) is refused with its count, computed before any trial is built."""
     source = Path(path).expanduser().resolve()
     if not is_existing_file(source):
-        raise SweepError("<file>", f"sweep file not found: {source}", str(source))
+        sweeps = SHIPPED_CONFIGS.parents[1] / "sweeps"
+        folder = source.parent if any(source.parent.glob("*.yaml")) else sweeps
+        names = sorted(p.name for p in folder.glob("*.yaml"))
+        raise SweepError("<file>", f"sweep file not found: {source}{suggest(source.name, names)}; the sweep files "
+                         f"in {folder}: {', '.join(names)}", str(source))
     try:
         text = source.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -656,6 +660,7 @@ class ResolvedTrial:
     plan: TrialPlan
     overrides: dict[str, Any]  # every override given to load_config (trial + wiring), before the run ids
     flat: dict[str, str]  # acfnet.config.flatten of the resolved config
+    missing_data: str | None = None  # "data.root = … does not exist (dataset …)", left by a dry run's check
 
     def override_strings(self, extra: Mapping[str, Any] | None = None) -> list[str]:
         return override_strings({**self.overrides, **(extra or {})})
@@ -712,6 +717,10 @@ def _is_folder(path: Path) -> bool:
         return False
 
 
+MISSING_DATA_FIX = ("Download the dataset there, point the sweep's overrides (data.root) at it, or run the pipeline "
+                    "on synthetic data with --smoke")
+
+
 def _dataset_problem(flat: Mapping[str, str]) -> str | None:
     """None if the trial's dataset is synthetic or its root folder exists; else what is missing."""
     dataset = flat.get("data.dataset", flat.get("data.name", ""))
@@ -750,7 +759,7 @@ def resolve_trial_configs(spec: SweepSpec, trials: Sequence[TrialPlan], *, check
     """Validate every trial's config with ``acfnet.config.load_config`` before anything starts.
 
     Raises SweepError naming the sweep file, the trial and the config key. With ``check_data`` (real runs) the
-    dataset folder must exist.
+    dataset folder must exist; without (``--dry-run``), what is missing is in each ``ResolvedTrial.missing_data``.
     """
     from acfnet.config import flatten, load_config
 
@@ -773,11 +782,8 @@ def resolve_trial_configs(spec: SweepSpec, trials: Sequence[TrialPlan], *, check
                 break
             overrides.update(fixes)
             probe.update(fixes)
-        if check_data:
-            problem = _dataset_problem(flat)
-            if problem:
-                raise SweepError(f"trial {plan.trial_id!r}: data", f"{problem}. Download the dataset there, point "
-                                 "the sweep's overrides (data.root) at it, or run the pipeline on synthetic data "
-                                 "with --smoke", str(spec.source))
-        resolved.append(ResolvedTrial(plan=plan, overrides=overrides, flat=flat))
+        problem = _dataset_problem(flat)
+        if problem and check_data:
+            raise SweepError(f"trial {plan.trial_id!r}: data", f"{problem}. {MISSING_DATA_FIX}", str(spec.source))
+        resolved.append(ResolvedTrial(plan=plan, overrides=overrides, flat=flat, missing_data=problem))
     return resolved

@@ -33,6 +33,7 @@ from typing import Any
 
 from acfnet.errors import ConfigError
 from orchestrate.local_ray import start_local_ray
+from orchestrate.notices import kept_trials_notice, missing_data_warning, print_notice
 from orchestrate.report import TrialRow, console_table, write_report
 from orchestrate.runs import atomic_write_json, read_json
 from orchestrate.spec import (
@@ -210,7 +211,7 @@ def _error_text(error: Any) -> str:
 
 
 def prepare(path: str | Path, *, smoke: bool = False, max_trials: int | None = None,
-            stream: Any = None) -> tuple[SweepSpec, list[ResolvedTrial]]:
+            stream: Any = None, check_data: bool = True) -> tuple[SweepSpec, list[ResolvedTrial]]:
     """Validate the sweep file and every trial config (no Ray, no MLflow). Raises ConfigError.
 
     ``max_trials`` replaces the file's limit on the number of trials; ``stream`` (e.g. stderr) gets one line
@@ -220,10 +221,10 @@ def prepare(path: str | Path, *, smoke: bool = False, max_trials: int | None = N
     trials = expand_trials(spec)
     # The first trial's config loads the model, loss and data sections' modules (torch among them): done
     # before the announcement, so that a Ctrl+C after it lands in plain Python validation, not in an import.
-    resolved = resolve_trial_configs(spec, trials[:1], check_data=not smoke)
+    resolved = resolve_trial_configs(spec, trials[:1], check_data=check_data and not smoke)
     if stream is not None and len(trials) >= ANNOUNCE_TRIALS:
         print(f"[{spec.name}] validating {len(trials)} trial configs ...", file=stream, flush=True)
-    resolved += resolve_trial_configs(spec, trials[1:], check_data=not smoke)
+    resolved += resolve_trial_configs(spec, trials[1:], check_data=check_data and not smoke)
     return spec, resolved
 
 
@@ -285,6 +286,7 @@ def run_sweep(
         })
     state.save()
     timings["prepare_tracking_s"] = time.time() - t0
+    print_notice(kept_trials_notice(len(resolved) - len(payloads)), stream)
 
     interrupted = threading.Event()
     errors: dict[str, str] = {}
@@ -492,10 +494,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _main(args: argparse.Namespace) -> int:
     try:
-        spec, resolved = prepare(args.sweep_file, smoke=args.smoke, max_trials=args.max_trials, stream=sys.stderr)
+        spec, resolved = prepare(args.sweep_file, smoke=args.smoke, max_trials=args.max_trials, stream=sys.stderr,
+                                 check_data=not args.dry_run)
         if args.dry_run:
             state = None if args.fresh else SweepState(spec) if (spec.state_dir / "sweep.json").is_file() else None
             print(describe_trials(spec, resolved, state))
+            print_notice(missing_data_warning(spec, resolved), sys.stderr)
             return 0
         outcome = run_sweep(spec, resolved, fresh=args.fresh, address=args.address, num_cpus=args.num_cpus,
                             num_gpus=args.num_gpus, progress_interval_s=args.progress_interval, verbose=args.verbose)

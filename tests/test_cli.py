@@ -85,6 +85,8 @@ def test_predict_outputs_read_back_to_the_same_disparity(tmp_path, capsys):
     sigma_png = read_image(out / "sigma.png")[..., 0].astype(np.float64)
     sigma = unpad(output["sigma"][0], batch["pad"][0]).numpy()
     np.testing.assert_allclose(cfg.loss.eps + cfg.loss.s * sigma_png / 255, sigma, atol=0.5 / 255 + 1e-6)
+    for kind in ("disparity", "sigma", "confidence"):  # coloured previews with a colour bar beside the exact files
+        assert f"{kind}_preview.png" in info["files"] and read_image(out / f"{kind}_preview.png").shape[1] == 600
     assert "wrote" in capsys.readouterr().out
 
 
@@ -131,7 +133,7 @@ def test_bad_config_is_one_line_and_debug_shows_the_traceback(tmp_path, capsys):
 def test_train_then_evaluate_a_tiny_psmnet_through_the_cli(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["synthetic_psmnet", *TINY, "train.max_steps=2", "train.checkpoint_every=1"]
-    assert main(["train", *args, "--out", str(out)]) == 0
+    assert main(["train", *args, "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["steps"] == 2 and summary["last_checkpoint"].endswith("step-00000002.pt")
     assert "epe" in summary["final_metrics"] and summary["best_checkpoint"]
@@ -142,7 +144,7 @@ def test_train_then_evaluate_a_tiny_psmnet_through_the_cli(tmp_path, capsys):
     metrics = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert metrics  # written by evaluate_model
     # Running the same command again resumes: nothing left to do, same step count.
-    assert main(["train", *args, "--out", str(out)]) == 0
+    assert main(["train", *args, "--out", str(out), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["steps"] == 2
 
 

@@ -8,8 +8,10 @@ import sys
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in {"losses", "model", "upsample"}:
-        print("usage: python -m acfnet.bench {losses,model,upsample} [options]  (--help after the name for options)")
-        raise SystemExit(2)
+        asked = bool(argv) and argv[0] in ("-h", "--help")
+        print("usage: python -m acfnet.bench {losses,model,upsample} [options]  (--help after the name for options)",
+              file=sys.stdout if asked else sys.stderr)
+        raise SystemExit(0 if asked else 2)
     name, rest = argv[0], argv[1:]
     if name == "losses":
         from acfnet.bench.losses import main as run

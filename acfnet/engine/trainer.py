@@ -46,7 +46,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from acfnet.atomic import remove_stale_temp_files
-from acfnet.config import TrainConfig, dump_yaml, to_dict
+from acfnet.config import TrainConfig, dump_yaml, flatten, load_yaml_tree, to_dict
 from acfnet.data.loader import cap_num_workers
 from acfnet.engine.checkpoint import (
     CHECKPOINT_FORMAT,
@@ -142,6 +142,15 @@ def _format_terms(terms: Mapping[str, float]) -> str:
 # ----------------------------------------------------------------------------------------------------------
 # The trainer
 # ----------------------------------------------------------------------------------------------------------
+#: Config keys a resumed run may change: where and how long it runs, not what one step computes.
+RESUMABLE_KEYS = re.compile(
+    r"(out_dir|name|tracking\..+|data\.(root|num_workers)|eval\.(plots|batch_size)"
+    r"|train\.(max_steps|epochs|device|num_threads|progress|log_every|checkpoint_every|keep_last|deterministic"
+    r"|memory_efficient|init_checkpoint)|model\.(compile|compile_mode|cudnn_benchmark|channels_last"
+    r"|inference_chunk_rows))$"
+)
+
+
 class Trainer:
     """The training loop over given components (``train`` builds them from a config).
 
@@ -324,7 +333,11 @@ class Trainer:
     def _restore(self, path: Path, payload: Mapping[str, Any]) -> None:
         if payload.get("format") != CHECKPOINT_FORMAT:
             raise CheckpointError(f"{path}: not an acfnet training checkpoint (cannot resume from it)")
-        load_model_state(self.raw_model, extract_model_state(payload, str(path)), str(path))
+        try:
+            load_model_state(self.raw_model, extract_model_state(payload, str(path)), str(path))
+        except CheckpointError as exc:
+            raise CheckpointError(f"{exc} Or train this config in a new run folder with --out DIR, or start "
+                                  f"{self.out_dir} over with --fresh.") from None
         try:
             self.optimizer.load_state_dict(payload["optimizer"])
             self.scheduler.load_state_dict(payload["scheduler"])
@@ -350,9 +363,26 @@ class Trainer:
         self.resumed_from = path
         self.last_checkpoint = path
 
+    def _check_same_config(self) -> None:
+        """Refuse (ConfigError) to resume a run folder whose ``config.yaml`` differs from this run's config in
+        a key that changes what is trained (any key but :data:`RESUMABLE_KEYS`), naming each as ``old → new``."""
+        saved = self.out_dir / CONFIG_FILE
+        if not saved.is_file() or not any(self.ckpt_dir.glob("*.pt")):
+            return
+        old, new = flatten(load_yaml_tree(saved)), flatten(self.config_dict)
+        keys = [k for k in new if k in old and old[k] != new[k] and not RESUMABLE_KEYS.match(k)]
+        if keys:
+            changes = "; ".join(f"{k}: {old[k]} → {new[k]}" for k in keys)
+            raise ConfigError(", ".join(keys), f"{self.out_dir} holds a run of another config ({changes}); resuming "
+                              "it would mix two configs in one run. Train this config in a new run folder with "
+                              f"--out DIR, or start {self.out_dir} over with --fresh (train(..., resume=False); its "
+                              "checkpoints and metrics log are moved aside)", str(saved))
+
     def _prepare_out_dir(self, resume: bool) -> None:
         """Create ``out_dir``, delete temporaries a killed writer left, move the old run aside for a fresh
         start (``checkpoints.old-<time>/``, ``metrics.old-<time>.jsonl``), write ``config.yaml``."""
+        if resume:
+            self._check_same_config()
         if self.runtime.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             run_files = "|".join(re.escape(name) for name in (CONFIG_FILE, METRICS_LOG))

@@ -8,7 +8,8 @@
   removed pixels that halves the EPE annotated.
 * :func:`plot_sample` — Fig. 9: left image / ground truth / prediction / error map / σ map of one sample,
   disparities with the KITTI colour map, the error with the KITTI log-colour error map, σ gray (bright =
-  small σ, as in the paper).
+  small σ, as in the paper), each with a colour bar in its units (px; the error bar shows the D1 scale).
+* :func:`plot_map` — one map (disparity, σ, confidence) with a colour bar: ``predict``'s previews.
 
 Every function takes NumPy arrays or tensors (layouts in each docstring) and an output path, writes the PNG
 atomically (temporary file in the same folder, then ``os.replace``) and returns the path.
@@ -25,12 +26,14 @@ import numpy as np
 import torch
 
 from acfnet.atomic import atomic_write_figure
-from acfnet.evaluation.colormaps import disp_error_image, disp_to_color, sigma_to_gray
+from acfnet.evaluation.colormaps import KITTI_ERROR_COLOR_TABLE, disp_error_image, disp_to_color, sigma_to_gray
 from acfnet.evaluation.sparsification import SparsificationResult
 from acfnet.reference.disparity import softmax
 from acfnet.reference.labels import unimodal_labels
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.colors import Colormap, Normalize
     from matplotlib.figure import Figure
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])
@@ -89,6 +92,63 @@ def _new_figure(width: float, height: float) -> Figure:
 
 def _save_figure(figure: Figure, path: str | os.PathLike[str]) -> Path:
     return atomic_write_figure(path, figure)
+
+
+def kitti_disp_colormap() -> Colormap:
+    """The KITTI disparity colours (:func:`disp_to_color` on ``[0, 1]``, 256 steps) as a matplotlib colour map."""
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap(disp_to_color(np.linspace(0.0, 1.0, 256)[None, :], 1.0)[0] / 255.0, name="kitti_disp")
+
+
+def _scale(kind: str, low: float = 0.0, high: float = 1.0) -> tuple[Colormap, Normalize, str]:
+    """Colour map, normalisation and colour-bar label of a map ``kind``: ``disparity`` (KITTI colours on
+    ``[low, high]`` px), ``error`` (the KITTI log-colour bins of the D1-normalised error), ``sigma`` (gray,
+    bright = small σ, ``[low, high]`` px) or ``confidence`` (``[0, 1]``)."""
+    from matplotlib import colormaps
+    from matplotlib.colors import BoundaryNorm, ListedColormap, Normalize
+
+    if kind == "error":
+        table = KITTI_ERROR_COLOR_TABLE  # the last bin [16, ∞) is drawn as [16, 32)
+        bounds = [*table[:, 0], 2.0 * table[-1, 0]]
+        label = "error E = min(|e| / 3 px, |e| / d_gt / 5 %); E > 1 is a D1 outlier"
+        return ListedColormap(table[:, 2:] / 255.0), BoundaryNorm(bounds, len(table)), label
+    norm = Normalize(low, high if high > low else low + 1.0)
+    if kind == "disparity":
+        return kitti_disp_colormap(), norm, "disparity [px]"
+    if kind == "sigma":
+        return colormaps["gray_r"], norm, "σ [px] (bright = small)"
+    return colormaps["viridis"], Normalize(0.0, 1.0), "confidence (sigmoid of the CENet logit)"
+
+
+def _colorbar(figure: Figure, axes: Axes, kind: str, low: float = 0.0, high: float = 1.0, **kwargs: object) -> None:
+    from matplotlib.cm import ScalarMappable
+
+    cmap, norm, label = _scale(kind, low, high)
+    bar = figure.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=axes, **kwargs)
+    bar.set_label(label, fontsize=7)
+    bar.ax.tick_params(labelsize=6)
+    if kind == "error":
+        bar.set_ticks(norm.boundaries[:-1], labels=["0", "1/16", "1/8", "1/4", "1/2", "1", "2", "4", "8", "16"])
+
+
+def plot_map(
+    values: np.ndarray | torch.Tensor, path: str | os.PathLike[str], kind: str, *, low: float = 0.0,
+    high: float = 1.0, title: str | None = None,
+) -> Path:
+    """One map ``[H, W]`` coloured as :func:`_scale` says for ``kind`` (disparity, sigma, confidence), with a
+    colour bar in its units; non-finite pixels are left blank."""
+    picture = _map2d(values, kind)
+    cmap, norm, _ = _scale(kind, low, high)
+    height, width = picture.shape
+    figure = _new_figure(6.0, max(1.5, 5.0 * height / max(width, 1)) + 0.9)
+    axes = figure.add_subplot(1, 1, 1)
+    axes.imshow(np.ma.masked_invalid(picture), cmap=cmap, norm=norm, interpolation="nearest")
+    axes.axis("off")
+    _colorbar(figure, axes, kind, low, high, orientation="horizontal", fraction=0.08, pad=0.04)
+    if title:
+        axes.set_title(title, fontsize=8)
+    return _save_figure(figure, path)
 
 
 def choose_pixels(
@@ -173,7 +233,7 @@ def plot_cost_distributions(
             label=rf"$\hat{{d}}$ = {estimate[index]:.1f}",
         )
         axes.set_title(f"pixel (y={y}, x={x})", fontsize=9)
-        axes.set_xlabel("disparity d")
+        axes.set_xlabel("disparity d [px]")
         axes.set_ylabel("probability")
         axes.legend(fontsize=7)
     if title:
@@ -199,7 +259,7 @@ def plot_sigma_histogram(
     axes = figure.add_subplot(1, 1, 1)
     weights = np.full(values.shape, 100.0 / values.size)
     axes.hist(values, bins=bins, range=value_range, weights=weights, color="tab:blue")
-    axes.set_xlabel("σ")
+    axes.set_xlabel("σ [px]")
     axes.set_ylabel("pixels [%]")
     axes.set_title(f"{title} (n = {values.size:,})" if title else f"n = {values.size:,}", fontsize=9)
     figure.tight_layout()
@@ -215,7 +275,7 @@ def plot_sparsification(
 ) -> Path:
     """Fig. 8: normalised EPE vs removed share for the σ, oracle and random curves; AUSE and the share
     removed (by σ) that halves the EPE are annotated."""
-    figure = _new_figure(5.5, 4.0)
+    figure = _new_figure(7.5, 4.0)
     axes = figure.add_subplot(1, 1, 1)
     fractions = 100.0 * result.sigma.fractions
     axes.plot(fractions, result.sigma.values, color="tab:blue", label=label)
@@ -224,28 +284,15 @@ def plot_sparsification(
     axes.axhline(0.5, color="black", linewidth=0.5)
     half = result.fraction_to_halve_epe
     if np.isfinite(half):
-        axes.axvline(100.0 * half, color="tab:red", linewidth=0.8)
-        axes.annotate(
-            f"EPE halved at {100.0 * half:.1f} % removed",
-            xy=(100.0 * half, 0.5),
-            xytext=(100.0 * half + 5.0, 0.62),
-            fontsize=8,
-            arrowprops={"arrowstyle": "->", "linewidth": 0.6},
-        )
-    axes.text(
-        0.98,
-        0.95,
-        f"AUSE = {result.ause:.4f}\nfull EPE = {result.full_epe:.3f} px\nn = {result.num_pixels:,}",
-        transform=axes.transAxes,
-        ha="right",
-        va="top",
-        fontsize=8,
-    )
+        axes.axvline(100.0 * half, color="tab:red", linewidth=0.8, label=f"EPE halved at {100.0 * half:.1f} % removed")
+    # Legend and numbers outside the axes, on the right: they never cover a curve.
+    axes.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    axes.text(1.02, 0.0, f"AUSE = {result.ause:.4f}\nfull EPE = {result.full_epe:.3f} px\nn = {result.num_pixels:,}",
+              transform=axes.transAxes, ha="left", va="bottom", fontsize=8)
     axes.set_xlabel("removed pixels [%]")
-    axes.set_ylabel("normalised EPE")
+    axes.set_ylabel("EPE / EPE of all pixels")
     axes.set_xlim(0.0, 100.0)
     axes.set_ylim(bottom=0.0)
-    axes.legend(fontsize=8, loc="lower left")
     if title:
         axes.set_title(title, fontsize=9)
     figure.tight_layout()
@@ -282,25 +329,27 @@ def plot_sample(
     if max_disp is None:
         finite = np.concatenate([gt[np.isfinite(gt)], pred[np.isfinite(pred)]])
         max_disp = float(finite.max()) if finite.size else 1.0
-    panels = [
-        ("left", image),
-        ("ground truth", disp_to_color(gt, max_disp)),
-        ("prediction", disp_to_color(pred, max_disp)),
-        ("error (D1 log colours)", disp_error_image(pred, gt, noc_mask=noc_mask, dilate_radius=dilate_radius)),
-    ]
+    error = disp_error_image(pred, gt, noc_mask=noc_mask, dilate_radius=dilate_radius)
+    panels = [("left", image, None, 0.0, 1.0),
+              ("ground truth", disp_to_color(gt, max_disp), "disparity", 0.0, max_disp),
+              ("prediction", disp_to_color(pred, max_disp), "disparity", 0.0, max_disp),
+              ("error (KITTI log colours)", error, "error", 0.0, 1.0)]
     if sigma is not None:
         sigma_map = _map2d(sigma, "sigma")
-        low, high = sigma_range if sigma_range is not None else (None, None)
-        panels.append(("σ (bright = small)", sigma_to_gray(sigma_map, low=low, high=high)))
+        finite = sigma_map[np.isfinite(sigma_map)]
+        low, high = sigma_range or ((float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0))
+        panels.append(("σ", sigma_to_gray(sigma_map, low=low, high=high), "sigma", low, high))
     height, width = gt.shape
     panel_width = 3.0
-    panel_height = max(1.0, panel_width * height / max(width, 1)) + 0.4
+    panel_height = max(1.0, panel_width * height / max(width, 1)) + 1.0
     figure = _new_figure(panel_width * len(panels), panel_height)
-    for index, (name, picture) in enumerate(panels):
+    for index, (name, picture, kind, low, high) in enumerate(panels):
         axes = figure.add_subplot(1, len(panels), index + 1)
         axes.imshow(picture, interpolation="nearest")
         axes.set_title(name, fontsize=8)
         axes.axis("off")
+        if kind is not None:
+            _colorbar(figure, axes, kind, low, high, orientation="horizontal", fraction=0.08, pad=0.04)
     if title:
         figure.suptitle(title, fontsize=9)
     figure.tight_layout()

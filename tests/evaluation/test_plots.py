@@ -64,7 +64,7 @@ def test_sigma_histogram_and_sparsification_plots(tmp_path: Path, scene: dict[st
     errors = np.abs(scene["pred"] - scene["gt"])
     result = sparsification(errors, errors + 0.3 * scene["sigma"])
     assert np.isfinite(result.fraction_to_halve_epe)
-    _assert_png(plot_sparsification(result, tmp_path / "fig8.png"), 550, 400)
+    _assert_png(plot_sparsification(result, tmp_path / "fig8.png"), 750, 400)  # the legend beside the axes
     with pytest.raises(ValueError, match="no finite"):
         plot_sigma_histogram(np.array([np.nan]), tmp_path / "empty.png")
 
@@ -72,9 +72,9 @@ def test_sigma_histogram_and_sparsification_plots(tmp_path: Path, scene: dict[st
 def test_sample_plot_with_normalised_image(tmp_path: Path, scene: dict[str, np.ndarray]) -> None:
     left = torch.randn(3, 8, 16)  # ImageNet-normalised, as the loaders give it
     path = plot_sample(left, scene["gt"], scene["pred"], tmp_path / "sub" / "fig9.png", sigma=scene["sigma"])
-    _assert_png(path, 1500, 190)  # 5 panels × 3 in; height max(1, 3·8/16) + 0.4 in
+    _assert_png(path, 1500, 250)  # 5 panels × 3 in; height max(1, 3·8/16) + 1 in (colour bars)
     path = plot_sample(image_to_uint8(left), scene["gt"], scene["pred"], tmp_path / "no_sigma.png")
-    _assert_png(path, 1200, 190)  # 4 panels without σ
+    _assert_png(path, 1200, 250)  # 4 panels without σ
     with pytest.raises(ValueError, match="crop the padding"):
         plot_sample(left, scene["gt"], scene["pred"][:, :10], tmp_path / "bad.png")
 

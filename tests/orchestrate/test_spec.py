@@ -203,7 +203,7 @@ def test_paper_setting_fails_at_once_without_the_dataset(capsys):
     root = Path("data/sceneflow").resolve()
     if root.exists():
         pytest.skip("a Scene Flow copy is present")
-    assert main([str(sigma), "--dry-run"]) == 2
+    assert main([str(sigma)]) == 2  # the real run; a dry run lists the plan and warns (test_sweep_notices.py)
     err = capsys.readouterr().err
     assert str(root) in err and "data.root" in err and "--smoke" in err
 
