@@ -1,13 +1,14 @@
 """Command line: ``python -m acfnet train | evaluate | predict | kitti-submit | convert-psmnet``.
 
-    python -m acfnet train CONFIG [key=value ...] [--out DIR] [--fresh]
-    python -m acfnet evaluate CONFIG --checkpoint C [key=value ...] [--split val|test|train] [--out DIR]
+    python -m acfnet train CONFIG [key=value ...] [--out DIR] [--fresh] [--json]
+    python -m acfnet evaluate CONFIG --checkpoint C [key=value ...] [--split val|test|train] [--out DIR] [--json]
     python -m acfnet predict --checkpoint C LEFT RIGHT --out DIR [--device cpu|cuda] [--precision fp32|bf16|fp16]
     python -m acfnet kitti-submit CONFIG --checkpoint C --out DIR [key=value ...] [--no-zip]
     python -m acfnet convert-psmnet IN OUT [--max-disp 192]
 
 ``CONFIG`` is a YAML file or the name of a shipped config (``synthetic_acfnet_adaptive``); ``key=value``
-overrides use dotted keys (``train.lr=5e-4``). Errors the user can fix (a bad config, a missing or foreign
+overrides use dotted keys (``train.lr=5e-4``) and may come anywhere on the line. ``COMMAND --help`` shows
+examples and the shipped configs. Errors the user can fix (a bad config, a missing or foreign
 checkpoint, images of different sizes, a diverged run) print one line ``error: …`` and exit with code 2;
 ``--debug`` shows the traceback instead; Ctrl+C prints one line and exits with 130. ``predict`` checks its
 arguments (images, ``--out``, ``--device``, ``--precision``) before loading the model. See docs/training.md.

@@ -307,9 +307,10 @@ def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
     for candidate in candidates:
         if is_existing_file(candidate):
             return candidate
-    shipped = ", ".join(sorted(p.name for p in SHIPPED_CONFIGS.glob("*.yaml"))) or "none found"
-    raise _err(key, f"config {base!r} not found; looked at {', '.join(map(str, candidates))}. "
-               f"Shipped configs: {shipped}", source)
+    names = sorted(p.name for p in SHIPPED_CONFIGS.glob("[!_]*.yaml"))
+    shipped = ", ".join(names) or "none found"
+    raise _err(key, f"config {base!r} not found{suggest(Path(base).name, names)}; looked at "
+               f"{', '.join(map(str, candidates))}. Shipped configs: {shipped}", source)
 
 
 def _resolve_path_value(key: str, value: Any, source: Path) -> Any:

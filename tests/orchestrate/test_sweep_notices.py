@@ -39,6 +39,13 @@ def test_a_misspelled_sweep_file_gets_did_you_mean_and_the_list(capsys):
     assert "(did you mean 'sigma.yaml'?)" in err and all(p.name in err for p in SWEEPS)
 
 
+def test_a_misspelled_base_config_gets_did_you_mean(tmp_path):
+    from orchestrate.spec import SweepError
+
+    with pytest.raises(SweepError, match=r"\(did you mean 'sceneflow_acfnet_uniform.yaml'\?\)"):
+        load_sweep(write_tiny_sweep(tmp_path, base="sceneflow_acfnet_unifrom.yaml"))
+
+
 def test_kept_trials_notice_words():
     assert kept_trials_notice(0) is None
     assert kept_trials_notice(1) == "1 trial finished earlier, kept; --fresh to start over"
