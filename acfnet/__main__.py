@@ -1,10 +1,11 @@
-"""Command line: ``python -m acfnet train | evaluate | predict | kitti-submit | convert-psmnet``.
+"""Command line: ``python -m acfnet train | evaluate | predict | kitti-submit | convert-psmnet | convert-dmb``.
 
     python -m acfnet train CONFIG [key=value ...] [--out DIR] [--fresh]
     python -m acfnet evaluate CONFIG --checkpoint C [key=value ...] [--split val|test|train] [--out DIR]
     python -m acfnet predict --checkpoint C LEFT RIGHT --out DIR [--device cpu|cuda] [--precision fp32|bf16|fp16]
     python -m acfnet kitti-submit CONFIG --checkpoint C --out DIR [key=value ...] [--no-zip]
     python -m acfnet convert-psmnet IN OUT [--max-disp 192]
+    python -m acfnet convert-dmb IN OUT         (the authors' AcfNet weights, DenseMatchingBenchmark)
 
 ``CONFIG`` is a YAML file or the name of a shipped config (``synthetic_acfnet_adaptive``); ``key=value``
 overrides use dotted keys (``train.lr=5e-4``). Errors the user can fix (a bad config, a missing or foreign
@@ -308,6 +309,14 @@ def cmd_convert_psmnet(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_convert_dmb(args: argparse.Namespace) -> int:
+    from acfnet.models.dmb_import import convert_dmb_checkpoint, describe
+
+    out = convert_dmb_checkpoint(args.src, args.dst)
+    print(f"wrote {out} ({describe(out)}); run it with predict / evaluate --checkpoint {out}")
+    return 0
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Parser and entry point
 # ----------------------------------------------------------------------------------------------------------
@@ -370,6 +379,11 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--max-disp", type=int, default=192)
     common(convert)
     convert.set_defaults(func=cmd_convert_psmnet)
+    dmb = commands.add_parser("convert-dmb", help="import the authors' AcfNet checkpoint (DenseMatchingBenchmark)")
+    dmb.add_argument("src", help="DMB AcfNet checkpoint (mmcv: {'meta', 'state_dict', ['optimizer']})")
+    dmb.add_argument("dst", help="output checkpoint of our AcfNet with the authors' options recorded")
+    common(dmb)
+    dmb.set_defaults(func=cmd_convert_dmb)
     return parser
 
 

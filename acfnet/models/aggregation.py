@@ -8,7 +8,7 @@ The wiring is the official code's, which differs a little from the paper's table
     cost0 = dres1(dres0(V)) + dres0(V)
     out1, pre1, post1 = dres2(cost0, presqu=None, postsqu=None);  out1 += cost0
     out2, pre2, post2 = dres3(out1,  presqu=pre1, postsqu=post1); out2 += cost0
-    out3, pre3, post3 = dres4(out2,  presqu=pre1, postsqu=post2); out3 += cost0
+    out3, pre3, post3 = dres4(out2,  presqu=pre1, postsqu=post2); out3 += cost0   (pre2 in the authors' AcfNet)
     cost1 = classif1(out1);  cost2 = classif2(out2) + cost1;  cost3 = classif3(out3) + cost2
 
 and inside an hourglass (``x`` at 1/4, ``pre``/``post`` at 1/8, the bottleneck at 1/16 of ``D, H, W``):
@@ -80,12 +80,17 @@ class StackedHourglass(nn.Module):
     """PSMNet's 3D aggregation: volume ``[B, 2C, D', H', W']`` → 3 cumulative costs ``[B, 1, D', H', W']``.
 
     ``in_channels`` is the volume width ``2C`` (64), ``channels`` the aggregation width (32).
+    ``third_presqu``: the ``presqu`` of the third hourglass, ``"pre1"`` (official PSMNet) or ``"pre2"`` (the
+    authors' AcfNet code, ``model.hourglass3_presqu``).
     """
 
     num_outputs = 3
 
-    def __init__(self, in_channels: int = 64, channels: int = 32) -> None:
+    def __init__(self, in_channels: int = 64, channels: int = 32, third_presqu: str = "pre1") -> None:
         super().__init__()
+        if third_presqu not in ("pre1", "pre2"):
+            raise ValueError(f"StackedHourglass: third_presqu must be 'pre1' or 'pre2', got {third_presqu!r}")
+        self.third_presqu = third_presqu
         self.dres0 = nn.Sequential(
             convbn_3d(in_channels, channels, 3, 1, 1), nn.ReLU(inplace=True),
             convbn_3d(channels, channels, 3, 1, 1), nn.ReLU(inplace=True),
@@ -106,9 +111,9 @@ class StackedHourglass(nn.Module):
         cost0 = self.dres1(cost0) + cost0
         out1, pre1, post1 = self.dres2(cost0, None, None)
         out1 = out1 + cost0
-        out2, _, post2 = self.dres3(out1, pre1, post1)
+        out2, pre2, post2 = self.dres3(out1, pre1, post1)
         out2 = out2 + cost0
-        out3, _, _ = self.dres4(out2, pre1, post2)
+        out3, _, _ = self.dres4(out2, pre2 if self.third_presqu == "pre2" else pre1, post2)
         out3 = out3 + cost0
         cost1 = self.classif1(out1)
         cost2 = self.classif2(out2) + cost1

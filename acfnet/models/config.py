@@ -17,6 +17,8 @@ BACKBONES = ("psmnet", "gcnet")
 VARIANTS = ("baseline", "uniform", "adaptive")
 UPSAMPLE_MODES = ("auto", "deconv", "trilinear")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+#: what PSMNet's third hourglass adds to its up-convolution (``presqu``): official PSMNet / the authors' AcfNet.
+HOURGLASS3_PRESQU = ("pre1", "pre2")
 
 
 @dataclass
@@ -35,7 +37,11 @@ class ModelConfig:
       ``c, 2c, 4c, 4c``; GC-Net 32). The concatenation volume has ``2·feature_channels`` channels.
     - ``agg_channels``: base width of the 3D aggregation (PSMNet 32, hourglass inner width ``2·agg``;
       GC-Net 32 at 1/2, ``2·agg`` at 1/4 … 1/16, ``4·agg`` at 1/32).
-    - ``cenet_channels``: hidden width of the CENet (paper 48; the authors' code 64).
+    - ``cenet_channels``: hidden width of the CENet (paper 48; the authors' code ``D // 3``, 64 at D = 192).
+    - ``cenet_bias``: whether the CENet's last 1×1 convolution has a bias (ours true; the authors' code false).
+    - ``hourglass3_presqu``: the skip tensor of the third hourglass, ``dres4(out2, presqu, post2)``:
+      ``"pre1"`` (official PSMNet, whose weights we import) or ``"pre2"`` (the authors' AcfNet code, DMB's
+      ``AcfAggregator``). PSMNet backbone only; no tensor depends on it.
     - ``spp_pools``: PSMNet SPP branch average-pool sizes at 1/4 resolution (official 64/32/16/8). The
       feature map (``H/4 × W/4``) must be at least the largest pool; scale them down for small inputs.
     - ``res_blocks``: number of residual blocks of PSMNet's conv1_x … conv4_x (official 3, 16, 3, 3).
@@ -64,6 +70,8 @@ class ModelConfig:
     feature_channels: int = 32
     agg_channels: int = 32
     cenet_channels: int = 48
+    cenet_bias: bool = True
+    hourglass3_presqu: str = "pre1"
     spp_pools: tuple[int, ...] = (64, 32, 16, 8)
     res_blocks: tuple[int, int, int, int] = (3, 16, 3, 3)
     gcnet_res_blocks: int = 8
@@ -136,7 +144,10 @@ class ModelConfig:
         for blocks in self.res_blocks:
             if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks <= 0:
                 fail("res_blocks", f"block counts must be positive integers, got {list(self.res_blocks)}")
-        for key in ("align_corners", "channels_last", "compile", "cudnn_benchmark"):
+        if self.hourglass3_presqu not in HOURGLASS3_PRESQU:
+            fail("hourglass3_presqu", f"unknown skip {self.hourglass3_presqu!r}; use one of "
+                 f"{', '.join(HOURGLASS3_PRESQU)} (pre1: official PSMNet, pre2: the authors' AcfNet)")
+        for key in ("align_corners", "cenet_bias", "channels_last", "compile", "cudnn_benchmark"):
             if not isinstance(getattr(self, key), bool):
                 fail(key, f"must be true or false, got {getattr(self, key)!r}")
         rows = self.inference_chunk_rows

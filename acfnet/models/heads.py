@@ -90,16 +90,17 @@ class TransposedConvUpsample(CostUpsampler):
 class ConfidenceNet(nn.Module):
     """CENet (paper Table B; Eq. 5): cost ``[B, D, H, W]`` (candidates as channels) → logit ``[B, H, W]``.
 
-    ``Conv2d(D→w, 3×3, no bias) → BN → ReLU → Conv2d(w→1, 1×1)``; the confidence is ``f = sigmoid(logit)``
-    and ``σ = s·(1 − f) + ε`` (:func:`acfnet.objective.sigma.sigma_from_logit`). The logit is returned so that the
+    ``Conv2d(D→w, 3×3, no bias) → BN → ReLU → Conv2d(w→1, 1×1)`` (that bias only if ``bias``; the authors' code
+    has none); the confidence is ``f = sigmoid(logit)`` and ``σ = s·(1 − f) + ε``
+    (:func:`acfnet.objective.sigma.sigma_from_logit`). The logit is returned so that the
     confidence loss (Eq. 8) can use log-sigmoid; it is float32 whatever the autocast dtype.
     """
 
-    def __init__(self, max_disp: int, channels: int = 48) -> None:
+    def __init__(self, max_disp: int, channels: int = 48, bias: bool = True) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(max_disp, channels, kernel_size=3, padding=1, bias=False)
         self.bn = nn.BatchNorm2d(channels)
-        self.conv2 = nn.Conv2d(channels, 1, kernel_size=1)
+        self.conv2 = nn.Conv2d(channels, 1, kernel_size=1, bias=bias)
         #: run the convolutions in ``torch.channels_last`` (set by :meth:`use_channels_last`).
         self.channels_last = False
 

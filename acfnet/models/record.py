@@ -20,8 +20,9 @@ overrides. Which keys it holds (:func:`model_options`):
 - every ``ModelConfig`` field except the runtime ones of :data:`RUNTIME_FIELDS` (memory layout, chunking,
   ``torch.compile``, cuDNN autotuning: the same function, so checkpoints move freely between settings). A
   field added to ``ModelConfig`` later is recorded automatically;
-- only the fields the model uses: ``spp_pools`` / ``res_blocks`` for PSMNet, ``gcnet_res_blocks`` for GC-Net,
-  ``cenet_channels`` and ``loss.s`` / ``loss.eps`` for the adaptive variant, ``align_corners`` for PSMNet
+- only the fields the model uses: ``spp_pools`` / ``res_blocks`` / ``hourglass3_presqu`` for PSMNet,
+  ``gcnet_res_blocks`` for GC-Net, ``cenet_channels`` / ``cenet_bias`` and ``loss.s`` / ``loss.eps`` for the
+  adaptive variant, ``align_corners`` for PSMNet
   and for a GC-Net with trilinear upsampling;
 - ``model.upsample`` resolved (``"deconv"`` or ``"trilinear"``, never ``"auto"``).
 
@@ -76,9 +77,9 @@ RECORD_VERSION = 1
 #: ``ModelConfig`` fields that change how the model runs, never what it computes (not recorded).
 RUNTIME_FIELDS = ("channels_last", "inference_chunk_rows", "compile", "compile_mode", "cudnn_benchmark")
 #: fields only the PSMNet backbone uses, only GC-Net uses, only the adaptive variant (CENet) uses.
-PSMNET_FIELDS = ("spp_pools", "res_blocks")
+PSMNET_FIELDS = ("spp_pools", "res_blocks", "hourglass3_presqu")
 GCNET_FIELDS = ("gcnet_res_blocks",)
-ADAPTIVE_FIELDS = ("cenet_channels",)
+ADAPTIVE_FIELDS = ("cenet_channels", "cenet_bias")
 #: Eq. 5's s and ε (loss section): the adaptive model's σ map.
 SIGMA_KEYS = ("loss.s", "loss.eps")
 #: recorded keys that fine-tuning changes on purpose: they select new heads (variant, upsampling layer) or the

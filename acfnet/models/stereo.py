@@ -79,7 +79,7 @@ class StereoModel(nn.Module):
         if cfg.backbone == "psmnet":
             self.resolution = 4
             self.feature_extraction = PSMNetFeatures(c, cfg.spp_pools, cfg.res_blocks, cfg.align_corners)
-            self.aggregation: nn.Module = StackedHourglass(2 * c, a)
+            self.aggregation: nn.Module = StackedHourglass(2 * c, a, cfg.hourglass3_presqu)
             init_psmnet_weights(self.feature_extraction)
             init_psmnet_weights(self.aggregation)
             if mode == "deconv":
@@ -99,7 +99,7 @@ class StereoModel(nn.Module):
             else:
                 upsamplers = [TrilinearUpsample(cfg.align_corners, scale=2)]
         self.upsample = nn.ModuleList(upsamplers)
-        self.cenet = (nn.ModuleList([ConfidenceNet(cfg.max_disp, cfg.cenet_channels)
+        self.cenet = (nn.ModuleList([ConfidenceNet(cfg.max_disp, cfg.cenet_channels, cfg.cenet_bias)
                                      for _ in range(cfg.num_outputs)]) if cfg.has_cenet else None)
 
     # ------------------------------------------------------------------ properties

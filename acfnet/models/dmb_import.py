@@ -1,0 +1,332 @@
+"""Import the authors' AcfNet checkpoints (DenseMatchingBenchmark, "DMB") into our adaptive model.
+
+The authors released their AcfNet weights from DMB (``configs/AcfNet/scene_flow_adaptive.py``,
+``kitti_2015_adaptive.py``); the files are mmcv checkpoints ``{"meta": {...}, "state_dict": {...},
+["optimizer": {...}]}`` of ``GeneralizedStereoModel`` (548 tensors at D = 192, 5,559,264 parameters; layout in
+``tests/models/data/dmb_acfnet_adaptive_state_dict.tsv``). Their network is ours with five differences that
+the conversion absorbs (see ``docs/model.md``, "The authors' AcfNet code"):
+
+1. **Score, not cost.** Their aggregator outputs a score used as ``softmax(+x)`` (and read by the CENets);
+   ours a cost, ``softmax(−x)``. The last 3D convolution of ``classif1/2/3`` (no bias) is negated, so every
+   output (a sum of them) and its learned upsampling (linear, no bias) are negated; the first CENet
+   convolution (no bias) is negated too, so the CENet sees the same numbers.
+2. **Third hourglass** ``dres4(out2, pre2, post2)`` (official PSMNet: ``pre1``): ``model.hourglass3_presqu=pre2``.
+3. **Biases before BatchNorm** on nine convolutions (``layer2/3.0.downsample.0``, ``dres0.0/1``,
+   ``dres1.0/1``, ``classif1/2/3.0``; 416 values). ``BN(conv(x) + b)`` with running mean ``μ`` equals
+   ``BN(conv(x))`` with running mean ``μ − b``; in training the batch mean absorbs ``b`` and the running
+   mean's update keeps the offset ``b`` exactly, so the bias is folded into the running mean.
+4. **CENet** ``conv3×3 D → D//3 → BN → ReLU → conv1×1 → 1`` without bias: ``model.cenet_channels = D//3``
+   (read from the tensors), ``model.cenet_bias = false``. ``σ = α(1 − f) + β`` with ``α = β = 1`` is our
+   ``σ = s(1 − f) + ε`` (``loss.s``, ``loss.eps``).
+5. **SPP upsampling** with ``align_corners=True``: ``model.align_corners = true`` (the learned cost upsampling
+   has no interpolation, so nothing else changes).
+
+Key mapping (``module.`` / ``_orig_mod.`` prefixes stripped first; their ``conv_bn_relu`` is one
+``Sequential(conv, bn, relu)`` where ours nests ``Sequential(Sequential(conv, bn), ReLU)``)::
+
+    backbone.firstconv.{i}.{j}.*            → feature_extraction.firstconv.{2i}.{j}.*
+    backbone.layerN.b.conv1.{j}.*           → feature_extraction.layerN.b.conv1.0.{j}.*
+    backbone.lastconv.1.weight              → feature_extraction.lastconv.2.weight
+    backbone.<other>                        → feature_extraction.<other>
+    cost_processor.aggregator.dres{0,1}.{i}.{j}.*       → aggregation.dres{0,1}.{2i}.{j}.*
+    cost_processor.aggregator.dresK.conv{1,3,4}.{j}.*   → aggregation.dresK.conv{1,3,4}.0.{j}.*
+    cost_processor.aggregator.dresK.conv{2,5,6}.*       → aggregation.dresK.conv{2,5,6}.*
+    cost_processor.aggregator.classifK.0.{j}.*          → aggregation.classifK.0.{j}.*
+    cost_processor.aggregator.classifK.1.weight         → −aggregation.classifK.2.weight
+    cost_processor.aggregator.deconvK.weight            → upsample.{K−1}.weight
+    cmn.conf_heads.h.conf_net.0.0.weight    → −cenet.{2−h}.conv1.weight   (their heads are listed last output first)
+    cmn.conf_heads.h.conf_net.0.1.*         → cenet.{2−h}.bn.*
+    cmn.conf_heads.h.conf_net.1.weight      → cenet.{2−h}.conv2.weight
+    <conv>.0.bias before <conv>.1 (BN)      → folded: running_mean := running_mean − bias
+    disp_predictor.disp_regression.weight   → checked to be 0, 1, …, D−1 (our soft argmin's candidates)
+
+``max_disp`` is read from the tensors (the CENet's input width and the soft-argmin weight; any multiple of
+16), and so are the widths (``feature_channels``, ``agg_channels``, ``cenet_channels``, ``res_blocks``, the
+number of SPP branches). A file without ``cmn`` tensors (DMB's uniform AcfNet) becomes our uniform variant.
+
+Command line: ``python -m acfnet convert-dmb SRC DST`` (or ``python -m acfnet.models.dmb_import``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from acfnet.errors import CheckpointError, ConfigError
+from acfnet.models.config import ModelConfig
+from acfnet.models.psmnet_import import CONVERTED_FORMAT, _atomic_torch_save, _load_file, _strip_wrappers
+from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
+from acfnet.models.stereo import StereoModel, build_model
+from acfnet.schema import to_dict
+
+#: parameter elements of the authors' adaptive AcfNet at D = 192 (the layout tsv's total).
+DMB_PARAMETER_COUNT = 5_559_264
+#: SPP pool sizes of the authors' backbone (hard-coded there; pools carry no tensors).
+DMB_SPP_POOLS = (64, 32, 16, 8)
+#: DMB keys (``module.`` stripped) whose tensors are negated (score → cost).
+NEGATED = re.compile(r"^(cost_processor\.aggregator\.classif[123]\.1\.weight"
+                     r"|cmn\.conf_heads\.\d+\.conf_net\.0\.0\.weight)$")
+#: the soft argmin's constant weight ``[1, 1, D, 1, 1]`` = 0 … D−1.
+DISP_REGRESSION = "disp_predictor.disp_regression.weight"
+
+#: payload key naming the converted DMB file (deliberately not convert-psmnet's ``imported_from``).
+CONVERTED_FROM_KEY = "converted_from_dmb"
+
+_AGG = "cost_processor.aggregator."
+
+
+def _double(match: re.Match[str]) -> str:
+    return str(2 * int(match.group("i")))
+
+
+#: (pattern on the DMB key, builder of our key); the first match wins.
+_RULES: tuple[tuple[re.Pattern[str], Callable[[re.Match[str]], str]], ...] = tuple(
+    (re.compile(pattern), build) for pattern, build in (
+        (r"^backbone\.firstconv\.(?P<i>\d+)\.(?P<rest>.+)$",
+         lambda m: f"feature_extraction.firstconv.{_double(m)}.{m['rest']}"),
+        (r"^backbone\.(?P<block>layer\d+\.\d+)\.conv1\.(?P<rest>.+)$",
+         lambda m: f"feature_extraction.{m['block']}.conv1.0.{m['rest']}"),
+        (r"^backbone\.lastconv\.1\.weight$", lambda m: "feature_extraction.lastconv.2.weight"),
+        (r"^backbone\.(?P<rest>(layer\d+|branch\d+|lastconv\.0)\..+)$",
+         lambda m: f"feature_extraction.{m['rest']}"),
+        (rf"^{re.escape(_AGG)}(?P<name>dres[01])\.(?P<i>\d+)\.(?P<rest>.+)$",
+         lambda m: f"aggregation.{m['name']}.{_double(m)}.{m['rest']}"),
+        (rf"^{re.escape(_AGG)}(?P<hg>dres[234]\.conv[134])\.(?P<rest>.+)$",
+         lambda m: f"aggregation.{m['hg']}.0.{m['rest']}"),
+        (rf"^{re.escape(_AGG)}(?P<rest>dres[234]\.conv[256]\..+)$", lambda m: f"aggregation.{m['rest']}"),
+        (rf"^{re.escape(_AGG)}(?P<c>classif[123])\.1\.weight$", lambda m: f"aggregation.{m['c']}.2.weight"),
+        (rf"^{re.escape(_AGG)}(?P<rest>classif[123]\.0\..+)$", lambda m: f"aggregation.{m['rest']}"),
+        (rf"^{re.escape(_AGG)}deconv(?P<k>[123])\.weight$", lambda m: f"upsample.{int(m['k']) - 1}.weight"),
+        (r"^cmn\.conf_heads\.(?P<h>[012])\.conf_net\.0\.0\.weight$",
+         lambda m: f"cenet.{2 - int(m['h'])}.conv1.weight"),
+        (r"^cmn\.conf_heads\.(?P<h>[012])\.conf_net\.0\.1\.(?P<rest>.+)$",
+         lambda m: f"cenet.{2 - int(m['h'])}.bn.{m['rest']}"),
+        (r"^cmn\.conf_heads\.(?P<h>[012])\.conf_net\.1\.weight$",
+         lambda m: f"cenet.{2 - int(m['h'])}.conv2.weight"),
+    )
+)
+#: a convolution bias that feeds a BatchNorm: ``<seq>.0.bias`` with the BN at ``<seq>.1``.
+_BIAS_BEFORE_BN = re.compile(r"^(?P<seq>.+)\.0\.bias$")
+
+
+def dmb_to_ours(key: str) -> str | None:
+    """Our key for a DMB key (``module.`` already stripped), or None if no rule maps it; see the docstring."""
+    for pattern, build in _RULES:
+        match = pattern.match(key)
+        if match:
+            return build(match)
+    return None
+
+
+def is_dmb_layout(state: Mapping[str, Any]) -> bool:
+    """True for a DMB ``GeneralizedStereoModel`` state dict (``backbone.…`` and ``cost_processor.…`` keys)."""
+    keys = list(_strip_wrappers(state))
+    return any(k.startswith("backbone.") for k in keys) and any(k.startswith("cost_processor.") for k in keys)
+
+
+def _state_dict_of(payload: Any, source: str) -> dict[str, torch.Tensor]:
+    """The state dict of an mmcv checkpoint ``{"meta", "state_dict", ["optimizer"]}`` or of a bare state dict."""
+    if isinstance(payload, Mapping) and isinstance(payload.get("state_dict"), Mapping):
+        payload = payload["state_dict"]
+    if not isinstance(payload, Mapping) or not payload or \
+            not all(isinstance(v, torch.Tensor) for v in payload.values()):
+        raise CheckpointError(f"{source}: no state dict found (expected an mmcv checkpoint "
+                              "{'meta': ..., 'state_dict': {...}} as DenseMatchingBenchmark writes, or a state dict)")
+    return _strip_wrappers(payload)
+
+
+def _some(items: Sequence[str], limit: int = 8) -> str:
+    return ", ".join(items[:limit]) + (f", … ({len(items) - limit} more)" if len(items) > limit else "")
+
+
+def _infer_config(raw: Mapping[str, torch.Tensor], source: str, spp_pools: Sequence[int] | None) -> ModelConfig:
+    """Our model config for DMB state dict ``raw``: D and widths from the tensors, the authors' semantics."""
+    def shape(key: str) -> tuple[int, ...]:
+        if key not in raw:
+            raise CheckpointError(
+                f"{source}: not an AcfNet checkpoint of DenseMatchingBenchmark: tensor {key} is missing (found "
+                f"{len(raw)} tensors, e.g. {_some(sorted(raw), 4)})")
+        return tuple(raw[key].shape)
+
+    regression = shape(DISP_REGRESSION)
+    if len(regression) != 5 or regression[:2] != (1, 1) or regression[3:] != (1, 1):
+        raise CheckpointError(f"{source}: {DISP_REGRESSION} has shape {list(regression)}, expected [1, 1, D, 1, 1]")
+    max_disp = regression[2]
+    adaptive = any(k.startswith("cmn.") for k in raw)
+    cenet_channels = 48
+    if adaptive:
+        cenet = shape("cmn.conf_heads.0.conf_net.0.0.weight")
+        if cenet[1] != max_disp:
+            raise CheckpointError(f"{source}: the CENet reads {cenet[1]} disparities (cmn.conf_heads.0.conf_net.0.0."
+                                  f"weight {list(cenet)}) but {DISP_REGRESSION} has {max_disp}")
+        cenet_channels = cenet[0]
+    blocks = []
+    for layer in range(1, 5):
+        found = {int(m.group(1)) for k in raw if (m := re.match(rf"^backbone\.layer{layer}\.(\d+)\.", k))}
+        blocks.append(len(found))
+    branches = len({k.split(".")[1] for k in raw if re.match(r"^backbone\.branch\d+\.", k)})
+    pools = tuple(spp_pools) if spp_pools is not None else DMB_SPP_POOLS
+    if branches != len(pools):
+        raise CheckpointError(f"{source}: the file has {branches} SPP branches (backbone.branch*), the pools "
+                              f"{list(pools)} {len(pools)}; pass spp_pools with one size per branch")
+    values: dict[str, Any] = {
+        "backbone": "psmnet", "variant": "adaptive" if adaptive else "uniform", "max_disp": max_disp,
+        "feature_channels": shape("backbone.firstconv.0.0.weight")[0],
+        "agg_channels": shape(f"{_AGG}dres0.0.0.weight")[0],
+        "cenet_channels": cenet_channels, "cenet_bias": False, "hourglass3_presqu": "pre2",
+        "spp_pools": pools, "res_blocks": tuple(blocks), "upsample": "deconv", "align_corners": True,
+    }
+    try:
+        cfg = ModelConfig(**values)
+        cfg.validate()
+    except ConfigError as exc:
+        raise CheckpointError(f"{source}: the tensors describe a model we cannot build: {exc}") from None
+    return cfg
+
+
+@dataclass
+class DmbImportReport:
+    """What :func:`load_dmb_into` did, by DMB key: copied (to our key), negated, biases folded, checked."""
+
+    loaded: dict[str, str] = field(default_factory=dict)
+    negated: list[str] = field(default_factory=list)
+    folded: list[str] = field(default_factory=list)
+    checked: list[str] = field(default_factory=list)
+
+
+def _ours_of(raw: Mapping[str, torch.Tensor], target: Mapping[str, torch.Tensor]
+             ) -> tuple[dict[str, tuple[str, torch.Tensor]], dict[str, str], list[str]]:
+    """(our key → (DMB key, tensor), DMB bias key → our running-mean key, DMB keys that fit nowhere)."""
+    mapped: dict[str, tuple[str, torch.Tensor]] = {}
+    folds: dict[str, str] = {}
+    unused: list[str] = []
+    for key, tensor in raw.items():
+        if key == DISP_REGRESSION:
+            continue
+        ours = dmb_to_ours(key)
+        bias = _BIAS_BEFORE_BN.match(key)
+        if ours is not None and ours not in target and bias is not None:
+            mean = dmb_to_ours(f"{bias['seq']}.1.running_mean")
+            weight = raw.get(f"{bias['seq']}.0.weight")
+            if mean in target and weight is not None and weight.dim() >= 4:
+                folds[key] = mean
+                continue
+        if ours is None or ours in mapped:
+            unused.append(key)
+        else:
+            mapped[ours] = (key, tensor)
+    return mapped, folds, unused
+
+
+def load_dmb_into(model: StereoModel, payload: Mapping[str, Any], source: str = "DMB checkpoint"
+                  ) -> DmbImportReport:
+    """Load a DMB AcfNet state dict (or mmcv checkpoint) into ``model``; every tensor must be used.
+
+    ``model``: a PSMNet-backbone :class:`StereoModel` built from :func:`dmb_config` of the same file (the
+    uniform or adaptive variant, learned upsampling, ``hourglass3_presqu=pre2``, ``cenet_bias=false``).
+    After loading, ``model.state_dict()`` is complete (strict); in eval mode the model's disparity equals
+    the authors' forward. Raises CheckpointError naming the DMB tensors that fit nowhere, our tensors the
+    file lacks, and shape mismatches.
+    """
+    raw = _state_dict_of(payload, source)
+    target = model.state_dict()
+    mapped, folds, unused = _ours_of(raw, target)
+    unexpected = sorted(unused + [dmb for ours, (dmb, _) in mapped.items() if ours not in target])
+    missing = sorted(k for k in target if k not in mapped and not k.endswith("num_batches_tracked"))
+    shapes = sorted(f"{dmb}: file {list(v.shape)} vs model {list(target[ours].shape)} ({ours})"
+                    for ours, (dmb, v) in mapped.items() if ours in target and v.shape != target[ours].shape)
+    shapes += sorted(f"{dmb}: file {list(raw[dmb].shape)} vs BatchNorm {list(target[mean].shape)} ({mean})"
+                     for dmb, mean in folds.items() if raw[dmb].shape != target[mean].shape)
+    expected_disp = torch.arange(model.max_disp, dtype=torch.float64)
+    regression = raw.get(DISP_REGRESSION)
+    if regression is None or regression.numel() != model.max_disp or \
+            not torch.equal(regression.double().flatten(), expected_disp):
+        shapes.append(f"{DISP_REGRESSION}: must be 0, 1, …, {model.max_disp - 1} (start_disp 0, dilation 1)")
+    if unexpected or missing or shapes:
+        parts = [f"{len(items)} {what}: {_some(items)}" for what, items in
+                 (("tensors of the file that fit no tensor of our AcfNet", unexpected),
+                  ("tensors of our AcfNet missing in the file", missing), ("mismatches", shapes)) if items]
+        raise CheckpointError(f"{source}: not the authors' AcfNet as DenseMatchingBenchmark writes it "
+                              f"({'; '.join(parts)}). convert-dmb reads GeneralizedStereoModel checkpoints of "
+                              "configs/AcfNet (PSMNet backbone, AcfNet aggregator, cmn); for official PSMNet "
+                              "files use convert-psmnet")
+    report = DmbImportReport(checked=[DISP_REGRESSION])
+    with torch.no_grad():
+        for ours, (dmb, value) in mapped.items():
+            tensor = value.to(dtype=target[ours].dtype)
+            if NEGATED.match(dmb):
+                tensor = -tensor
+                report.negated.append(dmb)
+            target[ours].copy_(tensor)
+            report.loaded[dmb] = ours
+        for dmb, mean in folds.items():
+            target[mean].sub_(raw[dmb].to(dtype=target[mean].dtype))
+            report.folded.append(dmb)
+    return report
+
+
+def dmb_config(payload: Mapping[str, Any], source: str = "DMB checkpoint", *,
+               spp_pools: Sequence[int] | None = None) -> ModelConfig:
+    """Our :class:`ModelConfig` for a DMB AcfNet file's content (D and widths read from its tensors).
+
+    ``spp_pools``: the SPP pool sizes (no tensors; default the authors' 64, 32, 16, 8). Smaller pools run
+    small test images, but the model is then not the authors' one.
+    """
+    return _infer_config(_state_dict_of(payload, source), source, spp_pools)
+
+
+def convert_dmb_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, s: float = 1.0,
+                           eps: float = 1.0, spp_pools: Sequence[int] | None = None) -> Path:
+    """Convert a DMB AcfNet checkpoint to our checkpoint of the same model; returns ``dst``.
+
+    Reads ``src`` with ``torch.load(weights_only=True)`` (mmcv's ``meta`` holds only plain values: epoch,
+    iter, mmcv version, time; the optimizer state is tensors and numbers) and writes, atomically,
+    ``{"format": "acfnet-model", "version": 1, "model": state_dict, "model_options": model_record(...),
+    "model_config": ..., "converted_from_dmb": src}``: ``predict``, ``evaluate``, ``kitti-submit`` build the
+    recorded model, and ``train.init_checkpoint`` loads every tensor as from a checkpoint of ours (the file
+    has no ``imported_from`` entry, which marks ``convert-psmnet``'s files, whose weights fill only the
+    backbone of the model being trained). ``s``,
+    ``eps``: the σ of Eq. 5 (DMB's ``cmn.alpha`` / ``cmn.beta``, 1 and 1 in both released configs).
+    """
+    src_path, dst_path = Path(src), Path(dst)
+    payload = _load_file(src_path)
+    cfg = dmb_config(payload, str(src_path), spp_pools=spp_pools)
+    model = build_model(cfg, s=s, eps=eps)
+    load_dmb_into(model, payload, str(src_path))
+    _atomic_torch_save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
+                        MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps),
+                        "model_config": to_dict(cfg), CONVERTED_FROM_KEY: str(src_path)}, dst_path)
+    return dst_path
+
+
+def describe(converted: str | os.PathLike[str]) -> str:
+    """One line naming the model options recorded in a converted file (the command line's message)."""
+    cfg = torch.load(converted, map_location="cpu", weights_only=True)["model_config"]
+    return (f"AcfNet {cfg['variant']}, max_disp={cfg['max_disp']}, cenet_channels={cfg['cenet_channels']}, "
+            f"model.hourglass3_presqu={cfg['hourglass3_presqu']}, model.cenet_bias=false, "
+            "model.align_corners=true, recorded in the file")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m acfnet.models.dmb_import",
+                                     description="Convert an AcfNet checkpoint of DenseMatchingBenchmark.")
+    parser.add_argument("src", help="DMB checkpoint (mmcv: {'meta', 'state_dict', ['optimizer']})")
+    parser.add_argument("dst", help="output file (our checkpoint of the same AcfNet)")
+    args = parser.parse_args(argv)
+    try:
+        out = convert_dmb_checkpoint(args.src, args.dst)
+    except CheckpointError as err:
+        parser.exit(2, f"error: {err}\n")
+    print(f"wrote {out} ({describe(out)})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,114 @@
+"""A converted DMB AcfNet file through the commands a user runs: ``convert-dmb``, ``predict`` (the authors'
+disparity), ``evaluate`` (the recorded options, refused config), ``train.init_checkpoint`` (every tensor)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from acfnet.__main__ import _pair_item, main
+from acfnet.data import read_pfm, write_image, write_pfm
+from acfnet.engine.init_weights import load_initial_weights
+from acfnet.models.config import ModelConfig
+from acfnet.models.dmb_import import convert_dmb_checkpoint
+from acfnet.models.record import read_model_record
+from acfnet.models.stereo import build_model
+
+from .dmb_files import SMALL_POOLS, mmcv_payload, random_dmb_state
+from .dmb_reference import dmb_forward
+
+#: what a config must say to agree with the converted D = 48 file (the evaluate refusal names these keys).
+AGREE = ["model.max_disp=48", "model.cenet_channels=16", "model.cenet_bias=false", "model.hourglass3_presqu=pre2",
+         "model.align_corners=true", "model.spp_pools=[8,4,2,1]"]
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread(one_torch_thread):
+    """Every test here runs with one torch thread (tests/conftest.py)."""
+
+
+@pytest.fixture
+def converted(tmp_path: Path) -> tuple[Path, dict]:
+    """A D = 48 DMB file with random tensors, converted (small SPP pools, so 32×64 pairs run)."""
+    state = random_dmb_state(48)
+    torch.save(mmcv_payload(state, prefix="module."), tmp_path / "dmb.pth")
+    return convert_dmb_checkpoint(tmp_path / "dmb.pth", tmp_path / "acfnet.pt", spp_pools=SMALL_POOLS), state
+
+
+def _predict(tmp_path: Path, ckpt: Path) -> tuple[Path, np.ndarray, Path, Path]:
+    rng = np.random.default_rng(0)
+    scene = tmp_path / "middlebury" / "Pair"
+    scene.mkdir(parents=True)
+    left, right = scene / "im0.png", scene / "im1.png"
+    write_image(left, rng.integers(0, 255, (32, 64, 3), dtype=np.uint8))
+    write_image(right, rng.integers(0, 255, (32, 64, 3), dtype=np.uint8))
+    out = tmp_path / "pred"
+    args = ["predict", "--checkpoint", str(ckpt), str(left), str(right), "--out", str(out), "--device", "cpu"]
+    assert main(args) == 0
+    return scene, read_pfm(out / "disparity.pfm"), left, right
+
+
+def test_predict_gives_the_authors_disparity(tmp_path: Path, converted) -> None:
+    ckpt, state = converted
+    _, disp, left, right = _predict(tmp_path, ckpt)
+    batch = _pair_item(left, right, 16)                       # the images as predict feeds them to the model
+    with torch.no_grad():
+        expected = dmb_forward(batch["left"], batch["right"], state, SMALL_POOLS)["disps"][0][0].numpy()
+    assert disp.shape == expected.shape == (32, 64)
+    assert float(np.abs(disp - expected).max()) <= 1e-2 and float(np.abs(disp - expected).mean()) <= 1e-3
+    assert float(expected.std()) > 1.0
+    info = json.loads((tmp_path / "pred" / "prediction.json").read_text())
+    assert info["model"] == {"backbone": "psmnet", "variant": "adaptive", "max_disp": 48}
+    assert (tmp_path / "pred" / "confidence.png").is_file() and (tmp_path / "pred" / "sigma.png").is_file()
+
+
+def test_evaluate_uses_the_recorded_options(tmp_path: Path, converted, capsys) -> None:
+    ckpt, _ = converted
+    scene, disp, _, _ = _predict(tmp_path, ckpt)
+    write_pfm(scene / "disp0GT.pfm", disp.astype(np.float32))   # ground truth: the prediction itself
+    data = ["data.dataset=middlebury", f"data.root={scene.parent}", "data.num_workers=0", "tracking.enabled=false",
+            "eval.plots=false", "eval.max_samples=null"]
+    capsys.readouterr()
+    refused = main(["evaluate", "sceneflow_acfnet_adaptive", *data, "--checkpoint", str(ckpt),
+                    "--out", str(tmp_path / "refused")])
+    err = capsys.readouterr().err
+    assert refused == 2 and "model.hourglass3_presqu: checkpoint pre2, config pre1" in err
+    assert "model.cenet_bias: checkpoint false, config true" in err
+    out = tmp_path / "agreed"
+    assert main(["evaluate", "sceneflow_acfnet_adaptive", *data, *AGREE, "--checkpoint", str(ckpt),
+                 "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())["metrics"]
+    epe = [v for k, v in metrics.items() if k.split("/")[-1] == "epe"]
+    assert epe and float(epe[0]) < 1e-4
+
+
+def test_init_checkpoint_loads_every_tensor(tmp_path: Path, converted, caplog) -> None:
+    ckpt, _ = converted
+    payload = torch.load(ckpt, map_location="cpu", weights_only=True)
+    cfg = read_model_record(payload, str(ckpt)).model_config
+    model = build_model(cfg)
+    load_initial_weights(model, str(ckpt), strict=True)
+    loaded = model.state_dict()
+    assert all(torch.equal(loaded[k], v) for k, v in payload["model"].items())   # the CENets and deconvs too
+    assert any(k.startswith("cenet.") for k in payload["model"])
+    # fine-tuning under the official PSMNet wiring: loads, and says that the function changes
+    other = build_model(ModelConfig(**{**cfg.__dict__, "hourglass3_presqu": "pre1"}))
+    with caplog.at_level(logging.WARNING):
+        load_initial_weights(other, str(ckpt), strict=True)
+    assert any("model.hourglass3_presqu: weights pre2, model pre1" in r.getMessage() for r in caplog.records)
+
+
+def test_convert_dmb_command(tmp_path: Path, capsys) -> None:
+    torch.save(mmcv_payload(random_dmb_state(48)), tmp_path / "dmb.pth")
+    assert main(["convert-dmb", str(tmp_path / "dmb.pth"), str(tmp_path / "ours.pt")]) == 0
+    said = capsys.readouterr().out
+    assert "max_disp=48" in said and "model.hourglass3_presqu=pre2" in said
+    torch.save({"state_dict": {"module.dres0.0.0.weight": torch.zeros(32, 64, 3, 3, 3)}}, tmp_path / "psmnet.tar")
+    assert main(["convert-dmb", str(tmp_path / "psmnet.tar"), str(tmp_path / "bad.pt")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "psmnet.tar" in err and not (tmp_path / "bad.pt").exists()
