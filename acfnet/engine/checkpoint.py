@@ -365,8 +365,10 @@ def load_model_state(model: torch.nn.Module, state: Mapping[str, torch.Tensor], 
     expected = model.state_dict()
     problem = describe_state_mismatch(expected, state)
     if problem is not None:
+        from acfnet.models.dmb_import import dmb_hint
+
         raise CheckpointError(
             f"{source}: the checkpoint does not match the model architecture ({problem}). Is it from another "
-            "model / variant / max_disp? Use the config it was trained with."
+            f"model / variant / max_disp? Use the config it was trained with.{dmb_hint(state)}"
         )
     model.load_state_dict(dict(state), strict=True)

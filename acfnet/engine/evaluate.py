@@ -110,9 +110,11 @@ def load_trained_model(
         cfg = config_from_dict(payload["config"], source=f"the config stored in {path}")
     record = read_model_record(payload, str(path))
     if record is None:
+        from acfnet.models.dmb_import import dmb_hint
+
         raise CheckpointError(
             f"{path}: the checkpoint records no model ('model_options', 'config' or 'model_config'); use "
-            "`python -m acfnet evaluate CONFIG --checkpoint` with the config it was trained with"
+            f"`python -m acfnet evaluate CONFIG --checkpoint` with the config it was trained with.{dmb_hint(payload)}"
         )
     values = dataclasses.asdict(record.model_config)
     if cfg is not None:

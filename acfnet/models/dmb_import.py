@@ -131,6 +131,15 @@ def is_dmb_layout(state: Mapping[str, Any]) -> bool:
     return any(k.startswith("backbone.") for k in keys) and any(k.startswith("cost_processor.") for k in keys)
 
 
+def dmb_hint(payload: Any) -> str:
+    """A sentence for errors on a checkpoint that is a raw DMB file (a state dict or mmcv payload), else ``""``."""
+    state = payload.get("state_dict", payload) if isinstance(payload, Mapping) else None
+    if isinstance(state, Mapping) and all(isinstance(k, str) for k in state) and is_dmb_layout(state):
+        return (" It is a DenseMatchingBenchmark checkpoint (the authors' AcfNet code): convert it first with "
+                "`python -m acfnet convert-dmb SRC DST` and use DST.")
+    return ""
+
+
 def _state_dict_of(payload: Any, source: str) -> dict[str, torch.Tensor]:
     """The state dict of an mmcv checkpoint ``{"meta", "state_dict", ["optimizer"]}`` or of a bare state dict."""
     if isinstance(payload, Mapping) and isinstance(payload.get("state_dict"), Mapping):

@@ -104,8 +104,8 @@ def _small_pair(height: int = 32, width: int = 64) -> tuple[torch.Tensor, torch.
 
 
 def _compare_with_reference(model: torch.nn.Module, state: dict, left: torch.Tensor, right: torch.Tensor,
-                            pools: tuple[int, ...]) -> float:
-    """Every output of ``model`` (eval) against the reference; returns the final disparity's max error."""
+                            pools: tuple[int, ...]) -> tuple[float, float]:
+    """Every output of ``model`` (eval) against the reference; returns the final disparity's max, mean error."""
     model.eval()
     with torch.no_grad():
         expected = dmb_forward(left, right, state, pools)
@@ -113,7 +113,6 @@ def _compare_with_reference(model: torch.nn.Module, state: dict, left: torch.Ten
         low = model.low_resolution_costs(left, right)
         outputs = [model.head(i, x, model.full_size(left)) for i, x in enumerate(low)]
     assert float(expected["disps"][0].std()) > 1.0          # a non-trivial disparity map
-    worst = 0.0
     for i, out in enumerate([*outputs, final]):
         j = 0 if i == 3 else 2 - i                           # the reference lists the final output first
         error = (out["disp"] - expected["disps"][j]).abs()
@@ -121,8 +120,7 @@ def _compare_with_reference(model: torch.nn.Module, state: dict, left: torch.Ten
         torch.testing.assert_close(torch.sigmoid(out["confidence_logit"]), expected["confs"][j], rtol=0,
                                    atol=1e-4)
         torch.testing.assert_close(out["sigma"], expected["variances"][j], rtol=0, atol=1e-4)
-        worst = max(worst, float(error.max()))
-    return worst
+    return float(error.max()), float(error.mean())
 
 
 def test_converted_model_gives_the_authors_outputs(tmp_path: Path) -> None:
@@ -231,5 +229,5 @@ def test_full_size_pair_through_the_user_commands(tmp_path: Path) -> None:
     assert cli(["convert-dmb", str(tmp_path / "dmb.pth"), str(tmp_path / "ours.pt")]) == 0
     loaded = load_trained_model(tmp_path / "ours.pt", device="cpu")
     start = time.perf_counter()
-    worst = _compare_with_reference(loaded.model, state, *_small_pair(368, 448), (64, 32, 16, 8))
-    print(f"368x448 D=192: max |Δdisp| = {worst:.2e} px ({time.perf_counter() - start:.0f} s)")
+    worst, mean = _compare_with_reference(loaded.model, state, *_small_pair(368, 448), (64, 32, 16, 8))
+    print(f"368x448 D=192: |Δdisp| max {worst:.2e} px, mean {mean:.2e} px ({time.perf_counter() - start:.0f} s)")

@@ -14,6 +14,7 @@ import torch
 from acfnet.__main__ import _pair_item, main
 from acfnet.data import read_pfm, write_image, write_pfm
 from acfnet.engine.init_weights import load_initial_weights
+from acfnet.errors import CheckpointError
 from acfnet.models.config import ModelConfig
 from acfnet.models.dmb_import import convert_dmb_checkpoint
 from acfnet.models.record import read_model_record
@@ -112,3 +113,34 @@ def test_convert_dmb_command(tmp_path: Path, capsys) -> None:
     assert main(["convert-dmb", str(tmp_path / "psmnet.tar"), str(tmp_path / "bad.pt")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "psmnet.tar" in err and not (tmp_path / "bad.pt").exists()
+
+
+def test_kitti_submit_runs_the_converted_model(tmp_path: Path, converted) -> None:
+    from acfnet.data import read_kitti_disparity
+    from acfnet.data.synthetic import write_kitti_layout
+
+    ckpt, _ = converted
+    root = tmp_path / "kitti"
+    write_kitti_layout(root, num_train=1, num_test=1, height=32, width=64, max_disp=40)
+    out = tmp_path / "submit"
+    settings = [f"data.root={root}", "train.init_checkpoint=null", "data.num_workers=0", "tracking.enabled=false",
+                *AGREE]
+    assert main(["kitti-submit", "kitti2015_acfnet_adaptive", *settings, "--checkpoint", str(ckpt), "--out",
+                 str(out), "--no-zip"]) == 0
+    disp = read_kitti_disparity(out / "disp_0" / "000000_10.png")
+    assert disp.shape == (32, 64) and np.isfinite(disp).all() and float(disp.max()) > 0
+
+
+def test_a_raw_dmb_file_is_pointed_at_convert_dmb(tmp_path: Path, capsys) -> None:
+    raw = tmp_path / "AcfNet_sceneflow.pth"
+    torch.save(mmcv_payload(random_dmb_state(48)), raw)
+    left, right = tmp_path / "l.png", tmp_path / "r.png"
+    rng = np.random.default_rng(0)
+    for path in (left, right):
+        write_image(path, rng.integers(0, 255, (32, 64, 3), dtype=np.uint8))
+    capsys.readouterr()
+    assert main(["predict", "--checkpoint", str(raw), str(left), str(right), "--out", str(tmp_path / "p")]) == 2
+    assert "convert-dmb" in capsys.readouterr().err
+    model = build_model(ModelConfig(max_disp=48, spp_pools=SMALL_POOLS))
+    with pytest.raises(CheckpointError, match="convert-dmb"):
+        load_initial_weights(model, str(raw), strict=True)
