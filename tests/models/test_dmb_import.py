@@ -5,7 +5,6 @@ independent functional forward of the authors' model (``dmb_reference.py``) on t
 from __future__ import annotations
 
 import re
-import time
 from collections import OrderedDict
 from pathlib import Path
 
@@ -215,19 +214,3 @@ def test_command_line_module(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit) as info:
         main([str(tmp_path / "missing.pth"), str(tmp_path / "x.pt")])
     assert info.value.code == 2 and "missing.pth: file not found" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_full_size_pair_through_the_user_commands(tmp_path: Path) -> None:
-    """The issue's acceptance check: D = 192, a 368×448 pair, ``convert-dmb`` then the loader of predict /
-    evaluate, against the reference: ≤ 1e-2 px max, ≤ 1e-3 px mean (fp32)."""
-    from acfnet.__main__ import main as cli
-    from acfnet.engine.evaluate import load_trained_model
-
-    state = random_dmb_state(192)
-    torch.save(mmcv_payload(state, prefix="module."), tmp_path / "dmb.pth")
-    assert cli(["convert-dmb", str(tmp_path / "dmb.pth"), str(tmp_path / "ours.pt")]) == 0
-    loaded = load_trained_model(tmp_path / "ours.pt", device="cpu")
-    start = time.perf_counter()
-    worst, mean = _compare_with_reference(loaded.model, state, *_small_pair(368, 448), (64, 32, 16, 8))
-    print(f"368x448 D=192: |Δdisp| max {worst:.2e} px, mean {mean:.2e} px ({time.perf_counter() - start:.0f} s)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 from acfnet.__main__ import _pair_item, main
-from acfnet.data import read_pfm, write_image, write_pfm
+from acfnet.data import read_image, read_pfm, write_image, write_pfm
 from acfnet.engine.init_weights import load_initial_weights
 from acfnet.errors import CheckpointError
 from acfnet.models.config import ModelConfig
@@ -144,3 +145,32 @@ def test_a_raw_dmb_file_is_pointed_at_convert_dmb(tmp_path: Path, capsys) -> Non
     model = build_model(ModelConfig(max_disp=48, spp_pools=SMALL_POOLS))
     with pytest.raises(CheckpointError, match="convert-dmb"):
         load_initial_weights(model, str(raw), strict=True)
+
+
+@pytest.mark.slow
+def test_full_size_pair_through_convert_dmb_and_predict(tmp_path: Path) -> None:
+    """The issue's acceptance check: D = 192, the authors' SPP pools, a 368×448 pair through ``convert-dmb``
+    and ``predict``, against the reference forward: ≤ 1e-2 px max, ≤ 1e-3 px mean (fp32; about 2 min on CPU)."""
+    state = random_dmb_state(192)
+    torch.save(mmcv_payload(state, prefix="module."), tmp_path / "dmb.pth")
+    assert main(["convert-dmb", str(tmp_path / "dmb.pth"), str(tmp_path / "ours.pt")]) == 0
+    rng = np.random.default_rng(0)
+    left, right = tmp_path / "left.png", tmp_path / "right.png"
+    for path in (left, right):
+        write_image(path, rng.integers(0, 255, (368, 448, 3), dtype=np.uint8))
+    start = time.perf_counter()
+    out = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(tmp_path / "ours.pt"), str(left), str(right), "--out", str(out),
+                 "--device", "cpu"]) == 0
+    seconds = time.perf_counter() - start
+    batch = _pair_item(left, right, 16)
+    with torch.no_grad():
+        expected = dmb_forward(batch["left"], batch["right"], state)
+    disp = read_pfm(out / "disparity.pfm")
+    error = np.abs(disp - expected["disps"][0][0].numpy())
+    assert disp.shape == (368, 448) and float(expected["disps"][0].std()) > 1.0
+    assert float(error.max()) <= 1e-2 and float(error.mean()) <= 1e-3
+    confidence = read_image(out / "confidence.png")[..., 0].astype(np.float64) / 255.0   # v = round(255 f)
+    assert float(np.abs(confidence - expected["confs"][0][0].numpy()).max()) <= 0.5 / 255 + 1e-4
+    print(f"368x448 D=192 via predict: |Δdisp| max {error.max():.2e} px, mean {error.mean():.2e} px "
+          f"(predict {seconds:.0f} s)")
