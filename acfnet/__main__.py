@@ -424,10 +424,10 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("dst", help="output checkpoint of our PSMNet baseline")
     convert.add_argument("--max-disp", type=int, default=192, help="the checkpoint's max disparity (default: 192)")
     convert.set_defaults(func=cmd_convert_psmnet)
-    dmb = commands.add_parser("convert-dmb", help="import the authors' AcfNet checkpoint (DenseMatchingBenchmark)")
+    dmb = command("convert-dmb", "import the authors' AcfNet checkpoint (DenseMatchingBenchmark)",
+                  "convert-dmb sceneflow_acfnet.pth acfnet_dmb.pt", config=False)
     dmb.add_argument("src", help="DMB AcfNet checkpoint (mmcv: {'meta', 'state_dict', ['optimizer']})")
     dmb.add_argument("dst", help="output checkpoint of our AcfNet with the authors' options recorded")
-    common(dmb)
     dmb.set_defaults(func=cmd_convert_dmb)
     return parser
 
