@@ -322,12 +322,11 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
             f"is {data.max_disp} but model.max_disp is {model.max_disp}; they must be equal (ground truth "
             "outside [0, D-1] is excluded with the model's D); remove data.max_disp to use the model's",
         )
-    if model.num_outputs > 1 and len(loss.level_weights) != model.num_outputs:
-        raise ConfigError(
-            "loss.level_weights",
-            f"the {model.backbone} model has {model.num_outputs} outputs but {len(loss.level_weights)} weights "
-            f"were given: {list(loss.level_weights)}",
-        )
+    # One weight per output, and no focal weight (1 - P)^(-alpha) that overflows with the model's D: the
+    # objective's own check (docs/conventions.md "Losses"), run here so it fails at configuration time.
+    from acfnet.objective.config import check_against_model
+
+    check_against_model(loss, model)
     if model.backbone == "psmnet":
         # PSMNet's SPP average-pools the 1/4-resolution features: the largest pool must fit the crop.
         largest = max(model.spp_pools)
@@ -345,16 +344,6 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
         from acfnet.evaluation.benchmarks import BENCHMARKS
 
         _require_choice(cfg.eval.benchmark, BENCHMARKS, "eval.benchmark")
-    # The focal weight (1 - P)^(-alpha) must not overflow for the variant's smallest sigma with this D
-    # (docs/conventions.md "Losses": say so at configuration time, not as a NaN at step 10,000).
-    if model.variant != "baseline":
-        from acfnet.functional import validate_loss_hyperparameters
-
-        if model.variant == "uniform":
-            kwargs = {"sigma": loss.sigma}
-        else:
-            kwargs = {"s": loss.s, "eps": loss.eps}
-        validate_loss_hyperparameters(**kwargs, alpha=loss.alpha, max_disp=model.max_disp, dtype="float32")
 
 
 def _experiment_namespace() -> dict[str, Any]:

@@ -152,12 +152,16 @@ def test_error_names_the_file_the_value_came_from(tmp_path):
         ("data.max_disp=64", "data.max_disp", "model.max_disp"),
         ("model.spp_pools=[64,32]", "model.spp_pools", "largest SPP pool"),
         ("train.device=gpu", "train.device", "cuda"),
+        # the objective's own rules with the model (acfnet.objective.config.check_against_model), at config time
+        ("loss.level_weights=[0.5,1.0]", "loss.level_weights", "has 3 outputs but 2 weights"),
+        ("loss.eps=0.02", "loss.eps", "overflows float32"),
     ],
 )
 def test_out_of_range_values_are_refused_before_anything_runs(override, key, fragment):
     with pytest.raises(ConfigError) as info:
         load_config("synthetic_acfnet_adaptive", [override])
     assert info.value.key == key and fragment in str(info.value)
+    assert info.value.source == f"command-line override {override!r}"
 
 
 def test_bad_base_path_and_bad_yaml(tmp_path):

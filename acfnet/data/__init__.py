@@ -10,8 +10,7 @@ sweep's ``--dry-run``, reads) costs no torch or OpenCV import; the readers and d
 OpenCV (never Ray, MLflow or matplotlib; scikit-image only for Motorcycle).
 """
 
-import importlib
-from typing import Any
+from acfnet.lazy import lazy_exports
 
 _EXPORTS = {
     "build_dataset": "acfnet.data.build",
@@ -52,12 +51,4 @@ _EXPORTS = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'acfnet.data' has no attribute {name!r}")
-
-
-__all__ = sorted(_EXPORTS)
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -1,10 +1,16 @@
 """acfnet.models: PSMNet / GC-Net stereo networks with the AcfNet heads (see docs/model.md).
 
 ``build_model(ModelConfig(...)) -> StereoModel``; ``model(left, right)`` returns the per-output dicts of
-``docs/architecture.md``. Importing this package imports torch only.
+``docs/architecture.md``. Importing this package imports torch only, and only on first use of a name below:
+reading :mod:`acfnet.models.config` (a sweep's ``--dry-run`` does) imports no torch.
 """
 
-from acfnet.models.config import ModelConfig
-from acfnet.models.stereo import StereoModel, build_model, count_parameters, prepare_model
+from acfnet.lazy import lazy_exports
 
-__all__ = ["ModelConfig", "StereoModel", "build_model", "count_parameters", "prepare_model"]
+__getattr__, __all__ = lazy_exports(__name__, {
+    "ModelConfig": "acfnet.models.config",
+    "StereoModel": "acfnet.models.stereo",
+    "build_model": "acfnet.models.stereo",
+    "count_parameters": "acfnet.models.stereo",
+    "prepare_model": "acfnet.models.stereo",
+})

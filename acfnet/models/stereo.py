@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import shutil
 import warnings
-from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -280,8 +279,3 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
             return model
         return torch.compile(model, mode=None if cfg.compile_mode == "default" else cfg.compile_mode)
     return model
-
-
-def last_output(outputs: Sequence[Output]) -> Output:
-    """The final (most refined) output of a forward: what evaluation scores."""
-    return outputs[-1]

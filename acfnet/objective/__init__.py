@@ -4,11 +4,16 @@
 - :mod:`~acfnet.objective.sigma`: σ from the CENet logit (Eq. 5), also used by the model's heads;
 - :mod:`~acfnet.objective.output`: the production Eq. 7 of one output, one fused banded pass;
 - :mod:`~acfnet.objective.levels`: :class:`AcfLoss`, the level-weighted sum over a model's outputs.
+
+Names are imported on first use: :mod:`acfnet.objective.config` imports no torch.
 """
 
-from acfnet.objective.config import LossConfig, check_against_model
-from acfnet.objective.levels import AcfLoss
-from acfnet.objective.output import fused_output_loss
-from acfnet.objective.sigma import sigma_from_logit
+from acfnet.lazy import lazy_exports
 
-__all__ = ["AcfLoss", "LossConfig", "check_against_model", "fused_output_loss", "sigma_from_logit"]
+__getattr__, __all__ = lazy_exports(__name__, {
+    "AcfLoss": "acfnet.objective.levels",
+    "LossConfig": "acfnet.objective.config",
+    "check_against_model": "acfnet.objective.config",
+    "fused_output_loss": "acfnet.objective.output",
+    "sigma_from_logit": "acfnet.objective.sigma",
+})

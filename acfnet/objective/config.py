@@ -8,12 +8,11 @@ calls :func:`check_against_model` once when it is built.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from acfnet.errors import ConfigError
-from acfnet.functional.hyper import validate_loss_hyperparameters
+from acfnet.reference.hyper import validate_loss_hyperparameters
 
 if TYPE_CHECKING:  # the model package imports the objective (σ), not the other way round
     from acfnet.models.config import ModelConfig
@@ -39,45 +38,22 @@ class LossConfig:
     def __post_init__(self) -> None:
         self.level_weights = tuple(self.level_weights)
 
-    @classmethod
-    def from_dict(cls, values: dict, prefix: str = "loss", source: str | None = None) -> LossConfig:
-        """Build from a mapping (YAML section); unknown keys raise ConfigError naming the key."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        for key in values:
-            if key not in names:
-                raise ConfigError(f"{prefix}.{key}", f"unknown loss field; valid fields: {', '.join(sorted(names))}",
-                                  source)
-        cfg = cls(**values)
-        cfg.validate(prefix, source)
-        return cfg
-
-    def to_dict(self) -> dict:
-        out = dataclasses.asdict(self)
-        out["level_weights"] = list(self.level_weights)
-        return out
-
-    def validate(self, prefix: str = "loss", source: str | None = None, max_disp: int = 192) -> None:
+    def validate(self, prefix: str = "loss", max_disp: int = 192) -> None:
         """Raise ConfigError for an invalid value (σ, ε > 0, s, α ≥ 0, focal weight overflow, λ ≥ 0 …)."""
-        try:
-            validate_loss_hyperparameters(sigma=self.sigma, s=self.s, eps=self.eps, alpha=self.alpha,
-                                          max_disp=max_disp, prefix=prefix)
-        except ConfigError as err:
-            if source is None:
-                raise
-            raise ConfigError(err.key, str(err).split(": ", 1)[-1], source) from None
+        validate_loss_hyperparameters(sigma=self.sigma, s=self.s, eps=self.eps, alpha=self.alpha,
+                                      max_disp=max_disp, prefix=prefix)
         for name in ("lambda_conf", "lambda_reg"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0 \
-                    or value == float("inf"):
-                raise ConfigError(f"{prefix}.{name}", f"must be a finite number >= 0, got {value!r}", source)
+            if not _finite_non_negative(getattr(self, name)):
+                raise ConfigError(f"{prefix}.{name}", f"must be a finite number >= 0, got {getattr(self, name)!r}")
         if len(self.level_weights) == 0:
-            raise ConfigError(f"{prefix}.level_weights", "needs one weight per output, e.g. [0.5, 0.7, 1.0]",
-                              source)
-        for weight in self.level_weights:
-            if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight >= 0 \
-                    or weight == float("inf"):
-                raise ConfigError(f"{prefix}.level_weights",
-                                  f"weights must be finite numbers >= 0, got {list(self.level_weights)}", source)
+            raise ConfigError(f"{prefix}.level_weights", "needs one weight per output, e.g. [0.5, 0.7, 1.0]")
+        if not all(_finite_non_negative(weight) for weight in self.level_weights):
+            raise ConfigError(f"{prefix}.level_weights",
+                              f"weights must be finite numbers >= 0, got {list(self.level_weights)}")
+
+
+def _finite_non_negative(value: object) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and 0 <= value < float("inf")
 
 
 def check_against_model(loss_cfg: LossConfig, model_cfg: ModelConfig) -> tuple[float, ...]:
