@@ -23,7 +23,7 @@ as if concatenated. :class:`SparsificationAccumulator` keeps a uniform random sa
 smallest keys are kept, which is a uniform sample without replacement of the whole stream, independent of
 how it was split into images). Each curve point is a ratio of means over quantile-defined subsets, so the
 sample estimates it with a standard error of order ``1/sqrt(max_pixels)``; the default of 2,000,000 pairs
-(24 MB) is well below 1e-3 in normalised EPE. While fewer pixels than ``max_pixels`` arrived, the
+is well below 1e-3 in normalised EPE. While fewer pixels than ``max_pixels`` arrived, the
 computation is exact.
 """
 

@@ -23,9 +23,9 @@ def disparity_candidates(max_disp: int, device: torch.device, dtype: torch.dtype
 
 
 #: Floor of the exponent of every ``exp`` in the banded soft-argmin and loss math, per compute dtype. Arguments below
-#: it are raised to it: on x86, ``exp`` of an argument whose result is subnormal (below ``e^-87`` in float32) is
-#: ~100× slower than a normal ``exp``, and products of subnormals ~15× slower than normal products (measured on the
-#: dev CPU: 20 ms against 0.2 ms per 10⁶ values). Labels and softmax terms below the floor are at most ``D·e^-40 ≈
+#: it are raised to it: on x86, ``exp`` whose result is subnormal (below ``e^-87`` in float32) and products of
+#: subnormals are far slower than normal ones (figures: docs/performance.md, "Figures behind design choices").
+#: Labels and softmax terms below the floor are at most ``D·e^-40 ≈
 #: 8e-16`` of their sums in float32, i.e. far below float32 resolution (``2^-23 ≈ 1.2e-7``), so no value changes;
 #: ``e^-40`` keeps products of two such terms normal. float64 keeps its subnormals out at ``e^-600`` (``≈ 1e-261``).
 EXP_FLOOR = {torch.float32: -40.0, torch.float64: -600.0}
@@ -60,8 +60,8 @@ def band_soft_argmin(soft: BandSoftmax, d: torch.Tensor, inv_z: torch.Tensor) ->
     return (soft.exp_m_c * d).sum(1, keepdim=True).mul_(inv_z)
 
 
-#: elements of one band (B × D × rows × W) of the banded soft argmin and losses; ~1 MB in float32 (the fastest of
-#: 2^15 … 2^20 measured on the dev CPU). Results do not depend on it.
+#: elements of one band (B × D × rows × W) of the banded soft argmin and losses (1 MiB in float32, chosen by
+#: measurement: docs/performance.md). Results do not depend on it.
 DEFAULT_BAND_ELEMENTS = 1 << 18
 
 
@@ -77,8 +77,7 @@ def soft_argmin(cost: torch.Tensor, *, band_elements: int = DEFAULT_BAND_ELEMENT
 
     With autograd (``cost.requires_grad`` and grad mode on) this is the composition ``softmax`` → weighted sum.
     Without (inference, evaluation) it runs over bands of rows (:func:`band_softmax`, with the exponent floor),
-    upcasting one band at a time: no full-size float32 copy, negation or softmax of the volume (measured on
-    the dev CPU at D = 192, 384×1248, bf16 cost: the composed form spent ≈ 0.8 s in upcast, neg and softmax).
+    upcasting one band at a time: no full-size float32 copy, negation or softmax of the volume.
     """
     dtype = compute_dtype(cost)
     with no_autocast(cost.device.type):

@@ -238,7 +238,7 @@ def stereo_focal_loss(
         batch, max_disp, _, width = cost.shape
         rows = max(1, band_elements // max(1, batch * max_disp * width))
         # 1/|P| is folded into the per-pixel weights: the incoming gradient is then 1 and backward hands the
-        # stored cost gradient on without another full-volume multiply (measured: one volume less at the peak).
+        # stored cost gradient on without another full-volume multiply (one volume less at the peak).
         return _StereoFocalLoss.apply(cost, gt, sig, valid.to(dtype) / count, float(alpha), rows)
 
 

@@ -107,8 +107,7 @@ class ConfidenceNet(nn.Module):
         """Weights and activations in ``torch.channels_last`` (``prepare_model`` with ``model.channels_last``).
 
         The cost arrives as a contiguous ``[B, D, H, W]``; one layout change up front lets oneDNN run both
-        convolutions and their backward without reordering. Measured on the dev CPU (bf16 autocast,
-        D = 192, 256×512, forward + backward): 0.18 s against 0.25 s contiguous.
+        convolutions and their backward without reordering (figure: docs/performance.md).
         """
         self.to(memory_format=torch.channels_last)
         self.channels_last = True

@@ -265,8 +265,8 @@ class _WindowMatmulDeconv(torch.autograd.Function):
 class _BandBuffers:
     """The per-band work tensors of :class:`_WindowMatmulDeconv`, allocated once per call and reused by every
     band: the copied windows ``[M, 9(chunk + 2)]``, the matmul product ``[M, s³·chunk]`` and (backward) the
-    window gradient. Fresh allocations of this size per band were measured to fault their pages in again each
-    time (about 3 s of a batch-3 bf16 training step on the dev CPU)."""
+    window gradient. Fresh allocations of this size per band fault their pages in again each time
+    (docs/performance.md)."""
 
     def __init__(self, xt: torch.Tensor, matrix: torch.Tensor, chunk: int, axes: Sequence[int], band: int) -> None:
         rows = math.prod(_window(xt, chunk, axes, 0, band).shape[:4])   # the largest band's matmul rows
