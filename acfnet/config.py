@@ -1,29 +1,11 @@
 """Experiment configuration: YAML files with ``base:`` inheritance, dotted overrides, typed validation.
 
-An experiment is one :class:`ExperimentConfig`: ``name``, ``model`` (:class:`acfnet.models.config.ModelConfig`),
-``loss`` (:class:`acfnet.objective.config.LossConfig`), ``data`` (:class:`acfnet.data.config.DataConfig`), ``train``
-(:class:`TrainConfig`), ``eval`` (:class:`EvalConfig`), ``tracking`` (:class:`TrackingConfig`) and ``out_dir``.
-
-Loading (:func:`load_config`) goes
-
-1. read the YAML file with :func:`acfnet.yaml_io.load_yaml` (``yaml.SafeLoader`` refusing duplicate keys and
-   alias bombs; the top level must be a mapping);
-2. follow ``base: other.yaml`` (a path relative to the file, or the name of a shipped config in
-   ``acfnet/configs/``; a list of bases is merged left to right; chains are followed, cycles refused), deep
-   merging mappings (the child wins; lists and scalars are replaced, not merged);
-3. apply command-line overrides ``key.sub=value`` (the value is parsed as a YAML scalar / list, so
-   ``train.lr=5e-4``, ``data.crop=[128,256]`` and ``train.grad_clip=null`` work);
-4. convert into the dataclasses with the schema layer :func:`acfnet.schema.convert` (pydantic v2 against the
-   type hints: nested sections, ``X | None``, ``tuple[int, ...]``, ``dict[str, str]``, ``Literal``), refusing
-   unknown keys (with the closest valid name) and wrong types;
-5. validate: :meth:`ExperimentConfig.validate`, i.e. each section's ``validate(prefix)`` (every section
-   raises full dotted keys, ``prefix.field``) and the cross-field rules.
-
-Every problem is raised as ONE :class:`acfnet.errors.ConfigError` naming the dotted key, the file (or the
-command-line override) the value came from, and what would be valid (pydantic's errors are translated in
-:func:`acfnet.schema.translate`). Nothing runs before the whole config is valid.
-
-Importing this module is cheap: the model / loss / data configs are imported only when an
+An experiment is one :class:`ExperimentConfig` (``name``, ``model``, ``loss``, ``data``, ``train``, ``eval``,
+``tracking``, ``out_dir``). :func:`load_config` reads the file (:func:`acfnet.yaml_io.load_yaml`), follows
+``base:`` (deep merge, the child wins), applies ``key.sub=value`` overrides, converts with
+:func:`acfnet.schema.convert` and validates; every problem is ONE :class:`acfnet.errors.ConfigError` naming
+the dotted key, the file or override it came from, and the fix. The steps and their rules: docs/configs.md,
+"Loading". Importing this module is cheap: the model / loss / data configs are imported only when an
 :class:`ExperimentConfig` is built.
 """
 

@@ -1,39 +1,11 @@
 """Sweep files: schema, validation and expansion into trials. Never imports Ray (``--dry-run`` is instant).
 
-A sweep file is YAML (read by :func:`acfnet.yaml_io.load_yaml`: safe, duplicate keys and alias bombs refused)::
-
-    name: sigma                                  # [A-Za-z0-9_.-]+, names the storage folder and experiment
-    base: sceneflow_acfnet_uniform.yaml          # a training config: path relative to this file, or a
-                                                 # shipped config name under acfnet/configs
-    overrides: {loss.s: 0}                       # dotted keys applied to every trial
-    grid: {loss.sigma: [0.8, 1.0, 1.2, 1.5, 2.0]}  # dotted key -> list; cartesian product of all axes
-    zip:                                         # optional: keys varied together (equal lengths); one
-      model.backbone: [psmnet, gcnet]            # mapping, or a list of mappings (each is one axis)
-      model.variant: [baseline, adaptive]
-    seeds: [0, 1]                                # train.seed; each grid point runs once per seed
-    metric: {name: val/epe, mode: min}
-    resources: {cpu: 1, gpu: 0.5, workers: 1}    # per trial; workers > 1 = data-parallel (per worker)
-    retries: 2                                   # Ray retries of a crashed trial (resumes from checkpoint)
-    checkpoint: {keep: 2, every: 1000}           # Ray keeps N; train.checkpoint_every
-    storage: ../runs/sigma                       # default: runs/<name> next to this file
-    mlflow: {tracking_uri: ..., experiment: ...} # default sqlite:///<storage>/mlflow.db, acfnet-<name>
-    max_trials: 1000                             # refuse a grid of more trials (default DEFAULT_MAX_TRIALS)
-    smoke:                                       # applied by --smoke (same code path, tiny budget)
-      base: smoke.yaml                           # optional: another base; the shipped acfnet/configs/smoke.yaml
-                                                 # holds the shared smoke budget (tiny model, synthetic data)
-      overrides: {data.dataset: synthetic, ...}
-      grid: {loss.sigma: [0.8, 1.2, 1.5, 2.0]}  # replaces these grid axes' values
-      seeds: [0]
-      resources: {cpu: 1}
-      retries: 1
-      storage: ...                               # default: <storage>-smoke
-      checkpoint: {every: 100}                   # default: the sweep's; with a smoke base, 'every' is the
-                                                 # base's train.checkpoint_every (its budget, not the real one)
-
-Every relative path (``base``, ``storage``, a relative ``sqlite:///`` URI, override values of path-like
-keys such as ``data.root``) is resolved against the sweep file's folder and made absolute here, before any
-trial starts (Ray trials run in another working directory). Errors are :class:`SweepError` (a
-:class:`acfnet.errors.ConfigError`) naming the key path, the file and the fix.
+The file format (``name``, ``base``, ``overrides``, ``grid``, ``zip``, ``seeds``, ``metric``, ``resources``,
+``retries``, ``checkpoint``, ``storage``, ``mlflow``, ``max_trials``, ``smoke``) is documented with an example
+in docs/sweeps.md, "The sweep file". Every relative path (``base``, ``storage``, a relative ``sqlite:///``
+URI, override values of path-like keys such as ``data.root``) is resolved against the sweep file's folder and
+made absolute here, before any trial starts (Ray trials run in another working directory). Errors are
+:class:`SweepError` (a :class:`acfnet.errors.ConfigError`) naming the key path, the file and the fix.
 """
 
 from __future__ import annotations
@@ -319,24 +291,32 @@ def _resolve_path_value(key: str, value: Any, source: Path) -> Any:
     return value
 
 
+def _key_in(where: str, key: Any) -> str:
+    return f"{where}.{key}" if isinstance(key, str) else where
+
+
 def _parse_overrides(raw: Any, where: str, source: Path) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in _expect_mapping(raw, where, source).items():
-        full = f"{where}.{key}" if isinstance(key, str) else where
+        full = _key_in(where, key)
         _check_dotted(key, full, source)
         out[key] = _resolve_path_value(key, _check_scalar(value, full, source), source)
     return out
 
 
+def _axis_values(key: Any, values: Any, full: str, source: Path) -> list[Any]:
+    """The checked values of one varied key (``grid.<key>`` or a zip group's ``<key>``), paths made absolute."""
+    _check_dotted(key, full, source)
+    if not isinstance(values, list) or not values:
+        raise _err(full, f"expected a non-empty list of values, got {values!r}", source)
+    return [_resolve_path_value(key, _check_scalar(v, f"{full}[{i}]", source), source) for i, v in enumerate(values)]
+
+
 def _parse_grid(raw: Any, where: str, source: Path) -> list[Axis]:
     axes = []
     for key, values in _expect_mapping(raw, where, source).items():
-        full = f"{where}.{key}" if isinstance(key, str) else where
-        _check_dotted(key, full, source)
-        if not isinstance(values, list) or not values:
-            raise _err(full, f"expected a non-empty list of values, got {values!r}", source)
-        checked = [_resolve_path_value(key, _check_scalar(v, f"{full}[{i}]", source), source)
-                   for i, v in enumerate(values)]
+        full = _key_in(where, key)
+        checked = _axis_values(key, values, full, source)
         _check_unique(checked, full, source)
         axes.append(Axis(keys=(key,), values=tuple((v,) for v in checked), source_key=full))
     return axes
@@ -362,21 +342,12 @@ def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
         mapping = _expect_mapping(group, gwhere, source)
         if len(mapping) < 1:
             raise _err(gwhere, "a zip group needs at least one key -> list", source)
-        lengths = {}
-        columns = {}
-        for key, values in mapping.items():
-            full = f"{gwhere}.{key}" if isinstance(key, str) else gwhere
-            _check_dotted(key, full, source)
-            if not isinstance(values, list) or not values:
-                raise _err(full, f"expected a non-empty list of values, got {values!r}", source)
-            columns[key] = [_resolve_path_value(key, _check_scalar(v, f"{full}[{i}]", source), source)
-                            for i, v in enumerate(values)]
-            lengths[key] = len(values)
-        if len(set(lengths.values())) != 1:
-            desc = ", ".join(f"{k}: {n}" for k, n in lengths.items())
+        columns = {key: _axis_values(key, values, _key_in(gwhere, key), source) for key, values in mapping.items()}
+        if len({len(column) for column in columns.values()}) != 1:
+            desc = ", ".join(f"{k}: {len(column)}" for k, column in columns.items())
             raise _err(gwhere, f"zipped lists must have equal lengths, got {desc}", source)
         keys = tuple(columns)
-        rows = [tuple(columns[k][i] for k in keys) for i in range(next(iter(lengths.values())))]
+        rows = list(zip(*columns.values()))
         _check_unique([list(r) for r in rows], gwhere, source)
         axes.append(Axis(keys=keys, values=tuple(rows), source_key=gwhere))
     return axes
