@@ -1,32 +1,20 @@
 """Cheap checks of an image file's header, run before OpenCV decodes it.
 
-OpenCV sizes its output from the header alone: a 70-byte PNG that claims 32768x32768 pixels makes it
-allocate gigabytes before it finds that the pixel data are missing (a tiny animated one made it fill gigabytes
-of frames and return a blank image; another crashed it), and a header above OpenCV's own limit
-raises a raw ``cv2.error``. So every image reader in
-:mod:`acfnet.data.io` first parses the header itself, in Python, from the bytes already read:
+OpenCV sizes its output from the header alone: a tiny PNG that claims 32768x32768 pixels makes it allocate
+gigabytes before it finds the pixel data missing, and a header above its own limit raises a raw ``cv2.error``.
+So every image reader in :mod:`acfnet.data.io` first parses the header in Python, from the bytes already read,
+and refuses an image of more than :func:`max_image_pixels` pixels (2**25 by default,
+``$ACFNET_MAX_IMAGE_PIXELS``) or one whose file cannot hold the pixels it declares:
 
-* **PNG**: the ``IHDR`` chunk (size, bit depth, colour type, CRC) and a walk over every chunk header up to
-  ``IEND`` (each chunk must fit in the file). The compressed pixel data (the ``IDAT`` chunks) must be able to
-  hold the image: deflate never compresses more than 1032:1, so a header whose decompressed size
-  ``H · (1 + ⌈W · bits/8⌉)`` (summed over the seven Adam7 passes when interlaced) exceeds
-  ``1032 · |IDAT| + 1032`` bytes is truncated or corrupt. Animated-PNG chunks (``acTL``, ``fcTL``, ``fdAT``)
-  are dropped before decoding, so the still image (``IDAT``) is read as a non-animated reader would.
-* **JPEG**: the marker segments up to the frame header (``SOF0`` baseline, ``SOF1`` extended, ``SOF2``
-  progressive, all Huffman-coded; the rare lossless / hierarchical / arithmetic-coded kinds are refused).
-  Huffman coding spends at least one bit on every 8x8 block of every component, so a file of ``N`` bytes holds
-  at most ``8 · N`` blocks; a header that needs more is truncated or corrupt.
-* **WebP**: the RIFF size (must fit in the file) and the ``VP8``/``VP8L``/``VP8X`` size fields; animated
-  WebP is refused. (WebP's entropy coder has no useful lower bound on bytes per pixel, so only the pixel
-  limit bounds it.)
+* **PNG**: ``IHDR`` (size, bit depth, colour type, CRC) and every chunk header up to ``IEND``; deflate never
+  compresses more than 1032:1, so ``H · (1 + ⌈W · bits/8⌉)`` (summed over the Adam7 passes when interlaced)
+  above ``1032 · |IDAT| + 1032`` bytes is truncated or corrupt. Animated-PNG chunks are dropped before decoding.
+* **JPEG**: the marker segments up to the frame header (SOF0/1/2, Huffman-coded; other kinds refused). Huffman
+  coding spends at least one bit per 8x8 block per component: a file of ``N`` bytes holds at most ``8 · N``.
+* **WebP**: the RIFF size (must fit in the file) and the ``VP8``/``VP8L``/``VP8X`` size fields; animated WebP
+  is refused.
 
-Any other format is refused with a message that says to convert the file to PNG.
-
-Every image, PNG/JPEG/WebP as well as PFM, must also have at most :func:`max_image_pixels` pixels
-(``W · H``): :data:`DEFAULT_MAX_IMAGE_PIXELS` = 2**25 = 33,554,432 (8K UHD, 7680x4320, fits; the largest
-stereo benchmark images, Middlebury 2014 full size, are about 6 Mpx), or the value of the environment
-variable ``ACFNET_MAX_IMAGE_PIXELS``. The limit bounds the resident memory of one read (PFM: twice its
-file size; the measured PNG/JPEG/WebP peak at the limit is in ``docs/performance.md``).
+Any other format is refused with a message that says to convert the file to PNG (docs/datasets.md, "Bad files").
 """
 
 from __future__ import annotations

@@ -1,33 +1,12 @@
 """File formats of the stereo datasets: PFM, KITTI disparity PNG, Middlebury 2014 files, 8-bit images.
 
-Conventions (docs/conventions.md "Data"):
-
-* Disparity maps are returned as ``float32 [H, W]`` with the **top row first** and ``NaN`` for unknown
-  ground truth (KITTI's 0 and Middlebury's ``inf`` become NaN here, at load time).
-* Images are returned as ``uint8 [H, W, 3]`` in **RGB** order (OpenCV decodes BGR; we convert).
-* Every reader raises :class:`acfnet.errors.DataError` naming the file when it is missing, empty, truncated,
-  corrupt or of the wrong kind, and never anything else (no ``cv2.error``, ``OverflowError``, …); every
-  writer writes atomically (a temporary file in the same folder, then ``os.replace``), so a crash never
-  leaves a half-written file behind.
-* Headers are checked before anything is decoded or allocated (:mod:`acfnet.data.image_headers`): an image
-  or PFM above the pixel limit (``W · H`` ≤ 2**25 by default, ``$ACFNET_MAX_IMAGE_PIXELS`` to change it), or
-  whose file cannot hold the pixels its header declares, is refused with a DataError.
-* Non-finite values: :func:`read_pfm` returns the floats as stored (NaN, ±inf); the disparity readers
-  (:func:`read_disparity`, :func:`read_middlebury_disparity`) turn every ``±inf`` into NaN (unknown) and
-  keep NaN as NaN.
-
-Formats:
-
-* **PFM** (Portable Float Map): header ``PF`` (3 channels) or ``Pf`` (1 channel), then width and height
-  (on one line or on two, positive decimal integers), then a finite non-zero decimal scale whose sign gives
-  the byte order (negative = little-endian; its magnitude is ignored), each token followed by whitespace;
-  then exactly ``W·H·C`` 32-bit floats, rows stored **bottom to top**.
-* **KITTI disparity PNG**: single-channel uint16, ``d = v / 256``, ``v = 0`` means unknown. The writer stores
-  ``max(round(d·256), 1)`` for valid pixels (the devkit truncates; rounding halves the quantisation error to
-  ≤ 1/512 px, except that valid disparities below 1/512 px are stored as 1/256 so they stay "known").
-* **Middlebury 2014** (MiddEval3): ``disp0GT.pfm`` (``inf`` = unknown), ``mask0nocc.png`` (255 = not
-  occluded, 128 = occluded, 0 = no ground truth) and ``calib.txt`` (``key=value`` lines, ``ndisp`` among them;
-  see :func:`read_middlebury_calib` for the keys and what each must hold).
+Conventions (docs/conventions.md "Data"): disparity maps are ``float32 [H, W]``, **top row first**, ``NaN`` for
+unknown ground truth (KITTI's 0 and every ``±inf`` become NaN at load time; :func:`read_pfm` alone returns the
+floats as stored); images are ``uint8 [H, W, 3]`` in **RGB** order (OpenCV decodes BGR; we convert). Every
+reader raises :class:`acfnet.errors.DataError` naming the file, and nothing else (no ``cv2.error``, ...), after
+checking the header before anything is decoded or allocated (:mod:`acfnet.data.image_headers`); every writer
+writes atomically. Each format's exact rules (PFM header and byte order, KITTI's ``d = v / 256``, Middlebury's
+``calib.txt`` keys): docs/datasets.md, "File formats".
 """
 
 from __future__ import annotations

@@ -1,30 +1,15 @@
 """Scene Flow (Mayer et al. 2016): FlyingThings3D, Monkaa and Driving, in the official download layout.
 
-Each subset's archives extract to ``frames_cleanpass/`` (or ``frames_finalpass/``) and ``disparity/``. Keep
-them either in one folder per subset or merged into one tree — both are found::
+Each subset's archives extract to ``frames_cleanpass/`` (or ``frames_finalpass/``) and ``disparity/``, in one
+folder per subset or merged into one tree (subset folder names matched case-insensitively)::
 
     root/FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png      (also right/)
     root/FlyingThings3D/disparity/TRAIN/A/0000/left/0006.pfm             (also right/)
-    root/Monkaa/frames_cleanpass/a_rain_of_stones_x2/left/0000.png
-    root/Monkaa/disparity/a_rain_of_stones_x2/left/0000.pfm
-    root/Driving/frames_cleanpass/15mm_focallength/scene_backwards/fast/left/0001.png
-    root/Driving/disparity/15mm_focallength/scene_backwards/fast/left/0001.pfm
     # or merged: root/frames_cleanpass/{TRAIN,TEST,<monkaa scenes>,15mm_focallength,35mm_focallength}/…
 
-Subset folder names are matched case-insensitively (``flyingthings3d``, ``monkaa``, ``driving``). Images may
-be ``.png`` or ``.webp``. Sample names: ``TRAIN/A/0000/0006`` (FlyingThings3D),
-``monkaa/a_rain_of_stones_x2/0000``, ``driving/15mm_focallength/scene_backwards/fast/0001``.
-
-Splits:
-
-* ``train`` — FlyingThings3D TRAIN + Monkaa + Driving (the paper's 35,454 pairs). FlyingThings3D TRAIN is
-  required; a missing Monkaa or Driving gives a warning and is skipped.
-* ``test`` (and ``val``) — FlyingThings3D TEST (4,370 pairs), the paper's test set.
-* ``flyingthings3d_train``, ``flyingthings3d_test``, ``monkaa``, ``driving`` — one subset.
-* a path to a ``.txt`` list of sample names (searched over every subset found).
-
-Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value (docs/conventions.md). The right-view disparity
-(``disparity/…/right``) is loaded into ``disp_right`` when present and ``load_right_disparity`` is True.
+Splits: ``train`` (FlyingThings3D TRAIN + Monkaa + Driving; a missing Monkaa or Driving warns), ``test`` /
+``val`` (FlyingThings3D TEST), one subset, or a ``.txt`` list of sample names. Layouts, names and splits in
+full: docs/datasets.md, "Scene Flow". Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value.
 """
 
 from __future__ import annotations

@@ -1,38 +1,22 @@
-"""Synthetic stereo scenes with exact ground truth — no download needed.
+"""Synthetic stereo scenes with exact ground truth — no download needed (docs/datasets.md, "The synthetic generator").
 
-A scene is a stack of planar layers, back to front: a (usually slanted) background plane that fills the
-view, then a few shapes (rotated rectangles — some of them thin bars —, ellipses / discs and star-shaped
-polygons), each fronto-parallel or slanted. Every layer ``k`` has
+A scene is a stack of planar layers, back to front: a slanted background plane, then a few shapes (rotated
+rectangles, ellipses, star-shaped polygons). Layer ``k`` has an analytic left-view disparity plane
+``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers), and a support and texture that are functions of
+**left-view** coordinates ``(x_l, y)``. The left view shows at ``(x, y)`` the front-most layer whose support
+contains ``(x, y)``; the right view at ``(x_r, y)`` the front-most layer whose support contains
+``x_l = (x_r + a + b_y·y) / (1 − b_x)`` (the solution of ``x_r = x_l − d_k(x_l, y)``), with right disparity
+``x_l − x_r``. Both views sample the same texture at the same surface point.
 
-* an analytic left-view disparity plane ``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers),
-* a support (its outline) and a texture, both functions of **left-view** coordinates ``(x_l, y)``.
+Layers get disjoint disparity bands in drawing order (at least ``margin`` apart), so a layer in front always has
+the larger disparity; all ground truth lies in ``[0, max_disp − 1]``. A left pixel is occluded (``noc_mask``
+False) when its surface point leaves the right image (``x − d < 0``) or is covered there by a layer in front,
+computed analytically. Textures are band-limited (noise cells ≥ 3 px, periods ≥ 6 px) so that sub-pixel
+sampling is well defined. Sample ``i`` is deterministic in ``numpy.random.SeedSequence([seed, stream, i])``
+(train / val / test: streams 0 / 1 / 2).
 
-Rendering is back-to-front compositing in each view. The left view shows, at pixel ``(x, y)``, the front-most
-layer whose support contains ``(x, y)``. The right view shows at ``(x_r, y)`` the front-most layer whose
-support contains the point ``x_l`` that solves ``x_r = x_l − d_k(x_l, y)``, i.e.
-``x_l = (x_r + a + b_y·y) / (1 − b_x)``; its right disparity is ``x_l − x_r``. Both views sample the same
-texture function at the same surface point, so warping the right image by the left ground truth reproduces
-the left image on non-occluded pixels (up to interpolation of the band-limited textures and uint8 rounding).
-
-Disparity bands keep the painter's order physical: the background lies in ``[0, b]``, each shape (in drawing
-order) in its own band above the previous one, at least ``margin`` (2 px, less for tiny ``max_disp``) apart,
-so a layer in front always has the larger disparity and the conventions' left-right check recovers the occlusion mask.
-All ground truth lies in ``[0, max_disp − 1]``. A left pixel is occluded (``noc_mask`` False) when its surface
-point leaves the right image (``x − d < 0``, as in conventions) or is covered there by a layer in front — computed
-analytically, not by the left-right check.
-
-Textures: smooth multi-octave value noise, (soft) stripes — repetitive, ambiguous —, soft checkerboards,
-linear gradients and constant colour (textureless). They are band-limited (noise cells ≥ 3 px, periods ≥ 6 px)
-so that sub-pixel sampling is well defined.
-
-Every sample is deterministic in ``(index, seed, stream)`` (``numpy.random.SeedSequence([seed, stream, index])``;
-the train / val / test splits use streams 0 / 1 / 2).
-
-Command line::
-
-    python -m acfnet.data.synthetic write --layout sceneflow --out DIR --num 20 [--num-test 5]
-    python -m acfnet.data.synthetic write --layout kitti --out DIR --num 20 [--density 0.3]
-    python -m acfnet.data.synthetic bench [--height 256 --width 512 --num 10]
+Command line: ``python -m acfnet.data.synthetic write --layout {sceneflow,kitti} --out DIR --num N`` and
+``python -m acfnet.data.synthetic bench``.
 """
 
 from __future__ import annotations

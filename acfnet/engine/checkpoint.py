@@ -17,20 +17,11 @@ A checkpoint is a ``torch.save``'d dict of plain data and tensors only, so that
     model_options: the model record, what the weights compute beyond their shapes (acfnet.models.record)
     metrics: last validation metrics; best: {"metric", "mode", "value", "step"} or None
 
-Writing: the bytes are produced in memory, hashed, written to a temporary file in the same folder, fsync'd and
-renamed over the target (then the folder is fsync'd); nothing half-written ever carries a checkpoint's name.
-The pair (file, sidecar) is replaced in this order: (1) the old sidecar is deleted durably, (2) the new file
-is renamed over the old one, (3) the new sidecar is written. A crash at any point leaves either a file with
-its own digest or a file without a sidecar, never a file beside the other version's digest. A file without a
-sidecar is verified by the CRC-32 that its zip archive (every ``torch.save`` file) records for each of its
-members — the pickle and every tensor's bytes — so the sidecar is optional: a flipped bit or a truncation is
-caught either way and raises :class:`CheckpointError` instead of being loaded. Only a file in torch's legacy
-non-zip format without a sidecar cannot be checked; it is loaded (weights only) with a warning saying so.
-A process killed while writing leaves a ``.<name>.<random>.tmp`` file, which
-:func:`remove_stale_checkpoint_temps` deletes when the next run starts.
-
-Reading never runs code from a file: ``torch.load(weights_only=True)`` only; a file that needs anything else
-is refused (and our message never suggests a way around that).
+Writing is atomic (temp file, fsync, rename), and the pair (file, sidecar) is replaced in a crash-safe order
+(:func:`save_checkpoint`). Reading verifies the sidecar's SHA-256, or without one the CRC-32 of every zip member,
+and loads with ``torch.load(weights_only=True)`` only; a file that needs anything else is refused (our message
+never suggests a way around that). The guarantees and why this order: docs/training.md, "Checkpoints and
+resume".
 """
 
 from __future__ import annotations
@@ -81,8 +72,8 @@ def sidecar_path(path: str | os.PathLike[str]) -> Path:
 def save_checkpoint(path: str | os.PathLike[str], payload: Mapping[str, Any]) -> Path:
     """``torch.save`` ``payload`` to ``path`` atomically with its SHA-256 sidecar; returns ``path``.
 
-    Order (crash safe at every point, see the module docstring): old sidecar deleted, new file renamed in, new
-    sidecar written.
+    Order: old sidecar deleted, new file renamed in, new sidecar written. A crash at any point leaves a file with
+    its own digest or one without a sidecar (verified by its zip CRCs), never a file beside another's digest.
     """
     buffer = io.BytesIO()
     torch.save(dict(payload), buffer)

@@ -17,15 +17,9 @@ The Trainer owns the state a checkpoint holds and the files that make a run resu
 bar, MLflow tracking, the orchestrator's Tune reporting). :func:`acfnet.engine.build.train` builds the
 components from a config.
 
-**Reproducibility.** Python / NumPy / torch are seeded with ``train.seed`` before the model is built. The
-data order is a pure function of ``(seed, epoch, index)`` (:mod:`acfnet.engine.data_order`). Evaluation runs
-inside a saved/restored RNG state, so it never perturbs training. A checkpoint holds model, optimizer,
-scheduler, GradScaler, every RNG state and ``(epoch, batch_in_epoch)``; a run stopped after step k and resumed
-yields the same per-step losses as an uninterrupted run (tested on CPU, bitwise).
-
-**Distributed.** Under ``torch.distributed`` the model is wrapped in DDP (:mod:`acfnet.engine.runtime`), each
-rank reads its shard of the same seeded permutation, and only rank 0 evaluates, writes checkpoints and has
-hooks (``should_stop`` is combined over the ranks).
+Reproducibility (seeded data order and augmentation, RNG-isolated evaluation, bitwise resume on CPU) and
+distributed training (DDP, rank 0 alone evaluates, writes and has hooks; ``should_stop`` agreed over ranks):
+docs/training.md, "Checkpoints and resume" and "Distributed training".
 """
 
 from __future__ import annotations

@@ -1,41 +1,13 @@
 """The model record of a checkpoint: the options that define what its weights compute, beyond their shapes.
 
-A state dict only fixes tensor shapes. Several :class:`~acfnet.models.config.ModelConfig` fields change the
-function of the same tensors without changing a shape: ``align_corners`` (PSMNet's SPP bilinear upsampling
-and every trilinear upsampling), ``upsample`` (the baseline's trilinear cost upsampling), the values of
-``spp_pools``, ``max_disp`` (the soft-argmin candidates ``0 … D-1``), and, for the adaptive variant, the
-``s`` / ``ε`` of Eq. 5 (``σ = s(1 − f) + ε``, i.e. ``loss.s`` / ``loss.eps``, which set the model's σ map).
-Loading weights into a model built with other values runs without an error and reports wrong numbers, so
-every checkpoint we write carries a record of them and every command that scores a checkpoint builds its
-model from that record.
-
-The record (payload key ``model_options``, written by the trainer and by ``convert-psmnet``)::
-
-    {"version": 1, "options": {"model.backbone": "psmnet", "model.variant": "baseline",
-                               "model.align_corners": true, "model.upsample": "trilinear", ...}}
-
-Its keys are the dotted config keys, so they compare directly with a config and with command-line
-overrides. Which keys it holds (:func:`model_options`):
-
-- every ``ModelConfig`` field except the runtime ones of :data:`RUNTIME_FIELDS` (memory layout, chunking,
-  ``torch.compile``, cuDNN autotuning: the same function, so checkpoints move freely between settings). A
-  field added to ``ModelConfig`` later is recorded automatically;
-- only the fields the model uses: ``spp_pools`` / ``res_blocks`` for PSMNet, ``gcnet_res_blocks`` for GC-Net,
-  ``cenet_channels`` and ``loss.s`` / ``loss.eps`` for the adaptive variant, ``align_corners`` for PSMNet
-  and for a GC-Net with trilinear upsampling;
-- ``model.upsample`` resolved (``"deconv"`` or ``"trilinear"``, never ``"auto"``).
-
-Checkpoints written before the record existed are read as follows (:func:`read_model_record`): a training
-checkpoint's stored ``config`` (its ``model`` section and ``loss.s`` / ``loss.eps``), a converted PSMNet
-file's ``model_config``. A record that lacks a field that ``ModelConfig`` has now was written before the field
-existed: the field's default (the behaviour before it became an option) is assumed. A checkpoint with none of
-these (a bare state dict) has no record; the commands say so and build the model from the config.
-
-Using a record (:func:`resolve_model`): the model is built from the record. Where the config disagrees on a
-recorded option, the config is refused (:class:`acfnet.errors.ConfigError` naming each key, both values and
-the fix) unless the user gave that key on the command line: then the user's value is used and the run says
-so. ``train.init_checkpoint`` compares the record with the model being fine-tuned
-(:func:`import_differences`) and warns where the imported tensors will compute something else.
+A state dict only fixes tensor shapes; ``align_corners``, ``upsample``, the values of ``spp_pools``,
+``max_disp`` and the adaptive variant's ``s`` / ``ε`` (Eq. 5, ``σ = s(1 − f) + ε``) change the function of the
+same tensors, so weights loaded under other values run and report wrong numbers. Every checkpoint we write
+carries ``model_options = {"version": 1, "options": {"model.backbone": ..., ...}}`` (dotted config keys:
+:func:`model_options` says which), older ones are read by :func:`read_model_record`, and every command that
+scores a checkpoint builds its model with :func:`resolve_model` (a disagreeing config is refused unless the
+key was given on the command line). The rules, with an example error: docs/training.md, "A checkpoint carries
+its model".
 """
 
 from __future__ import annotations
