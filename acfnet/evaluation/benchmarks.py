@@ -2,41 +2,19 @@
 
 The per-pixel math (EPE, bad-τ, D1) lives in ``acfnet.functional.metrics`` (torch) with the NumPy oracle in
 ``acfnet.reference.metrics``; this module only decides **which pixels** are scored and **how images are
-averaged**, per benchmark protocol (conventions "Metrics"; see docs/evaluation.md for the full table). An image's
-rows come from one pass over its maps (:func:`acfnet.evaluation.pixel_stats.region_statistics`: per-region
-counts and float64 error sums, with the same per-pixel predicates), tested equal to the direct per-metric calls
-(``tests/evaluation/reference_metrics.py``):
+averaged**, per benchmark protocol (:data:`PROTOCOLS`). An image's rows come from one pass over its maps
+(:func:`acfnet.evaluation.pixel_stats.region_statistics`), tested equal to the direct per-metric calls
+(``tests/evaluation/reference_metrics.py``).
 
-============  ==================================  =============  =========================================
-benchmark     scored ground truth                 official avg.  headline metrics
-============  ==================================  =============  =========================================
-sceneflow     finite, ``0 ≤ d_gt < D``            per image      EPE, 3PE for ALL / NOC / OCC
-kitti2015     every finite gt pixel (no D cap)    pixel-pooled   D1-all, D1-noc, EPE
-kitti2012     every finite gt pixel (no D cap)    per image      Out-Noc / Out-All at 2–5 px, EPE
-middlebury    every finite gt pixel (no D cap)    per image      EPE, bad-0.5 … bad-5
-synthetic     docs/conventions.md validity ``0 ≤ d_gt ≤ D − 1``  per image      EPE, bad-1 … bad-5
-============  ==================================  =============  =========================================
-
-* **pixel-pooled**: ``Σ_images Σ_pixels value / Σ_images n_pixels`` (every pixel of the split weighs the
-  same; KITTI 2015's devkit sums outlier and pixel counts over the split).
+* **pixel-pooled**: ``Σ_images Σ_pixels value / Σ_images n_pixels`` (KITTI 2015's devkit);
 * **per-image**: the metric of each image, then the unweighted mean over the images that have at least one
-  scored pixel in that region (our rule for KITTI 2012 and Scene Flow; PSMNet's test loop averages per batch).
+  scored pixel in that region.
 
-Keys of :meth:`MetricAccumulator.compute` (rates are fractions in ``[0, 1]``, EPE in pixels):
-
-* ``{region}{metric}/per_image`` and ``{region}{metric}/pixel_pooled`` for ``metric`` in ``epe``,
-  ``bad{τ}`` (strict ``|e| > τ``), ``d1`` (``|e| > 3`` and ``|e| > 0.05·|d_gt|``), and region prefix ``""``
-  (ALL scored pixels), ``"noc/"``, ``"occ/"`` (when an occlusion mask was given);
-* the same without the suffix (``epe``, ``noc/bad3``, …) = the benchmark's **official** averaging;
-* ``density/per_image``, ``density/pixel_pooled``, ``density``: the share of pixels with scored gt;
-* benchmark aliases (official averaging): Scene Flow ``3pe``, ``noc/3pe``, ``occ/3pe``; KITTI
-  ``out_noc/{τ}px``, ``out_all/{τ}px`` for τ = 2…5, ``out_noc`` / ``out_all`` (3 px), ``d1_all``, ``d1_noc``;
-* counts: ``num_images``, ``num_pixels``, ``noc/num_pixels``, ``occ/num_pixels``, ``occ/share``
-  (occluded share of the pixels whose occlusion is known, pooled; the paper reports 16 % on Scene Flow);
-* ``sparsification/*`` when σ maps were given (see :mod:`acfnet.evaluation.sparsification`).
-
-Memory: only per-image scalar rows (a few dozen floats per image) and per-split sums are kept, plus the
-bounded (σ, error) reservoir of :class:`~acfnet.evaluation.sparsification.SparsificationAccumulator`.
+The scored ground truth and official averaging of each benchmark, and every key of
+:meth:`MetricAccumulator.compute` (``{region}{metric}/per_image``, ``/pixel_pooled``, the official plain key,
+aliases, counts, ``sparsification/*``): docs/evaluation.md, "Metrics". Memory: only per-image scalar rows and
+per-split sums are kept, plus the bounded (σ, error) sample of
+:class:`~acfnet.evaluation.sparsification.SparsificationAccumulator`.
 """
 
 from __future__ import annotations
@@ -115,14 +93,8 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
         headline=(
             ("EPE (All) [px]", "epe"),
             ("EPE (Noc) [px]", "noc/epe"),
-            ("2px Out-Noc [%]", "out_noc/2px"),
-            ("2px Out-All [%]", "out_all/2px"),
-            ("3px Out-Noc [%]", "out_noc/3px"),
-            ("3px Out-All [%]", "out_all/3px"),
-            ("4px Out-Noc [%]", "out_noc/4px"),
-            ("4px Out-All [%]", "out_all/4px"),
-            ("5px Out-Noc [%]", "out_noc/5px"),
-            ("5px Out-All [%]", "out_all/5px"),
+            *((f"{tau}px Out-{region.title()} [%]", f"out_{region}/{tau}px") for tau in (2, 3, 4, 5)
+              for region in ("noc", "all")),
         ),
     ),
     "middlebury": BenchmarkProtocol(
@@ -212,7 +184,7 @@ class MetricAccumulator:
 
     # ------------------------------------------------------------------ scoring mask
     def scored_mask(self, disp_gt: torch.Tensor) -> torch.Tensor:
-        """bool ``[B, H, W]``: pixels whose ground truth this benchmark scores (class docstring table)."""
+        """bool ``[B, H, W]``: pixels whose ground truth this benchmark scores (``BenchmarkProtocol.gt_range``)."""
         finite = torch.isfinite(disp_gt)
         gt = torch.where(finite, disp_gt, torch.full_like(disp_gt, -1.0))
         nonnegative = finite & (gt >= 0)
@@ -358,7 +330,7 @@ class MetricAccumulator:
         return [f"{prefix}{metric}" for prefix in REGIONS for metric in base]
 
     def compute(self) -> dict[str, float]:
-        """The split's metrics (flat ``str → float``; module docstring for the keys). NaN where undefined."""
+        """The split's metrics (flat ``str → float``; keys: docs/evaluation.md). NaN where undefined."""
         rows = list(self._rows.values())
         results: dict[str, float] = {"num_images": float(len(rows))}
         for key in self.metric_names():
@@ -455,9 +427,7 @@ def _format_value(key: str, value: float) -> str:
         return "n/a"
     if key.endswith("num_pixels") or key == "num_images" or key.endswith("num_pixels_seen"):
         return f"{int(value):d}"
-    if _is_rate(key):
-        return f"{100.0 * value:.2f} %"
-    if "fraction_to_halve" in key:
+    if _is_rate(key) or "fraction_to_halve" in key:
         return f"{100.0 * value:.2f} %"
     return f"{value:.4f}"
 

@@ -27,17 +27,11 @@ padding ``p = s/2 = 2`` and input length ``n``, the transposed convolution is
 So the s³ outputs of one input position ``(q1, q2, q3)`` are a linear function of its 3×3×3 window, and the
 ``s³·E`` outputs of ``E`` consecutive positions along the innermost memory axis (``E`` = 4 for D = 192) are a
 linear function of a ``3 × 3 × (E + 2)`` window. :func:`window_matrix` is that function as a dense
-``[9(E + 2), s³·E]`` matrix (an indexing of ``self.weight``, so autograd reaches the parameter). Per band of
-rows, the windows (a strided view of the padded input, copied: 0.21× the size of the outputs they give) times
-the matrix give every output of the band in the order ``[B, q1, q2, chunk, r1, r2, (e, r3)]``; one copy then
-interleaves them into the output ``[B, q1, r1, q2, r2, (chunk, e, r3)]``, with runs of ``s·E`` = 16 contiguous
-elements — the 3D pixel shuffle at the speed of a plain copy. The innermost memory axis is W for a contiguous
-output and D for a channels_last one; the bands are over H either way, so the matmul product exists for one
-band at a time (≤ 16 MiB by default, in buffers reused across bands). Backward mirrors it: gather the output
-gradient into matmul order, ``grad_window = G·Mᵀ`` scattered back onto the padded input (18 strided adds per
-band), ``grad_M += windowᵀ·G``. The matrix is 15 % dense: 54 multiply-adds per output instead of 8, which an
-fp32 GEMM runs faster than any 1-channel convolution we measured. Peak extra memory ≈ the output plus one band,
-forward and backward.
+``[9(E + 2), s³·E]`` matrix (an indexing of ``self.weight``, so autograd reaches the parameter); per band of
+rows, the copied windows times the matrix, then one interleaving copy, give the band's outputs, forward and
+backward (:class:`_WindowMatmulDeconv`). The matrix is 15 % dense: 54 multiply-adds per output instead of 8,
+which an fp32 GEMM still runs faster than the 1-channel convolutions (docs/performance.md). Peak extra memory ≈
+the output plus one band.
 
 Precision: fp64 and fp32 inputs are computed in their own dtype. bf16/fp16 inputs, and fp32 inputs under
 ``torch.autocast`` (where ``nn.ConvTranspose3d`` would return the autocast dtype), are computed in fp32 and
