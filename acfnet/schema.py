@@ -1,22 +1,13 @@
 """The one schema layer of experiment configs and sweep files: pydantic v2 builds typed sections from plain YAML
 data, and its ``ValidationError`` becomes our :class:`acfnet.errors.ConfigError` here, in one place.
 
-A *section* is a stdlib dataclass (so constructing one in code stays free and cheap; pydantic reads its type
-hints as they are). :func:`convert` builds one from plain data (a YAML mapping) in three steps:
-
-1. pydantic validates and converts the data against the section's type hints (nested sections, ``X | None``,
-   ``tuple[int, ...]``, fixed-length tuples, ``dict[str, str]``, ``Literal``, ``Annotated`` bounds such as
-   ``annotated_types.Ge(1)``), with the project's rules applied to every schema by :func:`_project_rules`:
-   unknown keys are refused, booleans are ``true`` / ``false`` only (never ``1`` or ``"yes"``), a boolean is
-   not a number, numbers are accepted for strings (``tags: {seed: 3}`` → ``"3"``), numbers written without a
-   dot (``1e-3``, which YAML reads as a string) are numbers;
-2. the first pydantic error is translated by :func:`translate` into ONE ``ConfigError``: the dotted key
-   (``train.lr``, ``grid.loss.sigma[1]``), the file or command-line override the value came from
-   (:class:`Sources`), what was expected, and for an unknown key or choice the closest valid name
-   ("did you mean");
-3. the value rules: the section's ``validate(prefix)``, which checks its values (and its nested sections)
-   and raises ``ConfigError`` with full dotted keys (``prefix.field``): every section raises in that one form.
-
+A *section* is a stdlib dataclass (constructing one in code stays free and cheap). :func:`convert` builds one
+from plain data: pydantic validates it against the type hints with the project's rules applied to every schema
+(:func:`_project_rules`: unknown keys refused, strict booleans, no boolean as a number, numbers accepted as
+text and ``1e-3`` as a number); :func:`translate` turns the first pydantic error into ONE ``ConfigError`` with
+the dotted key (``grid.loss.sigma[1]``), the file or override it came from (:class:`Sources`), what was
+expected and "did you mean"; then the section's ``validate(prefix)`` checks its values, raising full dotted
+keys (``prefix.field``). Why pydantic, and the rules with examples: docs/configs.md, "The schema layer".
 Importing this module is cheap: pydantic is imported when the first schema is built.
 """
 

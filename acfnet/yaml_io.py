@@ -2,22 +2,12 @@
 
 Every YAML text acfnet and the orchestrator read (experiment configs, ``key=value`` override values, sweep
 files) goes through :func:`load_yaml`. On top of ``yaml.safe_load`` it refuses, with the file, the dotted key
-and the line:
-
-* **duplicate mapping keys** (PyYAML silently keeps the last one; ``lr: 1e-3`` … ``lr: 1e-4`` in one
-  section is almost always a mistake). Keys brought in by a YAML merge key (``<<: *defaults``) may be
-  overridden, as the YAML merge spec says;
-* documents whose **expanded size** exceeds :data:`MAX_NODES` nodes. An alias (``*a``) refers to its anchor's
-  node again, so nested aliases expand exponentially ("billion laughs": 539 bytes → 10⁹ list items); the size
-  is counted on the composed node graph, each distinct node once (linear time), before anything is built;
-* **recursive** aliases (``&a [*a]``) and nesting deeper than :data:`MAX_DEPTH` levels (which would end in a
-  ``RecursionError`` somewhere downstream);
-* anything PyYAML itself refuses (syntax, a ``!!python/...`` tag: safe loading never builds arbitrary
-  objects), the values Python refuses to build (an integer of more than 4300 digits) and explicitly tagged
-  values PyYAML's constructors crash on (``!!timestamp abc``, ``!!bool abc``).
-
-Every problem is one :class:`acfnet.errors.ConfigError`; the caller chooses the class (``error_class``,
-e.g. the orchestrator's ``SweepError``) and the key prefix of whole-file problems (``<yaml>``).
+and the line: duplicate mapping keys (PyYAML silently keeps the last; keys brought in by a merge key ``<<:`` may
+be overridden), documents whose expanded size exceeds :data:`MAX_NODES` (nested aliases expand exponentially;
+the size is counted on the composed node graph, each distinct node once, before anything is built), recursive
+aliases, nesting deeper than :data:`MAX_DEPTH`, and whatever PyYAML or Python refuse to build (docs/configs.md,
+"Reading YAML"). Every problem is one :class:`acfnet.errors.ConfigError`; the caller chooses the class
+(``error_class``, e.g. the orchestrator's ``SweepError``) and the key prefix of whole-file problems (``<yaml>``).
 """
 
 from __future__ import annotations

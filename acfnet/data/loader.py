@@ -1,21 +1,14 @@
 """A DataLoader whose worker errors name the sample, with seeded workers.
 
-An exception raised while loading item ``i`` (a corrupt file, a shape mismatch, a bug in a transform) is
-re-raised as :class:`acfnet.errors.DataError` ``"<dataset>[i] (sample '<name>'): <Type>: <message>"``. In a
-worker process PyTorch re-raises it in the main process as a ``DataError`` whose message carries the worker
-traceback, so the sample name reaches the user instead of a bare "worker exited" error. (A worker killed by
-the OS — out of memory, a segfault — still shows as PyTorch's ``RuntimeError``; nothing runs to name it.)
+An exception raised while loading item ``i`` is re-raised as :class:`acfnet.errors.DataError`
+``"<dataset>[i] (sample '<name>'): <Type>: <message>"`` (from a worker, PyTorch carries it to the main
+process with the worker traceback), so the sample name reaches the user instead of a bare "worker exited".
 
-Reproducibility: the loader's ``torch.Generator`` is seeded with ``seed``; it decides the shuffling order
-and PyTorch's per-worker seeds (``base_seed + worker_id``, a new base per epoch). Each worker then seeds
-``random`` and ``numpy`` from its torch seed, so the random crops (drawn from torch) and any numpy / random
-use in a transform repeat exactly for the same ``seed``, ``batch_size`` and ``num_workers``.
-
-Workers: a loader never starts more worker processes than the cores this process may run on
-(:func:`available_cpus`: ``os.sched_getaffinity`` where the OS has it, which honours ``taskset``, cgroups'
-cpusets and SLURM allocations; else ``os.cpu_count``). ``num_workers`` above that is lowered to it
-(:func:`cap_num_workers`, logged at INFO): more processes than cores only compete for them, and PyTorch warns
-about it on every loader.
+Reproducibility: the loader's ``torch.Generator`` is seeded with ``seed`` (shuffling order and PyTorch's
+per-worker seeds); each worker seeds ``random`` and ``numpy`` from its torch seed, so crops and any numpy /
+random use in a transform repeat for the same ``seed``, ``batch_size`` and ``num_workers``. A loader never
+starts more workers than the cores this process may run on (:func:`available_cpus`, :func:`cap_num_workers`):
+more processes than cores only compete for them, and PyTorch warns about it on every loader.
 """
 
 from __future__ import annotations
