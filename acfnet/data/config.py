@@ -82,14 +82,9 @@ class DataConfig:
     """Dataset selection, splits and transforms.
 
     ``train_split`` / ``val_split`` / ``test_split`` name the split used for each role of
-    ``build_dataset(cfg, "train" | "val" | "test")``; per dataset (see ``docs/datasets.md``):
-
-    * synthetic: ``train`` | ``val`` | ``test`` (the random stream);
-    * sceneflow: ``train`` (FlyingThings3D TRAIN + Monkaa + Driving), ``test`` / ``val`` (FlyingThings3D
-      TEST), ``flyingthings3d_train``, ``flyingthings3d_test``, ``monkaa``, ``driving``, or a ``.txt`` path;
-    * kitti2015 / kitti2012: ``train`` / ``val`` (PSMNet-style lists in ``acfnet/data/splits``), ``all``,
-      ``test`` (``testing/``, no gt), a shipped list name, or a ``.txt`` path;
-    * middlebury / motorcycle: every split gives all scenes with gt (a ``.txt`` path selects scenes).
+    ``build_dataset(cfg, "train" | "val" | "test")``: a split name of the dataset (synthetic: the random
+    stream; Scene Flow, KITTI: the official / PSMNet-style subsets; Middlebury, Motorcycle: every scene with gt)
+    or a ``.txt`` list of sample names; each dataset's splits: docs/datasets.md, "Datasets and their layouts".
     """
 
     dataset: str = "synthetic"
