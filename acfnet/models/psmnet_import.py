@@ -18,18 +18,17 @@ the SPP bilinear and the cost trilinear interpolation). The same weights initial
 models: :func:`load_psmnet_into` fills the backbone and leaves the new layers (learned upsampling, CENet)
 with their own initialisation.
 
-Command line: ``python -m acfnet.models.psmnet_import IN.tar OUT.pt [--max-disp 192]`` (also wired as
-``python -m acfnet convert``) writes our checkpoint of the baseline model.
+Command line: ``python -m acfnet convert-psmnet IN.tar OUT.pt [--max-disp 192]`` writes our checkpoint of the
+baseline model (:func:`convert_psmnet_checkpoint`).
 """
 
 from __future__ import annotations
 
-import argparse
 import io
 import os
 import pickle
 import zipfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -192,21 +191,3 @@ def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLik
                         "model_config": to_dict(cfg), "imported_from": str(src_path)}, dst_path)
     return dst_path
 
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m acfnet.models.psmnet_import",
-                                     description="Convert an official PSMNet stackhourglass checkpoint.")
-    parser.add_argument("src", help="official checkpoint ({'state_dict': ...} with module. prefixes)")
-    parser.add_argument("dst", help="output file (our checkpoint of the PSMNet baseline)")
-    parser.add_argument("--max-disp", type=int, default=192, help="model.max_disp of the written config")
-    args = parser.parse_args(argv)
-    try:
-        out = convert_psmnet_checkpoint(args.src, args.dst, max_disp=args.max_disp)
-    except CheckpointError as err:
-        parser.exit(2, f"error: {err}\n")
-    print(f"wrote {out} (PSMNet baseline, trilinear, align_corners=True, max_disp={args.max_disp})")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
