@@ -130,6 +130,3 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"wrote {atomic_write_json(args.json, payload)}")
     return payload
 
-
-if __name__ == "__main__":
-    main()

@@ -375,6 +375,3 @@ def main_model(argv: Sequence[str] | None = None) -> int:
         atomic_write_json(args.json, payload)
     return 1 if any("error" in r for r in results) else 0
 
-
-if __name__ == "__main__":
-    raise SystemExit(main_model())

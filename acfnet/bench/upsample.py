@@ -101,6 +101,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     benchmark_upsample((1, 1, 48, 64, 128), args.repeat, backward=True, threads=args.threads)
     return 0
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())
