@@ -57,9 +57,7 @@ EVAL_SPLITS = ("train", "val", "test")
 DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The engine's own sections
-# ----------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------- The engine's own sections
 @dataclass
 class TrainConfig:
     """How to optimise (paper, "Implementation details": RMSprop, lr 1e-3, batch 3).
@@ -246,9 +244,7 @@ def tracking_uri_problem(uri: str) -> str | None:
     return None
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The experiment
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------- The experiment
 def _default_model_config() -> Any:
     return _experiment_namespace()["ModelConfig"]()
 
@@ -340,9 +336,7 @@ def _experiment_namespace() -> dict[str, Any]:
     return namespace
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Small helpers
-# ----------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------- Small helpers
 def _require(condition: bool, key: str, message: str) -> None:
     if not condition:
         raise ConfigError(key, message)
@@ -354,9 +348,7 @@ def _require_choice(value: Any, choices: Sequence[Any], key: str) -> None:
         raise ConfigError(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# YAML files, inheritance, overrides
-# ----------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------- YAML files, inheritance, overrides
 def _read_yaml_mapping(path: Path) -> dict[str, Any]:
     from acfnet.yaml_io import load_yaml
 
@@ -541,9 +533,7 @@ def load_config(
     return convert(ExperimentConfig, tree, sources=sources)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Output
-# ----------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------- Output
 def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
     """Dotted keys → string values (lists as JSON), e.g. ``{"train.lr": "0.001"}`` — for MLflow params."""
     tree = to_dict(cfg) if not isinstance(cfg, Mapping) else cfg

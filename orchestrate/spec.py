@@ -23,12 +23,12 @@ from typing import Annotated, Any, Literal
 import yaml
 from annotated_types import Ge, Gt
 
+from acfnet.config import SHIPPED_CONFIG_DIR as SHIPPED_CONFIGS
 from acfnet.config import is_existing_file, tracking_uri_problem
 from acfnet.errors import ConfigError
 from acfnet.schema import Sources, convert, error_message
 from acfnet.yaml_io import load_yaml
 
-SHIPPED_CONFIGS = Path(__file__).resolve().parent.parent / "acfnet" / "configs"
 #: Most trials (grid points × seeds) a sweep may have unless its file (``max_trials``) or the command line
 #: (``--max-trials``) says more: the count is checked arithmetically before a single trial is built.
 DEFAULT_MAX_TRIALS = 1000

@@ -61,9 +61,7 @@ _ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
 _WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Atomic file I/O with a SHA-256 sidecar
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------- Atomic file I/O with a SHA-256 sidecar
 def sidecar_path(path: str | os.PathLike[str]) -> Path:
     """The ``.sha256`` file that belongs to checkpoint ``path``."""
     return Path(f"{os.fspath(path)}{SIDECAR_SUFFIX}")
@@ -196,9 +194,7 @@ def remove_stale_checkpoint_temps(folder: str | os.PathLike[str]) -> list[Path]:
     return remove_stale_temp_files(folder, _CHECKPOINT_FILES)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Run folders: step files, keep-last-K, latest valid
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------- Run folders: step files, keep-last-K, latest valid
 def step_checkpoint_name(step: int) -> str:
     """File name of the checkpoint after ``step`` optimizer steps."""
     return f"step-{step:08d}.pt"
@@ -261,9 +257,7 @@ def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> li
     return removed
 
 
-# ----------------------------------------------------------------------------------------------------------
-# RNG state (python, numpy, torch CPU, CUDA) as weights_only-loadable data
-# ----------------------------------------------------------------------------------------------------------
+# --------------------------------- RNG state (python, numpy, torch CPU, CUDA) as weights_only-loadable data
 def capture_rng_state() -> dict[str, Any]:
     """The state of every global RNG, as lists / ints / tensors (loadable with ``weights_only=True``)."""
     version, internal, gauss = random.getstate()
@@ -299,9 +293,7 @@ def restore_rng_state(state: Mapping[str, Any]) -> None:
         torch.cuda.set_rng_state_all(list(cuda_states)[: torch.cuda.device_count()])
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Model state: extraction, matching, loading with named mismatches
-# ----------------------------------------------------------------------------------------------------------
+# ----------------------------------------- Model state: extraction, matching, loading with named mismatches
 def extract_model_state(payload: Mapping[str, Any], source: str = "checkpoint") -> dict[str, torch.Tensor]:
     """The model state dict of a checkpoint: ``payload["model"]`` (ours), ``payload["state_dict"]`` (PSMNet
     style) or the payload itself; wrapper prefixes (``module.``, ``_orig_mod.``) are stripped."""

@@ -133,9 +133,7 @@ def _format_terms(terms: Mapping[str, float]) -> str:
     return ", ".join(f"{k}={v:.6g}" for k, v in terms.items())
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The trainer
-# ----------------------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------- The trainer
 class Trainer:
     """The training loop over given components (``train`` builds them from a config).
 

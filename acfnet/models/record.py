@@ -102,9 +102,7 @@ def record_for(model: Any, cfg: Any = None) -> dict[str, Any] | None:
     return None
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Reading a checkpoint's record
-# ----------------------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------- Reading a checkpoint's record
 @dataclass
 class ModelRecord:
     """The model a checkpoint's weights belong to.
@@ -178,9 +176,7 @@ def read_model_record(payload: Mapping[str, Any], checkpoint: str) -> ModelRecor
     return None
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Command-line overrides
-# ----------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------------- Command-line overrides
 def overridden_keys(overrides: Iterable[str]) -> frozenset[str]:
     """The dotted keys set by command-line overrides (``["model.align_corners=true"]`` → that key)."""
     from acfnet.config import parse_override
@@ -194,9 +190,7 @@ def is_overridden(key: str, overridden: Collection[str]) -> bool:
     return any(".".join(parts[:n]) in overridden for n in range(1, len(parts) + 1))
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Building the model of a checkpoint under a config
-# ----------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------- Building the model of a checkpoint under a config
 def format_value(value: Any) -> str:
     """A value as one would type it in a ``key=value`` override (``true``, ``[8, 4]``, ``trilinear``)."""
     return value if isinstance(value, str) else json.dumps(value)

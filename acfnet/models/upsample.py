@@ -98,9 +98,7 @@ class CostUpsampler(nn.Module):
         raise NotImplementedError
 
 
-# --------------------------------------------------------------------------------------------------------
-# Learned transposed convolution, banded window matmuls
-# --------------------------------------------------------------------------------------------------------
+# -------------------------------------------------- Learned transposed convolution, banded window matmuls
 
 
 def axis_taps(stride: int) -> list[list[int]]:
@@ -470,9 +468,7 @@ class FastDeconvUpsample(CostUpsampler):
         return self._aligned_rows(x, 0, x.shape[3], chunk_rows)
 
 
-# --------------------------------------------------------------------------------------------------------
-# Trilinear interpolation (PSMNet baseline)
-# --------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------- Trilinear interpolation (PSMNet baseline)
 
 
 def _linear_source(out_index: torch.Tensor, in_size: int, out_size: int,
