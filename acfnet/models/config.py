@@ -108,15 +108,13 @@ class ModelConfig:
             raise ConfigError(f"{prefix}.{key}", message)
 
         def positive_int(key: str, value: object) -> None:
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            if not _is_positive_int(value):
                 fail(key, f"must be a positive integer, got {value!r}")
 
-        if self.backbone not in BACKBONES:
-            fail("backbone", f"unknown backbone {self.backbone!r}; use one of {', '.join(BACKBONES)}")
-        if self.variant not in VARIANTS:
-            fail("variant", f"unknown variant {self.variant!r}; use one of {', '.join(VARIANTS)}")
-        if self.upsample not in UPSAMPLE_MODES:
-            fail("upsample", f"unknown upsampling {self.upsample!r}; use one of {', '.join(UPSAMPLE_MODES)}")
+        for key, choices, what in (("backbone", BACKBONES, "backbone"), ("variant", VARIANTS, "variant"),
+                                   ("upsample", UPSAMPLE_MODES, "upsampling")):
+            if getattr(self, key) not in choices:
+                fail(key, f"unknown {what} {getattr(self, key)!r}; use one of {', '.join(choices)}")
         positive_int("max_disp", self.max_disp)
         if self.max_disp % 4 != 0:
             fail("max_disp", f"must be divisible by 4 (the cost volume has max_disp/4 candidates), got "
@@ -128,19 +126,21 @@ class ModelConfig:
             positive_int(key, getattr(self, key))
         if len(self.spp_pools) == 0:
             fail("spp_pools", "needs at least one pool size, e.g. [64, 32, 16, 8]")
-        for pool in self.spp_pools:
-            if isinstance(pool, bool) or not isinstance(pool, int) or pool <= 0:
-                fail("spp_pools", f"pool sizes must be positive integers, got {list(self.spp_pools)}")
+        if not all(map(_is_positive_int, self.spp_pools)):
+            fail("spp_pools", f"pool sizes must be positive integers, got {list(self.spp_pools)}")
         if len(self.res_blocks) != 4:
             fail("res_blocks", f"needs 4 block counts (conv1_x … conv4_x), got {list(self.res_blocks)}")
-        for blocks in self.res_blocks:
-            if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks <= 0:
-                fail("res_blocks", f"block counts must be positive integers, got {list(self.res_blocks)}")
+        if not all(map(_is_positive_int, self.res_blocks)):
+            fail("res_blocks", f"block counts must be positive integers, got {list(self.res_blocks)}")
         for key in ("align_corners", "channels_last", "compile", "cudnn_benchmark"):
             if not isinstance(getattr(self, key), bool):
                 fail(key, f"must be true or false, got {getattr(self, key)!r}")
         rows = self.inference_chunk_rows
-        if rows is not None and (isinstance(rows, bool) or not isinstance(rows, int) or rows <= 0):
+        if rows is not None and not _is_positive_int(rows):
             fail("inference_chunk_rows", f"must be a positive integer or null, got {rows!r}")
         if self.compile_mode not in COMPILE_MODES:
             fail("compile_mode", f"unknown mode {self.compile_mode!r}; use one of {', '.join(COMPILE_MODES)}")
+
+
+def _is_positive_int(value: object) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int) and value > 0
