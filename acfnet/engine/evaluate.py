@@ -72,8 +72,6 @@ def build_checkpoint_model(
     value is used, with a warning. A checkpoint without a record is built from ``cfg`` (with a warning).
     Raises CheckpointError for a missing / truncated file or tensors that do not fit (naming them).
     """
-    from acfnet.models.stereo import build_model, prepare_model
-
     payload = load_checkpoint(checkpoint)
     resolution = resolve_model(
         read_model_record(payload, str(checkpoint)),
@@ -84,10 +82,7 @@ def build_checkpoint_model(
         checkpoint=str(checkpoint),
         config_name=config_name or (f"the config {cfg.name!r}" if cfg.name else "the config"),
     )
-    model = build_model(resolution.model_config, s=resolution.s, eps=resolution.eps)
-    load_model_state(model, extract_model_state(payload, str(checkpoint)), str(checkpoint))
-    model = prepare_model(model, device)
-    model.eval()
+    model = _built_model(resolution.model_config, resolution.s, resolution.eps, payload, str(checkpoint), device)
     loss = dataclasses.replace(cfg.loss, s=resolution.s, eps=resolution.eps)
     built = dataclasses.replace(cfg, model=resolution.model_config, loss=loss)
     return CheckpointModel(model, built, payload, resolution)
@@ -101,8 +96,6 @@ def load_trained_model(
     eval mode on ``device`` (``auto`` = CUDA if available). The runtime options (``channels_last``,
     ``inference_chunk_rows``…) come from the stored config when there is one; ``overrides`` sets
     ``ModelConfig`` fields on top."""
-    from acfnet.models.stereo import build_model, prepare_model
-
     path = Path(checkpoint)
     payload = load_checkpoint(path)
     cfg: ExperimentConfig | None = None
@@ -120,13 +113,21 @@ def load_trained_model(
     values.update(overrides or {})
     model_cfg = ModelConfig(**values)
     model_cfg.validate()
-    model = build_model(model_cfg, s=record.s, eps=record.eps)
-    load_model_state(model, extract_model_state(payload, str(path)), str(path))
     resolved = _resolve_device(device)
-    model = prepare_model(model, resolved)
-    model.eval()
+    model = _built_model(model_cfg, record.s, record.eps, payload, str(path), resolved)
     step = payload.get("step")
     return LoadedModel(model, cfg, model_cfg, resolved, int(step) if step is not None else None, record.s, record.eps)
+
+
+def _built_model(model_cfg: ModelConfig, s: float, eps: float, payload: dict[str, Any], source: str,
+                 device: torch.device) -> nn.Module:
+    """``model_cfg``'s model with the checkpoint's weights (mismatching tensors named), prepared on ``device``,
+    in eval mode."""
+    from acfnet.models.stereo import build_model, prepare_model
+
+    model = build_model(model_cfg, s=s, eps=eps)
+    load_model_state(model, extract_model_state(payload, source), source)
+    return prepare_model(model, device).eval()
 
 
 def _recorded_run_id(run_dir: Path) -> str | None:
