@@ -1,29 +1,11 @@
 """Experiment configuration: YAML files with ``base:`` inheritance, dotted overrides, typed validation.
 
-An experiment is one :class:`ExperimentConfig`: ``name``, ``model`` (:class:`acfnet.models.config.ModelConfig`),
-``loss`` (:class:`acfnet.objective.config.LossConfig`), ``data`` (:class:`acfnet.data.config.DataConfig`), ``train``
-(:class:`TrainConfig`), ``eval`` (:class:`EvalConfig`), ``tracking`` (:class:`TrackingConfig`) and ``out_dir``.
-
-Loading (:func:`load_config`) goes
-
-1. read the YAML file with :func:`acfnet.yaml_io.load_yaml` (``yaml.SafeLoader`` refusing duplicate keys and
-   alias bombs; the top level must be a mapping);
-2. follow ``base: other.yaml`` (a path relative to the file, or the name of a shipped config in
-   ``acfnet/configs/``; a list of bases is merged left to right; chains are followed, cycles refused), deep
-   merging mappings (the child wins; lists and scalars are replaced, not merged);
-3. apply command-line overrides ``key.sub=value`` (the value is parsed as a YAML scalar / list, so
-   ``train.lr=5e-4``, ``data.crop=[128,256]`` and ``train.grad_clip=null`` work);
-4. convert into the dataclasses with the schema layer :func:`acfnet.schema.convert` (pydantic v2 against the
-   type hints: nested sections, ``X | None``, ``tuple[int, ...]``, ``dict[str, str]``, ``Literal``), refusing
-   unknown keys (with the closest valid name) and wrong types;
-5. validate: :meth:`ExperimentConfig.validate`, i.e. each section's ``validate(prefix)`` (every section
-   raises full dotted keys, ``prefix.field``) and the cross-field rules.
-
-Every problem is raised as ONE :class:`acfnet.errors.ConfigError` naming the dotted key, the file (or the
-command-line override) the value came from, and what would be valid (pydantic's errors are translated in
-:func:`acfnet.schema.translate`). Nothing runs before the whole config is valid.
-
-Importing this module is cheap: the model / loss / data configs are imported only when an
+An experiment is one :class:`ExperimentConfig` (``name``, ``model``, ``loss``, ``data``, ``train``, ``eval``,
+``tracking``, ``out_dir``). :func:`load_config` reads the file (:func:`acfnet.yaml_io.load_yaml`), follows
+``base:`` (deep merge, the child wins), applies ``key.sub=value`` overrides, converts with
+:func:`acfnet.schema.convert` and validates; every problem is ONE :class:`acfnet.errors.ConfigError` naming
+the dotted key, the file or override it came from, and the fix. The steps and their rules: docs/configs.md,
+"Loading". Importing this module is cheap: the model / loss / data configs are imported only when an
 :class:`ExperimentConfig` is built.
 """
 
@@ -75,9 +57,7 @@ EVAL_SPLITS = ("train", "val", "test")
 DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The engine's own sections
-# ----------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------- The engine's own sections
 @dataclass
 class TrainConfig:
     """How to optimise (paper, "Implementation details": RMSprop, lr 1e-3, batch 3).
@@ -264,9 +244,7 @@ def tracking_uri_problem(uri: str) -> str | None:
     return None
 
 
-# ----------------------------------------------------------------------------------------------------------
-# The experiment
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------- The experiment
 def _default_model_config() -> Any:
     return _experiment_namespace()["ModelConfig"]()
 
@@ -322,12 +300,11 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
             f"is {data.max_disp} but model.max_disp is {model.max_disp}; they must be equal (ground truth "
             "outside [0, D-1] is excluded with the model's D); remove data.max_disp to use the model's",
         )
-    if model.num_outputs > 1 and len(loss.level_weights) != model.num_outputs:
-        raise ConfigError(
-            "loss.level_weights",
-            f"the {model.backbone} model has {model.num_outputs} outputs but {len(loss.level_weights)} weights "
-            f"were given: {list(loss.level_weights)}",
-        )
+    # One weight per output, and no focal weight (1 - P)^(-alpha) that overflows with the model's D: the
+    # objective's own check (docs/conventions.md "Losses"), run here so it fails at configuration time.
+    from acfnet.objective.config import check_against_model
+
+    check_against_model(loss, model)
     if model.backbone == "psmnet":
         # PSMNet's SPP average-pools the 1/4-resolution features: the largest pool must fit the crop.
         largest = max(model.spp_pools)
@@ -345,16 +322,6 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
         from acfnet.evaluation.benchmarks import BENCHMARKS
 
         _require_choice(cfg.eval.benchmark, BENCHMARKS, "eval.benchmark")
-    # The focal weight (1 - P)^(-alpha) must not overflow for the variant's smallest sigma with this D
-    # (docs/conventions.md "Losses": say so at configuration time, not as a NaN at step 10,000).
-    if model.variant != "baseline":
-        from acfnet.functional import validate_loss_hyperparameters
-
-        if model.variant == "uniform":
-            kwargs = {"sigma": loss.sigma}
-        else:
-            kwargs = {"s": loss.s, "eps": loss.eps}
-        validate_loss_hyperparameters(**kwargs, alpha=loss.alpha, max_disp=model.max_disp, dtype="float32")
 
 
 def _experiment_namespace() -> dict[str, Any]:
@@ -369,9 +336,7 @@ def _experiment_namespace() -> dict[str, Any]:
     return namespace
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Small helpers
-# ----------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------- Small helpers
 def _require(condition: bool, key: str, message: str) -> None:
     if not condition:
         raise ConfigError(key, message)
@@ -383,9 +348,7 @@ def _require_choice(value: Any, choices: Sequence[Any], key: str) -> None:
         raise ConfigError(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# YAML files, inheritance, overrides
-# ----------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------- YAML files, inheritance, overrides
 def _read_yaml_mapping(path: Path) -> dict[str, Any]:
     from acfnet.yaml_io import load_yaml
 
@@ -568,9 +531,7 @@ def load_config(
     return convert(ExperimentConfig, tree, sources=sources)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Output
-# ----------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------- Output
 def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
     """Dotted keys → string values (lists as JSON), e.g. ``{"train.lr": "0.001"}`` — for MLflow params."""
     tree = to_dict(cfg) if not isinstance(cfg, Mapping) else cfg

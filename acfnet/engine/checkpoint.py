@@ -17,20 +17,11 @@ A checkpoint is a ``torch.save``'d dict of plain data and tensors only, so that
     model_options: the model record, what the weights compute beyond their shapes (acfnet.models.record)
     metrics: last validation metrics; best: {"metric", "mode", "value", "step"} or None
 
-Writing: the bytes are produced in memory, hashed, written to a temporary file in the same folder, fsync'd and
-renamed over the target (then the folder is fsync'd); nothing half-written ever carries a checkpoint's name.
-The pair (file, sidecar) is replaced in this order: (1) the old sidecar is deleted durably, (2) the new file
-is renamed over the old one, (3) the new sidecar is written. A crash at any point leaves either a file with
-its own digest or a file without a sidecar, never a file beside the other version's digest. A file without a
-sidecar is verified by the CRC-32 that its zip archive (every ``torch.save`` file) records for each of its
-members — the pickle and every tensor's bytes — so the sidecar is optional: a flipped bit or a truncation is
-caught either way and raises :class:`CheckpointError` instead of being loaded. Only a file in torch's legacy
-non-zip format without a sidecar cannot be checked; it is loaded (weights only) with a warning saying so.
-A process killed while writing leaves a ``.<name>.<random>.tmp`` file, which
-:func:`remove_stale_checkpoint_temps` deletes when the next run starts.
-
-Reading never runs code from a file: ``torch.load(weights_only=True)`` only; a file that needs anything else
-is refused (and our message never suggests a way around that).
+Writing is atomic (temp file, fsync, rename), and the pair (file, sidecar) is replaced in a crash-safe order
+(:func:`save_checkpoint`). Reading verifies the sidecar's SHA-256, or without one the CRC-32 of every zip member,
+and loads with ``torch.load(weights_only=True)`` only; a file that needs anything else is refused (our message
+never suggests a way around that). The guarantees and why this order: docs/training.md, "Checkpoints and
+resume".
 """
 
 from __future__ import annotations
@@ -70,9 +61,7 @@ _ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
 _WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Atomic file I/O with a SHA-256 sidecar
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------- Atomic file I/O with a SHA-256 sidecar
 def sidecar_path(path: str | os.PathLike[str]) -> Path:
     """The ``.sha256`` file that belongs to checkpoint ``path``."""
     return Path(f"{os.fspath(path)}{SIDECAR_SUFFIX}")
@@ -81,8 +70,8 @@ def sidecar_path(path: str | os.PathLike[str]) -> Path:
 def save_checkpoint(path: str | os.PathLike[str], payload: Mapping[str, Any]) -> Path:
     """``torch.save`` ``payload`` to ``path`` atomically with its SHA-256 sidecar; returns ``path``.
 
-    Order (crash safe at every point, see the module docstring): old sidecar deleted, new file renamed in, new
-    sidecar written.
+    Order: old sidecar deleted, new file renamed in, new sidecar written. A crash at any point leaves a file with
+    its own digest or one without a sidecar (verified by its zip CRCs), never a file beside another's digest.
     """
     buffer = io.BytesIO()
     torch.save(dict(payload), buffer)
@@ -205,9 +194,7 @@ def remove_stale_checkpoint_temps(folder: str | os.PathLike[str]) -> list[Path]:
     return remove_stale_temp_files(folder, _CHECKPOINT_FILES)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Run folders: step files, keep-last-K, latest valid
-# ----------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------- Run folders: step files, keep-last-K, latest valid
 def step_checkpoint_name(step: int) -> str:
     """File name of the checkpoint after ``step`` optimizer steps."""
     return f"step-{step:08d}.pt"
@@ -270,9 +257,7 @@ def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> li
     return removed
 
 
-# ----------------------------------------------------------------------------------------------------------
-# RNG state (python, numpy, torch CPU, CUDA) as weights_only-loadable data
-# ----------------------------------------------------------------------------------------------------------
+# --------------------------------- RNG state (python, numpy, torch CPU, CUDA) as weights_only-loadable data
 def capture_rng_state() -> dict[str, Any]:
     """The state of every global RNG, as lists / ints / tensors (loadable with ``weights_only=True``)."""
     version, internal, gauss = random.getstate()
@@ -308,9 +293,7 @@ def restore_rng_state(state: Mapping[str, Any]) -> None:
         torch.cuda.set_rng_state_all(list(cuda_states)[: torch.cuda.device_count()])
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Model state: extraction, matching, loading with named mismatches
-# ----------------------------------------------------------------------------------------------------------
+# ----------------------------------------- Model state: extraction, matching, loading with named mismatches
 def extract_model_state(payload: Mapping[str, Any], source: str = "checkpoint") -> dict[str, torch.Tensor]:
     """The model state dict of a checkpoint: ``payload["model"]`` (ours), ``payload["state_dict"]`` (PSMNet
     style) or the payload itself; wrapper prefixes (``module.``, ``_orig_mod.``) are stripped."""
