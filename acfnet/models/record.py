@@ -1,13 +1,14 @@
 """The model record of a checkpoint: the options that define what its weights compute, beyond their shapes.
 
 A state dict only fixes tensor shapes; ``align_corners``, ``upsample``, the values of ``spp_pools``,
-``max_disp``, ``hourglass3_presqu``, ``cenet_bias`` and the adaptive variant's ``s`` / ``ε`` (Eq. 5, ``σ = s(1
-− f) + ε``) change the function of the same tensors, so weights loaded under other values run and report wrong
-numbers. Every checkpoint we write carries ``model_options = {"version": 1, "options": {"model.backbone": ...,
-...}}`` (dotted config keys: :func:`model_options` says which), older ones are read by
-:func:`read_model_record`, and every command that scores a checkpoint builds its model with
-:func:`resolve_model` (a disagreeing config is refused unless the key was given on the command line). The
-rules, with an example error: docs/training.md, "A checkpoint carries its model".
+``max_disp``, ``hourglass3_presqu``, ``cenet_bias`` and the adaptive variant's ``s`` / ``ε`` (Eq. 5,
+``σ = s(1 − f) + ε``) change the function of the same tensors, so weights loaded under other values run and
+report wrong numbers. Every checkpoint we write carries
+``model_options = {"version": 1, "options": {"model.backbone": ..., ...}}`` (dotted config keys:
+:func:`model_options` says which), older ones are read by :func:`read_model_record`, and every command that
+scores a checkpoint builds its model with :func:`resolve_model` (a disagreeing config is refused unless the
+key was given on the command line). The rules, with an example error: docs/training.md, "A checkpoint carries
+its model".
 """
 
 from __future__ import annotations
