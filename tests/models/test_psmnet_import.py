@@ -10,12 +10,12 @@ import pytest
 import torch
 
 import acfnet.models
+from acfnet.__main__ import main as cli_main
 from acfnet.errors import CheckpointError
 from acfnet.models.psmnet_import import (
     OFFICIAL_PARAMETER_COUNT,
     convert_psmnet_checkpoint,
     load_psmnet_into,
-    main,
     psmnet_baseline_config,
 )
 from acfnet.models.stereo import build_model, count_parameters
@@ -113,7 +113,7 @@ def test_convert_and_initialise_adaptive(tmp_path: Path) -> None:
     state = _random_official_state()
     src, dst = tmp_path / "pretrained_sceneflow.tar", tmp_path / "psmnet.pt"
     torch.save(_official_file_payload(state), src)
-    assert main([str(src), str(dst), "--max-disp", "64"]) == 0
+    assert cli_main(["convert-psmnet", str(src), str(dst), "--max-disp", "64"]) == 0
     payload = torch.load(dst, map_location="cpu", weights_only=True)
     assert payload["model_config"]["align_corners"] is True and payload["model_config"]["max_disp"] == 64
     baseline = build_model(psmnet_baseline_config(64))
