@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.errors import ConfigError
+from orchestrate.cluster import tracking_credentials_env, warn_if_unauthenticated
 from orchestrate.local_ray import start_local_ray
 from orchestrate.report import TrialRow, console_table, write_report
 from orchestrate.runs import atomic_write_json, read_json
@@ -184,8 +185,10 @@ def trial_worker_env() -> dict[str, str]:
 def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None, verbose: bool) -> bool:
     """Connect to a cluster or start a local Ray; returns True if this call started it (and must stop it).
 
-    Trial processes get :func:`trial_worker_env`: on a cluster through the job's ``runtime_env``; on a local Ray
-    through the environment the raylet is started with (no runtime env, so pre-started workers stay usable).
+    Trial processes get :func:`trial_worker_env`: on a cluster through the job's ``runtime_env`` (with the MLflow
+    credential variables set here, :func:`orchestrate.cluster.tracking_credentials_env`; joining a non-loopback
+    address without Ray's authentication prints a warning); on a local Ray through the environment the raylet
+    is started with (no runtime env, so pre-started workers stay usable).
     A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`)."""
     import ray
 
@@ -194,6 +197,8 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
     address = address or os.environ.get("RAY_ADDRESS") or None
     env = trial_worker_env()
     if address:
+        warn_if_unauthenticated(address)
+        env.update(tracking_credentials_env())  # trials on other nodes do not inherit this environment
         ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env})
         return True
     # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
