@@ -92,12 +92,13 @@ def _wait_healthy(uri: str, process: subprocess.Popen, log: Path, timeout_s: flo
 
 @contextlib.contextmanager
 def mlflow_server(root: Path, backend_store_uri: str, *, env: Mapping[str, str] | None = None,
-                  timeout_s: float = 240.0) -> Iterator[MlflowServer]:
+                  app_name: str | None = None, timeout_s: float = 240.0) -> Iterator[MlflowServer]:
     """``mlflow server --serve-artifacts`` with ``backend_store_uri``, artifacts under ``root/artifacts``,
     one worker, bound to 127.0.0.1 on a free port; stopped (its process group) when the block ends.
 
-    ``env`` is added to the server's environment (e.g. ``PGPASSWORD``). The first start creates the store's
-    tables (schema migrations), which takes seconds on a busy machine, hence the generous ``timeout_s``."""
+    ``env`` is added to the server's environment (e.g. ``PGPASSWORD``, ``MLFLOW_AUTH_CONFIG_PATH``);
+    ``app_name`` is ``--app-name`` (``basic-auth``). The first start creates the store's tables (schema
+    migrations), which takes seconds on a busy machine, hence the generous ``timeout_s``."""
     root.mkdir(parents=True, exist_ok=True)
     artifacts = root / "artifacts"
     artifacts.mkdir(exist_ok=True)
@@ -106,6 +107,8 @@ def mlflow_server(root: Path, backend_store_uri: str, *, env: Mapping[str, str] 
     cmd = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", backend_store_uri,
            "--serve-artifacts", "--artifacts-destination", str(artifacts), "--host", LOOPBACK,
            "--port", str(port), "--workers", "1"]
+    if app_name:
+        cmd += ["--app-name", app_name]
     with log.open("wb") as sink:
         process = subprocess.Popen(cmd, cwd=root, stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                    env={**os.environ, **(env or {})}, start_new_session=True)

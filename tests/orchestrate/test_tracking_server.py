@@ -10,7 +10,9 @@ folder, stopped afterwards). The assertions read only what MLflow holds and what
 * a trial SIGKILLed after its first checkpoint is retried by Ray into the same child run;
 * running the same command again makes no new run and logs nothing twice;
 * a driver killed mid-sweep leaves RUNNING runs behind; the same command again finishes them in place, so no
-  run stays RUNNING and none is duplicated.
+  run stays RUNNING and none is duplicated;
+* on a Ray cluster with token authentication, started without the MLflow credentials, trials log to a server
+  behind ``--app-name basic-auth`` with the credentials the driver was given (``orchestrate.cluster``).
 """
 
 from __future__ import annotations
@@ -18,10 +20,13 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import secrets
 import signal
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -30,7 +35,7 @@ import pytest
 from orchestrate.runs import TAG_PARENT, TAG_ROLE, TAG_TRIAL
 from orchestrate.sweep import prepare, run_sweep
 from tests.orchestrate.conftest import read_summary_csv, write_tiny_sweep
-from tests.orchestrate.servers import MlflowServer, mlflow_server, postgres_bin_dir, postgres_cluster
+from tests.orchestrate.servers import MlflowServer, free_port, mlflow_server, postgres_bin_dir, postgres_cluster
 from tests.orchestrate.test_ray_loopback import process_tree
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
@@ -202,3 +207,66 @@ def test_driver_killed_mid_sweep_resumes_without_zombie_runs(tracking_server, tm
     assert {c.info.status for c in children2} == {"FINISHED"}
     for child in children2:
         assert _history(uri, child.info.run_id, "val/epe")[-1][0] == 24  # each trial trained to the end
+
+
+@contextlib.contextmanager
+def _ray_head(temp_dir: Path, env: dict[str, str]) -> Iterator[str]:
+    """``ray start --head --block`` on 127.0.0.1 (one node, 2 CPUs) with ``env``; its process group is stopped."""
+    port = free_port()
+    ray_bin = Path(sys.executable).parent / "ray"
+    head = subprocess.Popen([str(ray_bin), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                             "--num-cpus", "2", "--include-dashboard=false", f"--temp-dir={temp_dir}", "--block"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        for signum in (signal.SIGTERM, signal.SIGKILL):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(head.pid, signum)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                head.wait(timeout=60)
+                break
+
+
+def test_cluster_trials_log_to_a_server_behind_basic_auth(tmp_path):
+    password = secrets.token_urlsafe(18)
+    auth_ini = tmp_path / "basic_auth.ini"
+    auth_ini.write_text("[mlflow]\ndefault_permission = READ\n"
+                        f"database_uri = sqlite:///{tmp_path / 'basic_auth.db'}\nadmin_username = admin\n"
+                        "authorization_function = mlflow.server.auth:authenticate_request_basic_auth\n")
+    server_env = {**SERVER_ENV, "MLFLOW_AUTH_CONFIG_PATH": str(auth_ini), "MLFLOW_AUTH_ADMIN_PASSWORD": password,
+                  "MLFLOW_FLASK_SERVER_SECRET_KEY": secrets.token_hex(16)}
+    with mlflow_server(tmp_path / "server", f"sqlite:///{tmp_path / 'mlflow.db'}", env=server_env,
+                       app_name="basic-auth") as server:
+        with pytest.raises(urllib.error.HTTPError) as refused:  # the server really wants credentials
+            urllib.request.urlopen(f"{server.uri}/api/2.0/mlflow/experiments/search?max_results=1", timeout=30)
+        assert refused.value.code == 401
+        token = secrets.token_hex(32)
+        ray_auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}
+        head_env = {k: v for k, v in _sweep_env().items() if not k.startswith("MLFLOW_TRACKING_")}
+        with _ray_head(Path("/tmp") / f"ray-auth-{os.getpid()}", {**head_env, **ray_auth}) as address:
+            path = write_tiny_sweep(tmp_path / "sweep", name="auth", grid={"loss.sigma": [1.2]},
+                                    mlflow={"tracking_uri": server.uri, "experiment": "auth-sweep"})
+            driver_env = {**_sweep_env(), **ray_auth, "MLFLOW_TRACKING_USERNAME": "admin",
+                          "MLFLOW_TRACKING_PASSWORD": password}
+            deadline = time.monotonic() + 180
+            while True:
+                proc = subprocess.run([*_sweep_command(path), "--address", address], capture_output=True, text=True,
+                                      timeout=600, env=driver_env, cwd=REPO_ROOT)
+                output = proc.stdout + proc.stderr
+                if proc.returncode == 0 or "Could not" not in output or time.monotonic() > deadline:
+                    break
+                time.sleep(2)  # the head node was not up yet
+            assert proc.returncode == 0, output[-4000:]
+            assert "warning: joining" not in output  # loopback, and token authentication on
+        os.environ.update({"MLFLOW_TRACKING_USERNAME": "admin", "MLFLOW_TRACKING_PASSWORD": password})
+        try:
+            parents, children = _runs(server.uri, "auth-sweep")
+            assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+            assert len(children) == 1 and children[0].info.status == "FINISHED"
+            # params and metrics are logged by the trial, on the cluster: it had the credentials
+            assert children[0].data.params.get("loss.sigma") == "1.2"
+            assert _history(server.uri, children[0].info.run_id, "val/epe")[-1][0] == 4
+        finally:
+            os.environ.pop("MLFLOW_TRACKING_USERNAME", None)
+            os.environ.pop("MLFLOW_TRACKING_PASSWORD", None)
