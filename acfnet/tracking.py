@@ -13,7 +13,9 @@ training step and per evaluation, plots, metrics JSON and the final checkpoint (
   new run is created in ``experiment``, nested under ``parent_run_id`` if given (tag ``mlflow.parentRunId``).
 * **Never fatal**: all MLflow calls run on one background thread, so a slow or unreachable server never blocks
   a training step. The first failure issues ONE ``RuntimeWarning`` naming the URI and the error; after that
-  the tracker is a no-op. ``close()`` waits at most ``flush_timeout_s`` for pending calls.
+  the tracker is a no-op. ``close()`` waits at most ``flush_timeout_s`` for pending calls. An http(s) server
+  that does not accept connections is waited for up to :data:`SERVER_WAIT_S` when the run starts (a server
+  restarting while a sweep goes on), then given up.
 
 ``mlflow`` is imported on the background thread, on first use, so ``import acfnet`` stays cheap.
 """
@@ -26,6 +28,7 @@ import queue
 import socket
 import subprocess
 import threading
+import time
 import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -41,6 +44,8 @@ MAX_KEY_LENGTH = 250
 PARAMS_PER_BATCH = 100
 METRICS_PER_BATCH = 1000
 TRACKING_STATE_FILE = "tracking.json"
+#: How long a run's start waits for an http(s) tracking server to accept connections (a restarting server).
+SERVER_WAIT_S = 45.0
 _TRUNCATION_MARK = "…[truncated]"
 
 
@@ -301,8 +306,6 @@ class Tracker:
             self._client.log_batch(self.run_id, params=todo[start : start + PARAMS_PER_BATCH])
 
     def _log_metrics(self, values: Mapping[str, float], step: int) -> None:
-        import time
-
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
@@ -354,11 +357,22 @@ def _as_float(value: Any) -> float | None:
     return number  # NaN / inf are recorded as such (MLflow stores them), so a divergence is visible
 
 
-def _check_reachable(uri: str, timeout_s: float = 3.0) -> None:
-    """For http(s) URIs, fail fast (one TCP connect) instead of waiting through MLflow's HTTP retries."""
+def _check_reachable(uri: str, timeout_s: float = 3.0, wait_s: float | None = None) -> None:
+    """For http(s) URIs, a TCP connect to the server, retried for ``wait_s`` (default
+    :data:`SERVER_WAIT_S`) before the last error is raised: a server that is restarting (seconds to a minute)
+    is waited for, one that is gone fails well before MLflow's own HTTP retries (minutes) would give up."""
     parsed = urlparse(uri)
     if parsed.scheme not in ("http", "https"):
         return
     port = parsed.port or (443 if parsed.scheme == "https" else 80)
-    with socket.create_connection((parsed.hostname or "localhost", port), timeout=timeout_s):
-        pass
+    deadline = time.monotonic() + (SERVER_WAIT_S if wait_s is None else wait_s)
+    pause = 0.25
+    while True:
+        try:
+            with socket.create_connection((parsed.hostname or "localhost", port), timeout=timeout_s):
+                return
+        except OSError:
+            if time.monotonic() + pause > deadline:
+                raise
+        time.sleep(pause)
+        pause = min(2 * pause, 4.0)

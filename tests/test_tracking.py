@@ -3,12 +3,17 @@ unreachable server warns once and never stops training."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import socket
+import threading
+import time
 import warnings
 
 import pytest
 
+from acfnet import tracking
 from acfnet.config import TrackingConfig
 from acfnet.tracking import (
     MAX_PARAM_VALUE_LENGTH,
@@ -122,7 +127,8 @@ def test_resumed_run_continues_the_recorded_run(tmp_path, store):
     assert fresh.run_id != first.run_id
 
 
-def test_unreachable_server_warns_once_and_goes_on(tmp_path):
+def test_unreachable_server_warns_once_and_goes_on(tmp_path, monkeypatch):
+    monkeypatch.setattr(tracking, "SERVER_WAIT_S", 0.0)  # no wait for a server to come up
     tracker = Tracker(TrackingConfig(tracking_uri="http://127.0.0.1:9"), out_dir=tmp_path, flush_timeout_s=20)
     with pytest.warns(RuntimeWarning, match="MLflow tracking disabled") as record:
         tracker.start({"a": 1})
@@ -131,6 +137,48 @@ def test_unreachable_server_warns_once_and_goes_on(tmp_path):
         tracker.close("FINISHED")
     assert tracker.failed and "127.0.0.1:9" in str(record[0].message)
     assert sum("MLflow tracking disabled" in str(w.message) for w in record) == 1
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_a_restarting_server_is_waited_for(monkeypatch):
+    """A server that starts listening a second late (a restart during a sweep) is reached, not given up."""
+    port = _free_port()
+    listening = threading.Event()
+
+    def listen_late() -> None:
+        time.sleep(1.0)
+        with socket.socket() as server:
+            server.bind(("127.0.0.1", port))
+            server.listen()
+            listening.set()
+            server.settimeout(30)
+            with contextlib.suppress(OSError):
+                server.accept()[0].close()
+
+    thread = threading.Thread(target=listen_late, daemon=True)
+    thread.start()
+    start = time.monotonic()
+    monkeypatch.setattr(tracking, "SERVER_WAIT_S", 20.0, raising=False)
+    tracking._check_reachable(f"http://127.0.0.1:{port}")  # what a run's start calls
+    assert listening.is_set() and time.monotonic() - start < 15
+    thread.join(timeout=30)
+
+
+def test_a_server_that_never_comes_gives_up_after_the_wait():
+    port = _free_port()
+    start = time.monotonic()
+    with pytest.raises(OSError):
+        tracking._check_reachable(f"http://127.0.0.1:{port}", wait_s=1.0)
+    assert 0.5 <= time.monotonic() - start < 10
+    start = time.monotonic()
+    with pytest.raises(OSError):
+        tracking._check_reachable(f"http://127.0.0.1:{port}", wait_s=0.0)  # one try
+    assert time.monotonic() - start < 5
 
 
 def test_disabled_tracker_is_a_no_op(tmp_path):
