@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from acfnet import tracking
 from acfnet.config import TrackingConfig, TrainConfig
 from acfnet.engine.hooks import TrackingHook
 from acfnet.engine.runtime import seed_everything
@@ -56,7 +57,8 @@ def test_training_run_is_recorded(tmp_path, store):
     assert {"config.yaml", "metrics.jsonl", "checkpoints"} <= artifacts
 
 
-def test_broken_tracking_uri_warns_and_training_goes_on(tmp_path):
+def test_broken_tracking_uri_warns_and_training_goes_on(tmp_path, monkeypatch):
+    monkeypatch.setattr(tracking, "SERVER_WAIT_S", 0.0)  # give up on the closed port at once
     tracker, trainer = _fake_trainer(tmp_path, TrackingConfig(tracking_uri="http://127.0.0.1:9"))
     with pytest.warns(RuntimeWarning, match="MLflow tracking disabled"):
         result = trainer.run()
