@@ -229,6 +229,10 @@ def _ray_head(temp_dir: Path, env: dict[str, str]) -> Iterator[str]:
 
 
 def test_cluster_trials_log_to_a_server_behind_basic_auth(tmp_path):
+    try:
+        import flask_wtf  # noqa: F401  (MLflow's basic-auth app needs it)
+    except ImportError:
+        _skip_or_fail("MLflow's basic-auth app needs Flask-WTF: pip install -e '.[server]'")
     password = secrets.token_urlsafe(18)
     auth_ini = tmp_path / "basic_auth.ini"
     auth_ini.write_text("[mlflow]\ndefault_permission = READ\n"
