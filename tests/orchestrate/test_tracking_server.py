@@ -21,9 +21,11 @@ import contextlib
 import hashlib
 import os
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.error
 import urllib.request
@@ -211,7 +213,8 @@ def test_driver_killed_mid_sweep_resumes_without_zombie_runs(tracking_server, tm
 
 @contextlib.contextmanager
 def _ray_head(temp_dir: Path, env: dict[str, str]) -> Iterator[str]:
-    """``ray start --head --block`` on 127.0.0.1 (one node, 2 CPUs) with ``env``; its process group is stopped."""
+    """``ray start --head --block`` on 127.0.0.1 (one node, 2 CPUs) with ``env``; its process group is stopped and
+    ``temp_dir`` (short, for Ray's socket paths, so not pytest's ``tmp_path``) removed."""
     port = free_port()
     ray_bin = Path(sys.executable).parent / "ray"
     head = subprocess.Popen([str(ray_bin), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
@@ -226,6 +229,7 @@ def _ray_head(temp_dir: Path, env: dict[str, str]) -> Iterator[str]:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 head.wait(timeout=60)
                 break
+        shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 def test_cluster_trials_log_to_a_server_behind_basic_auth(tmp_path):
@@ -248,7 +252,7 @@ def test_cluster_trials_log_to_a_server_behind_basic_auth(tmp_path):
         token = secrets.token_hex(32)
         ray_auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}
         head_env = {k: v for k, v in _sweep_env().items() if not k.startswith("MLFLOW_TRACKING_")}
-        with _ray_head(Path("/tmp") / f"ray-auth-{os.getpid()}", {**head_env, **ray_auth}) as address:
+        with _ray_head(Path(tempfile.mkdtemp(prefix="ray-auth-", dir="/tmp")), {**head_env, **ray_auth}) as address:
             path = write_tiny_sweep(tmp_path / "sweep", name="auth", grid={"loss.sigma": [1.2]},
                                     mlflow={"tracking_uri": server.uri, "experiment": "auth-sweep"})
             driver_env = {**_sweep_env(), **ray_auth, "MLFLOW_TRACKING_USERNAME": "admin",
