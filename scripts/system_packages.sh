@@ -14,6 +14,11 @@ if [ "$(id -u)" -eq 0 ]; then sudo=(); elif command -v sudo >/dev/null 2>&1; the
   exit 0
 fi
 export DEBIAN_FRONTEND=noninteractive
+# The tests make their own throw-away PostgreSQL clusters; the package must not create and start a system one.
+"${sudo[@]}" mkdir -p /etc/postgresql-common
+[ -f /etc/postgresql-common/createcluster.conf ] ||
+  echo "create_main_cluster = false" | "${sudo[@]}" tee /etc/postgresql-common/createcluster.conf >/dev/null
 "${sudo[@]}" apt-get update -qq
-"${sudo[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+"${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+  -o Dpkg::Options::=--force-confdef -o Dpkg::Options::=--force-confold "${missing[@]}" >/dev/null
 echo "system_packages: installed ${missing[*]}"
