@@ -97,8 +97,25 @@ def _cell(value: Any) -> str:
     return str(value).replace("|", "\\|").replace("\n", " ")
 
 
-def _value_text(value: Any) -> str:
-    return ",".join(map(str, value)) if isinstance(value, list) else str(value)
+def display_value(value: Any) -> str:
+    """A grid value as trial ids write it (``sigma=2`` for 2.0, see :func:`orchestrate.spec.trial_id_for`), but
+    exact: a float is written ``:g`` when that reads back as the same number, else in full (``repr``)."""
+    if isinstance(value, list):
+        return ",".join(display_value(v) for v in value)
+    if isinstance(value, float):
+        short = f"{value:g}"
+        return short if float(short) == value else repr(value)
+    return str(value)
+
+
+def _short_path(path: str | None, root: Path) -> str:
+    """``path`` relative to ``root`` when inside it (the sweep's storage), else as is; ``—`` for none."""
+    if not path:
+        return "—"
+    try:
+        return str(Path(path).resolve().relative_to(root.resolve()))
+    except ValueError:
+        return str(path)
 
 
 def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
@@ -112,11 +129,10 @@ def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
               f"{list(spec.seeds)}. Sweep file: `{spec.source}`. Storage: `{spec.storage}`.\n\n")
     header = ["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"]
     out.write("| " + " | ".join(header) + " |\n" + "|" + "---|" * len(header) + "\n")
-    pick = min if mode == "min" else max
     for rank, group in enumerate(groups, 1):
-        done = [t for t in group.trials if t.status == "finished" and t.value is not None]
-        best = pick(done, key=lambda t: t.value).trial_id if done else "—"
-        cells = [str(rank), *(_value_text(group.point.get(k)) for k in keys), _fmt(group.mean), _fmt(group.std),
+        best_row = best_trial(spec, group)
+        best = best_row.trial_id if best_row else "—"
+        cells = [str(rank), *(display_value(group.point.get(k)) for k in keys), _fmt(group.mean), _fmt(group.std),
                  f"{len(group.values)}/{len(group.trials)}", best]
         out.write("| " + " | ".join(_cell(c) for c in cells) + " |\n")
     out.write("\n## Trials\n\n")
@@ -144,7 +160,7 @@ def summary_csv(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
                      "group_seeds", "status", "checkpoint", "mlflow_run_id", "error"])
     for rank, group in enumerate(group_rows(spec, rows), 1):
         for trial in sorted(group.trials, key=lambda t: t.seed):
-            writer.writerow([rank, trial.trial_id, trial.group_id, *(_value_text(trial.point.get(k)) for k in keys),
+            writer.writerow([rank, trial.trial_id, trial.group_id, *(display_value(trial.point.get(k)) for k in keys),
                              trial.seed, "" if trial.value is None else repr(trial.value),
                              "" if math.isnan(group.mean) else repr(group.mean),
                              "" if math.isnan(group.std) else repr(group.std), len(group.values), trial.status,
@@ -152,17 +168,54 @@ def summary_csv(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     return out.getvalue()
 
 
+def best_trial(spec: SweepSpec, group: GroupRow) -> TrialRow | None:
+    """The finished trial of ``group`` with the best value (None if none finished)."""
+    done = [t for t in group.trials if t.status == "finished" and t.value is not None]
+    if not done:
+        return None
+    return (min if spec.metric.mode == "min" else max)(done, key=lambda t: t.value)
+
+
 def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
-    """A compact plain-text version of the grid-point table for the terminal."""
+    """The grid-point table for the terminal: rank, grid values (written as in the trial ids), mean ± std over
+    seeds, finished seeds, and the best seed's trial id, checkpoint (relative to the storage folder) and MLflow
+    run id."""
     keys = spec.grid_keys
     groups = group_rows(spec, rows)
-    header = ["rank", *(k.rsplit(".", 1)[-1] for k in keys), spec.metric.name, "± std", "seeds"]
-    table = [[str(i), *(_value_text(g.point.get(k)) for k in keys), _fmt(g.mean), _fmt(g.std),
-              f"{len(g.values)}/{len(g.trials)}"] for i, g in enumerate(groups, 1)]
+    header = ["rank", *(k.rsplit(".", 1)[-1] for k in keys), spec.metric.name, "± std", "seeds", "best trial",
+              "checkpoint", "MLflow run"]
+    table = []
+    for i, g in enumerate(groups, 1):
+        best = best_trial(spec, g)
+        table.append([str(i), *(display_value(g.point.get(k)) for k in keys), _fmt(g.mean), _fmt(g.std),
+                      f"{len(g.values)}/{len(g.trials)}", best.trial_id if best else "—",
+                      _short_path(best.checkpoint if best else None, spec.storage),
+                      (best.run_id if best else None) or "—"])
     widths = [max(len(r[c]) for r in [header, *table]) for c in range(len(header))]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths))]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in table]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip()]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in table]
     return "\n".join(lines)
+
+
+def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, list[Any]]:
+    """The grid-point table as columns (``{"rank": [...], "loss.sigma": [...], "val/epe mean": [...], ...}``),
+    best first: what the parent MLflow run logs with ``log_table``. Grid values are written as in the trial ids;
+    a point without a finished trial has None as mean / std."""
+    keys = spec.grid_keys
+    metric = spec.metric.name
+    table: dict[str, list[Any]] = {"rank": [], **{k: [] for k in keys}, f"{metric} mean": [], f"{metric} std": [],
+                                   "seeds finished": [], "best trial": [], "best run id": []}
+    for rank, group in enumerate(group_rows(spec, rows), 1):
+        best = best_trial(spec, group)
+        table["rank"].append(rank)
+        for key in keys:
+            table[key].append(display_value(group.point.get(key)))
+        table[f"{metric} mean"].append(None if math.isnan(group.mean) else group.mean)
+        table[f"{metric} std"].append(None if math.isnan(group.std) else group.std)
+        table["seeds finished"].append(f"{len(group.values)}/{len(group.trials)}")
+        table["best trial"].append(best.trial_id if best else None)
+        table["best run id"].append(best.run_id if best else None)
+    return table
 
 
 def write_summary(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> list[Path]:
@@ -178,7 +231,7 @@ def _axis_positions(values: Sequence[Any]) -> tuple[list[float], list[str] | Non
     """Numeric axes plot at their values; others (strings, lists, zipped tuples) at 0, 1, 2 … with labels."""
     if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
         return [float(v) for v in values], None
-    labels = [str(v) for v in values]
+    labels = [display_value(v) for v in values]
     return list(range(len(labels))), labels
 
 

@@ -65,13 +65,19 @@ class SweepRuns:
 
     # --------------------------------------------------------------------------------------- lookup
     def _experiment(self) -> str:
+        """The sweep's experiment (created or restored), tagged as a training experiment for the MLflow UI."""
+        from orchestrate.mlflow_view import mark_training
+
         experiment = self.client.get_experiment_by_name(self.spec.mlflow.experiment)
         if experiment is not None:
             if experiment.lifecycle_stage == "deleted":
                 self.client.restore_experiment(experiment.experiment_id)
-            return experiment.experiment_id
-        return self.client.create_experiment(self.spec.mlflow.experiment,
-                                             artifact_location=self.spec.mlflow.artifact_location)
+            experiment_id = experiment.experiment_id
+        else:
+            experiment_id = self.client.create_experiment(self.spec.mlflow.experiment,
+                                                          artifact_location=self.spec.mlflow.artifact_location)
+        mark_training(self.client, experiment_id)
+        return experiment_id
 
     def _save_ids(self) -> None:
         atomic_write_json(self.ids_path, self.ids)
@@ -153,3 +159,55 @@ class SweepRuns:
         for path in paths:
             if path.is_file():
                 self.client.log_artifact(run_id, str(path), artifact_path=artifact_path)
+
+    # --------------------------------------------------------------------------------------- what the UI shows
+    def set_trial_times(self, run_id: str, out_dir: Path) -> bool:
+        """Give a child run its trial's own span: start = the first attempt's start, end = the last attempt's
+        end, from ``<out_dir>/orchestrate_intervals.jsonl`` (written by every attempt of the trial). The run was
+        created when the sweep started (so that pending trials show), hence its start time is the sweep's until
+        this corrects it. MLflow's API can set a run's end time but not its start time: the start is written
+        into the run's row directly for database stores (SQLite, PostgreSQL, ...), the default; behind an HTTP
+        tracking server only the end time is corrected. Returns True if the start time was set."""
+        from orchestrate.trial import INTERVALS_FILE
+
+        intervals = []
+        path = Path(out_dir) / INTERVALS_FILE
+        if path.is_file():
+            for line in path.read_text(encoding="utf-8").splitlines():
+                try:
+                    record = json.loads(line)
+                    intervals.append((float(record["start"]), float(record["end"])))
+                except (ValueError, KeyError, TypeError):
+                    continue  # a line cut by a SIGKILL
+        if not intervals:
+            return False
+        start_ms = int(min(s for s, _ in intervals) * 1000)
+        end_ms = int(max(e for _, e in intervals) * 1000)
+        status = self.client.get_run(run_id).info.status
+        if status in ("FINISHED", "FAILED", "KILLED"):
+            self.client.set_terminated(run_id, status=status, end_time=end_ms)
+        return _set_start_time(self.client, run_id, start_ms)
+
+    def log_ablation(self, parent_id: str, table: Mapping[str, list[Any]]) -> str:
+        """Log the grid-point table on the parent run (``report/ablation.json``, MLflow's table format, shown
+        beside the plots in ``report/``) and publish the sweep's runs view; returns the view's share key
+        (:mod:`orchestrate.mlflow_view`)."""
+        from orchestrate.mlflow_view import publish_view
+
+        self.client.log_table(parent_id, data=dict(table), artifact_file="report/ablation.json")
+        return publish_view(self.client, self.experiment_id, parent_id)
+
+
+def _set_start_time(client: Any, run_id: str, start_ms: int) -> bool:
+    """Set a run's start time in a database store (MLflow has no API call for it); False for other stores."""
+    try:
+        from mlflow.store.tracking.dbmodels.models import SqlRun
+        from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+    except ImportError:
+        return False
+    store = getattr(getattr(client, "_tracking_client", None), "store", None)
+    if not isinstance(store, SqlAlchemyStore):
+        return False
+    with store.ManagedSessionMaker() as session:
+        updated = session.query(SqlRun).filter(SqlRun.run_uuid == run_id).update({SqlRun.start_time: start_ms})
+    return bool(updated)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import logging
 import os
 import shutil
 import signal
@@ -193,11 +194,13 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
         return False
     address = address or os.environ.get("RAY_ADDRESS") or None
     env = trial_worker_env()
+    quiet = {} if verbose else {"logging_level": logging.WARNING}  # no "Started a local Ray instance." banner
     if address:
-        ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env})
+        ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env}, **quiet)
         return True
     # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
-    start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose, env=env)
+    start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose, env=env,
+                    **quiet)
     return True
 
 
@@ -254,6 +257,9 @@ def run_sweep(
     """Run (or resume) the sweep; returns its outcome. ``kill_after_checkpoint``: trial ids that SIGKILL
     themselves once after their first checkpoint (fault-injection for tests)."""
     stream = stream or sys.stdout
+    from orchestrate.console import quiet_logs
+
+    quiet_logs(verbose)
     timings: dict[str, float] = {}
     t0 = time.time()
     if fresh:
@@ -314,6 +320,7 @@ def run_sweep(
         else:
             state.record(plan.trial_id, status="failed", error=errors[plan.trial_id])
             runs.set_status(run_id, "FAILED", error=errors[plan.trial_id])
+        runs.set_trial_times(run_id, plan.out_dir)  # the child's span is its trial's, not the sweep's
         record = state.trials[plan.trial_id]
         curve = [(e["step"], e["metrics"][spec.metric.name]) for e in read_evals(plan.out_dir)
                  if spec.metric.name in e["metrics"]]
@@ -340,10 +347,11 @@ def run_sweep(
 
 
 def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequence[TrialRow]) -> None:
-    """The parent run gets each trial's value (``trial/<id>``) and the best grid point's mean (``best/<metric>``)."""
+    """The parent run gets each trial's value (``trial/<id>``), the best grid point's mean (``best/<metric>``) and
+    the grid-point table (``report/ablation.json``); the experiment gets the sweep's runs view."""
     import re
 
-    from orchestrate.report import group_rows
+    from orchestrate.report import ablation_columns, group_rows
 
     for row in rows:
         if row.status == "finished" and row.value is not None:
@@ -353,6 +361,7 @@ def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequen
     if groups:
         runs.client.log_metric(parent_id, f"best/{spec.metric.name}", groups[0].mean)
         runs.client.set_tag(parent_id, "orchestrate.best_point", groups[0].group_id)
+    runs.log_ablation(parent_id, ablation_columns(spec, rows))  # the table beside the plots; the UI's runs view
 
 
 def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: threading.Event, *, address: str | None,
@@ -360,14 +369,17 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: thre
               timings: dict[str, float]) -> dict[str, str]:
     """Run the payloads as one Tune experiment; returns {trial_id: error text} of trials that failed."""
     t0 = time.time()
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
+    # Tune's own output: its new engine prints a configuration box, the results folder and a TensorBoard hint
+    # even at verbose=0; the classic engine at verbose=0 prints nothing (our table is orchestrate.console's).
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1" if verbose else "0")
     os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     import ray
     from ray import tune
 
+    from orchestrate.console import ProgressTable
     from orchestrate.trial import run_trial
-    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, ProgressTable, StopOnInterrupt
+    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, StopOnInterrupt
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
@@ -403,7 +415,8 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: thre
                 failure_config=tune.FailureConfig(max_failures=spec.retries),
                 checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep),
                 stop=StopOnInterrupt(), verbose=0,
-                callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode, len(payloads), interval_s)],
+                callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode,
+                                         [p["trial_id"] for p in payloads], interval_s)],
             ),
         )
         timings["tune_setup_s"] = time.time() - t0 - timings["ray_init_s"]
@@ -475,7 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
     parser.add_argument("--num-gpus", type=float, default=None, help="GPUs of the local Ray (default: detected)")
     parser.add_argument("--progress-interval", type=float, default=10.0, help="seconds between progress tables")
-    parser.add_argument("--verbose", action="store_true", help="show the trials' own output (Ray log_to_driver)")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="show the trials' own output (Ray log_to_driver) and Ray's / MLflow's start-up messages")
     return parser
 
 

@@ -1,8 +1,12 @@
-"""``python -m orchestrate.ui SWEEP_FILE_OR_STORAGE [--smoke] [--port N]`` — the MLflow UI on a sweep's store.
+"""``python -m orchestrate.ui SWEEP_FILE_OR_STORAGE [--smoke] [--port N] [--open]`` — the MLflow UI on a sweep's store.
 
 Given a sweep file, the store is the file's ``mlflow.tracking_uri`` (default ``sqlite:///<storage>/mlflow.db``,
 ``--smoke`` for the smoke run's store); given a storage folder, its ``mlflow.db``. The UI is bound to 127.0.0.1
 (reach it from another machine with an SSH tunnel: ``ssh -L 5000:127.0.0.1:5000 host``).
+
+Before the server starts, the sweep's latest run gets its runs view (:mod:`orchestrate.mlflow_view`: the trials
+of that sweep, sorted by the metric, with the grid values, seed and metric as columns) and the command prints its
+address; ``--open`` opens it in a browser once the server answers, ``--print-url`` prints it and exits.
 """
 
 from __future__ import annotations
@@ -15,11 +19,14 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+import webbrowser
 from collections.abc import Sequence
 from pathlib import Path
 
 from acfnet.errors import ConfigError
+from orchestrate.mlflow_view import runs_view_url
 
 
 def store_of(target: str | Path, *, smoke: bool = False) -> tuple[str, str | None]:
@@ -39,6 +46,58 @@ def store_of(target: str | Path, *, smoke: bool = False) -> tuple[str, str | Non
         raise ConfigError("mlflow.tracking_uri", f"{uri} does not exist yet; run the sweep first "
                           f"(python -m orchestrate.sweep {path}{' --smoke' if smoke else ''})", str(path))
     return uri, spec.mlflow.artifact_location
+
+
+def sweep_view(uri: str, target: str | Path, *, smoke: bool = False) -> tuple[str, str, str] | None:
+    """``(experiment id, share key, sweep name)`` of the latest sweep run of ``target`` in the store ``uri``, its
+    runs view published (:func:`orchestrate.mlflow_view.publish_view`); None if no sweep has run there."""
+    import logging
+
+    from mlflow.tracking import MlflowClient
+
+    from orchestrate.mlflow_view import publish_view
+    from orchestrate.runs import TAG_ROLE, TAG_STORAGE
+
+    for chatty in ("alembic", "mlflow.store.db.utils"):  # a store created by this call: schema messages
+        logging.getLogger(chatty).setLevel(logging.WARNING)
+    client = MlflowClient(tracking_uri=uri)
+    path = Path(target).expanduser().resolve()
+    if path.is_dir():
+        storage, experiments = path, [e.experiment_id for e in client.search_experiments()]
+    else:
+        from orchestrate.spec import load_sweep
+
+        spec = load_sweep(path, smoke=smoke)
+        experiment = client.get_experiment_by_name(spec.mlflow.experiment)
+        storage, experiments = spec.storage, [experiment.experiment_id] if experiment is not None else []
+    if not experiments:
+        return None
+    parents = client.search_runs(experiments, filter_string=f"tags.`{TAG_ROLE}` = 'parent' and "
+                                 f"tags.`{TAG_STORAGE}` = '{storage}'", max_results=1,
+                                 order_by=["attributes.start_time DESC"])
+    if not parents:
+        return None
+    parent = parents[0]
+    key = publish_view(client, parent.info.experiment_id, parent.info.run_id)
+    return parent.info.experiment_id, key, parent.info.run_name or ""
+
+
+def open_when_up(url: str, port: int, timeout_s: float = 120.0) -> threading.Thread:
+    """Open ``url`` in the default browser as soon as 127.0.0.1:``port`` accepts connections (background)."""
+
+    def wait_and_open() -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with socket.socket() as sock:
+                sock.settimeout(0.5)
+                if sock.connect_ex(("127.0.0.1", port)) == 0:
+                    webbrowser.open(url)
+                    return
+            time.sleep(0.5)
+
+    thread = threading.Thread(target=wait_and_open, name="open-browser", daemon=True)
+    thread.start()
+    return thread
 
 
 def free_port(preferred: int) -> int:
@@ -67,6 +126,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--smoke", action="store_true", help="the smoke run's store of that sweep file")
     parser.add_argument("--port", type=int, default=5000, help="preferred port (a free one is used if taken)")
     parser.add_argument("--print-command", action="store_true", help="print the mlflow command and exit")
+    parser.add_argument("--print-url", action="store_true", help="print the address of the sweep's runs view and "
+                        "exit (no server)")
+    parser.add_argument("--open", action="store_true", help="open the sweep's runs view in a browser")
     args = parser.parse_args(argv)
     try:
         uri, artifacts = store_of(args.target, smoke=args.smoke)
@@ -78,7 +140,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.print_command:
         print(" ".join(cmd))
         return 0
-    print(f"MLflow UI for {uri} at http://127.0.0.1:{port} (Ctrl+C to stop)", flush=True)
+    base = f"http://127.0.0.1:{port}"
+    view = sweep_view(uri, args.target, smoke=args.smoke)
+    url = None if view is None else runs_view_url(base, view[0], view[1])
+    if args.print_url:
+        if url is None:
+            print(f"error: no sweep has run in {uri}", file=sys.stderr)
+            return 2
+        print(url)
+        return 0
+    print(f"MLflow UI for {uri} at {base} (Ctrl+C to stop)", flush=True)
+    if url is None:
+        print("  no sweep run in this store yet: the runs view appears once a sweep has run", flush=True)
+    else:
+        print(f"  sweep {view[2]!r}, its trials sorted by the metric: {url}", flush=True)
+        if args.open:
+            open_when_up(url, port)
     return run_forwarding_signals(cmd)
 
 

@@ -54,7 +54,8 @@ def test_smoke_sweep_four_trials_tracked_and_summarised(ray_session, tmp_path):
         child = by_trial[item.plan.trial_id]
         assert child.data.params["loss.sigma"] == item.flat["loss.sigma"]
         assert child.data.params["train.seed"] == str(item.plan.seed)
-        assert child.data.params["out_dir"] == str(item.plan.out_dir)
+        assert child.data.tags["acfnet.config.out_dir"] == str(item.plan.out_dir)
+        assert not [k for k in child.data.params if k == "out_dir" or k.startswith("tracking.")]
         assert "val/epe" in child.data.metrics
 
     md, csv_path = outcome.files["summary"]

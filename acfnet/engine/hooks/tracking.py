@@ -1,6 +1,10 @@
 """MLflow tracking of a training run as a hook: params and tags at the start, train / val metrics as they come,
 artifacts (config, metrics log, final evaluation, last checkpoint) and the run status at the end.
 
+The params are the flattened config less its bookkeeping (``out_dir``, ``tracking.*``), which goes into tags
+``acfnet.config.<key>`` (:func:`split_bookkeeping`): runs of one sweep then differ in their params only where
+their configs differ.
+
 The :class:`acfnet.tracking.Tracker` it drives is never fatal (its calls run on a background thread and turn
 into one warning on failure), so this hook never stops training.
 """
@@ -20,6 +24,27 @@ if TYPE_CHECKING:
     from acfnet.engine.trainer import Trainer
 
 
+#: Config keys that say where a run lives and which MLflow run it is (a path, run ids and names), not what it
+#: trains: they differ from run to run, so as params they would be all MLflow's compare view shows.
+BOOKKEEPING_KEYS = ("out_dir",)
+BOOKKEEPING_PREFIXES = ("tracking.",)
+#: The tag prefix bookkeeping keys are logged under (``acfnet.config.out_dir``, ``acfnet.config.tracking.run_id``).
+BOOKKEEPING_TAG_PREFIX = "acfnet.config."
+
+
+def split_bookkeeping(flat: Mapping[str, str]) -> tuple[dict[str, str], dict[str, str]]:
+    """``(params, tags)`` of a flattened config: bookkeeping keys (:data:`BOOKKEEPING_KEYS`, anything under
+    :data:`BOOKKEEPING_PREFIXES`) become tags ``acfnet.config.<key>``, everything else stays a param."""
+    params: dict[str, str] = {}
+    tags: dict[str, str] = {}
+    for key, value in flat.items():
+        if key in BOOKKEEPING_KEYS or key.startswith(BOOKKEEPING_PREFIXES):
+            tags[BOOKKEEPING_TAG_PREFIX + key] = str(value)
+        else:
+            params[key] = value
+    return params, tags
+
+
 class TrackingHook(HookBase):
     """Records the run in MLflow through ``tracker`` (which this hook starts and closes)."""
 
@@ -27,9 +52,10 @@ class TrackingHook(HookBase):
         self.tracker = tracker
 
     def before_train(self, trainer: Trainer) -> None:
+        params, bookkeeping = split_bookkeeping(flatten(trainer.cfg))
         self.tracker.start(
-            flatten(trainer.cfg),
-            tags={"acfnet.out_dir": str(trainer.out_dir.resolve()),
+            params,
+            tags={**bookkeeping, "acfnet.out_dir": str(trainer.out_dir.resolve()),
                   "acfnet.world_size": str(trainer.runtime.world_size)},
         )
 

@@ -1,0 +1,280 @@
+"""What a sweep prints while it runs: the live trial table (updated in place), its ETA, and quiet third-party logs.
+
+* :class:`TrialBoard` — the table itself: one row per trial of the run (pending ones included), status, step,
+  latest and best metric, retries, and a header with elapsed time, counts and the ETA. On a terminal (a TTY) it
+  redraws itself in place (ANSI "cursor up N lines" + "clear to end of screen"); on anything else (a log file,
+  a pipe, CI) it prints a new copy only when a row's status changed, or when results changed and the last copy
+  is at least ``interval_s`` old — never the same table twice.
+* :func:`estimate_eta` — the ETA arithmetic (see its docstring).
+* :class:`ProgressTable` — the Ray Tune callback that feeds a :class:`TrialBoard`.
+* :func:`quiet_logs` — hides Ray's and MLflow's start-up chatter unless ``-v`` / ``--verbose``.
+
+``rich`` is not a dependency of the project, so the redraw is plain ANSI.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+from ray import tune
+
+#: Loggers whose INFO lines a sweep hides unless verbose: MLflow's SQLite schema creation / migration
+#: ("Creating initial MLflow database tables...", "Updating database tables"), alembic's migration steps, and
+#: Ray's driver-side messages ("Started a local Ray instance.", Tune's "Wrote the latest version of all result
+#: files ...").
+CHATTY_LOGGERS = ("mlflow.store.db.utils", "alembic", "ray", "ray.tune")
+
+#: Seconds between in-place refreshes of the table on a terminal (elapsed time and ETA tick).
+TTY_REFRESH_S = 1.0
+
+ANSI_UP_AND_CLEAR = "\x1b[{n}F\x1b[J"  # cursor to the start of the line n lines up, then clear to the end
+
+
+def quiet_logs(verbose: bool) -> None:
+    """Raise :data:`CHATTY_LOGGERS` to WARNING (verbose: leave them as they are)."""
+    if verbose:
+        return
+    for name in CHATTY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+def format_duration(seconds: float | None) -> str:
+    """``"—"`` (unknown), ``"42s"``, ``"3m05s"`` or ``"2h07m"``."""
+    if seconds is None or not math.isfinite(seconds):
+        return "—"
+    seconds = max(0, round(seconds))
+    if seconds < 60:
+        return f"{seconds}s"
+    if seconds < 3600:
+        return f"{seconds // 60}m{seconds % 60:02d}s"
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+
+
+def estimate_eta(durations: Sequence[float], running_elapsed: Sequence[float], pending: int,
+                 concurrency: int) -> float | None:
+    """Seconds until every trial is done, from the trials that finished in this run.
+
+    With ``d`` the mean duration of the finished trials, each running trial still needs ``max(0, d - e)``
+    (``e``: how long it has run) and each pending one ``d``; that work is shared by ``concurrency`` trial slots
+    (the most trials seen running at once, at least 1)::
+
+        eta = (sum(max(0, d - e) for e in running_elapsed) + pending * d) / concurrency
+
+    None (unknown) until a trial finished; 0 when nothing is left.
+    """
+    if not running_elapsed and pending == 0:
+        return 0.0
+    if not durations:
+        return None
+    mean = sum(durations) / len(durations)
+    work = sum(max(0.0, mean - e) for e in running_elapsed) + pending * mean
+    return work / max(1, concurrency)
+
+
+@dataclass
+class TrialLine:
+    """One row of the board."""
+
+    status: str = "PENDING"  # PENDING | RUNNING | RETRYING | DONE | FAILED
+    step: int | None = None
+    value: float | None = None
+    best: float | None = None
+    retries: int = 0
+    started: float | None = None
+    finished: float | None = None
+
+
+@dataclass
+class TrialBoard:
+    """The live table of a sweep run (see the module docstring). ``clock`` is injectable for tests."""
+
+    sweep: str
+    metric: str
+    mode: str
+    trial_ids: Sequence[str] = ()
+    total: int | None = None  # trials to run; default len(trial_ids)
+    interval_s: float = 10.0
+    stream: TextIO | None = None
+    clock: Callable[[], float] = time.time
+    tty: bool | None = None  # default: stream.isatty()
+    rows: dict[str, TrialLine] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for trial_id in self.trial_ids:
+            self.rows.setdefault(trial_id, TrialLine())
+        self.total = len(self.rows) if self.total is None else max(self.total, len(self.rows))
+        self.start = self.clock()
+        self.max_running = 0
+        self._drawn_lines = 0  # lines of the copy on screen (TTY)
+        self._last_body: str | None = None
+        self._last_statuses: dict[str, str] = {}
+        self._last_print = -math.inf
+
+    @property
+    def out(self) -> TextIO:
+        return self.stream or sys.stdout
+
+    @property
+    def is_tty(self) -> bool:
+        if self.tty is not None:
+            return self.tty
+        isatty = getattr(self.out, "isatty", None)
+        return bool(isatty and isatty())
+
+    # ------------------------------------------------------------------------------------------- events
+    def line(self, trial_id: str) -> TrialLine:
+        return self.rows.setdefault(trial_id, TrialLine())
+
+    def started(self, trial_id: str) -> None:
+        row = self.line(trial_id)
+        row.status = "RUNNING"
+        if row.started is None:
+            row.started = self.clock()
+        self._count_running()
+
+    def result(self, trial_id: str, step: int | None, value: float | None) -> None:
+        row = self.line(trial_id)
+        if row.status == "PENDING" or row.status == "RETRYING":
+            self.started(trial_id)
+        if step is not None:
+            row.step = step
+        if value is not None:
+            row.value = value
+            better = min if self.mode == "min" else max
+            row.best = value if row.best is None else better(row.best, value)
+
+    def finished(self, trial_id: str, status: str = "DONE") -> None:
+        row = self.line(trial_id)
+        row.status = status
+        row.finished = self.clock()
+
+    def retried(self, trial_id: str) -> None:
+        row = self.line(trial_id)
+        row.retries += 1
+        row.status = "RETRYING"
+
+    def _count_running(self) -> None:
+        self.max_running = max(self.max_running, sum(r.status == "RUNNING" for r in self.rows.values()))
+
+    # ------------------------------------------------------------------------------------------- text
+    def eta(self) -> float | None:
+        now = self.clock()
+        done = [r for r in self.rows.values() if r.status == "DONE" and r.started is not None and r.finished]
+        running = [now - r.started for r in self.rows.values()
+                   if r.status in ("RUNNING", "RETRYING") and r.started is not None]
+        listed_pending = sum(r.status == "PENDING" for r in self.rows.values())
+        unlisted = max(0, (self.total or 0) - len(self.rows))
+        return estimate_eta([r.finished - r.started for r in done], running, listed_pending + unlisted,
+                            self.max_running)
+
+    def header(self) -> str:
+        counts = {s: sum(r.status == s for r in self.rows.values()) for s in ("DONE", "FAILED", "RUNNING")}
+        pending = (self.total or 0) - counts["DONE"] - counts["FAILED"] - counts["RUNNING"]
+        failed = f", {counts['FAILED']} failed" if counts["FAILED"] else ""
+        return (f"[{self.sweep}] {format_duration(self.clock() - self.start)} elapsed  {counts['DONE']}/{self.total}"
+                f" done{failed}, {counts['RUNNING']} running, {max(0, pending)} pending  "
+                f"ETA {format_duration(self.eta())}")
+
+    def body(self) -> str:
+        width = max([5, *map(len, self.rows)])
+        lines = [f"  {'trial':<{width}}  {'status':<8}  {'step':>6}  {self.metric:>10}  {'best':>10}  retries"]
+        for trial_id, r in sorted(self.rows.items()):
+            value = "" if r.value is None else f"{r.value:.4f}"
+            best = "" if r.best is None else f"{r.best:.4f}"
+            step = "" if r.step is None else str(r.step)
+            lines.append(f"  {trial_id:<{width}}  {r.status:<8}  {step:>6}  {value:>10}  {best:>10}  {r.retries}")
+        return "\n".join(lines)
+
+    def table(self) -> str:
+        return f"{self.header()}\n{self.body()}"
+
+    # ------------------------------------------------------------------------------------------- output
+    def refresh(self, *, force: bool = False) -> bool:
+        """Show the table if it is due (see the module docstring); True if something was written."""
+        now = self.clock()
+        body = self.body()
+        statuses = {k: r.status for k, r in self.rows.items()}
+        if self.is_tty:
+            due = force or body != self._last_body or now - self._last_print >= TTY_REFRESH_S
+        else:
+            changed = body != self._last_body
+            due = changed and (force or statuses != self._last_statuses or now - self._last_print >= self.interval_s)
+        if not due:
+            return False
+        text = f"{self.header()}\n{body}"
+        if self.is_tty and self._drawn_lines:
+            text = ANSI_UP_AND_CLEAR.format(n=self._drawn_lines) + text
+        self.out.write(text + "\n")
+        self.out.flush()
+        self._drawn_lines = body.count("\n") + 2  # the header and the body
+        self._last_body, self._last_statuses, self._last_print = body, statuses, now
+        return True
+
+    def release(self) -> None:
+        """Stop redrawing over what is on screen (something else is about to print)."""
+        self._drawn_lines = 0
+
+
+def _trial_id(trial: Any) -> str:
+    return str(trial.config["trial"]["trial_id"])
+
+
+class ProgressTable(tune.Callback):
+    """The Tune callback of a sweep's driver: keeps a :class:`TrialBoard` of the run's trials up to date.
+
+    ``trials``: the ids of the trials this run will run (listed as PENDING from the start), or their number
+    when the ids are not known (pending trials are then counted, not listed)."""
+
+    def __init__(self, sweep: str, metric: str, mode: str, trials: int | Sequence[str], interval_s: float,
+                 stream: TextIO | None = None) -> None:
+        ids = [] if isinstance(trials, int) else [str(t) for t in trials]
+        total = trials if isinstance(trials, int) else len(ids)
+        self.metric = metric
+        self.board = TrialBoard(sweep, metric, mode, trial_ids=ids, total=total, interval_s=interval_s,
+                                stream=stream)
+
+    def _stream(self) -> TextIO | None:
+        from orchestrate.tune_glue import OUTPUT
+
+        return OUTPUT["stream"] or self.board.stream
+
+    def _show(self, force: bool = False) -> None:
+        self.board.stream = self._stream()
+        self.board.refresh(force=force)
+
+    def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.started(_trial_id(trial))
+        self._show()
+
+    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: Mapping[str, Any],
+                        **info: Any) -> None:
+        value = result.get(self.metric)
+        step = result.get("step")
+        self.board.result(_trial_id(trial), None if step is None else int(step),
+                          None if value is None else float(value))
+        self._show()
+
+    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.finished(_trial_id(trial), "DONE")
+        self._show(force=True)
+
+    def on_trial_recover(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.retried(_trial_id(trial))
+        self._show(force=True)
+
+    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.finished(_trial_id(trial), "FAILED")
+        self._show(force=True)
+
+    def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
+        self._show()  # on a TTY: the elapsed time and ETA tick; elsewhere: prints only what changed
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        self._show(force=True)
+        self.board.release()

@@ -1,0 +1,116 @@
+"""What the MLflow UI gets from a sweep (no Ray): a training experiment, a runs view of the children sorted by the
+metric with the grid as columns, bookkeeping out of the params, the trials' own start / end times, the table."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from acfnet.engine.hooks.tracking import split_bookkeeping
+from orchestrate.mlflow_view import (
+    EXPERIMENT_KIND_TAG,
+    SHARED_VIEW_PREFIX,
+    TRAINING_KIND,
+    publish_view,
+    runs_view_url,
+)
+from orchestrate.runs import SweepRuns
+from orchestrate.spec import expand_trials, load_sweep
+from orchestrate.trial import INTERVALS_FILE
+from tests.orchestrate.conftest import write_tiny_sweep
+
+pytest.importorskip("mlflow")
+
+
+@pytest.fixture
+def sweep_runs(tmp_path):
+    spec = load_sweep(write_tiny_sweep(tmp_path, grid={"loss.sigma": [0.8, 1.2]}, seeds=[0, 1]))
+    runs = SweepRuns(spec, uid="test")
+    parent = runs.parent()
+    children = {p.trial_id: runs.child(p.trial_id, p.group_id, point=p.point, seed=p.seed)
+                for p in expand_trials(spec)}
+    return spec, runs, parent, children
+
+
+def test_the_experiment_is_a_training_experiment(sweep_runs):
+    _, runs, _, _ = sweep_runs
+    assert runs.client.get_experiment(runs.experiment_id).tags[EXPERIMENT_KIND_TAG] == TRAINING_KIND
+
+
+def test_an_experiment_kind_set_by_someone_else_is_kept(tmp_path):
+    spec = load_sweep(write_tiny_sweep(tmp_path))
+    from mlflow.tracking import MlflowClient
+
+    spec.storage.mkdir(parents=True)
+    client = MlflowClient(spec.mlflow.tracking_uri)
+    experiment = client.create_experiment(spec.mlflow.experiment)
+    client.set_experiment_tag(experiment, EXPERIMENT_KIND_TAG, "genai_development")
+    SweepRuns(spec, uid="x")
+    assert client.get_experiment(experiment).tags[EXPERIMENT_KIND_TAG] == "genai_development"
+
+
+def test_the_runs_view_lists_the_children_sorted_by_the_metric_with_the_grid_as_columns(sweep_runs):
+    _, runs, parent, children = sweep_runs
+    key = publish_view(runs.client, runs.experiment_id, parent)
+    tags = runs.client.get_experiment(runs.experiment_id).tags
+    state = json.loads(tags[SHARED_VIEW_PREFIX + key])
+    assert state["orderByKey"] == "metrics.`val/epe`" and state["orderByAsc"] is True  # min: best first
+    assert "params.`loss.sigma`" in state["selectedColumns"] and "metrics.`val/epe`" in state["selectedColumns"]
+    # the filter the UI sends selects exactly this sweep's children
+    found = runs.client.search_runs([runs.experiment_id], filter_string=state["searchFilter"])
+    assert {r.info.run_id for r in found} == set(children.values())
+    url = runs_view_url("http://127.0.0.1:5123", runs.experiment_id, key)
+    assert url == (f"http://127.0.0.1:5123/#/experiments/{runs.experiment_id}/runs?workflowType=machine_learning"
+                   f"&viewStateShareKey={key}")
+
+
+def test_bookkeeping_keys_become_tags_not_params():
+    flat = {"out_dir": "/s/trials/a", "tracking.run_id": "abc", "tracking.experiment": "e", "loss.sigma": "1.2",
+            "train.seed": "0", "data.root": "/data"}
+    params, tags = split_bookkeeping(flat)
+    assert params == {"loss.sigma": "1.2", "train.seed": "0", "data.root": "/data"}
+    assert tags == {"acfnet.config.out_dir": "/s/trials/a", "acfnet.config.tracking.run_id": "abc",
+                    "acfnet.config.tracking.experiment": "e"}
+
+
+def test_a_child_run_gets_its_trials_own_start_and_end(sweep_runs):
+    spec, runs, _, children = sweep_runs
+    plan = expand_trials(spec)[0]
+    run_id = children[plan.trial_id]
+    created = runs.client.get_run(run_id).info.start_time
+    first, second = time.time() + 100, time.time() + 200  # two attempts (a retry), later than the run's creation
+    plan.out_dir.mkdir(parents=True)
+    (plan.out_dir / INTERVALS_FILE).write_text(
+        json.dumps({"start": first, "end": first + 30}) + "\n" + '{"start": ' + "\n"  # a line cut by a SIGKILL
+        + json.dumps({"start": second, "end": second + 40}) + "\n")
+    runs.set_status(run_id, "FINISHED")
+    assert runs.set_trial_times(run_id, plan.out_dir)
+    info = runs.client.get_run(run_id).info
+    assert info.start_time == int(first * 1000) != created
+    assert info.end_time == int((second + 40) * 1000)
+    assert info.status == "FINISHED"
+    other = runs.client.get_run(children[expand_trials(spec)[1].trial_id]).info
+    assert other.start_time == pytest.approx(created, abs=60_000)  # the other runs are untouched
+
+
+def test_a_trial_that_never_ran_keeps_its_times(sweep_runs):
+    spec, runs, _, children = sweep_runs
+    plan = expand_trials(spec)[1]
+    before = runs.client.get_run(children[plan.trial_id]).info
+    assert not runs.set_trial_times(children[plan.trial_id], plan.out_dir)
+    after = runs.client.get_run(children[plan.trial_id]).info
+    assert (after.start_time, after.end_time) == (before.start_time, before.end_time)
+
+
+def test_the_parent_logs_the_ablation_as_a_table(sweep_runs):
+    _, runs, parent, _ = sweep_runs
+    table = {"rank": [1, 2], "loss.sigma": ["1.2", "0.8"], "val/epe mean": [2.5, 3.0], "best trial": ["a", None]}
+    key = runs.log_ablation(parent, table)
+    run = runs.client.get_run(parent)
+    assert {"path": "report/ablation.json", "type": "table"} in json.loads(run.data.tags["mlflow.loggedArtifacts"])
+    local = runs.client.download_artifacts(parent, "report/ablation.json")
+    stored = json.loads(open(local).read())
+    assert stored["columns"] == list(table) and stored["data"][0][:3] == [1, "1.2", 2.5]
+    assert SHARED_VIEW_PREFIX + key in runs.client.get_experiment(runs.experiment_id).tags
