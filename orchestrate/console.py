@@ -7,18 +7,22 @@
   is at least ``interval_s`` old — never the same table twice.
 * :func:`estimate_eta` — the ETA arithmetic (see its docstring).
 * :class:`ProgressTable` — the Ray Tune callback that feeds a :class:`TrialBoard`.
-* :func:`quiet_logs` — hides Ray's and MLflow's start-up chatter unless ``-v`` / ``--verbose``.
+* :func:`quiet_logs`, :func:`hidden_native_lines` — hide Ray's and MLflow's start-up chatter unless ``-v`` /
+  ``--verbose``.
 
 ``rich`` is not a dependency of the project, so the redraw is plain ANSI.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
 import sys
+import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
@@ -30,10 +34,42 @@ from ray import tune
 #: files ...").
 CHATTY_LOGGERS = ("mlflow.store.db.utils", "alembic", "ray", "ray.tune")
 
+#: What Ray's core prints to stderr from C++ while ``ray.init`` runs, hidden unless verbose: the line of a new
+#: authentication token (token auth, ``RAY_AUTH_MODE=token``, the first time on a machine).
+RAY_INIT_NOISE = ("Generated new authentication token",)
+
 #: Seconds between in-place refreshes of the table on a terminal (elapsed time and ETA tick).
 TTY_REFRESH_S = 1.0
 
 ANSI_UP_AND_CLEAR = "\x1b[{n}F\x1b[J"  # cursor to the start of the line n lines up, then clear to the end
+
+
+@contextlib.contextmanager
+def hidden_native_lines(patterns: Sequence[str], *, enabled: bool = True) -> Iterator[None]:
+    """Drop the lines containing one of ``patterns`` that anything in this process (C++ included) writes to
+    file descriptor 2 during the block; every other line is written to stderr afterwards, in order.
+
+    For Ray's core, which prints e.g. "Generated new authentication token and saved to ..." from C++ while
+    ``ray.init`` runs, before any log level applies. Processes started in the block inherit the capture as their
+    stderr only for what they write before it ends (Ray's own servers write to their log files)."""
+    if not enabled:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            kept = [line for line in capture.read().decode("utf-8", "replace").splitlines(keepends=True)
+                    if not any(p in line for p in patterns)]
+            sys.stderr.write("".join(kept))
+            sys.stderr.flush()
 
 
 def quiet_logs(verbose: bool) -> None:

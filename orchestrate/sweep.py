@@ -194,13 +194,16 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
         return False
     address = address or os.environ.get("RAY_ADDRESS") or None
     env = trial_worker_env()
+    from orchestrate.console import RAY_INIT_NOISE, hidden_native_lines
+
     quiet = {} if verbose else {"logging_level": logging.WARNING}  # no "Started a local Ray instance." banner
-    if address:
-        ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env}, **quiet)
-        return True
-    # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
-    start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose, env=env,
-                    **quiet)
+    with hidden_native_lines(RAY_INIT_NOISE, enabled=not verbose):  # Ray's C++ auth-token line
+        if address:
+            ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env}, **quiet)
+            return True
+        # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
+        start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
+                        env=env, **quiet)
     return True
 
 

@@ -9,7 +9,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from orchestrate.console import ANSI_UP_AND_CLEAR, TrialBoard, estimate_eta, format_duration, quiet_logs
+from orchestrate.console import (
+    ANSI_UP_AND_CLEAR,
+    TrialBoard,
+    estimate_eta,
+    format_duration,
+    hidden_native_lines,
+    quiet_logs,
+)
 
 IDS = ["sigma=0.8_seed=0", "sigma=1.2_seed=0", "sigma=2_seed=0"]
 ANSI = re.compile(r"\x1b\[\d*[A-Za-z]")
@@ -131,3 +138,17 @@ def test_quiet_logs_hides_ray_and_mlflow_info_lines_unless_verbose():
     finally:
         for name, level in saved.items():
             logging.getLogger(name).setLevel(level)
+
+
+def test_hidden_native_lines_drops_only_the_named_lines_whoever_writes_them(capfd):
+    import os
+    import subprocess
+    import sys
+
+    with hidden_native_lines(["new authentication token"]):
+        os.write(2, b"first\n[I auth.cc:421] Generated new authentication token and saved to /x\n")
+        subprocess.run([sys.executable, "-c", "import sys; sys.stderr.write('from a child\\n')"], check=True)
+        os.write(2, b"second\n")
+    with hidden_native_lines(["new authentication token"], enabled=False):
+        os.write(2, b"verbose: Generated new authentication token\n")
+    assert capfd.readouterr().err == "first\nfrom a child\nsecond\nverbose: Generated new authentication token\n"

@@ -30,9 +30,10 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: Lines that a default run must not print (and ``-v`` does): Tune's configuration box, results folder and
-#: TensorBoard hint, Ray's start banner, MLflow's SQLite schema creation.
+#: TensorBoard hint, Ray's start banner, Ray's C++ line of a new auth token (token auth on, a fresh HOME), MLflow's
+#: SQLite schema creation.
 NOISE = ("Configuration for experiment", "View detailed results here", "TensorBoard", "Started a local Ray instance",
-         "Creating initial MLflow database tables")
+         "Generated new authentication token", "Creating initial MLflow database tables")
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
@@ -41,8 +42,12 @@ def _env() -> dict[str, str]:
 
 
 def _run_sweep_cli(path: Path, *extra: str) -> subprocess.CompletedProcess:
+    """The sweep command, with Ray's token authentication on and a new HOME (Ray then creates a token)."""
+    home = path.parent / "home"
+    home.mkdir(exist_ok=True)
+    env = {**_env(), "HOME": str(home), "RAY_AUTH_MODE": "token"}
     return subprocess.run([sys.executable, "-m", "orchestrate.sweep", str(path), "--num-cpus", "2", *extra],
-                          cwd=REPO_ROOT, env=_env(), capture_output=True, text=True, timeout=900)
+                          cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=900)
 
 
 @pytest.fixture(scope="module")
