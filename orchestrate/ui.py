@@ -141,7 +141,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(" ".join(cmd))
         return 0
     base = f"http://127.0.0.1:{port}"
-    view = sweep_view(uri, args.target, smoke=args.smoke)
+    try:
+        view = sweep_view(uri, args.target, smoke=args.smoke)
+    except Exception as exc:  # the UI still serves the store; only the view's address is missing
+        print(f"warning: could not prepare the sweep's runs view in {uri}: {exc}", file=sys.stderr)
+        view = None
     url = None if view is None else runs_view_url(base, view[0], view[1])
     if args.print_url:
         if url is None:

@@ -24,9 +24,11 @@ from tests.orchestrate.conftest import write_tiny_sweep
 pytest.importorskip("mlflow")
 
 
-@pytest.fixture
-def sweep_runs(tmp_path):
-    spec = load_sweep(write_tiny_sweep(tmp_path, grid={"loss.sigma": [0.8, 1.2]}, seeds=[0, 1]))
+@pytest.fixture(scope="module")
+def sweep_runs(tmp_path_factory):
+    """One store for the module (creating an MLflow SQLite store takes seconds); each test touches its own runs."""
+    folder = tmp_path_factory.mktemp("view")
+    spec = load_sweep(write_tiny_sweep(folder, grid={"loss.sigma": [0.8, 1.2]}, seeds=[0, 1]))
     runs = SweepRuns(spec, uid="test")
     parent = runs.parent()
     children = {p.trial_id: runs.child(p.trial_id, p.group_id, point=p.point, seed=p.seed)
@@ -114,3 +116,42 @@ def test_the_parent_logs_the_ablation_as_a_table(sweep_runs):
     stored = json.loads(open(local).read())
     assert stored["columns"] == list(table) and stored["data"][0][:3] == [1, "1.2", 2.5]
     assert SHARED_VIEW_PREFIX + key in runs.client.get_experiment(runs.experiment_id).tags
+
+
+def test_ui_prints_the_runs_view_of_the_latest_sweep_run(sweep_runs, capsys):
+    from orchestrate import ui
+
+    spec, runs, parent, _ = sweep_runs
+    for target in (spec.source, spec.storage):  # the sweep file, or its storage folder
+        assert ui.main([str(target), "--print-url", "--port", "5123"]) == 0
+        url = capsys.readouterr().out.strip()
+        assert url.startswith("http://127.0.0.1:") and url.endswith(f"viewStateShareKey=sweep-{parent}")
+        assert f"#/experiments/{runs.experiment_id}/runs?workflowType=machine_learning&" in url
+
+
+def test_ui_print_url_without_a_sweep_run_says_so(tmp_path, capsys):
+    from orchestrate import ui
+
+    storage = tmp_path / "storage"
+    storage.mkdir()
+    (storage / "mlflow.db").touch()
+    assert ui.main([str(storage), "--print-url"]) == 2
+    assert "no sweep has run" in capsys.readouterr().err
+
+
+def test_open_waits_for_the_server_then_opens_the_view(monkeypatch):
+    import socket
+
+    from orchestrate import ui
+
+    opened: list[str] = []
+    monkeypatch.setattr(ui.webbrowser, "open", opened.append)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        port = server.getsockname()[1]
+        thread = ui.open_when_up("http://view", port, timeout_s=20)
+        time.sleep(0.8)
+        assert opened == []  # nothing listens yet
+        server.listen()
+        thread.join(10)
+    assert opened == ["http://view"]
