@@ -35,6 +35,8 @@ TAG_GROUP = "orchestrate.group"
 TAG_ERROR = "orchestrate.error"
 TAG_PARENT = "mlflow.parentRunId"
 MAX_TAG_CHARS = 5000
+#: The parent run's grid-point table (MLflow's table format, ``log_table``), beside the report's plots.
+ABLATION_TABLE = "report/ablation.json"
 
 
 def atomic_write_json(path: Path, data: Any) -> None:
@@ -189,12 +191,23 @@ class SweepRuns:
         return _set_start_time(self.client, run_id, start_ms)
 
     def log_ablation(self, parent_id: str, table: Mapping[str, list[Any]]) -> str:
-        """Log the grid-point table on the parent run (``report/ablation.json``, MLflow's table format, shown
-        beside the plots in ``report/``) and publish the sweep's runs view; returns the view's share key
+        """Log the grid-point table on the parent run (:data:`ABLATION_TABLE`, MLflow's table format, beside the
+        plots in ``report/``; a second call replaces it) and publish the sweep's runs view; returns the view's share key
         (:mod:`orchestrate.mlflow_view`)."""
         from orchestrate.mlflow_view import publish_view
 
-        self.client.log_table(parent_id, data=dict(table), artifact_file="report/ablation.json")
+        folder, name = ABLATION_TABLE.rsplit("/", 1)
+        if ABLATION_TABLE not in {a.path for a in self.client.list_artifacts(parent_id, folder)}:
+            self.client.log_table(parent_id, data=dict(table), artifact_file=ABLATION_TABLE)
+        else:  # a resumed sweep: log_table would append its rows to the earlier table; replace the file instead
+            import tempfile
+
+            import pandas as pd
+
+            with tempfile.TemporaryDirectory() as tmp:
+                path = Path(tmp) / name
+                pd.DataFrame(dict(table)).to_json(path, orient="split", index=False, date_format="iso")
+                self.client.log_artifact(parent_id, str(path), artifact_path=folder)
         return publish_view(self.client, self.experiment_id, parent_id)
 
 

@@ -116,6 +116,10 @@ def test_the_parent_logs_the_ablation_as_a_table(sweep_runs):
     stored = json.loads(open(local).read())
     assert stored["columns"] == list(table) and stored["data"][0][:3] == [1, "1.2", 2.5]
     assert SHARED_VIEW_PREFIX + key in runs.client.get_experiment(runs.experiment_id).tags
+    # a resumed sweep logs its table again: it replaces the earlier one (log_table alone would append to it)
+    runs.log_ablation(parent, {**table, "val/epe mean": [2.0, 3.0]})
+    stored = json.loads(open(runs.client.download_artifacts(parent, "report/ablation.json")).read())
+    assert len(stored["data"]) == 2 and stored["data"][0][2] == 2.0
 
 
 def test_ui_prints_the_runs_view_of_the_latest_sweep_run(sweep_runs, capsys):
