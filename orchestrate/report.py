@@ -198,18 +198,22 @@ def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
 
 
 def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, list[Any]]:
-    """The grid-point table as columns (``{"rank": [...], "loss.sigma": [...], "val/epe mean": [...], ...}``),
-    best first: what the parent MLflow run logs with ``log_table``. Grid values are written as in the trial ids;
-    a point without a finished trial has None as mean / std."""
+    """The grid-point table as columns (``{"rank": [...], "sigma": [...], "val/epe mean": [...], ...}``), best
+    first: what the parent MLflow run logs with ``log_table``. A grid key is named by its last component (as in
+    the trial ids; the full key with ``_`` for ``.`` where that is ambiguous): the UI's table viewer reads a dot
+    in a column name as a path and shows nothing. Grid values are written as in the trial ids; a point without a
+    finished trial has None as mean / std."""
     keys = spec.grid_keys
     metric = spec.metric.name
-    table: dict[str, list[Any]] = {"rank": [], **{k: [] for k in keys}, f"{metric} mean": [], f"{metric} std": [],
-                                   "seeds finished": [], "best trial": [], "best run id": []}
+    last = [k.rsplit(".", 1)[-1] for k in keys]
+    names = {k: (short if last.count(short) == 1 else k.replace(".", "_")) for k, short in zip(keys, last)}
+    table: dict[str, list[Any]] = {"rank": [], **{names[k]: [] for k in keys}, f"{metric} mean": [],
+                                   f"{metric} std": [], "seeds finished": [], "best trial": [], "best run id": []}
     for rank, group in enumerate(group_rows(spec, rows), 1):
         best = best_trial(spec, group)
         table["rank"].append(rank)
         for key in keys:
-            table[key].append(display_value(group.point.get(key)))
+            table[names[key]].append(display_value(group.point.get(key)))
         table[f"{metric} mean"].append(None if math.isnan(group.mean) else group.mean)
         table[f"{metric} std"].append(None if math.isnan(group.std) else group.std)
         table["seeds finished"].append(f"{len(group.values)}/{len(group.trials)}")

@@ -36,7 +36,7 @@ def test_summary_writes_grid_values_as_the_trial_ids_do(tmp_path):
     table = console_table(spec, rows)
     sigma_cells = {line.split()[1] for line in table.splitlines()[1:]}
     assert sigma_cells == {"0.8", "1.2", "2"}
-    assert ablation_columns(spec, rows)["loss.sigma"].count("2") == 2  # both zip points at σ = 2
+    assert ablation_columns(spec, rows)["sigma"].count("2") == 2  # both zip points at σ = 2
 
 
 @given(st.floats(allow_nan=False, allow_infinity=False, width=64))
@@ -58,7 +58,9 @@ def test_ablation_columns_are_the_grid_point_table(tmp_path):
     rows[0].status, rows[0].value = "failed", None
     table = ablation_columns(spec, rows)
     n_points = len(expand_trials(spec)) // len(spec.seeds)
-    assert set(table) >= {"rank", *spec.grid_keys, "val/epe mean", "val/epe std", "best trial", "best run id"}
+    assert set(table) >= {"rank", "sigma", "backbone", "variant", "val/epe mean", "val/epe std", "best trial",
+                          "best run id"}
+    assert not [name for name in table if "." in name]  # the UI's table viewer shows dotted columns empty
     assert all(len(column) == n_points for column in table.values())
     means = table["val/epe mean"]
     assert means == sorted(means) and not any(m is None or math.isnan(m) for m in means)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import html
 import itertools
+import math
 import os
 import re
 import shutil
@@ -100,6 +101,14 @@ def _accepts(port: int) -> bool:
         return sock.connect_ex(("127.0.0.1", port)) == 0
 
 
+def _dump_dom(url: str, tmp_path: Path) -> str:
+    """The page's DOM once the app rendered it (a tall window: the table viewer sizes its pages to it)."""
+    return subprocess.run(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=20000",
+         "--window-size=1600,900", f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", url],
+        capture_output=True, text=True, timeout=180).stdout
+
+
 def _numbers(cells: list[str]) -> list[float]:
     found = []
     for cell in cells:
@@ -137,7 +146,7 @@ def _dom_text(dom: str) -> list[str]:
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium; "
                     ".ci/run installs it)")
 def test_the_ui_url_shows_the_children_with_sigma_and_the_metric_best_first(cli_sweep, tmp_path):
-    path, _ = cli_sweep
+    path, done = cli_sweep
     ui = subprocess.Popen([sys.executable, "-m", "orchestrate.ui", str(path), "--port", "0"], cwd=REPO_ROOT,
                           env=_env(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
@@ -151,10 +160,7 @@ def test_the_ui_url_shows_the_children_with_sigma_and_the_metric_best_first(cli_
         rows = read_summary_csv(path.parent / "runs" / "clisweep" / "report" / "summary.csv")
         table: dict[str, tuple[int, list[str]]] = {}
         for _ in range(3):  # the first load after start-up can be slow (the budget is virtual time): retry
-            dom = subprocess.run(
-                [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=20000",
-                 "--window-size=1600,900", f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", url],
-                capture_output=True, text=True, timeout=180).stdout
+            dom = _dump_dom(url, tmp_path)
             table = _grid_rows(dom)
             if len(table) >= len(rows):
                 break
@@ -168,6 +174,19 @@ def test_the_ui_url_shows_the_children_with_sigma_and_the_metric_best_first(cli_
             cells = table[row["mlflow_run_id"]][1]
             assert row["trial_id"] in cells, cells
             assert float(row["loss.sigma"]) in _numbers(cells) and repr(float(row["val/epe"])) in cells, cells
+        # the parent run's ablation table, rendered by the UI's table viewer: σ and the mean of each point
+        parent = re.search(r"parent run ([0-9a-f]{32})", done.stdout).group(1)
+        experiment = re.search(r"#/experiments/(\w+)/", url).group(1)
+        page = f"http://127.0.0.1:{port}/#/experiments/{experiment}/runs/{parent}/artifacts/report/ablation.json"
+        for _ in range(3):
+            cells = _dom_text(_dump_dom(page, tmp_path))
+            if "val/epe mean" in cells:
+                break
+        assert "sigma" in cells and "val/epe mean" in cells, cells
+        for row in ranked:  # (MLflow's table JSON keeps 10 decimals)
+            value = float(row["val/epe"])
+            assert row["loss.sigma"] in cells, (row, cells)
+            assert any(math.isclose(n, value, rel_tol=1e-9) for n in _numbers(cells)), (row, cells)
     finally:
         ui.send_signal(signal.SIGTERM)
         with contextlib.suppress(subprocess.TimeoutExpired):
