@@ -156,11 +156,10 @@ class TrialBoard:
     def out(self) -> TextIO:
         return self.stream or sys.stdout
 
-    @property
-    def is_tty(self) -> bool:
+    def is_tty(self, out: TextIO) -> bool:
         if self.tty is not None:
             return self.tty
-        isatty = getattr(self.out, "isatty", None)
+        isatty = getattr(out, "isatty", None)
         return bool(isatty and isatty())
 
     # ------------------------------------------------------------------------------------------- events
@@ -231,12 +230,15 @@ class TrialBoard:
         return f"{self.header()}\n{self.body()}"
 
     # ------------------------------------------------------------------------------------------- output
-    def refresh(self, *, force: bool = False) -> bool:
-        """Show the table if it is due (see the module docstring); True if something was written."""
+    def refresh(self, *, force: bool = False, stream: TextIO | None = None) -> bool:
+        """Show the table on ``stream`` (default: :attr:`out`) if it is due (see the module docstring); True if
+        something was written."""
+        out = stream or self.out
+        tty = self.is_tty(out)
         now = self.clock()
         body = self.body()
         statuses = {k: r.status for k, r in self.rows.items()}
-        if self.is_tty:
+        if tty:
             due = force or body != self._last_body or now - self._last_print >= TTY_REFRESH_S
         else:
             changed = body != self._last_body
@@ -244,10 +246,10 @@ class TrialBoard:
         if not due:
             return False
         text = f"{self.header()}\n{body}"
-        if self.is_tty and self._drawn_lines:
+        if tty and self._drawn_lines:
             text = ANSI_UP_AND_CLEAR.format(n=self._drawn_lines) + text
-        self.out.write(text + "\n")
-        self.out.flush()
+        out.write(text + "\n")
+        out.flush()
         self._drawn_lines = body.count("\n") + 2  # the header and the body
         self._last_body, self._last_statuses, self._last_print = body, statuses, now
         return True
@@ -267,22 +269,17 @@ class ProgressTable(tune.Callback):
     ``trials``: the ids of the trials this run will run (listed as PENDING from the start), or their number
     when the ids are not known (pending trials are then counted, not listed)."""
 
-    def __init__(self, sweep: str, metric: str, mode: str, trials: int | Sequence[str], interval_s: float,
-                 stream: TextIO | None = None) -> None:
+    def __init__(self, sweep: str, metric: str, mode: str, trials: int | Sequence[str], interval_s: float) -> None:
         ids = [] if isinstance(trials, int) else [str(t) for t in trials]
         total = trials if isinstance(trials, int) else len(ids)
         self.metric = metric
-        self.board = TrialBoard(sweep, metric, mode, trial_ids=ids, total=total, interval_s=interval_s,
-                                stream=stream)
-
-    def _stream(self) -> TextIO | None:
-        from orchestrate.tune_glue import OUTPUT
-
-        return OUTPUT["stream"] or self.board.stream
+        # No stream is kept (Tune pickles its callbacks): the table goes to tune_glue.OUTPUT["stream"], or stdout.
+        self.board = TrialBoard(sweep, metric, mode, trial_ids=ids, total=total, interval_s=interval_s)
 
     def _show(self, force: bool = False) -> None:
-        self.board.stream = self._stream()
-        self.board.refresh(force=force)
+        from orchestrate.tune_glue import OUTPUT
+
+        self.board.refresh(force=force, stream=OUTPUT["stream"])
 
     def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
         self.board.started(_trial_id(trial))

@@ -152,3 +152,41 @@ def test_hidden_native_lines_drops_only_the_named_lines_whoever_writes_them(capf
     with hidden_native_lines(["new authentication token"], enabled=False):
         os.write(2, b"verbose: Generated new authentication token\n")
     assert capfd.readouterr().err == "first\nfrom a child\nsecond\nverbose: Generated new authentication token\n"
+
+
+class FakeTrial:
+    def __init__(self, trial_id: str) -> None:
+        self.config = {"trial": {"trial_id": trial_id}}
+
+
+def test_the_tune_callback_feeds_the_board_prints_to_the_sweeps_stream_and_pickles(monkeypatch):
+    import pickle
+
+    from orchestrate import tune_glue
+    from orchestrate.console import ProgressTable
+
+    out = io.StringIO()
+    monkeypatch.setitem(tune_glue.OUTPUT, "stream", out)
+    table = ProgressTable("tiny", "val/epe", "min", IDS, interval_s=0.0)
+    table.on_trial_start(0, [], FakeTrial(IDS[0]))
+    table.on_trial_result(1, [], FakeTrial(IDS[0]), {"step": 2, "val/epe": 3.25})
+    table.on_trial_result(2, [], FakeTrial(IDS[0]), {"step": 4, "val/epe": 3.5})
+    table.on_trial_recover(3, [], FakeTrial(IDS[1]))
+    table.on_trial_complete(4, [], FakeTrial(IDS[0]))
+    table.on_trial_error(5, [], FakeTrial(IDS[1]))
+    rows = table.board.rows
+    assert (rows[IDS[0]].status, rows[IDS[0]].step, rows[IDS[0]].value, rows[IDS[0]].best) == ("DONE", 4, 3.5, 3.25)
+    assert (rows[IDS[1]].status, rows[IDS[1]].retries) == ("FAILED", 1)
+    assert rows[IDS[2]].status == "PENDING"
+    assert out.getvalue().count("[tiny]") >= 4 and "1/3 done, 1 failed, 0 running, 1 pending" in out.getvalue()
+    pickle.loads(pickle.dumps(table))  # Tune pickles its callbacks with the run config
+
+
+def test_without_trial_ids_pending_trials_are_counted():
+    clock = FakeClock()
+    table = TrialBoard("tiny", "val/epe", "min", total=3, stream=io.StringIO(), clock=clock)
+    table.started("a")
+    clock.now += 10
+    table.finished("a")
+    assert "1/3 done, 0 running, 2 pending" in table.header()
+    assert table.eta() == pytest.approx(20.0)  # two trials of 10 s left, one slot
