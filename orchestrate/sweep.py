@@ -490,7 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "else a local Ray)")
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
     parser.add_argument("--num-gpus", type=float, default=None, help="GPUs of the local Ray (default: detected)")
-    parser.add_argument("--progress-interval", type=float, default=10.0, help="seconds between progress tables")
+    parser.add_argument("--progress-interval", type=float, default=10.0,
+                        help="not on a terminal: at most one new copy of the live table per this many seconds for "
+                        "new results (status changes print at once; on a terminal the table is redrawn in place)")
     parser.add_argument("-v", "--verbose", action="store_true",
                         help="show the trials' own output (Ray log_to_driver) and Ray's / MLflow's start-up messages")
     return parser
