@@ -1,10 +1,11 @@
 """MLflow bookkeeping of a sweep: one parent run, one child run per trial, never duplicated.
 
-Run ids are stored in ``<storage>/state/mlflow_runs.json`` keyed by trial id; when that file is missing (or
-names a run the store no longer has) runs are looked up by tag before a new one is created:
+MLflow is the record of the runs: no run id is kept anywhere else. Every run is looked up by its tags before a
+new one is created:
 
     parent: orchestrate.role=parent, orchestrate.sweep=<name>, orchestrate.storage=<abs storage>,
-            orchestrate.sweep_uid=<id in state/sweep.json> (a --fresh start gets a new id, hence new runs)
+            orchestrate.sweep_uid=<the Tune experiment's id> (a --fresh start makes a new experiment with a new
+            id, hence new runs; the id is recorded in every trial's payload, i.e. in the Tune experiment)
     child:  orchestrate.role=trial,  orchestrate.trial_id=<id>, mlflow.parentRunId=<parent run id>
 
 So retries (Ray restarts the trial process) and resumes (the same command run again) log into the same runs.
@@ -23,7 +24,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from acfnet.atomic import atomic_write_json as _atomic_json
 from orchestrate.spec import SweepSpec
 
 TAG_ROLE = "orchestrate.role"
@@ -37,18 +37,6 @@ TAG_PARENT = "mlflow.parentRunId"
 MAX_TAG_CHARS = 5000
 
 
-def atomic_write_json(path: Path, data: Any) -> None:
-    """Write JSON to ``path`` atomically (see :mod:`acfnet.atomic`)."""
-    _atomic_json(path, data, indent=2, sort_keys=True, default=str)
-
-
-def read_json(path: Path, default: Any) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        return default
-
-
 class SweepRuns:
     """The MLflow runs of one sweep (a parent and its children), via ``MlflowClient`` (no global state)."""
 
@@ -56,11 +44,10 @@ class SweepRuns:
         from mlflow.tracking import MlflowClient
 
         self.spec = spec
-        self.uid = uid  # the sweep state's id: a --fresh start (new state) never reuses the old runs
+        self.uid = uid  # the Tune experiment's id: a --fresh start (new experiment) never reuses the old runs
         spec.storage.mkdir(parents=True, exist_ok=True)
         self.client = MlflowClient(tracking_uri=spec.mlflow.tracking_uri)
-        self.ids_path = spec.state_dir / "mlflow_runs.json"
-        self.ids: dict[str, Any] = read_json(self.ids_path, {"parent": None, "trials": {}})
+        self.parent_id: str | None = None
         self.experiment_id = self._experiment()
 
     # --------------------------------------------------------------------------------------- lookup
@@ -73,18 +60,6 @@ class SweepRuns:
         return self.client.create_experiment(self.spec.mlflow.experiment,
                                              artifact_location=self.spec.mlflow.artifact_location)
 
-    def _save_ids(self) -> None:
-        atomic_write_json(self.ids_path, self.ids)
-
-    def _alive(self, run_id: str | None) -> bool:
-        if not run_id:
-            return False
-        try:
-            run = self.client.get_run(run_id)
-        except Exception:
-            return False
-        return run.info.lifecycle_stage == "active" and run.info.experiment_id == self.experiment_id
-
     def _search(self, filters: Mapping[str, str]) -> list[Any]:
         clause = " and ".join(f"tags.`{k}` = '{v}'" for k, v in filters.items())
         return self.client.search_runs([self.experiment_id], filter_string=clause, max_results=50,
@@ -93,11 +68,9 @@ class SweepRuns:
     # --------------------------------------------------------------------------------------- parent
     def parent(self, *, description: str = "") -> str:
         """The sweep's parent run id (created once); its status is set to RUNNING."""
-        run_id = self.ids.get("parent")
-        if not self._alive(run_id):
-            found = self._search({TAG_ROLE: "parent", TAG_SWEEP: self.spec.name,
-                                  TAG_STORAGE: str(self.spec.storage), TAG_UID: self.uid})
-            run_id = found[0].info.run_id if found else None
+        found = self._search({TAG_ROLE: "parent", TAG_SWEEP: self.spec.name, TAG_STORAGE: str(self.spec.storage),
+                              TAG_UID: self.uid})
+        run_id = found[0].info.run_id if found else None
         if run_id is None:
             run = self.client.create_run(
                 self.experiment_id, run_name=self.spec.name,
@@ -112,18 +85,15 @@ class SweepRuns:
             self.client.log_param(run_id, "sweep.axes", ",".join(a.label for a in self.spec.axes))
             self.client.log_param(run_id, "sweep.seeds", json.dumps(list(self.spec.seeds)))
         self.client.update_run(run_id, status="RUNNING")
-        self.ids["parent"] = run_id
-        self._save_ids()
+        self.parent_id = run_id
         return run_id
 
     # --------------------------------------------------------------------------------------- children
     def child(self, trial_id: str, group_id: str, *, point: Mapping[str, Any], seed: int) -> str:
         """The child run of ``trial_id`` (created SCHEDULED on first use, then reused)."""
-        parent_id = self.ids.get("parent") or self.parent()
-        run_id = self.ids["trials"].get(trial_id)
-        if not self._alive(run_id):
-            found = self._search({TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_PARENT: parent_id})
-            run_id = found[0].info.run_id if found else None
+        parent_id = self.parent_id or self.parent()
+        found = self._search({TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_PARENT: parent_id})
+        run_id = found[0].info.run_id if found else None
         if run_id is None:
             tags = {TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_GROUP: group_id, TAG_PARENT: parent_id,
                     TAG_SWEEP: self.spec.name, "orchestrate.seed": str(seed)}
@@ -131,9 +101,11 @@ class SweepRuns:
             run = self.client.create_run(self.experiment_id, run_name=trial_id, tags=tags)
             run_id = run.info.run_id
             self.client.update_run(run_id, status="SCHEDULED")
-        self.ids["trials"][trial_id] = run_id
-        self._save_ids()
         return run_id
+
+    def status(self, run_id: str) -> str:
+        """The run's status as MLflow records it (SCHEDULED, RUNNING, FINISHED, FAILED, KILLED)."""
+        return self.client.get_run(run_id).info.status
 
     def set_status(self, run_id: str, status: str, *, error: str | None = None) -> None:
         """Terminal (FINISHED / FAILED / KILLED) or SCHEDULED; an error text goes into a tag."""

@@ -85,15 +85,26 @@ class MetricSpec:
             raise SweepError(f"{prefix}.name", f"expected the metric's name (e.g. val/epe), got {self.name!r}")
 
 
+_CUSTOM_RESOURCE_RE = re.compile(r"[A-Za-z][A-Za-z0-9_.\-]*")
+_RAY_OWN_RESOURCES = ("cpu", "gpu", "memory", "object_store_memory")
+
+
 @dataclass(frozen=True)
 class Resources:
-    """Resources of one trial. With ``workers > 1`` the cpu/gpu amounts are per worker (Ray Train DDP)."""
+    """Resources of one trial. With ``workers > 1`` the cpu/gpu amounts are per worker (Ray Train DDP).
+    ``custom``: Ray custom resources (``ray start --resources='{"NAME": N}'``) each trial (each worker) needs."""
 
     cpu: Annotated[float, Gt(0)] = 1.0
     gpu: Annotated[float, Ge(0)] = 0.0
     workers: Annotated[int, Ge(1)] = 1
+    custom: dict[str, Annotated[float, Gt(0)]] = field(default_factory=dict)
 
     def validate(self, prefix: str = "resources") -> None:
+        for name in self.custom:
+            if not _CUSTOM_RESOURCE_RE.fullmatch(name) or name.lower() in _RAY_OWN_RESOURCES:
+                raise SweepError(f"{prefix}.custom.{name}", "expected the name of a Ray custom resource (letters, "
+                                 "digits, '_', '-', '.', starting with a letter; not CPU, GPU, memory, "
+                                 f"object_store_memory: use cpu / gpu for those), got {name!r}")
         if self.gpu > 1 and not float(self.gpu).is_integer():
             raise SweepError(f"{prefix}.gpu", f"fractional GPUs must be <= 1 (packing trials on one GPU), got "
                              f"{self.gpu:g}; for several GPUs use an integer or 'workers'")
@@ -105,6 +116,7 @@ class Resources:
         text = f"cpu={self.cpu:g}"
         if self.gpu:
             text += f" gpu={self.gpu:g}"
+        text += "".join(f" {name}={amount:g}" for name, amount in sorted(self.custom.items()))
         if self.workers > 1:
             text += f" x{self.workers} workers"
         return text
@@ -188,10 +200,6 @@ class SweepSpec:
     @property
     def grid_keys(self) -> list[str]:
         return [k for axis in self.axes for k in axis.keys]
-
-    @property
-    def state_dir(self) -> Path:
-        return self.storage / "state"
 
     @property
     def trials_dir(self) -> Path:

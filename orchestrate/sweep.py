@@ -5,20 +5,21 @@ trials → create / reuse the MLflow parent and child runs → start Ray (local,
 → run the unfinished trials with a live progress table → record finished / failed trials in the state file →
 write the summary (Markdown, CSV), plots, and log them to the parent run.
 
-Resume (the same command again): the state file ``<storage>/state/sweep.json`` records finished trials; they are
-kept. Every other trial runs again with ``resume=True`` in its stable, absolute ``out_dir``
-(``<storage>/trials/<trial id>``, the id derived from its grid point and seed), so the acfnet trainer continues
-from its latest checkpoint. A new Tune experiment (``<storage>/tune/<timestamp>``) is made per invocation; Tune's
-own restore is not used. ``--fresh`` deletes the storage folder (local store included) and starts over.
-Ctrl+C stops the trials (Tune stopper), marks the unfinished runs KILLED, and prints the command to resume;
-before the trials run (validation) it prints one line and exits with 130. A sweep of more than ``max_trials``
-trials (the file's, ``--max-trials``, default 1000) is refused from its count before any trial is built.
+Resume (the same command again) goes through Ray Tune: the sweep is one Tune experiment, ``<storage>/tune``, and
+a re-run restores it (``Tuner.restore``): finished trials stay finished, interrupted and failed ones continue from
+the latest checkpoint Tune persisted for them (``ray.tune.get_checkpoint`` in :mod:`orchestrate.trial`), whatever
+node they land on. MLflow is the record of the runs (found by their tags, :mod:`orchestrate.runs`); the trials'
+configs, as Tune recorded them, must not have changed. ``--fresh`` deletes the storage folder (the local MLflow
+store included) and starts a new experiment. Ctrl+C interrupts the Tune run (the trials stay unfinished in Tune's
+record), marks the unfinished runs KILLED and prints the command to resume; before the trials run (validation) it
+prints one line and exits with 130. A sweep of more than ``max_trials`` trials (the file's, ``--max-trials``,
+default 1000) is refused from its count before any trial is built.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
+import math
 import os
 import shutil
 import signal
@@ -34,7 +35,6 @@ from typing import Any
 from acfnet.errors import ConfigError
 from orchestrate.local_ray import start_local_ray
 from orchestrate.report import TrialRow, console_table, write_report
-from orchestrate.runs import atomic_write_json, read_json
 from orchestrate.spec import (
     DEFAULT_MAX_TRIALS,
     ResolvedTrial,
@@ -45,9 +45,9 @@ from orchestrate.spec import (
     resolve_trial_configs,
     tracking_overrides,
 )
-from orchestrate.trial import read_evals, read_result
 
-STATE_VERSION = 1
+#: The sweep's Tune experiment: ``<storage>/<TUNE_EXPERIMENT>`` (its trials' checkpoints, results and state).
+TUNE_EXPERIMENT = "tune"
 #: ``prepare`` says "validating N trial configs ..." from this many trials on.
 ANNOUNCE_TRIALS = 100
 #: CPU share reserved by a DDP trial's Tune process (it only relays rank 0's reports); its workers ask for
@@ -71,54 +71,115 @@ class SweepOutcome:
         return not self.interrupted and all(r.status == "finished" for r in self.rows)
 
 
-# ------------------------------------------------------------------------------------------------ state
+# ------------------------------------------------------------------------------------------------ Tune's record
 
 
-class SweepState:
-    """``<storage>/state/sweep.json``: which trials finished (with value / checkpoint), and their configs."""
+def experiment_path(spec: SweepSpec) -> Path:
+    return spec.storage / TUNE_EXPERIMENT
 
-    def __init__(self, spec: SweepSpec) -> None:
-        self.spec = spec
-        self.path = spec.state_dir / "sweep.json"
-        self.data: dict[str, Any] = read_json(self.path, {})
-        if not self.data:
-            self.data = {"version": STATE_VERSION, "sweep": spec.name, "uid": uuid.uuid4().hex,
-                         "sweep_file": str(spec.source), "trials": {}}
+
+@dataclass(frozen=True)
+class RecordedTrial:
+    """A trial as the sweep's Tune experiment records it: the payload it runs with and Tune's status."""
+
+    payload: dict[str, Any]
+    status: str
 
     @property
-    def trials(self) -> dict[str, dict[str, Any]]:
-        return self.data["trials"]
+    def finished(self) -> bool:
+        return self.status == "TERMINATED"  # no stopper ends a trial early: TERMINATED means it trained to the end
 
-    def finished(self, trial_id: str) -> bool:
-        return self.trials.get(trial_id, {}).get("status") == "finished"
 
-    def check_configs(self, resolved: Sequence[ResolvedTrial]) -> None:
-        """Refuse to resume a trial whose config changed since it ran (its checkpoints belong to the old one)."""
-        for item in resolved:
-            old = self.trials.get(item.plan.trial_id, {}).get("config")
-            if not old:
-                continue
-            changed = sorted(k for k in set(old) | set(item.flat) if old.get(k) != item.flat.get(k))
-            if changed:
-                details = "; ".join(f"{k}: {old.get(k)!r} -> {item.flat.get(k)!r}" for k in changed[:5])
-                raise ConfigError(
-                    f"trial {item.plan.trial_id!r}",
-                    f"its config changed since it ran in {self.spec.storage} ({details}). Run with --fresh to "
-                    "start the sweep over, or set a new 'storage' folder",
-                    str(self.spec.source),
-                )
+def recorded_trials(spec: SweepSpec) -> dict[str, RecordedTrial] | None:
+    """The trials of the sweep's Tune experiment by trial id, or None when there is none to restore (reads the
+    experiment's files with ``ray.tune.ExperimentAnalysis``; starts no Ray)."""
+    path = experiment_path(spec)
+    if not path.is_dir():
+        return None
+    from ray import tune
 
-    def record(self, trial_id: str, **fields: Any) -> None:
-        self.trials.setdefault(trial_id, {}).update(fields)
+    if not tune.Tuner.can_restore(str(path)):
+        return None
+    analysis = tune.ExperimentAnalysis(str(path))
+    return {t.config["trial"]["trial_id"]: RecordedTrial(t.config["trial"], t.status) for t in analysis.trials}
 
-    def save(self) -> None:
-        atomic_write_json(self.path, self.data)
+
+def check_unchanged(spec: SweepSpec, resolved: Sequence[ResolvedTrial], recorded: Mapping[str, RecordedTrial]) -> None:
+    """Refuse to resume a sweep whose trials or trial configs differ from those its Tune experiment recorded (the
+    experiment's checkpoints belong to the old ones, and a restored experiment runs exactly its recorded trials)."""
+    where = experiment_path(spec)
+    ids = {item.plan.trial_id for item in resolved}
+    added, gone = sorted(ids - set(recorded)), sorted(set(recorded) - ids)
+    if added or gone:
+        raise ConfigError("grid", f"the sweep's trials changed since its experiment {where} ran (new: "
+                          f"{', '.join(added[:5]) or 'none'}; gone: {', '.join(gone[:5]) or 'none'}). Run with "
+                          "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
+    for item in resolved:
+        old = recorded[item.plan.trial_id].payload.get("config", {})
+        changed = sorted(k for k in set(old) | set(item.flat) if old.get(k) != item.flat.get(k))
+        if changed:
+            details = "; ".join(f"{k}: {old.get(k)!r} -> {item.flat.get(k)!r}" for k in changed[:5])
+            raise ConfigError(
+                f"trial {item.plan.trial_id!r}",
+                f"its config changed since it ran in {where} ({details}). Run with --fresh to start the sweep "
+                "over, or set a new 'storage' folder",
+                str(spec.source),
+            )
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    """What Tune's results say of one trial after the run: status, last value, final checkpoint, curve."""
+
+    status: str  # finished / failed / interrupted
+    value: float | None = None
+    checkpoint: Path | None = None
+    error: str | None = None
+    curve: list[tuple[int, float]] = field(default_factory=list)
+
+
+def _curve(frame: Any, metric: str) -> list[tuple[int, float]]:
+    """``(step, metric)`` of every reported evaluation (a step reported again after a retry keeps its last)."""
+    if frame is None or "step" not in getattr(frame, "columns", ()) or metric not in frame.columns:
+        return []
+    by_step: dict[int, float] = {}
+    for step, value in zip(frame["step"], frame[metric]):
+        if value is not None and not (isinstance(value, float) and math.isnan(value)):
+            by_step[int(step)] = float(value)
+    return sorted(by_step.items())
+
+
+def _final_checkpoint(result: Any) -> Path | None:
+    """The trial's ``best.pt`` in its last Tune checkpoint (else that checkpoint's step file)."""
+    if result.checkpoint is None:
+        return None
+    folder = Path(result.checkpoint.path)
+    best = folder / "best.pt"
+    if best.is_file():
+        return best
+    steps = sorted(folder.glob("step-*.pt"))
+    return steps[-1] if steps else None
+
+
+def trial_outcome(result: Any, status: str, metric: str) -> TrialOutcome:
+    """A ``ray.tune.Result`` and the trial's status in Tune's experiment state as a :class:`TrialOutcome`:
+    ``TERMINATED`` is finished (no stopper ends a trial early), ``ERROR`` (or an error) failed, anything else
+    (pending, running when the run was interrupted) interrupted. (``Result.metrics["done"]`` is no guide: a
+    restored experiment reads its trials' last results back without it.)"""
+    curve = _curve(result.metrics_dataframe, metric)
+    value = curve[-1][1] if curve else None
+    if result.error is not None or status == "ERROR":
+        error = _error_text(result.error) if result.error is not None else "Tune recorded the trial as failed"
+        return TrialOutcome("failed", value, error=error, curve=curve)
+    if status == "TERMINATED":
+        return TrialOutcome("finished", value, _final_checkpoint(result), curve=curve)
+    return TrialOutcome("interrupted", value, curve=curve)
 
 
 # ------------------------------------------------------------------------------------------------ printing
 
 
-def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], state: SweepState | None = None) -> str:
+def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished: frozenset[str] = frozenset()) -> str:
     """The ``--dry-run`` listing: every trial with its grid overrides and resources, and the total."""
     lines = [f"sweep {spec.name!r}{' (smoke)' if spec.smoke else ''}: {spec.source}",
              f"  base config: {spec.base}",
@@ -133,9 +194,7 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], state: S
     for item in resolved:
         plan = item.plan
         grid = " ".join(format_override(k, v) for k, v in plan.point.items()) or "(base)"
-        status = ""
-        if state is not None and state.finished(plan.trial_id):
-            status = "  [finished]"
+        status = "  [finished]" if plan.trial_id in finished else ""
         lines.append(f"  {plan.index + 1:>3}. {plan.trial_id:<{width}}  {grid} train.seed={plan.seed}  "
                      f"[{spec.resources.describe()}]{status}")
     lines.append("")
@@ -158,7 +217,7 @@ def _ray_resources(spec: SweepSpec) -> dict[str, float]:
     """Resources of the Tune trial itself. A DDP trial only coordinates (its workers ask for their own)."""
     if spec.resources.workers > 1:
         return {"cpu": DDP_COORDINATOR_CPU}
-    resources = {"cpu": spec.resources.cpu}
+    resources = {"cpu": spec.resources.cpu, **spec.resources.custom}
     if spec.resources.gpu:
         resources["gpu"] = spec.resources.gpu
     return resources
@@ -231,11 +290,27 @@ def _fresh_start(spec: SweepSpec) -> None:
     storage = spec.storage
     if not storage.exists():
         return
-    ours = (storage / "state").is_dir() or not any(storage.iterdir())
+    ours = any((storage / name).is_dir() for name in (TUNE_EXPERIMENT, "trials")) or not any(storage.iterdir())
     if not ours:
         raise ConfigError("storage", f"--fresh would delete {storage}, which is not a sweep storage folder "
-                          "(no state/ inside); delete it yourself or choose another 'storage'", str(spec.source))
+                          f"(no {TUNE_EXPERIMENT}/ or trials/ inside); delete it yourself or choose another 'storage'",
+                          str(spec.source))
     shutil.rmtree(storage)
+
+
+def _payload(spec: SweepSpec, item: ResolvedTrial, uid: str, run_id: str, parent_id: str, fault: bool,
+             wipe: bool) -> dict[str, Any]:
+    """What a trial runs with (``config["trial"]`` of :func:`orchestrate.trial.run_trial`; Tune records it)."""
+    plan = item.plan
+    return {
+        "trial_id": plan.trial_id, "sweep_uid": uid, "base": str(spec.base), "sweep_file": str(spec.source),
+        "overrides": item.override_strings(tracking_overrides(spec, plan, run_id, parent_id)), "config": item.flat,
+        "out_dir": str(plan.out_dir), "metric": spec.metric.name, "mode": spec.metric.mode,
+        "run_id": run_id, "parent_run_id": parent_id, "cpu": spec.resources.cpu, "gpu": spec.resources.gpu,
+        "custom_resources": dict(spec.resources.custom), "workers": spec.resources.workers,
+        "coordinator_cpu": DDP_COORDINATOR_CPU,
+        "fault": {"marker": str(spec.storage / "faults" / plan.trial_id), "wipe_out_dir": wipe} if fault else None,
+    }
 
 
 def run_sweep(
@@ -249,78 +324,73 @@ def run_sweep(
     progress_interval_s: float = 10.0,
     verbose: bool = False,
     kill_after_checkpoint: Sequence[str] = (),
+    wipe_out_dir_on_kill: bool = False,
     stream: Any = None,
 ) -> SweepOutcome:
-    """Run (or resume) the sweep; returns its outcome. ``kill_after_checkpoint``: trial ids that SIGKILL
-    themselves once after their first checkpoint (fault-injection for tests)."""
+    """Run the sweep as a new Tune experiment, or restore its experiment (the same command again); returns its
+    outcome. ``kill_after_checkpoint``: trial ids that SIGKILL themselves once after their first checkpoint, with
+    ``wipe_out_dir_on_kill`` deleting their ``out_dir`` first (fault injection for tests; a restored experiment
+    keeps the payloads it recorded)."""
     stream = stream or sys.stdout
     timings: dict[str, float] = {}
     t0 = time.time()
     if fresh:
         _fresh_start(spec)
     spec.storage.mkdir(parents=True, exist_ok=True)
-    state = SweepState(spec)
-    state.check_configs(resolved)
+    recorded = recorded_trials(spec)
+    if recorded is None and experiment_path(spec).exists():
+        shutil.rmtree(experiment_path(spec))  # an experiment killed before Tune saved its state: nothing to restore
+    if recorded is not None:
+        check_unchanged(spec, resolved, recorded)
+    uid = next(iter(recorded.values())).payload["sweep_uid"] if recorded else uuid.uuid4().hex
 
     from orchestrate.runs import SweepRuns
 
-    runs = SweepRuns(spec, uid=state.data["uid"])
+    runs = SweepRuns(spec, uid=uid)
     parent_id = runs.parent()
-    payloads = []
+    payloads, run_ids = [], {}
     for item in resolved:
         plan = item.plan
-        run_id = runs.child(plan.trial_id, plan.group_id, point=plan.point, seed=plan.seed)
-        state.record(plan.trial_id, run_id=run_id, config=item.flat, out_dir=str(plan.out_dir),
-                     point=plan.point, seed=plan.seed, group=plan.group_id)
-        if state.finished(plan.trial_id):
-            continue
-        runs.set_status(run_id, "SCHEDULED")
-        payloads.append({
-            "trial_id": plan.trial_id, "base": str(spec.base), "sweep_file": str(spec.source),
-            "overrides": item.override_strings(tracking_overrides(spec, plan, run_id, parent_id)),
-            "out_dir": str(plan.out_dir), "metric": spec.metric.name, "mode": spec.metric.mode,
-            "run_id": run_id, "parent_run_id": parent_id, "cpu": spec.resources.cpu, "gpu": spec.resources.gpu,
-            "workers": spec.resources.workers, "coordinator_cpu": DDP_COORDINATOR_CPU,
-            "kill_after_checkpoint": plan.trial_id in set(kill_after_checkpoint),
-        })
-    state.save()
+        run_id = run_ids[plan.trial_id] = runs.child(plan.trial_id, plan.group_id, point=plan.point, seed=plan.seed)
+        old = recorded[plan.trial_id] if recorded else None
+        if old is not None and old.payload["run_id"] != run_id:
+            raise ConfigError(f"trial {plan.trial_id!r}", f"its MLflow run {old.payload['run_id']}, recorded in "
+                              f"{experiment_path(spec)}, is not in {spec.mlflow.tracking_uri} any more. Run with "
+                              "--fresh to start the sweep over", str(spec.source))
+        if old is None or not old.finished:
+            runs.set_status(run_id, "SCHEDULED")
+        payloads.append(_payload(spec, item, uid, run_id, parent_id, plan.trial_id in set(kill_after_checkpoint),
+                                 wipe_out_dir_on_kill))
     timings["prepare_tracking_s"] = time.time() - t0
 
     interrupted = threading.Event()
-    errors: dict[str, str] = {}
-    if payloads:
-        errors = _run_tune(spec, payloads, interrupted, address=address, num_cpus=num_cpus, num_gpus=num_gpus,
-                           interval_s=progress_interval_s, verbose=verbose, stream=stream, timings=timings)
+    outcomes: dict[str, TrialOutcome] = {}
+    if recorded is None or not all(r.finished for r in recorded.values()):
+        outcomes = _run_tune(spec, None if recorded else payloads, interrupted, address=address, num_cpus=num_cpus,
+                             num_gpus=num_gpus, interval_s=progress_interval_s, verbose=verbose, stream=stream,
+                             timings=timings)
+    else:
+        outcomes = _recorded_outcomes(spec)
 
     t_end = time.time()
     rows = []
     for item in resolved:
         plan = item.plan
-        record = state.trials[plan.trial_id]
-        result = read_result(plan.out_dir)
-        run_id = record["run_id"]
-        if result is not None:
-            was_finished = state.finished(plan.trial_id)
-            state.record(plan.trial_id, status="finished", value=result.get("value"),
-                         checkpoint=result.get("checkpoint"), error=None)
-            if not was_finished:
-                best = (result.get("train_result") or {}).get("best_checkpoint")
-                if best and Path(best).is_file():
-                    runs.log_artifacts(run_id, [Path(best)], artifact_path="checkpoints/best")
+        run_id = run_ids[plan.trial_id]
+        outcome = outcomes.get(plan.trial_id, TrialOutcome("interrupted"))
+        if outcome.status == "finished":
+            if runs.status(run_id) != "FINISHED":
+                if outcome.checkpoint is not None and outcome.checkpoint.name == "best.pt":
+                    runs.log_artifacts(run_id, [outcome.checkpoint], artifact_path="checkpoints/best")
                 runs.set_status(run_id, "FINISHED")
-        elif interrupted.is_set() or plan.trial_id not in errors:
-            state.record(plan.trial_id, status="interrupted")
-            runs.set_status(run_id, "KILLED")
+        elif outcome.status == "failed":
+            runs.set_status(run_id, "FAILED", error=outcome.error)
         else:
-            state.record(plan.trial_id, status="failed", error=errors[plan.trial_id])
-            runs.set_status(run_id, "FAILED", error=errors[plan.trial_id])
-        record = state.trials[plan.trial_id]
-        curve = [(e["step"], e["metrics"][spec.metric.name]) for e in read_evals(plan.out_dir)
-                 if spec.metric.name in e["metrics"]]
+            runs.set_status(run_id, "KILLED")
         rows.append(TrialRow(trial_id=plan.trial_id, group_id=plan.group_id, point=plan.point, seed=plan.seed,
-                             status=record["status"], value=record.get("value"), checkpoint=record.get("checkpoint"),
-                             run_id=run_id, error=record.get("error"), curve=curve))
-    state.save()
+                             status=outcome.status, value=outcome.value,
+                             checkpoint=str(outcome.checkpoint) if outcome.checkpoint else None,
+                             run_id=run_id, error=outcome.error, curve=outcome.curve))
 
     files = write_report(spec, rows)
     runs.log_artifacts(parent_id, list(files["summary"]) + list(files["plots"]), artifact_path="report")
@@ -355,10 +425,31 @@ def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequen
         runs.client.set_tag(parent_id, "orchestrate.best_point", groups[0].group_id)
 
 
-def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: threading.Event, *, address: str | None,
-              num_cpus: int | None, num_gpus: float | None, interval_s: float, verbose: bool, stream: Any,
-              timings: dict[str, float]) -> dict[str, str]:
-    """Run the payloads as one Tune experiment; returns {trial_id: error text} of trials that failed."""
+def _outcomes(spec: SweepSpec, grid: Any) -> dict[str, TrialOutcome]:
+    """Every trial's outcome: ``grid`` (a ``ResultGrid``) gives results, the saved experiment state statuses."""
+    recorded = recorded_trials(spec) or {}
+    outcomes = {}
+    for result in grid:
+        trial_id = result.config["trial"]["trial_id"] if result.config else None
+        if trial_id in recorded:
+            outcomes[trial_id] = trial_outcome(result, recorded[trial_id].status, spec.metric.name)
+    return outcomes
+
+
+def _recorded_outcomes(spec: SweepSpec) -> dict[str, TrialOutcome]:
+    """The outcomes of an experiment whose trials all finished (read from its files; no Ray started)."""
+    from ray import tune
+
+    from orchestrate.trial import run_trial
+
+    return _outcomes(spec, tune.Tuner.restore(str(experiment_path(spec)), trainable=run_trial).get_results())
+
+
+def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupted: threading.Event, *,
+              address: str | None, num_cpus: int | None, num_gpus: float | None, interval_s: float, verbose: bool,
+              stream: Any, timings: dict[str, float]) -> dict[str, TrialOutcome]:
+    """Run ``payloads`` as the sweep's new Tune experiment, or (``payloads`` None) restore it: unfinished and
+    errored trials continue from their checkpoints, finished ones are kept. Returns every trial's outcome."""
     t0 = time.time()
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1")
     os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
@@ -367,13 +458,14 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: thre
     from ray import tune
 
     from orchestrate.trial import run_trial
-    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, ProgressTable, StopOnInterrupt
+    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay, ProgressTable
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
     started_ray = _init_ray(address, num_cpus, num_gpus, verbose)
     timings["ray_init_s"] = time.time() - t0
     previous = signal.getsignal(signal.SIGINT)
+    previous_usr1 = signal.getsignal(signal.SIGUSR1)
 
     def on_sigint(signum: int, frame: Any) -> None:
         if interrupted.is_set():
@@ -388,37 +480,37 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: thre
     if in_main:
         signal.signal(signal.SIGINT, on_sigint)
     try:
-        cluster = ray.cluster_resources()
-        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
-        tuner = tune.Tuner(
-            tune.with_resources(run_trial, _ray_resources(spec)),
-            param_space={"trial": tune.grid_search(payloads)},
-            tune_config=tune.TuneConfig(
-                max_concurrent_trials=_max_concurrent(spec, cluster, len(payloads)), reuse_actors=False,
-                trial_name_creator=lambda t: t.config["trial"]["trial_id"],
-                trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
-            ),
-            run_config=tune.RunConfig(
-                name=f"tune-{stamp}", storage_path=str(spec.storage / "tune"),
-                failure_config=tune.FailureConfig(max_failures=spec.retries),
-                checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep),
-                stop=StopOnInterrupt(), verbose=0,
-                callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode, len(payloads), interval_s)],
-            ),
-        )
+        trainable = tune.with_resources(run_trial, _ray_resources(spec))
+        if payloads is None:
+            tuner = tune.Tuner.restore(str(experiment_path(spec)), trainable=trainable, resume_unfinished=True,
+                                       resume_errored=True, restart_errored=False)
+        else:
+            tuner = tune.Tuner(
+                trainable,
+                param_space={"trial": tune.grid_search(payloads)},
+                tune_config=tune.TuneConfig(
+                    max_concurrent_trials=_max_concurrent(spec, ray.cluster_resources(), len(payloads)),
+                    reuse_actors=False,
+                    trial_name_creator=lambda t: t.config["trial"]["trial_id"],
+                    trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
+                ),
+                run_config=tune.RunConfig(
+                    name=TUNE_EXPERIMENT, storage_path=str(spec.storage),
+                    failure_config=tune.FailureConfig(max_failures=spec.retries),
+                    checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep), verbose=0,
+                    callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode, len(payloads), interval_s),
+                               InterruptRelay()],
+                ),
+            )
         timings["tune_setup_s"] = time.time() - t0 - timings["ray_init_s"]
         t_fit = time.time()
         grid = tuner.fit()
         timings["fit_s"] = time.time() - t_fit
-        errors = {}
-        for result in grid:
-            trial_id = result.config["trial"]["trial_id"] if result.config else None
-            if trial_id and result.error is not None:
-                errors[trial_id] = _error_text(result.error)
-        return errors
+        return _outcomes(spec, grid)
     finally:
         if in_main:
             signal.signal(signal.SIGINT, previous)
+            signal.signal(signal.SIGUSR1, previous_usr1)
         os.environ.pop("TUNE_DISABLE_SIGINT_HANDLER", None)
         if started_ray:
             t_stop = time.time()
@@ -494,8 +586,9 @@ def _main(args: argparse.Namespace) -> int:
     try:
         spec, resolved = prepare(args.sweep_file, smoke=args.smoke, max_trials=args.max_trials, stream=sys.stderr)
         if args.dry_run:
-            state = None if args.fresh else SweepState(spec) if (spec.state_dir / "sweep.json").is_file() else None
-            print(describe_trials(spec, resolved, state))
+            recorded = None if args.fresh else recorded_trials(spec)
+            finished = frozenset(t for t, r in (recorded or {}).items() if r.finished)
+            print(describe_trials(spec, resolved, finished))
             return 0
         outcome = run_sweep(spec, resolved, fresh=args.fresh, address=args.address, num_cpus=args.num_cpus,
                             num_gpus=args.num_gpus, progress_interval_s=args.progress_interval, verbose=args.verbose)

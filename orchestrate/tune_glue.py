@@ -1,4 +1,4 @@
-"""Ray Tune pieces (imports Ray and torch): the driver's live progress table and Ctrl+C stopper, and the trial's
+"""Ray Tune pieces (imports Ray and torch): the driver's live progress table and Ctrl+C relay, and the trial's
 :class:`TuneReportHook`, the trainer hook that reports evaluations to Tune.
 
 They are module-level classes so that Tune pickles them by reference; the state they share with the driver
@@ -9,6 +9,7 @@ parts of a sweep import this module, so ``--dry-run`` loads neither Ray nor torc
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -20,25 +21,35 @@ from typing import TYPE_CHECKING, Any
 from ray import tune
 
 from acfnet.engine.hooks import HookBase
-from orchestrate.trial import EVALS_FILE, KILL_MARKER, _append_jsonl
 
 if TYPE_CHECKING:
     from acfnet.engine.trainer import Trainer
 
-#: Set by the driver's SIGINT handler; the stopper then ends every trial.
+#: Set by the driver's SIGINT handler; :class:`InterruptRelay` then interrupts the Tune run.
 INTERRUPTED = threading.Event()
 #: Where the progress table is printed (the driver sets it; default stdout).
 OUTPUT: dict[str, Any] = {"stream": None}
 
 
-class StopOnInterrupt(tune.Stopper):
-    """Stops every trial once Ctrl+C set :data:`INTERRUPTED` (Tune's own SIGINT handler is disabled)."""
+class InterruptRelay(tune.Callback):
+    """Hands a Ctrl+C (:data:`INTERRUPTED`, set by the driver's handler) to Tune's own interruption.
 
-    def __call__(self, trial_id: str, result: dict) -> bool:
-        return INTERRUPTED.is_set()
+    Tune ends an interrupted run by saving the experiment state with the unfinished trials still pending or
+    running, so that ``Tuner.restore`` continues them from their checkpoints; a stopper would instead mark them
+    finished (``TERMINATED``) and a restore would never run them again. Tune 2.61 listens for that interruption
+    on SIGUSR1 (always) and SIGINT (unless ``TUNE_DISABLE_SIGINT_HANDLER``; the driver keeps SIGINT for its own
+    message and second-Ctrl+C abort). This callback raises SIGUSR1 in the driver at the next step of Tune's loop,
+    only when a Python handler (Tune's) is installed for it, so it can never kill the driver."""
 
-    def stop_all(self) -> bool:
-        return INTERRUPTED.is_set()
+    def __init__(self) -> None:
+        self.relayed = False
+
+    def on_step_begin(self, iteration: int, trials: list, **info: Any) -> None:
+        if not INTERRUPTED.is_set() or self.relayed:
+            return
+        if callable(signal.getsignal(signal.SIGUSR1)):
+            self.relayed = True
+            signal.raise_signal(signal.SIGUSR1)
 
 
 class ProgressTable(tune.Callback):
@@ -106,12 +117,13 @@ class ProgressTable(tune.Callback):
 
 
 class TuneReportHook(HookBase):
-    """The trainer hook of one trial: evaluations go to ``report(metrics, checkpoint_path)`` and to
-    ``<out_dir>/orchestrate_evals.jsonl``.
+    """The trainer hook of one trial: evaluations go to ``report(metrics, checkpoint_path)``.
 
-    ``report`` is ``ray.tune.report`` in a single-process trial, a Ray queue in a DDP worker
+    ``report`` is :func:`orchestrate.trial.report_to_tune` in a single-process trial, a Ray queue in a DDP worker
     (:class:`QueueReportHook`). An evaluation is held until the trainer moves on (next step / checkpoint / end)
-    so that a checkpoint saved at the same step travels with it.
+    so that a checkpoint saved at the same step travels with it. Every report carries ``step`` and
+    ``start_step``, the step this attempt of the trial resumed from (0: it started from scratch), so Tune's
+    results show where each retry began.
     """
 
     def __init__(self, payload: Mapping[str, Any], report: Callable[[dict[str, float], str | None], None]) -> None:
@@ -124,9 +136,13 @@ class TuneReportHook(HookBase):
         self._pending_ckpt: tuple[int, str] | None = None
         self.last_metrics: dict[str, float] = {}
         self.last_checkpoint: str | None = None
+        self.start_step = 0
         self.stop_requested = False
 
     # ----------------------------------------------------------------------------------- hook events
+    def before_train(self, trainer: Trainer) -> None:
+        self.start_step = int(trainer.step)
+
     def after_step(self, trainer: Trainer, step: int, terms: Mapping[str, float]) -> None:
         if self._pending is not None and step > self._pending[0]:
             self.flush()
@@ -152,23 +168,19 @@ class TuneReportHook(HookBase):
                 f"trial {self.payload['trial_id']}: the sweep's metric {self.metric!r} is not among the "
                 f"evaluation metrics {sorted(clean)}; fix 'metric.name' in {self.payload['sweep_file']}"
             )
-        _append_jsonl(self.out_dir / EVALS_FILE, {"step": int(step), "metrics": clean, "time": time.time()})
         self.last_metrics = clean
         self._pending = (int(step), clean)
-        if self._pending_ckpt is not None and self._pending_ckpt[0] == step:
-            self.flush()
 
     def record_checkpoint(self, step: int, path: str | os.PathLike[str]) -> None:
-        """Attach checkpoint ``path`` to the held evaluation of the same ``step``, else keep it for the next."""
+        """Report checkpoint ``path`` with the held evaluation of the same ``step``; without one, report it at
+        once with the step alone (every trainer checkpoint reaches Tune: it is what a retry resumes from)."""
         self.last_checkpoint = str(path)
-        if self._pending is not None and self._pending[0] == step:
-            self._pending_ckpt = (int(step), str(path))
+        if self._pending is not None and self._pending[0] != step:
             self.flush()
-        else:
-            if self._pending is not None:
-                self.flush()
-            self._pending_ckpt = (int(step), str(path))
-        self._maybe_kill_self()
+        if self._pending is None:
+            self._pending = (int(step), {})
+        self._pending_ckpt = (int(step), str(path))
+        self.flush()
 
     def flush(self) -> None:
         """Report the held evaluation (with the checkpoint of its step, if one was written)."""
@@ -179,17 +191,25 @@ class TuneReportHook(HookBase):
         self._pending = None
         if ckpt is not None:
             self._pending_ckpt = None
-        self._report({**metrics, "step": float(step)}, ckpt)
+        self._report({**metrics, "step": float(step), "start_step": float(self.start_step)}, ckpt)
+        if ckpt is not None:
+            self._maybe_kill_self()
 
     def _maybe_kill_self(self) -> None:
-        if not self.payload.get("kill_after_checkpoint"):
+        """Fault injection (``payload["fault"]``): SIGKILL this process once, after its first checkpoint."""
+        fault = self.payload.get("fault")
+        if not fault:
             return
-        marker = self.out_dir / KILL_MARKER
+        marker = Path(fault["marker"])
         if marker.exists():
             return
-        marker.write_text(f"killed at {time.time()}\n")
-        with marker.open("a") as handle:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        with marker.open("w") as handle:
+            handle.write(f"killed at {time.time()}\n")
+            handle.flush()
             os.fsync(handle.fileno())
+        if fault.get("wipe_out_dir"):
+            shutil.rmtree(self.out_dir, ignore_errors=True)
         os.kill(os.getpid(), signal.SIGKILL)
 
 

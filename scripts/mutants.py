@@ -154,8 +154,8 @@ TARGETS: tuple[Target, ...] = (
                                            "step_checkpoint_name", "list_step_checkpoints", "latest_valid_checkpoint",
                                            "prune_step_checkpoints", "capture_rng_state", "restore_rng_state",
                                            "extract_model_state"), _CHECKPOINT_TESTS),
-    Target("orchestrate/sweep.py", ("SweepState.finished", "SweepState.check_configs", "SweepState.record",
-                                    "run_sweep"), _SWEEP_TESTS),
+    Target("orchestrate/sweep.py", ("RecordedTrial.finished", "check_unchanged", "trial_outcome", "run_sweep"),
+           _SWEEP_TESTS),
     Target("orchestrate/spec.py", ("trial_id_for", "expand_trials", "wiring_overrides"), _SWEEP_TESTS),
 )
 

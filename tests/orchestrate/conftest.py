@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 from pathlib import Path
 
@@ -25,6 +26,16 @@ def read_summary_csv(path: Path) -> list[dict[str, str]]:
     """The rows of a sweep's summary.csv (orchestrate.report writes it), as dicts keyed by the header."""
     with path.open(newline="") as handle:
         return list(csv.DictReader(handle))
+
+
+def tune_reports(spec, trial_id: str) -> list[dict]:
+    """Every result the trial reported to Tune, in order, from its ``result.json`` in the sweep's experiment
+    (``<storage>/tune/<trial id>/``); ``step`` and ``start_step`` as ints."""
+    lines = (spec.storage / "tune" / trial_id / "result.json").read_text().splitlines()
+    reports = [json.loads(line) for line in lines if line.strip()]
+    for report in reports:
+        report["step"], report["start_step"] = int(report["step"]), int(report["start_step"])
+    return reports
 
 
 def write_tiny_sweep(folder: Path, name: str = "tiny", **fields) -> Path:

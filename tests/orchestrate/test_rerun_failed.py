@@ -1,12 +1,13 @@
-"""A trial that exhausted its retries is not finished: the same command run again submits it again.
+"""A trial that exhausted its retries is not finished: the same command run again resumes it; finished trials stay.
 
-Unit test of the sweep's bookkeeping (:func:`orchestrate.sweep.run_sweep` with Tune and MLflow replaced by
-recorders, no Ray), and one Ray test with a trial that really dies (``retries: 0``) and is resumed by the rerun.
+Unit tests of the sweep's bookkeeping (:func:`orchestrate.sweep.run_sweep` with Tune and MLflow replaced by
+recorders, no Ray): Tune's record (a new experiment, then restores of it) decides what runs again, MLflow's
+statuses follow it, a changed config is refused, ``--fresh`` starts a new experiment. One Ray test has a trial that
+really dies (``retries: 0``) and is resumed by the rerun.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -14,9 +15,9 @@ import pytest
 
 import orchestrate.runs
 import orchestrate.sweep as sweep_module
-from orchestrate.sweep import SweepState, prepare, run_sweep
-from orchestrate.trial import KILL_MARKER, RESULT_FILE, read_result
-from tests.orchestrate.conftest import write_tiny_sweep
+from acfnet.errors import ConfigError
+from orchestrate.sweep import RecordedTrial, TrialOutcome, check_unchanged, prepare, run_sweep
+from tests.orchestrate.conftest import tune_reports, write_tiny_sweep
 
 
 class RecordingClient:
@@ -28,53 +29,66 @@ class RecordingClient:
 
 
 class RecordingRuns:
-    """Stands in for :class:`orchestrate.runs.SweepRuns`: one id per trial, the last status set on each."""
+    """Stands in for :class:`orchestrate.runs.SweepRuns`: one id per trial and sweep uid, the last status set."""
 
-    status: ClassVar[dict[str, str]] = {}
+    status_of: ClassVar[dict[str, str]] = {}
+    uids: ClassVar[list[str]] = []
 
     def __init__(self, spec: Any, uid: str = "") -> None:
         self.client = RecordingClient()
+        self.uid = uid
+        RecordingRuns.uids.append(uid)
 
     def parent(self) -> str:
-        return "parent"
+        return f"parent-{self.uid}"
 
     def child(self, trial_id: str, group_id: str, **_: Any) -> str:
-        return f"run-{trial_id}"
+        return f"run-{trial_id}-{self.uid}"
+
+    def status(self, run_id: str) -> str:
+        return RecordingRuns.status_of.get(run_id, "SCHEDULED")
 
     def set_status(self, run_id: str, status: str, error: str | None = None) -> None:
-        RecordingRuns.status[run_id] = status
+        RecordingRuns.status_of[run_id] = status
 
     def log_artifacts(self, run_id: str, paths: Any, artifact_path: str | None = None) -> None:
         pass
 
 
 class FakeTune:
-    """Stands in for ``_run_tune``: records the submitted trial ids; trials in ``failing`` fail (retries
-    exhausted), the others write the result file that :func:`orchestrate.trial.run_trial` writes."""
+    """Stands in for Tune: ``recorded`` is the experiment (payloads and statuses); a new experiment records the
+    payloads, a restore runs the unfinished ones. Trials in ``failing`` fail (retries exhausted)."""
 
     def __init__(self) -> None:
         self.submitted: list[list[str]] = []
         self.failing: set[str] = set()
+        self.recorded: dict[str, RecordedTrial] = {}
 
-    def __call__(self, spec: Any, payloads: list[dict[str, Any]], interrupted: Any, **_: Any) -> dict[str, str]:
-        self.submitted.append([p["trial_id"] for p in payloads])
-        errors = {}
-        for payload in payloads:
-            if payload["trial_id"] in self.failing:
-                errors[payload["trial_id"]] = "RuntimeError: simulated failure after the last retry"
-                continue
-            out = Path(payload["out_dir"])
-            out.mkdir(parents=True, exist_ok=True)
-            (out / RESULT_FILE).write_text(json.dumps({"trial_id": payload["trial_id"], "value": 1.5,
-                                                       "checkpoint": None, "train_result": {}}))
-        return errors
+    def __call__(self, spec: Any, payloads: list[dict[str, Any]] | None, interrupted: Any,
+                 **_: Any) -> dict[str, TrialOutcome]:
+        if payloads is not None:
+            self.recorded = {p["trial_id"]: RecordedTrial(p, "PENDING") for p in payloads}
+        todo = [t for t, r in self.recorded.items() if not r.finished]
+        self.submitted.append(todo)
+        outcomes = {t: TrialOutcome("finished", 1.5) for t in self.recorded}
+        for trial_id in todo:
+            payload = self.recorded[trial_id].payload
+            if trial_id in self.failing:
+                self.recorded[trial_id] = RecordedTrial(payload, "ERROR")
+                outcomes[trial_id] = TrialOutcome("failed", error="RuntimeError: simulated failure, no retry left")
+            else:
+                self.recorded[trial_id] = RecordedTrial(payload, "TERMINATED")
+        return outcomes
 
 
 @pytest.fixture
 def fake_tune(monkeypatch: pytest.MonkeyPatch) -> FakeTune:
     tune = FakeTune()
-    RecordingRuns.status = {}
+    RecordingRuns.status_of, RecordingRuns.uids = {}, []
     monkeypatch.setattr(sweep_module, "_run_tune", tune)
+    monkeypatch.setattr(sweep_module, "recorded_trials", lambda spec: dict(tune.recorded) or None)
+    monkeypatch.setattr(sweep_module, "_recorded_outcomes",
+                        lambda spec: {t: TrialOutcome("finished", 1.5) for t in tune.recorded})
     monkeypatch.setattr(orchestrate.runs, "SweepRuns", RecordingRuns)
     monkeypatch.setattr(sweep_module, "write_report", lambda spec, rows: {"summary": [], "plots": []})
     return tune
@@ -90,20 +104,20 @@ def test_failed_trial_is_submitted_again_by_the_rerun(fake_tune: FakeTune, tmp_p
     assert fake_tune.submitted == [[ok_id, failing_id]]
     assert {r.trial_id: r.status for r in first.rows} == {ok_id: "finished", failing_id: "failed"}
     assert not first.ok
-    state = SweepState(spec)
-    assert state.finished(ok_id) and not state.finished(failing_id)
-    assert state.trials[failing_id]["status"] == "failed" and "simulated failure" in state.trials[failing_id]["error"]
-    assert RecordingRuns.status[f"run-{failing_id}"] == "FAILED"
-    assert RecordingRuns.status["parent"] == "FAILED"
+    uid = RecordingRuns.uids[0]
+    failing_run = f"run-{failing_id}-{uid}"
+    assert next(r.error for r in first.rows if r.trial_id == failing_id).endswith("no retry left")
+    assert RecordingRuns.status_of[failing_run] == "FAILED" and RecordingRuns.status_of[f"parent-{uid}"] == "FAILED"
 
     fake_tune.failing = set()  # the cause was fixed; the same command again
-    spec, resolved = prepare(path)
-    second = run_sweep(spec, resolved)
+    second = run_sweep(*prepare(path))
     assert fake_tune.submitted[1] == [failing_id]  # the finished trial is kept, the failed one runs again
+    assert RecordingRuns.uids[1] == uid  # the same experiment, hence the same MLflow runs
     assert second.ok and {r.status for r in second.rows} == {"finished"}
-    assert SweepState(spec).finished(failing_id) and SweepState(spec).trials[failing_id]["error"] is None
-    assert RecordingRuns.status[f"run-{failing_id}"] == "FINISHED"
-    assert RecordingRuns.status["parent"] == "FINISHED"
+    assert RecordingRuns.status_of[failing_run] == "FINISHED" and RecordingRuns.status_of[f"parent-{uid}"] == "FINISHED"
+
+    third = run_sweep(*prepare(path))  # nothing left to run: Tune is not started, the summary is still written
+    assert len(fake_tune.submitted) == 2 and third.ok
 
 
 def test_a_trial_failing_twice_stays_failed_and_is_retried_each_time(fake_tune: FakeTune, tmp_path: Path) -> None:
@@ -115,25 +129,92 @@ def test_a_trial_failing_twice_stays_failed_and_is_retried_each_time(fake_tune: 
         outcome = run_sweep(*prepare(path))
         assert fake_tune.submitted[attempt] == [trial_id]
         assert [r.status for r in outcome.rows] == ["failed"] and not outcome.ok
-    assert read_result(resolved[0].plan.out_dir) is None
+    assert fake_tune.recorded[trial_id].status == "ERROR"
+
+
+def test_fresh_starts_a_new_experiment_with_new_runs(fake_tune: FakeTune, tmp_path: Path) -> None:
+    path = write_tiny_sweep(tmp_path, name="fresh", grid={"loss.sigma": [1.2]})
+    run_sweep(*prepare(path))
+    spec, resolved = prepare(path)
+    (spec.storage / "tune").mkdir()  # what a real experiment leaves (the fake keeps its record in memory)
+    fake_tune.recorded = {}  # --fresh deletes the experiment with the storage folder
+    run_sweep(spec, resolved, fresh=True)
+    assert not (spec.storage / "tune").exists()
+    assert fake_tune.submitted == [[resolved[0].plan.trial_id]] * 2
+    assert len(set(RecordingRuns.uids)) == 2  # a new sweep uid: the old MLflow runs are not reused
+
+
+def test_fresh_refuses_to_delete_a_folder_that_is_not_a_sweep_storage(fake_tune: FakeTune, tmp_path: Path) -> None:
+    path = write_tiny_sweep(tmp_path, name="notours", grid={"loss.sigma": [1.2]}, storage="elsewhere")
+    spec, resolved = prepare(path)
+    spec.storage.mkdir()
+    (spec.storage / "thesis.tex").write_text("precious")
+    with pytest.raises(ConfigError, match=r"--fresh would delete .*elsewhere.*not a sweep storage folder"):
+        run_sweep(spec, resolved, fresh=True)
+    assert (spec.storage / "thesis.tex").is_file()
+
+
+def test_a_changed_config_or_trial_set_is_refused_on_resume(tmp_path: Path) -> None:
+    path = write_tiny_sweep(tmp_path, name="changed")
+    spec, resolved = prepare(path)
+    recorded = {r.plan.trial_id: RecordedTrial({"config": dict(r.flat)}, "TERMINATED") for r in resolved}
+    check_unchanged(spec, resolved, recorded)  # the same sweep: fine
+
+    spec2, resolved2 = prepare(write_tiny_sweep(tmp_path, name="changed", overrides={"train.lr": 0.5}))
+    with pytest.raises(ConfigError, match=r"its config changed since it ran .*train\.lr: .* -> '0\.5'.*--fresh"):
+        check_unchanged(spec2, resolved2, recorded)
+
+    spec3, resolved3 = prepare(write_tiny_sweep(tmp_path, name="changed", grid={"loss.sigma": [0.8, 1.2, 2.0]}))
+    with pytest.raises(ConfigError, match=r"trials changed since .*new: sigma=2_seed=0; gone: none.*--fresh"):
+        check_unchanged(spec3, resolved3, recorded)
 
 
 @pytest.mark.ray
 @pytest.mark.slow
 def test_rerun_resumes_a_trial_that_died_with_no_retries_left(ray_session: Any, tmp_path: Path) -> None:
-    """``retries: 0`` and a trial that SIGKILLs itself after its first checkpoint: it fails; the rerun runs it
-    again (resuming from that checkpoint) and leaves the finished trial alone."""
+    """``retries: 0`` and a trial that SIGKILLs itself after its first checkpoint: it fails; the rerun restores the
+    Tune experiment, resumes it from that checkpoint (step 2) and leaves the finished trial alone."""
     path = write_tiny_sweep(tmp_path, name="dies", retries=0)
     spec, resolved = prepare(path)
     survivor, victim = (r.plan for r in resolved)
     first = run_sweep(spec, resolved, kill_after_checkpoint=[victim.trial_id], progress_interval_s=60)
-    assert (victim.out_dir / KILL_MARKER).is_file()
+    assert (spec.storage / "faults" / victim.trial_id).is_file()  # it really was SIGKILLed
     assert {r.trial_id: r.status for r in first.rows} == {survivor.trial_id: "finished", victim.trial_id: "failed"}
-    stamp = (survivor.out_dir / RESULT_FILE).stat().st_mtime_ns
+    survivor_reports = tune_reports(spec, survivor.trial_id)
 
     spec, resolved = prepare(path)
     second = run_sweep(spec, resolved, progress_interval_s=60)
     assert second.ok, [(r.trial_id, r.status, r.error) for r in second.rows]
-    result = read_result(victim.out_dir)
-    assert result is not None and (result["train_result"]["resumed_from"] or "").endswith("step-00000002.pt")
-    assert (survivor.out_dir / RESULT_FILE).stat().st_mtime_ns == stamp  # not run again
+    assert [(r["step"], r["start_step"]) for r in tune_reports(spec, victim.trial_id)] == [(2, 0), (4, 2)]
+    assert tune_reports(spec, survivor.trial_id) == survivor_reports  # not run again
+
+
+def test_tunes_result_becomes_the_trials_outcome(tmp_path: Path) -> None:
+    """Tune's status decides: TERMINATED is finished, ERROR (or an error) failed, anything else interrupted; the
+    curve keeps one value per step (the retry's, for a step reported twice)."""
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    from orchestrate.sweep import trial_outcome
+
+    folder = tmp_path / "checkpoint_000001"
+    folder.mkdir()
+    (folder / "step-00000004.pt").write_bytes(b"")
+    frame = pd.DataFrame({"step": [2, 3, 2, 4], "val/epe": [3.0, float("nan"), 2.5, 2.0]})
+
+    def result(**fields: Any) -> Any:
+        base = {"error": None, "checkpoint": SimpleNamespace(path=str(folder)), "metrics_dataframe": frame}
+        return SimpleNamespace(**{**base, **fields})
+
+    done = trial_outcome(result(), "TERMINATED", "val/epe")
+    assert done == TrialOutcome("finished", 2.0, folder / "step-00000004.pt", curve=[(2, 2.5), (4, 2.0)])
+    (folder / "best.pt").write_bytes(b"")
+    assert trial_outcome(result(), "TERMINATED", "val/epe").checkpoint == folder / "best.pt"
+    failed = trial_outcome(result(error=RuntimeError("boom\n")), "ERROR", "val/epe")
+    assert (failed.status, failed.error, failed.checkpoint) == ("failed", "boom", None)
+    assert trial_outcome(result(), "ERROR", "val/epe").status == "failed"
+    for status in ("RUNNING", "PENDING", "PAUSED"):
+        assert trial_outcome(result(), status, "val/epe").status == "interrupted"
+    assert trial_outcome(result(metrics_dataframe=None, checkpoint=None), "PENDING", "val/epe") == TrialOutcome(
+        "interrupted")

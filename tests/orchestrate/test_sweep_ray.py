@@ -19,8 +19,8 @@ import pytest
 
 from orchestrate.runs import TAG_PARENT, TAG_ROLE, TAG_TRIAL
 from orchestrate.sweep import prepare, run_sweep
-from orchestrate.trial import KILL_MARKER, RESULT_FILE, read_evals, read_result
-from tests.orchestrate.conftest import read_summary_csv, write_tiny_sweep
+from orchestrate.trial import INTERVALS_FILE
+from tests.orchestrate.conftest import read_summary_csv, tune_reports, write_tiny_sweep
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -65,7 +65,9 @@ def test_smoke_sweep_four_trials_tracked_and_summarised(ray_session, tmp_path):
         child = by_trial[line["trial_id"]]
         assert float(line["val/epe"]) == pytest.approx(child.data.metrics["val/epe"], rel=1e-9)
         assert line["mlflow_run_id"] == child.info.run_id
-        assert Path(line["checkpoint"]).is_file()
+        checkpoint = Path(line["checkpoint"])  # the best checkpoint, in the trial's last Tune checkpoint
+        assert checkpoint.is_file() and checkpoint.name == "best.pt"
+        assert checkpoint.parent.parent == spec.storage / "tune" / line["trial_id"]
     assert all(p.is_file() for p in outcome.files["plots"])
     from mlflow.tracking import MlflowClient
 
@@ -73,17 +75,23 @@ def test_smoke_sweep_four_trials_tracked_and_summarised(ray_session, tmp_path):
     assert {Path(a.path).name for a in artifacts} >= {"summary.md", "summary.csv", "learning_curves.png"}
 
 
-def test_killed_trial_is_retried_from_its_checkpoint(ray_session, tmp_path):
+def test_killed_trial_is_retried_from_its_checkpoint_in_storage(ray_session, tmp_path):
+    """The trial SIGKILLs itself after its first checkpoint, having deleted its out_dir (as if its node and disk
+    were gone): Ray retries it, and it resumes from step 2 all the same: from the Tune checkpoint in storage."""
     path = write_tiny_sweep(tmp_path, name="fault", grid={"loss.sigma": [1.2]})
     spec, resolved = prepare(path)
     victim = resolved[0].plan
-    outcome = run_sweep(spec, resolved, kill_after_checkpoint=[victim.trial_id], progress_interval_s=60)
+    outcome = run_sweep(spec, resolved, kill_after_checkpoint=[victim.trial_id], wipe_out_dir_on_kill=True,
+                        progress_interval_s=60)
     assert outcome.ok, [(r.trial_id, r.status, r.error) for r in outcome.rows]
-    assert (victim.out_dir / KILL_MARKER).is_file()  # it really was SIGKILLed once
-    result = read_result(victim.out_dir)
-    resumed = result["train_result"]["resumed_from"]
-    assert resumed and resumed.endswith("step-00000002.pt"), result["train_result"]
-    assert [e["step"] for e in read_evals(victim.out_dir)] == [2, 4]
+    assert (spec.storage / "faults" / victim.trial_id).is_file()  # it really was SIGKILLed once
+    reports = tune_reports(spec, victim.trial_id)
+    assert [(r["step"], r["start_step"]) for r in reports] == [(2, 0), (4, 2)]  # the retry began at step 2
+    assert reports[0]["pid"] != reports[1]["pid"]
+    # Its out_dir really was deleted: the log the retry wrote starts after the checkpoint.
+    logged = [json.loads(line) for line in (victim.out_dir / "metrics.jsonl").read_text().splitlines()]
+    assert min(int(r["step"]) for r in logged if "step" in r) > 2
+    assert outcome.rows[0].curve == [(2, reports[0]["val/epe"]), (4, reports[1]["val/epe"])]
     parents, children = mlflow_runs(spec)
     assert len(parents) == 1 and len(children) == 1 and children[0].info.status == "FINISHED"
 
@@ -96,7 +104,8 @@ def test_interrupted_sweep_resumes_without_rerunning_or_duplicating(ray_session,
     def interrupt_after_first_finished() -> None:
         deadline = time.time() + 240
         while time.time() < deadline:
-            if any((o / RESULT_FILE).is_file() for o in outs):
+            if any((o / INTERVALS_FILE).is_file() for o in outs):  # written when a training returned
+                time.sleep(2)  # Tune records the trial as finished
                 os.kill(os.getpid(), signal.SIGINT)  # what Ctrl+C does to the driver
                 return
             time.sleep(0.2)
@@ -112,15 +121,14 @@ def test_interrupted_sweep_resumes_without_rerunning_or_duplicating(ray_session,
     status = {c.data.tags[TAG_TRIAL]: c.info.status for c in children}
     assert "RUNNING" not in status.values()
     assert all(status[t] == "FINISHED" for t in finished)
-    stamps = {r.plan.trial_id: (r.plan.out_dir / RESULT_FILE).stat().st_mtime_ns for r in resolved
-              if r.plan.trial_id in finished}
+    assert all(status[r.trial_id] == "KILLED" for r in first.rows if r.trial_id not in finished)
+    reported = {t: tune_reports(spec, t) for t in finished}
 
     spec, resolved = prepare(path)
     second = run_sweep(spec, resolved, progress_interval_s=60)
     assert second.ok
-    for r in resolved:
-        if r.plan.trial_id in stamps:  # not re-run
-            assert (r.plan.out_dir / RESULT_FILE).stat().st_mtime_ns == stamps[r.plan.trial_id]
+    for trial_id, reports in reported.items():  # not re-run: Tune's record of them is untouched
+        assert tune_reports(spec, trial_id) == reports
     parents, children = mlflow_runs(spec)
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     assert sorted(c.data.tags[TAG_TRIAL] for c in children) == sorted(r.plan.trial_id for r in resolved)
@@ -149,16 +157,14 @@ def test_ddp_trial_with_two_gloo_workers_reports_once(ray_session, tmp_path):
     spec, resolved = prepare(path)
     outcome = run_sweep(spec, resolved, progress_interval_s=60)
     assert outcome.ok, [(r.trial_id, r.status, r.error) for r in outcome.rows]
-    out_dir = resolved[0].plan.out_dir
     import torch
 
-    ckpt = torch.load(read_result(out_dir)["last_checkpoint"], weights_only=False, map_location="cpu")
-    assert ckpt["world_size"] == 2
+    last = sorted(Path(outcome.rows[0].checkpoint).parent.glob("step-*.pt"))[-1]  # in Tune's storage
+    ckpt = torch.load(last, weights_only=True, map_location="cpu")
+    assert ckpt["world_size"] == 2 and ckpt["step"] == 4  # rank 0's final checkpoint
     # one set of metrics per evaluation (rank 0), not one per worker
-    results = list((spec.storage / "tune").rglob("result.json"))
-    assert len(results) == 1
-    reported = [json.loads(line) for line in results[0].read_text().splitlines() if line.strip()]
-    assert [int(r["step"]) for r in reported] == [2, 4]
+    assert len(list((spec.storage / "tune").rglob("result.json"))) == 1
+    assert [r["step"] for r in tune_reports(spec, resolved[0].plan.trial_id)] == [2, 4]
     _, children = mlflow_runs(spec)
     assert len(children) == 1 and children[0].data.tags.get("acfnet.world_size") == "2"
 
@@ -192,8 +198,8 @@ def test_joins_an_existing_cluster(tmp_path):
                 break
             time.sleep(2)  # the head node was not up yet
         assert proc is not None and proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-        _spec, resolved = prepare(path)
-        assert read_result(resolved[0].plan.out_dir) is not None
+        spec, resolved = prepare(path)
+        assert [r["step"] for r in tune_reports(spec, resolved[0].plan.trial_id)] == [2, 4]
         assert "Connecting to existing Ray cluster" in proc.stderr + proc.stdout or "127.0.0.1" in proc.stderr
     finally:
         # stop the cluster we started: its process group only (never `ray stop`, which would stop every Ray)
@@ -232,8 +238,9 @@ def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session
     path = write_tiny_sweep(tmp_path / "ddp", name="ddp_eq", grid={"loss.sigma": [1.2]},
                             resources={"cpu": 1, "workers": 2}, overrides=fixed)
     spec, resolved = prepare(path)
-    assert run_sweep(spec, resolved, progress_interval_s=60).ok
-    ddp_ckpt = read_result(resolved[0].plan.out_dir)["last_checkpoint"]
+    outcome = run_sweep(spec, resolved, progress_interval_s=60)
+    assert outcome.ok
+    ddp_ckpt = sorted(Path(outcome.rows[0].checkpoint).parent.glob("step-*.pt"))[-1]
 
     single = load_config(spec.base, [*resolved[0].override_strings(), "train.batch_size=2", "tracking.enabled=false",
                                      f"out_dir={tmp_path / 'single'}"])

@@ -1,5 +1,6 @@
-"""The trial's Tune reporting hook, without Ray running: an evaluation travels with the checkpoint of its step,
-is reported once, and lands in ``orchestrate_evals.jsonl``; a stop request reaches the trainer."""
+"""The trial's Tune reporting hook, without Ray running: an evaluation travels with the checkpoint of its step and
+is reported once, a checkpoint without an evaluation is reported at once (a retry resumes from it), every report
+says which step the attempt started from, and a stop request reaches the trainer."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ from types import SimpleNamespace
 
 import pytest
 
-from orchestrate.trial import read_evals
 from orchestrate.tune_glue import TuneReportHook
 
 
@@ -21,18 +21,34 @@ def _hook(tmp_path: Path) -> tuple[TuneReportHook, list[tuple[dict, str | None]]
 def test_an_evaluation_is_reported_with_the_checkpoint_of_its_step(tmp_path):
     hook, reports = _hook(tmp_path)
     trainer = SimpleNamespace(step=2)
+    hook.before_train(trainer)  # type: ignore[arg-type]
     hook.after_eval(trainer, {"epe": 1.5, "d1": 0.2})  # type: ignore[arg-type]
     assert reports == []  # held: a checkpoint of step 2 may follow
     hook.on_checkpoint(trainer, tmp_path / "step-00000002.pt")  # type: ignore[arg-type]
-    assert reports == [({"val/epe": 1.5, "val/d1": 0.2, "step": 2.0}, str(tmp_path / "step-00000002.pt"))]
+    assert reports == [({"val/epe": 1.5, "val/d1": 0.2, "step": 2.0, "start_step": 2.0},
+                        str(tmp_path / "step-00000002.pt"))]
 
     trainer.step = 4
     hook.after_eval(trainer, {"epe": 1.0})  # type: ignore[arg-type]
     hook.after_step(trainer, 5, {"total": 0.1})  # type: ignore[arg-type]
-    assert reports[-1] == ({"val/epe": 1.0, "step": 4.0}, None)  # no checkpoint at step 4
+    assert reports[-1] == ({"val/epe": 1.0, "step": 4.0, "start_step": 2.0}, None)  # no checkpoint at step 4
     hook.flush()
     assert len(reports) == 2  # reported once
-    assert [e["step"] for e in read_evals(tmp_path)] == [2, 4] and hook.last_metrics == {"val/epe": 1.0}
+    assert hook.last_metrics == {"val/epe": 1.0}
+
+
+def test_a_checkpoint_without_an_evaluation_is_reported_at_once(tmp_path):
+    hook, reports = _hook(tmp_path)
+    trainer = SimpleNamespace(step=0)
+    hook.before_train(trainer)  # type: ignore[arg-type]
+    trainer.step = 2
+    hook.after_eval(trainer, {"epe": 1.5})  # type: ignore[arg-type]
+    trainer.step = 3
+    hook.on_checkpoint(trainer, tmp_path / "step-00000003.pt")  # type: ignore[arg-type]
+    assert reports == [({"val/epe": 1.5, "step": 2.0, "start_step": 0.0}, None),
+                       ({"step": 3.0, "start_step": 0.0}, str(tmp_path / "step-00000003.pt"))]
+    hook.flush()
+    assert len(reports) == 2 and hook.last_checkpoint == str(tmp_path / "step-00000003.pt")
 
 
 def test_a_missing_sweep_metric_names_the_sweep_file_and_stop_requests_reach_the_trainer(tmp_path):
