@@ -339,7 +339,9 @@ def run_sweep(
     spec.storage.mkdir(parents=True, exist_ok=True)
     recorded = recorded_trials(spec)
     if recorded is None and experiment_path(spec).exists():
-        shutil.rmtree(experiment_path(spec))  # an experiment killed before Tune saved its state: nothing to restore
+        raise ConfigError("storage", f"{experiment_path(spec)} holds no Tune experiment that can be restored (one "
+                          "killed before Tune saved its state, or the folder of an older orchestrate). Run with "
+                          "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
     if recorded is not None:
         check_unchanged(spec, resolved, recorded)
     uid = next(iter(recorded.values())).payload["sweep_uid"] if recorded else uuid.uuid4().hex

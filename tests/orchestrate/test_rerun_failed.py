@@ -154,6 +154,15 @@ def test_fresh_refuses_to_delete_a_folder_that_is_not_a_sweep_storage(fake_tune:
     assert (spec.storage / "thesis.tex").is_file()
 
 
+def test_an_experiment_folder_that_cannot_be_restored_is_left_alone(fake_tune: FakeTune, tmp_path: Path) -> None:
+    spec, resolved = prepare(write_tiny_sweep(tmp_path, name="broken", grid={"loss.sigma": [1.2]}))
+    (spec.storage / "tune").mkdir(parents=True)
+    (spec.storage / "tune" / "tuner.pkl").write_bytes(b"")  # a driver killed before Tune saved its state
+    with pytest.raises(ConfigError, match=r"tune holds no Tune experiment that can be restored.*--fresh"):
+        run_sweep(spec, resolved)
+    assert fake_tune.submitted == [] and (spec.storage / "tune" / "tuner.pkl").is_file()
+
+
 def test_a_changed_config_or_trial_set_is_refused_on_resume(tmp_path: Path) -> None:
     path = write_tiny_sweep(tmp_path, name="changed")
     spec, resolved = prepare(path)
