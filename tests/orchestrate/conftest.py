@@ -22,6 +22,22 @@ TINY_BASE = {
 }
 
 
+#: ``python -c RAY_START_LOOPBACK start ...``: ``ray start`` that keeps the loopback address it is given. Ray 2.61's
+#: CLI replaces 127.0.0.1 by the machine's address (``services.resolve_ip_for_localhost``), so its servers would
+#: listen on every interface; its single-machine mode (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, what
+#: orchestrate/local_ray.py uses) refuses a second node. Making that one function the identity keeps the nodes,
+#: and the address they join, on 127.0.0.1. Drivers joining such a cluster need
+#: ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` (else ``ray.init`` swaps the address too).
+RAY_START_LOOPBACK = """
+import sys
+import ray._private.services as services
+services.resolve_ip_for_localhost = lambda host: host
+from ray.scripts.scripts import main
+sys.argv[0] = "ray"
+main()
+"""
+
+
 def read_summary_csv(path: Path) -> list[dict[str, str]]:
     """The rows of a sweep's summary.csv (orchestrate.report writes it), as dicts keyed by the header."""
     with path.open(newline="") as handle:

@@ -16,7 +16,8 @@ import pytest
 import orchestrate.runs
 import orchestrate.sweep as sweep_module
 from acfnet.errors import ConfigError
-from orchestrate.sweep import RecordedTrial, TrialOutcome, check_unchanged, prepare, run_sweep
+from orchestrate.sweep import prepare, run_sweep
+from orchestrate.tune_record import RecordedTrial, TrialOutcome, check_unchanged
 from tests.orchestrate.conftest import tune_reports, write_tiny_sweep
 
 
@@ -87,7 +88,7 @@ def fake_tune(monkeypatch: pytest.MonkeyPatch) -> FakeTune:
     RecordingRuns.status_of, RecordingRuns.uids = {}, []
     monkeypatch.setattr(sweep_module, "_run_tune", tune)
     monkeypatch.setattr(sweep_module, "recorded_trials", lambda spec: dict(tune.recorded) or None)
-    monkeypatch.setattr(sweep_module, "_recorded_outcomes",
+    monkeypatch.setattr(sweep_module, "recorded_outcomes",
                         lambda spec: {t: TrialOutcome("finished", 1.5) for t in tune.recorded})
     monkeypatch.setattr(orchestrate.runs, "SweepRuns", RecordingRuns)
     monkeypatch.setattr(sweep_module, "write_report", lambda spec, rows: {"summary": [], "plots": []})
@@ -205,7 +206,7 @@ def test_tunes_result_becomes_the_trials_outcome(tmp_path: Path) -> None:
 
     import pandas as pd
 
-    from orchestrate.sweep import trial_outcome
+    from orchestrate.tune_record import trial_outcome
 
     folder = tmp_path / "checkpoint_000001"
     folder.mkdir()

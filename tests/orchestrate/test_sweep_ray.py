@@ -20,7 +20,7 @@ import pytest
 from orchestrate.runs import TAG_PARENT, TAG_ROLE, TAG_TRIAL
 from orchestrate.sweep import prepare, run_sweep
 from orchestrate.trial import INTERVALS_FILE
-from tests.orchestrate.conftest import read_summary_csv, tune_reports, write_tiny_sweep
+from tests.orchestrate.conftest import RAY_START_LOOPBACK, read_summary_csv, tune_reports, write_tiny_sweep
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -177,17 +177,18 @@ def _free_port() -> int:
 
 def test_joins_an_existing_cluster(tmp_path):
     port = _free_port()
-    ray_bin = Path(sys.executable).parent / "ray"
     temp_dir = Path("/tmp") / f"ray-orch-{port}"
-    head = subprocess.Popen(
-        [str(ray_bin), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--num-cpus", "1",
-         "--include-dashboard=false", f"--temp-dir={temp_dir}", "--block"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    env.pop("RAY_ADDRESS", None)
+    env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
+    head = subprocess.Popen(  # a head node listening on 127.0.0.1 only (RAY_START_LOOPBACK)
+        [sys.executable, "-c", RAY_START_LOOPBACK, "start", "--head", "--node-ip-address", "127.0.0.1", "--port",
+         str(port), "--num-cpus", "1", "--include-dashboard=false", f"--temp-dir={temp_dir}", "--block"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True, env=env,
     )
+    env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # the driver keeps 127.0.0.1 as the address it joins
     try:
         path = write_tiny_sweep(tmp_path, name="cluster", grid={"loss.sigma": [1.2]})
-        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-        env.pop("RAY_ADDRESS", None)
         deadline = time.time() + 120
         proc = None
         while time.time() < deadline:

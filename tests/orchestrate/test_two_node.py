@@ -32,7 +32,7 @@ import pytest
 
 from orchestrate.runs import TAG_ROLE
 from orchestrate.sweep import prepare
-from tests.orchestrate.conftest import tune_reports, write_tiny_sweep
+from tests.orchestrate.conftest import RAY_START_LOOPBACK, tune_reports, write_tiny_sweep
 from tests.orchestrate.test_ray_loopback import is_loopback, listening_sockets, process_tree
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow,
@@ -43,19 +43,6 @@ STEPS, EVERY = 16, 4  # the trial: 16 steps, an evaluation and a checkpoint ever
 #: GCS health checks of the nodes (Ray's defaults take ~30 s to declare a node dead).
 HEALTH_CHECKS = {"RAY_health_check_initial_delay_ms": "500", "RAY_health_check_period_ms": "500",
                  "RAY_health_check_timeout_ms": "500", "RAY_health_check_failure_threshold": "3"}
-
-#: ``ray start`` that keeps the loopback address it is given. Ray 2.61's CLI replaces 127.0.0.1 by the machine's
-#: address (``services.resolve_ip_for_localhost``), so its servers would listen on every interface; and its
-#: single-machine mode (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, what orchestrate/local_ray.py uses) refuses a
-#: second node. Making that one function the identity keeps both nodes, and the address they join, on 127.0.0.1.
-RAY_START = """
-import sys
-import ray._private.services as services
-services.resolve_ip_for_localhost = lambda host: host
-from ray.scripts.scripts import main
-sys.argv[0] = "ray"
-main()
-"""
 
 PLACEHOLDER = """
 import sys, time, ray
@@ -183,7 +170,7 @@ def test_a_sweep_survives_losing_the_node_its_trial_runs_on(tmp_path):
     try:
         ports = ("dashboard-agent-listen-port", "dashboard-agent-grpc-port", "runtime-env-agent-port",
                  "metrics-export-port")  # each node its own (the agent's listen port is fixed by default)
-        ray_start = [sys.executable, "-c", RAY_START, "start"]
+        ray_start = [sys.executable, "-c", RAY_START_LOOPBACK, "start"]
         head = procs.add(_start([*ray_start, "--head", "--port", str(port), "--include-dashboard=false",
                                  f"--temp-dir={head_tmp}", *_ports(*ports), *common], nodes_env, tmp_path / "head.log"))
         node2 = procs.add(_start([*ray_start, "--address", address, f"--temp-dir={node_tmp}", *_ports(*ports), *common],

@@ -1,0 +1,148 @@
+"""The sweep's Ray Tune experiment as a record: which trials it holds, with which payloads and statuses, and
+what each one's results say (status, value, final checkpoint, learning curve).
+
+The sweep is one experiment, ``<storage>/tune``; nothing else records a trial's status. These functions read
+the experiment's files (``ray.tune.ExperimentAnalysis``, ``Tuner.restore(...).get_results()``) and start no Ray;
+Ray is imported only when an experiment folder exists.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from acfnet.errors import ConfigError
+from orchestrate.spec import ResolvedTrial, SweepSpec
+
+#: The sweep's Tune experiment: ``<storage>/<TUNE_EXPERIMENT>`` (its trials' checkpoints, results and state).
+TUNE_EXPERIMENT = "tune"
+
+
+def _error_text(error: Any) -> str:
+    text = str(error) if error is not None else "unknown error"
+    return text.strip()[-4000:]
+
+
+def experiment_path(spec: SweepSpec) -> Path:
+    return spec.storage / TUNE_EXPERIMENT
+
+
+@dataclass(frozen=True)
+class RecordedTrial:
+    """A trial as the sweep's Tune experiment records it: the payload it runs with and Tune's status."""
+
+    payload: dict[str, Any]
+    status: str
+
+    @property
+    def finished(self) -> bool:
+        return self.status == "TERMINATED"  # no stopper ends a trial early: TERMINATED means it trained to the end
+
+
+def recorded_trials(spec: SweepSpec) -> dict[str, RecordedTrial] | None:
+    """The trials of the sweep's Tune experiment by trial id, or None when there is none to restore (reads the
+    experiment's files with ``ray.tune.ExperimentAnalysis``; starts no Ray)."""
+    path = experiment_path(spec)
+    if not path.is_dir():
+        return None
+    from ray import tune
+
+    if not tune.Tuner.can_restore(str(path)):
+        return None
+    analysis = tune.ExperimentAnalysis(str(path))
+    return {t.config["trial"]["trial_id"]: RecordedTrial(t.config["trial"], t.status) for t in analysis.trials}
+
+
+def check_unchanged(spec: SweepSpec, resolved: Sequence[ResolvedTrial], recorded: Mapping[str, RecordedTrial]) -> None:
+    """Refuse to resume a sweep whose trials or trial configs differ from those its Tune experiment recorded (the
+    experiment's checkpoints belong to the old ones, and a restored experiment runs exactly its recorded trials)."""
+    where = experiment_path(spec)
+    ids = {item.plan.trial_id for item in resolved}
+    added, gone = sorted(ids - set(recorded)), sorted(set(recorded) - ids)
+    if added or gone:
+        raise ConfigError("grid", f"the sweep's trials changed since its experiment {where} ran (new: "
+                          f"{', '.join(added[:5]) or 'none'}; gone: {', '.join(gone[:5]) or 'none'}). Run with "
+                          "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
+    for item in resolved:
+        old = recorded[item.plan.trial_id].payload.get("config", {})
+        changed = sorted(k for k in set(old) | set(item.flat) if old.get(k) != item.flat.get(k))
+        if changed:
+            details = "; ".join(f"{k}: {old.get(k)!r} -> {item.flat.get(k)!r}" for k in changed[:5])
+            raise ConfigError(
+                f"trial {item.plan.trial_id!r}",
+                f"its config changed since it ran in {where} ({details}). Run with --fresh to start the sweep "
+                "over, or set a new 'storage' folder",
+                str(spec.source),
+            )
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    """What Tune's results say of one trial after the run: status, last value, final checkpoint, curve."""
+
+    status: str  # finished / failed / interrupted
+    value: float | None = None
+    checkpoint: Path | None = None
+    error: str | None = None
+    curve: list[tuple[int, float]] = field(default_factory=list)
+
+
+def _curve(frame: Any, metric: str) -> list[tuple[int, float]]:
+    """``(step, metric)`` of every reported evaluation (a step reported again after a retry keeps its last)."""
+    if frame is None or "step" not in getattr(frame, "columns", ()) or metric not in frame.columns:
+        return []
+    by_step: dict[int, float] = {}
+    for step, value in zip(frame["step"], frame[metric]):
+        if value is not None and not (isinstance(value, float) and math.isnan(value)):
+            by_step[int(step)] = float(value)
+    return sorted(by_step.items())
+
+
+def _final_checkpoint(result: Any) -> Path | None:
+    """The trial's ``best.pt`` in its last Tune checkpoint (else that checkpoint's step file)."""
+    if result.checkpoint is None:
+        return None
+    folder = Path(result.checkpoint.path)
+    best = folder / "best.pt"
+    if best.is_file():
+        return best
+    steps = sorted(folder.glob("step-*.pt"))
+    return steps[-1] if steps else None
+
+
+def trial_outcome(result: Any, status: str, metric: str) -> TrialOutcome:
+    """A ``ray.tune.Result`` and the trial's status in Tune's experiment state as a :class:`TrialOutcome`:
+    ``TERMINATED`` is finished (no stopper ends a trial early), ``ERROR`` (or an error) failed, anything else
+    (pending, running when the run was interrupted) interrupted. (``Result.metrics["done"]`` is no guide: a
+    restored experiment reads its trials' last results back without it.)"""
+    curve = _curve(result.metrics_dataframe, metric)
+    value = curve[-1][1] if curve else None
+    if result.error is not None or status == "ERROR":
+        error = _error_text(result.error) if result.error is not None else "Tune recorded the trial as failed"
+        return TrialOutcome("failed", value, error=error, curve=curve)
+    if status == "TERMINATED":
+        return TrialOutcome("finished", value, _final_checkpoint(result), curve=curve)
+    return TrialOutcome("interrupted", value, curve=curve)
+
+
+def outcomes_of(spec: SweepSpec, grid: Any) -> dict[str, TrialOutcome]:
+    """Every trial's outcome: ``grid`` (a ``ResultGrid``) gives results, the saved experiment state statuses."""
+    recorded = recorded_trials(spec) or {}
+    outcomes = {}
+    for result in grid:
+        trial_id = result.config["trial"]["trial_id"] if result.config else None
+        if trial_id in recorded:
+            outcomes[trial_id] = trial_outcome(result, recorded[trial_id].status, spec.metric.name)
+    return outcomes
+
+
+def recorded_outcomes(spec: SweepSpec) -> dict[str, TrialOutcome]:
+    """The outcomes of an experiment whose trials all finished (read from its files; no Ray started)."""
+    from ray import tune
+
+    from orchestrate.trial import run_trial
+
+    return outcomes_of(spec, tune.Tuner.restore(str(experiment_path(spec)), trainable=run_trial).get_results())
