@@ -2,23 +2,23 @@
 
 Flow: validate the sweep file and every trial's config (no Ray yet) → ``--dry-run`` stops here and prints the
 trials → create / reuse the MLflow parent and child runs → start Ray (local, or ``--address`` / ``RAY_ADDRESS``)
-→ run the unfinished trials with a live progress table → record finished / failed trials in the state file →
+→ run (or restore) the Tune experiment with a live progress table → set the MLflow runs' final statuses →
 write the summary (Markdown, CSV), plots, and log them to the parent run.
 
-Resume (the same command again): the state file ``<storage>/state/sweep.json`` records finished trials; they are
-kept. Every other trial runs again with ``resume=True`` in its stable, absolute ``out_dir``
-(``<storage>/trials/<trial id>``, the id derived from its grid point and seed), so the acfnet trainer continues
-from its latest checkpoint. A new Tune experiment (``<storage>/tune/<timestamp>``) is made per invocation; Tune's
-own restore is not used. ``--fresh`` deletes the storage folder (local store included) and starts over.
-Ctrl+C stops the trials (Tune stopper), marks the unfinished runs KILLED, and prints the command to resume;
-before the trials run (validation) it prints one line and exits with 130. A sweep of more than ``max_trials``
-trials (the file's, ``--max-trials``, default 1000) is refused from its count before any trial is built.
+Resume (the same command again) goes through Ray Tune: the sweep is one Tune experiment, ``<storage>/tune``, and
+a re-run restores it (``Tuner.restore``): finished trials stay finished, interrupted and failed ones continue from
+the latest checkpoint Tune persisted for them (``ray.tune.get_checkpoint`` in :mod:`orchestrate.trial`), whatever
+node they land on. MLflow is the record of the runs (found by their tags, :mod:`orchestrate.runs`); the trials'
+configs, as Tune recorded them, must not have changed. ``--fresh`` deletes the storage folder (the local MLflow
+store included) and starts a new experiment. Ctrl+C interrupts the Tune run (the trials stay unfinished in Tune's
+record), marks the unfinished runs KILLED and prints the command to resume; before the trials run (validation) it
+prints one line and exits with 130. A sweep of more than ``max_trials`` trials (the file's, ``--max-trials``,
+default 1000) is refused from its count before any trial is built.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import logging
 import os
 import shutil
@@ -37,7 +37,6 @@ from orchestrate.cluster import tracking_credentials_env, warn_if_unauthenticate
 from orchestrate.local_ray import start_local_ray
 from orchestrate.notices import kept_trials_notice, missing_data_warning, print_notice
 from orchestrate.report import TrialRow, console_table, write_report
-from orchestrate.runs import atomic_write_json, read_json
 from orchestrate.spec import (
     DEFAULT_MAX_TRIALS,
     ResolvedTrial,
@@ -48,9 +47,16 @@ from orchestrate.spec import (
     resolve_trial_configs,
     tracking_overrides,
 )
-from orchestrate.trial import read_evals, read_result
+from orchestrate.tune_record import (
+    TUNE_EXPERIMENT,
+    TrialOutcome,
+    check_unchanged,
+    experiment_path,
+    outcomes_of,
+    recorded_outcomes,
+    recorded_trials,
+)
 
-STATE_VERSION = 1
 #: ``prepare`` says "validating N trial configs ..." from this many trials on.
 ANNOUNCE_TRIALS = 100
 #: CPU share reserved by a DDP trial's Tune process (it only relays rank 0's reports); its workers ask for
@@ -74,54 +80,10 @@ class SweepOutcome:
         return not self.interrupted and all(r.status == "finished" for r in self.rows)
 
 
-# ------------------------------------------------------------------------------------------------ state
-
-
-class SweepState:
-    """``<storage>/state/sweep.json``: which trials finished (with value / checkpoint), and their configs."""
-
-    def __init__(self, spec: SweepSpec) -> None:
-        self.spec = spec
-        self.path = spec.state_dir / "sweep.json"
-        self.data: dict[str, Any] = read_json(self.path, {})
-        if not self.data:
-            self.data = {"version": STATE_VERSION, "sweep": spec.name, "uid": uuid.uuid4().hex,
-                         "sweep_file": str(spec.source), "trials": {}}
-
-    @property
-    def trials(self) -> dict[str, dict[str, Any]]:
-        return self.data["trials"]
-
-    def finished(self, trial_id: str) -> bool:
-        return self.trials.get(trial_id, {}).get("status") == "finished"
-
-    def check_configs(self, resolved: Sequence[ResolvedTrial]) -> None:
-        """Refuse to resume a trial whose config changed since it ran (its checkpoints belong to the old one)."""
-        for item in resolved:
-            old = self.trials.get(item.plan.trial_id, {}).get("config")
-            if not old:
-                continue
-            changed = sorted(k for k in set(old) | set(item.flat) if old.get(k) != item.flat.get(k))
-            if changed:
-                details = "; ".join(f"{k}: {old.get(k)!r} -> {item.flat.get(k)!r}" for k in changed[:5])
-                raise ConfigError(
-                    f"trial {item.plan.trial_id!r}",
-                    f"its config changed since it ran in {self.spec.storage} ({details}). Run with --fresh to "
-                    "start the sweep over, or set a new 'storage' folder",
-                    str(self.spec.source),
-                )
-
-    def record(self, trial_id: str, **fields: Any) -> None:
-        self.trials.setdefault(trial_id, {}).update(fields)
-
-    def save(self) -> None:
-        atomic_write_json(self.path, self.data)
-
-
 # ------------------------------------------------------------------------------------------------ printing
 
 
-def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], state: SweepState | None = None) -> str:
+def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished: frozenset[str] = frozenset()) -> str:
     """The ``--dry-run`` listing: every trial with its grid overrides and resources, and the total."""
     lines = [f"sweep {spec.name!r}{' (smoke)' if spec.smoke else ''}: {spec.source}",
              f"  base config: {spec.base}",
@@ -136,9 +98,7 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], state: S
     for item in resolved:
         plan = item.plan
         grid = " ".join(format_override(k, v) for k, v in plan.point.items()) or "(base)"
-        status = ""
-        if state is not None and state.finished(plan.trial_id):
-            status = "  [finished]"
+        status = "  [finished]" if plan.trial_id in finished else ""
         lines.append(f"  {plan.index + 1:>3}. {plan.trial_id:<{width}}  {grid} train.seed={plan.seed}  "
                      f"[{spec.resources.describe()}]{status}")
     lines.append("")
@@ -161,7 +121,7 @@ def _ray_resources(spec: SweepSpec) -> dict[str, float]:
     """Resources of the Tune trial itself. A DDP trial only coordinates (its workers ask for their own)."""
     if spec.resources.workers > 1:
         return {"cpu": DDP_COORDINATOR_CPU}
-    resources = {"cpu": spec.resources.cpu}
+    resources = {"cpu": spec.resources.cpu, **spec.resources.custom}
     if spec.resources.gpu:
         resources["gpu"] = spec.resources.gpu
     return resources
@@ -213,11 +173,6 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
     return True
 
 
-def _error_text(error: Any) -> str:
-    text = str(error) if error is not None else "unknown error"
-    return text.strip()[-4000:]
-
-
 # ------------------------------------------------------------------------------------------------ sweep
 
 
@@ -243,11 +198,27 @@ def _fresh_start(spec: SweepSpec) -> None:
     storage = spec.storage
     if not storage.exists():
         return
-    ours = (storage / "state").is_dir() or not any(storage.iterdir())
+    ours = any((storage / name).is_dir() for name in (TUNE_EXPERIMENT, "trials")) or not any(storage.iterdir())
     if not ours:
         raise ConfigError("storage", f"--fresh would delete {storage}, which is not a sweep storage folder "
-                          "(no state/ inside); delete it yourself or choose another 'storage'", str(spec.source))
+                          f"(no {TUNE_EXPERIMENT}/ or trials/ inside); delete it yourself or choose another 'storage'",
+                          str(spec.source))
     shutil.rmtree(storage)
+
+
+def _payload(spec: SweepSpec, item: ResolvedTrial, uid: str, run_id: str, parent_id: str, fault: bool,
+             wipe: bool) -> dict[str, Any]:
+    """What a trial runs with (``config["trial"]`` of :func:`orchestrate.trial.run_trial`; Tune records it)."""
+    plan = item.plan
+    return {
+        "trial_id": plan.trial_id, "sweep_uid": uid, "base": str(spec.base), "sweep_file": str(spec.source),
+        "overrides": item.override_strings(tracking_overrides(spec, plan, run_id, parent_id)), "config": item.flat,
+        "out_dir": str(plan.out_dir), "metric": spec.metric.name, "mode": spec.metric.mode,
+        "run_id": run_id, "parent_run_id": parent_id, "cpu": spec.resources.cpu, "gpu": spec.resources.gpu,
+        "custom_resources": dict(spec.resources.custom), "workers": spec.resources.workers,
+        "coordinator_cpu": DDP_COORDINATOR_CPU,
+        "fault": {"marker": str(spec.storage / "faults" / plan.trial_id), "wipe_out_dir": wipe} if fault else None,
+    }
 
 
 def run_sweep(
@@ -261,10 +232,13 @@ def run_sweep(
     progress_interval_s: float = 10.0,
     verbose: bool = False,
     kill_after_checkpoint: Sequence[str] = (),
+    wipe_out_dir_on_kill: bool = False,
     stream: Any = None,
 ) -> SweepOutcome:
-    """Run (or resume) the sweep; returns its outcome. ``kill_after_checkpoint``: trial ids that SIGKILL
-    themselves once after their first checkpoint (fault-injection for tests)."""
+    """Run the sweep as a new Tune experiment, or restore its experiment (the same command again); returns its
+    outcome. ``kill_after_checkpoint``: trial ids that SIGKILL themselves once after their first checkpoint, with
+    ``wipe_out_dir_on_kill`` deleting their ``out_dir`` first (fault injection for tests; a restored experiment
+    keeps the payloads it recorded)."""
     stream = stream or sys.stdout
     from orchestrate.console import quiet_logs
 
@@ -274,70 +248,64 @@ def run_sweep(
     if fresh:
         _fresh_start(spec)
     spec.storage.mkdir(parents=True, exist_ok=True)
-    state = SweepState(spec)
-    state.check_configs(resolved)
+    recorded = recorded_trials(spec)
+    if recorded is None and experiment_path(spec).exists():
+        raise ConfigError("storage", f"{experiment_path(spec)} holds no Tune experiment that can be restored (one "
+                          "killed before Tune saved its state, or the folder of an older orchestrate). Run with "
+                          "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
+    if recorded is not None:
+        check_unchanged(spec, resolved, recorded)
+    uid = next(iter(recorded.values())).payload["sweep_uid"] if recorded else uuid.uuid4().hex
 
     from orchestrate.runs import SweepRuns
 
-    runs = SweepRuns(spec, uid=state.data["uid"])
+    runs = SweepRuns(spec, uid=uid)
     parent_id = runs.parent()
-    payloads = []
+    payloads, run_ids = [], {}
     for item in resolved:
         plan = item.plan
-        run_id = runs.child(plan.trial_id, plan.group_id, point=plan.point, seed=plan.seed)
-        state.record(plan.trial_id, run_id=run_id, config=item.flat, out_dir=str(plan.out_dir),
-                     point=plan.point, seed=plan.seed, group=plan.group_id)
-        if state.finished(plan.trial_id):
-            continue
-        runs.set_status(run_id, "SCHEDULED")
-        payloads.append({
-            "trial_id": plan.trial_id, "base": str(spec.base), "sweep_file": str(spec.source),
-            "overrides": item.override_strings(tracking_overrides(spec, plan, run_id, parent_id)),
-            "out_dir": str(plan.out_dir), "metric": spec.metric.name, "mode": spec.metric.mode,
-            "run_id": run_id, "parent_run_id": parent_id, "cpu": spec.resources.cpu, "gpu": spec.resources.gpu,
-            "workers": spec.resources.workers, "coordinator_cpu": DDP_COORDINATOR_CPU,
-            "kill_after_checkpoint": plan.trial_id in set(kill_after_checkpoint),
-        })
-    state.save()
+        run_id = run_ids[plan.trial_id] = runs.child(plan.trial_id, plan.group_id, point=plan.point, seed=plan.seed)
+        old = recorded[plan.trial_id] if recorded else None
+        if old is not None and old.payload["run_id"] != run_id:
+            raise ConfigError(f"trial {plan.trial_id!r}", f"its MLflow run {old.payload['run_id']}, recorded in "
+                              f"{experiment_path(spec)}, is not in {spec.mlflow.tracking_uri} any more. Run with "
+                              "--fresh to start the sweep over", str(spec.source))
+        if old is None or not old.finished:
+            runs.set_status(run_id, "SCHEDULED")
+        payloads.append(_payload(spec, item, uid, run_id, parent_id, plan.trial_id in set(kill_after_checkpoint),
+                                 wipe_out_dir_on_kill))
     timings["prepare_tracking_s"] = time.time() - t0
-    print_notice(kept_trials_notice(len(resolved) - len(payloads)), stream)
+    print_notice(kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0), stream)
 
     interrupted = threading.Event()
-    errors: dict[str, str] = {}
-    if payloads:
-        errors = _run_tune(spec, payloads, interrupted, address=address, num_cpus=num_cpus, num_gpus=num_gpus,
-                           interval_s=progress_interval_s, verbose=verbose, stream=stream, timings=timings)
+    outcomes: dict[str, TrialOutcome] = {}
+    if recorded is None or not all(r.finished for r in recorded.values()):
+        outcomes = _run_tune(spec, None if recorded else payloads, interrupted, address=address, num_cpus=num_cpus,
+                             num_gpus=num_gpus, interval_s=progress_interval_s, verbose=verbose, stream=stream,
+                             timings=timings)
+    else:
+        outcomes = recorded_outcomes(spec)
 
     t_end = time.time()
     rows = []
     for item in resolved:
         plan = item.plan
-        record = state.trials[plan.trial_id]
-        result = read_result(plan.out_dir)
-        run_id = record["run_id"]
-        if result is not None:
-            was_finished = state.finished(plan.trial_id)
-            state.record(plan.trial_id, status="finished", value=result.get("value"),
-                         checkpoint=result.get("checkpoint"), error=None)
-            if not was_finished:
-                best = (result.get("train_result") or {}).get("best_checkpoint")
-                if best and Path(best).is_file():
-                    runs.log_artifacts(run_id, [Path(best)], artifact_path="checkpoints/best")
+        run_id = run_ids[plan.trial_id]
+        outcome = outcomes.get(plan.trial_id, TrialOutcome("interrupted"))
+        if outcome.status == "finished":
+            if runs.status(run_id) != "FINISHED":
+                if outcome.checkpoint is not None and outcome.checkpoint.name == "best.pt":
+                    runs.log_artifacts(run_id, [outcome.checkpoint], artifact_path="checkpoints/best")
                 runs.set_status(run_id, "FINISHED")
-        elif interrupted.is_set() or plan.trial_id not in errors:
-            state.record(plan.trial_id, status="interrupted")
-            runs.set_status(run_id, "KILLED")
+        elif outcome.status == "failed":
+            runs.set_status(run_id, "FAILED", error=outcome.error)
         else:
-            state.record(plan.trial_id, status="failed", error=errors[plan.trial_id])
-            runs.set_status(run_id, "FAILED", error=errors[plan.trial_id])
+            runs.set_status(run_id, "KILLED")
         runs.set_trial_times(run_id, plan.out_dir)  # the child's span is its trial's, not the sweep's
-        record = state.trials[plan.trial_id]
-        curve = [(e["step"], e["metrics"][spec.metric.name]) for e in read_evals(plan.out_dir)
-                 if spec.metric.name in e["metrics"]]
         rows.append(TrialRow(trial_id=plan.trial_id, group_id=plan.group_id, point=plan.point, seed=plan.seed,
-                             status=record["status"], value=record.get("value"), checkpoint=record.get("checkpoint"),
-                             run_id=run_id, error=record.get("error"), curve=curve))
-    state.save()
+                             status=outcome.status, value=outcome.value,
+                             checkpoint=str(outcome.checkpoint) if outcome.checkpoint else None,
+                             run_id=run_id, error=outcome.error, curve=outcome.curve))
 
     files = write_report(spec, rows)
     runs.log_artifacts(parent_id, list(files["summary"]) + list(files["plots"]), artifact_path="report")
@@ -374,10 +342,11 @@ def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequen
     runs.log_ablation(parent_id, ablation_columns(spec, rows))  # the table beside the plots; the UI's runs view
 
 
-def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: threading.Event, *, address: str | None,
-              num_cpus: int | None, num_gpus: float | None, interval_s: float, verbose: bool, stream: Any,
-              timings: dict[str, float]) -> dict[str, str]:
-    """Run the payloads as one Tune experiment; returns {trial_id: error text} of trials that failed."""
+def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupted: threading.Event, *,
+              address: str | None, num_cpus: int | None, num_gpus: float | None, interval_s: float, verbose: bool,
+              stream: Any, timings: dict[str, float]) -> dict[str, TrialOutcome]:
+    """Run ``payloads`` as the sweep's new Tune experiment, or (``payloads`` None) restore it: unfinished and
+    errored trials continue from their checkpoints, finished ones are kept. Returns every trial's outcome."""
     t0 = time.time()
     # Tune's own output: its new engine prints a configuration box, the results folder and a TensorBoard hint
     # even at verbose=0; the classic engine at verbose=0 prints nothing (our table is orchestrate.console's).
@@ -389,13 +358,14 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: thre
 
     from orchestrate.console import ProgressTable
     from orchestrate.trial import run_trial
-    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, StopOnInterrupt
+    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
     started_ray = _init_ray(address, num_cpus, num_gpus, verbose)
     timings["ray_init_s"] = time.time() - t0
     previous = signal.getsignal(signal.SIGINT)
+    previous_usr1 = signal.getsignal(signal.SIGUSR1)
 
     def on_sigint(signum: int, frame: Any) -> None:
         if interrupted.is_set():
@@ -410,38 +380,37 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]], interrupted: thre
     if in_main:
         signal.signal(signal.SIGINT, on_sigint)
     try:
-        cluster = ray.cluster_resources()
-        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
-        tuner = tune.Tuner(
-            tune.with_resources(run_trial, _ray_resources(spec)),
-            param_space={"trial": tune.grid_search(payloads)},
-            tune_config=tune.TuneConfig(
-                max_concurrent_trials=_max_concurrent(spec, cluster, len(payloads)), reuse_actors=False,
-                trial_name_creator=lambda t: t.config["trial"]["trial_id"],
-                trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
-            ),
-            run_config=tune.RunConfig(
-                name=f"tune-{stamp}", storage_path=str(spec.storage / "tune"),
-                failure_config=tune.FailureConfig(max_failures=spec.retries),
-                checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep),
-                stop=StopOnInterrupt(), verbose=0,
-                callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode,
-                                         [p["trial_id"] for p in payloads], interval_s)],
-            ),
-        )
+        trainable = tune.with_resources(run_trial, _ray_resources(spec))
+        if payloads is None:
+            tuner = tune.Tuner.restore(str(experiment_path(spec)), trainable=trainable, resume_unfinished=True,
+                                       resume_errored=True, restart_errored=False)
+        else:
+            tuner = tune.Tuner(
+                trainable,
+                param_space={"trial": tune.grid_search(payloads)},
+                tune_config=tune.TuneConfig(
+                    max_concurrent_trials=_max_concurrent(spec, ray.cluster_resources(), len(payloads)),
+                    reuse_actors=False,
+                    trial_name_creator=lambda t: t.config["trial"]["trial_id"],
+                    trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
+                ),
+                run_config=tune.RunConfig(
+                    name=TUNE_EXPERIMENT, storage_path=str(spec.storage),
+                    failure_config=tune.FailureConfig(max_failures=spec.retries),
+                    checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep), verbose=0,
+                    callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode,
+                                             [p["trial_id"] for p in payloads], interval_s), InterruptRelay()],
+                ),
+            )
         timings["tune_setup_s"] = time.time() - t0 - timings["ray_init_s"]
         t_fit = time.time()
         grid = tuner.fit()
         timings["fit_s"] = time.time() - t_fit
-        errors = {}
-        for result in grid:
-            trial_id = result.config["trial"]["trial_id"] if result.config else None
-            if trial_id and result.error is not None:
-                errors[trial_id] = _error_text(result.error)
-        return errors
+        return outcomes_of(spec, grid)
     finally:
         if in_main:
             signal.signal(signal.SIGINT, previous)
+            signal.signal(signal.SIGUSR1, previous_usr1)
         os.environ.pop("TUNE_DISABLE_SIGINT_HANDLER", None)
         if started_ray:
             t_stop = time.time()
@@ -521,8 +490,9 @@ def _main(args: argparse.Namespace) -> int:
         spec, resolved = prepare(args.sweep_file, smoke=args.smoke, max_trials=args.max_trials, stream=sys.stderr,
                                  check_data=not args.dry_run)
         if args.dry_run:
-            state = None if args.fresh else SweepState(spec) if (spec.state_dir / "sweep.json").is_file() else None
-            print(describe_trials(spec, resolved, state))
+            recorded = None if args.fresh else recorded_trials(spec)
+            finished = frozenset(t for t, r in (recorded or {}).items() if r.finished)
+            print(describe_trials(spec, resolved, finished))
             print_notice(missing_data_warning(spec, resolved), sys.stderr)
             return 0
         outcome = run_sweep(spec, resolved, fresh=args.fresh, address=args.address, num_cpus=args.num_cpus,
