@@ -364,6 +364,11 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     OUTPUT["stream"] = stream
     started_ray = _init_ray(address, num_cpus, num_gpus, verbose)
     timings["ray_init_s"] = time.time() - t0
+    if address or os.environ.get("RAY_ADDRESS"):  # Ray's own "Connecting to existing Ray cluster" needs -v
+        total = ray.cluster_resources()
+        print(f"[{spec.name}] joined the Ray cluster at {address or os.environ['RAY_ADDRESS']}: "
+              f"{sum(n['Alive'] for n in ray.nodes())} node(s), {total.get('CPU', 0):g} CPU, "
+              f"{total.get('GPU', 0):g} GPU", file=stream, flush=True)
     previous = signal.getsignal(signal.SIGINT)
     previous_usr1 = signal.getsignal(signal.SIGUSR1)
 

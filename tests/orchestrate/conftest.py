@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import secrets
 from pathlib import Path
 
 import pytest
@@ -36,6 +37,21 @@ from ray.scripts.scripts import main
 sys.argv[0] = "ray"
 main()
 """
+
+
+@pytest.fixture(scope="session", autouse=True)
+def ray_auth_token():
+    """A token for every Ray process of the session where the machine has none yet. Ray 2.61's token
+    authentication is on by default: ``ray.init`` makes ``~/.ray/auth_token`` when missing, but ``ray start``
+    refuses to start without one, so on a fresh machine a test's first ``ray start`` would fail."""
+    if os.environ.get("RAY_AUTH_TOKEN") or (Path.home() / ".ray" / "auth_token").is_file():
+        yield
+        return
+    os.environ["RAY_AUTH_TOKEN"] = secrets.token_hex(32)
+    try:
+        yield
+    finally:
+        os.environ.pop("RAY_AUTH_TOKEN", None)
 
 
 def read_summary_csv(path: Path) -> list[dict[str, str]]:

@@ -55,6 +55,12 @@ class RecordingRuns:
     def log_artifacts(self, run_id: str, paths: Any, artifact_path: str | None = None) -> None:
         pass
 
+    def set_trial_times(self, run_id: str, out_dir: Any) -> bool:
+        return False
+
+    def log_ablation(self, parent_id: str, table: Any) -> str:
+        return f"view-{parent_id}"
+
 
 class FakeTune:
     """Stands in for Tune: ``recorded`` is the experiment (payloads and statuses); a new experiment records the

@@ -202,7 +202,7 @@ def test_joins_an_existing_cluster(tmp_path):
         assert proc is not None and proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         spec, resolved = prepare(path)
         assert [r["step"] for r in tune_reports(spec, resolved[0].plan.trial_id)] == [2, 4]
-        assert "Connecting to existing Ray cluster" in proc.stderr + proc.stdout or "127.0.0.1" in proc.stderr
+        assert f"joined the Ray cluster at 127.0.0.1:{port}: 1 node(s), 1 CPU" in proc.stdout
     finally:
         # stop the cluster we started: its process group only (never `ray stop`, which would stop every Ray)
         try:
