@@ -16,13 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import yaml
+
+from acfnet.bench.common import cpu_model
 
 
 def _union_seconds(intervals: list[tuple[float, float]]) -> float:
@@ -38,16 +39,6 @@ def _union_seconds(intervals: list[tuple[float, float]]) -> float:
     if current_end is not None:
         total += current_end - current_start
     return total
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _copy_sweep(source: Path, folder: Path, tracking_uri: str | None) -> Path:
@@ -104,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         "busy_s": round(busy, 1), "overhead_s": round(wall - busy, 1),
         "overhead_pct": round(100 * (wall - busy) / wall, 1),
         "timings": {k: round(v, 2) for k, v in outcome.timings.items()},
-        "machine": {"cpu": _cpu_model(), "nproc": os.cpu_count(), "load_before": load_before,
+        "machine": {"cpu": cpu_model(), "nproc": os.cpu_count(), "load_before": load_before,
                     "load_after": os.getloadavg()},
         "versions": {"ray": ray.__version__, "mlflow": mlflow.__version__, "torch": torch.__version__},
     }, indent=2))

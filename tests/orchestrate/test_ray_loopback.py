@@ -56,6 +56,15 @@ def _bound_sockets() -> dict[int, tuple[str, str, int]]:
     return table
 
 
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
 def process_tree(root: int) -> list[int]:
     """``root`` and all its descendants (from the parent pid in /proc/<pid>/stat)."""
     children: dict[int, list[int]] = {}

@@ -33,7 +33,7 @@ import pytest
 from orchestrate.runs import TAG_ROLE
 from orchestrate.sweep import prepare
 from tests.orchestrate.conftest import RAY_START_LOOPBACK, tune_reports, write_tiny_sweep
-from tests.orchestrate.test_ray_loopback import is_loopback, listening_sockets, process_tree
+from tests.orchestrate.test_ray_loopback import alive, is_loopback, listening_sockets, process_tree
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow,
               pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads Linux's /proc")]
@@ -81,14 +81,6 @@ def _start(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
         return subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
 
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 def _comm(pid: int) -> str:
     try:
         return Path(f"/proc/{pid}/comm").read_text().strip()
@@ -118,20 +110,20 @@ class Processes:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
         deadline = time.time() + 30
-        while time.time() < deadline and any(_alive(p) for p in self.seen):
+        while time.time() < deadline and any(alive(p) for p in self.seen):
             time.sleep(0.2)
         for proc in self.groups:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGKILL)
         for pid in self.seen:
-            if _alive(pid):
+            if alive(pid):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
         for proc in self.groups:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.wait(timeout=10)
         time.sleep(0.5)
-        return [pid for pid in self.seen if _alive(pid)]
+        return [pid for pid in self.seen if alive(pid)]
 
 
 def _note_checkpoints(trial_dir: Path, seen: dict[str, float]) -> None:
@@ -226,7 +218,7 @@ def test_a_sweep_survives_losing_the_node_its_trial_runs_on(tmp_path):
         assert resumed_from > 0  # not from step 0: from the last checkpoint Tune had
         assert resumed_from == attempt1[-1]["step"] and {r["start_step"] for r in attempt2} == {resumed_from}
         assert [r["step"] for r in attempt2] == list(range(resumed_from + EVERY, STEPS + 1, EVERY))
-        assert not any(_alive(p) for p in node2_pids), "node 2 was not gone"
+        assert not any(alive(p) for p in node2_pids), "node 2 was not gone"
 
         from mlflow.tracking import MlflowClient
 

@@ -14,21 +14,13 @@ from pathlib import Path
 
 import pytest
 
-from tests.orchestrate.test_ray_loopback import process_tree
+from tests.orchestrate.test_ray_loopback import alive, process_tree
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _descendants(root: int) -> set[int]:
     return set(process_tree(root)) - {root}
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def _accepts(port: int) -> bool:
@@ -60,9 +52,9 @@ def test_a_signal_to_the_ui_stops_the_mlflow_server_it_started(tmp_path, signum)
         ui.send_signal(signum)
         assert ui.wait(timeout=30) == 0
         deadline = time.monotonic() + 15
-        while any(map(_alive, server)) and time.monotonic() < deadline:
+        while any(map(alive, server)) and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert not [pid for pid in server if _alive(pid)], "server processes left running"
+        assert not [pid for pid in server if alive(pid)], "server processes left running"
         assert not _accepts(port)
     finally:  # a server left behind holds our stdout pipe open: kill it before reading to the end
         for pid in server | _descendants(ui.pid):
