@@ -134,6 +134,13 @@ class SweepRuns:
             if path.is_file():
                 self.client.log_artifact(run_id, str(path), artifact_path=artifact_path)
 
+    def has_artifact(self, run_id: str, path: str) -> bool:
+        """Whether the run holds the artifact ``path`` (``folder/name``): MLflow, not a local marker, says
+        whether an upload already happened (the trial's own tracker ends its run FINISHED before the driver
+        uploads the best checkpoint)."""
+        folder, _, _name = path.rpartition("/")
+        return any(a.path == path for a in self.client.list_artifacts(run_id, folder or None))
+
     # --------------------------------------------------------------------------------------- what the UI shows
     def set_trial_times(self, run_id: str, out_dir: Path) -> bool:
         """Give a child run its trial's own span: start = the first attempt's start, end = the last attempt's

@@ -57,6 +57,8 @@ from orchestrate.tune_record import (
     recorded_trials,
 )
 
+#: Where a finished trial's best checkpoint goes in its MLflow run.
+BEST_ARTIFACT = "checkpoints/best"
 #: ``prepare`` says "validating N trial configs ..." from this many trials on.
 ANNOUNCE_TRIALS = 100
 #: CPU share reserved by a DDP trial's Tune process (it only relays rank 0's reports); its workers ask for
@@ -293,9 +295,11 @@ def run_sweep(
         run_id = run_ids[plan.trial_id]
         outcome = outcomes.get(plan.trial_id, TrialOutcome("interrupted"))
         if outcome.status == "finished":
+            best = outcome.checkpoint
+            uploaded = best is not None and runs.has_artifact(run_id, f"{BEST_ARTIFACT}/{best.name}")
+            if best is not None and best.name == "best.pt" and not uploaded:
+                runs.log_artifacts(run_id, [best], artifact_path=BEST_ARTIFACT)
             if runs.status(run_id) != "FINISHED":
-                if outcome.checkpoint is not None and outcome.checkpoint.name == "best.pt":
-                    runs.log_artifacts(run_id, [outcome.checkpoint], artifact_path="checkpoints/best")
                 runs.set_status(run_id, "FINISHED")
         elif outcome.status == "failed":
             runs.set_status(run_id, "FAILED", error=outcome.error)
@@ -402,7 +406,7 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
                 run_config=tune.RunConfig(
                     name=TUNE_EXPERIMENT, storage_path=str(spec.storage),
                     failure_config=tune.FailureConfig(max_failures=spec.retries),
-                    checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep), verbose=0,
+                    checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep), verbose=int(verbose),
                     callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode,
                                              [p["trial_id"] for p in payloads], interval_s), InterruptRelay()],
                 ),

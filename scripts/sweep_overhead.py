@@ -24,6 +24,7 @@ from pathlib import Path
 import yaml
 
 from acfnet.bench.common import cpu_model
+from acfnet.yaml_io import load_yaml
 
 
 def _union_seconds(intervals: list[tuple[float, float]]) -> float:
@@ -45,7 +46,7 @@ def _copy_sweep(source: Path, folder: Path, tracking_uri: str | None) -> Path:
     """The sweep file with absolute bases, its storage in ``folder`` and, if given, another tracking URI."""
     from orchestrate.spec import resolve_base
 
-    raw = yaml.safe_load(source.read_text())
+    raw = load_yaml(source.read_text(), str(source))
     raw["base"] = str(resolve_base(raw["base"], source))
     if isinstance(raw.get("smoke"), dict) and "base" in raw["smoke"]:
         raw["smoke"]["base"] = str(resolve_base(raw["smoke"]["base"], source, "smoke.base"))

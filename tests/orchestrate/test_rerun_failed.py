@@ -55,6 +55,9 @@ class RecordingRuns:
     def log_artifacts(self, run_id: str, paths: Any, artifact_path: str | None = None) -> None:
         pass
 
+    def has_artifact(self, run_id: str, path: str) -> bool:
+        return False
+
     def set_trial_times(self, run_id: str, out_dir: Any) -> bool:
         return False
 

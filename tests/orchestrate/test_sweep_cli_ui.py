@@ -80,7 +80,7 @@ def test_cli_prints_every_trial_an_eta_and_the_promised_summary_without_chatter(
     for trial_id, row in csv_rows.items():
         line = next(x for x in summary.splitlines() if trial_id in x)
         assert row["mlflow_run_id"] in line
-        assert f"trials/{trial_id}/checkpoints/" in line
+        assert re.search(rf"tune/{re.escape(trial_id)}/checkpoint_\d+/best\.pt", line), line  # Tune's copy
         sigma = line.split()[1]
         assert f"sigma={sigma}_" in trial_id  # the summary writes σ as the trial id does (2, not 2.0)
     for noise in NOISE:

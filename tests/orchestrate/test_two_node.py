@@ -200,6 +200,9 @@ def test_a_sweep_survives_losing_the_node_its_trial_runs_on(tmp_path):
         assert len(raylets) == 1, raylets
         os.kill(raylets[0], signal.SIGKILL)
         killed_at = time.time()
+        for pid in node2_pids - {raylets[0]}:  # the node is gone: its worker cannot finish the trial meanwhile
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         holder.stdin.close()  # the placeholder's driver exits: the head's node2 slot is free for the retry
 
         while sweep.poll() is None:
