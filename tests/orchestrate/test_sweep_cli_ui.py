@@ -39,7 +39,10 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
 def _env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(REPO_ROOT), "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO": "0"}
+    """The test session's environment without Tune's output switch: an in-process sweep earlier in the session
+    set it (``run_sweep`` defaults it for its process), and the CLI must choose it from ``-v`` itself."""
+    env = {k: v for k, v in os.environ.items() if k != "RAY_AIR_NEW_OUTPUT"}
+    return {**env, "PYTHONPATH": str(REPO_ROOT), "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO": "0"}
 
 
 def _run_sweep_cli(path: Path, *extra: str) -> subprocess.CompletedProcess:
