@@ -62,6 +62,7 @@ import torch
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
 from acfnet.models.psmnet_import import CONVERTED_FORMAT, _atomic_torch_save, _load_file, _strip_wrappers
+from acfnet.models.psmnet_import import _state_dict_of as _psmnet_state_dict_of
 from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
 from acfnet.schema import to_dict
@@ -142,13 +143,8 @@ def dmb_hint(payload: Any) -> str:
 
 def _state_dict_of(payload: Any, source: str) -> dict[str, torch.Tensor]:
     """The state dict of an mmcv checkpoint ``{"meta", "state_dict", ["optimizer"]}`` or of a bare state dict."""
-    if isinstance(payload, Mapping) and isinstance(payload.get("state_dict"), Mapping):
-        payload = payload["state_dict"]
-    if not isinstance(payload, Mapping) or not payload or \
-            not all(isinstance(v, torch.Tensor) for v in payload.values()):
-        raise CheckpointError(f"{source}: no state dict found (expected an mmcv checkpoint "
-                              "{'meta': ..., 'state_dict': {...}} as DenseMatchingBenchmark writes, or a state dict)")
-    return _strip_wrappers(payload)
+    return _psmnet_state_dict_of(payload, source, containers=("state_dict",), expected=(
+        "an mmcv checkpoint {'meta': ..., 'state_dict': {...}} as DenseMatchingBenchmark writes, or a state dict"))
 
 
 def _some(items: Sequence[str], limit: int = 8) -> str:

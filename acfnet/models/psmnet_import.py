@@ -74,15 +74,16 @@ def official_to_ours(key: str) -> str:
     return key if key.startswith("feature_extraction.") else f"aggregation.{key}"
 
 
-def _state_dict_of(payload: Any, source: str) -> dict[str, torch.Tensor]:
-    if isinstance(payload, Mapping) and "state_dict" in payload and isinstance(payload["state_dict"], Mapping):
-        payload = payload["state_dict"]
-    elif isinstance(payload, Mapping) and "model" in payload and isinstance(payload["model"], Mapping):
-        payload = payload["model"]
+def _state_dict_of(payload: Any, source: str, *, containers: tuple[str, ...] = ("state_dict", "model"),
+                   expected: str = "{'state_dict': {...}} as written by the official PSMNet code, or a plain state "
+                                   "dict") -> dict[str, torch.Tensor]:
+    """The state dict in ``payload``: under the first of ``containers`` that holds a mapping, else ``payload``
+    itself; wrapper prefixes (``module.``) stripped. ``expected`` describes the accepted files in the error."""
+    if isinstance(payload, Mapping):
+        payload = next((payload[k] for k in containers if isinstance(payload.get(k), Mapping)), payload)
     if not isinstance(payload, Mapping) or not payload or \
             not all(isinstance(v, torch.Tensor) for v in payload.values()):
-        raise CheckpointError(f"{source}: no state dict found (expected {{'state_dict': {{...}}}} as written by "
-                              "the official PSMNet code, or a plain state dict)")
+        raise CheckpointError(f"{source}: no state dict found (expected {expected})")
     return _strip_wrappers(payload)
 
 
