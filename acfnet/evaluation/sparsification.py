@@ -57,6 +57,9 @@ class SparsificationResult:
     random: SparsificationCurve
     ause: float
     """Area between the σ curve and the oracle curve (≥ 0 up to sampling; 0 = σ ranks like the error)."""
+    random_ause: float
+    """Area between the random curve and the oracle curve: the AUSE of an uncertainty that knows nothing
+    (σ is informative when ``ause < random_ause``)."""
     fraction_to_halve_epe: float
     """Smallest removed share (by σ) with normalised EPE ≤ 0.5; NaN if never reached."""
     oracle_fraction_to_halve_epe: float
@@ -70,6 +73,7 @@ class SparsificationResult:
         """Flat scalar summary for metric dicts / trackers."""
         return {
             f"{prefix}ause": self.ause,
+            f"{prefix}random_ause": self.random_ause,
             f"{prefix}fraction_to_halve_epe": self.fraction_to_halve_epe,
             f"{prefix}oracle_fraction_to_halve_epe": self.oracle_fraction_to_halve_epe,
             f"{prefix}full_epe": self.full_epe,
@@ -216,6 +220,7 @@ def sparsification(
         oracle=oracle,
         random=rand,
         ause=ause(sigma, oracle),
+        random_ause=area_between(rand, oracle),
         fraction_to_halve_epe=fraction_to_halve_epe(sigma),
         oracle_fraction_to_halve_epe=fraction_to_halve_epe(oracle),
         full_epe=float(err.mean()) if err.size else float("nan"),

@@ -144,3 +144,19 @@ def test_reservoir_is_exact_while_not_full() -> None:
     # non-finite pairs are dropped, not propagated
     accumulator.update(np.array([np.nan, 1.0]), np.array([1.0, np.inf]))
     assert accumulator.num_pixels == 3000
+
+
+def test_random_ause_is_the_uninformed_reference() -> None:
+    # Errors 1 … 1000: an uncertainty equal to the error ranks like the oracle (AUSE 0), a constant one
+    # like chance (the random curve); the random AUSE is the same area computed from the random curve.
+    errors = np.arange(1.0, 1001.0)
+    informed = sparsification(errors, errors)
+    uninformed = sparsification(errors, np.ones_like(errors))
+    assert informed.ause == pytest.approx(0.0, abs=1e-12)
+    expected = float(np.sum(0.5 * np.diff(informed.random.fractions)
+                            * ((informed.random.values - informed.oracle.values)[1:]
+                               + (informed.random.values - informed.oracle.values)[:-1])))
+    assert informed.random_ause == pytest.approx(expected)
+    assert informed.random_ause > 0.2  # a wide error spread: chance is far from the oracle
+    assert uninformed.ause == pytest.approx(uninformed.random_ause, rel=0.1)
+    assert informed.as_metrics()["sparsification/random_ause"] == informed.random_ause
