@@ -1,6 +1,6 @@
 # The CPU-scale study's training config (sweeps/cpu_study.yaml, docs/results.md): PSMNet / AcfNet at half the
 # official widths on 128x256 generated pairs, D = 64, bf16 autocast on CPU. The budget (1,000 steps of 2 pairs,
-# constant lr 1e-3) was chosen from measured learning curves: docs/results.md, "Budget".
+# lr 1e-3, then 1e-4 for the last 250) was chosen from measured learning curves: docs/results.md, "Budget".
 # On its own:  python -m acfnet train synthetic_study model.variant=adaptive
 base: _base_paper.yaml
 model:
@@ -16,11 +16,13 @@ data:
   synthetic:
     height: 128
     width: 256
-    num_train: 2000            # one pass over the training scenes in 1,000 steps of 2
+    num_train: 500             # 4 passes in 1,000 steps of 2 (an epoch = 250 steps: the lr milestone below)
     num_val: 16                # validation every 100 steps: the learning curves
     num_test: 64               # held out: the study's test table (python -m acfnet evaluate --split test)
 train:
   max_steps: 1000
+  lr_milestones: [3]           # lr x 0.1 after 3 epochs (step 750): the constant-lr pilot's validation EPE
+  lr_gamma: 0.1                #   jumped by up to 4 px between evaluations 100 steps apart
   batch_size: 2
   precision: bf16
   checkpoint_every: 250
