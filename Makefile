@@ -2,13 +2,19 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup smoke test test-fast lint bench mutants
+.PHONY: setup smoke study test test-fast lint bench mutants
 
 setup:
 	bash scripts/setup.sh
 
 smoke: setup
 	$(PY) -m orchestrate.sweep sweeps/sigma.yaml --smoke
+
+# The paper's ablation at CPU scale (docs/results.md): 9 trials, then every trial evaluated on the held-out
+# synthetic split and zero-shot on Middlebury Motorcycle (about 90 minutes on 2 cores; runs/cpu_study/).
+study: setup
+	$(PY) -m orchestrate.sweep sweeps/cpu_study.yaml
+	$(PY) -m orchestrate.evaluate sweeps/cpu_study.yaml --dataset motorcycle
 
 test: setup
 	$(PY) -m pytest -q -p no:cacheprovider

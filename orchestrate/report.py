@@ -292,7 +292,8 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
 
 
 def plot_learning_curves(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> Path:
-    """The metric against the training step for every trial (one line each)."""
+    """The metric against the training step for every trial: one colour per grid point, a thin line per seed
+    and, for a point with several seeds, a thick line through the mean at the steps all its seeds reported."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -301,15 +302,28 @@ def plot_learning_curves(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Pat
     folder = out_dir or spec.report_dir
     folder.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6.5, 4.2), dpi=110)
+    groups: dict[str, list[TrialRow]] = {}
     for row in rows:
         if row.curve:
+            groups.setdefault(row.group_id, []).append(row)
+    colours = plt.get_cmap("tab10")
+    for index, (group_id, members) in enumerate(groups.items()):
+        colour = colours(index % 10)
+        several = len(members) > 1
+        for row in members:
             steps, values = zip(*row.curve)
-            ax.plot(steps, values, marker=".", label=row.trial_id, linewidth=1)
+            ax.plot(steps, values, marker="." if not several else None, color=colour, alpha=0.35 if several else 1.0,
+                    linewidth=0.8 if several else 1.0, label=None if several else row.trial_id)
+        if several:
+            by_step = [dict(row.curve) for row in members]
+            common = sorted(set.intersection(*(set(curve) for curve in by_step)))
+            ax.plot(common, [statistics.fmean(curve[step] for curve in by_step) for step in common], color=colour,
+                    linewidth=2.0, label=f"{group_id} (mean of {len(members)})")
     ax.set_xlabel("step")
     ax.set_ylabel(metric_axis_label(spec.metric.name))
     ax.set_title(f"{spec.name}: learning curves")
     ax.grid(alpha=0.3)
-    if 0 < sum(1 for r in rows if r.curve) <= 12:
+    if 0 < len(ax.get_legend_handles_labels()[1]) <= 12:
         ax.legend(fontsize=7)
     fig.tight_layout()
     path = folder / "learning_curves.png"

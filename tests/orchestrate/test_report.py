@@ -66,3 +66,24 @@ def test_write_report_files_match_rows(tmp_path):
     names = sorted(p.name for p in files["plots"])
     assert names == ["learning_curves.png", "metric_vs_loss.sigma.png", "metric_vs_model.backbone_model.variant.png"]
     assert all(p.stat().st_size > 1000 for p in files["plots"])
+
+
+def test_learning_curves_draw_each_point_once_in_colour_with_its_seed_mean(tmp_path, monkeypatch):
+    import orchestrate.report as report
+
+    spec = make_spec(tmp_path)
+    rows = rows_for(spec)[:4]  # two grid points with two seeds each
+    rows[1].curve = [(1, 9.0), (2, 5.0), (3, 4.0)]  # a seed with an extra evaluation: the mean skips step 3
+    figures = []
+    monkeypatch.setattr(report, "atomic_write_figure", lambda path, fig: figures.append(fig) or path)
+    report.plot_learning_curves(spec, rows, tmp_path)
+    lines = figures[0].axes[0].get_lines()
+    means = {line.get_label(): line for line in lines if "(mean of 2)" in line.get_label()}
+    assert len(lines) == 6 and len(means) == 2  # 4 thin seed lines, one thick mean per grid point
+    first = means[f"{rows[0].group_id} (mean of 2)"]
+    assert list(first.get_xdata()) == [1, 2]
+    assert list(first.get_ydata()) == [statistics.fmean([rows[0].curve[0][1], 9.0]),
+                                       statistics.fmean([rows[0].curve[1][1], 5.0])]
+    seeds = [line for line in lines if line not in means.values()]
+    assert {line.get_color() for line in seeds[:2]} == {first.get_color()}  # seeds share their point's colour
+    assert seeds[2].get_color() != first.get_color()

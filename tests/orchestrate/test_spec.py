@@ -168,7 +168,8 @@ def test_shipped_sweeps_validate_every_trial(path, capsys):
     n = len(expand_trials(spec))
     assert f"{n} trials" in out and out.count("train.seed=") == n
     assert spec.metric.name == "val/epe" and spec.metric.mode == "min"
-    assert spec.storage.name.endswith("-smoke") and spec.base.name == "smoke.yaml" and "smoke.yaml" in out
+    smoke_base = "synthetic_study.yaml" if path.stem == "cpu_study" else "smoke.yaml"  # the study: its own, tiny
+    assert spec.storage.name.endswith("-smoke") and spec.base.name == smoke_base and smoke_base in out
     from orchestrate.spec import resolve_trial_configs
 
     for item in resolve_trial_configs(spec, expand_trials(spec), check_data=False):

@@ -15,9 +15,11 @@ from tests.orchestrate.conftest import write_tiny_sweep
 from tests.orchestrate.test_rerun_failed import FakeTune, fake_tune  # noqa: F401 (a fixture)
 
 SWEEPS = sorted((Path(__file__).resolve().parents[2] / "sweeps").glob("*.yaml"))
+#: The shipped sweeps on a downloaded dataset (the CPU study trains on the generator: it needs no data).
+DATASET_SWEEPS = [p for p in SWEEPS if p.stem != "cpu_study"]
 
 
-@pytest.mark.parametrize("path", SWEEPS, ids=[p.stem for p in SWEEPS])
+@pytest.mark.parametrize("path", DATASET_SWEEPS, ids=[p.stem for p in DATASET_SWEEPS])
 def test_dry_run_without_the_dataset_lists_the_plan_warns_and_exits_0(path, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the sweeps' relative data.root (data/sceneflow) is missing here for sure
     assert main([str(path), "--dry-run"]) == 0

@@ -1,0 +1,295 @@
+"""``python -m orchestrate.evaluate SWEEP_FILE [--smoke] [--dataset NAME ...]`` — score every trial of a sweep.
+
+After ``python -m orchestrate.sweep SWEEP_FILE`` has run, each finished trial's **final** checkpoint (the last
+step in Tune's last checkpoint of the trial, the model the summary's value belongs to; ``--checkpoint best`` for
+``best.pt``) is evaluated with ``python -m acfnet evaluate``, one process per evaluation, on
+
+* the held-out split of the trial's own dataset (``--split``, default ``test``), and
+* each ``--dataset NAME`` as a zero-shot set (``data.dataset=NAME``, e.g. ``motorcycle``: the real Middlebury
+  pair shipped with scikit-image).
+
+Every evaluation writes ``<storage>/evaluation/<set>/<trial id>/`` (``metrics.json``, ``metrics.md``, plots);
+one whose ``metrics.json`` is newer than its checkpoint is kept, so an interrupted run goes on where it
+stopped. Then, per set, the grid points' mean ± sample std over seeds go to
+``<storage>/evaluation/summary.md`` and ``summary.json``, the mean sparsification curves (σ, random, oracle) to
+``sparsification_<set>.png``, each trial's numbers to its MLflow child run (``<set>/<metric>``) and the summary
+files to the parent run (``evaluation/``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from acfnet.atomic import atomic_write_figure, atomic_write_text
+from acfnet.errors import ConfigError
+from orchestrate.spec import SweepSpec, load_sweep
+
+#: ``(column title, metrics.json key)`` of the summary tables; rates are shown in percent.
+COLUMNS: tuple[tuple[str, str], ...] = (
+    ("EPE [px]", "epe"),
+    ("bad-1 [%]", "bad1"),
+    ("bad-3 [%]", "bad3"),
+    ("D1 [%]", "d1"),
+    ("NOC EPE [px]", "noc/epe"),
+    ("OCC EPE [px]", "occ/epe"),
+    ("AUSE σ", "sparsification/ause"),
+    ("AUSE random", "sparsification/random_ause"),
+    ("removed to halve EPE [%]", "sparsification/fraction_to_halve_epe"),
+)
+_PERCENT = {"bad1", "bad3", "d1", "sparsification/fraction_to_halve_epe"}
+EVALUATION_DIR = "evaluation"
+
+
+@dataclass(frozen=True)
+class TrialEntry:
+    """A finished trial of the sweep's summary: where its model and run are."""
+
+    trial_id: str
+    group_id: str
+    seed: int
+    checkpoint: Path
+    run_id: str | None
+
+
+@dataclass(frozen=True)
+class EvalSet:
+    """One evaluation set: a name, the split and the config overrides that select it."""
+
+    name: str
+    split: str
+    overrides: tuple[str, ...] = ()
+
+
+def finished_trials(spec: SweepSpec, which: str = "final") -> list[TrialEntry]:
+    """The finished trials in ``<storage>/report/summary.csv`` with their ``which`` (final / best) checkpoint."""
+    summary = spec.report_dir / "summary.csv"
+    if not summary.is_file():
+        raise ConfigError("<storage>", f"{summary} does not exist: run the sweep first "
+                          f"(python -m orchestrate.sweep {spec.source}{' --smoke' if spec.smoke else ''})",
+                          str(spec.source))
+    entries = []
+    with summary.open(newline="", encoding="utf-8") as handle:
+        for row in csv.DictReader(handle):
+            if row["status"] != "finished" or not row["checkpoint"]:
+                continue
+            best = Path(row["checkpoint"])
+            checkpoint = best
+            if which == "final":
+                steps = sorted(best.parent.glob("step-*.pt"))
+                checkpoint = steps[-1] if steps else best
+            entries.append(TrialEntry(row["trial_id"], row["group_id"], int(row["seed"]), checkpoint,
+                                      row.get("mlflow_run_id") or None))
+    if not entries:
+        raise ConfigError("<storage>", f"{summary} lists no finished trial; finish the sweep first "
+                          f"(python -m orchestrate.sweep {spec.source})", str(spec.source))
+    return entries
+
+
+def evaluate_trial(spec: SweepSpec, trial: TrialEntry, eval_set: EvalSet, overrides: Sequence[str]) -> Path:
+    """``python -m acfnet evaluate`` of one trial on one set (kept when already done); its ``metrics.json``."""
+    out = spec.storage / EVALUATION_DIR / eval_set.name / trial.trial_id
+    metrics = out / "metrics.json"
+    if metrics.is_file() and metrics.stat().st_mtime >= trial.checkpoint.stat().st_mtime:
+        return metrics
+    config = spec.trials_dir / trial.trial_id / "config.yaml"
+    command = [sys.executable, "-m", "acfnet", "evaluate", str(config), "--checkpoint", str(trial.checkpoint),
+               "--split", eval_set.split, "--out", str(out), *eval_set.overrides, "tracking.enabled=false",
+               *overrides]
+    print(f"evaluating {trial.trial_id} on {eval_set.name}", flush=True)
+    done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}):\n{done.stderr.strip()[-2000:]}")
+    return metrics
+
+
+def _spread(values: Sequence[float | None]) -> tuple[float | None, float | None, int]:
+    """Mean, sample std and count of the finite values (None, None, 0 without any: JSON has no NaN)."""
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    if not finite:
+        return None, None, 0
+    std = statistics.stdev(finite) if len(finite) > 1 else 0.0
+    return statistics.fmean(finite), std, len(finite)
+
+
+def aggregate(results: Mapping[str, Mapping[str, Any]], trials: Sequence[TrialEntry]) -> dict[str, Any]:
+    """``{group: {key: {"mean", "std", "n", "values"}}}`` of the metrics of ``results`` (trial id → metrics.json)."""
+    groups: dict[str, dict[str, Any]] = {}
+    for trial in trials:
+        metrics = results[trial.trial_id]["metrics"]
+        group = groups.setdefault(trial.group_id, {})
+        for _, key in COLUMNS:
+            if key in metrics:  # JSON writes NaN (e.g. an EPE never halved) as null
+                value = math.nan if metrics[key] is None else float(metrics[key])
+                group.setdefault(key, {"values": []})["values"].append(value if math.isfinite(value) else None)
+    for group in groups.values():
+        for entry in group.values():
+            entry["mean"], entry["std"], entry["n"] = _spread(entry["values"])
+    return groups
+
+
+def _cell(entry: Mapping[str, Any] | None, key: str) -> str:
+    if entry is None or entry["n"] == 0:
+        return "–"
+    scale = 100.0 if key in _PERCENT else 1.0
+    digits = 1 if key in _PERCENT else (3 if key.startswith("sparsification") else 2)
+    mean, std = entry["mean"] * scale, entry["std"] * scale
+    return f"{mean:.{digits}f}" if entry["n"] == 1 else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -> str:
+    """One table per evaluation set: the grid points, mean ± sample std over seeds (n seeds)."""
+    lines = [f"# Evaluation of sweep '{spec.name}'", "",
+             "Mean ± sample standard deviation over seeds (n); the final model of each trial.", ""]
+    for set_name, groups in tables.items():
+        keys = [(title, key) for title, key in COLUMNS if any(key in g for g in groups.values())]
+        lines += [f"## {set_name}", "", "| grid point | n | " + " | ".join(t for t, _ in keys) + " |",
+                  "|---|---|" + "---|" * len(keys)]
+        for group_id, group in groups.items():
+            n = max((e["n"] for e in group.values()), default=0)
+            lines.append(f"| {group_id} | {n} | " + " | ".join(_cell(group.get(k), k) for _, k in keys) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]], trials: Sequence[TrialEntry],
+                        path: Path) -> Path | None:
+    """Mean σ / random / oracle sparsification curves over seeds, per grid point with σ; None without any."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    curves: dict[str, dict[str, list[list[float]]]] = {}
+    fractions = None
+    for trial in trials:
+        spars = results[trial.trial_id].get("sparsification")
+        if not spars:
+            continue
+        fractions = spars["fractions"]
+        group = curves.setdefault(trial.group_id, {"sigma": [], "random": [], "oracle": []})
+        for kind in group:
+            group[kind].append(spars[f"{kind}_curve"])
+    if not curves or fractions is None:
+        return None
+    figure, axes = plt.subplots(figsize=(9.0, 4.2))
+    figure.subplots_adjust(left=0.08, right=0.6, bottom=0.13)
+    x = 100.0 * np.asarray(fractions)
+    for group_id, group in curves.items():
+        for kind, style in (("sigma", "-"), ("random", ":"), ("oracle", "--")):
+            values = np.asarray(group[kind], dtype=np.float64)
+            label = {"sigma": f"{group_id}: by σ", "random": "random", "oracle": "oracle (by error)"}[kind]
+            axes.plot(x, values.mean(axis=0), style, label=f"{label} (mean of {len(values)})")
+    axes.set_xlabel("pixels removed, most uncertain first [%]")
+    axes.set_ylabel("EPE of the rest / full EPE")
+    axes.axhline(0.5, color="0.6", linewidth=0.6)
+    axes.set_title(f"Sparsification on {set_name}")
+    axes.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    axes.grid(alpha=0.3)
+    try:
+        return atomic_write_figure(path, figure)
+    finally:
+        plt.close(figure)
+
+
+def log_to_mlflow(spec: SweepSpec, set_results: Mapping[str, Mapping[str, Mapping[str, Any]]],
+                  trials: Sequence[TrialEntry], files: Sequence[Path]) -> None:
+    """Each trial's ``<set>/<key>`` metrics to its child run; the summary files to the parent run."""
+    from mlflow.tracking import MlflowClient
+
+    from orchestrate.runs import TAG_PARENT
+
+    client = MlflowClient(tracking_uri=spec.mlflow.tracking_uri)
+    parents = set()
+    for trial in trials:
+        if trial.run_id is None:
+            continue
+        for set_name, results in set_results.items():
+            metrics = results[trial.trial_id]["metrics"]
+            for _, key in COLUMNS:
+                value = metrics.get(key)
+                if value is not None and math.isfinite(float(value)):  # MLflow refuses NaN
+                    client.log_metric(trial.run_id, f"{set_name}/{key}", float(value))
+        parent = client.get_run(trial.run_id).data.tags.get(TAG_PARENT)
+        if parent:
+            parents.add(parent)
+    for parent in parents:
+        for path in files:
+            client.log_artifact(parent, str(path), artifact_path=EVALUATION_DIR)
+
+
+def evaluate_sweep(spec: SweepSpec, eval_sets: Sequence[EvalSet], *, which: str = "final",
+                   overrides: Sequence[str] = (), mlflow: bool = True) -> dict[str, Any]:
+    """Evaluate every finished trial on every set, write the summary and plots; returns what was written."""
+    trials = finished_trials(spec, which)
+    set_results: dict[str, dict[str, Any]] = {}
+    for eval_set in eval_sets:
+        set_results[eval_set.name] = {
+            trial.trial_id: json.loads(evaluate_trial(spec, trial, eval_set, overrides).read_text(encoding="utf-8"))
+            for trial in trials
+        }
+    tables = {name: aggregate(results, trials) for name, results in set_results.items()}
+    folder = spec.storage / EVALUATION_DIR
+    files = [atomic_write_text(folder / "summary.md", summary_markdown(spec, tables)),
+             atomic_write_text(folder / "summary.json", json.dumps(
+                 {"sweep": spec.name, "checkpoint": which, "sets": tables,
+                  "trials": {t.trial_id: {"group": t.group_id, "seed": t.seed, "checkpoint": str(t.checkpoint)}
+                             for t in trials}}, indent=2) + "\n")]
+    for name, results in set_results.items():
+        plot = plot_sparsification(name, results, trials, folder / f"sparsification_{name}.png")
+        if plot is not None:
+            files.append(plot)
+    if mlflow:
+        log_to_mlflow(spec, set_results, trials, files)
+    return {"tables": tables, "files": files}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    examples = ("examples:\n"
+                "  python -m orchestrate.evaluate sweeps/cpu_study.yaml --dataset motorcycle\n"
+                "  python -m orchestrate.evaluate sweeps/cpu_study.yaml --smoke eval.max_samples=2")
+    parser = argparse.ArgumentParser(prog="python -m orchestrate.evaluate", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=examples)
+    parser.add_argument("sweep", help="the sweep file that ran (its storage holds the trials)")
+    parser.add_argument("--smoke", action="store_true", help="the sweep's --smoke run")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"),
+                        help="split of the trials' own dataset (default: test)")
+    parser.add_argument("--dataset", action="append", default=[], metavar="NAME",
+                        help="also evaluate zero-shot on this dataset (data.dataset=NAME; repeatable)")
+    parser.add_argument("--checkpoint", choices=("final", "best"), default="final",
+                        help="the trial's final model (default) or its best.pt by the validation metric")
+    parser.add_argument("--no-mlflow", action="store_true", help="do not log the results to the sweep's runs")
+    parser.add_argument("overrides", nargs="*", metavar="key=value",
+                        help="config overrides for every evaluation (eval.max_samples=8)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        spec = load_sweep(args.sweep, smoke=args.smoke)
+        sets = [EvalSet(args.split, args.split)]
+        sets += [EvalSet(name, "test", (f"data.dataset={name}",)) for name in args.dataset]
+        written = evaluate_sweep(spec, sets, which=args.checkpoint, overrides=args.overrides,
+                                 mlflow=not args.no_mlflow)
+    except (ConfigError, RuntimeError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print((spec.storage / EVALUATION_DIR / "summary.md").read_text(encoding="utf-8"))
+    print("wrote " + ", ".join(os.fspath(p) for p in written["files"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
