@@ -11,8 +11,9 @@ step in Tune's last checkpoint of the trial, the model the summary's value belon
 Every evaluation writes ``<storage>/evaluation/<set>/<trial id>/`` (``metrics.json``, ``metrics.md``, plots);
 one whose ``metrics.json`` is newer than its checkpoint is kept, so an interrupted run goes on where it
 stopped. Then, per set, the grid points' mean ± sample std over seeds go to
-``<storage>/evaluation/summary.md`` and ``summary.json``, the mean sparsification curves (σ, random, oracle) to
-``sparsification_<set>.png``, each trial's numbers to its MLflow child run (``<set>/<metric>``) and the summary
+``<storage>/evaluation/summary.md`` and ``summary.json`` (with every pair of points compared on the EPE: the
+difference, whether it exceeds the seed spread, Welch's t-test), the mean sparsification curves (σ, random,
+oracle) to ``sparsification_<set>.png``, each trial's numbers to its MLflow child run (``<set>/<metric>``) and the summary
 files to the parent run (``evaluation/``).
 """
 
@@ -138,6 +139,28 @@ def aggregate(results: Mapping[str, Mapping[str, Any]], trials: Sequence[TrialEn
     return groups
 
 
+def compare(groups: Mapping[str, Mapping[str, Any]], key: str = "epe") -> list[dict[str, Any]]:
+    """Every pair of grid points on ``key``: the difference of the means, Welch's two-sided t-test p-value
+    (``scipy.stats.ttest_ind(equal_var=False)``; None under two seeds a side) and whether the difference exceeds
+    the larger of the two seed standard deviations."""
+    from scipy import stats
+
+    rows = []
+    names = [name for name in groups if groups[name].get(key, {}).get("n", 0) > 0]
+    for index, first in enumerate(names):
+        for second in names[index + 1:]:
+            a, b = groups[first][key], groups[second][key]
+            values_a = [v for v in a["values"] if v is not None and math.isfinite(v)]
+            values_b = [v for v in b["values"] if v is not None and math.isfinite(v)]
+            p_value = None
+            if len(values_a) > 1 and len(values_b) > 1 and (a["std"] > 0 or b["std"] > 0):
+                p_value = float(stats.ttest_ind(values_a, values_b, equal_var=False).pvalue)
+            difference = a["mean"] - b["mean"]
+            rows.append({"first": first, "second": second, "key": key, "difference": difference, "p": p_value,
+                         "exceeds_spread": abs(difference) > max(a["std"], b["std"])})
+    return rows
+
+
 def _cell(entry: Mapping[str, Any] | None, key: str) -> str:
     if entry is None or entry["n"] == 0:
         return "–"
@@ -158,6 +181,13 @@ def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -
         for group_id, group in groups.items():
             n = max((e["n"] for e in group.values()), default=0)
             lines.append(f"| {group_id} | {n} | " + " | ".join(_cell(group.get(k), k) for _, k in keys) + " |")
+        pairs = compare(groups)
+        if pairs:
+            lines += ["", "| EPE difference | Δ mean [px] | beyond the seed spread | Welch p |", "|---|---|---|---|"]
+            for pair in pairs:
+                p_text = "–" if pair["p"] is None else f"{pair['p']:.3f}"
+                lines.append(f"| {pair['first']} − {pair['second']} | {pair['difference']:+.2f} | "
+                             f"{'yes' if pair['exceeds_spread'] else 'no'} | {p_text} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -244,6 +274,7 @@ def evaluate_sweep(spec: SweepSpec, eval_sets: Sequence[EvalSet], *, which: str 
     files = [atomic_write_text(folder / "summary.md", summary_markdown(spec, tables)),
              atomic_write_text(folder / "summary.json", json.dumps(
                  {"sweep": spec.name, "checkpoint": which, "sets": tables,
+                  "comparisons": {name: compare(groups) for name, groups in tables.items()},
                   "trials": {t.trial_id: {"group": t.group_id, "seed": t.seed, "checkpoint": str(t.checkpoint)}
                              for t in trials}}, indent=2) + "\n")]
     for name, results in set_results.items():

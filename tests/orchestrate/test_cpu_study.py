@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from orchestrate.evaluate import EVALUATION_DIR, EvalSet, evaluate_sweep, main
+from orchestrate.evaluate import EVALUATION_DIR, EvalSet, TrialEntry, aggregate, compare, evaluate_sweep, main
 from orchestrate.runs import TAG_PARENT, TAG_ROLE, TAG_TRIAL
 from orchestrate.spec import expand_trials, load_sweep, resolve_trial_configs
 
@@ -109,3 +109,17 @@ def test_tiny_study_runs_and_every_trial_is_evaluated_on_both_sets(ray_session, 
     assert len(stamps) == 6
     evaluate_sweep(spec, sets, overrides=["eval.max_samples=2"], mlflow=False)
     assert {p: p.stat().st_mtime_ns for p in folder.glob("*/*/metrics.json")} == stamps
+
+
+def test_compare_gives_the_difference_welch_p_and_whether_it_beats_the_seed_spread():
+    results = {f"{g}{i}": {"metrics": {"epe": v}} for g, vals in (("a", [1.0, 2.0, 3.0]), ("b", [4.0, 5.0, 6.0]),
+                                                                    ("c", [2.5])) for i, v in enumerate(vals)}
+    trials = [TrialEntry(name, name[0], int(name[1:]), Path("/x.pt"), None) for name in results]
+    groups = aggregate(results, trials)
+    assert groups["a"]["epe"]["mean"] == 2.0 and groups["a"]["epe"]["std"] == 1.0 and groups["c"]["epe"]["n"] == 1
+    pairs = {(r["first"], r["second"]): r for r in compare(groups)}
+    assert sorted(pairs) == [("a", "b"), ("a", "c"), ("b", "c")]
+    # Welch by hand: t = (2 - 5) / sqrt(1/3 + 1/3) = -3.674, df = 4 -> two-sided p = 0.0213
+    assert pairs["a", "b"]["difference"] == -3.0 and pairs["a", "b"]["p"] == pytest.approx(0.02131, abs=1e-4)
+    assert pairs["a", "b"]["exceeds_spread"] and not pairs["a", "c"]["exceeds_spread"]
+    assert pairs["a", "c"]["p"] is None  # one seed: no test
