@@ -1,6 +1,6 @@
 """Sweep summaries: a table sorted by the metric (mean ± std over seeds), Markdown + CSV files and PNG plots.
 
-Files written under ``<storage>/report/`` (atomically):
+Files written under ``<workdir>/report/`` (the storage folder unless the sweep names a ``workdir``; atomically):
 
 - ``summary.md``  — one table of grid points (mean ± sample std over seeds, number of seeds, best trial) sorted by
   the metric (best first), then one table of trials (value, status, checkpoint path, MLflow run id);
@@ -193,7 +193,8 @@ def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
         best = best_trial(spec, g)
         table.append([str(i), *(display_value(g.point.get(k)) for k in keys), _fmt(g.mean), _fmt(g.std),
                       f"{len(g.values)}/{len(g.trials)}", best.trial_id if best else "—",
-                      _short_path(best.checkpoint if best else None, spec.storage),
+                      _short_path(best.checkpoint if best else None,
+                                  spec.workdir if spec.storage_is_uri else spec.storage),
                       (best.run_id if best else None) or "—"])
     widths = [max(len(r[c]) for r in [header, *table]) for c in range(len(header))]
     lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip()]

@@ -47,7 +47,7 @@ class SweepRuns:
 
         self.spec = spec
         self.uid = uid  # the Tune experiment's id: a --fresh start (new experiment) never reuses the old runs
-        spec.storage.mkdir(parents=True, exist_ok=True)
+        spec.workdir.mkdir(parents=True, exist_ok=True)
         self.client = MlflowClient(tracking_uri=spec.mlflow.tracking_uri)
         self.parent_id: str | None = None
         self.experiment_id = self._experiment()

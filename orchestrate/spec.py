@@ -1,8 +1,11 @@
 """Sweep files: schema, validation and expansion into trials. Never imports Ray (``--dry-run`` is instant).
 
 The file format (``name``, ``base``, ``overrides``, ``grid``, ``zip``, ``seeds``, ``metric``, ``resources``,
-``retries``, ``checkpoint``, ``storage``, ``mlflow``, ``max_trials``, ``smoke``) is documented with an example
-in docs/sweeps.md, "The sweep file". Every relative path (``base``, ``storage``, a relative ``sqlite:///``
+``retries``, ``checkpoint``, ``storage``, ``workdir``, ``mlflow``, ``max_trials``, ``smoke``) is documented with
+an example in docs/sweeps.md, "The sweep file". ``storage`` is a folder or a URI pyarrow opens (``s3://…``,
+:mod:`orchestrate.storage`); ``workdir`` is the node-local folder (trials' ``out_dir``, report, default MLflow
+store), by default the storage folder itself, or ``runs/<name>`` beside the file for a URI storage. Every
+relative path (``base``, ``storage``, ``workdir``, a relative ``sqlite:///``
 URI, override values of path-like keys such as ``data.root``) is resolved against the sweep file's folder and
 made absolute here, before any trial starts (Ray trials run in another working directory). Errors are
 :class:`SweepError` (a :class:`acfnet.errors.ConfigError`) naming the key path, the file and the fix.
@@ -28,6 +31,7 @@ from acfnet.config import is_existing_file, tracking_uri_problem
 from acfnet.errors import ConfigError
 from acfnet.schema import Sources, convert, error_message, suggest
 from acfnet.yaml_io import load_yaml
+from orchestrate.storage import Storage, is_uri, suffixed, uri_problem
 
 #: Most trials (grid points × seeds) a sweep may have unless its file (``max_trials``) or the command line
 #: (``--max-trials``) says more: the count is checked arithmetically before a single trial is built.
@@ -163,11 +167,18 @@ class SweepSpec:
     resources: Resources
     retries: int
     checkpoint: CheckpointPolicy
-    storage: Path
+    storage: Storage  # a folder (Path) or a URI (str): Tune's experiment, <storage>/tune
+    #: The node-local folder: trials' out_dirs (a cache of Tune's checkpoints), report/, the default MLflow store
+    #: (a folder storage itself unless the file's ``workdir`` says otherwise).
+    workdir: Path
     mlflow: MlflowSpec
     smoke: bool = False
     description: str = ""
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def storage_is_uri(self) -> bool:
+        return not isinstance(self.storage, Path)
 
     @property
     def grid_keys(self) -> list[str]:
@@ -175,11 +186,11 @@ class SweepSpec:
 
     @property
     def trials_dir(self) -> Path:
-        return self.storage / "trials"
+        return self.workdir / "trials"
 
     @property
     def report_dir(self) -> Path:
-        return self.storage / "report"
+        return self.workdir / "report"
 
 
 # ---------------------------------------------------------------------------------------------- the file's schema
@@ -192,7 +203,7 @@ _MAPPING = dict[str, Any] | None
 
 @dataclass(frozen=True)
 class MlflowSection:
-    """``mlflow:``: where the sweep is tracked (defaults: a SQLite store in the sweep's storage)."""
+    """``mlflow:``: where the sweep is tracked (defaults: a SQLite store in the sweep's workdir)."""
 
     tracking_uri: str | None = None
     experiment: str | None = None
@@ -211,6 +222,7 @@ class SmokeSection:
     resources: _MAPPING = None
     retries: Annotated[int, Ge(0)] | None = None
     storage: str | None = None
+    workdir: str | None = None
     checkpoint: _MAPPING = None
 
 
@@ -231,6 +243,7 @@ class SweepFile:
     retries: Annotated[int, Ge(0)] = 2
     checkpoint: _MAPPING = None
     storage: str | None = None
+    workdir: str | None = None
     mlflow: MlflowSection | None = None
     smoke: SmokeSection | None = None
     max_trials: Annotated[int, Ge(1)] | None = None
@@ -395,20 +408,40 @@ def _parse_checkpoint(raw: Mapping[str, Any] | None, where: str, source: Path,
     return _section(CheckpointPolicy, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
 
 
-def _resolve_storage(raw: Any, where: str, source: Path, default: Path) -> Path:
-    if raw is None:
-        return default
-    if not isinstance(raw, str) or not raw or "\x00" in raw:
-        raise _err(where, f"expected a folder path, got {raw!r}", source)
+def _resolve_folder(raw: Any, where: str, source: Path) -> Path:
+    if not isinstance(raw, str) or not raw or "\x00" in raw or is_uri(raw):
+        raise _err(where, f"expected a local folder path (relative to the sweep file, or absolute), got {raw!r}",
+                   source)
     path = Path(raw).expanduser()
     return path if path.is_absolute() else (source.parent / path).resolve()
 
 
-def _parse_mlflow(section: MlflowSection, source: Path, storage: Path, name: str) -> MlflowSpec:
+def _resolve_storage(raw: Any, where: str, source: Path, default: Storage) -> Storage:
+    """A folder (made absolute against the sweep file's folder) or a URI that pyarrow opens (kept as given)."""
+    if raw is None:
+        return default
+    if not isinstance(raw, str) or not raw or "\x00" in raw:
+        raise _err(where, f"expected a folder path or a URI such as s3://bucket/prefix, got {raw!r}", source)
+    if is_uri(raw):
+        if (problem := uri_problem(raw)) is not None:
+            raise _err(where, problem, source)
+        return raw
+    return _resolve_folder(raw, where, source)
+
+
+def _resolve_workdir(raw: Any, where: str, source: Path, storage: Storage, default: Path) -> Path:
+    """``workdir`` as given, else a folder storage itself (nothing moves), else ``default``."""
+    if raw is not None:
+        return _resolve_folder(raw, where, source)
+    return storage if isinstance(storage, Path) else default
+
+
+def _parse_mlflow(section: MlflowSection, source: Path, workdir: Path, name: str) -> MlflowSpec:
+    """The MLflow store (default: ``sqlite:///<workdir>/mlflow.db``, artifacts in ``<workdir>/mlartifacts``)."""
     uri, artifacts = section.tracking_uri, section.artifact_location
     if uri is None:
-        uri = f"sqlite:///{storage / 'mlflow.db'}"
-        artifacts = artifacts or (storage / "mlartifacts").as_uri()
+        uri = f"sqlite:///{workdir / 'mlflow.db'}"
+        artifacts = artifacts or (workdir / "mlartifacts").as_uri()
     elif not uri:
         raise _err("mlflow.tracking_uri", f"expected a URI (sqlite:///path.db, http://host:5000), got {uri!r}",
                    source)
@@ -490,6 +523,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     retries = top.retries
     checkpoint = _parse_checkpoint(top.checkpoint, "checkpoint", source)
     storage = _resolve_storage(top.storage, "storage", source, source.parent / "runs" / name)
+    workdir = _resolve_workdir(top.workdir, "workdir", source, storage, source.parent / "runs" / name)
     description = top.description or ""
     limit, limit_from = DEFAULT_MAX_TRIALS, "the default"
     if top.max_trials is not None:
@@ -513,8 +547,11 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
                        if "resources" in smoke_set else None)
     smoke_checkpoint = (_parse_checkpoint(smoke_section.checkpoint, "smoke.checkpoint", source, checkpoint)
                         if "checkpoint" in smoke_set else None)
-    smoke_storage = _resolve_storage(smoke_section.storage, "smoke.storage", source,
-                                     storage.with_name(storage.name + "-smoke"))
+    smoke_storage = _resolve_storage(smoke_section.storage, "smoke.storage", source, suffixed(storage, "-smoke"))
+    # smoke.workdir, else <workdir>-smoke when the file names a workdir, else as for the sweep (a folder storage).
+    smoke_workdir = (suffixed(workdir, "-smoke") if top.workdir is not None and smoke_section.workdir is None
+                     else _resolve_workdir(smoke_section.workdir, "smoke.workdir", source, smoke_storage,
+                                           source.parent / "runs" / f"{name}-smoke"))
 
     mlflow_section = top.mlflow or MlflowSection()
     if smoke:
@@ -534,13 +571,13 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
             # checkpoint.every is in steps of the real budget: a smoke base brings its own budget and its own
             # train.checkpoint_every (e.g. 100 of 400 steps), which 'every: 5000' would silently switch off.
             checkpoint = CheckpointPolicy(keep=checkpoint.keep, every=None)
-        storage = smoke_storage
+        storage, workdir = smoke_storage, smoke_workdir
         # A smoke run never writes into the real sweep's store: only a server URI is shared (new experiment).
         shared_uri = mlflow_section.tracking_uri
         mlflow_section = MlflowSection(
             experiment=f"{mlflow_section.experiment or f'acfnet-{name}'}-smoke",
             tracking_uri=shared_uri if shared_uri and shared_uri.startswith("http") else None)
-    mlflow_spec = _parse_mlflow(mlflow_section, source, storage, name)
+    mlflow_spec = _parse_mlflow(mlflow_section, source, workdir, name)
 
     _check_trial_count(axes, seeds, limit, limit_from, source)
     keys_seen: dict[str, str] = {}
@@ -553,7 +590,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     return SweepSpec(
         name=name, source=source, base=base, overrides=overrides, axes=tuple(axes), seeds=seeds,
         metric=metric, resources=resources, retries=retries, checkpoint=checkpoint, storage=storage,
-        mlflow=mlflow_spec, smoke=smoke, description=description, raw=raw,
+        mlflow=mlflow_spec, smoke=smoke, description=description, raw=raw, workdir=workdir,
     )
 
 

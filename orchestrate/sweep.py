@@ -5,15 +5,17 @@ trials → create / reuse the MLflow parent and child runs → start Ray (local,
 → run (or restore) the Tune experiment with a live progress table → set the MLflow runs' final statuses →
 write the summary (Markdown, CSV), plots, and log them to the parent run.
 
-Resume (the same command again) goes through Ray Tune: the sweep is one Tune experiment, ``<storage>/tune``, and
-a re-run restores it (``Tuner.restore``): finished trials stay finished, interrupted and failed ones continue from
-the latest checkpoint Tune persisted for them (``ray.tune.get_checkpoint`` in :mod:`orchestrate.trial`), whatever
-node they land on. MLflow is the record of the runs (found by their tags, :mod:`orchestrate.runs`); the trials'
-configs, as Tune recorded them, must not have changed. ``--fresh`` deletes the storage folder (the local MLflow
-store included) and starts a new experiment. Ctrl+C interrupts the Tune run (the trials stay unfinished in Tune's
-record), marks the unfinished runs KILLED and prints the command to resume; before the trials run (validation) it
-prints one line and exits with 130. A sweep of more than ``max_trials`` trials (the file's, ``--max-trials``,
-default 1000) is refused from its count before any trial is built.
+Resume (the same command again) goes through Ray Tune: the sweep is one Tune experiment, ``<storage>/tune`` (a
+folder, or an object store such as ``s3://bucket/prefix/tune``: :mod:`orchestrate.storage`), and a re-run restores
+it (``Tuner.restore``): finished trials stay finished, interrupted and failed ones continue from the latest
+checkpoint Tune persisted for them (``ray.tune.get_checkpoint`` in :mod:`orchestrate.trial`), whatever node they
+land on. MLflow is the record of the runs (found by their tags, :mod:`orchestrate.runs`); the trials' configs, as
+Tune recorded them, must not have changed. ``--fresh`` deletes the storage folder and the workdir (the local MLflow
+store included; for a URI storage its ``tune/`` experiment in the object store) and starts a new experiment.
+Ctrl+C interrupts the Tune run (the trials stay unfinished in Tune's record), marks the unfinished runs KILLED
+and prints the command to resume; before the trials run (validation) it prints one line and exits with 130. A
+sweep of more than ``max_trials`` trials (the file's, ``--max-trials``, default 1000) is refused from its count
+before any trial is built.
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import shutil
 import signal
 import sys
 import threading
@@ -47,14 +48,18 @@ from orchestrate.spec import (
     resolve_trial_configs,
     tracking_overrides,
 )
+from orchestrate.storage import credentials_env, delete_tree
 from orchestrate.tune_record import (
     TUNE_EXPERIMENT,
     TrialOutcome,
     check_unchanged,
+    experiment_exists,
+    experiment_location,
     experiment_path,
     outcomes_of,
     recorded_outcomes,
     recorded_trials,
+    storage_location,
 )
 
 #: Where a finished trial's best checkpoint goes in its MLflow run.
@@ -91,7 +96,7 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
              f"  base config: {spec.base}",
              f"  metric: {spec.metric.name} ({spec.metric.mode})   retries: {spec.retries}   "
              f"checkpoints kept: {spec.checkpoint.keep}",
-             f"  storage: {spec.storage}",
+             f"  storage: {spec.storage}" + (f"   workdir: {spec.workdir}" if spec.workdir != spec.storage else ""),
              f"  mlflow: {spec.mlflow.tracking_uri} (experiment {spec.mlflow.experiment!r})"]
     if spec.overrides:
         lines.append("  overrides (all trials): " + " ".join(format_override(k, v) for k, v in spec.overrides.items()))
@@ -146,13 +151,15 @@ def trial_worker_env() -> dict[str, str]:
     return {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
 
 
-def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None, verbose: bool) -> bool:
+def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None, verbose: bool,
+              cluster_env: Mapping[str, str] | None = None) -> bool:
     """Connect to a cluster or start a local Ray; returns True if this call started it (and must stop it).
 
     Trial processes get :func:`trial_worker_env`: on a cluster through the job's ``runtime_env`` (with the MLflow
-    credential variables set here, :func:`orchestrate.cluster.tracking_credentials_env`; joining a non-loopback
-    address without Ray's authentication prints a warning); on a local Ray through the environment the raylet
-    is started with (no runtime env, so pre-started workers stay usable).
+    credential variables set here, :func:`orchestrate.cluster.tracking_credentials_env`, and ``cluster_env``: the
+    object store's credential variables of a URI storage, :func:`orchestrate.storage.credentials_env`; joining a
+    non-loopback address without Ray's authentication prints a warning); on a local Ray through the environment
+    the raylet is started with (no runtime env, so pre-started workers stay usable; they inherit ours).
     A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`)."""
     import ray
 
@@ -167,6 +174,7 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
         if address:
             warn_if_unauthenticated(address)
             env.update(tracking_credentials_env())  # trials on other nodes do not inherit this environment
+            env.update(cluster_env or {})
             ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env}, **quiet)
             return True
         # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
@@ -196,16 +204,27 @@ def prepare(path: str | Path, *, smoke: bool = False, max_trials: int | None = N
     return spec, resolved
 
 
+#: What a sweep's folders hold (one of them makes a folder ours for ``--fresh``): the storage's Tune experiment,
+#: the workdir's trials, report and default MLflow store.
+_OURS = (TUNE_EXPERIMENT, "trials", "report", "mlflow.db")
+
+
 def _fresh_start(spec: SweepSpec) -> None:
-    storage = spec.storage
-    if not storage.exists():
-        return
-    ours = any((storage / name).is_dir() for name in (TUNE_EXPERIMENT, "trials")) or not any(storage.iterdir())
-    if not ours:
-        raise ConfigError("storage", f"--fresh would delete {storage}, which is not a sweep storage folder "
-                          f"(no {TUNE_EXPERIMENT}/ or trials/ inside); delete it yourself or choose another 'storage'",
-                          str(spec.source))
-    shutil.rmtree(storage)
+    """Delete the sweep's experiment and local folders: a folder storage and the workdir (each only if it is
+    empty or holds what a sweep writes, :data:`_OURS`), and for a URI storage its ``tune/`` in the object store
+    (nothing else under the URI)."""
+    folders = {"storage": spec.storage} if isinstance(spec.storage, Path) else {}
+    if spec.workdir != spec.storage:
+        folders["workdir"] = spec.workdir
+    for key, folder in folders.items():
+        if folder.exists() and not (any((folder / name).exists() for name in _OURS) or not any(folder.iterdir())):
+            raise ConfigError(key, f"--fresh would delete {folder}, which is not a sweep {key} folder (no "
+                              f"{', '.join(_OURS)} inside); delete it yourself or choose another '{key}'",
+                              str(spec.source))
+    if spec.storage_is_uri:
+        delete_tree(experiment_path(spec))
+    for folder in folders.values():
+        delete_tree(folder)
 
 
 def _payload(spec: SweepSpec, item: ResolvedTrial, uid: str, run_id: str, parent_id: str, fault: bool,
@@ -219,7 +238,7 @@ def _payload(spec: SweepSpec, item: ResolvedTrial, uid: str, run_id: str, parent
         "run_id": run_id, "parent_run_id": parent_id, "cpu": spec.resources.cpu, "gpu": spec.resources.gpu,
         "custom_resources": dict(spec.resources.custom), "workers": spec.resources.workers,
         "coordinator_cpu": DDP_COORDINATOR_CPU,
-        "fault": {"marker": str(spec.storage / "faults" / plan.trial_id), "wipe_out_dir": wipe} if fault else None,
+        "fault": {"marker": str(spec.workdir / "faults" / plan.trial_id), "wipe_out_dir": wipe} if fault else None,
     }
 
 
@@ -249,9 +268,9 @@ def run_sweep(
     t0 = time.time()
     if fresh:
         _fresh_start(spec)
-    spec.storage.mkdir(parents=True, exist_ok=True)
+    spec.workdir.mkdir(parents=True, exist_ok=True)
     recorded = recorded_trials(spec)
-    if recorded is None and experiment_path(spec).exists():
+    if recorded is None and experiment_exists(spec):
         raise ConfigError("storage", f"{experiment_path(spec)} holds no Tune experiment that can be restored (one "
                           "killed before Tune saved its state, or the folder of an older orchestrate). Run with "
                           "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
@@ -366,7 +385,8 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
-    started_ray = _init_ray(address, num_cpus, num_gpus, verbose)
+    started_ray = _init_ray(address, num_cpus, num_gpus, verbose,
+                            credentials_env() if spec.storage_is_uri else None)
     timings["ray_init_s"] = time.time() - t0
     if address or os.environ.get("RAY_ADDRESS"):  # Ray's own "Connecting to existing Ray cluster" needs -v
         total = ray.cluster_resources()
@@ -391,9 +411,11 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     try:
         trainable = tune.with_resources(run_trial, _ray_resources(spec))
         if payloads is None:
-            tuner = tune.Tuner.restore(str(experiment_path(spec)), trainable=trainable, resume_unfinished=True,
-                                       resume_errored=True, restart_errored=False)
+            path, filesystem = experiment_location(spec)
+            tuner = tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True,
+                                       restart_errored=False, storage_filesystem=filesystem)
         else:
+            storage_path, filesystem = storage_location(spec)
             tuner = tune.Tuner(
                 trainable,
                 param_space={"trial": tune.grid_search(payloads)},
@@ -404,7 +426,7 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
                     trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
                 ),
                 run_config=tune.RunConfig(
-                    name=TUNE_EXPERIMENT, storage_path=str(spec.storage),
+                    name=TUNE_EXPERIMENT, storage_path=storage_path, storage_filesystem=filesystem,
                     failure_config=tune.FailureConfig(max_failures=spec.retries),
                     checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep), verbose=int(verbose),
                     callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode,
@@ -467,7 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--smoke", action="store_true",
                         help="apply the file's smoke section: synthetic data, tiny model and budget (CPU)")
     parser.add_argument("--dry-run", action="store_true", help="print the trials and exit (no Ray, no MLflow)")
-    parser.add_argument("--fresh", action="store_true", help="delete the storage folder and start over")
+    parser.add_argument("--fresh", action="store_true", help="delete the storage folder (a URI storage: its Tune "
+                        "experiment) and the workdir, and start over")
     parser.add_argument("--max-trials", type=_positive_int, default=None, metavar="N",
                         help="refuse sweeps of more than N trials (default: the file's max_trials, else "
                         f"{DEFAULT_MAX_TRIALS})")

@@ -1,9 +1,13 @@
 """The sweep's Ray Tune experiment as a record: which trials it holds, with which payloads and statuses, and
 what each one's results say (status, value, final checkpoint, learning curve).
 
-The sweep is one experiment, ``<storage>/tune``; nothing else records a trial's status. These functions read
-the experiment's files (``ray.tune.ExperimentAnalysis``, ``Tuner.restore(...).get_results()``) and start no Ray;
-Ray is imported only when an experiment folder exists.
+The sweep is one experiment, ``<storage>/tune``; nothing else records a trial's status. ``storage`` is a folder
+or a URI (``s3://bucket/prefix?...``, :mod:`orchestrate.storage`): the experiment is then read through the
+pyarrow file system of that URI (:func:`experiment_location`, passed to Tune as ``storage_filesystem``). These
+functions read the experiment's files (``ray.tune.ExperimentAnalysis``, ``Tuner.restore(...).get_results()``)
+and start no Ray; Ray is imported only when an experiment folder exists. A finished trial's final checkpoint in
+an object store is downloaded into ``<workdir>/trials/<trial id>/final/`` (:func:`_final_checkpoint`), so that
+the report and MLflow get a local file.
 """
 
 from __future__ import annotations
@@ -16,9 +20,12 @@ from typing import Any
 
 from acfnet.errors import ConfigError
 from orchestrate.spec import ResolvedTrial, SweepSpec
+from orchestrate.storage import Storage, child, open_uri
 
 #: The sweep's Tune experiment: ``<storage>/<TUNE_EXPERIMENT>`` (its trials' checkpoints, results and state).
 TUNE_EXPERIMENT = "tune"
+#: Where a finished trial's final checkpoint from an object store is copied: ``<out_dir>/<FINAL_CHECKPOINT_DIR>``.
+FINAL_CHECKPOINT_DIR = "final"
 
 
 def _error_text(error: Any) -> str:
@@ -26,8 +33,33 @@ def _error_text(error: Any) -> str:
     return text.strip()[-4000:]
 
 
-def experiment_path(spec: SweepSpec) -> Path:
-    return spec.storage / TUNE_EXPERIMENT
+def experiment_path(spec: SweepSpec) -> Storage:
+    """The sweep's Tune experiment: a folder, or a URI (as the sweep file writes it) for a URI storage."""
+    return child(spec.storage, TUNE_EXPERIMENT)
+
+
+def storage_location(spec: SweepSpec) -> tuple[str, Any]:
+    """``(storage_path, storage_filesystem)`` for Tune's ``RunConfig``: the folder and None, or the path inside the
+    URI's pyarrow file system and that file system (it carries the URI's query parameters, e.g. the endpoint)."""
+    if isinstance(spec.storage, Path):
+        return str(spec.storage), None
+    return open_uri(spec.storage)
+
+
+def experiment_location(spec: SweepSpec) -> tuple[str, Any]:
+    """``(path, storage_filesystem)`` of the sweep's Tune experiment, for ``Tuner.restore`` / ``can_restore``."""
+    path, filesystem = storage_location(spec)
+    return (str(Path(path) / TUNE_EXPERIMENT) if filesystem is None else f"{path}/{TUNE_EXPERIMENT}"), filesystem
+
+
+def experiment_exists(spec: SweepSpec) -> bool:
+    """Whether the experiment's folder exists (in the object store for a URI storage)."""
+    path, filesystem = experiment_location(spec)
+    if filesystem is None:
+        return Path(path).is_dir()
+    import pyarrow.fs
+
+    return filesystem.get_file_info(path).type == pyarrow.fs.FileType.Directory
 
 
 @dataclass(frozen=True)
@@ -45,14 +77,14 @@ class RecordedTrial:
 def recorded_trials(spec: SweepSpec) -> dict[str, RecordedTrial] | None:
     """The trials of the sweep's Tune experiment by trial id, or None when there is none to restore (reads the
     experiment's files with ``ray.tune.ExperimentAnalysis``; starts no Ray)."""
-    path = experiment_path(spec)
-    if not path.is_dir():
+    if not experiment_exists(spec):
         return None
     from ray import tune
 
-    if not tune.Tuner.can_restore(str(path)):
+    path, filesystem = experiment_location(spec)
+    if not tune.Tuner.can_restore(path, storage_filesystem=filesystem):
         return None
-    analysis = tune.ExperimentAnalysis(str(path))
+    analysis = tune.ExperimentAnalysis(path, storage_filesystem=filesystem)
     return {t.config["trial"]["trial_id"]: RecordedTrial(t.config["trial"], t.status) for t in analysis.trials}
 
 
@@ -101,30 +133,55 @@ def _curve(frame: Any, metric: str) -> list[tuple[int, float]]:
     return sorted(by_step.items())
 
 
-def _final_checkpoint(result: Any) -> Path | None:
-    """The trial's ``best.pt`` in its last Tune checkpoint (else that checkpoint's step file)."""
-    if result.checkpoint is None:
+def _final_checkpoint(result: Any, download_to: Path | None = None) -> Path | None:
+    """The trial's ``best.pt`` in its last Tune checkpoint (else that checkpoint's step file). In a local
+    experiment that file itself; in an object store a copy (with its SHA-256 sidecar) written atomically into
+    ``download_to`` (None: not copied, no local file)."""
+    checkpoint = result.checkpoint
+    if checkpoint is None:
         return None
-    folder = Path(result.checkpoint.path)
-    best = folder / "best.pt"
-    if best.is_file():
-        return best
-    steps = sorted(folder.glob("step-*.pt"))
-    return steps[-1] if steps else None
+    import pyarrow.fs
+
+    from acfnet.atomic import atomic_write_bytes
+    from acfnet.engine.checkpoint import sidecar_path
+    from acfnet.engine.results import BEST_CHECKPOINT
+
+    filesystem = checkpoint.filesystem
+    if filesystem is None or isinstance(filesystem, pyarrow.fs.LocalFileSystem):
+        folder = Path(checkpoint.path)
+        best = folder / BEST_CHECKPOINT
+        if best.is_file():
+            return best
+        steps = sorted(folder.glob("step-*.pt"))
+        return steps[-1] if steps else None
+    if download_to is None:
+        return None
+    infos = filesystem.get_file_info(pyarrow.fs.FileSelector(checkpoint.path))
+    names = {info.base_name for info in infos if info.type == pyarrow.fs.FileType.File}
+    steps = sorted(name for name in names if name.startswith("step-") and name.endswith(".pt"))
+    chosen = BEST_CHECKPOINT if BEST_CHECKPOINT in names else (steps[-1] if steps else None)
+    if chosen is None:
+        return None
+    for name in (sidecar_path(Path(chosen)).name, chosen):  # the file last: present means complete with its sidecar
+        if name in names:
+            with filesystem.open_input_stream(f"{checkpoint.path.rstrip('/')}/{name}") as stream:
+                atomic_write_bytes(download_to / name, stream.readall())
+    return download_to / chosen
 
 
-def trial_outcome(result: Any, status: str, metric: str) -> TrialOutcome:
+def trial_outcome(result: Any, status: str, metric: str, download_to: Path | None = None) -> TrialOutcome:
     """A ``ray.tune.Result`` and the trial's status in Tune's experiment state as a :class:`TrialOutcome`:
     ``TERMINATED`` is finished (no stopper ends a trial early), ``ERROR`` (or an error) failed, anything else
     (pending, running when the run was interrupted) interrupted. (``Result.metrics["done"]`` is no guide: a
-    restored experiment reads its trials' last results back without it.)"""
+    restored experiment reads its trials' last results back without it.) ``download_to``: where a final checkpoint
+    in an object store is copied (:func:`_final_checkpoint`)."""
     curve = _curve(result.metrics_dataframe, metric)
     value = curve[-1][1] if curve else None
     if result.error is not None or status == "ERROR":
         error = _error_text(result.error) if result.error is not None else "Tune recorded the trial as failed"
         return TrialOutcome("failed", value, error=error, curve=curve)
     if status == "TERMINATED":
-        return TrialOutcome("finished", value, _final_checkpoint(result), curve=curve)
+        return TrialOutcome("finished", value, _final_checkpoint(result, download_to), curve=curve)
     return TrialOutcome("interrupted", value, curve=curve)
 
 
@@ -135,7 +192,8 @@ def outcomes_of(spec: SweepSpec, grid: Any) -> dict[str, TrialOutcome]:
     for result in grid:
         trial_id = result.config["trial"]["trial_id"] if result.config else None
         if trial_id in recorded:
-            outcomes[trial_id] = trial_outcome(result, recorded[trial_id].status, spec.metric.name)
+            outcomes[trial_id] = trial_outcome(result, recorded[trial_id].status, spec.metric.name,
+                                               spec.trials_dir / trial_id / FINAL_CHECKPOINT_DIR)
     return outcomes
 
 
@@ -145,4 +203,6 @@ def recorded_outcomes(spec: SweepSpec) -> dict[str, TrialOutcome]:
 
     from orchestrate.trial import run_trial
 
-    return outcomes_of(spec, tune.Tuner.restore(str(experiment_path(spec)), trainable=run_trial).get_results())
+    path, filesystem = experiment_location(spec)
+    tuner = tune.Tuner.restore(path, trainable=run_trial, storage_filesystem=filesystem)
+    return outcomes_of(spec, tuner.get_results())
