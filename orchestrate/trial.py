@@ -7,7 +7,8 @@ absolute ``out_dir``, tracking wiring with the MLflow child run id, device and t
 
 1. asks Tune for its checkpoint (:func:`ray.tune.get_checkpoint`): a retry (Ray restarts the trial after a crash,
    a SIGKILL, a lost node) or a restored experiment (the same command again) gets the latest checkpoint Tune
-   persisted under the sweep's ``storage``. Its acfnet checkpoint files (``step-XXXXXXXX.pt`` with its SHA-256
+   persisted under the sweep's ``storage`` (a folder, or an object store URI: then ``out_dir``, in the sweep's
+   node-local ``workdir``, is only a cache). Its acfnet checkpoint files (``step-XXXXXXXX.pt`` with its SHA-256
    sidecar, ``best.pt``) replace whatever ``<out_dir>/checkpoints/`` holds, so the trainer resumes from Tune's
    record, never from a folder that happens to be on this node; without one the training starts at step 0;
 2. loads the config with :func:`acfnet.config.load_config` and calls :func:`acfnet.engine.train`;
@@ -16,9 +17,10 @@ absolute ``out_dir``, tracking wiring with the MLflow child run id, device and t
    experiment under ``storage`` and keeps the newest ``checkpoint.keep``.
 
 With ``workers > 1`` the trial runs a Ray Train ``TorchTrainer`` (DDP: gloo on CPU, NCCL on GPU) inside the Tune
-trial: the Tune trial restores its checkpoint into ``out_dir`` (which the workers must see: a shared ``storage``
-on a multi-node cluster), every rank resumes from it, and rank 0's hook sends its reports through a Ray queue to
-the Tune trial, which reports them (with rank 0's checkpoint) to Tune: one set of metrics per trial.
+trial: the Tune trial restores its checkpoint into ``out_dir`` (which the workers must see: a shared folder
+``storage`` / ``workdir`` when its workers may land on other nodes), every rank resumes from it, and rank 0's
+hook sends its reports through a Ray queue to the Tune trial, which reports them (with rank 0's checkpoint) to
+Tune: one set of metrics per trial.
 
 Fault injection for tests: ``payload["fault"]`` (``{"marker": path, "wipe_out_dir": bool}``) makes the trial
 SIGKILL its own process right after its first reported checkpoint, once (the marker file, outside ``out_dir``,

@@ -43,7 +43,8 @@ def storage_location(spec: SweepSpec) -> tuple[str, Any]:
     URI's pyarrow file system and that file system (it carries the URI's query parameters, e.g. the endpoint)."""
     if isinstance(spec.storage, Path):
         return str(spec.storage), None
-    return open_uri(spec.storage)
+    filesystem, path = open_uri(spec.storage)
+    return path, filesystem
 
 
 def experiment_location(spec: SweepSpec) -> tuple[str, Any]:
@@ -146,7 +147,7 @@ def _final_checkpoint(result: Any, download_to: Path | None = None) -> Path | No
     from acfnet.engine.checkpoint import sidecar_path
     from acfnet.engine.results import BEST_CHECKPOINT
 
-    filesystem = checkpoint.filesystem
+    filesystem = getattr(checkpoint, "filesystem", None)  # a ray.tune.Checkpoint has one; None: a local folder
     if filesystem is None or isinstance(filesystem, pyarrow.fs.LocalFileSystem):
         folder = Path(checkpoint.path)
         best = folder / BEST_CHECKPOINT

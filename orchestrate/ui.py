@@ -1,7 +1,8 @@
 """``python -m orchestrate.ui SWEEP_FILE_OR_STORAGE [--smoke] [--port N] [--open]`` — the MLflow UI on a sweep's store.
 
-Given a sweep file, the store is the file's ``mlflow.tracking_uri`` (default ``sqlite:///<storage>/mlflow.db``,
-``--smoke`` for the smoke run's store); given a storage folder, its ``mlflow.db``. The UI is bound to 127.0.0.1
+Given a sweep file, the store is the file's ``mlflow.tracking_uri`` (default ``sqlite:///<workdir>/mlflow.db``, the
+workdir being the storage folder unless the file names one; ``--smoke`` for the smoke run's store); given a
+storage folder (or workdir), its ``mlflow.db``. The UI is bound to 127.0.0.1
 (reach it from another machine with an SSH tunnel: ``ssh -L 5000:127.0.0.1:5000 host``).
 
 Before the server starts, the sweep's latest run gets its runs view (:mod:`orchestrate.mlflow_view`: the trials
