@@ -182,8 +182,8 @@ def best_trial(spec: SweepSpec, group: GroupRow) -> TrialRow | None:
 
 def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     """The grid-point table for the terminal: rank, grid values (written as in the trial ids), mean ± std over
-    seeds, finished seeds, and the best seed's trial id, checkpoint (relative to the storage folder) and MLflow
-    run id."""
+    seeds, finished seeds, and the best seed's trial id, checkpoint (relative to the storage folder, the workdir for
+    a URI storage) and MLflow run id."""
     keys = spec.grid_keys
     groups = group_rows(spec, rows)
     header = ["rank", *(k.rsplit(".", 1)[-1] for k in keys), spec.metric.name, "± std", "seeds", "best trial",

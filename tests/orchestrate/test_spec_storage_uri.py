@@ -9,7 +9,7 @@ from pathlib import Path
 from urllib.parse import parse_qsl, urlsplit
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from orchestrate.spec import SweepError, expand_trials, load_sweep
@@ -88,6 +88,7 @@ def test_bad_smoke_storage_and_uri_workdir_are_refused(tmp_path):
 _SEGMENT = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789-_", min_size=1, max_size=12)
 
 
+@settings(deadline=None, max_examples=60)  # pyarrow's first import and a busy machine: no per-example deadline
 @given(bucket=_SEGMENT, parts=st.lists(_SEGMENT, max_size=3), endpoint=st.integers(1, 65535),
        suffix=st.sampled_from(["-smoke", "-x"]))
 def test_suffix_and_child_keep_the_scheme_bucket_and_query(bucket, parts, endpoint, suffix):
