@@ -130,3 +130,12 @@ def test_fresh_deletes_the_experiment_in_the_bucket_and_the_workdir_only(tmp_pat
         with pytest.raises(Exception, match=r"workdir.*not a sweep workdir folder"):
             _fresh_start(spec)
         assert (spec.workdir / "notes").is_dir()
+
+
+def test_only_the_object_store_credential_variables_that_are_set_travel_to_cluster_trials():
+    from orchestrate.storage import credentials_env
+
+    environ = {"AWS_ACCESS_KEY_ID": "id", "AWS_SECRET_ACCESS_KEY": "secret", "AWS_SESSION_TOKEN": "", "HOME": "/root",
+               "GOOGLE_APPLICATION_CREDENTIALS": "/etc/gcs.json"}
+    assert credentials_env(environ) == {"AWS_ACCESS_KEY_ID": "id", "AWS_SECRET_ACCESS_KEY": "secret",
+                                        "GOOGLE_APPLICATION_CREDENTIALS": "/etc/gcs.json"}
