@@ -8,13 +8,13 @@ step in Tune's last checkpoint of the trial, the model the summary's value belon
 * each ``--dataset NAME`` as a zero-shot set (``data.dataset=NAME``, e.g. ``motorcycle``: the real Middlebury
   pair shipped with scikit-image).
 
-Every evaluation writes ``<storage>/evaluation/<set>/<trial id>/`` (``metrics.json``, ``metrics.md``, plots);
-one whose ``metrics.json`` is newer than its checkpoint is kept, so an interrupted run goes on where it
-stopped. Then, per set, the grid points' mean ± sample std over seeds go to
-``<storage>/evaluation/summary.md`` and ``summary.json`` (with every pair of points compared on the EPE: the
-difference, whether it exceeds the seed spread, Welch's t-test), the mean sparsification curves (σ, random,
-oracle) to ``sparsification_<set>.png``, each trial's numbers to its MLflow child run (``<set>/<metric>``) and the summary
-files to the parent run (``evaluation/``).
+Every evaluation writes ``<workdir>/evaluation/<set>/<trial id>/`` (``metrics.json``, ``metrics.md``, plots;
+the workdir is the storage folder unless storage is a URI); one whose ``metrics.json`` is newer than its
+checkpoint is kept, so an interrupted run goes on where it stopped. Then, per set, the grid points' mean ±
+sample std over seeds go to ``<workdir>/evaluation/summary.md`` and ``summary.json`` (with every pair of points
+compared on the EPE: the difference, whether it exceeds the seed spread, Welch's t-test), the mean
+sparsification curves (σ, random, oracle) to ``sparsification_<set>.png``, each trial's numbers to its MLflow
+child run (``<set>/<metric>``) and the summary files to the parent run (``evaluation/``).
 """
 
 from __future__ import annotations
@@ -88,7 +88,11 @@ def finished_trials(spec: SweepSpec, which: str = "final") -> list[TrialEntry]:
             checkpoint = best
             if which == "final":
                 steps = sorted(best.parent.glob("step-*.pt"))
-                checkpoint = steps[-1] if steps else best
+                if not steps:
+                    raise ConfigError("--checkpoint", f"trial {row['trial_id']}: no final step-*.pt beside {best} "
+                                      "(a storage URI's local copy holds best.pt only); use --checkpoint best",
+                                      str(spec.source))
+                checkpoint = steps[-1]
             entries.append(TrialEntry(row["trial_id"], row["group_id"], int(row["seed"]), checkpoint,
                                       row.get("mlflow_run_id") or None))
     if not entries:
@@ -99,7 +103,7 @@ def finished_trials(spec: SweepSpec, which: str = "final") -> list[TrialEntry]:
 
 def evaluate_trial(spec: SweepSpec, trial: TrialEntry, eval_set: EvalSet, overrides: Sequence[str]) -> Path:
     """``python -m acfnet evaluate`` of one trial on one set (kept when already done); its ``metrics.json``."""
-    out = spec.storage / EVALUATION_DIR / eval_set.name / trial.trial_id
+    out = spec.workdir / EVALUATION_DIR / eval_set.name / trial.trial_id
     metrics = out / "metrics.json"
     if metrics.is_file() and metrics.stat().st_mtime >= trial.checkpoint.stat().st_mtime:
         return metrics
@@ -270,7 +274,7 @@ def evaluate_sweep(spec: SweepSpec, eval_sets: Sequence[EvalSet], *, which: str 
             for trial in trials
         }
     tables = {name: aggregate(results, trials) for name, results in set_results.items()}
-    folder = spec.storage / EVALUATION_DIR
+    folder = spec.workdir / EVALUATION_DIR
     files = [atomic_write_text(folder / "summary.md", summary_markdown(spec, tables)),
              atomic_write_text(folder / "summary.json", json.dumps(
                  {"sweep": spec.name, "checkpoint": which, "sets": tables,
@@ -317,7 +321,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, RuntimeError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print((spec.storage / EVALUATION_DIR / "summary.md").read_text(encoding="utf-8"))
+    print((spec.workdir / EVALUATION_DIR / "summary.md").read_text(encoding="utf-8"))
     print("wrote " + ", ".join(os.fspath(p) for p in written["files"]))
     return 0
 

@@ -76,7 +76,7 @@ def test_tiny_study_runs_and_every_trial_is_evaluated_on_both_sets(ray_session, 
 
     sets = [EvalSet("test", "test"), EvalSet("motorcycle", "test", ("data.dataset=motorcycle",))]
     written = evaluate_sweep(spec, sets, overrides=["eval.max_samples=2"])
-    folder = spec.storage / EVALUATION_DIR
+    folder = spec.workdir / EVALUATION_DIR
     summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
     assert summary["checkpoint"] == "final" and len(summary["trials"]) == 3
     for trial_id, info in summary["trials"].items():
