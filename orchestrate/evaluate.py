@@ -258,9 +258,12 @@ def log_to_mlflow(spec: SweepSpec, set_results: Mapping[str, Mapping[str, Mappin
         parent = client.get_run(trial.run_id).data.tags.get(TAG_PARENT)
         if parent:
             parents.add(parent)
+    from orchestrate.mlflow_view import publish_view
+
     for parent in parents:
         for path in files:
             client.log_artifact(parent, str(path), artifact_path=EVALUATION_DIR)
+        publish_view(client, client.get_run(parent).info.experiment_id, parent)  # the view gains <set>/epe columns
 
 
 def evaluate_sweep(spec: SweepSpec, eval_sets: Sequence[EvalSet], *, which: str = "final",

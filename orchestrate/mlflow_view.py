@@ -50,12 +50,26 @@ def mark_training(client: Any, experiment_id: str) -> None:
         client.set_experiment_tag(experiment_id, EXPERIMENT_KIND_TAG, TRAINING_KIND)
 
 
-def view_state(parent_run_id: str, grid_keys: list[str], metric: str, mode: str) -> dict[str, Any]:
-    """The shared view of one sweep: its children, sorted by ``metric`` (best first), grid keys as columns."""
+#: Metrics of ``orchestrate.evaluate`` (``<set>/<key>``) that the runs view shows beside the sweep's metric.
+EVALUATION_COLUMNS = ("epe", "sparsification/ause")
+
+
+def evaluation_metrics(metric_keys: set[str] | list[str]) -> list[str]:
+    """The ``<set>/epe`` and ``<set>/sparsification/ause`` keys among ``metric_keys`` (sets other than the
+    training's own ``train`` / ``val``), sorted."""
+    return sorted(k for k in metric_keys if "/" in k and k.split("/", 1)[0] not in ("train", "val")
+                  and k.split("/", 1)[1] in EVALUATION_COLUMNS)
+
+
+def view_state(parent_run_id: str, grid_keys: list[str], metric: str, mode: str,
+               extra_metrics: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
+    """The shared view of one sweep: its children, sorted by ``metric`` (best first), grid keys as columns, then
+    the seed, the metric, ``extra_metrics`` (the evaluations' numbers) and the duration."""
     columns = [column("params", k) for k in grid_keys]
     if "train.seed" not in grid_keys:
         columns.append(column("params", "train.seed"))
-    columns += [column("metrics", metric), column("attributes", "Duration")]
+    columns += [column("metrics", metric), *(column("metrics", m) for m in extra_metrics if m != metric),
+                column("attributes", "Duration")]
     return {
         "searchFilter": f"tags.`{PARENT_TAG}` = '{parent_run_id}'",
         "orderByKey": column("metrics", metric),
@@ -79,7 +93,8 @@ def publish_view(client: Any, experiment_id: str, parent_run_id: str) -> str:
     grid_keys = sorted({k[len(GRID_TAG_PREFIX):] for c in children for k in c.data.tags
                         if k.startswith(GRID_TAG_PREFIX)})
     key = view_key(parent_run_id)
-    state = view_state(parent_run_id, grid_keys, metric, mode)
+    extra = evaluation_metrics({k for c in children for k in c.data.metrics})
+    state = view_state(parent_run_id, grid_keys, metric, mode, extra)
     client.set_experiment_tag(experiment_id, SHARED_VIEW_PREFIX + key, json.dumps(state, separators=(",", ":")))
     mark_training(client, experiment_id)
     return key

@@ -159,3 +159,16 @@ def test_open_waits_for_the_server_then_opens_the_view(monkeypatch):
         server.listen()
         thread.join(10)
     assert opened == ["http://view"]
+
+
+def test_the_runs_view_shows_the_evaluations_numbers_once_they_are_logged(sweep_runs):
+    _, runs, parent, children = sweep_runs
+    first = next(iter(children.values()))
+    for key in ("test/epe", "test/sparsification/ause", "motorcycle/epe", "test/bad3", "train/total", "val/bad1"):
+        runs.client.log_metric(first, key, 1.0)
+    key = publish_view(runs.client, runs.experiment_id, parent)
+    state = json.loads(runs.client.get_experiment(runs.experiment_id).tags[SHARED_VIEW_PREFIX + key])
+    metrics = [c for c in state["selectedColumns"] if c.startswith("metrics.")]
+    assert metrics == ["metrics.`val/epe`", "metrics.`motorcycle/epe`", "metrics.`test/epe`",
+                       "metrics.`test/sparsification/ause`"]
+    assert state["selectedColumns"][-1] == "attributes.`Duration`"
