@@ -12,7 +12,7 @@ Every evaluation writes ``<workdir>/evaluation/<set>/<trial id>/`` (``metrics.js
 the workdir is the storage folder unless storage is a URI); one whose ``metrics.json`` is newer than its
 checkpoint is kept, so an interrupted run goes on where it stopped. Then, per set, the grid points' mean ±
 sample std over seeds go to ``<workdir>/evaluation/summary.md`` and ``summary.json`` (with every pair of points
-compared on the EPE: the difference, whether it exceeds the seed spread, Welch's t-test), the mean
+compared on EPE and bad-3: the difference, whether it exceeds the seed spread, Welch's t-test), the mean
 sparsification curves (σ, random, oracle) to ``sparsification_<set>.png``, each trial's numbers to its MLflow
 child run (``<set>/<metric>``) and the summary files to the parent run (``evaluation/``).
 """
@@ -49,6 +49,8 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     ("removed to halve EPE [%]", "sparsification/fraction_to_halve_epe"),
 )
 _PERCENT = {"bad1", "bad3", "d1", "sparsification/fraction_to_halve_epe"}
+#: The metrics on which every pair of grid points is compared (difference, seed spread, Welch's t-test).
+COMPARED = ("epe", "bad3")
 EVALUATION_DIR = "evaluation"
 
 
@@ -185,13 +187,16 @@ def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -
         for group_id, group in groups.items():
             n = max((e["n"] for e in group.values()), default=0)
             lines.append(f"| {group_id} | {n} | " + " | ".join(_cell(group.get(k), k) for _, k in keys) + " |")
-        pairs = compare(groups)
+        pairs = [pair for key in COMPARED for pair in compare(groups, key)]
         if pairs:
-            lines += ["", "| EPE difference | Δ mean [px] | beyond the seed spread | Welch p |", "|---|---|---|---|"]
+            lines += ["", "| difference | metric | Δ mean | beyond the seed spread | Welch p |",
+                      "|---|---|---|---|---|"]
             for pair in pairs:
                 p_text = "–" if pair["p"] is None else f"{pair['p']:.3f}"
-                lines.append(f"| {pair['first']} − {pair['second']} | {pair['difference']:+.2f} | "
-                             f"{'yes' if pair['exceeds_spread'] else 'no'} | {p_text} |")
+                scale, unit = (100.0, " %") if pair["key"] in _PERCENT else (1.0, " px")
+                lines.append(f"| {pair['first']} − {pair['second']} | {pair['key']} | "
+                             f"{scale * pair['difference']:+.2f}{unit} | {'yes' if pair['exceeds_spread'] else 'no'} "
+                             f"| {p_text} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -281,7 +286,8 @@ def evaluate_sweep(spec: SweepSpec, eval_sets: Sequence[EvalSet], *, which: str 
     files = [atomic_write_text(folder / "summary.md", summary_markdown(spec, tables)),
              atomic_write_text(folder / "summary.json", json.dumps(
                  {"sweep": spec.name, "checkpoint": which, "sets": tables,
-                  "comparisons": {name: compare(groups) for name, groups in tables.items()},
+                  "comparisons": {name: [pair for key in COMPARED for pair in compare(groups, key)]
+                                  for name, groups in tables.items()},
                   "trials": {t.trial_id: {"group": t.group_id, "seed": t.seed, "checkpoint": str(t.checkpoint)}
                              for t in trials}}, indent=2) + "\n")]
     for name, results in set_results.items():
