@@ -201,8 +201,11 @@ def test_sigint_to_a_long_dry_run_exits_130_without_a_traceback(tmp_path):
     """A real Ctrl+C (SIGINT) while 5000 trial configs are being validated."""
     path = write_tiny_sweep(tmp_path, grid={"loss.sigma": [round(0.5 + 0.001 * i, 3) for i in range(5000)]})
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    # SIG_DFL in the child: a suite started in the background of a non-interactive shell inherits an ignored
+    # SIGINT, and Python installs no Ctrl+C handler where SIGINT is ignored (the run would finish, exit 0)
     proc = subprocess.Popen([sys.executable, "-m", "orchestrate.sweep", str(path), "--dry-run", "--max-trials",
-                             "5000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+                             "5000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         first = proc.stderr.readline()  # "[tiny] validating 5000 trial configs ...": validation has started
         assert "validating 5000 trial configs" in first, first

@@ -181,7 +181,7 @@ def test_the_ui_url_shows_the_children_with_sigma_and_the_metric_best_first(cli_
         parent = re.search(r"parent run ([0-9a-f]{32})", done.stdout).group(1)
         experiment = re.search(r"#/experiments/(\w+)/", url).group(1)
         page = f"http://127.0.0.1:{port}/#/experiments/{experiment}/runs/{parent}/artifacts/report/ablation.json"
-        for _ in range(3):
+        for _ in range(5):  # the table viewer loads the artifact after the app: slower on a loaded host
             cells = _dom_text(_dump_dom(page, tmp_path))
             if "val/epe mean" in cells:
                 break
