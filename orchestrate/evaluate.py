@@ -9,8 +9,8 @@ step in Tune's last checkpoint of the trial, the model the summary's value belon
   pair shipped with scikit-image).
 
 Every evaluation writes ``<workdir>/evaluation/<set>/<trial id>/`` (``metrics.json``, ``metrics.md``, plots;
-the workdir is the storage folder unless storage is a URI); one whose ``metrics.json`` is newer than its
-checkpoint is kept, so an interrupted run goes on where it stopped. Then, per set, the grid points' mean ±
+the workdir is the storage folder unless storage is a URI); one made from the same checkpoint (newer than it) with the
+same arguments is kept, so an interrupted run goes on where it stopped. Then, per set, the grid points' mean ±
 sample std over seeds go to ``<workdir>/evaluation/summary.md`` and ``summary.json`` (with every pair of points
 compared on EPE and bad-3: the difference, whether it exceeds the seed spread, Welch's t-test), the mean
 sparsification curves (σ, random, oracle) to ``sparsification_<set>.png``, each trial's numbers to its MLflow
@@ -106,17 +106,20 @@ def finished_trials(spec: SweepSpec, which: str = "final") -> list[TrialEntry]:
 def evaluate_trial(spec: SweepSpec, trial: TrialEntry, eval_set: EvalSet, overrides: Sequence[str]) -> Path:
     """``python -m acfnet evaluate`` of one trial on one set (kept when already done); its ``metrics.json``."""
     out = spec.workdir / EVALUATION_DIR / eval_set.name / trial.trial_id
-    metrics = out / "metrics.json"
-    if metrics.is_file() and metrics.stat().st_mtime >= trial.checkpoint.stat().st_mtime:
-        return metrics
+    metrics, record = out / "metrics.json", out / "evaluated_with.json"
     config = spec.trials_dir / trial.trial_id / "config.yaml"
-    command = [sys.executable, "-m", "acfnet", "evaluate", str(config), "--checkpoint", str(trial.checkpoint),
-               "--split", eval_set.split, "--out", str(out), *eval_set.overrides, "tracking.enabled=false",
-               *overrides]
+    arguments = ["evaluate", str(config), "--checkpoint", str(trial.checkpoint), "--split", eval_set.split,
+                 "--out", str(out), *eval_set.overrides, "tracking.enabled=false", *overrides]
+    # kept only when made from this checkpoint with these arguments (other overrides evaluate again)
+    if (metrics.is_file() and record.is_file() and metrics.stat().st_mtime >= trial.checkpoint.stat().st_mtime
+            and json.loads(record.read_text(encoding="utf-8")) == arguments):
+        return metrics
+    command = [sys.executable, "-m", "acfnet", *arguments]
     print(f"evaluating {trial.trial_id} on {eval_set.name}", flush=True)
     done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, check=False)
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}):\n{done.stderr.strip()[-2000:]}")
+    atomic_write_text(record, json.dumps(arguments) + "\n")
     return metrics
 
 

@@ -109,6 +109,10 @@ def test_tiny_study_runs_and_every_trial_is_evaluated_on_both_sets(ray_session, 
     assert len(stamps) == 6
     evaluate_sweep(spec, sets, overrides=["eval.max_samples=2"], mlflow=False)
     assert {p: p.stat().st_mtime_ns for p in folder.glob("*/*/metrics.json")} == stamps
+    # other overrides are another evaluation: done again, not the old numbers kept
+    evaluate_sweep(spec, sets[:1], overrides=["eval.max_samples=1"], mlflow=False)
+    redone = {p for p in folder.glob("test/*/metrics.json") if p.stat().st_mtime_ns != stamps[p]}
+    assert len(redone) == 3 and all(json.loads(p.read_text())["metrics"]["num_images"] == 1.0 for p in redone)
 
 
 def test_compare_gives_the_difference_welch_p_and_whether_it_beats_the_seed_spread():
