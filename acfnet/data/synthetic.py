@@ -50,6 +50,8 @@ __all__ = [
 #: Random stream of each split, so that val / test scenes never repeat training scenes.
 SPLIT_STREAMS: dict[str, int] = {"train": 0, "val": 1, "test": 2}
 _MIN_SIZE = 8
+_Box = tuple[float, float, float, float]
+"""An axis-aligned box ``(x0, x1, y0, y1)`` in left-view pixel coordinates."""
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -68,15 +70,13 @@ class _Plane:
         """The left-view ``x_l`` that maps to ``x_right`` (solves ``x_r = x_l − d(x_l, y)``)."""
         return (x_right + self.a + self.by * y) / (1.0 - self.bx)
 
-    def range_over(self, box: tuple[float, float, float, float]) -> tuple[float, float]:
+    def range_over(self, box: _Box) -> tuple[float, float]:
         x0, x1, y0, y1 = box
         values = [self.a + self.bx * x + self.by * y for x in (x0, x1) for y in (y0, y1)]
         return min(values), max(values)
 
 
-def _fit_plane(
-    rng: np.random.Generator, box: tuple[float, float, float, float], lo: float, hi: float, slanted: bool
-) -> _Plane:
+def _fit_plane(rng: np.random.Generator, box: _Box, lo: float, hi: float, slanted: bool) -> _Plane:
     """A random plane whose values over ``box`` lie in ``[lo, hi]`` (fronto-parallel when not ``slanted``)."""
     x0, x1, y0, y1 = box
     width, height = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
@@ -99,14 +99,14 @@ def _fit_plane(
 class _Shape:
     """A region of the left-view plane: ``contains(x, y)`` on arrays, and a bounding box."""
 
-    bbox: tuple[float, float, float, float]  # x0, x1, y0, y1
+    bbox: _Box
 
     def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
 
 class _Everywhere(_Shape):
-    def __init__(self, bbox: tuple[float, float, float, float]) -> None:
+    def __init__(self, bbox: _Box) -> None:
         self.bbox = bbox
 
     def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -169,35 +169,34 @@ def _smoothstep(t: np.ndarray) -> np.ndarray:
 
 
 class _Texture:
-    """Colour as a function of left-view coordinates: ``texture(x, y) -> float32 [N, 3]`` in [0, 255]."""
+    """Colour as a function of left-view coordinates: ``texture(x, y) -> float32 [N, 3]`` in [0, 255].
 
-    def __init__(self, c0: np.ndarray, c1: np.ndarray) -> None:
+    Built from the scene's generator, the box the layer covers and two colours ``c0``, ``c1`` (``[3]``).
+    """
+
+    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
         self.c0 = c0.astype(np.float32)
         self.c1 = c1.astype(np.float32)
 
-    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray | None:  # pragma: no cover - abstract
+    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        """The blend weight of ``c1`` at each point, in [0, 1]."""
         raise NotImplementedError
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        p = self.pattern(x, y)
-        if p is None:
-            return np.broadcast_to(self.c0, (x.shape[0], 3))
-        p = p.astype(np.float32)[:, None]
+        p = self.pattern(x, y).astype(np.float32)[:, None]
         return self.c0 + p * (self.c1 - self.c0)
 
 
 class _Constant(_Texture):
-    def pattern(self, x: np.ndarray, y: np.ndarray) -> None:
-        return None
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(self.c0, (x.shape[0], 3))
 
 
 class _ValueNoise(_Texture):
     """Multi-octave value noise on a lattice (cells ≥ 3 px) with smoothstep interpolation (C¹)."""
 
-    def __init__(
-        self, rng: np.random.Generator, box: tuple[float, float, float, float], c0: np.ndarray, c1: np.ndarray
-    ) -> None:
-        super().__init__(c0, c1)
+    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
+        super().__init__(rng, box, c0, c1)
         self.x0, self.y0 = box[0] - 2.0, box[2] - 2.0
         width, height = box[1] - box[0] + 4.0, box[3] - box[2] + 4.0
         cell = rng.uniform(3.0, 10.0)
@@ -229,8 +228,8 @@ class _ValueNoise(_Texture):
 class _Stripes(_Texture):
     """Soft square-wave stripes: a repetitive (ambiguous) texture. Period 6–32 px, any direction."""
 
-    def __init__(self, rng: np.random.Generator, c0: np.ndarray, c1: np.ndarray) -> None:
-        super().__init__(c0, c1)
+    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
+        super().__init__(rng, box, c0, c1)
         angle = rng.uniform(0, math.pi)
         period = rng.uniform(6.0, 32.0)
         self.kx = 2 * math.pi * math.cos(angle) / period
@@ -246,8 +245,8 @@ class _Stripes(_Texture):
 class _Checker(_Texture):
     """A soft checkerboard (squares of 6–24 px), rotated."""
 
-    def __init__(self, rng: np.random.Generator, c0: np.ndarray, c1: np.ndarray) -> None:
-        super().__init__(c0, c1)
+    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
+        super().__init__(rng, box, c0, c1)
         angle = rng.uniform(0, math.pi / 2)
         size = rng.uniform(6.0, 24.0)
         self.cos, self.sin = math.cos(angle), math.sin(angle)
@@ -264,10 +263,8 @@ class _Checker(_Texture):
 class _Gradient(_Texture):
     """A smooth linear ramp between two colours across the layer (weak texture)."""
 
-    def __init__(
-        self, rng: np.random.Generator, box: tuple[float, float, float, float], c0: np.ndarray, c1: np.ndarray
-    ) -> None:
-        super().__init__(c0, c1)
+    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
+        super().__init__(rng, box, c0, c1)
         angle = rng.uniform(0, 2 * math.pi)
         self.cos, self.sin = math.cos(angle), math.sin(angle)
         cx, cy = (box[0] + box[1]) / 2, (box[2] + box[3]) / 2
@@ -279,7 +276,13 @@ class _Gradient(_Texture):
         return np.clip((x * self.cos + y * self.sin - self.origin) / self.length, 0.0, 1.0)
 
 
-_TEXTURE_KINDS = ("noise", "stripes", "checker", "gradient", "constant")
+_TEXTURES: dict[str, type[_Texture]] = {
+    "noise": _ValueNoise,
+    "stripes": _Stripes,
+    "checker": _Checker,
+    "gradient": _Gradient,
+    "constant": _Constant,
+}
 _TEXTURE_PROBS = (0.45, 0.15, 0.12, 0.13, 0.15)
 _BACKGROUND_TEXTURE_PROBS = (0.6, 0.12, 0.12, 0.1, 0.06)  # a textureless background is rare but exists
 
@@ -293,20 +296,10 @@ def _random_colours(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     return c0, c1
 
 
-def _random_texture(
-    rng: np.random.Generator, box: tuple[float, float, float, float], background: bool = False
-) -> tuple[str, _Texture]:
-    kind = str(rng.choice(_TEXTURE_KINDS, p=_BACKGROUND_TEXTURE_PROBS if background else _TEXTURE_PROBS))
+def _random_texture(rng: np.random.Generator, box: _Box, background: bool = False) -> _Texture:
+    kind = str(rng.choice(tuple(_TEXTURES), p=_BACKGROUND_TEXTURE_PROBS if background else _TEXTURE_PROBS))
     c0, c1 = _random_colours(rng)
-    if kind == "noise":
-        return kind, _ValueNoise(rng, box, c0, c1)
-    if kind == "stripes":
-        return kind, _Stripes(rng, c0, c1)
-    if kind == "checker":
-        return kind, _Checker(rng, c0, c1)
-    if kind == "gradient":
-        return kind, _Gradient(rng, box, c0, c1)
-    return kind, _Constant(c0, c1)
+    return _TEXTURES[kind](rng, box, c0, c1)
 
 
 # ------------------------------------------------------------------------------------------------- scenes
@@ -315,28 +308,26 @@ class _Layer:
     plane: _Plane
     shape: _Shape
     texture: _Texture
-    texture_kind: str
-    shape_kind: str
 
 
-def _random_shape(rng: np.random.Generator, height: int, width: int) -> tuple[str, _Shape]:
+def _random_shape(rng: np.random.Generator, height: int, width: int) -> _Shape:
     cx = rng.uniform(-0.1, 1.1) * width
     cy = rng.uniform(-0.1, 1.1) * height
     size = min(height, width) * math.exp(rng.uniform(math.log(0.07), math.log(0.45)))
     angle = rng.uniform(0, math.pi)
     kind = str(rng.choice(("rectangle", "bar", "ellipse", "polygon"), p=(0.3, 0.12, 0.3, 0.28)))
     if kind == "rectangle":
-        return kind, _Rectangle(cx, cy, size * rng.uniform(0.4, 1.0), size * rng.uniform(0.4, 1.0), angle)
+        return _Rectangle(cx, cy, size * rng.uniform(0.4, 1.0), size * rng.uniform(0.4, 1.0), angle)
     if kind == "bar":  # thin structure, 3-8 px wide
-        return kind, _Rectangle(cx, cy, size * rng.uniform(1.0, 2.5), rng.uniform(1.5, 4.0), angle)
+        return _Rectangle(cx, cy, size * rng.uniform(1.0, 2.5), rng.uniform(1.5, 4.0), angle)
     if kind == "ellipse":
         rx = size * rng.uniform(0.5, 1.0)
         ry = rx if rng.random() < 0.4 else size * rng.uniform(0.4, 1.0)  # discs and ellipses
-        return kind, _Ellipse(cx, cy, rx, ry, angle)
+        return _Ellipse(cx, cy, rx, ry, angle)
     n = int(rng.integers(3, 9))
     angles = np.sort(rng.uniform(0, 2 * math.pi, n))
     radii = size * rng.uniform(0.45, 1.0, n)
-    return kind, _Polygon(cx + radii * np.cos(angles), cy + radii * np.sin(angles))
+    return _Polygon(cx + radii * np.cos(angles), cy + radii * np.sin(angles))
 
 
 def _build_scene(
@@ -347,8 +338,7 @@ def _build_scene(
     bg_hi = d_top * rng.uniform(0.15, 0.5)
     bg_box = (0.0, width - 1.0 + d_top, 0.0, height - 1.0)
     bg_plane = _fit_plane(rng, bg_box, 0.0, bg_hi, slanted=rng.random() < 0.8)
-    kind, texture = _random_texture(rng, bg_box, background=True)
-    layers = [_Layer(bg_plane, _Everywhere(bg_box), texture, kind, "background")]
+    layers = [_Layer(bg_plane, _Everywhere(bg_box), _random_texture(rng, bg_box, background=True))]
 
     wanted = int(rng.integers(min_shapes, max_shapes + 1)) if max_shapes > 0 else 0
     margin = min(2.0, max(1.25, d_top / 16.0))
@@ -364,10 +354,9 @@ def _build_scene(
     lo = start + gaps[0]
     for i in range(count):
         hi = lo + min_band + widths[i]
-        shape_kind, shape = _random_shape(rng, height, width)
+        shape = _random_shape(rng, height, width)
         plane = _fit_plane(rng, shape.bbox, lo, min(hi, d_top), slanted=rng.random() < 0.55)
-        kind, texture = _random_texture(rng, shape.bbox)
-        layers.append(_Layer(plane, shape, texture, kind, shape_kind))
+        layers.append(_Layer(plane, shape, _random_texture(rng, shape.bbox)))
         lo = hi + margin + (gaps[i + 1] if i + 1 < count else 0.0)
     return layers
 
@@ -457,6 +446,20 @@ def _left_occlusion(layers: Sequence[_Layer], left_id: np.ndarray, left_disp: np
     return occluded
 
 
+def _check_parameters(
+    index: int, seed: int, height: int, width: int, max_disp: int, stream: int, min_shapes: int, max_shapes: int
+) -> None:
+    """Raise a DataError, naming the parameter and its bound, for settings no scene can be generated with."""
+    if height < _MIN_SIZE or width < _MIN_SIZE:
+        raise DataError(f"synthetic scenes need height and width ≥ {_MIN_SIZE}, got {height}x{width}")
+    if max_disp < 2:
+        raise DataError(f"synthetic max_disp must be ≥ 2 (disparities lie in [0, max_disp-1]), got {max_disp}")
+    if min(index, seed, stream) < 0:
+        raise DataError(f"synthetic index, seed and stream must be ≥ 0, got {index}, {seed}, {stream}")
+    if not 0 <= min_shapes <= max_shapes:
+        raise DataError(f"synthetic shapes: need 0 ≤ min_shapes ≤ max_shapes, got {min_shapes}, {max_shapes}")
+
+
 def generate_stereo_sample(
     index: int,
     *,
@@ -475,14 +478,7 @@ def generate_stereo_sample(
     ``[H, W]`` (dense, all in ``[0, max_disp − 1]``), ``noc_mask`` bool ``[H, W]`` (True = visible in the right
     view). Deterministic in ``(index, seed, stream)``.
     """
-    if height < _MIN_SIZE or width < _MIN_SIZE:
-        raise DataError(f"synthetic scenes need height and width ≥ {_MIN_SIZE}, got {height}x{width}")
-    if max_disp < 2:
-        raise DataError(f"synthetic max_disp must be ≥ 2 (disparities lie in [0, max_disp-1]), got {max_disp}")
-    if min(index, seed, stream) < 0:
-        raise DataError(f"synthetic index, seed and stream must be ≥ 0, got {index}, {seed}, {stream}")
-    if not 0 <= min_shapes <= max_shapes:
-        raise DataError(f"synthetic shapes: need 0 ≤ min_shapes ≤ max_shapes, got {min_shapes}, {max_shapes}")
+    _check_parameters(index, seed, height, width, max_disp, stream, min_shapes, max_shapes)
     rng = np.random.default_rng(np.random.SeedSequence([seed, stream, index]))
     layers = _build_scene(rng, height, width, max_disp, min_shapes, max_shapes)
     left, disp_left, left_id, _ = _render(layers, height, width, right=False)
@@ -527,30 +523,21 @@ class SyntheticStereoDataset(StereoDataset):
             raise DataError(f"synthetic split must be one of {', '.join(SPLIT_STREAMS)}, got {split!r}")
         if num_samples < 0:
             raise DataError(f"synthetic num_samples must be ≥ 0, got {num_samples}")
-        # Check the parameters once, here, instead of failing later inside a worker.
-        if height < _MIN_SIZE or width < _MIN_SIZE or max_disp < 2 or seed < 0 or not 0 <= min_shapes <= max_shapes:
-            raise DataError(
-                f"synthetic dataset: invalid parameters height={height}, width={width}, max_disp={max_disp}, "
-                f"seed={seed}, shapes={min_shapes}..{max_shapes} (need H, W ≥ {_MIN_SIZE}, max_disp ≥ 2, seed ≥ 0, "
-                "0 ≤ min_shapes ≤ max_shapes)"
-            )
-        self.height, self.width, self.max_disp, self.seed = height, width, max_disp, seed
-        self.split, self.stream = split, SPLIT_STREAMS[split]
-        self.min_shapes, self.max_shapes = min_shapes, max_shapes
+        #: Keyword arguments of generate_stereo_sample, checked once here instead of failing later in a worker.
+        self.scene: dict[str, int] = {
+            "seed": seed,
+            "height": height,
+            "width": width,
+            "max_disp": max_disp,
+            "stream": SPLIT_STREAMS[split],
+            "min_shapes": min_shapes,
+            "max_shapes": max_shapes,
+        }
+        _check_parameters(0, **self.scene)
         self.names = [f"{split}/{i:06d}" for i in range(num_samples)]
 
     def load(self, index: int) -> StereoSample:
-        return generate_stereo_sample(
-            index,
-            seed=self.seed,
-            height=self.height,
-            width=self.width,
-            max_disp=self.max_disp,
-            stream=self.stream,
-            min_shapes=self.min_shapes,
-            max_shapes=self.max_shapes,
-            name=self.names[index],
-        )
+        return generate_stereo_sample(index, **self.scene, name=self.names[index])
 
 
 # ------------------------------------------------------------------------------------------------- writers
@@ -574,7 +561,6 @@ def write_sceneflow_layout(
     *,
     pass_name: str = "cleanpass",
     merged: bool = False,
-    progress: Callable[[str], None] | None = None,
     **generator: Any,
 ) -> dict[str, Any]:
     """Write generated pairs in the Scene Flow layout (PNG images, PFM left + right disparity).
@@ -597,8 +583,6 @@ def write_sceneflow_layout(
                 write_pfm(base / "disparity" / sequence / view / f"{stem}.pfm", disp)
             prefix = "" if subset == "FlyingThings3D" else f"{subset.lower()}/"
             names[split].append(f"{prefix}{sequence}/{stem}")
-            if progress is not None:
-                progress(f"{split} {i + 1}/{count}")
     manifest = {"layout": "sceneflow", "pass": pass_name, "merged": merged, "generator": generator, "names": names}
     _write_manifest(out, manifest)
     return manifest
@@ -611,7 +595,6 @@ def write_kitti_layout(
     *,
     density: float = 0.3,
     val_fraction: float = 0.2,
-    progress: Callable[[str], None] | None = None,
     **generator: Any,
 ) -> dict[str, Any]:
     """Write generated pairs in the KITTI 2015 layout with sparse uint16 PNG ground truth.
@@ -624,29 +607,21 @@ def write_kitti_layout(
     if not 0.0 < density <= 1.0:
         raise DataError(f"KITTI density must be in (0, 1], got {density}")
     out = Path(out)
-    train_names = []
     seed = int(generator.get("seed", 0))
-    for i in range(num_train):
-        sample = generate_stereo_sample(i, stream=SPLIT_STREAMS["train"], **generator)
-        name = f"{i:06d}_10"
-        keep = np.random.default_rng(np.random.SeedSequence([seed, 99, i])).random(sample.disp.shape) < density
-        occ = np.where(keep, sample.disp, np.nan)
-        noc = np.where(keep & sample.noc_mask, sample.disp, np.nan)
-        folder = out / "training"
-        write_image(folder / "image_2" / f"{name}.png", sample.left)
-        write_image(folder / "image_3" / f"{name}.png", sample.right)
-        write_kitti_disparity(folder / "disp_occ_0" / f"{name}.png", occ)
-        write_kitti_disparity(folder / "disp_noc_0" / f"{name}.png", noc)
-        train_names.append(name)
-        if progress is not None:
-            progress(f"train {i + 1}/{num_train}")
-    test_names = []
-    for i in range(num_test):
-        sample = generate_stereo_sample(i, stream=SPLIT_STREAMS["test"], **generator)
-        name = f"{i:06d}_10"
-        write_image(out / "testing" / "image_2" / f"{name}.png", sample.left)
-        write_image(out / "testing" / "image_3" / f"{name}.png", sample.right)
-        test_names.append(name)
+    written: dict[str, list[str]] = {"train": [], "test": []}
+    for split, count, folder in (("train", num_train, out / "training"), ("test", num_test, out / "testing")):
+        for i in range(count):
+            sample = generate_stereo_sample(i, stream=SPLIT_STREAMS[split], **generator)
+            name = f"{i:06d}_10"
+            write_image(folder / "image_2" / f"{name}.png", sample.left)
+            write_image(folder / "image_3" / f"{name}.png", sample.right)
+            if split == "train":  # testing/ has no ground truth
+                keep = np.random.default_rng(np.random.SeedSequence([seed, 99, i])).random(sample.disp.shape) < density
+                write_kitti_disparity(folder / "disp_occ_0" / f"{name}.png", np.where(keep, sample.disp, np.nan))
+                noc = np.where(keep & sample.noc_mask, sample.disp, np.nan)
+                write_kitti_disparity(folder / "disp_noc_0" / f"{name}.png", noc)
+            written[split].append(name)
+    train_names = written["train"]
     num_val = round(len(train_names) * val_fraction) if len(train_names) > 1 else 0
     splits = {"train": train_names[: len(train_names) - num_val], "val": train_names[len(train_names) - num_val :]}
     for split, names in splits.items():
@@ -658,7 +633,7 @@ def write_kitti_layout(
         "layout": "kitti2015",
         "density": density,
         "generator": generator,
-        "names": {"train": train_names, "test": test_names, **{f"split_{k}": v for k, v in splits.items()}},
+        "names": {**written, **{f"split_{k}": v for k, v in splits.items()}},
     }
     _write_manifest(out, manifest)
     return manifest
@@ -699,14 +674,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    generator = {
-        "seed": args.seed,
-        "height": args.height,
-        "width": args.width,
-        "max_disp": args.max_disp,
-        "min_shapes": args.min_shapes,
-        "max_shapes": args.max_shapes,
-    }
+    generator = {key: getattr(args, key) for key in ("seed", "height", "width", "max_disp", "min_shapes", "max_shapes")}
     try:
         if args.command == "bench":
             generate_stereo_sample(0, **generator)  # warm-up
