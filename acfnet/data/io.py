@@ -70,18 +70,15 @@ def _encode_png(array: np.ndarray, path: Path) -> bytes:
 
 def _decode_image(header: ImageHeader, path: Path, flags: int, what: str) -> np.ndarray:
     """Decode a checked image with OpenCV; every failure (None, ``cv2.error``, wrong size) is a DataError."""
+    reason = ""
     try:
         decoded = cv2.imdecode(np.frombuffer(header.data, dtype=np.uint8), flags)
     except cv2.error as exc:
-        reason = " ".join(str(exc).split())[-200:]
-        raise DataError(
-            f"{what} {path} could not be decoded ({len(header.data)} bytes, OpenCV: {reason}): the file is "
-            "truncated or corrupt; re-download or regenerate it"
-        ) from None
+        decoded, reason = None, ", OpenCV: " + " ".join(str(exc).split())[-200:]
     if decoded is None:
         raise DataError(
-            f"{what} {path} could not be decoded ({len(header.data)} bytes): the file is truncated or corrupt; "
-            "re-download or regenerate it"
+            f"{what} {path} could not be decoded ({len(header.data)} bytes{reason}): the file is truncated or "
+            "corrupt; re-download or regenerate it"
         )
     size = (header.height, header.width)
     # OpenCV turns a JPEG by its EXIF orientation when decoding in colour: W and H may swap.
@@ -275,13 +272,18 @@ def write_image(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ Middlebury
-def read_middlebury_disparity(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read a Middlebury 2014 ``disp0GT.pfm`` as ``float32 [H, W]``; ``inf`` (unknown) becomes NaN."""
+def _read_pfm_disparity(path: str | os.PathLike[str], what: str) -> np.ndarray:
+    """A 1-channel PFM as ``float32 [H, W]`` with ``±inf`` (unknown) turned into NaN."""
     disp = read_pfm(path)
     if disp.ndim != 2:
-        raise DataError(f"Middlebury disparity {path} must be a 1-channel PFM ('Pf'), found 3 channels")
-    disp[~np.isfinite(disp)] = np.nan
+        raise DataError(f"{what} {path} must be a 1-channel PFM ('Pf'), found 3 channels ('PF')")
+    disp[np.isinf(disp)] = np.nan
     return disp
+
+
+def read_middlebury_disparity(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a Middlebury 2014 ``disp0GT.pfm`` as ``float32 [H, W]``; ``inf`` (unknown) becomes NaN."""
+    return _read_pfm_disparity(path, "Middlebury disparity")
 
 
 def read_middlebury_nocc_mask(path: str | os.PathLike[str]) -> np.ndarray:
@@ -346,12 +348,9 @@ def _parse_calib_value(key: str, text: str) -> tuple[float | int | np.ndarray | 
         return np.array(numbers, dtype=np.float64), ""
     value = _calib_number(text)
     if key in _CALIB_INTS:
-        low = _CALIB_INTS[key]
-        if value is None or value != int(value) or not low <= value <= _CALIB_INT_MAX:
-            allowed = "0 or 1" if key == "isint" else f"an integer ≥ {low}"
-            return None, allowed
-        if key == "isint" and value > 1:
-            return None, "0 or 1"
+        low, high = _CALIB_INTS[key], 1 if key == "isint" else _CALIB_INT_MAX
+        if value is None or value != int(value) or not low <= value <= high:
+            return None, "0 or 1" if key == "isint" else f"an integer ≥ {low}"
         return int(value), ""
     if value is None:
         return None, "a finite decimal number"
@@ -415,11 +414,7 @@ def read_disparity(path: str | os.PathLike[str]) -> np.ndarray:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".pfm":
-        disp = read_pfm(path)
-        if disp.ndim == 3:
-            raise DataError(f"disparity {path} must be a 1-channel PFM ('Pf'), found 3 channels ('PF')")
-        disp[np.isinf(disp)] = np.nan
-        return disp
+        return _read_pfm_disparity(path, "disparity")
     if suffix == ".png":
         return read_kitti_disparity(path)
     raise DataError(f"disparity {path}: unknown format '{suffix}', expected .pfm or .png (KITTI uint16)")

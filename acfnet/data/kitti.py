@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from acfnet.data.io import read_image, read_kitti_disparity
-from acfnet.data.sample import StereoDataset, StereoSample, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
 from acfnet.data.split_files import available_splits, find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -54,17 +54,6 @@ def _stems(folder: Path) -> set[str]:
         for entry in os.scandir(folder)
         if entry.name.endswith(f"{_FRAME_SUFFIX}.png") and entry.is_file()
     }
-
-
-def _describe(folder: Path) -> str:
-    try:
-        entries = sorted(os.listdir(folder))
-    except OSError:
-        return "nothing (cannot list it)"
-    if not entries:
-        return "an empty folder"
-    shown = ", ".join(entries[:8]) + (" …" if len(entries) > 8 else "")
-    return f"{len(entries)} entries: {shown}"
 
 
 class KittiDataset(StereoDataset):
@@ -114,8 +103,7 @@ class KittiDataset(StereoDataset):
         if not left_names:
             raise DataError(
                 f"KITTI {year}: expected *_10.png images in {folder / left_dir}, found "
-                f"{_describe(folder / left_dir) if (folder / left_dir).is_dir() else 'no such folder'}"
-                f" (root {self.root} holds {_describe(self.root)})"
+                f"{describe_folder(folder / left_dir)} (root {self.root} holds {describe_folder(self.root)})"
             )
         every = sorted(left_names)
         names = every if split in ("all", "test") else self._split_names(split)
@@ -128,10 +116,9 @@ class KittiDataset(StereoDataset):
             present = _stems(folder / sub)
             missing = [n for n in names if n not in present]
             if missing:
-                where = folder / sub
-                found = _describe(where) if where.is_dir() else "no such folder"
                 raise DataError(
-                    f"KITTI {year}: {len(missing)} file(s) missing in {where} (e.g. {missing[0]}.png); found {found}"
+                    f"KITTI {year}: {len(missing)} file(s) missing in {folder / sub} (e.g. {missing[0]}.png); found "
+                    f"{describe_folder(folder / sub)}"
                 )
         self.has_noc = has_truth and all(n in _stems(folder / noc_dir) for n in names)
         self.has_occ = has_truth and all(n in _stems(folder / occ_dir) for n in names)
@@ -145,7 +132,7 @@ class KittiDataset(StereoDataset):
             return self.root  # root points straight at training/
         raise DataError(
             f"KITTI {self.year}: expected {self.root / sub}/{left_dir}/ (split '{self.split}'), "
-            f"found {_describe(self.root)} in {self.root}"
+            f"found {describe_folder(self.root)} in {self.root}"
         )
 
     def _split_names(self, split: str) -> list[str]:

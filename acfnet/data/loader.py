@@ -52,23 +52,12 @@ def cap_num_workers(requested: int) -> int:
     return requested
 
 
-def _dataset_name(dataset: Any) -> str:
-    name = getattr(dataset, "dataset_name", None)
-    return str(name) if name else type(dataset).__name__
-
-
 def _sample_name(dataset: Any, index: int) -> str:
-    """Best-effort name of item ``index`` without loading it."""
+    """Best-effort name of item ``index`` without loading it (``dataset.names[index]``, else ``"?"``)."""
     try:
-        getter = getattr(dataset, "sample_name", None)
-        if getter is not None:
-            return str(getter(index))
-        names = getattr(dataset, "names", None)
-        if names is not None:
-            return str(names[index])
+        return str(dataset.names[index])
     except Exception:  # naming must never mask the original error
-        pass
-    return "?"
+        return "?"
 
 
 class NamedErrorDataset(Dataset):
@@ -79,7 +68,7 @@ class NamedErrorDataset(Dataset):
 
     def __init__(self, dataset: Dataset) -> None:
         self.dataset = dataset
-        self.dataset_name = _dataset_name(dataset)
+        self.dataset_name = str(getattr(dataset, "dataset_name", None) or type(dataset).__name__)
 
     def __len__(self) -> int:
         return len(self.dataset)  # type: ignore[arg-type]

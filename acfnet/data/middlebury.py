@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_image, read_middlebury_calib, read_middlebury_disparity, read_middlebury_nocc_mask
-from acfnet.data.sample import StereoDataset, StereoSample, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
 from acfnet.data.split_files import find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -91,10 +91,9 @@ class MiddleburyDataset(StereoDataset):
                     folder = candidate
                     break
         if not scenes:
-            found = sorted(os.listdir(self.root))
             raise DataError(
                 f"Middlebury: expected scene folders with im0.png in {self.root} or "
-                f"{self.root / f'training{resolution}'}; found {len(found)} entries: {', '.join(found[:8])}"
+                f"{self.root / f'training{resolution}'}; found {describe_folder(self.root)}"
             )
         self.folder = folder
         scenes = [s for s in scenes if _first_existing(s, _DISP_LEFT) is not None]

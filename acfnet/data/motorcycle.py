@@ -1,21 +1,10 @@
 """The real Middlebury 2014 "Motorcycle" pair shipped inside scikit-image, as a one-sample evaluation set.
 
-``skimage.data.stereo_motorcycle()`` (the files ship inside the scikit-image wheel: no download)
-returns, as checked against scikit-image 0.26:
-
-* ``left``, ``right``: ``uint8 (500, 741, 3)`` RGB — the Middlebury 2014 Motorcycle pair (default exposure)
-  down-sampled by 4 with ``downscale_local_mean``;
-* ``disp``: ``float32 (500, 741)``, the **left-view** ground truth at that resolution, with ``inf`` for the
-  27,226 pixels (7.3 %) without ground truth; finite values 7.19 … 59.91 px. There is no right-view
-  disparity and no occlusion mask.
-
-scikit-image's docstring differs from what the function returns: it announces ``disp`` as ``(500, 741, 3)``
-with NaN for unknown pixels (it is 2-D with ``inf``) and writes the correspondence as
-``left[y, x + d] ↔ right[y, x]``; the data follow the usual convention ``left[y, x] ↔ right[y, x − d]``
-(warping the right image with ``x − d`` matches the left image; with ``x + d`` it does not).
-
-Here ``inf`` becomes NaN (docs/conventions.md), ``noc_mask`` and ``disp_right`` are None, and the sample is named
-``"Motorcycle"``. 741 is not a multiple of 16: the test transform pads it to 512×752 (top 12, right 11).
+``skimage.data.stereo_motorcycle()`` (no download) returns ``left``, ``right`` ``uint8 (500, 741, 3)`` RGB and
+the **left-view** ground truth ``disp`` ``float32 (500, 741)`` with ``inf`` where it is unknown. Its docstring
+announces a 3-channel map with NaN and ``left[y, x + d] ↔ right[y, x]``; the data follow the usual
+``left[y, x] ↔ right[y, x − d]`` (docs/datasets.md, "Motorcycle", has what was checked). Here ``inf`` becomes
+NaN, ``noc_mask`` and ``disp_right`` are None, and the sample is named ``"Motorcycle"``.
 """
 
 from __future__ import annotations

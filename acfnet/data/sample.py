@@ -1,9 +1,11 @@
-"""The one sample type of every dataset, and the base class of the datasets that produce it."""
+"""The one sample type of every dataset, the base class of the datasets that produce it, and their helpers."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -98,10 +100,6 @@ class StereoDataset(Dataset):
     def __len__(self) -> int:
         return len(self.names)
 
-    def sample_name(self, index: int) -> str:
-        """The name of sample ``index`` without loading it (used by error messages)."""
-        return self.names[index]
-
     def load(self, index: int) -> StereoSample:  # pragma: no cover - abstract
         raise NotImplementedError
 
@@ -123,3 +121,16 @@ def select_names(available: Sequence[str], wanted: Sequence[str], what: str) -> 
         shown = ", ".join(missing[:5]) + (" …" if len(missing) > 5 else "")
         raise DataError(f"{what}: {len(missing)} listed sample(s) not found on disk: {shown}")
     return [position[name] for name in wanted]
+
+
+def describe_folder(folder: Path) -> str:
+    """What ``folder`` holds, for error messages: no such folder, an empty folder, or its first 8 entries."""
+    try:
+        entries = sorted(os.listdir(folder))
+    except (FileNotFoundError, NotADirectoryError):
+        return "no such folder"
+    except OSError:
+        return "nothing (cannot list it)"
+    if not entries:
+        return "an empty folder"
+    return f"{len(entries)} entries: " + ", ".join(entries[:8]) + (" …" if len(entries) > 8 else "")

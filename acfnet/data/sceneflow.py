@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_disparity, read_image
-from acfnet.data.sample import StereoDataset, StereoSample, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
 from acfnet.data.split_files import find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -32,7 +32,6 @@ SCENEFLOW_SPLITS = ("train", "test", "val", "flyingthings3d_train", "flyingthing
 _IMAGE_SUFFIXES = (".png", ".webp")
 _FT3D_PARTS = ("TRAIN", "TEST")
 _DRIVING_FOCALS = ("15mm_focallength", "35mm_focallength")
-_SUBSET_FOLDERS = {"flyingthings3d": "flyingthings3d", "monkaa": "monkaa", "driving": "driving"}
 
 
 #: One pair: (name, left image, right image, left disparity, right disparity or None).
@@ -61,13 +60,6 @@ def _subdirs(folder: Path) -> list[str]:
         return sorted(e.name for e in os.scandir(folder) if e.is_dir())
     except OSError:
         return []
-
-
-def _describe(folder: Path) -> str:
-    entries = _listdir(folder)
-    if not entries:
-        return "an empty folder" if folder.is_dir() else "no such folder"
-    return f"{len(entries)} entries: " + ", ".join(entries[:8]) + (" …" if len(entries) > 8 else "")
 
 
 class SceneFlowDataset(StereoDataset):
@@ -134,7 +126,7 @@ class SceneFlowDataset(StereoDataset):
     # ----------------------------------------------------------------------------------------- discovery
     def _subset_base(self, subset: str) -> Path | None:
         """The folder holding ``frames_<pass>/`` and ``disparity/`` of ``subset``, or None."""
-        candidates = [self.root / name for name in _subdirs(self.root) if name.lower() == _SUBSET_FOLDERS[subset]]
+        candidates = [self.root / name for name in _subdirs(self.root) if name.lower() == subset]
         candidates.append(self.root)
         for base in candidates:
             frames = base / self._frames
@@ -214,7 +206,7 @@ class SceneFlowDataset(StereoDataset):
     def _check_found(self, split: str, found: dict[str, int]) -> None:
         layout = (
             f"expected {self.root}/[FlyingThings3D/]{self._frames}/TRAIN|TEST/A|B|C/<seq>/left/*.png with "
-            f"disparity/ beside {self._frames}/; found in {self.root}: {_describe(self.root)}"
+            f"disparity/ beside {self._frames}/; found in {self.root}: {describe_folder(self.root)}"
         )
         if split in ("train", "flyingthings3d_train") and not found.get("flyingthings3d/TRAIN"):
             raise DataError(f"Scene Flow split '{split}': no FlyingThings3D TRAIN pairs; {layout}")
@@ -225,7 +217,7 @@ class SceneFlowDataset(StereoDataset):
                 raise DataError(
                     f"Scene Flow split '{split}': no {subset} pairs; expected {self.root}/"
                     f"{subset.capitalize()}/{self._frames}/… and …/disparity/…; found in {self.root}: "
-                    f"{_describe(self.root)}"
+                    f"{describe_folder(self.root)}"
                 )
             if split == "train" and not found.get(subset):
                 warnings.warn(

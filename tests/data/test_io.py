@@ -119,7 +119,8 @@ def test_kitti_round_trip_quantisation_and_unknown(tmp_path, height, width, seed
     assert back.dtype == np.float32 and back.shape == disp.shape
     np.testing.assert_array_equal(np.isnan(back), np.isnan(disp))
     known = np.isfinite(disp)
-    assert np.all(np.abs(back[known] - disp[known]) <= 1 / 512 + 1e-6)
+    # A valid d below 1/512 px is stored as 1/256 (so that it stays known): the nearest storable value.
+    assert np.all(np.abs(back[known] - np.maximum(disp[known], 1 / 256)) <= 1 / 512 + 1e-6)
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and np.all(raw[known] >= 1) and np.all(raw[~known] == 0)
 
