@@ -40,8 +40,9 @@ __all__ = [
 KITTI_DISPARITY_SCALE = 256.0
 """KITTI stores ``uint16(d · 256)``; 0 marks an unknown pixel."""
 
-_WHITESPACE = b" \t\r\n"
 _MAX_HEADER_TOKEN = 64
+#: Whitespace, then one header field (read one byte past the limit, to tell a too-long field).
+_PFM_FIELD = re.compile(rb"[ \t\r\n]*([^ \t\r\n]{0,%d})" % (_MAX_HEADER_TOKEN + 1))
 
 
 # --------------------------------------------------------------------------------------------------- helpers
@@ -95,17 +96,13 @@ def _pfm_tokens(data: bytes, path: Path) -> tuple[list[bytes], int]:
     """Split the four PFM header tokens off ``data``; return them and the offset of the first data byte."""
     tokens: list[bytes] = []
     pos = 0
-    size = len(data)
     while len(tokens) < 4:
-        while pos < size and data[pos] in _WHITESPACE:
-            pos += 1
-        start = pos
-        while pos < size and data[pos] not in _WHITESPACE and pos - start <= _MAX_HEADER_TOKEN:
-            pos += 1
-        token = data[start:pos]
-        if not token or pos >= size:
+        field = _PFM_FIELD.match(data, pos)
+        assert field is not None  # every part of the pattern may match nothing
+        token, pos = field.group(1), field.end()
+        if not token or pos >= len(data):
             raise DataError(f"PFM file {path} is truncated inside its header (after {len(tokens)} fields)")
-        if pos - start > _MAX_HEADER_TOKEN:
+        if len(token) > _MAX_HEADER_TOKEN:
             raise DataError(f"PFM file {path} has a corrupt header (field {len(tokens) + 1} is not a number)")
         tokens.append(token)
         if len(tokens) == 1 and token not in (b"PF", b"Pf"):

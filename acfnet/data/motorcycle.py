@@ -9,6 +9,7 @@ NaN, ``noc_mask`` and ``disp_right`` are None, and the sample is named ``"Motorc
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from typing import Any
 
@@ -74,7 +75,4 @@ class MotorcycleDataset(StereoDataset):
         self.names = [self._sample.name]
 
     def load(self, index: int) -> StereoSample:
-        sample = self._sample
-        return StereoSample(
-            left=sample.left.copy(), right=sample.right.copy(), disp=sample.disp.copy(), name=sample.name
-        )
+        return copy.deepcopy(self._sample)  # a caller writing into the arrays leaves the cached sample intact

@@ -34,8 +34,8 @@ _FT3D_PARTS = ("TRAIN", "TEST")
 _DRIVING_FOCALS = ("15mm_focallength", "35mm_focallength")
 
 
-#: One pair: (name, left image, right image, left disparity, right disparity or None).
-_Entry = tuple[str, str, str, str, "str | None"]
+#: One pair: its name and its files (``left``, ``right``, ``disp`` and, where present, ``disp_right``).
+_Entry = tuple[str, dict[str, str]]
 _SPLIT_SUBSETS: dict[str, list[tuple[str, str]]] = {
     "train": [("flyingthings3d", "TRAIN"), ("monkaa", ""), ("driving", "")],
     "test": [("flyingthings3d", "TEST")],
@@ -185,16 +185,14 @@ class SceneFlowDataset(StereoDataset):
                 if pfm not in disp_lefts:
                     missing.append(disp_dir / "left" / pfm)
                     continue
-                disp_right = str(disp_dir / "right" / pfm) if pfm in disp_rights else None
-                entries.append(
-                    (
-                        f"{prefix}/{stem}",
-                        str(image_dir / "left" / image_name),
-                        str(image_dir / "right" / image_name),
-                        str(disp_dir / "left" / pfm),
-                        disp_right,
-                    )
-                )
+                files = {
+                    "left": str(image_dir / "left" / image_name),
+                    "right": str(image_dir / "right" / image_name),
+                    "disp": str(disp_dir / "left" / pfm),
+                }
+                if pfm in disp_rights:
+                    files["disp_right"] = str(disp_dir / "right" / pfm)
+                entries.append((f"{prefix}/{stem}", files))
         if missing:
             shown = ", ".join(str(p) for p in missing[:3])
             raise DataError(
@@ -233,11 +231,7 @@ class SceneFlowDataset(StereoDataset):
     # --------------------------------------------------------------------------------------------- loading
     def files(self, index: int) -> dict[str, str]:
         """The files of sample ``index``: ``left``, ``right``, ``disp`` and (if present) ``disp_right``."""
-        _, left, right, disp, disp_right = self._entries[index]
-        files = {"left": left, "right": right, "disp": disp}
-        if disp_right is not None:
-            files["disp_right"] = disp_right
-        return files
+        return dict(self._entries[index][1])
 
     def load(self, index: int) -> StereoSample:
         files = self.files(index)

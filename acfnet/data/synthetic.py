@@ -379,11 +379,7 @@ def _render(
     """Composite one view: image uint8 [H, W, 3], disparity float64 [H, W], layer id [H, W], x_l [H, W]."""
     ys = np.arange(height, dtype=np.float64)[:, None]
     xs = np.arange(width, dtype=np.float64)[None, :]
-    background = layers[0].plane
-    if right:
-        x_left = np.broadcast_to(background.left_x(xs, ys), (height, width)).copy()
-    else:
-        x_left = np.broadcast_to(xs, (height, width)).copy()
+    x_left = np.broadcast_to(layers[0].plane.left_x(xs, ys) if right else xs, (height, width)).copy()
     layer_id = np.zeros((height, width), dtype=np.int16)
     for k, layer in enumerate(layers[1:], start=1):
         r0, r1 = _rows(layer, height)

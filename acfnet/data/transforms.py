@@ -17,6 +17,7 @@ Cropping keeps disparities valid: both views lose the same columns, so ``x_r = x
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -70,18 +71,8 @@ def denormalize_image(image: torch.Tensor) -> torch.Tensor:
 def crop_sample(sample: StereoSample, top: int, left: int, height: int, width: int) -> StereoSample:
     """The window ``[top : top+height, left : left+width]`` of every array of ``sample`` (views, not copies)."""
     rows, cols = slice(top, top + height), slice(left, left + width)
-
-    def window(array: np.ndarray | None) -> np.ndarray | None:
-        return None if array is None else array[rows, cols]
-
-    return StereoSample(
-        left=sample.left[rows, cols],
-        right=sample.right[rows, cols],
-        disp=sample.disp[rows, cols],
-        disp_right=window(sample.disp_right),
-        noc_mask=window(sample.noc_mask),
-        name=sample.name,
-    )
+    arrays = {key: getattr(sample, key) for key in ("left", "right", "disp", "disp_right", "noc_mask")}
+    return replace(sample, **{key: None if array is None else array[rows, cols] for key, array in arrays.items()})
 
 
 class RandomCrop:
