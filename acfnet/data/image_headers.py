@@ -226,11 +226,9 @@ def _jpeg_header(data: bytes, path: Path, what: str) -> ImageHeader:
     size = len(data)
     position = 2
     while True:
-        if position >= size:
-            raise DataError(f"{what} {path} is truncated: the JPEG ends before its frame header (SOF)")
-        if data[position] != 0xFF:
+        if position < size and data[position] != 0xFF:
             raise DataError(f"{what} {path} is corrupt: expected a JPEG marker at byte {position}")
-        while position < size and data[position] == 0xFF:  # fill bytes
+        while position < size and data[position] == 0xFF:  # the marker's 0xFF and any fill bytes
             position += 1
         if position >= size:
             raise DataError(f"{what} {path} is truncated: the JPEG ends before its frame header (SOF)")

@@ -28,7 +28,6 @@ from acfnet.errors import DataError
 __all__ = ["SCENEFLOW_PASSES", "SCENEFLOW_SPLITS", "SceneFlowDataset"]
 
 SCENEFLOW_PASSES = ("cleanpass", "finalpass")
-SCENEFLOW_SPLITS = ("train", "test", "val", "flyingthings3d_train", "flyingthings3d_test", "monkaa", "driving")
 _IMAGE_SUFFIXES = (".png", ".webp")
 _FT3D_PARTS = ("TRAIN", "TEST")
 _DRIVING_FOCALS = ("15mm_focallength", "35mm_focallength")
@@ -45,6 +44,7 @@ _SPLIT_SUBSETS: dict[str, list[tuple[str, str]]] = {
     "monkaa": [("monkaa", "")],
     "driving": [("driving", "")],
 }
+SCENEFLOW_SPLITS = tuple(_SPLIT_SUBSETS)
 _ALL_SUBSETS = [("flyingthings3d", "TRAIN"), ("flyingthings3d", "TEST"), ("monkaa", ""), ("driving", "")]
 
 

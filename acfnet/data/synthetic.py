@@ -375,8 +375,8 @@ def _rows(layer: _Layer, height: int) -> tuple[int, int]:
 
 def _render(
     layers: Sequence[_Layer], height: int, width: int, right: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Composite one view: image uint8 [H, W, 3], disparity float64 [H, W], layer id [H, W], x_l [H, W]."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Composite one view: image uint8 [H, W, 3], disparity float64 [H, W], visible layer id int16 [H, W]."""
     ys = np.arange(height, dtype=np.float64)[:, None]
     xs = np.arange(width, dtype=np.float64)[None, :]
     x_left = np.broadcast_to(layers[0].plane.left_x(xs, ys) if right else xs, (height, width)).copy()
@@ -416,7 +416,7 @@ def _render(
     if right:  # x_l - x_r: the same number as d_k(x_l) for the visible layer k
         disparity = x_left - np.broadcast_to(xs, (height, width))
     rgb = np.clip(np.rint(image), 0, 255).astype(np.uint8)
-    return rgb, disparity, layer_id, x_left
+    return rgb, disparity, layer_id
 
 
 def _left_occlusion(layers: Sequence[_Layer], left_id: np.ndarray, left_disp: np.ndarray, width: int) -> np.ndarray:
@@ -477,8 +477,8 @@ def generate_stereo_sample(
     _check_parameters(index, seed, height, width, max_disp, stream, min_shapes, max_shapes)
     rng = np.random.default_rng(np.random.SeedSequence([seed, stream, index]))
     layers = _build_scene(rng, height, width, max_disp, min_shapes, max_shapes)
-    left, disp_left, left_id, _ = _render(layers, height, width, right=False)
-    right, disp_right, _, _ = _render(layers, height, width, right=True)
+    left, disp_left, left_id = _render(layers, height, width, right=False)
+    right, disp_right, _ = _render(layers, height, width, right=True)
     occluded = _left_occlusion(layers, left_id, disp_left, width)
     top = np.float32(max_disp - 1)
     return StereoSample(
