@@ -120,8 +120,8 @@ class KittiDataset(StereoDataset):
                     f"KITTI {year}: {len(missing)} file(s) missing in {folder / sub} (e.g. {missing[0]}.png); found "
                     f"{describe_folder(folder / sub)}"
                 )
-        self.has_noc = has_truth and all(n in _stems(folder / noc_dir) for n in names)
-        self.has_occ = has_truth and all(n in _stems(folder / occ_dir) for n in names)
+        self.has_noc = has_truth and set(names) <= _stems(folder / noc_dir)  # one folder scan, not one per name
+        self.has_occ = has_truth and set(names) <= _stems(folder / occ_dir)
         self.names = list(names)
 
     def _split_folder(self, has_truth: bool, left_dir: str) -> Path:
@@ -166,13 +166,13 @@ class KittiDataset(StereoDataset):
         if disp is None:
             disp = np.full(left.shape[:2], np.nan, dtype=np.float32)
         noc_mask = None
-        if occ is not None and noc is not None and occ.shape == noc.shape:
+        if occ is not None and noc is not None:
+            if occ.shape != noc.shape:
+                raise DataError(
+                    f"KITTI {self.year} sample '{self.names[index]}': {files['disp_occ']} is "
+                    f"{occ.shape[0]}x{occ.shape[1]} but {files['disp_noc']} is {noc.shape[0]}x{noc.shape[1]}"
+                )
             noc_mask = ~(np.isfinite(occ) & ~np.isfinite(noc))
-        elif occ is not None and noc is not None:
-            raise DataError(
-                f"KITTI {self.year} sample '{self.names[index]}': {files['disp_occ']} is "
-                f"{occ.shape[0]}x{occ.shape[1]} but {files['disp_noc']} is {noc.shape[0]}x{noc.shape[1]}"
-            )
         sample = StereoSample(left=left, right=right, disp=disp, noc_mask=noc_mask, name=self.names[index])
         return sample.validate(source=", ".join(str(p) for p in files.values()))
 

@@ -200,6 +200,23 @@ def test_kitti_layout_errors(tmp_path, kitti_root):
         Kitti2015Dataset(broken, split="all")
 
 
+def test_kitti_scans_each_folder_once(kitti_root, monkeypatch):
+    """Building the dataset lists each folder once, not once per sample (KITTI has 200 pairs per split)."""
+    from acfnet.data import kitti
+
+    scans: list[str] = []
+    real_stems = kitti._stems
+
+    def counted_stems(folder):
+        scans.append(folder.name)
+        return real_stems(folder)
+
+    monkeypatch.setattr(kitti, "_stems", counted_stems)
+    dataset = Kitti2015Dataset(kitti_root, split="all")
+    assert len(dataset) == KITTI_TRAIN > 2 and dataset.has_occ and dataset.has_noc
+    assert sorted(scans) == sorted(["image_2", "image_3", "disp_occ_0", "disp_occ_0", "disp_noc_0"])
+
+
 def test_kitti2012_folder_names(tmp_path):
     folder = tmp_path / "training"
     sample = generate_stereo_sample(0, **GEN)
