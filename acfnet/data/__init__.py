@@ -27,8 +27,6 @@ _EXPORTS = {
     "write_image": "acfnet.data.io",
     "write_kitti_disparity": "acfnet.data.io",
     "write_pfm": "acfnet.data.io",
-    "Kitti2012Dataset": "acfnet.data.kitti",
-    "Kitti2015Dataset": "acfnet.data.kitti",
     "KittiDataset": "acfnet.data.kitti",
     "NamedErrorDataset": "acfnet.data.loader",
     "make_loader": "acfnet.data.loader",

@@ -34,7 +34,7 @@ from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, sel
 from acfnet.data.split_files import available_splits, find_split_file, read_split_file
 from acfnet.errors import DataError
 
-__all__ = ["KITTI_FOLDERS", "Kitti2012Dataset", "Kitti2015Dataset", "KittiDataset"]
+__all__ = ["KITTI_FOLDERS", "KittiDataset"]
 
 #: (left, right, gt all pixels, gt non-occluded) folder names per year.
 KITTI_FOLDERS: dict[int, tuple[str, str, str, str]] = {
@@ -175,17 +175,3 @@ class KittiDataset(StereoDataset):
             noc_mask = ~(np.isfinite(occ) & ~np.isfinite(noc))
         sample = StereoSample(left=left, right=right, disp=disp, noc_mask=noc_mask, name=self.names[index])
         return sample.validate(source=", ".join(str(p) for p in files.values()))
-
-
-class Kitti2015Dataset(KittiDataset):
-    """KITTI 2015 (``image_2``, ``image_3``, ``disp_occ_0``, ``disp_noc_0``); see :class:`KittiDataset`."""
-
-    def __init__(self, root: str | os.PathLike[str], **kwargs: Any) -> None:
-        super().__init__(root, year=2015, **kwargs)
-
-
-class Kitti2012Dataset(KittiDataset):
-    """KITTI 2012 (``colored_0``, ``colored_1``, ``disp_occ``, ``disp_noc``); see :class:`KittiDataset`."""
-
-    def __init__(self, root: str | os.PathLike[str], **kwargs: Any) -> None:
-        super().__init__(root, year=2012, **kwargs)

@@ -18,12 +18,10 @@ import numpy as np
 from acfnet.data.sample import StereoDataset, StereoSample
 from acfnet.errors import DataError
 
-__all__ = ["MOTORCYCLE_MAX_DISP", "MOTORCYCLE_SHAPE", "MotorcycleDataset", "load_motorcycle"]
+__all__ = ["MOTORCYCLE_SHAPE", "MotorcycleDataset", "load_motorcycle"]
 
 MOTORCYCLE_SHAPE = (500, 741)
 """``(H, W)`` of the scikit-image Motorcycle pair."""
-MOTORCYCLE_MAX_DISP = 60.0
-"""Upper bound of its finite ground truth (59.91 px): any ``D ≥ 61`` covers every pixel."""
 
 
 def load_motorcycle() -> StereoSample:

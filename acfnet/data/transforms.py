@@ -34,7 +34,6 @@ __all__ = [
     "TrainTransform",
     "collate",
     "crop_sample",
-    "denormalize_image",
     "normalize_image",
     "pad_item",
     "sample_to_item",
@@ -61,11 +60,6 @@ def normalize_image(rgb: np.ndarray) -> torch.Tensor:
     """``uint8 [H, W, 3]`` RGB → ``float32 [3, H, W]``, ``(x/255 − mean) / std`` with ImageNet statistics."""
     tensor = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).to(torch.float32).div_(255.0)
     return (tensor - _MEAN) / _STD
-
-
-def denormalize_image(image: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`normalize_image` on ``[..., 3, H, W]``; returns floats in ``[0, 1]`` (not rounded)."""
-    return image * _STD.to(image.device) + _MEAN.to(image.device)
 
 
 def crop_sample(sample: StereoSample, top: int, left: int, height: int, width: int) -> StereoSample:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 import warnings
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 from acfnet.data.io import write_image, write_kitti_disparity, write_pfm
-from acfnet.data.kitti import Kitti2012Dataset, Kitti2015Dataset
+from acfnet.data.kitti import KittiDataset
 from acfnet.data.middlebury import MiddleburyDataset
 from acfnet.data.sceneflow import SceneFlowDataset
 from acfnet.data.split_files import available_splits, read_split_file
@@ -27,6 +28,9 @@ from .conftest import (
     lr_consistency_occlusion,
     warp_right_to_left,
 )
+
+Kitti2015Dataset = functools.partial(KittiDataset, year=2015)
+Kitti2012Dataset = functools.partial(KittiDataset, year=2012)
 
 H, W = GEN["height"], GEN["width"]
 

@@ -7,11 +7,13 @@ import sys
 import numpy as np
 import pytest
 
-from acfnet.data.motorcycle import MOTORCYCLE_MAX_DISP, MOTORCYCLE_SHAPE, MotorcycleDataset, load_motorcycle
+from acfnet.data.motorcycle import MOTORCYCLE_SHAPE, MotorcycleDataset, load_motorcycle
 from acfnet.data.transforms import EvalTransform
 from acfnet.errors import DataError
 
 from .conftest import warp_right_to_left
+
+MOTORCYCLE_MAX_DISP = 60.0  # above its finite ground truth (59.91 px): any D ≥ 61 covers every pixel
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,6 @@ from acfnet.data.transforms import (
     TrainTransform,
     collate,
     crop_sample,
-    denormalize_image,
     normalize_image,
     pad_item,
     sample_to_item,
@@ -49,7 +48,8 @@ def test_normalisation_values():
     assert tensor.shape == (3, 1, 1) and tensor.dtype == torch.float32
     expected = [(v / 255 - m) / s for v, m, s in zip((0, 128, 255), IMAGENET_MEAN, IMAGENET_STD)]
     np.testing.assert_allclose(tensor.flatten().numpy(), expected, rtol=1e-6)
-    np.testing.assert_allclose(denormalize_image(tensor).flatten().numpy(), [0, 128 / 255, 1], atol=1e-6)
+    mean, std = torch.tensor(IMAGENET_MEAN).view(3, 1, 1), torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    np.testing.assert_allclose((tensor * std + mean).flatten().numpy(), [0, 128 / 255, 1], atol=1e-6)  # invertible
 
 
 @settings(max_examples=40, deadline=None)
