@@ -119,15 +119,8 @@ def pad_item(item: dict[str, Any], top: int, right: int) -> dict[str, Any]:
     out = dict(item)
     if top or right:
         for key, value in _PAD_VALUES.items():
-            if key not in item:
-                continue
-            tensor = item[key]
-            height, width = tensor.shape[-2:]
-            padded = torch.full(
-                (*tensor.shape[:-2], height + top, width + right), value, dtype=tensor.dtype, device=tensor.device
-            )
-            padded[..., top:, :width] = tensor
-            out[key] = padded
+            if key in item:  # (left, right) of the last dimension, then (top, bottom) of the one before
+                out[key] = torch.nn.functional.pad(item[key], (0, right, top, 0), value=value)
     out["pad"] = item["pad"] + torch.tensor([top, right], dtype=torch.int64)
     return out
 
