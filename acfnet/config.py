@@ -18,11 +18,13 @@ import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
+
+from annotated_types import Ge, Gt, Le, Lt
 
 from acfnet.atomic import atomic_write_text
 from acfnet.errors import ConfigError
-from acfnet.schema import Sources, convert, error_message, suggest, to_dict
+from acfnet.schema import NonNegativeInt, PositiveInt, Sources, check_fields, convert, error_message, suggest, to_dict
 
 if TYPE_CHECKING:  # pragma: no cover - imported lazily at runtime (see _experiment_namespace)
     from acfnet.data.config import DataConfig
@@ -50,9 +52,10 @@ __all__ = [
 #: Folder of the configs shipped with the package (``acfnet/configs/*.yaml``).
 SHIPPED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
-OPTIMIZERS = ("rmsprop", "adam")
-PRECISIONS = ("fp32", "bf16", "fp16")  # kept equal to acfnet.precision.PRECISIONS (checked by a test)
-EVAL_SPLITS = ("train", "val", "test")
+Precision = Literal["fp32", "bf16", "fp16"]
+PRECISIONS = get_args(Precision)  # kept equal to acfnet.precision.PRECISIONS (checked by a test)
+#: A finite number > 0 (the learning rate).
+FinitePositive = Annotated[float, Gt(0), Lt(math.inf)]
 #: Device names a config or the command line may give (``train.device``, ``predict --device``).
 DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
@@ -75,27 +78,27 @@ class TrainConfig:
     (with batch statistics per rank, no such equality holds).
     """
 
-    epochs: int | None = None
-    max_steps: int | None = None
-    batch_size: int = 3
-    optimizer: str = "rmsprop"
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    lr_milestones: tuple[int, ...] = ()
-    lr_gamma: float = 1.0 / 3.0
-    warmup_steps: int = 0
-    grad_clip: float | None = None
-    precision: str = "fp32"
-    seed: int = 0
-    checkpoint_every: int = 1000
-    keep_last: int = 3
-    eval_every: int = 0
-    log_every: int = 10
+    epochs: PositiveInt | None = None
+    max_steps: PositiveInt | None = None
+    batch_size: PositiveInt = 3
+    optimizer: Literal["rmsprop", "adam"] = "rmsprop"
+    lr: FinitePositive = 1e-3
+    weight_decay: Annotated[float, Ge(0)] = 0.0
+    lr_milestones: tuple[PositiveInt, ...] = ()
+    lr_gamma: Annotated[float, Gt(0), Le(1)] = 1.0 / 3.0
+    warmup_steps: NonNegativeInt = 0
+    grad_clip: Annotated[float, Gt(0)] | None = None
+    precision: Precision = "fp32"
+    seed: NonNegativeInt = 0
+    checkpoint_every: NonNegativeInt = 1000
+    keep_last: PositiveInt = 3
+    eval_every: NonNegativeInt = 0
+    log_every: PositiveInt = 10
     best_metric: str = "epe"
-    best_mode: str = "min"
+    best_mode: Literal["min", "max"] = "min"
     device: str = "auto"
     deterministic: bool = False
-    num_threads: int | None = None
+    num_threads: PositiveInt | None = None
     init_checkpoint: str | None = None
     init_strict: bool = True
     memory_efficient: bool = True
@@ -103,51 +106,27 @@ class TrainConfig:
     freeze_bn: bool = False
 
     def validate(self, prefix: str = "train") -> None:
-        """Raise ConfigError (``prefix.key``) for an out-of-range or inconsistent value."""
+        """Raise ConfigError (``prefix.key``) for a value outside its field type or an inconsistent one."""
+        check_fields(self, prefix)
         if self.epochs is None and self.max_steps is None:
             raise ConfigError(f"{prefix}.epochs", "set train.epochs or train.max_steps (training needs an end)")
-        for name in ("epochs", "max_steps"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ConfigError(f"{prefix}.{name}", f"must be >= 1 (or null), got {value}")
-        _require(self.batch_size >= 1, f"{prefix}.batch_size", f"must be >= 1, got {self.batch_size}")
-        _require_choice(self.optimizer, OPTIMIZERS, f"{prefix}.optimizer")
-        _require(self.lr > 0 and math.isfinite(self.lr), f"{prefix}.lr",
-                 f"must be a finite number > 0, got {self.lr}")
-        _require(self.weight_decay >= 0, f"{prefix}.weight_decay", f"must be >= 0, got {self.weight_decay}")
-        if any(m < 1 for m in self.lr_milestones) or list(self.lr_milestones) != sorted(set(self.lr_milestones)):
-            raise ConfigError(
-                f"{prefix}.lr_milestones", f"must be strictly increasing epochs >= 1, got {list(self.lr_milestones)}"
-            )
+        if list(self.lr_milestones) != sorted(set(self.lr_milestones)):
+            raise ConfigError(f"{prefix}.lr_milestones",
+                              f"must be strictly increasing epochs, got {list(self.lr_milestones)}")
         if self.lr_milestones and self.epochs is not None and self.lr_milestones[-1] > self.epochs:
             raise ConfigError(
                 f"{prefix}.lr_milestones",
                 f"milestone {self.lr_milestones[-1]} lies after the last epoch ({self.epochs}); it would "
                 "never take effect",
             )
-        _require(0 < self.lr_gamma <= 1, f"{prefix}.lr_gamma", f"must be in (0, 1], got {self.lr_gamma}")
-        _require(self.warmup_steps >= 0, f"{prefix}.warmup_steps", f"must be >= 0, got {self.warmup_steps}")
-        if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ConfigError(f"{prefix}.grad_clip", f"must be > 0 (or null for no clipping), got {self.grad_clip}")
-        _require_choice(self.precision, PRECISIONS, f"{prefix}.precision")
         if self.precision == "fp16" and self.device == "cpu":
             raise ConfigError(f"{prefix}.precision", "fp16 autocast needs CUDA; on CPU use 'bf16' or 'fp32'")
-        _require(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
-        for name in ("checkpoint_every", "eval_every"):
-            value = getattr(self, name)
-            _require(value >= 0, f"{prefix}.{name}", f"must be >= 0 steps (0 = only at the end), got {value}")
-        _require(self.keep_last >= 1, f"{prefix}.keep_last", f"must be >= 1, got {self.keep_last}")
-        _require(self.log_every >= 1, f"{prefix}.log_every", f"must be >= 1 step, got {self.log_every}")
-        _require_choice(self.best_mode, ("min", "max"), f"{prefix}.best_mode")
         _require(bool(self.best_metric), f"{prefix}.best_metric", "must name a validation metric, e.g. 'epe'")
         _require(
             bool(DEVICE_RE.match(self.device)),
             f"{prefix}.device",
             f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}",
         )
-        if self.num_threads is not None and self.num_threads < 1:
-            raise ConfigError(f"{prefix}.num_threads",
-                              f"must be >= 1 (or null for torch's default), got {self.num_threads}")
 
 
 @dataclass
@@ -159,20 +138,16 @@ class EvalConfig:
     """
 
     benchmark: str | None = None
-    split: str = "val"
-    max_samples: int | None = None
-    batch_size: int = 1
+    split: Literal["train", "val", "test"] = "val"
+    max_samples: PositiveInt | None = None
+    batch_size: PositiveInt = 1
     plots: bool = True
 
     def validate(self, prefix: str = "eval") -> None:
-        """Raise ConfigError (``prefix.key``) for an out-of-range value."""
+        """Raise ConfigError (``prefix.key``) for a value outside its field type."""
+        check_fields(self, prefix)
         if self.benchmark is not None and not self.benchmark:
             raise ConfigError(f"{prefix}.benchmark", "must be a benchmark name or null (= from the dataset)")
-        _require_choice(self.split, EVAL_SPLITS, f"{prefix}.split")
-        if self.max_samples is not None and self.max_samples < 1:
-            raise ConfigError(f"{prefix}.max_samples",
-                              f"must be >= 1 (or null for the whole split), got {self.max_samples}")
-        _require(self.batch_size >= 1, f"{prefix}.batch_size", f"must be >= 1, got {self.batch_size}")
 
 
 @dataclass
@@ -197,6 +172,7 @@ class TrackingConfig:
 
     def validate(self, prefix: str = "tracking") -> None:
         """Raise ConfigError (``prefix.key``) for an invalid value."""
+        check_fields(self, prefix)
         _require(bool(self.experiment), f"{prefix}.experiment", "must be a non-empty experiment name")
         if self.tracking_uri is not None:
             problem = tracking_uri_problem(self.tracking_uri)

@@ -6,8 +6,10 @@ from plain data: pydantic validates it against the type hints with the project's
 (:func:`_project_rules`: unknown keys refused, strict booleans, no boolean as a number, numbers accepted as
 text and ``1e-3`` as a number); :func:`translate` turns the first pydantic error into ONE ``ConfigError`` with
 the dotted key (``grid.loss.sigma[1]``), the file or override it came from (:class:`Sources`), what was
-expected and "did you mean"; then the section's ``validate(prefix)`` checks its values, raising full dotted
-keys (``prefix.field``). Why pydantic, and the rules with examples: docs/configs.md, "The schema layer".
+expected and "did you mean"; then the section's ``validate(prefix)`` checks the rules its field types cannot
+say, raising full dotted keys (``prefix.field``). Bounds and choices live in the field types
+(``Annotated[int, Ge(1)]``, ``Literal[...]``); :func:`check_fields` applies them to a section built in code.
+Why pydantic, and the rules with examples: docs/configs.md, "The schema layer".
 Importing this module is cheap: pydantic is imported when the first schema is built.
 """
 
@@ -21,11 +23,18 @@ import re
 import types
 import typing
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import Annotated, Any
+
+from annotated_types import Ge
 
 from acfnet.errors import ConfigError
 
-__all__ = ["Sources", "convert", "error_message", "run_validate", "suggest", "to_dict", "translate"]
+__all__ = ["NonNegativeInt", "PositiveInt", "Sources", "check_fields", "convert", "error_message", "run_validate",
+           "suggest", "to_dict", "translate"]
+
+#: Field types of counts and sizes (``expected an integer >= 1, got 0``).
+PositiveInt = Annotated[int, Ge(1)]
+NonNegativeInt = Annotated[int, Ge(0)]
 
 
 def suggest(word: str, candidates: Iterable[str]) -> str:
@@ -167,6 +176,42 @@ def run_validate(obj: Any, prefix: str, sources: Sources, error_class: type[Conf
                           "values of ordinary size", sources.of(key)) from None
 
 
+def check_fields(section: Any, prefix: str) -> None:
+    """Check the field values of the dataclass ``section`` as built in code (``TrainConfig(batch_size=0)``)
+    against its field types, with :func:`convert`'s rules; raises ONE ConfigError naming ``prefix.field``.
+
+    A value the conversion would change is refused too (``"3"`` for an integer, a mapping for a section):
+    code gets the types it declares, YAML's numbers-as-text are for YAML."""
+    checked = convert(type(section), to_dict(section), prefix=prefix, validate=False)
+    change = _first_change(section, checked, ())
+    if change is not None:
+        loc, value = change
+        key, field_tp, _ = _walk(type(section), loc)
+        raise ConfigError(_join(prefix, key), f"expected {_kind(field_tp)}, got {_got(value)}")
+
+
+def _first_change(given: Any, checked: Any, loc: tuple[Any, ...]) -> tuple[tuple[Any, ...], Any] | None:
+    """(location, value) of the first value in ``given`` that its conversion ``checked`` differs from, or None."""
+    if dataclasses.is_dataclass(checked) and type(given) is type(checked):
+        pairs = [(f.name, getattr(given, f.name), getattr(checked, f.name)) for f in dataclasses.fields(checked)]
+    elif isinstance(given, Mapping) and isinstance(checked, Mapping) and given.keys() == checked.keys():
+        pairs = [(key, given[key], checked[key]) for key in given]
+    elif isinstance(given, (list, tuple)) and isinstance(checked, (list, tuple)) and len(given) == len(checked):
+        pairs = list(zip(range(len(given)), given, checked, strict=True))
+    else:
+        same = given == checked or (_is_nan(given) and _is_nan(checked))
+        return None if same else (loc, given)
+    for part, given_value, checked_value in pairs:
+        found = _first_change(given_value, checked_value, (*loc, part))
+        if found is not None:
+            return found
+    return None
+
+
+def _is_nan(value: Any) -> bool:
+    return isinstance(value, float) and value != value
+
+
 def to_dict(section: Any) -> Any:
     """A section as nested plain data (dicts, lists for tuples, str for paths): JSON / YAML serialisable, and
     what :func:`convert` reads back into an equal section."""
@@ -250,12 +295,15 @@ def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
 def _kind(tp: Any) -> str:
     bare = _unwrap(tp)
     names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    if dataclasses.is_dataclass(bare):
+        return f"a {bare.__name__}"
     return names.get(bare, "a valid value")
 
 
 def _bounds(tp: Any) -> str:
-    """`` >= 1`` from ``Annotated[int, Ge(1)]``-style metadata (the fix to say), else ``""``."""
-    text = ""
+    """`` >= 1`` from ``Annotated[int, Ge(1)]``-style metadata (`` > 0 and <= 1`` for two bounds): the fix to
+    say, else ``""``."""
+    bounds: list[str] = []
     if typing.get_origin(tp) in (typing.Union, types.UnionType):  # Annotated[int, Ge(1)] | None
         options = [a for a in typing.get_args(tp) if a is not type(None)]
         tp = options[0] if len(options) == 1 else tp
@@ -264,9 +312,9 @@ def _bounds(tp: Any) -> str:
             for attr, sign in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
                 bound = getattr(meta, attr, None)
                 if bound is not None:
-                    text += f" {sign} {bound:g}" if isinstance(bound, float) else f" {sign} {bound}"
+                    bounds.append(f"{sign} {bound:g}" if isinstance(bound, float) else f"{sign} {bound}")
         tp = typing.get_args(tp)[0]
-    return text
+    return f" {' and '.join(bounds)}" if bounds else ""
 
 
 def _got(value: Any) -> str:
@@ -323,8 +371,9 @@ def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = 
         if typing.get_origin(bare) is tuple and args and args[-1] is not Ellipsis:
             return error_class(key, f"expected a list of {len(args)} values, got {_got(value)}", where)
         wanted = "at most" if kind == "too_long" else "at least"
-        return error_class(key, f"expected a list of {wanted} {ctx.get('max_length', ctx.get('min_length'))} "
-                           f"values, got {_got(value)}", where)
+        size = ctx.get("max_length", ctx.get("min_length"))
+        shape = "a non-empty list" if (kind, size) == ("too_short", 1) else f"a list of {wanted} {size} values"
+        return error_class(key, f"expected {shape}, got {_got(value)}", where)
     if kind in ("tuple_type", "list_type", "iterable_type", "set_type"):
         return error_class(key, f"expected a list, got {_got(value)}", where)
     if kind in ("dataclass_type", "dataclass_exact_type"):

@@ -12,9 +12,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acfnet.config import TrainConfig, from_dict, load_config
+from acfnet.config import TrackingConfig, TrainConfig, from_dict, load_config
+from acfnet.data.config import DataConfig
 from acfnet.errors import ConfigError
-from acfnet.schema import Sources, convert, translate
+from acfnet.objective.config import LossConfig
+from acfnet.schema import Sources, check_fields, convert, translate
 from orchestrate.spec import SweepError, load_sweep
 from tests.orchestrate.conftest import write_tiny_sweep
 
@@ -134,3 +136,32 @@ def test_a_wrong_mapping_key_is_reported_as_a_wrong_key():
     with pytest.raises(ConfigError, match=r"expected a string, got True \(bool\)") as info:
         convert(Tree, {"tags": {True: "x"}}, sources=Sources("t.yaml"))
     assert info.value.key.startswith("tags.") and "[key]" not in info.value.key
+
+
+@pytest.mark.parametrize(("section", "key", "fragment"), [
+    (TrainConfig(epochs=1, batch_size=0), "train.batch_size", "expected an integer >= 1, got 0"),
+    (TrainConfig(epochs=1, lr_gamma=1.5), "train.lr_gamma", "expected a number > 0 and <= 1, got 1.5"),
+    (TrainConfig(epochs=1, lr=float("inf")), "train.lr", "< inf"),
+    (TrainConfig(epochs=1, lr_milestones=(2, 0)), "train.lr_milestones[1]", ">= 1, got 0"),
+    (TrainConfig(epochs=1, optimizer="sgd"), "train.optimizer", "must be one of 'rmsprop', 'adam', got 'sgd'"),
+    # values the conversion would change are refused in code: no numbers as text, no mapping for a section
+    (TrainConfig(epochs=1, batch_size="3"), "train.batch_size", "expected an integer, got '3' (str)"),
+    (TrackingConfig(tags={"seed": 3}), "tracking.tags.seed", "expected a string, got 3 (int)"),
+    (DataConfig(synthetic={"height": 32}), "data.synthetic", "expected a SyntheticConfig, got {'height': 32}"),
+    (DataConfig(crop=("16", 32)), "data.crop[0]", "expected an integer, got '16' (str)"),
+])
+def test_validate_checks_the_field_types_of_a_section_built_in_code(section, key, fragment):
+    """validate() applies the bounds and choices of the field types (acfnet.schema.check_fields) to values set
+    in code, as the schema does to YAML; a ConfigError names the dotted key and the fix."""
+    with pytest.raises(ConfigError) as info:
+        section.validate()
+    assert info.value.key == key and fragment in str(info.value)
+
+
+def test_check_fields_accepts_what_the_schema_leaves_unchanged():
+    """An int for a float, a list for a tuple and NaN where no bound refuses it are no change."""
+    check_fields(TrainConfig(epochs=1, lr=1, lr_milestones=[1]), "train")
+    check_fields(LossConfig(sigma=float("nan")), "loss")  # sigma's own rules are LossConfig.validate's
+    check_fields(DataConfig(crop=[16, 32]), "data")
+    with pytest.raises(ConfigError, match="finite"):
+        LossConfig(sigma=float("nan")).validate()

@@ -1,21 +1,28 @@
 """``DataConfig``: which dataset, where, which splits, and how samples are cropped / padded.
 
 Plain dataclasses with type hints and defaults: the schema layer (:mod:`acfnet.schema`, pydantic) converts YAML
-data into them from those hints. ``validate(prefix)`` raises full dotted keys (``data.crop``) and checks values only —
-it never touches the file system (configs are validated on machines that may not hold the data);
+data into them from those hints, bounds and choices included. ``validate(prefix)`` applies the same types to values
+set in code and checks the rules between fields, raising full dotted keys (``data.crop``); it never touches the file
+system (configs are validated on machines that may not hold the data);
 :func:`acfnet.data.build_dataset` checks paths when it builds a dataset.
 """
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Literal, get_args
+
+from annotated_types import Ge
 
 from acfnet.errors import ConfigError
+from acfnet.schema import NonNegativeInt, PositiveInt, check_fields
 
 __all__ = ["DATASETS", "DataConfig", "SyntheticConfig"]
 
+Dataset = Literal["synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury", "motorcycle"]
 #: Accepted values of ``data.dataset``.
-DATASETS = ("synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebury", "motorcycle")
+DATASETS = get_args(Dataset)
+#: A disparity range ``D`` (candidates ``0 … D-1``).
+MaxDisp = Annotated[int, Ge(2)]
 _ROOTED = ("sceneflow", "kitti2015", "kitti2012", "middlebury")
 _ROOT_HINTS = {
     "sceneflow": "the Scene Flow folder holding frames_cleanpass/ and disparity/ (or FlyingThings3D/, Monkaa/, "
@@ -26,20 +33,6 @@ _ROOT_HINTS = {
 }
 
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _check_int(key: str, value: Any, minimum: int) -> None:
-    if not _is_int(value) or value < minimum:
-        raise ConfigError(key, f"must be an integer ≥ {minimum}, got {value!r}")
-
-
-def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ConfigError(key, f"must be one of {', '.join(repr(c) for c in choices)}; got {value!r}")
-
-
 @dataclass
 class SyntheticConfig:
     """The generated dataset (``data.dataset: synthetic``); see :mod:`acfnet.data.synthetic`.
@@ -48,29 +41,20 @@ class SyntheticConfig:
     scenes and do not change when ``num_train`` changes.
     """
 
-    height: int = 256
-    width: int = 512
-    num_train: int = 200
-    num_val: int = 20
-    num_test: int = 20
-    seed: int = 0
+    height: Annotated[int, Ge(8)] = 256
+    width: Annotated[int, Ge(8)] = 512
+    num_train: PositiveInt = 200
+    num_val: NonNegativeInt = 20
+    num_test: NonNegativeInt = 20
+    seed: NonNegativeInt = 0
     #: All generated gt lies in ``[0, max_disp − 1]``; None → ``data.max_disp`` → the model's ``max_disp``.
-    max_disp: int | None = None
-    min_shapes: int = 4
-    max_shapes: int = 10
+    max_disp: MaxDisp | None = None
+    min_shapes: NonNegativeInt = 4
+    max_shapes: NonNegativeInt = 10
 
     def validate(self, prefix: str = "data.synthetic") -> None:
         """Raise :class:`ConfigError` (``prefix.key``) for the first invalid value."""
-        _check_int(f"{prefix}.height", self.height, 8)
-        _check_int(f"{prefix}.width", self.width, 8)
-        _check_int(f"{prefix}.num_train", self.num_train, 1)
-        _check_int(f"{prefix}.num_val", self.num_val, 0)
-        _check_int(f"{prefix}.num_test", self.num_test, 0)
-        _check_int(f"{prefix}.seed", self.seed, 0)
-        if self.max_disp is not None:
-            _check_int(f"{prefix}.max_disp", self.max_disp, 2)
-        _check_int(f"{prefix}.min_shapes", self.min_shapes, 0)
-        _check_int(f"{prefix}.max_shapes", self.max_shapes, 0)
+        check_fields(self, prefix)
         if self.max_shapes < self.min_shapes:
             raise ConfigError(
                 f"{prefix}.max_shapes", f"must be ≥ min_shapes ({self.min_shapes}), got {self.max_shapes}"
@@ -87,48 +71,40 @@ class DataConfig:
     or a ``.txt`` list of sample names; each dataset's splits: docs/datasets.md, "Datasets and their layouts".
     """
 
-    dataset: str = "synthetic"
+    dataset: Dataset = "synthetic"
     root: str | None = None
-    sceneflow_pass: str = "cleanpass"
-    kitti_gt: str = "occ"
-    middlebury_resolution: str = "H"
+    sceneflow_pass: Literal["cleanpass", "finalpass"] = "cleanpass"
+    kitti_gt: Literal["occ", "noc"] = "occ"
+    middlebury_resolution: Literal["F", "H", "Q"] = "H"
     train_split: str = "train"
     val_split: str = "val"
     test_split: str = "test"
     #: Training crop ``(height, width)``; both must be multiples of ``pad_multiple``.
-    crop: tuple[int, int] = (256, 512)
+    crop: tuple[PositiveInt, PositiveInt] = (256, 512)
     #: Test-time padding (top and right) to a multiple of this.
-    pad_multiple: int = 16
-    num_workers: int = 2
+    pad_multiple: PositiveInt = 16
+    num_workers: NonNegativeInt = 2
     load_right_disparity: bool = True
     #: Disparity range ``D`` of the data; None → taken from the model.
-    max_disp: int | None = None
+    max_disp: MaxDisp | None = None
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
 
     def validate(self, prefix: str = "data") -> None:
         """Raise :class:`ConfigError` with the dotted key (``data.crop``) for the first invalid value."""
-        _check_choice(f"{prefix}.dataset", self.dataset, DATASETS)
+        check_fields(self, prefix)
         if self.dataset in _ROOTED and not self.root:
             raise ConfigError(
                 f"{prefix}.root",
                 f"is required for dataset {self.dataset!r}: point it at {_ROOT_HINTS[self.dataset]}",
             )
-        if self.root is not None and not isinstance(self.root, str):
-            raise ConfigError(f"{prefix}.root", f"must be a path string or null, got {self.root!r}")
-        _check_choice(f"{prefix}.sceneflow_pass", self.sceneflow_pass, ("cleanpass", "finalpass"))
-        _check_choice(f"{prefix}.kitti_gt", self.kitti_gt, ("occ", "noc"))
-        _check_choice(f"{prefix}.middlebury_resolution", self.middlebury_resolution, ("F", "H", "Q"))
         for key in ("train_split", "val_split", "test_split"):
             value = getattr(self, key)
-            if not isinstance(value, str) or not value.strip():
+            if not value.strip():
                 raise ConfigError(f"{prefix}.{key}", f"must be a non-empty split name or .txt path, got {value!r}")
-        if self.dataset == "synthetic":
-            for key in ("train_split", "val_split", "test_split"):
-                _check_choice(f"{prefix}.{key}", getattr(self, key), ("train", "val", "test"))
-        _check_int(f"{prefix}.pad_multiple", self.pad_multiple, 1)
+            if self.dataset == "synthetic" and value not in ("train", "val", "test"):
+                raise ConfigError(f"{prefix}.{key}", f"must be one of 'train', 'val', 'test' for the synthetic "
+                                  f"dataset, got {value!r}")
         crop = self.crop
-        if not isinstance(crop, (tuple, list)) or len(crop) != 2 or not all(_is_int(v) and v > 0 for v in crop):
-            raise ConfigError(f"{prefix}.crop", f"must be two positive integers [height, width], got {crop!r}")
         if any(v % self.pad_multiple for v in crop):
             up = tuple(int(math.ceil(v / self.pad_multiple) * self.pad_multiple) for v in crop)
             raise ConfigError(
@@ -136,15 +112,6 @@ class DataConfig:
                 f"{list(crop)} must be multiples of {self.pad_multiple} (the network downsamples by 16); "
                 f"try {list(up)}",
             )
-        _check_int(f"{prefix}.num_workers", self.num_workers, 0)
-        if not isinstance(self.load_right_disparity, bool):
-            raise ConfigError(
-                f"{prefix}.load_right_disparity", f"must be true or false, got {self.load_right_disparity!r}"
-            )
-        if self.max_disp is not None:
-            _check_int(f"{prefix}.max_disp", self.max_disp, 2)
-        if not isinstance(self.synthetic, SyntheticConfig):
-            raise ConfigError(f"{prefix}.synthetic", f"must be a mapping of synthetic options, got {self.synthetic!r}")
         self.synthetic.validate(f"{prefix}.synthetic")
         if self.dataset == "synthetic":
             height, width = self.synthetic.height, self.synthetic.width

@@ -2,23 +2,31 @@
 
 The field names are fixed: sweep files and YAML configs refer to them as ``model.<field>``. Plain data (a YAML
 section, a checkpoint's record) becomes a ``ModelConfig`` through the schema layer
-(``acfnet.config.from_dict(ModelConfig, data, prefix="model")``) and back with ``acfnet.config.to_dict``. ``validate()``
-raises :class:`acfnet.errors.ConfigError` naming the dotted key and what would be valid; ``build_model`` calls
-it, so a bad config fails at construction, never at step 10,000.
+(``acfnet.config.from_dict(ModelConfig, data, prefix="model")``) and back with ``acfnet.config.to_dict``; the field
+types hold the bounds and choices. ``validate()`` raises :class:`acfnet.errors.ConfigError` naming the dotted key
+and what would be valid; ``build_model`` calls it, so a bad config fails at construction, never at step 10,000.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, Literal, get_args
+
+from annotated_types import MinLen
 
 from acfnet.errors import ConfigError
+from acfnet.schema import PositiveInt, check_fields
 
-BACKBONES = ("psmnet", "gcnet")
-VARIANTS = ("baseline", "uniform", "adaptive")
-UPSAMPLE_MODES = ("auto", "deconv", "trilinear")
-COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+Backbone = Literal["psmnet", "gcnet"]
+Variant = Literal["baseline", "uniform", "adaptive"]
+UpsampleMode = Literal["auto", "deconv", "trilinear"]
+CompileMode = Literal["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"]
 #: what PSMNet's third hourglass adds to its up-convolution (``presqu``): official PSMNet / the authors' AcfNet.
-HOURGLASS3_PRESQU = ("pre1", "pre2")
+Hourglass3Presqu = Literal["pre1", "pre2"]
+BACKBONES = get_args(Backbone)
+VARIANTS = get_args(Variant)
+UPSAMPLE_MODES = get_args(UpsampleMode)
+HOURGLASS3_PRESQU = get_args(Hourglass3Presqu)
 
 
 @dataclass
@@ -64,23 +72,23 @@ class ModelConfig:
     - ``cudnn_benchmark``: set ``torch.backends.cudnn.benchmark`` in ``prepare_model`` (CUDA only).
     """
 
-    backbone: str = "psmnet"
-    variant: str = "adaptive"
-    max_disp: int = 192
-    feature_channels: int = 32
-    agg_channels: int = 32
-    cenet_channels: int = 48
+    backbone: Backbone = "psmnet"
+    variant: Variant = "adaptive"
+    max_disp: PositiveInt = 192
+    feature_channels: PositiveInt = 32
+    agg_channels: PositiveInt = 32
+    cenet_channels: PositiveInt = 48
     cenet_bias: bool = True
-    hourglass3_presqu: str = "pre1"
-    spp_pools: tuple[int, ...] = (64, 32, 16, 8)
-    res_blocks: tuple[int, int, int, int] = (3, 16, 3, 3)
-    gcnet_res_blocks: int = 8
-    upsample: str = "auto"
+    hourglass3_presqu: Hourglass3Presqu = "pre1"
+    spp_pools: Annotated[tuple[PositiveInt, ...], MinLen(1)] = (64, 32, 16, 8)
+    res_blocks: tuple[PositiveInt, PositiveInt, PositiveInt, PositiveInt] = (3, 16, 3, 3)
+    gcnet_res_blocks: PositiveInt = 8
+    upsample: UpsampleMode = "auto"
     align_corners: bool = False
     channels_last: bool = False
-    inference_chunk_rows: int | None = None
+    inference_chunk_rows: PositiveInt | None = None
     compile: bool = False
-    compile_mode: str = "default"
+    compile_mode: CompileMode = "default"
     cudnn_benchmark: bool = True
 
     def __post_init__(self) -> None:
@@ -111,47 +119,11 @@ class ModelConfig:
     # ------------------------------------------------------------------ validation
     def validate(self, prefix: str = "model") -> None:
         """Raise ConfigError(``prefix.field``, message) for the first invalid field."""
-
-        def fail(key: str, message: str) -> None:
-            raise ConfigError(f"{prefix}.{key}", message)
-
-        def positive_int(key: str, value: object) -> None:
-            if not _is_positive_int(value):
-                fail(key, f"must be a positive integer, got {value!r}")
-
-        for key, choices, what in (("backbone", BACKBONES, "backbone"), ("variant", VARIANTS, "variant"),
-                                   ("upsample", UPSAMPLE_MODES, "upsampling")):
-            if getattr(self, key) not in choices:
-                fail(key, f"unknown {what} {getattr(self, key)!r}; use one of {', '.join(choices)}")
-        positive_int("max_disp", self.max_disp)
+        check_fields(self, prefix)
         if self.max_disp % 4 != 0:
-            fail("max_disp", f"must be divisible by 4 (the cost volume has max_disp/4 candidates), got "
-                 f"{self.max_disp}; e.g. {max(4, self.max_disp // 4 * 4)}")
+            raise ConfigError(f"{prefix}.max_disp", f"must be divisible by 4 (the cost volume has max_disp/4 "
+                              f"candidates), got {self.max_disp}; e.g. {max(4, self.max_disp // 4 * 4)}")
         if self.backbone == "psmnet" and self.max_disp % 16 != 0:
-            fail("max_disp", f"PSMNet needs a multiple of 16 (max_disp/4 goes through two stride-2 hourglass "
-                 f"levels), got {self.max_disp}; e.g. {max(16, self.max_disp // 16 * 16)}")
-        for key in ("feature_channels", "agg_channels", "cenet_channels", "gcnet_res_blocks"):
-            positive_int(key, getattr(self, key))
-        if len(self.spp_pools) == 0:
-            fail("spp_pools", "needs at least one pool size, e.g. [64, 32, 16, 8]")
-        if not all(map(_is_positive_int, self.spp_pools)):
-            fail("spp_pools", f"pool sizes must be positive integers, got {list(self.spp_pools)}")
-        if len(self.res_blocks) != 4:
-            fail("res_blocks", f"needs 4 block counts (conv1_x … conv4_x), got {list(self.res_blocks)}")
-        if not all(map(_is_positive_int, self.res_blocks)):
-            fail("res_blocks", f"block counts must be positive integers, got {list(self.res_blocks)}")
-        if self.hourglass3_presqu not in HOURGLASS3_PRESQU:
-            fail("hourglass3_presqu", f"unknown skip {self.hourglass3_presqu!r}; use one of "
-                 f"{', '.join(HOURGLASS3_PRESQU)} (pre1: official PSMNet, pre2: the authors' AcfNet)")
-        for key in ("align_corners", "cenet_bias", "channels_last", "compile", "cudnn_benchmark"):
-            if not isinstance(getattr(self, key), bool):
-                fail(key, f"must be true or false, got {getattr(self, key)!r}")
-        rows = self.inference_chunk_rows
-        if rows is not None and not _is_positive_int(rows):
-            fail("inference_chunk_rows", f"must be a positive integer or null, got {rows!r}")
-        if self.compile_mode not in COMPILE_MODES:
-            fail("compile_mode", f"unknown mode {self.compile_mode!r}; use one of {', '.join(COMPILE_MODES)}")
-
-
-def _is_positive_int(value: object) -> bool:
-    return not isinstance(value, bool) and isinstance(value, int) and value > 0
+            raise ConfigError(f"{prefix}.max_disp", f"PSMNet needs a multiple of 16 (max_disp/4 goes through two "
+                              f"stride-2 hourglass levels), got {self.max_disp}; e.g. "
+                              f"{max(16, self.max_disp // 16 * 16)}")

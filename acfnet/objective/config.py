@@ -8,14 +8,21 @@ calls :func:`check_against_model` once when it is built.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
+
+from annotated_types import Ge, Lt
 
 from acfnet.errors import ConfigError
 from acfnet.reference.hyper import validate_loss_hyperparameters
+from acfnet.schema import check_fields
 
 if TYPE_CHECKING:  # the model package imports the objective (σ), not the other way round
     from acfnet.models.config import ModelConfig
+
+#: A weight of the objective: a finite number >= 0.
+Weight = Annotated[float, Ge(0), Lt(math.inf)]
 
 
 @dataclass
@@ -31,29 +38,20 @@ class LossConfig:
     s: float = 1.0
     eps: float = 1.0
     alpha: float = 5.0
-    lambda_conf: float = 8.0
-    lambda_reg: float = 0.1
-    level_weights: tuple[float, ...] = (0.5, 0.7, 1.0)
+    lambda_conf: Weight = 8.0
+    lambda_reg: Weight = 0.1
+    level_weights: tuple[Weight, ...] = (0.5, 0.7, 1.0)
 
     def __post_init__(self) -> None:
         self.level_weights = tuple(self.level_weights)
 
     def validate(self, prefix: str = "loss", max_disp: int = 192) -> None:
         """Raise ConfigError for an invalid value (σ, ε > 0, s, α ≥ 0, focal weight overflow, λ ≥ 0 …)."""
+        check_fields(self, prefix)
         validate_loss_hyperparameters(sigma=self.sigma, s=self.s, eps=self.eps, alpha=self.alpha,
                                       max_disp=max_disp, prefix=prefix)
-        for name in ("lambda_conf", "lambda_reg"):
-            if not _finite_non_negative(getattr(self, name)):
-                raise ConfigError(f"{prefix}.{name}", f"must be a finite number >= 0, got {getattr(self, name)!r}")
         if len(self.level_weights) == 0:
             raise ConfigError(f"{prefix}.level_weights", "needs one weight per output, e.g. [0.5, 0.7, 1.0]")
-        if not all(_finite_non_negative(weight) for weight in self.level_weights):
-            raise ConfigError(f"{prefix}.level_weights",
-                              f"weights must be finite numbers >= 0, got {list(self.level_weights)}")
-
-
-def _finite_non_negative(value: object) -> bool:
-    return not isinstance(value, bool) and isinstance(value, (int, float)) and 0 <= value < float("inf")
 
 
 def check_against_model(loss_cfg: LossConfig, model_cfg: ModelConfig) -> tuple[float, ...]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from acfnet.config import from_dict, to_dict
@@ -27,28 +29,28 @@ def test_auto_upsampling(variant: str, backbone: str, mode: str) -> None:
     assert ModelConfig(variant=variant, backbone=backbone, max_disp=64).upsample_mode == mode
 
 
-@pytest.mark.parametrize(("field", "value", "needle"), [
-    ("max_disp", 30, "divisible by 4"),
-    ("max_disp", 40, "multiple of 16"),
-    ("max_disp", 0, "positive integer"),
-    ("feature_channels", 0, "positive integer"),
-    ("agg_channels", -1, "positive integer"),
-    ("cenet_channels", 0, "positive integer"),
-    ("backbone", "resnet", "unknown backbone"),
-    ("variant", "fancy", "unknown variant"),
-    ("upsample", "nearest", "unknown upsampling"),
-    ("spp_pools", (8, 0), "positive integers"),
-    ("spp_pools", (), "at least one pool"),
-    ("res_blocks", (1, 2, 3), "needs 4 block counts"),
-    ("inference_chunk_rows", 0, "positive integer or null"),
-    ("align_corners", "yes", "true or false"),
+@pytest.mark.parametrize(("field", "value", "needle", "key"), [
+    ("max_disp", 30, "divisible by 4", "model.max_disp"),
+    ("max_disp", 40, "multiple of 16", "model.max_disp"),
+    ("max_disp", 0, "expected an integer >= 1, got 0", "model.max_disp"),
+    ("feature_channels", 0, "expected an integer >= 1", "model.feature_channels"),
+    ("agg_channels", -1, "expected an integer >= 1", "model.agg_channels"),
+    ("cenet_channels", 0, "expected an integer >= 1", "model.cenet_channels"),
+    ("backbone", "resnet", "must be one of 'psmnet', 'gcnet'", "model.backbone"),
+    ("variant", "fancy", "must be one of 'baseline', 'uniform', 'adaptive'", "model.variant"),
+    ("upsample", "nearest", "must be one of 'auto', 'deconv', 'trilinear'", "model.upsample"),
+    ("spp_pools", (8, 0), "expected an integer >= 1, got 0", "model.spp_pools[1]"),
+    ("spp_pools", (), "expected a non-empty list", "model.spp_pools"),
+    ("res_blocks", (1, 2, 3), "expected a list of 4 values", "model.res_blocks"),
+    ("inference_chunk_rows", 0, "expected an integer >= 1", "model.inference_chunk_rows"),
+    ("align_corners", "yes", "true or false", "model.align_corners"),
 ])
-def test_bad_config_fails_at_construction(field: str, value: object, needle: str) -> None:
+def test_bad_config_fails_at_construction(field: str, value: object, needle: str, key: str) -> None:
     cfg = tiny_config(**{field: value})
-    with pytest.raises(ConfigError, match=needle) as info:
+    with pytest.raises(ConfigError, match=re.escape(needle)) as info:
         build_model(cfg)
-    assert info.value.key == f"model.{field}"
-    assert str(info.value).startswith(f"model.{field}")
+    assert info.value.key == key
+    assert str(info.value).startswith(key)
 
 
 def test_gcnet_accepts_a_multiple_of_4() -> None:

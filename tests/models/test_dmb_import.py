@@ -200,7 +200,7 @@ def test_another_models_file_is_refused_naming_the_tensors(tmp_path: Path) -> No
 def test_new_options_validate_and_default_to_psmnet() -> None:
     cfg = ModelConfig()
     assert cfg.hourglass3_presqu == "pre1" and cfg.cenet_bias is True
-    with pytest.raises(ConfigError, match=r"model\.hourglass3_presqu.*pre1, pre2"):
+    with pytest.raises(ConfigError, match=r"model\.hourglass3_presqu.*'pre1', 'pre2'"):
         ModelConfig(hourglass3_presqu="pre3").validate()
     with pytest.raises(ConfigError, match=r"model\.cenet_bias"):
         ModelConfig(cenet_bias="no").validate()   # type: ignore[arg-type]

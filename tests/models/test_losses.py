@@ -81,20 +81,21 @@ def test_single_output_is_scored_as_the_last_level() -> None:
         loss(outputs[:2], gt)
 
 
-@pytest.mark.parametrize(("field", "value", "needle"), [
-    ("sigma", 0.0, "σ must be > 0"),
-    ("eps", -1.0, "ε must be > 0"),
-    ("s", -0.5, "s must be >= 0"),
-    ("alpha", -1.0, "α must be >= 0"),
-    ("lambda_conf", -1.0, ">= 0"),
-    ("lambda_reg", float("nan"), ">= 0"),
-    ("level_weights", (), "one weight per output"),
-    ("level_weights", (0.5, -1.0, 1.0), ">= 0"),
+@pytest.mark.parametrize(("field", "value", "needle", "key"), [
+    ("sigma", 0.0, "σ must be > 0", "loss.sigma"),
+    ("eps", -1.0, "ε must be > 0", "loss.eps"),
+    ("s", -0.5, "s must be >= 0", "loss.s"),
+    ("alpha", -1.0, "α must be >= 0", "loss.alpha"),
+    ("lambda_conf", -1.0, ">= 0", "loss.lambda_conf"),
+    ("lambda_reg", float("nan"), ">= 0", "loss.lambda_reg"),
+    ("lambda_reg", float("inf"), "< inf", "loss.lambda_reg"),
+    ("level_weights", (), "one weight per output", "loss.level_weights"),
+    ("level_weights", (0.5, -1.0, 1.0), ">= 0", "loss.level_weights[1]"),
 ])
-def test_bad_loss_config(field: str, value: object, needle: str) -> None:
+def test_bad_loss_config(field: str, value: object, needle: str, key: str) -> None:
     with pytest.raises(ConfigError, match=needle) as info:
         LossConfig(**{field: value}).validate()
-    assert info.value.key == f"loss.{field}"
+    assert info.value.key == key
 
 
 def test_focal_overflow_is_refused_at_configuration_time() -> None:
