@@ -15,7 +15,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
@@ -53,9 +53,7 @@ __all__ = [
 SHIPPED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 Precision = Literal["fp32", "bf16", "fp16"]
-PRECISIONS = get_args(Precision)  # kept equal to acfnet.precision.PRECISIONS (checked by a test)
-#: A finite number > 0 (the learning rate).
-FinitePositive = Annotated[float, Gt(0), Lt(math.inf)]
+PRECISIONS = get_args(Precision)  # acfnet.precision's too
 #: Device names a config or the command line may give (``train.device``, ``predict --device``).
 DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
@@ -82,7 +80,7 @@ class TrainConfig:
     max_steps: PositiveInt | None = None
     batch_size: PositiveInt = 3
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
-    lr: FinitePositive = 1e-3
+    lr: Annotated[float, Gt(0), Lt(math.inf)] = 1e-3
     weight_decay: Annotated[float, Ge(0)] = 0.0
     lr_milestones: tuple[PositiveInt, ...] = ()
     lr_gamma: Annotated[float, Gt(0), Le(1)] = 1.0 / 3.0
@@ -190,13 +188,9 @@ _URI_SCHEME_RE = re.compile(r"^([A-Za-z][A-Za-z0-9.\-]*)(\+[A-Za-z0-9_]+)?:")
 
 
 def tracking_uri_problem(uri: str) -> str | None:
-    """None if MLflow has a tracking store for ``uri``'s scheme, else what is wrong and how to write it.
-
-    Accepted: ``sqlite:///path.db`` (``sqlite:///`` + an absolute or relative path), ``postgresql://``,
-    ``mysql://``, ``mssql://`` (each optionally ``+driver``), ``http(s)://host:port``, ``databricks`` /
-    ``databricks://profile``, ``databricks-uc``, ``uc:``, ``file:///abs/folder``. A bare word or path is
-    refused (MLflow would read it as a file store, which it no longer creates by default).
-    """
+    """None if MLflow has a tracking store for ``uri``'s scheme, else what is wrong and how to write it
+    (the accepted forms: docs/configs.md, "The tracking URI"). A bare word or path is refused: MLflow would
+    read it as a file store, which it no longer creates by default."""
     fix = ("use sqlite:///path/to/mlflow.db (a local database), http(s)://host:port (an MLflow server), "
            "or null for the default runs/mlflow.db")
     if not uri.strip():
@@ -221,16 +215,9 @@ def tracking_uri_problem(uri: str) -> str | None:
 
 
 # ------------------------------------------------------------------------------------------- The experiment
-def _default_model_config() -> Any:
-    return _experiment_namespace()["ModelConfig"]()
-
-
-def _default_loss_config() -> Any:
-    return _experiment_namespace()["LossConfig"]()
-
-
-def _default_data_config() -> Any:
-    return _experiment_namespace()["DataConfig"]()
+def _default(section: str) -> Callable[[], Any]:
+    """The default factory of a section class defined in another package (imported on first use)."""
+    return lambda: _experiment_namespace()[section]()
 
 
 @dataclass
@@ -242,9 +229,9 @@ class ExperimentConfig:
     """
 
     name: str = ""
-    model: ModelConfig = field(default_factory=_default_model_config)
-    loss: LossConfig = field(default_factory=_default_loss_config)
-    data: DataConfig = field(default_factory=_default_data_config)
+    model: ModelConfig = field(default_factory=_default("ModelConfig"))
+    loss: LossConfig = field(default_factory=_default("LossConfig"))
+    data: DataConfig = field(default_factory=_default("DataConfig"))
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
@@ -455,15 +442,14 @@ def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: 
     return created
 
 
-def from_dict(cls: Any, data: Mapping[str, Any], *, source: str | None = None, prefix: str = "",
-              validate: bool = True) -> Any:
+def from_dict(cls: Any, data: Mapping[str, Any], *, source: str | None = None, prefix: str = "") -> Any:
     """Build section ``cls`` (any dataclass or pydantic model) from plain ``data`` with :func:`acfnet.schema.convert`.
 
     ``prefix`` is the dotted key of ``data`` (``"model"`` for a model section); ``source`` names where it came
     from. Raises one ConfigError naming the key, the source and the fix."""
     if cls is ExperimentConfig:
         _experiment_namespace()
-    return convert(cls, data, prefix=prefix, sources=Sources(source), validate=validate)
+    return convert(cls, data, prefix=prefix, sources=Sources(source))
 
 
 def config_from_dict(d: Mapping[str, Any], source: str | None = None) -> ExperimentConfig:
@@ -531,11 +517,7 @@ def dump_yaml(cfg: Any, path: str | os.PathLike[str]) -> Path:
     """Write the resolved config as YAML, atomically (temp file in the same folder, fsync, rename)."""
     import yaml
 
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    text = yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None)
-    atomic_write_text(target, text)
-    return target
+    return atomic_write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None))
 
 
 def shipped_configs() -> list[Path]:

@@ -11,9 +11,8 @@ from collections.abc import Iterator
 
 import torch
 
+from acfnet.config import PRECISIONS
 from acfnet.errors import ConfigError
-
-PRECISIONS = ("fp32", "bf16", "fp16")
 
 
 def check_precision(precision: str, device_type: str, key: str = "train.precision") -> None:
@@ -24,16 +23,11 @@ def check_precision(precision: str, device_type: str, key: str = "train.precisio
         raise ConfigError(key, "fp16 autocast needs CUDA; on CPU use 'bf16' (fast on AMX/AVX-512) or 'fp32'")
 
 
-def autocast_dtype(precision: str) -> torch.dtype | None:
-    """The autocast dtype of a precision name, or None for fp32."""
-    return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
-
-
 @contextlib.contextmanager
 def autocast(precision: str, device_type: str) -> Iterator[None]:
     """Context manager: autocast to bf16/fp16 on ``device_type`` (``cpu`` | ``cuda``), or nothing for fp32."""
     check_precision(precision, device_type)
-    dtype = autocast_dtype(precision)
+    dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
     if dtype is None:
         yield
         return

@@ -1,9 +1,8 @@
 """The objective's hyper-parameters: :class:`LossConfig` and their validation, written once.
 
-``LossConfig.validate`` checks each field (σ, ε > 0, s, α ≥ 0, no focal-weight overflow for the model's D,
-λ ≥ 0, level weights finite ≥ 0); :func:`check_against_model` adds the rules that involve the model (one
-weight per output) and resolves the weights the objective applies. :class:`acfnet.objective.levels.AcfLoss`
-calls :func:`check_against_model` once when it is built.
+:func:`check_against_model` adds to ``LossConfig.validate`` the rules that involve the model (one weight per
+output) and resolves the weights the objective applies; :class:`acfnet.objective.levels.AcfLoss` calls it once
+when it is built.
 """
 
 from __future__ import annotations
