@@ -23,7 +23,7 @@ Dataset = Literal["synthetic", "sceneflow", "kitti2015", "kitti2012", "middlebur
 DATASETS = get_args(Dataset)
 #: A disparity range ``D`` (candidates ``0 … D-1``).
 MaxDisp = Annotated[int, Ge(2)]
-_ROOTED = ("sceneflow", "kitti2015", "kitti2012", "middlebury")
+#: The datasets that need ``data.root``, and where it points.
 _ROOT_HINTS = {
     "sceneflow": "the Scene Flow folder holding frames_cleanpass/ and disparity/ (or FlyingThings3D/, Monkaa/, "
     "Driving/)",
@@ -92,7 +92,7 @@ class DataConfig:
     def validate(self, prefix: str = "data") -> None:
         """Raise :class:`ConfigError` with the dotted key (``data.crop``) for the first invalid value."""
         check_fields(self, prefix)
-        if self.dataset in _ROOTED and not self.root:
+        if self.dataset in _ROOT_HINTS and not self.root:
             raise ConfigError(
                 f"{prefix}.root",
                 f"is required for dataset {self.dataset!r}: point it at {_ROOT_HINTS[self.dataset]}",

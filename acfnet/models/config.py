@@ -61,15 +61,9 @@ class ModelConfig:
     - ``align_corners``: for every interpolation of the model (trilinear upsampling and PSMNet's bilinear
       SPP upsampling). PSMNet's released weights were trained with the old ``align_corners=True`` behaviour.
 
-    Runtime (no effect on the parameters, so checkpoints move freely between settings):
-
-    - ``channels_last``: keep 3D activations in ``torch.channels_last_3d`` (helps cuDNN / oneDNN 3D convs
-      on tensor-core GPUs; leave off on CPU unless measured).
-    - ``inference_chunk_rows``: in eval mode, run the full-resolution stage (upsampling, CENet, soft
-      argmin) over bands of this many image rows; the result equals the unchunked one. ``None``: one band.
-    - ``compile`` / ``compile_mode``: wrap the model with ``torch.compile`` in
-      :func:`acfnet.models.stereo.prepare_model` (skipped with a warning where unsupported).
-    - ``cudnn_benchmark``: set ``torch.backends.cudnn.benchmark`` in ``prepare_model`` (CUDA only).
+    Runtime (``channels_last``, ``inference_chunk_rows``, ``compile``, ``compile_mode``, ``cudnn_benchmark``):
+    no effect on the parameters or the result, so checkpoints move freely between settings; what each does:
+    docs/model.md, "Config fields".
     """
 
     backbone: Backbone = "psmnet"
