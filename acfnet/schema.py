@@ -178,8 +178,8 @@ def check_fields(section: Any, prefix: str) -> None:
     """Check the field values of the dataclass ``section`` as built in code (``TrainConfig(batch_size=0)``)
     against its field types, with :func:`convert`'s rules; raises ONE ConfigError naming ``prefix.field``.
 
-    A value the conversion would change is refused too (``"3"`` for an integer, a mapping for a section):
-    code gets the types it declares, YAML's numbers-as-text are for YAML."""
+    A value the conversion would change is refused too (``"3"`` or ``3.0`` for an integer, a mapping for a
+    section; an integer for a float is fine): code gets the types it declares, numbers-as-text are for YAML."""
     checked = convert(type(section), to_dict(section), prefix=prefix, validate=False)
     change = _first_change(section, checked, ())
     if change is not None:
@@ -197,7 +197,8 @@ def _first_change(given: Any, checked: Any, loc: tuple[Any, ...]) -> tuple[tuple
     elif isinstance(given, (list, tuple)) and isinstance(checked, (list, tuple)) and len(given) == len(checked):
         pairs = list(zip(range(len(given)), given, checked, strict=True))
     else:
-        same = given == checked or (_is_nan(given) and _is_nan(checked))
+        same_type = type(given) is type(checked) or isinstance(checked, float)  # an int for a float is one
+        same = (given == checked and same_type) or (_is_nan(given) and _is_nan(checked))
         return None if same else (loc, given)
     for part, given_value, checked_value in pairs:
         found = _first_change(given_value, checked_value, (*loc, part))

@@ -146,6 +146,7 @@ def test_a_wrong_mapping_key_is_reported_as_a_wrong_key():
     (TrainConfig(epochs=1, optimizer="sgd"), "train.optimizer", "must be one of 'rmsprop', 'adam', got 'sgd'"),
     # values the conversion would change are refused in code: no numbers as text, no mapping for a section
     (TrainConfig(epochs=1, batch_size="3"), "train.batch_size", "expected an integer, got '3' (str)"),
+    (TrainConfig(epochs=1, batch_size=3.0), "train.batch_size", "expected an integer, got 3.0 (float)"),
     (TrackingConfig(tags={"seed": 3}), "tracking.tags.seed", "expected a string, got 3 (int)"),
     (DataConfig(synthetic={"height": 32}), "data.synthetic", "expected a SyntheticConfig, got {'height': 32}"),
     (DataConfig(crop=("16", 32)), "data.crop[0]", "expected an integer, got '16' (str)"),
