@@ -15,7 +15,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
@@ -283,8 +283,10 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
                 )
     if cfg.eval.benchmark is not None:
         from acfnet.evaluation.benchmarks import BENCHMARKS
+        from acfnet.schema import one_of
 
-        _require_choice(cfg.eval.benchmark, BENCHMARKS, "eval.benchmark")
+        if cfg.eval.benchmark not in BENCHMARKS:
+            raise ConfigError("eval.benchmark", one_of(cfg.eval.benchmark, BENCHMARKS))
 
 
 def _experiment_namespace() -> dict[str, Any]:
@@ -303,12 +305,6 @@ def _experiment_namespace() -> dict[str, Any]:
 def _require(condition: bool, key: str, message: str) -> None:
     if not condition:
         raise ConfigError(key, message)
-
-
-def _require_choice(value: Any, choices: Sequence[Any], key: str) -> None:
-    if value not in choices:
-        hint = suggest(str(value), [str(c) for c in choices])
-        raise ConfigError(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}")
 
 
 # ----------------------------------------------------------------------- YAML files, inheritance, overrides

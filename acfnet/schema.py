@@ -27,8 +27,8 @@ from annotated_types import Ge
 
 from acfnet.errors import ConfigError
 
-__all__ = ["NonNegativeInt", "PositiveInt", "Sources", "check_fields", "convert", "error_message", "run_validate",
-           "suggest", "to_dict", "translate"]
+__all__ = ["NonNegativeInt", "PositiveInt", "Sources", "check_fields", "convert", "error_message", "one_of",
+           "run_validate", "suggest", "to_dict", "translate"]
 
 #: Field types of counts and sizes (``expected an integer >= 1, got 0``).
 PositiveInt = Annotated[int, Ge(1)]
@@ -39,6 +39,13 @@ def suggest(word: str, candidates: Iterable[str]) -> str:
     """`` (did you mean 'batch_size'?)`` for the closest of ``candidates``, or ``""``."""
     close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.5)
     return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def one_of(value: Any, choices: Iterable[Any]) -> str:
+    """``must be one of 'a', 'b', got 'c' (did you mean ...?)``: the message of a value outside ``choices``."""
+    choices = list(choices)
+    hint = suggest(str(value), [str(c) for c in choices])
+    return f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}"
 
 
 def error_message(exc: ConfigError) -> str:
@@ -360,9 +367,7 @@ def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = 
         return error_class(key, f"expected {_kind(field_tp)}, got {_got(value)}", where)
     bare = _unwrap(field_tp)
     if kind == "literal_error":
-        choices = typing.get_args(bare)
-        hint = suggest(str(value), [str(c) for c in choices])
-        return error_class(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}", where)
+        return error_class(key, one_of(value, typing.get_args(bare)), where)
     if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal", "multiple_of"):
         return error_class(key, f"expected {_kind(field_tp)}{_bounds(field_tp)}, got {value!r}", where)
     if kind in ("too_long", "too_short"):

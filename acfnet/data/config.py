@@ -14,7 +14,7 @@ from typing import Annotated, Literal, get_args
 from annotated_types import Ge
 
 from acfnet.errors import ConfigError
-from acfnet.schema import NonNegativeInt, PositiveInt, check_fields
+from acfnet.schema import NonNegativeInt, PositiveInt, check_fields, one_of
 
 __all__ = ["DATASETS", "DataConfig", "SyntheticConfig"]
 
@@ -102,8 +102,7 @@ class DataConfig:
             if not value.strip():
                 raise ConfigError(f"{prefix}.{key}", f"must be a non-empty split name or .txt path, got {value!r}")
             if self.dataset == "synthetic" and value not in ("train", "val", "test"):
-                raise ConfigError(f"{prefix}.{key}", f"must be one of 'train', 'val', 'test' for the synthetic "
-                                  f"dataset, got {value!r}")
+                raise ConfigError(f"{prefix}.{key}", f"{one_of(value, ('train', 'val', 'test'))} (synthetic data)")
         crop = self.crop
         if any(v % self.pad_multiple for v in crop):
             up = tuple(int(math.ceil(v / self.pad_multiple) * self.pad_multiple) for v in crop)
