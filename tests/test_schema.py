@@ -95,8 +95,8 @@ def test_sweep_files_get_the_same_translation_as_configs(tmp_path):
 
 
 @pytest.mark.parametrize(("fields", "key", "fragment"), [
-    ({"max_trials": 0}, "max_trials", "expected an integer >= 1, got 0"),
-    ({"checkpoint": {"keep": 2, "every": 0}}, "checkpoint.every", "expected an integer >= 1, got 0"),
+    ({"max_trials": 0}, "max_trials", "expected an integer >= 1 (or null), got 0"),
+    ({"checkpoint": {"keep": 2, "every": 0}}, "checkpoint.every", "expected an integer >= 1 (or null), got 0"),
     ({"resources": {"cpu": 0}}, "resources.cpu", "expected a number > 0, got 0"),
     ({"retries": True}, "retries", "expected an integer, got True"),
     ({"metric": 5}, "metric", "expected a mapping of MetricSpec fields"),

@@ -42,7 +42,7 @@ def test_auto_upsampling(variant: str, backbone: str, mode: str) -> None:
     ("spp_pools", (8, 0), "expected an integer >= 1, got 0", "model.spp_pools[1]"),
     ("spp_pools", (), "expected a non-empty list", "model.spp_pools"),
     ("res_blocks", (1, 2, 3), "expected a list of 4 values", "model.res_blocks"),
-    ("inference_chunk_rows", 0, "expected an integer >= 1", "model.inference_chunk_rows"),
+    ("inference_chunk_rows", 0, "expected an integer >= 1 (or null), got 0", "model.inference_chunk_rows"),
     ("align_corners", "yes", "true or false", "model.align_corners"),
 ])
 def test_bad_config_fails_at_construction(field: str, value: object, needle: str, key: str) -> None:
