@@ -166,3 +166,34 @@ def test_check_fields_accepts_what_the_schema_leaves_unchanged():
     check_fields(DataConfig(crop=[16, 32]), "data")
     with pytest.raises(ConfigError, match="finite"):
         LossConfig(sigma=float("nan")).validate()
+
+
+_CODE_VALUES = st.one_of(st.integers(-2, 40), st.floats(allow_nan=True), st.booleans(), st.none(),
+                         st.sampled_from(["3", "", "adam", "min", "fp16", "cpu"]))
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=st.dictionaries(st.sampled_from(["epochs", "batch_size", "lr", "lr_gamma", "optimizer", "seed",
+                                                "grad_clip", "best_mode", "precision", "num_threads"]),
+                              _CODE_VALUES, max_size=4))
+def test_validate_in_code_says_what_loading_the_same_values_says(values):
+    """TrainConfig(**values).validate() and from_dict(TrainConfig, values) agree: both pass, or both raise the
+    same key and message (a value YAML would convert, "3" or 3.0 for an integer, is refused in code only)."""
+    values = {"epochs": 1, **values}
+    try:
+        loaded = from_dict(TrainConfig, values, prefix="train")
+    except ConfigError as exc:
+        loaded = exc
+    try:
+        TrainConfig(**values).validate()
+        in_code = None
+    except ConfigError as exc:
+        in_code = exc
+    if isinstance(loaded, ConfigError):
+        assert in_code is not None and (in_code.key, str(in_code)) == (loaded.key, str(loaded))
+    elif loaded != TrainConfig(**values) or any(type(getattr(loaded, k)) is not type(v) and not
+                                                (isinstance(v, int) and isinstance(getattr(loaded, k), float))
+                                                for k, v in values.items()):
+        assert in_code is not None and in_code.key.startswith("train.")
+    else:
+        assert in_code is None
