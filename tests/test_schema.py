@@ -178,22 +178,27 @@ _CODE_VALUES = st.one_of(st.integers(-2, 40), st.floats(allow_nan=True), st.bool
                               _CODE_VALUES, max_size=4))
 def test_validate_in_code_says_what_loading_the_same_values_says(values):
     """TrainConfig(**values).validate() and from_dict(TrainConfig, values) agree: both pass, or both raise the
-    same key and message (a value YAML would convert, "3" or 3.0 for an integer, is refused in code only)."""
+    same key and message; only a value the conversion changes ("3" or 3.0 for an integer) is refused in code
+    (first, naming its key) where loading accepts it."""
     values = {"epochs": 1, **values}
+
+    def error_of(build):
+        try:
+            build()
+        except ConfigError as exc:
+            return exc.key, str(exc)
+        return None
+
+    loaded = error_of(lambda: from_dict(TrainConfig, values, prefix="train"))
+    in_code = error_of(lambda: TrainConfig(**values).validate())
     try:
-        loaded = from_dict(TrainConfig, values, prefix="train")
-    except ConfigError as exc:
-        loaded = exc
-    try:
-        TrainConfig(**values).validate()
-        in_code = None
-    except ConfigError as exc:
-        in_code = exc
-    if isinstance(loaded, ConfigError):
-        assert in_code is not None and (in_code.key, str(in_code)) == (loaded.key, str(loaded))
-    elif loaded != TrainConfig(**values) or any(type(getattr(loaded, k)) is not type(v) and not
-                                                (isinstance(v, int) and isinstance(getattr(loaded, k), float))
-                                                for k, v in values.items()):
-        assert in_code is not None and in_code.key.startswith("train.")
+        converted = convert(TrainConfig, values, prefix="train", validate=False)
+    except ConfigError:
+        converted = None  # the schema refuses a value: both ways say so in the same words
+    changed = converted is not None and (converted != TrainConfig(**values) or any(
+        type(getattr(converted, k)) is not type(v) and not (type(v) is int and type(getattr(converted, k)) is float)
+        for k, v in values.items()))
+    if changed:
+        assert in_code is not None and in_code[0] in {f"train.{k}" for k in values} and "expected" in in_code[1]
     else:
-        assert in_code is None
+        assert in_code == loaded
