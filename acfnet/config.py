@@ -15,14 +15,16 @@ import json
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
+
+from annotated_types import Ge, Gt, Le, Lt
 
 from acfnet.atomic import atomic_write_text
 from acfnet.errors import ConfigError
-from acfnet.schema import Sources, convert, error_message, suggest, to_dict
+from acfnet.schema import NonNegativeInt, PositiveInt, Sources, check_fields, convert, error_message, suggest, to_dict
 
 if TYPE_CHECKING:  # pragma: no cover - imported lazily at runtime (see _experiment_namespace)
     from acfnet.data.config import DataConfig
@@ -50,9 +52,8 @@ __all__ = [
 #: Folder of the configs shipped with the package (``acfnet/configs/*.yaml``).
 SHIPPED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
-OPTIMIZERS = ("rmsprop", "adam")
-PRECISIONS = ("fp32", "bf16", "fp16")  # kept equal to acfnet.precision.PRECISIONS (checked by a test)
-EVAL_SPLITS = ("train", "val", "test")
+Precision = Literal["fp32", "bf16", "fp16"]
+PRECISIONS = get_args(Precision)  # acfnet.precision's too
 #: Device names a config or the command line may give (``train.device``, ``predict --device``).
 DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
@@ -75,27 +76,27 @@ class TrainConfig:
     (with batch statistics per rank, no such equality holds).
     """
 
-    epochs: int | None = None
-    max_steps: int | None = None
-    batch_size: int = 3
-    optimizer: str = "rmsprop"
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    lr_milestones: tuple[int, ...] = ()
-    lr_gamma: float = 1.0 / 3.0
-    warmup_steps: int = 0
-    grad_clip: float | None = None
-    precision: str = "fp32"
-    seed: int = 0
-    checkpoint_every: int = 1000
-    keep_last: int = 3
-    eval_every: int = 0
-    log_every: int = 10
+    epochs: PositiveInt | None = None
+    max_steps: PositiveInt | None = None
+    batch_size: PositiveInt = 3
+    optimizer: Literal["rmsprop", "adam"] = "rmsprop"
+    lr: Annotated[float, Gt(0), Lt(math.inf)] = 1e-3
+    weight_decay: Annotated[float, Ge(0)] = 0.0
+    lr_milestones: tuple[PositiveInt, ...] = ()
+    lr_gamma: Annotated[float, Gt(0), Le(1)] = 1.0 / 3.0
+    warmup_steps: NonNegativeInt = 0
+    grad_clip: Annotated[float, Gt(0)] | None = None
+    precision: Precision = "fp32"
+    seed: NonNegativeInt = 0
+    checkpoint_every: NonNegativeInt = 1000
+    keep_last: PositiveInt = 3
+    eval_every: NonNegativeInt = 0
+    log_every: PositiveInt = 10
     best_metric: str = "epe"
-    best_mode: str = "min"
+    best_mode: Literal["min", "max"] = "min"
     device: str = "auto"
     deterministic: bool = False
-    num_threads: int | None = None
+    num_threads: PositiveInt | None = None
     init_checkpoint: str | None = None
     init_strict: bool = True
     memory_efficient: bool = True
@@ -103,51 +104,27 @@ class TrainConfig:
     freeze_bn: bool = False
 
     def validate(self, prefix: str = "train") -> None:
-        """Raise ConfigError (``prefix.key``) for an out-of-range or inconsistent value."""
+        """Raise ConfigError (``prefix.key``) for a value outside its field type or an inconsistent one."""
+        check_fields(self, prefix)
         if self.epochs is None and self.max_steps is None:
             raise ConfigError(f"{prefix}.epochs", "set train.epochs or train.max_steps (training needs an end)")
-        for name in ("epochs", "max_steps"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ConfigError(f"{prefix}.{name}", f"must be >= 1 (or null), got {value}")
-        _require(self.batch_size >= 1, f"{prefix}.batch_size", f"must be >= 1, got {self.batch_size}")
-        _require_choice(self.optimizer, OPTIMIZERS, f"{prefix}.optimizer")
-        _require(self.lr > 0 and math.isfinite(self.lr), f"{prefix}.lr",
-                 f"must be a finite number > 0, got {self.lr}")
-        _require(self.weight_decay >= 0, f"{prefix}.weight_decay", f"must be >= 0, got {self.weight_decay}")
-        if any(m < 1 for m in self.lr_milestones) or list(self.lr_milestones) != sorted(set(self.lr_milestones)):
-            raise ConfigError(
-                f"{prefix}.lr_milestones", f"must be strictly increasing epochs >= 1, got {list(self.lr_milestones)}"
-            )
+        if list(self.lr_milestones) != sorted(set(self.lr_milestones)):
+            raise ConfigError(f"{prefix}.lr_milestones",
+                              f"must be strictly increasing epochs, got {list(self.lr_milestones)}")
         if self.lr_milestones and self.epochs is not None and self.lr_milestones[-1] > self.epochs:
             raise ConfigError(
                 f"{prefix}.lr_milestones",
                 f"milestone {self.lr_milestones[-1]} lies after the last epoch ({self.epochs}); it would "
                 "never take effect",
             )
-        _require(0 < self.lr_gamma <= 1, f"{prefix}.lr_gamma", f"must be in (0, 1], got {self.lr_gamma}")
-        _require(self.warmup_steps >= 0, f"{prefix}.warmup_steps", f"must be >= 0, got {self.warmup_steps}")
-        if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ConfigError(f"{prefix}.grad_clip", f"must be > 0 (or null for no clipping), got {self.grad_clip}")
-        _require_choice(self.precision, PRECISIONS, f"{prefix}.precision")
         if self.precision == "fp16" and self.device == "cpu":
             raise ConfigError(f"{prefix}.precision", "fp16 autocast needs CUDA; on CPU use 'bf16' or 'fp32'")
-        _require(self.seed >= 0, f"{prefix}.seed", f"must be >= 0, got {self.seed}")
-        for name in ("checkpoint_every", "eval_every"):
-            value = getattr(self, name)
-            _require(value >= 0, f"{prefix}.{name}", f"must be >= 0 steps (0 = only at the end), got {value}")
-        _require(self.keep_last >= 1, f"{prefix}.keep_last", f"must be >= 1, got {self.keep_last}")
-        _require(self.log_every >= 1, f"{prefix}.log_every", f"must be >= 1 step, got {self.log_every}")
-        _require_choice(self.best_mode, ("min", "max"), f"{prefix}.best_mode")
         _require(bool(self.best_metric), f"{prefix}.best_metric", "must name a validation metric, e.g. 'epe'")
         _require(
             bool(DEVICE_RE.match(self.device)),
             f"{prefix}.device",
             f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}",
         )
-        if self.num_threads is not None and self.num_threads < 1:
-            raise ConfigError(f"{prefix}.num_threads",
-                              f"must be >= 1 (or null for torch's default), got {self.num_threads}")
 
 
 @dataclass
@@ -159,20 +136,16 @@ class EvalConfig:
     """
 
     benchmark: str | None = None
-    split: str = "val"
-    max_samples: int | None = None
-    batch_size: int = 1
+    split: Literal["train", "val", "test"] = "val"
+    max_samples: PositiveInt | None = None
+    batch_size: PositiveInt = 1
     plots: bool = True
 
     def validate(self, prefix: str = "eval") -> None:
-        """Raise ConfigError (``prefix.key``) for an out-of-range value."""
+        """Raise ConfigError (``prefix.key``) for a value outside its field type."""
+        check_fields(self, prefix)
         if self.benchmark is not None and not self.benchmark:
             raise ConfigError(f"{prefix}.benchmark", "must be a benchmark name or null (= from the dataset)")
-        _require_choice(self.split, EVAL_SPLITS, f"{prefix}.split")
-        if self.max_samples is not None and self.max_samples < 1:
-            raise ConfigError(f"{prefix}.max_samples",
-                              f"must be >= 1 (or null for the whole split), got {self.max_samples}")
-        _require(self.batch_size >= 1, f"{prefix}.batch_size", f"must be >= 1, got {self.batch_size}")
 
 
 @dataclass
@@ -197,6 +170,7 @@ class TrackingConfig:
 
     def validate(self, prefix: str = "tracking") -> None:
         """Raise ConfigError (``prefix.key``) for an invalid value."""
+        check_fields(self, prefix)
         _require(bool(self.experiment), f"{prefix}.experiment", "must be a non-empty experiment name")
         if self.tracking_uri is not None:
             problem = tracking_uri_problem(self.tracking_uri)
@@ -214,13 +188,9 @@ _URI_SCHEME_RE = re.compile(r"^([A-Za-z][A-Za-z0-9.\-]*)(\+[A-Za-z0-9_]+)?:")
 
 
 def tracking_uri_problem(uri: str) -> str | None:
-    """None if MLflow has a tracking store for ``uri``'s scheme, else what is wrong and how to write it.
-
-    Accepted: ``sqlite:///path.db`` (``sqlite:///`` + an absolute or relative path), ``postgresql://``,
-    ``mysql://``, ``mssql://`` (each optionally ``+driver``), ``http(s)://host:port``, ``databricks`` /
-    ``databricks://profile``, ``databricks-uc``, ``uc:``, ``file:///abs/folder``. A bare word or path is
-    refused (MLflow would read it as a file store, which it no longer creates by default).
-    """
+    """None if MLflow has a tracking store for ``uri``'s scheme, else what is wrong and how to write it
+    (the accepted forms: docs/configs.md, "The tracking URI"). A bare word or path is refused: MLflow would
+    read it as a file store, which it no longer creates by default."""
     fix = ("use sqlite:///path/to/mlflow.db (a local database), http(s)://host:port (an MLflow server), "
            "or null for the default runs/mlflow.db")
     if not uri.strip():
@@ -245,16 +215,9 @@ def tracking_uri_problem(uri: str) -> str | None:
 
 
 # ------------------------------------------------------------------------------------------- The experiment
-def _default_model_config() -> Any:
-    return _experiment_namespace()["ModelConfig"]()
-
-
-def _default_loss_config() -> Any:
-    return _experiment_namespace()["LossConfig"]()
-
-
-def _default_data_config() -> Any:
-    return _experiment_namespace()["DataConfig"]()
+def _default(section: str) -> Callable[[], Any]:
+    """The default factory of a section class defined in another package (imported on first use)."""
+    return lambda: _experiment_namespace()[section]()
 
 
 @dataclass
@@ -266,9 +229,9 @@ class ExperimentConfig:
     """
 
     name: str = ""
-    model: ModelConfig = field(default_factory=_default_model_config)
-    loss: LossConfig = field(default_factory=_default_loss_config)
-    data: DataConfig = field(default_factory=_default_data_config)
+    model: ModelConfig = field(default_factory=_default("ModelConfig"))
+    loss: LossConfig = field(default_factory=_default("LossConfig"))
+    data: DataConfig = field(default_factory=_default("DataConfig"))
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
@@ -320,8 +283,10 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
                 )
     if cfg.eval.benchmark is not None:
         from acfnet.evaluation.benchmarks import BENCHMARKS
+        from acfnet.schema import one_of
 
-        _require_choice(cfg.eval.benchmark, BENCHMARKS, "eval.benchmark")
+        if cfg.eval.benchmark not in BENCHMARKS:
+            raise ConfigError("eval.benchmark", one_of(cfg.eval.benchmark, BENCHMARKS))
 
 
 def _experiment_namespace() -> dict[str, Any]:
@@ -340,12 +305,6 @@ def _experiment_namespace() -> dict[str, Any]:
 def _require(condition: bool, key: str, message: str) -> None:
     if not condition:
         raise ConfigError(key, message)
-
-
-def _require_choice(value: Any, choices: Sequence[Any], key: str) -> None:
-    if value not in choices:
-        hint = suggest(str(value), [str(c) for c in choices])
-        raise ConfigError(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}{hint}")
 
 
 # ----------------------------------------------------------------------- YAML files, inheritance, overrides
@@ -479,15 +438,14 @@ def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: 
     return created
 
 
-def from_dict(cls: Any, data: Mapping[str, Any], *, source: str | None = None, prefix: str = "",
-              validate: bool = True) -> Any:
+def from_dict(cls: Any, data: Mapping[str, Any], *, source: str | None = None, prefix: str = "") -> Any:
     """Build section ``cls`` (any dataclass or pydantic model) from plain ``data`` with :func:`acfnet.schema.convert`.
 
     ``prefix`` is the dotted key of ``data`` (``"model"`` for a model section); ``source`` names where it came
     from. Raises one ConfigError naming the key, the source and the fix."""
     if cls is ExperimentConfig:
         _experiment_namespace()
-    return convert(cls, data, prefix=prefix, sources=Sources(source), validate=validate)
+    return convert(cls, data, prefix=prefix, sources=Sources(source))
 
 
 def config_from_dict(d: Mapping[str, Any], source: str | None = None) -> ExperimentConfig:
@@ -555,11 +513,7 @@ def dump_yaml(cfg: Any, path: str | os.PathLike[str]) -> Path:
     """Write the resolved config as YAML, atomically (temp file in the same folder, fsync, rename)."""
     import yaml
 
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    text = yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None)
-    atomic_write_text(target, text)
-    return target
+    return atomic_write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None))
 
 
 def shipped_configs() -> list[Path]:

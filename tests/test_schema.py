@@ -12,9 +12,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acfnet.config import TrainConfig, from_dict, load_config
+from acfnet.config import TrackingConfig, TrainConfig, from_dict, load_config
+from acfnet.data.config import DataConfig
 from acfnet.errors import ConfigError
-from acfnet.schema import Sources, convert, translate
+from acfnet.objective.config import LossConfig
+from acfnet.schema import Sources, check_fields, convert, translate
 from orchestrate.spec import SweepError, load_sweep
 from tests.orchestrate.conftest import write_tiny_sweep
 
@@ -93,8 +95,8 @@ def test_sweep_files_get_the_same_translation_as_configs(tmp_path):
 
 
 @pytest.mark.parametrize(("fields", "key", "fragment"), [
-    ({"max_trials": 0}, "max_trials", "expected an integer >= 1, got 0"),
-    ({"checkpoint": {"keep": 2, "every": 0}}, "checkpoint.every", "expected an integer >= 1, got 0"),
+    ({"max_trials": 0}, "max_trials", "expected an integer >= 1 (or null), got 0"),
+    ({"checkpoint": {"keep": 2, "every": 0}}, "checkpoint.every", "expected an integer >= 1 (or null), got 0"),
     ({"resources": {"cpu": 0}}, "resources.cpu", "expected a number > 0, got 0"),
     ({"retries": True}, "retries", "expected an integer, got True"),
     ({"metric": 5}, "metric", "expected a mapping of MetricSpec fields"),
@@ -134,3 +136,69 @@ def test_a_wrong_mapping_key_is_reported_as_a_wrong_key():
     with pytest.raises(ConfigError, match=r"expected a string, got True \(bool\)") as info:
         convert(Tree, {"tags": {True: "x"}}, sources=Sources("t.yaml"))
     assert info.value.key.startswith("tags.") and "[key]" not in info.value.key
+
+
+@pytest.mark.parametrize(("section", "key", "fragment"), [
+    (TrainConfig(epochs=1, batch_size=0), "train.batch_size", "expected an integer >= 1, got 0"),
+    (TrainConfig(epochs=1, lr_gamma=1.5), "train.lr_gamma", "expected a number > 0 and <= 1, got 1.5"),
+    (TrainConfig(epochs=1, lr=float("inf")), "train.lr", "< inf"),
+    (TrainConfig(epochs=1, lr_milestones=(2, 0)), "train.lr_milestones[1]", ">= 1, got 0"),
+    (TrainConfig(epochs=1, optimizer="sgd"), "train.optimizer", "must be one of 'rmsprop', 'adam', got 'sgd'"),
+    # values the conversion would change are refused in code: no numbers as text, no mapping for a section
+    (TrainConfig(epochs=1, batch_size="3"), "train.batch_size", "expected an integer, got '3' (str)"),
+    (TrainConfig(epochs=1, batch_size=3.0), "train.batch_size", "expected an integer, got 3.0 (float)"),
+    (TrackingConfig(tags={"seed": 3}), "tracking.tags.seed", "expected a string, got 3 (int)"),
+    (DataConfig(synthetic={"height": 32}), "data.synthetic", "expected a SyntheticConfig, got {'height': 32}"),
+    (DataConfig(crop=("16", 32)), "data.crop[0]", "expected an integer, got '16' (str)"),
+])
+def test_validate_checks_the_field_types_of_a_section_built_in_code(section, key, fragment):
+    """validate() applies the bounds and choices of the field types (acfnet.schema.check_fields) to values set
+    in code, as the schema does to YAML; a ConfigError names the dotted key and the fix."""
+    with pytest.raises(ConfigError) as info:
+        section.validate()
+    assert info.value.key == key and fragment in str(info.value)
+
+
+def test_check_fields_accepts_what_the_schema_leaves_unchanged():
+    """An int for a float, a list for a tuple and NaN where no bound refuses it are no change."""
+    check_fields(TrainConfig(epochs=1, lr=1, lr_milestones=[1]), "train")
+    check_fields(LossConfig(sigma=float("nan")), "loss")  # sigma's own rules are LossConfig.validate's
+    check_fields(DataConfig(crop=[16, 32]), "data")
+    with pytest.raises(ConfigError, match="finite"):
+        LossConfig(sigma=float("nan")).validate()
+
+
+_CODE_VALUES = st.one_of(st.integers(-2, 40), st.floats(allow_nan=True), st.booleans(), st.none(),
+                         st.sampled_from(["3", "", "adam", "min", "fp16", "cpu"]))
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=st.dictionaries(st.sampled_from(["epochs", "batch_size", "lr", "lr_gamma", "optimizer", "seed",
+                                                "grad_clip", "best_mode", "precision", "num_threads"]),
+                              _CODE_VALUES, max_size=4))
+def test_validate_in_code_says_what_loading_the_same_values_says(values):
+    """TrainConfig(**values).validate() and from_dict(TrainConfig, values) agree: both pass, or both raise the
+    same key and message; only a value the conversion changes ("3" or 3.0 for an integer) is refused in code
+    (first, naming its key) where loading accepts it."""
+    values = {"epochs": 1, **values}
+
+    def error_of(build):
+        try:
+            build()
+        except ConfigError as exc:
+            return exc.key, str(exc)
+        return None
+
+    loaded = error_of(lambda: from_dict(TrainConfig, values, prefix="train"))
+    in_code = error_of(lambda: TrainConfig(**values).validate())
+    try:
+        converted = convert(TrainConfig, values, prefix="train", validate=False)
+    except ConfigError:
+        converted = None  # the schema refuses a value: both ways say so in the same words
+    changed = converted is not None and (converted != TrainConfig(**values) or any(
+        type(getattr(converted, k)) is not type(v) and not (type(v) is int and type(getattr(converted, k)) is float)
+        for k, v in values.items()))
+    if changed:
+        assert in_code is not None and in_code[0] in {f"train.{k}" for k in values} and "expected" in in_code[1]
+    else:
+        assert in_code == loaded
