@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.atomic import atomic_write_json
-from acfnet.bench.common import run_case_subprocess
+from acfnet.bench.common import run_case_subprocess, synchronize, time_fn
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 PRECISIONS = ("fp32", "bf16")
@@ -56,13 +56,6 @@ QUICK_MODEL = {"max_disp": 16, "feature_channels": 4, "agg_channels": 4, "cenet_
 
 
 # ------------------------------------------------------------------------------------------------ one case
-def _sync(device: Any) -> None:
-    import torch
-
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one case in this process (called in the subprocess); returns its measurements."""
     import resource
@@ -113,16 +106,16 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     for _ in range(spec["warmup"]):
         step()
-    _sync(device)
+    synchronize(device.type)
     times = []
     for _ in range(spec["repeat"]):
         if device.type == "cuda":
             start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            _sync(device)
+            synchronize(device.type)
             start.record()
             step()
             stop.record()
-            _sync(device)
+            synchronize(device.type)
             times.append(start.elapsed_time(stop) / 1000.0)
         else:
             t0 = time.perf_counter()
@@ -176,35 +169,19 @@ def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
 
     # contiguous volumes, and the channels_last_3d volume the paper configuration builds (the loop then
     # needs a layout change)
+    timing = (spec["device"], spec["repeat"], spec["warmup"])
     for name, fn in (("vectorised", concat_cost_volume), ("loop", concat_cost_volume_loop),
                      ("vectorised_cl", vectorised_cl), ("loop_cl", loop_cl)):
         with torch.no_grad():
-            for _ in range(spec["warmup"]):
-                fn(left, right, num_disp)
-            times = []
-            for _ in range(spec["repeat"]):
-                _sync(device)
-                t0 = time.perf_counter()
-                fn(left, right, num_disp)
-                _sync(device)
-                times.append(time.perf_counter() - t0)
-        result[f"{name}_s"] = statistics.median(times)
+            result[f"{name}_s"] = time_fn(lambda fn=fn: fn(left, right, num_disp), *timing)["median_s"]
         # forward + backward (training): the gradient flows back into both feature maps
         feats = [left.clone().requires_grad_(True), right.clone().requires_grad_(True)]
         grad = torch.randn(1, 2 * channels, num_disp, height // 4, width // 4, device=device)
-        times = []
-        for i in range(spec["warmup"] + spec["repeat"]):
-            _sync(device)
-            t0 = time.perf_counter()
-            fn(*feats, num_disp).backward(grad)
-            _sync(device)
-            if i >= spec["warmup"]:
-                times.append(time.perf_counter() - t0)
-        result[f"{name}_train_s"] = statistics.median(times)
-    result["loop_over_vectorised"] = result["loop_s"] / max(result["vectorised_s"], 1e-12)
-    result["loop_over_vectorised_train"] = result["loop_train_s"] / max(result["vectorised_train_s"], 1e-12)
-    result["loop_over_vectorised_cl"] = result["loop_cl_s"] / max(result["vectorised_cl_s"], 1e-12)
-    result["loop_over_vectorised_cl_train"] = result["loop_cl_train_s"] / max(result["vectorised_cl_train_s"], 1e-12)
+        train = lambda fn=fn, feats=feats, grad=grad: fn(*feats, num_disp).backward(grad)  # noqa: E731
+        result[f"{name}_train_s"] = time_fn(train, *timing)["median_s"]
+    for suffix in ("", "_train", "_cl", "_cl_train"):
+        loop, vectorised = result[f"loop{suffix}_s"], result[f"vectorised{suffix}_s"]
+        result[f"loop_over_vectorised{suffix}"] = loop / max(vectorised, 1e-12)
     return result
 
 
