@@ -70,7 +70,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
     """The few lines ``train`` ends with: steps, final and best metric, checkpoints, where MLflow logged."""
     from acfnet.engine.hooks.progress import metrics_line
-    from acfnet.tracking import TRACKING_STATE_FILE
+    from acfnet.tracking import read_tracking_state
 
     out = Path(summary["out_dir"])
     stopped = " (stopped early)" if summary["stopped_early"] else ""
@@ -79,10 +79,7 @@ def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
     if summary["best_metric"] is not None:
         lines.append(f"  best {cfg.train.best_metric}: {summary['best_metric']:.4g}  ({summary['best_checkpoint']})")
     lines.append(f"  last checkpoint: {summary['last_checkpoint']}")
-    try:
-        state = json.loads((out / TRACKING_STATE_FILE).read_text(encoding="utf-8")) if cfg.tracking.enabled else {}
-    except (OSError, ValueError):
-        state = {}
+    state = read_tracking_state(out) if cfg.tracking.enabled else {}
     lines.append(f"  MLflow: {state['tracking_uri']} run {state['run_id']} (experiment {state.get('experiment')!r})"
                  if state.get("run_id") else "  MLflow: not logged (tracking.enabled=false or unreachable)")
     return "\n".join(lines)

@@ -35,7 +35,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
-from acfnet.config import TrackingConfig, atomic_write_text
+from acfnet.atomic import atomic_write_json
+from acfnet.config import TrackingConfig
 
 # MLflow's limits (mlflow.utils.validation, 3.x): param values ≤ 6000 chars, keys ≤ 250, 100 params and 1000
 # metrics per log_batch call.
@@ -65,6 +66,15 @@ def resolve_tracking_uri(cfg: TrackingConfig, out_dir: str | os.PathLike[str]) -
         if db_path.is_absolute():
             artifact_location = (db_path.parent / "mlartifacts").as_uri()
     return uri, artifact_location
+
+
+def read_tracking_state(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """``<run_dir>/tracking.json`` (``tracking_uri``, ``run_id``, ``experiment``), or ``{}`` if absent or unreadable."""
+    try:
+        state = json.loads((Path(run_dir) / TRACKING_STATE_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return state if isinstance(state, dict) else {}
 
 
 def truncate_params(params: Mapping[str, Any]) -> dict[str, str]:
@@ -324,23 +334,14 @@ class Tracker:
             self._client.set_terminated(self.run_id, status=status)
 
     def _recorded_run_id(self) -> str | None:
-        state = self.out_dir / TRACKING_STATE_FILE
-        try:
-            data = json.loads(state.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return None
-        if data.get("tracking_uri") != self.uri:
-            return None
-        run_id = data.get("run_id")
-        return run_id if isinstance(run_id, str) and run_id else None
+        state = read_tracking_state(self.out_dir)
+        run_id = state.get("run_id")
+        return run_id if state.get("tracking_uri") == self.uri and isinstance(run_id, str) and run_id else None
 
     def _record_run_id(self, run_id: str) -> None:
+        state = {"tracking_uri": self.uri, "run_id": run_id, "experiment": self.cfg.experiment}
         try:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(
-                self.out_dir / TRACKING_STATE_FILE,
-                json.dumps({"tracking_uri": self.uri, "run_id": run_id, "experiment": self.cfg.experiment}) + "\n",
-            )
+            atomic_write_json(self.out_dir / TRACKING_STATE_FILE, state, indent=None)  # creates out_dir
         except OSError:
             pass
 
@@ -349,8 +350,6 @@ def _as_float(value: Any) -> float | None:
     try:
         if hasattr(value, "item"):
             value = value.item()
-        if isinstance(value, bool):
-            return float(value)
         number = float(value)
     except (TypeError, ValueError):
         return None

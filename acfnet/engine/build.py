@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,26 +29,24 @@ def default_benchmark(cfg: ExperimentConfig) -> str:
     return DATASET_BENCHMARKS.get(cfg.data.dataset, cfg.data.dataset)
 
 
+def evaluate_under(cfg: ExperimentConfig, model: nn.Module, loader: Any, device: torch.device, out_dir: Path,
+                   *, plots: bool) -> dict[str, Any]:
+    """:func:`acfnet.evaluation.run.evaluate_model` with ``cfg``'s benchmark, ``max_disp`` and precision."""
+    from acfnet.evaluation.run import evaluate_model
+
+    return evaluate_model(model, loader, benchmark=default_benchmark(cfg), max_disp=cfg.model.max_disp,
+                          device=device, precision=cfg.train.precision, out_dir=out_dir, plots=plots)
+
+
 def make_evaluator(cfg: ExperimentConfig, device: torch.device) -> EvaluateFn:
     """``evaluate_fn`` for :class:`Trainer`: ``evaluate_model`` on ``eval.split`` (built on first use; plots
     only at the final evaluation)."""
     state: dict[str, Any] = {}
 
     def run(model: nn.Module, step: int, out_dir: Path, final: bool) -> Mapping[str, Any]:
-        from acfnet.evaluation.run import evaluate_model
-
         if "loader" not in state:
             state["loader"] = build_eval_loader(cfg)
-        return evaluate_model(
-            model,
-            state["loader"],
-            benchmark=default_benchmark(cfg),
-            max_disp=cfg.model.max_disp,
-            device=device,
-            precision=cfg.train.precision,
-            out_dir=out_dir,
-            plots=cfg.eval.plots and final,
-        )
+        return evaluate_under(cfg, model, state["loader"], device, out_dir, plots=cfg.eval.plots and final)
 
     return run
 
@@ -71,14 +69,6 @@ def build_eval_loader(cfg: ExperimentConfig, split: str | None = None) -> Any:
     )
 
 
-def _collate_fn() -> Callable[[list[Any]], Any] | None:
-    try:
-        from acfnet.data import collate
-    except ImportError:
-        return None
-    return collate
-
-
 def train(
     cfg: ExperimentConfig,
     out_dir: str | os.PathLike[str] | None = None,
@@ -93,7 +83,7 @@ def train(
     :class:`TrainResult`. Raises ConfigError before any work for an unusable setting, CheckpointError for a
     bad ``init_checkpoint`` / resume checkpoint and NonFiniteLossError (with a report) if the loss diverges.
     """
-    from acfnet.data import NamedErrorDataset, build_dataset
+    from acfnet.data import NamedErrorDataset, build_dataset, collate
     from acfnet.models.stereo import build_model
     from acfnet.objective import AcfLoss
     from acfnet.tracking import Tracker
@@ -117,7 +107,7 @@ def train(
         loss_fn=loss_fn,
         train_dataset=train_dataset,
         out_dir=out,
-        collate_fn=_collate_fn(),
+        collate_fn=collate,
         evaluate_fn=make_evaluator(cfg, runtime.device),
         hooks=all_hooks,
         runtime=runtime,

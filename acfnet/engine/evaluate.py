@@ -11,7 +11,6 @@ mismatching tensors when the checkpoint belongs to another architecture.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Collection
 from dataclasses import dataclass
@@ -22,14 +21,14 @@ import torch
 from torch import nn
 
 from acfnet.config import ExperimentConfig, config_from_dict, flatten
-from acfnet.engine.build import build_eval_loader, default_benchmark
+from acfnet.engine.build import build_eval_loader, evaluate_under
 from acfnet.engine.checkpoint import extract_model_state, load_checkpoint, load_model_state
 from acfnet.engine.results import CHECKPOINT_DIR
 from acfnet.engine.runtime import setup_runtime
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
 from acfnet.models.record import RUNTIME_FIELDS, ResolvedModel, format_value, read_model_record, resolve_model
-from acfnet.tracking import TRACKING_STATE_FILE
+from acfnet.tracking import read_tracking_state
 
 
 @dataclass
@@ -132,15 +131,6 @@ def _built_model(model_cfg: ModelConfig, s: float, eps: float, payload: dict[str
     return prepare_model(model, device).eval()
 
 
-def _recorded_run_id(run_dir: Path) -> str | None:
-    """The MLflow run id that training recorded in ``<run_dir>/tracking.json``, if any."""
-    try:
-        run_id = json.loads((run_dir / TRACKING_STATE_FILE).read_text(encoding="utf-8")).get("run_id")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return run_id if isinstance(run_id, str) else None
-
-
 def _resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -174,7 +164,6 @@ def evaluate(
     store (tag ``acfnet.train_run_id``). Returns the metrics of :func:`acfnet.evaluation.run.evaluate_model`
     (flat ``str → float`` plus the nested ``per_sample`` rows).
     """
-    from acfnet.evaluation.run import evaluate_model
     from acfnet.tracking import Tracker
 
     cfg.validate()
@@ -190,17 +179,7 @@ def evaluate(
     # the same MLflow store as its training; otherwise the config's out_dir is used.
     run_dir = ckpt.resolve().parent.parent if ckpt.resolve().parent.name == CHECKPOINT_DIR else cfg.resolved_out_dir()
     out = Path(out_dir) if out_dir is not None else run_dir / "eval" / f"{split}-{ckpt.stem}"
-    loader = build_eval_loader(cfg, split)
-    metrics = evaluate_model(
-        model,
-        loader,
-        benchmark=default_benchmark(cfg),
-        max_disp=cfg.model.max_disp,
-        device=runtime.device,
-        precision=cfg.train.precision,
-        out_dir=out,
-        plots=cfg.eval.plots,
-    )
+    metrics = evaluate_under(cfg, model, build_eval_loader(cfg, split), runtime.device, out, plots=cfg.eval.plots)
     if track and cfg.tracking.enabled and runtime.is_main:
         tracker = Tracker(
             cfg.tracking,
@@ -210,8 +189,8 @@ def evaluate(
             uri_base=run_dir,
         )
         tags = {"acfnet.kind": "evaluation", "acfnet.checkpoint_step": str(step)}
-        train_run = _recorded_run_id(run_dir)
-        if train_run:
+        train_run = read_tracking_state(run_dir).get("run_id")
+        if isinstance(train_run, str) and train_run:
             tags["acfnet.train_run_id"] = train_run
         if built.resolution.overridden:  # recorded options the command line replaced (key=value used)
             tags["acfnet.model_overrides"] = " ".join(
