@@ -227,7 +227,6 @@ def cmd_predict(args: argparse.Namespace) -> int:
     write_pfm(out / "disparity.pfm", disp.astype(np.float32))
     write_kitti_disparity(out / "disparity.png", np.clip(disp, 0.0, None))
     write_image(out / "disparity_color.png", disp_to_color(disp, max_disp=float(max_disp - 1)))
-    files = ["disparity.pfm", "disparity.png", "disparity_color.png"]
     encodings = {
         "disparity.pfm": "float32 disparity in pixels (x_right = x_left - d), rows as PFM stores them",
         "disparity.png": "KITTI 16-bit PNG: d = v / 256 (0 = unknown)",
@@ -237,21 +236,18 @@ def cmd_predict(args: argparse.Namespace) -> int:
     if "confidence_logit" in output:
         confidence = torch.sigmoid(unpad(output["confidence_logit"][0].float().cpu(), pad)).numpy()
         write_image(out / "confidence.png", np.rint(confidence * 255.0).astype(np.uint8))
-        files.append("confidence.png")
         encodings["confidence.png"] = CONFIDENCE_PNG.split(": ", 1)[1]
         previews.append(("confidence", confidence, 0.0, 1.0))
     if "sigma" in output and loaded.s > 0:
         sigma = unpad(output["sigma"][0].float().cpu(), pad).numpy()
         scaled = np.clip((sigma - loaded.eps) / loaded.s, 0.0, 1.0)
         write_image(out / "sigma.png", np.rint(scaled * 255.0).astype(np.uint8))
-        files.append("sigma.png")
         encodings["sigma.png"] = SIGMA_PNG.split(": ", 1)[1]
         previews.append(("sigma", sigma, loaded.eps, loaded.eps + loaded.s))
     from acfnet.evaluation.plots import plot_map
 
     for kind, values, low, high in previews:  # for the eye, with a colour bar; the files above hold the values
         plot_map(values, out / f"{kind}_preview.png", kind, low=low, high=high, title=f"{kind}: {args.left}")
-        files.append(f"{kind}_preview.png")
         encodings[f"{kind}_preview.png"] = f"a coloured view of {kind} with a colour bar (not for reading back)"
     info = {
         "left": str(args.left),
@@ -272,10 +268,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
         "seconds": seconds,
         "files": encodings,
     }
-    from acfnet.config import atomic_write_text
+    from acfnet.atomic import atomic_write_json
 
-    atomic_write_text(out / "prediction.json", json.dumps(info, indent=2) + "\n")
-    print(f"wrote {', '.join(files)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
+    atomic_write_json(out / "prediction.json", info)
+    print(f"wrote {', '.join(encodings)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
     return 0
 
 

@@ -19,7 +19,6 @@ per-split sums are kept, plus the bounded (σ, error) sample of
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -30,7 +29,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from acfnet.atomic import atomic_write_text
+from acfnet.atomic import atomic_write_json
 from acfnet.evaluation.pixel_stats import absolute_error, region_statistics
 from acfnet.evaluation.sparsification import (
     DEFAULT_MAX_PIXELS,
@@ -40,7 +39,6 @@ from acfnet.evaluation.sparsification import (
 
 Averaging = Literal["per_image", "pixel_pooled"]
 GtRange = Literal["below_max_disp", "within_max_disp", "all_known"]
-AVERAGINGS: tuple[Averaging, ...] = ("per_image", "pixel_pooled")
 REGIONS = ("", "noc/", "occ/")
 
 
@@ -53,9 +51,9 @@ class BenchmarkProtocol:
     gt_range: GtRange
     """``below_max_disp``: finite and ``0 ≤ d_gt < D``; ``within_max_disp``: ``0 ≤ d_gt ≤ D − 1`` (docs/conventions.md
     validity); ``all_known``: every finite ``d_gt ≥ 0`` whatever D (the benchmark's own devkit)."""
-    thresholds: tuple[float, ...]
     headline: tuple[tuple[str, str], ...]
     """``(display name, metric key)`` in the order of the paper's tables."""
+    thresholds: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
 
 
 PROTOCOLS: dict[str, BenchmarkProtocol] = {
@@ -63,7 +61,6 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
         name="sceneflow",
         averaging="per_image",
         gt_range="below_max_disp",
-        thresholds=(1.0, 2.0, 3.0, 4.0, 5.0),
         headline=(
             ("ALL EPE [px]", "epe"),
             ("NOC EPE [px]", "noc/epe"),
@@ -77,7 +74,6 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
         name="kitti2015",
         averaging="pixel_pooled",
         gt_range="all_known",
-        thresholds=(1.0, 2.0, 3.0, 4.0, 5.0),
         headline=(
             ("D1-all (All) [%]", "d1_all"),
             ("D1-all (Noc) [%]", "d1_noc"),
@@ -89,7 +85,6 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
         name="kitti2012",
         averaging="per_image",
         gt_range="all_known",
-        thresholds=(1.0, 2.0, 3.0, 4.0, 5.0),
         headline=(
             ("EPE (All) [px]", "epe"),
             ("EPE (Noc) [px]", "noc/epe"),
@@ -114,7 +109,6 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
         name="synthetic",
         averaging="per_image",
         gt_range="within_max_disp",
-        thresholds=(1.0, 2.0, 3.0, 4.0, 5.0),
         headline=(("EPE [px]", "epe"), ("bad-1 [%]", "bad1"), ("bad-3 [%]", "bad3"), ("D1 [%]", "d1")),
     ),
 }
@@ -230,22 +224,13 @@ class MetricAccumulator:
                     raise ValueError(
                         f"MetricAccumulator.update: {key} {tuple(tensor.shape)} does not match gt {tuple(gt_t.shape)}"
                     )
+                tensor = tensor if key == "sigma" else tensor.bool()
             extras[key] = tensor
         pred_t = pred_t.to(gt_t.device)
-        batch = gt_t.shape[0]
-        names = self._names(name, batch)
         rows = []
-        for index in range(batch):
-            rows.append(
-                self._update_one(
-                    pred_t[index : index + 1],
-                    gt_t[index : index + 1],
-                    noc=None if extras["noc_mask"] is None else extras["noc_mask"][index : index + 1].bool(),
-                    occ=None if extras["occ_mask"] is None else extras["occ_mask"][index : index + 1].bool(),
-                    sigma=None if extras["sigma"] is None else extras["sigma"][index : index + 1],
-                    name=names[index],
-                )
-            )
+        for index, sample_name in enumerate(self._names(name, gt_t.shape[0])):
+            one = {key: None if value is None else value[index : index + 1] for key, value in extras.items()}
+            rows.append(self._update_one(pred_t[index : index + 1], gt_t[index : index + 1], name=sample_name, **one))
         return rows
 
     def _names(self, name: str | Sequence[str] | None, batch: int) -> list[str]:
@@ -272,16 +257,16 @@ class MetricAccumulator:
         pred: torch.Tensor,
         gt: torch.Tensor,
         *,
-        noc: torch.Tensor | None,
-        occ: torch.Tensor | None,
+        noc_mask: torch.Tensor | None,
+        occ_mask: torch.Tensor | None,
         sigma: torch.Tensor | None,
         name: str,
     ) -> dict[str, float]:
         scored = self.scored_mask(gt)
         regions: dict[str, torch.Tensor] = {"": scored}
-        if noc is not None or occ is not None:
-            regions["noc/"] = scored & (noc if noc is not None else ~occ)
-            regions["occ/"] = scored & (occ if occ is not None else ~noc)
+        if noc_mask is not None or occ_mask is not None:
+            regions["noc/"] = scored & (noc_mask if noc_mask is not None else ~occ_mask)
+            regions["occ/"] = scored & (occ_mask if occ_mask is not None else ~noc_mask)
         error = absolute_error(pred, gt)  # float64 [1, H, W], shared with the sparsification pairs
         counts, metrics = self._region_metrics(pred, gt, regions, error)
 
@@ -509,5 +494,4 @@ def _json_ready(value: object) -> object:
 
 def write_json(results: Mapping[str, object], path: str | os.PathLike[str]) -> Path:
     """Write ``results`` as strict JSON (NaN → null), atomically (temporary file + rename). Returns the path."""
-    text = json.dumps(_json_ready(results), indent=2, allow_nan=False) + "\n"
-    return atomic_write_text(path, text)
+    return atomic_write_json(path, _json_ready(results), allow_nan=False)
