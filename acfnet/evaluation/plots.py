@@ -90,10 +90,6 @@ def _new_figure(width: float, height: float) -> Figure:
     return figure
 
 
-def _save_figure(figure: Figure, path: str | os.PathLike[str]) -> Path:
-    return atomic_write_figure(path, figure)
-
-
 def kitti_disp_colormap() -> Colormap:
     """The KITTI disparity colours (:func:`disp_to_color` on ``[0, 1]``, 256 steps) as a matplotlib colour map."""
     from matplotlib.colors import ListedColormap
@@ -148,7 +144,7 @@ def plot_map(
     _colorbar(figure, axes, kind, low, high, orientation="horizontal", fraction=0.08, pad=0.04)
     if title:
         axes.set_title(title, fontsize=8)
-    return _save_figure(figure, path)
+    return atomic_write_figure(path, figure)
 
 
 def choose_pixels(
@@ -239,7 +235,7 @@ def plot_cost_distributions(
     if title:
         figure.suptitle(title)
     figure.tight_layout()
-    return _save_figure(figure, path)
+    return atomic_write_figure(path, figure)
 
 
 def plot_sigma_histogram(
@@ -263,7 +259,7 @@ def plot_sigma_histogram(
     axes.set_ylabel("pixels [%]")
     axes.set_title(f"{title} (n = {values.size:,})" if title else f"n = {values.size:,}", fontsize=9)
     figure.tight_layout()
-    return _save_figure(figure, path)
+    return atomic_write_figure(path, figure)
 
 
 def plot_sparsification(
@@ -296,7 +292,7 @@ def plot_sparsification(
     if title:
         axes.set_title(title, fontsize=9)
     figure.tight_layout()
-    return _save_figure(figure, path)
+    return atomic_write_figure(path, figure)
 
 
 def plot_sample(
@@ -353,4 +349,4 @@ def plot_sample(
     if title:
         figure.suptitle(title, fontsize=9)
     figure.tight_layout()
-    return _save_figure(figure, path)
+    return atomic_write_figure(path, figure)

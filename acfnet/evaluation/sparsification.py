@@ -95,8 +95,18 @@ class SparsificationResult:
 def _as_flat_float64(values: np.ndarray | torch.Tensor) -> np.ndarray:
     if isinstance(values, torch.Tensor):
         values = values.detach().to(torch.float64).cpu().numpy()
-    flat = np.asarray(values, dtype=np.float64).reshape(-1)
-    return flat
+    return np.asarray(values, dtype=np.float64).reshape(-1)
+
+
+def _finite_pairs(
+    errors: np.ndarray | torch.Tensor, sigma: np.ndarray | torch.Tensor, where: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Flat float64 ``(errors, σ)`` without the pairs where either is non-finite (ValueError if sizes differ)."""
+    err, unc = _as_flat_float64(errors), _as_flat_float64(sigma)
+    if err.shape != unc.shape:
+        raise ValueError(f"{where}: {err.size} errors but {unc.size} σ values; pass the same pixels of both maps")
+    keep = np.isfinite(err) & np.isfinite(unc)
+    return err[keep], unc[keep]
 
 
 def _check_fractions(fractions: np.ndarray) -> np.ndarray:
@@ -135,12 +145,8 @@ def sparsification_curve(
 ) -> SparsificationCurve:
     """σ curve: remove the most uncertain pixels first. ``errors`` and ``uncertainty`` are per-pixel, same
     number of elements (any shape; flattened). Non-finite entries in either are dropped."""
-    err = _as_flat_float64(errors)
-    unc = _as_flat_float64(uncertainty)
-    if err.shape != unc.shape:
-        raise ValueError(f"sparsification: {err.size} errors but {unc.size} uncertainties; pass matching maps")
-    keep = np.isfinite(err) & np.isfinite(unc)
-    return _curve_from_order_keys(err[keep], unc[keep], _check_fractions(fractions))
+    err, unc = _finite_pairs(errors, uncertainty, "sparsification")
+    return _curve_from_order_keys(err, unc, _check_fractions(fractions))
 
 
 def oracle_curve(errors: np.ndarray | torch.Tensor, fractions: np.ndarray = DEFAULT_FRACTIONS) -> SparsificationCurve:
@@ -205,12 +211,7 @@ def sparsification(
     num_pixels_seen: int | None = None,
 ) -> SparsificationResult:
     """The full analysis (σ, oracle and random curves, AUSE, halving fractions) of per-pixel pairs."""
-    err = _as_flat_float64(errors)
-    unc = _as_flat_float64(uncertainty)
-    if err.shape != unc.shape:
-        raise ValueError(f"sparsification: {err.size} errors but {unc.size} uncertainties; pass matching maps")
-    keep = np.isfinite(err) & np.isfinite(unc)
-    err, unc = err[keep], unc[keep]
+    err, unc = _finite_pairs(errors, uncertainty, "sparsification")
     fractions = _check_fractions(fractions)
     sigma = _curve_from_order_keys(err, unc, fractions)
     oracle = _curve_from_order_keys(err, err, fractions)
@@ -251,16 +252,8 @@ class SparsificationAccumulator:
 
     def update(self, errors: np.ndarray | torch.Tensor, sigma: np.ndarray | torch.Tensor) -> None:
         """Add the pairs of one image / batch (errors ``|d̂ − d_gt|`` and σ of the scored pixels)."""
-        err = _as_flat_float64(errors)
-        unc = _as_flat_float64(sigma)
-        if err.shape != unc.shape:
-            raise ValueError(
-                f"SparsificationAccumulator.update: {err.size} errors but {unc.size} σ values; pass the same "
-                "pixels of both maps"
-            )
-        keep = np.isfinite(err) & np.isfinite(unc)
-        err = err[keep].astype(np.float32)
-        unc = unc[keep].astype(np.float32)
+        err, unc = _finite_pairs(errors, sigma, "SparsificationAccumulator.update")
+        err, unc = err.astype(np.float32), unc.astype(np.float32)
         self.num_pixels_seen += int(err.size)
         if self.max_pixels is None:
             self._chunks.append((err, unc))

@@ -14,7 +14,7 @@ from acfnet.evaluation.sparsification import sparsification
 def figures(monkeypatch):
     """The matplotlib figures the plot functions save (they are still written)."""
     saved = []
-    monkeypatch.setattr(plots, "_save_figure", lambda figure, path: saved.append(figure) or atomic_write_figure(
+    monkeypatch.setattr(plots, "atomic_write_figure", lambda path, figure: saved.append(figure) or atomic_write_figure(
         path, figure))
     return saved
 

@@ -114,6 +114,31 @@ def test_invalid_fractions_are_refused() -> None:
         sparsification_curve(np.ones(3), np.ones(3), np.array([0.0, 1.0]))
 
 
+@pytest.mark.parametrize(
+    ("where", "call"),
+    [
+        ("sparsification", lambda e, s: sparsification_curve(e, s)),
+        ("sparsification", lambda e, s: sparsification(e, s)),
+        ("SparsificationAccumulator.update", lambda e, s: SparsificationAccumulator().update(e, s)),
+    ],
+)
+def test_pairs_of_different_sizes_are_refused(where, call) -> None:
+    with pytest.raises(ValueError, match=rf"^{where}: 3 errors but 2 σ values; pass the same pixels"):
+        call(np.ones(3), np.ones(2))
+
+
+def test_non_finite_pairs_are_dropped_everywhere() -> None:
+    errors = np.array([1.0, np.nan, 3.0, 2.0, 5.0])
+    sigma = np.array([3.0, 1.0, np.inf, 2.0, 1.0])
+    accumulator = SparsificationAccumulator()
+    accumulator.update(errors, sigma)
+    assert accumulator.num_pixels_seen == 3
+    np.testing.assert_array_equal(accumulator.pairs()[0], np.array([1.0, 2.0, 5.0], dtype=np.float32))
+    direct = sparsification(errors, sigma)
+    assert direct.num_pixels == 3 and direct.full_epe == pytest.approx(8.0 / 3.0)
+    np.testing.assert_allclose(sparsification_curve(errors, sigma).values, direct.sigma.values)
+
+
 def test_reservoir_matches_the_full_computation() -> None:
     rng = np.random.default_rng(4)
     exact = SparsificationAccumulator(max_pixels=None)
