@@ -57,8 +57,6 @@ _CHECKPOINT_FILES = r"(?:step-\d+|best)\.pt(?:\.sha256)?"
 #: a zip archive (torch.save's format since torch 1.6) and is verified as one.
 _LEGACY_FORMAT_FIRST_BYTE = b"\x80"
 _ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
-# Prefixes added by nn.DataParallel / DistributedDataParallel ("module.") and torch.compile ("_orig_mod.").
-_WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 
 
 # ------------------------------------------------------------------- Atomic file I/O with a SHA-256 sidecar
@@ -300,13 +298,9 @@ def extract_model_state(payload: Mapping[str, Any], source: str = "checkpoint") 
     state = payload.get("model", payload.get("state_dict", payload))
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{source}: no model state dict found (expected a 'model' or 'state_dict' entry)")
-    cleaned = {}
-    for key, value in state.items():
-        for prefix in _WRAPPER_PREFIXES:
-            while key.startswith(prefix):
-                key = key[len(prefix) :]
-        cleaned[key] = value
-    return cleaned
+    from acfnet.models.psmnet_import import strip_wrapper_prefixes
+
+    return strip_wrapper_prefixes(state)
 
 
 def describe_state_mismatch(

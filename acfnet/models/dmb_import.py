@@ -61,7 +61,7 @@ import torch
 
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
-from acfnet.models.psmnet_import import CONVERTED_FORMAT, _atomic_torch_save, _load_file, _strip_wrappers
+from acfnet.models.psmnet_import import CONVERTED_FORMAT, _atomic_torch_save, _load_file, _some, strip_wrapper_prefixes
 from acfnet.models.psmnet_import import _state_dict_of as _psmnet_state_dict_of
 from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
@@ -128,7 +128,7 @@ def dmb_to_ours(key: str) -> str | None:
 
 def is_dmb_layout(state: Mapping[str, Any]) -> bool:
     """True for a DMB ``GeneralizedStereoModel`` state dict (``backbone.…`` and ``cost_processor.…`` keys)."""
-    keys = list(_strip_wrappers(state))
+    keys = list(strip_wrapper_prefixes(state))
     return any(k.startswith("backbone.") for k in keys) and any(k.startswith("cost_processor.") for k in keys)
 
 
@@ -145,10 +145,6 @@ def _state_dict_of(payload: Any, source: str) -> dict[str, torch.Tensor]:
     """The state dict of an mmcv checkpoint ``{"meta", "state_dict", ["optimizer"]}`` or of a bare state dict."""
     return _psmnet_state_dict_of(payload, source, containers=("state_dict",), expected=(
         "an mmcv checkpoint {'meta': ..., 'state_dict': {...}} as DenseMatchingBenchmark writes, or a state dict"))
-
-
-def _some(items: Sequence[str], limit: int = 8) -> str:
-    return ", ".join(items[:limit]) + (f", … ({len(items) - limit} more)" if len(items) > limit else "")
 
 
 def _infer_config(raw: Mapping[str, torch.Tensor], source: str, spp_pools: Sequence[int] | None) -> ModelConfig:

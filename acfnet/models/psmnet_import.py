@@ -28,7 +28,7 @@ import io
 import os
 import pickle
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -60,7 +60,9 @@ def psmnet_baseline_config(max_disp: int = 192, **overrides: Any) -> ModelConfig
     return cfg
 
 
-def _strip_wrappers(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def strip_wrapper_prefixes(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``state`` with the key prefixes of nn.DataParallel / DistributedDataParallel (``module.``) and
+    torch.compile (``_orig_mod.``) removed, in any number and order."""
     out = {}
     for key, value in state.items():
         while key.startswith(("module.", "_orig_mod.")):
@@ -84,12 +86,17 @@ def _state_dict_of(payload: Any, source: str, *, containers: tuple[str, ...] = (
     if not isinstance(payload, Mapping) or not payload or \
             not all(isinstance(v, torch.Tensor) for v in payload.values()):
         raise CheckpointError(f"{source}: no state dict found (expected {expected})")
-    return _strip_wrappers(payload)
+    return strip_wrapper_prefixes(payload)
+
+
+def _some(items: Sequence[str], limit: int = 8) -> str:
+    """The first ``limit`` of ``items``, comma separated, and how many more there are."""
+    return ", ".join(items[:limit]) + (f", … ({len(items) - limit} more)" if len(items) > limit else "")
 
 
 def is_official_layout(state: Mapping[str, torch.Tensor]) -> bool:
     """True for the official key layout (``dres0…`` at top level), False for ours (``aggregation.dres0…``)."""
-    keys = list(_strip_wrappers(state))
+    keys = list(strip_wrapper_prefixes(state))
     return any(k.startswith(("dres", "classif")) for k in keys) and not any(k.startswith("aggregation.")
                                                                            for k in keys)
 
@@ -130,9 +137,7 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
     shapes = sorted(f"{k}: file {list(v.shape)} vs model {list(target[k].shape)}" for k, v in mapped.items()
                     if k in target and tuple(v.shape) != tuple(target[k].shape))
     if unexpected or missing or shapes:
-        def some(items: list[str]) -> str:
-            return ", ".join(items[:6]) + (f", … ({len(items) - 6} more)" if len(items) > 6 else "")
-        parts = [f"{len(items)} {what}: {some(items)}" for what, items in
+        parts = [f"{len(items)} {what}: {_some(items, 6)}" for what, items in
                  (("keys the model lacks", unexpected), ("model tensors missing in the file", missing),
                   ("shape mismatches", shapes)) if items]
         raise CheckpointError(

@@ -52,8 +52,6 @@ RUNTIME_FIELDS = ("channels_last", "inference_chunk_rows", "compile", "compile_m
 PSMNET_FIELDS = ("spp_pools", "res_blocks", "hourglass3_presqu")
 GCNET_FIELDS = ("gcnet_res_blocks",)
 ADAPTIVE_FIELDS = ("cenet_channels", "cenet_bias")
-#: Eq. 5's s and ε (loss section): the adaptive model's σ map.
-SIGMA_KEYS = ("loss.s", "loss.eps")
 #: recorded keys that fine-tuning changes on purpose: they select new heads (variant, upsampling layer) or the
 #: disparity range, and leave what the imported trunk computes alone (``import_differences`` ignores them).
 HEAD_KEYS = ("model.variant", "model.upsample", "model.max_disp")

@@ -135,7 +135,8 @@ def test_architecture_mismatch_names_the_tensors():
 
 
 def test_extract_strips_wrapper_prefixes():
-    state = {"module.conv.weight": torch.zeros(1), "module._orig_mod.bias": torch.ones(1)}
-    assert sorted(extract_model_state({"state_dict": state})) == ["bias", "conv.weight"]
+    state = {"module.conv.weight": torch.zeros(1), "module._orig_mod.bias": torch.ones(1),
+             "_orig_mod.module.head.weight": torch.ones(1)}  # a compiled DDP model: prefixes in any order
+    assert sorted(extract_model_state({"state_dict": state})) == ["bias", "conv.weight", "head.weight"]
     with pytest.raises(CheckpointError, match="no model state"):
         extract_model_state({"model": {"a": 1}})
