@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.atomic import atomic_write_json
-from acfnet.bench.common import run_case_subprocess, synchronize, time_fn
+from acfnet.bench.common import max_rss_bytes, run_case_subprocess, synchronize, time_fn
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 PRECISIONS = ("fp32", "bf16")
@@ -58,8 +58,6 @@ QUICK_MODEL = {"max_disp": 16, "feature_channels": 4, "agg_channels": 4, "cenet_
 # ------------------------------------------------------------------------------------------------ one case
 def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one case in this process (called in the subprocess); returns its measurements."""
-    import resource
-
     import torch
 
     from acfnet.engine.step import EagerHeadStep, PlainStep
@@ -103,7 +101,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     model.train(mode != "infer")
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss_before = max_rss_bytes()
     for _ in range(spec["warmup"]):
         step()
     synchronize(device.type)
@@ -125,7 +123,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         peak_mib = torch.cuda.max_memory_allocated(device) / 2**20
         memory_kind = "cuda max_memory_allocated"
     else:
-        peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss_before) / 1024.0  # KiB on Linux
+        peak_mib = (max_rss_bytes() - rss_before) / 2**20
         memory_kind = "cpu ru_maxrss growth"
     flops = None
     if spec.get("flops", True):

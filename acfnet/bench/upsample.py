@@ -11,7 +11,6 @@ timings on a shared CPU are indicative, the ratios from one run are what count. 
 from __future__ import annotations
 
 import argparse
-import resource
 import statistics
 import time
 from collections.abc import Sequence
@@ -20,7 +19,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from acfnet.bench.common import run_case_subprocess
+from acfnet.bench.common import max_rss_bytes, run_case_subprocess
 from acfnet.models.upsample import FastDeconvUpsample
 
 IMPLS = ("FastDeconvUpsample", "ConvTranspose3d")
@@ -37,7 +36,7 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
                          if case["impl"] == "ConvTranspose3d" else FastDeconvUpsample())
     backward = bool(case["backward"])
     x = torch.randn(*case["shape"], requires_grad=backward)
-    baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    baseline = max_rss_bytes()
     times = []
     for _ in range(int(case["repeat"]) + 1):  # the first run is the warm-up
         t0 = time.perf_counter()
@@ -48,7 +47,7 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
             out.float().sum().backward()
         times.append(time.perf_counter() - t0)
         del out
-    peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - baseline) / 1024  # ru_maxrss: KiB (Linux)
+    peak_mib = (max_rss_bytes() - baseline) / 2**20
     return {"best_s": min(times[1:]), "median_s": statistics.median(times[1:]), "peak_rss_growth_mib": peak_mib}
 
 

@@ -18,6 +18,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from acfnet.engine.checkpoint import capture_rng_state, restore_rng_state
+from acfnet.engine.runtime import seed_everything
 
 
 def _derive_seed(*parts: int) -> int:
@@ -93,9 +94,7 @@ class EpochSeededDataset(Dataset):
         sample_seed = _derive_seed(self.seed, epoch, index)
         saved = capture_rng_state()
         try:
-            random.seed(sample_seed)
-            np.random.seed(sample_seed)  # noqa: NPY002 - transforms may use the legacy global RNG
-            torch.manual_seed(sample_seed)
+            seed_everything(sample_seed)  # Python, NumPy (transforms may use its legacy global RNG), torch
             return self.dataset[index]
         finally:
             restore_rng_state(saved)

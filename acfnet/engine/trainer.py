@@ -260,12 +260,9 @@ class Trainer:
         return [*hooks, *built_in]
 
     def _total_steps(self) -> int:
-        limits = []
-        if self.tcfg.epochs is not None:
-            limits.append(self.tcfg.epochs * self.steps_per_epoch)
-        if self.tcfg.max_steps is not None:
-            limits.append(self.tcfg.max_steps)
-        return min(limits)
+        """The smaller of ``train.epochs`` (in steps) and ``train.max_steps`` (the config sets at least one)."""
+        epochs = self.tcfg.epochs * self.steps_per_epoch if self.tcfg.epochs is not None else None
+        return min(limit for limit in (epochs, self.tcfg.max_steps) if limit is not None)
 
     def _set_train_mode(self) -> None:
         """``model.train()``; with ``train.freeze_bn`` every BatchNorm layer is then put back in eval mode
@@ -471,7 +468,7 @@ class Trainer:
 
     # -- the guard -------------------------------------------------------------------------------------
     def _non_finite(self, what: str, bad: Mapping[str, float], terms: Mapping[str, float], lr: float) -> None:
-        last = next((h for h in reversed(self.history)), None)
+        last = self.history[-1] if self.history else None
         last_text = (
             f"last finite step {int(last['step'])}: {_format_terms({k: v for k, v in last.items() if k != 'step'})}"
             if last
@@ -579,8 +576,6 @@ class Trainer:
                 if last_step or stopped:
                     break
                 tick = time.perf_counter()
-            else:
-                continue  # epoch exhausted: the while loop moves to the next epoch
         try:
             if not stopped:
                 self.evaluate(final=True)
