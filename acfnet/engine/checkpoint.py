@@ -223,13 +223,14 @@ class CheckpointScan:
 
 def scan_step_checkpoints(folder: str | os.PathLike[str]) -> CheckpointScan:
     """Try the step checkpoints of ``folder`` newest first until one verifies and loads (none is loaded
-    unverified: a file failing its check is rejected with the reason)."""
+    unverified: a file failing its check is rejected with the reason, and skipped with a RuntimeWarning)."""
     rejected: list[tuple[Path, str]] = []
     for _, path in reversed(list_step_checkpoints(folder)):
         try:
             return CheckpointScan((path, load_checkpoint(path)), rejected)
         except CheckpointError as exc:
             rejected.append((path, str(exc)))
+            warnings.warn(f"skipping unusable checkpoint: {exc}", RuntimeWarning, stacklevel=2)
     return CheckpointScan(None, rejected)
 
 
@@ -238,10 +239,7 @@ def latest_valid_checkpoint(folder: str | os.PathLike[str]) -> tuple[Path, dict[
 
     A corrupt newer file is skipped with a warning naming it (it is never loaded).
     """
-    scan = scan_step_checkpoints(folder)
-    for _, reason in scan.rejected:
-        warnings.warn(f"skipping unusable checkpoint: {reason}", RuntimeWarning, stacklevel=2)
-    return scan.found
+    return scan_step_checkpoints(folder).found
 
 
 def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> list[Path]:

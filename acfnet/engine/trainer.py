@@ -30,7 +30,6 @@ import os
 import re
 import shutil
 import time
-import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -398,9 +397,7 @@ class Trainer:
         with a warning). With no usable one, start at step 0 only if the folder holds no earlier result: if it
         has step checkpoints (all unusable) or a ``best.pt``, raise CheckpointError naming them and the choices,
         since starting over would overwrite ``best.pt`` and mix two runs in ``metrics.jsonl``."""
-        scan = scan_step_checkpoints(self.ckpt_dir)
-        for _, reason in scan.rejected:
-            warnings.warn(f"skipping unusable checkpoint: {reason}", RuntimeWarning, stacklevel=3)
+        scan = scan_step_checkpoints(self.ckpt_dir)  # warns of each unusable one
         if scan.found is not None:
             self._restore(*scan.found)
             LOGGER.info("resumed %s from %s (step %d)", self.out_dir, scan.found[0], self.step)
