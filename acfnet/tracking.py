@@ -163,11 +163,7 @@ class Tracker:
 
     def log_metrics(self, metrics: Mapping[str, Any], step: int) -> None:
         """Record scalar ``metrics`` (floats, ints or 0-d tensors) at ``step``; non-numbers are dropped."""
-        values = {}
-        for key, value in metrics.items():
-            number = _as_float(value)
-            if number is not None:
-                values[str(key)] = number
+        values = {str(key): number for key, value in metrics.items() if (number := _as_float(value)) is not None}
         if values:
             self._submit(lambda: self._log_metrics(values, int(step)), f"logging metrics at step {step}")
 
@@ -294,9 +290,12 @@ class Tracker:
     def _set_tags(self, tags: Mapping[str, str]) -> None:
         from mlflow.entities import RunTag
 
-        items = [RunTag(k, v[:MAX_PARAM_VALUE_LENGTH]) for k, v in tags.items()]
-        for start in range(0, len(items), PARAMS_PER_BATCH):
-            self._client.log_batch(self.run_id, tags=items[start : start + PARAMS_PER_BATCH])
+        self._log_batch("tags", [RunTag(k, v[:MAX_PARAM_VALUE_LENGTH]) for k, v in tags.items()], PARAMS_PER_BATCH)
+
+    def _log_batch(self, kind: str, items: list[Any], per_call: int) -> None:
+        """``log_batch(run_id, <kind>=...)`` in chunks of MLflow's per-call limit ``per_call``."""
+        for start in range(0, len(items), per_call):
+            self._client.log_batch(self.run_id, **{kind: items[start : start + per_call]})
 
     def _log_params(self, params: Mapping[str, Any]) -> None:
         from mlflow.entities import Param
@@ -311,17 +310,13 @@ class Tracker:
                 RuntimeWarning,
                 stacklevel=2,
             )
-        todo = [Param(k, v) for k, v in safe.items() if k not in existing]
-        for start in range(0, len(todo), PARAMS_PER_BATCH):
-            self._client.log_batch(self.run_id, params=todo[start : start + PARAMS_PER_BATCH])
+        self._log_batch("params", [Param(k, v) for k, v in safe.items() if k not in existing], PARAMS_PER_BATCH)
 
     def _log_metrics(self, values: Mapping[str, float], step: int) -> None:
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        metrics = [Metric(key, value, now, step) for key, value in values.items()]
-        for start in range(0, len(metrics), METRICS_PER_BATCH):
-            self._client.log_batch(self.run_id, metrics=metrics[start : start + METRICS_PER_BATCH])
+        self._log_batch("metrics", [Metric(key, value, now, step) for key, value in values.items()], METRICS_PER_BATCH)
 
     def _log_artifact(self, local: Path, artifact_path: str | None) -> None:
         if local.is_dir():

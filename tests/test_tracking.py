@@ -44,6 +44,30 @@ def test_default_uri_is_sqlite_beside_the_runs(tmp_path, monkeypatch):
     assert resolve_tracking_uri(TrackingConfig(tracking_uri="sqlite:///x.db"), tmp_path)[0] == "sqlite:///x.db"
 
 
+def test_batches_respect_mlflow_per_call_limits(tmp_path):
+    """Tags and params go in calls of at most 100, metrics of at most 1000, and none is lost."""
+    calls = []
+
+    class Client:
+        def log_batch(self, run_id, **batch):
+            calls.append((run_id, {kind: [item.key for item in items] for kind, items in batch.items()}))
+
+        def get_run(self, run_id):
+            return type("Run", (), {"data": type("Data", (), {"params": {"p0": "0"}})()})()
+
+    tracker = Tracker(TrackingConfig(), out_dir=tmp_path)
+    tracker._client, tracker.run_id = Client(), "r"
+    tracker._set_tags({f"t{i}": "v" for i in range(150)})
+    tracker._log_params({f"p{i}": str(i) for i in range(201)})  # p0 is already recorded
+    tracker._log_metrics({f"m{i}": float(i) for i in range(2500)}, step=3)
+    sizes = [(kind, len(keys)) for _, batch in calls for kind, keys in batch.items()]
+    assert sizes == [("tags", 100), ("tags", 50), ("params", 100), ("params", 100),
+                     ("metrics", 1000), ("metrics", 1000), ("metrics", 500)]
+    logged = {kind: [key for _, batch in calls for key in batch.get(kind, [])] for kind in ("params", "metrics")}
+    assert logged["params"] == [f"p{i}" for i in range(1, 201)] and len(set(logged["metrics"])) == 2500
+    assert all(run_id == "r" for run_id, _ in calls)
+
+
 def test_long_params_are_truncated_safely():
     safe = truncate_params({"a": "x" * 10_000, "k" * 300: 1})
     assert len(safe["a"]) == MAX_PARAM_VALUE_LENGTH and safe["a"].endswith("[truncated]")
