@@ -142,32 +142,6 @@ def check_output_folder(out: Path, flag: str) -> None:
                           "command line")
 
 
-def resolve_device_argument(name: str, flag: str = "--device") -> str:
-    """``auto`` → ``cuda`` if available, else ``cpu``; ``cpu`` / ``cuda`` / ``cuda:N`` checked against this machine.
-
-    Raises ConfigError naming ``flag`` for a malformed name or a device that is not there."""
-    from acfnet.config import DEVICE_RE
-
-    if not DEVICE_RE.match(name):
-        raise ConfigError(flag, f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {name!r}", "command line")
-    if name == "cpu":
-        return name
-    import torch
-
-    available = torch.cuda.is_available()
-    if name == "auto":
-        return "cuda" if available else "cpu"
-    if not available:
-        raise ConfigError(flag, f"{name!r} requested but CUDA is not available here; use --device cpu",
-                          "command line")
-    index = int(name.partition(":")[2] or 0)
-    count = torch.cuda.device_count()
-    if index >= count:
-        raise ConfigError(flag, f"{name!r}: this machine has {count} CUDA device(s) (cuda:0 .. cuda:{count - 1})",
-                          "command line")
-    return name
-
-
 def _check_predict_args(args: argparse.Namespace) -> str:
     """Validate ``predict``'s arguments before the model is loaded; returns the resolved device name."""
     from acfnet.config import error_message
@@ -182,8 +156,10 @@ def _check_predict_args(args: argparse.Namespace) -> str:
     if not checkpoint.is_file():
         what = " (it is a folder; give the .pt file)" if checkpoint.is_dir() else ""
         raise CheckpointError(f"{checkpoint}: checkpoint not found{what}")
+    from acfnet.engine.runtime import resolve_device
+
     check_output_folder(Path(args.out), "--out")
-    device = resolve_device_argument(args.device)
+    device = resolve_device(args.device, "--device", "command line")
     try:
         check_precision(args.precision, device.partition(":")[0], key="--precision")
     except ConfigError as exc:

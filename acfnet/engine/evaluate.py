@@ -24,8 +24,8 @@ from acfnet.config import ExperimentConfig, config_from_dict, flatten
 from acfnet.engine.build import build_eval_loader, evaluate_under
 from acfnet.engine.checkpoint import extract_model_state, load_checkpoint, load_model_state
 from acfnet.engine.results import CHECKPOINT_DIR
-from acfnet.engine.runtime import setup_runtime
-from acfnet.errors import CheckpointError, ConfigError
+from acfnet.engine.runtime import resolve_device, setup_runtime
+from acfnet.errors import CheckpointError
 from acfnet.models.config import ModelConfig
 from acfnet.models.record import RUNTIME_FIELDS, ResolvedModel, format_value, read_model_record, resolve_model
 from acfnet.tracking import read_tracking_state
@@ -95,6 +95,7 @@ def load_trained_model(
     eval mode on ``device`` (``auto`` = CUDA if available). The runtime options (``channels_last``,
     ``inference_chunk_rows``…) come from the stored config when there is one; ``overrides`` sets
     ``ModelConfig`` fields on top."""
+    resolved = torch.device(resolve_device(device))  # a bad name fails before the file is read
     path = Path(checkpoint)
     payload = load_checkpoint(path)
     cfg: ExperimentConfig | None = None
@@ -114,7 +115,6 @@ def load_trained_model(
     values.update(overrides or {})
     model_cfg = ModelConfig(**values)
     model_cfg.validate()
-    resolved = _resolve_device(device)
     model = _built_model(model_cfg, record.s, record.eps, payload, str(path), resolved)
     step = payload.get("step")
     return LoadedModel(model, cfg, model_cfg, resolved, int(step) if step is not None else None, record.s, record.eps)
@@ -129,14 +129,6 @@ def _built_model(model_cfg: ModelConfig, s: float, eps: float, payload: dict[str
     model = build_model(model_cfg, s=s, eps=eps)
     load_model_state(model, extract_model_state(payload, source), source)
     return prepare_model(model, device).eval()
-
-
-def _resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("device", f"{name!r} requested but CUDA is not available; use cpu")
-    return torch.device(name)
 
 
 def evaluate(

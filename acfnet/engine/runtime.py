@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from acfnet.config import TrainConfig
+from acfnet.config import DEVICE_RE, TrainConfig
 from acfnet.errors import ConfigError
 from acfnet.precision import check_precision
 
@@ -60,6 +60,27 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def resolve_device(name: str, key: str = "device", source: str | None = None) -> str:
+    """``auto`` → ``cuda`` if available, else ``cpu``; ``cpu`` / ``cuda`` / ``cuda:N`` checked against this machine.
+
+    Raises ConfigError naming ``key`` (and ``source``) for a malformed name or a device that is not there."""
+    if not DEVICE_RE.match(name):
+        raise ConfigError(key, f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {name!r}", source)
+    if name == "cpu":
+        return name
+    available = torch.cuda.is_available()
+    if name == "auto":
+        return "cuda" if available else "cpu"
+    if not available:
+        raise ConfigError(key, f"{name!r} requested but CUDA is not available here; use {key}=cpu", source)
+    index = int(name.partition(":")[2] or 0)
+    count = torch.cuda.device_count()
+    if index >= count:
+        raise ConfigError(key, f"{name!r}: this machine has {count} CUDA device(s) (cuda:0 .. cuda:{count - 1})",
+                          source)
+    return name
+
+
 def setup_runtime(train_cfg: TrainConfig) -> Runtime:
     """Threads, determinism, device and distributed facts; raises ConfigError for an unusable device."""
     if train_cfg.num_threads is not None:
@@ -68,12 +89,8 @@ def setup_runtime(train_cfg: TrainConfig) -> Runtime:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
         local_rank = int(os.environ.get("LOCAL_RANK", rank % max(1, torch.cuda.device_count() or 1)))
-    name = train_cfg.device
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
+    name = resolve_device(train_cfg.device, "train.device")
     if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError("train.device", f"{train_cfg.device!r} requested but CUDA is not available; use cpu")
         if name == "cuda":
             name = f"cuda:{local_rank if world > 1 else torch.cuda.current_device()}"
         device = torch.device(name)
