@@ -143,11 +143,9 @@ def evaluate(
 ) -> dict[str, Any]:
     """Evaluate ``checkpoint``'s model on ``split`` (default ``eval.split``) of ``cfg.data``.
 
-    The model is the one the checkpoint records (:func:`build_checkpoint_model`): ``cfg`` contributes its
-    runtime options, and a ``cfg`` that disagrees with the record on an option that defines the model's
-    function raises ConfigError, unless that key is in ``overridden`` (the dotted keys given on the command
-    line, :func:`acfnet.models.record.overridden_keys`): then ``cfg``'s value is used and a warning says so.
-    ``config_name`` names ``cfg`` in that message (e.g. the config file).
+    The model is the one the checkpoint records, built under ``cfg`` by :func:`build_checkpoint_model`
+    (``overridden``: the command line's dotted keys, :func:`acfnet.models.record.overridden_keys`;
+    ``config_name`` names ``cfg`` in its errors).
 
     Writes ``metrics.json``, ``metrics.md`` and ``plots/`` (``eval.plots``) to ``out_dir`` (default
     ``<run>/eval/<split>-<checkpoint stem>``, where ``<run>`` is the run folder holding the checkpoint, else the

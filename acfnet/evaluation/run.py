@@ -204,37 +204,17 @@ def _plot_one(
     label_sigma: float,
     dilate_radius: int,
 ) -> list[str]:
+    """Fig. 9 of one sample and, when the model outputs a cost volume and the sample has ground truth in
+    ``[0, D − 1]`` (the unimodal label's support), Fig. 1; returns the written paths."""
     from acfnet.evaluation.plots import plot_cost_distributions, plot_sample
 
     stem = _safe_filename(name)
-    paths = [
-        str(
-            plot_sample(
-                left,
-                gt,
-                pred,
-                plot_dir / f"sample_{stem}.png",
-                sigma=sigma,
-                noc_mask=noc,
-                max_disp=None,
-                dilate_radius=dilate_radius,
-                title=name,
-            )
-        )
-    ]
-    if cost is not None and bool(torch.isfinite(gt).any()):
+    paths = [plot_sample(left, gt, pred, plot_dir / f"sample_{stem}.png", sigma=sigma, noc_mask=noc, max_disp=None,
+                         dilate_radius=dilate_radius, title=name)]
+    if cost is not None:
         gt_for_labels = torch.where((gt >= 0) & (gt <= max_disp - 1), gt, torch.full_like(gt, float("nan")))
         if bool(torch.isfinite(gt_for_labels).any()):
-            paths.append(
-                str(
-                    plot_cost_distributions(
-                        cost,
-                        gt_for_labels,
-                        plot_dir / f"cost_{stem}.png",
-                        disp=pred,
-                        sigma=sigma if sigma is not None else label_sigma,
-                        title=f"{name}: predicted vs unimodal label distribution",
-                    )
-                )
-            )
-    return paths
+            paths.append(plot_cost_distributions(cost, gt_for_labels, plot_dir / f"cost_{stem}.png", disp=pred,
+                                                 sigma=sigma if sigma is not None else label_sigma,
+                                                 title=f"{name}: predicted vs unimodal label distribution"))
+    return [str(path) for path in paths]
