@@ -95,17 +95,13 @@ def git_commit_tags(start: str | os.PathLike[str] | None = None) -> dict[str, st
     """``{"mlflow.source.git.commit": sha, "acfnet.git_dirty": "true"|"false"}`` of the repository holding
     ``start`` (default: this package), or ``{}`` outside a git checkout."""
     folder = Path(start) if start is not None else Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        command = ["git", "-C", str(folder), *args]
+        return subprocess.run(command, capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+
     try:
-        sha = subprocess.run(
-            ["git", "-C", str(folder), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(folder), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
+        sha, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return {}
     if not sha:

@@ -211,3 +211,23 @@ def test_disabled_tracker_is_a_no_op(tmp_path):
     tracker.log_metrics({"m": 1.0}, 1)
     tracker.close()
     assert tracker.run_id is None and not (tmp_path / "tracking.json").exists()
+
+
+def test_git_commit_tags_name_the_commit_and_whether_tracked_files_changed(tmp_path):
+    import subprocess
+
+    assert tracking.git_commit_tags(tmp_path) == {}  # not a git checkout
+
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True, text=True).stdout
+
+    git("init", "-q")
+    (tmp_path / "a.txt").write_text("1")
+    git("add", "a.txt")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "x")
+    sha = git("rev-parse", "HEAD").strip()
+    assert tracking.git_commit_tags(tmp_path) == {"mlflow.source.git.commit": sha, "acfnet.git_dirty": "false"}
+    (tmp_path / "untracked.txt").write_text("ignored")
+    assert tracking.git_commit_tags(tmp_path)["acfnet.git_dirty"] == "false"
+    (tmp_path / "a.txt").write_text("2")
+    assert tracking.git_commit_tags(tmp_path)["acfnet.git_dirty"] == "true"

@@ -358,16 +358,13 @@ class MetricAccumulator:
                 if f"{prefix}bad3" in results:
                     aliases[f"{prefix}3pe"] = results[f"{prefix}bad3"]
         if name in ("kitti2012", "kitti2015"):
-            for tau in (2.0, 3.0, 4.0, 5.0):
-                key = threshold_name(tau)
-                if key in results:
-                    aliases[f"out_all/{tau:g}px"] = results[key]
-                if f"noc/{key}" in results:
-                    aliases[f"out_noc/{tau:g}px"] = results[f"noc/{key}"]
-            if "out_all/3px" in aliases:
-                aliases["out_all"] = aliases["out_all/3px"]
-            if "out_noc/3px" in aliases:
-                aliases["out_noc"] = aliases["out_noc/3px"]
+            for tau in (2, 3, 4, 5):
+                for region, prefix in (("all", ""), ("noc", "noc/")):
+                    if f"{prefix}bad{tau}" in results:
+                        aliases[f"out_{region}/{tau}px"] = results[f"{prefix}bad{tau}"]
+            for region in ("all", "noc"):
+                if f"out_{region}/3px" in aliases:
+                    aliases[f"out_{region}"] = aliases[f"out_{region}/3px"]
             aliases["d1_all"] = results["d1"]
             if "noc/d1" in results:
                 aliases["d1_noc"] = results["noc/d1"]
