@@ -112,8 +112,8 @@ def git_commit_tags(start: str | os.PathLike[str] | None = None) -> dict[str, st
 class Tracker:
     """MLflow for one run (see the module docstring). Every public method returns at once and never raises.
 
-    Use as ``tracker.start(params)`` … ``tracker.log_metrics({...}, step)`` … ``tracker.close("FINISHED")``,
-    or as a context manager (``close`` with ``FAILED`` if the block raised). ``out_dir`` receives
+    Use as ``tracker.start(params)`` … ``tracker.log_metrics({...}, step)`` … ``tracker.close("FINISHED")``
+    (the training loop's TrackingHook closes with FAILED / KILLED on an error). ``out_dir`` receives
     ``tracking.json`` (the run id, for resuming); ``uri_base`` (default ``out_dir``) is the run folder whose
     parent holds the default SQLite store.
     """
@@ -199,12 +199,6 @@ class Tracker:
         self._closed = True
         if self._thread is not None:
             self._queue.put(None)
-
-    def __enter__(self) -> Tracker:
-        return self
-
-    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-        self.close("FINISHED" if exc_type is None else ("KILLED" if exc_type is KeyboardInterrupt else "FAILED"))
 
     # -- background machinery --------------------------------------------------------------------------
     def _submit(self, job: Callable[[], None], what: str) -> None:
