@@ -47,8 +47,9 @@ def cpu_model() -> str:
 
 
 def synchronize(device: str) -> None:
+    """Wait for the work queued on CUDA ``device`` (``cuda`` / ``cuda:N``); nothing on the CPU."""
     if device.startswith("cuda"):
-        torch.cuda.synchronize()
+        torch.cuda.synchronize(device)
 
 
 def time_fn(fn: Callable[[], object], device: str, repeat: int, warmup: int = 1) -> dict[str, float]:

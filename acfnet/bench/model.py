@@ -104,16 +104,16 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     rss_before = max_rss_bytes()
     for _ in range(spec["warmup"]):
         step()
-    synchronize(device.type)
+    synchronize(spec["device"])
     times = []
     for _ in range(spec["repeat"]):
         if device.type == "cuda":
             start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            synchronize(device.type)
+            synchronize(spec["device"])
             start.record()
             step()
             stop.record()
-            synchronize(device.type)
+            synchronize(spec["device"])
             times.append(start.elapsed_time(stop) / 1000.0)
         else:
             t0 = time.perf_counter()
