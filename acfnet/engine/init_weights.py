@@ -76,13 +76,8 @@ def load_initial_weights(model: nn.Module, path: str, *, strict: bool = True) ->
     if not usable:
         raise CheckpointError(f"{source}: no tensor of the checkpoint fits the model (wrong architecture?)")
     model.load_state_dict(usable, strict=False)
+    from acfnet.models.psmnet_import import _some
+
     kept = sorted(set(own) - set(usable))
-    LOGGER.warning(
-        "%s: loaded %d of %d tensors; %d keep their initialisation (%s%s)",
-        source,
-        len(usable),
-        len(own),
-        len(kept),
-        ", ".join(kept[:6]),
-        " …" if len(kept) > 6 else "",
-    )
+    LOGGER.warning("%s: loaded %d of %d tensors; %d keep their initialisation (%s)", source, len(usable), len(own),
+                   len(kept), _some(kept, 6))
