@@ -319,12 +319,10 @@ def describe_state_mismatch(
     if not (missing or unexpected or shapes):
         return None
 
-    def part(title: str, items: list[str]) -> str:
-        more = f", … ({len(items) - limit} more)" if len(items) > limit else ""
-        return f"{len(items)} {title}: {', '.join(items[:limit])}{more}"
+    from acfnet.models.psmnet_import import _some
 
     parts = [
-        part(title, items)
+        f"{len(items)} {title}: {_some(items, limit)}"
         for title, items in (
             ("missing in the checkpoint", missing),
             ("unexpected in the checkpoint", unexpected),

@@ -132,6 +132,8 @@ def test_architecture_mismatch_names_the_tensors():
     assert "2.weight" in message and "unexpected" in message
     assert "0.weight: checkpoint [4, 3] vs model [2, 3]" in message
     assert describe_state_mismatch(model.state_dict(), model.state_dict()) is None
+    expected = {name: torch.zeros(1) for name in ("a", "b", "c")}
+    assert describe_state_mismatch(expected, {}, limit=2) == "3 missing in the checkpoint: a, b, … (1 more)"
 
 
 def test_extract_strips_wrapper_prefixes():
