@@ -319,10 +319,10 @@ def describe_state_mismatch(
     if not (missing or unexpected or shapes):
         return None
 
-    from acfnet.models.psmnet_import import _some
+    from acfnet.models.psmnet_import import first_few
 
     parts = [
-        f"{len(items)} {title}: {_some(items, limit)}"
+        f"{len(items)} {title}: {first_few(items, limit)}"
         for title, items in (
             ("missing in the checkpoint", missing),
             ("unexpected in the checkpoint", unexpected),

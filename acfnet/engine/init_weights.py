@@ -76,8 +76,8 @@ def load_initial_weights(model: nn.Module, path: str, *, strict: bool = True) ->
     if not usable:
         raise CheckpointError(f"{source}: no tensor of the checkpoint fits the model (wrong architecture?)")
     model.load_state_dict(usable, strict=False)
-    from acfnet.models.psmnet_import import _some
+    from acfnet.models.psmnet_import import first_few
 
     kept = sorted(set(own) - set(usable))
     LOGGER.warning("%s: loaded %d of %d tensors; %d keep their initialisation (%s)", source, len(usable), len(own),
-                   len(kept), _some(kept, 6))
+                   len(kept), first_few(kept, 6))

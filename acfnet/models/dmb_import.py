@@ -61,7 +61,13 @@ import torch
 
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
-from acfnet.models.psmnet_import import CONVERTED_FORMAT, _atomic_torch_save, _load_file, _some, strip_wrapper_prefixes
+from acfnet.models.psmnet_import import (
+    CONVERTED_FORMAT,
+    _atomic_torch_save,
+    _load_file,
+    first_few,
+    strip_wrapper_prefixes,
+)
 from acfnet.models.psmnet_import import _state_dict_of as _psmnet_state_dict_of
 from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
@@ -153,7 +159,7 @@ def _infer_config(raw: Mapping[str, torch.Tensor], source: str, spp_pools: Seque
         if key not in raw:
             raise CheckpointError(
                 f"{source}: not an AcfNet checkpoint of DenseMatchingBenchmark: tensor {key} is missing (found "
-                f"{len(raw)} tensors, e.g. {_some(sorted(raw), 4)})")
+                f"{len(raw)} tensors, e.g. {first_few(sorted(raw), 4)})")
         return tuple(raw[key].shape)
 
     regression = shape(DISP_REGRESSION)
@@ -251,7 +257,7 @@ def load_dmb_into(model: StereoModel, payload: Mapping[str, Any], source: str = 
             not torch.equal(regression.double().flatten(), expected_disp):
         shapes.append(f"{DISP_REGRESSION}: must be 0, 1, …, {model.max_disp - 1} (start_disp 0, dilation 1)")
     if unexpected or missing or shapes:
-        parts = [f"{len(items)} {what}: {_some(items)}" for what, items in
+        parts = [f"{len(items)} {what}: {first_few(items)}" for what, items in
                  (("tensors of the file that fit no tensor of our AcfNet", unexpected),
                   ("tensors of our AcfNet missing in the file", missing), ("mismatches", shapes)) if items]
         raise CheckpointError(f"{source}: not the authors' AcfNet as DenseMatchingBenchmark writes it "

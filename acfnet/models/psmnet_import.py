@@ -89,7 +89,7 @@ def _state_dict_of(payload: Any, source: str, *, containers: tuple[str, ...] = (
     return strip_wrapper_prefixes(payload)
 
 
-def _some(items: Sequence[str], limit: int = 8) -> str:
+def first_few(items: Sequence[str], limit: int = 8) -> str:
     """The first ``limit`` of ``items``, comma separated, and how many more there are."""
     return ", ".join(items[:limit]) + (f", … ({len(items) - limit} more)" if len(items) > limit else "")
 
@@ -137,7 +137,7 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
     shapes = sorted(f"{k}: file {list(v.shape)} vs model {list(target[k].shape)}" for k, v in mapped.items()
                     if k in target and tuple(v.shape) != tuple(target[k].shape))
     if unexpected or missing or shapes:
-        parts = [f"{len(items)} {what}: {_some(items, 6)}" for what, items in
+        parts = [f"{len(items)} {what}: {first_few(items, 6)}" for what, items in
                  (("keys the model lacks", unexpected), ("model tensors missing in the file", missing),
                   ("shape mismatches", shapes)) if items]
         raise CheckpointError(
