@@ -70,7 +70,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
     """The few lines ``train`` ends with: steps, final and best metric, checkpoints, where MLflow logged."""
     from acfnet.engine.hooks.progress import metrics_line
-    from acfnet.tracking import TRACKING_STATE_FILE
+    from acfnet.tracking import read_tracking_state
 
     out = Path(summary["out_dir"])
     stopped = " (stopped early)" if summary["stopped_early"] else ""
@@ -79,10 +79,7 @@ def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
     if summary["best_metric"] is not None:
         lines.append(f"  best {cfg.train.best_metric}: {summary['best_metric']:.4g}  ({summary['best_checkpoint']})")
     lines.append(f"  last checkpoint: {summary['last_checkpoint']}")
-    try:
-        state = json.loads((out / TRACKING_STATE_FILE).read_text(encoding="utf-8")) if cfg.tracking.enabled else {}
-    except (OSError, ValueError):
-        state = {}
+    state = read_tracking_state(out) if cfg.tracking.enabled else {}
     lines.append(f"  MLflow: {state['tracking_uri']} run {state['run_id']} (experiment {state.get('experiment')!r})"
                  if state.get("run_id") else "  MLflow: not logged (tracking.enabled=false or unreachable)")
     return "\n".join(lines)
@@ -145,32 +142,6 @@ def check_output_folder(out: Path, flag: str) -> None:
                           "command line")
 
 
-def resolve_device_argument(name: str, flag: str = "--device") -> str:
-    """``auto`` → ``cuda`` if available, else ``cpu``; ``cpu`` / ``cuda`` / ``cuda:N`` checked against this machine.
-
-    Raises ConfigError naming ``flag`` for a malformed name or a device that is not there."""
-    from acfnet.config import DEVICE_RE
-
-    if not DEVICE_RE.match(name):
-        raise ConfigError(flag, f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {name!r}", "command line")
-    if name == "cpu":
-        return name
-    import torch
-
-    available = torch.cuda.is_available()
-    if name == "auto":
-        return "cuda" if available else "cpu"
-    if not available:
-        raise ConfigError(flag, f"{name!r} requested but CUDA is not available here; use --device cpu",
-                          "command line")
-    index = int(name.partition(":")[2] or 0)
-    count = torch.cuda.device_count()
-    if index >= count:
-        raise ConfigError(flag, f"{name!r}: this machine has {count} CUDA device(s) (cuda:0 .. cuda:{count - 1})",
-                          "command line")
-    return name
-
-
 def _check_predict_args(args: argparse.Namespace) -> str:
     """Validate ``predict``'s arguments before the model is loaded; returns the resolved device name."""
     from acfnet.config import error_message
@@ -185,8 +156,10 @@ def _check_predict_args(args: argparse.Namespace) -> str:
     if not checkpoint.is_file():
         what = " (it is a folder; give the .pt file)" if checkpoint.is_dir() else ""
         raise CheckpointError(f"{checkpoint}: checkpoint not found{what}")
+    from acfnet.engine.runtime import resolve_device
+
     check_output_folder(Path(args.out), "--out")
-    device = resolve_device_argument(args.device)
+    device = resolve_device(args.device, "--device", "command line")
     try:
         check_precision(args.precision, device.partition(":")[0], key="--precision")
     except ConfigError as exc:
@@ -230,7 +203,6 @@ def cmd_predict(args: argparse.Namespace) -> int:
     write_pfm(out / "disparity.pfm", disp.astype(np.float32))
     write_kitti_disparity(out / "disparity.png", np.clip(disp, 0.0, None))
     write_image(out / "disparity_color.png", disp_to_color(disp, max_disp=float(max_disp - 1)))
-    files = ["disparity.pfm", "disparity.png", "disparity_color.png"]
     encodings = {
         "disparity.pfm": "float32 disparity in pixels (x_right = x_left - d), rows as PFM stores them",
         "disparity.png": "KITTI 16-bit PNG: d = v / 256 (0 = unknown)",
@@ -240,21 +212,18 @@ def cmd_predict(args: argparse.Namespace) -> int:
     if "confidence_logit" in output:
         confidence = torch.sigmoid(unpad(output["confidence_logit"][0].float().cpu(), pad)).numpy()
         write_image(out / "confidence.png", np.rint(confidence * 255.0).astype(np.uint8))
-        files.append("confidence.png")
         encodings["confidence.png"] = CONFIDENCE_PNG.split(": ", 1)[1]
         previews.append(("confidence", confidence, 0.0, 1.0))
     if "sigma" in output and loaded.s > 0:
         sigma = unpad(output["sigma"][0].float().cpu(), pad).numpy()
         scaled = np.clip((sigma - loaded.eps) / loaded.s, 0.0, 1.0)
         write_image(out / "sigma.png", np.rint(scaled * 255.0).astype(np.uint8))
-        files.append("sigma.png")
         encodings["sigma.png"] = SIGMA_PNG.split(": ", 1)[1]
         previews.append(("sigma", sigma, loaded.eps, loaded.eps + loaded.s))
     from acfnet.evaluation.plots import plot_map
 
     for kind, values, low, high in previews:  # for the eye, with a colour bar; the files above hold the values
         plot_map(values, out / f"{kind}_preview.png", kind, low=low, high=high, title=f"{kind}: {args.left}")
-        files.append(f"{kind}_preview.png")
         encodings[f"{kind}_preview.png"] = f"a coloured view of {kind} with a colour bar (not for reading back)"
     info = {
         "left": str(args.left),
@@ -275,10 +244,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
         "seconds": seconds,
         "files": encodings,
     }
-    from acfnet.config import atomic_write_text
+    from acfnet.atomic import atomic_write_json
 
-    atomic_write_text(out / "prediction.json", json.dumps(info, indent=2) + "\n")
-    print(f"wrote {', '.join(files)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
+    atomic_write_json(out / "prediction.json", info)
+    print(f"wrote {', '.join(encodings)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
     return 0
 
 

@@ -35,7 +35,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
-from acfnet.config import TrackingConfig, atomic_write_text
+from acfnet.atomic import atomic_write_json
+from acfnet.config import TrackingConfig
 
 # MLflow's limits (mlflow.utils.validation, 3.x): param values ≤ 6000 chars, keys ≤ 250, 100 params and 1000
 # metrics per log_batch call.
@@ -67,6 +68,15 @@ def resolve_tracking_uri(cfg: TrackingConfig, out_dir: str | os.PathLike[str]) -
     return uri, artifact_location
 
 
+def read_tracking_state(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """``<run_dir>/tracking.json`` (``tracking_uri``, ``run_id``, ``experiment``), or ``{}`` if absent or unreadable."""
+    try:
+        state = json.loads((Path(run_dir) / TRACKING_STATE_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return state if isinstance(state, dict) else {}
+
+
 def truncate_params(params: Mapping[str, Any]) -> dict[str, str]:
     """Params made safe for MLflow: keys ≤ 250 chars, values ≤ 6000 chars (cut with a visible mark)."""
     safe: dict[str, str] = {}
@@ -85,17 +95,13 @@ def git_commit_tags(start: str | os.PathLike[str] | None = None) -> dict[str, st
     """``{"mlflow.source.git.commit": sha, "acfnet.git_dirty": "true"|"false"}`` of the repository holding
     ``start`` (default: this package), or ``{}`` outside a git checkout."""
     folder = Path(start) if start is not None else Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        command = ["git", "-C", str(folder), *args]
+        return subprocess.run(command, capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+
     try:
-        sha = subprocess.run(
-            ["git", "-C", str(folder), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(folder), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        ).stdout.strip()
+        sha, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return {}
     if not sha:
@@ -106,8 +112,8 @@ def git_commit_tags(start: str | os.PathLike[str] | None = None) -> dict[str, st
 class Tracker:
     """MLflow for one run (see the module docstring). Every public method returns at once and never raises.
 
-    Use as ``tracker.start(params)`` … ``tracker.log_metrics({...}, step)`` … ``tracker.close("FINISHED")``,
-    or as a context manager (``close`` with ``FAILED`` if the block raised). ``out_dir`` receives
+    Use as ``tracker.start(params)`` … ``tracker.log_metrics({...}, step)`` … ``tracker.close("FINISHED")``
+    (the training loop's TrackingHook closes with FAILED / KILLED on an error). ``out_dir`` receives
     ``tracking.json`` (the run id, for resuming); ``uri_base`` (default ``out_dir``) is the run folder whose
     parent holds the default SQLite store.
     """
@@ -153,11 +159,7 @@ class Tracker:
 
     def log_metrics(self, metrics: Mapping[str, Any], step: int) -> None:
         """Record scalar ``metrics`` (floats, ints or 0-d tensors) at ``step``; non-numbers are dropped."""
-        values = {}
-        for key, value in metrics.items():
-            number = _as_float(value)
-            if number is not None:
-                values[str(key)] = number
+        values = {str(key): number for key, value in metrics.items() if (number := _as_float(value)) is not None}
         if values:
             self._submit(lambda: self._log_metrics(values, int(step)), f"logging metrics at step {step}")
 
@@ -197,12 +199,6 @@ class Tracker:
         self._closed = True
         if self._thread is not None:
             self._queue.put(None)
-
-    def __enter__(self) -> Tracker:
-        return self
-
-    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-        self.close("FINISHED" if exc_type is None else ("KILLED" if exc_type is KeyboardInterrupt else "FAILED"))
 
     # -- background machinery --------------------------------------------------------------------------
     def _submit(self, job: Callable[[], None], what: str) -> None:
@@ -284,9 +280,12 @@ class Tracker:
     def _set_tags(self, tags: Mapping[str, str]) -> None:
         from mlflow.entities import RunTag
 
-        items = [RunTag(k, v[:MAX_PARAM_VALUE_LENGTH]) for k, v in tags.items()]
-        for start in range(0, len(items), PARAMS_PER_BATCH):
-            self._client.log_batch(self.run_id, tags=items[start : start + PARAMS_PER_BATCH])
+        self._log_batch("tags", [RunTag(k, v[:MAX_PARAM_VALUE_LENGTH]) for k, v in tags.items()], PARAMS_PER_BATCH)
+
+    def _log_batch(self, kind: str, items: list[Any], per_call: int) -> None:
+        """``log_batch(run_id, <kind>=...)`` in chunks of MLflow's per-call limit ``per_call``."""
+        for start in range(0, len(items), per_call):
+            self._client.log_batch(self.run_id, **{kind: items[start : start + per_call]})
 
     def _log_params(self, params: Mapping[str, Any]) -> None:
         from mlflow.entities import Param
@@ -301,17 +300,13 @@ class Tracker:
                 RuntimeWarning,
                 stacklevel=2,
             )
-        todo = [Param(k, v) for k, v in safe.items() if k not in existing]
-        for start in range(0, len(todo), PARAMS_PER_BATCH):
-            self._client.log_batch(self.run_id, params=todo[start : start + PARAMS_PER_BATCH])
+        self._log_batch("params", [Param(k, v) for k, v in safe.items() if k not in existing], PARAMS_PER_BATCH)
 
     def _log_metrics(self, values: Mapping[str, float], step: int) -> None:
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        metrics = [Metric(key, value, now, step) for key, value in values.items()]
-        for start in range(0, len(metrics), METRICS_PER_BATCH):
-            self._client.log_batch(self.run_id, metrics=metrics[start : start + METRICS_PER_BATCH])
+        self._log_batch("metrics", [Metric(key, value, now, step) for key, value in values.items()], METRICS_PER_BATCH)
 
     def _log_artifact(self, local: Path, artifact_path: str | None) -> None:
         if local.is_dir():
@@ -324,23 +319,14 @@ class Tracker:
             self._client.set_terminated(self.run_id, status=status)
 
     def _recorded_run_id(self) -> str | None:
-        state = self.out_dir / TRACKING_STATE_FILE
-        try:
-            data = json.loads(state.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return None
-        if data.get("tracking_uri") != self.uri:
-            return None
-        run_id = data.get("run_id")
-        return run_id if isinstance(run_id, str) and run_id else None
+        state = read_tracking_state(self.out_dir)
+        run_id = state.get("run_id")
+        return run_id if state.get("tracking_uri") == self.uri and isinstance(run_id, str) and run_id else None
 
     def _record_run_id(self, run_id: str) -> None:
+        state = {"tracking_uri": self.uri, "run_id": run_id, "experiment": self.cfg.experiment}
         try:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(
-                self.out_dir / TRACKING_STATE_FILE,
-                json.dumps({"tracking_uri": self.uri, "run_id": run_id, "experiment": self.cfg.experiment}) + "\n",
-            )
+            atomic_write_json(self.out_dir / TRACKING_STATE_FILE, state, indent=None)  # creates out_dir
         except OSError:
             pass
 
@@ -349,8 +335,6 @@ def _as_float(value: Any) -> float | None:
     try:
         if hasattr(value, "item"):
             value = value.item()
-        if isinstance(value, bool):
-            return float(value)
         number = float(value)
     except (TypeError, ValueError):
         return None

@@ -57,8 +57,6 @@ _CHECKPOINT_FILES = r"(?:step-\d+|best)\.pt(?:\.sha256)?"
 #: a zip archive (torch.save's format since torch 1.6) and is verified as one.
 _LEGACY_FORMAT_FIRST_BYTE = b"\x80"
 _ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
-# Prefixes added by nn.DataParallel / DistributedDataParallel ("module.") and torch.compile ("_orig_mod.").
-_WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 
 
 # ------------------------------------------------------------------- Atomic file I/O with a SHA-256 sidecar
@@ -225,13 +223,14 @@ class CheckpointScan:
 
 def scan_step_checkpoints(folder: str | os.PathLike[str]) -> CheckpointScan:
     """Try the step checkpoints of ``folder`` newest first until one verifies and loads (none is loaded
-    unverified: a file failing its check is rejected with the reason)."""
+    unverified: a file failing its check is rejected with the reason, and skipped with a RuntimeWarning)."""
     rejected: list[tuple[Path, str]] = []
     for _, path in reversed(list_step_checkpoints(folder)):
         try:
             return CheckpointScan((path, load_checkpoint(path)), rejected)
         except CheckpointError as exc:
             rejected.append((path, str(exc)))
+            warnings.warn(f"skipping unusable checkpoint: {exc}", RuntimeWarning, stacklevel=2)
     return CheckpointScan(None, rejected)
 
 
@@ -240,10 +239,7 @@ def latest_valid_checkpoint(folder: str | os.PathLike[str]) -> tuple[Path, dict[
 
     A corrupt newer file is skipped with a warning naming it (it is never loaded).
     """
-    scan = scan_step_checkpoints(folder)
-    for _, reason in scan.rejected:
-        warnings.warn(f"skipping unusable checkpoint: {reason}", RuntimeWarning, stacklevel=2)
-    return scan.found
+    return scan_step_checkpoints(folder).found
 
 
 def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> list[Path]:
@@ -300,13 +296,9 @@ def extract_model_state(payload: Mapping[str, Any], source: str = "checkpoint") 
     state = payload.get("model", payload.get("state_dict", payload))
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{source}: no model state dict found (expected a 'model' or 'state_dict' entry)")
-    cleaned = {}
-    for key, value in state.items():
-        for prefix in _WRAPPER_PREFIXES:
-            while key.startswith(prefix):
-                key = key[len(prefix) :]
-        cleaned[key] = value
-    return cleaned
+    from acfnet.models.psmnet_import import strip_wrapper_prefixes
+
+    return strip_wrapper_prefixes(state)
 
 
 def describe_state_mismatch(
@@ -327,12 +319,10 @@ def describe_state_mismatch(
     if not (missing or unexpected or shapes):
         return None
 
-    def part(title: str, items: list[str]) -> str:
-        more = f", … ({len(items) - limit} more)" if len(items) > limit else ""
-        return f"{len(items)} {title}: {', '.join(items[:limit])}{more}"
+    from acfnet.models.psmnet_import import first_few
 
     parts = [
-        part(title, items)
+        f"{len(items)} {title}: {first_few(items, limit)}"
         for title, items in (
             ("missing in the checkpoint", missing),
             ("unexpected in the checkpoint", unexpected),

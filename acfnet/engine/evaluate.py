@@ -11,7 +11,6 @@ mismatching tensors when the checkpoint belongs to another architecture.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Collection
 from dataclasses import dataclass
@@ -22,14 +21,14 @@ import torch
 from torch import nn
 
 from acfnet.config import ExperimentConfig, config_from_dict, flatten
-from acfnet.engine.build import build_eval_loader, default_benchmark
+from acfnet.engine.build import build_eval_loader, evaluate_under
 from acfnet.engine.checkpoint import extract_model_state, load_checkpoint, load_model_state
 from acfnet.engine.results import CHECKPOINT_DIR
-from acfnet.engine.runtime import setup_runtime
-from acfnet.errors import CheckpointError, ConfigError
+from acfnet.engine.runtime import resolve_device, setup_runtime
+from acfnet.errors import CheckpointError
 from acfnet.models.config import ModelConfig
 from acfnet.models.record import RUNTIME_FIELDS, ResolvedModel, format_value, read_model_record, resolve_model
-from acfnet.tracking import TRACKING_STATE_FILE
+from acfnet.tracking import read_tracking_state
 
 
 @dataclass
@@ -96,6 +95,7 @@ def load_trained_model(
     eval mode on ``device`` (``auto`` = CUDA if available). The runtime options (``channels_last``,
     ``inference_chunk_rows``…) come from the stored config when there is one; ``overrides`` sets
     ``ModelConfig`` fields on top."""
+    resolved = torch.device(resolve_device(device))  # a bad name fails before the file is read
     path = Path(checkpoint)
     payload = load_checkpoint(path)
     cfg: ExperimentConfig | None = None
@@ -115,7 +115,6 @@ def load_trained_model(
     values.update(overrides or {})
     model_cfg = ModelConfig(**values)
     model_cfg.validate()
-    resolved = _resolve_device(device)
     model = _built_model(model_cfg, record.s, record.eps, payload, str(path), resolved)
     step = payload.get("step")
     return LoadedModel(model, cfg, model_cfg, resolved, int(step) if step is not None else None, record.s, record.eps)
@@ -132,23 +131,6 @@ def _built_model(model_cfg: ModelConfig, s: float, eps: float, payload: dict[str
     return prepare_model(model, device).eval()
 
 
-def _recorded_run_id(run_dir: Path) -> str | None:
-    """The MLflow run id that training recorded in ``<run_dir>/tracking.json``, if any."""
-    try:
-        run_id = json.loads((run_dir / TRACKING_STATE_FILE).read_text(encoding="utf-8")).get("run_id")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return run_id if isinstance(run_id, str) else None
-
-
-def _resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("device", f"{name!r} requested but CUDA is not available; use cpu")
-    return torch.device(name)
-
-
 def evaluate(
     cfg: ExperimentConfig,
     checkpoint: str | os.PathLike[str],
@@ -161,11 +143,9 @@ def evaluate(
 ) -> dict[str, Any]:
     """Evaluate ``checkpoint``'s model on ``split`` (default ``eval.split``) of ``cfg.data``.
 
-    The model is the one the checkpoint records (:func:`build_checkpoint_model`): ``cfg`` contributes its
-    runtime options, and a ``cfg`` that disagrees with the record on an option that defines the model's
-    function raises ConfigError, unless that key is in ``overridden`` (the dotted keys given on the command
-    line, :func:`acfnet.models.record.overridden_keys`): then ``cfg``'s value is used and a warning says so.
-    ``config_name`` names ``cfg`` in that message (e.g. the config file).
+    The model is the one the checkpoint records, built under ``cfg`` by :func:`build_checkpoint_model`
+    (``overridden``: the command line's dotted keys, :func:`acfnet.models.record.overridden_keys`;
+    ``config_name`` names ``cfg`` in its errors).
 
     Writes ``metrics.json``, ``metrics.md`` and ``plots/`` (``eval.plots``) to ``out_dir`` (default
     ``<run>/eval/<split>-<checkpoint stem>``, where ``<run>`` is the run folder holding the checkpoint, else the
@@ -174,7 +154,6 @@ def evaluate(
     store (tag ``acfnet.train_run_id``). Returns the metrics of :func:`acfnet.evaluation.run.evaluate_model`
     (flat ``str → float`` plus the nested ``per_sample`` rows).
     """
-    from acfnet.evaluation.run import evaluate_model
     from acfnet.tracking import Tracker
 
     cfg.validate()
@@ -190,17 +169,7 @@ def evaluate(
     # the same MLflow store as its training; otherwise the config's out_dir is used.
     run_dir = ckpt.resolve().parent.parent if ckpt.resolve().parent.name == CHECKPOINT_DIR else cfg.resolved_out_dir()
     out = Path(out_dir) if out_dir is not None else run_dir / "eval" / f"{split}-{ckpt.stem}"
-    loader = build_eval_loader(cfg, split)
-    metrics = evaluate_model(
-        model,
-        loader,
-        benchmark=default_benchmark(cfg),
-        max_disp=cfg.model.max_disp,
-        device=runtime.device,
-        precision=cfg.train.precision,
-        out_dir=out,
-        plots=cfg.eval.plots,
-    )
+    metrics = evaluate_under(cfg, model, build_eval_loader(cfg, split), runtime.device, out, plots=cfg.eval.plots)
     if track and cfg.tracking.enabled and runtime.is_main:
         tracker = Tracker(
             cfg.tracking,
@@ -210,8 +179,8 @@ def evaluate(
             uri_base=run_dir,
         )
         tags = {"acfnet.kind": "evaluation", "acfnet.checkpoint_step": str(step)}
-        train_run = _recorded_run_id(run_dir)
-        if train_run:
+        train_run = read_tracking_state(run_dir).get("run_id")
+        if isinstance(train_run, str) and train_run:
             tags["acfnet.train_run_id"] = train_run
         if built.resolution.overridden:  # recorded options the command line replaced (key=value used)
             tags["acfnet.model_overrides"] = " ".join(

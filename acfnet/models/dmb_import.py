@@ -61,7 +61,13 @@ import torch
 
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
-from acfnet.models.psmnet_import import CONVERTED_FORMAT, _atomic_torch_save, _load_file, _strip_wrappers
+from acfnet.models.psmnet_import import (
+    CONVERTED_FORMAT,
+    _atomic_torch_save,
+    _load_file,
+    first_few,
+    strip_wrapper_prefixes,
+)
 from acfnet.models.psmnet_import import _state_dict_of as _psmnet_state_dict_of
 from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
@@ -128,7 +134,7 @@ def dmb_to_ours(key: str) -> str | None:
 
 def is_dmb_layout(state: Mapping[str, Any]) -> bool:
     """True for a DMB ``GeneralizedStereoModel`` state dict (``backbone.…`` and ``cost_processor.…`` keys)."""
-    keys = list(_strip_wrappers(state))
+    keys = list(strip_wrapper_prefixes(state))
     return any(k.startswith("backbone.") for k in keys) and any(k.startswith("cost_processor.") for k in keys)
 
 
@@ -147,17 +153,13 @@ def _state_dict_of(payload: Any, source: str) -> dict[str, torch.Tensor]:
         "an mmcv checkpoint {'meta': ..., 'state_dict': {...}} as DenseMatchingBenchmark writes, or a state dict"))
 
 
-def _some(items: Sequence[str], limit: int = 8) -> str:
-    return ", ".join(items[:limit]) + (f", … ({len(items) - limit} more)" if len(items) > limit else "")
-
-
 def _infer_config(raw: Mapping[str, torch.Tensor], source: str, spp_pools: Sequence[int] | None) -> ModelConfig:
     """Our model config for DMB state dict ``raw``: D and widths from the tensors, the authors' semantics."""
     def shape(key: str) -> tuple[int, ...]:
         if key not in raw:
             raise CheckpointError(
                 f"{source}: not an AcfNet checkpoint of DenseMatchingBenchmark: tensor {key} is missing (found "
-                f"{len(raw)} tensors, e.g. {_some(sorted(raw), 4)})")
+                f"{len(raw)} tensors, e.g. {first_few(sorted(raw), 4)})")
         return tuple(raw[key].shape)
 
     regression = shape(DISP_REGRESSION)
@@ -255,7 +257,7 @@ def load_dmb_into(model: StereoModel, payload: Mapping[str, Any], source: str = 
             not torch.equal(regression.double().flatten(), expected_disp):
         shapes.append(f"{DISP_REGRESSION}: must be 0, 1, …, {model.max_disp - 1} (start_disp 0, dilation 1)")
     if unexpected or missing or shapes:
-        parts = [f"{len(items)} {what}: {_some(items)}" for what, items in
+        parts = [f"{len(items)} {what}: {first_few(items)}" for what, items in
                  (("tensors of the file that fit no tensor of our AcfNet", unexpected),
                   ("tensors of our AcfNet missing in the file", missing), ("mismatches", shapes)) if items]
         raise CheckpointError(f"{source}: not the authors' AcfNet as DenseMatchingBenchmark writes it "

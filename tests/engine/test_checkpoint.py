@@ -132,10 +132,13 @@ def test_architecture_mismatch_names_the_tensors():
     assert "2.weight" in message and "unexpected" in message
     assert "0.weight: checkpoint [4, 3] vs model [2, 3]" in message
     assert describe_state_mismatch(model.state_dict(), model.state_dict()) is None
+    expected = {name: torch.zeros(1) for name in ("a", "b", "c")}
+    assert describe_state_mismatch(expected, {}, limit=2) == "3 missing in the checkpoint: a, b, … (1 more)"
 
 
 def test_extract_strips_wrapper_prefixes():
-    state = {"module.conv.weight": torch.zeros(1), "module._orig_mod.bias": torch.ones(1)}
-    assert sorted(extract_model_state({"state_dict": state})) == ["bias", "conv.weight"]
+    state = {"module.conv.weight": torch.zeros(1), "module._orig_mod.bias": torch.ones(1),
+             "_orig_mod.module.head.weight": torch.ones(1)}  # a compiled DDP model: prefixes in any order
+    assert sorted(extract_model_state({"state_dict": state})) == ["bias", "conv.weight", "head.weight"]
     with pytest.raises(CheckpointError, match="no model state"):
         extract_model_state({"model": {"a": 1}})
