@@ -17,6 +17,7 @@ import hashlib
 import itertools
 import json
 import math
+import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -260,14 +261,6 @@ def _err(key: str, message: str, source: Path) -> SweepError:
     return SweepError(key, message, str(source))
 
 
-def _expect_mapping(value: Any, key: str, source: Path) -> dict[str, Any]:
-    if value is None:
-        return {}
-    if not isinstance(value, Mapping):
-        raise _err(key, f"expected a mapping (key: value), got {type(value).__name__} {value!r}", source)
-    return dict(value)
-
-
 def _check_dotted(key: Any, where: str, source: Path) -> str:
     if not isinstance(key, str) or not _DOTTED_RE.match(key):
         raise _err(where, f"{key!r} is not a dotted config key such as 'loss.sigma'", source)
@@ -306,21 +299,23 @@ def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
                f"{', '.join(map(str, candidates))}. Shipped configs: {shipped}", source)
 
 
+def _beside(path: str | Path, source: Path) -> Path:
+    """``path`` (``~`` expanded) made absolute against the sweep file's folder when relative."""
+    path = Path(path).expanduser()
+    return path if path.is_absolute() else (source.parent / path).resolve()
+
+
 def _resolve_path_value(key: str, value: Any, source: Path) -> Any:
     if isinstance(value, str) and value and _PATH_KEY_RE.search(key) and "://" not in value and "\x00" not in value:
-        path = Path(value).expanduser()
-        return str(path if path.is_absolute() else (source.parent / path).resolve())
+        return str(_beside(value, source))
     return value
 
 
-def _key_in(where: str, key: Any) -> str:
-    return f"{where}.{key}" if isinstance(key, str) else where
-
-
-def _parse_overrides(raw: Any, where: str, source: Path) -> dict[str, Any]:
+def _parse_overrides(raw: Mapping[str, Any] | None, where: str, source: Path) -> dict[str, Any]:
+    """``overrides`` (a mapping with text keys: the schema checked that much) with checked keys and values."""
     out: dict[str, Any] = {}
-    for key, value in _expect_mapping(raw, where, source).items():
-        full = _key_in(where, key)
+    for key, value in (raw or {}).items():
+        full = f"{where}.{key}"
         _check_dotted(key, full, source)
         out[key] = _resolve_path_value(key, _check_scalar(value, full, source), source)
     return out
@@ -334,10 +329,10 @@ def _axis_values(key: Any, values: Any, full: str, source: Path) -> list[Any]:
     return [_resolve_path_value(key, _check_scalar(v, f"{full}[{i}]", source), source) for i, v in enumerate(values)]
 
 
-def _parse_grid(raw: Any, where: str, source: Path) -> list[Axis]:
+def _parse_grid(raw: Mapping[str, Any] | None, where: str, source: Path) -> list[Axis]:
     axes = []
-    for key, values in _expect_mapping(raw, where, source).items():
-        full = _key_in(where, key)
+    for key, values in (raw or {}).items():
+        full = f"{where}.{key}"
         checked = _axis_values(key, values, full, source)
         _check_unique(checked, full, source)
         axes.append(Axis(keys=(key,), values=tuple((v,) for v in checked), source_key=full))
@@ -361,10 +356,10 @@ def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
     axes = []
     for gi, group in enumerate(groups):
         gwhere = f"{where}[{gi}]" if isinstance(raw, list) else where
-        mapping = _expect_mapping(group, gwhere, source)
-        if len(mapping) < 1:
-            raise _err(gwhere, "a zip group needs at least one key -> list", source)
-        columns = {key: _axis_values(key, values, _key_in(gwhere, key), source) for key, values in mapping.items()}
+        if not isinstance(group, Mapping) or not group:
+            raise _err(gwhere, f"expected a zip group: a mapping of at least one key -> list of values, got "
+                       f"{group!r}", source)
+        columns = {key: _axis_values(key, values, f"{gwhere}.{key}", source) for key, values in group.items()}
         if len({len(column) for column in columns.values()}) != 1:
             desc = ", ".join(f"{k}: {len(column)}" for k, column in columns.items())
             raise _err(gwhere, f"zipped lists must have equal lengths, got {desc}", source)
@@ -397,23 +392,16 @@ def _parse_metric(raw: Any, source: Path) -> MetricSpec:
     return _section(MetricSpec, {"name": raw} if isinstance(raw, str) else raw, "metric", source)
 
 
-def _parse_resources(raw: Mapping[str, Any] | None, where: str, source: Path,
-                     default: Resources | None = None) -> Resources:
-    """``resources`` (a smoke section's keys replace those of ``default``, the sweep's)."""
-    return _section(Resources, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
-
-
-def _parse_checkpoint(raw: Mapping[str, Any] | None, where: str, source: Path,
-                      default: CheckpointPolicy | None = None) -> CheckpointPolicy:
-    return _section(CheckpointPolicy, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
+def _merged_section(tp: type, raw: Mapping[str, Any] | None, where: str, source: Path, default: Any = None) -> Any:
+    """``resources`` / ``checkpoint``: a smoke section's keys replace those of ``default`` (the sweep's)."""
+    return _section(tp, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
 
 
 def _resolve_folder(raw: Any, where: str, source: Path) -> Path:
     if not isinstance(raw, str) or not raw or "\x00" in raw or is_uri(raw):
         raise _err(where, f"expected a local folder path (relative to the sweep file, or absolute), got {raw!r}",
                    source)
-    path = Path(raw).expanduser()
-    return path if path.is_absolute() else (source.parent / path).resolve()
+    return _beside(raw, source)
 
 
 def _resolve_storage(raw: Any, where: str, source: Path, default: Storage) -> Storage:
@@ -442,26 +430,20 @@ def _parse_mlflow(section: MlflowSection, source: Path, workdir: Path, name: str
     if uri is None:
         uri = f"sqlite:///{workdir / 'mlflow.db'}"
         artifacts = artifacts or (workdir / "mlartifacts").as_uri()
-    elif not uri:
-        raise _err("mlflow.tracking_uri", f"expected a URI (sqlite:///path.db, http://host:5000), got {uri!r}",
-                   source)
     elif "://" not in uri:
         raise _err("mlflow.tracking_uri", f"{uri!r} is not a URI; use sqlite:///path/to/mlflow.db or an "
                    "MLflow server's http(s)://host:port", source)
     elif (problem := tracking_uri_problem(uri)) is not None:
         raise _err("mlflow.tracking_uri", problem, source)
     elif uri.startswith("sqlite:///"):
-        db = Path(uri[len("sqlite:///"):]).expanduser()
-        if not db.is_absolute():
-            db = (source.parent / db).resolve()
+        db = _beside(uri[len("sqlite:///"):], source)
         uri = f"sqlite:///{db}"
         artifacts = artifacts or (db.parent / "mlartifacts").as_uri()
     if artifacts is not None:
         if not artifacts or "\x00" in artifacts:
             raise _err("mlflow.artifact_location", f"expected a URI or folder, got {artifacts!r}", source)
         if "://" not in artifacts:
-            path = Path(artifacts).expanduser()
-            artifacts = (path if path.is_absolute() else (source.parent / path).resolve()).as_uri()
+            artifacts = _beside(artifacts, source).as_uri()
     experiment = f"acfnet-{name}" if section.experiment is None else section.experiment
     if not experiment:
         raise _err("mlflow.experiment", f"expected a name, got {experiment!r}", source)
@@ -519,9 +501,9 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     axes = _parse_grid(top.grid, "grid", source) + _parse_zip(top.zip, "zip", source)
     seeds = _parse_seeds(top.seeds, "seeds", source)
     metric = _parse_metric(top.metric, source)
-    resources = _parse_resources(top.resources, "resources", source)
+    resources = _merged_section(Resources, top.resources, "resources", source)
     retries = top.retries
-    checkpoint = _parse_checkpoint(top.checkpoint, "checkpoint", source)
+    checkpoint = _merged_section(CheckpointPolicy, top.checkpoint, "checkpoint", source)
     storage = _resolve_storage(top.storage, "storage", source, source.parent / "runs" / name)
     workdir = _resolve_workdir(top.workdir, "workdir", source, storage, source.parent / "runs" / name)
     description = top.description or ""
@@ -543,9 +525,10 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
                        f"({', '.join(sorted(grid_keys)) or 'none'}); put fixed values in smoke.overrides",
                        source)
     smoke_seeds = _parse_seeds(smoke_section.seeds, "smoke.seeds", source) if "seeds" in smoke_set else None
-    smoke_resources = (_parse_resources(smoke_section.resources, "smoke.resources", source, resources)
+    smoke_resources = (_merged_section(Resources, smoke_section.resources, "smoke.resources", source, resources)
                        if "resources" in smoke_set else None)
-    smoke_checkpoint = (_parse_checkpoint(smoke_section.checkpoint, "smoke.checkpoint", source, checkpoint)
+    smoke_checkpoint = (_merged_section(CheckpointPolicy, smoke_section.checkpoint, "smoke.checkpoint", source,
+                                        checkpoint)
                         if "checkpoint" in smoke_set else None)
     smoke_storage = _resolve_storage(smoke_section.storage, "smoke.storage", source, suffixed(storage, "-smoke"))
     # smoke.workdir, else <workdir>-smoke when the file names a workdir, else as for the sweep (a folder storage).
@@ -655,11 +638,8 @@ def expand_trials(spec: SweepSpec) -> list[TrialPlan]:
 
 def format_override(key: str, value: Any) -> str:
     """``key=value`` with the value in YAML flow style, as ``acfnet.config.load_config`` parses it."""
-    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
-    if text.endswith("\n..."):
-        text = text[: -len("\n...")]
-    elif text.endswith("..."):
-        text = text[:-3].strip()
+    # a plain scalar's dump ends with YAML's document end marker ("1.2\n...\n"), which is no part of the value
+    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip().removesuffix("...").strip()
     return f"{key}={text}"
 
 
@@ -727,13 +707,6 @@ def _relative_path_fixes(flat: Mapping[str, str]) -> dict[str, str]:
     return fixes
 
 
-def _is_folder(path: Path) -> bool:
-    try:
-        return path.is_dir()
-    except (OSError, ValueError):
-        return False
-
-
 MISSING_DATA_FIX = ("Download the dataset there, point the sweep's overrides (data.root) at it, or run the pipeline "
                     "on synthetic data with --smoke")
 
@@ -746,7 +719,7 @@ def _dataset_problem(flat: Mapping[str, str]) -> str | None:
     roots = {k: v for k, v in flat.items() if k.startswith("data.") and re.search(r"(^|\.|_)root$", k)
              and v not in ("", "null")}
     for key, value in roots.items():
-        if not is_existing_file(Path(value)) and not _is_folder(Path(value)):
+        if not os.path.exists(value):  # False, not an exception, for a name the OS refuses
             return f"{key} = {value} does not exist (dataset {dataset or '?'})"
     return None
 
