@@ -397,27 +397,25 @@ def _merged_section(tp: type, raw: Mapping[str, Any] | None, where: str, source:
     return _section(tp, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
 
 
-def _resolve_folder(raw: Any, where: str, source: Path) -> Path:
-    if not isinstance(raw, str) or not raw or "\x00" in raw or is_uri(raw):
-        raise _err(where, f"expected a local folder path (relative to the sweep file, or absolute), got {raw!r}",
-                   source)
+def _resolve_folder(raw: str, where: str, source: Path,
+                    expected: str = "a local folder path (relative to the sweep file, or absolute)") -> Path:
+    if not raw or "\x00" in raw or is_uri(raw):
+        raise _err(where, f"expected {expected}, got {raw!r}", source)
     return _beside(raw, source)
 
 
-def _resolve_storage(raw: Any, where: str, source: Path, default: Storage) -> Storage:
+def _resolve_storage(raw: str | None, where: str, source: Path, default: Storage) -> Storage:
     """A folder (made absolute against the sweep file's folder) or a URI that pyarrow opens (kept as given)."""
     if raw is None:
         return default
-    if not isinstance(raw, str) or not raw or "\x00" in raw:
-        raise _err(where, f"expected a folder path or a URI such as s3://bucket/prefix, got {raw!r}", source)
-    if is_uri(raw):
+    if is_uri(raw) and "\x00" not in raw:
         if (problem := uri_problem(raw)) is not None:
             raise _err(where, problem, source)
         return raw
-    return _resolve_folder(raw, where, source)
+    return _resolve_folder(raw, where, source, "a folder path or a URI such as s3://bucket/prefix")
 
 
-def _resolve_workdir(raw: Any, where: str, source: Path, storage: Storage, default: Path) -> Path:
+def _resolve_workdir(raw: str | None, where: str, source: Path, storage: Storage, default: Path) -> Path:
     """``workdir`` as given, else a folder storage itself (nothing moves), else ``default``."""
     if raw is not None:
         return _resolve_folder(raw, where, source)

@@ -66,6 +66,8 @@ def test_file_uris_are_accepted(tmp_path):
     ("s3://?endpoint_override=127.0.0.1:9", "storage", r"names no bucket or folder"),
     ("s3://key:secret@bucket/x", "storage", r"carries credentials.*AWS_ACCESS_KEY_ID"),
     ("s3://bucket/x?endpoint_override=127.0.0.1:9&secret_key=s", "storage", r"carries credentials"),
+    ("", "storage", r"expected a folder path or a URI such as s3://bucket/prefix, got ''"),
+    ("s3://bucket/x\x00y", "storage", r"expected a folder path or a URI such as s3://bucket/prefix"),
 ])
 def test_a_bad_uri_is_refused_naming_the_key_the_file_and_the_fix(tmp_path, storage, where, expected):
     path = write_tiny_sweep(tmp_path, storage=storage)
