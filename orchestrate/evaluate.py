@@ -207,11 +207,8 @@ def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -
 def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]], trials: Sequence[TrialEntry],
                         path: Path) -> Path | None:
     """Mean σ / random / oracle sparsification curves over seeds, per grid point with σ; None without any."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.figure import Figure
 
     curves: dict[str, dict[str, list[list[float]]]] = {}
     fractions = None
@@ -225,7 +222,8 @@ def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]],
             group[kind].append(spars[f"{kind}_curve"])
     if not curves or fractions is None:
         return None
-    figure, axes = plt.subplots(figsize=(9.0, 4.2))
+    figure = Figure(figsize=(9.0, 4.2))  # a bare Figure: Agg renders it on savefig, no pyplot state to close
+    axes = figure.subplots()
     figure.subplots_adjust(left=0.08, right=0.6, bottom=0.13)
     x = 100.0 * np.asarray(fractions)
     for group_id, group in curves.items():
@@ -239,10 +237,7 @@ def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]],
     axes.set_title(f"Sparsification on {set_name}")
     axes.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     axes.grid(alpha=0.3)
-    try:
-        return atomic_write_figure(path, figure)
-    finally:
-        plt.close(figure)
+    return atomic_write_figure(path, figure)
 
 
 def log_to_mlflow(spec: SweepSpec, set_results: Mapping[str, Mapping[str, Mapping[str, Any]]],

@@ -64,15 +64,6 @@ class GroupRow:
         return statistics.stdev(self.values) if len(self.values) >= 2 else math.nan
 
 
-def _sort_key(mode: str):
-    def key(value: float) -> tuple[int, float]:
-        if value is None or math.isnan(value):
-            return (1, 0.0)
-        return (0, value if mode == "min" else -value)
-
-    return key
-
-
 def group_rows(spec: SweepSpec, rows: Sequence[TrialRow]) -> list[GroupRow]:
     """Grid points in metric order (best first; points without a finished trial last)."""
     groups: dict[str, GroupRow] = {}
@@ -81,14 +72,21 @@ def group_rows(spec: SweepSpec, rows: Sequence[TrialRow]) -> list[GroupRow]:
         group.trials.append(row)
         if row.status == "finished" and row.value is not None and math.isfinite(row.value):
             group.values.append(row.value)
-    key = _sort_key(spec.metric.mode)
-    return sorted(groups.values(), key=lambda g: key(g.mean))
+    sign = 1.0 if spec.metric.mode == "min" else -1.0
+    return sorted(groups.values(), key=lambda g: (1, 0.0) if math.isnan(g.mean) else (0, sign * g.mean))
 
 
 def _fmt(value: float | None, digits: int = 4) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "—"
     return f"{value:.{digits}f}"
+
+
+def _markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A Markdown table; a cell's ``|`` is escaped and its line breaks become spaces."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
 
 
 def _cell(value: Any) -> str:
@@ -131,22 +129,17 @@ def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     out.write(f"# Sweep `{spec.name}`{' (smoke)' if spec.smoke else ''}\n\n")
     out.write(f"Metric: `{metric}` ({mode}; last evaluation of each trial), mean ± sample std over seeds "
               f"{list(spec.seeds)}. Sweep file: `{spec.source}`. Storage: `{spec.storage}`.\n\n")
-    header = ["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"]
-    out.write("| " + " | ".join(header) + " |\n" + "|" + "---|" * len(header) + "\n")
+    points = []
     for rank, group in enumerate(groups, 1):
-        best_row = best_trial(spec, group)
-        best = best_row.trial_id if best_row else "—"
-        cells = [str(rank), *(display_value(group.point.get(k)) for k in keys), _fmt(group.mean), _fmt(group.std),
-                 f"{len(group.values)}/{len(group.trials)}", best]
-        out.write("| " + " | ".join(_cell(c) for c in cells) + " |\n")
+        best = best_trial(spec, group)
+        points.append([rank, *(display_value(group.point.get(k)) for k in keys), _fmt(group.mean), _fmt(group.std),
+                       f"{len(group.values)}/{len(group.trials)}", best.trial_id if best else "—"])
+    out.write(_markdown_table(["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"], points))
     out.write("\n## Trials\n\n")
-    header = ["trial", "seed", metric, "status", "checkpoint", "MLflow run"]
-    out.write("| " + " | ".join(header) + " |\n" + "|" + "---|" * len(header) + "\n")
-    for group in groups:
-        for trial in sorted(group.trials, key=lambda t: t.seed):
-            cells = [trial.trial_id, str(trial.seed), _fmt(trial.value), trial.status,
-                     f"`{trial.checkpoint}`" if trial.checkpoint else "—", trial.run_id or "—"]
-            out.write("| " + " | ".join(_cell(c) for c in cells) + " |\n")
+    trials = [[trial.trial_id, trial.seed, _fmt(trial.value), trial.status,
+               f"`{trial.checkpoint}`" if trial.checkpoint else "—", trial.run_id or "—"]
+              for group in groups for trial in sorted(group.trials, key=lambda t: t.seed)]
+    out.write(_markdown_table(["trial", "seed", metric, "status", "checkpoint", "MLflow run"], trials))
     failed = [r for r in rows if r.error]
     if failed:
         out.write("\n## Errors\n\n")
@@ -227,15 +220,6 @@ def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, lis
     return table
 
 
-def write_summary(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> list[Path]:
-    """Write summary.md and summary.csv; returns their paths."""
-    folder = out_dir or spec.report_dir
-    md, csv_path = folder / "summary.md", folder / "summary.csv"
-    atomic_write_text(md, summary_markdown(spec, rows))
-    atomic_write_text(csv_path, summary_csv(spec, rows))
-    return [md, csv_path]
-
-
 def _axis_positions(values: Sequence[Any]) -> tuple[list[float], list[str] | None]:
     """Numeric axes plot at their values; others (strings, lists, zipped tuples) at 0, 1, 2 … with labels."""
     if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
@@ -246,13 +230,9 @@ def _axis_positions(values: Sequence[Any]) -> tuple[list[float], list[str] | Non
 
 def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> list[Path]:
     """One PNG per grid axis: every finished trial as a dot, the mean per axis value as a line."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     folder = out_dir or spec.report_dir
-    folder.mkdir(parents=True, exist_ok=True)
     done = [r for r in rows if r.status == "finished" and r.value is not None]
     paths = []
     for axis in spec.axes:
@@ -264,7 +244,8 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
             picked = [row.point.get(k) for k in keys]
             return picked[0] if len(keys) == 1 else "/".join(map(str, picked))
 
-        fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
+        fig = Figure(figsize=(5.5, 3.8), dpi=110)
+        ax = fig.subplots()
         means_x, means_y, averaged = [], [], False
         for x, value in zip(xs, values):
             ys = [r.value for r in done if str(axis_value(r)) == str(value)]
@@ -285,29 +266,23 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
             ax.legend()
         fig.tight_layout()
         safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in axis.label)
-        path = folder / f"metric_vs_{safe}.png"
-        atomic_write_figure(path, fig)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(atomic_write_figure(folder / f"metric_vs_{safe}.png", fig))
     return paths
 
 
 def plot_learning_curves(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> Path:
     """The metric against the training step for every trial: one colour per grid point, a thin line per seed
     and, for a point with several seeds, a thick line through the mean at the steps all its seeds reported."""
-    import matplotlib
+    from matplotlib import colormaps
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    folder = out_dir or spec.report_dir
-    folder.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(6.5, 4.2), dpi=110)
+    fig = Figure(figsize=(6.5, 4.2), dpi=110)
+    ax = fig.subplots()
     groups: dict[str, list[TrialRow]] = {}
     for row in rows:
         if row.curve:
             groups.setdefault(row.group_id, []).append(row)
-    colours = plt.get_cmap("tab10")
+    colours = colormaps["tab10"]
     for index, (group_id, members) in enumerate(groups.items()):
         colour = colours(index % 10)
         several = len(members) > 1
@@ -327,15 +302,13 @@ def plot_learning_curves(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Pat
     if 0 < len(ax.get_legend_handles_labels()[1]) <= 12:
         ax.legend(fontsize=7)
     fig.tight_layout()
-    path = folder / "learning_curves.png"
-    atomic_write_figure(path, fig)
-    plt.close(fig)
-    return path
+    return atomic_write_figure((out_dir or spec.report_dir) / "learning_curves.png", fig)
 
 
 def write_report(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, Any]:
     """Summary files and plots; returns ``{"summary": [md, csv], "plots": [png, ...]}``."""
-    files = write_summary(spec, rows)
+    files = [atomic_write_text(spec.report_dir / "summary.md", summary_markdown(spec, rows)),
+             atomic_write_text(spec.report_dir / "summary.csv", summary_csv(spec, rows))]
     plots = plot_metric_vs_axes(spec, rows) if spec.axes else []
     plots.append(plot_learning_curves(spec, rows))
     return {"summary": files, "plots": plots}

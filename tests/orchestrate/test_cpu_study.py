@@ -127,3 +127,26 @@ def test_compare_gives_the_difference_welch_p_and_whether_it_beats_the_seed_spre
     assert pairs["a", "b"]["difference"] == -3.0 and pairs["a", "b"]["p"] == pytest.approx(0.02131, abs=1e-4)
     assert pairs["a", "b"]["exceeds_spread"] and not pairs["a", "c"]["exceeds_spread"]
     assert pairs["a", "c"]["p"] is None  # one seed: no test
+
+
+def test_sparsification_plot_draws_each_points_mean_curves(tmp_path, monkeypatch):
+    """Per grid point with σ: the σ / random / oracle curves averaged over its seeds, written as a PNG."""
+    import orchestrate.evaluate as evaluate
+    from orchestrate.evaluate import plot_sparsification
+
+    def spars(scale: float) -> dict:
+        return {"fractions": [0.0, 0.5], "sigma_curve": [1.0, 0.5 * scale], "random_curve": [1.0, 1.0],
+                "oracle_curve": [1.0, 0.1 * scale]}
+
+    results = {"a0": {"sparsification": spars(1.0)}, "a1": {"sparsification": spars(0.5)}, "b0": {}}
+    trials = [TrialEntry(name, name[0], int(name[1:]), Path("/x.pt"), None) for name in results]
+    path = plot_sparsification("test", results, trials, tmp_path / "sparsification_test.png")
+    assert path == tmp_path / "sparsification_test.png" and path.stat().st_size > 1000
+    assert plot_sparsification("test", {"b0": {}}, trials[2:], tmp_path / "none.png") is None
+    assert not (tmp_path / "none.png").exists()
+    figures = []
+    monkeypatch.setattr(evaluate, "atomic_write_figure", lambda path, fig: figures.append(fig) or path)
+    plot_sparsification("test", results, trials, tmp_path / "again.png")
+    lines = {line.get_label(): list(line.get_ydata()) for line in figures[0].axes[0].get_lines()}
+    assert lines["a: by σ (mean of 2)"] == [1.0, 0.375]
+    assert lines["oracle (by error) (mean of 2)"] == pytest.approx([1.0, 0.075])
