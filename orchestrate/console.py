@@ -152,16 +152,6 @@ class TrialBoard:
         self._last_statuses: dict[str, str] = {}
         self._last_print = -math.inf
 
-    @property
-    def out(self) -> TextIO:
-        return self.stream or sys.stdout
-
-    def is_tty(self, out: TextIO) -> bool:
-        if self.tty is not None:
-            return self.tty
-        isatty = getattr(out, "isatty", None)
-        return bool(isatty and isatty())
-
     # ------------------------------------------------------------------------------------------- events
     def line(self, trial_id: str) -> TrialLine:
         return self.rows.setdefault(trial_id, TrialLine())
@@ -171,11 +161,11 @@ class TrialBoard:
         row.status = "RUNNING"
         if row.started is None:
             row.started = self.clock()
-        self._count_running()
+        self.max_running = max(self.max_running, sum(r.status == "RUNNING" for r in self.rows.values()))
 
     def result(self, trial_id: str, step: int | None, value: float | None) -> None:
         row = self.line(trial_id)
-        if row.status == "PENDING" or row.status == "RETRYING":
+        if row.status in ("PENDING", "RETRYING"):
             self.started(trial_id)
         if step is not None:
             row.step = step
@@ -193,9 +183,6 @@ class TrialBoard:
         row = self.line(trial_id)
         row.retries += 1
         row.status = "RETRYING"
-
-    def _count_running(self) -> None:
-        self.max_running = max(self.max_running, sum(r.status == "RUNNING" for r in self.rows.values()))
 
     # ------------------------------------------------------------------------------------------- text
     def eta(self) -> float | None:
@@ -226,15 +213,13 @@ class TrialBoard:
             lines.append(f"  {trial_id:<{width}}  {r.status:<8}  {step:>6}  {value:>10}  {best:>10}  {r.retries}")
         return "\n".join(lines)
 
-    def table(self) -> str:
-        return f"{self.header()}\n{self.body()}"
-
     # ------------------------------------------------------------------------------------------- output
     def refresh(self, *, force: bool = False, stream: TextIO | None = None) -> bool:
-        """Show the table on ``stream`` (default: :attr:`out`) if it is due (see the module docstring); True if
-        something was written."""
-        out = stream or self.out
-        tty = self.is_tty(out)
+        """Show the table on ``stream`` (default: the board's stream, else stdout) if it is due (see the module
+        docstring); True if something was written."""
+        out = stream or self.stream or sys.stdout
+        isatty = getattr(out, "isatty", None)
+        tty = self.tty if self.tty is not None else bool(isatty and isatty())
         now = self.clock()
         body = self.body()
         statuses = {k: r.status for k, r in self.rows.items()}

@@ -19,6 +19,7 @@ MLflow is imported inside the functions (``orchestrate.spec`` and ``--dry-run`` 
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -76,15 +77,15 @@ class SweepRuns:
     # --------------------------------------------------------------------------------------- parent
     def parent(self, *, description: str = "") -> str:
         """The sweep's parent run id (created once); its status is set to RUNNING."""
-        found = self._search({TAG_ROLE: "parent", TAG_SWEEP: self.spec.name, TAG_STORAGE: str(self.spec.storage),
-                              TAG_UID: self.uid})
+        identity = {TAG_ROLE: "parent", TAG_SWEEP: self.spec.name, TAG_STORAGE: str(self.spec.storage),
+                    TAG_UID: self.uid}
+        found = self._search(identity)
         run_id = found[0].info.run_id if found else None
         if run_id is None:
             run = self.client.create_run(
                 self.experiment_id, run_name=self.spec.name,
-                tags={TAG_ROLE: "parent", TAG_SWEEP: self.spec.name, TAG_STORAGE: str(self.spec.storage),
-                      TAG_UID: self.uid,
-                      "orchestrate.sweep_file": str(self.spec.source), "orchestrate.smoke": str(self.spec.smoke),
+                tags={**identity, "orchestrate.sweep_file": str(self.spec.source),
+                      "orchestrate.smoke": str(self.spec.smoke),
                       "mlflow.note.content": description or self.spec.description},
             )
             run_id = run.info.run_id
@@ -100,11 +101,11 @@ class SweepRuns:
     def child(self, trial_id: str, group_id: str, *, point: Mapping[str, Any], seed: int) -> str:
         """The child run of ``trial_id`` (created SCHEDULED on first use, then reused)."""
         parent_id = self.parent_id or self.parent()
-        found = self._search({TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_PARENT: parent_id})
+        identity = {TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_PARENT: parent_id}
+        found = self._search(identity)
         run_id = found[0].info.run_id if found else None
         if run_id is None:
-            tags = {TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_GROUP: group_id, TAG_PARENT: parent_id,
-                    TAG_SWEEP: self.spec.name, "orchestrate.seed": str(seed)}
+            tags = {**identity, TAG_GROUP: group_id, TAG_SWEEP: self.spec.name, "orchestrate.seed": str(seed)}
             tags.update({f"grid.{k}": json.dumps(v) if isinstance(v, list) else str(v) for k, v in point.items()})
             run = self.client.create_run(self.experiment_id, run_name=trial_id, tags=tags)
             run_id = run.info.run_id
@@ -120,10 +121,8 @@ class SweepRuns:
         if error:
             self.client.set_tag(run_id, TAG_ERROR, error[-MAX_TAG_CHARS:])
         elif status == "FINISHED":
-            try:
+            with contextlib.suppress(Exception):  # no error tag to delete
                 self.client.delete_tag(run_id, TAG_ERROR)
-            except Exception:
-                pass
         if status in ("FINISHED", "FAILED", "KILLED"):
             self.client.set_terminated(run_id, status=status)
         else:
