@@ -25,7 +25,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from annotated_types import Ge, Gt
+from annotated_types import Ge, Gt, MinLen
+from pydantic import AfterValidator
 
 from acfnet.config import SHIPPED_CONFIG_DIR as SHIPPED_CONFIGS
 from acfnet.config import is_existing_file, tracking_uri_problem
@@ -197,9 +198,38 @@ class SweepSpec:
 # ---------------------------------------------------------------------------------------------- the file's schema
 # What a sweep file may say, as typed sections converted by acfnet.schema (pydantic), like the experiment
 # configs: unknown keys, wrong types and out-of-range numbers are refused there, naming the key and the fix.
-# Axes, overrides and seeds are plain data here; their rules (dotted keys, scalar values, repeats) follow.
+# The rules of overridden and varied keys and values run there too (AfterValidator: a ConfigError raised in a
+# rule gets the dotted key of the value, e.g. grid.loss.sigma[1]); repeats and zip lengths are checked below.
+
+
+def _dotted_key(key: str) -> str:
+    """An overridden or varied key: dotted (``loss.sigma``) and not one the orchestrator sets."""
+    if not _DOTTED_RE.match(key):
+        raise ConfigError("", f"{key!r} is not a dotted config key such as 'loss.sigma'")
+    if key in RESERVED_KEYS:
+        raise ConfigError("", f"{key!r} is set by the orchestrator for every trial; remove it (seeds go in "
+                          "'seeds', storage in 'storage', tracking in 'mlflow')")
+    return key
+
+
+def _scalar(value: Any) -> Any:
+    """Override / grid values are YAML scalars or (flat) lists of scalars, e.g. level_weights."""
+    scalar = (str, int, float, bool, type(None))
+    if isinstance(value, scalar):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError("", f"value {value!r} is not finite")
+        return value
+    if isinstance(value, list) and all(isinstance(v, scalar) for v in value):
+        return list(value)
+    raise ConfigError("", f"value {value!r} must be a number, string, bool, null or a flat list of those")
+
 
 _MAPPING = dict[str, Any] | None
+_KEY = Annotated[str, AfterValidator(_dotted_key)]
+_VALUE = Annotated[Any, AfterValidator(_scalar)]
+_OVERRIDES = dict[_KEY, _VALUE] | None
+_AXES = dict[_KEY, Annotated[list[_VALUE], MinLen(1)]]  # grid, or one zip group: key -> its values
+_SEEDS = Annotated[list[Annotated[int, Ge(0)]], MinLen(1)]
 
 
 @dataclass(frozen=True)
@@ -216,8 +246,8 @@ class SmokeSection:
     """``smoke:``: what ``--smoke`` changes (a smaller budget on the same code path)."""
 
     base: str | None = None
-    overrides: _MAPPING = None
-    grid: _MAPPING = None
+    overrides: _OVERRIDES = None
+    grid: _AXES | None = None
     zip: Any = None
     seeds: Any = None
     resources: _MAPPING = None
@@ -236,8 +266,8 @@ class SweepFile:
                                        "under acfnet/configs, or a path relative to the sweep file)"})
     metric: Any = field(metadata={"doc": "e.g. 'metric: {name: val/epe, mode: min}'"})
     description: str | None = None
-    overrides: _MAPPING = None
-    grid: _MAPPING = None
+    overrides: _OVERRIDES = None
+    grid: _AXES | None = None
     zip: Any = None
     seeds: Any = None
     resources: _MAPPING = None
@@ -259,27 +289,6 @@ class SweepFile:
 
 def _err(key: str, message: str, source: Path) -> SweepError:
     return SweepError(key, message, str(source))
-
-
-def _check_dotted(key: Any, where: str, source: Path) -> str:
-    if not isinstance(key, str) or not _DOTTED_RE.match(key):
-        raise _err(where, f"{key!r} is not a dotted config key such as 'loss.sigma'", source)
-    if key in RESERVED_KEYS:
-        raise _err(where, f"{key!r} is set by the orchestrator for every trial; remove it (seeds go in "
-                   "'seeds', storage in 'storage', tracking in 'mlflow')", source)
-    return key
-
-
-def _check_scalar(value: Any, where: str, source: Path) -> Any:
-    """Override / grid values are YAML scalars or (flat) lists of scalars, e.g. level_weights."""
-    scalar = (str, int, float, bool, type(None))
-    if isinstance(value, scalar):
-        if isinstance(value, float) and not math.isfinite(value):
-            raise _err(where, f"value {value!r} is not finite", source)
-        return value
-    if isinstance(value, list) and all(isinstance(v, scalar) for v in value):
-        return list(value)
-    raise _err(where, f"value {value!r} must be a number, string, bool, null or a flat list of those", source)
 
 
 def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
@@ -311,29 +320,16 @@ def _resolve_path_value(key: str, value: Any, source: Path) -> Any:
     return value
 
 
-def _parse_overrides(raw: Mapping[str, Any] | None, where: str, source: Path) -> dict[str, Any]:
-    """``overrides`` (a mapping with text keys: the schema checked that much) with checked keys and values."""
-    out: dict[str, Any] = {}
-    for key, value in (raw or {}).items():
-        full = f"{where}.{key}"
-        _check_dotted(key, full, source)
-        out[key] = _resolve_path_value(key, _check_scalar(value, full, source), source)
-    return out
+def _parse_overrides(raw: Mapping[str, Any] | None, source: Path) -> dict[str, Any]:
+    """``overrides`` (keys and values checked by the schema), path values made absolute."""
+    return {key: _resolve_path_value(key, value, source) for key, value in (raw or {}).items()}
 
 
-def _axis_values(key: Any, values: Any, full: str, source: Path) -> list[Any]:
-    """The checked values of one varied key (``grid.<key>`` or a zip group's ``<key>``), paths made absolute."""
-    _check_dotted(key, full, source)
-    if not isinstance(values, list) or not values:
-        raise _err(full, f"expected a non-empty list of values, got {values!r}", source)
-    return [_resolve_path_value(key, _check_scalar(v, f"{full}[{i}]", source), source) for i, v in enumerate(values)]
-
-
-def _parse_grid(raw: Mapping[str, Any] | None, where: str, source: Path) -> list[Axis]:
+def _parse_grid(raw: Mapping[str, list[Any]] | None, where: str, source: Path) -> list[Axis]:
     axes = []
     for key, values in (raw or {}).items():
         full = f"{where}.{key}"
-        checked = _axis_values(key, values, full, source)
+        checked = [_resolve_path_value(key, v, source) for v in values]
         _check_unique(checked, full, source)
         axes.append(Axis(keys=(key,), values=tuple((v,) for v in checked), source_key=full))
     return axes
@@ -356,10 +352,10 @@ def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
     axes = []
     for gi, group in enumerate(groups):
         gwhere = f"{where}[{gi}]" if isinstance(raw, list) else where
-        if not isinstance(group, Mapping) or not group:
-            raise _err(gwhere, f"expected a zip group: a mapping of at least one key -> list of values, got "
-                       f"{group!r}", source)
-        columns = {key: _axis_values(key, values, f"{gwhere}.{key}", source) for key, values in group.items()}
+        checked = _section(_AXES, group, gwhere, source)
+        if not checked:
+            raise _err(gwhere, "a zip group needs at least one key -> list of values", source)
+        columns = {key: [_resolve_path_value(key, v, source) for v in values] for key, values in checked.items()}
         if len({len(column) for column in columns.values()}) != 1:
             desc = ", ".join(f"{k}: {len(column)}" for k, column in columns.items())
             raise _err(gwhere, f"zipped lists must have equal lengths, got {desc}", source)
@@ -371,16 +367,14 @@ def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
 
 
 def _parse_seeds(raw: Any, where: str, source: Path) -> tuple[int, ...]:
+    """``seeds``: one non-negative integer or a non-empty list of distinct ones; none given: seed 0."""
     if raw is None:
         return (0,)
-    if isinstance(raw, int) and not isinstance(raw, bool):
-        raw = [raw]
-    if not isinstance(raw, list) or not raw or not all(isinstance(s, int) and not isinstance(s, bool)
-                                                      and s >= 0 for s in raw):
-        raise _err(where, f"expected a non-empty list of non-negative integers, got {raw!r}", source)
-    if len(set(raw)) != len(raw):
-        raise _err(where, f"seeds repeat: {raw!r}", source)
-    return tuple(raw)
+    seeds = _section(_SEEDS if isinstance(raw, list) else Annotated[int, Ge(0)], raw, where, source)
+    seeds = seeds if isinstance(seeds, list) else [seeds]
+    if len(set(seeds)) != len(seeds):
+        raise _err(where, f"seeds repeat: {seeds!r}", source)
+    return tuple(seeds)
 
 
 def _section(tp: type, data: Any, where: str, source: Path) -> Any:
@@ -495,7 +489,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
 
     name = top.name
     base = resolve_base(top.base, source)
-    overrides = _parse_overrides(top.overrides, "overrides", source)
+    overrides = _parse_overrides(top.overrides, source)
     axes = _parse_grid(top.grid, "grid", source) + _parse_zip(top.zip, "zip", source)
     seeds = _parse_seeds(top.seeds, "seeds", source)
     metric = _parse_metric(top.metric, source)
@@ -513,7 +507,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
 
     smoke_section = top.smoke or SmokeSection()
     smoke_set = set(raw.get("smoke") or {})  # the keys the smoke section gives (None = not given)
-    smoke_overrides = _parse_overrides(smoke_section.overrides, "smoke.overrides", source)
+    smoke_overrides = _parse_overrides(smoke_section.overrides, source)
     smoke_axes = _parse_grid(smoke_section.grid, "smoke.grid", source)
     smoke_zip = _parse_zip(smoke_section.zip, "smoke.zip", source)
     grid_keys = {a.keys[0] for a in axes if a.source_key.startswith("grid.")}
