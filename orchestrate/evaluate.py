@@ -34,6 +34,7 @@ from typing import Any
 
 from acfnet.atomic import atomic_write_figure, atomic_write_text
 from acfnet.errors import ConfigError
+from orchestrate.report import markdown_table
 from orchestrate.spec import SweepSpec, load_sweep
 
 #: ``(column title, metrics.json key)`` of the summary tables; rates are shown in percent.
@@ -185,21 +186,16 @@ def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -
              "Mean ± sample standard deviation over seeds (n); the final model of each trial.", ""]
     for set_name, groups in tables.items():
         keys = [(title, key) for title, key in COLUMNS if any(key in g for g in groups.values())]
-        lines += [f"## {set_name}", "", "| grid point | n | " + " | ".join(t for t, _ in keys) + " |",
-                  "|---|---|" + "---|" * len(keys)]
-        for group_id, group in groups.items():
-            n = max((e["n"] for e in group.values()), default=0)
-            lines.append(f"| {group_id} | {n} | " + " | ".join(_cell(group.get(k), k) for _, k in keys) + " |")
-        pairs = [pair for key in COMPARED for pair in compare(groups, key)]
+        points = [[group_id, max((e["n"] for e in group.values()), default=0),
+                   *(_cell(group.get(k), k) for _, k in keys)] for group_id, group in groups.items()]
+        lines += [f"## {set_name}", "", markdown_table(["grid point", "n", *(t for t, _ in keys)], points)]
+        pairs = [[f"{pair['first']} − {pair['second']}", pair["key"],
+                  f"{pair['difference'] * 100:+.2f} %" if pair["key"] in _PERCENT else f"{pair['difference']:+.2f} px",
+                  "yes" if pair["exceeds_spread"] else "no", "–" if pair["p"] is None else f"{pair['p']:.3f}"]
+                 for key in COMPARED for pair in compare(groups, key)]
         if pairs:
-            lines += ["", "| difference | metric | Δ mean | beyond the seed spread | Welch p |",
-                      "|---|---|---|---|---|"]
-            for pair in pairs:
-                p_text = "–" if pair["p"] is None else f"{pair['p']:.3f}"
-                scale, unit = (100.0, " %") if pair["key"] in _PERCENT else (1.0, " px")
-                lines.append(f"| {pair['first']} − {pair['second']} | {pair['key']} | "
-                             f"{scale * pair['difference']:+.2f}{unit} | {'yes' if pair['exceeds_spread'] else 'no'} "
-                             f"| {p_text} |")
+            header = ["difference", "metric", "Δ mean", "beyond the seed spread", "Welch p"]
+            lines += ["", markdown_table(header, pairs)]
         lines.append("")
     return "\n".join(lines)
 

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.atomic import atomic_write_figure, atomic_write_text
-from orchestrate.spec import SweepSpec
+from orchestrate.spec import SweepSpec, short_labels
 
 
 @dataclass
@@ -82,11 +82,11 @@ def _fmt(value: float | None, digits: int = 4) -> str:
     return f"{value:.{digits}f}"
 
 
-def _markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     """A Markdown table; a cell's ``|`` is escaped and its line breaks become spaces."""
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def _cell(value: Any) -> str:
@@ -134,12 +134,12 @@ def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
         best = best_trial(spec, group)
         points.append([rank, *(display_value(group.point.get(k)) for k in keys), _fmt(group.mean), _fmt(group.std),
                        f"{len(group.values)}/{len(group.trials)}", best.trial_id if best else "—"])
-    out.write(_markdown_table(["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"], points))
+    out.write(markdown_table(["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"], points) + "\n")
     out.write("\n## Trials\n\n")
     trials = [[trial.trial_id, trial.seed, _fmt(trial.value), trial.status,
                f"`{trial.checkpoint}`" if trial.checkpoint else "—", trial.run_id or "—"]
               for group in groups for trial in sorted(group.trials, key=lambda t: t.seed)]
-    out.write(_markdown_table(["trial", "seed", metric, "status", "checkpoint", "MLflow run"], trials))
+    out.write(markdown_table(["trial", "seed", metric, "status", "checkpoint", "MLflow run"], trials) + "\n")
     failed = [r for r in rows if r.error]
     if failed:
         out.write("\n## Errors\n\n")
@@ -203,8 +203,7 @@ def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, lis
     finished trial has None as mean / std."""
     keys = spec.grid_keys
     metric = spec.metric.name
-    last = [k.rsplit(".", 1)[-1] for k in keys]
-    names = {k: (short if last.count(short) == 1 else k.replace(".", "_")) for k, short in zip(keys, last)}
+    names = short_labels(keys, "_")
     table: dict[str, list[Any]] = {"rank": [], **{names[k]: [] for k in keys}, f"{metric} mean": [],
                                    f"{metric} std": [], "seeds finished": [], "best trial": [], "best run id": []}
     for rank, group in enumerate(group_rows(spec, rows), 1):

@@ -582,17 +582,17 @@ def _slug_value(value: Any) -> str:
     return re.sub(r"[^A-Za-z0-9.,+-]", "-", text)
 
 
-def point_slug(point: Mapping[str, Any]) -> str:
-    """A readable, file-name-safe text for a grid point: ``sigma=1.2_variant=uniform``.
+def short_labels(keys: Sequence[str], separator: str) -> dict[str, str]:
+    """Each dotted key by its last component (``loss.sigma`` → ``sigma``), or where that is ambiguous among
+    ``keys`` in full with ``separator`` for the dots (``loss-sigma``)."""
+    last = [k.rsplit(".", 1)[-1] for k in keys]
+    return {key: short if last.count(short) == 1 else key.replace(".", separator) for key, short in zip(keys, last)}
 
-    Keys are shortened to their last component unless that is ambiguous within the point.
-    """
-    last = [k.rsplit(".", 1)[-1] for k in point]
-    parts = []
-    for key, short in zip(point, last):
-        label = short if last.count(short) == 1 else key.replace(".", "-")
-        parts.append(f"{label}={_slug_value(point[key])}")
-    return "_".join(parts)
+
+def point_slug(point: Mapping[str, Any]) -> str:
+    """A readable, file-name-safe text for a grid point: ``sigma=1.2_variant=uniform`` (:func:`short_labels`)."""
+    labels = short_labels(list(point), "-")
+    return "_".join(f"{labels[key]}={_slug_value(value)}" for key, value in point.items())
 
 
 def trial_id_for(point: Mapping[str, Any], seed: int) -> str:
@@ -609,11 +609,8 @@ def expand_trials(spec: SweepSpec) -> list[TrialPlan]:
     """The cartesian product of the axes (zip groups count as one axis) times the seeds, in file order."""
     trials: list[TrialPlan] = []
     seen: dict[str, dict[str, Any]] = {}
-    positions = [range(len(axis.values)) for axis in spec.axes]
-    for combo in itertools.product(*positions):
-        point: dict[str, Any] = {}
-        for axis, pos in zip(spec.axes, combo):
-            point.update(dict(zip(axis.keys, axis.values[pos])))
+    for combo in itertools.product(*(axis.values for axis in spec.axes)):
+        point = {key: value for axis, row in zip(spec.axes, combo) for key, value in zip(axis.keys, row)}
         for seed in spec.seeds:
             trial_id = trial_id_for(point, seed)
             if trial_id in seen:
