@@ -28,30 +28,31 @@ from pathlib import Path
 
 from acfnet.errors import ConfigError
 from orchestrate.mlflow_view import runs_view_url
+from orchestrate.spec import SweepSpec, load_sweep
 
 
-def store_of(target: str | Path, *, smoke: bool = False) -> tuple[str, str | None]:
-    """(backend store URI, artifact root or None) of a sweep file or storage folder."""
+def store_of(target: str | Path, *, smoke: bool = False) -> tuple[str, str | None, SweepSpec | None]:
+    """(backend store URI, artifact root or None, the sweep or None for a folder) of a sweep file or storage
+    folder."""
     path = Path(target).expanduser().resolve()
     if path.is_dir():
         db = path / "mlflow.db"
         if not db.is_file():
             raise ConfigError("<storage>", f"no mlflow.db in {path}; give the sweep file, or the storage folder of "
                               "a sweep that has run", str(path))
-        return f"sqlite:///{db}", (path / "mlartifacts").as_uri()
-    from orchestrate.spec import load_sweep
-
+        return f"sqlite:///{db}", (path / "mlartifacts").as_uri(), None
     spec = load_sweep(path, smoke=smoke)
     uri = spec.mlflow.tracking_uri
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
         raise ConfigError("mlflow.tracking_uri", f"{uri} does not exist yet; run the sweep first "
                           f"(python -m orchestrate.sweep {path}{' --smoke' if smoke else ''})", str(path))
-    return uri, spec.mlflow.artifact_location
+    return uri, spec.mlflow.artifact_location, spec
 
 
-def sweep_view(uri: str, target: str | Path, *, smoke: bool = False) -> tuple[str, str, str] | None:
-    """``(experiment id, share key, sweep name)`` of the latest sweep run of ``target`` in the store ``uri``, its
-    runs view published (:func:`orchestrate.mlflow_view.publish_view`); None if no sweep has run there."""
+def sweep_view(uri: str, target: str | Path, spec: SweepSpec | None) -> tuple[str, str, str] | None:
+    """``(experiment id, share key, sweep name)`` of the latest sweep run of ``spec`` (None: of the storage folder
+    ``target``, in any experiment) in the store ``uri``, its runs view published
+    (:func:`orchestrate.mlflow_view.publish_view`); None if no sweep has run there."""
     import logging
 
     from mlflow.tracking import MlflowClient
@@ -62,13 +63,10 @@ def sweep_view(uri: str, target: str | Path, *, smoke: bool = False) -> tuple[st
     for chatty in ("alembic", "mlflow.store.db.utils"):  # a store created by this call: schema messages
         logging.getLogger(chatty).setLevel(logging.WARNING)
     client = MlflowClient(tracking_uri=uri)
-    path = Path(target).expanduser().resolve()
-    if path.is_dir():
-        storage, experiments = path, [e.experiment_id for e in client.search_experiments()]
+    if spec is None:
+        storage = Path(target).expanduser().resolve()
+        experiments = [e.experiment_id for e in client.search_experiments()]
     else:
-        from orchestrate.spec import load_sweep
-
-        spec = load_sweep(path, smoke=smoke)
         experiment = client.get_experiment_by_name(spec.mlflow.experiment)
         storage, experiments = spec.storage, [experiment.experiment_id] if experiment is not None else []
     if not experiments:
@@ -132,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--open", action="store_true", help="open the sweep's runs view in a browser")
     args = parser.parse_args(argv)
     try:
-        uri, artifacts = store_of(args.target, smoke=args.smoke)
+        uri, artifacts, spec = store_of(args.target, smoke=args.smoke)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -143,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     base = f"http://127.0.0.1:{port}"
     try:
-        view = sweep_view(uri, args.target, smoke=args.smoke)
+        view = sweep_view(uri, args.target, spec)
     except Exception as exc:  # the UI still serves the store; only the view's address is missing
         print(f"warning: could not prepare the sweep's runs view in {uri}: {exc}", file=sys.stderr)
         view = None
