@@ -31,31 +31,24 @@ SINGLE_MACHINE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
 @contextlib.contextmanager
-def _environment(values: Mapping[str, str]) -> Iterator[None]:
-    """Set ``values`` in ``os.environ`` for the block (Ray's processes inherit them), then restore."""
-    saved = {key: os.environ.get(key) for key in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-
-
-@contextlib.contextmanager
-def _single_machine_mode() -> Iterator[None]:
-    """Ray's ``ENABLE_RAY_CLUSTER = False`` for the block, so ``ray.init`` keeps ``127.0.0.1`` as node IP."""
+def _single_machine_mode(env: Mapping[str, str]) -> Iterator[None]:
+    """For the block: ``env`` and :data:`SINGLE_MACHINE_ENV` in ``os.environ`` (Ray's processes inherit them) and
+    Ray's ``ENABLE_RAY_CLUSTER = False`` (so ``ray.init`` keeps ``127.0.0.1`` as node IP); then both restored."""
     from ray._private import ray_constants
 
-    previous = ray_constants.ENABLE_RAY_CLUSTER
+    values = {**env, SINGLE_MACHINE_ENV: "0"}
+    saved, previous = {key: os.environ.get(key) for key in values}, ray_constants.ENABLE_RAY_CLUSTER
+    os.environ.update(values)
     ray_constants.ENABLE_RAY_CLUSTER = False
     try:
         yield
     finally:
         ray_constants.ENABLE_RAY_CLUSTER = previous
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def start_local_ray(
@@ -73,7 +66,7 @@ def start_local_ray(
                               "log_to_driver": log_to_driver, "_node_ip_address": LOOPBACK, **init_kwargs}
     if num_gpus is not None:
         kwargs["num_gpus"] = num_gpus
-    with _environment({**(env or {}), SINGLE_MACHINE_ENV: "0"}), _single_machine_mode():
+    with _single_machine_mode(env or {}):
         ray.init(**kwargs)
     node_ip = ray.util.get_node_ip_address()
     if node_ip != LOOPBACK:

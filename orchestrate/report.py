@@ -227,6 +227,11 @@ def _axis_positions(values: Sequence[Any]) -> tuple[list[float], list[str] | Non
     return list(range(len(labels))), labels
 
 
+def _axis_value(row: Sequence[Any]) -> Any:
+    """A position on an axis: the value of a single key, the values joined by ``/`` for a zip group."""
+    return row[0] if len(row) == 1 else "/".join(map(str, row))
+
+
 def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path | None = None) -> list[Path]:
     """One PNG per grid axis: every finished trial as a dot, the mean per axis value as a line."""
     from matplotlib.figure import Figure
@@ -235,19 +240,13 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
     done = [r for r in rows if r.status == "finished" and r.value is not None]
     paths = []
     for axis in spec.axes:
-        keys = axis.keys
-        values = [v[0] if len(keys) == 1 else "/".join(map(str, v)) for v in axis.values]
+        values = [_axis_value(v) for v in axis.values]
         xs, labels = _axis_positions(values)
-
-        def axis_value(row: TrialRow, keys: tuple[str, ...] = keys) -> Any:
-            picked = [row.point.get(k) for k in keys]
-            return picked[0] if len(keys) == 1 else "/".join(map(str, picked))
-
         fig = Figure(figsize=(5.5, 3.8), dpi=110)
         ax = fig.subplots()
         means_x, means_y, averaged = [], [], False
         for x, value in zip(xs, values):
-            ys = [r.value for r in done if str(axis_value(r)) == str(value)]
+            ys = [r.value for r in done if str(_axis_value([r.point.get(k) for k in axis.keys])) == str(value)]
             ax.scatter([x] * len(ys), ys, color="tab:blue", alpha=0.6, s=18)
             if ys:
                 means_x.append(x)
