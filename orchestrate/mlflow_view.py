@@ -79,10 +79,6 @@ def view_state(parent_run_id: str, grid_keys: list[str], metric: str, mode: str,
     }
 
 
-def view_key(parent_run_id: str) -> str:
-    return f"{VIEW_KEY_PREFIX}{parent_run_id}"
-
-
 def publish_view(client: Any, experiment_id: str, parent_run_id: str) -> str:
     """Store the sweep's runs view as an experiment tag (see the module docstring); returns its share key."""
     parent = client.get_run(parent_run_id)
@@ -92,7 +88,7 @@ def publish_view(client: Any, experiment_id: str, parent_run_id: str) -> str:
                                   max_results=1000)
     grid_keys = sorted({k[len(GRID_TAG_PREFIX):] for c in children for k in c.data.tags
                         if k.startswith(GRID_TAG_PREFIX)})
-    key = view_key(parent_run_id)
+    key = f"{VIEW_KEY_PREFIX}{parent_run_id}"
     extra = evaluation_metrics({k for c in children for k in c.data.metrics})
     state = view_state(parent_run_id, grid_keys, metric, mode, extra)
     client.set_experiment_tag(experiment_id, SHARED_VIEW_PREFIX + key, json.dumps(state, separators=(",", ":")))

@@ -719,13 +719,12 @@ def override_origins(spec: SweepSpec, overrides: Mapping[str, Any]) -> dict[str,
     names it in its errors instead of "command-line override"."""
     origins = {key: "the orchestrator's settings of every trial (orchestrate.spec.wiring_overrides)"
                for key in overrides}
-    smoke_overrides = (spec.raw.get("smoke") or {}).get("overrides") or {} if spec.smoke else {}
+    smoke = (spec.raw.get("smoke") or {}) if spec.smoke else {}  # the schema made it a mapping
     for key in spec.overrides:
-        section = "smoke.overrides" if isinstance(smoke_overrides, Mapping) and key in smoke_overrides \
-            else "overrides"
+        section = "smoke.overrides" if key in (smoke.get("overrides") or {}) else "overrides"
         origins[key] = f"{spec.source}, {section}.{key}"
     if spec.checkpoint.every is not None and "train.checkpoint_every" not in spec.overrides:
-        section = "smoke.checkpoint" if spec.smoke and "checkpoint" in (spec.raw.get("smoke") or {}) else "checkpoint"
+        section = "smoke.checkpoint" if "checkpoint" in smoke else "checkpoint"
         origins["train.checkpoint_every"] = f"{spec.source}, {section}.every"
     for axis in spec.axes:
         for key in axis.keys:
@@ -751,10 +750,8 @@ def resolve_trial_configs(spec: SweepSpec, trials: Sequence[TrialPlan], *, check
             try:
                 cfg = load_config(spec.base, override_strings(probe), override_origins=origins)
             except ConfigError as exc:
-                message = str(exc)
-                where = f"trial {plan.trial_id!r}: {exc.key}"
-                raise SweepError(where, f"{message}. The trial's grid point is {plan.point}, its base config "
-                                 f"{spec.base}", str(spec.source)) from None
+                raise SweepError(f"trial {plan.trial_id!r}: {exc.key}", f"{exc}. The trial's grid point is "
+                                 f"{plan.point}, its base config {spec.base}", str(spec.source)) from None
             flat = flatten(cfg)
             fixes = _relative_path_fixes(flat)
             if not fixes or attempt == 1:
