@@ -241,9 +241,10 @@ class MlflowSection:
     artifact_location: str | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SmokeSection:
-    """``smoke:``: what ``--smoke`` changes (a smaller budget on the same code path)."""
+    """``smoke:``: what ``--smoke`` changes (a smaller budget on the same code path). The top level of a sweep
+    file has these keys too (:class:`SweepFile`)."""
 
     base: str | None = None
     overrides: _OVERRIDES = None
@@ -257,24 +258,17 @@ class SmokeSection:
     checkpoint: _MAPPING = None
 
 
-@dataclass(frozen=True)
-class SweepFile:
-    """The top level of a sweep file (module docstring); sections are checked by :func:`load_sweep`."""
+@dataclass(frozen=True, kw_only=True)
+class SweepFile(SmokeSection):
+    """The top level of a sweep file (module docstring): the keys of a smoke section (a required ``base``, two
+    retries by default) and its own; sections are checked by :func:`load_sweep`."""
 
     name: str
     base: str = field(metadata={"doc": "name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
                                        "under acfnet/configs, or a path relative to the sweep file)"})
     metric: Any = field(metadata={"doc": "e.g. 'metric: {name: val/epe, mode: min}'"})
     description: str | None = None
-    overrides: _OVERRIDES = None
-    grid: _AXES | None = None
-    zip: Any = None
-    seeds: Any = None
-    resources: _MAPPING = None
     retries: Annotated[int, Ge(0)] = 2
-    checkpoint: _MAPPING = None
-    storage: str | None = None
-    workdir: str | None = None
     mlflow: MlflowSection | None = None
     smoke: SmokeSection | None = None
     max_trials: Annotated[int, Ge(1)] | None = None

@@ -243,3 +243,11 @@ def test_ui_command_is_bound_to_localhost(tmp_path, capsys):
     assert ui_main([str(storage), "--print-command", "--port", "0"]) == 0
     cmd = capsys.readouterr().out
     assert f"--backend-store-uri sqlite:///{storage.resolve()}/mlflow.db" in cmd and "--host 127.0.0.1" in cmd
+
+
+def test_retries_default_to_two_and_a_smoke_section_without_them_keeps_the_sweeps(tmp_path):
+    spec = load_sweep(write_sweep(tmp_path, with_change(retries=..., smoke={"seeds": [0]})), smoke=True)
+    assert spec.retries == 2
+    assert load_sweep(write_sweep(tmp_path, with_change(retries=0, smoke={"seeds": [0]})), smoke=True).retries == 0
+    path = write_sweep(tmp_path, with_change(smoke={"retries": 0}))
+    assert load_sweep(path).retries == GOOD["retries"] == 1 and load_sweep(path, smoke=True).retries == 0
