@@ -34,6 +34,7 @@ from typing import Any
 
 from acfnet.atomic import atomic_write_figure, atomic_write_text
 from acfnet.errors import ConfigError
+from orchestrate.report import markdown_table
 from orchestrate.spec import SweepSpec, load_sweep
 
 #: ``(column title, metrics.json key)`` of the summary tables; rates are shown in percent.
@@ -185,21 +186,16 @@ def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -
              "Mean ± sample standard deviation over seeds (n); the final model of each trial.", ""]
     for set_name, groups in tables.items():
         keys = [(title, key) for title, key in COLUMNS if any(key in g for g in groups.values())]
-        lines += [f"## {set_name}", "", "| grid point | n | " + " | ".join(t for t, _ in keys) + " |",
-                  "|---|---|" + "---|" * len(keys)]
-        for group_id, group in groups.items():
-            n = max((e["n"] for e in group.values()), default=0)
-            lines.append(f"| {group_id} | {n} | " + " | ".join(_cell(group.get(k), k) for _, k in keys) + " |")
-        pairs = [pair for key in COMPARED for pair in compare(groups, key)]
+        points = [[group_id, max((e["n"] for e in group.values()), default=0),
+                   *(_cell(group.get(k), k) for _, k in keys)] for group_id, group in groups.items()]
+        lines += [f"## {set_name}", "", markdown_table(["grid point", "n", *(t for t, _ in keys)], points)]
+        pairs = [[f"{pair['first']} − {pair['second']}", pair["key"],
+                  f"{pair['difference'] * 100:+.2f} %" if pair["key"] in _PERCENT else f"{pair['difference']:+.2f} px",
+                  "yes" if pair["exceeds_spread"] else "no", "–" if pair["p"] is None else f"{pair['p']:.3f}"]
+                 for key in COMPARED for pair in compare(groups, key)]
         if pairs:
-            lines += ["", "| difference | metric | Δ mean | beyond the seed spread | Welch p |",
-                      "|---|---|---|---|---|"]
-            for pair in pairs:
-                p_text = "–" if pair["p"] is None else f"{pair['p']:.3f}"
-                scale, unit = (100.0, " %") if pair["key"] in _PERCENT else (1.0, " px")
-                lines.append(f"| {pair['first']} − {pair['second']} | {pair['key']} | "
-                             f"{scale * pair['difference']:+.2f}{unit} | {'yes' if pair['exceeds_spread'] else 'no'} "
-                             f"| {p_text} |")
+            header = ["difference", "metric", "Δ mean", "beyond the seed spread", "Welch p"]
+            lines += ["", markdown_table(header, pairs)]
         lines.append("")
     return "\n".join(lines)
 
@@ -207,11 +203,8 @@ def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -
 def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]], trials: Sequence[TrialEntry],
                         path: Path) -> Path | None:
     """Mean σ / random / oracle sparsification curves over seeds, per grid point with σ; None without any."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.figure import Figure
 
     curves: dict[str, dict[str, list[list[float]]]] = {}
     fractions = None
@@ -225,7 +218,8 @@ def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]],
             group[kind].append(spars[f"{kind}_curve"])
     if not curves or fractions is None:
         return None
-    figure, axes = plt.subplots(figsize=(9.0, 4.2))
+    figure = Figure(figsize=(9.0, 4.2))  # a bare Figure: Agg renders it on savefig, no pyplot state to close
+    axes = figure.subplots()
     figure.subplots_adjust(left=0.08, right=0.6, bottom=0.13)
     x = 100.0 * np.asarray(fractions)
     for group_id, group in curves.items():
@@ -239,10 +233,7 @@ def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]],
     axes.set_title(f"Sparsification on {set_name}")
     axes.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     axes.grid(alpha=0.3)
-    try:
-        return atomic_write_figure(path, figure)
-    finally:
-        plt.close(figure)
+    return atomic_write_figure(path, figure)
 
 
 def log_to_mlflow(spec: SweepSpec, set_results: Mapping[str, Mapping[str, Mapping[str, Any]]],

@@ -17,6 +17,7 @@ import hashlib
 import itertools
 import json
 import math
+import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -24,7 +25,8 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from annotated_types import Ge, Gt
+from annotated_types import Ge, Gt, MinLen
+from pydantic import AfterValidator
 
 from acfnet.config import SHIPPED_CONFIG_DIR as SHIPPED_CONFIGS
 from acfnet.config import is_existing_file, tracking_uri_problem
@@ -196,9 +198,38 @@ class SweepSpec:
 # ---------------------------------------------------------------------------------------------- the file's schema
 # What a sweep file may say, as typed sections converted by acfnet.schema (pydantic), like the experiment
 # configs: unknown keys, wrong types and out-of-range numbers are refused there, naming the key and the fix.
-# Axes, overrides and seeds are plain data here; their rules (dotted keys, scalar values, repeats) follow.
+# The rules of overridden and varied keys and values run there too (AfterValidator: a ConfigError raised in a
+# rule gets the dotted key of the value, e.g. grid.loss.sigma[1]); repeats and zip lengths are checked below.
+
+
+def _dotted_key(key: str) -> str:
+    """An overridden or varied key: dotted (``loss.sigma``) and not one the orchestrator sets."""
+    if not _DOTTED_RE.match(key):
+        raise ConfigError("", f"{key!r} is not a dotted config key such as 'loss.sigma'")
+    if key in RESERVED_KEYS:
+        raise ConfigError("", f"{key!r} is set by the orchestrator for every trial; remove it (seeds go in "
+                          "'seeds', storage in 'storage', tracking in 'mlflow')")
+    return key
+
+
+def _scalar(value: Any) -> Any:
+    """Override / grid values are YAML scalars or (flat) lists of scalars, e.g. level_weights."""
+    scalar = (str, int, float, bool, type(None))
+    if isinstance(value, scalar):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError("", f"value {value!r} is not finite")
+        return value
+    if isinstance(value, list) and all(isinstance(v, scalar) for v in value):
+        return list(value)
+    raise ConfigError("", f"value {value!r} must be a number, string, bool, null or a flat list of those")
+
 
 _MAPPING = dict[str, Any] | None
+_KEY = Annotated[str, AfterValidator(_dotted_key)]
+_VALUE = Annotated[Any, AfterValidator(_scalar)]
+_OVERRIDES = dict[_KEY, _VALUE] | None
+_AXES = dict[_KEY, Annotated[list[_VALUE], MinLen(1)]]  # grid, or one zip group: key -> its values
+_SEEDS = Annotated[list[Annotated[int, Ge(0)]], MinLen(1)]
 
 
 @dataclass(frozen=True)
@@ -210,13 +241,14 @@ class MlflowSection:
     artifact_location: str | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SmokeSection:
-    """``smoke:``: what ``--smoke`` changes (a smaller budget on the same code path)."""
+    """``smoke:``: what ``--smoke`` changes (a smaller budget on the same code path). The top level of a sweep
+    file has these keys too (:class:`SweepFile`)."""
 
     base: str | None = None
-    overrides: _MAPPING = None
-    grid: _MAPPING = None
+    overrides: _OVERRIDES = None
+    grid: _AXES | None = None
     zip: Any = None
     seeds: Any = None
     resources: _MAPPING = None
@@ -226,24 +258,17 @@ class SmokeSection:
     checkpoint: _MAPPING = None
 
 
-@dataclass(frozen=True)
-class SweepFile:
-    """The top level of a sweep file (module docstring); sections are checked by :func:`load_sweep`."""
+@dataclass(frozen=True, kw_only=True)
+class SweepFile(SmokeSection):
+    """The top level of a sweep file (module docstring): the keys of a smoke section (a required ``base``, two
+    retries by default) and its own; sections are checked by :func:`load_sweep`."""
 
     name: str
     base: str = field(metadata={"doc": "name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
                                        "under acfnet/configs, or a path relative to the sweep file)"})
     metric: Any = field(metadata={"doc": "e.g. 'metric: {name: val/epe, mode: min}'"})
     description: str | None = None
-    overrides: _MAPPING = None
-    grid: _MAPPING = None
-    zip: Any = None
-    seeds: Any = None
-    resources: _MAPPING = None
     retries: Annotated[int, Ge(0)] = 2
-    checkpoint: _MAPPING = None
-    storage: str | None = None
-    workdir: str | None = None
     mlflow: MlflowSection | None = None
     smoke: SmokeSection | None = None
     max_trials: Annotated[int, Ge(1)] | None = None
@@ -258,35 +283,6 @@ class SweepFile:
 
 def _err(key: str, message: str, source: Path) -> SweepError:
     return SweepError(key, message, str(source))
-
-
-def _expect_mapping(value: Any, key: str, source: Path) -> dict[str, Any]:
-    if value is None:
-        return {}
-    if not isinstance(value, Mapping):
-        raise _err(key, f"expected a mapping (key: value), got {type(value).__name__} {value!r}", source)
-    return dict(value)
-
-
-def _check_dotted(key: Any, where: str, source: Path) -> str:
-    if not isinstance(key, str) or not _DOTTED_RE.match(key):
-        raise _err(where, f"{key!r} is not a dotted config key such as 'loss.sigma'", source)
-    if key in RESERVED_KEYS:
-        raise _err(where, f"{key!r} is set by the orchestrator for every trial; remove it (seeds go in "
-                   "'seeds', storage in 'storage', tracking in 'mlflow')", source)
-    return key
-
-
-def _check_scalar(value: Any, where: str, source: Path) -> Any:
-    """Override / grid values are YAML scalars or (flat) lists of scalars, e.g. level_weights."""
-    scalar = (str, int, float, bool, type(None))
-    if isinstance(value, scalar):
-        if isinstance(value, float) and not math.isfinite(value):
-            raise _err(where, f"value {value!r} is not finite", source)
-        return value
-    if isinstance(value, list) and all(isinstance(v, scalar) for v in value):
-        return list(value)
-    raise _err(where, f"value {value!r} must be a number, string, bool, null or a flat list of those", source)
 
 
 def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
@@ -306,39 +302,28 @@ def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
                f"{', '.join(map(str, candidates))}. Shipped configs: {shipped}", source)
 
 
+def _beside(path: str | Path, source: Path) -> Path:
+    """``path`` (``~`` expanded) made absolute against the sweep file's folder when relative."""
+    path = Path(path).expanduser()
+    return path if path.is_absolute() else (source.parent / path).resolve()
+
+
 def _resolve_path_value(key: str, value: Any, source: Path) -> Any:
     if isinstance(value, str) and value and _PATH_KEY_RE.search(key) and "://" not in value and "\x00" not in value:
-        path = Path(value).expanduser()
-        return str(path if path.is_absolute() else (source.parent / path).resolve())
+        return str(_beside(value, source))
     return value
 
 
-def _key_in(where: str, key: Any) -> str:
-    return f"{where}.{key}" if isinstance(key, str) else where
+def _parse_overrides(raw: Mapping[str, Any] | None, source: Path) -> dict[str, Any]:
+    """``overrides`` (keys and values checked by the schema), path values made absolute."""
+    return {key: _resolve_path_value(key, value, source) for key, value in (raw or {}).items()}
 
 
-def _parse_overrides(raw: Any, where: str, source: Path) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in _expect_mapping(raw, where, source).items():
-        full = _key_in(where, key)
-        _check_dotted(key, full, source)
-        out[key] = _resolve_path_value(key, _check_scalar(value, full, source), source)
-    return out
-
-
-def _axis_values(key: Any, values: Any, full: str, source: Path) -> list[Any]:
-    """The checked values of one varied key (``grid.<key>`` or a zip group's ``<key>``), paths made absolute."""
-    _check_dotted(key, full, source)
-    if not isinstance(values, list) or not values:
-        raise _err(full, f"expected a non-empty list of values, got {values!r}", source)
-    return [_resolve_path_value(key, _check_scalar(v, f"{full}[{i}]", source), source) for i, v in enumerate(values)]
-
-
-def _parse_grid(raw: Any, where: str, source: Path) -> list[Axis]:
+def _parse_grid(raw: Mapping[str, list[Any]] | None, where: str, source: Path) -> list[Axis]:
     axes = []
-    for key, values in _expect_mapping(raw, where, source).items():
-        full = _key_in(where, key)
-        checked = _axis_values(key, values, full, source)
+    for key, values in (raw or {}).items():
+        full = f"{where}.{key}"
+        checked = [_resolve_path_value(key, v, source) for v in values]
         _check_unique(checked, full, source)
         axes.append(Axis(keys=(key,), values=tuple((v,) for v in checked), source_key=full))
     return axes
@@ -361,10 +346,10 @@ def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
     axes = []
     for gi, group in enumerate(groups):
         gwhere = f"{where}[{gi}]" if isinstance(raw, list) else where
-        mapping = _expect_mapping(group, gwhere, source)
-        if len(mapping) < 1:
-            raise _err(gwhere, "a zip group needs at least one key -> list", source)
-        columns = {key: _axis_values(key, values, _key_in(gwhere, key), source) for key, values in mapping.items()}
+        checked = _section(_AXES, group, gwhere, source)
+        if not checked:
+            raise _err(gwhere, "a zip group needs at least one key -> list of values", source)
+        columns = {key: [_resolve_path_value(key, v, source) for v in values] for key, values in checked.items()}
         if len({len(column) for column in columns.values()}) != 1:
             desc = ", ".join(f"{k}: {len(column)}" for k, column in columns.items())
             raise _err(gwhere, f"zipped lists must have equal lengths, got {desc}", source)
@@ -376,16 +361,14 @@ def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
 
 
 def _parse_seeds(raw: Any, where: str, source: Path) -> tuple[int, ...]:
+    """``seeds``: one non-negative integer or a non-empty list of distinct ones; none given: seed 0."""
     if raw is None:
         return (0,)
-    if isinstance(raw, int) and not isinstance(raw, bool):
-        raw = [raw]
-    if not isinstance(raw, list) or not raw or not all(isinstance(s, int) and not isinstance(s, bool)
-                                                      and s >= 0 for s in raw):
-        raise _err(where, f"expected a non-empty list of non-negative integers, got {raw!r}", source)
-    if len(set(raw)) != len(raw):
-        raise _err(where, f"seeds repeat: {raw!r}", source)
-    return tuple(raw)
+    seeds = _section(_SEEDS if isinstance(raw, list) else Annotated[int, Ge(0)], raw, where, source)
+    seeds = seeds if isinstance(seeds, list) else [seeds]
+    if len(set(seeds)) != len(seeds):
+        raise _err(where, f"seeds repeat: {seeds!r}", source)
+    return tuple(seeds)
 
 
 def _section(tp: type, data: Any, where: str, source: Path) -> Any:
@@ -397,39 +380,30 @@ def _parse_metric(raw: Any, source: Path) -> MetricSpec:
     return _section(MetricSpec, {"name": raw} if isinstance(raw, str) else raw, "metric", source)
 
 
-def _parse_resources(raw: Mapping[str, Any] | None, where: str, source: Path,
-                     default: Resources | None = None) -> Resources:
-    """``resources`` (a smoke section's keys replace those of ``default``, the sweep's)."""
-    return _section(Resources, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
+def _merged_section(tp: type, raw: Mapping[str, Any] | None, where: str, source: Path, default: Any = None) -> Any:
+    """``resources`` / ``checkpoint``: a smoke section's keys replace those of ``default`` (the sweep's)."""
+    return _section(tp, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
 
 
-def _parse_checkpoint(raw: Mapping[str, Any] | None, where: str, source: Path,
-                      default: CheckpointPolicy | None = None) -> CheckpointPolicy:
-    return _section(CheckpointPolicy, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
+def _resolve_folder(raw: str, where: str, source: Path,
+                    expected: str = "a local folder path (relative to the sweep file, or absolute)") -> Path:
+    if not raw or "\x00" in raw or is_uri(raw):
+        raise _err(where, f"expected {expected}, got {raw!r}", source)
+    return _beside(raw, source)
 
 
-def _resolve_folder(raw: Any, where: str, source: Path) -> Path:
-    if not isinstance(raw, str) or not raw or "\x00" in raw or is_uri(raw):
-        raise _err(where, f"expected a local folder path (relative to the sweep file, or absolute), got {raw!r}",
-                   source)
-    path = Path(raw).expanduser()
-    return path if path.is_absolute() else (source.parent / path).resolve()
-
-
-def _resolve_storage(raw: Any, where: str, source: Path, default: Storage) -> Storage:
+def _resolve_storage(raw: str | None, where: str, source: Path, default: Storage) -> Storage:
     """A folder (made absolute against the sweep file's folder) or a URI that pyarrow opens (kept as given)."""
     if raw is None:
         return default
-    if not isinstance(raw, str) or not raw or "\x00" in raw:
-        raise _err(where, f"expected a folder path or a URI such as s3://bucket/prefix, got {raw!r}", source)
-    if is_uri(raw):
+    if is_uri(raw) and "\x00" not in raw:
         if (problem := uri_problem(raw)) is not None:
             raise _err(where, problem, source)
         return raw
-    return _resolve_folder(raw, where, source)
+    return _resolve_folder(raw, where, source, "a folder path or a URI such as s3://bucket/prefix")
 
 
-def _resolve_workdir(raw: Any, where: str, source: Path, storage: Storage, default: Path) -> Path:
+def _resolve_workdir(raw: str | None, where: str, source: Path, storage: Storage, default: Path) -> Path:
     """``workdir`` as given, else a folder storage itself (nothing moves), else ``default``."""
     if raw is not None:
         return _resolve_folder(raw, where, source)
@@ -442,26 +416,20 @@ def _parse_mlflow(section: MlflowSection, source: Path, workdir: Path, name: str
     if uri is None:
         uri = f"sqlite:///{workdir / 'mlflow.db'}"
         artifacts = artifacts or (workdir / "mlartifacts").as_uri()
-    elif not uri:
-        raise _err("mlflow.tracking_uri", f"expected a URI (sqlite:///path.db, http://host:5000), got {uri!r}",
-                   source)
     elif "://" not in uri:
         raise _err("mlflow.tracking_uri", f"{uri!r} is not a URI; use sqlite:///path/to/mlflow.db or an "
                    "MLflow server's http(s)://host:port", source)
     elif (problem := tracking_uri_problem(uri)) is not None:
         raise _err("mlflow.tracking_uri", problem, source)
     elif uri.startswith("sqlite:///"):
-        db = Path(uri[len("sqlite:///"):]).expanduser()
-        if not db.is_absolute():
-            db = (source.parent / db).resolve()
+        db = _beside(uri[len("sqlite:///"):], source)
         uri = f"sqlite:///{db}"
         artifacts = artifacts or (db.parent / "mlartifacts").as_uri()
     if artifacts is not None:
         if not artifacts or "\x00" in artifacts:
             raise _err("mlflow.artifact_location", f"expected a URI or folder, got {artifacts!r}", source)
         if "://" not in artifacts:
-            path = Path(artifacts).expanduser()
-            artifacts = (path if path.is_absolute() else (source.parent / path).resolve()).as_uri()
+            artifacts = _beside(artifacts, source).as_uri()
     experiment = f"acfnet-{name}" if section.experiment is None else section.experiment
     if not experiment:
         raise _err("mlflow.experiment", f"expected a name, got {experiment!r}", source)
@@ -515,13 +483,13 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
 
     name = top.name
     base = resolve_base(top.base, source)
-    overrides = _parse_overrides(top.overrides, "overrides", source)
+    overrides = _parse_overrides(top.overrides, source)
     axes = _parse_grid(top.grid, "grid", source) + _parse_zip(top.zip, "zip", source)
     seeds = _parse_seeds(top.seeds, "seeds", source)
     metric = _parse_metric(top.metric, source)
-    resources = _parse_resources(top.resources, "resources", source)
+    resources = _merged_section(Resources, top.resources, "resources", source)
     retries = top.retries
-    checkpoint = _parse_checkpoint(top.checkpoint, "checkpoint", source)
+    checkpoint = _merged_section(CheckpointPolicy, top.checkpoint, "checkpoint", source)
     storage = _resolve_storage(top.storage, "storage", source, source.parent / "runs" / name)
     workdir = _resolve_workdir(top.workdir, "workdir", source, storage, source.parent / "runs" / name)
     description = top.description or ""
@@ -533,7 +501,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
 
     smoke_section = top.smoke or SmokeSection()
     smoke_set = set(raw.get("smoke") or {})  # the keys the smoke section gives (None = not given)
-    smoke_overrides = _parse_overrides(smoke_section.overrides, "smoke.overrides", source)
+    smoke_overrides = _parse_overrides(smoke_section.overrides, source)
     smoke_axes = _parse_grid(smoke_section.grid, "smoke.grid", source)
     smoke_zip = _parse_zip(smoke_section.zip, "smoke.zip", source)
     grid_keys = {a.keys[0] for a in axes if a.source_key.startswith("grid.")}
@@ -543,9 +511,10 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
                        f"({', '.join(sorted(grid_keys)) or 'none'}); put fixed values in smoke.overrides",
                        source)
     smoke_seeds = _parse_seeds(smoke_section.seeds, "smoke.seeds", source) if "seeds" in smoke_set else None
-    smoke_resources = (_parse_resources(smoke_section.resources, "smoke.resources", source, resources)
+    smoke_resources = (_merged_section(Resources, smoke_section.resources, "smoke.resources", source, resources)
                        if "resources" in smoke_set else None)
-    smoke_checkpoint = (_parse_checkpoint(smoke_section.checkpoint, "smoke.checkpoint", source, checkpoint)
+    smoke_checkpoint = (_merged_section(CheckpointPolicy, smoke_section.checkpoint, "smoke.checkpoint", source,
+                                        checkpoint)
                         if "checkpoint" in smoke_set else None)
     smoke_storage = _resolve_storage(smoke_section.storage, "smoke.storage", source, suffixed(storage, "-smoke"))
     # smoke.workdir, else <workdir>-smoke when the file names a workdir, else as for the sweep (a folder storage).
@@ -607,17 +576,17 @@ def _slug_value(value: Any) -> str:
     return re.sub(r"[^A-Za-z0-9.,+-]", "-", text)
 
 
-def point_slug(point: Mapping[str, Any]) -> str:
-    """A readable, file-name-safe text for a grid point: ``sigma=1.2_variant=uniform``.
+def short_labels(keys: Sequence[str], separator: str) -> dict[str, str]:
+    """Each dotted key by its last component (``loss.sigma`` → ``sigma``), or where that is ambiguous among
+    ``keys`` in full with ``separator`` for the dots (``loss-sigma``)."""
+    last = [k.rsplit(".", 1)[-1] for k in keys]
+    return {key: short if last.count(short) == 1 else key.replace(".", separator) for key, short in zip(keys, last)}
 
-    Keys are shortened to their last component unless that is ambiguous within the point.
-    """
-    last = [k.rsplit(".", 1)[-1] for k in point]
-    parts = []
-    for key, short in zip(point, last):
-        label = short if last.count(short) == 1 else key.replace(".", "-")
-        parts.append(f"{label}={_slug_value(point[key])}")
-    return "_".join(parts)
+
+def point_slug(point: Mapping[str, Any]) -> str:
+    """A readable, file-name-safe text for a grid point: ``sigma=1.2_variant=uniform`` (:func:`short_labels`)."""
+    labels = short_labels(list(point), "-")
+    return "_".join(f"{labels[key]}={_slug_value(value)}" for key, value in point.items())
 
 
 def trial_id_for(point: Mapping[str, Any], seed: int) -> str:
@@ -634,11 +603,8 @@ def expand_trials(spec: SweepSpec) -> list[TrialPlan]:
     """The cartesian product of the axes (zip groups count as one axis) times the seeds, in file order."""
     trials: list[TrialPlan] = []
     seen: dict[str, dict[str, Any]] = {}
-    positions = [range(len(axis.values)) for axis in spec.axes]
-    for combo in itertools.product(*positions):
-        point: dict[str, Any] = {}
-        for axis, pos in zip(spec.axes, combo):
-            point.update(dict(zip(axis.keys, axis.values[pos])))
+    for combo in itertools.product(*(axis.values for axis in spec.axes)):
+        point = {key: value for axis, row in zip(spec.axes, combo) for key, value in zip(axis.keys, row)}
         for seed in spec.seeds:
             trial_id = trial_id_for(point, seed)
             if trial_id in seen:
@@ -655,11 +621,8 @@ def expand_trials(spec: SweepSpec) -> list[TrialPlan]:
 
 def format_override(key: str, value: Any) -> str:
     """``key=value`` with the value in YAML flow style, as ``acfnet.config.load_config`` parses it."""
-    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
-    if text.endswith("\n..."):
-        text = text[: -len("\n...")]
-    elif text.endswith("..."):
-        text = text[:-3].strip()
+    # a plain scalar's dump ends with YAML's document end marker ("1.2\n...\n"), which is no part of the value
+    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip().removesuffix("...").strip()
     return f"{key}={text}"
 
 
@@ -727,13 +690,6 @@ def _relative_path_fixes(flat: Mapping[str, str]) -> dict[str, str]:
     return fixes
 
 
-def _is_folder(path: Path) -> bool:
-    try:
-        return path.is_dir()
-    except (OSError, ValueError):
-        return False
-
-
 MISSING_DATA_FIX = ("Download the dataset there, point the sweep's overrides (data.root) at it, or run the pipeline "
                     "on synthetic data with --smoke")
 
@@ -746,7 +702,7 @@ def _dataset_problem(flat: Mapping[str, str]) -> str | None:
     roots = {k: v for k, v in flat.items() if k.startswith("data.") and re.search(r"(^|\.|_)root$", k)
              and v not in ("", "null")}
     for key, value in roots.items():
-        if not is_existing_file(Path(value)) and not _is_folder(Path(value)):
+        if not os.path.exists(value):  # False, not an exception, for a name the OS refuses
             return f"{key} = {value} does not exist (dataset {dataset or '?'})"
     return None
 
@@ -757,13 +713,12 @@ def override_origins(spec: SweepSpec, overrides: Mapping[str, Any]) -> dict[str,
     names it in its errors instead of "command-line override"."""
     origins = {key: "the orchestrator's settings of every trial (orchestrate.spec.wiring_overrides)"
                for key in overrides}
-    smoke_overrides = (spec.raw.get("smoke") or {}).get("overrides") or {} if spec.smoke else {}
+    smoke = (spec.raw.get("smoke") or {}) if spec.smoke else {}  # the schema made it a mapping
     for key in spec.overrides:
-        section = "smoke.overrides" if isinstance(smoke_overrides, Mapping) and key in smoke_overrides \
-            else "overrides"
+        section = "smoke.overrides" if key in (smoke.get("overrides") or {}) else "overrides"
         origins[key] = f"{spec.source}, {section}.{key}"
     if spec.checkpoint.every is not None and "train.checkpoint_every" not in spec.overrides:
-        section = "smoke.checkpoint" if spec.smoke and "checkpoint" in (spec.raw.get("smoke") or {}) else "checkpoint"
+        section = "smoke.checkpoint" if "checkpoint" in smoke else "checkpoint"
         origins["train.checkpoint_every"] = f"{spec.source}, {section}.every"
     for axis in spec.axes:
         for key in axis.keys:
@@ -789,10 +744,8 @@ def resolve_trial_configs(spec: SweepSpec, trials: Sequence[TrialPlan], *, check
             try:
                 cfg = load_config(spec.base, override_strings(probe), override_origins=origins)
             except ConfigError as exc:
-                message = str(exc)
-                where = f"trial {plan.trial_id!r}: {exc.key}"
-                raise SweepError(where, f"{message}. The trial's grid point is {plan.point}, its base config "
-                                 f"{spec.base}", str(spec.source)) from None
+                raise SweepError(f"trial {plan.trial_id!r}: {exc.key}", f"{exc}. The trial's grid point is "
+                                 f"{plan.point}, its base config {spec.base}", str(spec.source)) from None
             flat = flatten(cfg)
             fixes = _relative_path_fixes(flat)
             if not fixes or attempt == 1:

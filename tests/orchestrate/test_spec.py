@@ -101,9 +101,18 @@ BAD_CASES = [
     ("grid nested value", with_change(grid={"loss.sigma": [{"a": 1}]}), "grid.loss.sigma[0]"),
     ("zip unequal", with_change(zip={"model.backbone": ["a", "b"], "model.variant": ["x"]}), "zip"),
     ("key twice", with_change(zip={"loss.sigma": [1, 2]}), "zip"),
+    ("zip group not a mapping", with_change(zip=[{"model.backbone": ["a", "b"]}, 5]), "zip[1]"),
+    ("zip group empty", with_change(zip=[{}]), "zip[0]"),
+    ("zip key not text", with_change(zip={1: ["a", "b"]}), "zip.1"),
+    ("overrides not a mapping", with_change(overrides=["loss.sigma=1"]), "overrides"),
+    ("grid key not dotted", with_change(grid={"loss sigma": [1, 2]}), "grid.loss sigma"),
     ("reserved key", with_change(overrides={"train.seed": 3}), "overrides.train.seed"),
     ("seeds", with_change(seeds=[0, -1]), "seeds"),
     ("seeds dup", with_change(seeds=[1, 1]), "seeds"),
+    ("seed item negative", with_change(seeds=[0, 1, -1]), "seeds[2]"),
+    ("seed not a number", with_change(seeds=[0, "x"]), "seeds[1]"),
+    ("override value nested", with_change(overrides={"loss.sigma": {"a": 1}}), "overrides.loss.sigma"),
+    ("zip value nested", with_change(zip={"model.variant": ["a", {"b": 1}]}), "zip.model.variant[1]"),
     ("metric missing", with_change(metric=...), "metric"),
     ("metric mode", with_change(metric={"name": "val/epe", "mode": "lowest"}), "metric.mode"),
     ("metric unknown", with_change(metric={"name": "val/epe", "goal": "min"}), "metric.goal"),
@@ -115,6 +124,7 @@ BAD_CASES = [
     ("retries", with_change(retries=-1), "retries"),
     ("checkpoint keep", with_change(checkpoint={"keep": 0}), "checkpoint.keep"),
     ("mlflow uri", with_change(mlflow={"tracking_uri": "just/a/path"}), "mlflow.tracking_uri"),
+    ("mlflow uri empty", with_change(mlflow={"tracking_uri": ""}), "mlflow.tracking_uri"),
     ("smoke unknown", with_change(smoke={"grids": {}}), "smoke.grids"),
     ("smoke new axis", with_change(smoke={"grid": {"loss.eps": [1]}}), "smoke.grid.loss.eps"),
     ("smoke base", with_change(smoke={"base": "missing.yaml"}), "smoke.base"),
@@ -233,3 +243,11 @@ def test_ui_command_is_bound_to_localhost(tmp_path, capsys):
     assert ui_main([str(storage), "--print-command", "--port", "0"]) == 0
     cmd = capsys.readouterr().out
     assert f"--backend-store-uri sqlite:///{storage.resolve()}/mlflow.db" in cmd and "--host 127.0.0.1" in cmd
+
+
+def test_retries_default_to_two_and_a_smoke_section_without_them_keeps_the_sweeps(tmp_path):
+    spec = load_sweep(write_sweep(tmp_path, with_change(retries=..., smoke={"seeds": [0]})), smoke=True)
+    assert spec.retries == 2
+    assert load_sweep(write_sweep(tmp_path, with_change(retries=0, smoke={"seeds": [0]})), smoke=True).retries == 0
+    path = write_sweep(tmp_path, with_change(smoke={"retries": 0}))
+    assert load_sweep(path).retries == GOOD["retries"] == 1 and load_sweep(path, smoke=True).retries == 0
