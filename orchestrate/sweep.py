@@ -143,6 +143,11 @@ def _max_concurrent(spec: SweepSpec, cluster: Mapping[str, float], n_trials: int
     return max(1, min(limits))
 
 
+#: What a trial process imports before its trial function runs (Ray Tune, torch, the trainer): a local Ray's
+#: workers import them as they start, while the driver prepares MLflow (``docs/performance.md``, "Orchestration").
+TRIAL_MODULES = ("orchestrate.tune_glue", "orchestrate.trial")
+
+
 def trial_worker_env() -> dict[str, str]:
     """Environment of the trial processes: ``OMP_WAIT_POLICY=PASSIVE`` (unless set here already), so that
     OpenMP threads of trials sharing cores sleep instead of spinning against each other (spinning threads on
@@ -160,7 +165,12 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
     object store's credential variables of a URI storage, :func:`orchestrate.storage.credentials_env`; joining a
     non-loopback address without Ray's authentication prints a warning); on a local Ray through the environment
     the raylet is started with (no runtime env, so pre-started workers stay usable; they inherit ours).
-    A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`)."""
+    A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`) and its
+    workers import :data:`TRIAL_MODULES` as they start, before any trial is placed on them."""
+    # Tune's own output: its new engine prints a configuration box, the results folder and a TensorBoard hint
+    # even at verbose=0; the classic engine at verbose=0 prints nothing (our table is orchestrate.console's).
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1" if verbose else "0")
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     import ray
 
     if ray.is_initialized():
@@ -179,7 +189,7 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
             return True
         # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
         start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
-                        env=env, **quiet)
+                        env=env, _system_config={"preload_python_modules": list(TRIAL_MODULES)}, **quiet)
     return True
 
 
@@ -276,36 +286,51 @@ def run_sweep(
                           "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
     if recorded is not None:
         check_unchanged(spec, resolved, recorded)
+    needs_tune = recorded is None or not all(r.finished for r in recorded.values())
     uid = next(iter(recorded.values())).payload["sweep_uid"] if recorded else uuid.uuid4().hex
 
-    from orchestrate.runs import SweepRuns
-
-    runs = SweepRuns(spec, uid=uid)
-    parent_id = runs.parent()
-    payloads, run_ids = [], {}
-    for item in resolved:
-        plan = item.plan
-        run_id = run_ids[plan.trial_id] = runs.child(plan.trial_id, plan.group_id, point=plan.point, seed=plan.seed)
-        old = recorded[plan.trial_id] if recorded else None
-        if old is not None and old.payload["run_id"] != run_id:
-            raise ConfigError(f"trial {plan.trial_id!r}", f"its MLflow run {old.payload['run_id']}, recorded in "
-                              f"{experiment_path(spec)}, is not in {spec.mlflow.tracking_uri} any more. Run with "
-                              "--fresh to start the sweep over", str(spec.source))
-        if old is None or not old.finished:
-            runs.set_status(run_id, "SCHEDULED")
-        payloads.append(_payload(spec, item, uid, run_id, parent_id, plan.trial_id in set(kill_after_checkpoint),
-                                 wipe_out_dir_on_kill))
-    timings["prepare_tracking_s"] = time.time() - t0
-    print_notice(kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0), stream)
-
     interrupted = threading.Event()
-    outcomes: dict[str, TrialOutcome] = {}
-    if recorded is None or not all(r.finished for r in recorded.values()):
-        outcomes = _run_tune(spec, None if recorded else payloads, interrupted, address=address, num_cpus=num_cpus,
-                             num_gpus=num_gpus, interval_s=progress_interval_s, verbose=verbose, stream=stream,
-                             timings=timings)
-    else:
-        outcomes = recorded_outcomes(spec)
+    started_ray = False
+    try:
+        if needs_tune:  # Ray first: its workers import the trials' modules while MLflow is prepared
+            t_ray = time.time()
+            started_ray = _init_ray(address, num_cpus, num_gpus, verbose,
+                                    credentials_env() if spec.storage_is_uri else None)
+            timings["ray_init_s"] = time.time() - t_ray
+            _print_cluster(spec, address or os.environ.get("RAY_ADDRESS"), stream)
+        t_tracking = time.time()
+        from orchestrate.runs import SweepRuns
+
+        runs = SweepRuns(spec, uid=uid)
+        parent_id = runs.parent()
+        payloads, run_ids = [], {}
+        for item in resolved:
+            plan = item.plan
+            run_id = run_ids[plan.trial_id] = runs.child(plan.trial_id, plan.group_id, point=plan.point,
+                                                         seed=plan.seed)
+            old = recorded[plan.trial_id] if recorded else None
+            if old is not None and old.payload["run_id"] != run_id:
+                raise ConfigError(f"trial {plan.trial_id!r}", f"its MLflow run {old.payload['run_id']}, recorded "
+                                  f"in {experiment_path(spec)}, is not in {spec.mlflow.tracking_uri} any more. Run "
+                                  "with --fresh to start the sweep over", str(spec.source))
+            if old is None or not old.finished:
+                runs.set_status(run_id, "SCHEDULED")
+            payloads.append(_payload(spec, item, uid, run_id, parent_id, plan.trial_id in set(kill_after_checkpoint),
+                                     wipe_out_dir_on_kill))
+        timings["prepare_tracking_s"] = time.time() - t_tracking
+        print_notice(kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0), stream)
+        if needs_tune:
+            outcomes = _run_tune(spec, None if recorded else payloads, interrupted, interval_s=progress_interval_s,
+                                 verbose=verbose, stream=stream, timings=timings)
+        else:
+            outcomes = recorded_outcomes(spec)
+    finally:
+        if started_ray:
+            import ray
+
+            t_stop = time.time()
+            ray.shutdown()
+            timings["ray_shutdown_s"] = time.time() - t_stop
 
     t_end = time.time()
     rows = []
@@ -366,16 +391,11 @@ def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequen
 
 
 def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupted: threading.Event, *,
-              address: str | None, num_cpus: int | None, num_gpus: float | None, interval_s: float, verbose: bool,
-              stream: Any, timings: dict[str, float]) -> dict[str, TrialOutcome]:
+              interval_s: float, verbose: bool, stream: Any, timings: dict[str, float]) -> dict[str, TrialOutcome]:
     """Run ``payloads`` as the sweep's new Tune experiment, or (``payloads`` None) restore it: unfinished and
-    errored trials continue from their checkpoints, finished ones are kept. Returns every trial's outcome."""
+    errored trials continue from their checkpoints, finished ones are kept. Returns every trial's outcome.
+    Ray is already running (:func:`_init_ray`)."""
     t0 = time.time()
-    # Tune's own output: its new engine prints a configuration box, the results folder and a TensorBoard hint
-    # even at verbose=0; the classic engine at verbose=0 prints nothing (our table is orchestrate.console's).
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1" if verbose else "0")
-    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
-    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     import ray
     from ray import tune
 
@@ -385,14 +405,6 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
-    started_ray = _init_ray(address, num_cpus, num_gpus, verbose,
-                            credentials_env() if spec.storage_is_uri else None)
-    timings["ray_init_s"] = time.time() - t0
-    if address or os.environ.get("RAY_ADDRESS"):  # Ray's own "Connecting to existing Ray cluster" needs -v
-        total = ray.cluster_resources()
-        print(f"[{spec.name}] joined the Ray cluster at {address or os.environ['RAY_ADDRESS']}: "
-              f"{sum(n['Alive'] for n in ray.nodes())} node(s), {total.get('CPU', 0):g} CPU, "
-              f"{total.get('GPU', 0):g} GPU", file=stream, flush=True)
     previous = signal.getsignal(signal.SIGINT)
     previous_usr1 = signal.getsignal(signal.SIGUSR1)
 
@@ -408,6 +420,7 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     in_main = threading.current_thread() is threading.main_thread()
     if in_main:
         signal.signal(signal.SIGINT, on_sigint)
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
     try:
         trainable = tune.with_resources(run_trial, _ray_resources(spec))
         if payloads is None:
@@ -421,7 +434,10 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
                 param_space={"trial": tune.grid_search(payloads)},
                 tune_config=tune.TuneConfig(
                     max_concurrent_trials=_max_concurrent(spec, ray.cluster_resources(), len(payloads)),
-                    reuse_actors=False,
+                    # A trial's process serves the next trial: it keeps Ray Tune and torch imported, so the next
+                    # one starts at once instead of after a new process's start-up. The trainer sets every piece
+                    # of process-wide state a run depends on (seeds, threads, determinism flags) at its start.
+                    reuse_actors=True,
                     trial_name_creator=lambda t: t.config["trial"]["trial_id"],
                     trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
                 ),
@@ -433,7 +449,7 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
                                              [p["trial_id"] for p in payloads], interval_s), InterruptRelay()],
                 ),
             )
-        timings["tune_setup_s"] = time.time() - t0 - timings["ray_init_s"]
+        timings["tune_setup_s"] = time.time() - t0
         t_fit = time.time()
         grid = tuner.fit()
         timings["fit_s"] = time.time() - t_fit
@@ -443,10 +459,17 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
             signal.signal(signal.SIGINT, previous)
             signal.signal(signal.SIGUSR1, previous_usr1)
         os.environ.pop("TUNE_DISABLE_SIGINT_HANDLER", None)
-        if started_ray:
-            t_stop = time.time()
-            ray.shutdown()
-            timings["ray_shutdown_s"] = time.time() - t_stop
+
+
+def _print_cluster(spec: SweepSpec, address: str | None, stream: Any) -> None:
+    """One line on the cluster joined (Ray's own "Connecting to existing Ray cluster" needs -v)."""
+    if not address:
+        return
+    import ray
+
+    total = ray.cluster_resources()
+    print(f"[{spec.name}] joined the Ray cluster at {address}: {sum(n['Alive'] for n in ray.nodes())} node(s), "
+          f"{total.get('CPU', 0):g} CPU, {total.get('GPU', 0):g} GPU", file=stream, flush=True)
 
 
 def _print_outcome(outcome: SweepOutcome, stream: Any) -> None:

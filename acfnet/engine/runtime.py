@@ -81,11 +81,12 @@ def setup_runtime(train_cfg: TrainConfig) -> Runtime:
     else:
         device = torch.device("cpu")
     check_precision(train_cfg.precision, device.type)
+    # Set either way: a process that ran another trial first (a sweep reuses trial processes) keeps its flags.
     if train_cfg.deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        torch.backends.cudnn.deterministic = True
         torch.backends.cudnn.benchmark = False
+    torch.use_deterministic_algorithms(train_cfg.deterministic, warn_only=True)
+    torch.backends.cudnn.deterministic = train_cfg.deterministic
     return Runtime(device=device, rank=rank, world_size=world, local_rank=local_rank)
 
 

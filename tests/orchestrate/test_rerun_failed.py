@@ -96,6 +96,7 @@ def fake_tune(monkeypatch: pytest.MonkeyPatch) -> FakeTune:
     tune = FakeTune()
     RecordingRuns.status_of, RecordingRuns.uids = {}, []
     monkeypatch.setattr(sweep_module, "_run_tune", tune)
+    monkeypatch.setattr(sweep_module, "_init_ray", lambda *args, **kwargs: False)  # no Ray for a fake Tune
     monkeypatch.setattr(sweep_module, "recorded_trials", lambda spec: dict(tune.recorded) or None)
     monkeypatch.setattr(sweep_module, "recorded_outcomes",
                         lambda spec: {t: TrialOutcome("finished", 1.5) for t in tune.recorded})

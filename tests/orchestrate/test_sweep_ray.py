@@ -76,6 +76,33 @@ def test_smoke_sweep_four_trials_tracked_and_summarised(ray_session, tmp_path):
     assert {Path(a.path).name for a in artifacts} >= {"summary.md", "summary.csv", "learning_curves.png"}
 
 
+def test_trial_in_a_reused_process_trains_exactly_as_in_a_fresh_one(ray_session, tmp_path):
+    """With 2 CPUs a trial each, two trials run one after the other in ONE process (Tune reuses the actor, so the
+    second skips a new process's start-up). The second trains as it does alone in a fresh process: the same
+    validation EPE at every evaluation, to the bit. Nothing of the first trial (seeds, threads, torch flags,
+    module state) leaks into it."""
+    path = write_tiny_sweep(tmp_path / "both", name="reuse", resources={"cpu": 2})
+    spec, resolved = prepare(path)
+    assert run_sweep(spec, resolved, progress_interval_s=60).ok
+    spans = {}
+    for item in resolved:
+        record = json.loads((item.plan.out_dir / INTERVALS_FILE).read_text().splitlines()[0])
+        spans[item.plan.trial_id] = (record["start"], record["pid"], item.plan.point)
+    (_, first_pid, _), (_, second_pid, point) = sorted(spans.values(), key=lambda span: span[0])
+    assert first_pid == second_pid  # the second trial really ran in the first one's process
+    second = next(t for t, span in spans.items() if span[2] == point)
+
+    alone_path = write_tiny_sweep(tmp_path / "alone", name="alone", resources={"cpu": 2},
+                                  grid={key: [value] for key, value in point.items()})
+    alone_spec, alone_resolved = prepare(alone_path)
+    assert run_sweep(alone_spec, alone_resolved, progress_interval_s=60).ok
+    fresh = tune_reports(alone_spec, alone_resolved[0].plan.trial_id)
+    reused = tune_reports(spec, second)
+    assert fresh[0]["pid"] != second_pid
+    assert [(r["step"], r["val/epe"]) for r in reused] == [(r["step"], r["val/epe"]) for r in fresh]
+    assert len(fresh) >= 2
+
+
 def test_killed_trial_is_retried_from_its_checkpoint_in_storage(ray_session, tmp_path):
     """The trial SIGKILLs itself after its first checkpoint, having deleted its out_dir (as if its node and disk
     were gone): Ray retries it, and it resumes from step 2 all the same: from the Tune checkpoint in storage."""
