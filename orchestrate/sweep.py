@@ -143,11 +143,6 @@ def _max_concurrent(spec: SweepSpec, cluster: Mapping[str, float], n_trials: int
     return max(1, min(limits))
 
 
-#: What a trial process imports before its trial function runs (Ray Tune, torch, the trainer): a local Ray's
-#: workers import them as they start, while the driver prepares MLflow (``docs/performance.md``, "Orchestration").
-TRIAL_MODULES = ("orchestrate.tune_glue", "orchestrate.trial")
-
-
 def trial_worker_env() -> dict[str, str]:
     """Environment of the trial processes: ``OMP_WAIT_POLICY=PASSIVE`` (unless set here already), so that
     OpenMP threads of trials sharing cores sleep instead of spinning against each other (spinning threads on
@@ -165,8 +160,7 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
     object store's credential variables of a URI storage, :func:`orchestrate.storage.credentials_env`; joining a
     non-loopback address without Ray's authentication prints a warning); on a local Ray through the environment
     the raylet is started with (no runtime env, so pre-started workers stay usable; they inherit ours).
-    A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`) and its
-    workers import :data:`TRIAL_MODULES` as they start, before any trial is placed on them."""
+    A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`)."""
     # Tune's own output: its new engine prints a configuration box, the results folder and a TensorBoard hint
     # even at verbose=0; the classic engine at verbose=0 prints nothing (our table is orchestrate.console's).
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "1" if verbose else "0")
@@ -189,7 +183,7 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
             return True
         # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
         start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
-                        env=env, _system_config={"preload_python_modules": list(TRIAL_MODULES)}, **quiet)
+                        env=env, **quiet)
     return True
 
 
@@ -291,46 +285,35 @@ def run_sweep(
 
     interrupted = threading.Event()
     started_ray = False
-    try:
-        if needs_tune:  # Ray first: its workers import the trials' modules while MLflow is prepared
-            t_ray = time.time()
-            started_ray = _init_ray(address, num_cpus, num_gpus, verbose,
-                                    credentials_env() if spec.storage_is_uri else None)
-            timings["ray_init_s"] = time.time() - t_ray
-            _print_cluster(spec, address or os.environ.get("RAY_ADDRESS"), stream)
-        t_tracking = time.time()
-        from orchestrate.runs import SweepRuns
+    from concurrent.futures import ThreadPoolExecutor
 
-        runs = SweepRuns(spec, uid=uid)
-        parent_id = runs.parent()
-        payloads, run_ids = [], {}
-        for item in resolved:
-            plan = item.plan
-            run_id = run_ids[plan.trial_id] = runs.child(plan.trial_id, plan.group_id, point=plan.point,
-                                                         seed=plan.seed)
-            old = recorded[plan.trial_id] if recorded else None
-            if old is not None and old.payload["run_id"] != run_id:
-                raise ConfigError(f"trial {plan.trial_id!r}", f"its MLflow run {old.payload['run_id']}, recorded "
-                                  f"in {experiment_path(spec)}, is not in {spec.mlflow.tracking_uri} any more. Run "
-                                  "with --fresh to start the sweep over", str(spec.source))
-            if old is None or not old.finished:
-                runs.set_status(run_id, "SCHEDULED")
-            payloads.append(_payload(spec, item, uid, run_id, parent_id, plan.trial_id in set(kill_after_checkpoint),
-                                     wipe_out_dir_on_kill))
-        timings["prepare_tracking_s"] = time.time() - t_tracking
-        print_notice(kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0), stream)
-        if needs_tune:
-            outcomes = _run_tune(spec, None if recorded else payloads, interrupted, interval_s=progress_interval_s,
-                                 verbose=verbose, stream=stream, timings=timings)
-        else:
-            outcomes = recorded_outcomes(spec)
-    finally:
-        if started_ray:
-            import ray
+    # MLflow's runs are prepared while Ray starts: both mostly wait for other processes (the tracking store, Ray's
+    # servers), so side by side they take about as long as the slower one.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="orchestrate-mlflow") as pool:
+        tracking = pool.submit(_prepare_tracking, spec, resolved, recorded, uid, kill_after_checkpoint,
+                               wipe_out_dir_on_kill, timings)
+        try:
+            if needs_tune:
+                t_ray = time.time()
+                started_ray = _init_ray(address, num_cpus, num_gpus, verbose,
+                                        credentials_env() if spec.storage_is_uri else None)
+                timings["ray_init_s"] = time.time() - t_ray
+                _print_cluster(spec, address or os.environ.get("RAY_ADDRESS"), stream)
+            runs, parent_id, run_ids, payloads = tracking.result()
+            print_notice(kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0), stream)
+            if needs_tune:
+                outcomes = _run_tune(spec, None if recorded else payloads, interrupted,
+                                     interval_s=progress_interval_s, verbose=verbose, stream=stream, timings=timings)
+            else:
+                outcomes = recorded_outcomes(spec)
+        finally:
+            tracking.cancel()
+            if started_ray:
+                import ray
 
-            t_stop = time.time()
-            ray.shutdown()
-            timings["ray_shutdown_s"] = time.time() - t_stop
+                t_stop = time.time()
+                ray.shutdown()
+                timings["ray_shutdown_s"] = time.time() - t_stop
 
     t_end = time.time()
     rows = []
@@ -459,6 +442,34 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
             signal.signal(signal.SIGINT, previous)
             signal.signal(signal.SIGUSR1, previous_usr1)
         os.environ.pop("TUNE_DISABLE_SIGINT_HANDLER", None)
+
+
+def _prepare_tracking(spec: SweepSpec, resolved: Sequence[ResolvedTrial], recorded: Mapping[str, Any] | None,
+                      uid: str, kill_after_checkpoint: Sequence[str], wipe_out_dir_on_kill: bool,
+                      timings: dict[str, float]) -> tuple[Any, str, dict[str, str], list[dict[str, Any]]]:
+    """The sweep's MLflow parent and child runs (created, or found again on a re-run) and the trials' payloads:
+    ``(runs, parent run id, run id per trial, payloads)``. Raises ConfigError for a recorded trial whose run is
+    gone from the tracking store."""
+    t0 = time.time()
+    from orchestrate.runs import SweepRuns
+
+    runs = SweepRuns(spec, uid=uid)
+    parent_id = runs.parent()
+    payloads, run_ids = [], {}
+    for item in resolved:
+        plan = item.plan
+        run_id = run_ids[plan.trial_id] = runs.child(plan.trial_id, plan.group_id, point=plan.point, seed=plan.seed)
+        old = recorded[plan.trial_id] if recorded else None
+        if old is not None and old.payload["run_id"] != run_id:
+            raise ConfigError(f"trial {plan.trial_id!r}", f"its MLflow run {old.payload['run_id']}, recorded in "
+                              f"{experiment_path(spec)}, is not in {spec.mlflow.tracking_uri} any more. Run with "
+                              "--fresh to start the sweep over", str(spec.source))
+        if old is None or not old.finished:
+            runs.set_status(run_id, "SCHEDULED")
+        payloads.append(_payload(spec, item, uid, run_id, parent_id, plan.trial_id in set(kill_after_checkpoint),
+                                 wipe_out_dir_on_kill))
+    timings["prepare_tracking_s"] = time.time() - t0
+    return runs, parent_id, run_ids, payloads
 
 
 def _print_cluster(spec: SweepSpec, address: str | None, stream: Any) -> None:

@@ -11,7 +11,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -124,24 +123,26 @@ def test_killed_trial_is_retried_from_its_checkpoint_in_storage(ray_session, tmp
     assert len(parents) == 1 and len(children) == 1 and children[0].info.status == "FINISHED"
 
 
-def test_interrupted_sweep_resumes_without_rerunning_or_duplicating(ray_session, tmp_path):
+def test_interrupted_sweep_resumes_without_rerunning_or_duplicating(ray_session, tmp_path, monkeypatch):
     path = write_tiny_sweep(tmp_path, name="resume", grid={"loss.sigma": [0.8, 1.2, 2.0]})
     spec, resolved = prepare(path)
-    outs = [r.plan.out_dir for r in resolved]
+    from orchestrate.console import ProgressTable
 
-    def interrupt_after_first_finished() -> None:
-        deadline = time.time() + 240
-        while time.time() < deadline:
-            if any((o / INTERVALS_FILE).is_file() for o in outs):  # written when a training returned
-                time.sleep(2)  # Tune records the trial as finished
-                os.kill(os.getpid(), signal.SIGINT)  # what Ctrl+C does to the driver
-                return
-            time.sleep(0.2)
+    complete = ProgressTable.on_trial_complete
+    sent = []
 
-    watcher = threading.Thread(target=interrupt_after_first_finished, daemon=True)
-    watcher.start()
+    def interrupt_after_first_finished(self, *args, **kwargs) -> None:
+        """Ctrl+C as soon as Tune has recorded the first trial as finished (a reused trial process starts the
+        next trial at once, so no fixed delay after a trial's end would reliably find the others running)."""
+        complete(self, *args, **kwargs)
+        if not sent:
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGINT)  # what Ctrl+C does to the driver
+
+    monkeypatch.setattr(ProgressTable, "on_trial_complete", interrupt_after_first_finished)
     first = run_sweep(spec, resolved, progress_interval_s=60)
-    watcher.join()
+    monkeypatch.setattr(ProgressTable, "on_trial_complete", complete)
+    assert sent
     assert first.interrupted
     finished = {r.trial_id for r in first.rows if r.status == "finished"}
     assert 1 <= len(finished) < 3
