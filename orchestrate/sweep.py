@@ -1,9 +1,9 @@
 """``python -m orchestrate.sweep FILE [--smoke] [--dry-run] [--fresh] [--max-trials N] [--address A]`` — run a sweep.
 
 Flow: validate the sweep file and every trial's config (no Ray yet) → ``--dry-run`` stops here and prints the
-trials → create / reuse the MLflow parent and child runs → start Ray (local, or ``--address`` / ``RAY_ADDRESS``)
-→ run (or restore) the Tune experiment with a live progress table → set the MLflow runs' final statuses →
-write the summary (Markdown, CSV), plots, and log them to the parent run.
+trials → create / reuse the MLflow parent and child runs while Ray starts (local, or ``--address`` /
+``RAY_ADDRESS``) → run (or restore) the Tune experiment with a live progress table → set the MLflow runs' final
+statuses → write the summary (Markdown, CSV), plots, and log them to the parent run.
 
 Resume (the same command again) goes through Ray Tune: the sweep is one Tune experiment, ``<storage>/tune`` (a
 folder, or an object store such as ``s3://bucket/prefix/tune``: :mod:`orchestrate.storage`), and a re-run restores
@@ -306,6 +306,9 @@ def run_sweep(
                                      interval_s=progress_interval_s, verbose=verbose, stream=stream, timings=timings)
             else:
                 outcomes = recorded_outcomes(spec)
+            # The runs' statuses, uploads and the report go to MLflow while Ray stops (they do not need it).
+            report = pool.submit(_finish, spec, resolved, outcomes, runs, parent_id, run_ids, interrupted.is_set(),
+                                 timings)
         finally:
             tracking.cancel()
             if started_ray:
@@ -314,45 +317,64 @@ def run_sweep(
                 t_stop = time.time()
                 ray.shutdown()
                 timings["ray_shutdown_s"] = time.time() - t_stop
+        rows, files = report.result()
 
+    timings["total_s"] = time.time() - t0
+    outcome = SweepOutcome(spec=spec, rows=rows, files=files, parent_run_id=parent_id,
+                           interrupted=interrupted.is_set(), timings=timings)
+    _print_outcome(outcome, stream)
+    return outcome
+
+
+def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mapping[str, TrialOutcome], runs: Any,
+            parent_id: str, run_ids: Mapping[str, str], interrupted: bool,
+            timings: dict[str, float]) -> tuple[list[TrialRow], dict[str, list[Path]]]:
+    """Every trial's final MLflow status (and its best checkpoint uploaded, its own time span), the summary and
+    plots, logged to the parent run with its status; returns the summary rows and the files written."""
     t_end = time.time()
     rows = []
     for item in resolved:
-        plan = item.plan
-        run_id = run_ids[plan.trial_id]
-        outcome = outcomes.get(plan.trial_id, TrialOutcome("interrupted"))
-        if outcome.status == "finished":
-            best = outcome.checkpoint
-            uploaded = best is not None and runs.has_artifact(run_id, f"{BEST_ARTIFACT}/{best.name}")
-            if best is not None and best.name == "best.pt" and not uploaded:
-                runs.log_artifacts(run_id, [best], artifact_path=BEST_ARTIFACT)
-            if runs.status(run_id) != "FINISHED":
-                runs.set_status(run_id, "FINISHED")
-        elif outcome.status == "failed":
-            runs.set_status(run_id, "FAILED", error=outcome.error)
-        else:
-            runs.set_status(run_id, "KILLED")
-        runs.set_trial_times(run_id, plan.out_dir)  # the child's span is its trial's, not the sweep's
+        plan, outcome = item.plan, outcomes.get(item.plan.trial_id, TrialOutcome("interrupted"))
         rows.append(TrialRow(trial_id=plan.trial_id, group_id=plan.group_id, point=plan.point, seed=plan.seed,
                              status=outcome.status, value=outcome.value,
                              checkpoint=str(outcome.checkpoint) if outcome.checkpoint else None,
-                             run_id=run_id, error=outcome.error, curve=outcome.curve))
+                             run_id=run_ids[plan.trial_id], error=outcome.error, curve=outcome.curve))
 
-    files = write_report(spec, rows)
+    def finish_trial(item: ResolvedTrial, row: TrialRow) -> None:
+        outcome = outcomes.get(row.trial_id, TrialOutcome("interrupted"))
+        if outcome.status == "finished":
+            best = outcome.checkpoint
+            uploaded = best is not None and runs.has_artifact(row.run_id, f"{BEST_ARTIFACT}/{best.name}")
+            if best is not None and best.name == "best.pt" and not uploaded:
+                runs.log_artifacts(row.run_id, [best], artifact_path=BEST_ARTIFACT)
+            if runs.status(row.run_id) != "FINISHED":
+                runs.set_status(row.run_id, "FINISHED")
+        elif outcome.status == "failed":
+            runs.set_status(row.run_id, "FAILED", error=outcome.error)
+        else:
+            runs.set_status(row.run_id, "KILLED")
+        runs.set_trial_times(row.run_id, item.plan.out_dir)  # the child's span is its trial's, not the sweep's
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    # The plots and each trial's MLflow calls side by side: over HTTP each call mostly waits for the server. One at
+    # a time for a SQLite store (one writer at a time; threads would only queue for its lock).
+    side_by_side = not str(spec.mlflow.tracking_uri).startswith("sqlite:")
+    with ThreadPoolExecutor(max_workers=min(8, len(rows) + 1) if side_by_side else 1) as pool:
+        report = pool.submit(write_report, spec, rows)
+        for done in [pool.submit(finish_trial, item, row) for item, row in zip(resolved, rows, strict=True)]:
+            done.result()
+        files = report.result()
     runs.log_artifacts(parent_id, list(files["summary"]) + list(files["plots"]), artifact_path="report")
     _log_parent_metrics(runs, parent_id, spec, rows)
-    if interrupted.is_set():
+    if interrupted:
         runs.set_status(parent_id, "KILLED")
     elif all(r.status == "finished" for r in rows):
         runs.set_status(parent_id, "FINISHED")
     else:
         runs.set_status(parent_id, "FAILED", error=f"{sum(r.status == 'failed' for r in rows)} trial(s) failed")
     timings["report_s"] = time.time() - t_end
-    timings["total_s"] = time.time() - t0
-    outcome = SweepOutcome(spec=spec, rows=rows, files=files, parent_run_id=parent_id,
-                           interrupted=interrupted.is_set(), timings=timings)
-    _print_outcome(outcome, stream)
-    return outcome
+    return rows, files
 
 
 def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequence[TrialRow]) -> None:

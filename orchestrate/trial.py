@@ -107,12 +107,40 @@ def restore_from_tune(out_dir: Path) -> bool:
     """Unpack the checkpoint Tune hands this trial into ``out_dir``; False when Tune has none (a first start)."""
     from ray import tune
 
-    checkpoint = tune.get_checkpoint()
+    checkpoint = existing_checkpoint(tune.get_checkpoint())
     if checkpoint is None:
         return False
     with checkpoint.as_directory() as folder:
         unpack_checkpoint(Path(folder), out_dir)
     return True
+
+
+def existing_checkpoint(checkpoint: Any) -> Any:
+    """``checkpoint`` (a Tune checkpoint), or, when its folder is gone, the newest ``checkpoint_NNNNNN`` beside it.
+
+    Tune saves its experiment state now and then, and prunes old checkpoints (``checkpoint.keep``) as new ones
+    arrive: after a driver crash its saved state may name a checkpoint it has pruned since. The trial then resumes
+    from the newest one still in storage, which is later, not earlier, than the one named."""
+    if checkpoint is None:
+        return None
+    import posixpath
+    import re
+
+    import pyarrow.fs as pafs
+    from ray import tune
+
+    fs = checkpoint.filesystem
+    if fs.get_file_info(checkpoint.path).type != pafs.FileType.NotFound:
+        return checkpoint
+    parent = posixpath.dirname(checkpoint.path.rstrip("/"))
+    found = [info.path for info in fs.get_file_info(pafs.FileSelector(parent, allow_not_found=True))
+             if info.type == pafs.FileType.Directory and re.fullmatch(r"checkpoint_\d+", info.base_name)]
+    if not found:
+        return None
+    newest = max(found, key=lambda path: int(posixpath.basename(path).rsplit("_", 1)[1]))
+    print(f"[orchestrate] Tune's checkpoint {checkpoint.path} is gone (pruned after Tune last saved its state); "
+          f"resuming from {newest}", file=sys.stderr, flush=True)
+    return tune.Checkpoint(newest, filesystem=fs)
 
 
 def report_to_tune(metrics: dict[str, float], checkpoint_path: str | None) -> None:

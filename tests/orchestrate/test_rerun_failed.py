@@ -238,3 +238,61 @@ def test_tunes_result_becomes_the_trials_outcome(tmp_path: Path) -> None:
         assert trial_outcome(result(), status, "val/epe").status == "interrupted"
     assert trial_outcome(result(metrics_dataframe=None, checkpoint=None), "PENDING", "val/epe") == TrialOutcome(
         "interrupted")
+
+
+def test_mlflow_runs_are_prepared_while_ray_starts_and_ray_stops_when_that_fails(
+        fake_tune: FakeTune, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The driver creates the MLflow runs in a second thread while Ray starts (both wait on other processes); a
+    failure there still stops the Ray this sweep started, and reaches the caller as the ConfigError it is."""
+    import threading
+    import time
+
+    import ray
+
+    events: list[tuple[str, str]] = []
+
+    def slow_ray_start(*args: Any, **kwargs: Any) -> bool:
+        events.append(("ray start", threading.current_thread().name))
+        time.sleep(1.0)
+        events.append(("ray started", threading.current_thread().name))
+        return True
+
+    def slow_ray_stop() -> None:
+        events.append(("ray stop", threading.current_thread().name))
+        time.sleep(1.0)
+        events.append(("ray stopped", threading.current_thread().name))
+
+    class SlowRuns(RecordingRuns):
+        def parent(self) -> str:
+            events.append(("mlflow parent", threading.current_thread().name))
+            return super().parent()
+
+        def set_status(self, run_id: str, status: str, error: str | None = None) -> None:
+            if status != "SCHEDULED":
+                events.append(("mlflow final status", threading.current_thread().name))
+                time.sleep(0.3)
+            super().set_status(run_id, status, error)
+
+    monkeypatch.setattr(sweep_module, "_init_ray", slow_ray_start)
+    monkeypatch.setattr(ray, "shutdown", slow_ray_stop)
+    monkeypatch.setattr(orchestrate.runs, "SweepRuns", SlowRuns)
+    spec, resolved = prepare(write_tiny_sweep(tmp_path))
+    assert run_sweep(spec, resolved).ok
+    names = [name for name, _ in events]
+    assert names.index("mlflow parent") < names.index("ray started")  # side by side, not one after the other
+    assert dict(events)["mlflow parent"] != dict(events)["ray start"]  # in another thread
+    # The final statuses and the report go to MLflow while Ray stops, and the sweep returns when both are done.
+    statuses = [i for i, name in enumerate(names) if name == "mlflow final status"]
+    assert statuses[0] < names.index("ray stopped") and statuses[-1] > names.index("ray stop")
+    assert names.count("mlflow final status") == 3  # two trials and the parent
+
+    class GoneRuns(RecordingRuns):
+        def parent(self) -> str:
+            raise ConfigError("mlflow.tracking_uri", "the tracking store refused the run", "sweep.yaml")
+
+    events.clear()
+    fake_tune.recorded = {}  # a new experiment: Ray is needed
+    monkeypatch.setattr(orchestrate.runs, "SweepRuns", GoneRuns)
+    with pytest.raises(ConfigError, match="refused the run"):
+        run_sweep(spec, resolved, fresh=True)
+    assert [name for name, _ in events] == ["ray start", "ray started", "ray stop", "ray stopped"]

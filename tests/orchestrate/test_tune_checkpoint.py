@@ -65,3 +65,22 @@ def test_a_checkpoint_folder_without_one_step_file_is_refused(tmp_path: Path) ->
     (folder / BEST_CHECKPOINT).write_bytes(b"x")
     with pytest.raises(CheckpointError, match=r"checkpoint_000001.*exactly one step-XXXXXXXX\.pt.*--fresh"):
         unpack_checkpoint(folder, tmp_path / "out")
+
+
+def test_a_pruned_checkpoint_named_by_tunes_saved_state_gives_way_to_the_newest_in_storage(tmp_path: Path) -> None:
+    """After a driver crash Tune's saved state may name a checkpoint it pruned later (``checkpoint.keep``): the
+    trial resumes from the newest ``checkpoint_NNNNNN`` still in its storage folder, not from step 0."""
+    from ray import tune
+
+    from orchestrate.trial import existing_checkpoint
+
+    trial_dir = tmp_path / "tune" / "sigma=0.8_seed=0"
+    for index in (2, 10, 3):  # numeric order, not text order: 10 is the newest
+        (trial_dir / f"checkpoint_{index:06d}").mkdir(parents=True)
+    (trial_dir / "checkpoint_000011.tmp").mkdir()  # not a checkpoint folder
+    present = tune.Checkpoint(str(trial_dir / "checkpoint_000003"))
+    assert existing_checkpoint(present) is present
+    newest = existing_checkpoint(tune.Checkpoint(str(trial_dir / "checkpoint_000001")))
+    assert newest is not None and Path(newest.path) == trial_dir / "checkpoint_000010"
+    assert existing_checkpoint(tune.Checkpoint(str(tmp_path / "elsewhere" / "checkpoint_000001"))) is None
+    assert existing_checkpoint(None) is None
