@@ -292,6 +292,7 @@ def run_sweep(
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="orchestrate-mlflow") as pool:
         tracking = pool.submit(_prepare_tracking, spec, resolved, recorded, uid, kill_after_checkpoint,
                                wipe_out_dir_on_kill, timings)
+        pool.submit(_import_report_modules)  # then, while the trials run, what the report will need
         try:
             if needs_tune:
                 t_ray = time.time()
@@ -365,8 +366,10 @@ def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mappin
         for done in [pool.submit(finish_trial, item, row) for item, row in zip(resolved, rows, strict=True)]:
             done.result()
         files = report.result()
-    runs.log_artifacts(parent_id, list(files["summary"]) + list(files["plots"]), artifact_path="report")
-    _log_parent_metrics(runs, parent_id, spec, rows)
+        uploads = [pool.submit(runs.log_artifacts, parent_id, [path], artifact_path="report")
+                   for path in [*files["summary"], *files["plots"]]]
+        for done in [*uploads, pool.submit(_log_parent_metrics, runs, parent_id, spec, rows)]:
+            done.result()
     if interrupted:
         runs.set_status(parent_id, "KILLED")
     elif all(r.status == "finished" for r in rows):
@@ -492,6 +495,12 @@ def _prepare_tracking(spec: SweepSpec, resolved: Sequence[ResolvedTrial], record
                                  wipe_out_dir_on_kill))
     timings["prepare_tracking_s"] = time.time() - t0
     return runs, parent_id, run_ids, payloads
+
+
+def _import_report_modules() -> None:
+    """Import the report's plotting and table libraries (matplotlib, pandas: about a second) ahead of time."""
+    import matplotlib.figure  # noqa: F401
+    import pandas  # noqa: F401
 
 
 def _print_cluster(spec: SweepSpec, address: str | None, stream: Any) -> None:
