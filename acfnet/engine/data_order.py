@@ -9,7 +9,6 @@ where a run was interrupted.
 from __future__ import annotations
 
 import math
-import random
 from collections.abc import Iterator
 from typing import Any
 
@@ -98,10 +97,3 @@ class EpochSeededDataset(Dataset):
             return self.dataset[index]
         finally:
             restore_rng_state(saved)
-
-
-def _seed_worker(worker_id: int) -> None:
-    """DataLoader worker init: seed Python and NumPy from torch's per-worker seed (torch seeds only itself)."""
-    seed = torch.initial_seed() % 2**32
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002

@@ -40,7 +40,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from acfnet.atomic import remove_stale_temp_files
 from acfnet.config import TrainConfig, dump_yaml, flatten, load_yaml_tree, to_dict
-from acfnet.data.loader import cap_num_workers
+from acfnet.data.loader import cap_num_workers, seed_worker
 from acfnet.engine.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -55,7 +55,7 @@ from acfnet.engine.checkpoint import (
     scan_step_checkpoints,
     step_checkpoint_name,
 )
-from acfnet.engine.data_order import EpochSeededDataset, ResumableSampler, _derive_seed, _seed_worker
+from acfnet.engine.data_order import EpochSeededDataset, ResumableSampler, _derive_seed
 from acfnet.engine.hooks import HookBase, MetricsLog, ProgressBar
 from acfnet.engine.results import (
     BEST_CHECKPOINT,
@@ -208,7 +208,7 @@ class Trainer:
             num_workers=num_workers,
             drop_last=True,
             generator=self.loader_generator,
-            worker_init_fn=_seed_worker if num_workers > 0 else None,
+            worker_init_fn=seed_worker if num_workers > 0 else None,
             pin_memory=self.device.type == "cuda",
             persistent_workers=False,
         )
