@@ -103,14 +103,14 @@ def test_per_image_and_pixel_pooled_give_the_documented_numbers() -> None:
 
 
 def test_scored_ground_truth_range_per_benchmark() -> None:
-    gt = np.array([[3.5, 4.0, 250.0, -1.0, 0.0]])
+    gt = np.array([[3.5, 4.0, 250.0, -1.0, 0.0, 3.0]])  # 3.0 = D - 1 exactly: inside both bounded ranges
     pred = np.zeros_like(gt)
     counts = {}
     for benchmark in ("sceneflow", "synthetic", "kitti2015"):
         accumulator = MetricAccumulator(benchmark, 4)
         accumulator.update(pred, gt)
         counts[benchmark] = accumulator.compute()["num_pixels"]
-    assert counts == {"sceneflow": 2.0, "synthetic": 1.0, "kitti2015": 4.0}  # d < D | d ≤ D−1 | all ≥ 0
+    assert counts == {"sceneflow": 3.0, "synthetic": 2.0, "kitti2015": 5.0}  # d < D | d ≤ D−1 | all ≥ 0
 
 
 def test_occlusion_regions_and_aliases() -> None:

@@ -251,3 +251,13 @@ def test_retries_default_to_two_and_a_smoke_section_without_them_keeps_the_sweep
     assert load_sweep(write_sweep(tmp_path, with_change(retries=0, smoke={"seeds": [0]})), smoke=True).retries == 0
     path = write_sweep(tmp_path, with_change(smoke={"retries": 0}))
     assert load_sweep(path).retries == GOOD["retries"] == 1 and load_sweep(path, smoke=True).retries == 0
+
+
+def test_trial_ids_up_to_80_characters_stay_readable_and_longer_ones_end_in_a_hash() -> None:
+    def point(length: int) -> dict[str, str]:  # "sigma=" + value + "_seed=0" is `length` characters
+        return {"loss.sigma": "x" * (length - len("sigma=_seed=0"))}
+
+    assert trial_id_for(point(80), 0) == f"sigma={'x' * 67}_seed=0"
+    long_id = trial_id_for(point(81), 0)
+    assert len(long_id) == 79 and long_id.startswith(f"sigma={'x' * 64}-")
+    assert long_id != trial_id_for({"loss.sigma": "x" * 68 + "y"}, 0)  # the hash tells them apart
