@@ -29,6 +29,7 @@ import threading
 import time
 import uuid
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -285,8 +286,6 @@ def run_sweep(
 
     interrupted = threading.Event()
     started_ray = False
-    from concurrent.futures import ThreadPoolExecutor
-
     # MLflow's runs are prepared while Ray starts: both mostly wait for other processes (the tracking store, Ray's
     # servers), so side by side they take about as long as the slower one.
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="orchestrate-mlflow") as pool:
@@ -334,15 +333,15 @@ def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mappin
     plots, logged to the parent run with its status; returns the summary rows and the files written."""
     t_end = time.time()
     rows = []
-    for item in resolved:
-        plan, outcome = item.plan, outcomes.get(item.plan.trial_id, TrialOutcome("interrupted"))
+    trial_outcomes = [outcomes.get(item.plan.trial_id, TrialOutcome("interrupted")) for item in resolved]
+    for item, outcome in zip(resolved, trial_outcomes, strict=True):
+        plan = item.plan
         rows.append(TrialRow(trial_id=plan.trial_id, group_id=plan.group_id, point=plan.point, seed=plan.seed,
                              status=outcome.status, value=outcome.value,
                              checkpoint=str(outcome.checkpoint) if outcome.checkpoint else None,
                              run_id=run_ids[plan.trial_id], error=outcome.error, curve=outcome.curve))
 
-    def finish_trial(item: ResolvedTrial, row: TrialRow) -> None:
-        outcome = outcomes.get(row.trial_id, TrialOutcome("interrupted"))
+    def finish_trial(item: ResolvedTrial, outcome: TrialOutcome, row: TrialRow) -> None:
         if outcome.status == "finished":
             best = outcome.checkpoint
             uploaded = best is not None and runs.has_artifact(row.run_id, f"{BEST_ARTIFACT}/{best.name}")
@@ -356,14 +355,13 @@ def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mappin
             runs.set_status(row.run_id, "KILLED")
         runs.set_trial_times(row.run_id, item.plan.out_dir)  # the child's span is its trial's, not the sweep's
 
-    from concurrent.futures import ThreadPoolExecutor
-
     # The plots and each trial's MLflow calls side by side: over HTTP each call mostly waits for the server. One at
     # a time for a SQLite store (one writer at a time; threads would only queue for its lock).
     side_by_side = not str(spec.mlflow.tracking_uri).startswith("sqlite:")
     with ThreadPoolExecutor(max_workers=min(8, len(rows) + 1) if side_by_side else 1) as pool:
         report = pool.submit(write_report, spec, rows)
-        for done in [pool.submit(finish_trial, item, row) for item, row in zip(resolved, rows, strict=True)]:
+        for done in [pool.submit(finish_trial, *trial)
+                     for trial in zip(resolved, trial_outcomes, rows, strict=True)]:
             done.result()
         files = report.result()
         uploads = [pool.submit(runs.log_artifacts, parent_id, [path], artifact_path="report")
