@@ -407,7 +407,7 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
 
     from orchestrate.console import ProgressTable
     from orchestrate.trial import run_trial
-    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay
+    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay, RetryKeepsResultsJsonLogger
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
@@ -452,7 +452,8 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
                     failure_config=tune.FailureConfig(max_failures=spec.retries),
                     checkpoint_config=tune.CheckpointConfig(num_to_keep=spec.checkpoint.keep), verbose=int(verbose),
                     callbacks=[ProgressTable(spec.name, spec.metric.name, spec.metric.mode,
-                                             [p["trial_id"] for p in payloads], interval_s), InterruptRelay()],
+                                             [p["trial_id"] for p in payloads], interval_s), InterruptRelay(),
+                               RetryKeepsResultsJsonLogger()],
                 ),
             )
         timings["tune_setup_s"] = time.time() - t0

@@ -229,6 +229,17 @@ def _ddp_worker_loop(loop_config: dict[str, Any]) -> None:
         queue.put(("done", {}, events.last_checkpoint))
 
 
+def _free_dead_attempts(payload: Mapping[str, Any]) -> None:
+    """Remove the placement groups a dead attempt's Ray Train controller left (see orchestrate.placement_groups),
+    so that this attempt's workers can be scheduled; says so on stderr."""
+    from orchestrate.placement_groups import remove_orphaned_placement_groups
+
+    removed = remove_orphaned_placement_groups()
+    if removed:
+        print(f"trial {payload['trial_id']}: removed {len(removed)} placement group(s) left by a dead attempt's "
+              f"workers: {', '.join(removed)}", file=sys.stderr, flush=True)
+
+
 def _run_ddp(payload: Mapping[str, Any], resume: bool) -> TuneReportHook:
     """Run a data-parallel training (Ray Train TorchTrainer) inside this Tune trial and relay rank 0's reports."""
     import ray
@@ -268,21 +279,28 @@ def _run_ddp(payload: Mapping[str, Any], resume: bool) -> TuneReportHook:
         except BaseException as exc:
             failure.append(exc)
 
+    _free_dead_attempts(payload)
     thread = threading.Thread(target=fit, name=f"ddp-{payload['trial_id']}", daemon=True)
     thread.start()
-    done = False
+    done, heard, polls = False, False, 0
     while True:
         try:
             kind, data, ckpt = queue.get(timeout=0.5)
+            heard = True
         except Empty:
             if not thread.is_alive() and queue.empty():
                 break
+            polls += 1
+            if not heard and polls % 10 == 0:  # a dead attempt's controller may die only after we started
+                _free_dead_attempts(payload)
             continue
         if kind == "report":
             events.last_metrics = {k: v for k, v in data.items() if k.startswith("val/")}
             if ckpt:
                 events.last_checkpoint = ckpt
             report_to_tune(data, ckpt)
+            if ckpt:
+                events._maybe_kill_self()
         elif kind == "done":
             done = True
     thread.join()

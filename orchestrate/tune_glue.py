@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ray import tune
+from ray.tune.logger import JsonLoggerCallback
 
 from acfnet.engine.hooks import HookBase
 
@@ -148,12 +149,32 @@ class TuneReportHook(HookBase):
         os.kill(os.getpid(), signal.SIGKILL)
 
 
+class RetryKeepsResultsJsonLogger(JsonLoggerCallback):
+    """Tune's ``result.json`` writer, minus one way it loses results.
+
+    Tune writes each trial's ``result.json`` in the driver's staging folder and copies it to ``storage`` only
+    now and then. When a trial restarts from a checkpoint (a retry after its process died), Tune's writer first
+    replaces the staging file by the copy in storage, so every result reported since the last copy is gone (seen:
+    a data-parallel trial killed right after its first evaluation lost it, and with it the summary's first point
+    of the curve). Within one driver the staging file is always the newer one, so it is kept; only a driver that
+    has none (an experiment restored by a new run of the command) fetches it from storage.
+    """
+
+    def _restore_from_remote(self, file_name: str, trial: Any) -> None:
+        if trial.local_path and (Path(trial.local_path) / file_name).is_file():
+            return
+        super()._restore_from_remote(file_name, trial)
+
+
 class QueueReportHook(TuneReportHook):
     """The rank-0 hook inside a Ray Train worker: reports go through a Ray queue to the Tune trial."""
 
     def __init__(self, payload: Mapping[str, Any], queue: Any) -> None:
         super().__init__(payload, lambda metrics, ckpt: queue.put(("report", metrics, ckpt)))
         self.queue = queue
+
+    def _maybe_kill_self(self) -> None:
+        """No fault injection here: a data-parallel trial's fault kills the Tune trial's process (the relay)."""
 
 
 def _is_number(value: Any) -> bool:

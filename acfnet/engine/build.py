@@ -78,8 +78,9 @@ def train(
 ) -> TrainResult:
     """Train ``cfg`` into ``out_dir`` (default ``cfg.out_dir``); resume from its latest valid checkpoint.
 
-    ``hooks`` (:class:`acfnet.engine.hooks.HookBase`) watch the loop on rank 0, before the built-in ones
-    (MLflow tracking when ``tracking.enabled``, the metrics log, the progress bar). Returns a
+    ``hooks`` (:class:`acfnet.engine.hooks.HookBase`) watch the loop on rank 0, after MLflow tracking (when
+    ``tracking.enabled``; it flushes at each checkpoint before the others hear of it) and before the metrics
+    log and the progress bar. Returns a
     :class:`TrainResult`. Raises ConfigError before any work for an unusable setting, CheckpointError for a
     bad ``init_checkpoint`` / resume checkpoint and NonFiniteLossError (with a report) if the loss diverges.
     """
@@ -99,8 +100,8 @@ def train(
     loss_fn = AcfLoss(cfg.loss, cfg.model)
     train_dataset = NamedErrorDataset(build_dataset(cfg.data, "train", max_disp=cfg.model.max_disp))
     all_hooks = list(hooks)
-    if runtime.is_main and cfg.tracking.enabled:
-        all_hooks.append(TrackingHook(Tracker(cfg.tracking, out_dir=out, run_name=cfg.name, resume=resume)))
+    if runtime.is_main and cfg.tracking.enabled:  # first: it flushes MLflow before others hear of a checkpoint
+        all_hooks.insert(0, TrackingHook(Tracker(cfg.tracking, out_dir=out, run_name=cfg.name, resume=resume)))
     trainer = Trainer(
         cfg,
         model=model,

@@ -119,6 +119,10 @@ class FakeTracker:
     def set_tags(self, tags):
         self.calls.append(("set_tags", sorted(tags)))
 
+    def flush(self, timeout_s=None):
+        self.calls.append(("flush",))
+        return True
+
     def close(self, status="FINISHED"):
         self.calls.append(("close", status))
 
@@ -131,6 +135,7 @@ def test_tracking_hook_records_a_finished_run(tmp_path):
         ("start", "4", "1"),
         ("log_metrics", 2, "train"), ("log_metrics", 2, "val"),
         ("log_metrics", 4, "train"), ("log_metrics", 4, "val"),
+        ("flush",),  # the final checkpoint: what a retry would resume from is all in MLflow
         ("log_artifact", "config.yaml", None), ("log_artifact", "metrics.jsonl", None),
         ("log_artifact", "step-00000004.pt", "checkpoints"),
         ("close", "FINISHED"),
@@ -178,3 +183,21 @@ def test_a_failing_before_train_still_closes_the_started_tracking_run(tmp_path):
     with pytest.raises(OSError, match="disk full"):
         fake_trainer(fake_cfg(max_steps=2), tmp_path, hooks=[TrackingHook(tracker), Broken()]).run()  # type: ignore[arg-type]
     assert tracker.calls == [("start", "2", "1"), ("close", "FAILED")]
+
+
+def test_tracking_hook_flushes_before_later_hooks_hear_of_a_checkpoint(tmp_path):
+    """A hook after the tracking one (Tune's report, in a sweep) is told of a checkpoint only once MLflow holds
+    every metric logged before it, so a process killed right after that hook loses nothing to a retry."""
+    tracker = FakeTracker()
+
+    class Witness(HookBase):
+        def on_checkpoint(self, trainer, path):
+            tracker.calls.append(("witness", path.name))
+
+    cfg = fake_cfg(max_steps=4, log_every=1, checkpoint_every=2, eval_every=2)
+    fake_trainer(cfg, tmp_path, hooks=[TrackingHook(tracker), Witness()], evaluate_fn=_evaluate).run()  # type: ignore[arg-type]
+    heard = [i for i, call in enumerate(tracker.calls) if call[0] == "witness"]
+    assert [tracker.calls[i][1] for i in heard] == ["step-00000002.pt", "step-00000004.pt"]
+    for i in heard:
+        assert tracker.calls[i - 1] == ("flush",)
+        assert ("log_metrics", int(tracker.calls[i][1][5:13]), "val") in tracker.calls[:i]

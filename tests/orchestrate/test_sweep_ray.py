@@ -121,6 +121,10 @@ def test_killed_trial_is_retried_from_its_checkpoint_in_storage(ray_session, tmp
     assert outcome.rows[0].curve == [(2, reports[0]["val/epe"]), (4, reports[1]["val/epe"])]
     parents, children = mlflow_runs(spec)
     assert len(parents) == 1 and len(children) == 1 and children[0].info.status == "FINISHED"
+    from mlflow.tracking import MlflowClient
+
+    history = MlflowClient(spec.mlflow.tracking_uri).get_metric_history(children[0].info.run_id, "val/epe")
+    assert sorted(m.step for m in history) == [2, 4]  # flushed before the kill; not evaluated twice
 
 
 def test_interrupted_sweep_resumes_without_rerunning_or_duplicating(ray_session, tmp_path, monkeypatch):
@@ -241,6 +245,31 @@ def test_joins_an_existing_cluster(tmp_path):
                 os.killpg(head.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+@pytest.mark.timeout(300)
+def test_ddp_trial_whose_process_is_killed_is_retried_from_its_checkpoint(ray_session, tmp_path):
+    """The Tune trial's process of a 2-worker trial SIGKILLs itself after relaying its first checkpoint. Its Ray
+    Train workers die with it, but their placement group (both CPUs) would stay reserved and the retry wait
+    forever (orchestrate.placement_groups): the retry frees it and resumes from step 2."""
+    path = write_tiny_sweep(tmp_path, name="ddp_kill", grid={"loss.sigma": [1.2]},
+                            resources={"cpu": 1, "workers": 2})
+    spec, resolved = prepare(path)
+    victim = resolved[0].plan
+    outcome = run_sweep(spec, resolved, kill_after_checkpoint=[victim.trial_id], progress_interval_s=60)
+    assert outcome.ok, [(r.trial_id, r.status, r.error) for r in outcome.rows]
+    assert (spec.storage / "faults" / victim.trial_id).is_file()  # it really was SIGKILLed once
+    reports = tune_reports(spec, victim.trial_id)  # every report kept (orchestrate.tune_glue's JSON logger)
+    assert [(r["step"], r["start_step"]) for r in reports] == [(2, 0), (4, 2)]  # the retry began at step 2
+    assert reports[0]["pid"] != reports[1]["pid"]
+    assert outcome.rows[0].curve == [(2, reports[0]["val/epe"]), (4, reports[1]["val/epe"])]
+    _, children = mlflow_runs(spec)
+    assert len(children) == 1 and children[0].info.status == "FINISHED"
+    assert children[0].data.tags.get("acfnet.world_size") == "2"
+    from mlflow.tracking import MlflowClient
+
+    history = MlflowClient(spec.mlflow.tracking_uri).get_metric_history(children[0].info.run_id, "val/epe")
+    assert sorted(m.step for m in history) == [2, 4]  # step 2 evaluated once: not trained again
 
 
 def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session, tmp_path):

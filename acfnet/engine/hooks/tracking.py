@@ -12,6 +12,7 @@ into one warning on failure), so this hook never stops training.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from acfnet.config import flatten
@@ -65,6 +66,12 @@ class TrackingHook(HookBase):
 
     def after_eval(self, trainer: Trainer, metrics: Mapping[str, float]) -> None:
         self.tracker.log_metrics({f"val/{k}": v for k, v in metrics.items()}, trainer.step)
+
+    def on_checkpoint(self, trainer: Trainer, path: Path) -> None:
+        # A checkpoint is what a retry resumes from, so MLflow must hold everything logged before it: a process
+        # killed right after handing the checkpoint on (to Tune) would otherwise lose the metrics still queued,
+        # and the retry, starting after them, would never log them again. (A flush that times out only waits.)
+        self.tracker.flush()
 
     def after_train(self, trainer: Trainer, result: TrainResult) -> None:
         for name in (CONFIG_FILE, METRICS_LOG):
