@@ -324,8 +324,6 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     rounds: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for round_index in range(args.rounds):
         for variant, precision, mode in cases:
-            if precision == "fp16" and args.device == "cpu":
-                continue
             spec = {"variant": variant, "precision": precision, "mode": mode, "device": args.device,
                     "size": list(sizes["infer" if mode == "infer" else "train"]), "model": model_values,
                     "repeat": repeat, "warmup": warmup, "threads": args.threads,

@@ -11,15 +11,13 @@ timings on a shared CPU are indicative, the ratios from one run are what count. 
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from collections.abc import Sequence
 from typing import Any
 
 import torch
 from torch import nn
 
-from acfnet.bench.common import max_rss_bytes, run_case_subprocess
+from acfnet.bench.common import max_rss_bytes, run_case_subprocess, time_fn
 from acfnet.models.upsample import FastDeconvUpsample
 
 IMPLS = ("FastDeconvUpsample", "ConvTranspose3d")
@@ -37,18 +35,17 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
     backward = bool(case["backward"])
     x = torch.randn(*case["shape"], requires_grad=backward)
     baseline = max_rss_bytes()
-    times = []
-    for _ in range(int(case["repeat"]) + 1):  # the first run is the warm-up
-        t0 = time.perf_counter()
+
+    def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=case["precision"] == "bf16"), \
                 torch.set_grad_enabled(backward):
             out = module(x)
         if backward:
             out.float().sum().backward()
-        times.append(time.perf_counter() - t0)
-        del out
+
+    timing = time_fn(step, "cpu", int(case["repeat"]), warmup=1)
     peak_mib = (max_rss_bytes() - baseline) / 2**20
-    return {"best_s": min(times[1:]), "median_s": statistics.median(times[1:]), "peak_rss_growth_mib": peak_mib}
+    return {"best_s": timing["min_s"], "median_s": timing["median_s"], "peak_rss_growth_mib": peak_mib}
 
 
 def benchmark_upsample(shape: Sequence[int] = (1, 1, 48, 64, 128), repeat: int = 3, backward: bool = False,

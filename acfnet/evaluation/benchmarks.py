@@ -228,12 +228,14 @@ class MetricAccumulator:
             extras[key] = tensor
         pred_t = pred_t.to(gt_t.device)
         rows = []
-        for index, sample_name in enumerate(self._names(name, gt_t.shape[0])):
+        for index, sample_name in enumerate(self.sample_names(name, gt_t.shape[0])):
             one = {key: None if value is None else value[index : index + 1] for key, value in extras.items()}
             rows.append(self._update_one(pred_t[index : index + 1], gt_t[index : index + 1], name=sample_name, **one))
         return rows
 
-    def _names(self, name: str | Sequence[str] | None, batch: int) -> list[str]:
+    def sample_names(self, name: str | Sequence[str] | None, batch: int) -> list[str]:
+        """The ``batch`` names :meth:`update` scores under: ``name`` checked (one per image, unique in the
+        split), or ``"{index:06d}"`` counted from the images scored so far."""
         if name is None:
             names = [f"{len(self._rows) + i:06d}" for i in range(batch)]
         elif isinstance(name, str):

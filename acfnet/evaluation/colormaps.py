@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from acfnet.evaluation.pixel_stats import D1_ABSOLUTE_PX, D1_RELATIVE
+
 KITTI_DISP_COLOR_TABLE = np.array(
     [
         [0, 0, 0, 114],
@@ -52,7 +54,7 @@ KITTI_ERROR_COLOR_TABLE = np.array(
 """The devkit's log-colour error table: rows ``(E_low, E_high, r, g, b)`` for ``E_low ≤ E < E_high`` where
 ``E`` is the D1-normalised error (``E > 1`` ⇔ D1 outlier)."""
 
-KITTI_D1_TAU = (3.0, 0.05)
+KITTI_D1_TAU = (D1_ABSOLUTE_PX, D1_RELATIVE)
 """``(tau_px, tau_rel)`` of KITTI 2015's D1 outlier rule and of the error colour map."""
 
 
@@ -92,11 +94,7 @@ def disp_to_color(disp: np.ndarray | torch.Tensor, max_disp: float | None = None
     return (np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
-def d1_normalised_error(
-    disp: np.ndarray | torch.Tensor,
-    disp_gt: np.ndarray | torch.Tensor,
-    tau: tuple[float, float] = KITTI_D1_TAU,
-) -> np.ndarray:
+def d1_normalised_error(disp: np.ndarray | torch.Tensor, disp_gt: np.ndarray | torch.Tensor) -> np.ndarray:
     """``E = min(|d − d_gt| / tau_px, (|d − d_gt| / |d_gt|) / tau_rel)`` ``[H, W]`` (NaN where gt unknown).
 
     ``E > 1`` ⇔ ``|e| > tau_px and |e| > tau_rel·|d_gt|`` (the D1 outlier rule). At ``d_gt = 0`` the relative
@@ -106,10 +104,11 @@ def d1_normalised_error(
     truth = _to_numpy(disp_gt, "d1_normalised_error(disp_gt)")
     if estimate.shape != truth.shape:
         raise ValueError(f"d1_normalised_error: disp {estimate.shape} and disp_gt {truth.shape} differ")
+    tau_px, tau_rel = KITTI_D1_TAU
     error = np.abs(estimate - truth)
     with np.errstate(divide="ignore", invalid="ignore"):
-        relative = error / np.abs(truth) / tau[1]
-    normalised = np.fmin(error / tau[0], relative)
+        relative = error / np.abs(truth) / tau_rel
+    normalised = np.fmin(error / tau_px, relative)
     normalised[~np.isfinite(truth)] = np.nan
     return normalised
 
@@ -118,7 +117,6 @@ def disp_error_image(
     disp: np.ndarray | torch.Tensor,
     disp_gt: np.ndarray | torch.Tensor,
     *,
-    tau: tuple[float, float] = KITTI_D1_TAU,
     noc_mask: np.ndarray | torch.Tensor | None = None,
     dilate_radius: int = 0,
 ) -> np.ndarray:
@@ -130,7 +128,7 @@ def disp_error_image(
     Chebyshev radius with the colour of a known neighbour so sparse LiDAR points stay visible; known pixels
     keep their own colour (the devkit lets later neighbours overwrite them).
     """
-    normalised = d1_normalised_error(disp, disp_gt, tau)
+    normalised = d1_normalised_error(disp, disp_gt)
     known = np.isfinite(normalised)
     rgb = np.zeros((*normalised.shape, 3), dtype=np.float64)
     bins = np.searchsorted(KITTI_ERROR_COLOR_TABLE[1:, 0], np.where(known, normalised, 0.0), side="right")

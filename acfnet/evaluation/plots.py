@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from acfnet.atomic import atomic_write_figure
+from acfnet.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 from acfnet.evaluation.colormaps import KITTI_ERROR_COLOR_TABLE, disp_error_image, disp_to_color, sigma_to_gray
 from acfnet.evaluation.sparsification import SparsificationResult
 from acfnet.reference.disparity import softmax
@@ -35,9 +36,6 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.colors import Colormap, Normalize
     from matplotlib.figure import Figure
-
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])
-IMAGENET_STD = np.array([0.229, 0.224, 0.225])
 
 
 def _numpy(array: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -55,12 +53,12 @@ def _map2d(array: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
     return values
 
 
-def image_to_uint8(image: np.ndarray | torch.Tensor, *, imagenet_normalised: bool | None = None) -> np.ndarray:
+def image_to_uint8(image: np.ndarray | torch.Tensor) -> np.ndarray:
     """An image for display as ``uint8 [H, W, 3]`` RGB.
 
     Accepts ``uint8 [H, W, 3]`` (returned as is), or float ``[3, H, W]`` / ``[1, 3, H, W]`` / ``[H, W, 3]``.
-    Floats are taken as ImageNet-normalised (the loaders' output) when ``imagenet_normalised`` is True, or
-    when it is None and the image has negative values; otherwise as ``[0, 1]`` (or ``[0, 255]`` if larger).
+    Floats with a negative value are taken as ImageNet-normalised (the loaders' output), others as ``[0, 1]``
+    (or ``[0, 255]`` if larger).
     """
     values = _numpy(image)
     while values.ndim > 3 and values.shape[0] == 1:
@@ -72,10 +70,8 @@ def image_to_uint8(image: np.ndarray | torch.Tensor, *, imagenet_normalised: boo
     if values.dtype == np.uint8:
         return values
     values = values.astype(np.float64)
-    if imagenet_normalised is None:
-        imagenet_normalised = bool(np.nanmin(values) < 0)
-    if imagenet_normalised:
-        values = values * IMAGENET_STD + IMAGENET_MEAN
+    if np.nanmin(values) < 0:
+        values = values * np.array(IMAGENET_STD) + np.array(IMAGENET_MEAN)
     elif np.nanmax(values) > 1.0:
         values = values / 255.0
     return (np.clip(np.nan_to_num(values), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
@@ -241,10 +237,6 @@ def plot_cost_distributions(
 def plot_sigma_histogram(
     sigma: np.ndarray | torch.Tensor,
     path: str | os.PathLike[str],
-    *,
-    bins: int = 50,
-    value_range: tuple[float, float] | None = None,
-    title: str | None = "σ over the scored pixels",
 ) -> Path:
     """Fig. 7: histogram (share of pixels per bin) of σ values (any shape; non-finite dropped)."""
     values = _numpy(sigma).astype(np.float64).reshape(-1)
@@ -254,29 +246,23 @@ def plot_sigma_histogram(
     figure = _new_figure(5.0, 3.5)
     axes = figure.add_subplot(1, 1, 1)
     weights = np.full(values.shape, 100.0 / values.size)
-    axes.hist(values, bins=bins, range=value_range, weights=weights, color="tab:blue")
+    axes.hist(values, bins=50, weights=weights, color="tab:blue")
     axes.set_xlabel("σ [px]")
     axes.set_ylabel("pixels [%]")
-    axes.set_title(f"{title} (n = {values.size:,})" if title else f"n = {values.size:,}", fontsize=9)
+    axes.set_title(f"σ over the scored pixels (n = {values.size:,})", fontsize=9)
     figure.tight_layout()
     return atomic_write_figure(path, figure)
 
 
-def plot_sparsification(
-    result: SparsificationResult,
-    path: str | os.PathLike[str],
-    *,
-    label: str = "AcfNet",
-    title: str | None = None,
-) -> Path:
+def plot_sparsification(result: SparsificationResult, path: str | os.PathLike[str]) -> Path:
     """Fig. 8: normalised EPE vs removed share for the σ, oracle and random curves; AUSE and the share
     removed (by σ) that halves the EPE are annotated."""
     figure = _new_figure(7.5, 4.0)
     axes = figure.add_subplot(1, 1, 1)
     fractions = 100.0 * result.sigma.fractions
-    axes.plot(fractions, result.sigma.values, color="tab:blue", label=label)
-    axes.plot(fractions, result.oracle.values, color="tab:green", linestyle="--", label=f"{label} Oracle")
-    axes.plot(fractions, result.random.values, color="tab:gray", linestyle=":", label=f"{label} Random")
+    axes.plot(fractions, result.sigma.values, color="tab:blue", label="AcfNet")
+    axes.plot(fractions, result.oracle.values, color="tab:green", linestyle="--", label="AcfNet Oracle")
+    axes.plot(fractions, result.random.values, color="tab:gray", linestyle=":", label="AcfNet Random")
     axes.axhline(0.5, color="black", linewidth=0.5)
     half = result.fraction_to_halve_epe
     if np.isfinite(half):
@@ -289,8 +275,6 @@ def plot_sparsification(
     axes.set_ylabel("EPE / EPE of all pixels")
     axes.set_xlim(0.0, 100.0)
     axes.set_ylim(bottom=0.0)
-    if title:
-        axes.set_title(title, fontsize=9)
     figure.tight_layout()
     return atomic_write_figure(path, figure)
 
@@ -302,17 +286,15 @@ def plot_sample(
     path: str | os.PathLike[str],
     *,
     sigma: np.ndarray | torch.Tensor | None = None,
-    max_disp: float | None = None,
     noc_mask: np.ndarray | torch.Tensor | None = None,
-    sigma_range: tuple[float, float] | None = None,
     dilate_radius: int = 0,
     title: str | None = None,
 ) -> Path:
     """Fig. 9: one row ``left | gt | prediction | error | σ`` (σ only when given).
 
     ``left``: the left image (``uint8 [H, W, 3]`` or ImageNet-normalised float ``[3, H, W]``); ``disp_gt``,
-    ``disp``, ``sigma``: ``[H, W]``. Disparities use :func:`disp_to_color` with a common scale (``max_disp``,
-    default the largest finite gt or prediction); the error uses :func:`disp_error_image` (D1 log colours;
+    ``disp``, ``sigma``: ``[H, W]``. Disparities use :func:`disp_to_color` with a common scale (the largest
+    finite gt or prediction), σ its finite range; the error uses :func:`disp_error_image` (D1 log colours;
     ``dilate_radius=1`` helps with KITTI's sparse gt).
     """
     gt = _map2d(disp_gt, "disp_gt")
@@ -322,9 +304,8 @@ def plot_sample(
     image = image_to_uint8(left)
     if image.shape[:2] != gt.shape:
         raise ValueError(f"plot_sample: left image {image.shape[:2]} and disp_gt {gt.shape} differ")
-    if max_disp is None:
-        finite = np.concatenate([gt[np.isfinite(gt)], pred[np.isfinite(pred)]])
-        max_disp = float(finite.max()) if finite.size else 1.0
+    finite = np.concatenate([gt[np.isfinite(gt)], pred[np.isfinite(pred)]])
+    max_disp = float(finite.max()) if finite.size else 1.0
     error = disp_error_image(pred, gt, noc_mask=noc_mask, dilate_radius=dilate_radius)
     panels = [("left", image, None, 0.0, 1.0),
               ("ground truth", disp_to_color(gt, max_disp), "disparity", 0.0, max_disp),
@@ -333,7 +314,7 @@ def plot_sample(
     if sigma is not None:
         sigma_map = _map2d(sigma, "sigma")
         finite = sigma_map[np.isfinite(sigma_map)]
-        low, high = sigma_range or ((float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0))
+        low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
         panels.append(("σ", sigma_to_gray(sigma_map, low=low, high=high), "sigma", low, high))
     height, width = gt.shape
     panel_width = 3.0

@@ -60,18 +60,6 @@ def _match_size(tensor: torch.Tensor, padded_hw: tuple[int, int], pad: tuple[int
     )
 
 
-def _sample_names(batch: Mapping[str, Any], batch_size: int, offset: int) -> list[str]:
-    names = batch.get("name")
-    if names is None:
-        return [f"{offset + i:06d}" for i in range(batch_size)]
-    if isinstance(names, str):
-        names = [names]
-    names = [str(n) for n in names]
-    if len(names) != batch_size:
-        raise ValueError(f"evaluate_model: batch['name'] has {len(names)} names for a batch of {batch_size}")
-    return names
-
-
 def _safe_filename(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "sample"
 
@@ -139,7 +127,7 @@ def evaluate_model(
             batch_size, padded_hw = disp.shape[0], (disp.shape[-2], disp.shape[-1])
             pads = batch.get("pad")
             pads = pads.tolist() if isinstance(pads, torch.Tensor) else pads
-            names = _sample_names(batch, batch_size, accumulator.num_images)
+            names = accumulator.sample_names(batch.get("name"), batch_size)
             gt_all = batch["disp"].to(device)
             for index in range(batch_size):
                 pad = (int(pads[index][0]), int(pads[index][1])) if pads is not None else (0, 0)
@@ -209,7 +197,7 @@ def _plot_one(
     from acfnet.evaluation.plots import plot_cost_distributions, plot_sample
 
     stem = _safe_filename(name)
-    paths = [plot_sample(left, gt, pred, plot_dir / f"sample_{stem}.png", sigma=sigma, noc_mask=noc, max_disp=None,
+    paths = [plot_sample(left, gt, pred, plot_dir / f"sample_{stem}.png", sigma=sigma, noc_mask=noc,
                          dilate_radius=dilate_radius, title=name)]
     if cost is not None:
         gt_for_labels = torch.where((gt >= 0) & (gt <= max_disp - 1), gt, torch.full_like(gt, float("nan")))

@@ -178,3 +178,17 @@ def test_bad_batches_are_explained() -> None:
     with pytest.raises(ValueError, match="fp16 autocast needs CUDA"):
         evaluate_model(model, [batch], benchmark="sceneflow", max_disp=8, device="cpu", precision="fp16")
     assert model.calls == 1  # refused before running the model
+
+
+def test_batch_names_are_checked_and_defaulted() -> None:
+    """evaluate_model names samples as MetricAccumulator.update does: the batch's names, checked, or a count."""
+    items, _ = _items(2, with_noc=True)
+    batch = collate(items)
+    common = {"benchmark": "sceneflow", "max_disp": MAX_DISP, "device": "cpu"}
+    with pytest.raises(ValueError, match="1 names for a batch of 2"):
+        evaluate_model(FakeStereo(), [{**batch, "name": ["only"]}], **common)
+    with pytest.raises(ValueError, match="'twice' was scored twice"):
+        evaluate_model(FakeStereo(), [{**batch, "name": ["twice", "twice"]}], **common)
+    unnamed = {key: value for key, value in batch.items() if key != "name"}
+    result = evaluate_model(FakeStereo(), [unnamed, unnamed], **common)
+    assert list(result[PER_SAMPLE_KEY]) == ["000000", "000001", "000002", "000003"]
