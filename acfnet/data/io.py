@@ -250,9 +250,7 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     """Read an 8-bit image (PNG, JPEG, WebP, …) as ``uint8 [H, W, 3]`` RGB (grey is replicated, alpha dropped)."""
     path = Path(path)
     header = parse_image_header(_read_bytes(path, "image"), path, "image")
-    bgr = _decode_image(header, path, cv2.IMREAD_COLOR, "image")
-    if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:  # pragma: no cover - IMREAD_COLOR guarantees it
-        raise DataError(f"image {path} decoded to {bgr.dtype} {bgr.shape}, expected uint8 [H, W, 3]")
+    bgr = _decode_image(header, path, cv2.IMREAD_COLOR, "image")  # IMREAD_COLOR: always uint8 [H, W, 3]
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)  # in place: no second copy of a large image
 
 

@@ -52,14 +52,6 @@ def cap_num_workers(requested: int) -> int:
     return requested
 
 
-def _sample_name(dataset: Any, index: int) -> str:
-    """Best-effort name of item ``index`` without loading it (``dataset.names[index]``, else ``"?"``)."""
-    try:
-        return str(dataset.names[index])
-    except Exception:  # naming must never mask the original error
-        return "?"
-
-
 class NamedErrorDataset(Dataset):
     """Wraps ``dataset`` so that any exception in ``__getitem__`` becomes a DataError naming the sample.
 
@@ -74,7 +66,11 @@ class NamedErrorDataset(Dataset):
         return len(self.dataset)  # type: ignore[arg-type]
 
     def sample_name(self, index: int) -> str:
-        return _sample_name(self.dataset, index)
+        """Best-effort name of item ``index`` without loading it (``dataset.names[index]``, else ``"?"``)."""
+        try:
+            return str(self.dataset.names[index])
+        except Exception:  # naming must never mask the original error
+            return "?"
 
     def __getitem__(self, index: int) -> Any:
         try:
@@ -82,8 +78,9 @@ class NamedErrorDataset(Dataset):
         except IndexError:
             raise
         except Exception as exc:
-            name = _sample_name(self.dataset, index)
-            raise DataError(f"{self.dataset_name}[{index}] (sample '{name}'): {type(exc).__name__}: {exc}") from exc
+            raise DataError(
+                f"{self.dataset_name}[{index}] (sample '{self.sample_name(index)}'): {type(exc).__name__}: {exc}"
+            ) from exc
 
     def __getattr__(self, attribute: str) -> Any:
         # Forward dataset attributes (names, root, …) so callers can treat the wrapper as the dataset.

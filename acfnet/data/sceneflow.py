@@ -206,10 +206,9 @@ class SceneFlowDataset(StereoDataset):
             f"expected {self.root}/[FlyingThings3D/]{self._frames}/TRAIN|TEST/A|B|C/<seq>/left/*.png with "
             f"disparity/ beside {self._frames}/; found in {self.root}: {describe_folder(self.root)}"
         )
-        if split in ("train", "flyingthings3d_train") and not found.get("flyingthings3d/TRAIN"):
-            raise DataError(f"Scene Flow split '{split}': no FlyingThings3D TRAIN pairs; {layout}")
-        if split in ("test", "val", "flyingthings3d_test") and not found.get("flyingthings3d/TEST"):
-            raise DataError(f"Scene Flow split '{split}': no FlyingThings3D TEST pairs; {layout}")
+        part = dict(_SPLIT_SUBSETS.get(split, [])).get("flyingthings3d")  # the FlyingThings3D part it needs
+        if part and not found.get(f"flyingthings3d/{part}"):
+            raise DataError(f"Scene Flow split '{split}': no FlyingThings3D {part} pairs; {layout}")
         for subset in ("monkaa", "driving"):
             if split == subset and not found.get(subset):
                 raise DataError(

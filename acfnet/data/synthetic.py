@@ -22,7 +22,6 @@ Command line: ``python -m acfnet.data.synthetic write --layout {sceneflow,kitti}
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -33,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from acfnet.atomic import atomic_write_bytes as _atomic_write_bytes
+from acfnet.atomic import atomic_write_json, atomic_write_text
 from acfnet.data.io import write_image, write_kitti_disparity, write_pfm
 from acfnet.data.sample import StereoDataset, StereoSample
 from acfnet.errors import DataError
@@ -581,7 +580,7 @@ def write_sceneflow_layout(
             prefix = "" if subset == "FlyingThings3D" else f"{subset.lower()}/"
             names[split].append(f"{prefix}{sequence}/{stem}")
     manifest = {"layout": "sceneflow", "pass": pass_name, "merged": merged, "generator": generator, "names": names}
-    _write_manifest(out, manifest)
+    atomic_write_json(out / "synthetic_manifest.json", manifest, indent=1)
     return manifest
 
 
@@ -624,20 +623,15 @@ def write_kitti_layout(
     for split, names in splits.items():
         if names:
             header = f"# synthetic KITTI 2015 layout, split '{split}' (last {val_fraction:.0%} of the names = val)\n"
-            text = header + "".join(f"{n}\n" for n in names)
-            _atomic_write_bytes(out / "splits" / f"{split}.txt", text.encode())
+            atomic_write_text(out / "splits" / f"{split}.txt", header + "".join(f"{n}\n" for n in names))
     manifest = {
         "layout": "kitti2015",
         "density": density,
         "generator": generator,
         "names": {**written, **{f"split_{k}": v for k, v in splits.items()}},
     }
-    _write_manifest(out, manifest)
+    atomic_write_json(out / "synthetic_manifest.json", manifest, indent=1)
     return manifest
-
-
-def _write_manifest(out: Path, manifest: dict[str, Any]) -> None:
-    _atomic_write_bytes(out / "synthetic_manifest.json", json.dumps(manifest, indent=1).encode())
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
