@@ -131,15 +131,9 @@ def threshold_name(tau: float) -> str:
     return f"bad{tau:g}"
 
 
-def _as_tensor(array: np.ndarray | torch.Tensor | None) -> torch.Tensor | None:
-    if array is None:
-        return None
-    if isinstance(array, torch.Tensor):
-        return array.detach()
-    return torch.from_numpy(np.ascontiguousarray(array))
-
-
-def _batched(tensor: torch.Tensor, name: str) -> torch.Tensor:
+def _batched(array: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
+    """``array`` ``[H, W]`` or ``[B, H, W]`` as a detached tensor ``[B, H, W]`` (NumPy arrays are not copied)."""
+    tensor = array.detach() if isinstance(array, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(array))
     if tensor.dim() == 2:
         return tensor.unsqueeze(0)
     if tensor.dim() == 3:
@@ -208,18 +202,18 @@ class MetricAccumulator:
         ``sigma``: per-pixel uncertainty (AcfNet's σ) for the pooled sparsification analysis.
         ``name``: a unique sample name (a list of B names for a batch); default ``"{index:06d}"``.
         """
-        pred_t = _batched(_as_tensor(pred), "pred")
-        gt_t = _batched(_as_tensor(gt), "gt")
+        pred_t = _batched(pred, "pred")
+        gt_t = _batched(gt, "gt")
         if pred_t.shape != gt_t.shape:
             raise ValueError(
                 f"MetricAccumulator.update: pred {tuple(pred_t.shape)} and gt {tuple(gt_t.shape)} differ; crop "
                 "the prediction back to the ground truth's size (undo the test-time padding) first"
             )
-        extras = {}
+        extras: dict[str, torch.Tensor | None] = {}
         for key, value in (("noc_mask", noc_mask), ("occ_mask", occ_mask), ("sigma", sigma)):
-            tensor = _as_tensor(value)
-            if tensor is not None:
-                tensor = _batched(tensor, key).to(gt_t.device)
+            tensor = None
+            if value is not None:
+                tensor = _batched(value, key).to(gt_t.device)
                 if tensor.shape != gt_t.shape:
                     raise ValueError(
                         f"MetricAccumulator.update: {key} {tuple(tensor.shape)} does not match gt {tuple(gt_t.shape)}"
