@@ -64,7 +64,6 @@ class KittiDataset(StereoDataset):
         year: 2012 or 2015 (selects the folder names).
         split: ``train`` | ``val`` | ``all`` | ``test`` | a shipped list name | a path to a ``.txt`` list.
         gt: ``"occ"`` (all annotated pixels, the default) or ``"noc"`` (non-occluded only) for ``disp``.
-        transform: applied to each :class:`StereoSample` (None returns the sample).
 
     Raises:
         DataError: at construction, when ``root`` or a folder is missing, a listed sample has no file, or the

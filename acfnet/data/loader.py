@@ -127,17 +127,12 @@ def make_loader(
     pin_memory: bool = False,
     persistent_workers: bool = False,
 ) -> DataLoader:
-    """A ``DataLoader`` over ``dataset`` with :func:`acfnet.data.transforms.collate`, named errors and seeds.
+    """A ``DataLoader`` over ``dataset`` (item dicts, ``build_dataset`` output) with
+    :func:`acfnet.data.transforms.collate` and named errors (module docstring).
 
-    Args:
-        dataset: a Dataset of item dicts (``build_dataset`` output).
-        batch_size: items per batch ``B``.
-        shuffle: reshuffle every epoch (order fixed by ``seed``).
-        num_workers: worker processes (0 loads in the main process); at most :func:`available_cpus`.
-        seed: seeds the shuffling and the workers.
-        drop_last: drop the last incomplete batch (training).
-        pin_memory: pin batches for faster host-to-GPU copies.
-        persistent_workers: keep workers alive between epochs (only with ``num_workers > 0``).
+    ``seed`` fixes the shuffling order and seeds the workers; ``num_workers`` (0: load in the main process) is
+    lowered to :func:`available_cpus`; ``persistent_workers`` only applies with workers; the other arguments
+    are ``DataLoader``'s.
     """
     if batch_size < 1:
         raise DataError(f"make_loader: batch_size must be ≥ 1, got {batch_size}")

@@ -57,7 +57,6 @@ class MiddleburyDataset(StereoDataset):
         resolution: ``"F"``, ``"H"`` or ``"Q"`` — picks ``training<res>/`` under a MiddEval3 root.
         split: ``train`` | ``val`` | ``test`` | ``all`` (every scene with gt) or a path to a ``.txt`` list.
         load_right_disparity: read ``disp1GT.pfm`` / ``disp1.pfm`` into ``disp_right`` when present.
-        transform: applied to each :class:`StereoSample` (None returns the sample).
     """
 
     dataset_name = "middlebury"

@@ -71,7 +71,6 @@ class SceneFlowDataset(StereoDataset):
             ``monkaa`` | ``driving`` | a path to a ``.txt`` list of sample names.
         pass_name: ``"cleanpass"`` (default, as in the paper) or ``"finalpass"``.
         load_right_disparity: also read ``disparity/…/right/*.pfm`` into ``disp_right``.
-        transform: applied to each :class:`StereoSample` (None returns the sample).
 
     Raises:
         DataError: at construction, naming the expected folder and what was found there.

@@ -590,14 +590,13 @@ def write_kitti_layout(
     num_test: int,
     *,
     density: float = 0.3,
-    val_fraction: float = 0.2,
     **generator: Any,
 ) -> dict[str, Any]:
     """Write generated pairs in the KITTI 2015 layout with sparse uint16 PNG ground truth.
 
     ``training/image_2``, ``image_3``, ``disp_occ_0`` (a random ``density`` share of the pixels, like LiDAR),
     ``disp_noc_0`` (the same pixels minus the occluded ones) and ``testing/image_2``, ``image_3`` (no gt).
-    Also writes ``splits/train.txt`` and ``splits/val.txt`` (the last ``val_fraction`` of the names), usable as
+    Also writes ``splits/train.txt`` and ``splits/val.txt`` (the last 20 % of the names), usable as
     ``data.train_split`` / ``data.val_split`` paths. Returns the manifest (``out/synthetic_manifest.json``).
     """
     if not 0.0 < density <= 1.0:
@@ -618,11 +617,11 @@ def write_kitti_layout(
                 write_kitti_disparity(folder / "disp_noc_0" / f"{name}.png", noc)
             written[split].append(name)
     train_names = written["train"]
-    num_val = round(len(train_names) * val_fraction) if len(train_names) > 1 else 0
+    num_val = round(len(train_names) * 0.2) if len(train_names) > 1 else 0
     splits = {"train": train_names[: len(train_names) - num_val], "val": train_names[len(train_names) - num_val :]}
     for split, names in splits.items():
         if names:
-            header = f"# synthetic KITTI 2015 layout, split '{split}' (last {val_fraction:.0%} of the names = val)\n"
+            header = f"# synthetic KITTI 2015 layout, split '{split}' (last 20% of the names = val)\n"
             atomic_write_text(out / "splits" / f"{split}.txt", header + "".join(f"{n}\n" for n in names))
     manifest = {
         "layout": "kitti2015",
