@@ -395,17 +395,12 @@ class MetricAccumulator:
 _RATE_PREFIXES = ("bad", "d1", "3pe", "out_noc", "out_all", "density", "share")
 
 
-def _is_rate(key: str) -> bool:
-    leaf = key.split("/")
-    return any(part.startswith(_RATE_PREFIXES) for part in leaf) and not key.endswith("num_pixels")
-
-
 def _format_value(key: str, value: float) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "n/a"
     if key.endswith("num_pixels") or key == "num_images" or key.endswith("num_pixels_seen"):
         return f"{int(value):d}"
-    if _is_rate(key) or "fraction_to_halve" in key:
+    if any(part.startswith(_RATE_PREFIXES) for part in key.split("/")) or "fraction_to_halve" in key:
         return f"{100.0 * value:.2f} %"
     return f"{value:.4f}"
 
