@@ -8,61 +8,40 @@
 * :mod:`~acfnet.evaluation.plots`: Fig. 1, 7, 8, 9 as PNGs (matplotlib is imported only when plotting).
 * :mod:`~acfnet.evaluation.run`: :func:`evaluate_model` over a DataLoader.
 
-See docs/evaluation.md for every definition.
+See docs/evaluation.md for every definition. The names below are imported on first use, except
+:func:`~acfnet.evaluation.sparsification.sparsification`: its module has the same name, and importing that
+module (``benchmarks`` does) sets the package attribute to the module, which would hide the function.
 """
 
-from acfnet.evaluation.benchmarks import (
-    BENCHMARKS,
-    PROTOCOLS,
-    BenchmarkProtocol,
-    MetricAccumulator,
-    format_table,
-    get_protocol,
-    write_json,
-)
-from acfnet.evaluation.colormaps import disp_error_image, disp_to_color
-from acfnet.evaluation.occlusion import (
-    OcclusionMasks,
-    occlusion_from_disparities,
-    occlusion_from_disparities_np,
-    occlusion_from_disparities_torch,
-)
-from acfnet.evaluation.run import PER_SAMPLE_KEY, evaluate_model
-from acfnet.evaluation.sparsification import (
-    SparsificationAccumulator,
-    SparsificationCurve,
-    SparsificationResult,
-    ause,
-    fraction_to_halve_epe,
-    oracle_curve,
-    random_curve,
-    sparsification,
-    sparsification_curve,
-)
+from acfnet.evaluation.sparsification import sparsification as sparsification
+from acfnet.lazy import lazy_exports
 
-__all__ = [
-    "BENCHMARKS",
-    "PER_SAMPLE_KEY",
-    "PROTOCOLS",
-    "BenchmarkProtocol",
-    "MetricAccumulator",
-    "OcclusionMasks",
-    "SparsificationAccumulator",
-    "SparsificationCurve",
-    "SparsificationResult",
-    "ause",
-    "disp_error_image",
-    "disp_to_color",
-    "evaluate_model",
-    "format_table",
-    "fraction_to_halve_epe",
-    "get_protocol",
-    "occlusion_from_disparities",
-    "occlusion_from_disparities_np",
-    "occlusion_from_disparities_torch",
-    "oracle_curve",
-    "random_curve",
-    "sparsification",
-    "sparsification_curve",
-    "write_json",
-]
+_EXPORTS = {
+    "BENCHMARKS": "acfnet.evaluation.benchmarks",
+    "PROTOCOLS": "acfnet.evaluation.benchmarks",
+    "BenchmarkProtocol": "acfnet.evaluation.benchmarks",
+    "MetricAccumulator": "acfnet.evaluation.benchmarks",
+    "format_table": "acfnet.evaluation.benchmarks",
+    "get_protocol": "acfnet.evaluation.benchmarks",
+    "write_json": "acfnet.evaluation.benchmarks",
+    "disp_error_image": "acfnet.evaluation.colormaps",
+    "disp_to_color": "acfnet.evaluation.colormaps",
+    "OcclusionMasks": "acfnet.evaluation.occlusion",
+    "occlusion_from_disparities": "acfnet.evaluation.occlusion",
+    "occlusion_from_disparities_np": "acfnet.evaluation.occlusion",
+    "occlusion_from_disparities_torch": "acfnet.evaluation.occlusion",
+    "PER_SAMPLE_KEY": "acfnet.evaluation.run",
+    "evaluate_model": "acfnet.evaluation.run",
+    "SparsificationAccumulator": "acfnet.evaluation.sparsification",
+    "SparsificationCurve": "acfnet.evaluation.sparsification",
+    "SparsificationResult": "acfnet.evaluation.sparsification",
+    "ause": "acfnet.evaluation.sparsification",
+    "fraction_to_halve_epe": "acfnet.evaluation.sparsification",
+    "oracle_curve": "acfnet.evaluation.sparsification",
+    "random_curve": "acfnet.evaluation.sparsification",
+    "sparsification": "acfnet.evaluation.sparsification",
+    "sparsification_curve": "acfnet.evaluation.sparsification",
+}
+
+
+__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -185,3 +185,18 @@ def test_random_ause_is_the_uninformed_reference() -> None:
     assert informed.random_ause > 0.2  # a wide error spread: chance is far from the oracle
     assert uninformed.ause == pytest.approx(uninformed.random_ause, rel=0.1)
     assert informed.as_metrics()["sparsification/random_ause"] == informed.random_ause
+
+
+def test_package_exports_are_the_functions_not_their_modules() -> None:
+    """acfnet.evaluation exports lazily; ``sparsification`` shares its module's name and must stay the function
+    once that module is imported (benchmarks imports it)."""
+    import types
+
+    import acfnet.evaluation
+    import acfnet.evaluation.benchmarks  # imports acfnet.evaluation.sparsification
+
+    assert acfnet.evaluation.sparsification is sparsification
+    for name in acfnet.evaluation.__all__:
+        value = getattr(acfnet.evaluation, name)
+        assert not isinstance(value, types.ModuleType), name
+        assert getattr(value, "__module__", "acfnet.evaluation").startswith("acfnet.evaluation"), name
