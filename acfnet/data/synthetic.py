@@ -95,16 +95,7 @@ def _fit_plane(rng: np.random.Generator, box: _Box, lo: float, hi: float, slante
     return _Plane(float(target_min - cmin), bx, by)
 
 
-class _Shape:
-    """A region of the left-view plane: ``contains(x, y)`` on arrays, and a bounding box."""
-
-    bbox: _Box
-
-    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-
-class _Everywhere(_Shape):
+class _Everywhere:
     def __init__(self, bbox: _Box) -> None:
         self.bbox = bbox
 
@@ -112,7 +103,7 @@ class _Everywhere(_Shape):
         return np.ones(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
 
 
-class _Ellipse(_Shape):
+class _Ellipse:
     def __init__(self, cx: float, cy: float, rx: float, ry: float, angle: float) -> None:
         self.cx, self.cy, self.rx, self.ry = cx, cy, rx, ry
         self.cos, self.sin = math.cos(angle), math.sin(angle)
@@ -126,7 +117,7 @@ class _Ellipse(_Shape):
         return u * u + v * v <= 1.0
 
 
-class _Rectangle(_Shape):
+class _Rectangle:
     def __init__(self, cx: float, cy: float, half_w: float, half_h: float, angle: float) -> None:
         self.cx, self.cy, self.half_w, self.half_h = cx, cy, half_w, half_h
         self.cos, self.sin = math.cos(angle), math.sin(angle)
@@ -141,7 +132,7 @@ class _Rectangle(_Shape):
         return (np.abs(u) <= self.half_w) & (np.abs(v) <= self.half_h)
 
 
-class _Polygon(_Shape):
+class _Polygon:
     """A star-shaped polygon (vertices at sorted angles around a centre), tested by the crossing rule."""
 
     def __init__(self, xs: np.ndarray, ys: np.ndarray) -> None:
@@ -160,6 +151,10 @@ class _Polygon(_Shape):
             x_cross = x1 + (y - y1) * ((x2 - x1) / (y2 - y1))
             inside ^= crosses & (x < x_cross)
         return inside
+
+
+_Shape = _Everywhere | _Ellipse | _Rectangle | _Polygon
+"""A region of the left-view plane: ``contains(x, y)`` on arrays, and its bounding box ``bbox``."""
 
 
 # ------------------------------------------------------------------------------------------------ textures
