@@ -2,24 +2,23 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
+
+#: Sub-command → ``module:function`` (imported only when chosen); the function takes the remaining arguments.
+COMMANDS = {"losses": "acfnet.bench.losses:main", "model": "acfnet.bench.model:main_model",
+            "upsample": "acfnet.bench.upsample:main"}
 
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in {"losses", "model", "upsample"}:
+    if not argv or argv[0] not in COMMANDS:
         asked = bool(argv) and argv[0] in ("-h", "--help")
-        print("usage: python -m acfnet.bench {losses,model,upsample} [options]  (--help after the name for options)",
+        print(f"usage: python -m acfnet.bench {{{','.join(COMMANDS)}}} [options]  (--help after the name for options)",
               file=sys.stdout if asked else sys.stderr)
         raise SystemExit(0 if asked else 2)
-    name, rest = argv[0], argv[1:]
-    if name == "losses":
-        from acfnet.bench.losses import main as run
-    elif name == "model":
-        from acfnet.bench.model import main_model as run
-    else:
-        from acfnet.bench.upsample import main as run
-    status = run(rest)
+    module, function = COMMANDS[argv[0]].split(":")
+    status = getattr(importlib.import_module(module), function)(argv[1:])
     raise SystemExit(status if isinstance(status, int) else 0)
 
 
