@@ -199,10 +199,7 @@ def plot_cost_distributions(
         raise ValueError("plot_cost_distributions: no pixel with known ground truth to show")
     ys = [y for y, _ in pixels]
     xs = [x for _, x in pixels]
-    if isinstance(cost, torch.Tensor):
-        columns = cost[:, torch.tensor(ys, device=cost.device), torch.tensor(xs, device=cost.device)]
-    else:
-        columns = np.asarray(cost)[:, ys, xs]
+    columns = cost[:, ys, xs]  # [D, number of pixels], torch or NumPy alike
     probability = softmax(-_numpy(columns).astype(np.float64), axis=0)  # [D, number of pixels]
     d = np.arange(candidates, dtype=np.float64)
     estimate = d @ probability  # soft argmin (Eq. 1) at each pixel
