@@ -52,14 +52,6 @@ def cap_num_workers(requested: int) -> int:
     return requested
 
 
-def _sample_name(dataset: Any, index: int) -> str:
-    """Best-effort name of item ``index`` without loading it (``dataset.names[index]``, else ``"?"``)."""
-    try:
-        return str(dataset.names[index])
-    except Exception:  # naming must never mask the original error
-        return "?"
-
-
 class NamedErrorDataset(Dataset):
     """Wraps ``dataset`` so that any exception in ``__getitem__`` becomes a DataError naming the sample.
 
@@ -74,7 +66,11 @@ class NamedErrorDataset(Dataset):
         return len(self.dataset)  # type: ignore[arg-type]
 
     def sample_name(self, index: int) -> str:
-        return _sample_name(self.dataset, index)
+        """Best-effort name of item ``index`` without loading it (``dataset.names[index]``, else ``"?"``)."""
+        try:
+            return str(self.dataset.names[index])
+        except Exception:  # naming must never mask the original error
+            return "?"
 
     def __getitem__(self, index: int) -> Any:
         try:
@@ -82,8 +78,9 @@ class NamedErrorDataset(Dataset):
         except IndexError:
             raise
         except Exception as exc:
-            name = _sample_name(self.dataset, index)
-            raise DataError(f"{self.dataset_name}[{index}] (sample '{name}'): {type(exc).__name__}: {exc}") from exc
+            raise DataError(
+                f"{self.dataset_name}[{index}] (sample '{self.sample_name(index)}'): {type(exc).__name__}: {exc}"
+            ) from exc
 
     def __getattr__(self, attribute: str) -> Any:
         # Forward dataset attributes (names, root, …) so callers can treat the wrapper as the dataset.
@@ -130,17 +127,12 @@ def make_loader(
     pin_memory: bool = False,
     persistent_workers: bool = False,
 ) -> DataLoader:
-    """A ``DataLoader`` over ``dataset`` with :func:`acfnet.data.transforms.collate`, named errors and seeds.
+    """A ``DataLoader`` over ``dataset`` (item dicts, ``build_dataset`` output) with
+    :func:`acfnet.data.transforms.collate` and named errors (module docstring).
 
-    Args:
-        dataset: a Dataset of item dicts (``build_dataset`` output).
-        batch_size: items per batch ``B``.
-        shuffle: reshuffle every epoch (order fixed by ``seed``).
-        num_workers: worker processes (0 loads in the main process); at most :func:`available_cpus`.
-        seed: seeds the shuffling and the workers.
-        drop_last: drop the last incomplete batch (training).
-        pin_memory: pin batches for faster host-to-GPU copies.
-        persistent_workers: keep workers alive between epochs (only with ``num_workers > 0``).
+    ``seed`` fixes the shuffling order and seeds the workers; ``num_workers`` (0: load in the main process) is
+    lowered to :func:`available_cpus`; ``persistent_workers`` only applies with workers; the other arguments
+    are ``DataLoader``'s.
     """
     if batch_size < 1:
         raise DataError(f"make_loader: batch_size must be ≥ 1, got {batch_size}")

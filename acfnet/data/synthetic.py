@@ -22,7 +22,6 @@ Command line: ``python -m acfnet.data.synthetic write --layout {sceneflow,kitti}
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -33,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from acfnet.atomic import atomic_write_bytes as _atomic_write_bytes
+from acfnet.atomic import atomic_write_json, atomic_write_text
 from acfnet.data.io import write_image, write_kitti_disparity, write_pfm
 from acfnet.data.sample import StereoDataset, StereoSample
 from acfnet.errors import DataError
@@ -96,16 +95,7 @@ def _fit_plane(rng: np.random.Generator, box: _Box, lo: float, hi: float, slante
     return _Plane(float(target_min - cmin), bx, by)
 
 
-class _Shape:
-    """A region of the left-view plane: ``contains(x, y)`` on arrays, and a bounding box."""
-
-    bbox: _Box
-
-    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-
-class _Everywhere(_Shape):
+class _Everywhere:
     def __init__(self, bbox: _Box) -> None:
         self.bbox = bbox
 
@@ -113,7 +103,7 @@ class _Everywhere(_Shape):
         return np.ones(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
 
 
-class _Ellipse(_Shape):
+class _Ellipse:
     def __init__(self, cx: float, cy: float, rx: float, ry: float, angle: float) -> None:
         self.cx, self.cy, self.rx, self.ry = cx, cy, rx, ry
         self.cos, self.sin = math.cos(angle), math.sin(angle)
@@ -127,7 +117,7 @@ class _Ellipse(_Shape):
         return u * u + v * v <= 1.0
 
 
-class _Rectangle(_Shape):
+class _Rectangle:
     def __init__(self, cx: float, cy: float, half_w: float, half_h: float, angle: float) -> None:
         self.cx, self.cy, self.half_w, self.half_h = cx, cy, half_w, half_h
         self.cos, self.sin = math.cos(angle), math.sin(angle)
@@ -142,7 +132,7 @@ class _Rectangle(_Shape):
         return (np.abs(u) <= self.half_w) & (np.abs(v) <= self.half_h)
 
 
-class _Polygon(_Shape):
+class _Polygon:
     """A star-shaped polygon (vertices at sorted angles around a centre), tested by the crossing rule."""
 
     def __init__(self, xs: np.ndarray, ys: np.ndarray) -> None:
@@ -161,6 +151,10 @@ class _Polygon(_Shape):
             x_cross = x1 + (y - y1) * ((x2 - x1) / (y2 - y1))
             inside ^= crosses & (x < x_cross)
         return inside
+
+
+_Shape = _Everywhere | _Ellipse | _Rectangle | _Polygon
+"""A region of the left-view plane: ``contains(x, y)`` on arrays, and its bounding box ``bbox``."""
 
 
 # ------------------------------------------------------------------------------------------------ textures
@@ -581,7 +575,7 @@ def write_sceneflow_layout(
             prefix = "" if subset == "FlyingThings3D" else f"{subset.lower()}/"
             names[split].append(f"{prefix}{sequence}/{stem}")
     manifest = {"layout": "sceneflow", "pass": pass_name, "merged": merged, "generator": generator, "names": names}
-    _write_manifest(out, manifest)
+    atomic_write_json(out / "synthetic_manifest.json", manifest, indent=1)
     return manifest
 
 
@@ -591,14 +585,13 @@ def write_kitti_layout(
     num_test: int,
     *,
     density: float = 0.3,
-    val_fraction: float = 0.2,
     **generator: Any,
 ) -> dict[str, Any]:
     """Write generated pairs in the KITTI 2015 layout with sparse uint16 PNG ground truth.
 
     ``training/image_2``, ``image_3``, ``disp_occ_0`` (a random ``density`` share of the pixels, like LiDAR),
     ``disp_noc_0`` (the same pixels minus the occluded ones) and ``testing/image_2``, ``image_3`` (no gt).
-    Also writes ``splits/train.txt`` and ``splits/val.txt`` (the last ``val_fraction`` of the names), usable as
+    Also writes ``splits/train.txt`` and ``splits/val.txt`` (the last 20 % of the names), usable as
     ``data.train_split`` / ``data.val_split`` paths. Returns the manifest (``out/synthetic_manifest.json``).
     """
     if not 0.0 < density <= 1.0:
@@ -619,25 +612,20 @@ def write_kitti_layout(
                 write_kitti_disparity(folder / "disp_noc_0" / f"{name}.png", noc)
             written[split].append(name)
     train_names = written["train"]
-    num_val = round(len(train_names) * val_fraction) if len(train_names) > 1 else 0
+    num_val = round(len(train_names) * 0.2) if len(train_names) > 1 else 0
     splits = {"train": train_names[: len(train_names) - num_val], "val": train_names[len(train_names) - num_val :]}
     for split, names in splits.items():
         if names:
-            header = f"# synthetic KITTI 2015 layout, split '{split}' (last {val_fraction:.0%} of the names = val)\n"
-            text = header + "".join(f"{n}\n" for n in names)
-            _atomic_write_bytes(out / "splits" / f"{split}.txt", text.encode())
+            header = f"# synthetic KITTI 2015 layout, split '{split}' (last 20% of the names = val)\n"
+            atomic_write_text(out / "splits" / f"{split}.txt", header + "".join(f"{n}\n" for n in names))
     manifest = {
         "layout": "kitti2015",
         "density": density,
         "generator": generator,
         "names": {**written, **{f"split_{k}": v for k, v in splits.items()}},
     }
-    _write_manifest(out, manifest)
+    atomic_write_json(out / "synthetic_manifest.json", manifest, indent=1)
     return manifest
-
-
-def _write_manifest(out: Path, manifest: dict[str, Any]) -> None:
-    _atomic_write_bytes(out / "synthetic_manifest.json", json.dumps(manifest, indent=1).encode())
 
 
 # ---------------------------------------------------------------------------------------------------- CLI

@@ -131,15 +131,9 @@ def threshold_name(tau: float) -> str:
     return f"bad{tau:g}"
 
 
-def _as_tensor(array: np.ndarray | torch.Tensor | None) -> torch.Tensor | None:
-    if array is None:
-        return None
-    if isinstance(array, torch.Tensor):
-        return array.detach()
-    return torch.from_numpy(np.ascontiguousarray(array))
-
-
-def _batched(tensor: torch.Tensor, name: str) -> torch.Tensor:
+def _batched(array: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
+    """``array`` ``[H, W]`` or ``[B, H, W]`` as a detached tensor ``[B, H, W]`` (NumPy arrays are not copied)."""
+    tensor = array.detach() if isinstance(array, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(array))
     if tensor.dim() == 2:
         return tensor.unsqueeze(0)
     if tensor.dim() == 3:
@@ -208,18 +202,18 @@ class MetricAccumulator:
         ``sigma``: per-pixel uncertainty (AcfNet's σ) for the pooled sparsification analysis.
         ``name``: a unique sample name (a list of B names for a batch); default ``"{index:06d}"``.
         """
-        pred_t = _batched(_as_tensor(pred), "pred")
-        gt_t = _batched(_as_tensor(gt), "gt")
+        pred_t = _batched(pred, "pred")
+        gt_t = _batched(gt, "gt")
         if pred_t.shape != gt_t.shape:
             raise ValueError(
                 f"MetricAccumulator.update: pred {tuple(pred_t.shape)} and gt {tuple(gt_t.shape)} differ; crop "
                 "the prediction back to the ground truth's size (undo the test-time padding) first"
             )
-        extras = {}
+        extras: dict[str, torch.Tensor | None] = {}
         for key, value in (("noc_mask", noc_mask), ("occ_mask", occ_mask), ("sigma", sigma)):
-            tensor = _as_tensor(value)
-            if tensor is not None:
-                tensor = _batched(tensor, key).to(gt_t.device)
+            tensor = None
+            if value is not None:
+                tensor = _batched(value, key).to(gt_t.device)
                 if tensor.shape != gt_t.shape:
                     raise ValueError(
                         f"MetricAccumulator.update: {key} {tuple(tensor.shape)} does not match gt {tuple(gt_t.shape)}"
@@ -228,12 +222,14 @@ class MetricAccumulator:
             extras[key] = tensor
         pred_t = pred_t.to(gt_t.device)
         rows = []
-        for index, sample_name in enumerate(self._names(name, gt_t.shape[0])):
+        for index, sample_name in enumerate(self.sample_names(name, gt_t.shape[0])):
             one = {key: None if value is None else value[index : index + 1] for key, value in extras.items()}
             rows.append(self._update_one(pred_t[index : index + 1], gt_t[index : index + 1], name=sample_name, **one))
         return rows
 
-    def _names(self, name: str | Sequence[str] | None, batch: int) -> list[str]:
+    def sample_names(self, name: str | Sequence[str] | None, batch: int) -> list[str]:
+        """The ``batch`` names :meth:`update` scores under: ``name`` checked (one per image, unique in the
+        split), or ``"{index:06d}"`` counted from the images scored so far."""
         if name is None:
             names = [f"{len(self._rows) + i:06d}" for i in range(batch)]
         elif isinstance(name, str):
@@ -399,17 +395,12 @@ class MetricAccumulator:
 _RATE_PREFIXES = ("bad", "d1", "3pe", "out_noc", "out_all", "density", "share")
 
 
-def _is_rate(key: str) -> bool:
-    leaf = key.split("/")
-    return any(part.startswith(_RATE_PREFIXES) for part in leaf) and not key.endswith("num_pixels")
-
-
 def _format_value(key: str, value: float) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "n/a"
     if key.endswith("num_pixels") or key == "num_images" or key.endswith("num_pixels_seen"):
         return f"{int(value):d}"
-    if _is_rate(key) or "fraction_to_halve" in key:
+    if any(part.startswith(_RATE_PREFIXES) for part in key.split("/")) or "fraction_to_halve" in key:
         return f"{100.0 * value:.2f} %"
     return f"{value:.4f}"
 
