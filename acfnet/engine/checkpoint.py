@@ -316,21 +316,11 @@ def describe_state_mismatch(
         for k in expected
         if k in found and tuple(found[k].shape) != tuple(expected[k].shape)
     ]
-    if not (missing or unexpected or shapes):
-        return None
+    from acfnet.models.psmnet_import import named_counts
 
-    from acfnet.models.psmnet_import import first_few
-
-    parts = [
-        f"{len(items)} {title}: {first_few(items, limit)}"
-        for title, items in (
-            ("missing in the checkpoint", missing),
-            ("unexpected in the checkpoint", unexpected),
-            ("with a different shape", shapes),
-        )
-        if items
-    ]
-    return "; ".join(parts)
+    groups = (("missing in the checkpoint", missing), ("unexpected in the checkpoint", unexpected),
+              ("with a different shape", shapes))
+    return named_counts(groups, limit) or None
 
 
 def load_model_state(model: torch.nn.Module, state: Mapping[str, torch.Tensor], source: str) -> None:

@@ -49,9 +49,9 @@ Command line: ``python -m acfnet convert-dmb SRC DST`` (or ``python -m acfnet.mo
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,17 +61,9 @@ import torch
 
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
-from acfnet.models.psmnet_import import (
-    CONVERTED_FORMAT,
-    _atomic_torch_save,
-    _load_file,
-    first_few,
-    strip_wrapper_prefixes,
-)
+from acfnet.models.psmnet_import import _load_file, first_few, named_counts, save_converted, strip_wrapper_prefixes
 from acfnet.models.psmnet_import import _state_dict_of as _psmnet_state_dict_of
-from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
-from acfnet.schema import to_dict
 
 #: parameter elements of the authors' adaptive AcfNet at D = 192 (the layout tsv's total).
 DMB_PARAMETER_COUNT = 5_559_264
@@ -257,11 +249,10 @@ def load_dmb_into(model: StereoModel, payload: Mapping[str, Any], source: str = 
             not torch.equal(regression.double().flatten(), expected_disp):
         shapes.append(f"{DISP_REGRESSION}: must be 0, 1, …, {model.max_disp - 1} (start_disp 0, dilation 1)")
     if unexpected or missing or shapes:
-        parts = [f"{len(items)} {what}: {first_few(items)}" for what, items in
-                 (("tensors of the file that fit no tensor of our AcfNet", unexpected),
-                  ("tensors of our AcfNet missing in the file", missing), ("mismatches", shapes)) if items]
+        parts = named_counts((("tensors of the file that fit no tensor of our AcfNet", unexpected),
+                              ("tensors of our AcfNet missing in the file", missing), ("mismatches", shapes)))
         raise CheckpointError(f"{source}: not the authors' AcfNet as DenseMatchingBenchmark writes it "
-                              f"({'; '.join(parts)}). convert-dmb reads GeneralizedStereoModel checkpoints of "
+                              f"({parts}). convert-dmb reads GeneralizedStereoModel checkpoints of "
                               "configs/AcfNet (PSMNet backbone, AcfNet aggregator, cmn); for official PSMNet "
                               "files use convert-psmnet")
     report = DmbImportReport(checked=[DISP_REGRESSION])
@@ -307,9 +298,7 @@ def convert_dmb_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[s
     cfg = dmb_config(payload, str(src_path), spp_pools=spp_pools)
     model = build_model(cfg, s=s, eps=eps)
     load_dmb_into(model, payload, str(src_path))
-    _atomic_torch_save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
-                        MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps),
-                        "model_config": to_dict(cfg), CONVERTED_FROM_KEY: str(src_path)}, dst_path)
+    save_converted(dst_path, model, cfg, {CONVERTED_FROM_KEY: str(src_path)})
     return dst_path
 
 
@@ -322,17 +311,10 @@ def describe(converted: str | os.PathLike[str]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m acfnet.models.dmb_import",
-                                     description="Convert an AcfNet checkpoint of DenseMatchingBenchmark.")
-    parser.add_argument("src", help="DMB checkpoint (mmcv: {'meta', 'state_dict', ['optimizer']})")
-    parser.add_argument("dst", help="output file (our checkpoint of the same AcfNet)")
-    args = parser.parse_args(argv)
-    try:
-        out = convert_dmb_checkpoint(args.src, args.dst)
-    except CheckpointError as err:
-        parser.exit(2, f"error: {err}\n")
-    print(f"wrote {out} ({describe(out)})")
-    return 0
+    """``python -m acfnet.models.dmb_import SRC DST``: the same as ``python -m acfnet convert-dmb SRC DST``."""
+    from acfnet.__main__ import main as acfnet_main
+
+    return acfnet_main(["convert-dmb", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

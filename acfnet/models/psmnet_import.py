@@ -94,6 +94,11 @@ def first_few(items: Sequence[str], limit: int = 8) -> str:
     return ", ".join(items[:limit]) + (f", … ({len(items) - limit} more)" if len(items) > limit else "")
 
 
+def named_counts(groups: Sequence[tuple[str, Sequence[str]]], limit: int = 8) -> str:
+    """``2 missing: a, b; 1 unexpected: c``: each non-empty ``(what, items)`` group counted, :func:`first_few` named."""
+    return "; ".join(f"{len(items)} {what}: {first_few(items, limit)}" for what, items in groups if items)
+
+
 def is_official_layout(state: Mapping[str, torch.Tensor]) -> bool:
     """True for the official key layout (``dres0…`` at top level), False for ours (``aggregation.dres0…``)."""
     keys = list(strip_wrapper_prefixes(state))
@@ -137,11 +142,10 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
     shapes = sorted(f"{k}: file {list(v.shape)} vs model {list(target[k].shape)}" for k, v in mapped.items()
                     if k in target and tuple(v.shape) != tuple(target[k].shape))
     if unexpected or missing or shapes:
-        parts = [f"{len(items)} {what}: {first_few(items, 6)}" for what, items in
-                 (("keys the model lacks", unexpected), ("model tensors missing in the file", missing),
-                  ("shape mismatches", shapes)) if items]
+        parts = named_counts((("keys the model lacks", unexpected), ("model tensors missing in the file", missing),
+                              ("shape mismatches", shapes)), 6)
         raise CheckpointError(
-            f"{source}: does not match our PSMNet ({'; '.join(parts)}). The model needs the official widths: "
+            f"{source}: does not match our PSMNet ({parts}). The model needs the official widths: "
             "model.feature_channels=32, agg_channels=32, res_blocks=[3, 16, 3, 3], four spp_pools"
         )
     report = ImportReport()
@@ -168,9 +172,13 @@ def _load_file(path: Path) -> Any:
                               f"(truncated, or holding objects other than tensors): {first}") from None
 
 
-def _atomic_torch_save(payload: Mapping[str, Any], dst: Path) -> None:
+def save_converted(dst: Path, model: StereoModel, cfg: ModelConfig, origin: Mapping[str, str]) -> None:
+    """Write (atomically) a converted file: ``format``, ``version``, ``model``, ``model_options``, ``model_config``
+    and the ``origin`` entry that names the source file."""
     buffer = io.BytesIO()
-    torch.save(dict(payload), buffer)
+    torch.save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
+                MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps), "model_config": to_dict(cfg),
+                **origin}, buffer)
     atomic_write_bytes(dst, buffer.getvalue())
 
 
@@ -192,8 +200,6 @@ def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLik
     report = load_psmnet_into(model, payload, str(src_path))
     if report.kept_own_init:
         raise CheckpointError(f"{src_path}: the baseline model kept tensors without weights: {report.kept_own_init}")
-    _atomic_torch_save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
-                        MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps),
-                        "model_config": to_dict(cfg), "imported_from": str(src_path)}, dst_path)
+    save_converted(dst_path, model, cfg, {"imported_from": str(src_path)})
     return dst_path
 

@@ -211,6 +211,5 @@ def test_command_line_module(tmp_path: Path, capsys) -> None:
     torch.save(mmcv_payload(random_dmb_state(48)), tmp_path / "dmb.pth")
     assert main([str(tmp_path / "dmb.pth"), str(tmp_path / "ours.pt")]) == 0
     assert "max_disp=48" in capsys.readouterr().out
-    with pytest.raises(SystemExit) as info:
-        main([str(tmp_path / "missing.pth"), str(tmp_path / "x.pt")])
-    assert info.value.code == 2 and "missing.pth: file not found" in capsys.readouterr().err
+    assert main([str(tmp_path / "missing.pth"), str(tmp_path / "x.pt")]) == 2
+    assert "missing.pth: file not found" in capsys.readouterr().err
