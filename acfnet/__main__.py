@@ -32,10 +32,6 @@ from acfnet.errors import AcfnetError, CheckpointError, ConfigError, DataError
 
 EXIT_USER_ERROR = 2
 
-#: 8-bit PNG encodings written by ``predict`` (also recorded in prediction.json).
-CONFIDENCE_PNG = "confidence.png: value v = round(255 * f), f = sigmoid(CENet logit) in [0, 1] (bright = confident)"
-SIGMA_PNG = "sigma.png: value v = round(255 * (sigma - eps) / s), i.e. sigma = eps + s * v / 255 (bright = uncertain)"
-
 
 # ----------------------------------------------------------------------------------------------------------
 # Sub-commands
@@ -212,13 +208,15 @@ def cmd_predict(args: argparse.Namespace) -> int:
     if "confidence_logit" in output:
         confidence = torch.sigmoid(unpad(output["confidence_logit"][0].float().cpu(), pad)).numpy()
         write_image(out / "confidence.png", np.rint(confidence * 255.0).astype(np.uint8))
-        encodings["confidence.png"] = CONFIDENCE_PNG.split(": ", 1)[1]
+        encodings["confidence.png"] = ("value v = round(255 * f), f = sigmoid(CENet logit) in [0, 1] "
+                                       "(bright = confident)")
         previews.append(("confidence", confidence, 0.0, 1.0))
     if "sigma" in output and loaded.s > 0:
         sigma = unpad(output["sigma"][0].float().cpu(), pad).numpy()
         scaled = np.clip((sigma - loaded.eps) / loaded.s, 0.0, 1.0)
         write_image(out / "sigma.png", np.rint(scaled * 255.0).astype(np.uint8))
-        encodings["sigma.png"] = SIGMA_PNG.split(": ", 1)[1]
+        encodings["sigma.png"] = ("value v = round(255 * (sigma - eps) / s), i.e. sigma = eps + s * v / 255 "
+                                  "(bright = uncertain)")
         previews.append(("sigma", sigma, loaded.eps, loaded.eps + loaded.s))
     from acfnet.evaluation.plots import plot_map
 

@@ -159,8 +159,6 @@ def evaluate(
     cfg.validate()
     split = split or cfg.eval.split
     ckpt = Path(checkpoint)
-    if not ckpt.is_file():
-        raise CheckpointError(f"{ckpt}: checkpoint not found")
     runtime = setup_runtime(cfg.train)
     built = build_checkpoint_model(cfg, ckpt, runtime.device, overridden=overridden, config_name=config_name)
     model, cfg = built.model, built.config

@@ -88,16 +88,6 @@ def build_optimizer(params: Sequence[nn.Parameter] | Iterator[nn.Parameter], cfg
     raise ConfigError("train.optimizer", f"unknown optimizer {cfg.optimizer!r}; use rmsprop or adam")
 
 
-def _to_device(batch: Any, device: torch.device) -> Any:
-    if isinstance(batch, torch.Tensor):
-        return batch.to(device, non_blocking=True)
-    if isinstance(batch, Mapping):
-        return {k: _to_device(v, device) for k, v in batch.items()}
-    if isinstance(batch, list):
-        return [_to_device(v, device) for v in batch]
-    return batch
-
-
 def _float_terms(terms: Mapping[str, Any]) -> dict[str, float]:
     """Scalar loss terms as Python floats (one device sync for all tensor terms)."""
     values: dict[str, float] = {}
@@ -174,13 +164,12 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.ckpt_dir = self.out_dir / CHECKPOINT_DIR
         # `model` may be torch.compile'd: checkpoints hold the original module's state (no "_orig_mod.").
-        self.compiled = hasattr(model, "_orig_mod")
+        compiled = hasattr(model, "_orig_mod")
         self.raw_model: nn.Module = getattr(model, "_orig_mod", model).to(self.device)
-        self.forward_model = model
         self.loss_fn = loss_fn
         self.evaluate_fn = evaluate_fn
         self.hooks = self._hooks(hooks) if self.runtime.is_main else []
-        self.num_workers = num_workers = cap_num_workers(num_workers)
+        num_workers = cap_num_workers(num_workers)
         self.config_dict = to_dict(cfg)
         # What the weights compute beyond their shapes (acfnet.models.record): every checkpoint carries it.
         self.model_record = record_for(self.raw_model, cfg)
@@ -217,11 +206,10 @@ class Trainer:
         # AcfLoss and train.memory_efficient, else loss(model(...)). DDP wraps the step, whose forward it runs
         # (and is compiled after wrapping); without DDP a compiled model's step is compiled here.
         step: nn.Module = build_step(self.raw_model, loss_fn, memory_efficient=self.tcfg.memory_efficient)
-        if self.compiled and not self.runtime.distributed:
-            step = torch.compile(step) if isinstance(step, EagerHeadStep) else PlainStep(self.forward_model, loss_fn)
-        self.train_step = step
+        if compiled and not self.runtime.distributed:
+            step = torch.compile(step) if isinstance(step, EagerHeadStep) else PlainStep(model, loss_fn)
         self.raw_model, self.model = wrap_for_distributed(
-            self.raw_model, step, self.runtime, freeze_bn=self.tcfg.freeze_bn, compiled=self.compiled
+            self.raw_model, step, self.runtime, freeze_bn=self.tcfg.freeze_bn, compiled=compiled
         )
         self.optimizer = build_optimizer(self.raw_model.parameters(), self.tcfg)
         self.scheduler = build_scheduler(
@@ -231,8 +219,7 @@ class Trainer:
             warmup_steps=self.tcfg.warmup_steps,
             steps_per_epoch=self.steps_per_epoch,
         )
-        self.use_scaler = self.tcfg.precision == "fp16"
-        self.scaler = torch.amp.GradScaler("cuda") if self.use_scaler else None
+        self.scaler = torch.amp.GradScaler("cuda") if self.tcfg.precision == "fp16" else None
 
         self.step = 0
         self.epoch = 0
@@ -483,18 +470,15 @@ class Trainer:
         raise NonFiniteLossError(report, step=self.step + 1, bad_terms=bad)
 
     # -- the loop --------------------------------------------------------------------------------------
-    def _forward_loss(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
-        """``(total, terms)`` of one batch from the training step (:mod:`acfnet.engine.step`; through DDP when
-        distributed). With fp16 the step gets the loss scale for the gradients it computes in its forward."""
-        scale = float(self.scaler.get_scale()) if self.scaler is not None else 1.0
-        return self.model(batch["left"], batch["right"], batch["disp"], grad_scale=scale)
-
     def _train_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
-        batch = _to_device(batch, self.device)
+        """One optimizer step on ``batch``; the loss comes from the training step (:mod:`acfnet.engine.step`,
+        through DDP when distributed), which with fp16 gets the loss scale for the gradients of its forward."""
+        left, right, disp = (batch[key].to(self.device, non_blocking=True) for key in ("left", "right", "disp"))
         lr = float(self.optimizer.param_groups[0]["lr"])
         self.optimizer.zero_grad(set_to_none=True)
+        scale = float(self.scaler.get_scale()) if self.scaler is not None else 1.0
         with autocast(self.tcfg.precision, self.device.type):
-            total, terms = self._forward_loss(batch)
+            total, terms = self.model(left, right, disp, grad_scale=scale)
         values = _float_terms(terms)
         values.setdefault("total", float(total.detach().float().item()))
         bad = {k: v for k, v in values.items() if not math.isfinite(v)}
