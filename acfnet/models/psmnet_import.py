@@ -184,14 +184,11 @@ def save_converted(dst: Path, model: StereoModel, cfg: ModelConfig, origin: Mapp
 
 def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, max_disp: int = 192
                               ) -> Path:
-    """Convert an official PSMNet file to our checkpoint of the baseline model; returns ``dst``.
-
-    Writes (atomically) ``{"format": "acfnet-model", "version": 1, "model": state_dict,
-    "model_options": acfnet.models.record.model_record(...), "model_config":
-    to_dict(psmnet_baseline_config(max_disp)), "imported_from": src}``, which
-    ``acfnet.engine.checkpoint.extract_model_state`` and :func:`load_psmnet_into` both read. The record says
-    what the weights need (``model.upsample: trilinear``, ``model.align_corners: true``), so ``evaluate`` /
-    ``kitti-submit`` build that model and ``train.init_checkpoint`` warns when fine-tuning changes it.
+    """Convert an official PSMNet file to our checkpoint of the baseline model (:func:`save_converted`, with
+    ``imported_from: src``); returns ``dst``. ``acfnet.engine.checkpoint.extract_model_state`` and
+    :func:`load_psmnet_into` both read it. The record says what the weights need (``model.upsample:
+    trilinear``, ``model.align_corners: true``), so ``evaluate`` / ``kitti-submit`` build that model and
+    ``train.init_checkpoint`` warns when fine-tuning changes it.
     """
     src_path, dst_path = Path(src), Path(dst)
     payload = _load_file(src_path)

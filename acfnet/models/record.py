@@ -91,13 +91,10 @@ def model_record(model_cfg: ModelConfig, *, s: float, eps: float) -> dict[str, A
 def record_for(model: Any, cfg: Any = None) -> dict[str, Any] | None:
     """The record of ``model`` (a :class:`~acfnet.models.stereo.StereoModel`: its ``cfg``, ``s``, ``eps``), else of
     ``cfg``'s ``model`` / ``loss`` sections; None when neither describes a stereo model (a test's stand-in)."""
-    own = getattr(model, "cfg", None)
-    if isinstance(own, ModelConfig):
-        return model_record(own, s=float(getattr(model, "s", 1.0)), eps=float(getattr(model, "eps", 1.0)))
-    section = getattr(cfg, "model", None)
-    if isinstance(section, ModelConfig):
-        loss = getattr(cfg, "loss", None)
-        return model_record(section, s=float(getattr(loss, "s", 1.0)), eps=float(getattr(loss, "eps", 1.0)))
+    candidates = ((getattr(model, "cfg", None), model), (getattr(cfg, "model", None), getattr(cfg, "loss", None)))
+    for model_cfg, sigma in candidates:  # sigma: what holds Eq. 5's s and eps
+        if isinstance(model_cfg, ModelConfig):
+            return model_record(model_cfg, s=float(getattr(sigma, "s", 1.0)), eps=float(getattr(sigma, "eps", 1.0)))
     return None
 
 
