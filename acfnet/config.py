@@ -150,14 +150,9 @@ class EvalConfig:
 
 @dataclass
 class TrackingConfig:
-    """MLflow tracking of one run (``acfnet.tracking``); tracking failures never stop training.
-
-    ``tracking_uri``: ``None`` → the environment variable ``MLFLOW_TRACKING_URI`` if set, else a local
-    SQLite store ``sqlite:///<abs path of the parent of out_dir>/mlflow.db`` (with the default
-    ``out_dir = runs/<name>`` that is ``runs/mlflow.db``), artifacts in ``mlartifacts/`` beside it.
-    ``run_id`` attaches to an existing run (the orchestrator pre-creates them); ``parent_run_id`` nests the
-    new run under a parent.
-    """
+    """MLflow tracking of one run; tracking failures never stop training. Where (``tracking_uri: null``: the
+    environment's ``MLFLOW_TRACKING_URI``, else ``runs/mlflow.db`` beside the run folder) and which run
+    (``run_id`` attaches, ``parent_run_id`` nests): the module docstring of :mod:`acfnet.tracking`."""
 
     enabled: bool = True
     tracking_uri: str | None = None

@@ -124,7 +124,6 @@ class Tracker:
         *,
         out_dir: str | os.PathLike[str],
         run_name: str | None = None,
-        enabled: bool | None = None,
         resume: bool = True,
         flush_timeout_s: float = 60.0,
         uri_base: str | os.PathLike[str] | None = None,
@@ -132,7 +131,7 @@ class Tracker:
         self.cfg = cfg
         self.out_dir = Path(out_dir)
         self.run_name = cfg.run_name or run_name
-        self.enabled = cfg.enabled if enabled is None else enabled
+        self.enabled = cfg.enabled
         self.resume = resume
         self.flush_timeout_s = flush_timeout_s
         # The default store lives beside the training run folder; `uri_base` lets an evaluation written
@@ -140,7 +139,6 @@ class Tracker:
         self.uri, self.artifact_location = resolve_tracking_uri(cfg, uri_base if uri_base is not None else out_dir)
         self.run_id: str | None = None
         self.failed = False
-        self.failure: str | None = None
         self._client: Any = None
         self._queue: queue.Queue[tuple[Callable[[], None], str] | None] = queue.Queue()
         self._thread: threading.Thread | None = None
@@ -228,9 +226,9 @@ class Tracker:
             return
         self.failed = True
         first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
-        self.failure = f"{type(exc).__name__}: {first_line}"
         warnings.warn(
-            f"MLflow tracking disabled after a failure while {what} (tracking URI {self.uri}): {self.failure}. "
+            f"MLflow tracking disabled after a failure while {what} (tracking URI {self.uri}): "
+            f"{type(exc).__name__}: {first_line}. "
             "Training goes on without tracking.",
             RuntimeWarning,
             stacklevel=2,

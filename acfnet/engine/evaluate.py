@@ -87,14 +87,11 @@ def build_checkpoint_model(
     return CheckpointModel(model, built, payload, resolution)
 
 
-def load_trained_model(
-    checkpoint: str | os.PathLike[str], *, device: str = "auto", overrides: dict[str, Any] | None = None
-) -> LoadedModel:
+def load_trained_model(checkpoint: str | os.PathLike[str], *, device: str = "auto") -> LoadedModel:
     """Build the model recorded in ``checkpoint`` itself (:func:`acfnet.models.record.read_model_record`: its
     ``model_options``, else its stored ``config`` or a converted file's ``model_config``) and load its weights;
     eval mode on ``device`` (``auto`` = CUDA if available). The runtime options (``channels_last``,
-    ``inference_chunk_rows``…) come from the stored config when there is one; ``overrides`` sets
-    ``ModelConfig`` fields on top."""
+    ``inference_chunk_rows``…) come from the stored config when there is one."""
     resolved = torch.device(resolve_device(device))  # a bad name fails before the file is read
     path = Path(checkpoint)
     payload = load_checkpoint(path)
@@ -112,7 +109,6 @@ def load_trained_model(
     values = dataclasses.asdict(record.model_config)
     if cfg is not None:
         values.update({name: getattr(cfg.model, name) for name in RUNTIME_FIELDS})
-    values.update(overrides or {})
     model_cfg = ModelConfig(**values)
     model_cfg.validate()
     model = _built_model(model_cfg, record.s, record.eps, payload, str(path), resolved)
@@ -137,7 +133,6 @@ def evaluate(
     out_dir: str | os.PathLike[str] | None = None,
     *,
     split: str | None = None,
-    track: bool = True,
     overridden: Collection[str] = (),
     config_name: str | None = None,
 ) -> dict[str, Any]:
@@ -168,7 +163,7 @@ def evaluate(
     run_dir = ckpt.resolve().parent.parent if ckpt.resolve().parent.name == CHECKPOINT_DIR else cfg.resolved_out_dir()
     out = Path(out_dir) if out_dir is not None else run_dir / "eval" / f"{split}-{ckpt.stem}"
     metrics = evaluate_under(cfg, model, build_eval_loader(cfg, split), runtime.device, out, plots=cfg.eval.plots)
-    if track and cfg.tracking.enabled and runtime.is_main:
+    if cfg.tracking.enabled and runtime.is_main:
         tracker = Tracker(
             cfg.tracking,
             out_dir=out,
