@@ -575,13 +575,3 @@ class Trainer:
             resumed_from=self.resumed_from,
             stopped_early=stopped,
         )
-
-
-__all__ = [
-    "BEST_CHECKPOINT",
-    "CHECKPOINT_DIR",
-    "NonFiniteLossError",
-    "TrainResult",
-    "Trainer",
-    "build_optimizer",
-]

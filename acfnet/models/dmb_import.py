@@ -6,20 +6,16 @@ The authors released their AcfNet weights from DMB (``configs/AcfNet/scene_flow_
 ``tests/models/data/dmb_acfnet_adaptive_state_dict.tsv``). Their network is ours with five differences that
 the conversion absorbs (see ``docs/model.md``, "The authors' AcfNet code"):
 
-1. **Score, not cost.** Their aggregator outputs a score used as ``softmax(+x)`` (and read by the CENets);
-   ours a cost, ``softmax(−x)``. The last 3D convolution of ``classif1/2/3`` (no bias) is negated, so every
-   output (a sum of them) and its learned upsampling (linear, no bias) are negated; the first CENet
-   convolution (no bias) is negated too, so the CENet sees the same numbers.
+1. **Score, not cost.** Their aggregator outputs a score used as ``softmax(+x)``, ours a cost (``softmax(−x)``):
+   the last 3D convolution of ``classif1/2/3`` and the first CENet convolution (no biases) are negated, so
+   every output, its learned upsampling (linear, no bias) and what the CENet sees are ours.
 2. **Third hourglass** ``dres4(out2, pre2, post2)`` (official PSMNet: ``pre1``): ``model.hourglass3_presqu=pre2``.
-3. **Biases before BatchNorm** on nine convolutions (``layer2/3.0.downsample.0``, ``dres0.0/1``,
-   ``dres1.0/1``, ``classif1/2/3.0``; 416 values). ``BN(conv(x) + b)`` with running mean ``μ`` equals
-   ``BN(conv(x))`` with running mean ``μ − b``; in training the batch mean absorbs ``b`` and the running
-   mean's update keeps the offset ``b`` exactly, so the bias is folded into the running mean.
-4. **CENet** ``conv3×3 D → D//3 → BN → ReLU → conv1×1 → 1`` without bias: ``model.cenet_channels = D//3``
-   (read from the tensors), ``model.cenet_bias = false``. ``σ = α(1 − f) + β`` with ``α = β = 1`` is our
-   ``σ = s(1 − f) + ε`` (``loss.s``, ``loss.eps``).
-5. **SPP upsampling** with ``align_corners=True``: ``model.align_corners = true`` (the learned cost upsampling
-   has no interpolation, so nothing else changes).
+3. **Biases before BatchNorm** on nine convolutions (416 values): ``BN(conv(x) + b)`` with running mean ``μ``
+   is ``BN(conv(x))`` with running mean ``μ − b`` (in training the batch mean absorbs ``b`` and the running
+   mean keeps the offset exactly), so each bias is folded into the running mean.
+4. **CENet** ``conv3×3 D → D//3 → BN → ReLU → conv1×1 → 1`` without bias: ``model.cenet_channels = D//3``,
+   ``model.cenet_bias = false``; their ``σ = α(1 − f) + β``, ``α = β = 1``, is Eq. 5 with ``loss.s = loss.eps = 1``.
+5. **SPP upsampling** with ``align_corners=True``: ``model.align_corners = true`` (the cost upsampling is learned).
 
 Key mapping (``module.`` / ``_orig_mod.`` prefixes stripped first; their ``conv_bn_relu`` is one
 ``Sequential(conv, bn, relu)`` where ours nests ``Sequential(Sequential(conv, bn), ReLU)``)::
@@ -65,8 +61,6 @@ from acfnet.models.psmnet_import import _load_file, first_few, named_counts, sav
 from acfnet.models.psmnet_import import _state_dict_of as _psmnet_state_dict_of
 from acfnet.models.stereo import StereoModel, build_model
 
-#: parameter elements of the authors' adaptive AcfNet at D = 192 (the layout tsv's total).
-DMB_PARAMETER_COUNT = 5_559_264
 #: SPP pool sizes of the authors' backbone (hard-coded there; pools carry no tensors).
 DMB_SPP_POOLS = (64, 32, 16, 8)
 #: DMB keys (``module.`` stripped) whose tensors are negated (score → cost).

@@ -42,8 +42,6 @@ from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
 from acfnet.schema import to_dict
 
-#: parameter elements of the official PSMNet stackhourglass model (the tsv's total).
-OFFICIAL_PARAMETER_COUNT = 5_224_768
 #: the official keys whose tensors are negated (score → cost).
 SCORE_KEYS = ("classif1.2.weight", "classif2.2.weight", "classif3.2.weight")
 #: format tag of the files written by :func:`convert_psmnet_checkpoint`.

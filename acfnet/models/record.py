@@ -26,9 +26,7 @@ from acfnet.models.config import ModelConfig
 LOGGER = logging.getLogger(__name__)
 
 __all__ = [
-    "HEAD_KEYS",
     "MODEL_OPTIONS_KEY",
-    "RECORD_VERSION",
     "RUNTIME_FIELDS",
     "ModelRecord",
     "ResolvedModel",

@@ -14,7 +14,6 @@ import torch
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
 from acfnet.models.dmb_import import (
-    DMB_PARAMETER_COUNT,
     DmbImportReport,
     convert_dmb_checkpoint,
     dmb_config,
@@ -27,6 +26,9 @@ from acfnet.models.stereo import build_model, count_parameters
 
 from .dmb_files import BIASES_BEFORE_BN, SMALL_POOLS, dmb_layout, mmcv_payload, random_dmb_state
 from .dmb_reference import dmb_forward
+
+#: parameter elements of the authors' adaptive AcfNet at D = 192 (the layout tsv's total).
+DMB_PARAMETER_COUNT = 5_559_264
 
 
 @pytest.fixture(autouse=True)

@@ -13,7 +13,6 @@ import acfnet.models
 from acfnet.__main__ import main as cli_main
 from acfnet.errors import CheckpointError
 from acfnet.models.psmnet_import import (
-    OFFICIAL_PARAMETER_COUNT,
     convert_psmnet_checkpoint,
     load_psmnet_into,
     psmnet_baseline_config,
@@ -21,6 +20,9 @@ from acfnet.models.psmnet_import import (
 from acfnet.models.stereo import build_model, count_parameters
 
 from .official_psmnet import official_disparity
+
+#: parameter elements of the official PSMNet stackhourglass model (the tsv's total).
+OFFICIAL_PARAMETER_COUNT = 5_224_768
 
 # The official layout (name, shape, dtype of every tensor) ships with the package, from the official checkpoint.
 TSV = Path(acfnet.models.__file__).resolve().parent / "psmnet_stackhourglass_state_dict.tsv"
