@@ -28,18 +28,17 @@ def _derive_seed(*parts: int) -> int:
 class ResumableSampler(Sampler[int]):
     """Seeded per-epoch permutation, sharded over ``world_size`` ranks, that can start mid-epoch.
 
-    Epoch ``e`` uses ``torch.randperm(n, generator=seed(seed, e))`` (or ``range(n)`` without shuffling),
-    padded by wrap-around to a multiple of ``world_size`` like ``DistributedSampler``; rank ``r`` takes
-    ``perm[r::world_size]``. ``set_epoch(e, skip_samples=k)`` skips the first ``k`` of the rank's samples.
+    Epoch ``e`` uses ``torch.randperm(n, generator=seed(seed, e))``, padded by wrap-around to a multiple of
+    ``world_size`` like ``DistributedSampler``; rank ``r`` takes ``perm[r::world_size]``.
+    ``set_epoch(e, skip_samples=k)`` skips the first ``k`` of the rank's samples.
     It yields ``epoch * n + index`` so that :class:`EpochSeededDataset` knows the epoch of each sample.
     """
 
-    def __init__(self, num_samples: int, *, seed: int, shuffle: bool = True, rank: int = 0, world_size: int = 1):
+    def __init__(self, num_samples: int, *, seed: int, rank: int = 0, world_size: int = 1):
         if num_samples < 1:
             raise ValueError("the training dataset is empty")
         self.num_samples = num_samples
         self.seed = seed
-        self.shuffle = shuffle
         self.rank = rank
         self.world_size = world_size
         self.epoch = 0
@@ -54,11 +53,8 @@ class ResumableSampler(Sampler[int]):
         self.skip = skip_samples
 
     def indices(self, epoch: int) -> list[int]:
-        if self.shuffle:
-            generator = torch.Generator().manual_seed(_derive_seed(self.seed, epoch, 0x5A3F))
-            order = torch.randperm(self.num_samples, generator=generator).tolist()
-        else:
-            order = list(range(self.num_samples))
+        generator = torch.Generator().manual_seed(_derive_seed(self.seed, epoch, 0x5A3F))
+        order = torch.randperm(self.num_samples, generator=generator).tolist()
         total = self.per_rank * self.world_size
         order += order[: total - len(order)]
         return order[self.rank : total : self.world_size]

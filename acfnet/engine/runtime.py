@@ -28,7 +28,6 @@ class Runtime:
     device: torch.device
     rank: int = 0
     world_size: int = 1
-    local_rank: int = 0
 
     @property
     def distributed(self) -> bool:
@@ -104,7 +103,7 @@ def setup_runtime(train_cfg: TrainConfig) -> Runtime:
         torch.backends.cudnn.benchmark = False
     torch.use_deterministic_algorithms(train_cfg.deterministic, warn_only=True)
     torch.backends.cudnn.deterministic = train_cfg.deterministic
-    return Runtime(device=device, rank=rank, world_size=world, local_rank=local_rank)
+    return Runtime(device=device, rank=rank, world_size=world)
 
 
 def wrap_for_distributed(
