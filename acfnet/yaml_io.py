@@ -32,10 +32,9 @@ _MERGE_TAG = "tag:yaml.org,2002:merge"
 class YamlLimitError(yaml.YAMLError):
     """A document broke one of the loader's rules (duplicate key, size, depth, recursion)."""
 
-    def __init__(self, key: str, problem: str, mark: Any = None) -> None:
+    def __init__(self, key: str, problem: str) -> None:
         self.key = key
         self.problem = problem
-        self.problem_mark = mark
         super().__init__(problem)
 
 
@@ -70,10 +69,9 @@ def check_node_graph(root: Node, *, max_nodes: int = MAX_NODES, max_depth: int =
                 continue
             if ident in active:
                 raise YamlLimitError(_dotted(path), f"recursive alias at line {_line(node)} (a node that "
-                                     "contains itself); write the values out", node.start_mark)
+                                     "contains itself); write the values out")
             if depth > max_depth:
-                raise YamlLimitError(_dotted(path), f"nested deeper than {max_depth} levels at line "
-                                     f"{_line(node)}", node.start_mark)
+                raise YamlLimitError(_dotted(path), f"nested deeper than {max_depth} levels at line {_line(node)}")
             if isinstance(node, ScalarNode):
                 sizes[ident] = 1
                 continue
@@ -82,7 +80,7 @@ def check_node_graph(root: Node, *, max_nodes: int = MAX_NODES, max_depth: int =
             for child, child_path in reversed(_children(node, path)):
                 if id(child) in active:
                     raise YamlLimitError(_dotted(child_path), f"recursive alias at line {_line(child)} (a "
-                                         "node that contains itself); write the values out", child.start_mark)
+                                         "node that contains itself); write the values out")
                 stack.append((child, child_path, depth + 1, False))
             continue
         active.discard(ident)
@@ -92,7 +90,6 @@ def check_node_graph(root: Node, *, max_nodes: int = MAX_NODES, max_depth: int =
                 _dotted(path),
                 f"expands to more than {max_nodes:,} values (the aliases at line {_line(node)} and below "
                 "repeat the same data over and over); write the values out",
-                node.start_mark,
             )
         sizes[ident] = total
     return sizes[id(root)]
@@ -119,7 +116,6 @@ def _children(node: Node, path: tuple[str, ...]) -> list[tuple[Node, tuple[str, 
                     dotted,
                     f"duplicate key {name!r} at line {_line(key_node)} (first at line {_line(seen[token])}); "
                     "YAML would silently keep the last one: remove one of them",
-                    key_node.start_mark,
                 )
             seen[token] = key_node
         else:

@@ -166,7 +166,6 @@ class Trainer:
         # `model` may be torch.compile'd: checkpoints hold the original module's state (no "_orig_mod.").
         compiled = hasattr(model, "_orig_mod")
         self.raw_model: nn.Module = getattr(model, "_orig_mod", model).to(self.device)
-        self.loss_fn = loss_fn
         self.evaluate_fn = evaluate_fn
         self.hooks = self._hooks(hooks) if self.runtime.is_main else []
         num_workers = cap_num_workers(num_workers)
@@ -227,7 +226,6 @@ class Trainer:
         self.best_value: float | None = None
         self.best_step: int | None = None
         self.last_metrics: dict[str, float] = {}
-        self.last_eval_step: int | None = None
         self.history: list[dict[str, float]] = []
         self.last_checkpoint: Path | None = None
         self.resumed_from: Path | None = None
@@ -434,7 +432,6 @@ class Trainer:
                 restore_rng_state(rng)
                 self._set_train_mode()
             self.last_metrics = metrics
-            self.last_eval_step = self.step
             value = metrics.get(self.tcfg.best_metric)
             if value is None:
                 LOGGER.warning(
