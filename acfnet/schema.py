@@ -365,8 +365,6 @@ def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = 
         raised = ctx["error"]
         sub = _join(key, raised.key) if raised.key else key
         return error_class(sub, error_message(raised), raised.source or sources.of(sub))
-    if kind == "value_error" and str(ctx.get("error")) == "_bool_":
-        return error_class(key, f"expected {_kind(field_tp)}, got {_got(value)}", where)
     bare = _unwrap(field_tp)
     if kind == "literal_error":
         return error_class(key, one_of(value, typing.get_args(bare)), where)
@@ -387,7 +385,7 @@ def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = 
         return error_class(key, f"expected a mapping of {name} fields, got {_got(value)}", where)
     if kind == "dict_type":
         return error_class(key, f"expected a mapping, got {_got(value)}", where)
-    if kind.startswith(("int_", "float_", "bool_", "string_", "finite_number")) or kind in ("bool_type",):
+    if kind.startswith(("int_", "float_", "bool_", "string_", "finite_number")) or str(ctx.get("error")) == "_bool_":
         return error_class(key, f"expected {_kind(field_tp)}, got {_got(value)}", where)
     message = error["msg"]
     return error_class(key, f"{message}, got {_got(value)}", where)

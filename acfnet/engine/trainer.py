@@ -238,10 +238,7 @@ class Trainer:
                 raise TypeError(
                     f"Trainer hooks must subclass acfnet.engine.hooks.HookBase; got {type(hook).__name__}"
                 )
-        built_in: list[HookBase] = [MetricsLog()]
-        if self.tcfg.progress:
-            built_in.append(ProgressBar())
-        return [*hooks, *built_in]
+        return [*hooks, MetricsLog(), *([ProgressBar()] if self.tcfg.progress else [])]
 
     def _total_steps(self) -> int:
         """The smaller of ``train.epochs`` (in steps) and ``train.max_steps`` (the config sets at least one)."""
@@ -548,9 +545,9 @@ class Trainer:
                 if self.tcfg.eval_every and self.step % self.tcfg.eval_every == 0 and not last_step:
                     self.evaluate()
                 stopped = self._should_stop() and not last_step
-                if (self.tcfg.checkpoint_every and self.step % self.tcfg.checkpoint_every == 0) or stopped:
-                    if not last_step:
-                        self.save_checkpoint()
+                periodic = bool(self.tcfg.checkpoint_every) and self.step % self.tcfg.checkpoint_every == 0
+                if (periodic or stopped) and not last_step:
+                    self.save_checkpoint()
                 if last_step or stopped:
                     break
                 tick = time.perf_counter()
