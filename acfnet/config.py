@@ -395,17 +395,17 @@ def load_yaml_tree(path: str | os.PathLike[str]) -> dict[str, Any]:
     return _load_tree(resolved, Sources(str(resolved)), ())
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """``"train.lr=5e-4"`` → ``(["train", "lr"], 5e-4)``; the value is parsed as YAML (``null`` → None)."""
+def parse_override(text: str, origin: str | None = None) -> tuple[list[str], Any]:
+    """``"train.lr=5e-4"`` → ``(["train", "lr"], 5e-4)``; the value is parsed as YAML (``null`` → None).
+    Errors name ``origin`` (default: the command line)."""
     from acfnet.yaml_io import load_yaml
 
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key or any(not part for part in key.split(".")):
-        raise ConfigError(
-            key or text, f"override {text!r} must look like key.sub=value (e.g. train.lr=5e-4)", "command line"
-        )
-    origin = f"command-line override {text!r}"
+        raise ConfigError(key or text, f"override {text!r} must look like key.sub=value (e.g. train.lr=5e-4)",
+                          origin or "command line")
+    origin = origin or f"command-line override {text!r}"
     try:
         value = load_yaml(raw, origin, key=key) if raw.strip() else None
     except ConfigError as exc:
@@ -466,14 +466,9 @@ def load_config(
     sources = Sources(str(resolved))
     tree = _load_tree(resolved, sources, ())
     for text in overrides:
-        key = text.partition("=")[0].strip()
-        origin = (override_origins or {}).get(key) or f"command-line override {text!r}"
-        try:
-            parts, value = parse_override(text)
-        except ConfigError as exc:
-            if origin.startswith("command-line override"):
-                raise
-            raise ConfigError(exc.key, error_message(exc), origin) from None
+        origin = (override_origins or {}).get(text.partition("=")[0].strip())
+        parts, value = parse_override(text, origin)
+        origin = origin or f"command-line override {text!r}"
         for created in _apply_override(tree, parts, value, origin):
             sources.by_key[created] = origin
         sources.by_key[".".join(parts)] = origin
