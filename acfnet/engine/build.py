@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -23,7 +24,7 @@ DATASET_BENCHMARKS = {"motorcycle": "middlebury"}
 
 
 def default_benchmark(cfg: ExperimentConfig) -> str:
-    """``eval.benchmark``, else the dataset's (``data.benchmark`` or the dataset name)."""
+    """``eval.benchmark``, else the dataset's (:data:`DATASET_BENCHMARKS`, else the dataset name)."""
     if cfg.eval.benchmark:
         return cfg.eval.benchmark
     return DATASET_BENCHMARKS.get(cfg.data.dataset, cfg.data.dataset)
@@ -41,12 +42,10 @@ def evaluate_under(cfg: ExperimentConfig, model: nn.Module, loader: Any, device:
 def make_evaluator(cfg: ExperimentConfig, device: torch.device) -> EvaluateFn:
     """``evaluate_fn`` for :class:`Trainer`: ``evaluate_model`` on ``eval.split`` (built on first use; plots
     only at the final evaluation)."""
-    state: dict[str, Any] = {}
+    loader = functools.cache(lambda: build_eval_loader(cfg))
 
     def run(model: nn.Module, step: int, out_dir: Path, final: bool) -> Mapping[str, Any]:
-        if "loader" not in state:
-            state["loader"] = build_eval_loader(cfg)
-        return evaluate_under(cfg, model, state["loader"], device, out_dir, plots=cfg.eval.plots and final)
+        return evaluate_under(cfg, model, loader(), device, out_dir, plots=cfg.eval.plots and final)
 
     return run
 

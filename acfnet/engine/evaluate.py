@@ -1,11 +1,9 @@
 """Evaluate a checkpoint on a dataset split: :func:`evaluate` (config + checkpoint → metrics, files, MLflow).
 
-Also the model-loading helpers shared by the CLI (``predict``, ``kitti-submit``). Both build the model that
-the checkpoint records (``acfnet.models.record``), never another one that merely has tensors of the same
-shapes: :func:`load_trained_model` from the checkpoint alone (so ``predict`` needs no config file), and
-:func:`build_checkpoint_model` under a config, refusing a config that disagrees with the record on an option
-that changes what the weights compute (unless the user overrode that key on the command line) and naming the
-mismatching tensors when the checkpoint belongs to another architecture.
+Also the model-loading helpers of the CLI: :func:`load_trained_model` (from the checkpoint alone, so ``predict``
+needs no config file) and :func:`build_checkpoint_model` (under a config: ``evaluate``, ``kitti-submit``). Both
+build the model the checkpoint records (``acfnet.models.record``), never another one that merely has tensors of
+the same shapes.
 """
 
 from __future__ import annotations
