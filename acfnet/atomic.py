@@ -9,6 +9,7 @@ killed outright (SIGKILL, power loss) leaves one, named ``.<target name>.<8 rand
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -20,16 +21,12 @@ from typing import Any
 
 
 def _fsync_dir(folder: Path) -> None:
-    try:
+    with contextlib.suppress(OSError):  # a folder that cannot be opened or synced: the rename stands as it is
         fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 #: The temporary file of target ``NAME``: ``.NAME.<tempfile's 8 random characters>.tmp``.

@@ -22,6 +22,7 @@ training step and per evaluation, plots, metrics JSON and the final checkpoint (
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -323,10 +324,8 @@ class Tracker:
 
     def _record_run_id(self, run_id: str) -> None:
         state = {"tracking_uri": self.uri, "run_id": run_id, "experiment": self.cfg.experiment}
-        try:
+        with contextlib.suppress(OSError):
             atomic_write_json(self.out_dir / TRACKING_STATE_FILE, state, indent=None)  # creates out_dir
-        except OSError:
-            pass
 
 
 def _as_float(value: Any) -> float | None:
