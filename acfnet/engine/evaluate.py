@@ -1,11 +1,9 @@
 """Evaluate a checkpoint on a dataset split: :func:`evaluate` (config + checkpoint → metrics, files, MLflow).
 
-Also the model-loading helpers shared by the CLI (``predict``, ``kitti-submit``). Both build the model that
-the checkpoint records (``acfnet.models.record``), never another one that merely has tensors of the same
-shapes: :func:`load_trained_model` from the checkpoint alone (so ``predict`` needs no config file), and
-:func:`build_checkpoint_model` under a config, refusing a config that disagrees with the record on an option
-that changes what the weights compute (unless the user overrode that key on the command line) and naming the
-mismatching tensors when the checkpoint belongs to another architecture.
+Also the model-loading helpers of the CLI: :func:`load_trained_model` (from the checkpoint alone, so ``predict``
+needs no config file) and :func:`build_checkpoint_model` (under a config: ``evaluate``, ``kitti-submit``). Both
+build the model the checkpoint records (``acfnet.models.record``), never another one that merely has tensors of
+the same shapes.
 """
 
 from __future__ import annotations
@@ -87,14 +85,11 @@ def build_checkpoint_model(
     return CheckpointModel(model, built, payload, resolution)
 
 
-def load_trained_model(
-    checkpoint: str | os.PathLike[str], *, device: str = "auto", overrides: dict[str, Any] | None = None
-) -> LoadedModel:
+def load_trained_model(checkpoint: str | os.PathLike[str], *, device: str = "auto") -> LoadedModel:
     """Build the model recorded in ``checkpoint`` itself (:func:`acfnet.models.record.read_model_record`: its
     ``model_options``, else its stored ``config`` or a converted file's ``model_config``) and load its weights;
     eval mode on ``device`` (``auto`` = CUDA if available). The runtime options (``channels_last``,
-    ``inference_chunk_rows``…) come from the stored config when there is one; ``overrides`` sets
-    ``ModelConfig`` fields on top."""
+    ``inference_chunk_rows``…) come from the stored config when there is one."""
     resolved = torch.device(resolve_device(device))  # a bad name fails before the file is read
     path = Path(checkpoint)
     payload = load_checkpoint(path)
@@ -112,7 +107,6 @@ def load_trained_model(
     values = dataclasses.asdict(record.model_config)
     if cfg is not None:
         values.update({name: getattr(cfg.model, name) for name in RUNTIME_FIELDS})
-    values.update(overrides or {})
     model_cfg = ModelConfig(**values)
     model_cfg.validate()
     model = _built_model(model_cfg, record.s, record.eps, payload, str(path), resolved)
@@ -137,7 +131,6 @@ def evaluate(
     out_dir: str | os.PathLike[str] | None = None,
     *,
     split: str | None = None,
-    track: bool = True,
     overridden: Collection[str] = (),
     config_name: str | None = None,
 ) -> dict[str, Any]:
@@ -159,8 +152,6 @@ def evaluate(
     cfg.validate()
     split = split or cfg.eval.split
     ckpt = Path(checkpoint)
-    if not ckpt.is_file():
-        raise CheckpointError(f"{ckpt}: checkpoint not found")
     runtime = setup_runtime(cfg.train)
     built = build_checkpoint_model(cfg, ckpt, runtime.device, overridden=overridden, config_name=config_name)
     model, cfg = built.model, built.config
@@ -170,7 +161,7 @@ def evaluate(
     run_dir = ckpt.resolve().parent.parent if ckpt.resolve().parent.name == CHECKPOINT_DIR else cfg.resolved_out_dir()
     out = Path(out_dir) if out_dir is not None else run_dir / "eval" / f"{split}-{ckpt.stem}"
     metrics = evaluate_under(cfg, model, build_eval_loader(cfg, split), runtime.device, out, plots=cfg.eval.plots)
-    if track and cfg.tracking.enabled and runtime.is_main:
+    if cfg.tracking.enabled and runtime.is_main:
         tracker = Tracker(
             cfg.tracking,
             out_dir=out,

@@ -6,20 +6,16 @@ The authors released their AcfNet weights from DMB (``configs/AcfNet/scene_flow_
 ``tests/models/data/dmb_acfnet_adaptive_state_dict.tsv``). Their network is ours with five differences that
 the conversion absorbs (see ``docs/model.md``, "The authors' AcfNet code"):
 
-1. **Score, not cost.** Their aggregator outputs a score used as ``softmax(+x)`` (and read by the CENets);
-   ours a cost, ``softmax(−x)``. The last 3D convolution of ``classif1/2/3`` (no bias) is negated, so every
-   output (a sum of them) and its learned upsampling (linear, no bias) are negated; the first CENet
-   convolution (no bias) is negated too, so the CENet sees the same numbers.
+1. **Score, not cost.** Their aggregator outputs a score used as ``softmax(+x)``, ours a cost (``softmax(−x)``):
+   the last 3D convolution of ``classif1/2/3`` and the first CENet convolution (no biases) are negated, so
+   every output, its learned upsampling (linear, no bias) and what the CENet sees are ours.
 2. **Third hourglass** ``dres4(out2, pre2, post2)`` (official PSMNet: ``pre1``): ``model.hourglass3_presqu=pre2``.
-3. **Biases before BatchNorm** on nine convolutions (``layer2/3.0.downsample.0``, ``dres0.0/1``,
-   ``dres1.0/1``, ``classif1/2/3.0``; 416 values). ``BN(conv(x) + b)`` with running mean ``μ`` equals
-   ``BN(conv(x))`` with running mean ``μ − b``; in training the batch mean absorbs ``b`` and the running
-   mean's update keeps the offset ``b`` exactly, so the bias is folded into the running mean.
-4. **CENet** ``conv3×3 D → D//3 → BN → ReLU → conv1×1 → 1`` without bias: ``model.cenet_channels = D//3``
-   (read from the tensors), ``model.cenet_bias = false``. ``σ = α(1 − f) + β`` with ``α = β = 1`` is our
-   ``σ = s(1 − f) + ε`` (``loss.s``, ``loss.eps``).
-5. **SPP upsampling** with ``align_corners=True``: ``model.align_corners = true`` (the learned cost upsampling
-   has no interpolation, so nothing else changes).
+3. **Biases before BatchNorm** on nine convolutions (416 values): ``BN(conv(x) + b)`` with running mean ``μ``
+   is ``BN(conv(x))`` with running mean ``μ − b`` (in training the batch mean absorbs ``b`` and the running
+   mean keeps the offset exactly), so each bias is folded into the running mean.
+4. **CENet** ``conv3×3 D → D//3 → BN → ReLU → conv1×1 → 1`` without bias: ``model.cenet_channels = D//3``,
+   ``model.cenet_bias = false``; their ``σ = α(1 − f) + β``, ``α = β = 1``, is Eq. 5 with ``loss.s = loss.eps = 1``.
+5. **SPP upsampling** with ``align_corners=True``: ``model.align_corners = true`` (the cost upsampling is learned).
 
 Key mapping (``module.`` / ``_orig_mod.`` prefixes stripped first; their ``conv_bn_relu`` is one
 ``Sequential(conv, bn, relu)`` where ours nests ``Sequential(Sequential(conv, bn), ReLU)``)::
@@ -49,9 +45,9 @@ Command line: ``python -m acfnet convert-dmb SRC DST`` (or ``python -m acfnet.mo
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,20 +57,10 @@ import torch
 
 from acfnet.errors import CheckpointError, ConfigError
 from acfnet.models.config import ModelConfig
-from acfnet.models.psmnet_import import (
-    CONVERTED_FORMAT,
-    _atomic_torch_save,
-    _load_file,
-    first_few,
-    strip_wrapper_prefixes,
-)
+from acfnet.models.psmnet_import import _load_file, first_few, named_counts, save_converted, strip_wrapper_prefixes
 from acfnet.models.psmnet_import import _state_dict_of as _psmnet_state_dict_of
-from acfnet.models.record import MODEL_OPTIONS_KEY, model_record
 from acfnet.models.stereo import StereoModel, build_model
-from acfnet.schema import to_dict
 
-#: parameter elements of the authors' adaptive AcfNet at D = 192 (the layout tsv's total).
-DMB_PARAMETER_COUNT = 5_559_264
 #: SPP pool sizes of the authors' backbone (hard-coded there; pools carry no tensors).
 DMB_SPP_POOLS = (64, 32, 16, 8)
 #: DMB keys (``module.`` stripped) whose tensors are negated (score → cost).
@@ -257,11 +243,10 @@ def load_dmb_into(model: StereoModel, payload: Mapping[str, Any], source: str = 
             not torch.equal(regression.double().flatten(), expected_disp):
         shapes.append(f"{DISP_REGRESSION}: must be 0, 1, …, {model.max_disp - 1} (start_disp 0, dilation 1)")
     if unexpected or missing or shapes:
-        parts = [f"{len(items)} {what}: {first_few(items)}" for what, items in
-                 (("tensors of the file that fit no tensor of our AcfNet", unexpected),
-                  ("tensors of our AcfNet missing in the file", missing), ("mismatches", shapes)) if items]
+        parts = named_counts((("tensors of the file that fit no tensor of our AcfNet", unexpected),
+                              ("tensors of our AcfNet missing in the file", missing), ("mismatches", shapes)))
         raise CheckpointError(f"{source}: not the authors' AcfNet as DenseMatchingBenchmark writes it "
-                              f"({'; '.join(parts)}). convert-dmb reads GeneralizedStereoModel checkpoints of "
+                              f"({parts}). convert-dmb reads GeneralizedStereoModel checkpoints of "
                               "configs/AcfNet (PSMNet backbone, AcfNet aggregator, cmn); for official PSMNet "
                               "files use convert-psmnet")
     report = DmbImportReport(checked=[DISP_REGRESSION])
@@ -294,22 +279,19 @@ def convert_dmb_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[s
     """Convert a DMB AcfNet checkpoint to our checkpoint of the same model; returns ``dst``.
 
     Reads ``src`` with ``torch.load(weights_only=True)`` (mmcv's ``meta`` holds only plain values: epoch,
-    iter, mmcv version, time; the optimizer state is tensors and numbers) and writes, atomically,
-    ``{"format": "acfnet-model", "version": 1, "model": state_dict, "model_options": model_record(...),
-    "model_config": ..., "converted_from_dmb": src}``: ``predict``, ``evaluate``, ``kitti-submit`` build the
-    recorded model, and ``train.init_checkpoint`` loads every tensor as from a checkpoint of ours (the file
-    has no ``imported_from`` entry, which marks ``convert-psmnet``'s files, whose weights fill only the
-    backbone of the model being trained). ``s``,
-    ``eps``: the σ of Eq. 5 (DMB's ``cmn.alpha`` / ``cmn.beta``, 1 and 1 in both released configs).
+    iter, mmcv version, time; the optimizer state is tensors and numbers) and writes it with
+    :func:`~acfnet.models.psmnet_import.save_converted` and ``converted_from_dmb: src``: ``predict``,
+    ``evaluate``, ``kitti-submit`` build the recorded model, and ``train.init_checkpoint`` loads every tensor
+    as from a checkpoint of ours (the file has no ``imported_from`` entry, which marks ``convert-psmnet``'s
+    files, whose weights fill only the backbone of the model being trained). ``s``, ``eps``: the σ of Eq. 5
+    (DMB's ``cmn.alpha`` / ``cmn.beta``, 1 and 1 in both released configs).
     """
     src_path, dst_path = Path(src), Path(dst)
     payload = _load_file(src_path)
     cfg = dmb_config(payload, str(src_path), spp_pools=spp_pools)
     model = build_model(cfg, s=s, eps=eps)
     load_dmb_into(model, payload, str(src_path))
-    _atomic_torch_save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
-                        MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps),
-                        "model_config": to_dict(cfg), CONVERTED_FROM_KEY: str(src_path)}, dst_path)
+    save_converted(dst_path, model, cfg, {CONVERTED_FROM_KEY: str(src_path)})
     return dst_path
 
 
@@ -322,17 +304,10 @@ def describe(converted: str | os.PathLike[str]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m acfnet.models.dmb_import",
-                                     description="Convert an AcfNet checkpoint of DenseMatchingBenchmark.")
-    parser.add_argument("src", help="DMB checkpoint (mmcv: {'meta', 'state_dict', ['optimizer']})")
-    parser.add_argument("dst", help="output file (our checkpoint of the same AcfNet)")
-    args = parser.parse_args(argv)
-    try:
-        out = convert_dmb_checkpoint(args.src, args.dst)
-    except CheckpointError as err:
-        parser.exit(2, f"error: {err}\n")
-    print(f"wrote {out} ({describe(out)})")
-    return 0
+    """``python -m acfnet.models.dmb_import SRC DST``: the same as ``python -m acfnet convert-dmb SRC DST``."""
+    from acfnet.__main__ import main as acfnet_main
+
+    return acfnet_main(["convert-dmb", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
