@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -191,6 +192,8 @@ class SweepRuns:
 
 def _set_start_time(client: Any, run_id: str, start_ms: int) -> bool:
     """Set a run's start time in a database store (MLflow has no API call for it); False for other stores."""
+    if "mlflow.store.tracking.sqlalchemy_store" not in sys.modules:
+        return False  # no database store exists yet; importing its ~1 s of SQLAlchemy models would tell us nothing
     try:
         from mlflow.store.tracking.dbmodels.models import SqlRun
         from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import pytest
 
@@ -172,3 +173,21 @@ def test_the_runs_view_shows_the_evaluations_numbers_once_they_are_logged(sweep_
     assert metrics == ["metrics.`val/epe`", "metrics.`motorcycle/epe`", "metrics.`test/epe`",
                        "metrics.`test/sparsification/ause`"]
     assert state["selectedColumns"][-1] == "attributes.`Duration`"
+
+
+def test_a_server_store_skips_the_start_time_without_importing_the_database_models():
+    """Behind an HTTP server the start time cannot be set; finding that out must not cost the import of MLflow's
+    SQLAlchemy models (about a second, paid in every trial's finish at a sweep's end)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from mlflow.tracking import MlflowClient\n"
+        "from orchestrate.runs import _set_start_time\n"
+        "assert _set_start_time(MlflowClient('http://127.0.0.1:9'), 'run', 0) is False\n"
+        "assert 'mlflow.store.tracking.sqlalchemy_store' not in sys.modules, 'the database models were imported'\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[2])
+    assert done.returncode == 0, done.stderr
