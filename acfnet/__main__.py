@@ -18,6 +18,7 @@ arguments (images, ``--out``, ``--device``, ``--precision``) before loading the 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
 import os
@@ -287,11 +288,13 @@ def cmd_kitti_submit(args: argparse.Namespace) -> int:
     message = f"wrote {len(written)} disparity maps to {folder}"
     if not args.no_zip:
         archive = out / f"{cfg.data.dataset}_submission.zip"
-        tmp = archive.with_suffix(".zip.tmp")
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as bundle:
+        from acfnet.atomic import atomic_write_bytes
+
+        packed = io.BytesIO()  # a few MB of PNGs; written like every output: complete or not at all, and durable
+        with zipfile.ZipFile(packed, "w", compression=zipfile.ZIP_DEFLATED) as bundle:
             for path in sorted(written):
                 bundle.write(path, f"disp_0/{path.name}")
-        tmp.replace(archive)
+        atomic_write_bytes(archive, packed.getvalue())
         message += f" and {archive} (disp_0/ at the archive root, as the KITTI server expects)"
     print(message)
     return 0

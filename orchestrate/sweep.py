@@ -287,11 +287,14 @@ def run_sweep(
     interrupted = threading.Event()
     started_ray = False
     # MLflow's runs are prepared while Ray starts: both mostly wait for other processes (the tracking store, Ray's
-    # servers), so side by side they take about as long as the slower one.
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="orchestrate-mlflow") as pool:
+    # servers), so side by side they take about as long as the slower one. Ray Tune's modules (about a second of
+    # imports, which only the Tune run needs) and the report's are imported beside them.
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="orchestrate-mlflow") as pool:
+        if needs_tune:
+            pool.submit(_import_tune_modules)
         tracking = pool.submit(_prepare_tracking, spec, resolved, recorded, uid, kill_after_checkpoint,
                                wipe_out_dir_on_kill, timings)
-        pool.submit(_import_report_modules)  # then, while the trials run, what the report will need
+        pool.submit(_import_report_modules)
         try:
             if needs_tune:
                 t_ray = time.time()
@@ -405,9 +408,8 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     import ray
     from ray import tune
 
-    from orchestrate.console import ProgressTable
     from orchestrate.trial import run_trial
-    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay, RetryKeepsResultsJsonLogger
+    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay, ProgressTable, RetryKeepsResultsJsonLogger
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
@@ -494,6 +496,12 @@ def _prepare_tracking(spec: SweepSpec, resolved: Sequence[ResolvedTrial], record
                                  wipe_out_dir_on_kill))
     timings["prepare_tracking_s"] = time.time() - t0
     return runs, parent_id, run_ids, payloads
+
+
+def _import_tune_modules() -> None:
+    """Import Ray Tune and the sweep's Tune pieces ahead of the Tune run (``orchestrate.console`` imports no Ray)."""
+    import orchestrate.trial  # noqa: F401
+    import orchestrate.tune_glue  # noqa: F401
 
 
 def _import_report_modules() -> None:

@@ -174,6 +174,7 @@ def test_kitti_submit_writes_disp_0_pngs_and_a_zip(tmp_path, capsys):
     assert disp.shape == (30, 50) and np.isfinite(disp).all()  # full size, every pixel predicted
     with zipfile.ZipFile(out / "kitti2015_submission.zip") as bundle:
         assert sorted(bundle.namelist()) == ["disp_0/000000_10.png", "disp_0/000001_10.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["disp_0", "kitti2015_submission.zip"]  # no temp file left
 
 
 def test_convert_psmnet_then_predict_without_a_config(tmp_path, capsys):

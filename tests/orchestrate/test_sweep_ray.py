@@ -130,7 +130,7 @@ def test_killed_trial_is_retried_from_its_checkpoint_in_storage(ray_session, tmp
 def test_interrupted_sweep_resumes_without_rerunning_or_duplicating(ray_session, tmp_path, monkeypatch):
     path = write_tiny_sweep(tmp_path, name="resume", grid={"loss.sigma": [0.8, 1.2, 2.0]})
     spec, resolved = prepare(path)
-    from orchestrate.console import ProgressTable
+    from orchestrate.tune_glue import ProgressTable
 
     complete = ProgressTable.on_trial_complete
     sent = []
@@ -304,8 +304,8 @@ def test_ddp_first_steps_match_one_worker_with_the_same_global_batch(ray_session
     single = load_config(spec.base, [*resolved[0].override_strings(), "train.batch_size=2", "tracking.enabled=false",
                                      f"out_dir={tmp_path / 'single'}"])
     result = train(single, tmp_path / "single", resume=False)
-    a = torch.load(ddp_ckpt, weights_only=False, map_location="cpu")["model"]
-    b = torch.load(result.last_checkpoint, weights_only=False, map_location="cpu")["model"]
+    a = torch.load(ddp_ckpt, weights_only=True, map_location="cpu")["model"]
+    b = torch.load(result.last_checkpoint, weights_only=True, map_location="cpu")["model"]
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
 
