@@ -287,13 +287,14 @@ def run_sweep(
     interrupted = threading.Event()
     started_ray = False
     # MLflow's runs are prepared while Ray starts: both mostly wait for other processes (the tracking store, Ray's
-    # servers), so side by side they take about as long as the slower one. Ray Tune's modules (about a second of
-    # imports, which only the Tune run needs) and the report's are imported beside them.
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="orchestrate-mlflow") as pool:
-        if needs_tune:
-            pool.submit(_import_tune_modules)
+    # servers), so side by side they take about as long as the slower one. Then the same thread imports what the
+    # Tune run (Ray Tune, torch: 2-3 s) and the report will need. (A second thread for the imports was measured
+    # slower: on 2 cores they starved Ray's starting processes and the tracking store's client.)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="orchestrate-mlflow") as pool:
         tracking = pool.submit(_prepare_tracking, spec, resolved, recorded, uid, kill_after_checkpoint,
                                wipe_out_dir_on_kill, timings)
+        if needs_tune:
+            pool.submit(_import_tune_modules)
         pool.submit(_import_report_modules)
         try:
             if needs_tune:
@@ -500,8 +501,10 @@ def _prepare_tracking(spec: SweepSpec, resolved: Sequence[ResolvedTrial], record
 
 def _import_tune_modules() -> None:
     """Import Ray Tune and the sweep's Tune pieces ahead of the Tune run (``orchestrate.console`` imports no Ray)."""
-    import orchestrate.trial  # noqa: F401
-    import orchestrate.tune_glue  # noqa: F401
+    import importlib
+
+    for name in ("orchestrate.trial", "orchestrate.tune_glue"):
+        importlib.import_module(name)
 
 
 def _import_report_modules() -> None:
