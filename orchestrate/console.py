@@ -6,8 +6,7 @@
   a pipe, CI) it prints a new copy only when a row's status changed, or when results changed and the last copy
   is at least ``interval_s`` old — never the same table twice.
 * :func:`estimate_eta` — the ETA arithmetic (see its docstring).
-* the Ray Tune callback that feeds a :class:`TrialBoard` is :class:`orchestrate.tune_glue.ProgressTable` (this
-  module imports no Ray, so a sweep imports Ray Tune only where it starts Ray).
+* :class:`ProgressTable` — the Ray Tune callback that feeds a :class:`TrialBoard`.
 * :func:`quiet_logs`, :func:`hidden_native_lines` — hide Ray's and MLflow's start-up chatter unless ``-v`` /
   ``--verbose``.
 
@@ -23,9 +22,11 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TextIO
+from typing import Any, TextIO
+
+from ray import tune
 
 #: Loggers whose INFO lines a sweep hides unless verbose: MLflow's SQLite schema creation / migration
 #: ("Creating initial MLflow database tables...", "Updating database tables"), alembic's migration steps, and
@@ -241,3 +242,57 @@ class TrialBoard:
     def release(self) -> None:
         """Stop redrawing over what is on screen (something else is about to print)."""
         self._drawn_lines = 0
+
+
+def _trial_id(trial: Any) -> str:
+    return str(trial.config["trial"]["trial_id"])
+
+
+class ProgressTable(tune.Callback):
+    """The Tune callback of a sweep's driver: keeps a :class:`TrialBoard` of the run's trials up to date.
+
+    ``trials``: the ids of the trials this run will run (listed as PENDING from the start), or their number
+    when the ids are not known (pending trials are then counted, not listed)."""
+
+    def __init__(self, sweep: str, metric: str, mode: str, trials: int | Sequence[str], interval_s: float) -> None:
+        ids = [] if isinstance(trials, int) else [str(t) for t in trials]
+        total = trials if isinstance(trials, int) else len(ids)
+        self.metric = metric
+        # No stream is kept (Tune pickles its callbacks): the table goes to tune_glue.OUTPUT["stream"], or stdout.
+        self.board = TrialBoard(sweep, metric, mode, trial_ids=ids, total=total, interval_s=interval_s)
+
+    def _show(self, force: bool = False) -> None:
+        from orchestrate.tune_glue import OUTPUT
+
+        self.board.refresh(force=force, stream=OUTPUT["stream"])
+
+    def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.started(_trial_id(trial))
+        self._show()
+
+    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: Mapping[str, Any],
+                        **info: Any) -> None:
+        value = result.get(self.metric)
+        step = result.get("step")
+        self.board.result(_trial_id(trial), None if step is None else int(step),
+                          None if value is None else float(value))
+        self._show()
+
+    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.finished(_trial_id(trial), "DONE")
+        self._show(force=True)
+
+    def on_trial_recover(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.retried(_trial_id(trial))
+        self._show(force=True)
+
+    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.finished(_trial_id(trial), "FAILED")
+        self._show(force=True)
+
+    def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
+        self._show()  # on a TTY: the elapsed time and ETA tick; elsewhere: prints only what changed
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        self._show(force=True)
+        self.board.release()

@@ -287,15 +287,11 @@ def run_sweep(
     interrupted = threading.Event()
     started_ray = False
     # MLflow's runs are prepared while Ray starts: both mostly wait for other processes (the tracking store, Ray's
-    # servers), so side by side they take about as long as the slower one. Then the same thread imports what the
-    # Tune run (Ray Tune, torch: 2-3 s) and the report will need. (A second thread for the imports was measured
-    # slower: on 2 cores they starved Ray's starting processes and the tracking store's client.)
+    # servers), so side by side they take about as long as the slower one.
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="orchestrate-mlflow") as pool:
         tracking = pool.submit(_prepare_tracking, spec, resolved, recorded, uid, kill_after_checkpoint,
                                wipe_out_dir_on_kill, timings)
-        if needs_tune:
-            pool.submit(_import_tune_modules)
-        pool.submit(_import_report_modules)
+        pool.submit(_import_report_modules)  # then, while the trials run, what the report will need
         try:
             if needs_tune:
                 t_ray = time.time()
@@ -409,8 +405,9 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     import ray
     from ray import tune
 
+    from orchestrate.console import ProgressTable
     from orchestrate.trial import run_trial
-    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay, ProgressTable, RetryKeepsResultsJsonLogger
+    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay, RetryKeepsResultsJsonLogger
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
@@ -497,14 +494,6 @@ def _prepare_tracking(spec: SweepSpec, resolved: Sequence[ResolvedTrial], record
                                  wipe_out_dir_on_kill))
     timings["prepare_tracking_s"] = time.time() - t0
     return runs, parent_id, run_ids, payloads
-
-
-def _import_tune_modules() -> None:
-    """Import Ray Tune and the sweep's Tune pieces ahead of the Tune run (``orchestrate.console`` imports no Ray)."""
-    import importlib
-
-    for name in ("orchestrate.trial", "orchestrate.tune_glue"):
-        importlib.import_module(name)
 
 
 def _import_report_modules() -> None:

@@ -1,6 +1,5 @@
-"""Ray Tune pieces (imports Ray and torch): the driver's callbacks (the Ctrl+C relay, :class:`ProgressTable`
-feeding the live table of :mod:`orchestrate.console`, the JSON result writer) and the trial's
-:class:`TuneReportHook`, the trainer hook that reports evaluations to Tune.
+"""Ray Tune pieces (imports Ray and torch): the driver's Ctrl+C relay, and the trial's :class:`TuneReportHook`,
+the trainer hook that reports evaluations to Tune (the driver's live table is :mod:`orchestrate.console`).
 
 They are module-level classes so that Tune pickles them by reference; the state they share with the driver
 (the interrupt flag, the output stream) lives in module globals, not in the pickled objects. Only the Ray
@@ -14,7 +13,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,7 +21,6 @@ from ray import tune
 from ray.tune.logger import JsonLoggerCallback
 
 from acfnet.engine.hooks import HookBase
-from orchestrate.console import TrialBoard
 
 if TYPE_CHECKING:
     from acfnet.engine.trainer import Trainer
@@ -149,58 +147,6 @@ class TuneReportHook(HookBase):
         if fault.get("wipe_out_dir"):
             shutil.rmtree(self.out_dir, ignore_errors=True)
         os.kill(os.getpid(), signal.SIGKILL)
-
-
-def _trial_id(trial: Any) -> str:
-    return str(trial.config["trial"]["trial_id"])
-
-
-class ProgressTable(tune.Callback):
-    """The Tune callback of a sweep's driver: keeps a :class:`TrialBoard` of the run's trials up to date.
-
-    ``trials``: the ids of the trials this run will run (listed as PENDING from the start), or their number
-    when the ids are not known (pending trials are then counted, not listed)."""
-
-    def __init__(self, sweep: str, metric: str, mode: str, trials: int | Sequence[str], interval_s: float) -> None:
-        ids = [] if isinstance(trials, int) else [str(t) for t in trials]
-        total = trials if isinstance(trials, int) else len(ids)
-        self.metric = metric
-        # No stream is kept (Tune pickles its callbacks): the table goes to OUTPUT["stream"], or stdout.
-        self.board = TrialBoard(sweep, metric, mode, trial_ids=ids, total=total, interval_s=interval_s)
-
-    def _show(self, force: bool = False) -> None:
-        self.board.refresh(force=force, stream=OUTPUT["stream"])
-
-    def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.board.started(_trial_id(trial))
-        self._show()
-
-    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: Mapping[str, Any],
-                        **info: Any) -> None:
-        value = result.get(self.metric)
-        step = result.get("step")
-        self.board.result(_trial_id(trial), None if step is None else int(step),
-                          None if value is None else float(value))
-        self._show()
-
-    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.board.finished(_trial_id(trial), "DONE")
-        self._show(force=True)
-
-    def on_trial_recover(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.board.retried(_trial_id(trial))
-        self._show(force=True)
-
-    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.board.finished(_trial_id(trial), "FAILED")
-        self._show(force=True)
-
-    def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
-        self._show()  # on a TTY: the elapsed time and ETA tick; elsewhere: prints only what changed
-
-    def on_experiment_end(self, trials: list, **info: Any) -> None:
-        self._show(force=True)
-        self.board.release()
 
 
 class RetryKeepsResultsJsonLogger(JsonLoggerCallback):
