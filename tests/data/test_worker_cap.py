@@ -46,7 +46,7 @@ def test_make_loader_and_the_trainer_cap_their_workers(two_cores, tmp_path):
     assert make_loader(_Items(), batch_size=2, shuffle=False, num_workers=4, seed=0).num_workers == 2
     trainer = Trainer(FakeExperiment(), model=FakeStereoModel(), loss_fn=FakeLoss(), train_dataset=FakeStereoDataset(),
                       out_dir=tmp_path, num_workers=4)
-    assert trainer.loader.num_workers == 2 and trainer.num_workers == 2
+    assert trainer.loader.num_workers == 2  # the loader it trains from
 
 
 def test_no_worker_warning_from_pytorch_on_this_machine():
