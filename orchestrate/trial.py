@@ -300,7 +300,7 @@ def _run_ddp(payload: Mapping[str, Any], resume: bool) -> TuneReportHook:
                 events.last_checkpoint = ckpt
             report_to_tune(data, ckpt)
             if ckpt:
-                events._maybe_kill_self()
+                events.maybe_kill_self()
         elif kind == "done":
             done = True
     thread.join()

@@ -129,9 +129,9 @@ class TuneReportHook(HookBase):
             self._pending_ckpt = None
         self._report({**metrics, "step": float(step), "start_step": float(self.start_step)}, ckpt)
         if ckpt is not None:
-            self._maybe_kill_self()
+            self.maybe_kill_self()
 
-    def _maybe_kill_self(self) -> None:
+    def maybe_kill_self(self) -> None:
         """Fault injection (``payload["fault"]``): SIGKILL this process once, after its first checkpoint."""
         fault = self.payload.get("fault")
         if not fault:
@@ -173,7 +173,7 @@ class QueueReportHook(TuneReportHook):
         super().__init__(payload, lambda metrics, ckpt: queue.put(("report", metrics, ckpt)))
         self.queue = queue
 
-    def _maybe_kill_self(self) -> None:
+    def maybe_kill_self(self) -> None:
         """No fault injection here: a data-parallel trial's fault kills the Tune trial's process (the relay)."""
 
 

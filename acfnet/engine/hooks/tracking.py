@@ -70,7 +70,8 @@ class TrackingHook(HookBase):
     def on_checkpoint(self, trainer: Trainer, path: Path) -> None:
         # A checkpoint is what a retry resumes from, so MLflow must hold everything logged before it: a process
         # killed right after handing the checkpoint on (to Tune) would otherwise lose the metrics still queued,
-        # and the retry, starting after them, would never log them again. (A flush that times out only waits.)
+        # and the retry, starting after them, would never log them again. The wait is bounded by the tracker's
+        # flush_timeout_s: a server that does not answer delays the checkpoint's report, it never fails the run.
         self.tracker.flush()
 
     def after_train(self, trainer: Trainer, result: TrainResult) -> None:
