@@ -58,3 +58,14 @@ def test_only_an_occlusion_mask_makes_noc_its_complement() -> None:
     result = accumulator.compute()
     assert result["occ/num_pixels"] == 1 and result["noc/num_pixels"] == 3
     assert result["occ/epe"] == pytest.approx(5.0) and result["noc/epe"] == pytest.approx(1 / 3)
+
+
+def test_a_constant_sigma_map_is_all_bright_without_a_division_by_zero() -> None:
+    """A uniform model's σ is one value everywhere (min = max): every pixel is at the low end, so all white, and
+    no 0 / 0 reaches the cast to uint8 (which gives an undefined value and a RuntimeWarning)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gray = sigma_to_gray(np.full((2, 3), 1.2))
+    assert gray.shape == (2, 3, 3) and (gray == 255).all()
