@@ -40,8 +40,7 @@ def remove_orphaned_placement_groups() -> list[str]:
     import ray
     from ray.util.placement_group import PlacementGroup, remove_placement_group
 
-    removed = []
-    for group_id in orphaned_placement_groups():
+    orphans = orphaned_placement_groups()
+    for group_id in orphans:
         remove_placement_group(PlacementGroup(ray.PlacementGroupID.from_hex(group_id)))
-        removed.append(group_id)
-    return removed
+    return orphans

@@ -194,11 +194,9 @@ def _set_start_time(client: Any, run_id: str, start_ms: int) -> bool:
     """Set a run's start time in a database store (MLflow has no API call for it); False for other stores."""
     if "mlflow.store.tracking.sqlalchemy_store" not in sys.modules:
         return False  # no database store exists yet; importing its ~1 s of SQLAlchemy models would tell us nothing
-    try:
-        from mlflow.store.tracking.dbmodels.models import SqlRun
-        from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
-    except ImportError:
-        return False
+    from mlflow.store.tracking.dbmodels.models import SqlRun  # imported with the store module, so present
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
     store = getattr(getattr(client, "_tracking_client", None), "store", None)
     if not isinstance(store, SqlAlchemyStore):
         return False
