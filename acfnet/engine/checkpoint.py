@@ -32,12 +32,9 @@ import os
 import pickle
 import random
 import re
-import struct
 import warnings
 import zipfile
-import zlib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -90,11 +87,6 @@ def _file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-#: What reading a damaged zip archive can raise (bad headers, sizes, flags, compression or CRC).
-_ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, RuntimeError, ValueError,
-               OSError, EOFError, struct.error, zlib.error, UnicodeDecodeError)
-
-
 def _verify_zip_records(target: Path) -> bool:
     """Check the CRC-32 of every member of ``target``'s zip archive. False if ``target`` is in torch's legacy
     pickle format (nothing to check); raises CheckpointError if the archive is unreadable or a CRC fails."""
@@ -104,7 +96,7 @@ def _verify_zip_records(target: Path) -> bool:
     try:
         with zipfile.ZipFile(target) as archive:
             bad_member = archive.testzip()
-    except _ZIP_ERRORS as exc:
+    except Exception as exc:  # a damaged archive raises many kinds (bad headers, sizes, flags, compression)
         raise CheckpointError(
             f"{target}: checkpoint is corrupt or truncated ({target.stat().st_size} bytes; its zip archive cannot "
             f"be read: {exc}); it was not loaded. Use an earlier checkpoint."
@@ -203,35 +195,26 @@ def list_step_checkpoints(folder: str | os.PathLike[str]) -> list[tuple[int, Pat
     root = Path(folder)
     if not root.is_dir():
         return []
-    found = []
-    for child in root.iterdir():
-        match = _STEP_FILE.match(child.name)
-        if match and child.is_file():
-            found.append((int(match.group(1)), child))
-    return sorted(found)
+    matches = ((_STEP_FILE.match(child.name), child) for child in root.iterdir())
+    return sorted((int(match.group(1)), child) for match, child in matches if match and child.is_file())
 
 
-@dataclass
-class CheckpointScan:
-    """What :func:`scan_step_checkpoints` found in a folder."""
-
-    found: tuple[Path, dict[str, Any]] | None
-    """The newest step checkpoint that verifies and loads, as ``(path, payload)``, or None."""
-    rejected: list[tuple[Path, str]] = field(default_factory=list)
-    """Every newer step checkpoint that did not, as ``(path, reason)``, newest first."""
-
-
-def scan_step_checkpoints(folder: str | os.PathLike[str]) -> CheckpointScan:
+def scan_step_checkpoints(
+    folder: str | os.PathLike[str],
+) -> tuple[tuple[Path, dict[str, Any]] | None, list[tuple[Path, str]]]:
     """Try the step checkpoints of ``folder`` newest first until one verifies and loads (none is loaded
-    unverified: a file failing its check is rejected with the reason, and skipped with a RuntimeWarning)."""
+    unverified: a file failing its check is rejected with the reason, and skipped with a RuntimeWarning).
+
+    Returns ``(found, rejected)``: the first that loads as ``(path, payload)`` (None if none does) and every
+    newer one that did not as ``(path, reason)``, newest first."""
     rejected: list[tuple[Path, str]] = []
     for _, path in reversed(list_step_checkpoints(folder)):
         try:
-            return CheckpointScan((path, load_checkpoint(path)), rejected)
+            return (path, load_checkpoint(path)), rejected
         except CheckpointError as exc:
             rejected.append((path, str(exc)))
             warnings.warn(f"skipping unusable checkpoint: {exc}", RuntimeWarning, stacklevel=2)
-    return CheckpointScan(None, rejected)
+    return None, rejected
 
 
 def latest_valid_checkpoint(folder: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]] | None:
@@ -239,7 +222,7 @@ def latest_valid_checkpoint(folder: str | os.PathLike[str]) -> tuple[Path, dict[
 
     A corrupt newer file is skipped with a warning naming it (it is never loaded).
     """
-    return scan_step_checkpoints(folder).found
+    return scan_step_checkpoints(folder)[0]
 
 
 def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> list[Path]:

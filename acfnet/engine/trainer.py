@@ -80,30 +80,20 @@ EvaluateFn = Callable[[nn.Module, int, Path, bool], Mapping[str, Any]]
 
 def build_optimizer(params: Sequence[nn.Parameter] | Iterator[nn.Parameter], cfg: TrainConfig) -> torch.optim.Optimizer:
     """RMSprop (paper: "standard settings", i.e. torch's alpha 0.99, eps 1e-8) or Adam, with ``cfg.lr``."""
-    params = [p for p in params if p.requires_grad]
-    if cfg.optimizer == "rmsprop":
-        return torch.optim.RMSprop(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    if cfg.optimizer == "adam":
-        return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    raise ConfigError("train.optimizer", f"unknown optimizer {cfg.optimizer!r}; use rmsprop or adam")
+    optimizers = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
+    if cfg.optimizer not in optimizers:
+        raise ConfigError("train.optimizer", f"unknown optimizer {cfg.optimizer!r}; use rmsprop or adam")
+    return optimizers[cfg.optimizer]([p for p in params if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
 def _float_terms(terms: Mapping[str, Any]) -> dict[str, float]:
     """Scalar loss terms as Python floats (one device sync for all tensor terms)."""
-    values: dict[str, float] = {}
-    tensor_keys, tensors = [], []
-    for key, value in terms.items():
-        if isinstance(value, torch.Tensor):
-            if value.numel() == 1:
-                tensor_keys.append(str(key))
-                tensors.append(value.detach().float().reshape(()))
-        elif isinstance(value, (int, float)) and not isinstance(value, bool):
-            values[str(key)] = float(value)
+    values = {str(k): float(v) for k, v in terms.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    tensors = {str(k): v.detach().float().reshape(()) for k, v in terms.items()
+               if isinstance(v, torch.Tensor) and v.numel() == 1}
     if tensors:
-        devices = {t.device for t in tensors}
-        if len(devices) > 1:
-            tensors = [t.cpu() for t in tensors]
-        values.update(zip(tensor_keys, torch.stack(tensors).tolist()))
+        one_device = len({t.device for t in tensors.values()}) == 1
+        values.update(zip(tensors, torch.stack([t if one_device else t.cpu() for t in tensors.values()]).tolist()))
     return values
 
 
@@ -379,14 +369,14 @@ class Trainer:
         with a warning). With no usable one, start at step 0 only if the folder holds no earlier result: if it
         has step checkpoints (all unusable) or a ``best.pt``, raise CheckpointError naming them and the choices,
         since starting over would overwrite ``best.pt`` and mix two runs in ``metrics.jsonl``."""
-        scan = scan_step_checkpoints(self.ckpt_dir)  # warns of each unusable one
-        if scan.found is not None:
-            self._restore(*scan.found)
-            LOGGER.info("resumed %s from %s (step %d)", self.out_dir, scan.found[0], self.step)
+        found, rejected = scan_step_checkpoints(self.ckpt_dir)  # warns of each unusable one
+        if found is not None:
+            self._restore(*found)
+            LOGGER.info("resumed %s from %s (step %d)", self.out_dir, found[0], self.step)
             return
         best = self.ckpt_dir / BEST_CHECKPOINT
-        if scan.rejected or best.is_file():
-            raise CheckpointError(self._cannot_resume_message(scan.rejected, best))
+        if rejected or best.is_file():
+            raise CheckpointError(self._cannot_resume_message(rejected, best))
 
     def _cannot_resume_message(self, rejected: Sequence[tuple[Path, str]], best: Path) -> str:
         found = "; ".join(reason for _, reason in rejected) or "there is no step checkpoint"
@@ -533,9 +523,7 @@ class Trainer:
                 record = self._train_step(batch)
                 self.step += 1
                 self.batch_in_epoch += 1
-                now = time.perf_counter()
-                rate = global_batch / max(now - tick, 1e-9)
-                tick = now
+                rate = global_batch / max(time.perf_counter() - tick, 1e-9)  # evaluation and checkpoint not included
                 record = {"step": float(self.step), "epoch": float(self.epoch), **record, "samples_per_s": rate}
                 self.history.append(record)
                 terms = {k: v for k, v in record.items() if k != "step"}
