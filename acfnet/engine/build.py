@@ -16,7 +16,7 @@ from acfnet.config import ExperimentConfig
 from acfnet.engine.hooks import HookBase, TrackingHook
 from acfnet.engine.init_weights import load_initial_weights
 from acfnet.engine.results import TrainResult
-from acfnet.engine.runtime import Runtime, seed_everything, setup_runtime
+from acfnet.engine.runtime import seed_everything, setup_runtime
 from acfnet.engine.trainer import EvaluateFn, Trainer
 
 #: data.dataset → the benchmark protocol used when eval.benchmark is null.
@@ -84,7 +84,7 @@ def train(
     bad ``init_checkpoint`` / resume checkpoint and NonFiniteLossError (with a report) if the loss diverges.
     """
     from acfnet.data import NamedErrorDataset, build_dataset, collate
-    from acfnet.models.stereo import build_model
+    from acfnet.models.stereo import build_model, prepare_model
     from acfnet.objective import AcfLoss
     from acfnet.tracking import Tracker
 
@@ -95,7 +95,9 @@ def train(
     model = build_model(cfg.model, s=cfg.loss.s, eps=cfg.loss.eps)
     if cfg.train.init_checkpoint:
         load_initial_weights(model, cfg.train.init_checkpoint, strict=cfg.train.init_strict)
-    model = _prepare(model, cfg, runtime)
+    model = prepare_model(model, runtime.device)  # channels_last, compile, cudnn.benchmark
+    if cfg.train.deterministic:  # over model.cudnn_benchmark
+        torch.backends.cudnn.benchmark = False
     loss_fn = AcfLoss(cfg.loss, cfg.model)
     train_dataset = NamedErrorDataset(build_dataset(cfg.data, "train", max_disp=cfg.model.max_disp))
     all_hooks = list(hooks)
@@ -114,13 +116,3 @@ def train(
         num_workers=cfg.data.num_workers,
     )
     return trainer.run(resume=resume)
-
-
-def _prepare(model: nn.Module, cfg: ExperimentConfig, runtime: Runtime) -> nn.Module:
-    """Runtime options of the model (channels_last, compile, cudnn.benchmark) via the model package."""
-    from acfnet.models.stereo import prepare_model
-
-    prepared = prepare_model(model, runtime.device)
-    if cfg.train.deterministic:
-        torch.backends.cudnn.benchmark = False
-    return prepared

@@ -14,13 +14,6 @@ from acfnet.errors import CheckpointError
 LOGGER = logging.getLogger(__name__)
 
 
-def _is_converted_psmnet(payload: Mapping[str, Any]) -> bool:
-    """Whether ``payload`` is the output of :func:`acfnet.models.psmnet_import.convert_psmnet_checkpoint`."""
-    from acfnet.models.psmnet_import import CONVERTED_FORMAT
-
-    return payload.get("format") == CONVERTED_FORMAT and "imported_from" in payload and "model" in payload
-
-
 def _model_config(model: nn.Module) -> Any:
     """The :class:`acfnet.models.config.ModelConfig` a model was built from, or None (a foreign module)."""
     from acfnet.models.config import ModelConfig
@@ -54,15 +47,17 @@ def load_initial_weights(model: nn.Module, path: str, *, strict: bool = True) ->
     """Initialise ``model`` from checkpoint ``path`` (``train.init_checkpoint``): any acfnet checkpoint or a
     converted PSMNet file. ``strict``: every tensor must match (else CheckpointError naming them); not
     strict: tensors of equal name and shape are loaded, the rest keep their initialisation (logged)."""
+    from acfnet.models.psmnet_import import CONVERTED_FORMAT, first_few, load_psmnet_into
+
     source = f"train.init_checkpoint {path}"
     payload = load_checkpoint(path)
     _warn_if_function_changes(payload, model, source)
     target = _model_config(model)
-    if _is_converted_psmnet(payload) and target is not None and target.backbone == "psmnet":
-        # PSMNet weights (``python -m acfnet convert-psmnet``) initialise the backbone one to one, whatever the
-        # variant; the upsampling and CENet layers of uniform/adaptive keep their own initialisation.
-        from acfnet.models.psmnet_import import load_psmnet_into
-
+    # The output of convert_psmnet_checkpoint (``python -m acfnet convert-psmnet``)?
+    converted = payload.get("format") == CONVERTED_FORMAT and "imported_from" in payload and "model" in payload
+    if converted and target is not None and target.backbone == "psmnet":
+        # PSMNet weights initialise the backbone one to one, whatever the variant; the upsampling and CENet
+        # layers of uniform/adaptive keep their own initialisation.
         report = load_psmnet_into(model, payload["model"], source=source)  # type: ignore[arg-type]
         LOGGER.info("%s: PSMNet backbone loaded (%d tensors, %d negated); %d tensors keep their initialisation",
                     source, len(report.loaded), len(report.negated), len(report.kept_own_init))
@@ -76,8 +71,6 @@ def load_initial_weights(model: nn.Module, path: str, *, strict: bool = True) ->
     if not usable:
         raise CheckpointError(f"{source}: no tensor of the checkpoint fits the model (wrong architecture?)")
     model.load_state_dict(usable, strict=False)
-    from acfnet.models.psmnet_import import first_few
-
     kept = sorted(set(own) - set(usable))
     LOGGER.warning("%s: loaded %d of %d tensors; %d keep their initialisation (%s)", source, len(usable), len(own),
                    len(kept), first_few(kept, 6))

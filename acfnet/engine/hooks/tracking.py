@@ -11,6 +11,7 @@ into one warning on failure), so this hook never stops training.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -27,22 +28,14 @@ if TYPE_CHECKING:
 
 #: Config keys that say where a run lives and which MLflow run it is (a path, run ids and names), not what it
 #: trains: they differ from run to run, so as params they would be all MLflow's compare view shows.
-BOOKKEEPING_KEYS = ("out_dir",)
-BOOKKEEPING_PREFIXES = ("tracking.",)
-#: The tag prefix bookkeeping keys are logged under (``acfnet.config.out_dir``, ``acfnet.config.tracking.run_id``).
-BOOKKEEPING_TAG_PREFIX = "acfnet.config."
+BOOKKEEPING_KEYS = re.compile(r"out_dir|tracking\..*")
 
 
 def split_bookkeeping(flat: Mapping[str, str]) -> tuple[dict[str, str], dict[str, str]]:
-    """``(params, tags)`` of a flattened config: bookkeeping keys (:data:`BOOKKEEPING_KEYS`, anything under
-    :data:`BOOKKEEPING_PREFIXES`) become tags ``acfnet.config.<key>``, everything else stays a param."""
-    params: dict[str, str] = {}
-    tags: dict[str, str] = {}
-    for key, value in flat.items():
-        if key in BOOKKEEPING_KEYS or key.startswith(BOOKKEEPING_PREFIXES):
-            tags[BOOKKEEPING_TAG_PREFIX + key] = str(value)
-        else:
-            params[key] = value
+    """``(params, tags)`` of a flattened config: :data:`BOOKKEEPING_KEYS` become tags ``acfnet.config.<key>``
+    (``acfnet.config.tracking.run_id``), everything else stays a param."""
+    params = {key: value for key, value in flat.items() if not BOOKKEEPING_KEYS.fullmatch(key)}
+    tags = {f"acfnet.config.{key}": str(value) for key, value in flat.items() if BOOKKEEPING_KEYS.fullmatch(key)}
     return params, tags
 
 
