@@ -7,12 +7,7 @@
     result = train(cfg, "runs/demo")                 # TrainResult: checkpoints, final metrics, history
     metrics = evaluate(cfg, result.best_checkpoint)  # metrics of the eval split
 
-Modules: ``trainer`` (the loop, resume, NaN guard), ``hooks`` (what watches the loop: metrics log, progress,
-MLflow tracking), ``build`` (config → components → :func:`train`), ``runtime`` (device, determinism, DDP),
-``data_order`` (seeded resumable sampling), ``init_weights`` (``train.init_checkpoint``, PSMNet import),
-``results`` (TrainResult, the run folder's file names), ``checkpoint`` (atomic, verified files), ``schedules``
-(lr milestones in epochs, warm-up), ``evaluate`` (checkpoint → metrics). Importing this package imports torch,
-never MLflow or Ray.
+Which module does what: docs/training.md, "The loop". Importing this package imports torch, never MLflow or Ray.
 """
 
 from acfnet.engine.build import train

@@ -1,9 +1,6 @@
-"""The order of the training data: a seeded, resumable, distributed sampler and per-sample seeding of augmentation.
-
-The training order is a seeded permutation per epoch (:class:`ResumableSampler`, which is also the distributed
-sampler); each sample's random augmentation runs with the global RNGs re-seeded from ``(seed, epoch, index)``
-(:class:`EpochSeededDataset`), so the data a step sees depends neither on the number of DataLoader workers nor on
-where a run was interrupted.
+"""The order of the training data: a seeded, resumable, distributed sampler (:class:`ResumableSampler`) and
+per-sample seeding of augmentation (:class:`EpochSeededDataset`), so that the data a step sees depends neither
+on the number of DataLoader workers nor on where a run was interrupted.
 """
 
 from __future__ import annotations

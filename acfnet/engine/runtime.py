@@ -1,9 +1,7 @@
 """The process a training runs in: threads, determinism, device, precision check and the DDP wrap.
 
-**Distributed.** When ``torch.distributed`` is initialised (the orchestrator's Ray Train / DDP workers),
-:func:`wrap_for_distributed` wraps the model in ``DistributedDataParallel`` (BatchNorm → SyncBatchNorm on CUDA
-unless ``train.freeze_bn`` keeps BatchNorm in eval mode; gloo works on CPU). ``train.batch_size`` is per
-process: the global batch is ``batch_size × world_size`` (the paper: batch 3 = 1 per GPU × 3 GPUs).
+Under ``torch.distributed`` ``train.batch_size`` is per process: the global batch is ``batch_size × world_size``
+(the paper: batch 3 = 1 per GPU × 3 GPUs); docs/training.md, "Distributed training".
 """
 
 from __future__ import annotations
@@ -87,15 +85,13 @@ def setup_runtime(train_cfg: TrainConfig) -> Runtime:
     rank, world, local_rank = 0, 1, 0
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
-        local_rank = int(os.environ.get("LOCAL_RANK", rank % max(1, torch.cuda.device_count() or 1)))
+        local_rank = int(os.environ.get("LOCAL_RANK", rank % (torch.cuda.device_count() or 1)))
     name = resolve_device(train_cfg.device, "train.device")
-    if name.startswith("cuda"):
-        if name == "cuda":
-            name = f"cuda:{local_rank if world > 1 else torch.cuda.current_device()}"
-        device = torch.device(name)
+    if name == "cuda":
+        name = f"cuda:{local_rank if world > 1 else torch.cuda.current_device()}"
+    device = torch.device(name)
+    if device.type == "cuda":
         torch.cuda.set_device(device)
-    else:
-        device = torch.device("cpu")
     check_precision(train_cfg.precision, device.type)
     # Set either way: a process that ran another trial first (a sweep reuses trial processes) keeps its flags.
     if train_cfg.deterministic:

@@ -3,17 +3,13 @@
 Two steps with the same values (``tests/models/test_stereo.py`` checks the loss, every term, every parameter
 gradient and the BatchNorm statistics):
 
-* :class:`PlainStep` — ``objective(model(left, right), disp)``: the model's forward builds every output's
-  full-resolution ``[B, D, H, W]`` cost, autograd keeps all of them until ``backward``. Any model and any
-  objective with that contract (the trainer's tests use small fakes).
+* :class:`PlainStep` — ``objective(model(left, right), disp)``, for any model and objective with that contract;
+  autograd keeps every output's full-resolution ``[B, D, H, W]`` cost until ``backward``.
 * :class:`EagerHeadStep` — the memory-saving step for a :class:`~acfnet.models.stereo.StereoModel` and the
-  :class:`~acfnet.objective.AcfLoss`: the model's trunk (:meth:`StereoModel.low_resolution_costs`) runs
-  first; then each output's full-resolution stage (:meth:`StereoModel.head`: upsampling, CENet) and its
-  Eq. 7 (:meth:`AcfLoss.output_loss`, which computes the soft argmin in the same pass) run and are
-  differentiated at once, as soon as that output exists. Only the gradient with respect to the output's
-  low-resolution cost (1/k³ of the volume) and the head's parameter gradients are kept, so at most one
-  output's full-resolution activations are alive at a time; ``total.backward()`` then back-propagates
-  through the trunk only.
+  :class:`~acfnet.objective.AcfLoss`: each output's full-resolution head and Eq. 7 are run and differentiated
+  as soon as that output exists, keeping only the gradients of its low-resolution cost (1/k³ of the volume)
+  and of the head's parameters, so at most one output's full-resolution activations are alive at a time
+  (docs/model.md, "Training").
 
 Both are ``nn.Module`` s whose ``forward(left, right, disp_gt, grad_scale)`` is the step, so that
 ``DistributedDataParallel`` (which synchronises the gradients of what its ``forward`` ran) and

@@ -1,9 +1,6 @@
 """MLflow tracking of a training run as a hook: params and tags at the start, train / val metrics as they come,
-artifacts (config, metrics log, final evaluation, last checkpoint) and the run status at the end.
-
-The params are the flattened config less its bookkeeping (``out_dir``, ``tracking.*``), which goes into tags
-``acfnet.config.<key>`` (:func:`split_bookkeeping`): runs of one sweep then differ in their params only where
-their configs differ.
+artifacts (config, metrics log, final evaluation, last checkpoint) and the run status at the end. The params
+are the flattened config less its bookkeeping (:func:`split_bookkeeping`).
 
 The :class:`acfnet.tracking.Tracker` it drives is never fatal (its calls run on a background thread and turn
 into one warning on failure), so this hook never stops training.
@@ -27,7 +24,8 @@ if TYPE_CHECKING:
 
 
 #: Config keys that say where a run lives and which MLflow run it is (a path, run ids and names), not what it
-#: trains: they differ from run to run, so as params they would be all MLflow's compare view shows.
+#: trains: they differ from run to run, so as params they would be all MLflow's compare view shows; as tags,
+#: runs of one sweep differ in their params only where their configs differ.
 BOOKKEEPING_KEYS = re.compile(r"out_dir|tracking\..*")
 
 
