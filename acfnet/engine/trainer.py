@@ -99,13 +99,8 @@ def _float_terms(terms: Mapping[str, Any]) -> dict[str, float]:
 
 def _scalar_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
     """The scalar entries of an evaluation result (drops nested per-sample rows)."""
-    out = {}
-    for key, value in metrics.items():
-        if isinstance(value, torch.Tensor) and value.numel() == 1:
-            value = value.item()
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            out[str(key)] = float(value)
-    return out
+    values = {str(k): v.item() if isinstance(v, torch.Tensor) and v.numel() == 1 else v for k, v in metrics.items()}
+    return {k: float(v) for k, v in values.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
 
 
 def _format_terms(terms: Mapping[str, float]) -> str:
@@ -520,13 +515,11 @@ class Trainer:
             self.loader_generator.manual_seed(_derive_seed(self.tcfg.seed, self.epoch, 0xDA7A))
             tick = time.perf_counter()
             for batch in self.loader:
-                record = self._train_step(batch)
+                terms = {"epoch": float(self.epoch), **self._train_step(batch)}
                 self.step += 1
                 self.batch_in_epoch += 1
-                rate = global_batch / max(time.perf_counter() - tick, 1e-9)  # evaluation and checkpoint not included
-                record = {"step": float(self.step), "epoch": float(self.epoch), **record, "samples_per_s": rate}
-                self.history.append(record)
-                terms = {k: v for k, v in record.items() if k != "step"}
+                terms["samples_per_s"] = global_batch / max(time.perf_counter() - tick, 1e-9)
+                self.history.append({"step": float(self.step), **terms})
                 for hook in self.hooks:
                     hook.after_step(self, self.step, terms)
                 last_step = self.step >= self.total_steps
@@ -538,7 +531,7 @@ class Trainer:
                     self.save_checkpoint()
                 if last_step or stopped:
                     break
-                tick = time.perf_counter()
+                tick = time.perf_counter()  # the throughput leaves out evaluation and checkpoints
         try:
             if not stopped:
                 self.evaluate(final=True)
