@@ -104,10 +104,9 @@ def load_trained_model(checkpoint: str | os.PathLike[str], *, device: str = "aut
             f"{path}: the checkpoint records no model ('model_options', 'config' or 'model_config'); use "
             f"`python -m acfnet evaluate CONFIG --checkpoint` with the config it was trained with.{dmb_hint(payload)}"
         )
-    values = dataclasses.asdict(record.model_config)
+    model_cfg = record.model_config
     if cfg is not None:
-        values.update({name: getattr(cfg.model, name) for name in RUNTIME_FIELDS})
-    model_cfg = ModelConfig(**values)
+        model_cfg = dataclasses.replace(model_cfg, **{name: getattr(cfg.model, name) for name in RUNTIME_FIELDS})
     model_cfg.validate()
     model = _built_model(model_cfg, record.s, record.eps, payload, str(path), resolved)
     step = payload.get("step")

@@ -171,7 +171,9 @@ class Trainer:
                 f"is {self.tcfg.batch_size} but each process only has {per_rank} training samples; lower it",
             )
         self.steps_per_epoch = per_rank // self.tcfg.batch_size  # drop_last: every batch is full
-        self.total_steps = self._total_steps()
+        # The smaller of train.epochs (in steps) and train.max_steps (the config sets at least one).
+        epochs = self.tcfg.epochs * self.steps_per_epoch if self.tcfg.epochs is not None else None
+        self.total_steps = min(limit for limit in (epochs, self.tcfg.max_steps) if limit is not None)
         self.loader_generator = torch.Generator()
         self.loader = DataLoader(
             EpochSeededDataset(train_dataset, self.tcfg.seed),
@@ -183,7 +185,6 @@ class Trainer:
             generator=self.loader_generator,
             worker_init_fn=seed_worker if num_workers > 0 else None,
             pin_memory=self.device.type == "cuda",
-            persistent_workers=False,
         )
 
         # The training step (acfnet.engine.step): the memory-saving EagerHeadStep for a StereoModel with the
@@ -224,11 +225,6 @@ class Trainer:
                     f"Trainer hooks must subclass acfnet.engine.hooks.HookBase; got {type(hook).__name__}"
                 )
         return [*hooks, MetricsLog(), *([ProgressBar()] if self.tcfg.progress else [])]
-
-    def _total_steps(self) -> int:
-        """The smaller of ``train.epochs`` (in steps) and ``train.max_steps`` (the config sets at least one)."""
-        epochs = self.tcfg.epochs * self.steps_per_epoch if self.tcfg.epochs is not None else None
-        return min(limit for limit in (epochs, self.tcfg.max_steps) if limit is not None)
 
     def _set_train_mode(self) -> None:
         """``model.train()``; with ``train.freeze_bn`` every BatchNorm layer is then put back in eval mode
