@@ -218,10 +218,7 @@ def scan_step_checkpoints(
 
 
 def latest_valid_checkpoint(folder: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]] | None:
-    """The newest step checkpoint of ``folder`` that verifies and loads, or None.
-
-    A corrupt newer file is skipped with a warning naming it (it is never loaded).
-    """
+    """The newest step checkpoint of ``folder`` that verifies and loads, or None (:func:`scan_step_checkpoints`)."""
     return scan_step_checkpoints(folder)[0]
 
 
