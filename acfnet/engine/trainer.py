@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import os
 import re
 import shutil
@@ -389,11 +390,8 @@ class Trainer:
 
     # -- evaluation ------------------------------------------------------------------------------------
     def _is_better(self, value: float) -> bool:
-        if not math.isfinite(value):
-            return False
-        if self.best_value is None:
-            return True
-        return value < self.best_value if self.tcfg.best_mode == "min" else value > self.best_value
+        better = operator.lt if self.tcfg.best_mode == "min" else operator.gt
+        return math.isfinite(value) and (self.best_value is None or better(value, self.best_value))
 
     def evaluate(self, final: bool = False) -> dict[str, float]:
         """Validate on rank 0 (RNG states saved and restored around it), update the best checkpoint."""
