@@ -54,37 +54,24 @@ def check_node_graph(root: Node, *, max_nodes: int = MAX_NODES, max_depth: int =
     """The expanded node count of ``root``; raises :class:`YamlLimitError` for a duplicate key, a recursive
     alias, nesting deeper than ``max_depth`` or more than ``max_nodes`` expanded nodes.
 
-    Iterative post-order walk; ``size(node) = 1 + Σ size(child)``, memoised per node object (an alias is
-    the same object as its anchor), so the walk visits each distinct node once.
+    ``size(node) = 1 + Σ size(child)``, memoised per node object (an alias is the same object as its anchor),
+    so each distinct node is visited once; the recursion is at most ``max_depth`` deep.
     """
     sizes: dict[int, int] = {}
-    active: set[int] = set()
-    # stack entries: (node, path, depth, children expanded?)
-    stack: list[tuple[Node, tuple[str, ...], int, bool]] = [(root, (), 0, False)]
-    while stack:
-        node, path, depth, expanded = stack.pop()
+    active: set[int] = set()  # the nodes on the path from the root: meeting one again is a recursive alias
+
+    def size(node: Node, path: tuple[str, ...], depth: int) -> int:
         ident = id(node)
-        if not expanded:
-            if ident in sizes:
-                continue
-            if ident in active:
-                raise YamlLimitError(_dotted(path), f"recursive alias at line {_line(node)} (a node that "
-                                     "contains itself); write the values out")
-            if depth > max_depth:
-                raise YamlLimitError(_dotted(path), f"nested deeper than {max_depth} levels at line {_line(node)}")
-            if isinstance(node, ScalarNode):
-                sizes[ident] = 1
-                continue
-            active.add(ident)
-            stack.append((node, path, depth, True))
-            for child, child_path in reversed(_children(node, path)):
-                if id(child) in active:
-                    raise YamlLimitError(_dotted(child_path), f"recursive alias at line {_line(child)} (a "
-                                         "node that contains itself); write the values out")
-                stack.append((child, child_path, depth + 1, False))
-            continue
+        if ident in sizes:
+            return sizes[ident]
+        if ident in active:
+            raise YamlLimitError(_dotted(path), f"recursive alias at line {_line(node)} (a node that contains "
+                                 "itself); write the values out")
+        if depth > max_depth:
+            raise YamlLimitError(_dotted(path), f"nested deeper than {max_depth} levels at line {_line(node)}")
+        active.add(ident)
+        total = 1 + sum(size(child, child_path, depth + 1) for child, child_path in _children(node, path))
         active.discard(ident)
-        total = 1 + sum(sizes[id(child)] for child, _ in _children(node, path))
         if total > max_nodes:
             raise YamlLimitError(
                 _dotted(path),
@@ -92,7 +79,9 @@ def check_node_graph(root: Node, *, max_nodes: int = MAX_NODES, max_depth: int =
                 "repeat the same data over and over); write the values out",
             )
         sizes[ident] = total
-    return sizes[id(root)]
+        return total
+
+    return size(root, (), 0)
 
 
 def _children(node: Node, path: tuple[str, ...]) -> list[tuple[Node, tuple[str, ...]]]:
