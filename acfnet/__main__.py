@@ -37,19 +37,11 @@ EXIT_USER_ERROR = 2
 # ----------------------------------------------------------------------------------------------------------
 # Sub-commands
 # ----------------------------------------------------------------------------------------------------------
-def _overrides(values: Sequence[str]) -> list[str]:
-    for value in values:
-        if "=" not in value:
-            message = f"expected a key=value override (e.g. train.lr=5e-4), got {value!r}"
-            raise ConfigError(value, message, "command line")
-    return list(values)
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     from acfnet.config import load_config
     from acfnet.engine.build import train
 
-    cfg = load_config(args.config, _overrides(args.overrides))
+    cfg = load_config(args.config, args.overrides)
     result = train(cfg, args.out, resume=not args.fresh)
     summary = {
         "out_dir": str(result.out_dir),
@@ -88,11 +80,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from acfnet.evaluation.benchmarks import format_table
     from acfnet.models.record import overridden_keys
 
-    overrides = _overrides(args.overrides)
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, args.overrides)
     # The model is the checkpoint's; only keys given here may change its recorded options (acfnet.models.record).
     metrics = evaluate(
-        cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(overrides),
+        cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(args.overrides),
         config_name=f"the config {args.config}",
     )
     from acfnet.engine.build import default_benchmark
@@ -260,13 +251,12 @@ def cmd_kitti_submit(args: argparse.Namespace) -> int:
     from acfnet.models.record import overridden_keys
     from acfnet.precision import autocast
 
-    overrides = _overrides(args.overrides)
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, args.overrides)
     if cfg.data.dataset not in ("kitti2015", "kitti2012"):
         raise ConfigError("data.dataset", f"kitti-submit needs kitti2015 or kitti2012, got {cfg.data.dataset!r}")
     runtime = setup_runtime(cfg.train)
     built = build_checkpoint_model(
-        cfg, args.checkpoint, runtime.device, overridden=overridden_keys(overrides),
+        cfg, args.checkpoint, runtime.device, overridden=overridden_keys(args.overrides),
         config_name=f"the config {args.config}",
     )
     model, cfg = built.model, built.config

@@ -7,7 +7,6 @@ Losses and the soft argmin always run in float32 whatever the precision (see ``a
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
 
 import torch
 
@@ -23,13 +22,9 @@ def check_precision(precision: str, device_type: str, key: str = "train.precisio
         raise ConfigError(key, "fp16 autocast needs CUDA; on CPU use 'bf16' (fast on AMX/AVX-512) or 'fp32'")
 
 
-@contextlib.contextmanager
-def autocast(precision: str, device_type: str) -> Iterator[None]:
+def autocast(precision: str, device_type: str) -> contextlib.AbstractContextManager[object]:
     """Context manager: autocast to bf16/fp16 on ``device_type`` (``cpu`` | ``cuda``), or nothing for fp32."""
     check_precision(precision, device_type)
-    dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
-    if dtype is None:
-        yield
-        return
-    with torch.autocast(device_type=device_type, dtype=dtype):
-        yield
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device_type, dtype={"bf16": torch.bfloat16, "fp16": torch.float16}[precision])

@@ -44,6 +44,14 @@ def test_positionals_after_options_and_stray_words_refused(capsys):
         assert exit_info.value.code == 2 and "unrecognized arguments" in capsys.readouterr().err
 
 
+def test_a_word_without_equals_among_the_overrides_is_one_config_error(capsys):
+    """The override parser (acfnet.config.parse_override) is the one check of ``key=value``: the CLI says so in
+    one line naming the word, the command line and the form to write."""
+    assert main(["train", "synthetic_acfnet_adaptive", "train.max_steps=1", "oops"]) == 2
+    err = capsys.readouterr().err
+    assert "error: oops (in command line): override 'oops' must look like key.sub=value (e.g. train.lr=5e-4)" in err
+
+
 def test_evaluate_with_an_override_after_the_checkpoint_runs(tmp_path, capsys):
     _, _, ckpt = _checkpoint(tmp_path)
     argv = ["evaluate", "synthetic_acfnet_adaptive", *TINY, "--checkpoint", str(ckpt), "eval.max_samples=1",
