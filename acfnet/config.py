@@ -152,7 +152,7 @@ class EvalConfig:
 class TrackingConfig:
     """MLflow tracking of one run; tracking failures never stop training. Where (``tracking_uri: null``: the
     environment's ``MLFLOW_TRACKING_URI``, else ``runs/mlflow.db`` beside the run folder) and which run
-    (``run_id`` attaches, ``parent_run_id`` nests): the module docstring of :mod:`acfnet.tracking`."""
+    (``run_id`` attaches, ``parent_run_id`` nests): docs/training.md, "MLflow"."""
 
     enabled: bool = True
     tracking_uri: str | None = None
@@ -167,10 +167,8 @@ class TrackingConfig:
         """Raise ConfigError (``prefix.key``) for an invalid value."""
         check_fields(self, prefix)
         _require(bool(self.experiment), f"{prefix}.experiment", "must be a non-empty experiment name")
-        if self.tracking_uri is not None:
-            problem = tracking_uri_problem(self.tracking_uri)
-            if problem:
-                raise ConfigError(f"{prefix}.tracking_uri", problem)
+        if self.tracking_uri is not None and (problem := tracking_uri_problem(self.tracking_uri)):
+            raise ConfigError(f"{prefix}.tracking_uri", problem)
         for key in self.tags:
             _require(len(key) <= 250, f"{prefix}.tags.{key[:40]}", "tag names must be at most 250 characters")
 
@@ -488,12 +486,8 @@ def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
         dotted = f"{prefix}{key}"
         if isinstance(value, Mapping) and value:
             flat.update(flatten(value, f"{dotted}."))
-        elif isinstance(value, (list, dict)):
-            flat[dotted] = json.dumps(value)
-        elif value is None:
-            flat[dotted] = "null"
-        elif isinstance(value, bool):
-            flat[dotted] = "true" if value else "false"
+        elif value is None or isinstance(value, (bool, list, dict)):
+            flat[dotted] = json.dumps(value)  # null, true / false, lists and {} as JSON
         else:
             flat[dotted] = str(value)
     return flat

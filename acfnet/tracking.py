@@ -1,23 +1,11 @@
 """MLflow tracking for one run — never fatal.
 
 :class:`Tracker` records the resolved config (flattened into params), the git commit (tag), metrics per
-training step and per evaluation, plots, metrics JSON and the final checkpoint (artifacts).
-
-* **Where**: ``TrackingConfig.tracking_uri``, else the environment variable ``MLFLOW_TRACKING_URI``, else a
-  local SQLite store ``sqlite:///<abs parent of out_dir>/mlflow.db`` (``runs/mlflow.db`` for the default
-  ``out_dir = runs/<name>``). MLflow 3 refuses the plain file store, hence SQLite. For any SQLite store the
-  experiment's artifacts go to ``mlartifacts/`` beside the database file. Browse with
-  ``mlflow ui --backend-store-uri sqlite:///ABS/PATH/runs/mlflow.db``.
-* **Which run**: ``run_id`` attaches to an existing run (the orchestrator pre-creates child runs); otherwise a
-  run resumed from a checkpoint continues the MLflow run recorded in ``<out_dir>/tracking.json``; otherwise a
-  new run is created in ``experiment``, nested under ``parent_run_id`` if given (tag ``mlflow.parentRunId``).
-* **Never fatal**: all MLflow calls run on one background thread, so a slow or unreachable server never blocks
-  a training step. The first failure issues ONE ``RuntimeWarning`` naming the URI and the error; after that
-  the tracker is a no-op. ``close()`` waits at most ``flush_timeout_s`` for pending calls. An http(s) server
-  that does not accept connections is waited for up to :data:`SERVER_WAIT_S` when the run starts (a server
-  restarting while a sweep goes on), then given up.
-
-``mlflow`` is imported on the background thread, on first use, so ``import acfnet`` stays cheap.
+training step and per evaluation, plots, metrics JSON and the final checkpoint (artifacts). All MLflow calls
+run on one background thread; the first failure issues ONE ``RuntimeWarning`` and makes the tracker a no-op.
+Which store (``tracking_uri``, ``$MLFLOW_TRACKING_URI``, else ``runs/mlflow.db``), which run (attached,
+resumed, nested) and how long a starting run waits for a server: docs/training.md, "MLflow". ``mlflow`` is
+imported on the background thread, on first use, so ``import acfnet`` stays cheap.
 """
 
 from __future__ import annotations
@@ -57,16 +45,12 @@ def resolve_tracking_uri(cfg: TrackingConfig, out_dir: str | os.PathLike[str]) -
     ``artifact_location`` is a ``file://`` URI beside the database for SQLite stores, else None (the
     server's default).
     """
-    uri = cfg.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or ""
-    if not uri:
-        root = Path(out_dir).resolve().parent
-        uri = f"sqlite:///{root / 'mlflow.db'}"
-    artifact_location = None
-    if uri.startswith("sqlite:///"):
-        db_path = Path(uri[len("sqlite:///") :])
-        if db_path.is_absolute():
-            artifact_location = (db_path.parent / "mlartifacts").as_uri()
-    return uri, artifact_location
+    uri = (cfg.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
+           or f"sqlite:///{Path(out_dir).resolve().parent / 'mlflow.db'}")
+    db_path = Path(uri.removeprefix("sqlite:///"))
+    if uri.startswith("sqlite:///") and db_path.is_absolute():
+        return uri, (db_path.parent / "mlartifacts").as_uri()
+    return uri, None
 
 
 def read_tracking_state(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
@@ -132,7 +116,6 @@ class Tracker:
         self.cfg = cfg
         self.out_dir = Path(out_dir)
         self.run_name = cfg.run_name or run_name
-        self.enabled = cfg.enabled
         self.resume = resume
         self.flush_timeout_s = flush_timeout_s
         # The default store lives beside the training run folder; `uri_base` lets an evaluation written
@@ -150,7 +133,7 @@ class Tracker:
     @property
     def active(self) -> bool:
         """True while calls are still being recorded (enabled, not failed, not closed)."""
-        return self.enabled and not self.failed and not self._closed
+        return self.cfg.enabled and not self.failed and not self._closed
 
     def start(self, params: Mapping[str, Any] | None = None, tags: Mapping[str, str] | None = None) -> None:
         """Create or attach to the run, then record ``params`` (flattened config) and ``tags``."""
@@ -250,17 +233,15 @@ class Tracker:
         all_tags = {**git_commit_tags(), **{str(k): str(v) for k, v in self.cfg.tags.items()}, **tags}
         if self.cfg.parent_run_id:
             all_tags["mlflow.parentRunId"] = self.cfg.parent_run_id
-        experiment_id: str | None = None
-        if run_id:
+        attached = bool(run_id)
+        if attached:
             client.get_run(run_id)  # raises if it does not exist
             client.update_run(run_id, status="RUNNING")
         else:
-            experiment_id = self._experiment_id(client)
-            run = client.create_run(experiment_id, run_name=self.run_name, tags=all_tags)
-            run_id = run.info.run_id
+            run_id = client.create_run(self._experiment_id(client), run_name=self.run_name, tags=all_tags).info.run_id
         self.run_id = run_id
         self._record_run_id(run_id)
-        if experiment_id is None:  # attached to an existing run: add our tags to it
+        if attached:  # an existing run: add our tags to it
             self._set_tags(all_tags)
         self._log_params(params)
 
@@ -329,13 +310,12 @@ class Tracker:
 
 
 def _as_float(value: Any) -> float | None:
+    """``value`` (a number or a 0-d tensor / array) as a float, None if it is none; NaN / inf are kept (MLflow
+    stores them), so a divergence is visible."""
     try:
-        if hasattr(value, "item"):
-            value = value.item()
-        number = float(value)
+        return float(value.item() if hasattr(value, "item") else value)
     except (TypeError, ValueError):
         return None
-    return number  # NaN / inf are recorded as such (MLflow stores them), so a divergence is visible
 
 
 def _check_reachable(uri: str, timeout_s: float = 3.0, wait_s: float | None = None) -> None:
