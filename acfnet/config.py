@@ -142,10 +142,14 @@ class EvalConfig:
     plots: bool = True
 
     def validate(self, prefix: str = "eval") -> None:
-        """Raise ConfigError (``prefix.key``) for a value outside its field type."""
+        """Raise ConfigError (``prefix.key``) for a value outside its field type or an unknown benchmark."""
         check_fields(self, prefix)
-        if self.benchmark is not None and not self.benchmark:
-            raise ConfigError(f"{prefix}.benchmark", "must be a benchmark name or null (= from the dataset)")
+        if self.benchmark is not None:
+            from acfnet.evaluation.benchmarks import BENCHMARKS
+            from acfnet.schema import one_of
+
+            if self.benchmark not in BENCHMARKS:
+                raise ConfigError(f"{prefix}.benchmark", one_of(self.benchmark, BENCHMARKS))
 
 
 @dataclass
@@ -274,12 +278,6 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
                     f"the largest SPP pool ({largest}) exceeds the 1/4-resolution features of {key} "
                     f"({height}x{width} → {height // 4}x{width // 4}); use pools ≤ {min(height, width) // 4}",
                 )
-    if cfg.eval.benchmark is not None:
-        from acfnet.evaluation.benchmarks import BENCHMARKS
-        from acfnet.schema import one_of
-
-        if cfg.eval.benchmark not in BENCHMARKS:
-            raise ConfigError("eval.benchmark", one_of(cfg.eval.benchmark, BENCHMARKS))
 
 
 def _experiment_namespace() -> dict[str, Any]:

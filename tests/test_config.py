@@ -11,6 +11,7 @@ import yaml
 
 from acfnet.config import (
     PRECISIONS,
+    EvalConfig,
     ExperimentConfig,
     TrainConfig,
     config_from_dict,
@@ -162,6 +163,15 @@ def test_out_of_range_values_are_refused_before_anything_runs(override, key, fra
         load_config("synthetic_acfnet_adaptive", [override])
     assert info.value.key == key and fragment in str(info.value)
     assert info.value.source == f"command-line override {override!r}"
+
+
+@pytest.mark.parametrize("benchmark", ["kitti2016", ""])
+def test_an_eval_section_built_in_code_refuses_an_unknown_benchmark(benchmark):
+    """The benchmark names are checked by EvalConfig itself, not only within a whole experiment."""
+    with pytest.raises(ConfigError, match=r"must be one of 'sceneflow'") as info:
+        EvalConfig(benchmark=benchmark).validate()
+    assert info.value.key == "eval.benchmark" and f"got {benchmark!r}" in str(info.value)
+    EvalConfig(benchmark="kitti2015").validate()
 
 
 def test_bad_base_path_and_bad_yaml(tmp_path):
