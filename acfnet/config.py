@@ -1,12 +1,9 @@
 """Experiment configuration: YAML files with ``base:`` inheritance, dotted overrides, typed validation.
 
-An experiment is one :class:`ExperimentConfig` (``name``, ``model``, ``loss``, ``data``, ``train``, ``eval``,
-``tracking``, ``out_dir``). :func:`load_config` reads the file (:func:`acfnet.yaml_io.load_yaml`), follows
-``base:`` (deep merge, the child wins), applies ``key.sub=value`` overrides, converts with
-:func:`acfnet.schema.convert` and validates; every problem is ONE :class:`acfnet.errors.ConfigError` naming
-the dotted key, the file or override it came from, and the fix. The steps and their rules: docs/configs.md,
-"Loading". Importing this module is cheap: the model / loss / data configs are imported only when an
-:class:`ExperimentConfig` is built.
+An experiment is one :class:`ExperimentConfig`. :func:`load_config` reads, merges, overrides, converts
+(:func:`acfnet.schema.convert`) and validates it; every problem is ONE :class:`acfnet.errors.ConfigError`
+naming the dotted key, the file or override it came from, and the fix (docs/configs.md, "Loading"). Importing
+this module is cheap: the model / loss / data configs are imported only when an ExperimentConfig is built.
 """
 
 from __future__ import annotations
@@ -68,12 +65,8 @@ class TrainConfig:
     ``batch_size × world_size`` under DistributedDataParallel). ``lr_milestones`` are in **epochs** and
     converted to steps with the number of steps per epoch; at each milestone the lr is multiplied by
     ``lr_gamma`` (KITTI fine-tuning: milestones (100, 300), gamma 1/3). ``checkpoint_every`` /
-    ``eval_every`` are in steps; 0 means "only at the end of training".
-
-    ``freeze_bn``: every BatchNorm layer stays in eval mode while training (normalises with its running
-    statistics, which are not updated; its affine weight and bias still train). Useful for fine-tuning with
-    tiny per-process batches and for checking that DDP over N ranks × batch b equals one process × batch N·b
-    (with batch statistics per rank, no such equality holds).
+    ``eval_every`` are in steps; 0 means "only at the end of training". ``freeze_bn`` keeps every BatchNorm
+    layer in eval mode while training (its affine weight and bias still train). Every field: docs/configs.md.
     """
 
     epochs: PositiveInt | None = None
@@ -119,12 +112,10 @@ class TrainConfig:
             )
         if self.precision == "fp16" and self.device == "cpu":
             raise ConfigError(f"{prefix}.precision", "fp16 autocast needs CUDA; on CPU use 'bf16' or 'fp32'")
-        _require(bool(self.best_metric), f"{prefix}.best_metric", "must name a validation metric, e.g. 'epe'")
-        _require(
-            bool(DEVICE_RE.match(self.device)),
-            f"{prefix}.device",
-            f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}",
-        )
+        if not self.best_metric:
+            raise ConfigError(f"{prefix}.best_metric", "must name a validation metric, e.g. 'epe'")
+        if not DEVICE_RE.match(self.device):
+            raise ConfigError(f"{prefix}.device", f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
 
 
 @dataclass
@@ -170,11 +161,13 @@ class TrackingConfig:
     def validate(self, prefix: str = "tracking") -> None:
         """Raise ConfigError (``prefix.key``) for an invalid value."""
         check_fields(self, prefix)
-        _require(bool(self.experiment), f"{prefix}.experiment", "must be a non-empty experiment name")
+        if not self.experiment:
+            raise ConfigError(f"{prefix}.experiment", "must be a non-empty experiment name")
         if self.tracking_uri is not None and (problem := tracking_uri_problem(self.tracking_uri)):
             raise ConfigError(f"{prefix}.tracking_uri", problem)
         for key in self.tags:
-            _require(len(key) <= 250, f"{prefix}.tags.{key[:40]}", "tag names must be at most 250 characters")
+            if len(key) > 250:
+                raise ConfigError(f"{prefix}.tags.{key[:40]}", "tag names must be at most 250 characters")
 
 
 #: URI schemes of the MLflow tracking stores (mlflow.tracking._tracking_service.utils): SQLAlchemy databases
@@ -290,12 +283,6 @@ def _experiment_namespace() -> dict[str, Any]:
     namespace = {"ModelConfig": ModelConfig, "LossConfig": LossConfig, "DataConfig": DataConfig}
     globals().update(namespace)
     return namespace
-
-
-# -------------------------------------------------------------------------------------------- Small helpers
-def _require(condition: bool, key: str, message: str) -> None:
-    if not condition:
-        raise ConfigError(key, message)
 
 
 # ----------------------------------------------------------------------- YAML files, inheritance, overrides

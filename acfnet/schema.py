@@ -1,14 +1,11 @@
 """The one schema layer of experiment configs and sweep files: pydantic v2 builds typed sections from plain YAML
 data, and its ``ValidationError`` becomes our :class:`acfnet.errors.ConfigError` here, in one place.
 
-A *section* is a stdlib dataclass (constructing one in code stays free and cheap) whose field types hold the
-bounds and choices (``Annotated[int, Ge(1)]``, ``Literal[...]``). :func:`convert` builds one from plain data
-with pydantic and the project's rules (:func:`_project_rules`); :func:`translate` turns the first pydantic error
-into ONE ``ConfigError`` with the dotted key (``grid.loss.sigma[1]``), the file or override it came from
-(:class:`Sources`), what was expected and "did you mean"; then the section's ``validate(prefix)`` checks what
-one field's type cannot say. :func:`check_fields` applies the field types to a section built in code. Why
-pydantic, and the rules with examples: docs/configs.md, "The schema layer". Importing this module is cheap:
-pydantic is imported when the first schema is built.
+A *section* is a stdlib dataclass whose field types hold the bounds and choices (``Annotated[int, Ge(1)]``,
+``Literal[...]``). :func:`convert` builds one from plain data and runs its ``validate(prefix)``; :func:`translate`
+turns the first pydantic error into ONE ``ConfigError`` (dotted key, source, what was expected, "did you mean");
+:func:`check_fields` applies the field types to a section built in code. Why pydantic, and the rules with
+examples: docs/configs.md, "The schema layer". pydantic is imported when the first schema is built.
 """
 
 from __future__ import annotations

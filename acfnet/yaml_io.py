@@ -1,13 +1,10 @@
 """The one YAML reader of the project: ``yaml.SafeLoader`` that refuses duplicate keys and alias bombs.
 
-Every YAML text acfnet and the orchestrator read (experiment configs, ``key=value`` override values, sweep
-files) goes through :func:`load_yaml`. On top of ``yaml.safe_load`` it refuses, with the file, the dotted key
-and the line: duplicate mapping keys (PyYAML silently keeps the last; keys brought in by a merge key ``<<:`` may
-be overridden), documents whose expanded size exceeds :data:`MAX_NODES` (nested aliases expand exponentially;
-the size is counted on the composed node graph, each distinct node once, before anything is built), recursive
-aliases, nesting deeper than :data:`MAX_DEPTH`, and whatever PyYAML or Python refuse to build (docs/configs.md,
-"Reading YAML"). Every problem is one :class:`acfnet.errors.ConfigError`; the caller chooses the class
-(``error_class``, e.g. the orchestrator's ``SweepError``) and the key prefix of whole-file problems (``<yaml>``).
+Every YAML text acfnet and the orchestrator read goes through :func:`load_yaml`, which checks the composed node
+graph (:func:`check_node_graph`: duplicate keys, size, recursion, depth) before anything is built; what it
+refuses and why: docs/configs.md, "Reading YAML". Every problem is one :class:`acfnet.errors.ConfigError`; the
+caller chooses the class (``error_class``, e.g. the orchestrator's ``SweepError``) and the key of whole-file
+problems (``<yaml>``).
 """
 
 from __future__ import annotations
