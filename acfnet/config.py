@@ -403,13 +403,13 @@ def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: 
         raise ConfigError("base", "cannot be overridden on the command line; edit the file", origin)
     node = tree
     created: list[str] = []
-    for depth, part in enumerate(parts[:-1]):
+    for depth, part in enumerate(parts[:-1], start=1):
+        prefix = ".".join(parts[:depth])
         child = node.get(part)
         if child is None:
             child = node[part] = {}
-            created.append(".".join(parts[: depth + 1]))
+            created.append(prefix)
         if not isinstance(child, dict):
-            prefix = ".".join(parts[: depth + 1])
             raise ConfigError(prefix, f"is a value ({child!r}), not a section; cannot set {'.'.join(parts)}", origin)
         node = child
     node[parts[-1]] = value

@@ -156,12 +156,9 @@ def run_validate(obj: Any, prefix: str, sources: Sources, error_class: type[Conf
     fields); a ConfigError keeps its key and gets the source that key came from. An empty ``prefix`` (a
     whole document) leaves the section's own default prefix (``ModelConfig.validate`` says ``model.…``)."""
     validate = getattr(obj, "validate", None)
-    if not callable(validate) or isinstance(obj, type):
-        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-            for fld in dataclasses.fields(obj):
-                value = getattr(obj, fld.name)
-                if dataclasses.is_dataclass(value) and not isinstance(value, type):
-                    run_validate(value, _join(prefix, fld.name), sources, error_class)
+    if not callable(validate):
+        for fld in dataclasses.fields(obj) if dataclasses.is_dataclass(obj) else ():
+            run_validate(getattr(obj, fld.name), _join(prefix, fld.name), sources, error_class)
         return
     key = prefix or type(obj).__name__
     try:
