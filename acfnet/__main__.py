@@ -121,8 +121,8 @@ def check_output_folder(out: Path, flag: str) -> None:
         if not os.access(out, os.W_OK | os.X_OK):
             raise ConfigError(flag, f"the folder {out} is not writable; give another folder", "command line")
         return
-    ancestor = next((p for p in out.absolute().parents if p.exists()), None)
-    if ancestor is None or not ancestor.is_dir():
+    ancestor = next(p for p in out.absolute().parents if p.exists())  # the root at the latest
+    if not ancestor.is_dir():
         raise ConfigError(flag, f"cannot create the folder {out}: {ancestor} is a file, not a folder; give a path "
                           "under an existing folder", "command line")
     if not os.access(ancestor, os.W_OK | os.X_OK):

@@ -40,7 +40,7 @@ _TRUNCATION_MARK = "…[truncated]"
 
 
 def resolve_tracking_uri(cfg: TrackingConfig, out_dir: str | os.PathLike[str]) -> tuple[str, str | None]:
-    """``(tracking_uri, artifact_location)`` for a run writing to ``out_dir`` (see the module docstring).
+    """``(tracking_uri, artifact_location)`` for a run writing to ``out_dir`` (docs/training.md, "MLflow").
 
     ``artifact_location`` is a ``file://`` URI beside the database for SQLite stores, else None (the
     server's default).
@@ -95,7 +95,7 @@ def git_commit_tags(start: str | os.PathLike[str] | None = None) -> dict[str, st
 
 
 class Tracker:
-    """MLflow for one run (see the module docstring). Every public method returns at once and never raises.
+    """MLflow for one run (docs/training.md, "MLflow"). Every public method returns at once and never raises.
 
     Use as ``tracker.start(params)`` … ``tracker.log_metrics({...}, step)`` … ``tracker.close("FINISHED")``
     (the training loop's TrackingHook closes with FAILED / KILLED on an error). ``out_dir`` receives
