@@ -454,9 +454,7 @@ def load_config(
         origin = origin or f"command-line override {text!r}"
         for created in _apply_override(tree, parts, value, origin):
             sources.by_key[created] = origin
-        sources.by_key[".".join(parts)] = origin
-        if isinstance(value, Mapping):
-            sources.record_tree(value, origin, ".".join(parts) + ".")
+        sources.record_tree({".".join(parts): value}, origin)  # the key, and the keys of a mapping value
     tree.setdefault("name", resolved.stem)
     _experiment_namespace()
     return convert(ExperimentConfig, tree, sources=sources)

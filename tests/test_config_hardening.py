@@ -154,6 +154,15 @@ def test_a_file_key_is_still_blamed_on_the_file(tmp_path):
     assert f"(in {path})" in str(info.value)
 
 
+
+def test_a_key_inside_a_mapping_override_is_blamed_on_the_override_not_on_the_file_it_replaced(tmp_path):
+    """``train={batch_size: 0}`` replaces the file's train section: its keys come from the override."""
+    path = _write(tmp_path, "base: smoke.yaml\ntrain:\n  batch_size: 2\n")
+    override = "train={batch_size: 0, max_steps: 1}"
+    with pytest.raises(ConfigError) as info:
+        load_config(path, [override])
+    assert info.value.key == "train.batch_size" and info.value.source == f"command-line override {override!r}"
+
 # ------------------------------------------------------------------------------------------- tracking URI
 
 
