@@ -372,14 +372,11 @@ def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = 
         size = ctx.get("max_length", ctx.get("min_length"))
         shape = "a non-empty list" if (kind, size) == ("too_short", 1) else f"a list of {wanted} {size} values"
         return error_class(key, f"expected {shape}, got {_got(value)}", where)
-    if kind in ("tuple_type", "list_type", "iterable_type", "set_type"):
-        return error_class(key, f"expected a list, got {_got(value)}", where)
-    if kind in ("dataclass_type", "dataclass_exact_type"):
-        name = getattr(bare, "__name__", "section")
-        return error_class(key, f"expected a mapping of {name} fields, got {_got(value)}", where)
-    if kind == "dict_type":
-        return error_class(key, f"expected a mapping, got {_got(value)}", where)
+    section = f"a mapping of {getattr(bare, '__name__', 'section')} fields"
+    shapes = {"dict_type": "a mapping", "dataclass_type": section, "dataclass_exact_type": section,
+              **dict.fromkeys(("tuple_type", "list_type", "iterable_type", "set_type"), "a list")}
+    if kind in shapes:
+        return error_class(key, f"expected {shapes[kind]}, got {_got(value)}", where)
     if kind.startswith(("int_", "float_", "bool_", "string_", "finite_number")) or str(ctx.get("error")) == "_bool_":
         return error_class(key, f"expected {_kind(field_tp)}, got {_got(value)}", where)
-    message = error["msg"]
-    return error_class(key, f"{message}, got {_got(value)}", where)
+    return error_class(key, f"{error['msg']}, got {_got(value)}", where)

@@ -89,9 +89,7 @@ def git_commit_tags(start: str | os.PathLike[str] | None = None) -> dict[str, st
         sha, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return {}
-    if not sha:
-        return {}
-    return {"mlflow.source.git.commit": sha, "acfnet.git_dirty": "true" if dirty else "false"}
+    return {"mlflow.source.git.commit": sha, "acfnet.git_dirty": "true" if dirty else "false"} if sha else {}
 
 
 class Tracker:
