@@ -94,20 +94,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _pair_item(left_path: Path, right_path: Path, multiple: int) -> dict[str, Any]:
-    """The test-time batch of one image pair (normalised, padded top/right to ``multiple``)."""
+    """The test-time batch of one image pair (normalised, padded top/right to ``multiple``); DataError (naming
+    both files and their sizes) for images of different sizes."""
     import numpy as np
 
     from acfnet.data import EvalTransform, StereoSample, collate, read_image
 
     left, right = read_image(left_path), read_image(right_path)
-    if left.shape != right.shape:
-        raise DataError(
-            f"{left_path} is {left.shape[0]}x{left.shape[1]} but {right_path} is {right.shape[0]}x{right.shape[1]} "
-            "(H x W); a rectified stereo pair must have one size"
-        )
-    disp = np.full(left.shape[:2], np.nan, dtype=np.float32)
+    disp = np.full(left.shape[:2], np.nan, dtype=np.float32)  # no ground truth
     sample = StereoSample(left=left, right=right, disp=disp, name=left_path.stem)
-    return collate([EvalTransform(multiple)(sample)])
+    return collate([EvalTransform(multiple)(sample.validate(f"{left_path}, {right_path}"))])  # one size
 
 
 def check_output_folder(out: Path, flag: str) -> None:
