@@ -24,8 +24,8 @@ from annotated_types import Ge
 
 from acfnet.errors import ConfigError
 
-__all__ = ["NonNegativeInt", "PositiveInt", "Sources", "check_fields", "convert", "error_message", "one_of",
-           "run_validate", "suggest", "to_dict", "translate"]
+__all__ = ["NonNegativeInt", "PositiveInt", "Sources", "check_fields", "convert", "error_message", "join_key",
+           "one_of", "run_validate", "suggest", "to_dict", "translate"]
 
 #: Field types of counts and sizes (``expected an integer >= 1, got 0``).
 PositiveInt = Annotated[int, Ge(1)]
@@ -158,7 +158,7 @@ def run_validate(obj: Any, prefix: str, sources: Sources, error_class: type[Conf
     validate = getattr(obj, "validate", None)
     if not callable(validate):
         for fld in dataclasses.fields(obj) if dataclasses.is_dataclass(obj) else ():
-            run_validate(getattr(obj, fld.name), _join(prefix, fld.name), sources, error_class)
+            run_validate(getattr(obj, fld.name), join_key(prefix, fld.name), sources, error_class)
         return
     key = prefix or type(obj).__name__
     try:
@@ -186,7 +186,7 @@ def check_fields(section: Any, prefix: str) -> None:
     if change is not None:
         loc, value = change
         key, field_tp, _ = _walk(type(section), loc)
-        raise ConfigError(_join(prefix, key), f"expected {_kind(field_tp)}, got {_got(value)}")
+        raise ConfigError(join_key(prefix, key), f"expected {_kind(field_tp)}, got {_got(value)}")
 
 
 def _first_change(given: Any, checked: Any, loc: tuple[Any, ...]) -> tuple[tuple[Any, ...], Any] | None:
@@ -229,7 +229,7 @@ def to_dict(section: Any) -> Any:
 # ---------------------------------------------------------------------------------------------- translating
 
 
-def _join(prefix: str, name: str) -> str:
+def join_key(prefix: str, name: str) -> str:
     """``prefix`` + ``name`` as a dotted key (``grid.loss.sigma`` + ``[1]`` → ``grid.loss.sigma[1]``)."""
     if not prefix or not name:
         return prefix or name
@@ -274,21 +274,21 @@ def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
         fields = _fields(bare)
         if fields and isinstance(part, str):
             tp, description = fields.get(part, (Any, None))
-            key = _join(key, part)
+            key = join_key(key, part)
         elif origin in (dict, Mapping) or bare is dict:
             args = typing.get_args(bare)
             key_tp, tp = args if len(args) == 2 else (Any, Any)
-            key = _join(key, str(part))
+            key = join_key(key, str(part))
         elif isinstance(part, int):
             args = typing.get_args(bare)
             if origin is tuple and args and args[-1] is not Ellipsis:
                 tp = args[part] if part < len(args) else Any
             else:
                 tp = args[0] if args else Any
-            key = _join(key, f"[{part}]")
+            key = join_key(key, f"[{part}]")
         else:
             tp = Any
-            key = _join(key, str(part))
+            key = join_key(key, str(part))
     return key, tp, description
 
 
@@ -341,23 +341,23 @@ def translate(exc: Any, tp: Any, *, prefix: str = "", sources: Sources | None = 
         parent, parent_tp, _ = _walk(tp, loc[:-1])
         valid = list(_fields(_unwrap(parent_tp)))
         name = str(loc[-1])
-        dotted = _join(_join(prefix, parent), name)
-        section = _join(prefix, parent) or "the top level"
+        dotted = join_key(join_key(prefix, parent), name)
+        section = join_key(prefix, parent) or "the top level"
         return error_class(dotted, f"unknown key in {section}{suggest(name, valid)}; valid keys: {', '.join(valid)}",
                            sources.of(dotted))
     inner, field_tp, description = _walk(tp, loc)
-    key = _join(prefix, inner) or "<top level>"
+    key = join_key(prefix, inner) or "<top level>"
     where = sources.of(key)
     if kind == "missing" and loc and isinstance(loc[-1], int):  # a fixed-length list that is too short
         key, field_tp, _ = _walk(tp, loc[:-1])
-        key = _join(prefix, key)
+        key = join_key(prefix, key)
         kind = "too_short"  # pydantic gives the whole list as the input
     if kind in ("missing", "missing_argument"):
         hint = f"; {description}" if description else ""
         return error_class(key, f"required key is missing{hint}", sources.of(key.rpartition(".")[0]) or where)
     if kind == "value_error" and isinstance(ctx.get("error"), ConfigError):
         raised = ctx["error"]
-        sub = _join(key, raised.key) if raised.key else key
+        sub = join_key(key, raised.key) if raised.key else key
         return error_class(sub, error_message(raised), raised.source or sources.of(sub))
     bare = _unwrap(field_tp)
     if kind == "literal_error":

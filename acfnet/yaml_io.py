@@ -9,12 +9,14 @@ problems (``<yaml>``).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from acfnet.errors import ConfigError
+from acfnet.schema import join_key
 
 __all__ = ["MAX_DEPTH", "MAX_NODES", "StrictSafeLoader", "YamlLimitError", "load_yaml"]
 
@@ -40,10 +42,7 @@ def _line(node: Node) -> int:
 
 
 def _dotted(path: tuple[str, ...]) -> str:
-    text = ""
-    for part in path:
-        text += part if part.startswith("[") or not text else f".{part}"
-    text = text or "<top level>"
+    text = functools.reduce(join_key, path, "") or "<top level>"
     return text if len(text) <= 120 else f"{text[:60]}…{text[-55:]}"
 
 
