@@ -37,19 +37,11 @@ EXIT_USER_ERROR = 2
 # ----------------------------------------------------------------------------------------------------------
 # Sub-commands
 # ----------------------------------------------------------------------------------------------------------
-def _overrides(values: Sequence[str]) -> list[str]:
-    for value in values:
-        if "=" not in value:
-            message = f"expected a key=value override (e.g. train.lr=5e-4), got {value!r}"
-            raise ConfigError(value, message, "command line")
-    return list(values)
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     from acfnet.config import load_config
     from acfnet.engine.build import train
 
-    cfg = load_config(args.config, _overrides(args.overrides))
+    cfg = load_config(args.config, args.overrides)
     result = train(cfg, args.out, resume=not args.fresh)
     summary = {
         "out_dir": str(result.out_dir),
@@ -88,11 +80,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from acfnet.evaluation.benchmarks import format_table
     from acfnet.models.record import overridden_keys
 
-    overrides = _overrides(args.overrides)
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, args.overrides)
     # The model is the checkpoint's; only keys given here may change its recorded options (acfnet.models.record).
     metrics = evaluate(
-        cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(overrides),
+        cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(args.overrides),
         config_name=f"the config {args.config}",
     )
     from acfnet.engine.build import default_benchmark
@@ -103,20 +94,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _pair_item(left_path: Path, right_path: Path, multiple: int) -> dict[str, Any]:
-    """The test-time batch of one image pair (normalised, padded top/right to ``multiple``)."""
+    """The test-time batch of one image pair (normalised, padded top/right to ``multiple``); DataError (naming
+    both files and their sizes) for images of different sizes."""
     import numpy as np
 
     from acfnet.data import EvalTransform, StereoSample, collate, read_image
 
     left, right = read_image(left_path), read_image(right_path)
-    if left.shape != right.shape:
-        raise DataError(
-            f"{left_path} is {left.shape[0]}x{left.shape[1]} but {right_path} is {right.shape[0]}x{right.shape[1]} "
-            "(H x W); a rectified stereo pair must have one size"
-        )
-    disp = np.full(left.shape[:2], np.nan, dtype=np.float32)
+    disp = np.full(left.shape[:2], np.nan, dtype=np.float32)  # no ground truth
     sample = StereoSample(left=left, right=right, disp=disp, name=left_path.stem)
-    return collate([EvalTransform(multiple)(sample)])
+    return collate([EvalTransform(multiple)(sample.validate(f"{left_path}, {right_path}"))])  # one size
 
 
 def check_output_folder(out: Path, flag: str) -> None:
@@ -130,8 +117,8 @@ def check_output_folder(out: Path, flag: str) -> None:
         if not os.access(out, os.W_OK | os.X_OK):
             raise ConfigError(flag, f"the folder {out} is not writable; give another folder", "command line")
         return
-    ancestor = next((p for p in out.absolute().parents if p.exists()), None)
-    if ancestor is None or not ancestor.is_dir():
+    ancestor = next(p for p in out.absolute().parents if p.exists())  # the root at the latest
+    if not ancestor.is_dir():
         raise ConfigError(flag, f"cannot create the folder {out}: {ancestor} is a file, not a folder; give a path "
                           "under an existing folder", "command line")
     if not os.access(ancestor, os.W_OK | os.X_OK):
@@ -260,13 +247,12 @@ def cmd_kitti_submit(args: argparse.Namespace) -> int:
     from acfnet.models.record import overridden_keys
     from acfnet.precision import autocast
 
-    overrides = _overrides(args.overrides)
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, args.overrides)
     if cfg.data.dataset not in ("kitti2015", "kitti2012"):
         raise ConfigError("data.dataset", f"kitti-submit needs kitti2015 or kitti2012, got {cfg.data.dataset!r}")
     runtime = setup_runtime(cfg.train)
     built = build_checkpoint_model(
-        cfg, args.checkpoint, runtime.device, overridden=overridden_keys(overrides),
+        cfg, args.checkpoint, runtime.device, overridden=overridden_keys(args.overrides),
         config_name=f"the config {args.config}",
     )
     model, cfg = built.model, built.config

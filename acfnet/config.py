@@ -1,12 +1,9 @@
 """Experiment configuration: YAML files with ``base:`` inheritance, dotted overrides, typed validation.
 
-An experiment is one :class:`ExperimentConfig` (``name``, ``model``, ``loss``, ``data``, ``train``, ``eval``,
-``tracking``, ``out_dir``). :func:`load_config` reads the file (:func:`acfnet.yaml_io.load_yaml`), follows
-``base:`` (deep merge, the child wins), applies ``key.sub=value`` overrides, converts with
-:func:`acfnet.schema.convert` and validates; every problem is ONE :class:`acfnet.errors.ConfigError` naming
-the dotted key, the file or override it came from, and the fix. The steps and their rules: docs/configs.md,
-"Loading". Importing this module is cheap: the model / loss / data configs are imported only when an
-:class:`ExperimentConfig` is built.
+An experiment is one :class:`ExperimentConfig`. :func:`load_config` reads, merges, overrides, converts
+(:func:`acfnet.schema.convert`) and validates it; every problem is ONE :class:`acfnet.errors.ConfigError`
+naming the dotted key, the file or override it came from, and the fix (docs/configs.md, "Loading"). Importing
+this module is cheap: the model / loss / data configs are imported only when an ExperimentConfig is built.
 """
 
 from __future__ import annotations
@@ -68,12 +65,8 @@ class TrainConfig:
     ``batch_size × world_size`` under DistributedDataParallel). ``lr_milestones`` are in **epochs** and
     converted to steps with the number of steps per epoch; at each milestone the lr is multiplied by
     ``lr_gamma`` (KITTI fine-tuning: milestones (100, 300), gamma 1/3). ``checkpoint_every`` /
-    ``eval_every`` are in steps; 0 means "only at the end of training".
-
-    ``freeze_bn``: every BatchNorm layer stays in eval mode while training (normalises with its running
-    statistics, which are not updated; its affine weight and bias still train). Useful for fine-tuning with
-    tiny per-process batches and for checking that DDP over N ranks × batch b equals one process × batch N·b
-    (with batch statistics per rank, no such equality holds).
+    ``eval_every`` are in steps; 0 means "only at the end of training". ``freeze_bn`` keeps every BatchNorm
+    layer in eval mode while training (its affine weight and bias still train). Every field: docs/configs.md.
     """
 
     epochs: PositiveInt | None = None
@@ -119,12 +112,10 @@ class TrainConfig:
             )
         if self.precision == "fp16" and self.device == "cpu":
             raise ConfigError(f"{prefix}.precision", "fp16 autocast needs CUDA; on CPU use 'bf16' or 'fp32'")
-        _require(bool(self.best_metric), f"{prefix}.best_metric", "must name a validation metric, e.g. 'epe'")
-        _require(
-            bool(DEVICE_RE.match(self.device)),
-            f"{prefix}.device",
-            f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}",
-        )
+        if not self.best_metric:
+            raise ConfigError(f"{prefix}.best_metric", "must name a validation metric, e.g. 'epe'")
+        if not DEVICE_RE.match(self.device):
+            raise ConfigError(f"{prefix}.device", f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
 
 
 @dataclass
@@ -142,17 +133,21 @@ class EvalConfig:
     plots: bool = True
 
     def validate(self, prefix: str = "eval") -> None:
-        """Raise ConfigError (``prefix.key``) for a value outside its field type."""
+        """Raise ConfigError (``prefix.key``) for a value outside its field type or an unknown benchmark."""
         check_fields(self, prefix)
-        if self.benchmark is not None and not self.benchmark:
-            raise ConfigError(f"{prefix}.benchmark", "must be a benchmark name or null (= from the dataset)")
+        if self.benchmark is not None:
+            from acfnet.evaluation.benchmarks import BENCHMARKS
+            from acfnet.schema import one_of
+
+            if self.benchmark not in BENCHMARKS:
+                raise ConfigError(f"{prefix}.benchmark", one_of(self.benchmark, BENCHMARKS))
 
 
 @dataclass
 class TrackingConfig:
     """MLflow tracking of one run; tracking failures never stop training. Where (``tracking_uri: null``: the
     environment's ``MLFLOW_TRACKING_URI``, else ``runs/mlflow.db`` beside the run folder) and which run
-    (``run_id`` attaches, ``parent_run_id`` nests): the module docstring of :mod:`acfnet.tracking`."""
+    (``run_id`` attaches, ``parent_run_id`` nests): docs/training.md, "MLflow"."""
 
     enabled: bool = True
     tracking_uri: str | None = None
@@ -166,13 +161,13 @@ class TrackingConfig:
     def validate(self, prefix: str = "tracking") -> None:
         """Raise ConfigError (``prefix.key``) for an invalid value."""
         check_fields(self, prefix)
-        _require(bool(self.experiment), f"{prefix}.experiment", "must be a non-empty experiment name")
-        if self.tracking_uri is not None:
-            problem = tracking_uri_problem(self.tracking_uri)
-            if problem:
-                raise ConfigError(f"{prefix}.tracking_uri", problem)
+        if not self.experiment:
+            raise ConfigError(f"{prefix}.experiment", "must be a non-empty experiment name")
+        if self.tracking_uri is not None and (problem := tracking_uri_problem(self.tracking_uri)):
+            raise ConfigError(f"{prefix}.tracking_uri", problem)
         for key in self.tags:
-            _require(len(key) <= 250, f"{prefix}.tags.{key[:40]}", "tag names must be at most 250 characters")
+            if len(key) > 250:
+                raise ConfigError(f"{prefix}.tags.{key[:40]}", "tag names must be at most 250 characters")
 
 
 #: URI schemes of the MLflow tracking stores (mlflow.tracking._tracking_service.utils): SQLAlchemy databases
@@ -276,12 +271,6 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
                     f"the largest SPP pool ({largest}) exceeds the 1/4-resolution features of {key} "
                     f"({height}x{width} → {height // 4}x{width // 4}); use pools ≤ {min(height, width) // 4}",
                 )
-    if cfg.eval.benchmark is not None:
-        from acfnet.evaluation.benchmarks import BENCHMARKS
-        from acfnet.schema import one_of
-
-        if cfg.eval.benchmark not in BENCHMARKS:
-            raise ConfigError("eval.benchmark", one_of(cfg.eval.benchmark, BENCHMARKS))
 
 
 def _experiment_namespace() -> dict[str, Any]:
@@ -294,12 +283,6 @@ def _experiment_namespace() -> dict[str, Any]:
     namespace = {"ModelConfig": ModelConfig, "LossConfig": LossConfig, "DataConfig": DataConfig}
     globals().update(namespace)
     return namespace
-
-
-# -------------------------------------------------------------------------------------------- Small helpers
-def _require(condition: bool, key: str, message: str) -> None:
-    if not condition:
-        raise ConfigError(key, message)
 
 
 # ----------------------------------------------------------------------- YAML files, inheritance, overrides
@@ -420,13 +403,13 @@ def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: 
         raise ConfigError("base", "cannot be overridden on the command line; edit the file", origin)
     node = tree
     created: list[str] = []
-    for depth, part in enumerate(parts[:-1]):
+    for depth, part in enumerate(parts[:-1], start=1):
+        prefix = ".".join(parts[:depth])
         child = node.get(part)
         if child is None:
             child = node[part] = {}
-            created.append(".".join(parts[: depth + 1]))
+            created.append(prefix)
         if not isinstance(child, dict):
-            prefix = ".".join(parts[: depth + 1])
             raise ConfigError(prefix, f"is a value ({child!r}), not a section; cannot set {'.'.join(parts)}", origin)
         node = child
     node[parts[-1]] = value
@@ -471,9 +454,7 @@ def load_config(
         origin = origin or f"command-line override {text!r}"
         for created in _apply_override(tree, parts, value, origin):
             sources.by_key[created] = origin
-        sources.by_key[".".join(parts)] = origin
-        if isinstance(value, Mapping):
-            sources.record_tree(value, origin, ".".join(parts) + ".")
+        sources.record_tree({".".join(parts): value}, origin)  # the key, and the keys of a mapping value
     tree.setdefault("name", resolved.stem)
     _experiment_namespace()
     return convert(ExperimentConfig, tree, sources=sources)
@@ -488,12 +469,8 @@ def flatten(cfg: Any, prefix: str = "") -> dict[str, str]:
         dotted = f"{prefix}{key}"
         if isinstance(value, Mapping) and value:
             flat.update(flatten(value, f"{dotted}."))
-        elif isinstance(value, (list, dict)):
-            flat[dotted] = json.dumps(value)
-        elif value is None:
-            flat[dotted] = "null"
-        elif isinstance(value, bool):
-            flat[dotted] = "true" if value else "false"
+        elif value is None or isinstance(value, (bool, list, dict)):
+            flat[dotted] = json.dumps(value)  # null, true / false, lists and {} as JSON
         else:
             flat[dotted] = str(value)
     return flat

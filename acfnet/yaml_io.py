@@ -1,23 +1,22 @@
 """The one YAML reader of the project: ``yaml.SafeLoader`` that refuses duplicate keys and alias bombs.
 
-Every YAML text acfnet and the orchestrator read (experiment configs, ``key=value`` override values, sweep
-files) goes through :func:`load_yaml`. On top of ``yaml.safe_load`` it refuses, with the file, the dotted key
-and the line: duplicate mapping keys (PyYAML silently keeps the last; keys brought in by a merge key ``<<:`` may
-be overridden), documents whose expanded size exceeds :data:`MAX_NODES` (nested aliases expand exponentially;
-the size is counted on the composed node graph, each distinct node once, before anything is built), recursive
-aliases, nesting deeper than :data:`MAX_DEPTH`, and whatever PyYAML or Python refuse to build (docs/configs.md,
-"Reading YAML"). Every problem is one :class:`acfnet.errors.ConfigError`; the caller chooses the class
-(``error_class``, e.g. the orchestrator's ``SweepError``) and the key prefix of whole-file problems (``<yaml>``).
+Every YAML text acfnet and the orchestrator read goes through :func:`load_yaml`, which checks the composed node
+graph (:func:`check_node_graph`: duplicate keys, size, recursion, depth) before anything is built; what it
+refuses and why: docs/configs.md, "Reading YAML". Every problem is one :class:`acfnet.errors.ConfigError`; the
+caller chooses the class (``error_class``, e.g. the orchestrator's ``SweepError``) and the key of whole-file
+problems (``<yaml>``).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from acfnet.errors import ConfigError
+from acfnet.schema import join_key
 
 __all__ = ["MAX_DEPTH", "MAX_NODES", "StrictSafeLoader", "YamlLimitError", "load_yaml"]
 
@@ -43,10 +42,7 @@ def _line(node: Node) -> int:
 
 
 def _dotted(path: tuple[str, ...]) -> str:
-    text = ""
-    for part in path:
-        text += part if part.startswith("[") or not text else f".{part}"
-    text = text or "<top level>"
+    text = functools.reduce(join_key, path, "") or "<top level>"
     return text if len(text) <= 120 else f"{text[:60]}…{text[-55:]}"
 
 
@@ -54,37 +50,24 @@ def check_node_graph(root: Node, *, max_nodes: int = MAX_NODES, max_depth: int =
     """The expanded node count of ``root``; raises :class:`YamlLimitError` for a duplicate key, a recursive
     alias, nesting deeper than ``max_depth`` or more than ``max_nodes`` expanded nodes.
 
-    Iterative post-order walk; ``size(node) = 1 + Σ size(child)``, memoised per node object (an alias is
-    the same object as its anchor), so the walk visits each distinct node once.
+    ``size(node) = 1 + Σ size(child)``, memoised per node object (an alias is the same object as its anchor),
+    so each distinct node is visited once; the recursion is at most ``max_depth`` deep.
     """
     sizes: dict[int, int] = {}
-    active: set[int] = set()
-    # stack entries: (node, path, depth, children expanded?)
-    stack: list[tuple[Node, tuple[str, ...], int, bool]] = [(root, (), 0, False)]
-    while stack:
-        node, path, depth, expanded = stack.pop()
+    active: set[int] = set()  # the nodes on the path from the root: meeting one again is a recursive alias
+
+    def size(node: Node, path: tuple[str, ...], depth: int) -> int:
         ident = id(node)
-        if not expanded:
-            if ident in sizes:
-                continue
-            if ident in active:
-                raise YamlLimitError(_dotted(path), f"recursive alias at line {_line(node)} (a node that "
-                                     "contains itself); write the values out")
-            if depth > max_depth:
-                raise YamlLimitError(_dotted(path), f"nested deeper than {max_depth} levels at line {_line(node)}")
-            if isinstance(node, ScalarNode):
-                sizes[ident] = 1
-                continue
-            active.add(ident)
-            stack.append((node, path, depth, True))
-            for child, child_path in reversed(_children(node, path)):
-                if id(child) in active:
-                    raise YamlLimitError(_dotted(child_path), f"recursive alias at line {_line(child)} (a "
-                                         "node that contains itself); write the values out")
-                stack.append((child, child_path, depth + 1, False))
-            continue
+        if ident in sizes:
+            return sizes[ident]
+        if ident in active:
+            raise YamlLimitError(_dotted(path), f"recursive alias at line {_line(node)} (a node that contains "
+                                 "itself); write the values out")
+        if depth > max_depth:
+            raise YamlLimitError(_dotted(path), f"nested deeper than {max_depth} levels at line {_line(node)}")
+        active.add(ident)
+        total = 1 + sum(size(child, child_path, depth + 1) for child, child_path in _children(node, path))
         active.discard(ident)
-        total = 1 + sum(sizes[id(child)] for child, _ in _children(node, path))
         if total > max_nodes:
             raise YamlLimitError(
                 _dotted(path),
@@ -92,7 +75,9 @@ def check_node_graph(root: Node, *, max_nodes: int = MAX_NODES, max_depth: int =
                 "repeat the same data over and over); write the values out",
             )
         sizes[ident] = total
-    return sizes[id(root)]
+        return total
+
+    return size(root, (), 0)
 
 
 def _children(node: Node, path: tuple[str, ...]) -> list[tuple[Node, tuple[str, ...]]]:
