@@ -54,6 +54,15 @@ class BenchmarkProtocol:
     headline: tuple[tuple[str, str], ...]
     """``(display name, metric key)`` in the order of the paper's tables."""
     thresholds: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
+    aliases: tuple[tuple[str, str], ...] = ()
+    """``(alias, metric key)``: the benchmark's own names of official metrics (set when the key was computed)."""
+
+
+_KITTI_ALIASES = (
+    *((f"out_{region}/{tau}px", f"{prefix}bad{tau}") for tau in (2, 3, 4, 5)
+      for region, prefix in (("all", ""), ("noc", "noc/"))),
+    ("out_all", "bad3"), ("out_noc", "noc/bad3"), ("d1_all", "d1"), ("d1_noc", "noc/d1"),
+)
 
 
 PROTOCOLS: dict[str, BenchmarkProtocol] = {
@@ -69,6 +78,7 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
             ("NOC 3PE [%]", "noc/3pe"),
             ("OCC 3PE [%]", "occ/3pe"),
         ),
+        aliases=tuple((f"{prefix}3pe", f"{prefix}bad3") for prefix in REGIONS),
     ),
     "kitti2015": BenchmarkProtocol(
         name="kitti2015",
@@ -80,6 +90,7 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
             ("EPE (All) [px]", "epe"),
             ("EPE (Noc) [px]", "noc/epe"),
         ),
+        aliases=_KITTI_ALIASES,
     ),
     "kitti2012": BenchmarkProtocol(
         name="kitti2012",
@@ -91,6 +102,7 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
             *((f"{tau}px Out-{region.title()} [%]", f"out_{region}/{tau}px") for tau in (2, 3, 4, 5)
               for region in ("noc", "all")),
         ),
+        aliases=_KITTI_ALIASES,
     ),
     "middlebury": BenchmarkProtocol(
         name="middlebury",
@@ -347,24 +359,7 @@ class MetricAccumulator:
         return results
 
     def _aliases(self, results: Mapping[str, float]) -> dict[str, float]:
-        aliases: dict[str, float] = {}
-        name = self.protocol.name
-        if name == "sceneflow":
-            for prefix in REGIONS:
-                if f"{prefix}bad3" in results:
-                    aliases[f"{prefix}3pe"] = results[f"{prefix}bad3"]
-        if name in ("kitti2012", "kitti2015"):
-            for tau in (2, 3, 4, 5):
-                for region, prefix in (("all", ""), ("noc", "noc/")):
-                    if f"{prefix}bad{tau}" in results:
-                        aliases[f"out_{region}/{tau}px"] = results[f"{prefix}bad{tau}"]
-            for region in ("all", "noc"):
-                if f"out_{region}/3px" in aliases:
-                    aliases[f"out_{region}"] = aliases[f"out_{region}/3px"]
-            aliases["d1_all"] = results["d1"]
-            if "noc/d1" in results:
-                aliases["d1_noc"] = results["noc/d1"]
-        return aliases
+        return {alias: results[key] for alias, key in self.protocol.aliases if key in results}
 
     def sparsification(self) -> SparsificationResult:
         """Pooled sparsification analysis of every scored pixel with a σ (raises if no σ was given)."""
@@ -466,15 +461,10 @@ def _json_ready(value: object) -> object:
         return [_json_ready(v) for v in value]
     if isinstance(value, torch.Tensor):
         return _json_ready(value.detach().cpu().tolist())
-    if isinstance(value, np.ndarray):
+    if isinstance(value, (np.ndarray, np.generic)):  # NumPy arrays and scalars → Python lists and numbers
         return _json_ready(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        number = float(value)
-        return number if math.isfinite(number) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
     if isinstance(value, Path):
         return str(value)
     return value

@@ -54,10 +54,6 @@ KITTI_ERROR_COLOR_TABLE = np.array(
 """The devkit's log-colour error table: rows ``(E_low, E_high, r, g, b)`` for ``E_low ≤ E < E_high`` where
 ``E`` is the D1-normalised error (``E > 1`` ⇔ D1 outlier)."""
 
-KITTI_D1_TAU = (D1_ABSOLUTE_PX, D1_RELATIVE)
-"""``(tau_px, tau_rel)`` of KITTI 2015's D1 outlier rule and of the error colour map."""
-
-
 def _to_numpy(array: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
     if isinstance(array, torch.Tensor):
         array = array.detach().float().cpu().numpy()
@@ -104,11 +100,10 @@ def d1_normalised_error(disp: np.ndarray | torch.Tensor, disp_gt: np.ndarray | t
     truth = _to_numpy(disp_gt, "d1_normalised_error(disp_gt)")
     if estimate.shape != truth.shape:
         raise ValueError(f"d1_normalised_error: disp {estimate.shape} and disp_gt {truth.shape} differ")
-    tau_px, tau_rel = KITTI_D1_TAU
     error = np.abs(estimate - truth)
     with np.errstate(divide="ignore", invalid="ignore"):
-        relative = error / np.abs(truth) / tau_rel
-    normalised = np.fmin(error / tau_px, relative)
+        relative = error / np.abs(truth) / D1_RELATIVE
+    normalised = np.fmin(error / D1_ABSOLUTE_PX, relative)
     normalised[~np.isfinite(truth)] = np.nan
     return normalised
 
@@ -146,20 +141,15 @@ def disp_error_image(
 def _fill_unknown_from_neighbours(rgb: np.ndarray, known: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
     """Give every unknown pixel within ``radius`` (Chebyshev) of a known one that neighbour's colour."""
     height, width = known.shape
+    padded_known = np.pad(known, radius)  # padding is unknown: a neighbour outside the image gives nothing
+    padded_rgb = np.pad(rgb, ((radius, radius), (radius, radius), (0, 0)))
     filled = rgb.copy()
     filled_known = known.copy()
     for dy in range(-radius, radius + 1):
-        for dx in range(-radius, radius + 1):
-            if dy == 0 and dx == 0:
-                continue
-            source = np.zeros_like(known)
-            shifted = np.zeros_like(rgb)
-            ys, yd = slice(max(0, -dy), height - max(0, dy)), slice(max(0, dy), height - max(0, -dy))
-            xs, xd = slice(max(0, -dx), width - max(0, dx)), slice(max(0, dx), width - max(0, -dx))
-            source[yd, xd] = known[ys, xs]
-            shifted[yd, xd] = rgb[ys, xs]
-            take = source & ~filled_known
-            filled[take] = shifted[take]
+        for dx in range(-radius, radius + 1):  # (0, 0) takes nothing: a known pixel is already filled
+            rows, columns = slice(radius - dy, radius - dy + height), slice(radius - dx, radius - dx + width)
+            take = padded_known[rows, columns] & ~filled_known  # the neighbour (y − dy, x − dx) is known
+            filled[take] = padded_rgb[rows, columns][take]
             filled_known |= take
     return filled, filled_known
 

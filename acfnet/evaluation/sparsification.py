@@ -29,7 +29,7 @@ computation is exact.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -70,16 +70,9 @@ class SparsificationResult:
     """Pixels offered in total (≥ num_pixels)."""
 
     def as_metrics(self, prefix: str = "sparsification/") -> dict[str, float]:
-        """Flat scalar summary for metric dicts / trackers."""
-        return {
-            f"{prefix}ause": self.ause,
-            f"{prefix}random_ause": self.random_ause,
-            f"{prefix}fraction_to_halve_epe": self.fraction_to_halve_epe,
-            f"{prefix}oracle_fraction_to_halve_epe": self.oracle_fraction_to_halve_epe,
-            f"{prefix}full_epe": self.full_epe,
-            f"{prefix}num_pixels": float(self.num_pixels),
-            f"{prefix}num_pixels_seen": float(self.num_pixels_seen),
-        }
+        """Flat scalar summary for metric dicts / trackers: ``{prefix}{field}`` for every field but the curves."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        return {f"{prefix}{name}": float(v) for name, v in values.items() if not isinstance(v, SparsificationCurve)}
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready dict with the curves as lists."""
@@ -247,7 +240,7 @@ class SparsificationAccumulator:
         self._keys = np.empty(0, dtype=np.float64)
         self._errors = np.empty(0, dtype=np.float32)
         self._sigma = np.empty(0, dtype=np.float32)
-        self._chunks: list[tuple[np.ndarray, np.ndarray]] = []
+        self._chunks: list[tuple[np.ndarray, np.ndarray]] = []  # every pair, when max_pixels is None
         self.num_pixels_seen = 0
 
     def update(self, errors: np.ndarray | torch.Tensor, sigma: np.ndarray | torch.Tensor) -> None:
@@ -276,20 +269,12 @@ class SparsificationAccumulator:
     @property
     def num_pixels(self) -> int:
         """Pairs currently held."""
-        if self.max_pixels is None:
-            return sum(chunk[0].size for chunk in self._chunks)
-        return int(self._keys.size)
+        return int(self._errors.size) + sum(err.size for err, _ in self._chunks)
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        """The held ``(errors, sigma)`` as float32 1-D arrays (a uniform sample of all pairs seen)."""
-        if self.max_pixels is None:
-            if not self._chunks:
-                return np.empty(0, np.float32), np.empty(0, np.float32)
-            return (
-                np.concatenate([chunk[0] for chunk in self._chunks]),
-                np.concatenate([chunk[1] for chunk in self._chunks]),
-            )
-        return self._errors.copy(), self._sigma.copy()
+        """The held ``(errors, sigma)`` as float32 1-D arrays (a uniform sample of all pairs seen); new arrays."""
+        errors, sigma = zip((self._errors, self._sigma), *self._chunks)
+        return np.concatenate(errors), np.concatenate(sigma)
 
     def compute(self, fractions: np.ndarray = DEFAULT_FRACTIONS) -> SparsificationResult:
         """Curves and AUSE of the pooled (sampled) pairs."""

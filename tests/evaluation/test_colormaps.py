@@ -96,6 +96,17 @@ def test_error_image_occlusion_dimming_and_dilation() -> None:
     assert not dilated[0].any() and not dilated[:, 4].any()
 
 
+def test_dilation_radius_larger_than_the_image_fills_every_unknown_pixel() -> None:
+    # A 1×2 map with radius 3 (a thumbnail, or a crop of sparse LiDAR gt): the neighbour shifts reach past both
+    # borders; the one known pixel's colour must reach the unknown one and nothing else may change.
+    gt = np.array([[np.nan, 10.0]])
+    pred = np.array([[0.0, 30.0]])  # |e| = 20 px: a D1 outlier, one of the red bins
+    plain = disp_error_image(pred, gt)
+    assert not plain[0, 0].any()
+    dilated = disp_error_image(pred, gt, dilate_radius=3)
+    assert dilated[0, 0].tolist() == dilated[0, 1].tolist() == plain[0, 1].tolist()
+
+
 def test_sigma_to_gray_is_bright_for_small_sigma() -> None:
     sigma = np.array([[1.0, 1.5, 2.0, np.nan]])
     gray = sigma_to_gray(sigma, low=1.0, high=2.0)
