@@ -185,14 +185,12 @@ class MetricAccumulator:
     # ------------------------------------------------------------------ scoring mask
     def scored_mask(self, disp_gt: torch.Tensor) -> torch.Tensor:
         """bool ``[B, H, W]``: pixels whose ground truth this benchmark scores (``BenchmarkProtocol.gt_range``)."""
-        finite = torch.isfinite(disp_gt)
-        gt = torch.where(finite, disp_gt, torch.full_like(disp_gt, -1.0))
-        nonnegative = finite & (gt >= 0)
+        known = torch.isfinite(disp_gt) & (disp_gt >= 0)  # NaN compares False, so NaN gt is never scored
         if self.protocol.gt_range == "below_max_disp":
-            return nonnegative & (gt < self.max_disp)
+            return known & (disp_gt < self.max_disp)
         if self.protocol.gt_range == "within_max_disp":
-            return nonnegative & (gt <= self.max_disp - 1)
-        return nonnegative
+            return known & (disp_gt <= self.max_disp - 1)
+        return known
 
     # ------------------------------------------------------------------ update
     def update(
@@ -400,6 +398,11 @@ def _format_value(key: str, value: float) -> str:
     return f"{value:.4f}"
 
 
+def _markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    """The lines of a Markdown table (header, separator, rows) and a blank line after it."""
+    return [f"| {' | '.join(header)} |", "|" + "---|" * len(header), *(f"| {' | '.join(row)} |" for row in rows), ""]
+
+
 def format_table(results: Mapping[str, object], *, benchmark: str | None = None, title: str | None = None) -> str:
     """Markdown report of a metrics dict (the output of :meth:`MetricAccumulator.compute`, or a dict with a
     ``"metrics"`` entry such as :meth:`MetricAccumulator.to_json_dict`).
@@ -420,24 +423,18 @@ def format_table(results: Mapping[str, object], *, benchmark: str | None = None,
             f"Benchmark **{protocol.name}** — official averaging: **{protocol.averaging.replace('_', '-')}**; "
             f"scored ground truth: `{protocol.gt_range}`; images: {int(metrics.get('num_images', 0))}.",
             "",
-            "| metric | value | averaging |",
-            "|---|---|---|",
         ]
-        for display, key in protocol.headline:
-            if key in metrics:
-                lines.append(f"| {display} | {_format_value(key, metrics[key])} | {protocol.averaging} |")
-        lines.append("")
-
+        lines += _markdown_table(("metric", "value", "averaging"), [
+            (display, _format_value(key, metrics[key]), protocol.averaging)
+            for display, key in protocol.headline if key in metrics
+        ])
     base_keys = [k[: -len("/per_image")] for k in metrics if isinstance(k, str) and k.endswith("/per_image")]
     if base_keys:
-        lines += ["| metric | official | per-image | pixel-pooled |", "|---|---|---|---|"]
-        for key in base_keys:
-            lines.append(
-                f"| {key} | {_format_value(key, metrics.get(key, math.nan))} "
-                f"| {_format_value(key, metrics[f'{key}/per_image'])} "
-                f"| {_format_value(key, metrics.get(f'{key}/pixel_pooled', math.nan))} |"
-            )
-        lines.append("")
+        suffixes = ("", "/per_image", "/pixel_pooled")
+        lines += _markdown_table(("metric", "official", "per-image", "pixel-pooled"), [
+            (key, *(_format_value(key, metrics.get(key + suffix, math.nan)) for suffix in suffixes))
+            for key in base_keys
+        ])
     other = [
         k
         for k in metrics
@@ -447,9 +444,7 @@ def format_table(results: Mapping[str, object], *, benchmark: str | None = None,
         and isinstance(metrics[k], (int, float))
     ]
     if other:
-        lines += ["| quantity | value |", "|---|---|"]
-        lines += [f"| {k} | {_format_value(k, float(metrics[k]))} |" for k in other]
-        lines.append("")
+        lines += _markdown_table(("quantity", "value"), [(k, _format_value(k, float(metrics[k]))) for k in other])
     return "\n".join(lines)
 
 

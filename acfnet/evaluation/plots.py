@@ -29,7 +29,7 @@ from acfnet.atomic import atomic_write_figure
 from acfnet.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 from acfnet.evaluation.colormaps import KITTI_ERROR_COLOR_TABLE, disp_error_image, disp_to_color, sigma_to_gray
 from acfnet.evaluation.sparsification import SparsificationResult
-from acfnet.reference.disparity import softmax
+from acfnet.reference.disparity import soft_argmin, softmax
 from acfnet.reference.labels import unimodal_labels
 
 if TYPE_CHECKING:
@@ -186,19 +186,16 @@ def plot_cost_distributions(
     if gt.shape != tuple(cost.shape[1:]):
         raise ValueError(f"plot_cost_distributions: cost {tuple(cost.shape)} and disp_gt {gt.shape} differ in H, W")
     sigma_values = _numpy(sigma).astype(np.float64)
-    sigma_map = None if sigma_values.ndim == 0 else _map2d(sigma_values, "sigma")
-    if sigma_map is not None and sigma_map.shape != gt.shape:
+    sigma_map = np.broadcast_to(sigma_values, gt.shape) if sigma_values.ndim == 0 else _map2d(sigma_values, "sigma")
+    if sigma_map.shape != gt.shape:
         raise ValueError(f"plot_cost_distributions: sigma {sigma_map.shape} and disp_gt {gt.shape} differ")
     if pixels is None:
-        if disp is None:
-            volume = _numpy(cost).astype(np.float64)
-            disp = np.einsum("d,dhw->hw", np.arange(candidates, dtype=np.float64), softmax(-volume, axis=0))
+        disp = soft_argmin(_numpy(cost)[None])[0] if disp is None else disp
         pixels = choose_pixels(disp, gt, count=3)
     pixels = [(int(y), int(x)) for y, x in pixels]
     if not pixels:
         raise ValueError("plot_cost_distributions: no pixel with known ground truth to show")
-    ys = [y for y, _ in pixels]
-    xs = [x for _, x in pixels]
+    ys, xs = map(list, zip(*pixels))
     columns = cost[:, ys, xs]  # [D, number of pixels], torch or NumPy alike
     probability = softmax(-_numpy(columns).astype(np.float64), axis=0)  # [D, number of pixels]
     d = np.arange(candidates, dtype=np.float64)
@@ -210,7 +207,7 @@ def plot_cost_distributions(
         axes.plot(d, probability[:, index], color="tab:blue", label=r"$\hat{P}(d)$ = softmax(−C)")
         truth = gt[y, x]
         if np.isfinite(truth):
-            sig = float(sigma_map[y, x]) if sigma_map is not None else float(sigma_values)
+            sig = float(sigma_map[y, x])
             label = unimodal_labels(np.array([[[truth]]]), sig, candidates)[0, :, 0, 0]
             axes.plot(d, label, color="tab:orange", linestyle="--", label=f"P(d), σ = {sig:.2f}")
             axes.axvline(truth, color="tab:green", linewidth=0.8, label=f"d_gt = {truth:.1f}")
