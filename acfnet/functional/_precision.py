@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
 
 import torch
-
-_LOW = (torch.float16, torch.bfloat16)
 
 
 def compute_dtype(*tensors: torch.Tensor) -> torch.dtype:
@@ -20,11 +17,8 @@ def upcast(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return t if t.dtype == dtype else t.to(dtype)
 
 
-@contextlib.contextmanager
-def no_autocast(device_type: str) -> Iterator[None]:
+def no_autocast(device_type: str) -> contextlib.AbstractContextManager[object]:
     """Disable autocast inside: the losses and the soft argmin are computed in float32 (docs/conventions.md)."""
     if torch.is_autocast_enabled(device_type):
-        with torch.autocast(device_type=device_type, enabled=False):
-            yield
-    else:
-        yield
+        return torch.autocast(device_type=device_type, enabled=False)
+    return contextlib.nullcontext()

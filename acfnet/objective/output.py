@@ -168,9 +168,7 @@ def fused_output_loss(
         reg = reg_sum / count
         terms: dict[str, torch.Tensor] = {"reg": reg}
         total = reg
-        if variant == "baseline":
-            weighted = loss
-        else:
+        if variant != "baseline":
             focal = focal_sum / count
             total = focal + lambda_reg * reg
             if conf is not None:
@@ -178,6 +176,5 @@ def fused_output_loss(
                 total = total + lambda_conf * terms["conf"]
                 loss = loss + (weight * lambda_conf) * conf
             terms["focal"] = focal
-            weighted = loss
         terms["total"] = total
-        return weighted, terms, disp
+        return loss, terms, disp
