@@ -10,12 +10,9 @@ A left pixel ``(y, x)`` with known left disparity ``d_L = disp_left[y, x]`` is
 * **unknown** (neither mask) if ``d_L`` is unknown (NaN / inf), or the right disparity it projects onto is
   unknown, or it projects past the right border (only possible for an invalid ``d_L < 0``).
 
-Unknown pixels are scored in neither the OCC nor the NOC region (they can still count for ALL when the left
-ground truth is valid; see :mod:`acfnet.evaluation.benchmarks`).
-
-``round`` is round-half-to-even (``numpy.rint`` / ``torch.round``) in both implementations, so the NumPy and
-torch versions agree bit for bit; the difference to round-half-up only matters where ``x − d_L`` is exactly
-``k + 0.5``.
+Unknown pixels are in neither the OCC nor the NOC region (they still count for ALL when the left ground truth
+is valid). ``round`` is round-half-to-even (``numpy.rint`` / ``torch.round``) in both implementations, so the
+NumPy and torch versions agree bit for bit.
 
 Layouts: ``[H, W]`` or ``[B, H, W]`` (NumPy), ``[B, H, W]`` or ``[H, W]`` (torch); disparities in pixels,
 unknown = NaN, as everywhere in acfnet.

@@ -8,16 +8,11 @@ per-region sums over the scored pixels ``p`` of a region ``R`` (ALL / NOC / OCC)
 * ``B_R(τ) = #{p ∈ R : e_p > τ}`` (strict), so bad-τ ``= B_R(τ) / n_R``,
 * ``D_R = #{p ∈ R : e_p > 3 ∧ e_p > 0.05·|d_gt,p|}``, so D1 ``= D_R / n_R``.
 
-:func:`region_statistics` computes all of them for every region in one pass over the ``[1, H, W]`` maps
-instead of one boolean-indexed metric call per (region, metric): the error map is formed once in float64,
-each pixel gets one small integer code (which regions contain it, how many thresholds it exceeds, whether
-it is a D1 outlier), one ``torch.bincount`` of the codes yields every count (integer-exact), and one masked
-float64 sum per region yields ``S_R``.
-
-The per-pixel predicates are :func:`absolute_error`, :func:`bad_pixel_mask` and :func:`d1_outlier_mask`; they
-evaluate the same float64 expressions as :mod:`acfnet.functional.metrics` (torch) and
-:mod:`acfnet.reference.metrics` (NumPy oracle), and ``tests/evaluation/test_benchmarks.py`` checks that the
-resulting rates are bit-identical and the EPE agrees to 1e-12 (only the summation order differs).
+:func:`region_statistics` computes all of them for every region in one pass over the ``[1, H, W]`` maps: one
+small integer code per pixel (its regions, the thresholds it exceeds, D1), one ``torch.bincount`` of the codes
+for every count and one masked float64 sum per region (docs/evaluation.md, "Speed"). The predicates
+:func:`absolute_error`, :func:`bad_pixel_mask` and :func:`d1_outlier_mask` are the float64 expressions of
+:mod:`acfnet.functional.metrics` and :mod:`acfnet.reference.metrics` (rates tested bit-identical to them).
 Non-finite errors keep the metric functions' semantics: a NaN/inf prediction on a region pixel makes that
 region's EPE NaN/inf and counts as "not bad" (every comparison with NaN is False).
 """

@@ -2,23 +2,10 @@
 
 Per batch (the batch dict of docs/architecture.md): ``left``, ``right`` ``[B, 3, H, W]``; ``disp``
 ``[B, H, W]`` (NaN = unknown); optional ``disp_right`` ``[B, H, W]``, ``noc_mask`` ``[B, H, W]`` (True =
-non-occluded), ``pad`` ``[B, 2]`` = (top, right) test-time padding, ``name`` (list of B str).
-
-1. ``model(left, right)`` in eval mode under ``acfnet.precision.autocast(precision, device.type)`` and
-   ``torch.inference_mode``; the **last** output dict is scored (``"disp"`` ``[B, H, W]``; ``"sigma"``
-   ``[B, H, W]`` and ``"cost"`` ``[B, D, H, W]`` when present).
-2. Each sample's prediction (and σ, cost) is cropped back with :func:`acfnet.data.transforms.unpad`:
-   ``pad_top`` rows from the top, ``pad_right`` columns from the right. Ground truth and masks are cropped
-   the same way when they have the padded size (as :func:`acfnet.data.transforms.collate` gives them) and
-   used as they are when they already have the original size.
-3. Occlusion: the dataset's ``noc_mask`` when present (KITTI's ``disp_noc`` support, Middlebury's mask);
-   otherwise, with ``disp_right``, the left-right check of :mod:`acfnet.evaluation.occlusion`.
-4. :class:`~acfnet.evaluation.benchmarks.MetricAccumulator` collects per-image rows, split sums and the
-   (σ, error) sample of the sparsification analysis.
-5. With ``out_dir``: ``metrics.json`` (protocol, metrics, per-sample rows, sparsification curves, plot
-   paths), ``metrics.md`` (Markdown tables) and ``plots/`` (Fig. 9 per sample for the first
-   ``max_plot_samples`` samples, Fig. 1 when a cost volume is output, Fig. 7 and Fig. 8 when σ is output),
-   every file written atomically.
+non-occluded), ``pad`` ``[B, 2]`` = (top, right) test-time padding, ``name`` (list of B str). The model's
+**last** output dict is scored: ``"disp"`` ``[B, H, W]``, and ``"sigma"`` ``[B, H, W]`` and ``"cost"``
+``[B, D, H, W]`` when present. The steps (precision, cropping the padding, occlusion, the files written to
+``out_dir``): docs/evaluation.md, "evaluate_model".
 """
 
 from __future__ import annotations
@@ -89,7 +76,7 @@ def evaluate_model(
     sparsification_max_pixels: int | None = 2_000_000,
     label_sigma: float = 1.0,
 ) -> dict[str, Any]:
-    """Evaluate ``model`` on ``loader`` with the ``benchmark``'s protocol (module docstring for the steps).
+    """Evaluate ``model`` on ``loader`` with the ``benchmark``'s protocol (steps: docs/evaluation.md).
 
     Returns the flat metrics (``str → float``, keys of :mod:`acfnet.evaluation.benchmarks`) plus the nested
     per-sample rows under :data:`PER_SAMPLE_KEY`. The model's train/eval mode is restored afterwards.

@@ -1,30 +1,14 @@
 """Sparsification curves and AUSE (Ilg et al., ECCV 2018), as used in the paper's Fig. 8.
 
-For a set of scored pixels with per-pixel end-point error ``e_p = |d̂_p − d_gt,p|`` and uncertainty ``σ_p``:
-
-* **σ curve**: remove the share ``f`` of pixels with the *largest* σ; the value at ``f`` is the EPE of the
-  remaining pixels divided by the EPE of all pixels (so every curve starts at 1).
-* **oracle curve**: the same, removing the pixels with the largest *true error* first — the lower bound.
-* **random curve**: removing pixels in a random order (seeded) — its expectation is 1 everywhere.
-* **AUSE** = ``∫ (σ curve − oracle curve) df`` by the trapezoid rule over the removed fractions
-  (default ``f = 0, 0.01, …, 0.99``; ``f = 1`` would leave no pixel).
-* **fraction to halve the EPE**: the smallest removed share at which the σ curve reaches ``0.5``, linearly
-  interpolated between the two steps that bracket 0.5 (the paper: 6.9 % on Scene Flow).
-
-Removal is *fractional and tie-aware*: removing ``f·N`` pixels keeps ``m = (1 − f)·N`` of them; the kept sum
-of errors is the cumulative sum (in the removal order) linearly interpolated at ``m``. Within a group of
-equal σ the interpolation runs across the whole group, i.e. the value is the expectation over every order of
-the tied pixels. A constant σ therefore gives exactly the random curve's expectation (1 everywhere), not an
-arbitrary order; and no curve depends on sort stability.
-
-**Pooling over a split** (what the paper plots): the per-pixel ``(σ, e)`` pairs of every image are pooled
-as if concatenated. :class:`SparsificationAccumulator` keeps a uniform random sample of at most
-``max_pixels`` pairs (bottom-k reservoir: each pixel draws a key ``u ~ U(0, 1)`` and the ``max_pixels``
-smallest keys are kept, which is a uniform sample without replacement of the whole stream, independent of
-how it was split into images). Each curve point is a ratio of means over quantile-defined subsets, so the
-sample estimates it with a standard error of order ``1/sqrt(max_pixels)``; the default of 2,000,000 pairs
-is well below 1e-3 in normalised EPE. While fewer pixels than ``max_pixels`` arrived, the
-computation is exact.
+For scored pixels with end-point error ``e_p = |d̂_p − d_gt,p|`` and uncertainty ``σ_p``, each curve removes
+the share ``f`` of the pixels in some order and gives the EPE of the rest divided by the EPE of all: the **σ
+curve** removes the largest σ first, the **oracle curve** the largest errors (the lower bound), the **random
+curve** a seeded random order. **AUSE** is the trapezoid-rule area of ``σ curve − oracle curve`` over
+``f = 0, 0.01, …, 0.99``. Removal is fractional and tie-aware: the kept error sum is the cumulative sum in
+removal order interpolated across whole groups of equal keys, so a constant σ gives exactly 1 everywhere and
+nothing depends on sort stability. :class:`SparsificationAccumulator` pools the pairs of a split in a
+bottom-k reservoir, a uniform sample of at most ``max_pixels`` pairs (exact below that).
+Definitions, the halving share and the sampling error: docs/evaluation.md, "Sparsification and AUSE".
 """
 
 from __future__ import annotations
@@ -115,7 +99,7 @@ def _check_fractions(fractions: np.ndarray) -> np.ndarray:
 
 
 def _curve_from_order_keys(errors: np.ndarray, removal_keys: np.ndarray, fractions: np.ndarray) -> SparsificationCurve:
-    """Remove the pixels with the largest ``removal_keys`` first (tie-aware, fractional; module docstring)."""
+    """Remove the pixels with the largest ``removal_keys`` first (fractional and tie-aware: module docstring)."""
     count = errors.size
     order = np.argsort(removal_keys, kind="stable")  # ascending: kept first, removed last
     sorted_keys = removal_keys[order]

@@ -23,11 +23,9 @@ def disparity_candidates(max_disp: int, device: torch.device, dtype: torch.dtype
 
 
 #: Floor of the exponent of every ``exp`` in the banded soft-argmin and loss math, per compute dtype. Arguments below
-#: it are raised to it: on x86, ``exp`` whose result is subnormal (below ``e^-87`` in float32) and products of
-#: subnormals are far slower than normal ones (figures: docs/performance.md, "Figures behind design choices").
-#: Labels and softmax terms below the floor are at most ``D·e^-40 ≈
-#: 8e-16`` of their sums in float32, i.e. far below float32 resolution (``2^-23 ≈ 1.2e-7``), so no value changes;
-#: ``e^-40`` keeps products of two such terms normal. float64 keeps its subnormals out at ``e^-600`` (``≈ 1e-261``).
+#: it are raised to it: on x86, subnormal ``exp`` results (below ``e^-87`` in float32) and their products are far
+#: slower than normal ones, and terms below ``e^-40`` are at most ``D·e^-40 ≈ 8e-16`` of their sums, far below
+#: float32 resolution, so no value changes (docs/losses.md, "Exponent floor"). float64 floors at ``e^-600``.
 EXP_FLOOR = {torch.float32: -40.0, torch.float64: -600.0}
 
 

@@ -10,10 +10,8 @@ Per output (:func:`acfnet.objective.output.fused_output_loss`; the oracle is
 - ``baseline``: ``L_reg`` alone with weight 1 (PSMNet's smooth L1).
 
 The disparity the regression term scores is the soft argmin of the output's ``cost`` (Eq. 1), computed in the
-same pass as the loss; the output dict is read, never written. Over the outputs (first → last) the per-output
-totals are weighted by ``level_weights`` (0.5, 0.7, 1.0) for PSMNet's three hourglass outputs; GC-Net has a
-single output, weighted 1. A single output given for a three-level model (eval mode) is scored as the last
-level. Everything runs in float32 whatever the autocast dtype.
+same pass as the loss; the output dicts are read, never written. Everything runs in float32 whatever the
+autocast dtype (docs/losses.md, "The objective").
 """
 
 from __future__ import annotations

@@ -6,21 +6,11 @@ and benchmark baseline is :func:`acfnet.reference.torch_composed.output_loss`; s
 gradients). The output's disparity is the soft argmin of its cost (Eq. 1), as every head of
 :mod:`acfnet.models` computes it.
 
-Instead of composing the soft argmin (Eq. 1), the smooth L1 (Eq. 2–3) and the stereo focal loss (Eq. 6)
-— each a pass over the ``[B, D, H, W]`` volume with its own full-size temporaries, upcasts and autograd
-buffers — one custom autograd function walks the cost in bands of rows and, per band, in float32:
-
-* ``P̂ = softmax_d(−c)`` (unnormalised, :func:`~acfnet.functional.disparity.band_softmax`) and ``d̂ = Σ_d d P̂_d``;
-* ``L_reg`` per pixel and its gradient ``∂d̂/∂c_d = −P̂_d (d − d̂)`` (value and slope of the smooth L1:
-  :func:`~acfnet.functional.losses.smooth_l1_value`, :func:`~acfnet.functional.losses.smooth_l1_slope`);
-* (``uniform`` / ``adaptive``) the labels, ``L_SF`` per pixel, ``∂L_SF/∂c_d = A_d − P̂_d S`` and ``∂L_SF/∂σ``
-  (:func:`~acfnet.functional.losses.band_labels`, :func:`~acfnet.functional.losses.focal_sigma_grad`);
-
-and writes the weighted cost gradient of that band straight into one preallocated volume in the cost's own
-dtype (bf16 under autocast). Beyond its input it holds that gradient volume and one band's temporaries; the
-gradient needs no extra pass in backward when the incoming gradient is 1 (the level weight is folded in).
-The confidence term (Eq. 8) and σ (Eq. 5, :func:`acfnet.objective.sigma.sigma_from_logit`) are ``[B, H, W]``
-and stay ordinary autograd.
+One custom autograd function walks the cost ``[B, D, H, W]`` in bands of rows and, per band in float32,
+computes the soft argmin, the smooth L1 and the stereo focal loss with their closed-form gradients (the band
+helpers of :mod:`acfnet.functional.losses`), writing the weighted cost gradient straight into one
+preallocated volume in the cost's own dtype; the confidence term (Eq. 8) and σ (Eq. 5) are ``[B, H, W]`` and
+stay ordinary autograd. Why and how: docs/losses.md, "The fused per-output loss (training)".
 """
 
 from __future__ import annotations
