@@ -137,12 +137,11 @@ def region_statistics(
 
     statistics: dict[str, RegionStatistics] = {}
     for bit, region_name in enumerate(names):
-        members = [c for c in range(num_combos) if c >> bit & 1]
-        num_bad = tuple(sum(at_least[level_index[tau] + 1][c] for c in members) for tau in thresholds)
+        members = [c for c in range(num_combos) if c >> bit & 1]  # counts from .tolist() are Python ints
         statistics[region_name] = RegionStatistics(
-            num_pixels=int(sum(per_combo_total[c] for c in members)),
+            num_pixels=sum(per_combo_total[c] for c in members),
             abs_error_sum=float(sums_list[bit]),
-            num_bad=tuple(int(b) for b in num_bad),
-            num_d1=int(sum(per_combo_d1[c] for c in members)),
+            num_bad=tuple(sum(at_least[level_index[tau] + 1][c] for c in members) for tau in thresholds),
+            num_d1=sum(per_combo_d1[c] for c in members),
         )
     return statistics

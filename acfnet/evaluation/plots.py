@@ -86,13 +86,6 @@ def _new_figure(width: float, height: float) -> Figure:
     return figure
 
 
-def kitti_disp_colormap() -> Colormap:
-    """The KITTI disparity colours (:func:`disp_to_color` on ``[0, 1]``, 256 steps) as a matplotlib colour map."""
-    from matplotlib.colors import ListedColormap
-
-    return ListedColormap(disp_to_color(np.linspace(0.0, 1.0, 256)[None, :], 1.0)[0] / 255.0, name="kitti_disp")
-
-
 def _scale(kind: str, low: float = 0.0, high: float = 1.0) -> tuple[Colormap, Normalize, str]:
     """Colour map, normalisation and colour-bar label of a map ``kind``: ``disparity`` (KITTI colours on
     ``[low, high]`` px), ``error`` (the KITTI log-colour bins of the D1-normalised error), ``sigma`` (gray,
@@ -106,8 +99,9 @@ def _scale(kind: str, low: float = 0.0, high: float = 1.0) -> tuple[Colormap, No
         label = "error E = min(|e| / 3 px, |e| / d_gt / 5 %); E > 1 is a D1 outlier"
         return ListedColormap(table[:, 2:] / 255.0), BoundaryNorm(bounds, len(table)), label
     norm = Normalize(low, high if high > low else low + 1.0)
-    if kind == "disparity":
-        return kitti_disp_colormap(), norm, "disparity [px]"
+    if kind == "disparity":  # the KITTI colours of disp_to_color on [0, 1], 256 steps
+        kitti = disp_to_color(np.linspace(0.0, 1.0, 256)[None, :], 1.0)[0] / 255.0
+        return ListedColormap(kitti, name="kitti_disp"), norm, "disparity [px]"
     if kind == "sigma":
         return colormaps["gray_r"], norm, "σ [px] (bright = small)"
     return colormaps["viridis"], Normalize(0.0, 1.0), "confidence (sigmoid of the CENet logit)"

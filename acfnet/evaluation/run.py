@@ -24,6 +24,7 @@ from acfnet.atomic import atomic_write_text
 from acfnet.data.transforms import unpad
 from acfnet.evaluation.benchmarks import MetricAccumulator, format_table, write_json
 from acfnet.evaluation.occlusion import occlusion_from_disparities_torch
+from acfnet.functional.disparity import valid_mask
 from acfnet.precision import autocast, check_precision
 
 LOGGER = logging.getLogger(__name__)
@@ -186,10 +187,9 @@ def _plot_one(
     stem = _safe_filename(name)
     paths = [plot_sample(left, gt, pred, plot_dir / f"sample_{stem}.png", sigma=sigma, noc_mask=noc,
                          dilate_radius=dilate_radius, title=name)]
-    if cost is not None:
-        gt_for_labels = torch.where((gt >= 0) & (gt <= max_disp - 1), gt, torch.full_like(gt, float("nan")))
-        if bool(torch.isfinite(gt_for_labels).any()):
-            paths.append(plot_cost_distributions(cost, gt_for_labels, plot_dir / f"cost_{stem}.png", disp=pred,
-                                                 sigma=sigma if sigma is not None else label_sigma,
-                                                 title=f"{name}: predicted vs unimodal label distribution"))
+    labelled = valid_mask(gt, max_disp)
+    if cost is not None and bool(labelled.any()):
+        paths.append(plot_cost_distributions(cost, torch.where(labelled, gt, torch.nan), plot_dir / f"cost_{stem}.png",
+                                             disp=pred, sigma=sigma if sigma is not None else label_sigma,
+                                             title=f"{name}: predicted vs unimodal label distribution"))
     return [str(path) for path in paths]

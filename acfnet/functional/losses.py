@@ -31,14 +31,6 @@ from acfnet.functional.disparity import (
 )
 
 
-def _sigma_map(sigma: float | torch.Tensor, like: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """σ as a ``[B, H, W]`` tensor (an expanded view for a scalar), keeping its autograd graph."""
-    if not isinstance(sigma, torch.Tensor):
-        sigma = torch.tensor(float(sigma), device=like.device, dtype=dtype)
-    sigma = upcast(sigma, dtype)
-    return sigma.expand_as(like) if sigma.shape != like.shape else sigma
-
-
 class BandLabels(NamedTuple):
     """The unimodal labels (Eq. 4) of one band and the focal weights (Eq. 6), all ``[B, D, h, W]``.
 
@@ -203,9 +195,11 @@ def prepare_focal_inputs(
     dtype = compute_dtype(*tensors)
     valid = valid_mask(disp_gt, cost.shape[1], mask)
     gt = torch.where(valid, upcast(disp_gt, dtype), torch.zeros((), dtype=dtype, device=cost.device))
-    sig = _sigma_map(sigma, gt, dtype)
-    # Invalid pixels get σ = 1 so that nothing there can overflow; their weight is 0 anyway.
-    sig = torch.where(valid, sig, torch.ones((), dtype=dtype, device=cost.device))
+    if not isinstance(sigma, torch.Tensor):
+        sigma = torch.tensor(float(sigma), device=cost.device, dtype=dtype)
+    # A scalar σ broadcasts to [B, H, W] (its graph kept); invalid pixels get σ = 1 so that nothing there can
+    # overflow, their weight is 0 anyway.
+    sig = torch.where(valid, upcast(sigma, dtype), torch.ones((), dtype=dtype, device=cost.device))
     return valid, gt, sig, dtype
 
 

@@ -36,8 +36,7 @@ def stereo_focal_loss_composed(
     ``[B, D, H, W]`` volumes. ``1 − P`` is computed as ``1 − P`` (the naive way).
     """
     with no_autocast(cost.device.type):
-        valid, _, sig, dtype = prepare_focal_inputs(cost, disp_gt, sigma, mask)
-        safe_gt = torch.where(valid, disp_gt.to(dtype), torch.zeros((), dtype=dtype, device=cost.device))
+        valid, safe_gt, sig, dtype = prepare_focal_inputs(cost, disp_gt, sigma, mask)
         labels = unimodal_labels(safe_gt, sig, cost.shape[1])
         log_prob = F.log_softmax(-upcast(cost, dtype), dim=1)
         weight = (1.0 - labels).clamp_min(torch.finfo(dtype).tiny).pow(-alpha)
