@@ -276,12 +276,8 @@ class MetricAccumulator:
         error = absolute_error(pred, gt)  # float64 [1, H, W], shared with the sparsification pairs
         counts, metrics = self._region_metrics(pred, gt, regions, error)
 
-        row: dict[str, float] = dict(metrics)
-        row["num_pixels"] = float(counts[""])
-        row["density"] = counts[""] / float(gt.numel())
-        if "noc/" in counts:
-            row["noc/num_pixels"] = float(counts["noc/"])
-            row["occ/num_pixels"] = float(counts["occ/"])
+        row = {**metrics, "num_pixels": float(counts[""]), "density": counts[""] / float(gt.numel())}
+        row.update({f"{prefix}num_pixels": float(count) for prefix, count in counts.items() if prefix})  # noc/, occ/
         self._rows[name] = row
         self._image_pixels[name] = int(gt.numel())
 
@@ -345,12 +341,10 @@ class MetricAccumulator:
         results["density"] = results[f"density/{self.protocol.averaging}"]
         results["num_pixels"] = float(sum(row["num_pixels"] for row in rows))
         if any("noc/num_pixels" in row for row in rows):
-            noc_pixels = sum(row.get("noc/num_pixels", 0.0) for row in rows)
-            occ_pixels = sum(row.get("occ/num_pixels", 0.0) for row in rows)
-            results["noc/num_pixels"] = noc_pixels
-            results["occ/num_pixels"] = occ_pixels
-            known = noc_pixels + occ_pixels
-            results["occ/share"] = occ_pixels / known if known > 0 else math.nan
+            for key in ("noc/num_pixels", "occ/num_pixels"):
+                results[key] = sum(row.get(key, 0.0) for row in rows)
+            known = results["noc/num_pixels"] + results["occ/num_pixels"]
+            results["occ/share"] = results["occ/num_pixels"] / known if known > 0 else math.nan
         results.update(self._aliases(results))
         if self._has_sigma:
             results.update(self.sparsification().as_metrics())

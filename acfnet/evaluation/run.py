@@ -150,14 +150,12 @@ def evaluate_model(
 
     metrics = accumulator.compute()
     if out_path is not None:
-        sparsification = accumulator.sparsification() if "sparsification/ause" in metrics else None
-        if make_plots and sparsification is not None:
+        if make_plots and "sparsification/ause" in metrics:  # the model output σ
             from acfnet.evaluation.plots import plot_sigma_histogram, plot_sparsification
 
             plot_paths.append(str(plot_sigma_histogram(accumulator.sigma_sample(), plot_dir / "sigma_histogram.png")))
-            plot_paths.append(str(plot_sparsification(sparsification, plot_dir / "sparsification.png")))
-        report = accumulator.to_json_dict()
-        report.update({"precision": precision, "plots": plot_paths})
+            plot_paths.append(str(plot_sparsification(accumulator.sparsification(), plot_dir / "sparsification.png")))
+        report = {**accumulator.to_json_dict(), "precision": precision, "plots": plot_paths}
         write_json(report, out_path / "metrics.json")
         atomic_write_text(
             out_path / "metrics.md", format_table(metrics, benchmark=benchmark, title=f"{benchmark} evaluation")
