@@ -70,14 +70,9 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
         name="sceneflow",
         averaging="per_image",
         gt_range="below_max_disp",
-        headline=(
-            ("ALL EPE [px]", "epe"),
-            ("NOC EPE [px]", "noc/epe"),
-            ("OCC EPE [px]", "occ/epe"),
-            ("ALL 3PE [%]", "3pe"),
-            ("NOC 3PE [%]", "noc/3pe"),
-            ("OCC 3PE [%]", "occ/3pe"),
-        ),
+        headline=tuple((f"{region} {display}", f"{prefix}{key}")
+                       for display, key in (("EPE [px]", "epe"), ("3PE [%]", "3pe"))
+                       for region, prefix in (("ALL", ""), ("NOC", "noc/"), ("OCC", "occ/"))),
         aliases=tuple((f"{prefix}3pe", f"{prefix}bad3") for prefix in REGIONS),
     ),
     "kitti2015": BenchmarkProtocol(
@@ -109,13 +104,7 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
         averaging="per_image",
         gt_range="all_known",
         thresholds=(0.5, 1.0, 2.0, 3.0, 4.0, 5.0),
-        headline=(
-            ("EPE (avgerr) [px]", "epe"),
-            ("bad-0.5 [%]", "bad0.5"),
-            ("bad-1 [%]", "bad1"),
-            ("bad-2 [%]", "bad2"),
-            ("bad-4 [%]", "bad4"),
-        ),
+        headline=(("EPE (avgerr) [px]", "epe"), *((f"bad-{tau:g} [%]", f"bad{tau:g}") for tau in (0.5, 1, 2, 4))),
     ),
     "synthetic": BenchmarkProtocol(
         name="synthetic",

@@ -139,8 +139,7 @@ def fused_output_loss(
         raise ValueError(f"unknown variant {variant!r}; use 'baseline', 'uniform' or 'adaptive'")
     if variant == "adaptive" and confidence_logit is None:
         raise ValueError("variant 'adaptive' needs confidence_logit")
-    device_type = cost.device.type
-    with no_autocast(device_type):
+    with no_autocast(cost.device.type):
         batch, max_disp, _, width = cost.shape
         conf: torch.Tensor | None = None
         if variant == "adaptive":
