@@ -91,7 +91,7 @@ TARGETS: tuple[Target, ...] = (
     Target("acfnet/functional/disparity.py", ("valid_mask", "disparity_candidates", "exp_floor", "band_softmax",
                                                "band_soft_argmin", "soft_argmin"), _FUNCTIONAL_TESTS),
     Target("acfnet/functional/labels.py", ("unimodal_labels", "adaptive_sigma"), _FUNCTIONAL_TESTS),
-    Target("acfnet/functional/losses.py", ("_sigma_map", "band_labels", "focal_sigma_grad", "_band_loss_and_grads",
+    Target("acfnet/functional/losses.py", ("band_labels", "focal_sigma_grad", "_band_loss_and_grads",
                                             "_StereoFocalLoss.forward", "_StereoFocalLoss.backward",
                                             "prepare_focal_inputs", "stereo_focal_loss", "smooth_l1_value",
                                             "smooth_l1_slope", "smooth_l1_loss", "confidence_loss"), _FUNCTIONAL_TESTS),
