@@ -54,6 +54,15 @@ class BenchmarkProtocol:
     headline: tuple[tuple[str, str], ...]
     """``(display name, metric key)`` in the order of the paper's tables."""
     thresholds: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
+    aliases: tuple[tuple[str, str], ...] = ()
+    """``(alias, metric key)``: the benchmark's own names of official metrics (set when the key was computed)."""
+
+
+_KITTI_ALIASES = (
+    *((f"out_{region}/{tau}px", f"{prefix}bad{tau}") for tau in (2, 3, 4, 5)
+      for region, prefix in (("all", ""), ("noc", "noc/"))),
+    ("out_all", "bad3"), ("out_noc", "noc/bad3"), ("d1_all", "d1"), ("d1_noc", "noc/d1"),
+)
 
 
 PROTOCOLS: dict[str, BenchmarkProtocol] = {
@@ -61,14 +70,10 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
         name="sceneflow",
         averaging="per_image",
         gt_range="below_max_disp",
-        headline=(
-            ("ALL EPE [px]", "epe"),
-            ("NOC EPE [px]", "noc/epe"),
-            ("OCC EPE [px]", "occ/epe"),
-            ("ALL 3PE [%]", "3pe"),
-            ("NOC 3PE [%]", "noc/3pe"),
-            ("OCC 3PE [%]", "occ/3pe"),
-        ),
+        headline=tuple((f"{region} {display}", f"{prefix}{key}")
+                       for display, key in (("EPE [px]", "epe"), ("3PE [%]", "3pe"))
+                       for region, prefix in (("ALL", ""), ("NOC", "noc/"), ("OCC", "occ/"))),
+        aliases=tuple((f"{prefix}3pe", f"{prefix}bad3") for prefix in REGIONS),
     ),
     "kitti2015": BenchmarkProtocol(
         name="kitti2015",
@@ -80,6 +85,7 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
             ("EPE (All) [px]", "epe"),
             ("EPE (Noc) [px]", "noc/epe"),
         ),
+        aliases=_KITTI_ALIASES,
     ),
     "kitti2012": BenchmarkProtocol(
         name="kitti2012",
@@ -91,19 +97,14 @@ PROTOCOLS: dict[str, BenchmarkProtocol] = {
             *((f"{tau}px Out-{region.title()} [%]", f"out_{region}/{tau}px") for tau in (2, 3, 4, 5)
               for region in ("noc", "all")),
         ),
+        aliases=_KITTI_ALIASES,
     ),
     "middlebury": BenchmarkProtocol(
         name="middlebury",
         averaging="per_image",
         gt_range="all_known",
         thresholds=(0.5, 1.0, 2.0, 3.0, 4.0, 5.0),
-        headline=(
-            ("EPE (avgerr) [px]", "epe"),
-            ("bad-0.5 [%]", "bad0.5"),
-            ("bad-1 [%]", "bad1"),
-            ("bad-2 [%]", "bad2"),
-            ("bad-4 [%]", "bad4"),
-        ),
+        headline=(("EPE (avgerr) [px]", "epe"), *((f"bad-{tau:g} [%]", f"bad{tau:g}") for tau in (0.5, 1, 2, 4))),
     ),
     "synthetic": BenchmarkProtocol(
         name="synthetic",
@@ -173,14 +174,12 @@ class MetricAccumulator:
     # ------------------------------------------------------------------ scoring mask
     def scored_mask(self, disp_gt: torch.Tensor) -> torch.Tensor:
         """bool ``[B, H, W]``: pixels whose ground truth this benchmark scores (``BenchmarkProtocol.gt_range``)."""
-        finite = torch.isfinite(disp_gt)
-        gt = torch.where(finite, disp_gt, torch.full_like(disp_gt, -1.0))
-        nonnegative = finite & (gt >= 0)
+        known = torch.isfinite(disp_gt) & (disp_gt >= 0)  # NaN compares False, so NaN gt is never scored
         if self.protocol.gt_range == "below_max_disp":
-            return nonnegative & (gt < self.max_disp)
+            return known & (disp_gt < self.max_disp)
         if self.protocol.gt_range == "within_max_disp":
-            return nonnegative & (gt <= self.max_disp - 1)
-        return nonnegative
+            return known & (disp_gt <= self.max_disp - 1)
+        return known
 
     # ------------------------------------------------------------------ update
     def update(
@@ -266,12 +265,8 @@ class MetricAccumulator:
         error = absolute_error(pred, gt)  # float64 [1, H, W], shared with the sparsification pairs
         counts, metrics = self._region_metrics(pred, gt, regions, error)
 
-        row: dict[str, float] = dict(metrics)
-        row["num_pixels"] = float(counts[""])
-        row["density"] = counts[""] / float(gt.numel())
-        if "noc/" in counts:
-            row["noc/num_pixels"] = float(counts["noc/"])
-            row["occ/num_pixels"] = float(counts["occ/"])
+        row = {**metrics, "num_pixels": float(counts[""]), "density": counts[""] / float(gt.numel())}
+        row.update({f"{prefix}num_pixels": float(count) for prefix, count in counts.items() if prefix})  # noc/, occ/
         self._rows[name] = row
         self._image_pixels[name] = int(gt.numel())
 
@@ -335,36 +330,17 @@ class MetricAccumulator:
         results["density"] = results[f"density/{self.protocol.averaging}"]
         results["num_pixels"] = float(sum(row["num_pixels"] for row in rows))
         if any("noc/num_pixels" in row for row in rows):
-            noc_pixels = sum(row.get("noc/num_pixels", 0.0) for row in rows)
-            occ_pixels = sum(row.get("occ/num_pixels", 0.0) for row in rows)
-            results["noc/num_pixels"] = noc_pixels
-            results["occ/num_pixels"] = occ_pixels
-            known = noc_pixels + occ_pixels
-            results["occ/share"] = occ_pixels / known if known > 0 else math.nan
+            for key in ("noc/num_pixels", "occ/num_pixels"):
+                results[key] = sum(row.get(key, 0.0) for row in rows)
+            known = results["noc/num_pixels"] + results["occ/num_pixels"]
+            results["occ/share"] = results["occ/num_pixels"] / known if known > 0 else math.nan
         results.update(self._aliases(results))
         if self._has_sigma:
             results.update(self.sparsification().as_metrics())
         return results
 
     def _aliases(self, results: Mapping[str, float]) -> dict[str, float]:
-        aliases: dict[str, float] = {}
-        name = self.protocol.name
-        if name == "sceneflow":
-            for prefix in REGIONS:
-                if f"{prefix}bad3" in results:
-                    aliases[f"{prefix}3pe"] = results[f"{prefix}bad3"]
-        if name in ("kitti2012", "kitti2015"):
-            for tau in (2, 3, 4, 5):
-                for region, prefix in (("all", ""), ("noc", "noc/")):
-                    if f"{prefix}bad{tau}" in results:
-                        aliases[f"out_{region}/{tau}px"] = results[f"{prefix}bad{tau}"]
-            for region in ("all", "noc"):
-                if f"out_{region}/3px" in aliases:
-                    aliases[f"out_{region}"] = aliases[f"out_{region}/3px"]
-            aliases["d1_all"] = results["d1"]
-            if "noc/d1" in results:
-                aliases["d1_noc"] = results["noc/d1"]
-        return aliases
+        return {alias: results[key] for alias, key in self.protocol.aliases if key in results}
 
     def sparsification(self) -> SparsificationResult:
         """Pooled sparsification analysis of every scored pixel with a σ (raises if no σ was given)."""
@@ -405,6 +381,11 @@ def _format_value(key: str, value: float) -> str:
     return f"{value:.4f}"
 
 
+def _markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    """The lines of a Markdown table (header, separator, rows) and a blank line after it."""
+    return [f"| {' | '.join(header)} |", "|" + "---|" * len(header), *(f"| {' | '.join(row)} |" for row in rows), ""]
+
+
 def format_table(results: Mapping[str, object], *, benchmark: str | None = None, title: str | None = None) -> str:
     """Markdown report of a metrics dict (the output of :meth:`MetricAccumulator.compute`, or a dict with a
     ``"metrics"`` entry such as :meth:`MetricAccumulator.to_json_dict`).
@@ -425,24 +406,18 @@ def format_table(results: Mapping[str, object], *, benchmark: str | None = None,
             f"Benchmark **{protocol.name}** — official averaging: **{protocol.averaging.replace('_', '-')}**; "
             f"scored ground truth: `{protocol.gt_range}`; images: {int(metrics.get('num_images', 0))}.",
             "",
-            "| metric | value | averaging |",
-            "|---|---|---|",
         ]
-        for display, key in protocol.headline:
-            if key in metrics:
-                lines.append(f"| {display} | {_format_value(key, metrics[key])} | {protocol.averaging} |")
-        lines.append("")
-
+        lines += _markdown_table(("metric", "value", "averaging"), [
+            (display, _format_value(key, metrics[key]), protocol.averaging)
+            for display, key in protocol.headline if key in metrics
+        ])
     base_keys = [k[: -len("/per_image")] for k in metrics if isinstance(k, str) and k.endswith("/per_image")]
     if base_keys:
-        lines += ["| metric | official | per-image | pixel-pooled |", "|---|---|---|---|"]
-        for key in base_keys:
-            lines.append(
-                f"| {key} | {_format_value(key, metrics.get(key, math.nan))} "
-                f"| {_format_value(key, metrics[f'{key}/per_image'])} "
-                f"| {_format_value(key, metrics.get(f'{key}/pixel_pooled', math.nan))} |"
-            )
-        lines.append("")
+        suffixes = ("", "/per_image", "/pixel_pooled")
+        lines += _markdown_table(("metric", "official", "per-image", "pixel-pooled"), [
+            (key, *(_format_value(key, metrics.get(key + suffix, math.nan)) for suffix in suffixes))
+            for key in base_keys
+        ])
     other = [
         k
         for k in metrics
@@ -452,9 +427,7 @@ def format_table(results: Mapping[str, object], *, benchmark: str | None = None,
         and isinstance(metrics[k], (int, float))
     ]
     if other:
-        lines += ["| quantity | value |", "|---|---|"]
-        lines += [f"| {k} | {_format_value(k, float(metrics[k]))} |" for k in other]
-        lines.append("")
+        lines += _markdown_table(("quantity", "value"), [(k, _format_value(k, float(metrics[k]))) for k in other])
     return "\n".join(lines)
 
 
@@ -466,15 +439,10 @@ def _json_ready(value: object) -> object:
         return [_json_ready(v) for v in value]
     if isinstance(value, torch.Tensor):
         return _json_ready(value.detach().cpu().tolist())
-    if isinstance(value, np.ndarray):
+    if isinstance(value, (np.ndarray, np.generic)):  # NumPy arrays and scalars → Python lists and numbers
         return _json_ready(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        number = float(value)
-        return number if math.isfinite(number) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
     if isinstance(value, Path):
         return str(value)
     return value

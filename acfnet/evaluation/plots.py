@@ -29,7 +29,7 @@ from acfnet.atomic import atomic_write_figure
 from acfnet.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 from acfnet.evaluation.colormaps import KITTI_ERROR_COLOR_TABLE, disp_error_image, disp_to_color, sigma_to_gray
 from acfnet.evaluation.sparsification import SparsificationResult
-from acfnet.reference.disparity import softmax
+from acfnet.reference.disparity import soft_argmin, softmax
 from acfnet.reference.labels import unimodal_labels
 
 if TYPE_CHECKING:
@@ -86,13 +86,6 @@ def _new_figure(width: float, height: float) -> Figure:
     return figure
 
 
-def kitti_disp_colormap() -> Colormap:
-    """The KITTI disparity colours (:func:`disp_to_color` on ``[0, 1]``, 256 steps) as a matplotlib colour map."""
-    from matplotlib.colors import ListedColormap
-
-    return ListedColormap(disp_to_color(np.linspace(0.0, 1.0, 256)[None, :], 1.0)[0] / 255.0, name="kitti_disp")
-
-
 def _scale(kind: str, low: float = 0.0, high: float = 1.0) -> tuple[Colormap, Normalize, str]:
     """Colour map, normalisation and colour-bar label of a map ``kind``: ``disparity`` (KITTI colours on
     ``[low, high]`` px), ``error`` (the KITTI log-colour bins of the D1-normalised error), ``sigma`` (gray,
@@ -106,8 +99,9 @@ def _scale(kind: str, low: float = 0.0, high: float = 1.0) -> tuple[Colormap, No
         label = "error E = min(|e| / 3 px, |e| / d_gt / 5 %); E > 1 is a D1 outlier"
         return ListedColormap(table[:, 2:] / 255.0), BoundaryNorm(bounds, len(table)), label
     norm = Normalize(low, high if high > low else low + 1.0)
-    if kind == "disparity":
-        return kitti_disp_colormap(), norm, "disparity [px]"
+    if kind == "disparity":  # the KITTI colours of disp_to_color on [0, 1], 256 steps
+        kitti = disp_to_color(np.linspace(0.0, 1.0, 256)[None, :], 1.0)[0] / 255.0
+        return ListedColormap(kitti, name="kitti_disp"), norm, "disparity [px]"
     if kind == "sigma":
         return colormaps["gray_r"], norm, "σ [px] (bright = small)"
     return colormaps["viridis"], Normalize(0.0, 1.0), "confidence (sigmoid of the CENet logit)"
@@ -186,19 +180,16 @@ def plot_cost_distributions(
     if gt.shape != tuple(cost.shape[1:]):
         raise ValueError(f"plot_cost_distributions: cost {tuple(cost.shape)} and disp_gt {gt.shape} differ in H, W")
     sigma_values = _numpy(sigma).astype(np.float64)
-    sigma_map = None if sigma_values.ndim == 0 else _map2d(sigma_values, "sigma")
-    if sigma_map is not None and sigma_map.shape != gt.shape:
+    sigma_map = np.broadcast_to(sigma_values, gt.shape) if sigma_values.ndim == 0 else _map2d(sigma_values, "sigma")
+    if sigma_map.shape != gt.shape:
         raise ValueError(f"plot_cost_distributions: sigma {sigma_map.shape} and disp_gt {gt.shape} differ")
     if pixels is None:
-        if disp is None:
-            volume = _numpy(cost).astype(np.float64)
-            disp = np.einsum("d,dhw->hw", np.arange(candidates, dtype=np.float64), softmax(-volume, axis=0))
+        disp = soft_argmin(_numpy(cost)[None])[0] if disp is None else disp
         pixels = choose_pixels(disp, gt, count=3)
     pixels = [(int(y), int(x)) for y, x in pixels]
     if not pixels:
         raise ValueError("plot_cost_distributions: no pixel with known ground truth to show")
-    ys = [y for y, _ in pixels]
-    xs = [x for _, x in pixels]
+    ys, xs = map(list, zip(*pixels))
     columns = cost[:, ys, xs]  # [D, number of pixels], torch or NumPy alike
     probability = softmax(-_numpy(columns).astype(np.float64), axis=0)  # [D, number of pixels]
     d = np.arange(candidates, dtype=np.float64)
@@ -210,7 +201,7 @@ def plot_cost_distributions(
         axes.plot(d, probability[:, index], color="tab:blue", label=r"$\hat{P}(d)$ = softmax(−C)")
         truth = gt[y, x]
         if np.isfinite(truth):
-            sig = float(sigma_map[y, x]) if sigma_map is not None else float(sigma_values)
+            sig = float(sigma_map[y, x])
             label = unimodal_labels(np.array([[[truth]]]), sig, candidates)[0, :, 0, 0]
             axes.plot(d, label, color="tab:orange", linestyle="--", label=f"P(d), σ = {sig:.2f}")
             axes.axvline(truth, color="tab:green", linewidth=0.8, label=f"d_gt = {truth:.1f}")

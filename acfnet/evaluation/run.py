@@ -2,23 +2,10 @@
 
 Per batch (the batch dict of docs/architecture.md): ``left``, ``right`` ``[B, 3, H, W]``; ``disp``
 ``[B, H, W]`` (NaN = unknown); optional ``disp_right`` ``[B, H, W]``, ``noc_mask`` ``[B, H, W]`` (True =
-non-occluded), ``pad`` ``[B, 2]`` = (top, right) test-time padding, ``name`` (list of B str).
-
-1. ``model(left, right)`` in eval mode under ``acfnet.precision.autocast(precision, device.type)`` and
-   ``torch.inference_mode``; the **last** output dict is scored (``"disp"`` ``[B, H, W]``; ``"sigma"``
-   ``[B, H, W]`` and ``"cost"`` ``[B, D, H, W]`` when present).
-2. Each sample's prediction (and σ, cost) is cropped back with :func:`acfnet.data.transforms.unpad`:
-   ``pad_top`` rows from the top, ``pad_right`` columns from the right. Ground truth and masks are cropped
-   the same way when they have the padded size (as :func:`acfnet.data.transforms.collate` gives them) and
-   used as they are when they already have the original size.
-3. Occlusion: the dataset's ``noc_mask`` when present (KITTI's ``disp_noc`` support, Middlebury's mask);
-   otherwise, with ``disp_right``, the left-right check of :mod:`acfnet.evaluation.occlusion`.
-4. :class:`~acfnet.evaluation.benchmarks.MetricAccumulator` collects per-image rows, split sums and the
-   (σ, error) sample of the sparsification analysis.
-5. With ``out_dir``: ``metrics.json`` (protocol, metrics, per-sample rows, sparsification curves, plot
-   paths), ``metrics.md`` (Markdown tables) and ``plots/`` (Fig. 9 per sample for the first
-   ``max_plot_samples`` samples, Fig. 1 when a cost volume is output, Fig. 7 and Fig. 8 when σ is output),
-   every file written atomically.
+non-occluded), ``pad`` ``[B, 2]`` = (top, right) test-time padding, ``name`` (list of B str). The model's
+**last** output dict is scored: ``"disp"`` ``[B, H, W]``, and ``"sigma"`` ``[B, H, W]`` and ``"cost"``
+``[B, D, H, W]`` when present. The steps (precision, cropping the padding, occlusion, the files written to
+``out_dir``): docs/evaluation.md, "evaluate_model".
 """
 
 from __future__ import annotations
@@ -37,6 +24,7 @@ from acfnet.atomic import atomic_write_text
 from acfnet.data.transforms import unpad
 from acfnet.evaluation.benchmarks import MetricAccumulator, format_table, write_json
 from acfnet.evaluation.occlusion import occlusion_from_disparities_torch
+from acfnet.functional.disparity import valid_mask
 from acfnet.precision import autocast, check_precision
 
 LOGGER = logging.getLogger(__name__)
@@ -89,7 +77,7 @@ def evaluate_model(
     sparsification_max_pixels: int | None = 2_000_000,
     label_sigma: float = 1.0,
 ) -> dict[str, Any]:
-    """Evaluate ``model`` on ``loader`` with the ``benchmark``'s protocol (module docstring for the steps).
+    """Evaluate ``model`` on ``loader`` with the ``benchmark``'s protocol (steps: docs/evaluation.md).
 
     Returns the flat metrics (``str → float``, keys of :mod:`acfnet.evaluation.benchmarks`) plus the nested
     per-sample rows under :data:`PER_SAMPLE_KEY`. The model's train/eval mode is restored afterwards.
@@ -162,14 +150,12 @@ def evaluate_model(
 
     metrics = accumulator.compute()
     if out_path is not None:
-        sparsification = accumulator.sparsification() if "sparsification/ause" in metrics else None
-        if make_plots and sparsification is not None:
+        if make_plots and "sparsification/ause" in metrics:  # the model output σ
             from acfnet.evaluation.plots import plot_sigma_histogram, plot_sparsification
 
             plot_paths.append(str(plot_sigma_histogram(accumulator.sigma_sample(), plot_dir / "sigma_histogram.png")))
-            plot_paths.append(str(plot_sparsification(sparsification, plot_dir / "sparsification.png")))
-        report = accumulator.to_json_dict()
-        report.update({"precision": precision, "plots": plot_paths})
+            plot_paths.append(str(plot_sparsification(accumulator.sparsification(), plot_dir / "sparsification.png")))
+        report = {**accumulator.to_json_dict(), "precision": precision, "plots": plot_paths}
         write_json(report, out_path / "metrics.json")
         atomic_write_text(
             out_path / "metrics.md", format_table(metrics, benchmark=benchmark, title=f"{benchmark} evaluation")
@@ -199,10 +185,9 @@ def _plot_one(
     stem = _safe_filename(name)
     paths = [plot_sample(left, gt, pred, plot_dir / f"sample_{stem}.png", sigma=sigma, noc_mask=noc,
                          dilate_radius=dilate_radius, title=name)]
-    if cost is not None:
-        gt_for_labels = torch.where((gt >= 0) & (gt <= max_disp - 1), gt, torch.full_like(gt, float("nan")))
-        if bool(torch.isfinite(gt_for_labels).any()):
-            paths.append(plot_cost_distributions(cost, gt_for_labels, plot_dir / f"cost_{stem}.png", disp=pred,
-                                                 sigma=sigma if sigma is not None else label_sigma,
-                                                 title=f"{name}: predicted vs unimodal label distribution"))
+    labelled = valid_mask(gt, max_disp)
+    if cost is not None and bool(labelled.any()):
+        paths.append(plot_cost_distributions(cost, torch.where(labelled, gt, torch.nan), plot_dir / f"cost_{stem}.png",
+                                             disp=pred, sigma=sigma if sigma is not None else label_sigma,
+                                             title=f"{name}: predicted vs unimodal label distribution"))
     return [str(path) for path in paths]

@@ -1,35 +1,19 @@
 """Sparsification curves and AUSE (Ilg et al., ECCV 2018), as used in the paper's Fig. 8.
 
-For a set of scored pixels with per-pixel end-point error ``e_p = |d̂_p − d_gt,p|`` and uncertainty ``σ_p``:
-
-* **σ curve**: remove the share ``f`` of pixels with the *largest* σ; the value at ``f`` is the EPE of the
-  remaining pixels divided by the EPE of all pixels (so every curve starts at 1).
-* **oracle curve**: the same, removing the pixels with the largest *true error* first — the lower bound.
-* **random curve**: removing pixels in a random order (seeded) — its expectation is 1 everywhere.
-* **AUSE** = ``∫ (σ curve − oracle curve) df`` by the trapezoid rule over the removed fractions
-  (default ``f = 0, 0.01, …, 0.99``; ``f = 1`` would leave no pixel).
-* **fraction to halve the EPE**: the smallest removed share at which the σ curve reaches ``0.5``, linearly
-  interpolated between the two steps that bracket 0.5 (the paper: 6.9 % on Scene Flow).
-
-Removal is *fractional and tie-aware*: removing ``f·N`` pixels keeps ``m = (1 − f)·N`` of them; the kept sum
-of errors is the cumulative sum (in the removal order) linearly interpolated at ``m``. Within a group of
-equal σ the interpolation runs across the whole group, i.e. the value is the expectation over every order of
-the tied pixels. A constant σ therefore gives exactly the random curve's expectation (1 everywhere), not an
-arbitrary order; and no curve depends on sort stability.
-
-**Pooling over a split** (what the paper plots): the per-pixel ``(σ, e)`` pairs of every image are pooled
-as if concatenated. :class:`SparsificationAccumulator` keeps a uniform random sample of at most
-``max_pixels`` pairs (bottom-k reservoir: each pixel draws a key ``u ~ U(0, 1)`` and the ``max_pixels``
-smallest keys are kept, which is a uniform sample without replacement of the whole stream, independent of
-how it was split into images). Each curve point is a ratio of means over quantile-defined subsets, so the
-sample estimates it with a standard error of order ``1/sqrt(max_pixels)``; the default of 2,000,000 pairs
-is well below 1e-3 in normalised EPE. While fewer pixels than ``max_pixels`` arrived, the
-computation is exact.
+For scored pixels with end-point error ``e_p = |d̂_p − d_gt,p|`` and uncertainty ``σ_p``, each curve removes
+the share ``f`` of the pixels in some order and gives the EPE of the rest divided by the EPE of all: the **σ
+curve** removes the largest σ first, the **oracle curve** the largest errors (the lower bound), the **random
+curve** a seeded random order. **AUSE** is the trapezoid-rule area of ``σ curve − oracle curve`` over
+``f = 0, 0.01, …, 0.99``. Removal is fractional and tie-aware: the kept error sum is the cumulative sum in
+removal order interpolated across whole groups of equal keys, so a constant σ gives exactly 1 everywhere and
+nothing depends on sort stability. :class:`SparsificationAccumulator` pools the pairs of a split in a
+bottom-k reservoir, a uniform sample of at most ``max_pixels`` pairs (exact below that).
+Definitions, the halving share and the sampling error: docs/evaluation.md, "Sparsification and AUSE".
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -70,16 +54,9 @@ class SparsificationResult:
     """Pixels offered in total (≥ num_pixels)."""
 
     def as_metrics(self, prefix: str = "sparsification/") -> dict[str, float]:
-        """Flat scalar summary for metric dicts / trackers."""
-        return {
-            f"{prefix}ause": self.ause,
-            f"{prefix}random_ause": self.random_ause,
-            f"{prefix}fraction_to_halve_epe": self.fraction_to_halve_epe,
-            f"{prefix}oracle_fraction_to_halve_epe": self.oracle_fraction_to_halve_epe,
-            f"{prefix}full_epe": self.full_epe,
-            f"{prefix}num_pixels": float(self.num_pixels),
-            f"{prefix}num_pixels_seen": float(self.num_pixels_seen),
-        }
+        """Flat scalar summary for metric dicts / trackers: ``{prefix}{field}`` for every field but the curves."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        return {f"{prefix}{name}": float(v) for name, v in values.items() if not isinstance(v, SparsificationCurve)}
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready dict with the curves as lists."""
@@ -122,7 +99,7 @@ def _check_fractions(fractions: np.ndarray) -> np.ndarray:
 
 
 def _curve_from_order_keys(errors: np.ndarray, removal_keys: np.ndarray, fractions: np.ndarray) -> SparsificationCurve:
-    """Remove the pixels with the largest ``removal_keys`` first (tie-aware, fractional; module docstring)."""
+    """Remove the pixels with the largest ``removal_keys`` first (fractional and tie-aware: module docstring)."""
     count = errors.size
     order = np.argsort(removal_keys, kind="stable")  # ascending: kept first, removed last
     sorted_keys = removal_keys[order]
@@ -247,7 +224,7 @@ class SparsificationAccumulator:
         self._keys = np.empty(0, dtype=np.float64)
         self._errors = np.empty(0, dtype=np.float32)
         self._sigma = np.empty(0, dtype=np.float32)
-        self._chunks: list[tuple[np.ndarray, np.ndarray]] = []
+        self._chunks: list[tuple[np.ndarray, np.ndarray]] = []  # every pair, when max_pixels is None
         self.num_pixels_seen = 0
 
     def update(self, errors: np.ndarray | torch.Tensor, sigma: np.ndarray | torch.Tensor) -> None:
@@ -276,20 +253,12 @@ class SparsificationAccumulator:
     @property
     def num_pixels(self) -> int:
         """Pairs currently held."""
-        if self.max_pixels is None:
-            return sum(chunk[0].size for chunk in self._chunks)
-        return int(self._keys.size)
+        return int(self._errors.size) + sum(err.size for err, _ in self._chunks)
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        """The held ``(errors, sigma)`` as float32 1-D arrays (a uniform sample of all pairs seen)."""
-        if self.max_pixels is None:
-            if not self._chunks:
-                return np.empty(0, np.float32), np.empty(0, np.float32)
-            return (
-                np.concatenate([chunk[0] for chunk in self._chunks]),
-                np.concatenate([chunk[1] for chunk in self._chunks]),
-            )
-        return self._errors.copy(), self._sigma.copy()
+        """The held ``(errors, sigma)`` as float32 1-D arrays (a uniform sample of all pairs seen); new arrays."""
+        errors, sigma = zip((self._errors, self._sigma), *self._chunks)
+        return np.concatenate(errors), np.concatenate(sigma)
 
     def compute(self, fractions: np.ndarray = DEFAULT_FRACTIONS) -> SparsificationResult:
         """Curves and AUSE of the pooled (sampled) pairs."""
