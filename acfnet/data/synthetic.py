@@ -1,19 +1,13 @@
 """Synthetic stereo scenes with exact ground truth — no download needed (docs/datasets.md, "The synthetic generator").
 
 A scene is a stack of planar layers, back to front: a slanted background plane, then a few shapes (rotated
-rectangles, ellipses, star-shaped polygons). Layer ``k`` has an analytic left-view disparity plane
-``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers), and a support and texture that are functions of
-**left-view** coordinates ``(x_l, y)``. The left view shows at ``(x, y)`` the front-most layer whose support
-contains ``(x, y)``; the right view at ``(x_r, y)`` the front-most layer whose support contains
-``x_l = (x_r + a + b_y·y) / (1 − b_x)`` (the solution of ``x_r = x_l − d_k(x_l, y)``), with right disparity
-``x_l − x_r``. Both views sample the same texture at the same surface point.
-
-Layers get disjoint disparity bands in drawing order (at least ``margin`` apart), so a layer in front always has
-the larger disparity; all ground truth lies in ``[0, max_disp − 1]``. A left pixel is occluded (``noc_mask``
-False) when its surface point leaves the right image (``x − d < 0``) or is covered there by a layer in front,
-computed analytically. Textures are band-limited (noise cells ≥ 3 px, periods ≥ 6 px) so that sub-pixel
-sampling is well defined. Sample ``i`` is deterministic in ``numpy.random.SeedSequence([seed, stream, i])``
-(train / val / test: streams 0 / 1 / 2).
+rectangles, ellipses, star-shaped polygons). Layer ``k`` has a left-view disparity plane
+``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers); its support and texture are functions of left-view
+coordinates, and the right view at ``(x_r, y)`` shows the front-most layer whose support contains
+``x_l = (x_r + a + b_y·y) / (1 − b_x)`` (the solution of ``x_r = x_l − d_k(x_l, y)``), so both views sample the
+same texture at the same surface point. Layers get disjoint disparity bands in drawing order (a layer in front
+has the larger disparity), all ground truth lies in ``[0, max_disp − 1]`` and the occlusion mask is analytic.
+Sample ``i`` is deterministic in ``numpy.random.SeedSequence([seed, stream, i])`` (streams: train 0, val 1, test 2).
 
 Command line: ``python -m acfnet.data.synthetic write --layout {sceneflow,kitti} --out DIR --num N`` and
 ``python -m acfnet.data.synthetic bench``.
@@ -95,119 +89,92 @@ def _fit_plane(rng: np.random.Generator, box: _Box, lo: float, hi: float, slante
     return _Plane(float(target_min - cmin), bx, by)
 
 
-class _Everywhere:
-    def __init__(self, bbox: _Box) -> None:
-        self.bbox = bbox
-
-    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return np.ones(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
+_Field = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""A function of left-view coordinates ``(x, y)``, evaluated on arrays."""
 
 
-class _Ellipse:
-    def __init__(self, cx: float, cy: float, rx: float, ry: float, angle: float) -> None:
-        self.cx, self.cy, self.rx, self.ry = cx, cy, rx, ry
-        self.cos, self.sin = math.cos(angle), math.sin(angle)
-        r = max(rx, ry)
-        self.bbox = (cx - r, cx + r, cy - r, cy + r)
+@dataclass(frozen=True)
+class _Shape:
+    """A region of the left-view plane: ``contains(x, y)`` (bool) and a box ``bbox`` that holds it."""
 
-    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        dx, dy = x - self.cx, y - self.cy
-        u = (dx * self.cos + dy * self.sin) / self.rx
-        v = (dy * self.cos - dx * self.sin) / self.ry
+    bbox: _Box
+    contains: _Field
+
+
+def _everywhere(bbox: _Box) -> _Shape:
+    return _Shape(bbox, lambda x, y: np.ones(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool))
+
+
+def _ellipse(cx: float, cy: float, rx: float, ry: float, angle: float) -> _Shape:
+    cos, sin = math.cos(angle), math.sin(angle)
+
+    def contains(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        dx, dy = x - cx, y - cy
+        u = (dx * cos + dy * sin) / rx
+        v = (dy * cos - dx * sin) / ry
         return u * u + v * v <= 1.0
 
-
-class _Rectangle:
-    def __init__(self, cx: float, cy: float, half_w: float, half_h: float, angle: float) -> None:
-        self.cx, self.cy, self.half_w, self.half_h = cx, cy, half_w, half_h
-        self.cos, self.sin = math.cos(angle), math.sin(angle)
-        ex = abs(half_w * self.cos) + abs(half_h * self.sin)
-        ey = abs(half_w * self.sin) + abs(half_h * self.cos)
-        self.bbox = (cx - ex, cx + ex, cy - ey, cy + ey)
-
-    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        dx, dy = x - self.cx, y - self.cy
-        u = dx * self.cos + dy * self.sin
-        v = dy * self.cos - dx * self.sin
-        return (np.abs(u) <= self.half_w) & (np.abs(v) <= self.half_h)
+    r = max(rx, ry)
+    return _Shape((cx - r, cx + r, cy - r, cy + r), contains)
 
 
-class _Polygon:
+def _rectangle(cx: float, cy: float, half_w: float, half_h: float, angle: float) -> _Shape:
+    cos, sin = math.cos(angle), math.sin(angle)
+
+    def contains(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        dx, dy = x - cx, y - cy
+        return (np.abs(dx * cos + dy * sin) <= half_w) & (np.abs(dy * cos - dx * sin) <= half_h)
+
+    ex = abs(half_w * cos) + abs(half_h * sin)
+    ey = abs(half_w * sin) + abs(half_h * cos)
+    return _Shape((cx - ex, cx + ex, cy - ey, cy + ey), contains)
+
+
+def _polygon(xs: np.ndarray, ys: np.ndarray) -> _Shape:
     """A star-shaped polygon (vertices at sorted angles around a centre), tested by the crossing rule."""
+    edges = [(x1, y1, x2, y2) for x1, y1, x2, y2 in zip(xs, ys, np.roll(xs, -1), np.roll(ys, -1)) if y1 != y2]
 
-    def __init__(self, xs: np.ndarray, ys: np.ndarray) -> None:
-        self.xs, self.ys = xs, ys
-        self.bbox = (float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max()))
-
-    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def contains(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         inside = np.zeros(np.broadcast_shapes(np.shape(x), np.shape(y)), dtype=bool)
-        n = len(self.xs)
-        for i in range(n):
-            x1, y1 = self.xs[i], self.ys[i]
-            x2, y2 = self.xs[(i + 1) % n], self.ys[(i + 1) % n]
-            if y1 == y2:
-                continue
+        for x1, y1, x2, y2 in edges:
             crosses = (y1 > y) != (y2 > y)
-            x_cross = x1 + (y - y1) * ((x2 - x1) / (y2 - y1))
-            inside ^= crosses & (x < x_cross)
+            inside ^= crosses & (x < x1 + (y - y1) * ((x2 - x1) / (y2 - y1)))
         return inside
 
-
-_Shape = _Everywhere | _Ellipse | _Rectangle | _Polygon
-"""A region of the left-view plane: ``contains(x, y)`` on arrays, and its bounding box ``bbox``."""
+    return _Shape((float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max())), contains)
 
 
 # ------------------------------------------------------------------------------------------------ textures
+# A pattern is drawn from the scene's generator for the box a layer covers; it gives the blend weight of the
+# layer's second colour at each point, in [0, 1].
 def _smoothstep(t: np.ndarray) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
-class _Texture:
-    """Colour as a function of left-view coordinates: ``texture(x, y) -> float32 [N, 3]`` in [0, 255].
-
-    Built from the scene's generator, the box the layer covers and two colours ``c0``, ``c1`` (``[3]``).
-    """
-
-    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
-        self.c0 = c0.astype(np.float32)
-        self.c1 = c1.astype(np.float32)
-
-    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        """The blend weight of ``c1`` at each point, in [0, 1]."""
-        raise NotImplementedError
-
-    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        p = self.pattern(x, y).astype(np.float32)[:, None]
-        return self.c0 + p * (self.c1 - self.c0)
+def _constant(rng: np.random.Generator, box: _Box) -> _Field:
+    """No texture: the first colour everywhere."""
+    return lambda x, y: np.zeros(x.shape, dtype=np.float32)
 
 
-class _Constant(_Texture):
-    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return np.broadcast_to(self.c0, (x.shape[0], 3))
-
-
-class _ValueNoise(_Texture):
+def _value_noise(rng: np.random.Generator, box: _Box) -> _Field:
     """Multi-octave value noise on a lattice (cells ≥ 3 px) with smoothstep interpolation (C¹)."""
+    x0, y0 = box[0] - 2.0, box[2] - 2.0
+    width, height = box[1] - box[0] + 4.0, box[3] - box[2] + 4.0
+    cell = rng.uniform(3.0, 10.0)
+    octaves = int(rng.integers(1, 4))
+    levels: list[tuple[float, float, np.ndarray]] = []
+    for octave in range(octaves):
+        scale = cell * 2.0**octave
+        grid = rng.random((int(height / scale) + 3, int(width / scale) + 3)).astype(np.float32)
+        levels.append((scale, 0.5**octave, grid))
+    gain = float(rng.uniform(1.2, 2.0)) * (1.0 if octaves == 1 else 1.3)
+    weight_sum = sum(weight for _, weight, _ in levels)
 
-    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
-        super().__init__(rng, box, c0, c1)
-        self.x0, self.y0 = box[0] - 2.0, box[2] - 2.0
-        width, height = box[1] - box[0] + 4.0, box[3] - box[2] + 4.0
-        cell = rng.uniform(3.0, 10.0)
-        octaves = int(rng.integers(1, 4))
-        self.levels: list[tuple[float, float, np.ndarray]] = []
-        for octave in range(octaves):
-            scale = cell * 2.0**octave
-            grid = rng.random((int(height / scale) + 3, int(width / scale) + 3)).astype(np.float32)
-            self.levels.append((scale, 0.5**octave, grid))
-        self.gain = float(rng.uniform(1.2, 2.0)) * (1.0 if octaves == 1 else 1.3)
-
-    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def pattern(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         total = np.zeros(x.shape, dtype=np.float32)
-        weight_sum = 0.0
-        for scale, weight, grid in self.levels:
-            fx = (x - self.x0) / scale
-            fy = (y - self.y0) / scale
+        for scale, weight, grid in levels:
+            fx = (x - x0) / scale
+            fy = (y - y0) / scale
             ix = np.clip(np.floor(fx).astype(np.int64), 0, grid.shape[1] - 2)
             iy = np.clip(np.floor(fy).astype(np.int64), 0, grid.shape[0] - 2)
             tx = _smoothstep(np.clip(fx - ix, 0.0, 1.0)).astype(np.float32)
@@ -215,67 +182,55 @@ class _ValueNoise(_Texture):
             top = grid[iy, ix] + tx * (grid[iy, ix + 1] - grid[iy, ix])
             bottom = grid[iy + 1, ix] + tx * (grid[iy + 1, ix + 1] - grid[iy + 1, ix])
             total += weight * (top + ty * (bottom - top))
-            weight_sum += weight
-        return np.clip((total / weight_sum - 0.5) * self.gain + 0.5, 0.0, 1.0)
+        return np.clip((total / weight_sum - 0.5) * gain + 0.5, 0.0, 1.0)
+
+    return pattern
 
 
-class _Stripes(_Texture):
+def _stripes(rng: np.random.Generator, box: _Box) -> _Field:
     """Soft square-wave stripes: a repetitive (ambiguous) texture. Period 6–32 px, any direction."""
-
-    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
-        super().__init__(rng, box, c0, c1)
-        angle = rng.uniform(0, math.pi)
-        period = rng.uniform(6.0, 32.0)
-        self.kx = 2 * math.pi * math.cos(angle) / period
-        self.ky = 2 * math.pi * math.sin(angle) / period
-        self.phase = rng.uniform(0, 2 * math.pi)
-        self.sharpness = rng.uniform(0.5, 2.0)
-
-    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        wave = np.sin(self.kx * x + self.ky * y + self.phase)
-        return 0.5 + 0.5 * np.tanh(self.sharpness * wave) / math.tanh(self.sharpness)
+    angle = rng.uniform(0, math.pi)
+    period = rng.uniform(6.0, 32.0)
+    kx = 2 * math.pi * math.cos(angle) / period
+    ky = 2 * math.pi * math.sin(angle) / period
+    phase = rng.uniform(0, 2 * math.pi)
+    sharpness = rng.uniform(0.5, 2.0)
+    return lambda x, y: 0.5 + 0.5 * np.tanh(sharpness * np.sin(kx * x + ky * y + phase)) / math.tanh(sharpness)
 
 
-class _Checker(_Texture):
+def _checker(rng: np.random.Generator, box: _Box) -> _Field:
     """A soft checkerboard (squares of 6–24 px), rotated."""
+    angle = rng.uniform(0, math.pi / 2)
+    size = rng.uniform(6.0, 24.0)
+    cos, sin = math.cos(angle), math.sin(angle)
+    freq = math.pi / size
+    offset = rng.uniform(0, 2 * size, 2)
+    sharpness = rng.uniform(1.5, 3.0)
 
-    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
-        super().__init__(rng, box, c0, c1)
-        angle = rng.uniform(0, math.pi / 2)
-        size = rng.uniform(6.0, 24.0)
-        self.cos, self.sin = math.cos(angle), math.sin(angle)
-        self.freq = math.pi / size
-        self.offset = rng.uniform(0, 2 * size, 2)
-        self.sharpness = rng.uniform(1.5, 3.0)
+    def pattern(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        u = (x * cos + y * sin + offset[0]) * freq
+        v = (y * cos - x * sin + offset[1]) * freq
+        return 0.5 + 0.5 * np.tanh(sharpness * np.sin(u) * np.sin(v)) / math.tanh(sharpness)
 
-    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        u = (x * self.cos + y * self.sin + self.offset[0]) * self.freq
-        v = (y * self.cos - x * self.sin + self.offset[1]) * self.freq
-        return 0.5 + 0.5 * np.tanh(self.sharpness * np.sin(u) * np.sin(v)) / math.tanh(self.sharpness)
+    return pattern
 
 
-class _Gradient(_Texture):
+def _gradient(rng: np.random.Generator, box: _Box) -> _Field:
     """A smooth linear ramp between two colours across the layer (weak texture)."""
-
-    def __init__(self, rng: np.random.Generator, box: _Box, c0: np.ndarray, c1: np.ndarray) -> None:
-        super().__init__(rng, box, c0, c1)
-        angle = rng.uniform(0, 2 * math.pi)
-        self.cos, self.sin = math.cos(angle), math.sin(angle)
-        cx, cy = (box[0] + box[1]) / 2, (box[2] + box[3]) / 2
-        length = max(box[1] - box[0], box[3] - box[2], 1.0) * rng.uniform(0.5, 1.5)
-        self.origin = cx * self.cos + cy * self.sin - length / 2
-        self.length = length
-
-    def pattern(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return np.clip((x * self.cos + y * self.sin - self.origin) / self.length, 0.0, 1.0)
+    angle = rng.uniform(0, 2 * math.pi)
+    cos, sin = math.cos(angle), math.sin(angle)
+    cx, cy = (box[0] + box[1]) / 2, (box[2] + box[3]) / 2
+    length = max(box[1] - box[0], box[3] - box[2], 1.0) * rng.uniform(0.5, 1.5)
+    origin = cx * cos + cy * sin - length / 2
+    return lambda x, y: np.clip((x * cos + y * sin - origin) / length, 0.0, 1.0)
 
 
-_TEXTURES: dict[str, type[_Texture]] = {
-    "noise": _ValueNoise,
-    "stripes": _Stripes,
-    "checker": _Checker,
-    "gradient": _Gradient,
-    "constant": _Constant,
+_PATTERNS: dict[str, Callable[[np.random.Generator, _Box], _Field]] = {
+    "noise": _value_noise,
+    "stripes": _stripes,
+    "checker": _checker,
+    "gradient": _gradient,
+    "constant": _constant,
 }
 _TEXTURE_PROBS = (0.45, 0.15, 0.12, 0.13, 0.15)
 _BACKGROUND_TEXTURE_PROBS = (0.6, 0.12, 0.12, 0.1, 0.06)  # a textureless background is rare but exists
@@ -290,10 +245,12 @@ def _random_colours(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     return c0, c1
 
 
-def _random_texture(rng: np.random.Generator, box: _Box, background: bool = False) -> _Texture:
-    kind = str(rng.choice(tuple(_TEXTURES), p=_BACKGROUND_TEXTURE_PROBS if background else _TEXTURE_PROBS))
-    c0, c1 = _random_colours(rng)
-    return _TEXTURES[kind](rng, box, c0, c1)
+def _random_texture(rng: np.random.Generator, box: _Box, background: bool = False) -> _Field:
+    """A random pattern blending two random colours: ``texture(x [N], y [N]) -> float32 [N, 3]`` in [0, 255]."""
+    kind = str(rng.choice(tuple(_PATTERNS), p=_BACKGROUND_TEXTURE_PROBS if background else _TEXTURE_PROBS))
+    c0, c1 = (colour.astype(np.float32) for colour in _random_colours(rng))
+    pattern = _PATTERNS[kind](rng, box)
+    return lambda x, y: c0 + pattern(x, y).astype(np.float32)[:, None] * (c1 - c0)
 
 
 # ------------------------------------------------------------------------------------------------- scenes
@@ -301,7 +258,7 @@ def _random_texture(rng: np.random.Generator, box: _Box, background: bool = Fals
 class _Layer:
     plane: _Plane
     shape: _Shape
-    texture: _Texture
+    texture: _Field  #: x [N], y [N] -> float32 [N, 3] RGB
 
 
 def _random_shape(rng: np.random.Generator, height: int, width: int) -> _Shape:
@@ -311,17 +268,17 @@ def _random_shape(rng: np.random.Generator, height: int, width: int) -> _Shape:
     angle = rng.uniform(0, math.pi)
     kind = str(rng.choice(("rectangle", "bar", "ellipse", "polygon"), p=(0.3, 0.12, 0.3, 0.28)))
     if kind == "rectangle":
-        return _Rectangle(cx, cy, size * rng.uniform(0.4, 1.0), size * rng.uniform(0.4, 1.0), angle)
+        return _rectangle(cx, cy, size * rng.uniform(0.4, 1.0), size * rng.uniform(0.4, 1.0), angle)
     if kind == "bar":  # thin structure, 3-8 px wide
-        return _Rectangle(cx, cy, size * rng.uniform(1.0, 2.5), rng.uniform(1.5, 4.0), angle)
+        return _rectangle(cx, cy, size * rng.uniform(1.0, 2.5), rng.uniform(1.5, 4.0), angle)
     if kind == "ellipse":
         rx = size * rng.uniform(0.5, 1.0)
         ry = rx if rng.random() < 0.4 else size * rng.uniform(0.4, 1.0)  # discs and ellipses
-        return _Ellipse(cx, cy, rx, ry, angle)
+        return _ellipse(cx, cy, rx, ry, angle)
     n = int(rng.integers(3, 9))
     angles = np.sort(rng.uniform(0, 2 * math.pi, n))
     radii = size * rng.uniform(0.45, 1.0, n)
-    return _Polygon(cx + radii * np.cos(angles), cy + radii * np.sin(angles))
+    return _polygon(cx + radii * np.cos(angles), cy + radii * np.sin(angles))
 
 
 def _build_scene(
@@ -332,7 +289,7 @@ def _build_scene(
     bg_hi = d_top * rng.uniform(0.15, 0.5)
     bg_box = (0.0, width - 1.0 + d_top, 0.0, height - 1.0)
     bg_plane = _fit_plane(rng, bg_box, 0.0, bg_hi, slanted=rng.random() < 0.8)
-    layers = [_Layer(bg_plane, _Everywhere(bg_box), _random_texture(rng, bg_box, background=True))]
+    layers = [_Layer(bg_plane, _everywhere(bg_box), _random_texture(rng, bg_box, background=True))]
 
     wanted = int(rng.integers(min_shapes, max_shapes + 1)) if max_shapes > 0 else 0
     margin = min(2.0, max(1.25, d_top / 16.0))
