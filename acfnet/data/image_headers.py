@@ -133,15 +133,16 @@ def parse_image_header(data: bytes, path: Path, what: str) -> ImageHeader:
 
 
 # ------------------------------------------------------------------------------------------------------- PNG
+def _ceil_div(numerator: int, denominator: int) -> int:
+    return -(-numerator // denominator)
+
+
 def _png_raw_size(width: int, height: int, bits_per_pixel: int, interlaced: bool) -> int:
     """Bytes of the decompressed PNG stream: one filter byte plus the packed samples per row (per pass)."""
-    if not interlaced:
-        return height * (1 + (width * bits_per_pixel + 7) // 8)
     total = 0
-    for x0, y0, dx, dy in _ADAM7:
-        pass_width = (width - x0 + dx - 1) // dx if width > x0 else 0
-        pass_height = (height - y0 + dy - 1) // dy if height > y0 else 0
-        if pass_width and pass_height:
+    for x0, y0, dx, dy in _ADAM7 if interlaced else ((0, 0, 1, 1),):
+        pass_width, pass_height = _ceil_div(max(width - x0, 0), dx), _ceil_div(max(height - y0, 0), dy)
+        if pass_width and pass_height:  # an empty pass has no rows, so no filter bytes
             total += pass_height * (1 + (pass_width * bits_per_pixel + 7) // 8)
     return total
 
@@ -218,10 +219,6 @@ def _png_header(data: bytes, path: Path, what: str) -> ImageHeader:
 
 
 # ------------------------------------------------------------------------------------------------------ JPEG
-def _ceil_div(numerator: int, denominator: int) -> int:
-    return -(-numerator // denominator)
-
-
 def _jpeg_header(data: bytes, path: Path, what: str) -> ImageHeader:
     size = len(data)
     position = 2
@@ -267,16 +264,13 @@ def _jpeg_frame(data: bytes, position: int, length: int, path: Path, what: str) 
             f"{what} {path} is corrupt: JPEG frame header with precision {precision}, {components} components, "
             f"{length} bytes"
         )
-    factors = []
-    for index in range(components):
-        sampling = data[position + 8 + 3 * index + 1]
-        horizontal, vertical = sampling >> 4, sampling & 0x0F
-        if not (1 <= horizontal <= 4 and 1 <= vertical <= 4):
+    samplings = [data[position + 9 + 3 * index] for index in range(components)]  # (h << 4) | v per component
+    for index, sampling in enumerate(samplings):
+        if not (1 <= (sampling >> 4) <= 4 and 1 <= (sampling & 0x0F) <= 4):
             raise DataError(f"{what} {path} is corrupt: JPEG component {index} has sampling factors {sampling:#04x}")
-        factors.append((horizontal, vertical))
     check_pixel_count(width, height, path, what)
-    h_max = max(h for h, _ in factors)
-    v_max = max(v for _, v in factors)
+    factors = [(sampling >> 4, sampling & 0x0F) for sampling in samplings]
+    h_max, v_max = map(max, zip(*factors))
     # Each component is ceil(W·h/h_max) x ceil(H·v/v_max) samples, coded in 8x8 blocks.
     blocks = sum(
         _ceil_div(_ceil_div(width * h, h_max), 8) * _ceil_div(_ceil_div(height * v, v_max), 8) for h, v in factors
