@@ -41,6 +41,8 @@ KITTI_DISPARITY_SCALE = 256.0
 """KITTI stores ``uint16(d · 256)``; 0 marks an unknown pixel."""
 
 _MAX_HEADER_TOKEN = 64
+#: A decimal number as PFM scales and calib.txt values are written (not ``inf``, ``nan``, ``0x10``, ``1_0``).
+_DECIMAL = r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
 #: Whitespace, then one header field (read one byte past the limit, to tell a too-long field).
 _PFM_FIELD = re.compile(rb"[ \t\r\n]*([^ \t\r\n]{0,%d})" % (_MAX_HEADER_TOKEN + 1))
 
@@ -114,7 +116,7 @@ def _pfm_tokens(data: bytes, path: Path) -> tuple[list[bytes], int]:
 
 
 _PFM_SIZE = re.compile(rb"[0-9]{1,12}")
-_PFM_SCALE = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_PFM_SCALE = re.compile(_DECIMAL.encode())
 
 
 def read_pfm(path: str | os.PathLike[str]) -> np.ndarray:
@@ -176,22 +178,17 @@ def write_pfm(
     """
     path = Path(path)
     array = np.asarray(array)
-    if array.ndim == 2:
-        magic = b"Pf"
-    elif array.ndim == 3 and array.shape[2] == 3:
-        magic = b"PF"
-    elif array.ndim == 3 and array.shape[2] == 1:
-        magic, array = b"Pf", array[..., 0]
-    else:
+    if array.ndim == 3 and array.shape[2] == 1:
+        array = array[..., 0]
+    if not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] == 3)):
         raise DataError(f"cannot write {path}: PFM holds [H, W] or [H, W, 3] arrays, got shape {array.shape}")
     if not np.issubdtype(array.dtype, np.floating) and not np.issubdtype(array.dtype, np.integer):
         raise DataError(f"cannot write {path}: PFM holds numbers, got dtype {array.dtype}")
     height, width = array.shape[:2]
-    separator = b"\n" if size_on_two_lines else b" "
-    header = magic + b"\n" + str(width).encode() + separator + str(height).encode() + b"\n"
-    header += b"-1\n" if little_endian else b"1\n"
+    separator = "\n" if size_on_two_lines else " "
+    header = f"{'Pf' if array.ndim == 2 else 'PF'}\n{width}{separator}{height}\n{-1 if little_endian else 1}\n"
     body = np.ascontiguousarray(array[::-1], dtype="<f4" if little_endian else ">f4").tobytes()
-    _atomic_write_bytes(path, header + body)
+    _atomic_write_bytes(path, header.encode() + body)
 
 
 # ------------------------------------------------------------------------------------------------ KITTI PNG
@@ -302,7 +299,7 @@ def read_middlebury_nocc_mask(path: str | os.PathLike[str]) -> np.ndarray:
 
 
 _CALIB_LINE = re.compile(r"^\s*([A-Za-z0-9_]+)\s*=\s*(.*?)\s*$")
-_CALIB_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_CALIB_NUMBER = re.compile(_DECIMAL)
 _CALIB_MATRICES = ("cam0", "cam1")
 #: Integer fields and their smallest valid value (``isint`` is 0 or 1).
 _CALIB_INTS = {"width": 1, "height": 1, "ndisp": 1, "isint": 0, "vmin": 0, "vmax": 0}
