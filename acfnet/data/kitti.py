@@ -1,23 +1,10 @@
 """KITTI 2012 and KITTI 2015 stereo (the official ``data_stereo_flow`` / ``data_scene_flow`` layouts).
 
-Layout (``root`` is the folder that holds ``training/`` and ``testing/``)::
-
-    KITTI 2015                         KITTI 2012
-    training/image_2/000000_10.png     training/colored_0/000000_10.png     left image
-    training/image_3/000000_10.png     training/colored_1/000000_10.png     right image
-    training/disp_occ_0/000000_10.png  training/disp_occ/000000_10.png      gt, all pixels ("occ")
-    training/disp_noc_0/000000_10.png  training/disp_noc/000000_10.png      gt, non-occluded ("noc")
-    testing/image_2, testing/image_3   testing/colored_0, testing/colored_1 (no ground truth)
-
-Only the ``_10`` frames (the annotated ones) are used. ``root`` may also point straight at ``training/``.
-Ground truth is sparse uint16 PNG (``d = v/256``, 0 = unknown → NaN). ``disp`` is the ``occ`` map by default
-(``gt="noc"`` selects the other); ``noc_mask`` is False exactly where ``disp_occ`` has a value and
-``disp_noc`` has none (KITTI's occluded pixels), True elsewhere. The test split has no ground truth: its
-``disp`` is all NaN.
-
-Splits: ``train`` / ``val`` (the PSMNet-style lists ``splits/kitti20XX_psmnet_{train,val}.txt``: sorted
-names, first 160 train, the rest val — 40 for 2015, 34 for 2012), ``all`` (every training pair), ``test``
-(``testing/``), any other shipped list by name, or a path to a ``.txt`` list of names.
+``root`` holds ``training/`` and ``testing/`` (or is ``training/``), with the folders of :data:`KITTI_FOLDERS`;
+only the annotated ``_10`` frames are used. Ground truth is sparse uint16 PNG (``d = v/256``, 0 = unknown → NaN).
+``disp`` is the ``occ`` map by default (``gt="noc"`` selects the other); ``noc_mask`` is False exactly where
+``disp_occ`` has a value and ``disp_noc`` has none (KITTI's occluded pixels). The test split has no ground truth:
+its ``disp`` is all NaN. Layouts and the PSMNet-style splits: docs/datasets.md, "KITTI 2015 and 2012".
 """
 
 from __future__ import annotations

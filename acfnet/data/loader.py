@@ -34,13 +34,10 @@ LOGGER = logging.getLogger(__name__)
 def available_cpus() -> int:
     """The number of CPU cores this process may use: ``len(os.sched_getaffinity(0))`` where available (Linux),
     else ``os.cpu_count()``; at least 1."""
-    affinity = getattr(os, "sched_getaffinity", None)
-    if affinity is not None:
-        try:
-            return max(1, len(affinity(0)))
-        except OSError:
-            pass
-    return max(1, os.cpu_count() or 1)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no sched_getaffinity outside Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def cap_num_workers(requested: int) -> int:

@@ -1,19 +1,10 @@
-"""Middlebury 2014 stereo (MiddEval3 layout, any resolution F / H / Q).
+"""Middlebury 2014 stereo (MiddEval3 layout, any resolution F / H / Q, or the full-size scene archives).
 
-Layout: ``root`` is either ``MiddEval3/`` (then ``training<res>/`` is used) or a folder of scenes directly::
-
-    MiddEval3/trainingH/Adirondack/im0.png        left image
-    MiddEval3/trainingH/Adirondack/im1.png        right image
-    MiddEval3/trainingH/Adirondack/disp0GT.pfm    left gt, inf = unknown → NaN
-    MiddEval3/trainingH/Adirondack/mask0nocc.png  255 = not occluded, 128 = occluded, 0 = no gt
-    MiddEval3/trainingH/Adirondack/calib.txt      ndisp, doffs, baseline, …
-    MiddEval3/trainingH/Adirondack/disp1GT.pfm    right gt (optional, not in every release)
-
-The full-size 2014 scene archives (``Adirondack-perfect/`` with ``disp0.pfm`` / ``disp1.pfm``) are read too.
-Sample names are the scene folder names (``Adirondack``). Middlebury is used for evaluation here: the splits
-``train``, ``val``, ``test`` and ``all`` all give every scene that has ground truth; a ``.txt`` list of scene
-names selects some. ``ndisp`` (``calib(i)["ndisp"]``) can exceed a model's ``D = 192`` at F and H resolution;
-such pixels are excluded from metrics by the usual ``0 ≤ d < D`` rule.
+``root`` is ``MiddEval3/`` (then ``training<res>/`` is used) or a folder of scene folders, each holding
+``im0.png``, ``im1.png``, ``disp0GT.pfm`` (or ``disp0.pfm``; inf = unknown → NaN) and optionally
+``disp1GT.pfm``, ``mask0nocc.png`` (255 = not occluded) and ``calib.txt``. Samples are named after their scene
+folder (``Adirondack``). Evaluation only: the splits ``train``, ``val``, ``test`` and ``all`` all give every
+scene with ground truth (layout: docs/datasets.md, "Middlebury 2014").
 """
 
 from __future__ import annotations
@@ -36,10 +27,7 @@ _DISP_RIGHT = ("disp1GT.pfm", "disp1.pfm")
 
 
 def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
-    for name in names:
-        if (folder / name).is_file():
-            return folder / name
-    return None
+    return next((folder / name for name in names if (folder / name).is_file()), None)
 
 
 def _scene_dirs(folder: Path) -> list[Path]:

@@ -64,13 +64,12 @@ class StereoSample:
                 f"{where}: left image is {size[0]}x{size[1]} but right image is "
                 f"{self.right.shape[0]}x{self.right.shape[1]} (H x W); the pair must have one size"
             )
-        for label in ("disp", "disp_right", "noc_mask"):
+        if self.disp is None:
+            raise DataError(f"{where}: disp is None; use an all-NaN map when there is no ground truth")
+        for label, expected_dtype in (("disp", np.float32), ("disp_right", np.float32), ("noc_mask", np.bool_)):
             array = getattr(self, label)
             if array is None:
-                if label == "disp":
-                    raise DataError(f"{where}: disp is None; use an all-NaN map when there is no ground truth")
                 continue
-            expected_dtype = np.bool_ if label == "noc_mask" else np.float32
             if not isinstance(array, np.ndarray) or array.dtype != expected_dtype:
                 found = array.dtype if isinstance(array, np.ndarray) else type(array).__name__
                 raise DataError(f"{where}: {label} must be {np.dtype(expected_dtype)}, found {found}")

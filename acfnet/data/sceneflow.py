@@ -1,15 +1,9 @@
 """Scene Flow (Mayer et al. 2016): FlyingThings3D, Monkaa and Driving, in the official download layout.
 
 Each subset's archives extract to ``frames_cleanpass/`` (or ``frames_finalpass/``) and ``disparity/``, in one
-folder per subset or merged into one tree (subset folder names matched case-insensitively)::
-
-    root/FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png      (also right/)
-    root/FlyingThings3D/disparity/TRAIN/A/0000/left/0006.pfm             (also right/)
-    # or merged: root/frames_cleanpass/{TRAIN,TEST,<monkaa scenes>,15mm_focallength,35mm_focallength}/…
-
-Splits: ``train`` (FlyingThings3D TRAIN + Monkaa + Driving; a missing Monkaa or Driving warns), ``test`` /
-``val`` (FlyingThings3D TEST), one subset, or a ``.txt`` list of sample names. Layouts, names and splits in
-full: docs/datasets.md, "Scene Flow". Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value.
+folder per subset (``root/FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png``, names matched
+case-insensitively) or merged into one tree (``root/frames_cleanpass/TRAIN/…``). Layouts, names and splits:
+docs/datasets.md, "Scene Flow". Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value.
 """
 
 from __future__ import annotations
@@ -107,13 +101,10 @@ class SceneFlowDataset(StereoDataset):
                 ".txt list of sample names such as TEST/A/0000/0006"
             )
         wanted = _SPLIT_SUBSETS.get(split, _ALL_SUBSETS)
-        entries: list[_Entry] = []
-        found: dict[str, int] = {}
-        for subset, part in wanted:
-            subset_entries = self._scan(subset, part)
-            found[f"{subset}{'/' + part if part else ''}"] = len(subset_entries)
-            entries.extend(subset_entries)
+        scanned = {f"{subset}{'/' + part if part else ''}": self._scan(subset, part) for subset, part in wanted}
+        found = {key: len(subset_entries) for key, subset_entries in scanned.items()}
         self._check_found(split, found)
+        entries = [entry for subset_entries in scanned.values() for entry in subset_entries]
         if list_path is not None:
             listed = read_split_file(list_path)
             order = select_names([e[0] for e in entries], listed, f"Scene Flow split list '{split}'")

@@ -33,19 +33,16 @@ def read_split_file(path: str | os.PathLike[str]) -> list[str]:
         ) from None
     except OSError as exc:
         raise DataError(f"cannot read split list {path}: {exc}") from exc
-    names: list[str] = []
-    seen: set[str] = set()
+    names: dict[str, None] = {}  # an ordered set
     for number, line in enumerate(text.splitlines(), start=1):
         name = line.split("#", 1)[0].strip()
-        if not name:
-            continue
-        if name in seen:
+        if name in names:
             raise DataError(f"split list {path}, line {number}: '{name}' is listed twice")
-        seen.add(name)
-        names.append(name)
+        if name:
+            names[name] = None
     if not names:
         raise DataError(f"split list {path} names no samples")
-    return names
+    return list(names)
 
 
 def available_splits(dataset: str) -> list[str]:

@@ -98,14 +98,12 @@ def sample_to_item(sample: StereoSample) -> dict[str, Any]:
     item: dict[str, Any] = {
         "left": normalize_image(sample.left),
         "right": normalize_image(sample.right),
-        "disp": torch.from_numpy(np.ascontiguousarray(sample.disp, dtype=np.float32)),
         "pad": torch.zeros(2, dtype=torch.int64),
         "name": sample.name,
     }
-    if sample.disp_right is not None:
-        item["disp_right"] = torch.from_numpy(np.ascontiguousarray(sample.disp_right, dtype=np.float32))
-    if sample.noc_mask is not None:
-        item["noc_mask"] = torch.from_numpy(np.ascontiguousarray(sample.noc_mask, dtype=np.bool_))
+    for key, dtype in (("disp", np.float32), ("disp_right", np.float32), ("noc_mask", np.bool_)):
+        if (array := getattr(sample, key)) is not None:
+            item[key] = torch.from_numpy(np.ascontiguousarray(array, dtype=dtype))
     return item
 
 
@@ -200,11 +198,9 @@ def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
     padded = [
         pad_item(item, height - int(item["left"].shape[-2]), width - int(item["left"].shape[-1])) for item in items
     ]
+    shared = [key for key in ("disp_right", "noc_mask") if all(key in item for item in padded)]
     batch: dict[str, Any] = {
-        key: torch.stack([item[key] for item in padded]) for key in ("left", "right", "disp", "pad")
+        key: torch.stack([item[key] for item in padded]) for key in ["left", "right", "disp", "pad", *shared]
     }
-    for key in ("disp_right", "noc_mask"):
-        if all(key in item for item in padded):
-            batch[key] = torch.stack([item[key] for item in padded])
     batch["name"] = [str(item["name"]) for item in padded]
     return batch
