@@ -69,18 +69,15 @@ class MiddleburyDataset(StereoDataset):
                 f"Middlebury root {self.root} does not exist; expected MiddEval3/ (holding training{resolution}/) "
                 "or a folder of scene folders with im0.png, im1.png, disp0GT.pfm; set data.root"
             )
-        folder = self.root
-        scenes = _scene_dirs(folder)
-        if not scenes:
-            for candidate in (self.root / f"training{resolution}", self.root / "MiddEval3" / f"training{resolution}"):
-                scenes = _scene_dirs(candidate)
-                if scenes:
-                    folder = candidate
-                    break
-        if not scenes:
+        training = f"training{resolution}"
+        for folder in (self.root, self.root / training, self.root / "MiddEval3" / training):
+            scenes = _scene_dirs(folder)
+            if scenes:
+                break
+        else:
             raise DataError(
                 f"Middlebury: expected scene folders with im0.png in {self.root} or "
-                f"{self.root / f'training{resolution}'}; found {describe_folder(self.root)}"
+                f"{self.root / training}; found {describe_folder(self.root)}"
             )
         self.folder = folder
         scenes = [s for s in scenes if _first_existing(s, _DISP_LEFT) is not None]

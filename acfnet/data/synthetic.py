@@ -352,7 +352,7 @@ def _render(
     disparity = np.empty((height, width), dtype=np.float64)
     image = np.empty((height, width, 3), dtype=np.float32)
     flat_id = layer_id.ravel()
-    order = np.argsort(flat_id, kind="stable")
+    order = np.argsort(flat_id, kind="stable")  # pixels grouped by visible layer, one sort for all layers
     bounds = np.searchsorted(flat_id[order], np.arange(len(layers) + 1))
     flat_xl, flat_y = x_left.ravel(), y_full.ravel()
     flat_disp, flat_image = disparity.reshape(-1), image.reshape(-1, 3)
@@ -481,7 +481,6 @@ class SyntheticStereoDataset(StereoDataset):
             "max_shapes": max_shapes,
         }
         _check_parameters(0, **self.scene)
-        self.max_disp = max_disp  #: every ground-truth disparity lies in [0, max_disp − 1]
         self.names = [f"{split}/{i:06d}" for i in range(num_samples)]
 
     def load(self, index: int) -> StereoSample:
