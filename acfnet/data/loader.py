@@ -136,8 +136,7 @@ def make_loader(
     if num_workers < 0:
         raise DataError(f"make_loader: num_workers must be ≥ 0, got {num_workers}")
     num_workers = cap_num_workers(num_workers)
-    generator = torch.Generator()
-    generator.manual_seed(int(seed))
+    generator = torch.Generator().manual_seed(int(seed))
     wrapped = dataset if isinstance(dataset, NamedErrorDataset) else NamedErrorDataset(dataset)
     return _Loader(
         wrapped,

@@ -152,16 +152,12 @@ class SceneFlowDataset(StereoDataset):
         if base is None:
             return []
         frames, disparity = base / self._frames, base / "disparity"
-        if subset == "flyingthings3d" and not (frames / part).is_dir():
-            return []
         entries: list[_Entry] = []
         missing: list[Path] = []
         for rel in self._sequences(subset, frames, part):
             image_dir = frames.joinpath(*rel)
             disp_dir = disparity.joinpath(*rel)
             lefts = [n for n in _listdir(image_dir / "left") if n.endswith(_IMAGE_SUFFIXES)]
-            if not lefts:
-                continue
             rights = set(_listdir(image_dir / "right"))
             disp_lefts = set(_listdir(disp_dir / "left"))
             disp_rights = set(_listdir(disp_dir / "right"))
