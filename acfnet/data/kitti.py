@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from acfnet.data.io import read_image, read_kitti_disparity
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
 from acfnet.data.split_files import available_splits, find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -34,13 +34,7 @@ _FRAME_SUFFIX = "_10"
 
 def _stems(folder: Path) -> set[str]:
     """Stems of the annotated-frame PNGs (``*_10.png``) in ``folder`` (empty set when it does not exist)."""
-    if not folder.is_dir():
-        return set()
-    return {
-        entry.name[:-4]
-        for entry in os.scandir(folder)
-        if entry.name.endswith(f"{_FRAME_SUFFIX}.png") and entry.is_file()
-    }
+    return {e.name[:-4] for e in folder_entries(folder) if e.name.endswith(f"{_FRAME_SUFFIX}.png") and e.is_file()}
 
 
 class KittiDataset(StereoDataset):

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_image, read_middlebury_calib, read_middlebury_disparity, read_middlebury_nocc_mask
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
 from acfnet.data.split_files import find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -31,10 +31,7 @@ def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
 
 
 def _scene_dirs(folder: Path) -> list[Path]:
-    try:
-        return sorted(p for p in folder.iterdir() if p.is_dir() and (p / "im0.png").is_file())
-    except OSError:
-        return []
+    return [folder / e.name for e in folder_entries(folder) if e.is_dir() and (folder / e.name / "im0.png").is_file()]
 
 
 class MiddleburyDataset(StereoDataset):

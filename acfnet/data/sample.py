@@ -122,6 +122,15 @@ def select_names(available: Sequence[str], wanted: Sequence[str], what: str) -> 
     return [position[name] for name in wanted]
 
 
+def folder_entries(folder: Path) -> list[os.DirEntry[str]]:
+    """The entries of ``folder`` sorted by name; none when it does not exist or cannot be listed."""
+    try:
+        with os.scandir(folder) as entries:
+            return sorted(entries, key=lambda entry: entry.name)
+    except OSError:
+        return []
+
+
 def describe_folder(folder: Path) -> str:
     """What ``folder`` holds, for error messages: no such folder, an empty folder, or its first 8 entries."""
     try:

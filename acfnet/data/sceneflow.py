@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_disparity, read_image
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
 from acfnet.data.split_files import find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -43,17 +43,11 @@ _ALL_SUBSETS = [("flyingthings3d", "TRAIN"), ("flyingthings3d", "TEST"), ("monka
 
 
 def _listdir(folder: Path) -> list[str]:
-    try:
-        return sorted(os.listdir(folder))
-    except OSError:
-        return []
+    return [entry.name for entry in folder_entries(folder)]
 
 
 def _subdirs(folder: Path) -> list[str]:
-    try:
-        return sorted(e.name for e in os.scandir(folder) if e.is_dir())
-    except OSError:
-        return []
+    return [entry.name for entry in folder_entries(folder) if entry.is_dir()]
 
 
 class SceneFlowDataset(StereoDataset):
