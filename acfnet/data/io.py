@@ -110,9 +110,7 @@ def _pfm_tokens(data: bytes, path: Path) -> tuple[list[bytes], int]:
         if len(tokens) == 1 and token not in (b"PF", b"Pf"):
             raise DataError(f"PFM file {path} does not start with 'PF' or 'Pf' (found {token[:8]!r}); not a PFM file")
     # Exactly one whitespace byte ends the header ("\r\n" from Windows writers counts as one).
-    if data[pos : pos + 2] == b"\r\n":
-        return tokens, pos + 2
-    return tokens, pos + 1
+    return tokens, pos + (2 if data[pos : pos + 2] == b"\r\n" else 1)
 
 
 _PFM_SIZE = re.compile(rb"[0-9]{1,12}")

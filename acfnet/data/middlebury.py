@@ -118,14 +118,12 @@ class MiddleburyDataset(StereoDataset):
 
     def load(self, index: int) -> StereoSample:
         files = self.files(index)
-        disp_right = None
-        if self.load_right_disparity and "disp_right" in files:
-            disp_right = read_middlebury_disparity(files["disp_right"])
+        with_right = self.load_right_disparity and "disp_right" in files
         sample = StereoSample(
             left=read_image(files["left"]),
             right=read_image(files["right"]),
             disp=read_middlebury_disparity(files["disp"]),
-            disp_right=disp_right,
+            disp_right=read_middlebury_disparity(files["disp_right"]) if with_right else None,
             noc_mask=read_middlebury_nocc_mask(files["noc_mask"]) if "noc_mask" in files else None,
             name=self.names[index],
         )

@@ -214,14 +214,12 @@ class SceneFlowDataset(StereoDataset):
 
     def load(self, index: int) -> StereoSample:
         files = self.files(index)
-        disp_right = None
-        if self.load_right_disparity and "disp_right" in files:
-            disp_right = read_disparity(files["disp_right"])
+        with_right = self.load_right_disparity and "disp_right" in files
         sample = StereoSample(
             left=read_image(files["left"]),
             right=read_image(files["right"]),
             disp=read_disparity(files["disp"]),
-            disp_right=disp_right,
+            disp_right=read_disparity(files["disp_right"]) if with_right else None,
             name=self.names[index],
         )
         return sample.validate(source=", ".join(files.values()))
