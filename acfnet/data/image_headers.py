@@ -4,17 +4,10 @@ OpenCV sizes its output from the header alone: a tiny PNG that claims 32768x3276
 gigabytes before it finds the pixel data missing, and a header above its own limit raises a raw ``cv2.error``.
 So every image reader in :mod:`acfnet.data.io` first parses the header in Python, from the bytes already read,
 and refuses an image of more than :func:`max_image_pixels` pixels (2**25 by default,
-``$ACFNET_MAX_IMAGE_PIXELS``) or one whose file cannot hold the pixels it declares:
-
-* **PNG**: ``IHDR`` (size, bit depth, colour type, CRC) and every chunk header up to ``IEND``; deflate never
-  compresses more than 1032:1, so ``H · (1 + ⌈W · bits/8⌉)`` (summed over the Adam7 passes when interlaced)
-  above ``1032 · |IDAT| + 1032`` bytes is truncated or corrupt. Animated-PNG chunks are dropped before decoding.
-* **JPEG**: the marker segments up to the frame header (SOF0/1/2, Huffman-coded; other kinds refused). Huffman
-  coding spends at least one bit per 8x8 block per component: a file of ``N`` bytes holds at most ``8 · N``.
-* **WebP**: the RIFF size (must fit in the file) and the ``VP8``/``VP8L``/``VP8X`` size fields; animated WebP
-  is refused.
-
-Any other format is refused with a message that says to convert the file to PNG (docs/datasets.md, "Bad files").
+``$ACFNET_MAX_IMAGE_PIXELS``) or one whose file cannot hold the pixels it declares: a PNG's IDAT chunks at
+deflate's 1032:1 at most, a (Huffman-coded) JPEG at one bit per 8x8 block per component at least, a WebP's RIFF
+size. Animated PNG chunks are dropped before decoding; animated WebP and any other format are refused (the
+rules per format: docs/datasets.md, "Bad files").
 """
 
 from __future__ import annotations
