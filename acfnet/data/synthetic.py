@@ -481,6 +481,7 @@ class SyntheticStereoDataset(StereoDataset):
             "max_shapes": max_shapes,
         }
         _check_parameters(0, **self.scene)
+        self.max_disp = max_disp  #: every ground-truth disparity lies in [0, max_disp − 1]
         self.names = [f"{split}/{i:06d}" for i in range(num_samples)]
 
     def load(self, index: int) -> StereoSample:
