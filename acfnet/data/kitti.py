@@ -34,7 +34,8 @@ _FRAME_SUFFIX = "_10"
 
 def _stems(folder: Path) -> set[str]:
     """Stems of the annotated-frame PNGs (``*_10.png``) in ``folder`` (empty set when it does not exist)."""
-    return {e.name[:-4] for e in folder_entries(folder) if e.name.endswith(f"{_FRAME_SUFFIX}.png") and e.is_file()}
+    suffix = f"{_FRAME_SUFFIX}.png"
+    return {entry.name[:-4] for entry in folder_entries(folder) if entry.name.endswith(suffix) and entry.is_file()}
 
 
 class KittiDataset(StereoDataset):

@@ -31,7 +31,8 @@ def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
 
 
 def _scene_dirs(folder: Path) -> list[Path]:
-    return [folder / e.name for e in folder_entries(folder) if e.is_dir() and (folder / e.name / "im0.png").is_file()]
+    scenes = [folder / entry.name for entry in folder_entries(folder) if entry.is_dir()]
+    return [scene for scene in scenes if (scene / "im0.png").is_file()]
 
 
 class MiddleburyDataset(StereoDataset):

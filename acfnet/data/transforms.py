@@ -98,10 +98,11 @@ def sample_to_item(sample: StereoSample) -> dict[str, Any]:
     item: dict[str, Any] = {
         "left": normalize_image(sample.left),
         "right": normalize_image(sample.right),
+        "disp": torch.from_numpy(np.ascontiguousarray(sample.disp, dtype=np.float32)),
         "pad": torch.zeros(2, dtype=torch.int64),
         "name": sample.name,
     }
-    for key, dtype in (("disp", np.float32), ("disp_right", np.float32), ("noc_mask", np.bool_)):
+    for key, dtype in (("disp_right", np.float32), ("noc_mask", np.bool_)):
         if (array := getattr(sample, key)) is not None:
             item[key] = torch.from_numpy(np.ascontiguousarray(array, dtype=dtype))
     return item
