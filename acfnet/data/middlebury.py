@@ -99,16 +99,11 @@ class MiddleburyDataset(StereoDataset):
 
     def files(self, index: int) -> dict[str, Path]:
         scene = self._scenes[index]
-        files = {"left": scene / "im0.png", "right": scene / "im1.png"}
-        files["disp"] = _first_existing(scene, _DISP_LEFT)  # type: ignore[assignment]
-        right = _first_existing(scene, _DISP_RIGHT)
-        if right is not None:
-            files["disp_right"] = right
-        if (scene / "mask0nocc.png").is_file():
-            files["noc_mask"] = scene / "mask0nocc.png"
-        if (scene / "calib.txt").is_file():
-            files["calib"] = scene / "calib.txt"
-        return files
+        files = {"left": scene / "im0.png", "right": scene / "im1.png", "disp": _first_existing(scene, _DISP_LEFT)}
+        for key, names in (("disp_right", _DISP_RIGHT), ("noc_mask", ("mask0nocc.png",)), ("calib", ("calib.txt",))):
+            if (path := _first_existing(scene, names)) is not None:
+                files[key] = path
+        return files  # type: ignore[return-value]  # disp exists: scenes without it were dropped when listed
 
     def calib(self, index: int) -> dict[str, Any]:
         """The parsed ``calib.txt`` of scene ``index`` (``ndisp``, ``doffs``, ``baseline``, …)."""
