@@ -128,14 +128,9 @@ class KittiDataset(StereoDataset):
 
     def files(self, index: int) -> dict[str, Path]:
         """The files of sample ``index`` (``left``, ``right`` and, where present, ``disp_occ``/``disp_noc``)."""
-        left_dir, right_dir, occ_dir, noc_dir = KITTI_FOLDERS[self.year]
-        name = self.names[index]
-        files = {"left": self.folder / left_dir / f"{name}.png", "right": self.folder / right_dir / f"{name}.png"}
-        if self.has_occ:
-            files["disp_occ"] = self.folder / occ_dir / f"{name}.png"
-        if self.has_noc:
-            files["disp_noc"] = self.folder / noc_dir / f"{name}.png"
-        return files
+        present = {"left": True, "right": True, "disp_occ": self.has_occ, "disp_noc": self.has_noc}
+        folders = dict(zip(present, KITTI_FOLDERS[self.year], strict=True))  # in the order of KITTI_FOLDERS
+        return {key: self.folder / folders[key] / f"{self.names[index]}.png" for key, keep in present.items() if keep}
 
     def load(self, index: int) -> StereoSample:
         files = self.files(index)
