@@ -41,17 +41,8 @@ def build_dataset(cfg: DataConfig, split: str, max_disp: int | None = None) -> D
         synthetic = cfg.synthetic
         count = {"train": synthetic.num_train, "val": synthetic.num_val, "test": synthetic.num_test}[split]
         bound = synthetic.max_disp or cfg.max_disp or max_disp or DEFAULT_MAX_DISP
-        return SyntheticStereoDataset(
-            count,
-            height=synthetic.height,
-            width=synthetic.width,
-            max_disp=int(bound),
-            seed=synthetic.seed,
-            split=split_name,
-            min_shapes=synthetic.min_shapes,
-            max_shapes=synthetic.max_shapes,
-            transform=transform,
-        )
+        scene = {key: getattr(synthetic, key) for key in ("height", "width", "seed", "min_shapes", "max_shapes")}
+        return SyntheticStereoDataset(count, **scene, max_disp=int(bound), split=split_name, transform=transform)
     if kind == "motorcycle":
         from acfnet.data.motorcycle import MotorcycleDataset
 
