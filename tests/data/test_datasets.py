@@ -221,6 +221,22 @@ def test_kitti_scans_each_folder_once(kitti_root, monkeypatch):
     assert sorted(scans) == sorted(["image_2", "image_3", "disp_occ_0", "disp_occ_0", "disp_noc_0"])
 
 
+def test_unreadable_dataset_folder_is_a_data_error(kitti_root, monkeypatch):
+    """A folder that exists but cannot be listed (permissions) fails like a missing one, naming it."""
+    import os
+
+    real_scandir = os.scandir
+
+    def scandir(path):
+        if str(path).endswith("image_3"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_scandir(path)
+
+    monkeypatch.setattr(os, "scandir", scandir)
+    with pytest.raises(DataError, match=r"missing in .*image_3"):
+        Kitti2015Dataset(kitti_root, split="all")
+
+
 def test_kitti2012_folder_names(tmp_path):
     folder = tmp_path / "training"
     sample = generate_stereo_sample(0, **GEN)
