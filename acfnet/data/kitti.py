@@ -1,23 +1,10 @@
 """KITTI 2012 and KITTI 2015 stereo (the official ``data_stereo_flow`` / ``data_scene_flow`` layouts).
 
-Layout (``root`` is the folder that holds ``training/`` and ``testing/``)::
-
-    KITTI 2015                         KITTI 2012
-    training/image_2/000000_10.png     training/colored_0/000000_10.png     left image
-    training/image_3/000000_10.png     training/colored_1/000000_10.png     right image
-    training/disp_occ_0/000000_10.png  training/disp_occ/000000_10.png      gt, all pixels ("occ")
-    training/disp_noc_0/000000_10.png  training/disp_noc/000000_10.png      gt, non-occluded ("noc")
-    testing/image_2, testing/image_3   testing/colored_0, testing/colored_1 (no ground truth)
-
-Only the ``_10`` frames (the annotated ones) are used. ``root`` may also point straight at ``training/``.
-Ground truth is sparse uint16 PNG (``d = v/256``, 0 = unknown → NaN). ``disp`` is the ``occ`` map by default
-(``gt="noc"`` selects the other); ``noc_mask`` is False exactly where ``disp_occ`` has a value and
-``disp_noc`` has none (KITTI's occluded pixels), True elsewhere. The test split has no ground truth: its
-``disp`` is all NaN.
-
-Splits: ``train`` / ``val`` (the PSMNet-style lists ``splits/kitti20XX_psmnet_{train,val}.txt``: sorted
-names, first 160 train, the rest val — 40 for 2015, 34 for 2012), ``all`` (every training pair), ``test``
-(``testing/``), any other shipped list by name, or a path to a ``.txt`` list of names.
+``root`` holds ``training/`` and ``testing/`` (or is ``training/``), with the folders of :data:`KITTI_FOLDERS`;
+only the annotated ``_10`` frames are used. Ground truth is sparse uint16 PNG (``d = v/256``, 0 = unknown → NaN).
+``disp`` is the ``occ`` map by default (``gt="noc"`` selects the other); ``noc_mask`` is False exactly where
+``disp_occ`` has a value and ``disp_noc`` has none (KITTI's occluded pixels). The test split has no ground truth:
+its ``disp`` is all NaN. Layouts and the PSMNet-style splits: docs/datasets.md, "KITTI 2015 and 2012".
 """
 
 from __future__ import annotations
@@ -30,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from acfnet.data.io import read_image, read_kitti_disparity
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
 from acfnet.data.split_files import available_splits, find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -47,13 +34,8 @@ _FRAME_SUFFIX = "_10"
 
 def _stems(folder: Path) -> set[str]:
     """Stems of the annotated-frame PNGs (``*_10.png``) in ``folder`` (empty set when it does not exist)."""
-    if not folder.is_dir():
-        return set()
-    return {
-        entry.name[:-4]
-        for entry in os.scandir(folder)
-        if entry.name.endswith(f"{_FRAME_SUFFIX}.png") and entry.is_file()
-    }
+    suffix = f"{_FRAME_SUFFIX}.png"
+    return {entry.name[:-4] for entry in folder_entries(folder) if entry.name.endswith(suffix) and entry.is_file()}
 
 
 class KittiDataset(StereoDataset):
@@ -146,14 +128,9 @@ class KittiDataset(StereoDataset):
 
     def files(self, index: int) -> dict[str, Path]:
         """The files of sample ``index`` (``left``, ``right`` and, where present, ``disp_occ``/``disp_noc``)."""
-        left_dir, right_dir, occ_dir, noc_dir = KITTI_FOLDERS[self.year]
-        name = self.names[index]
-        files = {"left": self.folder / left_dir / f"{name}.png", "right": self.folder / right_dir / f"{name}.png"}
-        if self.has_occ:
-            files["disp_occ"] = self.folder / occ_dir / f"{name}.png"
-        if self.has_noc:
-            files["disp_noc"] = self.folder / noc_dir / f"{name}.png"
-        return files
+        present = {"left": True, "right": True, "disp_occ": self.has_occ, "disp_noc": self.has_noc}
+        folders = dict(zip(present, KITTI_FOLDERS[self.year], strict=True))  # in the order of KITTI_FOLDERS
+        return {key: self.folder / folders[key] / f"{self.names[index]}.png" for key, keep in present.items() if keep}
 
     def load(self, index: int) -> StereoSample:
         files = self.files(index)

@@ -1,19 +1,10 @@
-"""Middlebury 2014 stereo (MiddEval3 layout, any resolution F / H / Q).
+"""Middlebury 2014 stereo (MiddEval3 layout, any resolution F / H / Q, or the full-size scene archives).
 
-Layout: ``root`` is either ``MiddEval3/`` (then ``training<res>/`` is used) or a folder of scenes directly::
-
-    MiddEval3/trainingH/Adirondack/im0.png        left image
-    MiddEval3/trainingH/Adirondack/im1.png        right image
-    MiddEval3/trainingH/Adirondack/disp0GT.pfm    left gt, inf = unknown → NaN
-    MiddEval3/trainingH/Adirondack/mask0nocc.png  255 = not occluded, 128 = occluded, 0 = no gt
-    MiddEval3/trainingH/Adirondack/calib.txt      ndisp, doffs, baseline, …
-    MiddEval3/trainingH/Adirondack/disp1GT.pfm    right gt (optional, not in every release)
-
-The full-size 2014 scene archives (``Adirondack-perfect/`` with ``disp0.pfm`` / ``disp1.pfm``) are read too.
-Sample names are the scene folder names (``Adirondack``). Middlebury is used for evaluation here: the splits
-``train``, ``val``, ``test`` and ``all`` all give every scene that has ground truth; a ``.txt`` list of scene
-names selects some. ``ndisp`` (``calib(i)["ndisp"]``) can exceed a model's ``D = 192`` at F and H resolution;
-such pixels are excluded from metrics by the usual ``0 ≤ d < D`` rule.
+``root`` is ``MiddEval3/`` (then ``training<res>/`` is used) or a folder of scene folders, each holding
+``im0.png``, ``im1.png``, ``disp0GT.pfm`` (or ``disp0.pfm``; inf = unknown → NaN) and optionally
+``disp1GT.pfm``, ``mask0nocc.png`` (255 = not occluded) and ``calib.txt``. Samples are named after their scene
+folder (``Adirondack``). Evaluation only: the splits ``train``, ``val``, ``test`` and ``all`` all give every
+scene with ground truth (layout: docs/datasets.md, "Middlebury 2014").
 """
 
 from __future__ import annotations
@@ -24,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_image, read_middlebury_calib, read_middlebury_disparity, read_middlebury_nocc_mask
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
 from acfnet.data.split_files import find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -36,17 +27,12 @@ _DISP_RIGHT = ("disp1GT.pfm", "disp1.pfm")
 
 
 def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
-    for name in names:
-        if (folder / name).is_file():
-            return folder / name
-    return None
+    return next((folder / name for name in names if (folder / name).is_file()), None)
 
 
 def _scene_dirs(folder: Path) -> list[Path]:
-    try:
-        return sorted(p for p in folder.iterdir() if p.is_dir() and (p / "im0.png").is_file())
-    except OSError:
-        return []
+    scenes = [folder / entry.name for entry in folder_entries(folder) if entry.is_dir()]
+    return [scene for scene in scenes if (scene / "im0.png").is_file()]
 
 
 class MiddleburyDataset(StereoDataset):
@@ -81,18 +67,15 @@ class MiddleburyDataset(StereoDataset):
                 f"Middlebury root {self.root} does not exist; expected MiddEval3/ (holding training{resolution}/) "
                 "or a folder of scene folders with im0.png, im1.png, disp0GT.pfm; set data.root"
             )
-        folder = self.root
-        scenes = _scene_dirs(folder)
-        if not scenes:
-            for candidate in (self.root / f"training{resolution}", self.root / "MiddEval3" / f"training{resolution}"):
-                scenes = _scene_dirs(candidate)
-                if scenes:
-                    folder = candidate
-                    break
-        if not scenes:
+        training = f"training{resolution}"
+        for folder in (self.root, self.root / training, self.root / "MiddEval3" / training):
+            scenes = _scene_dirs(folder)
+            if scenes:
+                break
+        else:
             raise DataError(
                 f"Middlebury: expected scene folders with im0.png in {self.root} or "
-                f"{self.root / f'training{resolution}'}; found {describe_folder(self.root)}"
+                f"{self.root / training}; found {describe_folder(self.root)}"
             )
         self.folder = folder
         scenes = [s for s in scenes if _first_existing(s, _DISP_LEFT) is not None]
@@ -116,16 +99,11 @@ class MiddleburyDataset(StereoDataset):
 
     def files(self, index: int) -> dict[str, Path]:
         scene = self._scenes[index]
-        files = {"left": scene / "im0.png", "right": scene / "im1.png"}
-        files["disp"] = _first_existing(scene, _DISP_LEFT)  # type: ignore[assignment]
-        right = _first_existing(scene, _DISP_RIGHT)
-        if right is not None:
-            files["disp_right"] = right
-        if (scene / "mask0nocc.png").is_file():
-            files["noc_mask"] = scene / "mask0nocc.png"
-        if (scene / "calib.txt").is_file():
-            files["calib"] = scene / "calib.txt"
-        return files
+        files = {"left": scene / "im0.png", "right": scene / "im1.png", "disp": _first_existing(scene, _DISP_LEFT)}
+        for key, names in (("disp_right", _DISP_RIGHT), ("noc_mask", ("mask0nocc.png",)), ("calib", ("calib.txt",))):
+            if (path := _first_existing(scene, names)) is not None:
+                files[key] = path
+        return files  # type: ignore[return-value]  # disp exists: scenes without it were dropped when listed
 
     def calib(self, index: int) -> dict[str, Any]:
         """The parsed ``calib.txt`` of scene ``index`` (``ndisp``, ``doffs``, ``baseline``, …)."""
@@ -136,14 +114,12 @@ class MiddleburyDataset(StereoDataset):
 
     def load(self, index: int) -> StereoSample:
         files = self.files(index)
-        disp_right = None
-        if self.load_right_disparity and "disp_right" in files:
-            disp_right = read_middlebury_disparity(files["disp_right"])
+        with_right = self.load_right_disparity and "disp_right" in files
         sample = StereoSample(
             left=read_image(files["left"]),
             right=read_image(files["right"]),
             disp=read_middlebury_disparity(files["disp"]),
-            disp_right=disp_right,
+            disp_right=read_middlebury_disparity(files["disp_right"]) if with_right else None,
             noc_mask=read_middlebury_nocc_mask(files["noc_mask"]) if "noc_mask" in files else None,
             name=self.names[index],
         )

@@ -1,15 +1,9 @@
 """Scene Flow (Mayer et al. 2016): FlyingThings3D, Monkaa and Driving, in the official download layout.
 
 Each subset's archives extract to ``frames_cleanpass/`` (or ``frames_finalpass/``) and ``disparity/``, in one
-folder per subset or merged into one tree (subset folder names matched case-insensitively)::
-
-    root/FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png      (also right/)
-    root/FlyingThings3D/disparity/TRAIN/A/0000/left/0006.pfm             (also right/)
-    # or merged: root/frames_cleanpass/{TRAIN,TEST,<monkaa scenes>,15mm_focallength,35mm_focallength}/…
-
-Splits: ``train`` (FlyingThings3D TRAIN + Monkaa + Driving; a missing Monkaa or Driving warns), ``test`` /
-``val`` (FlyingThings3D TEST), one subset, or a ``.txt`` list of sample names. Layouts, names and splits in
-full: docs/datasets.md, "Scene Flow". Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value.
+folder per subset (``root/FlyingThings3D/frames_cleanpass/TRAIN/A/0000/left/0006.png``, names matched
+case-insensitively) or merged into one tree (``root/frames_cleanpass/TRAIN/…``). Layouts, names and splits:
+docs/datasets.md, "Scene Flow". Disparity PFMs are positive, dense ``float32``; a 0.0 is a valid value.
 """
 
 from __future__ import annotations
@@ -21,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_disparity, read_image
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
 from acfnet.data.split_files import find_split_file, read_split_file
 from acfnet.errors import DataError
 
@@ -49,17 +43,11 @@ _ALL_SUBSETS = [("flyingthings3d", "TRAIN"), ("flyingthings3d", "TEST"), ("monka
 
 
 def _listdir(folder: Path) -> list[str]:
-    try:
-        return sorted(os.listdir(folder))
-    except OSError:
-        return []
+    return [entry.name for entry in folder_entries(folder)]
 
 
 def _subdirs(folder: Path) -> list[str]:
-    try:
-        return sorted(e.name for e in os.scandir(folder) if e.is_dir())
-    except OSError:
-        return []
+    return [entry.name for entry in folder_entries(folder) if entry.is_dir()]
 
 
 class SceneFlowDataset(StereoDataset):
@@ -107,13 +95,10 @@ class SceneFlowDataset(StereoDataset):
                 ".txt list of sample names such as TEST/A/0000/0006"
             )
         wanted = _SPLIT_SUBSETS.get(split, _ALL_SUBSETS)
-        entries: list[_Entry] = []
-        found: dict[str, int] = {}
-        for subset, part in wanted:
-            subset_entries = self._scan(subset, part)
-            found[f"{subset}{'/' + part if part else ''}"] = len(subset_entries)
-            entries.extend(subset_entries)
+        scanned = {f"{subset}{'/' + part if part else ''}": self._scan(subset, part) for subset, part in wanted}
+        found = {key: len(subset_entries) for key, subset_entries in scanned.items()}
         self._check_found(split, found)
+        entries = [entry for subset_entries in scanned.values() for entry in subset_entries]
         if list_path is not None:
             listed = read_split_file(list_path)
             order = select_names([e[0] for e in entries], listed, f"Scene Flow split list '{split}'")
@@ -161,16 +146,12 @@ class SceneFlowDataset(StereoDataset):
         if base is None:
             return []
         frames, disparity = base / self._frames, base / "disparity"
-        if subset == "flyingthings3d" and not (frames / part).is_dir():
-            return []
         entries: list[_Entry] = []
         missing: list[Path] = []
         for rel in self._sequences(subset, frames, part):
             image_dir = frames.joinpath(*rel)
             disp_dir = disparity.joinpath(*rel)
             lefts = [n for n in _listdir(image_dir / "left") if n.endswith(_IMAGE_SUFFIXES)]
-            if not lefts:
-                continue
             rights = set(_listdir(image_dir / "right"))
             disp_lefts = set(_listdir(disp_dir / "left"))
             disp_rights = set(_listdir(disp_dir / "right"))
@@ -233,14 +214,12 @@ class SceneFlowDataset(StereoDataset):
 
     def load(self, index: int) -> StereoSample:
         files = self.files(index)
-        disp_right = None
-        if self.load_right_disparity and "disp_right" in files:
-            disp_right = read_disparity(files["disp_right"])
+        with_right = self.load_right_disparity and "disp_right" in files
         sample = StereoSample(
             left=read_image(files["left"]),
             right=read_image(files["right"]),
             disp=read_disparity(files["disp"]),
-            disp_right=disp_right,
+            disp_right=read_disparity(files["disp_right"]) if with_right else None,
             name=self.names[index],
         )
         return sample.validate(source=", ".join(files.values()))
