@@ -1,44 +1,20 @@
 """Import the authors' AcfNet checkpoints (DenseMatchingBenchmark, "DMB") into our adaptive model.
 
-The authors released their AcfNet weights from DMB (``configs/AcfNet/scene_flow_adaptive.py``,
-``kitti_2015_adaptive.py``); the files are mmcv checkpoints ``{"meta": {...}, "state_dict": {...},
-["optimizer": {...}]}`` of ``GeneralizedStereoModel`` (548 tensors at D = 192, 5,559,264 parameters; layout in
-``tests/models/data/dmb_acfnet_adaptive_state_dict.tsv``). Their network is ours with five differences that
-the conversion absorbs (see ``docs/model.md``, "The authors' AcfNet code"):
+The files are mmcv checkpoints ``{"meta": {...}, "state_dict": {...}, ["optimizer": {...}]}`` of DMB's
+``GeneralizedStereoModel`` (548 tensors at D = 192; layout in ``tests/models/data/dmb_acfnet_adaptive_state_dict.tsv``).
+Their network is ours with five differences that the conversion absorbs (table and key mapping: ``docs/model.md``,
+"The authors' AcfNet code"):
 
-1. **Score, not cost.** Their aggregator outputs a score used as ``softmax(+x)``, ours a cost (``softmax(−x)``):
-   the last 3D convolution of ``classif1/2/3`` and the first CENet convolution (no biases) are negated, so
-   every output, its learned upsampling (linear, no bias) and what the CENet sees are ours.
-2. **Third hourglass** ``dres4(out2, pre2, post2)`` (official PSMNet: ``pre1``): ``model.hourglass3_presqu=pre2``.
-3. **Biases before BatchNorm** on nine convolutions (416 values): ``BN(conv(x) + b)`` with running mean ``μ``
-   is ``BN(conv(x))`` with running mean ``μ − b`` (in training the batch mean absorbs ``b`` and the running
-   mean keeps the offset exactly), so each bias is folded into the running mean.
-4. **CENet** ``conv3×3 D → D//3 → BN → ReLU → conv1×1 → 1`` without bias: ``model.cenet_channels = D//3``,
-   ``model.cenet_bias = false``; their ``σ = α(1 − f) + β``, ``α = β = 1``, is Eq. 5 with ``loss.s = loss.eps = 1``.
-5. **SPP upsampling** with ``align_corners=True``: ``model.align_corners = true`` (the cost upsampling is learned).
+1. **Score, not cost**: the last 3D convolution of ``classif1/2/3`` and the first CENet convolution are negated.
+2. **Third hourglass** ``dres4(out2, pre2, post2)``: ``model.hourglass3_presqu=pre2``.
+3. **Biases before BatchNorm** (nine convolutions): ``BN(conv(x) + b)`` with running mean ``μ`` is ``BN(conv(x))``
+   with running mean ``μ − b``, so each bias is folded into the running mean.
+4. **CENet** ``D//3`` wide without the last bias: ``model.cenet_channels``, ``model.cenet_bias=false``; their
+   ``σ = α(1 − f) + β``, ``α = β = 1``, is Eq. 5 with ``loss.s = loss.eps = 1``.
+5. **SPP upsampling** with ``align_corners=True``: ``model.align_corners=true``.
 
-Key mapping (``module.`` / ``_orig_mod.`` prefixes stripped first; their ``conv_bn_relu`` is one
-``Sequential(conv, bn, relu)`` where ours nests ``Sequential(Sequential(conv, bn), ReLU)``)::
-
-    backbone.firstconv.{i}.{j}.*            → feature_extraction.firstconv.{2i}.{j}.*
-    backbone.layerN.b.conv1.{j}.*           → feature_extraction.layerN.b.conv1.0.{j}.*
-    backbone.lastconv.1.weight              → feature_extraction.lastconv.2.weight
-    backbone.<other>                        → feature_extraction.<other>
-    cost_processor.aggregator.dres{0,1}.{i}.{j}.*       → aggregation.dres{0,1}.{2i}.{j}.*
-    cost_processor.aggregator.dresK.conv{1,3,4}.{j}.*   → aggregation.dresK.conv{1,3,4}.0.{j}.*
-    cost_processor.aggregator.dresK.conv{2,5,6}.*       → aggregation.dresK.conv{2,5,6}.*
-    cost_processor.aggregator.classifK.0.{j}.*          → aggregation.classifK.0.{j}.*
-    cost_processor.aggregator.classifK.1.weight         → −aggregation.classifK.2.weight
-    cost_processor.aggregator.deconvK.weight            → upsample.{K−1}.weight
-    cmn.conf_heads.h.conf_net.0.0.weight    → −cenet.{2−h}.conv1.weight   (their heads are listed last output first)
-    cmn.conf_heads.h.conf_net.0.1.*         → cenet.{2−h}.bn.*
-    cmn.conf_heads.h.conf_net.1.weight      → cenet.{2−h}.conv2.weight
-    <conv>.0.bias before <conv>.1 (BN)      → folded: running_mean := running_mean − bias
-    disp_predictor.disp_regression.weight   → checked to be 0, 1, …, D−1 (our soft argmin's candidates)
-
-``max_disp`` is read from the tensors (the CENet's input width and the soft-argmin weight; any multiple of
-16), and so are the widths (``feature_channels``, ``agg_channels``, ``cenet_channels``, ``res_blocks``, the
-number of SPP branches). A file without ``cmn`` tensors (DMB's uniform AcfNet) becomes our uniform variant.
+Keys map by :data:`_RULES`; ``max_disp`` and the widths are read from the tensors. A file without ``cmn`` tensors
+(DMB's uniform AcfNet) becomes our uniform variant.
 
 Command line: ``python -m acfnet convert-dmb SRC DST`` (or ``python -m acfnet.models.dmb_import``).
 """
@@ -118,16 +94,14 @@ def dmb_to_ours(key: str) -> str | None:
     return None
 
 
-def is_dmb_layout(state: Mapping[str, Any]) -> bool:
-    """True for a DMB ``GeneralizedStereoModel`` state dict (``backbone.…`` and ``cost_processor.…`` keys)."""
-    keys = list(strip_wrapper_prefixes(state))
-    return any(k.startswith("backbone.") for k in keys) and any(k.startswith("cost_processor.") for k in keys)
-
-
 def dmb_hint(payload: Any) -> str:
-    """A sentence for errors on a checkpoint that is a raw DMB file (a state dict or mmcv payload), else ``""``."""
+    """A sentence for errors on a checkpoint that is a raw DMB file (a state dict or mmcv payload, with
+    ``backbone.…`` and ``cost_processor.…`` keys), else ``""``."""
     state = payload.get("state_dict", payload) if isinstance(payload, Mapping) else None
-    if isinstance(state, Mapping) and all(isinstance(k, str) for k in state) and is_dmb_layout(state):
+    if not isinstance(state, Mapping) or not all(isinstance(k, str) for k in state):
+        return ""
+    keys = list(strip_wrapper_prefixes(state))
+    if any(k.startswith("backbone.") for k in keys) and any(k.startswith("cost_processor.") for k in keys):
         return (" It is a DenseMatchingBenchmark checkpoint (the authors' AcfNet code): convert it first with "
                 "`python -m acfnet convert-dmb SRC DST` and use DST.")
     return ""
@@ -139,8 +113,16 @@ def _state_dict_of(payload: Any, source: str) -> dict[str, torch.Tensor]:
         "an mmcv checkpoint {'meta': ..., 'state_dict': {...}} as DenseMatchingBenchmark writes, or a state dict"))
 
 
-def _infer_config(raw: Mapping[str, torch.Tensor], source: str, spp_pools: Sequence[int] | None) -> ModelConfig:
-    """Our model config for DMB state dict ``raw``: D and widths from the tensors, the authors' semantics."""
+def dmb_config(payload: Mapping[str, Any], source: str = "DMB checkpoint", *,
+               spp_pools: Sequence[int] | None = None) -> ModelConfig:
+    """Our :class:`ModelConfig` for a DMB AcfNet file's content: D and widths read from its tensors, the authors'
+    semantics.
+
+    ``spp_pools``: the SPP pool sizes (no tensors; default the authors' 64, 32, 16, 8). Smaller pools run
+    small test images, but the model is then not the authors' one.
+    """
+    raw = _state_dict_of(payload, source)
+
     def shape(key: str) -> tuple[int, ...]:
         if key not in raw:
             raise CheckpointError(
@@ -160,10 +142,8 @@ def _infer_config(raw: Mapping[str, torch.Tensor], source: str, spp_pools: Seque
             raise CheckpointError(f"{source}: the CENet reads {cenet[1]} disparities (cmn.conf_heads.0.conf_net.0.0."
                                   f"weight {list(cenet)}) but {DISP_REGRESSION} has {max_disp}")
         cenet_channels = cenet[0]
-    blocks = []
-    for layer in range(1, 5):
-        found = {int(m.group(1)) for k in raw if (m := re.match(rf"^backbone\.layer{layer}\.(\d+)\.", k))}
-        blocks.append(len(found))
+    blocks = [len({int(m[1]) for k in raw if (m := re.match(rf"^backbone\.layer{layer}\.(\d+)\.", k))})
+              for layer in range(1, 5)]
     branches = len({k.split(".")[1] for k in raw if re.match(r"^backbone\.branch\d+\.", k)})
     pools = tuple(spp_pools) if spp_pools is not None else DMB_SPP_POOLS
     if branches != len(pools):
@@ -262,16 +242,6 @@ def load_dmb_into(model: StereoModel, payload: Mapping[str, Any], source: str = 
             target[mean].sub_(raw[dmb].to(dtype=target[mean].dtype))
             report.folded.append(dmb)
     return report
-
-
-def dmb_config(payload: Mapping[str, Any], source: str = "DMB checkpoint", *,
-               spp_pools: Sequence[int] | None = None) -> ModelConfig:
-    """Our :class:`ModelConfig` for a DMB AcfNet file's content (D and widths read from its tensors).
-
-    ``spp_pools``: the SPP pool sizes (no tensors; default the authors' 64, 32, 16, 8). Smaller pools run
-    small test images, but the model is then not the authors' one.
-    """
-    return _infer_config(_state_dict_of(payload, source), source, spp_pools)
 
 
 def convert_dmb_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, s: float = 1.0,

@@ -1,25 +1,20 @@
-"""Import official PSMNet (``stackhourglass``) checkpoints into our models.
+"""Import official PSMNet (``stackhourglass``) checkpoints into our models (docs/model.md, "Importing PSMNet").
 
 The official files are ``torch.save({"state_dict": model.state_dict(), ...})`` of an ``nn.DataParallel``
-model, so every key starts with ``module.`` (layout: ``acfnet/models/psmnet_stackhourglass_state_dict.tsv``,
-the official layout, 5,224,768 parameters). Our PSMNet modules use the official names, so the mapping is one to one:
+model (layout: ``acfnet/models/psmnet_stackhourglass_state_dict.tsv``, 5,224,768 parameters). Our PSMNet
+modules use the official names, so the mapping is one to one::
 
     module.feature_extraction.<rest>  →  feature_extraction.<rest>
     module.<rest>   (dres*, classif*) →  aggregation.<rest>
 
-with one change of sign: the official network outputs a **score** (``softmax(+score)``), ours a **cost**
-(``softmax(−cost)``), so the last 3D convolution of ``classif1/2/3`` (``classif{k}.2.weight``, no bias) is
-negated. Every output being a sum of those convolutions, our cost equals minus their score and the
-disparity is the same (BatchNorm ``num_batches_tracked`` counters, absent from old files, are left as they are).
+with one change of sign: the official network outputs a **score** (``softmax(+score)``), ours a **cost**, so
+the last 3D convolution of ``classif1/2/3`` (:data:`SCORE_KEYS`, no bias) is negated; every output being a sum
+of those convolutions, our cost is minus their score and the disparity is the same.
 
-To reproduce the released model exactly use :func:`psmnet_baseline_config` (baseline variant, trilinear
-upsampling, ``align_corners=True`` — the behaviour of the PyTorch 0.4 the weights were trained with — for both
-the SPP bilinear and the cost trilinear interpolation). The same weights initialise uniform / adaptive AcfNet
-models: :func:`load_psmnet_into` fills the backbone and leaves the new layers (learned upsampling, CENet)
-with their own initialisation.
-
-Command line: ``python -m acfnet convert-psmnet IN.tar OUT.pt [--max-disp 192]`` writes our checkpoint of the
-baseline model (:func:`convert_psmnet_checkpoint`).
+:func:`psmnet_baseline_config` reproduces the released model (baseline, trilinear upsampling,
+``align_corners=True`` as in the PyTorch 0.4 the weights were trained with); the same weights initialise
+uniform / adaptive models (:func:`load_psmnet_into` fills the backbone, the new layers keep their own
+initialisation). Command line: ``python -m acfnet convert-psmnet IN.tar OUT.pt [--max-disp 192]``.
 """
 
 from __future__ import annotations
@@ -50,10 +45,8 @@ CONVERTED_FORMAT = "acfnet-model"
 
 def psmnet_baseline_config(max_disp: int = 192, **overrides: Any) -> ModelConfig:
     """The config that reproduces the released PSMNet: baseline, trilinear, ``align_corners=True``."""
-    values: dict[str, Any] = {"backbone": "psmnet", "variant": "baseline", "max_disp": max_disp,
-                              "upsample": "trilinear", "align_corners": True}
-    values.update(overrides)
-    cfg = ModelConfig(**values)
+    cfg = ModelConfig(**{"backbone": "psmnet", "variant": "baseline", "max_disp": max_disp,
+                         "upsample": "trilinear", "align_corners": True, **overrides})
     cfg.validate()
     return cfg
 
@@ -67,11 +60,6 @@ def strip_wrapper_prefixes(state: Mapping[str, torch.Tensor]) -> dict[str, torch
             key = key.split(".", 1)[1]
         out[key] = value
     return out
-
-
-def official_to_ours(key: str) -> str:
-    """Map an official key (``module.`` already stripped) to ours; see the module docstring."""
-    return key if key.startswith("feature_extraction.") else f"aggregation.{key}"
 
 
 def _state_dict_of(payload: Any, source: str, *, containers: tuple[str, ...] = ("state_dict", "model"),
@@ -130,7 +118,7 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
     raw = _state_dict_of(state_dict, source)
     official = is_official_layout(raw)
     if official:
-        mapped = {official_to_ours(k): v for k, v in raw.items()}
+        mapped = {k if k.startswith("feature_extraction.") else f"aggregation.{k}": v for k, v in raw.items()}
     else:
         mapped = {k: v for k, v in raw.items() if k.startswith(("feature_extraction.", "aggregation."))}
     target = model.state_dict()

@@ -11,32 +11,12 @@ interpolation. Both live here behind one call signature so that the model compos
 :class:`FastDeconvUpsample` after ``use_channels_last()`` (``prepare_model`` with ``model.channels_last``), a
 ``channels_last`` ``[B, D, H, W]`` (D innermost in memory; same values).
 
-Why not ``nn.ConvTranspose3d``: on CPU PyTorch runs this 1-channel fp32 3D transposed convolution through
-``slow_conv_transpose3d``, a GEMM into a column buffer of 8³ = 512 values per input voxel (8× the *output*)
-followed by col2vol, whose peak memory is many times the output (figures in ``docs/performance.md``).
-:class:`FastDeconvUpsample` computes the same function as banded matrix products (below); its benchmark is
-``python -m acfnet.bench upsample``.
-
-The decomposition (per axis; the 3D kernel combines three axes). With stride ``s = 4``, kernel ``k = 2s = 8``,
-padding ``p = s/2 = 2`` and input length ``n``, the transposed convolution is
-``y[o] = Σ_{i, j : s·i + j = o + p} x[i]·w[j]`` for ``o ∈ [0, s·n)``. Write ``o = s·q + r`` (output *phase*
-``r ∈ [0, s)``) and zero-pad ``x`` by one sample each side (``xp[a] = x[a − 1]``). Then output ``s·q + r`` reads
-``xp[q + t]`` at window offsets ``t ∈ {0, 1, 2}`` with kernel index ``j = s(1 − t) + r + s/2`` where that lies in
-``[0, 2s)`` (:func:`axis_taps`): two taps per axis, eight per output voxel.
-
-So the s³ outputs of one input position ``(q1, q2, q3)`` are a linear function of its 3×3×3 window, and the
-``s³·E`` outputs of ``E`` consecutive positions along the innermost memory axis (``E`` = 4 for D = 192) are a
-linear function of a ``3 × 3 × (E + 2)`` window. :func:`window_matrix` is that function as a dense
-``[9(E + 2), s³·E]`` matrix (an indexing of ``self.weight``, so autograd reaches the parameter); per band of
-rows, the copied windows times the matrix, then one interleaving copy, give the band's outputs, forward and
-backward (:class:`_WindowMatmulDeconv`). The matrix is 15 % dense: 54 multiply-adds per output instead of 8,
-which an fp32 GEMM still runs faster than the 1-channel convolutions (docs/performance.md). Peak extra memory ≈
-the output plus one band.
-
-Precision: fp64 and fp32 inputs are computed in their own dtype. bf16/fp16 inputs, and fp32 inputs under
-``torch.autocast`` (where ``nn.ConvTranspose3d`` would return the autocast dtype), are computed in fp32 and
-rounded once to the low-precision output dtype: one rounding is more accurate than a bf16 convolution, and the
-fp32 GEMM is not the bottleneck (the copies are).
+``nn.ConvTranspose3d`` on CPU runs through ``slow_conv_transpose3d``, whose column buffer peaks at many times
+the output; :class:`FastDeconvUpsample` computes the same function as banded window matmuls (per band of rows,
+the copied ``3 × 3 × (E + 2)`` input windows times :func:`window_matrix`, then one interleaving copy). The
+derivation and the precision policy: docs/model.md, "The learned upsampling as banded matmuls"; in short, fp64
+and fp32 inputs run in their own dtype, bf16/fp16 (and fp32 under ``torch.autocast``) in fp32, rounded once to
+the output dtype that ``nn.ConvTranspose3d`` would return. Benchmark: ``python -m acfnet.bench upsample``.
 """
 
 from __future__ import annotations
@@ -111,14 +91,8 @@ def axis_taps(stride: int) -> list[list[int]]:
     (``j = r − 2``). Every output sample therefore has two taps per axis, eight in 3D.
     """
     half = stride // 2
-    table = []
-    for r in range(stride):
-        row = []
-        for t in range(3):
-            j = stride * (1 - t) + r + half
-            row.append(j if 0 <= j < 2 * stride else -1)
-        table.append(row)
-    return table
+    return [[j if 0 <= (j := stride * (1 - t) + r + half) < 2 * stride else -1 for t in range(3)]
+            for r in range(stride)]
 
 
 def _chunk_length(n: int) -> int:
@@ -339,8 +313,8 @@ class FastDeconvUpsample(CostUpsampler):
     Same parameter (``weight`` ``[1, 1, 8, 8, 8]``, state-dict key ``weight``), same default initialisation
     (consumes the RNG exactly like ``nn.ConvTranspose3d``, so the same seed gives the same tensor) and the same
     function, forward and backward: ``forward(x) == F.conv_transpose3d(x, weight, stride=4, padding=2)`` to
-    float tolerance. State dicts load into each other both ways. See the module docstring for the maths,
-    precision policy and memory.
+    float tolerance. State dicts load into each other both ways. The maths, precision policy and memory:
+    docs/model.md, "The learned upsampling as banded matmuls".
 
     Input ``x``: ``[B, 1, d, h, w]`` (any memory format, channels_last_3d included). Output
     ``[B, 1, 4d, 4h, 4w]``: contiguous by default (``out.squeeze(1)`` is the contiguous cost ``[B, D, H, W]``);
