@@ -52,8 +52,9 @@ def synchronize(device: str) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_fn(fn: Callable[[], object], device: str, repeat: int, warmup: int = 1) -> dict[str, float]:
-    """Median / min wall time of ``fn`` in seconds, synchronising CUDA around every call."""
+def time_fn(fn: Callable[[], object], device: str, repeat: int, warmup: int = 1) -> dict[str, Any]:
+    """Wall time of ``fn`` in seconds over ``repeat`` runs after ``warmup`` untimed ones, synchronising CUDA
+    around every call: ``median_s``, ``min_s``, ``times_s`` (every run) and ``repeat``."""
     for _ in range(warmup):
         fn()
     synchronize(device)
@@ -64,7 +65,7 @@ def time_fn(fn: Callable[[], object], device: str, repeat: int, warmup: int = 1)
         fn()
         synchronize(device)
         times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "min_s": min(times), "repeat": repeat}
+    return {"median_s": statistics.median(times), "min_s": min(times), "times_s": times, "repeat": repeat}
 
 
 def max_rss_bytes() -> int:

@@ -4,45 +4,39 @@ Cases (``--cases``, default all): variant ∈ {baseline, uniform, adaptive} × p
 mode ∈ {``infer`` at 384×1248 batch 1, ``train1`` / ``train3`` at 256×512 batch 1 / 3}, PSMNet backbone,
 paper widths, ``max_disp`` 192 (``--quick``: a tiny model at tiny sizes, for CI smoke tests).
 
-Measurement, per case in a **fresh subprocess** (so that one case's allocations cannot hide another's):
+Each case runs in a **fresh subprocess** (one case's allocations cannot hide another's), grouped by mode and
+precision so that the variants a ratio compares run back to back; ``--rounds N`` repeats the list N times,
+interleaved, and merges each case's runs (median of all, highest peak).
 
-- order: grouped by mode and precision (the variants a ratio compares run back to back); ``--rounds N``
-  repeats the whole list N times, interleaved, and merges each case's runs (median of all, highest peak).
-- time: ``--warmup`` untimed runs, then the median (and min) of ``--repeat`` timed runs; on CUDA with
-  ``torch.cuda.synchronize()`` around CUDA events, on CPU with ``time.perf_counter``.
-  ``infer``: ``model.eval()`` forward under ``torch.no_grad`` (last output only). ``train*``: forward +
-  backward + ``RMSprop.step`` with the memory-saving training step ``acfnet.engine.step.EagerHeadStep``
-  (``--train-path plain``: ``PlainStep``, ``AcfLoss(model(...))``, then ``backward``).
-- peak memory: CUDA: ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats`` (the model and
-  optimizer state are allocated before the reset, so it is the step's peak including them). CPU: growth of
-  the process's resident-set high-water mark (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just
-  before the first warm-up run to the end — the case's peak extra memory over the built model and inputs.
-- FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one extra untimed run (forward, or forward +
-  backward for training — on the plain path, which runs the same operations as ``EagerHeadStep``;
-  counts matmul/conv-class ops, i.e. what dominates). ``--no-flops`` skips it.
-- parameters: ``count_parameters(model)``.
+- time: :func:`~acfnet.bench.common.time_fn` (``--warmup`` untimed runs, median and min of ``--repeat``).
+  ``infer``: ``model.eval()`` forward under ``torch.no_grad``. ``train*``: forward + backward +
+  ``RMSprop.step`` with ``acfnet.engine.step.EagerHeadStep`` (``--train-path plain``: ``PlainStep``).
+- peak memory: CUDA ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats`` (model and
+  optimizer state included); CPU: growth of ``ru_maxrss`` from just before the first warm-up run, i.e. the
+  case's peak extra memory over the built model and inputs.
+- FLOPs: ``FlopCounterMode`` over one extra untimed run, on the plain path for training (the same
+  operations as ``EagerHeadStep``; matmul/conv-class ops). ``--no-flops`` skips it.
 
-Also measured (in its own subprocess): the concatenation cost volume, vectorised vs the official
-per-disparity loop, at the inference case's 1/4 resolution (``[1, 32, H/4, W/4]``, ``D/4`` candidates).
-
-The table prints the ratios adaptive/baseline and uniform/baseline (time and memory) and bf16/fp32 of the
-same run. ``--json PATH`` writes every number. Timings on a shared machine are indicative; compare ratios
-from one run, on one device.
+Also measured, in its own subprocess: the concatenation cost volume, vectorised vs the official
+per-disparity loop, at the inference case's 1/4 resolution. The table prints the ratios adaptive/baseline,
+uniform/baseline and bf16/fp32 of the same run; ``--json PATH`` writes every number. Timings on a shared
+machine are indicative; compare ratios from one run, on one device.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import statistics
 import sys
-import time
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from acfnet.atomic import atomic_write_json
-from acfnet.bench.common import max_rss_bytes, run_case_subprocess, synchronize, time_fn
+from acfnet.bench.common import max_rss_bytes, run_case_subprocess, time_fn
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 PRECISIONS = ("fp32", "bf16")
@@ -102,23 +96,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     rss_before = max_rss_bytes()
-    for _ in range(spec["warmup"]):
-        step()
-    synchronize(spec["device"])
-    times = []
-    for _ in range(spec["repeat"]):
-        if device.type == "cuda":
-            start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            synchronize(spec["device"])
-            start.record()
-            step()
-            stop.record()
-            synchronize(spec["device"])
-            times.append(start.elapsed_time(stop) / 1000.0)
-        else:
-            t0 = time.perf_counter()
-            step()
-            times.append(time.perf_counter() - t0)
+    timing = time_fn(step, spec["device"], spec["repeat"], spec["warmup"])
     if device.type == "cuda":
         peak_mib = torch.cuda.max_memory_allocated(device) / 2**20
         memory_kind = "cuda max_memory_allocated"
@@ -138,8 +116,8 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         flops = int(counter.get_total_flops())
     return {
         "variant": spec["variant"], "precision": precision, "mode": mode, "batch": batch,
-        "size": [height, width], "device": str(device), "median_s": statistics.median(times),
-        "min_s": min(times), "times_s": times, "peak_mib": peak_mib, "memory_kind": memory_kind,
+        "size": [height, width], "device": str(device), "median_s": timing["median_s"],
+        "min_s": timing["min_s"], "times_s": timing["times_s"], "peak_mib": peak_mib, "memory_kind": memory_kind,
         "parameters": count_parameters(model), "flops": flops, "upsample": cfg.upsample_mode,
         "train_path": None if mode == "infer" else ("plain" if plain else "eager"),
     }
@@ -159,17 +137,13 @@ def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
     left = torch.randn(1, channels, height // 4, width // 4, device=device)
     right = torch.randn_like(left)
     result: dict[str, Any] = {"shape": [1, channels, height // 4, width // 4], "num_disp": num_disp}
-    def vectorised_cl(a: torch.Tensor, b: torch.Tensor, n: int) -> torch.Tensor:
-        return concat_cost_volume(a, b, n, memory_format=torch.channels_last_3d)
-
-    def loop_cl(a: torch.Tensor, b: torch.Tensor, n: int) -> torch.Tensor:
-        return concat_cost_volume_loop(a, b, n).contiguous(memory_format=torch.channels_last_3d)
-
     # contiguous volumes, and the channels_last_3d volume the paper configuration builds (the loop then
     # needs a layout change)
+    impls = {"vectorised": concat_cost_volume, "loop": concat_cost_volume_loop,
+             "vectorised_cl": partial(concat_cost_volume, memory_format=torch.channels_last_3d),
+             "loop_cl": lambda *args: concat_cost_volume_loop(*args).contiguous(memory_format=torch.channels_last_3d)}
     timing = (spec["device"], spec["repeat"], spec["warmup"])
-    for name, fn in (("vectorised", concat_cost_volume), ("loop", concat_cost_volume_loop),
-                     ("vectorised_cl", vectorised_cl), ("loop_cl", loop_cl)):
+    for name, fn in impls.items():
         with torch.no_grad():
             result[f"{name}_s"] = time_fn(lambda fn=fn: fn(left, right, num_disp), *timing)["median_s"]
         # forward + backward (training): the gradient flows back into both feature maps
@@ -194,18 +168,16 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 def _parse_cases(text: str) -> list[tuple[str, str, str]]:
     """``variant:precision:mode`` items, comma separated, ``*`` as a wildcard (``adaptive:*:infer``)."""
-    cases = []
+    cases: list[tuple[str, str, str]] = []
     for item in text.split(","):
         parts = item.strip().split(":")
         if len(parts) != 3:
             raise argparse.ArgumentTypeError(f"case {item!r}: use variant:precision:mode, e.g. adaptive:bf16:train1")
-        choices = (VARIANTS, PRECISIONS, MODES)
-        picked = []
-        for part, allowed in zip(parts, choices):
+        choices = list(zip(parts, (VARIANTS, PRECISIONS, MODES)))
+        for part, allowed in choices:
             if part != "*" and part not in allowed:
                 raise argparse.ArgumentTypeError(f"case {item!r}: {part!r} not in {', '.join(allowed)} (or *)")
-            picked.append(allowed if part == "*" else (part,))
-        cases += [(v, p, m) for v in picked[0] for p in picked[1] for m in picked[2]]
+        cases += itertools.product(*(allowed if part == "*" else (part,) for part, allowed in choices))
     return list(dict.fromkeys(cases))
 
 

@@ -84,8 +84,6 @@ class StackedHourglass(nn.Module):
     authors' AcfNet code, ``model.hourglass3_presqu``).
     """
 
-    num_outputs = 3
-
     def __init__(self, in_channels: int = 64, channels: int = 32, third_presqu: str = "pre1") -> None:
         super().__init__()
         if third_presqu not in ("pre1", "pre2"):

@@ -14,6 +14,8 @@ Layouts: input image ``[B, 3, H, W]`` → features ``[B, C, H/4, W/4]`` with ``C
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -125,9 +127,7 @@ def init_psmnet_weights(module: nn.Module) -> None:
     """
     for m in module.modules():
         if type(m) in (nn.Conv2d, nn.Conv3d):
-            n = m.out_channels
-            for k in m.kernel_size:
-                n *= k
+            n = m.out_channels * math.prod(m.kernel_size)
             nn.init.normal_(m.weight, 0.0, (2.0 / n) ** 0.5)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)

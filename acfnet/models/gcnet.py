@@ -89,8 +89,6 @@ class GCNetAggregation(nn.Module):
     trilinear upsampling). Returns a one-element list, like the stacked hourglass returns three.
     """
 
-    num_outputs = 1
-
     def __init__(self, in_channels: int = 64, channels: int = 32, final_conv: bool = False) -> None:
         super().__init__()
         a, a2, a4 = channels, 2 * channels, 4 * channels
@@ -111,10 +109,6 @@ class GCNetAggregation(nn.Module):
         self.up2 = _DeconvBnRelu(a2, a2)   # layer 36, + layer 24
         self.up1 = _DeconvBnRelu(a2, a)    # layer 37, + layer 21
         self.final = nn.Conv3d(a, 1, 3, padding=1, bias=False) if final_conv else None
-
-    @property
-    def out_channels(self) -> int:
-        return 1 if self.final is not None else self.conv21[0].out_channels
 
     def forward(self, volume: torch.Tensor) -> list[torch.Tensor]:
         """Return ``[x]`` with ``x`` ``[B, C_out, D/2, H/2, W/2]`` (see the class docstring)."""

@@ -1,4 +1,5 @@
-"""The full-resolution heads: GC-Net's learned upsampling, the CENet (Eq. 5) and the disparity head (Eq. 1).
+"""The full-resolution heads: GC-Net's learned upsampling and the CENet (Eq. 5); the disparity head (Eq. 1)
+is :func:`acfnet.functional.soft_argmin`.
 
 The PSMNet upsamplers live in :mod:`acfnet.models.upsample` (``FastDeconvUpsample``: the paper's learned
 ``ConvTranspose3d(1→1, kernel 8, stride 4, padding 2, no bias)``; ``TrilinearUpsample``). They share the
@@ -16,7 +17,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-import acfnet.functional as AF
 from acfnet.models.upsample import CostUpsampler
 
 
@@ -119,8 +119,3 @@ class ConfidenceNet(nn.Module):
             cost = cost.contiguous(memory_format=torch.channels_last)
         hidden = F.relu(self.bn(self.conv1(cost)))
         return self.conv2(hidden).squeeze(1).float()
-
-
-def disparity_head(cost: torch.Tensor) -> torch.Tensor:
-    """Eq. 1, the soft argmin over a cost ``[B, D, H, W]`` → disparity ``[B, H, W]`` (float32)."""
-    return AF.soft_argmin(cost)

@@ -18,16 +18,10 @@ with the last two only for the adaptive variant. In training mode every output i
 only the last one, and the other outputs' full-resolution volumes are never built (their 1/k-resolution
 costs are needed anyway: PSMNet's outputs are cumulative).
 
-σ: the model computes ``sigma`` with the ``s`` and ``eps`` given to :func:`build_model`, through the one
-function that maps a logit to σ (:func:`acfnet.objective.sigma.sigma_from_logit`); the objective applies it
-to ``confidence_logit`` with ``LossConfig.s`` / ``eps``. Their single source is the loss config: the trainer
-and the checkpoint loaders build the model with ``build_model(cfg.model, s=cfg.loss.s, eps=cfg.loss.eps)``.
-
-``forward(left, right)`` is the model's only forward and always returns a list of output dicts (eval: one
-element). Its stages are public so that the memory-saving training step
-(:class:`acfnet.engine.step.EagerHeadStep`) can run each output's full-resolution head and loss as soon as
-that output exists: :meth:`StereoModel.low_resolution_costs`, :meth:`StereoModel.head`,
-:meth:`StereoModel.full_size` and :meth:`StereoModel.head_parameters`; see ``docs/model.md``.
+``sigma`` uses the ``s`` / ``eps`` given to :func:`build_model` (their one source is the loss config: docs/model.md,
+"Variants and σ"). The stages :meth:`StereoModel.low_resolution_costs`, :meth:`StereoModel.head`,
+:meth:`StereoModel.full_size` and :meth:`StereoModel.head_parameters` are public for the memory-saving training
+step (:class:`acfnet.engine.step.EagerHeadStep`; docs/model.md, "Memory-saving design").
 """
 
 from __future__ import annotations
@@ -38,17 +32,13 @@ import warnings
 import torch
 from torch import nn
 
+import acfnet.functional as AF
 from acfnet.models.aggregation import StackedHourglass
 from acfnet.models.config import ModelConfig
 from acfnet.models.cost_volume import concat_cost_volume
 from acfnet.models.features import PSMNetFeatures, init_psmnet_weights
 from acfnet.models.gcnet import GCNetAggregation, GCNetFeatures
-from acfnet.models.heads import (
-    ConfidenceNet,
-    TransposedConvUpsample,
-    bilinear_kernel_,
-    disparity_head,
-)
+from acfnet.models.heads import ConfidenceNet, TransposedConvUpsample, bilinear_kernel_
 from acfnet.models.upsample import CostUpsampler, FastDeconvUpsample, TrilinearUpsample
 from acfnet.objective.sigma import sigma_from_logit
 
@@ -167,7 +157,7 @@ class StereoModel(nn.Module):
             out["confidence_logit"] = logit
             out["sigma"] = sigma_from_logit(logit, self.s, self.eps)
         if compute_disp:
-            out["disp"] = disparity_head(cost)
+            out["disp"] = AF.soft_argmin(cost)
         if not keep_cost:
             del out["cost"]
         return out
@@ -195,7 +185,7 @@ class StereoModel(nn.Module):
                 logit = self.cenet[index](band)[:, core]
                 pieces["confidence_logit"].append(logit)
                 pieces["sigma"].append(sigma_from_logit(logit, self.s, self.eps))
-            pieces["disp"].append(disparity_head(band_cost))
+            pieces["disp"].append(AF.soft_argmin(band_cost))
             del band, band_cost
         return {key: torch.cat(value, dim=-2) for key, value in pieces.items() if value}
 
