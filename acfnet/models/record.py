@@ -59,26 +59,25 @@ def _plain(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
 
 
+def _config_options(model_cfg: ModelConfig, s: float, eps: float) -> dict[str, Any]:
+    """Every recordable option of ``model_cfg`` whether its model uses it or not (for comparisons)."""
+    values = {f"model.{f.name}": _plain(getattr(model_cfg, f.name)) for f in dataclasses.fields(model_cfg)
+              if f.name not in RUNTIME_FIELDS}
+    values["model.upsample"] = model_cfg.upsample_mode
+    values["loss.s"], values["loss.eps"] = float(s), float(eps)
+    return values
+
+
 def model_options(model_cfg: ModelConfig, *, s: float, eps: float) -> dict[str, Any]:
-    """The record's options of ``model_cfg`` (dotted key → plain value); see the module docstring."""
-    options: dict[str, Any] = {}
-    for fld in dataclasses.fields(model_cfg):
-        name = fld.name
-        if name in RUNTIME_FIELDS or name.startswith("_"):
-            continue
-        if name in PSMNET_FIELDS and model_cfg.backbone != "psmnet":
-            continue
-        if name in GCNET_FIELDS and model_cfg.backbone != "gcnet":
-            continue
-        if name in ADAPTIVE_FIELDS and not model_cfg.has_cenet:
-            continue
-        if name == "align_corners" and model_cfg.backbone != "psmnet" and model_cfg.upsample_mode != "trilinear":
-            continue
-        value = model_cfg.upsample_mode if name == "upsample" else getattr(model_cfg, name)
-        options[f"model.{name}"] = _plain(value)
-    if model_cfg.has_cenet:
-        options["loss.s"], options["loss.eps"] = float(s), float(eps)
-    return options
+    """The record's options of ``model_cfg`` (dotted key → plain value): those its model uses (the module
+    docstring)."""
+    unused = {*(PSMNET_FIELDS if model_cfg.backbone != "psmnet" else ()),
+              *(GCNET_FIELDS if model_cfg.backbone != "gcnet" else ()),
+              *(() if model_cfg.has_cenet else (*ADAPTIVE_FIELDS, "s", "eps"))}
+    if model_cfg.backbone != "psmnet" and model_cfg.upsample_mode != "trilinear":
+        unused.add("align_corners")
+    return {key: value for key, value in _config_options(model_cfg, s, eps).items()
+            if key.split(".", 1)[1] not in unused}
 
 
 def model_record(model_cfg: ModelConfig, *, s: float, eps: float) -> dict[str, Any]:
@@ -138,36 +137,26 @@ def read_model_record(payload: Mapping[str, Any], checkpoint: str) -> ModelRecor
     Looks at ``model_options`` (current), then the stored training ``config``, then ``model_config`` (converted
     PSMNet files before the record existed). Raises CheckpointError for an unreadable record.
     """
-    entry = payload.get(MODEL_OPTIONS_KEY)
+    entry, config = payload.get(MODEL_OPTIONS_KEY), payload.get("config")
     if isinstance(entry, Mapping):
-        where = f"{checkpoint} ({MODEL_OPTIONS_KEY})"
-        version = entry.get("version")
-        options = entry.get("options")
+        origin, where = MODEL_OPTIONS_KEY, f"{checkpoint} ({MODEL_OPTIONS_KEY})"
+        version, options = entry.get("version"), entry.get("options")
         if version != RECORD_VERSION or not isinstance(options, Mapping):
             raise CheckpointError(
                 f"{where}: unsupported model record (version {version!r}; this acfnet reads version "
                 f"{RECORD_VERSION}); use the acfnet version that wrote the checkpoint"
             )
         model_values = {k.split(".", 1)[1]: v for k, v in options.items() if k.startswith("model.")}
-        return ModelRecord(
-            _model_config_from(model_values, where),
-            s=float(options.get("loss.s", 1.0)),
-            eps=float(options.get("loss.eps", 1.0)),
-            origin=MODEL_OPTIONS_KEY,
-        )
-    config = payload.get("config")
-    if isinstance(config, Mapping) and isinstance(config.get("model"), Mapping):
+        loss = {k.split(".", 1)[1]: v for k, v in options.items() if k.startswith("loss.")}
+    elif isinstance(config, Mapping) and isinstance(config.get("model"), Mapping):
+        origin, where, model_values = "config", f"{checkpoint} (config.model)", config["model"]
         loss = config.get("loss") if isinstance(config.get("loss"), Mapping) else {}
-        return ModelRecord(
-            _model_config_from(config["model"], f"{checkpoint} (config.model)"),
-            s=float(loss.get("s", 1.0)),
-            eps=float(loss.get("eps", 1.0)),
-            origin="config",
-        )
-    converted = payload.get("model_config")
-    if isinstance(converted, Mapping):
-        return ModelRecord(_model_config_from(converted, f"{checkpoint} (model_config)"), 1.0, 1.0, "model_config")
-    return None
+    elif isinstance(payload.get("model_config"), Mapping):
+        origin, where, model_values, loss = "model_config", f"{checkpoint} (model_config)", payload["model_config"], {}
+    else:
+        return None
+    return ModelRecord(_model_config_from(model_values, where), s=float(loss.get("s", 1.0)),
+                       eps=float(loss.get("eps", 1.0)), origin=origin)
 
 
 # ----------------------------------------------------------------------------------- Command-line overrides
@@ -188,15 +177,6 @@ def is_overridden(key: str, overridden: Collection[str]) -> bool:
 def format_value(value: Any) -> str:
     """A value as one would type it in a ``key=value`` override (``true``, ``[8, 4]``, ``trilinear``)."""
     return value if isinstance(value, str) else json.dumps(value)
-
-
-def _config_options(model_cfg: ModelConfig, s: float, eps: float) -> dict[str, Any]:
-    """Every recordable option of ``model_cfg`` whether its model uses it or not (for comparisons)."""
-    values = {f"model.{f.name}": _plain(getattr(model_cfg, f.name)) for f in dataclasses.fields(model_cfg)
-              if f.name not in RUNTIME_FIELDS}
-    values["model.upsample"] = model_cfg.upsample_mode
-    values["loss.s"], values["loss.eps"] = float(s), float(eps)
-    return values
 
 
 @dataclass
