@@ -123,9 +123,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ("speedup_vs_composed", "speed-up"), ("memory_ratio_vs_composed", "memory ratio"), ("error", "error")]
     print(f"focal = stereo focal loss + labels (Eq. 6, σ map); output = adaptive Eq. 7 of one output (soft argmin, "
           f"smooth L1, focal, confidence); forward + backward, D={d}, {h}x{w}, alpha={args.alpha}")
-    print(f"machine: {payload['machine']['cpu']}, {payload['machine']['torch_threads']} torch threads, "
-          f"torch {payload['machine']['torch']}" + (f", GPU {payload['machine'].get('gpu')}" if "gpu" in
-                                                    payload["machine"] else ""))
+    machine = payload["machine"]
+    print(f"machine: {machine['cpu']}, {machine['torch_threads']} torch threads, torch {machine['torch']}"
+          + (f", GPU {machine['gpu']}" if "gpu" in machine else ""))
     print(format_table(rows, cols))
     print(f"wrote {atomic_write_json(args.json, payload)}")
     return payload

@@ -194,8 +194,10 @@ def merge_rounds(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return merged
 
 
-def _ratio(a: float | None, b: float | None) -> float | None:
-    return None if a is None or b is None or b <= 0 else a / b
+def _ratios(row: dict[str, Any], base: dict[str, Any]) -> dict[str, float | None]:
+    """``row``'s time and memory over ``base``'s (None where ``base``'s is not positive)."""
+    return {what: row[key] / base[key] if base[key] > 0 else None
+            for what, key in (("time", "median_s"), ("memory", "peak_mib"))}
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
@@ -205,12 +207,10 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     for (variant, precision, mode), row in index.items():
         base = index.get(("baseline", precision, mode))
         if variant != "baseline" and base is not None:
-            ratios[f"{variant}/baseline {precision} {mode}"] = {
-                "time": _ratio(row["median_s"], base["median_s"]), "memory": _ratio(row["peak_mib"], base["peak_mib"])}
+            ratios[f"{variant}/baseline {precision} {mode}"] = _ratios(row, base)
         fp32 = index.get((variant, "fp32", mode))
         if precision == "bf16" and fp32 is not None:
-            ratios[f"{variant} bf16/fp32 {mode}"] = {
-                "time": _ratio(row["median_s"], fp32["median_s"]), "memory": _ratio(row["peak_mib"], fp32["peak_mib"])}
+            ratios[f"{variant} bf16/fp32 {mode}"] = _ratios(row, fp32)
     return ratios
 
 
@@ -281,9 +281,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
         import torch
 
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
-    sizes = dict(QUICK_SIZES if args.quick else FULL_SIZES)
-    if args.sizes is not None:
-        sizes = {"infer": args.sizes[0], "train": args.sizes[1]}
+    sizes = dict(zip(("infer", "train"), args.sizes)) if args.sizes else dict(QUICK_SIZES if args.quick else FULL_SIZES)
     repeat = args.repeat if args.repeat is not None else (2 if args.quick else 5)
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else 2)
     model_values: dict[str, Any] = dict(QUICK_MODEL) if args.quick else {}

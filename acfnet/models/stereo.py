@@ -228,14 +228,6 @@ def _to_channels_last_3d(model: nn.Module) -> None:
             param.data = param.data.contiguous(memory_format=torch.channels_last_3d)
 
 
-def _compile_supported(device_type: str) -> tuple[bool, str]:
-    if not hasattr(torch, "compile"):
-        return False, "this torch has no torch.compile"
-    if device_type == "cpu" and shutil.which("c++") is None and shutil.which("g++") is None:
-        return False, "torch.compile on CPU needs a C++ compiler (none on PATH)"
-    return True, ""
-
-
 def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.Module:
     """Apply the runtime options of ``model.cfg`` for ``device``; returns the module to call.
 
@@ -245,7 +237,8 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
       the learned upsamplers write the full-resolution cost ``[B, D, H, W]`` in ``torch.channels_last``
       (D innermost), which the CENet reads and the banded loss walks without a layout copy;
     - ``cudnn_benchmark``: ``torch.backends.cudnn.benchmark`` on CUDA (input sizes of a run are fixed);
-    - ``compile``: ``torch.compile(model, mode=cfg.compile_mode)``; skipped with a warning where unsupported.
+    - ``compile``: ``torch.compile(model, mode=cfg.compile_mode)``; skipped with a warning on a CPU without a C++
+      compiler.
       The compiled module forwards to the same parameters (checkpoints save ``model``, not the wrapper).
     """
     device = torch.device(device)
@@ -263,9 +256,9 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
     if cfg.compile:
-        ok, why = _compile_supported(device.type)
-        if not ok:
-            warnings.warn(f"model.compile=true ignored: {why}", RuntimeWarning, stacklevel=2)
+        if device.type == "cpu" and shutil.which("c++") is None and shutil.which("g++") is None:
+            warnings.warn("model.compile=true ignored: torch.compile on CPU needs a C++ compiler (none on PATH)",
+                          RuntimeWarning, stacklevel=2)
             return model
         return torch.compile(model, mode=None if cfg.compile_mode == "default" else cfg.compile_mode)
     return model

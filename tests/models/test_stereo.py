@@ -257,3 +257,15 @@ def test_gcnet_odd_sizes() -> None:
     with torch.no_grad():
         out = model(torch.randn(1, 3, 33, 47), torch.randn(1, 3, 33, 47))[0]
     assert out["cost"].shape == (1, 16, 33, 47) and out["sigma"].shape == (1, 33, 47)
+
+
+def test_compile_without_a_cpu_compiler_warns_and_returns_the_model(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``model.compile`` on a CPU without ``c++`` / ``g++`` on PATH: a RuntimeWarning naming the reason, and the
+    uncompiled model itself comes back (nothing half-applied)."""
+    import shutil
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    model = build_model(tiny_config(compile=True))
+    with pytest.warns(RuntimeWarning, match="needs a C\\+\\+ compiler"):
+        prepared = prepare_model(model, "cpu")
+    assert prepared is model
