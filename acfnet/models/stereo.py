@@ -69,8 +69,7 @@ class StereoModel(nn.Module):
             self.resolution = 4
             self.feature_extraction = PSMNetFeatures(c, cfg.spp_pools, cfg.res_blocks, cfg.align_corners)
             self.aggregation: nn.Module = StackedHourglass(2 * c, a, cfg.hourglass3_presqu)
-            init_psmnet_weights(self.feature_extraction)
-            init_psmnet_weights(self.aggregation)
+            init_psmnet_weights(self)  # the trunk: the heads below have their own initialisation
             if mode == "deconv":
                 upsamplers = [FastDeconvUpsample() for _ in range(cfg.num_outputs)]
                 for up in upsamplers:
@@ -81,8 +80,7 @@ class StereoModel(nn.Module):
             self.resolution = 2
             self.feature_extraction = GCNetFeatures(c, cfg.gcnet_res_blocks)
             self.aggregation = GCNetAggregation(2 * c, a, final_conv=mode == "trilinear")
-            init_psmnet_weights(self.feature_extraction)
-            init_psmnet_weights(self.aggregation)
+            init_psmnet_weights(self)
             if mode == "deconv":
                 upsamplers = [TransposedConvUpsample(a, kernel=3, stride=2, padding=1)]
             else:

@@ -58,9 +58,8 @@ def _check_chunk_rows(chunk_rows: int | None, who: str) -> None:
 class CostUpsampler(nn.Module):
     """Common interface of the cost-volume upsamplers: ``[B, 1, d, h, w] -> [B, 1, D, H, W]``.
 
-    Subclasses implement :meth:`output_size` and :meth:`upsample_rows` (full-resolution rows
-    ``[start, stop)`` of the output, exactly as the unchunked result); :meth:`forward` is built
-    on them, and the model's banded heads call :meth:`upsample_rows` directly.
+    Subclasses implement the three methods; :meth:`upsample_rows` gives full-resolution rows ``[start, stop)``
+    of the output exactly as :meth:`forward` does, for the model's banded heads.
     """
 
     def output_size(self, x: torch.Tensor, size: Sequence[int] | None = None) -> tuple[int, int, int]:
