@@ -14,6 +14,7 @@ included. Prints a Markdown table and writes JSON.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -31,20 +32,14 @@ from acfnet.functional import stereo_focal_loss
 from acfnet.objective.output import fused_output_loss
 from acfnet.reference import torch_composed
 
-
-def _output_composed(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return torch_composed.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
-
-
-def _output_fused(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
-
-
 #: (loss, implementation) → callable(cost, gt, sigma-or-logit, alpha). "focal": Eq. 6 with a σ map; "output":
 #: the adaptive Eq. 7 of one output (soft argmin, smooth L1, focal loss with σ from the logit, confidence).
-IMPLS = {
+IMPLS: dict[tuple[str, str], Callable[[torch.Tensor, torch.Tensor, torch.Tensor, float], torch.Tensor]] = {
     ("focal", "fused"): stereo_focal_loss, ("focal", "composed"): torch_composed.stereo_focal_loss_composed,
-    ("output", "fused"): _output_fused, ("output", "composed"): _output_composed,
+    ("output", "fused"): lambda cost, gt, logit, alpha: fused_output_loss(
+        cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0],
+    ("output", "composed"): lambda cost, gt, logit, alpha: torch_composed.output_loss(
+        cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"],
 }
 LOSSES = ("focal", "output")
 

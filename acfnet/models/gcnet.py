@@ -26,13 +26,6 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def _conv_bn_relu_2d(in_channels: int, out_channels: int, kernel: int, stride: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(in_channels, out_channels, kernel, stride=stride, padding=kernel // 2, bias=False),
-        nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True),
-    )
-
-
 def _conv_bn_relu_3d(in_channels: int, out_channels: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
@@ -60,7 +53,8 @@ class GCNetFeatures(nn.Module):
 
     def __init__(self, channels: int = 32, res_blocks: int = 8) -> None:
         super().__init__()
-        self.conv0 = _conv_bn_relu_2d(3, channels, 5, 2)
+        self.conv0 = nn.Sequential(nn.Conv2d(3, channels, 5, stride=2, padding=2, bias=False), nn.BatchNorm2d(channels),
+                                   nn.ReLU(inplace=True))
         self.blocks = nn.Sequential(*[ResidualBlock2d(channels) for _ in range(res_blocks)])
         self.last = nn.Conv2d(channels, channels, 3, padding=1)
 

@@ -55,14 +55,11 @@ ADAPTIVE_FIELDS = ("cenet_channels", "cenet_bias")
 HEAD_KEYS = ("model.variant", "model.upsample", "model.max_disp")
 
 
-def _plain(value: Any) -> Any:
-    return list(value) if isinstance(value, tuple) else value
-
-
 def _config_options(model_cfg: ModelConfig, s: float, eps: float) -> dict[str, Any]:
-    """Every recordable option of ``model_cfg`` whether its model uses it or not (for comparisons)."""
-    values = {f"model.{f.name}": _plain(getattr(model_cfg, f.name)) for f in dataclasses.fields(model_cfg)
-              if f.name not in RUNTIME_FIELDS}
+    """Every recordable option of ``model_cfg`` whether its model uses it or not (for comparisons), tuples as
+    lists (the plain values of a record)."""
+    values = {f"model.{f.name}": list(value) if isinstance(value := getattr(model_cfg, f.name), tuple) else value
+              for f in dataclasses.fields(model_cfg) if f.name not in RUNTIME_FIELDS}
     values["model.upsample"] = model_cfg.upsample_mode
     values["loss.s"], values["loss.eps"] = float(s), float(eps)
     return values
@@ -240,12 +237,9 @@ def resolve_model(
             "%s: %s=%s from the command line replaces the checkpoint's %s (the weights were trained with it)",
             checkpoint, key, format_value(value), format_value(recorded),
         )
-    values = {f.name: getattr(model_cfg, f.name) for f in dataclasses.fields(model_cfg)}
-    for key, recorded in record.options.items():
-        section, name = key.split(".", 1)
-        if section == "model" and not is_overridden(key, overridden):
-            values[name] = tuple(recorded) if isinstance(recorded, list) else recorded
-    built = ModelConfig(**values)
+    built = dataclasses.replace(model_cfg, **{
+        key.split(".", 1)[1]: tuple(recorded) if isinstance(recorded, list) else recorded
+        for key, recorded in record.options.items() if key.startswith("model.") and not is_overridden(key, overridden)})
     built.validate()
     out_s = s if is_overridden("loss.s", overridden) or "loss.s" not in record.options else record.s
     out_eps = eps if is_overridden("loss.eps", overridden) or "loss.eps" not in record.options else record.eps

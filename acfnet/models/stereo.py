@@ -220,12 +220,6 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-def _to_channels_last_3d(model: nn.Module) -> None:
-    for param in model.parameters():
-        if param.dim() == 5:
-            param.data = param.data.contiguous(memory_format=torch.channels_last_3d)
-
-
 def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.Module:
     """Apply the runtime options of ``model.cfg`` for ``device``; returns the module to call.
 
@@ -243,7 +237,9 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
     cfg = model.cfg
     model = model.to(device)
     if cfg.channels_last:
-        _to_channels_last_3d(model)
+        for param in model.parameters():
+            if param.dim() == 5:
+                param.data = param.data.contiguous(memory_format=torch.channels_last_3d)
         model.feature_extraction.to(memory_format=torch.channels_last)
         if model.cenet is not None:
             for cenet in model.cenet:

@@ -159,24 +159,21 @@ def _band_pieces(chunk: int) -> list[tuple[int, int]]:
 class _WindowMatmulDeconv(torch.autograd.Function):
     """Output rows ``[s·first, s·last)`` (H) of the transposed convolution as banded matmuls.
 
-    ``forward(xt, matrix, stride, chunk, axes, first, last, band, out_dtype)``:
+    ``forward(xt, matrix, stride, chunk, axes, first, last, band, out_dtype)``: ``xt`` is the input zero-padded by
+    one sample on every side, in the output's axis order ``axes``, contiguous ``[B, n1 + 2, n2 + 2, n3 + 2]`` in
+    the compute dtype; ``matrix`` is :func:`window_matrix`. Matmul rows are ``(b, q1, q2, c)``: one outer position
+    and a chunk ``c`` of ``chunk`` inner positions, whose window ``[3, 3, chunk + 2]`` is a strided view of ``xt``
+    and whose ``s²·chunk·s`` outputs are the two outer phases times ``s·chunk`` consecutive inner outputs. One
+    permute-copy per band interleaves ``[B, q1, q2, c, r1, r2, s·chunk]`` into the output
+    ``[B, q1, r1, q2, r2, (c, s·chunk)]``, whose innermost runs are ``s·chunk`` long: the 3D pixel shuffle at
+    the speed of a plain copy.
 
-    * ``xt``: the input zero-padded by one sample on every side, in the output's axis order ``axes``,
-      contiguous ``[B, n1 + 2, n2 + 2, n3 + 2]`` in the compute dtype; ``matrix``: :func:`window_matrix`.
-    * Rows of the matmul are ``(b, q1, q2, c)``: one outer position each and a chunk ``c`` of ``chunk`` inner
-      positions. Its window ``[3, 3, chunk + 2]`` is a strided view of ``xt`` (copied by the reshape; it is
-      ``9(chunk + 2) / (s³·chunk)`` of the outputs it yields, 0.21 for ``s = chunk = 4``), and its
-      ``s²·chunk·s`` outputs are the two outer phases times ``s·chunk`` consecutive inner outputs.
-    * One permute-copy per band interleaves ``[B, q1, q2, c, r1, r2, s·chunk]`` into the output
-      ``[B, q1, r1, q2, r2, (c, s·chunk)]``: its innermost runs are ``s·chunk`` elements long (16), so the
-      3D pixel shuffle runs at the speed of a plain copy.
-
-    The output ``[B, 1, D, rows, W]`` is allocated in the memory order ``axes`` (channels_last: D innermost,
-    so that ``squeeze(1)`` is a ``channels_last`` ``[B, D, rows, W]``). H is banded (``band`` input rows per
-    matmul), whichever axis it is in memory, so the matmul output exists for one band only. Backward is the
-    mirror image: per band, gather the output gradient into matmul order, ``grad_window = G·Mᵀ`` scattered back
-    onto ``xt`` (``9·⌈(chunk + 2)/chunk⌉`` non-overlapping strided adds) and ``grad_M += windowᵀ·G``.
-    Only ``xt`` and ``matrix`` are saved. Not twice differentiable.
+    The output ``[B, 1, D, rows, W]`` is allocated in the memory order ``axes`` (channels_last: D innermost, so
+    that ``squeeze(1)`` is a ``channels_last`` ``[B, D, rows, W]``). H is banded (``band`` input rows per matmul)
+    whichever axis it is in memory, so the matmul output exists for one band only. Backward mirrors it per band:
+    the output gradient gathered into matmul order ``G``, ``grad_window = G·Mᵀ`` scattered back onto ``xt``
+    (non-overlapping strided adds, :func:`_band_pieces`) and ``grad_M += windowᵀ·G``. Only ``xt`` and
+    ``matrix`` are saved. Not twice differentiable.
     """
 
     @staticmethod
