@@ -64,10 +64,8 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         torch.set_num_threads(int(spec["threads"]))
     device = torch.device(spec["device"])
     torch.manual_seed(0)
-    model_values = dict(spec["model"], variant=spec["variant"])
-    cfg = ModelConfig(**model_values)
-    model = build_model(cfg)
-    model = prepare_model(model, device)
+    cfg = ModelConfig(**dict(spec["model"], variant=spec["variant"]))
+    model = prepare_model(build_model(cfg), device)
     loss_fn = AcfLoss(LossConfig(), cfg)
     plain_step, eager_step = PlainStep(model, loss_fn), EagerHeadStep(model, loss_fn)  # type: ignore[arg-type]
     mode, precision = spec["mode"], spec["precision"]
