@@ -49,36 +49,25 @@ DISP_REGRESSION = "disp_predictor.disp_regression.weight"
 CONVERTED_FROM_KEY = "converted_from_dmb"
 
 _AGG = "cost_processor.aggregator."
+_AGG_RE = re.escape(_AGG)
 
-
-def _double(match: re.Match[str]) -> str:
-    return str(2 * int(match.group("i")))
-
-
-#: (pattern on the DMB key, builder of our key); the first match wins.
-_RULES: tuple[tuple[re.Pattern[str], Callable[[re.Match[str]], str]], ...] = tuple(
+#: (pattern on the DMB key, our key: a ``Match.expand`` template, or a function of the match where an index
+#: changes); the first match wins.
+_RULES: tuple[tuple[re.Pattern[str], str | Callable[[re.Match[str]], str]], ...] = tuple(
     (re.compile(pattern), build) for pattern, build in (
-        (r"^backbone\.firstconv\.(?P<i>\d+)\.(?P<rest>.+)$",
-         lambda m: f"feature_extraction.firstconv.{_double(m)}.{m['rest']}"),
-        (r"^backbone\.(?P<block>layer\d+\.\d+)\.conv1\.(?P<rest>.+)$",
-         lambda m: f"feature_extraction.{m['block']}.conv1.0.{m['rest']}"),
-        (r"^backbone\.lastconv\.1\.weight$", lambda m: "feature_extraction.lastconv.2.weight"),
-        (r"^backbone\.(?P<rest>(layer\d+|branch\d+|lastconv\.0)\..+)$",
-         lambda m: f"feature_extraction.{m['rest']}"),
-        (rf"^{re.escape(_AGG)}(?P<name>dres[01])\.(?P<i>\d+)\.(?P<rest>.+)$",
-         lambda m: f"aggregation.{m['name']}.{_double(m)}.{m['rest']}"),
-        (rf"^{re.escape(_AGG)}(?P<hg>dres[234]\.conv[134])\.(?P<rest>.+)$",
-         lambda m: f"aggregation.{m['hg']}.0.{m['rest']}"),
-        (rf"^{re.escape(_AGG)}(?P<rest>dres[234]\.conv[256]\..+)$", lambda m: f"aggregation.{m['rest']}"),
-        (rf"^{re.escape(_AGG)}(?P<c>classif[123])\.1\.weight$", lambda m: f"aggregation.{m['c']}.2.weight"),
-        (rf"^{re.escape(_AGG)}(?P<rest>classif[123]\.0\..+)$", lambda m: f"aggregation.{m['rest']}"),
-        (rf"^{re.escape(_AGG)}deconv(?P<k>[123])\.weight$", lambda m: f"upsample.{int(m['k']) - 1}.weight"),
-        (r"^cmn\.conf_heads\.(?P<h>[012])\.conf_net\.0\.0\.weight$",
-         lambda m: f"cenet.{2 - int(m['h'])}.conv1.weight"),
-        (r"^cmn\.conf_heads\.(?P<h>[012])\.conf_net\.0\.1\.(?P<rest>.+)$",
-         lambda m: f"cenet.{2 - int(m['h'])}.bn.{m['rest']}"),
-        (r"^cmn\.conf_heads\.(?P<h>[012])\.conf_net\.1\.weight$",
-         lambda m: f"cenet.{2 - int(m['h'])}.conv2.weight"),
+        (r"^backbone\.firstconv\.(\d+)\.(.+)$", lambda m: f"feature_extraction.firstconv.{2 * int(m[1])}.{m[2]}"),
+        (r"^backbone\.(layer\d+\.\d+)\.conv1\.(.+)$", r"feature_extraction.\1.conv1.0.\2"),
+        (r"^backbone\.lastconv\.1\.weight$", "feature_extraction.lastconv.2.weight"),
+        (r"^backbone\.((layer\d+|branch\d+|lastconv\.0)\..+)$", r"feature_extraction.\1"),
+        (rf"^{_AGG_RE}(dres[01])\.(\d+)\.(.+)$", lambda m: f"aggregation.{m[1]}.{2 * int(m[2])}.{m[3]}"),
+        (rf"^{_AGG_RE}(dres[234]\.conv[134])\.(.+)$", r"aggregation.\1.0.\2"),
+        (rf"^{_AGG_RE}(dres[234]\.conv[256]\..+)$", r"aggregation.\1"),
+        (rf"^{_AGG_RE}(classif[123])\.1\.weight$", r"aggregation.\1.2.weight"),
+        (rf"^{_AGG_RE}(classif[123]\.0\..+)$", r"aggregation.\1"),
+        (rf"^{_AGG_RE}deconv([123])\.weight$", lambda m: f"upsample.{int(m[1]) - 1}.weight"),
+        (r"^cmn\.conf_heads\.([012])\.conf_net\.0\.0\.weight$", lambda m: f"cenet.{2 - int(m[1])}.conv1.weight"),
+        (r"^cmn\.conf_heads\.([012])\.conf_net\.0\.1\.(.+)$", lambda m: f"cenet.{2 - int(m[1])}.bn.{m[2]}"),
+        (r"^cmn\.conf_heads\.([012])\.conf_net\.1\.weight$", lambda m: f"cenet.{2 - int(m[1])}.conv2.weight"),
     )
 )
 #: a convolution bias that feeds a BatchNorm: ``<seq>.0.bias`` with the BN at ``<seq>.1``.
@@ -86,11 +75,10 @@ _BIAS_BEFORE_BN = re.compile(r"^(?P<seq>.+)\.0\.bias$")
 
 
 def dmb_to_ours(key: str) -> str | None:
-    """Our key for a DMB key (``module.`` already stripped), or None if no rule maps it; see the docstring."""
+    """Our key for a DMB key (``module.`` already stripped), or None if no rule maps it (docs/model.md)."""
     for pattern, build in _RULES:
-        match = pattern.match(key)
-        if match:
-            return build(match)
+        if match := pattern.match(key):
+            return match.expand(build) if isinstance(build, str) else build(match)
     return None
 
 

@@ -21,6 +21,7 @@ the output dtype that ``nn.ConvTranspose3d`` would return. Benchmark: ``python -
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator, Sequence
 
@@ -216,11 +217,9 @@ class _WindowMatmulDeconv(torch.autograd.Function):
                 if need_x:
                     grad_window = torch.mm(grad_phases, matrix.t(), out=buffers.window_grad(lead))
                     grad_window = grad_window.view(*lead, 3, 3, chunk + 2)
-                    for t1 in range(3):
-                        for t2 in range(3):
-                            for u0, u1 in _band_pieces(chunk):
-                                part = _window(grad_xt, chunk, axes, q, q_end, offset=(t1, t2, u0), inner=u1 - u0)
-                                part.add_(grad_window[:, :, :, :, t1, t2, u0:u1])
+                    for t1, t2, (u0, u1) in itertools.product(range(3), range(3), _band_pieces(chunk)):
+                        part = _window(grad_xt, chunk, axes, q, q_end, offset=(t1, t2, u0), inner=u1 - u0)
+                        part.add_(grad_window[:, :, :, :, t1, t2, u0:u1])
         return grad_xt, grad_matrix, None, None, None, None, None, None, None
 
 
