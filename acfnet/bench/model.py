@@ -101,6 +101,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     else:
         peak_mib = (max_rss_bytes() - rss_before) / 2**20
         memory_kind = "cpu ru_maxrss growth"
+    train_path = None if mode == "infer" else ("plain" if plain else "eager")  # the timed path, not the counted one
     flops = None
     if spec.get("flops", True):
         from torch.utils.flop_counter import FlopCounterMode
@@ -117,7 +118,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         "size": [height, width], "device": str(device), "median_s": timing["median_s"],
         "min_s": timing["min_s"], "times_s": timing["times_s"], "peak_mib": peak_mib, "memory_kind": memory_kind,
         "parameters": count_parameters(model), "flops": flops, "upsample": cfg.upsample_mode,
-        "train_path": None if mode == "infer" else ("plain" if plain else "eager"),
+        "train_path": train_path,
     }
 
 

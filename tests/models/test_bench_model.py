@@ -19,6 +19,8 @@ def test_cases_and_ratios() -> None:
     results = [run_case(_spec("baseline", "infer")), run_case(_spec("adaptive", "train1"))]
     assert results[0]["parameters"] < results[1]["parameters"]
     assert all(r["median_s"] > 0 and r["flops"] > 0 for r in results)
+    # FLOPs are counted on the plain path; the result names the path that was timed
+    assert results[0]["train_path"] is None and results[1]["train_path"] == "eager"
     results.append(run_case(_spec("baseline", "train1")))
     ratios = summarise(results)
     assert set(ratios) == {"adaptive/baseline fp32 train1"}
