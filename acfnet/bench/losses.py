@@ -14,6 +14,7 @@ included. Prints a Markdown table and writes JSON.
 from __future__ import annotations
 
 import argparse
+import itertools
 from collections.abc import Callable
 from typing import Any
 
@@ -98,16 +99,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.quick:
         d, h, w, args.repeat = 48, 32, 64, 1
     rows = []
-    for device in devices:
-        for loss, b in ((loss, b) for loss in args.losses for b in args.batches):
-            for impl in ("composed", "fused"):
-                case = {"loss": loss, "impl": impl, "device": device, "batch": b, "max_disp": d, "height": h,
-                        "width": w, "alpha": args.alpha, "repeat": args.repeat, "threads": args.threads}
-                rows.append(run_case_subprocess("acfnet.bench.losses:run_case", case))
-            composed, fused = rows[-2], rows[-1]
-            if "error" not in composed and "error" not in fused:
-                fused["speedup_vs_composed"] = composed["median_s"] / fused["median_s"]
-                fused["memory_ratio_vs_composed"] = fused["peak_extra_bytes"] / max(1, composed["peak_extra_bytes"])
+    for device, loss, b in itertools.product(devices, args.losses, args.batches):
+        for impl in ("composed", "fused"):
+            case = {"loss": loss, "impl": impl, "device": device, "batch": b, "max_disp": d, "height": h,
+                    "width": w, "alpha": args.alpha, "repeat": args.repeat, "threads": args.threads}
+            rows.append(run_case_subprocess("acfnet.bench.losses:run_case", case))
+        composed, fused = rows[-2], rows[-1]
+        if "error" not in composed and "error" not in fused:
+            fused["speedup_vs_composed"] = composed["median_s"] / fused["median_s"]
+            fused["memory_ratio_vs_composed"] = fused["peak_extra_bytes"] / max(1, composed["peak_extra_bytes"])
     for r in rows:
         r["peak_extra_mb"] = r.get("peak_extra_bytes", 0) / 2**20
     payload = {"benchmark": "stereo focal loss (Eq. 6) and adaptive per-output loss (Eq. 7), fwd+bwd with labels",

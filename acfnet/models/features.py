@@ -111,11 +111,8 @@ class PSMNetFeatures(nn.Module):
                 f"pool {max(self.pools)} (model.spp_pools={list(self.pools)}); use an input of at least "
                 f"{4 * max(self.pools)} pixels per side or smaller model.spp_pools"
             )
-        branches = []
-        for index in range(len(self.pools), 0, -1):
-            branch = getattr(self, f"branch{index}")(skip)
-            branches.append(F.interpolate(branch, size=(height, width), mode="bilinear",
-                                          align_corners=self.align_corners))
+        branches = [F.interpolate(getattr(self, f"branch{index}")(skip), size=(height, width), mode="bilinear",
+                                  align_corners=self.align_corners) for index in range(len(self.pools), 0, -1)]
         return self.lastconv(torch.cat([raw, skip, *branches], dim=1))
 
 
