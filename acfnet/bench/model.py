@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import os
 import statistics
 import sys
 from collections.abc import Sequence
@@ -36,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.atomic import atomic_write_json
-from acfnet.bench.common import max_rss_bytes, run_case_subprocess, time_fn
+from acfnet.bench.common import machine_info, max_rss_bytes, run_case_subprocess, time_fn
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 PRECISIONS = ("fp32", "bf16")
@@ -313,7 +312,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
         payload = {"device": args.device, "quick": args.quick, "memory_format": args.memory_format,
                    "rounds": args.rounds, "sizes": sizes, "repeat": repeat, "warmup": warmup,
                    "cases": results, "ratios": ratios, "cost_volume": cost_volume,
-                   "host": {"cpu_count": os.cpu_count(), "python": sys.version.split()[0]}}
+                   "host": machine_info(args.device)}
         atomic_write_json(args.json, payload)
     return 1 if any("error" in r for r in results) else 0
 
