@@ -14,6 +14,8 @@ included. Prints a Markdown table and writes JSON.
 from __future__ import annotations
 
 import argparse
+import itertools
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -31,20 +33,14 @@ from acfnet.functional import stereo_focal_loss
 from acfnet.objective.output import fused_output_loss
 from acfnet.reference import torch_composed
 
-
-def _output_composed(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return torch_composed.output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"]
-
-
-def _output_fused(cost: torch.Tensor, gt: torch.Tensor, logit: torch.Tensor, alpha: float) -> torch.Tensor:
-    return fused_output_loss(cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0]
-
-
 #: (loss, implementation) → callable(cost, gt, sigma-or-logit, alpha). "focal": Eq. 6 with a σ map; "output":
 #: the adaptive Eq. 7 of one output (soft argmin, smooth L1, focal loss with σ from the logit, confidence).
-IMPLS = {
+IMPLS: dict[tuple[str, str], Callable[[torch.Tensor, torch.Tensor, torch.Tensor, float], torch.Tensor]] = {
     ("focal", "fused"): stereo_focal_loss, ("focal", "composed"): torch_composed.stereo_focal_loss_composed,
-    ("output", "fused"): _output_fused, ("output", "composed"): _output_composed,
+    ("output", "fused"): lambda cost, gt, logit, alpha: fused_output_loss(
+        cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)[0],
+    ("output", "composed"): lambda cost, gt, logit, alpha: torch_composed.output_loss(
+        cost, gt, variant="adaptive", alpha=alpha, confidence_logit=logit)["total"],
 }
 LOSSES = ("focal", "output")
 
@@ -103,16 +99,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.quick:
         d, h, w, args.repeat = 48, 32, 64, 1
     rows = []
-    for device in devices:
-        for loss, b in ((loss, b) for loss in args.losses for b in args.batches):
-            for impl in ("composed", "fused"):
-                case = {"loss": loss, "impl": impl, "device": device, "batch": b, "max_disp": d, "height": h,
-                        "width": w, "alpha": args.alpha, "repeat": args.repeat, "threads": args.threads}
-                rows.append(run_case_subprocess("acfnet.bench.losses:run_case", case))
-            composed, fused = rows[-2], rows[-1]
-            if "error" not in composed and "error" not in fused:
-                fused["speedup_vs_composed"] = composed["median_s"] / fused["median_s"]
-                fused["memory_ratio_vs_composed"] = fused["peak_extra_bytes"] / max(1, composed["peak_extra_bytes"])
+    for device, loss, b in itertools.product(devices, args.losses, args.batches):
+        for impl in ("composed", "fused"):
+            case = {"loss": loss, "impl": impl, "device": device, "batch": b, "max_disp": d, "height": h,
+                    "width": w, "alpha": args.alpha, "repeat": args.repeat, "threads": args.threads}
+            rows.append(run_case_subprocess("acfnet.bench.losses:run_case", case))
+        composed, fused = rows[-2], rows[-1]
+        if "error" not in composed and "error" not in fused:
+            fused["speedup_vs_composed"] = composed["median_s"] / fused["median_s"]
+            fused["memory_ratio_vs_composed"] = fused["peak_extra_bytes"] / max(1, composed["peak_extra_bytes"])
     for r in rows:
         r["peak_extra_mb"] = r.get("peak_extra_bytes", 0) / 2**20
     payload = {"benchmark": "stereo focal loss (Eq. 6) and adaptive per-output loss (Eq. 7), fwd+bwd with labels",
@@ -123,9 +118,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ("speedup_vs_composed", "speed-up"), ("memory_ratio_vs_composed", "memory ratio"), ("error", "error")]
     print(f"focal = stereo focal loss + labels (Eq. 6, σ map); output = adaptive Eq. 7 of one output (soft argmin, "
           f"smooth L1, focal, confidence); forward + backward, D={d}, {h}x{w}, alpha={args.alpha}")
-    print(f"machine: {payload['machine']['cpu']}, {payload['machine']['torch_threads']} torch threads, "
-          f"torch {payload['machine']['torch']}" + (f", GPU {payload['machine'].get('gpu')}" if "gpu" in
-                                                    payload["machine"] else ""))
+    machine = payload["machine"]
+    print(f"machine: {machine['cpu']}, {machine['torch_threads']} torch threads, torch {machine['torch']}"
+          + (f", GPU {machine['gpu']}" if "gpu" in machine else ""))
     print(format_table(rows, cols))
     print(f"wrote {atomic_write_json(args.json, payload)}")
     return payload

@@ -4,45 +4,38 @@ Cases (``--cases``, default all): variant ∈ {baseline, uniform, adaptive} × p
 mode ∈ {``infer`` at 384×1248 batch 1, ``train1`` / ``train3`` at 256×512 batch 1 / 3}, PSMNet backbone,
 paper widths, ``max_disp`` 192 (``--quick``: a tiny model at tiny sizes, for CI smoke tests).
 
-Measurement, per case in a **fresh subprocess** (so that one case's allocations cannot hide another's):
+Each case runs in a **fresh subprocess** (one case's allocations cannot hide another's), grouped by mode and
+precision so that the variants a ratio compares run back to back; ``--rounds N`` repeats the list N times,
+interleaved, and merges each case's runs (median of all, highest peak).
 
-- order: grouped by mode and precision (the variants a ratio compares run back to back); ``--rounds N``
-  repeats the whole list N times, interleaved, and merges each case's runs (median of all, highest peak).
-- time: ``--warmup`` untimed runs, then the median (and min) of ``--repeat`` timed runs; on CUDA with
-  ``torch.cuda.synchronize()`` around CUDA events, on CPU with ``time.perf_counter``.
-  ``infer``: ``model.eval()`` forward under ``torch.no_grad`` (last output only). ``train*``: forward +
-  backward + ``RMSprop.step`` with the memory-saving training step ``acfnet.engine.step.EagerHeadStep``
-  (``--train-path plain``: ``PlainStep``, ``AcfLoss(model(...))``, then ``backward``).
-- peak memory: CUDA: ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats`` (the model and
-  optimizer state are allocated before the reset, so it is the step's peak including them). CPU: growth of
-  the process's resident-set high-water mark (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just
-  before the first warm-up run to the end — the case's peak extra memory over the built model and inputs.
-- FLOPs: ``torch.utils.flop_counter.FlopCounterMode`` over one extra untimed run (forward, or forward +
-  backward for training — on the plain path, which runs the same operations as ``EagerHeadStep``;
-  counts matmul/conv-class ops, i.e. what dominates). ``--no-flops`` skips it.
-- parameters: ``count_parameters(model)``.
+- time: :func:`~acfnet.bench.common.time_fn` (``--warmup`` untimed runs, median and min of ``--repeat``).
+  ``infer``: ``model.eval()`` forward under ``torch.no_grad``. ``train*``: forward + backward +
+  ``RMSprop.step`` with ``acfnet.engine.step.EagerHeadStep`` (``--train-path plain``: ``PlainStep``).
+- peak memory: CUDA ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats`` (model and
+  optimizer state included); CPU: growth of ``ru_maxrss`` from just before the first warm-up run, i.e. the
+  case's peak extra memory over the built model and inputs.
+- FLOPs: ``FlopCounterMode`` over one extra untimed run, on the plain path for training (the same
+  operations as ``EagerHeadStep``; matmul/conv-class ops). ``--no-flops`` skips it.
 
-Also measured (in its own subprocess): the concatenation cost volume, vectorised vs the official
-per-disparity loop, at the inference case's 1/4 resolution (``[1, 32, H/4, W/4]``, ``D/4`` candidates).
-
-The table prints the ratios adaptive/baseline and uniform/baseline (time and memory) and bf16/fp32 of the
-same run. ``--json PATH`` writes every number. Timings on a shared machine are indicative; compare ratios
-from one run, on one device.
+Also measured, in its own subprocess: the concatenation cost volume, vectorised vs the official
+per-disparity loop, at the inference case's 1/4 resolution. The table prints the ratios adaptive/baseline,
+uniform/baseline and bf16/fp32 of the same run; ``--json PATH`` writes every number. Timings on a shared
+machine are indicative; compare ratios from one run, on one device.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
+import itertools
 import statistics
 import sys
-import time
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from acfnet.atomic import atomic_write_json
-from acfnet.bench.common import max_rss_bytes, run_case_subprocess, synchronize, time_fn
+from acfnet.bench.common import machine_info, max_rss_bytes, run_case_subprocess, time_fn
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 PRECISIONS = ("fp32", "bf16")
@@ -70,10 +63,8 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         torch.set_num_threads(int(spec["threads"]))
     device = torch.device(spec["device"])
     torch.manual_seed(0)
-    model_values = dict(spec["model"], variant=spec["variant"])
-    cfg = ModelConfig(**model_values)
-    model = build_model(cfg)
-    model = prepare_model(model, device)
+    cfg = ModelConfig(**dict(spec["model"], variant=spec["variant"]))
+    model = prepare_model(build_model(cfg), device)
     loss_fn = AcfLoss(LossConfig(), cfg)
     plain_step, eager_step = PlainStep(model, loss_fn), EagerHeadStep(model, loss_fn)  # type: ignore[arg-type]
     mode, precision = spec["mode"], spec["precision"]
@@ -102,29 +93,14 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     rss_before = max_rss_bytes()
-    for _ in range(spec["warmup"]):
-        step()
-    synchronize(spec["device"])
-    times = []
-    for _ in range(spec["repeat"]):
-        if device.type == "cuda":
-            start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            synchronize(spec["device"])
-            start.record()
-            step()
-            stop.record()
-            synchronize(spec["device"])
-            times.append(start.elapsed_time(stop) / 1000.0)
-        else:
-            t0 = time.perf_counter()
-            step()
-            times.append(time.perf_counter() - t0)
+    timing = time_fn(step, spec["device"], spec["repeat"], spec["warmup"])
     if device.type == "cuda":
         peak_mib = torch.cuda.max_memory_allocated(device) / 2**20
         memory_kind = "cuda max_memory_allocated"
     else:
         peak_mib = (max_rss_bytes() - rss_before) / 2**20
         memory_kind = "cpu ru_maxrss growth"
+    train_path = None if mode == "infer" else ("plain" if plain else "eager")  # the timed path, not the counted one
     flops = None
     if spec.get("flops", True):
         from torch.utils.flop_counter import FlopCounterMode
@@ -138,10 +114,10 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         flops = int(counter.get_total_flops())
     return {
         "variant": spec["variant"], "precision": precision, "mode": mode, "batch": batch,
-        "size": [height, width], "device": str(device), "median_s": statistics.median(times),
-        "min_s": min(times), "times_s": times, "peak_mib": peak_mib, "memory_kind": memory_kind,
+        "size": [height, width], "device": str(device), "median_s": timing["median_s"],
+        "min_s": timing["min_s"], "times_s": timing["times_s"], "peak_mib": peak_mib, "memory_kind": memory_kind,
         "parameters": count_parameters(model), "flops": flops, "upsample": cfg.upsample_mode,
-        "train_path": None if mode == "infer" else ("plain" if plain else "eager"),
+        "train_path": train_path,
     }
 
 
@@ -159,17 +135,13 @@ def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
     left = torch.randn(1, channels, height // 4, width // 4, device=device)
     right = torch.randn_like(left)
     result: dict[str, Any] = {"shape": [1, channels, height // 4, width // 4], "num_disp": num_disp}
-    def vectorised_cl(a: torch.Tensor, b: torch.Tensor, n: int) -> torch.Tensor:
-        return concat_cost_volume(a, b, n, memory_format=torch.channels_last_3d)
-
-    def loop_cl(a: torch.Tensor, b: torch.Tensor, n: int) -> torch.Tensor:
-        return concat_cost_volume_loop(a, b, n).contiguous(memory_format=torch.channels_last_3d)
-
     # contiguous volumes, and the channels_last_3d volume the paper configuration builds (the loop then
     # needs a layout change)
+    impls = {"vectorised": concat_cost_volume, "loop": concat_cost_volume_loop,
+             "vectorised_cl": partial(concat_cost_volume, memory_format=torch.channels_last_3d),
+             "loop_cl": lambda *args: concat_cost_volume_loop(*args).contiguous(memory_format=torch.channels_last_3d)}
     timing = (spec["device"], spec["repeat"], spec["warmup"])
-    for name, fn in (("vectorised", concat_cost_volume), ("loop", concat_cost_volume_loop),
-                     ("vectorised_cl", vectorised_cl), ("loop_cl", loop_cl)):
+    for name, fn in impls.items():
         with torch.no_grad():
             result[f"{name}_s"] = time_fn(lambda fn=fn: fn(left, right, num_disp), *timing)["median_s"]
         # forward + backward (training): the gradient flows back into both feature maps
@@ -194,18 +166,16 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 def _parse_cases(text: str) -> list[tuple[str, str, str]]:
     """``variant:precision:mode`` items, comma separated, ``*`` as a wildcard (``adaptive:*:infer``)."""
-    cases = []
+    cases: list[tuple[str, str, str]] = []
     for item in text.split(","):
         parts = item.strip().split(":")
         if len(parts) != 3:
             raise argparse.ArgumentTypeError(f"case {item!r}: use variant:precision:mode, e.g. adaptive:bf16:train1")
-        choices = (VARIANTS, PRECISIONS, MODES)
-        picked = []
-        for part, allowed in zip(parts, choices):
+        choices = list(zip(parts, (VARIANTS, PRECISIONS, MODES)))
+        for part, allowed in choices:
             if part != "*" and part not in allowed:
                 raise argparse.ArgumentTypeError(f"case {item!r}: {part!r} not in {', '.join(allowed)} (or *)")
-            picked.append(allowed if part == "*" else (part,))
-        cases += [(v, p, m) for v in picked[0] for p in picked[1] for m in picked[2]]
+        cases += itertools.product(*(allowed if part == "*" else (part,) for part, allowed in choices))
     return list(dict.fromkeys(cases))
 
 
@@ -222,8 +192,10 @@ def merge_rounds(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return merged
 
 
-def _ratio(a: float | None, b: float | None) -> float | None:
-    return None if a is None or b is None or b <= 0 else a / b
+def _ratios(row: dict[str, Any], base: dict[str, Any]) -> dict[str, float | None]:
+    """``row``'s time and memory over ``base``'s (None where ``base``'s is not positive)."""
+    return {what: row[key] / base[key] if base[key] > 0 else None
+            for what, key in (("time", "median_s"), ("memory", "peak_mib"))}
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
@@ -233,12 +205,10 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     for (variant, precision, mode), row in index.items():
         base = index.get(("baseline", precision, mode))
         if variant != "baseline" and base is not None:
-            ratios[f"{variant}/baseline {precision} {mode}"] = {
-                "time": _ratio(row["median_s"], base["median_s"]), "memory": _ratio(row["peak_mib"], base["peak_mib"])}
+            ratios[f"{variant}/baseline {precision} {mode}"] = _ratios(row, base)
         fp32 = index.get((variant, "fp32", mode))
         if precision == "bf16" and fp32 is not None:
-            ratios[f"{variant} bf16/fp32 {mode}"] = {
-                "time": _ratio(row["median_s"], fp32["median_s"]), "memory": _ratio(row["peak_mib"], fp32["peak_mib"])}
+            ratios[f"{variant} bf16/fp32 {mode}"] = _ratios(row, fp32)
     return ratios
 
 
@@ -309,9 +279,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
         import torch
 
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
-    sizes = dict(QUICK_SIZES if args.quick else FULL_SIZES)
-    if args.sizes is not None:
-        sizes = {"infer": args.sizes[0], "train": args.sizes[1]}
+    sizes = dict(zip(("infer", "train"), args.sizes)) if args.sizes else dict(QUICK_SIZES if args.quick else FULL_SIZES)
     repeat = args.repeat if args.repeat is not None else (2 if args.quick else 5)
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else 2)
     model_values: dict[str, Any] = dict(QUICK_MODEL) if args.quick else {}
@@ -344,7 +312,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
         payload = {"device": args.device, "quick": args.quick, "memory_format": args.memory_format,
                    "rounds": args.rounds, "sizes": sizes, "repeat": repeat, "warmup": warmup,
                    "cases": results, "ratios": ratios, "cost_volume": cost_volume,
-                   "host": {"cpu_count": os.cpu_count(), "python": sys.version.split()[0]}}
+                   "host": machine_info(args.device)}
         atomic_write_json(args.json, payload)
     return 1 if any("error" in r for r in results) else 0
 

@@ -14,6 +14,8 @@ Layouts: input image ``[B, 3, H, W]`` → features ``[B, C, H/4, W/4]`` with ``C
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -109,11 +111,8 @@ class PSMNetFeatures(nn.Module):
                 f"pool {max(self.pools)} (model.spp_pools={list(self.pools)}); use an input of at least "
                 f"{4 * max(self.pools)} pixels per side or smaller model.spp_pools"
             )
-        branches = []
-        for index in range(len(self.pools), 0, -1):
-            branch = getattr(self, f"branch{index}")(skip)
-            branches.append(F.interpolate(branch, size=(height, width), mode="bilinear",
-                                          align_corners=self.align_corners))
+        branches = [F.interpolate(getattr(self, f"branch{index}")(skip), size=(height, width), mode="bilinear",
+                                  align_corners=self.align_corners) for index in range(len(self.pools), 0, -1)]
         return self.lastconv(torch.cat([raw, skip, *branches], dim=1))
 
 
@@ -125,9 +124,7 @@ def init_psmnet_weights(module: nn.Module) -> None:
     """
     for m in module.modules():
         if type(m) in (nn.Conv2d, nn.Conv3d):
-            n = m.out_channels
-            for k in m.kernel_size:
-                n *= k
+            n = m.out_channels * math.prod(m.kernel_size)
             nn.init.normal_(m.weight, 0.0, (2.0 / n) ** 0.5)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)

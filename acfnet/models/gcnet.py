@@ -26,13 +26,6 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def _conv_bn_relu_2d(in_channels: int, out_channels: int, kernel: int, stride: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(in_channels, out_channels, kernel, stride=stride, padding=kernel // 2, bias=False),
-        nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True),
-    )
-
-
 def _conv_bn_relu_3d(in_channels: int, out_channels: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
@@ -60,7 +53,8 @@ class GCNetFeatures(nn.Module):
 
     def __init__(self, channels: int = 32, res_blocks: int = 8) -> None:
         super().__init__()
-        self.conv0 = _conv_bn_relu_2d(3, channels, 5, 2)
+        self.conv0 = nn.Sequential(nn.Conv2d(3, channels, 5, stride=2, padding=2, bias=False), nn.BatchNorm2d(channels),
+                                   nn.ReLU(inplace=True))
         self.blocks = nn.Sequential(*[ResidualBlock2d(channels) for _ in range(res_blocks)])
         self.last = nn.Conv2d(channels, channels, 3, padding=1)
 
@@ -89,8 +83,6 @@ class GCNetAggregation(nn.Module):
     trilinear upsampling). Returns a one-element list, like the stacked hourglass returns three.
     """
 
-    num_outputs = 1
-
     def __init__(self, in_channels: int = 64, channels: int = 32, final_conv: bool = False) -> None:
         super().__init__()
         a, a2, a4 = channels, 2 * channels, 4 * channels
@@ -111,10 +103,6 @@ class GCNetAggregation(nn.Module):
         self.up2 = _DeconvBnRelu(a2, a2)   # layer 36, + layer 24
         self.up1 = _DeconvBnRelu(a2, a)    # layer 37, + layer 21
         self.final = nn.Conv3d(a, 1, 3, padding=1, bias=False) if final_conv else None
-
-    @property
-    def out_channels(self) -> int:
-        return 1 if self.final is not None else self.conv21[0].out_channels
 
     def forward(self, volume: torch.Tensor) -> list[torch.Tensor]:
         """Return ``[x]`` with ``x`` ``[B, C_out, D/2, H/2, W/2]`` (see the class docstring)."""

@@ -18,16 +18,10 @@ with the last two only for the adaptive variant. In training mode every output i
 only the last one, and the other outputs' full-resolution volumes are never built (their 1/k-resolution
 costs are needed anyway: PSMNet's outputs are cumulative).
 
-σ: the model computes ``sigma`` with the ``s`` and ``eps`` given to :func:`build_model`, through the one
-function that maps a logit to σ (:func:`acfnet.objective.sigma.sigma_from_logit`); the objective applies it
-to ``confidence_logit`` with ``LossConfig.s`` / ``eps``. Their single source is the loss config: the trainer
-and the checkpoint loaders build the model with ``build_model(cfg.model, s=cfg.loss.s, eps=cfg.loss.eps)``.
-
-``forward(left, right)`` is the model's only forward and always returns a list of output dicts (eval: one
-element). Its stages are public so that the memory-saving training step
-(:class:`acfnet.engine.step.EagerHeadStep`) can run each output's full-resolution head and loss as soon as
-that output exists: :meth:`StereoModel.low_resolution_costs`, :meth:`StereoModel.head`,
-:meth:`StereoModel.full_size` and :meth:`StereoModel.head_parameters`; see ``docs/model.md``.
+``sigma`` uses the ``s`` / ``eps`` given to :func:`build_model` (their one source is the loss config: docs/model.md,
+"Variants and σ"). The stages :meth:`StereoModel.low_resolution_costs`, :meth:`StereoModel.head`,
+:meth:`StereoModel.full_size` and :meth:`StereoModel.head_parameters` are public for the memory-saving training
+step (:class:`acfnet.engine.step.EagerHeadStep`; docs/model.md, "Memory-saving design").
 """
 
 from __future__ import annotations
@@ -38,17 +32,13 @@ import warnings
 import torch
 from torch import nn
 
+import acfnet.functional as AF
 from acfnet.models.aggregation import StackedHourglass
 from acfnet.models.config import ModelConfig
 from acfnet.models.cost_volume import concat_cost_volume
 from acfnet.models.features import PSMNetFeatures, init_psmnet_weights
 from acfnet.models.gcnet import GCNetAggregation, GCNetFeatures
-from acfnet.models.heads import (
-    ConfidenceNet,
-    TransposedConvUpsample,
-    bilinear_kernel_,
-    disparity_head,
-)
+from acfnet.models.heads import ConfidenceNet, TransposedConvUpsample, bilinear_kernel_
 from acfnet.models.upsample import CostUpsampler, FastDeconvUpsample, TrilinearUpsample
 from acfnet.objective.sigma import sigma_from_logit
 
@@ -79,8 +69,7 @@ class StereoModel(nn.Module):
             self.resolution = 4
             self.feature_extraction = PSMNetFeatures(c, cfg.spp_pools, cfg.res_blocks, cfg.align_corners)
             self.aggregation: nn.Module = StackedHourglass(2 * c, a, cfg.hourglass3_presqu)
-            init_psmnet_weights(self.feature_extraction)
-            init_psmnet_weights(self.aggregation)
+            init_psmnet_weights(self)  # the trunk: the heads below have their own initialisation
             if mode == "deconv":
                 upsamplers = [FastDeconvUpsample() for _ in range(cfg.num_outputs)]
                 for up in upsamplers:
@@ -91,8 +80,7 @@ class StereoModel(nn.Module):
             self.resolution = 2
             self.feature_extraction = GCNetFeatures(c, cfg.gcnet_res_blocks)
             self.aggregation = GCNetAggregation(2 * c, a, final_conv=mode == "trilinear")
-            init_psmnet_weights(self.feature_extraction)
-            init_psmnet_weights(self.aggregation)
+            init_psmnet_weights(self)
             if mode == "deconv":
                 upsamplers = [TransposedConvUpsample(a, kernel=3, stride=2, padding=1)]
             else:
@@ -167,7 +155,7 @@ class StereoModel(nn.Module):
             out["confidence_logit"] = logit
             out["sigma"] = sigma_from_logit(logit, self.s, self.eps)
         if compute_disp:
-            out["disp"] = disparity_head(cost)
+            out["disp"] = AF.soft_argmin(cost)
         if not keep_cost:
             del out["cost"]
         return out
@@ -195,7 +183,7 @@ class StereoModel(nn.Module):
                 logit = self.cenet[index](band)[:, core]
                 pieces["confidence_logit"].append(logit)
                 pieces["sigma"].append(sigma_from_logit(logit, self.s, self.eps))
-            pieces["disp"].append(disparity_head(band_cost))
+            pieces["disp"].append(AF.soft_argmin(band_cost))
             del band, band_cost
         return {key: torch.cat(value, dim=-2) for key, value in pieces.items() if value}
 
@@ -232,20 +220,6 @@ def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-def _to_channels_last_3d(model: nn.Module) -> None:
-    for param in model.parameters():
-        if param.dim() == 5:
-            param.data = param.data.contiguous(memory_format=torch.channels_last_3d)
-
-
-def _compile_supported(device_type: str) -> tuple[bool, str]:
-    if not hasattr(torch, "compile"):
-        return False, "this torch has no torch.compile"
-    if device_type == "cpu" and shutil.which("c++") is None and shutil.which("g++") is None:
-        return False, "torch.compile on CPU needs a C++ compiler (none on PATH)"
-    return True, ""
-
-
 def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.Module:
     """Apply the runtime options of ``model.cfg`` for ``device``; returns the module to call.
 
@@ -255,14 +229,17 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
       the learned upsamplers write the full-resolution cost ``[B, D, H, W]`` in ``torch.channels_last``
       (D innermost), which the CENet reads and the banded loss walks without a layout copy;
     - ``cudnn_benchmark``: ``torch.backends.cudnn.benchmark`` on CUDA (input sizes of a run are fixed);
-    - ``compile``: ``torch.compile(model, mode=cfg.compile_mode)``; skipped with a warning where unsupported.
+    - ``compile``: ``torch.compile(model, mode=cfg.compile_mode)``; skipped with a warning on a CPU without a C++
+      compiler.
       The compiled module forwards to the same parameters (checkpoints save ``model``, not the wrapper).
     """
     device = torch.device(device)
     cfg = model.cfg
     model = model.to(device)
     if cfg.channels_last:
-        _to_channels_last_3d(model)
+        for param in model.parameters():
+            if param.dim() == 5:
+                param.data = param.data.contiguous(memory_format=torch.channels_last_3d)
         model.feature_extraction.to(memory_format=torch.channels_last)
         if model.cenet is not None:
             for cenet in model.cenet:
@@ -273,9 +250,9 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
     if cfg.compile:
-        ok, why = _compile_supported(device.type)
-        if not ok:
-            warnings.warn(f"model.compile=true ignored: {why}", RuntimeWarning, stacklevel=2)
+        if device.type == "cpu" and shutil.which("c++") is None and shutil.which("g++") is None:
+            warnings.warn("model.compile=true ignored: torch.compile on CPU needs a C++ compiler (none on PATH)",
+                          RuntimeWarning, stacklevel=2)
             return model
         return torch.compile(model, mode=None if cfg.compile_mode == "default" else cfg.compile_mode)
     return model
