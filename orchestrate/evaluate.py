@@ -1,29 +1,20 @@
 """``python -m orchestrate.evaluate SWEEP_FILE [--smoke] [--dataset NAME ...]`` — score every trial of a sweep.
 
-After ``python -m orchestrate.sweep SWEEP_FILE`` has run, each finished trial's **final** checkpoint (the last
-step in Tune's last checkpoint of the trial, the model the summary's value belongs to; ``--checkpoint best`` for
-``best.pt``) is evaluated with ``python -m acfnet evaluate``, one process per evaluation, on
-
-* the held-out split of the trial's own dataset (``--split``, default ``test``), and
-* each ``--dataset NAME`` as a zero-shot set (``data.dataset=NAME``, e.g. ``motorcycle``: the real Middlebury
-  pair shipped with scikit-image).
-
-Every evaluation writes ``<workdir>/evaluation/<set>/<trial id>/`` (``metrics.json``, ``metrics.md``, plots;
-the workdir is the storage folder unless storage is a URI); one made from the same checkpoint (newer than it) with the
-same arguments is kept, so an interrupted run goes on where it stopped. Then, per set, the grid points' mean ±
-sample std over seeds go to ``<workdir>/evaluation/summary.md`` and ``summary.json`` (with every pair of points
-compared on EPE and bad-3: the difference, whether it exceeds the seed spread, Welch's t-test), the mean
-sparsification curves (σ, random, oracle) to ``sparsification_<set>.png``, each trial's numbers to its MLflow
-child run (``<set>/<metric>``) and the summary files to the parent run (``evaluation/``).
+Each finished trial's final checkpoint (``--checkpoint best``: its ``best.pt``) goes through ``python -m acfnet
+evaluate``, one process each, on the held-out ``--split`` of its own dataset and zero-shot on every ``--dataset
+NAME``, into ``<workdir>/evaluation/<set>/<trial id>/`` (kept on a re-run with the same arguments). Per set, the
+grid points' mean ± sample std over seeds, every pair of points compared on EPE and bad-3 (Welch's t-test) and
+the mean sparsification curves go to ``<workdir>/evaluation/``; each trial's numbers to its MLflow child run
+(``<set>/<metric>``), the summary files to the parent run. See docs/sweeps.md, "Every trial on a test set".
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import math
-import os
 import statistics
 import subprocess
 import sys
@@ -87,14 +78,13 @@ def finished_trials(spec: SweepSpec, which: str = "final") -> list[TrialEntry]:
         for row in csv.DictReader(handle):
             if row["status"] != "finished" or not row["checkpoint"]:
                 continue
-            best = Path(row["checkpoint"])
-            checkpoint = best
+            checkpoint = Path(row["checkpoint"])
             if which == "final":
-                steps = sorted(best.parent.glob("step-*.pt"))
+                steps = sorted(checkpoint.parent.glob("step-*.pt"))
                 if not steps:
-                    raise ConfigError("--checkpoint", f"trial {row['trial_id']}: no final step-*.pt beside {best} "
-                                      "(a storage URI's local copy holds best.pt only); use --checkpoint best",
-                                      str(spec.source))
+                    raise ConfigError("--checkpoint", f"trial {row['trial_id']}: no final step-*.pt beside "
+                                      f"{checkpoint} (a storage URI's local copy holds best.pt only); use "
+                                      "--checkpoint best", str(spec.source))
                 checkpoint = steps[-1]
             entries.append(TrialEntry(row["trial_id"], row["group_id"], int(row["seed"]), checkpoint,
                                       row.get("mlflow_run_id") or None))
@@ -104,7 +94,7 @@ def finished_trials(spec: SweepSpec, which: str = "final") -> list[TrialEntry]:
     return entries
 
 
-def evaluate_trial(spec: SweepSpec, trial: TrialEntry, eval_set: EvalSet, overrides: Sequence[str]) -> Path:
+def evaluate_trial(spec: SweepSpec, trial: TrialEntry, eval_set: EvalSet, overrides: Sequence[str]) -> dict[str, Any]:
     """``python -m acfnet evaluate`` of one trial on one set (kept when already done); its ``metrics.json``."""
     out = spec.workdir / EVALUATION_DIR / eval_set.name / trial.trial_id
     metrics, record = out / "metrics.json", out / "evaluated_with.json"
@@ -112,40 +102,34 @@ def evaluate_trial(spec: SweepSpec, trial: TrialEntry, eval_set: EvalSet, overri
     arguments = ["evaluate", str(config), "--checkpoint", str(trial.checkpoint), "--split", eval_set.split,
                  "--out", str(out), *eval_set.overrides, "tracking.enabled=false", *overrides]
     # kept only when made from this checkpoint with these arguments (other overrides evaluate again)
-    if (metrics.is_file() and record.is_file() and metrics.stat().st_mtime >= trial.checkpoint.stat().st_mtime
+    if not (metrics.is_file() and record.is_file() and metrics.stat().st_mtime >= trial.checkpoint.stat().st_mtime
             and json.loads(record.read_text(encoding="utf-8")) == arguments):
-        return metrics
-    command = [sys.executable, "-m", "acfnet", *arguments]
-    print(f"evaluating {trial.trial_id} on {eval_set.name}", flush=True)
-    done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}):\n{done.stderr.strip()[-2000:]}")
-    atomic_write_text(record, json.dumps(arguments) + "\n")
-    return metrics
-
-
-def _spread(values: Sequence[float | None]) -> tuple[float | None, float | None, int]:
-    """Mean, sample std and count of the finite values (None, None, 0 without any: JSON has no NaN)."""
-    finite = [v for v in values if v is not None and math.isfinite(v)]
-    if not finite:
-        return None, None, 0
-    std = statistics.stdev(finite) if len(finite) > 1 else 0.0
-    return statistics.fmean(finite), std, len(finite)
+        command = [sys.executable, "-m", "acfnet", *arguments]
+        print(f"evaluating {trial.trial_id} on {eval_set.name}", flush=True)
+        done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, check=False)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(command)} failed ({done.returncode}):\n{done.stderr.strip()[-2000:]}")
+        atomic_write_text(record, json.dumps(arguments) + "\n")
+    return json.loads(metrics.read_text(encoding="utf-8"))
 
 
 def aggregate(results: Mapping[str, Mapping[str, Any]], trials: Sequence[TrialEntry]) -> dict[str, Any]:
-    """``{group: {key: {"mean", "std", "n", "values"}}}`` of the metrics of ``results`` (trial id → metrics.json)."""
+    """``{group: {key: {"values", "mean", "std", "n"}}}`` of the metrics of ``results`` (trial id → metrics.json):
+    a non-finite value (JSON writes NaN, e.g. an EPE never halved, as null) is None and left out of the mean and
+    sample std, which are None without any finite value (JSON has no NaN)."""
     groups: dict[str, dict[str, Any]] = {}
     for trial in trials:
         metrics = results[trial.trial_id]["metrics"]
         group = groups.setdefault(trial.group_id, {})
         for _, key in COLUMNS:
-            if key in metrics:  # JSON writes NaN (e.g. an EPE never halved) as null
-                value = math.nan if metrics[key] is None else float(metrics[key])
-                group.setdefault(key, {"values": []})["values"].append(value if math.isfinite(value) else None)
-    for group in groups.values():
-        for entry in group.values():
-            entry["mean"], entry["std"], entry["n"] = _spread(entry["values"])
+            if key in metrics:
+                finite = metrics[key] is not None and math.isfinite(metrics[key])
+                group.setdefault(key, {"values": []})["values"].append(float(metrics[key]) if finite else None)
+    for entry in (entry for group in groups.values() for entry in group.values()):
+        finite = [v for v in entry["values"] if v is not None]
+        entry["mean"] = statistics.fmean(finite) if finite else None
+        entry["std"] = None if not finite else statistics.stdev(finite) if len(finite) > 1 else 0.0
+        entry["n"] = len(finite)
     return groups
 
 
@@ -157,17 +141,15 @@ def compare(groups: Mapping[str, Mapping[str, Any]], key: str = "epe") -> list[d
 
     rows = []
     names = [name for name in groups if groups[name].get(key, {}).get("n", 0) > 0]
-    for index, first in enumerate(names):
-        for second in names[index + 1:]:
-            a, b = groups[first][key], groups[second][key]
-            values_a = [v for v in a["values"] if v is not None and math.isfinite(v)]
-            values_b = [v for v in b["values"] if v is not None and math.isfinite(v)]
-            p_value = None
-            if len(values_a) > 1 and len(values_b) > 1 and (a["std"] > 0 or b["std"] > 0):
-                p_value = float(stats.ttest_ind(values_a, values_b, equal_var=False).pvalue)
-            difference = a["mean"] - b["mean"]
-            rows.append({"first": first, "second": second, "key": key, "difference": difference, "p": p_value,
-                         "exceeds_spread": abs(difference) > max(a["std"], b["std"])})
+    for first, second in itertools.combinations(names, 2):
+        a, b = groups[first][key], groups[second][key]
+        p_value = None
+        if a["n"] > 1 and b["n"] > 1 and (a["std"] > 0 or b["std"] > 0):
+            values_a, values_b = ([v for v in side["values"] if v is not None] for side in (a, b))
+            p_value = float(stats.ttest_ind(values_a, values_b, equal_var=False).pvalue)
+        difference = a["mean"] - b["mean"]
+        rows.append({"first": first, "second": second, "key": key, "difference": difference, "p": p_value,
+                     "exceeds_spread": abs(difference) > max(a["std"], b["std"])})
     return rows
 
 
@@ -180,8 +162,10 @@ def _cell(entry: Mapping[str, Any] | None, key: str) -> str:
     return f"{mean:.{digits}f}" if entry["n"] == 1 else f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
-def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -> str:
-    """One table per evaluation set: the grid points, mean ± sample std over seeds (n seeds)."""
+def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]],
+                     pairs: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
+    """Per evaluation set: the grid points, mean ± sample std over seeds (n seeds); then ``pairs[set]`` (the
+    :func:`compare` rows of that set)."""
     lines = [f"# Evaluation of sweep '{spec.name}'", "",
              "Mean ± sample standard deviation over seeds (n); the final model of each trial.", ""]
     for set_name, groups in tables.items():
@@ -189,13 +173,13 @@ def summary_markdown(spec: SweepSpec, tables: Mapping[str, Mapping[str, Any]]) -
         points = [[group_id, max((e["n"] for e in group.values()), default=0),
                    *(_cell(group.get(k), k) for _, k in keys)] for group_id, group in groups.items()]
         lines += [f"## {set_name}", "", markdown_table(["grid point", "n", *(t for t, _ in keys)], points)]
-        pairs = [[f"{pair['first']} − {pair['second']}", pair["key"],
+        cells = [[f"{pair['first']} − {pair['second']}", pair["key"],
                   f"{pair['difference'] * 100:+.2f} %" if pair["key"] in _PERCENT else f"{pair['difference']:+.2f} px",
                   "yes" if pair["exceeds_spread"] else "no", "–" if pair["p"] is None else f"{pair['p']:.3f}"]
-                 for key in COMPARED for pair in compare(groups, key)]
-        if pairs:
+                 for pair in pairs[set_name]]
+        if cells:
             header = ["difference", "metric", "Δ mean", "beyond the seed spread", "Welch p"]
-            lines += ["", markdown_table(header, pairs)]
+            lines += ["", markdown_table(header, cells)]
         lines.append("")
     return "\n".join(lines)
 
@@ -206,27 +190,21 @@ def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]],
     import numpy as np
     from matplotlib.figure import Figure
 
-    curves: dict[str, dict[str, list[list[float]]]] = {}
-    fractions = None
+    curves: dict[str, list[Mapping[str, Any]]] = {}  # grid point -> its trials' sparsification analyses
     for trial in trials:
-        spars = results[trial.trial_id].get("sparsification")
-        if not spars:
-            continue
-        fractions = spars["fractions"]
-        group = curves.setdefault(trial.group_id, {"sigma": [], "random": [], "oracle": []})
-        for kind in group:
-            group[kind].append(spars[f"{kind}_curve"])
-    if not curves or fractions is None:
+        if results[trial.trial_id].get("sparsification"):
+            curves.setdefault(trial.group_id, []).append(results[trial.trial_id]["sparsification"])
+    if not curves:
         return None
     figure = Figure(figsize=(9.0, 4.2))  # a bare Figure: Agg renders it on savefig, no pyplot state to close
     axes = figure.subplots()
     figure.subplots_adjust(left=0.08, right=0.6, bottom=0.13)
-    x = 100.0 * np.asarray(fractions)
-    for group_id, group in curves.items():
-        for kind, style in (("sigma", "-"), ("random", ":"), ("oracle", "--")):
-            values = np.asarray(group[kind], dtype=np.float64)
-            label = {"sigma": f"{group_id}: by σ", "random": "random", "oracle": "oracle (by error)"}[kind]
-            axes.plot(x, values.mean(axis=0), style, label=f"{label} (mean of {len(values)})")
+    for group_id, analyses in curves.items():
+        x = 100.0 * np.asarray(analyses[-1]["fractions"])
+        for kind, style, label in (("sigma", "-", f"{group_id}: by σ"), ("random", ":", "random"),
+                                   ("oracle", "--", "oracle (by error)")):
+            mean = np.asarray([a[f"{kind}_curve"] for a in analyses], dtype=np.float64).mean(axis=0)
+            axes.plot(x, mean, style, label=f"{label} (mean of {len(analyses)})")
     axes.set_xlabel("pixels removed, most uncertain first [%]")
     axes.set_ylabel("EPE of the rest / full EPE")
     axes.axhline(0.5, color="0.6", linewidth=0.6)
@@ -241,6 +219,7 @@ def log_to_mlflow(spec: SweepSpec, set_results: Mapping[str, Mapping[str, Mappin
     """Each trial's ``<set>/<key>`` metrics to its child run; the summary files to the parent run."""
     from mlflow.tracking import MlflowClient
 
+    from orchestrate.mlflow_view import publish_view
     from orchestrate.runs import TAG_PARENT
 
     client = MlflowClient(tracking_uri=spec.mlflow.tracking_uri)
@@ -257,8 +236,6 @@ def log_to_mlflow(spec: SweepSpec, set_results: Mapping[str, Mapping[str, Mappin
         parent = client.get_run(trial.run_id).data.tags.get(TAG_PARENT)
         if parent:
             parents.add(parent)
-    from orchestrate.mlflow_view import publish_view
-
     for parent in parents:
         for path in files:
             client.log_artifact(parent, str(path), artifact_path=EVALUATION_DIR)
@@ -269,31 +246,25 @@ def evaluate_sweep(spec: SweepSpec, eval_sets: Sequence[EvalSet], *, which: str 
                    overrides: Sequence[str] = (), mlflow: bool = True) -> dict[str, Any]:
     """Evaluate every finished trial on every set, write the summary and plots; returns what was written."""
     trials = finished_trials(spec, which)
-    set_results: dict[str, dict[str, Any]] = {}
-    for eval_set in eval_sets:
-        set_results[eval_set.name] = {
-            trial.trial_id: json.loads(evaluate_trial(spec, trial, eval_set, overrides).read_text(encoding="utf-8"))
-            for trial in trials
-        }
+    set_results = {eval_set.name: {trial.trial_id: evaluate_trial(spec, trial, eval_set, overrides) for trial in trials}
+                   for eval_set in eval_sets}
     tables = {name: aggregate(results, trials) for name, results in set_results.items()}
+    pairs = {name: [pair for key in COMPARED for pair in compare(groups, key)] for name, groups in tables.items()}
     folder = spec.workdir / EVALUATION_DIR
-    files = [atomic_write_text(folder / "summary.md", summary_markdown(spec, tables)),
+    files = [atomic_write_text(folder / "summary.md", summary_markdown(spec, tables, pairs)),
              atomic_write_text(folder / "summary.json", json.dumps(
-                 {"sweep": spec.name, "checkpoint": which, "sets": tables,
-                  "comparisons": {name: [pair for key in COMPARED for pair in compare(groups, key)]
-                                  for name, groups in tables.items()},
+                 {"sweep": spec.name, "checkpoint": which, "sets": tables, "comparisons": pairs,
                   "trials": {t.trial_id: {"group": t.group_id, "seed": t.seed, "checkpoint": str(t.checkpoint)}
                              for t in trials}}, indent=2) + "\n")]
-    for name, results in set_results.items():
-        plot = plot_sparsification(name, results, trials, folder / f"sparsification_{name}.png")
-        if plot is not None:
-            files.append(plot)
+    plots = [plot_sparsification(name, results, trials, folder / f"sparsification_{name}.png")
+             for name, results in set_results.items()]
+    files += [plot for plot in plots if plot is not None]
     if mlflow:
         log_to_mlflow(spec, set_results, trials, files)
     return {"tables": tables, "files": files}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def main(argv: Sequence[str] | None = None) -> int:
     examples = ("examples:\n"
                 "  python -m orchestrate.evaluate sweeps/cpu_study.yaml --dataset motorcycle\n"
                 "  python -m orchestrate.evaluate sweeps/cpu_study.yaml --smoke eval.max_samples=2")
@@ -310,11 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-mlflow", action="store_true", help="do not log the results to the sweep's runs")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="config overrides for every evaluation (eval.max_samples=8)")
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parser.parse_args(argv)
     try:
         spec = load_sweep(args.sweep, smoke=args.smoke)
         sets = [EvalSet(args.split, args.split)]
@@ -325,7 +292,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print((spec.workdir / EVALUATION_DIR / "summary.md").read_text(encoding="utf-8"))
-    print("wrote " + ", ".join(os.fspath(p) for p in written["files"]))
+    print("wrote " + ", ".join(str(path) for path in written["files"]))
     return 0
 
 
