@@ -1,14 +1,6 @@
-"""Sweep summaries: a table sorted by the metric (mean ± std over seeds), Markdown + CSV files and PNG plots.
-
-Files written under ``<workdir>/report/`` (the storage folder unless the sweep names a ``workdir``; atomically):
-
-- ``summary.md``  — one table of grid points (mean ± sample std over seeds, number of seeds, best trial) sorted by
-  the metric (best first), then one table of trials (value, status, checkpoint path, MLflow run id);
-- ``summary.csv`` — one row per trial with the grid values, seed, value, its point's mean / std / rank, status,
-  checkpoint, run id, error;
-- ``metric_vs_<axis>.png`` — the metric against each grid axis (every trial as a dot, the mean over the other
-  axes and seeds as a line; categorical axes on evenly spaced ticks);
-- ``learning_curves.png`` — the metric against the training step for every trial.
+"""Sweep summaries: the grid points sorted by the metric (mean ± sample std over seeds) and every trial, as
+``<workdir>/report/`` files (written atomically: ``summary.md``, ``summary.csv``, ``metric_vs_<axis>.png``,
+``learning_curves.png``; see docs/sweeps.md, "Reading the results"), a terminal table and MLflow's table.
 
 A trial's value is its **last** evaluation (the final model, as the paper reports), which is also the latest value
 of that metric in its MLflow child run. matplotlib is imported inside the plotting functions (Agg backend).
@@ -47,21 +39,27 @@ class TrialRow:
 
 @dataclass
 class GroupRow:
-    """A grid point over its seeds."""
+    """A grid point over its seeds: its trials by seed, the finite values of the finished ones, the best of them."""
 
     group_id: str
     point: dict[str, Any]
     values: list[float]
     trials: list[TrialRow]
+    best: TrialRow | None = None
 
     @property
-    def mean(self) -> float:
-        return statistics.fmean(self.values) if self.values else math.nan
+    def mean(self) -> float | None:
+        return statistics.fmean(self.values) if self.values else None
 
     @property
-    def std(self) -> float:
-        """Sample standard deviation over seeds (NaN, shown as "—", with fewer than two: there is no spread)."""
-        return statistics.stdev(self.values) if len(self.values) >= 2 else math.nan
+    def std(self) -> float | None:
+        """Sample standard deviation over seeds (None, shown as "—", with fewer than two: there is no spread)."""
+        return statistics.stdev(self.values) if len(self.values) >= 2 else None
+
+    @property
+    def seeds(self) -> str:
+        """``finished/all`` seeds."""
+        return f"{len(self.values)}/{len(self.trials)}"
 
 
 def group_rows(spec: SweepSpec, rows: Sequence[TrialRow]) -> list[GroupRow]:
@@ -72,8 +70,13 @@ def group_rows(spec: SweepSpec, rows: Sequence[TrialRow]) -> list[GroupRow]:
         group.trials.append(row)
         if row.status == "finished" and row.value is not None and math.isfinite(row.value):
             group.values.append(row.value)
+    better = min if spec.metric.mode == "min" else max
+    for group in groups.values():
+        done = [t for t in group.trials if t.status == "finished" and t.value is not None]
+        group.best = better(done, key=lambda t: t.value) if done else None
+        group.trials.sort(key=lambda t: t.seed)
     sign = 1.0 if spec.metric.mode == "min" else -1.0
-    return sorted(groups.values(), key=lambda g: (1, 0.0) if math.isnan(g.mean) else (0, sign * g.mean))
+    return sorted(groups.values(), key=lambda g: (1, 0.0) if g.mean is None else (0, sign * g.mean))
 
 
 def _fmt(value: float | None, digits: int = 4) -> str:
@@ -125,27 +128,21 @@ def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     metric, mode = spec.metric.name, spec.metric.mode
     keys = spec.grid_keys
     groups = group_rows(spec, rows)
-    out = io.StringIO()
-    out.write(f"# Sweep `{spec.name}`{' (smoke)' if spec.smoke else ''}\n\n")
-    out.write(f"Metric: `{metric}` ({mode}; last evaluation of each trial), mean ± sample std over seeds "
-              f"{list(spec.seeds)}. Sweep file: `{spec.source}`. Storage: `{spec.storage}`.\n\n")
-    points = []
-    for rank, group in enumerate(groups, 1):
-        best = best_trial(spec, group)
-        points.append([rank, *(display_value(group.point.get(k)) for k in keys), _fmt(group.mean), _fmt(group.std),
-                       f"{len(group.values)}/{len(group.trials)}", best.trial_id if best else "—"])
-    out.write(markdown_table(["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"], points) + "\n")
-    out.write("\n## Trials\n\n")
+    points = [[rank, *(display_value(group.point.get(k)) for k in keys), _fmt(group.mean), _fmt(group.std),
+               group.seeds, group.best.trial_id if group.best else "—"] for rank, group in enumerate(groups, 1)]
     trials = [[trial.trial_id, trial.seed, _fmt(trial.value), trial.status,
                f"`{trial.checkpoint}`" if trial.checkpoint else "—", trial.run_id or "—"]
-              for group in groups for trial in sorted(group.trials, key=lambda t: t.seed)]
-    out.write(markdown_table(["trial", "seed", metric, "status", "checkpoint", "MLflow run"], trials) + "\n")
+              for group in groups for trial in group.trials]
+    lines = [f"# Sweep `{spec.name}`{' (smoke)' if spec.smoke else ''}", "",
+             f"Metric: `{metric}` ({mode}; last evaluation of each trial), mean ± sample std over seeds "
+             f"{list(spec.seeds)}. Sweep file: `{spec.source}`. Storage: `{spec.storage}`.", "",
+             markdown_table(["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"], points), "",
+             "## Trials", "", markdown_table(["trial", "seed", metric, "status", "checkpoint", "MLflow run"], trials)]
     failed = [r for r in rows if r.error]
     if failed:
-        out.write("\n## Errors\n\n")
-        for row in failed:
-            out.write(f"- `{row.trial_id}`: {_cell((row.error or '').strip().splitlines()[-1][:500])}\n")
-    return out.getvalue()
+        lines += ["", "## Errors", ""]
+        lines += [f"- `{row.trial_id}`: {_cell((row.error or '').strip().splitlines()[-1][:500])}" for row in failed]
+    return "\n".join(lines) + "\n"
 
 
 def summary_csv(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
@@ -156,21 +153,12 @@ def summary_csv(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     writer.writerow(["rank", "trial_id", "group_id", *keys, "seed", spec.metric.name, "group_mean", "group_std",
                      "group_seeds", "status", "checkpoint", "mlflow_run_id", "error"])
     for rank, group in enumerate(group_rows(spec, rows), 1):
-        for trial in sorted(group.trials, key=lambda t: t.seed):
+        for trial in group.trials:
             writer.writerow([rank, trial.trial_id, trial.group_id, *(display_value(trial.point.get(k)) for k in keys),
-                             trial.seed, "" if trial.value is None else repr(trial.value),
-                             "" if math.isnan(group.mean) else repr(group.mean),
-                             "" if math.isnan(group.std) else repr(group.std), len(group.values), trial.status,
-                             trial.checkpoint or "", trial.run_id or "", (trial.error or "")[-2000:]])
+                             trial.seed, *("" if v is None else repr(v) for v in (trial.value, group.mean, group.std)),
+                             len(group.values), trial.status, trial.checkpoint or "", trial.run_id or "",
+                             (trial.error or "")[-2000:]])
     return out.getvalue()
-
-
-def best_trial(spec: SweepSpec, group: GroupRow) -> TrialRow | None:
-    """The finished trial of ``group`` with the best value (None if none finished)."""
-    done = [t for t in group.trials if t.status == "finished" and t.value is not None]
-    if not done:
-        return None
-    return (min if spec.metric.mode == "min" else max)(done, key=lambda t: t.value)
 
 
 def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
@@ -181,14 +169,10 @@ def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     groups = group_rows(spec, rows)
     header = ["rank", *(k.rsplit(".", 1)[-1] for k in keys), spec.metric.name, "± std", "seeds", "best trial",
               "checkpoint", "MLflow run"]
-    table = []
-    for i, g in enumerate(groups, 1):
-        best = best_trial(spec, g)
-        table.append([str(i), *(display_value(g.point.get(k)) for k in keys), _fmt(g.mean), _fmt(g.std),
-                      f"{len(g.values)}/{len(g.trials)}", best.trial_id if best else "—",
-                      _short_path(best.checkpoint if best else None,
-                                  spec.workdir if spec.storage_is_uri else spec.storage),
-                      (best.run_id if best else None) or "—"])
+    root = spec.workdir if spec.storage_is_uri else spec.storage
+    table = [[str(rank), *(display_value(g.point.get(k)) for k in keys), _fmt(g.mean), _fmt(g.std), g.seeds,
+              g.best.trial_id if g.best else "—", _short_path(g.best.checkpoint if g.best else None, root),
+              (g.best.run_id if g.best else None) or "—"] for rank, g in enumerate(groups, 1)]
     widths = [max(len(r[c]) for r in [header, *table]) for c in range(len(header))]
     lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip()]
     lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in table]
@@ -202,21 +186,13 @@ def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, lis
     in a column name as a path and shows nothing. Grid values are written as in the trial ids; a point without a
     finished trial has None as mean / std."""
     keys = spec.grid_keys
-    metric = spec.metric.name
     names = short_labels(keys, "_")
-    table: dict[str, list[Any]] = {"rank": [], **{names[k]: [] for k in keys}, f"{metric} mean": [],
-                                   f"{metric} std": [], "seeds finished": [], "best trial": [], "best run id": []}
-    for rank, group in enumerate(group_rows(spec, rows), 1):
-        best = best_trial(spec, group)
-        table["rank"].append(rank)
-        for key in keys:
-            table[names[key]].append(display_value(group.point.get(key)))
-        table[f"{metric} mean"].append(None if math.isnan(group.mean) else group.mean)
-        table[f"{metric} std"].append(None if math.isnan(group.std) else group.std)
-        table["seeds finished"].append(f"{len(group.values)}/{len(group.trials)}")
-        table["best trial"].append(best.trial_id if best else None)
-        table["best run id"].append(best.run_id if best else None)
-    return table
+    header = ["rank", *(names[k] for k in keys), f"{spec.metric.name} mean", f"{spec.metric.name} std",
+              "seeds finished", "best trial", "best run id"]
+    points = [[rank, *(display_value(g.point.get(k)) for k in keys), g.mean, g.std, g.seeds,
+               g.best.trial_id if g.best else None, g.best.run_id if g.best else None]
+              for rank, g in enumerate(group_rows(spec, rows), 1)]
+    return {name: [point[column] for point in points] for column, name in enumerate(header)}
 
 
 def _axis_positions(values: Sequence[Any]) -> tuple[list[float], list[str] | None]:
