@@ -1,16 +1,11 @@
-"""What a sweep prints while it runs: the live trial table (updated in place), its ETA, and quiet third-party logs.
+"""What a sweep prints while it runs: the live trial table (:class:`TrialBoard`, fed by the Tune callback
+:class:`ProgressTable`), its ETA (:func:`estimate_eta`), and Ray's and MLflow's start-up chatter hidden unless
+``-v`` / ``--verbose`` (:func:`quiet_logs`, :func:`hidden_native_lines`).
 
-* :class:`TrialBoard` — the table itself: one row per trial of the run (pending ones included), status, step,
-  latest and best metric, retries, and a header with elapsed time, counts and the ETA. On a terminal (a TTY) it
-  redraws itself in place (ANSI "cursor up N lines" + "clear to end of screen"); on anything else (a log file,
-  a pipe, CI) it prints a new copy only when a row's status changed, or when results changed and the last copy
-  is at least ``interval_s`` old — never the same table twice.
-* :func:`estimate_eta` — the ETA arithmetic (see its docstring).
-* :class:`ProgressTable` — the Ray Tune callback that feeds a :class:`TrialBoard`.
-* :func:`quiet_logs`, :func:`hidden_native_lines` — hide Ray's and MLflow's start-up chatter unless ``-v`` /
-  ``--verbose``.
-
-``rich`` is not a dependency of the project, so the redraw is plain ANSI.
+On a terminal (a TTY) the table redraws itself in place (ANSI "cursor up N lines" + "clear to end of screen";
+``rich`` is not a dependency); on anything else (a log file, a pipe, CI) it prints a new copy only when a row's
+status changed, or when results changed and the last copy is at least ``interval_s`` old — never the same table
+twice. See docs/sweeps.md, "Running, interrupting, resuming".
 """
 
 from __future__ import annotations
@@ -22,16 +17,15 @@ import os
 import sys
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 from ray import tune
 
-#: Loggers whose INFO lines a sweep hides unless verbose: MLflow's SQLite schema creation / migration
-#: ("Creating initial MLflow database tables...", "Updating database tables"), alembic's migration steps, and
-#: Ray's driver-side messages ("Started a local Ray instance.", Tune's "Wrote the latest version of all result
-#: files ...").
+#: Loggers whose INFO lines a sweep hides unless verbose: MLflow's and alembic's database schema creation /
+#: migration, Ray's driver-side messages ("Started a local Ray instance.", Tune's "Wrote the latest version ...").
 CHATTY_LOGGERS = ("mlflow.store.db.utils", "alembic", "ray", "ray.tune")
 
 #: What Ray's core prints to stderr from C++ while ``ray.init`` runs, hidden unless verbose: the line of a new
@@ -186,21 +180,19 @@ class TrialBoard:
 
     # ------------------------------------------------------------------------------------------- text
     def eta(self) -> float | None:
-        now = self.clock()
-        done = [r for r in self.rows.values() if r.status == "DONE" and r.started is not None and r.finished]
-        running = [now - r.started for r in self.rows.values()
-                   if r.status in ("RUNNING", "RETRYING") and r.started is not None]
-        listed_pending = sum(r.status == "PENDING" for r in self.rows.values())
-        unlisted = max(0, (self.total or 0) - len(self.rows))
-        return estimate_eta([r.finished - r.started for r in done], running, listed_pending + unlisted,
-                            self.max_running)
+        now, rows = self.clock(), self.rows.values()
+        durations = [r.finished - r.started for r in rows
+                     if r.status == "DONE" and r.started is not None and r.finished is not None]
+        running = [now - r.started for r in rows if r.status in ("RUNNING", "RETRYING") and r.started is not None]
+        pending = sum(r.status == "PENDING" for r in rows) + max(0, (self.total or 0) - len(self.rows))  # + unlisted
+        return estimate_eta(durations, running, pending, self.max_running)
 
     def header(self) -> str:
-        counts = {s: sum(r.status == s for r in self.rows.values()) for s in ("DONE", "FAILED", "RUNNING")}
-        pending = (self.total or 0) - counts["DONE"] - counts["FAILED"] - counts["RUNNING"]
-        failed = f", {counts['FAILED']} failed" if counts["FAILED"] else ""
-        return (f"[{self.sweep}] {format_duration(self.clock() - self.start)} elapsed  {counts['DONE']}/{self.total}"
-                f" done{failed}, {counts['RUNNING']} running, {max(0, pending)} pending  "
+        counts = Counter(r.status for r in self.rows.values())
+        done, failed, running = counts["DONE"], counts["FAILED"], counts["RUNNING"]
+        pending = max(0, (self.total or 0) - done - failed - running)
+        return (f"[{self.sweep}] {format_duration(self.clock() - self.start)} elapsed  {done}/{self.total} done"
+                f"{f', {failed} failed' if failed else ''}, {running} running, {pending} pending  "
                 f"ETA {format_duration(self.eta())}")
 
     def body(self) -> str:
@@ -255,9 +247,7 @@ class ProgressTable(tune.Callback):
     when the ids are not known (pending trials are then counted, not listed)."""
 
     def __init__(self, sweep: str, metric: str, mode: str, trials: int | Sequence[str], interval_s: float) -> None:
-        ids = [] if isinstance(trials, int) else [str(t) for t in trials]
-        total = trials if isinstance(trials, int) else len(ids)
-        self.metric = metric
+        ids, total = ([], trials) if isinstance(trials, int) else ([str(t) for t in trials], None)
         # No stream is kept (Tune pickles its callbacks): the table goes to tune_glue.OUTPUT["stream"], or stdout.
         self.board = TrialBoard(sweep, metric, mode, trial_ids=ids, total=total, interval_s=interval_s)
 
@@ -272,8 +262,7 @@ class ProgressTable(tune.Callback):
 
     def on_trial_result(self, iteration: int, trials: list, trial: Any, result: Mapping[str, Any],
                         **info: Any) -> None:
-        value = result.get(self.metric)
-        step = result.get("step")
+        value, step = result.get(self.board.metric), result.get("step")
         self.board.result(_trial_id(trial), None if step is None else int(step),
                           None if value is None else float(value))
         self._show()
