@@ -10,9 +10,8 @@ new one is created:
 
 So retries (Ray restarts the trial process) and resumes (the same command run again) log into the same runs.
 Children are created ``SCHEDULED`` before Ray starts; the acfnet trainer attaches to its child (``tracking.run_id``)
-and logs params (the flattened resolved config) and metrics per evaluation; at the end of the sweep the driver
-sets every child to ``FINISHED`` (trial done), ``FAILED`` with tag ``orchestrate.error`` (retries exhausted) or
-``KILLED`` (interrupted; resumed later), so no run stays ``RUNNING``.
+and logs params (the flattened resolved config) and metrics; at the end the driver sets every child ``FINISHED``,
+``FAILED`` (tag ``orchestrate.error``) or ``KILLED`` (interrupted; resumed later): no run stays ``RUNNING``.
 
 MLflow is imported inside the functions (``orchestrate.spec`` and ``--dry-run`` never import it).
 """
@@ -36,6 +35,7 @@ TAG_UID = "orchestrate.sweep_uid"
 TAG_GROUP = "orchestrate.group"
 TAG_ERROR = "orchestrate.error"
 TAG_PARENT = "mlflow.parentRunId"
+GRID_TAG_PREFIX = "grid."  # + the grid key, on a child run: its grid point
 MAX_TAG_CHARS = 5000
 #: The parent run's grid-point table (MLflow's table format, ``log_table``), beside the report's plots.
 ABLATION_TABLE = "report/ablation.json"
@@ -70,26 +70,26 @@ class SweepRuns:
         mark_training(self.client, experiment_id)
         return experiment_id
 
-    def _search(self, filters: Mapping[str, str]) -> list[Any]:
-        clause = " and ".join(f"tags.`{k}` = '{v}'" for k, v in filters.items())
-        return self.client.search_runs([self.experiment_id], filter_string=clause, max_results=50,
-                                       order_by=["attributes.start_time ASC"])
+    def _find(self, tags: Mapping[str, str]) -> str | None:
+        """The id of the oldest run of the experiment with these tags (None: no such run)."""
+        clause = " and ".join(f"tags.`{k}` = '{v}'" for k, v in tags.items())
+        found = self.client.search_runs([self.experiment_id], filter_string=clause, max_results=1,
+                                        order_by=["attributes.start_time ASC"])
+        return found[0].info.run_id if found else None
 
     # --------------------------------------------------------------------------------------- parent
     def parent(self, *, description: str = "") -> str:
         """The sweep's parent run id (created once); its status is set to RUNNING."""
         identity = {TAG_ROLE: "parent", TAG_SWEEP: self.spec.name, TAG_STORAGE: str(self.spec.storage),
                     TAG_UID: self.uid}
-        found = self._search(identity)
-        run_id = found[0].info.run_id if found else None
+        run_id = self._find(identity)
         if run_id is None:
-            run = self.client.create_run(
+            run_id = self.client.create_run(
                 self.experiment_id, run_name=self.spec.name,
                 tags={**identity, "orchestrate.sweep_file": str(self.spec.source),
                       "orchestrate.smoke": str(self.spec.smoke),
                       "mlflow.note.content": description or self.spec.description},
-            )
-            run_id = run.info.run_id
+            ).info.run_id
             self.client.log_param(run_id, "sweep.metric", self.spec.metric.name)
             self.client.log_param(run_id, "sweep.mode", self.spec.metric.mode)
             self.client.log_param(run_id, "sweep.axes", ",".join(a.label for a in self.spec.axes))
@@ -103,13 +103,12 @@ class SweepRuns:
         """The child run of ``trial_id`` (created SCHEDULED on first use, then reused)."""
         parent_id = self.parent_id or self.parent()
         identity = {TAG_ROLE: "trial", TAG_TRIAL: trial_id, TAG_PARENT: parent_id}
-        found = self._search(identity)
-        run_id = found[0].info.run_id if found else None
+        run_id = self._find(identity)
         if run_id is None:
             tags = {**identity, TAG_GROUP: group_id, TAG_SWEEP: self.spec.name, "orchestrate.seed": str(seed)}
-            tags.update({f"grid.{k}": json.dumps(v) if isinstance(v, list) else str(v) for k, v in point.items()})
-            run = self.client.create_run(self.experiment_id, run_name=trial_id, tags=tags)
-            run_id = run.info.run_id
+            tags.update({f"{GRID_TAG_PREFIX}{k}": json.dumps(v) if isinstance(v, list) else str(v)
+                         for k, v in point.items()})
+            run_id = self.client.create_run(self.experiment_id, run_name=trial_id, tags=tags).info.run_id
             self.client.update_run(run_id, status="SCHEDULED")
         return run_id
 
@@ -143,12 +142,10 @@ class SweepRuns:
 
     # --------------------------------------------------------------------------------------- what the UI shows
     def set_trial_times(self, run_id: str, out_dir: Path) -> bool:
-        """Give a child run its trial's own span: start = the first attempt's start, end = the last attempt's
-        end, from ``<out_dir>/orchestrate_intervals.jsonl`` (written by every attempt of the trial). The run was
-        created when the sweep started (so that pending trials show), hence its start time is the sweep's until
-        this corrects it. MLflow's API can set a run's end time but not its start time: the start is written
-        into the run's row directly for database stores (SQLite, PostgreSQL, ...), the default; behind an HTTP
-        tracking server only the end time is corrected. Returns True if the start time was set."""
+        """Give a child run (created when the sweep started, so that pending trials show) its trial's own span:
+        the first attempt's start and the last attempt's end in ``<out_dir>/orchestrate_intervals.jsonl``. MLflow's
+        API sets end times only: the start is written into the run's row of a database store (SQLite, PostgreSQL,
+        ...); behind an HTTP tracking server only the end is corrected. Returns True if the start time was set."""
         from orchestrate.trial import INTERVALS_FILE
 
         intervals = []
