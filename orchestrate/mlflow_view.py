@@ -38,13 +38,6 @@ def mark_training(client: Any, experiment_id: str) -> None:
 EVALUATION_COLUMNS = ("epe", "sparsification/ause")
 
 
-def evaluation_metrics(metric_keys: set[str] | list[str]) -> list[str]:
-    """The ``<set>/epe`` and ``<set>/sparsification/ause`` keys among ``metric_keys`` (sets other than the
-    training's own ``train`` / ``val``), sorted."""
-    return sorted(k for k in metric_keys if "/" in k and k.split("/", 1)[0] not in ("train", "val")
-                  and k.split("/", 1)[1] in EVALUATION_COLUMNS)
-
-
 def view_state(parent_run_id: str, grid_keys: list[str], metric: str, mode: str,
                extra_metrics: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
     """The shared view of one sweep: its children, sorted by ``metric`` (best first), grid keys as columns, then
@@ -73,7 +66,8 @@ def publish_view(client: Any, experiment_id: str, parent_run_id: str) -> str:
     grid_keys = sorted({k[len(GRID_TAG_PREFIX):] for c in children for k in c.data.tags
                         if k.startswith(GRID_TAG_PREFIX)})
     key = f"sweep-{parent_run_id}"  # one view per sweep run
-    extra = evaluation_metrics({k for c in children for k in c.data.metrics})
+    extra = sorted({k for c in children for k in c.data.metrics  # the evaluations' sets, not train / val
+                    if k.partition("/")[2] in EVALUATION_COLUMNS and k.partition("/")[0] not in ("train", "val")})
     state = view_state(parent_run_id, grid_keys, metric, mode, extra)
     client.set_experiment_tag(experiment_id, SHARED_VIEW_PREFIX + key, json.dumps(state, separators=(",", ":")))
     mark_training(client, experiment_id)

@@ -137,8 +137,7 @@ class SweepRuns:
         """Whether the run holds the artifact ``path`` (``folder/name``): MLflow, not a local marker, says
         whether an upload already happened (the trial's own tracker ends its run FINISHED before the driver
         uploads the best checkpoint)."""
-        folder, _, _name = path.rpartition("/")
-        return any(a.path == path for a in self.client.list_artifacts(run_id, folder or None))
+        return any(a.path == path for a in self.client.list_artifacts(run_id, path.rpartition("/")[0] or None))
 
     # --------------------------------------------------------------------------------------- what the UI shows
     def set_trial_times(self, run_id: str, out_dir: Path) -> bool:
@@ -173,7 +172,7 @@ class SweepRuns:
         from orchestrate.mlflow_view import publish_view
 
         folder, name = ABLATION_TABLE.rsplit("/", 1)
-        if ABLATION_TABLE not in {a.path for a in self.client.list_artifacts(parent_id, folder)}:
+        if not self.has_artifact(parent_id, ABLATION_TABLE):
             self.client.log_table(parent_id, data=dict(table), artifact_file=ABLATION_TABLE)
         else:  # a resumed sweep: log_table would append its rows to the earlier table; replace the file instead
             import tempfile

@@ -1,13 +1,9 @@
 """``python -m orchestrate.ui SWEEP_FILE_OR_STORAGE [--smoke] [--port N] [--open]`` — the MLflow UI on a sweep's store.
 
-Given a sweep file, the store is the file's ``mlflow.tracking_uri`` (default ``sqlite:///<workdir>/mlflow.db``, the
-workdir being the storage folder unless the file names one; ``--smoke`` for the smoke run's store); given a
-storage folder (or workdir), its ``mlflow.db``. The UI is bound to 127.0.0.1
-(reach it from another machine with an SSH tunnel: ``ssh -L 5000:127.0.0.1:5000 host``).
-
-Before the server starts, the sweep's latest run gets its runs view (:mod:`orchestrate.mlflow_view`: the trials
-of that sweep, sorted by the metric, with the grid values, seed and metric as columns) and the command prints its
-address; ``--open`` opens it in a browser once the server answers, ``--print-url`` prints it and exits.
+The store of a sweep file is its ``mlflow.tracking_uri`` (``--smoke``: the smoke run's), that of a storage folder
+(or workdir) its ``mlflow.db``. The UI is bound to 127.0.0.1 (from another machine: ``ssh -L 5000:127.0.0.1:5000
+host``). Before the server starts, the sweep's latest run gets its runs view (:mod:`orchestrate.mlflow_view`) and
+its address is printed; ``--open`` opens it once the server answers, ``--print-url`` prints it and exits.
 """
 
 from __future__ import annotations
@@ -184,16 +180,13 @@ def run_forwarding_signals(cmd: Sequence[str]) -> int:
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     deadline: float | None = None
     try:
-        while True:
-            try:
-                code = child.wait(timeout=0.2)
-                break
-            except subprocess.TimeoutExpired:
-                if stopping and deadline is None:
-                    deadline = time.monotonic() + STOP_GRACE_S
-                if deadline is not None and time.monotonic() > deadline:
-                    with contextlib.suppress(ProcessLookupError):
-                        os.killpg(child.pid, signal.SIGKILL)
+        while (code := child.poll()) is None:
+            if stopping and deadline is None:
+                deadline = time.monotonic() + STOP_GRACE_S
+            if deadline is not None and time.monotonic() > deadline:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(child.pid, signal.SIGKILL)
+            time.sleep(0.2)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
