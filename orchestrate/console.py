@@ -88,16 +88,13 @@ def format_duration(seconds: float | None) -> str:
 
 def estimate_eta(durations: Sequence[float], running_elapsed: Sequence[float], pending: int,
                  concurrency: int) -> float | None:
-    """Seconds until every trial is done, from the trials that finished in this run.
-
-    With ``d`` the mean duration of the finished trials, each running trial still needs ``max(0, d - e)``
-    (``e``: how long it has run) and each pending one ``d``; that work is shared by ``concurrency`` trial slots
-    (the most trials seen running at once, at least 1)::
+    """Seconds until every trial is done: with ``d`` the mean duration of the trials that finished in this run,
+    each running trial still needs ``max(0, d - e)`` (``e``: how long it has run) and each pending one ``d``, work
+    shared by ``concurrency`` trial slots (the most trials seen running at once, at least 1)::
 
         eta = (sum(max(0, d - e) for e in running_elapsed) + pending * d) / concurrency
 
-    None (unknown) until a trial finished; 0 when nothing is left.
-    """
+    None (unknown) until a trial finished; 0 when nothing is left."""
     if not running_elapsed and pending == 0:
         return 0.0
     if not durations:
@@ -132,7 +129,6 @@ class TrialBoard:
     interval_s: float = 10.0
     stream: TextIO | None = None
     clock: Callable[[], float] = time.time
-    tty: bool | None = None  # default: stream.isatty()
     rows: dict[str, TrialLine] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -210,8 +206,7 @@ class TrialBoard:
         """Show the table on ``stream`` (default: the board's stream, else stdout) if it is due (see the module
         docstring); True if something was written."""
         out = stream or self.stream or sys.stdout
-        isatty = getattr(out, "isatty", None)
-        tty = self.tty if self.tty is not None else bool(isatty and isatty())
+        tty = bool(getattr(out, "isatty", None) and out.isatty())
         now = self.clock()
         body = self.body()
         statuses = {k: r.status for k, r in self.rows.items()}
