@@ -117,10 +117,8 @@ def _short_path(path: str | None, root: Path) -> str:
     """``path`` relative to ``root`` when inside it (the sweep's storage), else as is; ``—`` for none."""
     if not path:
         return "—"
-    try:
-        return str(Path(path).resolve().relative_to(root.resolve()))
-    except ValueError:
-        return str(path)
+    resolved, root = Path(path).resolve(), root.resolve()
+    return str(resolved.relative_to(root)) if resolved.is_relative_to(root) else str(path)
 
 
 def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
