@@ -128,7 +128,7 @@ def aggregate(results: Mapping[str, Mapping[str, Any]], trials: Sequence[TrialEn
     for entry in (entry for group in groups.values() for entry in group.values()):
         finite = [v for v in entry["values"] if v is not None]
         entry["mean"] = statistics.fmean(finite) if finite else None
-        entry["std"] = None if not finite else statistics.stdev(finite) if len(finite) > 1 else 0.0
+        entry["std"] = statistics.stdev(finite) if len(finite) > 1 else (0.0 if finite else None)
         entry["n"] = len(finite)
     return groups
 
