@@ -60,9 +60,8 @@ def hidden_native_lines(patterns: Sequence[str], *, enabled: bool = True) -> Ite
             os.dup2(saved, 2)
             os.close(saved)
             capture.seek(0)
-            kept = [line for line in capture.read().decode("utf-8", "replace").splitlines(keepends=True)
-                    if not any(p in line for p in patterns)]
-            sys.stderr.write("".join(kept))
+            sys.stderr.writelines(line for line in capture.read().decode("utf-8", "replace").splitlines(keepends=True)
+                                  if not any(p in line for p in patterns))
             sys.stderr.flush()
 
 

@@ -205,10 +205,9 @@ def plot_sparsification(set_name: str, results: Mapping[str, Mapping[str, Any]],
                                    ("oracle", "--", "oracle (by error)")):
             mean = np.asarray([a[f"{kind}_curve"] for a in analyses], dtype=np.float64).mean(axis=0)
             axes.plot(x, mean, style, label=f"{label} (mean of {len(analyses)})")
-    axes.set_xlabel("pixels removed, most uncertain first [%]")
-    axes.set_ylabel("EPE of the rest / full EPE")
+    axes.set(xlabel="pixels removed, most uncertain first [%]", ylabel="EPE of the rest / full EPE",
+             title=f"Sparsification on {set_name}")
     axes.axhline(0.5, color="0.6", linewidth=0.6)
-    axes.set_title(f"Sparsification on {set_name}")
     axes.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     axes.grid(alpha=0.3)
     return atomic_write_figure(path, figure)
@@ -223,19 +222,15 @@ def log_to_mlflow(spec: SweepSpec, set_results: Mapping[str, Mapping[str, Mappin
     from orchestrate.runs import TAG_PARENT
 
     client = MlflowClient(tracking_uri=spec.mlflow.tracking_uri)
-    parents = set()
-    for trial in trials:
-        if trial.run_id is None:
-            continue
+    tracked = [trial for trial in trials if trial.run_id is not None]
+    for trial in tracked:
         for set_name, results in set_results.items():
             metrics = results[trial.trial_id]["metrics"]
             for _, key in COLUMNS:
                 value = metrics.get(key)
                 if value is not None and math.isfinite(float(value)):  # MLflow refuses NaN
                     client.log_metric(trial.run_id, f"{set_name}/{key}", float(value))
-        parent = client.get_run(trial.run_id).data.tags.get(TAG_PARENT)
-        if parent:
-            parents.add(parent)
+    parents = {client.get_run(trial.run_id).data.tags.get(TAG_PARENT) for trial in tracked} - {None, ""}
     for parent in parents:
         for path in files:
             client.log_artifact(parent, str(path), artifact_path=EVALUATION_DIR)

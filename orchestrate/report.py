@@ -230,9 +230,8 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
         ax.plot(means_x, means_y, color="tab:orange", marker="o", label="mean" if averaged else None)
         if labels is not None:
             ax.set_xticks(xs, labels, rotation=20 if max(map(len, labels)) > 8 else 0)
-        ax.set_xlabel(axis.label)
-        ax.set_ylabel(metric_axis_label(spec.metric.name, spec.metric.mode))
-        ax.set_title(f"{spec.name}: {spec.metric.name} vs {axis.label}")
+        ax.set(xlabel=axis.label, ylabel=metric_axis_label(spec.metric.name, spec.metric.mode),
+               title=f"{spec.name}: {spec.metric.name} vs {axis.label}")
         ax.grid(alpha=0.3)
         if averaged:
             ax.legend()
@@ -267,9 +266,7 @@ def plot_learning_curves(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Pat
             common = sorted(set.intersection(*(set(curve) for curve in by_step)))
             ax.plot(common, [statistics.fmean(curve[step] for curve in by_step) for step in common], color=colour,
                     linewidth=2.0, label=f"{group_id} (mean of {len(members)})")
-    ax.set_xlabel("step")
-    ax.set_ylabel(metric_axis_label(spec.metric.name))
-    ax.set_title(f"{spec.name}: learning curves")
+    ax.set(xlabel="step", ylabel=metric_axis_label(spec.metric.name), title=f"{spec.name}: learning curves")
     ax.grid(alpha=0.3)
     if 0 < len(ax.get_legend_handles_labels()[1]) <= 12:
         ax.legend(fontsize=7)

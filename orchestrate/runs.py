@@ -158,12 +158,11 @@ class SweepRuns:
                     continue  # a line cut by a SIGKILL
         if not intervals:
             return False
-        start_ms = int(min(s for s, _ in intervals) * 1000)
-        end_ms = int(max(e for _, e in intervals) * 1000)
+        starts, ends = zip(*intervals)
         status = self.client.get_run(run_id).info.status
         if status in ("FINISHED", "FAILED", "KILLED"):
-            self.client.set_terminated(run_id, status=status, end_time=end_ms)
-        return _set_start_time(self.client, run_id, start_ms)
+            self.client.set_terminated(run_id, status=status, end_time=int(max(ends) * 1000))
+        return _set_start_time(self.client, run_id, int(min(starts) * 1000))
 
     def log_ablation(self, parent_id: str, table: Mapping[str, list[Any]]) -> str:
         """Log the grid-point table on the parent run (:data:`ABLATION_TABLE`, MLflow's table format, beside the
