@@ -1,14 +1,11 @@
 """Data-parallel trials whose rendezvous store listens on the master address only, not on every interface.
 
-Ray Train's torch backend sets ``MASTER_ADDR`` to rank 0's node address (127.0.0.1 on a local Ray) and calls
-``init_process_group("env://")``. Rank 0 then hosts torch's ``TCPStore`` server, which binds the wildcard
-address (``::``) whatever ``MASTER_ADDR`` says, and a rendezvous store takes commands from whoever connects.
-
-Here rank 0 first opens a listening socket on exactly ``(MASTER_ADDR, MASTER_PORT)`` and starts a multi-tenant
-``TCPStore`` server on it (``master_listen_fd``); the process group's own store, created right after with the
-same port and ``multi_tenant=True``, reuses that server instead of binding another one. Every rank still
-connects to ``MASTER_ADDR:MASTER_PORT`` as before, so the training itself is unchanged. Where the socket cannot
-be opened (another OS, an address of another family), torch's default is kept and a warning says so.
+Rank 0 of Ray Train's ``init_process_group("env://")`` hosts torch's ``TCPStore`` server, which binds the wildcard
+address (``::``) whatever ``MASTER_ADDR`` says. Here rank 0 first opens a listening socket on exactly
+``(MASTER_ADDR, MASTER_PORT)`` and starts a multi-tenant ``TCPStore`` server on it (``master_listen_fd``); the
+process group's own store, created right after with the same port and ``multi_tenant=True``, reuses that server.
+Every rank connects as before, so the training is unchanged. Where the socket cannot be opened (another OS, an
+address of another family), torch's default is kept and a warning says so.
 """
 
 from __future__ import annotations

@@ -1,18 +1,12 @@
 """Joining a Ray cluster safely: warn when the cluster is reached over the network without authentication, and
 pass the MLflow client's credentials on to the trials.
 
-A Ray cluster runs any code sent to its ports. Ray ≥ 2.52 has token authentication (``RAY_AUTH_MODE=token``,
-the default of the Ray installed here, 2.61: every node and the driver need the same token, from
-``ray get-auth-token --generate`` on the head node, in ``~/.ray/auth_token`` or ``$RAY_AUTH_TOKEN_PATH``).
-:func:`warn_if_unauthenticated` prints one line when the driver joins a non-loopback address while that is off
-(``RAY_AUTH_MODE=disabled``) or this Ray has no token authentication at all. Loopback addresses (``127.0.0.0/8``,
-``::1``, ``localhost``) never warn: nothing outside the machine can reach them. A host name other than
-``localhost`` counts as remote (it is not resolved).
-
-Trials on other nodes do not inherit the driver's environment: :func:`tracking_credentials_env` lists the
-MLflow client's credential variables set here (``MLFLOW_TRACKING_USERNAME`` / ``_PASSWORD`` / ``_TOKEN``, the
-TLS certificate paths), which the sweep passes on through the job's ``runtime_env`` so that a trial can log to
-an MLflow server behind authentication (``docs/sweeps.md``, "Security on a cluster").
+:func:`warn_if_unauthenticated` prints one line when the driver joins a non-loopback address while Ray's token
+authentication (``RAY_AUTH_MODE=token``, Ray ≥ 2.52) is off or missing; loopback addresses (``127.0.0.0/8``,
+``::1``, ``localhost``) never warn, and a host name other than ``localhost`` counts as remote (it is not
+resolved). Trials on other nodes do not inherit the driver's environment: :func:`tracking_credentials_env` lists
+the MLflow client's credential variables set here, which the sweep passes on through the job's ``runtime_env``.
+See docs/sweeps.md, "On a cluster: tracking server and security".
 """
 
 from __future__ import annotations
@@ -26,7 +20,7 @@ from typing import TextIO
 #: The MLflow client's credential and TLS variables a trial needs to reach an authenticated tracking server.
 TRACKING_CREDENTIAL_VARS = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD", "MLFLOW_TRACKING_TOKEN",
                             "MLFLOW_TRACKING_SERVER_CERT_PATH", "MLFLOW_TRACKING_CLIENT_CERT_PATH")
-DOCS = "docs/sweeps.md, 'Security on a cluster'"
+DOCS = "docs/sweeps.md, 'On a cluster: tracking server and security'"
 
 
 def address_host(address: str) -> str | None:

@@ -1,21 +1,12 @@
 """Start a local Ray whose every server listens on the loopback interface only.
 
-Ray's gRPC servers (GCS, raylet node manager and object manager, the driver's and each worker's core worker)
-accept tasks, i.e. they run code for whoever reaches them. A local sweep must therefore not listen on
-``0.0.0.0`` / ``::``.
-
-How Ray 2.61 chooses the bind address (read from its source): every gRPC server is built with
-``listen_to_localhost_only = (node_ip_address == "127.0.0.1")`` and binds ``127.0.0.1:PORT`` if so, else
-``0.0.0.0:PORT`` (which gRPC opens as the dual-stack ``[::]``); the runtime-env agent binds ``127.0.0.1``
-under the same condition and the node IP otherwise. There is no separate bind-address option. Passing
-``ray.init(_node_ip_address="127.0.0.1")`` alone is not enough: ``ray.init`` replaces a loopback address by
-``services.get_node_ip_address()`` (the address other machines would use) unless
-``ray._private.ray_constants.ENABLE_RAY_CLUSTER`` is false — Ray's single-machine mode, switched by the
-environment variable ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` that is read when Ray is imported.
-
-:func:`start_local_ray` therefore sets that variable (for Ray's child processes), the flag itself (Ray may have
-been imported before, e.g. by Tune), passes ``_node_ip_address="127.0.0.1"`` and no dashboard, and verifies
-afterwards that the node IP Ray recorded is the loopback address — if not, it shuts Ray down and raises.
+Ray's gRPC servers run code for whoever reaches them, and Ray 2.61 has no bind-address option: each listens on
+``127.0.0.1`` exactly when the node IP is ``127.0.0.1``, else on every interface, and ``ray.init`` replaces a
+loopback ``_node_ip_address`` by the machine's address unless Ray's single-machine mode is on
+(``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read when Ray is imported; ``ray_constants.ENABLE_RAY_CLUSTER``).
+:func:`start_local_ray` switches that mode on (the variable for Ray's child processes, the flag for this one),
+passes ``_node_ip_address="127.0.0.1"`` and no dashboard, and verifies afterwards that Ray took the loopback
+address. See docs/sweeps.md, "Running, interrupting, resuming" ("A local Ray listens on 127.0.0.1 only").
 """
 
 from __future__ import annotations

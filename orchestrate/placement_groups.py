@@ -1,18 +1,12 @@
 """Free the resources a data-parallel trial's dead attempt still holds.
 
-A data-parallel trial (``workers > 1``) runs a Ray Train ``TorchTrainer`` inside its Tune trial process. Ray
-Train's controller actor creates the placement group that reserves the workers' CPUs and GPUs. When the Tune
-trial's process dies (SIGKILL, OOM), the controller and the workers die with it, but the placement group does
-not: Ray removes a placement group only once both its creator actor and its creator's job are dead, and the job
-(the sweep's driver) is alive. Ray Train starts a detached ``PlacementGroupCleaner`` for exactly this case, but
-that cleaner asks Ray's state API whether the controller lives, and the state API is served by the dashboard,
-which our local Ray does not start (nor does a cluster started with ``--include-dashboard=false``): the cleaner
-never gets an answer, the reservation stays, and the retried trial waits for resources forever.
-
-:func:`remove_orphaned_placement_groups` does the cleaner's job from the GCS's own table, which needs no
-dashboard: it removes every placement group of this job whose creator was an actor that is dead. Such a group
-serves nobody (the actor that would schedule into it is gone). The groups Tune reserves for its trials are
-created by the driver, not by an actor, so they are never touched; nor are detached groups or other jobs'.
+When a data-parallel trial's Tune process dies, its Ray Train controller and workers die with it, but the
+placement group reserving the workers' CPUs and GPUs does not (the job, the sweep's driver, is alive), and Ray
+Train's own ``PlacementGroupCleaner`` needs the dashboard's state API, which our Ray does not start: the retried
+trial would wait for resources forever. :func:`remove_orphaned_placement_groups` removes, from the GCS's own
+table, every placement group of this job whose creator was an actor that is dead. Tune's reservations for its
+trials are created by the driver, not by an actor, so they are never touched; nor are detached groups or other
+jobs'. See docs/sweeps.md, "Running, interrupting, resuming" ("Data-parallel trials").
 """
 
 from __future__ import annotations

@@ -376,10 +376,6 @@ def _section(tp: type, data: Any, where: str, source: Path) -> Any:
     return convert(tp, data, prefix=where, sources=Sources(str(source)), error_class=SweepError)
 
 
-def _parse_metric(raw: Any, source: Path) -> MetricSpec:
-    return _section(MetricSpec, {"name": raw} if isinstance(raw, str) else raw, "metric", source)
-
-
 def _merged_section(tp: type, raw: Mapping[str, Any] | None, where: str, source: Path, default: Any = None) -> Any:
     """``resources`` / ``checkpoint``: a smoke section's keys replace those of ``default`` (the sweep's)."""
     return _section(tp, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
@@ -447,10 +443,9 @@ def _check_trial_count(axes: Sequence[Axis], seeds: Sequence[int], limit: int, l
     if count <= limit:
         return
     shape = " × ".join(f"{a.label}: {len(a.values):,}" for a in axes) or "no axes"
-    points = count // len(seeds)
-    raise _err("grid", f"{count:,} trials ({points:,} grid points [{shape}] × {len(seeds):,} seed(s)) exceed the "
-               f"limit of {limit:,} ({limit_from}); narrow the grid, or raise the limit with 'max_trials: N' in the "
-               "sweep file or --max-trials N", source)
+    raise _err("grid", f"{count:,} trials ({count // len(seeds):,} grid points [{shape}] × {len(seeds):,} seed(s)) "
+               f"exceed the limit of {limit:,} ({limit_from}); narrow the grid, or raise the limit with "
+               "'max_trials: N' in the sweep file or --max-trials N", source)
 
 
 def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None = None) -> SweepSpec:
@@ -460,8 +455,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     :data:`DEFAULT_MAX_TRIALS`) is refused with its count, computed before any trial is built."""
     source = Path(path).expanduser().resolve()
     if not is_existing_file(source):
-        sweeps = SHIPPED_CONFIGS.parents[1] / "sweeps"
-        folder = source.parent if any(source.parent.glob("*.yaml")) else sweeps
+        folder = source.parent if any(source.parent.glob("*.yaml")) else SHIPPED_CONFIGS.parents[1] / "sweeps"
         names = sorted(p.name for p in folder.glob("*.yaml"))
         raise SweepError("<file>", f"sweep file not found: {source}{suggest(source.name, names)}; the sweep files "
                          f"in {folder}: {', '.join(names)}", str(source))
@@ -486,18 +480,15 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     overrides = _parse_overrides(top.overrides, source)
     axes = _parse_grid(top.grid, "grid", source) + _parse_zip(top.zip, "zip", source)
     seeds = _parse_seeds(top.seeds, "seeds", source)
-    metric = _parse_metric(top.metric, source)
+    metric = _section(MetricSpec, {"name": top.metric} if isinstance(top.metric, str) else top.metric, "metric", source)
     resources = _merged_section(Resources, top.resources, "resources", source)
     retries = top.retries
     checkpoint = _merged_section(CheckpointPolicy, top.checkpoint, "checkpoint", source)
     storage = _resolve_storage(top.storage, "storage", source, source.parent / "runs" / name)
     workdir = _resolve_workdir(top.workdir, "workdir", source, storage, source.parent / "runs" / name)
-    description = top.description or ""
-    limit, limit_from = DEFAULT_MAX_TRIALS, "the default"
-    if top.max_trials is not None:
-        limit, limit_from = top.max_trials, "max_trials in the sweep file"
-    if max_trials is not None:
-        limit, limit_from = max_trials, "--max-trials"
+    limits = ((max_trials, "--max-trials"), (top.max_trials, "max_trials in the sweep file"),
+              (DEFAULT_MAX_TRIALS, "the default"))
+    limit, limit_from = next((n, origin) for n, origin in limits if n is not None)
 
     smoke_section = top.smoke or SmokeSection()
     smoke_set = set(raw.get("smoke") or {})  # the keys the smoke section gives (None = not given)
@@ -559,7 +550,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     return SweepSpec(
         name=name, source=source, base=base, overrides=overrides, axes=tuple(axes), seeds=seeds,
         metric=metric, resources=resources, retries=retries, checkpoint=checkpoint, storage=storage,
-        mlflow=mlflow_spec, smoke=smoke, description=description, raw=raw, workdir=workdir,
+        mlflow=mlflow_spec, smoke=smoke, description=top.description or "", raw=raw, workdir=workdir,
     )
 
 
@@ -679,15 +670,10 @@ def tracking_overrides(spec: SweepSpec, plan: TrialPlan, run_id: str | None, par
 def _relative_path_fixes(flat: Mapping[str, str]) -> dict[str, str]:
     """Config values that are relative paths (relative to the working directory, as acfnet reads them): made
     absolute against the driver's working directory, since Ray trials run elsewhere."""
-    fixes = {}
-    for key, value in flat.items():
-        if key == "out_dir" or key.startswith("tracking."):
-            continue
-        if _PATH_KEY_RE.search(key) and value not in ("", "null") and "://" not in value:
-            path = Path(value).expanduser()
-            if not path.is_absolute():
-                fixes[key] = str(path.resolve())
-    return fixes
+    paths = {key: Path(value).expanduser() for key, value in flat.items()
+             if key != "out_dir" and not key.startswith("tracking.") and _PATH_KEY_RE.search(key)
+             and value not in ("", "null") and "://" not in value}
+    return {key: str(path.resolve()) for key, path in paths.items() if not path.is_absolute()}
 
 
 MISSING_DATA_FIX = ("Download the dataset there, point the sweep's overrides (data.root) at it, or run the pipeline "
@@ -699,12 +685,10 @@ def _dataset_problem(flat: Mapping[str, str]) -> str | None:
     dataset = flat.get("data.dataset", flat.get("data.name", ""))
     if dataset in ("synthetic", "motorcycle"):
         return None
-    roots = {k: v for k, v in flat.items() if k.startswith("data.") and re.search(r"(^|\.|_)root$", k)
-             and v not in ("", "null")}
-    for key, value in roots.items():
-        if not os.path.exists(value):  # False, not an exception, for a name the OS refuses
-            return f"{key} = {value} does not exist (dataset {dataset or '?'})"
-    return None
+    # os.path.exists: False, not an exception, for a name the OS refuses
+    missing = [f"{key} = {value}" for key, value in flat.items() if key.startswith("data.")
+               and re.search(r"(^|\.|_)root$", key) and value not in ("", "null") and not os.path.exists(value)]
+    return f"{missing[0]} does not exist (dataset {dataset or '?'})" if missing else None
 
 
 def override_origins(spec: SweepSpec, overrides: Mapping[str, Any]) -> dict[str, str]:

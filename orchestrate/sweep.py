@@ -5,17 +5,9 @@ trials → create / reuse the MLflow parent and child runs while Ray starts (loc
 ``RAY_ADDRESS``) → run (or restore) the Tune experiment with a live progress table → set the MLflow runs' final
 statuses → write the summary (Markdown, CSV), plots, and log them to the parent run.
 
-Resume (the same command again) goes through Ray Tune: the sweep is one Tune experiment, ``<storage>/tune`` (a
-folder, or an object store such as ``s3://bucket/prefix/tune``: :mod:`orchestrate.storage`), and a re-run restores
-it (``Tuner.restore``): finished trials stay finished, interrupted and failed ones continue from the latest
-checkpoint Tune persisted for them (``ray.tune.get_checkpoint`` in :mod:`orchestrate.trial`), whatever node they
-land on. MLflow is the record of the runs (found by their tags, :mod:`orchestrate.runs`); the trials' configs, as
-Tune recorded them, must not have changed. ``--fresh`` deletes the storage folder and the workdir (the local MLflow
-store included; for a URI storage its ``tune/`` experiment in the object store) and starts a new experiment.
-Ctrl+C interrupts the Tune run (the trials stay unfinished in Tune's record), marks the unfinished runs KILLED
-and prints the command to resume; before the trials run (validation) it prints one line and exits with 130. A
-sweep of more than ``max_trials`` trials (the file's, ``--max-trials``, default 1000) is refused from its count
-before any trial is built.
+Resume (the same command again) restores the sweep's Tune experiment, ``<storage>/tune`` (a folder or an object
+store, :mod:`orchestrate.storage`); ``--fresh`` deletes it and the workdir; Ctrl+C stops the trials so that the
+same command continues them. See docs/sweeps.md, "Running, interrupting, resuming".
 """
 
 from __future__ import annotations
@@ -116,10 +108,7 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
 
 
 def _resume_command(spec: SweepSpec) -> str:
-    parts = ["python", "-m", "orchestrate.sweep", str(spec.source)]
-    if spec.smoke:
-        parts.append("--smoke")
-    return " ".join(parts)
+    return f"python -m orchestrate.sweep {spec.source}{' --smoke' if spec.smoke else ''}"
 
 
 # ------------------------------------------------------------------------------------------------ Ray glue
@@ -332,14 +321,12 @@ def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mappin
     """Every trial's final MLflow status (and its best checkpoint uploaded, its own time span), the summary and
     plots, logged to the parent run with its status; returns the summary rows and the files written."""
     t_end = time.time()
-    rows = []
     trial_outcomes = [outcomes.get(item.plan.trial_id, TrialOutcome("interrupted")) for item in resolved]
-    for item, outcome in zip(resolved, trial_outcomes, strict=True):
-        plan = item.plan
-        rows.append(TrialRow(trial_id=plan.trial_id, group_id=plan.group_id, point=plan.point, seed=plan.seed,
-                             status=outcome.status, value=outcome.value,
-                             checkpoint=str(outcome.checkpoint) if outcome.checkpoint else None,
-                             run_id=run_ids[plan.trial_id], error=outcome.error, curve=outcome.curve))
+    rows = [TrialRow(trial_id=item.plan.trial_id, group_id=item.plan.group_id, point=item.plan.point,
+                     seed=item.plan.seed, status=outcome.status, value=outcome.value,
+                     checkpoint=str(outcome.checkpoint) if outcome.checkpoint else None,
+                     run_id=run_ids[item.plan.trial_id], error=outcome.error, curve=outcome.curve)
+            for item, outcome in zip(resolved, trial_outcomes, strict=True)]
 
     def finish_trial(item: ResolvedTrial, outcome: TrialOutcome, row: TrialRow) -> None:
         if outcome.status == "finished":
@@ -517,10 +504,9 @@ def _print_outcome(outcome: SweepOutcome, stream: Any) -> None:
     spec = outcome.spec
     print(f"\n[{spec.name}] summary ({spec.metric.name}, {spec.metric.mode}; mean ± std over seeds):", file=stream)
     print(console_table(spec, outcome.rows), file=stream)
-    for path in outcome.files.get("summary", []):
-        print(f"  wrote {path}", file=stream)
-    for path in outcome.files.get("plots", []):
-        print(f"  plot  {path}", file=stream)
+    for label, key in (("wrote", "summary"), ("plot ", "plots")):
+        for path in outcome.files.get(key, []):
+            print(f"  {label} {path}", file=stream)
     print(f"  MLflow: {spec.mlflow.tracking_uri} experiment {spec.mlflow.experiment!r}, parent run "
           f"{outcome.parent_run_id}; browse with: python -m orchestrate.ui {spec.source}"
           f"{' --smoke' if spec.smoke else ''}", file=stream)
@@ -573,16 +559,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return _main(args)
-    except KeyboardInterrupt:
-        # Ctrl+C outside the Tune run (which handles it itself): validation, MLflow setup, the report.
-        print("interrupted (Ctrl+C); finished trials are kept, run the same command again to go on",
-              file=sys.stderr)
-        return 130
-
-
-def _main(args: argparse.Namespace) -> int:
-    try:
         spec, resolved = prepare(args.sweep_file, smoke=args.smoke, max_trials=args.max_trials, stream=sys.stderr,
                                  check_data=not args.dry_run)
         if args.dry_run:
@@ -596,6 +572,11 @@ def _main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Ctrl+C outside the Tune run (which handles it itself): validation, MLflow setup, the report.
+        print("interrupted (Ctrl+C); finished trials are kept, run the same command again to go on",
+              file=sys.stderr)
+        return 130
     if outcome.interrupted:
         return 130
     return 0 if outcome.ok else 1

@@ -1,26 +1,14 @@
 """The Ray Tune function trainable: one trial = one acfnet training, checkpointed through Tune.
 
 A trial receives a *payload* (``config["trial"]``, built by :mod:`orchestrate.sweep` and recorded by Tune in the
-experiment): its stable id, the base config path, the full list of ``key=value`` overrides (grid point, seed,
-absolute ``out_dir``, tracking wiring with the MLflow child run id, device and threads), the flat resolved config
-(the sweep compares it on resume), the metric and its resources. It
-
-1. asks Tune for its checkpoint (:func:`ray.tune.get_checkpoint`): a retry (Ray restarts the trial after a crash,
-   a SIGKILL, a lost node) or a restored experiment (the same command again) gets the latest checkpoint Tune
-   persisted under the sweep's ``storage`` (a folder, or an object store URI: then ``out_dir``, in the sweep's
-   node-local ``workdir``, is only a cache). Its acfnet checkpoint files (``step-XXXXXXXX.pt`` with its SHA-256
-   sidecar, ``best.pt``) replace whatever ``<out_dir>/checkpoints/`` holds, so the trainer resumes from Tune's
-   record, never from a folder that happens to be on this node; without one the training starts at step 0;
-2. loads the config with :func:`acfnet.config.load_config` and calls :func:`acfnet.engine.train`;
-3. reports each evaluation to Tune through :class:`orchestrate.tune_glue.TuneReportHook`, with the checkpoint the
-   trainer wrote at that step packed as a Tune checkpoint (:func:`report_to_tune`); Tune copies it into the
-   experiment under ``storage`` and keeps the newest ``checkpoint.keep``.
-
-With ``workers > 1`` the trial runs a Ray Train ``TorchTrainer`` (DDP: gloo on CPU, NCCL on GPU) inside the Tune
-trial: the Tune trial restores its checkpoint into ``out_dir`` (which the workers must see: a shared folder
-``storage`` / ``workdir`` when its workers may land on other nodes), every rank resumes from it, and rank 0's
-hook sends its reports through a Ray queue to the Tune trial, which reports them (with rank 0's checkpoint) to
-Tune: one set of metrics per trial.
+experiment): its stable id, the base config path, the full list of ``key=value`` overrides, the flat resolved
+config (the sweep compares it on resume), the metric and its resources. It puts the checkpoint Tune hands it
+(:func:`ray.tune.get_checkpoint`: a retry or a restored experiment) into ``<out_dir>/checkpoints/``, replacing what
+is there, so the trainer resumes from Tune's record, never from a folder that happens to be on this node; trains
+with :func:`acfnet.engine.train`; and reports each evaluation, with the checkpoint written at its step, through
+:class:`orchestrate.tune_glue.TuneReportHook` (:func:`report_to_tune`). With ``workers > 1`` it runs a Ray Train
+``TorchTrainer`` (DDP) instead and relays rank 0's reports, which come through a Ray queue. See docs/sweeps.md,
+"Running, interrupting, resuming" (checkpoints, data-parallel trials).
 
 Fault injection for tests: ``payload["fault"]`` (``{"marker": path, "wipe_out_dir": bool}``) makes the trial
 SIGKILL its own process right after its first reported checkpoint, once (the marker file, outside ``out_dir``,
@@ -29,6 +17,7 @@ records that it happened); with ``wipe_out_dir`` it first deletes its ``out_dir`
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -50,13 +39,6 @@ if TYPE_CHECKING:
 INTERVALS_FILE = "orchestrate_intervals.jsonl"
 
 
-def _append_jsonl(path: Path, record: Mapping[str, Any]) -> None:
-    with path.open("a", encoding="utf-8") as handle:
-        handle.write(json.dumps(record, default=float) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
-
-
 # ------------------------------------------------------------------------------------------------ Tune checkpoints
 
 
@@ -71,10 +53,8 @@ def pack_checkpoint(step_file: Path, into: Path) -> None:
     """Put trainer checkpoint ``step_file`` (and its sidecar), and the run's ``best.pt`` (and sidecar) if there is
     one, into the folder ``into``: the contents of a Tune checkpoint. Files are hard-linked where possible."""
     into.mkdir(parents=True, exist_ok=True)
-    files = [step_file, sidecar_path(step_file)]
     best = step_file.parent / BEST_CHECKPOINT
-    files += [best, sidecar_path(best)]
-    for source in files:
+    for source in (step_file, sidecar_path(step_file), best, sidecar_path(best)):
         if source.is_file():
             _link_or_copy(source, into / source.name)
 
@@ -161,18 +141,20 @@ def report_to_tune(metrics: dict[str, float], checkpoint_path: str | None) -> No
 
 def _record_interval(out_dir: Path, start: float, end: float) -> None:
     torch = sys.modules.get("torch")
-    _append_jsonl(out_dir / INTERVALS_FILE, {
+    record = {
         "start": start, "end": end, "pid": os.getpid(), "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
         "torch_threads": torch.get_num_threads() if torch is not None else None,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
-    })
+    }
+    with (out_dir / INTERVALS_FILE).open("a", encoding="utf-8") as handle:
+        handle.write(json.dumps(record, default=float) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
 
 
 def _passive_openmp() -> None:
-    """``OMP_WAIT_POLICY=PASSIVE`` for this trial process if nobody chose a policy: OpenMP reads it when torch
-    loads, so it only helps before the first ``import torch`` (the driver also passes it through Ray's
-    environment, :func:`orchestrate.sweep.trial_worker_env`). Spinning OpenMP threads of trials sharing cores
-    slow each other down many times over."""
+    """``OMP_WAIT_POLICY=PASSIVE`` for this trial process if nobody chose a policy (as
+    :func:`orchestrate.sweep.trial_worker_env`); OpenMP reads it when torch loads, before the first import."""
     if "torch" not in sys.modules:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -305,10 +287,8 @@ def _run_ddp(payload: Mapping[str, Any], resume: bool) -> TuneReportHook:
             done = True
     thread.join()
     _record_interval(Path(payload["out_dir"]), started, time.time())
-    try:
+    with contextlib.suppress(Exception):
         ray.kill(queue.actor)
-    except Exception:
-        pass
     if failure:
         raise RuntimeError(f"trial {payload['trial_id']}: data-parallel training failed: {failure[0]}") from failure[0]
     if not done:

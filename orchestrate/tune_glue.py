@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 from ray import tune
 from ray.tune.logger import JsonLoggerCallback
 
+from acfnet.atomic import atomic_write_text
 from acfnet.engine.hooks import HookBase
 
 if TYPE_CHECKING:
@@ -32,14 +33,11 @@ OUTPUT: dict[str, Any] = {"stream": None}
 
 
 class InterruptRelay(tune.Callback):
-    """Hands a Ctrl+C (:data:`INTERRUPTED`, set by the driver's handler) to Tune's own interruption.
-
-    Tune ends an interrupted run by saving the experiment state with the unfinished trials still pending or
-    running, so that ``Tuner.restore`` continues them from their checkpoints; a stopper would instead mark them
-    finished (``TERMINATED``) and a restore would never run them again. Tune 2.61 listens for that interruption
-    on SIGUSR1 (always) and SIGINT (unless ``TUNE_DISABLE_SIGINT_HANDLER``; the driver keeps SIGINT for its own
-    message and second-Ctrl+C abort). This callback raises SIGUSR1 in the driver at the next step of Tune's loop,
-    only when a Python handler (Tune's) is installed for it, so it can never kill the driver."""
+    """Hands a Ctrl+C (:data:`INTERRUPTED`, set by the driver's handler) to Tune's own interruption, which saves
+    the experiment with the unfinished trials pending so that ``Tuner.restore`` continues them (a stopper would
+    mark them finished). Tune 2.61 listens for it on SIGUSR1 (the driver keeps SIGINT for its own message and
+    second-Ctrl+C abort): this callback raises SIGUSR1 at the next step of Tune's loop, only when a Python
+    handler (Tune's) is installed for it, so it can never kill the driver."""
 
     def __init__(self) -> None:
         self.relayed = False
@@ -139,11 +137,7 @@ class TuneReportHook(HookBase):
         marker = Path(fault["marker"])
         if marker.exists():
             return
-        marker.parent.mkdir(parents=True, exist_ok=True)
-        with marker.open("w") as handle:
-            handle.write(f"killed at {time.time()}\n")
-            handle.flush()
-            os.fsync(handle.fileno())
+        atomic_write_text(marker, f"killed at {time.time()}\n")
         if fault.get("wipe_out_dir"):
             shutil.rmtree(self.out_dir, ignore_errors=True)
         os.kill(os.getpid(), signal.SIGKILL)
@@ -154,10 +148,9 @@ class RetryKeepsResultsJsonLogger(JsonLoggerCallback):
 
     Tune writes each trial's ``result.json`` in the driver's staging folder and copies it to ``storage`` only
     now and then. When a trial restarts from a checkpoint (a retry after its process died), Tune's writer first
-    replaces the staging file by the copy in storage, so every result reported since the last copy is gone (seen:
-    a data-parallel trial killed right after its first evaluation lost it, and with it the summary's first point
-    of the curve). Within one driver the staging file is always the newer one, so it is kept; only a driver that
-    has none (an experiment restored by a new run of the command) fetches it from storage.
+    replaces the staging file by the copy in storage, so every result reported since the last copy is gone (and
+    with it points of the summary's curve). Within one driver the staging file is always the newer one, so it is
+    kept; only a driver that has none (an experiment restored by a new run of the command) fetches it from storage.
     """
 
     def _restore_from_remote(self, file_name: str, trial: Any) -> None:
@@ -171,7 +164,6 @@ class QueueReportHook(TuneReportHook):
 
     def __init__(self, payload: Mapping[str, Any], queue: Any) -> None:
         super().__init__(payload, lambda metrics, ckpt: queue.put(("report", metrics, ckpt)))
-        self.queue = queue
 
     def maybe_kill_self(self) -> None:
         """No fault injection here: a data-parallel trial's fault kills the Tune trial's process (the relay)."""

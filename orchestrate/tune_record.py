@@ -1,13 +1,9 @@
 """The sweep's Ray Tune experiment as a record: which trials it holds, with which payloads and statuses, and
 what each one's results say (status, value, final checkpoint, learning curve).
 
-The sweep is one experiment, ``<storage>/tune``; nothing else records a trial's status. ``storage`` is a folder
-or a URI (``s3://bucket/prefix?...``, :mod:`orchestrate.storage`): the experiment is then read through the
-pyarrow file system of that URI (:func:`experiment_location`, passed to Tune as ``storage_filesystem``). These
-functions read the experiment's files (``ray.tune.ExperimentAnalysis``, ``Tuner.restore(...).get_results()``)
-and start no Ray; Ray is imported only when an experiment folder exists. A finished trial's final checkpoint in
-an object store is downloaded into ``<workdir>/trials/<trial id>/final/`` (:func:`_final_checkpoint`), so that
-the report and MLflow get a local file.
+The sweep is one experiment, ``<storage>/tune`` (a folder, or read through the pyarrow file system of a URI
+storage: :func:`experiment_location`); nothing else records a trial's status. These functions read the
+experiment's files and start no Ray; Ray is imported only when an experiment folder exists.
 """
 
 from __future__ import annotations
@@ -26,11 +22,6 @@ from orchestrate.storage import Storage, child, open_uri
 TUNE_EXPERIMENT = "tune"
 #: Where a finished trial's final checkpoint from an object store is copied: ``<out_dir>/<FINAL_CHECKPOINT_DIR>``.
 FINAL_CHECKPOINT_DIR = "final"
-
-
-def _error_text(error: Any) -> str:
-    text = str(error) if error is not None else "unknown error"
-    return text.strip()[-4000:]
 
 
 def experiment_path(spec: SweepSpec) -> Storage:
@@ -147,22 +138,19 @@ def _final_checkpoint(result: Any, download_to: Path | None = None) -> Path | No
     from acfnet.engine.checkpoint import sidecar_path
     from acfnet.engine.results import BEST_CHECKPOINT
 
-    filesystem = getattr(checkpoint, "filesystem", None)  # a ray.tune.Checkpoint has one; None: a local folder
-    if filesystem is None or isinstance(filesystem, pyarrow.fs.LocalFileSystem):
-        folder = Path(checkpoint.path)
-        best = folder / BEST_CHECKPOINT
-        if best.is_file():
-            return best
-        steps = sorted(folder.glob("step-*.pt"))
-        return steps[-1] if steps else None
-    if download_to is None:
+    # a ray.tune.Checkpoint has a file system; None: a local folder
+    filesystem = getattr(checkpoint, "filesystem", None) or pyarrow.fs.LocalFileSystem()
+    local = isinstance(filesystem, pyarrow.fs.LocalFileSystem)
+    if not local and download_to is None:
         return None
-    infos = filesystem.get_file_info(pyarrow.fs.FileSelector(checkpoint.path))
+    infos = filesystem.get_file_info(pyarrow.fs.FileSelector(checkpoint.path, allow_not_found=local))
     names = {info.base_name for info in infos if info.type == pyarrow.fs.FileType.File}
     steps = sorted(name for name in names if name.startswith("step-") and name.endswith(".pt"))
     chosen = BEST_CHECKPOINT if BEST_CHECKPOINT in names else (steps[-1] if steps else None)
     if chosen is None:
         return None
+    if local:
+        return Path(checkpoint.path) / chosen
     for name in (sidecar_path(Path(chosen)).name, chosen):  # the file last: present means complete with its sidecar
         if name in names:
             with filesystem.open_input_stream(f"{checkpoint.path.rstrip('/')}/{name}") as stream:
@@ -179,7 +167,7 @@ def trial_outcome(result: Any, status: str, metric: str, download_to: Path | Non
     curve = _curve(result.metrics_dataframe, metric)
     value = curve[-1][1] if curve else None
     if result.error is not None or status == "ERROR":
-        error = _error_text(result.error) if result.error is not None else "Tune recorded the trial as failed"
+        error = str(result.error).strip()[-4000:] if result.error is not None else "Tune recorded the trial as failed"
         return TrialOutcome("failed", value, error=error, curve=curve)
     if status == "TERMINATED":
         return TrialOutcome("finished", value, _final_checkpoint(result, download_to), curve=curve)
