@@ -20,7 +20,7 @@ import math
 import os
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -98,14 +98,6 @@ class Resources:
         if self.workers > 1:
             text += f" x{self.workers} workers"
         return text
-
-    @property
-    def total_cpu(self) -> float:
-        return self.cpu * self.workers
-
-    @property
-    def total_gpu(self) -> float:
-        return self.gpu * self.workers
 
 
 @dataclass(frozen=True)
@@ -478,7 +470,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     name = top.name
     base = resolve_base(top.base, source)
     overrides = _parse_overrides(top.overrides, source)
-    axes = _parse_grid(top.grid, "grid", source) + _parse_zip(top.zip, "zip", source)
+    grid_axes, zip_axes = _parse_grid(top.grid, "grid", source), _parse_zip(top.zip, "zip", source)
     seeds = _parse_seeds(top.seeds, "seeds", source)
     metric = _section(MetricSpec, {"name": top.metric} if isinstance(top.metric, str) else top.metric, "metric", source)
     resources = _merged_section(Resources, top.resources, "resources", source)
@@ -495,18 +487,16 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     smoke_overrides = _parse_overrides(smoke_section.overrides, source)
     smoke_axes = _parse_grid(smoke_section.grid, "smoke.grid", source)
     smoke_zip = _parse_zip(smoke_section.zip, "smoke.zip", source)
-    grid_keys = {a.keys[0] for a in axes if a.source_key.startswith("grid.")}
+    grid_keys = {a.keys[0] for a in grid_axes}
     for axis in smoke_axes:
         if axis.keys[0] not in grid_keys:
             raise _err(axis.source_key, f"smoke.grid may only narrow existing grid axes "
                        f"({', '.join(sorted(grid_keys)) or 'none'}); put fixed values in smoke.overrides",
                        source)
     smoke_seeds = _parse_seeds(smoke_section.seeds, "smoke.seeds", source) if "seeds" in smoke_set else None
-    smoke_resources = (_merged_section(Resources, smoke_section.resources, "smoke.resources", source, resources)
-                       if "resources" in smoke_set else None)
-    smoke_checkpoint = (_merged_section(CheckpointPolicy, smoke_section.checkpoint, "smoke.checkpoint", source,
-                                        checkpoint)
-                        if "checkpoint" in smoke_set else None)
+    smoke_resources = _merged_section(Resources, smoke_section.resources, "smoke.resources", source, resources)
+    smoke_checkpoint = _merged_section(CheckpointPolicy, smoke_section.checkpoint, "smoke.checkpoint", source,
+                                       checkpoint)
     smoke_storage = _resolve_storage(smoke_section.storage, "smoke.storage", source, suffixed(storage, "-smoke"))
     # smoke.workdir, else <workdir>-smoke when the file names a workdir, else as for the sweep (a folder storage).
     smoke_workdir = (suffixed(workdir, "-smoke") if top.workdir is not None and smoke_section.workdir is None
@@ -519,18 +509,15 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
             base = resolve_base(smoke_section.base, source, "smoke.base")
         overrides = {**overrides, **smoke_overrides}
         replaced = {a.keys[0]: a for a in smoke_axes}
-        grid_axes = [replaced.get(a.keys[0], a) for a in axes if a.source_key.startswith("grid.")]
-        zip_axes = smoke_zip if "zip" in smoke_set else [a for a in axes if not a.source_key.startswith("grid.")]
-        axes = grid_axes + zip_axes
+        grid_axes = [replaced.get(a.keys[0], a) for a in grid_axes]
+        zip_axes = smoke_zip if "zip" in smoke_set else zip_axes
         seeds = smoke_seeds or seeds
-        resources = smoke_resources or resources
+        resources, checkpoint = smoke_resources, smoke_checkpoint
         retries = retries if smoke_section.retries is None else smoke_section.retries
-        if smoke_checkpoint is not None:
-            checkpoint = smoke_checkpoint
-        elif "base" in smoke_set:
+        if "base" in smoke_set and "checkpoint" not in smoke_set:
             # checkpoint.every is in steps of the real budget: a smoke base brings its own budget and its own
             # train.checkpoint_every (e.g. 100 of 400 steps), which 'every: 5000' would silently switch off.
-            checkpoint = CheckpointPolicy(keep=checkpoint.keep, every=None)
+            checkpoint = replace(checkpoint, every=None)
         storage, workdir = smoke_storage, smoke_workdir
         # A smoke run never writes into the real sweep's store: only a server URI is shared (new experiment).
         shared_uri = mlflow_section.tracking_uri
@@ -539,6 +526,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
             tracking_uri=shared_uri if shared_uri and shared_uri.startswith("http") else None)
     mlflow_spec = _parse_mlflow(mlflow_section, source, workdir, name)
 
+    axes = grid_axes + zip_axes
     _check_trial_count(axes, seeds, limit, limit_from, source)
     keys_seen: dict[str, str] = {}
     for axis in axes:

@@ -125,11 +125,11 @@ def _ray_resources(spec: SweepSpec) -> dict[str, float]:
 
 
 def _max_concurrent(spec: SweepSpec, cluster: Mapping[str, float], n_trials: int) -> int:
-    limits = [n_trials]
-    if spec.resources.total_cpu:
-        limits.append(int(cluster.get("CPU", 1) // spec.resources.total_cpu))
-    if spec.resources.total_gpu:
-        limits.append(int(cluster.get("GPU", 0) // spec.resources.total_gpu + 1e-9))
+    """Trials the cluster runs at once: each takes ``cpu × workers`` CPUs (> 0) and ``gpu × workers`` GPUs."""
+    resources = spec.resources
+    limits = [n_trials, int(cluster.get("CPU", 1) // (resources.cpu * resources.workers))]
+    if resources.gpu:
+        limits.append(int(cluster.get("GPU", 0) // (resources.gpu * resources.workers) + 1e-9))
     return max(1, min(limits))
 
 
