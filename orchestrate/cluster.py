@@ -26,10 +26,7 @@ DOCS = "docs/sweeps.md, 'On a cluster: tracking server and security'"
 def address_host(address: str) -> str | None:
     """The host of a Ray address (``10.0.0.5:6379``, ``ray://head:10001``, ``[::1]:6379``, ``::1``), or None
     for ``auto`` / ``local`` / an empty address (no host named)."""
-    text = address.strip()
-    if "://" in text:
-        text = text.split("://", 1)[1]
-    text = text.split("/", 1)[0]
+    text = address.strip().split("://", 1)[-1].split("/", 1)[0]
     if not text or text.lower() in ("auto", "local"):
         return None
     if text.startswith("["):  # [v6]:port

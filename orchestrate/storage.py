@@ -34,11 +34,6 @@ def is_uri(text: str) -> bool:
     return bool(_URI_RE.match(text))
 
 
-def _first_line(error: BaseException) -> str:
-    text = str(error).strip()
-    return text.splitlines()[0] if text else type(error).__name__
-
-
 def uri_problem(uri: str) -> str | None:
     """None when pyarrow opens ``uri`` as a file system with a non-empty path and it carries no credentials; else
     what is wrong with it, and the fix. (For ``s3://`` without ``region`` / ``endpoint_override`` pyarrow asks
@@ -54,7 +49,8 @@ def uri_problem(uri: str) -> str | None:
     try:
         _, path = pyarrow.fs.FileSystem.from_uri(uri)
     except (pyarrow.ArrowException, OSError, ValueError, TypeError) as exc:
-        return (f"pyarrow cannot open {uri!r} as a file system ({_first_line(exc)}); give a folder path or a URI "
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        return (f"pyarrow cannot open {uri!r} as a file system ({reason}); give a folder path or a URI "
                 "pyarrow.fs.FileSystem.from_uri accepts, e.g. s3://bucket/prefix, "
                 "s3://bucket/prefix?endpoint_override=host:port&scheme=http, gs://bucket/prefix, file:///abs/path")
     if not path.strip("/"):

@@ -67,7 +67,6 @@ class TuneReportHook(HookBase):
         self.metric = payload["metric"]
         self._report = report
         self._pending: tuple[int, dict[str, float]] | None = None
-        self._pending_ckpt: tuple[int, str] | None = None
         self.last_metrics: dict[str, float] = {}
         self.last_checkpoint: str | None = None
         self.start_step = 0
@@ -93,8 +92,7 @@ class TuneReportHook(HookBase):
     # ----------------------------------------------------------------------------------- internals
     def record_eval(self, step: int, metrics: Mapping[str, Any]) -> None:
         """Hold the evaluation of ``step`` (validation metrics under ``val/``, as in MLflow) for reporting."""
-        if self._pending is not None:
-            self.flush()
+        self.flush()
         clean = {(str(k) if str(k).startswith("val/") else f"val/{k}"): float(v)
                  for k, v in metrics.items() if _is_number(v)}
         if self.metric not in clean:
@@ -111,22 +109,16 @@ class TuneReportHook(HookBase):
         self.last_checkpoint = str(path)
         if self._pending is not None and self._pending[0] != step:
             self.flush()
-        if self._pending is None:
-            self._pending = (int(step), {})
-        self._pending_ckpt = (int(step), str(path))
-        self.flush()
+        self._pending = self._pending or (int(step), {})
+        self.flush(str(path))
 
-    def flush(self) -> None:
-        """Report the held evaluation (with the checkpoint of its step, if one was written)."""
+    def flush(self, checkpoint: str | None = None) -> None:
+        """Report the held evaluation, with ``checkpoint`` (the one written at its step) when given."""
         if self._pending is None:
             return
-        step, metrics = self._pending
-        ckpt = self._pending_ckpt[1] if self._pending_ckpt and self._pending_ckpt[0] == step else None
-        self._pending = None
-        if ckpt is not None:
-            self._pending_ckpt = None
-        self._report({**metrics, "step": float(step), "start_step": float(self.start_step)}, ckpt)
-        if ckpt is not None:
+        (step, metrics), self._pending = self._pending, None
+        self._report({**metrics, "step": float(step), "start_step": float(self.start_step)}, checkpoint)
+        if checkpoint is not None:
             self.maybe_kill_self()
 
     def maybe_kill_self(self) -> None:
