@@ -631,15 +631,14 @@ def wiring_overrides(spec: SweepSpec, plan: TrialPlan) -> dict[str, Any]:
     ``train.device`` / ``train.num_threads`` / ``train.keep_last`` / ``train.progress`` are defaults: a value in
     the sweep's overrides wins. Tracking keys (the MLflow run ids) are added when the runs exist.
     """
-    wiring: dict[str, Any] = {
+    defaults = {
         "train.device": "cuda" if spec.resources.gpu > 0 else "cpu",
         "train.num_threads": max(1, int(spec.resources.cpu)),
         "train.keep_last": spec.checkpoint.keep,
         "train.progress": False,
     }
-    wiring = {k: v for k, v in wiring.items() if k not in plan.overrides}
-    wiring.update({"out_dir": str(plan.out_dir), "train.seed": plan.seed})
-    return wiring
+    return {**{k: v for k, v in defaults.items() if k not in plan.overrides},
+            "out_dir": str(plan.out_dir), "train.seed": plan.seed}
 
 
 def tracking_overrides(spec: SweepSpec, plan: TrialPlan, run_id: str | None, parent_run_id: str | None

@@ -331,8 +331,8 @@ def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mappin
     def finish_trial(item: ResolvedTrial, outcome: TrialOutcome, row: TrialRow) -> None:
         if outcome.status == "finished":
             best = outcome.checkpoint
-            uploaded = best is not None and runs.has_artifact(row.run_id, f"{BEST_ARTIFACT}/{best.name}")
-            if best is not None and best.name == "best.pt" and not uploaded:
+            if (best is not None and best.name == "best.pt"
+                    and not runs.has_artifact(row.run_id, f"{BEST_ARTIFACT}/{best.name}")):
                 runs.log_artifacts(row.run_id, [best], artifact_path=BEST_ARTIFACT)
             if runs.status(row.run_id) != "FINISHED":
                 runs.set_status(row.run_id, "FINISHED")

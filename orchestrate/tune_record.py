@@ -118,10 +118,8 @@ def _curve(frame: Any, metric: str) -> list[tuple[int, float]]:
     """``(step, metric)`` of every reported evaluation (a step reported again after a retry keeps its last)."""
     if frame is None or "step" not in getattr(frame, "columns", ()) or metric not in frame.columns:
         return []
-    by_step: dict[int, float] = {}
-    for step, value in zip(frame["step"], frame[metric]):
-        if value is not None and not (isinstance(value, float) and math.isnan(value)):
-            by_step[int(step)] = float(value)
+    by_step = {int(step): float(value) for step, value in zip(frame["step"], frame[metric])
+               if value is not None and not (isinstance(value, float) and math.isnan(value))}
     return sorted(by_step.items())
 
 
