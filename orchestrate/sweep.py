@@ -134,10 +134,8 @@ def _max_concurrent(spec: SweepSpec, cluster: Mapping[str, float], n_trials: int
 
 
 def trial_worker_env() -> dict[str, str]:
-    """Environment of the trial processes: ``OMP_WAIT_POLICY=PASSIVE`` (unless set here already), so that
-    OpenMP threads of trials sharing cores sleep instead of spinning against each other (spinning threads on
-    busy cores slow a trial by an order of magnitude: ``docs/performance.md``). The torch thread count of a trial
-    is ``train.num_threads`` (= its ``resources.cpu``), set by the trainer."""
+    """Environment of the trial processes: ``OMP_WAIT_POLICY=PASSIVE`` (unless set here already), so that OpenMP
+    threads of trials sharing cores sleep instead of spinning against each other (docs/performance.md)."""
     return {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
 
 
@@ -167,13 +165,12 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
     with hidden_native_lines(RAY_INIT_NOISE, enabled=not verbose):  # Ray's C++ auth-token line
         if address:
             warn_if_unauthenticated(address)
-            env.update(tracking_credentials_env())  # trials on other nodes do not inherit this environment
-            env.update(cluster_env or {})
+            # trials on other nodes do not inherit this environment
+            env = {**env, **tracking_credentials_env(), **(cluster_env or {})}
             ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env}, **quiet)
-            return True
-        # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
-        start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
-                        env=env, **quiet)
+        else:  # a new local instance, never a cluster someone else started on this machine; 127.0.0.1 only
+            start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
+                            env=env, **quiet)
     return True
 
 

@@ -203,8 +203,7 @@ def _ddp_worker_loop(loop_config: dict[str, Any]) -> None:
 
     payload, queue = loop_config["payload"], loop_config["queue"]
     events = QueueReportHook(payload, queue)
-    cfg = _load_trial_config(payload)
-    train(cfg, Path(payload["out_dir"]), resume=loop_config["resume"], hooks=[events])
+    train(_load_trial_config(payload), Path(payload["out_dir"]), resume=loop_config["resume"], hooks=[events])
     events.flush()
     rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
     if rank == 0:
