@@ -454,17 +454,15 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     try:
         text = source.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise SweepError("<file>", f"cannot read the sweep file: {exc}", str(source)) from None
+        raise _err("<file>", f"cannot read the sweep file: {exc}", source) from None
     try:
         raw = load_yaml(text, str(source), key="<file>", error_class=SweepError)
     except SweepError as exc:
         if exc.key != "<file>":  # a duplicate key or an alias bomb: already names its key and line
             raise
-        raise SweepError("<file>", f"not valid YAML: {error_message(exc)}", str(source)) from None
+        raise _err("<file>", f"not valid YAML: {error_message(exc)}", source) from None
     if not isinstance(raw, Mapping):
-        raise SweepError("<file>", f"expected a mapping at the top level, got {type(raw).__name__}",
-                         str(source))
-    raw = dict(raw)
+        raise _err("<file>", f"expected a mapping at the top level, got {type(raw).__name__}", source)
     top: SweepFile = _section(SweepFile, raw, "", source)
 
     name = top.name
