@@ -20,7 +20,7 @@ import math
 import os
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -98,14 +98,6 @@ class Resources:
         if self.workers > 1:
             text += f" x{self.workers} workers"
         return text
-
-    @property
-    def total_cpu(self) -> float:
-        return self.cpu * self.workers
-
-    @property
-    def total_gpu(self) -> float:
-        return self.gpu * self.workers
 
 
 @dataclass(frozen=True)
@@ -376,10 +368,6 @@ def _section(tp: type, data: Any, where: str, source: Path) -> Any:
     return convert(tp, data, prefix=where, sources=Sources(str(source)), error_class=SweepError)
 
 
-def _parse_metric(raw: Any, source: Path) -> MetricSpec:
-    return _section(MetricSpec, {"name": raw} if isinstance(raw, str) else raw, "metric", source)
-
-
 def _merged_section(tp: type, raw: Mapping[str, Any] | None, where: str, source: Path, default: Any = None) -> Any:
     """``resources`` / ``checkpoint``: a smoke section's keys replace those of ``default`` (the sweep's)."""
     return _section(tp, {**(asdict(default) if default else {}), **(raw or {})}, where, source)
@@ -447,10 +435,9 @@ def _check_trial_count(axes: Sequence[Axis], seeds: Sequence[int], limit: int, l
     if count <= limit:
         return
     shape = " × ".join(f"{a.label}: {len(a.values):,}" for a in axes) or "no axes"
-    points = count // len(seeds)
-    raise _err("grid", f"{count:,} trials ({points:,} grid points [{shape}] × {len(seeds):,} seed(s)) exceed the "
-               f"limit of {limit:,} ({limit_from}); narrow the grid, or raise the limit with 'max_trials: N' in the "
-               "sweep file or --max-trials N", source)
+    raise _err("grid", f"{count:,} trials ({count // len(seeds):,} grid points [{shape}] × {len(seeds):,} seed(s)) "
+               f"exceed the limit of {limit:,} ({limit_from}); narrow the grid, or raise the limit with "
+               "'max_trials: N' in the sweep file or --max-trials N", source)
 
 
 def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None = None) -> SweepSpec:
@@ -460,62 +447,54 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     :data:`DEFAULT_MAX_TRIALS`) is refused with its count, computed before any trial is built."""
     source = Path(path).expanduser().resolve()
     if not is_existing_file(source):
-        sweeps = SHIPPED_CONFIGS.parents[1] / "sweeps"
-        folder = source.parent if any(source.parent.glob("*.yaml")) else sweeps
+        folder = source.parent if any(source.parent.glob("*.yaml")) else SHIPPED_CONFIGS.parents[1] / "sweeps"
         names = sorted(p.name for p in folder.glob("*.yaml"))
         raise SweepError("<file>", f"sweep file not found: {source}{suggest(source.name, names)}; the sweep files "
                          f"in {folder}: {', '.join(names)}", str(source))
     try:
         text = source.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise SweepError("<file>", f"cannot read the sweep file: {exc}", str(source)) from None
+        raise _err("<file>", f"cannot read the sweep file: {exc}", source) from None
     try:
         raw = load_yaml(text, str(source), key="<file>", error_class=SweepError)
     except SweepError as exc:
         if exc.key != "<file>":  # a duplicate key or an alias bomb: already names its key and line
             raise
-        raise SweepError("<file>", f"not valid YAML: {error_message(exc)}", str(source)) from None
+        raise _err("<file>", f"not valid YAML: {error_message(exc)}", source) from None
     if not isinstance(raw, Mapping):
-        raise SweepError("<file>", f"expected a mapping at the top level, got {type(raw).__name__}",
-                         str(source))
-    raw = dict(raw)
+        raise _err("<file>", f"expected a mapping at the top level, got {type(raw).__name__}", source)
     top: SweepFile = _section(SweepFile, raw, "", source)
 
     name = top.name
     base = resolve_base(top.base, source)
     overrides = _parse_overrides(top.overrides, source)
-    axes = _parse_grid(top.grid, "grid", source) + _parse_zip(top.zip, "zip", source)
+    grid_axes, zip_axes = _parse_grid(top.grid, "grid", source), _parse_zip(top.zip, "zip", source)
     seeds = _parse_seeds(top.seeds, "seeds", source)
-    metric = _parse_metric(top.metric, source)
+    metric = _section(MetricSpec, {"name": top.metric} if isinstance(top.metric, str) else top.metric, "metric", source)
     resources = _merged_section(Resources, top.resources, "resources", source)
     retries = top.retries
     checkpoint = _merged_section(CheckpointPolicy, top.checkpoint, "checkpoint", source)
     storage = _resolve_storage(top.storage, "storage", source, source.parent / "runs" / name)
     workdir = _resolve_workdir(top.workdir, "workdir", source, storage, source.parent / "runs" / name)
-    description = top.description or ""
-    limit, limit_from = DEFAULT_MAX_TRIALS, "the default"
-    if top.max_trials is not None:
-        limit, limit_from = top.max_trials, "max_trials in the sweep file"
-    if max_trials is not None:
-        limit, limit_from = max_trials, "--max-trials"
+    limits = ((max_trials, "--max-trials"), (top.max_trials, "max_trials in the sweep file"),
+              (DEFAULT_MAX_TRIALS, "the default"))
+    limit, limit_from = next((n, origin) for n, origin in limits if n is not None)
 
     smoke_section = top.smoke or SmokeSection()
     smoke_set = set(raw.get("smoke") or {})  # the keys the smoke section gives (None = not given)
     smoke_overrides = _parse_overrides(smoke_section.overrides, source)
     smoke_axes = _parse_grid(smoke_section.grid, "smoke.grid", source)
     smoke_zip = _parse_zip(smoke_section.zip, "smoke.zip", source)
-    grid_keys = {a.keys[0] for a in axes if a.source_key.startswith("grid.")}
+    grid_keys = {a.keys[0] for a in grid_axes}
     for axis in smoke_axes:
         if axis.keys[0] not in grid_keys:
             raise _err(axis.source_key, f"smoke.grid may only narrow existing grid axes "
                        f"({', '.join(sorted(grid_keys)) or 'none'}); put fixed values in smoke.overrides",
                        source)
     smoke_seeds = _parse_seeds(smoke_section.seeds, "smoke.seeds", source) if "seeds" in smoke_set else None
-    smoke_resources = (_merged_section(Resources, smoke_section.resources, "smoke.resources", source, resources)
-                       if "resources" in smoke_set else None)
-    smoke_checkpoint = (_merged_section(CheckpointPolicy, smoke_section.checkpoint, "smoke.checkpoint", source,
-                                        checkpoint)
-                        if "checkpoint" in smoke_set else None)
+    smoke_resources = _merged_section(Resources, smoke_section.resources, "smoke.resources", source, resources)
+    smoke_checkpoint = _merged_section(CheckpointPolicy, smoke_section.checkpoint, "smoke.checkpoint", source,
+                                       checkpoint)
     smoke_storage = _resolve_storage(smoke_section.storage, "smoke.storage", source, suffixed(storage, "-smoke"))
     # smoke.workdir, else <workdir>-smoke when the file names a workdir, else as for the sweep (a folder storage).
     smoke_workdir = (suffixed(workdir, "-smoke") if top.workdir is not None and smoke_section.workdir is None
@@ -528,18 +507,15 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
             base = resolve_base(smoke_section.base, source, "smoke.base")
         overrides = {**overrides, **smoke_overrides}
         replaced = {a.keys[0]: a for a in smoke_axes}
-        grid_axes = [replaced.get(a.keys[0], a) for a in axes if a.source_key.startswith("grid.")]
-        zip_axes = smoke_zip if "zip" in smoke_set else [a for a in axes if not a.source_key.startswith("grid.")]
-        axes = grid_axes + zip_axes
+        grid_axes = [replaced.get(a.keys[0], a) for a in grid_axes]
+        zip_axes = smoke_zip if "zip" in smoke_set else zip_axes
         seeds = smoke_seeds or seeds
-        resources = smoke_resources or resources
+        resources, checkpoint = smoke_resources, smoke_checkpoint
         retries = retries if smoke_section.retries is None else smoke_section.retries
-        if smoke_checkpoint is not None:
-            checkpoint = smoke_checkpoint
-        elif "base" in smoke_set:
+        if "base" in smoke_set and "checkpoint" not in smoke_set:
             # checkpoint.every is in steps of the real budget: a smoke base brings its own budget and its own
             # train.checkpoint_every (e.g. 100 of 400 steps), which 'every: 5000' would silently switch off.
-            checkpoint = CheckpointPolicy(keep=checkpoint.keep, every=None)
+            checkpoint = replace(checkpoint, every=None)
         storage, workdir = smoke_storage, smoke_workdir
         # A smoke run never writes into the real sweep's store: only a server URI is shared (new experiment).
         shared_uri = mlflow_section.tracking_uri
@@ -548,6 +524,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
             tracking_uri=shared_uri if shared_uri and shared_uri.startswith("http") else None)
     mlflow_spec = _parse_mlflow(mlflow_section, source, workdir, name)
 
+    axes = grid_axes + zip_axes
     _check_trial_count(axes, seeds, limit, limit_from, source)
     keys_seen: dict[str, str] = {}
     for axis in axes:
@@ -559,7 +536,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
     return SweepSpec(
         name=name, source=source, base=base, overrides=overrides, axes=tuple(axes), seeds=seeds,
         metric=metric, resources=resources, retries=retries, checkpoint=checkpoint, storage=storage,
-        mlflow=mlflow_spec, smoke=smoke, description=description, raw=raw, workdir=workdir,
+        mlflow=mlflow_spec, smoke=smoke, description=top.description or "", raw=raw, workdir=workdir,
     )
 
 
@@ -652,15 +629,14 @@ def wiring_overrides(spec: SweepSpec, plan: TrialPlan) -> dict[str, Any]:
     ``train.device`` / ``train.num_threads`` / ``train.keep_last`` / ``train.progress`` are defaults: a value in
     the sweep's overrides wins. Tracking keys (the MLflow run ids) are added when the runs exist.
     """
-    wiring: dict[str, Any] = {
+    defaults = {
         "train.device": "cuda" if spec.resources.gpu > 0 else "cpu",
         "train.num_threads": max(1, int(spec.resources.cpu)),
         "train.keep_last": spec.checkpoint.keep,
         "train.progress": False,
     }
-    wiring = {k: v for k, v in wiring.items() if k not in plan.overrides}
-    wiring.update({"out_dir": str(plan.out_dir), "train.seed": plan.seed})
-    return wiring
+    return {**{k: v for k, v in defaults.items() if k not in plan.overrides},
+            "out_dir": str(plan.out_dir), "train.seed": plan.seed}
 
 
 def tracking_overrides(spec: SweepSpec, plan: TrialPlan, run_id: str | None, parent_run_id: str | None
@@ -679,15 +655,10 @@ def tracking_overrides(spec: SweepSpec, plan: TrialPlan, run_id: str | None, par
 def _relative_path_fixes(flat: Mapping[str, str]) -> dict[str, str]:
     """Config values that are relative paths (relative to the working directory, as acfnet reads them): made
     absolute against the driver's working directory, since Ray trials run elsewhere."""
-    fixes = {}
-    for key, value in flat.items():
-        if key == "out_dir" or key.startswith("tracking."):
-            continue
-        if _PATH_KEY_RE.search(key) and value not in ("", "null") and "://" not in value:
-            path = Path(value).expanduser()
-            if not path.is_absolute():
-                fixes[key] = str(path.resolve())
-    return fixes
+    paths = {key: Path(value).expanduser() for key, value in flat.items()
+             if key != "out_dir" and not key.startswith("tracking.") and _PATH_KEY_RE.search(key)
+             and value not in ("", "null") and "://" not in value}
+    return {key: str(path.resolve()) for key, path in paths.items() if not path.is_absolute()}
 
 
 MISSING_DATA_FIX = ("Download the dataset there, point the sweep's overrides (data.root) at it, or run the pipeline "
@@ -699,12 +670,10 @@ def _dataset_problem(flat: Mapping[str, str]) -> str | None:
     dataset = flat.get("data.dataset", flat.get("data.name", ""))
     if dataset in ("synthetic", "motorcycle"):
         return None
-    roots = {k: v for k, v in flat.items() if k.startswith("data.") and re.search(r"(^|\.|_)root$", k)
-             and v not in ("", "null")}
-    for key, value in roots.items():
-        if not os.path.exists(value):  # False, not an exception, for a name the OS refuses
-            return f"{key} = {value} does not exist (dataset {dataset or '?'})"
-    return None
+    # os.path.exists: False, not an exception, for a name the OS refuses
+    missing = [f"{key} = {value}" for key, value in flat.items() if key.startswith("data.")
+               and re.search(r"(^|\.|_)root$", key) and value not in ("", "null") and not os.path.exists(value)]
+    return f"{missing[0]} does not exist (dataset {dataset or '?'})" if missing else None
 
 
 def override_origins(spec: SweepSpec, overrides: Mapping[str, Any]) -> dict[str, str]:

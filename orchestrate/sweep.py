@@ -5,17 +5,9 @@ trials → create / reuse the MLflow parent and child runs while Ray starts (loc
 ``RAY_ADDRESS``) → run (or restore) the Tune experiment with a live progress table → set the MLflow runs' final
 statuses → write the summary (Markdown, CSV), plots, and log them to the parent run.
 
-Resume (the same command again) goes through Ray Tune: the sweep is one Tune experiment, ``<storage>/tune`` (a
-folder, or an object store such as ``s3://bucket/prefix/tune``: :mod:`orchestrate.storage`), and a re-run restores
-it (``Tuner.restore``): finished trials stay finished, interrupted and failed ones continue from the latest
-checkpoint Tune persisted for them (``ray.tune.get_checkpoint`` in :mod:`orchestrate.trial`), whatever node they
-land on. MLflow is the record of the runs (found by their tags, :mod:`orchestrate.runs`); the trials' configs, as
-Tune recorded them, must not have changed. ``--fresh`` deletes the storage folder and the workdir (the local MLflow
-store included; for a URI storage its ``tune/`` experiment in the object store) and starts a new experiment.
-Ctrl+C interrupts the Tune run (the trials stay unfinished in Tune's record), marks the unfinished runs KILLED
-and prints the command to resume; before the trials run (validation) it prints one line and exits with 130. A
-sweep of more than ``max_trials`` trials (the file's, ``--max-trials``, default 1000) is refused from its count
-before any trial is built.
+Resume (the same command again) restores the sweep's Tune experiment, ``<storage>/tune`` (a folder or an object
+store, :mod:`orchestrate.storage`); ``--fresh`` deletes it and the workdir; Ctrl+C stops the trials so that the
+same command continues them. See docs/sweeps.md, "Running, interrupting, resuming".
 """
 
 from __future__ import annotations
@@ -116,10 +108,7 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
 
 
 def _resume_command(spec: SweepSpec) -> str:
-    parts = ["python", "-m", "orchestrate.sweep", str(spec.source)]
-    if spec.smoke:
-        parts.append("--smoke")
-    return " ".join(parts)
+    return f"python -m orchestrate.sweep {spec.source}{' --smoke' if spec.smoke else ''}"
 
 
 # ------------------------------------------------------------------------------------------------ Ray glue
@@ -136,19 +125,17 @@ def _ray_resources(spec: SweepSpec) -> dict[str, float]:
 
 
 def _max_concurrent(spec: SweepSpec, cluster: Mapping[str, float], n_trials: int) -> int:
-    limits = [n_trials]
-    if spec.resources.total_cpu:
-        limits.append(int(cluster.get("CPU", 1) // spec.resources.total_cpu))
-    if spec.resources.total_gpu:
-        limits.append(int(cluster.get("GPU", 0) // spec.resources.total_gpu + 1e-9))
+    """Trials the cluster runs at once: each takes ``cpu × workers`` CPUs (> 0) and ``gpu × workers`` GPUs."""
+    resources = spec.resources
+    limits = [n_trials, int(cluster.get("CPU", 1) // (resources.cpu * resources.workers))]
+    if resources.gpu:
+        limits.append(int(cluster.get("GPU", 0) // (resources.gpu * resources.workers) + 1e-9))
     return max(1, min(limits))
 
 
 def trial_worker_env() -> dict[str, str]:
-    """Environment of the trial processes: ``OMP_WAIT_POLICY=PASSIVE`` (unless set here already), so that
-    OpenMP threads of trials sharing cores sleep instead of spinning against each other (spinning threads on
-    busy cores slow a trial by an order of magnitude: ``docs/performance.md``). The torch thread count of a trial
-    is ``train.num_threads`` (= its ``resources.cpu``), set by the trainer."""
+    """Environment of the trial processes: ``OMP_WAIT_POLICY=PASSIVE`` (unless set here already), so that OpenMP
+    threads of trials sharing cores sleep instead of spinning against each other (docs/performance.md)."""
     return {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
 
 
@@ -178,13 +165,12 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
     with hidden_native_lines(RAY_INIT_NOISE, enabled=not verbose):  # Ray's C++ auth-token line
         if address:
             warn_if_unauthenticated(address)
-            env.update(tracking_credentials_env())  # trials on other nodes do not inherit this environment
-            env.update(cluster_env or {})
+            # trials on other nodes do not inherit this environment
+            env = {**env, **tracking_credentials_env(), **(cluster_env or {})}
             ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env}, **quiet)
-            return True
-        # A new local instance, never a cluster someone else started on this machine, listening on 127.0.0.1 only.
-        start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
-                        env=env, **quiet)
+        else:  # a new local instance, never a cluster someone else started on this machine; 127.0.0.1 only
+            start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
+                            env=env, **quiet)
     return True
 
 
@@ -332,20 +318,18 @@ def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mappin
     """Every trial's final MLflow status (and its best checkpoint uploaded, its own time span), the summary and
     plots, logged to the parent run with its status; returns the summary rows and the files written."""
     t_end = time.time()
-    rows = []
     trial_outcomes = [outcomes.get(item.plan.trial_id, TrialOutcome("interrupted")) for item in resolved]
-    for item, outcome in zip(resolved, trial_outcomes, strict=True):
-        plan = item.plan
-        rows.append(TrialRow(trial_id=plan.trial_id, group_id=plan.group_id, point=plan.point, seed=plan.seed,
-                             status=outcome.status, value=outcome.value,
-                             checkpoint=str(outcome.checkpoint) if outcome.checkpoint else None,
-                             run_id=run_ids[plan.trial_id], error=outcome.error, curve=outcome.curve))
+    rows = [TrialRow(trial_id=item.plan.trial_id, group_id=item.plan.group_id, point=item.plan.point,
+                     seed=item.plan.seed, status=outcome.status, value=outcome.value,
+                     checkpoint=str(outcome.checkpoint) if outcome.checkpoint else None,
+                     run_id=run_ids[item.plan.trial_id], error=outcome.error, curve=outcome.curve)
+            for item, outcome in zip(resolved, trial_outcomes, strict=True)]
 
     def finish_trial(item: ResolvedTrial, outcome: TrialOutcome, row: TrialRow) -> None:
         if outcome.status == "finished":
             best = outcome.checkpoint
-            uploaded = best is not None and runs.has_artifact(row.run_id, f"{BEST_ARTIFACT}/{best.name}")
-            if best is not None and best.name == "best.pt" and not uploaded:
+            if (best is not None and best.name == "best.pt"
+                    and not runs.has_artifact(row.run_id, f"{BEST_ARTIFACT}/{best.name}")):
                 runs.log_artifacts(row.run_id, [best], artifact_path=BEST_ARTIFACT)
             if runs.status(row.run_id) != "FINISHED":
                 runs.set_status(row.run_id, "FINISHED")
@@ -517,10 +501,9 @@ def _print_outcome(outcome: SweepOutcome, stream: Any) -> None:
     spec = outcome.spec
     print(f"\n[{spec.name}] summary ({spec.metric.name}, {spec.metric.mode}; mean ± std over seeds):", file=stream)
     print(console_table(spec, outcome.rows), file=stream)
-    for path in outcome.files.get("summary", []):
-        print(f"  wrote {path}", file=stream)
-    for path in outcome.files.get("plots", []):
-        print(f"  plot  {path}", file=stream)
+    for label, key in (("wrote", "summary"), ("plot ", "plots")):
+        for path in outcome.files.get(key, []):
+            print(f"  {label} {path}", file=stream)
     print(f"  MLflow: {spec.mlflow.tracking_uri} experiment {spec.mlflow.experiment!r}, parent run "
           f"{outcome.parent_run_id}; browse with: python -m orchestrate.ui {spec.source}"
           f"{' --smoke' if spec.smoke else ''}", file=stream)
@@ -573,16 +556,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return _main(args)
-    except KeyboardInterrupt:
-        # Ctrl+C outside the Tune run (which handles it itself): validation, MLflow setup, the report.
-        print("interrupted (Ctrl+C); finished trials are kept, run the same command again to go on",
-              file=sys.stderr)
-        return 130
-
-
-def _main(args: argparse.Namespace) -> int:
-    try:
         spec, resolved = prepare(args.sweep_file, smoke=args.smoke, max_trials=args.max_trials, stream=sys.stderr,
                                  check_data=not args.dry_run)
         if args.dry_run:
@@ -596,6 +569,11 @@ def _main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Ctrl+C outside the Tune run (which handles it itself): validation, MLflow setup, the report.
+        print("interrupted (Ctrl+C); finished trials are kept, run the same command again to go on",
+              file=sys.stderr)
+        return 130
     if outcome.interrupted:
         return 130
     return 0 if outcome.ok else 1

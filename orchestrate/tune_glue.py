@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 from ray import tune
 from ray.tune.logger import JsonLoggerCallback
 
+from acfnet.atomic import atomic_write_text
 from acfnet.engine.hooks import HookBase
 
 if TYPE_CHECKING:
@@ -32,14 +33,11 @@ OUTPUT: dict[str, Any] = {"stream": None}
 
 
 class InterruptRelay(tune.Callback):
-    """Hands a Ctrl+C (:data:`INTERRUPTED`, set by the driver's handler) to Tune's own interruption.
-
-    Tune ends an interrupted run by saving the experiment state with the unfinished trials still pending or
-    running, so that ``Tuner.restore`` continues them from their checkpoints; a stopper would instead mark them
-    finished (``TERMINATED``) and a restore would never run them again. Tune 2.61 listens for that interruption
-    on SIGUSR1 (always) and SIGINT (unless ``TUNE_DISABLE_SIGINT_HANDLER``; the driver keeps SIGINT for its own
-    message and second-Ctrl+C abort). This callback raises SIGUSR1 in the driver at the next step of Tune's loop,
-    only when a Python handler (Tune's) is installed for it, so it can never kill the driver."""
+    """Hands a Ctrl+C (:data:`INTERRUPTED`, set by the driver's handler) to Tune's own interruption, which saves
+    the experiment with the unfinished trials pending so that ``Tuner.restore`` continues them (a stopper would
+    mark them finished). Tune 2.61 listens for it on SIGUSR1 (the driver keeps SIGINT for its own message and
+    second-Ctrl+C abort): this callback raises SIGUSR1 at the next step of Tune's loop, only when a Python
+    handler (Tune's) is installed for it, so it can never kill the driver."""
 
     def __init__(self) -> None:
         self.relayed = False
@@ -69,7 +67,6 @@ class TuneReportHook(HookBase):
         self.metric = payload["metric"]
         self._report = report
         self._pending: tuple[int, dict[str, float]] | None = None
-        self._pending_ckpt: tuple[int, str] | None = None
         self.last_metrics: dict[str, float] = {}
         self.last_checkpoint: str | None = None
         self.start_step = 0
@@ -95,8 +92,7 @@ class TuneReportHook(HookBase):
     # ----------------------------------------------------------------------------------- internals
     def record_eval(self, step: int, metrics: Mapping[str, Any]) -> None:
         """Hold the evaluation of ``step`` (validation metrics under ``val/``, as in MLflow) for reporting."""
-        if self._pending is not None:
-            self.flush()
+        self.flush()
         clean = {(str(k) if str(k).startswith("val/") else f"val/{k}"): float(v)
                  for k, v in metrics.items() if _is_number(v)}
         if self.metric not in clean:
@@ -113,22 +109,16 @@ class TuneReportHook(HookBase):
         self.last_checkpoint = str(path)
         if self._pending is not None and self._pending[0] != step:
             self.flush()
-        if self._pending is None:
-            self._pending = (int(step), {})
-        self._pending_ckpt = (int(step), str(path))
-        self.flush()
+        self._pending = self._pending or (int(step), {})
+        self.flush(str(path))
 
-    def flush(self) -> None:
-        """Report the held evaluation (with the checkpoint of its step, if one was written)."""
+    def flush(self, checkpoint: str | None = None) -> None:
+        """Report the held evaluation, with ``checkpoint`` (the one written at its step) when given."""
         if self._pending is None:
             return
-        step, metrics = self._pending
-        ckpt = self._pending_ckpt[1] if self._pending_ckpt and self._pending_ckpt[0] == step else None
-        self._pending = None
-        if ckpt is not None:
-            self._pending_ckpt = None
-        self._report({**metrics, "step": float(step), "start_step": float(self.start_step)}, ckpt)
-        if ckpt is not None:
+        (step, metrics), self._pending = self._pending, None
+        self._report({**metrics, "step": float(step), "start_step": float(self.start_step)}, checkpoint)
+        if checkpoint is not None:
             self.maybe_kill_self()
 
     def maybe_kill_self(self) -> None:
@@ -139,11 +129,7 @@ class TuneReportHook(HookBase):
         marker = Path(fault["marker"])
         if marker.exists():
             return
-        marker.parent.mkdir(parents=True, exist_ok=True)
-        with marker.open("w") as handle:
-            handle.write(f"killed at {time.time()}\n")
-            handle.flush()
-            os.fsync(handle.fileno())
+        atomic_write_text(marker, f"killed at {time.time()}\n")
         if fault.get("wipe_out_dir"):
             shutil.rmtree(self.out_dir, ignore_errors=True)
         os.kill(os.getpid(), signal.SIGKILL)
@@ -154,10 +140,9 @@ class RetryKeepsResultsJsonLogger(JsonLoggerCallback):
 
     Tune writes each trial's ``result.json`` in the driver's staging folder and copies it to ``storage`` only
     now and then. When a trial restarts from a checkpoint (a retry after its process died), Tune's writer first
-    replaces the staging file by the copy in storage, so every result reported since the last copy is gone (seen:
-    a data-parallel trial killed right after its first evaluation lost it, and with it the summary's first point
-    of the curve). Within one driver the staging file is always the newer one, so it is kept; only a driver that
-    has none (an experiment restored by a new run of the command) fetches it from storage.
+    replaces the staging file by the copy in storage, so every result reported since the last copy is gone (and
+    with it points of the summary's curve). Within one driver the staging file is always the newer one, so it is
+    kept; only a driver that has none (an experiment restored by a new run of the command) fetches it from storage.
     """
 
     def _restore_from_remote(self, file_name: str, trial: Any) -> None:
@@ -171,7 +156,6 @@ class QueueReportHook(TuneReportHook):
 
     def __init__(self, payload: Mapping[str, Any], queue: Any) -> None:
         super().__init__(payload, lambda metrics, ckpt: queue.put(("report", metrics, ckpt)))
-        self.queue = queue
 
     def maybe_kill_self(self) -> None:
         """No fault injection here: a data-parallel trial's fault kills the Tune trial's process (the relay)."""
