@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import zipfile
 
 import numpy as np
 import pytest
@@ -142,3 +143,20 @@ def test_extract_strips_wrapper_prefixes():
     assert sorted(extract_model_state({"state_dict": state})) == ["bias", "conv.weight", "head.weight"]
     with pytest.raises(CheckpointError, match="no model state"):
         extract_model_state({"model": {"a": 1}})
+
+
+def test_an_error_that_is_not_damage_propagates_from_the_zip_check(tmp_path, monkeypatch):
+    """Only what a damaged archive raises makes a checkpoint 'corrupt'. Anything else (here MemoryError while
+    the CRCs are read) must not: the scan would skip the newest good checkpoint, resume from an older one and
+    later overwrite it."""
+    for step in (1, 2):
+        torch.save({**_payload(), "step": step}, tmp_path / step_checkpoint_name(step))  # no sidecar: zip CRCs
+
+    def out_of_memory(self):
+        raise MemoryError
+
+    monkeypatch.setattr(zipfile.ZipFile, "testzip", out_of_memory)
+    with pytest.raises(MemoryError):
+        load_checkpoint(tmp_path / step_checkpoint_name(2))
+    with pytest.raises(MemoryError):
+        latest_valid_checkpoint(tmp_path)
