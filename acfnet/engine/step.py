@@ -8,8 +8,8 @@ gradient and the BatchNorm statistics):
 * :class:`EagerHeadStep` — the memory-saving step for a :class:`~acfnet.models.stereo.StereoModel` and the
   :class:`~acfnet.objective.AcfLoss`: each output's full-resolution head and Eq. 7 are run and differentiated
   as soon as that output exists, keeping only the gradients of its low-resolution cost (1/k³ of the volume)
-  and of the head's parameters, so at most one output's full-resolution activations are alive at a time
-  (docs/model.md, "Training").
+  and of the head's parameters, so at most one output's full-resolution activations are alive at a time;
+  ``total.backward()`` then runs through the trunk only (docs/model.md, "Memory-saving design", *Training*).
 
 Both are ``nn.Module`` s whose ``forward(left, right, disp_gt, grad_scale)`` is the step, so that
 ``DistributedDataParallel`` (which synchronises the gradients of what its ``forward`` ran) and

@@ -110,7 +110,8 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
     ``model``: a PSMNet-backbone :class:`StereoModel` with the official widths (``feature_channels = 32``,
     ``agg_channels = 32``, ``res_blocks = (3, 16, 3, 3)``, four SPP pools) of any variant; ``max_disp`` is
     free (no parameter depends on it). The upsampling and CENet layers keep their initialisation.
-    Raises CheckpointError naming the mismatching keys if anything does not map one to one.
+    Raises CheckpointError naming the mismatching keys if anything does not map one to one (BatchNorm
+    ``num_batches_tracked`` counters, absent from the official files, may be missing: ours are left as they are).
     """
     if model.cfg.backbone != "psmnet":
         raise CheckpointError(f"{source}: PSMNet weights need a model with backbone 'psmnet', got "
