@@ -188,8 +188,8 @@ KNOWN: tuple[Known, ...] = (
           'return self.status == "TERMINATED"',
           'return self.status in ("TERMINATED", "ERROR")', _SWEEP_TESTS),
     Known("the per-trial seed override is dropped", "orchestrate/spec.py",
-          'wiring.update({"out_dir": str(plan.out_dir), "train.seed": plan.seed})',
-          'wiring.update({"out_dir": str(plan.out_dir)})', _SWEEP_TESTS),
+          '"out_dir": str(plan.out_dir), "train.seed": plan.seed}',
+          '"out_dir": str(plan.out_dir)}', _SWEEP_TESTS),
 )
 
 
