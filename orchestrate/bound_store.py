@@ -5,7 +5,8 @@ address (``::``) whatever ``MASTER_ADDR`` says. Here rank 0 first opens a listen
 ``(MASTER_ADDR, MASTER_PORT)`` and starts a multi-tenant ``TCPStore`` server on it (``master_listen_fd``); the
 process group's own store, created right after with the same port and ``multi_tenant=True``, reuses that server.
 Every rank connects as before, so the training is unchanged. Where the socket cannot be opened (another OS, an
-address of another family), torch's default is kept and a warning says so.
+address of another family), torch's default is kept and a warning says so. A rendezvous store takes
+commands from whoever connects to it: that is why it must not listen on every interface.
 """
 
 from __future__ import annotations

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 
 def orphaned_placement_groups() -> list[str]:
-    """Hex ids of the live placement groups of this job whose creator actor is dead (needs a connected Ray)."""
+    """Hex ids of the live placement groups of this job whose creator actor is dead (needs a connected Ray).
+    Such a group serves nobody: the actor that would schedule into it is gone."""
     import ray
     from ray._private import state
     from ray.core.generated import gcs_pb2

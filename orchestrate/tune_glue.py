@@ -36,8 +36,8 @@ class InterruptRelay(tune.Callback):
     """Hands a Ctrl+C (:data:`INTERRUPTED`, set by the driver's handler) to Tune's own interruption, which saves
     the experiment with the unfinished trials pending so that ``Tuner.restore`` continues them (a stopper would
     mark them finished). Tune 2.61 listens for it on SIGUSR1 (the driver keeps SIGINT for its own message and
-    second-Ctrl+C abort): this callback raises SIGUSR1 at the next step of Tune's loop, only when a Python
-    handler (Tune's) is installed for it, so it can never kill the driver."""
+    second-Ctrl+C abort, through ``TUNE_DISABLE_SIGINT_HANDLER``): this callback raises SIGUSR1 at the next step
+    of Tune's loop, only when a Python handler (Tune's) is installed for it, so it can never kill the driver."""
 
     def __init__(self) -> None:
         self.relayed = False
