@@ -34,7 +34,6 @@ __all__ = [
     "ExperimentConfig",
     "TrackingConfig",
     "TrainConfig",
-    "config_from_dict",
     "dump_yaml",
     "flatten",
     "from_dict",
@@ -424,11 +423,6 @@ def from_dict(cls: Any, data: Mapping[str, Any], *, source: str | None = None, p
     if cls is ExperimentConfig:
         _experiment_namespace()
     return convert(cls, data, prefix=prefix, sources=Sources(source))
-
-
-def config_from_dict(d: Mapping[str, Any], source: str | None = None) -> ExperimentConfig:
-    """An :class:`ExperimentConfig` from a plain dict (e.g. the one stored in a checkpoint), validated."""
-    return from_dict(ExperimentConfig, d, source=source)
 
 
 def load_config(

@@ -151,7 +151,7 @@ TARGETS: tuple[Target, ...] = (
                                  "read_middlebury_calib", "read_disparity"),
            ("tests/data/test_io_edges.py", "tests/data/test_io.py", "tests/data/test_bad_input.py")),
     Target("acfnet/engine/checkpoint.py", ("save_checkpoint", "verify_checkpoint", "load_checkpoint",
-                                           "step_checkpoint_name", "list_step_checkpoints", "latest_valid_checkpoint",
+                                           "step_checkpoint_name", "list_step_checkpoints", "scan_step_checkpoints",
                                            "prune_step_checkpoints", "capture_rng_state", "restore_rng_state",
                                            "extract_model_state"), _CHECKPOINT_TESTS),
     Target("orchestrate/sweep.py", ("run_sweep",), _SWEEP_TESTS),

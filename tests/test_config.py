@@ -14,7 +14,6 @@ from acfnet.config import (
     EvalConfig,
     ExperimentConfig,
     TrainConfig,
-    config_from_dict,
     dump_yaml,
     flatten,
     from_dict,
@@ -210,7 +209,7 @@ def test_to_dict_round_trips_and_flatten_gives_strings(tmp_path):
     cfg = load_config("synthetic_acfnet_uniform")
     plain = to_dict(cfg)
     assert isinstance(plain["data"]["crop"], list)
-    assert config_from_dict(plain) == cfg
+    assert from_dict(ExperimentConfig, plain) == cfg
     path = dump_yaml(cfg, tmp_path / "resolved.yaml")
     assert load_config(path) == dataclasses.replace(cfg, name="synthetic_acfnet_uniform")
     flat = flatten(cfg)

@@ -217,11 +217,6 @@ def scan_step_checkpoints(
     return None, rejected
 
 
-def latest_valid_checkpoint(folder: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]] | None:
-    """The newest step checkpoint of ``folder`` that verifies and loads, or None (:func:`scan_step_checkpoints`)."""
-    return scan_step_checkpoints(folder)[0]
-
-
 def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> list[Path]:
     """Delete all but the newest ``keep_last`` step checkpoints (and their sidecars); returns the deleted."""
     removed = []

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from acfnet.config import ExperimentConfig, config_from_dict, flatten
+from acfnet.config import ExperimentConfig, flatten, from_dict
 from acfnet.engine.build import build_eval_loader, evaluate_under
 from acfnet.engine.checkpoint import extract_model_state, load_checkpoint, load_model_state
 from acfnet.engine.results import CHECKPOINT_DIR
@@ -95,7 +95,7 @@ def load_trained_model(checkpoint: str | os.PathLike[str], *, device: str = "aut
     payload = load_checkpoint(path)
     cfg: ExperimentConfig | None = None
     if isinstance(payload.get("config"), dict):
-        cfg = config_from_dict(payload["config"], source=f"the config stored in {path}")
+        cfg = from_dict(ExperimentConfig, payload["config"], source=f"the config stored in {path}")
     record = read_model_record(payload, str(path))
     if record is None:
         from acfnet.models.dmb_import import dmb_hint

@@ -12,13 +12,13 @@ from acfnet.engine.checkpoint import (
     capture_rng_state,
     describe_state_mismatch,
     extract_model_state,
-    latest_valid_checkpoint,
     list_step_checkpoints,
     load_checkpoint,
     load_model_state,
     prune_step_checkpoints,
     restore_rng_state,
     save_checkpoint,
+    scan_step_checkpoints,
     sidecar_path,
     step_checkpoint_name,
     verify_checkpoint,
@@ -96,8 +96,9 @@ def test_latest_valid_skips_a_corrupt_newest(tmp_path):
     newest = tmp_path / step_checkpoint_name(3)
     newest.write_bytes(newest.read_bytes()[:100])
     with pytest.warns(RuntimeWarning, match="step-00000003"):
-        path, payload = latest_valid_checkpoint(tmp_path)
+        (path, payload), rejected = scan_step_checkpoints(tmp_path)
     assert payload["step"] == 2 and path.name == step_checkpoint_name(2)
+    assert [p for p, _ in rejected] == [newest]
 
 
 def test_prune_keeps_the_newest(tmp_path):
