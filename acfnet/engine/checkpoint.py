@@ -133,9 +133,14 @@ def verify_checkpoint(path: str | os.PathLike[str]) -> bool:
     return True
 
 
-def _load_failure(target: Path, exc: BaseException) -> str:
-    """The message for a checkpoint ``torch.load(weights_only=True)`` could not read. torch's own text for a
-    weights-only refusal explains how to load the file anyway; only its reason (the offending global) is kept."""
+_ACFNET_FILES = ("Use a checkpoint written by acfnet (a training run, or `python -m acfnet convert-psmnet` for PSMNet "
+                 "weights).")
+
+
+def _load_failure(target: Path, exc: BaseException, fix: str) -> str:
+    """The message for a checkpoint ``torch.load(weights_only=True)`` could not read, ending a refusal with
+    ``fix``. torch's own text for a weights-only refusal explains how to load the file anyway; only its reason
+    (the offending global) is kept."""
     text = _ANSI_ESCAPE.sub("", str(exc)).strip()
     if isinstance(exc, pickle.UnpicklingError) and "weights only" in text.lower():
         match = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\.\s|\.?$)", text, flags=re.MULTILINE)
@@ -143,14 +148,22 @@ def _load_failure(target: Path, exc: BaseException) -> str:
         reason = re.sub(r"\s*was not an allowed global by default", "", reason)
         return (
             f"{target}: refused: the file holds Python objects other than tensors and plain data ({reason}). "
-            "acfnet reads checkpoints as tensors and plain data only and never runs code from a file, so it was "
-            "not loaded. Use a checkpoint written by acfnet (a training run, or `python -m acfnet convert-psmnet` "
-            "for PSMNet weights)."
+            f"acfnet reads checkpoints as tensors and plain data only and never runs code from a file, so it was "
+            f"not loaded. {fix}"
         )
     first = text.splitlines()[0] if text else type(exc).__name__
     if re.search(r"weights_only|safe_globals|trust", first):
         first = type(exc).__name__  # never repeat advice to load unsafely
     return f"{target}: cannot read the checkpoint (corrupt, truncated or not a torch file): {first}"
+
+
+def load_plain_data(target: Path, map_location: str | torch.device = "cpu", fix: str = _ACFNET_FILES) -> Any:
+    """``torch.load(target, weights_only=True)``, unverified; CheckpointError naming the file (never torch's
+    advice on loading it unsafely, a refusal ending with ``fix``) for whatever a damaged or foreign file raises."""
+    try:
+        return torch.load(target, map_location=map_location, weights_only=True)
+    except Exception as exc:  # a damaged pickle can raise nearly anything (IndexError, KeyError, struct.error…)
+        raise CheckpointError(_load_failure(target, exc, fix)) from None
 
 
 def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
@@ -168,10 +181,7 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
             RuntimeWarning,
             stacklevel=2,
         )
-    try:
-        payload = torch.load(target, map_location=map_location, weights_only=True)
-    except Exception as exc:  # a damaged pickle can raise nearly anything (IndexError, KeyError, struct.error…)
-        raise CheckpointError(_load_failure(target, exc)) from None
+    payload = load_plain_data(target, map_location)
     if not isinstance(payload, dict):
         raise CheckpointError(f"{target}: expected a dict checkpoint, found {type(payload).__name__}")
     return payload

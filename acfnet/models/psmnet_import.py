@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import io
 import os
-import pickle
-import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -148,14 +146,12 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
 
 
 def _load_file(path: Path) -> Any:
+    """A foreign checkpoint to convert, read as tensors and plain data only (CheckpointError otherwise)."""
+    from acfnet.engine.checkpoint import load_plain_data
+
     if not path.is_file():
         raise CheckpointError(f"{path}: file not found")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: cannot read it as a torch checkpoint with weights_only=True "
-                              f"(truncated, or holding objects other than tensors): {first}") from None
+    return load_plain_data(path, fix="Convert the file as its authors released it.")
 
 
 def save_converted(dst: Path, model: StereoModel, cfg: ModelConfig, origin: Mapping[str, str]) -> None:

@@ -135,3 +135,21 @@ def test_convert_and_initialise_adaptive(tmp_path: Path) -> None:
         assert mismatched == []
     with pytest.raises(CheckpointError, match="not found"):
         convert_psmnet_checkpoint(tmp_path / "missing.tar", dst)
+
+
+class _Pickled:
+    """An arbitrary class: a file holding it is refused by torch.load(weights_only=True)."""
+
+
+def test_a_file_with_python_objects_is_refused_without_torchs_advice(tmp_path):
+    # torch's own refusal says how to load the file anyway ("can still be loaded ... if you trust the source"),
+    # in ANSI bold; the converters' message names the file and the reason only.
+    src = tmp_path / "evil.tar"
+    torch.save({"state_dict": {}, "obj": _Pickled()}, src)
+    with pytest.raises(CheckpointError, match="refused") as info:
+        convert_psmnet_checkpoint(src, tmp_path / "out.pt")
+    message = str(info.value)
+    assert "evil.tar" in message and "_Pickled" in message
+    for advice in ("weights_only=False", "can still be", "trust", "\x1b["):
+        assert advice not in message
+    assert not (tmp_path / "out.pt").exists()
