@@ -287,14 +287,17 @@ def extract_model_state(payload: Mapping[str, Any], source: str = "checkpoint") 
 
 
 def describe_state_mismatch(
-    expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor], limit: int = 8
+    expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor], limit: int = 8, *,
+    counters_optional: bool = False,
 ) -> str | None:
     """A one-paragraph description of how state dict ``found`` differs from ``expected``, or None if it fits.
 
     Names missing keys, unexpected keys and shape-mismatched tensors (``name: checkpoint [..] vs model [..]``),
-    at most ``limit`` of each.
+    at most ``limit`` of each. ``counters_optional``: BatchNorm's ``num_batches_tracked`` counters may be
+    missing (torch < 0.4.1 wrote none).
     """
-    missing = [k for k in expected if k not in found]
+    missing = [k for k in expected
+               if k not in found and not (counters_optional and k.endswith("num_batches_tracked"))]
     unexpected = [k for k in found if k not in expected]
     shapes = [
         f"{k}: checkpoint {list(found[k].shape)} vs model {list(expected[k].shape)}"

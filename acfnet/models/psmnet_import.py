@@ -119,17 +119,14 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
         mapped = {k if k.startswith("feature_extraction.") else f"aggregation.{k}": v for k, v in raw.items()}
     else:
         mapped = {k: v for k, v in raw.items() if k.startswith(("feature_extraction.", "aggregation."))}
+    from acfnet.engine.checkpoint import describe_state_mismatch
+
     target = model.state_dict()
-    backbone_keys = [k for k in target if k.startswith(("feature_extraction.", "aggregation."))]
-    unexpected = sorted(k for k in mapped if k not in target)
-    missing = sorted(k for k in backbone_keys if k not in mapped and not k.endswith("num_batches_tracked"))
-    shapes = sorted(f"{k}: file {list(v.shape)} vs model {list(target[k].shape)}" for k, v in mapped.items()
-                    if k in target and tuple(v.shape) != tuple(target[k].shape))
-    if unexpected or missing or shapes:
-        parts = named_counts((("keys the model lacks", unexpected), ("model tensors missing in the file", missing),
-                              ("shape mismatches", shapes)), 6)
+    backbone = {k: v for k, v in target.items() if k.startswith(("feature_extraction.", "aggregation."))}
+    problem = describe_state_mismatch(backbone, mapped, 6, counters_optional=True)
+    if problem is not None:
         raise CheckpointError(
-            f"{source}: does not match our PSMNet ({parts}). The model needs the official widths: "
+            f"{source}: does not match our PSMNet ({problem}). The model needs the official widths: "
             "model.feature_channels=32, agg_channels=32, res_blocks=[3, 16, 3, 3], four spp_pools"
         )
     report = ImportReport()
