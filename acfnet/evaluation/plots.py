@@ -213,8 +213,7 @@ def plot_cost_distributions(
             label=rf"$\hat{{d}}$ = {estimate[index]:.1f}",
         )
         axes.set_title(f"pixel (y={y}, x={x})", fontsize=9)
-        axes.set_xlabel("disparity d [px]")
-        axes.set_ylabel("probability")
+        axes.set(xlabel="disparity d [px]", ylabel="probability")
         axes.legend(fontsize=7)
     if title:
         figure.suptitle(title)
@@ -235,8 +234,7 @@ def plot_sigma_histogram(
     axes = figure.add_subplot(1, 1, 1)
     weights = np.full(values.shape, 100.0 / values.size)
     axes.hist(values, bins=50, weights=weights, color="tab:blue")
-    axes.set_xlabel("σ [px]")
-    axes.set_ylabel("pixels [%]")
+    axes.set(xlabel="σ [px]", ylabel="pixels [%]")
     axes.set_title(f"σ over the scored pixels (n = {values.size:,})", fontsize=9)
     figure.tight_layout()
     return atomic_write_figure(path, figure)
@@ -259,10 +257,7 @@ def plot_sparsification(result: SparsificationResult, path: str | os.PathLike[st
     axes.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     axes.text(1.02, 0.0, f"AUSE = {result.ause:.4f}\nfull EPE = {result.full_epe:.3f} px\nn = {result.num_pixels:,}",
               transform=axes.transAxes, ha="left", va="bottom", fontsize=8)
-    axes.set_xlabel("removed pixels [%]")
-    axes.set_ylabel("EPE / EPE of all pixels")
-    axes.set_xlim(0.0, 100.0)
-    axes.set_ylim(bottom=0.0)
+    axes.set(xlabel="removed pixels [%]", ylabel="EPE / EPE of all pixels", xlim=(0.0, 100.0), ylim=(0.0, None))
     figure.tight_layout()
     return atomic_write_figure(path, figure)
 
