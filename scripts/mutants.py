@@ -134,7 +134,7 @@ TARGETS: tuple[Target, ...] = (
            ("tests/evaluation/test_metric_edges.py", "tests/evaluation/test_benchmarks.py",
             "tests/evaluation/test_run.py")),
     Target("acfnet/evaluation/sparsification.py", ("_curve_from_order_keys", "sparsification_curve", "oracle_curve",
-                                                   "random_curve", "area_between", "ause", "fraction_to_halve_epe",
+                                                   "random_curve", "area_between", "fraction_to_halve_epe",
                                                    "sparsification", "SparsificationAccumulator.update",
                                                    "SparsificationAccumulator.pairs",
                                                    "SparsificationAccumulator.compute"),

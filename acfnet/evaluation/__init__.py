@@ -35,7 +35,7 @@ _EXPORTS = {
     "SparsificationAccumulator": "acfnet.evaluation.sparsification",
     "SparsificationCurve": "acfnet.evaluation.sparsification",
     "SparsificationResult": "acfnet.evaluation.sparsification",
-    "ause": "acfnet.evaluation.sparsification",
+    "area_between": "acfnet.evaluation.sparsification",
     "fraction_to_halve_epe": "acfnet.evaluation.sparsification",
     "oracle_curve": "acfnet.evaluation.sparsification",
     "random_curve": "acfnet.evaluation.sparsification",

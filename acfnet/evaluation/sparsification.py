@@ -144,17 +144,12 @@ def random_curve(
 
 
 def area_between(curve: SparsificationCurve, reference: SparsificationCurve) -> float:
-    """Trapezoid-rule area of ``curve − reference`` over the removed fractions."""
+    """Trapezoid-rule area of ``curve − reference`` over the removed fractions (AUSE: σ curve − oracle curve)."""
     if not np.array_equal(curve.fractions, reference.fractions):
         raise ValueError("sparsification: the two curves were computed at different removed fractions")
     difference = curve.values - reference.values
     widths = np.diff(curve.fractions)
     return float(np.sum(0.5 * (difference[1:] + difference[:-1]) * widths))
-
-
-def ause(sigma: SparsificationCurve, oracle: SparsificationCurve) -> float:
-    """AUSE: area between the σ curve and the oracle curve (trapezoid over the removed fractions)."""
-    return area_between(sigma, oracle)
 
 
 def fraction_to_halve_epe(curve: SparsificationCurve, level: float = 0.5) -> float:
@@ -197,7 +192,7 @@ def sparsification(
         sigma=sigma,
         oracle=oracle,
         random=rand,
-        ause=ause(sigma, oracle),
+        ause=area_between(sigma, oracle),
         random_ause=area_between(rand, oracle),
         fraction_to_halve_epe=fraction_to_halve_epe(sigma),
         oracle_fraction_to_halve_epe=fraction_to_halve_epe(oracle),

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from acfnet.evaluation.sparsification import (
     SparsificationAccumulator,
     SparsificationCurve,
-    ause,
+    area_between,
     fraction_to_halve_epe,
     oracle_curve,
     random_curve,
@@ -106,7 +106,7 @@ def test_ause_rejects_different_fraction_grids() -> None:
     a = SparsificationCurve(np.array([0.0, 0.5]), np.array([1.0, 1.0]))
     b = SparsificationCurve(np.array([0.0, 0.4]), np.array([1.0, 1.0]))
     with pytest.raises(ValueError, match="different removed fractions"):
-        ause(a, b)
+        area_between(a, b)
 
 
 def test_invalid_fractions_are_refused() -> None:
