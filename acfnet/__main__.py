@@ -216,11 +216,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
         "right": str(args.right),
         "checkpoint": str(args.checkpoint),
         "step": loaded.step,
-        "model": {
-            "backbone": loaded.model_config.backbone,
-            "variant": loaded.model_config.variant,
-            "max_disp": max_disp,
-        },
+        "model": {key: getattr(loaded.model_config, key) for key in ("backbone", "variant", "max_disp")},
         "s": loaded.s,
         "eps": loaded.eps,
         "size": list(disp.shape),
@@ -402,11 +398,6 @@ def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> a
     return args
 
 
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (0 ok, 2 user error)."""
     parser = build_parser()
@@ -417,7 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (AcfnetError, OSError) as exc:  # OSError: a file or folder that cannot be read / written
         if args.debug:
             raise
-        print(f"error: {_one_line(exc)}", file=sys.stderr)
+        print(f"error: {' '.join(str(exc).split()) or type(exc).__name__}", file=sys.stderr)  # one line
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
         if args.debug:

@@ -243,14 +243,8 @@ class Trainer:
         epoch, batch_in_epoch = self.epoch, self.batch_in_epoch
         if batch_in_epoch >= self.steps_per_epoch:
             epoch, batch_in_epoch = epoch + 1, 0
-        best = None
-        if self.best_value is not None:
-            best = {
-                "metric": self.tcfg.best_metric,
-                "mode": self.tcfg.best_mode,
-                "value": self.best_value,
-                "step": self.best_step,
-            }
+        best = None if self.best_value is None else {"metric": self.tcfg.best_metric, "mode": self.tcfg.best_mode,
+                                                      "value": self.best_value, "step": self.best_step}
         return {
             "format": CHECKPOINT_FORMAT,
             "version": CHECKPOINT_VERSION,
