@@ -1,14 +1,6 @@
-"""A DataLoader whose worker errors name the sample, with seeded workers.
-
-An exception raised while loading item ``i`` is re-raised as :class:`acfnet.errors.DataError`
-``"<dataset>[i] (sample '<name>'): <Type>: <message>"`` (from a worker, PyTorch carries it to the main
-process with the worker traceback), so the sample name reaches the user instead of a bare "worker exited".
-
-Reproducibility: the loader's ``torch.Generator`` is seeded with ``seed`` (shuffling order and PyTorch's
-per-worker seeds); each worker seeds ``random`` and ``numpy`` from its torch seed, so crops and any numpy /
-random use in a transform repeat for the same ``seed``, ``batch_size`` and ``num_workers``. A loader never
-starts more workers than the cores this process may run on (:func:`available_cpus`, :func:`cap_num_workers`):
-more processes than cores only compete for them, and PyTorch warns about it on every loader.
+"""A DataLoader whose worker errors name the sample (:class:`NamedErrorDataset`), with seeded workers, never
+more than the cores this process may use (:func:`cap_num_workers`). Errors, seeding and the cap:
+docs/datasets.md, "Loader".
 """
 
 from __future__ import annotations

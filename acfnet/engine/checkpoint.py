@@ -1,27 +1,11 @@
 """Checkpoints: atomic writes, integrity check, RNG state, model-state matching with clear errors.
 
-File layout of a training run (``<out_dir>/checkpoints/``)::
-
-    step-00001000.pt          a full checkpoint (see below); the last ``keep_last`` are kept
-    step-00001000.pt.sha256   its SHA-256 in ``sha256sum`` format (``sha256sum -c`` checks it)
-    best.pt (+ .sha256)       the checkpoint with the best validation metric so far
-
-A checkpoint is a ``torch.save``'d dict of plain data and tensors only, so that
-``torch.load(path, weights_only=True)`` reads it::
-
-    format: "acfnet-checkpoint", version: 1
-    step: int (optimizer steps done), epoch: int, batch_in_epoch: int (batches of `epoch` already used)
-    model, optimizer, scheduler: state dicts; scaler: GradScaler state dict or None
-    rng: {"python": [...], "numpy": {...}, "torch": ByteTensor, "cuda": [ByteTensor, ...]}
-    config: the ExperimentConfig as a plain dict (acfnet.config.to_dict)
-    model_options: the model record, what the weights compute beyond their shapes (acfnet.models.record)
-    metrics: last validation metrics; best: {"metric", "mode", "value", "step"} or None
-
-Writing is atomic (temp file, fsync, rename), and the pair (file, sidecar) is replaced in a crash-safe order
-(:func:`save_checkpoint`). Reading verifies the sidecar's SHA-256, or without one the CRC-32 of every zip member,
-and loads with ``torch.load(weights_only=True)`` only; a file that needs anything else is refused (our message
-never suggests a way around that). The guarantees and why this order: docs/training.md, "Checkpoints and
-resume".
+A run's ``<out_dir>/checkpoints/`` holds ``step-00001000.pt`` (the last ``keep_last``) and ``best.pt`` (the best
+validation metric so far), each with a ``.sha256`` sidecar in ``sha256sum`` format. A checkpoint is a
+``torch.save``'d dict of plain data and tensors (``Trainer._payload``), read only with
+``torch.load(weights_only=True)`` after its sidecar's SHA-256 (without one: every zip member's CRC-32) is
+verified; a file that needs anything else is refused, and our message never suggests a way around that. Its
+keys, the crash-safe order of file and sidecar, and why: docs/training.md, "Checkpoints and resume".
 """
 
 from __future__ import annotations
