@@ -54,10 +54,13 @@ KITTI_ERROR_COLOR_TABLE = np.array(
 """The devkit's log-colour error table: rows ``(E_low, E_high, r, g, b)`` for ``E_low ≤ E < E_high`` where
 ``E`` is the D1-normalised error (``E > 1`` ⇔ D1 outlier)."""
 
+def as_numpy(array: np.ndarray | torch.Tensor) -> np.ndarray:
+    """A tensor as a NumPy array (detached, float32, on the CPU); anything else through ``np.asarray``."""
+    return array.detach().float().cpu().numpy() if isinstance(array, torch.Tensor) else np.asarray(array)
+
+
 def _to_numpy(array: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
-    if isinstance(array, torch.Tensor):
-        array = array.detach().float().cpu().numpy()
-    array = np.asarray(array, dtype=np.float64)
+    array = np.asarray(as_numpy(array), dtype=np.float64)
     if array.ndim != 2:
         raise ValueError(f"{name}: expected a disparity map [H, W], got shape {array.shape}")
     return array

@@ -27,7 +27,13 @@ import torch
 
 from acfnet.atomic import atomic_write_figure
 from acfnet.data.transforms import IMAGENET_MEAN, IMAGENET_STD
-from acfnet.evaluation.colormaps import KITTI_ERROR_COLOR_TABLE, disp_error_image, disp_to_color, sigma_to_gray
+from acfnet.evaluation.colormaps import (
+    KITTI_ERROR_COLOR_TABLE,
+    as_numpy,
+    disp_error_image,
+    disp_to_color,
+    sigma_to_gray,
+)
 from acfnet.evaluation.sparsification import SparsificationResult
 from acfnet.reference.disparity import soft_argmin, softmax
 from acfnet.reference.labels import unimodal_labels
@@ -38,14 +44,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 
-def _numpy(array: np.ndarray | torch.Tensor) -> np.ndarray:
-    if isinstance(array, torch.Tensor):
-        return array.detach().float().cpu().numpy()
-    return np.asarray(array)
-
-
 def _map2d(array: np.ndarray | torch.Tensor, name: str) -> np.ndarray:
-    values = _numpy(array).astype(np.float64)
+    values = as_numpy(array).astype(np.float64)
     while values.ndim > 2 and values.shape[0] == 1:
         values = values[0]
     if values.ndim != 2:
@@ -60,7 +60,7 @@ def image_to_uint8(image: np.ndarray | torch.Tensor) -> np.ndarray:
     Floats with a negative value are taken as ImageNet-normalised (the loaders' output), others as ``[0, 1]``
     (or ``[0, 255]`` if larger).
     """
-    values = _numpy(image)
+    values = as_numpy(image)
     while values.ndim > 3 and values.shape[0] == 1:
         values = values[0]
     if values.ndim != 3:
@@ -179,19 +179,19 @@ def plot_cost_distributions(
     candidates = int(cost.shape[0])
     if gt.shape != tuple(cost.shape[1:]):
         raise ValueError(f"plot_cost_distributions: cost {tuple(cost.shape)} and disp_gt {gt.shape} differ in H, W")
-    sigma_values = _numpy(sigma).astype(np.float64)
+    sigma_values = as_numpy(sigma).astype(np.float64)
     sigma_map = np.broadcast_to(sigma_values, gt.shape) if sigma_values.ndim == 0 else _map2d(sigma_values, "sigma")
     if sigma_map.shape != gt.shape:
         raise ValueError(f"plot_cost_distributions: sigma {sigma_map.shape} and disp_gt {gt.shape} differ")
     if pixels is None:
-        disp = soft_argmin(_numpy(cost)[None])[0] if disp is None else disp
+        disp = soft_argmin(as_numpy(cost)[None])[0] if disp is None else disp
         pixels = choose_pixels(disp, gt, count=3)
     pixels = [(int(y), int(x)) for y, x in pixels]
     if not pixels:
         raise ValueError("plot_cost_distributions: no pixel with known ground truth to show")
     ys, xs = map(list, zip(*pixels))
     columns = cost[:, ys, xs]  # [D, number of pixels], torch or NumPy alike
-    probability = softmax(-_numpy(columns).astype(np.float64), axis=0)  # [D, number of pixels]
+    probability = softmax(-as_numpy(columns).astype(np.float64), axis=0)  # [D, number of pixels]
     d = np.arange(candidates, dtype=np.float64)
     estimate = d @ probability  # soft argmin (Eq. 1) at each pixel
 
@@ -226,7 +226,7 @@ def plot_sigma_histogram(
     path: str | os.PathLike[str],
 ) -> Path:
     """Fig. 7: histogram (share of pixels per bin) of σ values (any shape; non-finite dropped)."""
-    values = _numpy(sigma).astype(np.float64).reshape(-1)
+    values = as_numpy(sigma).astype(np.float64).reshape(-1)
     values = values[np.isfinite(values)]
     if values.size == 0:
         raise ValueError("plot_sigma_histogram: no finite σ value to plot")
