@@ -374,7 +374,7 @@ _RATE_PREFIXES = ("bad", "d1", "3pe", "out_noc", "out_all", "density", "share")
 def _format_value(key: str, value: float) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "n/a"
-    if key.endswith("num_pixels") or key == "num_images" or key.endswith("num_pixels_seen"):
+    if key == "num_images" or key.endswith(("num_pixels", "num_pixels_seen")):
         return f"{int(value):d}"
     if any(part.startswith(_RATE_PREFIXES) for part in key.split("/")) or "fraction_to_halve" in key:
         return f"{100.0 * value:.2f} %"
@@ -418,16 +418,10 @@ def format_table(results: Mapping[str, object], *, benchmark: str | None = None,
             (key, *(_format_value(key, metrics.get(key + suffix, math.nan)) for suffix in suffixes))
             for key in base_keys
         ])
-    other = [
-        k
-        for k in metrics
-        if isinstance(k, str)
-        and not k.endswith(("/per_image", "/pixel_pooled"))
-        and k not in base_keys
-        and isinstance(metrics[k], (int, float))
-    ]
+    other = [(k, _format_value(k, float(v))) for k, v in metrics.items() if isinstance(k, str)
+             and isinstance(v, (int, float)) and not k.endswith(("/per_image", "/pixel_pooled")) and k not in base_keys]
     if other:
-        lines += _markdown_table(("quantity", "value"), [(k, _format_value(k, float(metrics[k]))) for k in other])
+        lines += _markdown_table(("quantity", "value"), other)
     return "\n".join(lines)
 
 
