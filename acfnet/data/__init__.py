@@ -12,41 +12,18 @@ OpenCV (never Ray, MLflow or matplotlib; scikit-image only for Motorcycle).
 
 from acfnet.lazy import lazy_exports
 
-_EXPORTS = {
-    "build_dataset": "acfnet.data.build",
-    "DATASETS": "acfnet.data.config",
-    "DataConfig": "acfnet.data.config",
-    "SyntheticConfig": "acfnet.data.config",
-    "read_disparity": "acfnet.data.io",
-    "read_image": "acfnet.data.io",
-    "read_kitti_disparity": "acfnet.data.io",
-    "read_middlebury_calib": "acfnet.data.io",
-    "read_middlebury_disparity": "acfnet.data.io",
-    "read_middlebury_nocc_mask": "acfnet.data.io",
-    "read_pfm": "acfnet.data.io",
-    "write_image": "acfnet.data.io",
-    "write_kitti_disparity": "acfnet.data.io",
-    "write_pfm": "acfnet.data.io",
-    "KittiDataset": "acfnet.data.kitti",
-    "NamedErrorDataset": "acfnet.data.loader",
-    "make_loader": "acfnet.data.loader",
-    "MiddleburyDataset": "acfnet.data.middlebury",
-    "MotorcycleDataset": "acfnet.data.motorcycle",
-    "load_motorcycle": "acfnet.data.motorcycle",
-    "StereoDataset": "acfnet.data.sample",
-    "StereoSample": "acfnet.data.sample",
-    "SceneFlowDataset": "acfnet.data.sceneflow",
-    "SyntheticStereoDataset": "acfnet.data.synthetic",
-    "generate_stereo_sample": "acfnet.data.synthetic",
-    "IMAGENET_MEAN": "acfnet.data.transforms",
-    "IMAGENET_STD": "acfnet.data.transforms",
-    "EvalTransform": "acfnet.data.transforms",
-    "RandomCrop": "acfnet.data.transforms",
-    "TrainTransform": "acfnet.data.transforms",
-    "collate": "acfnet.data.transforms",
-    "unpad": "acfnet.data.transforms",
-    "unpad_each": "acfnet.data.transforms",
-}
-
-
-__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)
+__getattr__, __all__ = lazy_exports(__name__, {
+    "build": ("build_dataset",),
+    "config": ("DATASETS", "DataConfig", "SyntheticConfig"),
+    "io": ("read_disparity", "read_image", "read_kitti_disparity", "read_middlebury_calib", "read_middlebury_disparity",
+           "read_middlebury_nocc_mask", "read_pfm", "write_image", "write_kitti_disparity", "write_pfm"),
+    "kitti": ("KittiDataset",),
+    "loader": ("NamedErrorDataset", "make_loader"),
+    "middlebury": ("MiddleburyDataset",),
+    "motorcycle": ("MotorcycleDataset", "load_motorcycle"),
+    "sample": ("StereoDataset", "StereoSample"),
+    "sceneflow": ("SceneFlowDataset",),
+    "synthetic": ("SyntheticStereoDataset", "generate_stereo_sample"),
+    "transforms": ("IMAGENET_MEAN", "IMAGENET_STD", "EvalTransform", "RandomCrop", "TrainTransform", "collate", "unpad",
+                   "unpad_each"),
+})

@@ -16,32 +16,14 @@ module (``benchmarks`` does) sets the package attribute to the module, which wou
 from acfnet.evaluation.sparsification import sparsification as sparsification
 from acfnet.lazy import lazy_exports
 
-_EXPORTS = {
-    "BENCHMARKS": "acfnet.evaluation.benchmarks",
-    "PROTOCOLS": "acfnet.evaluation.benchmarks",
-    "BenchmarkProtocol": "acfnet.evaluation.benchmarks",
-    "MetricAccumulator": "acfnet.evaluation.benchmarks",
-    "format_table": "acfnet.evaluation.benchmarks",
-    "get_protocol": "acfnet.evaluation.benchmarks",
-    "write_json": "acfnet.evaluation.benchmarks",
-    "disp_error_image": "acfnet.evaluation.colormaps",
-    "disp_to_color": "acfnet.evaluation.colormaps",
-    "OcclusionMasks": "acfnet.evaluation.occlusion",
-    "occlusion_from_disparities": "acfnet.evaluation.occlusion",
-    "occlusion_from_disparities_np": "acfnet.evaluation.occlusion",
-    "occlusion_from_disparities_torch": "acfnet.evaluation.occlusion",
-    "PER_SAMPLE_KEY": "acfnet.evaluation.run",
-    "evaluate_model": "acfnet.evaluation.run",
-    "SparsificationAccumulator": "acfnet.evaluation.sparsification",
-    "SparsificationCurve": "acfnet.evaluation.sparsification",
-    "SparsificationResult": "acfnet.evaluation.sparsification",
-    "area_between": "acfnet.evaluation.sparsification",
-    "fraction_to_halve_epe": "acfnet.evaluation.sparsification",
-    "oracle_curve": "acfnet.evaluation.sparsification",
-    "random_curve": "acfnet.evaluation.sparsification",
-    "sparsification": "acfnet.evaluation.sparsification",
-    "sparsification_curve": "acfnet.evaluation.sparsification",
-}
-
-
-__getattr__, __all__ = lazy_exports(__name__, _EXPORTS)
+__getattr__, __all__ = lazy_exports(__name__, {
+    "benchmarks": ("BENCHMARKS", "PROTOCOLS", "BenchmarkProtocol", "MetricAccumulator", "format_table", "get_protocol",
+                   "write_json"),
+    "colormaps": ("disp_error_image", "disp_to_color"),
+    "occlusion": ("OcclusionMasks", "occlusion_from_disparities", "occlusion_from_disparities_np",
+                  "occlusion_from_disparities_torch"),
+    "run": ("PER_SAMPLE_KEY", "evaluate_model"),
+    "sparsification": ("SparsificationAccumulator", "SparsificationCurve", "SparsificationResult", "area_between",
+                       "fraction_to_halve_epe", "oracle_curve", "random_curve", "sparsification",
+                       "sparsification_curve"),
+})

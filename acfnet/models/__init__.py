@@ -8,9 +8,6 @@ reading :mod:`acfnet.models.config` (a sweep's ``--dry-run`` does) imports no to
 from acfnet.lazy import lazy_exports
 
 __getattr__, __all__ = lazy_exports(__name__, {
-    "ModelConfig": "acfnet.models.config",
-    "StereoModel": "acfnet.models.stereo",
-    "build_model": "acfnet.models.stereo",
-    "count_parameters": "acfnet.models.stereo",
-    "prepare_model": "acfnet.models.stereo",
+    "config": ("ModelConfig",),
+    "stereo": ("StereoModel", "build_model", "count_parameters", "prepare_model"),
 })

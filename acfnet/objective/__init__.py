@@ -11,9 +11,8 @@ Names are imported on first use: :mod:`acfnet.objective.config` imports no torch
 from acfnet.lazy import lazy_exports
 
 __getattr__, __all__ = lazy_exports(__name__, {
-    "AcfLoss": "acfnet.objective.levels",
-    "LossConfig": "acfnet.objective.config",
-    "check_against_model": "acfnet.objective.config",
-    "fused_output_loss": "acfnet.objective.output",
-    "sigma_from_logit": "acfnet.objective.sigma",
+    "levels": ("AcfLoss",),
+    "config": ("LossConfig", "check_against_model"),
+    "output": ("fused_output_loss",),
+    "sigma": ("sigma_from_logit",),
 })
