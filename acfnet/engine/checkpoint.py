@@ -1,27 +1,11 @@
 """Checkpoints: atomic writes, integrity check, RNG state, model-state matching with clear errors.
 
-File layout of a training run (``<out_dir>/checkpoints/``)::
-
-    step-00001000.pt          a full checkpoint (see below); the last ``keep_last`` are kept
-    step-00001000.pt.sha256   its SHA-256 in ``sha256sum`` format (``sha256sum -c`` checks it)
-    best.pt (+ .sha256)       the checkpoint with the best validation metric so far
-
-A checkpoint is a ``torch.save``'d dict of plain data and tensors only, so that
-``torch.load(path, weights_only=True)`` reads it::
-
-    format: "acfnet-checkpoint", version: 1
-    step: int (optimizer steps done), epoch: int, batch_in_epoch: int (batches of `epoch` already used)
-    model, optimizer, scheduler: state dicts; scaler: GradScaler state dict or None
-    rng: {"python": [...], "numpy": {...}, "torch": ByteTensor, "cuda": [ByteTensor, ...]}
-    config: the ExperimentConfig as a plain dict (acfnet.config.to_dict)
-    model_options: the model record, what the weights compute beyond their shapes (acfnet.models.record)
-    metrics: last validation metrics; best: {"metric", "mode", "value", "step"} or None
-
-Writing is atomic (temp file, fsync, rename), and the pair (file, sidecar) is replaced in a crash-safe order
-(:func:`save_checkpoint`). Reading verifies the sidecar's SHA-256, or without one the CRC-32 of every zip member,
-and loads with ``torch.load(weights_only=True)`` only; a file that needs anything else is refused (our message
-never suggests a way around that). The guarantees and why this order: docs/training.md, "Checkpoints and
-resume".
+A run's ``<out_dir>/checkpoints/`` holds ``step-00001000.pt`` (the last ``keep_last``) and ``best.pt`` (the best
+validation metric so far), each with a ``.sha256`` sidecar in ``sha256sum`` format. A checkpoint is a
+``torch.save``'d dict of plain data and tensors (``Trainer._payload``), read only with
+``torch.load(weights_only=True)`` after its sidecar's SHA-256 (without one: every zip member's CRC-32) is
+verified; a file that needs anything else is refused, and our message never suggests a way around that. Its
+keys, the crash-safe order of file and sidecar, and why: docs/training.md, "Checkpoints and resume".
 """
 
 from __future__ import annotations
@@ -142,9 +126,14 @@ def verify_checkpoint(path: str | os.PathLike[str]) -> bool:
     return True
 
 
-def _load_failure(target: Path, exc: BaseException) -> str:
-    """The message for a checkpoint ``torch.load(weights_only=True)`` could not read. torch's own text for a
-    weights-only refusal explains how to load the file anyway; only its reason (the offending global) is kept."""
+_ACFNET_FILES = ("Use a checkpoint written by acfnet (a training run, or `python -m acfnet convert-psmnet` for PSMNet "
+                 "weights).")
+
+
+def _load_failure(target: Path, exc: BaseException, fix: str) -> str:
+    """The message for a checkpoint ``torch.load(weights_only=True)`` could not read, ending a refusal with
+    ``fix``. torch's own text for a weights-only refusal explains how to load the file anyway; only its reason
+    (the offending global) is kept."""
     text = _ANSI_ESCAPE.sub("", str(exc)).strip()
     if isinstance(exc, pickle.UnpicklingError) and "weights only" in text.lower():
         match = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\.\s|\.?$)", text, flags=re.MULTILINE)
@@ -152,14 +141,22 @@ def _load_failure(target: Path, exc: BaseException) -> str:
         reason = re.sub(r"\s*was not an allowed global by default", "", reason)
         return (
             f"{target}: refused: the file holds Python objects other than tensors and plain data ({reason}). "
-            "acfnet reads checkpoints as tensors and plain data only and never runs code from a file, so it was "
-            "not loaded. Use a checkpoint written by acfnet (a training run, or `python -m acfnet convert-psmnet` "
-            "for PSMNet weights)."
+            f"acfnet reads checkpoints as tensors and plain data only and never runs code from a file, so it was "
+            f"not loaded. {fix}"
         )
     first = text.splitlines()[0] if text else type(exc).__name__
     if re.search(r"weights_only|safe_globals|trust", first):
         first = type(exc).__name__  # never repeat advice to load unsafely
     return f"{target}: cannot read the checkpoint (corrupt, truncated or not a torch file): {first}"
+
+
+def load_plain_data(target: Path, map_location: str | torch.device = "cpu", fix: str = _ACFNET_FILES) -> Any:
+    """``torch.load(target, weights_only=True)``, unverified; CheckpointError naming the file (never torch's
+    advice on loading it unsafely, a refusal ending with ``fix``) for whatever a damaged or foreign file raises."""
+    try:
+        return torch.load(target, map_location=map_location, weights_only=True)
+    except Exception as exc:  # a damaged pickle can raise nearly anything (IndexError, KeyError, struct.error…)
+        raise CheckpointError(_load_failure(target, exc, fix)) from None
 
 
 def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
@@ -177,10 +174,7 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
             RuntimeWarning,
             stacklevel=2,
         )
-    try:
-        payload = torch.load(target, map_location=map_location, weights_only=True)
-    except Exception as exc:  # a damaged pickle can raise nearly anything (IndexError, KeyError, struct.error…)
-        raise CheckpointError(_load_failure(target, exc)) from None
+    payload = load_plain_data(target, map_location)
     if not isinstance(payload, dict):
         raise CheckpointError(f"{target}: expected a dict checkpoint, found {type(payload).__name__}")
     return payload
@@ -224,11 +218,6 @@ def scan_step_checkpoints(
             rejected.append((path, str(exc)))
             warnings.warn(f"skipping unusable checkpoint: {exc}", RuntimeWarning, stacklevel=2)
     return None, rejected
-
-
-def latest_valid_checkpoint(folder: str | os.PathLike[str]) -> tuple[Path, dict[str, Any]] | None:
-    """The newest step checkpoint of ``folder`` that verifies and loads, or None (:func:`scan_step_checkpoints`)."""
-    return scan_step_checkpoints(folder)[0]
 
 
 def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> list[Path]:
@@ -291,14 +280,17 @@ def extract_model_state(payload: Mapping[str, Any], source: str = "checkpoint") 
 
 
 def describe_state_mismatch(
-    expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor], limit: int = 8
+    expected: Mapping[str, torch.Tensor], found: Mapping[str, torch.Tensor], limit: int = 8, *,
+    counters_optional: bool = False,
 ) -> str | None:
     """A one-paragraph description of how state dict ``found`` differs from ``expected``, or None if it fits.
 
     Names missing keys, unexpected keys and shape-mismatched tensors (``name: checkpoint [..] vs model [..]``),
-    at most ``limit`` of each.
+    at most ``limit`` of each. ``counters_optional``: BatchNorm's ``num_batches_tracked`` counters may be
+    missing (torch < 0.4.1 wrote none).
     """
-    missing = [k for k in expected if k not in found]
+    missing = [k for k in expected
+               if k not in found and not (counters_optional and k.endswith("num_batches_tracked"))]
     unexpected = [k for k in found if k not in expected]
     shapes = [
         f"{k}: checkpoint {list(found[k].shape)} vs model {list(expected[k].shape)}"

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import io
 import os
-import pickle
-import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -122,17 +120,14 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
         mapped = {k if k.startswith("feature_extraction.") else f"aggregation.{k}": v for k, v in raw.items()}
     else:
         mapped = {k: v for k, v in raw.items() if k.startswith(("feature_extraction.", "aggregation."))}
+    from acfnet.engine.checkpoint import describe_state_mismatch
+
     target = model.state_dict()
-    backbone_keys = [k for k in target if k.startswith(("feature_extraction.", "aggregation."))]
-    unexpected = sorted(k for k in mapped if k not in target)
-    missing = sorted(k for k in backbone_keys if k not in mapped and not k.endswith("num_batches_tracked"))
-    shapes = sorted(f"{k}: file {list(v.shape)} vs model {list(target[k].shape)}" for k, v in mapped.items()
-                    if k in target and tuple(v.shape) != tuple(target[k].shape))
-    if unexpected or missing or shapes:
-        parts = named_counts((("keys the model lacks", unexpected), ("model tensors missing in the file", missing),
-                              ("shape mismatches", shapes)), 6)
+    backbone = {k: v for k, v in target.items() if k.startswith(("feature_extraction.", "aggregation."))}
+    problem = describe_state_mismatch(backbone, mapped, 6, counters_optional=True)
+    if problem is not None:
         raise CheckpointError(
-            f"{source}: does not match our PSMNet ({parts}). The model needs the official widths: "
+            f"{source}: does not match our PSMNet ({problem}). The model needs the official widths: "
             "model.feature_channels=32, agg_channels=32, res_blocks=[3, 16, 3, 3], four spp_pools"
         )
     report = ImportReport()
@@ -149,14 +144,12 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
 
 
 def _load_file(path: Path) -> Any:
+    """A foreign checkpoint to convert, read as tensors and plain data only (CheckpointError otherwise)."""
+    from acfnet.engine.checkpoint import load_plain_data
+
     if not path.is_file():
         raise CheckpointError(f"{path}: file not found")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: cannot read it as a torch checkpoint with weights_only=True "
-                              f"(truncated, or holding objects other than tensors): {first}") from None
+    return load_plain_data(path, fix="Convert the file as its authors released it.")
 
 
 def save_converted(dst: Path, model: StereoModel, cfg: ModelConfig, origin: Mapping[str, str]) -> None:
