@@ -160,4 +160,4 @@ def test_an_error_that_is_not_damage_propagates_from_the_zip_check(tmp_path, mon
     with pytest.raises(MemoryError):
         load_checkpoint(tmp_path / step_checkpoint_name(2))
     with pytest.raises(MemoryError):
-        latest_valid_checkpoint(tmp_path)
+        scan_step_checkpoints(tmp_path)
