@@ -152,9 +152,12 @@ def _load_failure(target: Path, exc: BaseException, fix: str) -> str:
 
 def load_plain_data(target: Path, map_location: str | torch.device = "cpu", fix: str = _ACFNET_FILES) -> Any:
     """``torch.load(target, weights_only=True)``, unverified; CheckpointError naming the file (never torch's
-    advice on loading it unsafely, a refusal ending with ``fix``) for whatever a damaged or foreign file raises."""
+    advice on loading it unsafely, a refusal ending with ``fix``) for whatever a damaged or foreign file raises
+    (MemoryError propagates)."""
     try:
         return torch.load(target, map_location=map_location, weights_only=True)
+    except MemoryError:  # not damage: taken for it, a resume would skip the newest good checkpoint
+        raise
     except Exception as exc:  # a damaged pickle can raise nearly anything (IndexError, KeyError, struct.error…)
         raise CheckpointError(_load_failure(target, exc, fix)) from None
 

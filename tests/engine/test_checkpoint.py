@@ -161,3 +161,19 @@ def test_an_error_that_is_not_damage_propagates_from_the_zip_check(tmp_path, mon
         load_checkpoint(tmp_path / step_checkpoint_name(2))
     with pytest.raises(MemoryError):
         scan_step_checkpoints(tmp_path)
+
+
+def test_an_error_that_is_not_damage_propagates_from_torch_load(tmp_path, monkeypatch):
+    """Same as the zip check, for the unpickling after it: a MemoryError in torch.load of the newest (verified)
+    checkpoint must not be reported as a corrupt file, which the scan would skip for an older one."""
+    for step in (1, 2):
+        save_checkpoint(tmp_path / step_checkpoint_name(step), {**_payload(), "step": step})
+
+    def out_of_memory(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(torch, "load", out_of_memory)
+    with pytest.raises(MemoryError):
+        load_checkpoint(tmp_path / step_checkpoint_name(2))
+    with pytest.raises(MemoryError):
+        scan_step_checkpoints(tmp_path)
