@@ -149,7 +149,8 @@ def _load_file(path: Path) -> Any:
 
     if not path.is_file():
         raise CheckpointError(f"{path}: file not found")
-    return load_plain_data(path, fix="Convert the file as its authors released it.")
+    return load_plain_data(path, fix="Convert the file as its authors released it; a truncated or damaged "
+                                     "download is refused the same way, so download it again if in doubt.")
 
 
 def save_converted(dst: Path, model: StereoModel, cfg: ModelConfig, origin: Mapping[str, str]) -> None:

@@ -153,3 +153,33 @@ def test_a_file_with_python_objects_is_refused_without_torchs_advice(tmp_path):
     for advice in ("weights_only=False", "can still be", "trust", "\x1b["):
         assert advice not in message
     assert not (tmp_path / "out.pt").exists()
+
+
+def test_a_truncated_download_is_named_as_a_possible_cause(tmp_path):
+    # The official PSMNet files are in torch's legacy (non-zip) format: cut short, their pickle may end in a
+    # half-read global, which torch.load(weights_only=True) refuses like an unsafe object.
+    whole = tmp_path / "whole.tar"
+    torch.save({"state_dict": {"module.a": torch.zeros(3)}}, whole, _use_new_zipfile_serialization=False)
+    data = whole.read_bytes()
+    src = tmp_path / "pretrained_sceneflow.tar"
+    refused = 0
+    for length in range(1, len(data)):
+        src.write_bytes(data[:length])
+        with pytest.raises(CheckpointError, match=r"pretrained_sceneflow\.tar") as info:
+            convert_psmnet_checkpoint(src, tmp_path / "out.pt")
+        text = str(info.value).split("pretrained_sceneflow.tar: ", 1)[1]  # tmp_path itself says "truncated"
+        assert "truncated" in text, (length, text)
+        refused += text.startswith("refused")
+    assert refused > 0   # the case this is about does occur
+
+
+def test_running_out_of_memory_is_not_reported_as_a_bad_file(tmp_path, monkeypatch):
+    src = tmp_path / "pretrained_sceneflow.tar"
+    torch.save({"state_dict": {"module.a": torch.zeros(3)}}, src)
+
+    def out_of_memory(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(torch, "load", out_of_memory)
+    with pytest.raises(MemoryError):
+        convert_psmnet_checkpoint(src, tmp_path / "out.pt")
