@@ -4,8 +4,9 @@ pass the MLflow client's credentials on to the trials.
 :func:`warn_if_unauthenticated` prints one line when the driver joins a non-loopback address while Ray's token
 authentication (``RAY_AUTH_MODE=token``, Ray ≥ 2.52) is off or missing; loopback addresses (``127.0.0.0/8``,
 ``::1``, ``localhost``) never warn, and a host name other than ``localhost`` counts as remote (it is not
-resolved). Trials on other nodes do not inherit the driver's environment: :func:`tracking_credentials_env` lists
-the MLflow client's credential variables set here, which the sweep passes on through the job's ``runtime_env``.
+resolved). Trials on other nodes do not inherit the driver's environment: :func:`variables_set` picks the
+credential variables set here (MLflow's, :data:`TRACKING_CREDENTIAL_VARS`, and an object store's,
+:data:`orchestrate.storage.STORAGE_CREDENTIAL_VARS`) that the sweep passes on through the job's ``runtime_env``.
 See docs/sweeps.md, "On a cluster: tracking server and security".
 """
 
@@ -14,7 +15,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import TextIO
 
 #: The MLflow client's credential and TLS variables a trial needs to reach an authenticated tracking server.
@@ -83,7 +84,7 @@ def warn_if_unauthenticated(address: str, stream: TextIO | None = None) -> str |
     return message
 
 
-def tracking_credentials_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The MLflow credential variables (:data:`TRACKING_CREDENTIAL_VARS`) set in ``environ`` (default: ours)."""
+def variables_set(names: Sequence[str], environ: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The variables of ``names`` set (not empty) in ``environ`` (default: ours), in the order of ``names``."""
     source = os.environ if environ is None else environ
-    return {key: source[key] for key in TRACKING_CREDENTIAL_VARS if source.get(key)}
+    return {key: source[key] for key in names if source.get(key)}

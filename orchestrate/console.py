@@ -1,6 +1,6 @@
 """What a sweep prints while it runs: the live trial table (:class:`TrialBoard`, fed by the Tune callback
-:class:`ProgressTable`), its ETA (:func:`estimate_eta`), and Ray's and MLflow's start-up chatter hidden unless
-``-v`` / ``--verbose`` (:func:`quiet_logs`, :func:`hidden_native_lines`).
+:class:`orchestrate.tune_glue.ProgressTable`), its ETA (:func:`estimate_eta`), and Ray's and MLflow's start-up
+chatter hidden unless ``-v`` / ``--verbose`` (:func:`quiet_logs`, :func:`hidden_native_lines`). Imports no Ray.
 
 On a terminal (a TTY) the table redraws itself in place (ANSI "cursor up N lines" + "clear to end of screen";
 ``rich`` is not a dependency); on anything else (a log file, a pipe, CI) it prints a new copy only when a row's
@@ -18,11 +18,9 @@ import sys
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TextIO
-
-from ray import tune
+from typing import TextIO
 
 #: Loggers whose INFO lines a sweep hides unless verbose: MLflow's and alembic's database schema creation /
 #: migration, Ray's driver-side messages ("Started a local Ray instance.", Tune's "Wrote the latest version ...").
@@ -228,54 +226,3 @@ class TrialBoard:
     def release(self) -> None:
         """Stop redrawing over what is on screen (something else is about to print)."""
         self._drawn_lines = 0
-
-
-def _trial_id(trial: Any) -> str:
-    return str(trial.config["trial"]["trial_id"])
-
-
-class ProgressTable(tune.Callback):
-    """The Tune callback of a sweep's driver: keeps a :class:`TrialBoard` of the run's trials up to date.
-
-    ``trials``: the ids of the trials this run will run (listed as PENDING from the start), or their number
-    when the ids are not known (pending trials are then counted, not listed)."""
-
-    def __init__(self, sweep: str, metric: str, mode: str, trials: int | Sequence[str], interval_s: float) -> None:
-        ids, total = ([], trials) if isinstance(trials, int) else ([str(t) for t in trials], None)
-        # No stream is kept (Tune pickles its callbacks): the table goes to tune_glue.OUTPUT["stream"], or stdout.
-        self.board = TrialBoard(sweep, metric, mode, trial_ids=ids, total=total, interval_s=interval_s)
-
-    def _show(self, force: bool = False) -> None:
-        from orchestrate.tune_glue import OUTPUT
-
-        self.board.refresh(force=force, stream=OUTPUT["stream"])
-
-    def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.board.started(_trial_id(trial))
-        self._show()
-
-    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: Mapping[str, Any],
-                        **info: Any) -> None:
-        value, step = result.get(self.board.metric), result.get("step")
-        self.board.result(_trial_id(trial), None if step is None else int(step),
-                          None if value is None else float(value))
-        self._show()
-
-    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.board.finished(_trial_id(trial), "DONE")
-        self._show(force=True)
-
-    def on_trial_recover(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.board.retried(_trial_id(trial))
-        self._show(force=True)
-
-    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.board.finished(_trial_id(trial), "FAILED")
-        self._show(force=True)
-
-    def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
-        self._show()  # on a TTY: the elapsed time and ETA tick; elsewhere: prints only what changed
-
-    def on_experiment_end(self, trials: list, **info: Any) -> None:
-        self._show(force=True)
-        self.board.release()

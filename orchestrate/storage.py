@@ -10,9 +10,7 @@ file system reads them from the environment (``AWS_ACCESS_KEY_ID`` ...), which t
 
 from __future__ import annotations
 
-import os
 import re
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit, urlunsplit
@@ -103,9 +101,3 @@ def delete_tree(location: Storage) -> bool:
         return False
     filesystem.delete_dir(path)
     return True
-
-
-def credentials_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The object-store credential variables (:data:`STORAGE_CREDENTIAL_VARS`) set in ``environ`` (default: ours)."""
-    source = os.environ if environ is None else environ
-    return {key: source[key] for key in STORAGE_CREDENTIAL_VARS if source.get(key)}

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.errors import ConfigError
-from orchestrate.cluster import tracking_credentials_env, warn_if_unauthenticated
+from orchestrate.cluster import TRACKING_CREDENTIAL_VARS, variables_set, warn_if_unauthenticated
 from orchestrate.local_ray import start_local_ray
 from orchestrate.notices import kept_trials_notice, missing_data_warning, print_notice
 from orchestrate.report import TrialRow, console_table, write_report
@@ -41,7 +41,7 @@ from orchestrate.spec import (
     resolve_trial_configs,
     tracking_overrides,
 )
-from orchestrate.storage import credentials_env, delete_tree
+from orchestrate.storage import STORAGE_CREDENTIAL_VARS, delete_tree
 from orchestrate.tune_record import (
     TUNE_EXPERIMENT,
     TrialOutcome,
@@ -140,13 +140,12 @@ def trial_worker_env() -> dict[str, str]:
 
 
 def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None, verbose: bool,
-              cluster_env: Mapping[str, str] | None = None) -> bool:
+              credential_vars: Sequence[str] = ()) -> bool:
     """Connect to a cluster or start a local Ray; returns True if this call started it (and must stop it).
 
     Trial processes get :func:`trial_worker_env`: on a cluster through the job's ``runtime_env`` (with the MLflow
-    credential variables set here, :func:`orchestrate.cluster.tracking_credentials_env`, and ``cluster_env``: the
-    object store's credential variables of a URI storage, :func:`orchestrate.storage.credentials_env`; joining a
-    non-loopback address without Ray's authentication prints a warning); on a local Ray through the environment
+    credential variables set here, and those of ``credential_vars``: the object store's of a URI storage; joining
+    a non-loopback address without Ray's authentication prints a warning); on a local Ray through the environment
     the raylet is started with (no runtime env, so pre-started workers stay usable; they inherit ours).
     A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`)."""
     # Tune's own output: its new engine prints a configuration box, the results folder and a TensorBoard hint
@@ -166,7 +165,7 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
         if address:
             warn_if_unauthenticated(address)
             # trials on other nodes do not inherit this environment
-            env = {**env, **tracking_credentials_env(), **(cluster_env or {})}
+            env = {**env, **variables_set((*TRACKING_CREDENTIAL_VARS, *credential_vars))}
             ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env}, **quiet)
         else:  # a new local instance, never a cluster someone else started on this machine; 127.0.0.1 only
             start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
@@ -282,7 +281,7 @@ def run_sweep(
             if needs_tune:
                 t_ray = time.time()
                 started_ray = _init_ray(address, num_cpus, num_gpus, verbose,
-                                        credentials_env() if spec.storage_is_uri else None)
+                                        STORAGE_CREDENTIAL_VARS if spec.storage_is_uri else ())
                 timings["ray_init_s"] = time.time() - t_ray
                 _print_cluster(spec, address or os.environ.get("RAY_ADDRESS"), stream)
             runs, parent_id, run_ids, payloads = tracking.result()
@@ -389,9 +388,15 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     import ray
     from ray import tune
 
-    from orchestrate.console import ProgressTable
     from orchestrate.trial import run_trial
-    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay, RetryKeepsResultsJsonLogger
+    from orchestrate.tune_glue import (
+        INTERRUPTED,
+        OUTPUT,
+        InterruptRelay,
+        ProgressTable,
+        RetryKeepsResultsJsonLogger,
+        trial_id_of,
+    )
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
@@ -428,8 +433,8 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
                     # one starts at once instead of after a new process's start-up. The trainer sets every piece
                     # of process-wide state a run depends on (seeds, threads, determinism flags) at its start.
                     reuse_actors=True,
-                    trial_name_creator=lambda t: t.config["trial"]["trial_id"],
-                    trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
+                    trial_name_creator=trial_id_of,
+                    trial_dirname_creator=trial_id_of,
                 ),
                 run_config=tune.RunConfig(
                     name=TUNE_EXPERIMENT, storage_path=storage_path, storage_filesystem=filesystem,

@@ -1,5 +1,6 @@
-"""Ray Tune pieces (imports Ray and torch): the driver's Ctrl+C relay, and the trial's :class:`TuneReportHook`,
-the trainer hook that reports evaluations to Tune (the driver's live table is :mod:`orchestrate.console`).
+"""Ray Tune pieces (imports Ray and torch): the driver's Ctrl+C relay and live table (:class:`ProgressTable`, the
+board of :mod:`orchestrate.console`), and the trial's :class:`TuneReportHook`, the trainer hook that reports
+evaluations to Tune.
 
 They are module-level classes so that Tune pickles them by reference; the state they share with the driver
 (the interrupt flag, the output stream) lives in module globals, not in the pickled objects. Only the Ray
@@ -13,7 +14,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +23,7 @@ from ray.tune.logger import JsonLoggerCallback
 
 from acfnet.atomic import atomic_write_text
 from acfnet.engine.hooks import HookBase
+from orchestrate.console import TrialBoard
 
 if TYPE_CHECKING:
     from acfnet.engine.trainer import Trainer
@@ -48,6 +50,53 @@ class InterruptRelay(tune.Callback):
         if callable(signal.getsignal(signal.SIGUSR1)):
             self.relayed = True
             signal.raise_signal(signal.SIGUSR1)
+
+
+def trial_id_of(trial: Any) -> str:
+    """A Tune trial's sweep trial id (its payload's): its name and folder in the experiment."""
+    return str(trial.config["trial"]["trial_id"])
+
+
+class ProgressTable(tune.Callback):
+    """The Tune callback of a sweep's driver: keeps a :class:`~orchestrate.console.TrialBoard` of the run's trials
+    (``trials``: their ids, listed as PENDING from the start) up to date."""
+
+    def __init__(self, sweep: str, metric: str, mode: str, trials: Sequence[str], interval_s: float) -> None:
+        # No stream is kept (Tune pickles its callbacks): the table goes to OUTPUT["stream"], or stdout.
+        self.board = TrialBoard(sweep, metric, mode, trial_ids=[str(t) for t in trials], interval_s=interval_s)
+
+    def _show(self, force: bool = False) -> None:
+        self.board.refresh(force=force, stream=OUTPUT["stream"])
+
+    def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.started(trial_id_of(trial))
+        self._show()
+
+    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: Mapping[str, Any],
+                        **info: Any) -> None:
+        value, step = result.get(self.board.metric), result.get("step")
+        self.board.result(trial_id_of(trial), None if step is None else int(step),
+                          None if value is None else float(value))
+        self._show()
+
+    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.finished(trial_id_of(trial), "DONE")
+        self._show(force=True)
+
+    def on_trial_recover(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.retried(trial_id_of(trial))
+        self._show(force=True)
+
+    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.finished(trial_id_of(trial), "FAILED")
+        self._show(force=True)
+
+    def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
+        self._show()  # on a TTY: the elapsed time and ETA tick; elsewhere: prints only what changed
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        self._show(force=True)
+        self.board.release()
 
 
 class TuneReportHook(HookBase):

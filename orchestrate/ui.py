@@ -49,15 +49,13 @@ def sweep_view(uri: str, target: str | Path, spec: SweepSpec | None) -> tuple[st
     """``(experiment id, share key, sweep name)`` of the latest sweep run of ``spec`` (None: of the storage folder
     ``target``, in any experiment) in the store ``uri``, its runs view published
     (:func:`orchestrate.mlflow_view.publish_view`); None if no sweep has run there."""
-    import logging
-
     from mlflow.tracking import MlflowClient
 
+    from orchestrate.console import quiet_logs
     from orchestrate.mlflow_view import publish_view
     from orchestrate.runs import TAG_ROLE, TAG_STORAGE
 
-    for chatty in ("alembic", "mlflow.store.db.utils"):  # a store created by this call: schema messages
-        logging.getLogger(chatty).setLevel(logging.WARNING)
+    quiet_logs(verbose=False)  # a store created by this call: MLflow's schema messages
     client = MlflowClient(tracking_uri=uri)
     if spec is None:
         storage = Path(target).expanduser().resolve()

@@ -1,4 +1,4 @@
-"""Imports stay cheap: acfnet's packages and orchestrate.spec load no Ray, MLflow or matplotlib."""
+"""Imports stay cheap: acfnet's packages, orchestrate.spec, .console and .ui load no Ray, MLflow or matplotlib."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ from tests.fresh_process import heavy_modules_loaded_by, heavy_modules_loaded_ru
 
 def test_core_imports_do_not_load_heavy_packages() -> None:
     modules = ["acfnet", "acfnet.reference", "acfnet.functional", "acfnet.models", "acfnet.data", "acfnet.engine",
-               "acfnet.evaluation", "acfnet.config", "acfnet.objective", "orchestrate.spec"]
+               "acfnet.evaluation", "acfnet.config", "acfnet.objective", "orchestrate.spec", "orchestrate.console",
+               "orchestrate.ui"]
     assert heavy_modules_loaded_by(modules) == []
 
 

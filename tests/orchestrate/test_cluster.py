@@ -18,8 +18,8 @@ from orchestrate.cluster import (
     TRACKING_CREDENTIAL_VARS,
     address_host,
     is_loopback_host,
-    tracking_credentials_env,
     unauthenticated_join_warning,
+    variables_set,
 )
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -94,9 +94,10 @@ def test_ray_auth_mode_reads_rays_setting(mode):
 def test_tracking_credentials_are_the_set_mlflow_variables_only():
     environ = {"MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": "s3cret", "MLFLOW_TRACKING_TOKEN": "",
                "HOME": "/root", "MLFLOW_TRACKING_URI": "http://10.0.0.5:5000"}
-    assert tracking_credentials_env(environ) == {"MLFLOW_TRACKING_USERNAME": "alice",
-                                                 "MLFLOW_TRACKING_PASSWORD": "s3cret"}
-    assert set(tracking_credentials_env({k: "x" for k in TRACKING_CREDENTIAL_VARS})) == set(TRACKING_CREDENTIAL_VARS)
+    assert variables_set(TRACKING_CREDENTIAL_VARS, environ) == {"MLFLOW_TRACKING_USERNAME": "alice",
+                                                                "MLFLOW_TRACKING_PASSWORD": "s3cret"}
+    everything = {k: "x" for k in TRACKING_CREDENTIAL_VARS}
+    assert set(variables_set(TRACKING_CREDENTIAL_VARS, everything)) == set(TRACKING_CREDENTIAL_VARS)
 
 
 def test_the_sweep_warns_on_join_and_passes_the_credentials_on(monkeypatch, capsys):

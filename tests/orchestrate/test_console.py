@@ -163,7 +163,7 @@ def test_the_tune_callback_feeds_the_board_prints_to_the_sweeps_stream_and_pickl
     import pickle
 
     from orchestrate import tune_glue
-    from orchestrate.console import ProgressTable
+    from orchestrate.tune_glue import ProgressTable
 
     out = io.StringIO()
     monkeypatch.setitem(tune_glue.OUTPUT, "stream", out)

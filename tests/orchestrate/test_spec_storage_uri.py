@@ -135,9 +135,10 @@ def test_fresh_deletes_the_experiment_in_the_bucket_and_the_workdir_only(tmp_pat
 
 
 def test_only_the_object_store_credential_variables_that_are_set_travel_to_cluster_trials():
-    from orchestrate.storage import credentials_env
+    from orchestrate.cluster import variables_set
+    from orchestrate.storage import STORAGE_CREDENTIAL_VARS
 
     environ = {"AWS_ACCESS_KEY_ID": "id", "AWS_SECRET_ACCESS_KEY": "secret", "AWS_SESSION_TOKEN": "", "HOME": "/root",
                "GOOGLE_APPLICATION_CREDENTIALS": "/etc/gcs.json"}
-    assert credentials_env(environ) == {"AWS_ACCESS_KEY_ID": "id", "AWS_SECRET_ACCESS_KEY": "secret",
-                                        "GOOGLE_APPLICATION_CREDENTIALS": "/etc/gcs.json"}
+    assert variables_set(STORAGE_CREDENTIAL_VARS, environ) == {
+        "AWS_ACCESS_KEY_ID": "id", "AWS_SECRET_ACCESS_KEY": "secret", "GOOGLE_APPLICATION_CREDENTIALS": "/etc/gcs.json"}

@@ -130,7 +130,7 @@ def test_killed_trial_is_retried_from_its_checkpoint_in_storage(ray_session, tmp
 def test_interrupted_sweep_resumes_without_rerunning_or_duplicating(ray_session, tmp_path, monkeypatch):
     path = write_tiny_sweep(tmp_path, name="resume", grid={"loss.sigma": [0.8, 1.2, 2.0]})
     spec, resolved = prepare(path)
-    from orchestrate.console import ProgressTable
+    from orchestrate.tune_glue import ProgressTable
 
     complete = ProgressTable.on_trial_complete
     sent = []
