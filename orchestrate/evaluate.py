@@ -70,8 +70,7 @@ def finished_trials(spec: SweepSpec, which: str = "final") -> list[TrialEntry]:
     """The finished trials in ``<storage>/report/summary.csv`` with their ``which`` (final / best) checkpoint."""
     summary = spec.report_dir / "summary.csv"
     if not summary.is_file():
-        raise ConfigError("<storage>", f"{summary} does not exist: run the sweep first "
-                          f"(python -m orchestrate.sweep {spec.source}{' --smoke' if spec.smoke else ''})",
+        raise ConfigError("<storage>", f"{summary} does not exist: run the sweep first ({spec.command()})",
                           str(spec.source))
     entries = []
     with summary.open(newline="", encoding="utf-8") as handle:
@@ -89,8 +88,8 @@ def finished_trials(spec: SweepSpec, which: str = "final") -> list[TrialEntry]:
             entries.append(TrialEntry(row["trial_id"], row["group_id"], int(row["seed"]), checkpoint,
                                       row.get("mlflow_run_id") or None))
     if not entries:
-        raise ConfigError("<storage>", f"{summary} lists no finished trial; finish the sweep first "
-                          f"(python -m orchestrate.sweep {spec.source})", str(spec.source))
+        raise ConfigError("<storage>", f"{summary} lists no finished trial; finish the sweep first ({spec.command()})",
+                          str(spec.source))
     return entries
 
 

@@ -186,6 +186,10 @@ class SweepSpec:
     def report_dir(self) -> Path:
         return self.workdir / "report"
 
+    def command(self, module: str = "sweep") -> str:
+        """``python -m orchestrate.<module> <sweep file> [--smoke]``: the command of that module for this sweep."""
+        return f"python -m orchestrate.{module} {self.source}{' --smoke' if self.smoke else ''}"
+
 
 # ---------------------------------------------------------------------------------------------- the file's schema
 # What a sweep file may say, as typed sections converted by acfnet.schema (pydantic), like the experiment

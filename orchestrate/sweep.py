@@ -107,10 +107,6 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
     return "\n".join(lines)
 
 
-def _resume_command(spec: SweepSpec) -> str:
-    return f"python -m orchestrate.sweep {spec.source}{' --smoke' if spec.smoke else ''}"
-
-
 # ------------------------------------------------------------------------------------------------ Ray glue
 
 
@@ -510,17 +506,16 @@ def _print_outcome(outcome: SweepOutcome, stream: Any) -> None:
         for path in outcome.files.get(key, []):
             print(f"  {label} {path}", file=stream)
     print(f"  MLflow: {spec.mlflow.tracking_uri} experiment {spec.mlflow.experiment!r}, parent run "
-          f"{outcome.parent_run_id}; browse with: python -m orchestrate.ui {spec.source}"
-          f"{' --smoke' if spec.smoke else ''}", file=stream)
+          f"{outcome.parent_run_id}; browse with: {spec.command('ui')}", file=stream)
     failed = [r for r in outcome.rows if r.status == "failed"]
     for row in failed:
         last = (row.error or "").strip().splitlines()[-1:] or [""]
         print(f"  FAILED {row.trial_id}: {last[0][:300]}", file=stream)
     if outcome.interrupted or any(r.status == "interrupted" for r in outcome.rows):
-        print(f"\nInterrupted. Finished trials are kept; resume with:\n  {_resume_command(spec)}", file=stream)
+        print(f"\nInterrupted. Finished trials are kept; resume with:\n  {spec.command()}", file=stream)
     elif failed:
         print(f"\n{len(failed)} trial(s) failed after {spec.retries} retries; fix the cause and run the same "
-              f"command again to retry them:\n  {_resume_command(spec)}", file=stream)
+              f"command again to retry them:\n  {spec.command()}", file=stream)
     stream.flush()
 
 

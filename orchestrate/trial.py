@@ -42,21 +42,21 @@ INTERVALS_FILE = "orchestrate_intervals.jsonl"
 # ------------------------------------------------------------------------------------------------ Tune checkpoints
 
 
-def _link_or_copy(source: Path, target: Path) -> None:
-    try:
-        os.link(source, target)
-    except OSError:
-        shutil.copy2(source, target)
+def _checkpoint_files(step_file: Path) -> list[Path]:
+    """Those that exist of ``step_file``, the ``best.pt`` beside it, and their sidecars: a Tune checkpoint's files."""
+    best = step_file.parent / BEST_CHECKPOINT
+    return [path for path in (step_file, sidecar_path(step_file), best, sidecar_path(best)) if path.is_file()]
 
 
 def pack_checkpoint(step_file: Path, into: Path) -> None:
     """Put trainer checkpoint ``step_file`` (and its sidecar), and the run's ``best.pt`` (and sidecar) if there is
     one, into the folder ``into``: the contents of a Tune checkpoint. Files are hard-linked where possible."""
     into.mkdir(parents=True, exist_ok=True)
-    best = step_file.parent / BEST_CHECKPOINT
-    for source in (step_file, sidecar_path(step_file), best, sidecar_path(best)):
-        if source.is_file():
-            _link_or_copy(source, into / source.name)
+    for source in _checkpoint_files(step_file):
+        try:
+            os.link(source, into / source.name)
+        except OSError:
+            shutil.copy2(source, into / source.name)
 
 
 def unpack_checkpoint(checkpoint_dir: Path, out_dir: Path) -> int:
@@ -76,10 +76,8 @@ def unpack_checkpoint(checkpoint_dir: Path, out_dir: Path) -> int:
     for path in stale:
         path.unlink(missing_ok=True)
         sidecar_path(path).unlink(missing_ok=True)
-    best = checkpoint_dir / BEST_CHECKPOINT
-    for source in (step_file, sidecar_path(step_file), best, sidecar_path(best)):
-        if source.is_file():
-            shutil.copy2(source, target / source.name)
+    for source in _checkpoint_files(step_file):
+        shutil.copy2(source, target / source.name)
     return step
 
 

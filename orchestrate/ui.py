@@ -41,7 +41,7 @@ def store_of(target: str | Path, *, smoke: bool = False) -> tuple[str, str | Non
     uri = spec.mlflow.tracking_uri
     if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
         raise ConfigError("mlflow.tracking_uri", f"{uri} does not exist yet; run the sweep first "
-                          f"(python -m orchestrate.sweep {path}{' --smoke' if smoke else ''})", str(path))
+                          f"({spec.command()})", str(path))
     return uri, spec.mlflow.artifact_location, spec
 
 
