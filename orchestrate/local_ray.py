@@ -53,12 +53,9 @@ def start_local_ray(
     """
     import ray
 
-    kwargs: dict[str, Any] = {"address": "local", "num_cpus": num_cpus, "include_dashboard": False,
-                              "log_to_driver": log_to_driver, "_node_ip_address": LOOPBACK, **init_kwargs}
-    if num_gpus is not None:
-        kwargs["num_gpus"] = num_gpus
     with _single_machine_mode(env or {}):
-        ray.init(**kwargs)
+        ray.init(address="local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
+                 log_to_driver=log_to_driver, _node_ip_address=LOOPBACK, **init_kwargs)
     node_ip = ray.util.get_node_ip_address()
     if node_ip != LOOPBACK:
         ray.shutdown()

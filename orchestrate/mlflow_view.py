@@ -38,37 +38,27 @@ def mark_training(client: Any, experiment_id: str) -> None:
 EVALUATION_COLUMNS = ("epe", "sparsification/ause")
 
 
-def view_state(parent_run_id: str, grid_keys: list[str], metric: str, mode: str,
-               extra_metrics: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
-    """The shared view of one sweep: its children, sorted by ``metric`` (best first), grid keys as columns, then
-    the seed, the metric, ``extra_metrics`` (the evaluations' numbers) and the duration."""
-    columns = [column("params", k) for k in grid_keys]
-    if "train.seed" not in grid_keys:
-        columns.append(column("params", "train.seed"))
-    columns += [column("metrics", metric), *(column("metrics", m) for m in extra_metrics if m != metric),
-                column("attributes", "Duration")]
-    return {
-        "searchFilter": f"tags.`{TAG_PARENT}` = '{parent_run_id}'",
-        "orderByKey": column("metrics", metric),
-        "orderByAsc": mode == "min",
-        "selectedColumns": columns,
-        "runsHiddenMode": "SHOW_ALL",
-    }
-
-
 def publish_view(client: Any, experiment_id: str, parent_run_id: str) -> str:
     """Store the sweep's runs view as an experiment tag (see the module docstring); returns its share key."""
     parent = client.get_run(parent_run_id)
     metric = parent.data.params.get("sweep.metric", "")
-    mode = parent.data.params.get("sweep.mode", "min")
-    children = client.search_runs([experiment_id], filter_string=f"tags.`{TAG_PARENT}` = '{parent_run_id}'",
-                                  max_results=1000)
+    children_filter = f"tags.`{TAG_PARENT}` = '{parent_run_id}'"
+    children = client.search_runs([experiment_id], filter_string=children_filter, max_results=1000)
     grid_keys = sorted({k[len(GRID_TAG_PREFIX):] for c in children for k in c.data.tags
                         if k.startswith(GRID_TAG_PREFIX)})
-    key = f"sweep-{parent_run_id}"  # one view per sweep run
     extra = sorted({k for c in children for k in c.data.metrics  # the evaluations' sets, not train / val
                     if k.partition("/")[2] in EVALUATION_COLUMNS and k.partition("/")[0] not in ("train", "val")})
-    state = view_state(parent_run_id, grid_keys, metric, mode, extra)
+    seed = [] if "train.seed" in grid_keys else ["train.seed"]
+    columns = [*(column("params", k) for k in [*grid_keys, *seed]), column("metrics", metric),
+               *(column("metrics", m) for m in extra if m != metric), column("attributes", "Duration")]
+    state = {
+        "searchFilter": children_filter,
+        "orderByKey": column("metrics", metric),
+        "orderByAsc": parent.data.params.get("sweep.mode", "min") == "min",
+        "selectedColumns": columns,
+        "runsHiddenMode": "SHOW_ALL",
+    }
+    key = f"sweep-{parent_run_id}"  # one view per sweep run
     client.set_experiment_tag(experiment_id, SHARED_VIEW_PREFIX + key, json.dumps(state, separators=(",", ":")))
     mark_training(client, experiment_id)
     return key

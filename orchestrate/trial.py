@@ -150,13 +150,6 @@ def _record_interval(out_dir: Path, start: float, end: float) -> None:
         os.fsync(handle.fileno())
 
 
-def _passive_openmp() -> None:
-    """``OMP_WAIT_POLICY=PASSIVE`` for this trial process if nobody chose a policy (as
-    :func:`orchestrate.sweep.trial_worker_env`); OpenMP reads it when torch loads, before the first import."""
-    if "torch" not in sys.modules:
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-
 def _load_trial_config(payload: Mapping[str, Any]) -> Any:
     from acfnet.config import load_config
 
@@ -165,7 +158,8 @@ def _load_trial_config(payload: Mapping[str, Any]) -> Any:
 
 def run_trial(config: dict[str, Any]) -> None:
     """Ray Tune function trainable (``config["trial"]`` is the payload)."""
-    _passive_openmp()
+    if "torch" not in sys.modules:  # OpenMP reads it when torch loads (orchestrate.sweep.trial_worker_env's policy)
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     payload = config["trial"]
     out_dir = Path(payload["out_dir"])
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -129,18 +129,8 @@ class TuneReportHook(HookBase):
         if self._pending is not None and step > self._pending[0]:
             self.flush()
 
-    def after_eval(self, trainer: Trainer, metrics: Mapping[str, float]) -> None:
-        self.record_eval(trainer.step, metrics)
-
-    def on_checkpoint(self, trainer: Trainer, path: Path) -> None:
-        self.record_checkpoint(trainer.step, path)
-
-    def should_stop(self, trainer: Trainer) -> bool:
-        return self.stop_requested
-
-    # ----------------------------------------------------------------------------------- internals
-    def record_eval(self, step: int, metrics: Mapping[str, Any]) -> None:
-        """Hold the evaluation of ``step`` (validation metrics under ``val/``, as in MLflow) for reporting."""
+    def after_eval(self, trainer: Trainer, metrics: Mapping[str, Any]) -> None:
+        """Hold the evaluation (validation metrics under ``val/``, as in MLflow) for reporting."""
         self.flush()
         clean = {(str(k) if str(k).startswith("val/") else f"val/{k}"): float(v)
                  for k, v in metrics.items() if _is_number(v)}
@@ -150,16 +140,21 @@ class TuneReportHook(HookBase):
                 f"evaluation metrics {sorted(clean)}; fix 'metric.name' in {self.payload['sweep_file']}"
             )
         self.last_metrics = clean
-        self._pending = (int(step), clean)
+        self._pending = (int(trainer.step), clean)
 
-    def record_checkpoint(self, step: int, path: str | os.PathLike[str]) -> None:
-        """Report checkpoint ``path`` with the held evaluation of the same ``step``; without one, report it at
-        once with the step alone (every trainer checkpoint reaches Tune: it is what a retry resumes from)."""
+    def on_checkpoint(self, trainer: Trainer, path: Path) -> None:
+        """Report checkpoint ``path`` with the held evaluation of the same step; without one, report it at once
+        with the step alone (every trainer checkpoint reaches Tune: it is what a retry resumes from)."""
         self.last_checkpoint = str(path)
-        if self._pending is not None and self._pending[0] != step:
+        if self._pending is not None and self._pending[0] != trainer.step:
             self.flush()
-        self._pending = self._pending or (int(step), {})
+        self._pending = self._pending or (int(trainer.step), {})
         self.flush(str(path))
+
+    def should_stop(self, trainer: Trainer) -> bool:
+        return self.stop_requested
+
+    # ----------------------------------------------------------------------------------- internals
 
     def flush(self, checkpoint: str | None = None) -> None:
         """Report the held evaluation, with ``checkpoint`` (the one written at its step) when given."""

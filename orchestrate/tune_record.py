@@ -41,7 +41,7 @@ def storage_location(spec: SweepSpec) -> tuple[str, Any]:
 def experiment_location(spec: SweepSpec) -> tuple[str, Any]:
     """``(path, storage_filesystem)`` of the sweep's Tune experiment, for ``Tuner.restore`` / ``can_restore``."""
     path, filesystem = storage_location(spec)
-    return (str(Path(path) / TUNE_EXPERIMENT) if filesystem is None else f"{path}/{TUNE_EXPERIMENT}"), filesystem
+    return f"{path.rstrip('/')}/{TUNE_EXPERIMENT}", filesystem
 
 
 def experiment_exists(spec: SweepSpec) -> bool:
