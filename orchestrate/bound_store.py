@@ -1,11 +1,10 @@
 """Data-parallel trials whose rendezvous store listens on the master address only, not on every interface.
 
-Rank 0 of Ray Train's ``init_process_group("env://")`` hosts torch's ``TCPStore`` server, which binds the wildcard
-address (``::``) whatever ``MASTER_ADDR`` says. Here rank 0 first opens a listening socket on exactly
-``(MASTER_ADDR, MASTER_PORT)`` and starts a multi-tenant ``TCPStore`` server on it (``master_listen_fd``); the
-process group's own store, created right after with the same port and ``multi_tenant=True``, reuses that server.
-Every rank connects as before, so the training is unchanged. Where the socket cannot be opened (another OS, an
-address of another family), torch's default is kept and a warning says so.
+Torch's ``TCPStore`` server (rank 0 of ``init_process_group("env://")``) binds ``::`` whatever ``MASTER_ADDR`` says.
+Here rank 0 first starts a multi-tenant store server on a socket listening on exactly ``(MASTER_ADDR,
+MASTER_PORT)`` (``master_listen_fd``), which the process group's own store then reuses; every rank connects as
+before. Where that socket cannot be opened, torch's default is kept and a warning says so. See docs/sweeps.md,
+"Running, interrupting, resuming" ("A local Ray listens on 127.0.0.1 only").
 """
 
 from __future__ import annotations

@@ -1,12 +1,9 @@
 """Start a local Ray whose every server listens on the loopback interface only.
 
-Ray's gRPC servers run code for whoever reaches them, and Ray 2.61 has no bind-address option: each listens on
-``127.0.0.1`` exactly when the node IP is ``127.0.0.1``, else on every interface, and ``ray.init`` replaces a
-loopback ``_node_ip_address`` by the machine's address unless Ray's single-machine mode is on
-(``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read when Ray is imported; ``ray_constants.ENABLE_RAY_CLUSTER``).
-:func:`start_local_ray` switches that mode on (the variable for Ray's child processes, the flag for this one),
-passes ``_node_ip_address="127.0.0.1"`` and no dashboard, and verifies afterwards that Ray took the loopback
-address. See docs/sweeps.md, "Running, interrupting, resuming" ("A local Ray listens on 127.0.0.1 only").
+Ray 2.61 has no bind-address option: its servers listen on 127.0.0.1 exactly when the node IP is 127.0.0.1, which
+``ray.init`` keeps only in Ray's single-machine mode (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` for Ray's child
+processes, ``ray_constants.ENABLE_RAY_CLUSTER`` for this one, read when Ray is imported). See docs/sweeps.md,
+"Running, interrupting, resuming" ("A local Ray listens on 127.0.0.1 only").
 """
 
 from __future__ import annotations

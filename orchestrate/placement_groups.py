@@ -1,12 +1,8 @@
-"""Free the resources a data-parallel trial's dead attempt still holds.
-
-When a data-parallel trial's Tune process dies, its Ray Train controller and workers die with it, but the
-placement group reserving the workers' CPUs and GPUs does not (the job, the sweep's driver, is alive), and Ray
-Train's own ``PlacementGroupCleaner`` needs the dashboard's state API, which our Ray does not start: the retried
-trial would wait for resources forever. :func:`remove_orphaned_placement_groups` removes, from the GCS's own
-table, every placement group of this job whose creator was an actor that is dead. Tune's reservations for its
-trials are created by the driver, not by an actor, so they are never touched; nor are detached groups or other
-jobs'. See docs/sweeps.md, "Running, interrupting, resuming" ("Data-parallel trials").
+"""Free the resources a data-parallel trial's dead attempt still holds: the placement groups of this job whose
+creator actor is dead (a dead Ray Train controller's; Ray keeps them while the driver's job lives, and Ray Train's
+own cleaner needs the dashboard, which our Ray does not start). Tune's reservations are created by the driver, not
+by an actor, so they are never touched; nor are detached groups or other jobs'. See docs/sweeps.md, "Running,
+interrupting, resuming" ("Data-parallel trials").
 """
 
 from __future__ import annotations

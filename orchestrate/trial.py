@@ -1,18 +1,13 @@
 """The Ray Tune function trainable: one trial = one acfnet training, checkpointed through Tune.
 
-A trial receives a *payload* (``config["trial"]``, built by :mod:`orchestrate.sweep` and recorded by Tune in the
-experiment): its stable id, the base config path, the full list of ``key=value`` overrides, the flat resolved
-config (the sweep compares it on resume), the metric and its resources. It puts the checkpoint Tune hands it
-(:func:`ray.tune.get_checkpoint`: a retry or a restored experiment) into ``<out_dir>/checkpoints/``, replacing what
-is there, so the trainer resumes from Tune's record, never from a folder that happens to be on this node; trains
-with :func:`acfnet.engine.train`; and reports each evaluation, with the checkpoint written at its step, through
-:class:`orchestrate.tune_glue.TuneReportHook` (:func:`report_to_tune`). With ``workers > 1`` it runs a Ray Train
-``TorchTrainer`` (DDP) instead and relays rank 0's reports, which come through a Ray queue. See docs/sweeps.md,
-"Running, interrupting, resuming" (checkpoints, data-parallel trials).
-
-Fault injection for tests: ``payload["fault"]`` (``{"marker": path, "wipe_out_dir": bool}``) makes the trial
-SIGKILL its own process right after its first reported checkpoint, once (the marker file, outside ``out_dir``,
-records that it happened); with ``wipe_out_dir`` it first deletes its ``out_dir``, as if the node's disk were lost.
+A trial receives a *payload* (``config["trial"]``, built by :func:`orchestrate.sweep._payload`, recorded by Tune).
+It puts the checkpoint Tune hands it (a retry, a restored experiment) into ``<out_dir>/checkpoints/``, replacing
+what is there, so the trainer resumes from Tune's record, never from a folder that happens to be on this node;
+trains with :func:`acfnet.engine.train`; and reports each evaluation, with the checkpoint of its step, through
+:class:`orchestrate.tune_glue.TuneReportHook`. With ``workers > 1`` it runs a Ray Train ``TorchTrainer`` (DDP)
+and relays rank 0's reports, which come through a Ray queue. Fault injection for tests: ``payload["fault"]``
+(:meth:`~orchestrate.tune_glue.TuneReportHook.maybe_kill_self`). See docs/sweeps.md, "Running, interrupting,
+resuming" (checkpoints, data-parallel trials).
 """
 
 from __future__ import annotations

@@ -166,7 +166,9 @@ class TuneReportHook(HookBase):
             self.maybe_kill_self()
 
     def maybe_kill_self(self) -> None:
-        """Fault injection (``payload["fault"]``): SIGKILL this process once, after its first checkpoint."""
+        """Fault injection for tests (``payload["fault"]``, ``{"marker": path, "wipe_out_dir": bool}``): SIGKILL
+        this process after its first reported checkpoint, once (the marker file, outside ``out_dir``, records it);
+        ``wipe_out_dir`` first deletes ``out_dir``, as if the node's disk were lost."""
         fault = self.payload.get("fault")
         if not fault:
             return
