@@ -85,19 +85,25 @@ def suffixed(storage: Storage, suffix: str) -> Storage:
     return urlunsplit(parts._replace(path=path))
 
 
-def delete_tree(location: Storage) -> bool:
-    """Delete the folder ``location`` (a path or a URI) with everything in it; False when there was none."""
+def is_folder(location: Storage) -> bool:
+    """Whether the folder ``location`` (a path, or a URI: in its file system) exists."""
     if isinstance(location, Path):
-        if not location.exists():
-            return False
-        import shutil
-
-        shutil.rmtree(location)
-        return True
+        return location.is_dir()
     import pyarrow.fs
 
     filesystem, path = open_uri(location)
-    if filesystem.get_file_info(path).type != pyarrow.fs.FileType.Directory:
+    return filesystem.get_file_info(path).type == pyarrow.fs.FileType.Directory
+
+
+def delete_tree(location: Storage) -> bool:
+    """Delete the folder ``location`` (a path or a URI) with everything in it; False when there was none."""
+    if not is_folder(location):
         return False
-    filesystem.delete_dir(path)
+    if isinstance(location, Path):
+        import shutil
+
+        shutil.rmtree(location)
+    else:
+        filesystem, path = open_uri(location)
+        filesystem.delete_dir(path)
     return True

@@ -41,12 +41,11 @@ from orchestrate.spec import (
     resolve_trial_configs,
     tracking_overrides,
 )
-from orchestrate.storage import STORAGE_CREDENTIAL_VARS, delete_tree
+from orchestrate.storage import STORAGE_CREDENTIAL_VARS, delete_tree, is_folder
 from orchestrate.tune_record import (
     TUNE_EXPERIMENT,
     TrialOutcome,
     check_unchanged,
-    experiment_exists,
     experiment_location,
     experiment_path,
     outcomes_of,
@@ -256,7 +255,7 @@ def run_sweep(
         _fresh_start(spec)
     spec.workdir.mkdir(parents=True, exist_ok=True)
     recorded = recorded_trials(spec)
-    if recorded is None and experiment_exists(spec):
+    if recorded is None and is_folder(experiment_path(spec)):
         raise ConfigError("storage", f"{experiment_path(spec)} holds no Tune experiment that can be restored (one "
                           "killed before Tune saved its state, or the folder of an older orchestrate). Run with "
                           "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))

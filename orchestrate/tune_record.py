@@ -16,7 +16,7 @@ from typing import Any
 
 from acfnet.errors import ConfigError
 from orchestrate.spec import ResolvedTrial, SweepSpec
-from orchestrate.storage import Storage, child, open_uri
+from orchestrate.storage import Storage, child, is_folder, open_uri
 
 #: The sweep's Tune experiment: ``<storage>/<TUNE_EXPERIMENT>`` (its trials' checkpoints, results and state).
 TUNE_EXPERIMENT = "tune"
@@ -44,16 +44,6 @@ def experiment_location(spec: SweepSpec) -> tuple[str, Any]:
     return f"{path.rstrip('/')}/{TUNE_EXPERIMENT}", filesystem
 
 
-def experiment_exists(spec: SweepSpec) -> bool:
-    """Whether the experiment's folder exists (in the object store for a URI storage)."""
-    path, filesystem = experiment_location(spec)
-    if filesystem is None:
-        return Path(path).is_dir()
-    import pyarrow.fs
-
-    return filesystem.get_file_info(path).type == pyarrow.fs.FileType.Directory
-
-
 @dataclass(frozen=True)
 class RecordedTrial:
     """A trial as the sweep's Tune experiment records it: the payload it runs with and Tune's status."""
@@ -69,7 +59,7 @@ class RecordedTrial:
 def recorded_trials(spec: SweepSpec) -> dict[str, RecordedTrial] | None:
     """The trials of the sweep's Tune experiment by trial id, or None when there is none to restore (reads the
     experiment's files with ``ray.tune.ExperimentAnalysis``; starts no Ray)."""
-    if not experiment_exists(spec):
+    if not is_folder(experiment_path(spec)):
         return None
     from ray import tune
 
