@@ -1,14 +1,10 @@
 """Sweep files: schema, validation and expansion into trials. Never imports Ray (``--dry-run`` is instant).
 
-The file format (``name``, ``base``, ``overrides``, ``grid``, ``zip``, ``seeds``, ``metric``, ``resources``,
-``retries``, ``checkpoint``, ``storage``, ``workdir``, ``mlflow``, ``max_trials``, ``smoke``) is documented with
-an example in docs/sweeps.md, "The sweep file". ``storage`` is a folder or a URI pyarrow opens (``s3://…``,
-:mod:`orchestrate.storage`); ``workdir`` is the node-local folder (trials' ``out_dir``, report, default MLflow
-store), by default the storage folder itself, or ``runs/<name>`` beside the file for a URI storage. Every
-relative path (``base``, ``storage``, ``workdir``, a relative ``sqlite:///``
-URI, override values of path-like keys such as ``data.root``) is resolved against the sweep file's folder and
-made absolute here, before any trial starts (Ray trials run in another working directory). Errors are
-:class:`SweepError` (a :class:`acfnet.errors.ConfigError`) naming the key path, the file and the fix.
+The file format (:class:`SweepFile`) is documented with an example in docs/sweeps.md, "The sweep file". Every
+relative path (``base``, ``storage`` unless a URI, ``workdir``, a relative ``sqlite:///`` URI, override values of
+path-like keys such as ``data.root``) is made absolute against the sweep file's folder here, before any trial
+starts (Ray trials run in another working directory). Errors are :class:`SweepError` (a
+:class:`acfnet.errors.ConfigError`) naming the key path, the file and the fix.
 """
 
 from __future__ import annotations
