@@ -65,6 +65,16 @@ def open_uri(uri: str) -> tuple[Any, str]:
     return filesystem, path.rstrip("/") or path
 
 
+def tune_location(location: Storage) -> tuple[str, Any]:
+    """``(path, storage_filesystem)`` of ``location`` as Ray Tune takes them (``RunConfig``, ``Tuner.restore``): the
+    folder and None, or the path in the URI's pyarrow file system and that file system (it carries the URI's query
+    parameters, e.g. the endpoint)."""
+    if isinstance(location, Path):
+        return str(location), None
+    filesystem, path = open_uri(location)
+    return path, filesystem
+
+
 def child(storage: Storage, name: str) -> Storage:
     """``storage / name``: a folder's subfolder, or the URI with ``/name`` added to its path (query kept)."""
     if isinstance(storage, Path):

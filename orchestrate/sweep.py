@@ -41,17 +41,15 @@ from orchestrate.spec import (
     resolve_trial_configs,
     tracking_overrides,
 )
-from orchestrate.storage import STORAGE_CREDENTIAL_VARS, delete_tree, is_folder
+from orchestrate.storage import STORAGE_CREDENTIAL_VARS, delete_tree, is_folder, tune_location
 from orchestrate.tune_record import (
     TUNE_EXPERIMENT,
     TrialOutcome,
     check_unchanged,
-    experiment_location,
     experiment_path,
     outcomes_of,
     recorded_outcomes,
     recorded_trials,
-    storage_location,
 )
 
 #: Where a finished trial's best checkpoint goes in its MLflow run.
@@ -414,11 +412,11 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     try:
         trainable = tune.with_resources(run_trial, _ray_resources(spec))
         if payloads is None:
-            path, filesystem = experiment_location(spec)
+            path, filesystem = tune_location(experiment_path(spec))
             tuner = tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True,
                                        restart_errored=False, storage_filesystem=filesystem)
         else:
-            storage_path, filesystem = storage_location(spec)
+            storage_path, filesystem = tune_location(spec.storage)
             tuner = tune.Tuner(
                 trainable,
                 param_space={"trial": tune.grid_search(payloads)},

@@ -2,7 +2,7 @@
 what each one's results say (status, value, final checkpoint, learning curve).
 
 The sweep is one experiment, ``<storage>/tune`` (a folder, or read through the pyarrow file system of a URI
-storage: :func:`experiment_location`); nothing else records a trial's status. These functions read the
+storage: :func:`orchestrate.storage.tune_location`); nothing else records a trial's status. These functions read the
 experiment's files and start no Ray; Ray is imported only when an experiment folder exists.
 """
 
@@ -16,7 +16,7 @@ from typing import Any
 
 from acfnet.errors import ConfigError
 from orchestrate.spec import ResolvedTrial, SweepSpec
-from orchestrate.storage import Storage, child, is_folder, open_uri
+from orchestrate.storage import Storage, child, is_folder, tune_location
 
 #: The sweep's Tune experiment: ``<storage>/<TUNE_EXPERIMENT>`` (its trials' checkpoints, results and state).
 TUNE_EXPERIMENT = "tune"
@@ -27,21 +27,6 @@ FINAL_CHECKPOINT_DIR = "final"
 def experiment_path(spec: SweepSpec) -> Storage:
     """The sweep's Tune experiment: a folder, or a URI (as the sweep file writes it) for a URI storage."""
     return child(spec.storage, TUNE_EXPERIMENT)
-
-
-def storage_location(spec: SweepSpec) -> tuple[str, Any]:
-    """``(storage_path, storage_filesystem)`` for Tune's ``RunConfig``: the folder and None, or the path inside the
-    URI's pyarrow file system and that file system (it carries the URI's query parameters, e.g. the endpoint)."""
-    if isinstance(spec.storage, Path):
-        return str(spec.storage), None
-    filesystem, path = open_uri(spec.storage)
-    return path, filesystem
-
-
-def experiment_location(spec: SweepSpec) -> tuple[str, Any]:
-    """``(path, storage_filesystem)`` of the sweep's Tune experiment, for ``Tuner.restore`` / ``can_restore``."""
-    path, filesystem = storage_location(spec)
-    return f"{path.rstrip('/')}/{TUNE_EXPERIMENT}", filesystem
 
 
 @dataclass(frozen=True)
@@ -63,7 +48,7 @@ def recorded_trials(spec: SweepSpec) -> dict[str, RecordedTrial] | None:
         return None
     from ray import tune
 
-    path, filesystem = experiment_location(spec)
+    path, filesystem = tune_location(experiment_path(spec))
     if not tune.Tuner.can_restore(path, storage_filesystem=filesystem):
         return None
     analysis = tune.ExperimentAnalysis(path, storage_filesystem=filesystem)
@@ -180,6 +165,6 @@ def recorded_outcomes(spec: SweepSpec) -> dict[str, TrialOutcome]:
 
     from orchestrate.trial import run_trial
 
-    path, filesystem = experiment_location(spec)
+    path, filesystem = tune_location(experiment_path(spec))
     tuner = tune.Tuner.restore(path, trainable=run_trial, storage_filesystem=filesystem)
     return outcomes_of(spec, tuner.get_results())
