@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
-from typing import Any
 
 from orchestrate.spec import MISSING_DATA_FIX, ResolvedTrial, SweepSpec
 
@@ -23,9 +22,3 @@ def kept_trials_notice(count: int) -> str | None:
     if count < 1:
         return None
     return f"{count} trial{'s' if count != 1 else ''} finished earlier, kept; --fresh to start over"
-
-
-def print_notice(text: str | None, stream: Any) -> None:
-    """Print ``text`` (when not None) to ``stream``."""
-    if text:
-        print(text, file=stream, flush=True)

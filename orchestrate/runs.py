@@ -78,7 +78,7 @@ class SweepRuns:
         return found[0].info.run_id if found else None
 
     # --------------------------------------------------------------------------------------- parent
-    def parent(self, *, description: str = "") -> str:
+    def parent(self) -> str:
         """The sweep's parent run id (created once); its status is set to RUNNING."""
         identity = {TAG_ROLE: "parent", TAG_SWEEP: self.spec.name, TAG_STORAGE: str(self.spec.storage),
                     TAG_UID: self.uid}
@@ -88,7 +88,7 @@ class SweepRuns:
                 self.experiment_id, run_name=self.spec.name,
                 tags={**identity, "orchestrate.sweep_file": str(self.spec.source),
                       "orchestrate.smoke": str(self.spec.smoke),
-                      "mlflow.note.content": description or self.spec.description},
+                      "mlflow.note.content": self.spec.description},
             ).info.run_id
             self.client.log_param(run_id, "sweep.metric", self.spec.metric.name)
             self.client.log_param(run_id, "sweep.mode", self.spec.metric.mode)

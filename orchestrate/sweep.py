@@ -29,7 +29,7 @@ from typing import Any
 from acfnet.errors import ConfigError
 from orchestrate.cluster import TRACKING_CREDENTIAL_VARS, variables_set, warn_if_unauthenticated
 from orchestrate.local_ray import start_local_ray
-from orchestrate.notices import kept_trials_notice, missing_data_warning, print_notice
+from orchestrate.notices import kept_trials_notice, missing_data_warning
 from orchestrate.report import TrialRow, console_table, write_report
 from orchestrate.spec import (
     DEFAULT_MAX_TRIALS,
@@ -278,7 +278,8 @@ def run_sweep(
                 timings["ray_init_s"] = time.time() - t_ray
                 _print_cluster(spec, address or os.environ.get("RAY_ADDRESS"), stream)
             runs, parent_id, run_ids, payloads = tracking.result()
-            print_notice(kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0), stream)
+            if kept := kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0):
+                print(kept, file=stream, flush=True)
             if needs_tune:
                 outcomes = _run_tune(spec, None if recorded else payloads, interrupted,
                                      interval_s=progress_interval_s, verbose=verbose, stream=stream, timings=timings)
@@ -559,7 +560,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             recorded = None if args.fresh else recorded_trials(spec)
             finished = frozenset(t for t, r in (recorded or {}).items() if r.finished)
             print(describe_trials(spec, resolved, finished))
-            print_notice(missing_data_warning(spec, resolved), sys.stderr)
+            if warning := missing_data_warning(spec, resolved):
+                print(warning, file=sys.stderr, flush=True)
             return 0
         outcome = run_sweep(spec, resolved, fresh=args.fresh, address=args.address, num_cpus=args.num_cpus,
                             num_gpus=args.num_gpus, progress_interval_s=args.progress_interval, verbose=args.verbose)
