@@ -252,8 +252,8 @@ class SmokeSection:
 
 @dataclass(frozen=True, kw_only=True)
 class SweepFile(SmokeSection):
-    """The top level of a sweep file (module docstring): the keys of a smoke section (a required ``base``, two
-    retries by default) and its own; sections are checked by :func:`load_sweep`."""
+    """The top level of a sweep file (docs/sweeps.md, "The sweep file"): the keys of a smoke section (a required
+    ``base``, two retries by default) and its own; sections are checked by :func:`load_sweep`."""
 
     name: str
     base: str = field(metadata={"doc": "name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
