@@ -1,14 +1,10 @@
 """Sweep files: schema, validation and expansion into trials. Never imports Ray (``--dry-run`` is instant).
 
-The file format (``name``, ``base``, ``overrides``, ``grid``, ``zip``, ``seeds``, ``metric``, ``resources``,
-``retries``, ``checkpoint``, ``storage``, ``workdir``, ``mlflow``, ``max_trials``, ``smoke``) is documented with
-an example in docs/sweeps.md, "The sweep file". ``storage`` is a folder or a URI pyarrow opens (``s3://…``,
-:mod:`orchestrate.storage`); ``workdir`` is the node-local folder (trials' ``out_dir``, report, default MLflow
-store), by default the storage folder itself, or ``runs/<name>`` beside the file for a URI storage. Every
-relative path (``base``, ``storage``, ``workdir``, a relative ``sqlite:///``
-URI, override values of path-like keys such as ``data.root``) is resolved against the sweep file's folder and
-made absolute here, before any trial starts (Ray trials run in another working directory). Errors are
-:class:`SweepError` (a :class:`acfnet.errors.ConfigError`) naming the key path, the file and the fix.
+The file format (:class:`SweepFile`) is documented with an example in docs/sweeps.md, "The sweep file". Every
+relative path (``base``, ``storage`` unless a URI, ``workdir``, a relative ``sqlite:///`` URI, override values of
+path-like keys such as ``data.root``) is made absolute against the sweep file's folder here, before any trial
+starts (Ray trials run in another working directory). Errors are :class:`SweepError` (a
+:class:`acfnet.errors.ConfigError`) naming the key path, the file and the fix.
 """
 
 from __future__ import annotations
@@ -186,6 +182,10 @@ class SweepSpec:
     def report_dir(self) -> Path:
         return self.workdir / "report"
 
+    def command(self, module: str = "sweep") -> str:
+        """``python -m orchestrate.<module> <sweep file> [--smoke]``: the command of that module for this sweep."""
+        return f"python -m orchestrate.{module} {self.source}{' --smoke' if self.smoke else ''}"
+
 
 # ---------------------------------------------------------------------------------------------- the file's schema
 # What a sweep file may say, as typed sections converted by acfnet.schema (pydantic), like the experiment
@@ -252,8 +252,8 @@ class SmokeSection:
 
 @dataclass(frozen=True, kw_only=True)
 class SweepFile(SmokeSection):
-    """The top level of a sweep file (module docstring): the keys of a smoke section (a required ``base``, two
-    retries by default) and its own; sections are checked by :func:`load_sweep`."""
+    """The top level of a sweep file (docs/sweeps.md, "The sweep file"): the keys of a smoke section (a required
+    ``base``, two retries by default) and its own; sections are checked by :func:`load_sweep`."""
 
     name: str
     base: str = field(metadata={"doc": "name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "

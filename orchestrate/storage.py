@@ -10,9 +10,7 @@ file system reads them from the environment (``AWS_ACCESS_KEY_ID`` ...), which t
 
 from __future__ import annotations
 
-import os
 import re
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit, urlunsplit
@@ -67,6 +65,16 @@ def open_uri(uri: str) -> tuple[Any, str]:
     return filesystem, path.rstrip("/") or path
 
 
+def tune_location(location: Storage) -> tuple[str, Any]:
+    """``(path, storage_filesystem)`` of ``location`` as Ray Tune takes them (``RunConfig``, ``Tuner.restore``): the
+    folder and None, or the path in the URI's pyarrow file system and that file system (it carries the URI's query
+    parameters, e.g. the endpoint)."""
+    if isinstance(location, Path):
+        return str(location), None
+    filesystem, path = open_uri(location)
+    return path, filesystem
+
+
 def child(storage: Storage, name: str) -> Storage:
     """``storage / name``: a folder's subfolder, or the URI with ``/name`` added to its path (query kept)."""
     if isinstance(storage, Path):
@@ -87,25 +95,25 @@ def suffixed(storage: Storage, suffix: str) -> Storage:
     return urlunsplit(parts._replace(path=path))
 
 
-def delete_tree(location: Storage) -> bool:
-    """Delete the folder ``location`` (a path or a URI) with everything in it; False when there was none."""
+def is_folder(location: Storage) -> bool:
+    """Whether the folder ``location`` (a path, or a URI: in its file system) exists."""
     if isinstance(location, Path):
-        if not location.exists():
-            return False
-        import shutil
-
-        shutil.rmtree(location)
-        return True
+        return location.is_dir()
     import pyarrow.fs
 
     filesystem, path = open_uri(location)
-    if filesystem.get_file_info(path).type != pyarrow.fs.FileType.Directory:
+    return filesystem.get_file_info(path).type == pyarrow.fs.FileType.Directory
+
+
+def delete_tree(location: Storage) -> bool:
+    """Delete the folder ``location`` (a path or a URI) with everything in it; False when there was none."""
+    if not is_folder(location):
         return False
-    filesystem.delete_dir(path)
+    if isinstance(location, Path):
+        import shutil
+
+        shutil.rmtree(location)
+    else:
+        filesystem, path = open_uri(location)
+        filesystem.delete_dir(path)
     return True
-
-
-def credentials_env(environ: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The object-store credential variables (:data:`STORAGE_CREDENTIAL_VARS`) set in ``environ`` (default: ours)."""
-    source = os.environ if environ is None else environ
-    return {key: source[key] for key in STORAGE_CREDENTIAL_VARS if source.get(key)}

@@ -27,9 +27,9 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.errors import ConfigError
-from orchestrate.cluster import tracking_credentials_env, warn_if_unauthenticated
+from orchestrate.cluster import TRACKING_CREDENTIAL_VARS, variables_set, warn_if_unauthenticated
 from orchestrate.local_ray import start_local_ray
-from orchestrate.notices import kept_trials_notice, missing_data_warning, print_notice
+from orchestrate.notices import kept_trials_notice, missing_data_warning
 from orchestrate.report import TrialRow, console_table, write_report
 from orchestrate.spec import (
     DEFAULT_MAX_TRIALS,
@@ -41,18 +41,15 @@ from orchestrate.spec import (
     resolve_trial_configs,
     tracking_overrides,
 )
-from orchestrate.storage import credentials_env, delete_tree
+from orchestrate.storage import STORAGE_CREDENTIAL_VARS, delete_tree, is_folder, tune_location
 from orchestrate.tune_record import (
     TUNE_EXPERIMENT,
     TrialOutcome,
     check_unchanged,
-    experiment_exists,
-    experiment_location,
     experiment_path,
     outcomes_of,
     recorded_outcomes,
     recorded_trials,
-    storage_location,
 )
 
 #: Where a finished trial's best checkpoint goes in its MLflow run.
@@ -107,10 +104,6 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
     return "\n".join(lines)
 
 
-def _resume_command(spec: SweepSpec) -> str:
-    return f"python -m orchestrate.sweep {spec.source}{' --smoke' if spec.smoke else ''}"
-
-
 # ------------------------------------------------------------------------------------------------ Ray glue
 
 
@@ -140,13 +133,12 @@ def trial_worker_env() -> dict[str, str]:
 
 
 def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None, verbose: bool,
-              cluster_env: Mapping[str, str] | None = None) -> bool:
+              credential_vars: Sequence[str] = ()) -> bool:
     """Connect to a cluster or start a local Ray; returns True if this call started it (and must stop it).
 
     Trial processes get :func:`trial_worker_env`: on a cluster through the job's ``runtime_env`` (with the MLflow
-    credential variables set here, :func:`orchestrate.cluster.tracking_credentials_env`, and ``cluster_env``: the
-    object store's credential variables of a URI storage, :func:`orchestrate.storage.credentials_env`; joining a
-    non-loopback address without Ray's authentication prints a warning); on a local Ray through the environment
+    credential variables set here, and those of ``credential_vars``: the object store's of a URI storage; joining
+    a non-loopback address without Ray's authentication prints a warning); on a local Ray through the environment
     the raylet is started with (no runtime env, so pre-started workers stay usable; they inherit ours).
     A local Ray listens on the loopback interface only (:func:`orchestrate.local_ray.start_local_ray`)."""
     # Tune's own output: its new engine prints a configuration box, the results folder and a TensorBoard hint
@@ -166,7 +158,7 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
         if address:
             warn_if_unauthenticated(address)
             # trials on other nodes do not inherit this environment
-            env = {**env, **tracking_credentials_env(), **(cluster_env or {})}
+            env = {**env, **variables_set((*TRACKING_CREDENTIAL_VARS, *credential_vars))}
             ray.init(address=address, log_to_driver=verbose, runtime_env={"env_vars": env}, **quiet)
         else:  # a new local instance, never a cluster someone else started on this machine; 127.0.0.1 only
             start_local_ray(num_cpus=num_cpus or os.cpu_count() or 1, num_gpus=num_gpus, log_to_driver=verbose,
@@ -261,7 +253,7 @@ def run_sweep(
         _fresh_start(spec)
     spec.workdir.mkdir(parents=True, exist_ok=True)
     recorded = recorded_trials(spec)
-    if recorded is None and experiment_exists(spec):
+    if recorded is None and is_folder(experiment_path(spec)):
         raise ConfigError("storage", f"{experiment_path(spec)} holds no Tune experiment that can be restored (one "
                           "killed before Tune saved its state, or the folder of an older orchestrate). Run with "
                           "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
@@ -282,11 +274,12 @@ def run_sweep(
             if needs_tune:
                 t_ray = time.time()
                 started_ray = _init_ray(address, num_cpus, num_gpus, verbose,
-                                        credentials_env() if spec.storage_is_uri else None)
+                                        STORAGE_CREDENTIAL_VARS if spec.storage_is_uri else ())
                 timings["ray_init_s"] = time.time() - t_ray
                 _print_cluster(spec, address or os.environ.get("RAY_ADDRESS"), stream)
             runs, parent_id, run_ids, payloads = tracking.result()
-            print_notice(kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0), stream)
+            if kept := kept_trials_notice(sum(r.finished for r in recorded.values()) if recorded else 0):
+                print(kept, file=stream, flush=True)
             if needs_tune:
                 outcomes = _run_tune(spec, None if recorded else payloads, interrupted,
                                      interval_s=progress_interval_s, verbose=verbose, stream=stream, timings=timings)
@@ -389,9 +382,15 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     import ray
     from ray import tune
 
-    from orchestrate.console import ProgressTable
     from orchestrate.trial import run_trial
-    from orchestrate.tune_glue import INTERRUPTED, OUTPUT, InterruptRelay, RetryKeepsResultsJsonLogger
+    from orchestrate.tune_glue import (
+        INTERRUPTED,
+        OUTPUT,
+        InterruptRelay,
+        ProgressTable,
+        RetryKeepsResultsJsonLogger,
+        trial_id_of,
+    )
 
     INTERRUPTED.clear()
     OUTPUT["stream"] = stream
@@ -414,11 +413,11 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
     try:
         trainable = tune.with_resources(run_trial, _ray_resources(spec))
         if payloads is None:
-            path, filesystem = experiment_location(spec)
+            path, filesystem = tune_location(experiment_path(spec))
             tuner = tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True,
                                        restart_errored=False, storage_filesystem=filesystem)
         else:
-            storage_path, filesystem = storage_location(spec)
+            storage_path, filesystem = tune_location(spec.storage)
             tuner = tune.Tuner(
                 trainable,
                 param_space={"trial": tune.grid_search(payloads)},
@@ -428,8 +427,8 @@ def _run_tune(spec: SweepSpec, payloads: list[dict[str, Any]] | None, interrupte
                     # one starts at once instead of after a new process's start-up. The trainer sets every piece
                     # of process-wide state a run depends on (seeds, threads, determinism flags) at its start.
                     reuse_actors=True,
-                    trial_name_creator=lambda t: t.config["trial"]["trial_id"],
-                    trial_dirname_creator=lambda t: t.config["trial"]["trial_id"],
+                    trial_name_creator=trial_id_of,
+                    trial_dirname_creator=trial_id_of,
                 ),
                 run_config=tune.RunConfig(
                     name=TUNE_EXPERIMENT, storage_path=storage_path, storage_filesystem=filesystem,
@@ -505,17 +504,16 @@ def _print_outcome(outcome: SweepOutcome, stream: Any) -> None:
         for path in outcome.files.get(key, []):
             print(f"  {label} {path}", file=stream)
     print(f"  MLflow: {spec.mlflow.tracking_uri} experiment {spec.mlflow.experiment!r}, parent run "
-          f"{outcome.parent_run_id}; browse with: python -m orchestrate.ui {spec.source}"
-          f"{' --smoke' if spec.smoke else ''}", file=stream)
+          f"{outcome.parent_run_id}; browse with: {spec.command('ui')}", file=stream)
     failed = [r for r in outcome.rows if r.status == "failed"]
     for row in failed:
         last = (row.error or "").strip().splitlines()[-1:] or [""]
         print(f"  FAILED {row.trial_id}: {last[0][:300]}", file=stream)
     if outcome.interrupted or any(r.status == "interrupted" for r in outcome.rows):
-        print(f"\nInterrupted. Finished trials are kept; resume with:\n  {_resume_command(spec)}", file=stream)
+        print(f"\nInterrupted. Finished trials are kept; resume with:\n  {spec.command()}", file=stream)
     elif failed:
         print(f"\n{len(failed)} trial(s) failed after {spec.retries} retries; fix the cause and run the same "
-              f"command again to retry them:\n  {_resume_command(spec)}", file=stream)
+              f"command again to retry them:\n  {spec.command()}", file=stream)
     stream.flush()
 
 
@@ -562,7 +560,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             recorded = None if args.fresh else recorded_trials(spec)
             finished = frozenset(t for t, r in (recorded or {}).items() if r.finished)
             print(describe_trials(spec, resolved, finished))
-            print_notice(missing_data_warning(spec, resolved), sys.stderr)
+            if warning := missing_data_warning(spec, resolved):
+                print(warning, file=sys.stderr, flush=True)
             return 0
         outcome = run_sweep(spec, resolved, fresh=args.fresh, address=args.address, num_cpus=args.num_cpus,
                             num_gpus=args.num_gpus, progress_interval_s=args.progress_interval, verbose=args.verbose)

@@ -1,18 +1,13 @@
 """The Ray Tune function trainable: one trial = one acfnet training, checkpointed through Tune.
 
-A trial receives a *payload* (``config["trial"]``, built by :mod:`orchestrate.sweep` and recorded by Tune in the
-experiment): its stable id, the base config path, the full list of ``key=value`` overrides, the flat resolved
-config (the sweep compares it on resume), the metric and its resources. It puts the checkpoint Tune hands it
-(:func:`ray.tune.get_checkpoint`: a retry or a restored experiment) into ``<out_dir>/checkpoints/``, replacing what
-is there, so the trainer resumes from Tune's record, never from a folder that happens to be on this node; trains
-with :func:`acfnet.engine.train`; and reports each evaluation, with the checkpoint written at its step, through
-:class:`orchestrate.tune_glue.TuneReportHook` (:func:`report_to_tune`). With ``workers > 1`` it runs a Ray Train
-``TorchTrainer`` (DDP) instead and relays rank 0's reports, which come through a Ray queue. See docs/sweeps.md,
-"Running, interrupting, resuming" (checkpoints, data-parallel trials).
-
-Fault injection for tests: ``payload["fault"]`` (``{"marker": path, "wipe_out_dir": bool}``) makes the trial
-SIGKILL its own process right after its first reported checkpoint, once (the marker file, outside ``out_dir``,
-records that it happened); with ``wipe_out_dir`` it first deletes its ``out_dir``, as if the node's disk were lost.
+A trial receives a *payload* (``config["trial"]``, built by :func:`orchestrate.sweep._payload`, recorded by Tune).
+It puts the checkpoint Tune hands it (a retry, a restored experiment) into ``<out_dir>/checkpoints/``, replacing
+what is there, so the trainer resumes from Tune's record, never from a folder that happens to be on this node;
+trains with :func:`acfnet.engine.train`; and reports each evaluation, with the checkpoint of its step, through
+:class:`orchestrate.tune_glue.TuneReportHook`. With ``workers > 1`` it runs a Ray Train ``TorchTrainer`` (DDP)
+and relays rank 0's reports, which come through a Ray queue. Fault injection for tests: ``payload["fault"]``
+(:meth:`~orchestrate.tune_glue.TuneReportHook.maybe_kill_self`). See docs/sweeps.md, "Running, interrupting,
+resuming" (checkpoints, data-parallel trials).
 """
 
 from __future__ import annotations
@@ -42,21 +37,21 @@ INTERVALS_FILE = "orchestrate_intervals.jsonl"
 # ------------------------------------------------------------------------------------------------ Tune checkpoints
 
 
-def _link_or_copy(source: Path, target: Path) -> None:
-    try:
-        os.link(source, target)
-    except OSError:
-        shutil.copy2(source, target)
+def _checkpoint_files(step_file: Path) -> list[Path]:
+    """Those that exist of ``step_file``, the ``best.pt`` beside it, and their sidecars: a Tune checkpoint's files."""
+    best = step_file.parent / BEST_CHECKPOINT
+    return [path for path in (step_file, sidecar_path(step_file), best, sidecar_path(best)) if path.is_file()]
 
 
 def pack_checkpoint(step_file: Path, into: Path) -> None:
     """Put trainer checkpoint ``step_file`` (and its sidecar), and the run's ``best.pt`` (and sidecar) if there is
     one, into the folder ``into``: the contents of a Tune checkpoint. Files are hard-linked where possible."""
     into.mkdir(parents=True, exist_ok=True)
-    best = step_file.parent / BEST_CHECKPOINT
-    for source in (step_file, sidecar_path(step_file), best, sidecar_path(best)):
-        if source.is_file():
-            _link_or_copy(source, into / source.name)
+    for source in _checkpoint_files(step_file):
+        try:
+            os.link(source, into / source.name)
+        except OSError:
+            shutil.copy2(source, into / source.name)
 
 
 def unpack_checkpoint(checkpoint_dir: Path, out_dir: Path) -> int:
@@ -76,10 +71,8 @@ def unpack_checkpoint(checkpoint_dir: Path, out_dir: Path) -> int:
     for path in stale:
         path.unlink(missing_ok=True)
         sidecar_path(path).unlink(missing_ok=True)
-    best = checkpoint_dir / BEST_CHECKPOINT
-    for source in (step_file, sidecar_path(step_file), best, sidecar_path(best)):
-        if source.is_file():
-            shutil.copy2(source, target / source.name)
+    for source in _checkpoint_files(step_file):
+        shutil.copy2(source, target / source.name)
     return step
 
 
@@ -152,13 +145,6 @@ def _record_interval(out_dir: Path, start: float, end: float) -> None:
         os.fsync(handle.fileno())
 
 
-def _passive_openmp() -> None:
-    """``OMP_WAIT_POLICY=PASSIVE`` for this trial process if nobody chose a policy (as
-    :func:`orchestrate.sweep.trial_worker_env`); OpenMP reads it when torch loads, before the first import."""
-    if "torch" not in sys.modules:
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-
 def _load_trial_config(payload: Mapping[str, Any]) -> Any:
     from acfnet.config import load_config
 
@@ -167,7 +153,8 @@ def _load_trial_config(payload: Mapping[str, Any]) -> Any:
 
 def run_trial(config: dict[str, Any]) -> None:
     """Ray Tune function trainable (``config["trial"]`` is the payload)."""
-    _passive_openmp()
+    if "torch" not in sys.modules:  # OpenMP reads it when torch loads (orchestrate.sweep.trial_worker_env's policy)
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     payload = config["trial"]
     out_dir = Path(payload["out_dir"])
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,6 @@
-"""Ray Tune pieces (imports Ray and torch): the driver's Ctrl+C relay, and the trial's :class:`TuneReportHook`,
-the trainer hook that reports evaluations to Tune (the driver's live table is :mod:`orchestrate.console`).
+"""Ray Tune pieces (imports Ray and torch): the driver's Ctrl+C relay and live table (:class:`ProgressTable`, the
+board of :mod:`orchestrate.console`), and the trial's :class:`TuneReportHook`, the trainer hook that reports
+evaluations to Tune.
 
 They are module-level classes so that Tune pickles them by reference; the state they share with the driver
 (the interrupt flag, the output stream) lives in module globals, not in the pickled objects. Only the Ray
@@ -13,7 +14,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +23,7 @@ from ray.tune.logger import JsonLoggerCallback
 
 from acfnet.atomic import atomic_write_text
 from acfnet.engine.hooks import HookBase
+from orchestrate.console import TrialBoard
 
 if TYPE_CHECKING:
     from acfnet.engine.trainer import Trainer
@@ -48,6 +50,53 @@ class InterruptRelay(tune.Callback):
         if callable(signal.getsignal(signal.SIGUSR1)):
             self.relayed = True
             signal.raise_signal(signal.SIGUSR1)
+
+
+def trial_id_of(trial: Any) -> str:
+    """A Tune trial's sweep trial id (its payload's): its name and folder in the experiment."""
+    return str(trial.config["trial"]["trial_id"])
+
+
+class ProgressTable(tune.Callback):
+    """The Tune callback of a sweep's driver: keeps a :class:`~orchestrate.console.TrialBoard` of the run's trials
+    (``trials``: their ids, listed as PENDING from the start) up to date."""
+
+    def __init__(self, sweep: str, metric: str, mode: str, trials: Sequence[str], interval_s: float) -> None:
+        # No stream is kept (Tune pickles its callbacks): the table goes to OUTPUT["stream"], or stdout.
+        self.board = TrialBoard(sweep, metric, mode, trial_ids=[str(t) for t in trials], interval_s=interval_s)
+
+    def _show(self, force: bool = False) -> None:
+        self.board.refresh(force=force, stream=OUTPUT["stream"])
+
+    def on_trial_start(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.started(trial_id_of(trial))
+        self._show()
+
+    def on_trial_result(self, iteration: int, trials: list, trial: Any, result: Mapping[str, Any],
+                        **info: Any) -> None:
+        value, step = result.get(self.board.metric), result.get("step")
+        self.board.result(trial_id_of(trial), None if step is None else int(step),
+                          None if value is None else float(value))
+        self._show()
+
+    def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.finished(trial_id_of(trial), "DONE")
+        self._show(force=True)
+
+    def on_trial_recover(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.retried(trial_id_of(trial))
+        self._show(force=True)
+
+    def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+        self.board.finished(trial_id_of(trial), "FAILED")
+        self._show(force=True)
+
+    def on_step_end(self, iteration: int, trials: list, **info: Any) -> None:
+        self._show()  # on a TTY: the elapsed time and ETA tick; elsewhere: prints only what changed
+
+    def on_experiment_end(self, trials: list, **info: Any) -> None:
+        self._show(force=True)
+        self.board.release()
 
 
 class TuneReportHook(HookBase):
@@ -80,18 +129,8 @@ class TuneReportHook(HookBase):
         if self._pending is not None and step > self._pending[0]:
             self.flush()
 
-    def after_eval(self, trainer: Trainer, metrics: Mapping[str, float]) -> None:
-        self.record_eval(trainer.step, metrics)
-
-    def on_checkpoint(self, trainer: Trainer, path: Path) -> None:
-        self.record_checkpoint(trainer.step, path)
-
-    def should_stop(self, trainer: Trainer) -> bool:
-        return self.stop_requested
-
-    # ----------------------------------------------------------------------------------- internals
-    def record_eval(self, step: int, metrics: Mapping[str, Any]) -> None:
-        """Hold the evaluation of ``step`` (validation metrics under ``val/``, as in MLflow) for reporting."""
+    def after_eval(self, trainer: Trainer, metrics: Mapping[str, Any]) -> None:
+        """Hold the evaluation (validation metrics under ``val/``, as in MLflow) for reporting."""
         self.flush()
         clean = {(str(k) if str(k).startswith("val/") else f"val/{k}"): float(v)
                  for k, v in metrics.items() if _is_number(v)}
@@ -101,16 +140,21 @@ class TuneReportHook(HookBase):
                 f"evaluation metrics {sorted(clean)}; fix 'metric.name' in {self.payload['sweep_file']}"
             )
         self.last_metrics = clean
-        self._pending = (int(step), clean)
+        self._pending = (int(trainer.step), clean)
 
-    def record_checkpoint(self, step: int, path: str | os.PathLike[str]) -> None:
-        """Report checkpoint ``path`` with the held evaluation of the same ``step``; without one, report it at
-        once with the step alone (every trainer checkpoint reaches Tune: it is what a retry resumes from)."""
+    def on_checkpoint(self, trainer: Trainer, path: Path) -> None:
+        """Report checkpoint ``path`` with the held evaluation of the same step; without one, report it at once
+        with the step alone (every trainer checkpoint reaches Tune: it is what a retry resumes from)."""
         self.last_checkpoint = str(path)
-        if self._pending is not None and self._pending[0] != step:
+        if self._pending is not None and self._pending[0] != trainer.step:
             self.flush()
-        self._pending = self._pending or (int(step), {})
+        self._pending = self._pending or (int(trainer.step), {})
         self.flush(str(path))
+
+    def should_stop(self, trainer: Trainer) -> bool:
+        return self.stop_requested
+
+    # ----------------------------------------------------------------------------------- internals
 
     def flush(self, checkpoint: str | None = None) -> None:
         """Report the held evaluation, with ``checkpoint`` (the one written at its step) when given."""
@@ -122,7 +166,9 @@ class TuneReportHook(HookBase):
             self.maybe_kill_self()
 
     def maybe_kill_self(self) -> None:
-        """Fault injection (``payload["fault"]``): SIGKILL this process once, after its first checkpoint."""
+        """Fault injection for tests (``payload["fault"]``, ``{"marker": path, "wipe_out_dir": bool}``): SIGKILL
+        this process after its first reported checkpoint, once (the marker file, outside ``out_dir``, records it);
+        ``wipe_out_dir`` first deletes ``out_dir``, as if the node's disk were lost."""
         fault = self.payload.get("fault")
         if not fault:
             return
