@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for r in rows:
         r["peak_extra_mb"] = r.get("peak_extra_bytes", 0) / 2**20
     payload = {"benchmark": "stereo focal loss (Eq. 6) and adaptive per-output loss (Eq. 7), fwd+bwd with labels",
-               "machine": machine_info(devices[0]),
+               "machine": {**machine_info(devices[0]), "torch_threads": args.threads or torch.get_num_threads()},
                "results": rows}
     cols = [("device", "device"), ("loss", "loss"), ("batch", "B"), ("impl", "impl"), ("median_s", "time [s]"),
             ("peak_extra_mb", "peak extra [MB]"), ("peak_extra_volumes", "peak extra [volumes]"),
