@@ -226,3 +226,14 @@ class TrialBoard:
     def release(self) -> None:
         """Stop redrawing over what is on screen (something else is about to print)."""
         self._drawn_lines = 0
+
+
+def __getattr__(name: str) -> type:
+    # Tune pickles a sweep's callbacks by reference into its experiment (tuner.pkl, read again by Tuner.restore):
+    # a sweep started before ProgressTable moved to orchestrate.tune_glue names it here, and must still resume.
+    # Imported on first use, so that importing this module still loads no Ray.
+    if name == "ProgressTable":
+        from orchestrate.tune_glue import ProgressTable
+
+        return ProgressTable
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

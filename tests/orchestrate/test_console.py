@@ -182,6 +182,21 @@ def test_the_tune_callback_feeds_the_board_prints_to_the_sweeps_stream_and_pickl
     pickle.loads(pickle.dumps(table))  # Tune pickles its callbacks with the run config
 
 
+def test_a_tune_experiment_that_names_the_table_in_its_old_module_still_loads():
+    """Tune pickles the sweep's callbacks by reference into the experiment (``tuner.pkl``, read by ``Tuner.restore``
+    on every resume): one started when :class:`ProgressTable` lived in ``orchestrate.console`` names it there."""
+    import pickle
+
+    from orchestrate.tune_glue import ProgressTable
+
+    table = ProgressTable("tiny", "val/epe", "min", IDS, interval_s=0.0)
+    here = pickle.dumps(table, protocol=2)  # protocol 2 names a class as text: "c<module>\n<name>\n"
+    assert b"corchestrate.tune_glue\nProgressTable\n" in here
+    before = here.replace(b"corchestrate.tune_glue\nProgressTable\n", b"corchestrate.console\nProgressTable\n")
+    restored = pickle.loads(before)
+    assert type(restored) is ProgressTable and list(restored.board.rows) == IDS
+
+
 def test_without_trial_ids_pending_trials_are_counted():
     clock = FakeClock()
     table = TrialBoard("tiny", "val/epe", "min", total=3, stream=io.StringIO(), clock=clock)
