@@ -1,4 +1,5 @@
-"""Start a local Ray whose every server listens on the loopback interface only.
+"""Start a local Ray whose every server listens on the loopback interface only: Ray's servers run code for whoever
+reaches them.
 
 Ray 2.61 has no bind-address option: its servers listen on 127.0.0.1 exactly when the node IP is 127.0.0.1, which
 ``ray.init`` keeps only in Ray's single-machine mode (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` for Ray's child
