@@ -111,6 +111,15 @@ def test_prune_keeps_the_newest(tmp_path):
     assert not sidecar_path(tmp_path / step_checkpoint_name(1)).exists()
 
 
+def test_prune_removes_step_checkpoints_that_have_no_sidecar(tmp_path):
+    """Checkpoints of older code (or copied without their .sha256) have no sidecar: pruning must still work."""
+    for step in range(1, 4):
+        torch.save({"step": step}, tmp_path / step_checkpoint_name(step))
+    removed = prune_step_checkpoints(tmp_path, keep_last=1)
+    assert [p.name for p in removed] == [step_checkpoint_name(s) for s in (1, 2)]
+    assert [s for s, _ in list_step_checkpoints(tmp_path)] == [3]
+
+
 def test_rng_state_round_trip_through_a_checkpoint(tmp_path):
     random.seed(1)
     np.random.seed(2)  # noqa: NPY002

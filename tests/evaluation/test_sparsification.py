@@ -200,3 +200,15 @@ def test_package_exports_are_the_functions_not_their_modules() -> None:
         value = getattr(acfnet.evaluation, name)
         assert not isinstance(value, types.ModuleType), name
         assert getattr(value, "__module__", "acfnet.evaluation").startswith("acfnet.evaluation"), name
+
+
+def test_a_sampled_accumulator_keeps_pairs_that_arrive_one_pixel_at_a_time():
+    """Below its capacity the bottom-k reservoir holds every pair, however small the updates (a batch whose
+    validity mask leaves one pixel is still scored)."""
+    accumulator = SparsificationAccumulator(max_pixels=10, seed=0)
+    for value in (0.5, 1.5, 2.5):
+        accumulator.update(np.array([value]), np.array([value + 1.0]))
+    errors, sigma = accumulator.pairs()
+    assert sorted(errors.tolist()) == [0.5, 1.5, 2.5]
+    assert sorted(sigma.tolist()) == [1.5, 2.5, 3.5]
+    assert accumulator.num_pixels_seen == 3

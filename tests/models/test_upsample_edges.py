@@ -64,6 +64,13 @@ def test_trilinear_refuses_a_volume_with_channels_or_without_depth(bad: torch.Te
         TrilinearUpsample(True).output_size(bad)
 
 
+@pytest.mark.parametrize("size", [(0, 8, 8), (8, 0, 8), (8, 8, 0), (8, 8)])
+def test_trilinear_refuses_an_output_size_that_is_not_three_positive_ints(size: tuple[int, ...]) -> None:
+    """A zero extent would give an empty cost volume (a soft argmin over nothing), so it is refused up front."""
+    with pytest.raises(ValueError, match="positive ints"):
+        TrilinearUpsample(True).output_size(torch.randn(1, 1, 2, 2, 2), size)
+
+
 def test_trilinear_upsample_rows_refuse_an_empty_band() -> None:
     up = TrilinearUpsample(True)
     x = torch.randn(1, 1, 2, 3, 4)
