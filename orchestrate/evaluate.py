@@ -25,7 +25,7 @@ from typing import Any
 
 from acfnet.atomic import atomic_write_figure, atomic_write_text
 from acfnet.errors import ConfigError
-from orchestrate.report import markdown_table
+from acfnet.markdown import markdown_table
 from orchestrate.spec import SweepSpec, load_sweep
 
 #: ``(column title, metrics.json key)`` of the summary tables; rates are shown in percent.

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.atomic import atomic_write_figure, atomic_write_text
+from acfnet.markdown import markdown_cell, markdown_table
 from orchestrate.spec import SweepSpec, short_labels
 
 
@@ -85,17 +86,6 @@ def _fmt(value: float | None, digits: int = 4) -> str:
     return f"{value:.{digits}f}"
 
 
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A Markdown table; a cell's ``|`` is escaped and its line breaks become spaces."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
-def _cell(value: Any) -> str:
-    return str(value).replace("|", "\\|").replace("\n", " ")
-
-
 def metric_axis_label(name: str, mode: str | None = None) -> str:
     """An axis label for a metric: its name, ``[px]`` for an end-point error (``val/epe``), the mode if given."""
     unit = " [px]" if name.rsplit("/", 1)[-1].startswith("epe") else ""
@@ -139,7 +129,8 @@ def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     failed = [r for r in rows if r.error]
     if failed:
         lines += ["", "## Errors", ""]
-        lines += [f"- `{row.trial_id}`: {_cell((row.error or '').strip().splitlines()[-1][:500])}" for row in failed]
+        lines += [f"- `{row.trial_id}`: {markdown_cell((row.error or '').strip().splitlines()[-1][:500])}"
+                  for row in failed]
     return "\n".join(lines) + "\n"
 
 

@@ -18,6 +18,8 @@ from typing import Any
 
 import torch
 
+from acfnet.markdown import markdown_table
+
 
 def machine_info(device: str = "cpu") -> dict[str, Any]:
     """What the numbers were measured on."""
@@ -105,6 +107,4 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, st
             return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
         return "" if v is None else str(v)
 
-    lines = ["| " + " | ".join(h for _, h in columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(fmt(r.get(k)) for k, _ in columns) + " |" for r in rows]
-    return "\n".join(lines)
+    return markdown_table([h for _, h in columns], [[fmt(r.get(k)) for k, _ in columns] for r in rows])

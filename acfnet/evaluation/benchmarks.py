@@ -36,6 +36,7 @@ from acfnet.evaluation.sparsification import (
     SparsificationAccumulator,
     SparsificationResult,
 )
+from acfnet.markdown import markdown_table
 
 Averaging = Literal["per_image", "pixel_pooled"]
 GtRange = Literal["below_max_disp", "within_max_disp", "all_known"]
@@ -381,11 +382,6 @@ def _format_value(key: str, value: float) -> str:
     return f"{value:.4f}"
 
 
-def _markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    """The lines of a Markdown table (header, separator, rows) and a blank line after it."""
-    return [f"| {' | '.join(header)} |", "|" + "---|" * len(header), *(f"| {' | '.join(row)} |" for row in rows), ""]
-
-
 def format_table(results: Mapping[str, object], *, benchmark: str | None = None, title: str | None = None) -> str:
     """Markdown report of a metrics dict (the output of :meth:`MetricAccumulator.compute`, or a dict with a
     ``"metrics"`` entry such as :meth:`MetricAccumulator.to_json_dict`).
@@ -407,22 +403,26 @@ def format_table(results: Mapping[str, object], *, benchmark: str | None = None,
             f"scored ground truth: `{protocol.gt_range}`; images: {int(metrics.get('num_images', 0))}.",
             "",
         ]
-        lines += _markdown_table(("metric", "value", "averaging"), [
+        lines += _table(("metric", "value", "averaging"), [
             (display, _format_value(key, metrics[key]), protocol.averaging)
             for display, key in protocol.headline if key in metrics
         ])
     base_keys = [k[: -len("/per_image")] for k in metrics if isinstance(k, str) and k.endswith("/per_image")]
     if base_keys:
         suffixes = ("", "/per_image", "/pixel_pooled")
-        lines += _markdown_table(("metric", "official", "per-image", "pixel-pooled"), [
+        lines += _table(("metric", "official", "per-image", "pixel-pooled"), [
             (key, *(_format_value(key, metrics.get(key + suffix, math.nan)) for suffix in suffixes))
             for key in base_keys
         ])
     other = [(k, _format_value(k, float(v))) for k, v in metrics.items() if isinstance(k, str)
              and isinstance(v, (int, float)) and not k.endswith(("/per_image", "/pixel_pooled")) and k not in base_keys]
     if other:
-        lines += _markdown_table(("quantity", "value"), other)
+        lines += _table(("quantity", "value"), other)
     return "\n".join(lines)
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    return [markdown_table(header, rows), ""]  # a blank line after each table
 
 
 def _json_ready(value: object) -> object:
