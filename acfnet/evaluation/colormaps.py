@@ -132,7 +132,7 @@ def disp_error_image(
     bins = np.searchsorted(KITTI_ERROR_COLOR_TABLE[1:, 0], np.where(known, normalised, 0.0), side="right")
     rgb[known] = KITTI_ERROR_COLOR_TABLE[bins[known], 2:5]
     if noc_mask is not None:
-        noc = np.asarray(noc_mask.cpu().numpy() if isinstance(noc_mask, torch.Tensor) else noc_mask, bool)
+        noc = np.asarray(as_numpy(noc_mask), bool)
         if noc.shape != normalised.shape:
             raise ValueError(f"disp_error_image: noc_mask {noc.shape} and disp_gt {normalised.shape} differ")
         rgb[known & ~noc] *= 0.5
