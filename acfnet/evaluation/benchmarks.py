@@ -1,19 +1,16 @@
 """Benchmark-exact aggregation of the per-pixel metrics of :mod:`acfnet.functional.metrics`.
 
-The per-pixel math (EPE, bad-τ, D1) lives in ``acfnet.functional.metrics`` (torch) with the NumPy oracle in
-``acfnet.reference.metrics``; this module only decides **which pixels** are scored and **how images are
-averaged**, per benchmark protocol (:data:`PROTOCOLS`). An image's rows come from one pass over its maps
-(:func:`acfnet.evaluation.pixel_stats.region_statistics`), tested equal to the direct per-metric calls
-(``tests/evaluation/reference_metrics.py``).
+This module decides **which pixels** are scored and **how images are averaged**, per benchmark protocol
+(:data:`PROTOCOLS`); an image's rows come from one pass over its maps
+(:func:`acfnet.evaluation.pixel_stats.region_statistics`).
 
 * **pixel-pooled**: ``Σ_images Σ_pixels value / Σ_images n_pixels`` (KITTI 2015's devkit);
 * **per-image**: the metric of each image, then the unweighted mean over the images that have at least one
   scored pixel in that region.
 
 The scored ground truth and official averaging of each benchmark, and every key of
-:meth:`MetricAccumulator.compute` (``{region}{metric}/per_image``, ``/pixel_pooled``, the official plain key,
-aliases, counts, ``sparsification/*``): docs/evaluation.md, "Metrics". Memory: only per-image scalar rows and
-per-split sums are kept, plus the bounded (σ, error) sample of
+:meth:`MetricAccumulator.compute`: docs/evaluation.md, "Metrics". Only per-image scalar rows and per-split
+sums are kept, plus the bounded (σ, error) sample of
 :class:`~acfnet.evaluation.sparsification.SparsificationAccumulator`.
 """
 

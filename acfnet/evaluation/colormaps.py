@@ -1,13 +1,9 @@
 """KITTI development-kit colour maps for disparity and disparity error (written from the devkit's tables).
 
-* :func:`disp_to_color` — the devkit's ``disp_to_color`` / ``DisparityImage::getColorImage``: the disparity,
-  normalised by ``max_disp`` and clamped to ``[0, 1]``, is mapped through a piecewise-linear table of 8 RGB
-  nodes (black → blue → red → magenta → green → cyan → yellow → white) whose segment lengths are
-  proportional to the weights ``114, 185, 114, 174, 114, 185, 114``.
-* :func:`disp_error_image` — the devkit's ``disp_error_image`` / ``DisparityImage::errorImage`` with
-  ``log_colors``: the error is normalised D1 style, ``E = min(|e| / tau_px, (|e| / |d_gt|) / tau_rel)`` with
-  ``tau = (3, 0.05)``, so ``E > 1`` is exactly a D1 outlier, and coloured by ten log-spaced bins
-  ``[0, 1/16), [1/16, 1/8), …, [8, 16), [16, ∞)``: blue (small) to red (large).
+:func:`disp_to_color` is the devkit's ``disp_to_color``: ``d / max_disp`` clamped to ``[0, 1]``, piecewise
+linear through :data:`KITTI_DISP_COLOR_TABLE`. :func:`disp_error_image` is its log-colour
+``disp_error_image``: the D1-normalised error ``E = min(|e| / 3 px, (|e| / |d_gt|) / 5 %)`` (``E > 1`` ⇔ D1
+outlier) binned by :data:`KITTI_ERROR_COLOR_TABLE`. Details: docs/evaluation.md, "Colour maps".
 
 All functions take NumPy arrays or tensors ``[H, W]`` and return ``uint8 [H, W, 3]`` **RGB** (convert with
 ``[..., ::-1]`` before ``cv2.imwrite``). Pixels with unknown ground truth (NaN) are black.

@@ -1,21 +1,10 @@
 """Occlusion from ground truth: the left-right consistency check of docs/conventions.md ("Metrics").
 
-A left pixel ``(y, x)`` with known left disparity ``d_L = disp_left[y, x]`` is
-
-* **occluded** if ``x − d_L < 0`` (it projects outside the right image), or if
-  ``|d_L − d_R(y, round(x − d_L))| > threshold`` (``threshold = 1`` px; the right view sees something else
-  there);
-* **non-occluded** if it projects inside the right image and the right ground truth agrees within the
-  threshold;
-* **unknown** (neither mask) if ``d_L`` is unknown (NaN / inf), or the right disparity it projects onto is
-  unknown, or it projects past the right border (only possible for an invalid ``d_L < 0``).
-
-Unknown pixels are in neither the OCC nor the NOC region (they still count for ALL when the left ground truth
-is valid). ``round`` is round-half-to-even (``numpy.rint`` / ``torch.round``) in both implementations, so the
-NumPy and torch versions agree bit for bit.
-
-Layouts: ``[H, W]`` or ``[B, H, W]`` (NumPy), ``[B, H, W]`` or ``[H, W]`` (torch); disparities in pixels,
-unknown = NaN, as everywhere in acfnet.
+A left pixel with known ``d_L`` is **occluded** if ``x − d_L < 0`` or ``|d_L − d_R(y, round(x − d_L))| > 1`` px;
+**non-occluded** if it lands in the right image and the right ground truth agrees within 1 px; **unknown**
+(in neither mask) if ``d_L`` or the right disparity it lands on is unknown, or it lands past the right border
+(only for an invalid ``d_L < 0``). ``round`` is half-to-even in both versions, so NumPy and torch agree bit
+for bit (docs/evaluation.md, "Occlusion"). Layouts: ``[H, W]`` or ``[B, H, W]``; pixels, unknown = NaN.
 """
 
 from __future__ import annotations

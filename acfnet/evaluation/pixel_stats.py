@@ -8,13 +8,10 @@ per-region sums over the scored pixels ``p`` of a region ``R`` (ALL / NOC / OCC)
 * ``B_R(τ) = #{p ∈ R : e_p > τ}`` (strict), so bad-τ ``= B_R(τ) / n_R``,
 * ``D_R = #{p ∈ R : e_p > 3 ∧ e_p > 0.05·|d_gt,p|}``, so D1 ``= D_R / n_R``.
 
-:func:`region_statistics` computes all of them for every region in one pass over the ``[1, H, W]`` maps: one
-small integer code per pixel (its regions, the thresholds it exceeds, D1), one ``torch.bincount`` of the codes
-for every count and one masked float64 sum per region (docs/evaluation.md, "Speed"). The predicates
-:func:`absolute_error`, :func:`bad_pixel_mask` and :func:`d1_outlier_mask` are the float64 expressions of
-:mod:`acfnet.functional.metrics` and :mod:`acfnet.reference.metrics` (rates tested bit-identical to them).
-Non-finite errors keep the metric functions' semantics: a NaN/inf prediction on a region pixel makes that
-region's EPE NaN/inf and counts as "not bad" (every comparison with NaN is False).
+:func:`region_statistics` computes them all in one pass: one ``torch.bincount`` of a small integer code per
+pixel and one masked float64 sum per region (docs/evaluation.md, "Speed"). Its predicates are the float64
+expressions of :mod:`acfnet.functional.metrics`, so a NaN/inf prediction on a region pixel makes that region's
+EPE NaN/inf and counts as "not bad" (every comparison with NaN is False).
 """
 
 from __future__ import annotations

@@ -1,18 +1,10 @@
 """The paper's figures as PNG files (matplotlib's Agg canvas, imported lazily; pyplot is never touched).
 
-* :func:`plot_cost_distributions` — Fig. 1: at a few pixels, the predicted distribution
-  ``P̂(d) = softmax_d(−C_d)`` (Eq. 1) against the unimodal label ``P(d) = softmax_d(−|d − d_gt| / σ)`` (Eq. 4)
-  at the ground truth, with ``d̂`` (soft argmin) and ``d_gt`` marked.
-* :func:`plot_sigma_histogram` — Fig. 7: histogram of σ over the scored pixels of a split.
-* :func:`plot_sparsification` — Fig. 8: σ, oracle and random sparsification curves, AUSE and the share of
-  removed pixels that halves the EPE annotated.
-* :func:`plot_sample` — Fig. 9: left image / ground truth / prediction / error map / σ map of one sample,
-  disparities with the KITTI colour map, the error with the KITTI log-colour error map, σ gray (bright =
-  small σ, as in the paper), each with a colour bar in its units (px; the error bar shows the D1 scale).
-* :func:`plot_map` — one map (disparity, σ, confidence) with a colour bar: ``predict``'s previews.
-
-Every function takes NumPy arrays or tensors (layouts in each docstring) and an output path, writes the PNG
-atomically (temporary file in the same folder, then ``os.replace``) and returns the path.
+:func:`plot_cost_distributions` (Fig. 1), :func:`plot_sigma_histogram` (Fig. 7), :func:`plot_sparsification`
+(Fig. 8), :func:`plot_sample` (Fig. 9) and :func:`plot_map` (one map, ``predict``'s previews); what each
+shows: docs/evaluation.md, "Plots". Every function takes NumPy arrays or tensors (layouts in its docstring)
+and an output path, writes the PNG atomically (temporary file in the same folder, then ``os.replace``) and
+returns the path.
 """
 
 from __future__ import annotations

@@ -2,14 +2,9 @@
 
 Every loss is the mean over the valid pixels of the whole batch (:func:`valid_mask`), computed in float32
 (float64 for float64 inputs) with autocast off; a batch without a valid pixel gives 0 with zero gradients.
-
-:func:`stereo_focal_loss` (Eq. 6) is a custom autograd function that works on horizontal bands of rows, saves
-only its inputs and computes the gradients in closed form band by band; beyond its inputs it holds the cost
-gradient (one ``[B, D, H, W]`` volume) and one band's temporaries. Its band helpers (:func:`band_labels`,
-:func:`focal_sigma_grad`, :func:`stash_grads` / :func:`take_grads`) and the smooth-L1 value and slope
-(:func:`smooth_l1_value`, :func:`smooth_l1_slope`) are shared with the training objective's fused pass
-(:mod:`acfnet.objective.output`). The plain compositions of torch ops, used as test references and as the
-benchmark's baseline, are in :mod:`acfnet.reference.torch_composed`.
+:func:`stereo_focal_loss` (Eq. 6) is a custom autograd function over bands of rows with closed-form gradients;
+its band helpers and the smooth-L1 value and slope are shared with the training objective's fused pass
+(:mod:`acfnet.objective.output`): docs/losses.md, "The production focal loss".
 """
 
 from __future__ import annotations

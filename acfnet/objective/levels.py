@@ -1,17 +1,11 @@
 """The training objective over a model's outputs: ``Σ_i level_weights[i] · Eq. 7(output i)``.
 
-Per output (:func:`acfnet.objective.output.fused_output_loss`; the oracle is
-:func:`acfnet.reference.losses.output_loss`):
-
-- ``adaptive``: ``L_SF(σ) + λ_reg·L_reg + λ_conf·L_conf`` with σ from the output's ``confidence_logit``
-  (:func:`acfnet.objective.sigma.sigma_from_logit` with ``LossConfig.s`` / ``eps``), not detached (the focal
-  loss trains the CENet through σ);
-- ``uniform``: ``L_SF(σ = LossConfig.sigma) + λ_reg·L_reg`` (no CENet, no confidence term);
-- ``baseline``: ``L_reg`` alone with weight 1 (PSMNet's smooth L1).
-
-The disparity the regression term scores is the soft argmin of the output's ``cost`` (Eq. 1), computed in the
-same pass as the loss; the output dicts are read, never written. Everything runs in float32 whatever the
-autocast dtype (docs/losses.md, "The objective").
+Per output :func:`acfnet.objective.output.fused_output_loss` (oracle: :func:`acfnet.reference.losses.output_loss`)
+with the model's variant: ``adaptive`` (σ from the output's ``confidence_logit``, not detached: the focal loss
+trains the CENet through σ), ``uniform`` (``LossConfig.sigma``, no confidence term) or ``baseline`` (smooth L1
+alone, weight 1). The disparity scored is the soft argmin of the output's ``cost``, computed in the same pass;
+the output dicts are read, never written. Everything runs in float32 whatever the autocast dtype
+(docs/losses.md, "The objective").
 """
 
 from __future__ import annotations

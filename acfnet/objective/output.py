@@ -3,14 +3,10 @@
 :func:`fused_output_loss` is the only torch path of the training objective per output (Eq. 1, 2–3, 5–8; the
 oracle is :func:`acfnet.reference.output_loss`, the plain composition of torch ops kept as a test reference
 and benchmark baseline is :func:`acfnet.reference.torch_composed.output_loss`; same terms, values and
-gradients). The output's disparity is the soft argmin of its cost (Eq. 1), as every head of
-:mod:`acfnet.models` computes it.
-
-One custom autograd function walks the cost ``[B, D, H, W]`` in bands of rows and, per band in float32,
-computes the soft argmin, the smooth L1 and the stereo focal loss with their closed-form gradients (the band
-helpers of :mod:`acfnet.functional.losses`), writing the weighted cost gradient straight into one
-preallocated volume in the cost's own dtype; the confidence term (Eq. 8) and σ (Eq. 5) are ``[B, H, W]`` and
-stay ordinary autograd. Why and how: docs/losses.md, "The fused per-output loss (training)".
+gradients). One custom autograd function walks the cost ``[B, D, H, W]`` in bands of rows, computing the soft
+argmin (Eq. 1), the smooth L1 and the stereo focal loss with their closed-form gradients in float32, and writes
+the weighted cost gradient into one volume in the cost's own dtype; the confidence term (Eq. 8) and σ (Eq. 5)
+are ``[B, H, W]`` and stay ordinary autograd. Why and how: docs/losses.md, "The fused per-output loss (training)".
 """
 
 from __future__ import annotations
