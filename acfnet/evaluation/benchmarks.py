@@ -313,12 +313,12 @@ class MetricAccumulator:
             present = [row for row in rows if key in row]
             if not present and prefix:
                 continue  # no image had this region
-            per_image = float(np.mean([row[key] for row in present])) if present else math.nan
             total = sum(row[count_key] for row in present)
-            pooled = sum(row[key] * row[count_key] for row in present) / total if total > 0 else math.nan
-            results[f"{key}/per_image"] = per_image
-            results[f"{key}/pixel_pooled"] = pooled
-            results[key] = per_image if self.protocol.averaging == "per_image" else pooled
+            results[f"{key}/per_image"] = float(np.mean([row[key] for row in present])) if present else math.nan
+            results[f"{key}/pixel_pooled"] = (
+                sum(row[key] * row[count_key] for row in present) / total if total > 0 else math.nan
+            )
+            results[key] = results[f"{key}/{self.protocol.averaging}"]
 
         total_pixels = sum(self._image_pixels.values())
         results["density/per_image"] = float(np.mean([row["density"] for row in rows])) if rows else math.nan

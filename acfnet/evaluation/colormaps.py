@@ -133,11 +133,11 @@ def disp_error_image(
             raise ValueError(f"disp_error_image: noc_mask {noc.shape} and disp_gt {normalised.shape} differ")
         rgb[known & ~noc] *= 0.5
     if dilate_radius > 0:
-        rgb, known = _fill_unknown_from_neighbours(rgb, known, dilate_radius)
+        rgb = _fill_unknown_from_neighbours(rgb, known, dilate_radius)
     return rgb.astype(np.uint8)
 
 
-def _fill_unknown_from_neighbours(rgb: np.ndarray, known: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+def _fill_unknown_from_neighbours(rgb: np.ndarray, known: np.ndarray, radius: int) -> np.ndarray:
     """Give every unknown pixel within ``radius`` (Chebyshev) of a known one that neighbour's colour."""
     height, width = known.shape
     padded_known = np.pad(known, radius)  # padding is unknown: a neighbour outside the image gives nothing
@@ -150,7 +150,7 @@ def _fill_unknown_from_neighbours(rgb: np.ndarray, known: np.ndarray, radius: in
             take = padded_known[rows, columns] & ~filled_known  # the neighbour (y − dy, x − dx) is known
             filled[take] = padded_rgb[rows, columns][take]
             filled_known |= take
-    return filled, filled_known
+    return filled
 
 
 def sigma_to_gray(

@@ -231,19 +231,17 @@ class SparsificationAccumulator:
             self._chunks.append((err, unc))
             return
         keys = self._rng.random(err.size)
-        if self._keys.size >= self.max_pixels:
-            threshold = self._keys.max()
-            candidate = keys < threshold
+        if self._keys.size >= self.max_pixels:  # full: only keys below the largest held one can enter
+            candidate = keys < self._keys.max()
             keys, err, unc = keys[candidate], err[candidate], unc[candidate]
         if keys.size == 0:
             return
-        all_keys = np.concatenate([self._keys, keys])
-        all_err = np.concatenate([self._errors, err])
-        all_unc = np.concatenate([self._sigma, unc])
-        if all_keys.size > self.max_pixels:
-            chosen = np.argpartition(all_keys, self.max_pixels - 1)[: self.max_pixels]
-            all_keys, all_err, all_unc = all_keys[chosen], all_err[chosen], all_unc[chosen]
-        self._keys, self._errors, self._sigma = all_keys, all_err, all_unc
+        held = (self._keys, self._errors, self._sigma)
+        merged = [np.concatenate(pair) for pair in zip(held, (keys, err, unc))]
+        if merged[0].size > self.max_pixels:
+            chosen = np.argpartition(merged[0], self.max_pixels - 1)[: self.max_pixels]
+            merged = [array[chosen] for array in merged]
+        self._keys, self._errors, self._sigma = merged
 
     @property
     def num_pixels(self) -> int:
