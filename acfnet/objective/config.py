@@ -1,9 +1,5 @@
-"""The objective's hyper-parameters: :class:`LossConfig` and their validation, written once.
-
-:func:`check_against_model` adds to ``LossConfig.validate`` the rules that involve the model (one weight per
-output) and resolves the weights the objective applies; :class:`acfnet.objective.levels.AcfLoss` calls it once
-when it is built.
-"""
+"""The objective's hyper-parameters: :class:`LossConfig` and their validation, written once
+(:class:`acfnet.objective.levels.AcfLoss` runs :func:`check_against_model` once, when it is built)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,8 @@
 """σ from the CENet's logit (Eq. 5): ``σ = s·(1 − sigmoid(logit)) + ε``, the one place that computes it.
 
 The model's heads (the reported ``sigma`` map) and the objective (the σ the focal loss is trained with) both
-call :func:`sigma_from_logit`; ``s`` and ``eps`` come from :class:`acfnet.objective.config.LossConfig`
-(the model is built with the same values, see :func:`acfnet.models.stereo.build_model`). The affine map of
-the confidence ``f`` itself is :func:`acfnet.functional.adaptive_sigma`, the torch twin of the oracle's.
+call :func:`sigma_from_logit`, with ``s`` and ``eps`` of :class:`acfnet.objective.config.LossConfig`
+(the model is built with the same values, see :func:`acfnet.models.stereo.build_model`).
 """
 
 from __future__ import annotations

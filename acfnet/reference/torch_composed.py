@@ -1,12 +1,9 @@
 """The plain compositions of torch ops for Eq. 6, Eq. 7 and the level sum: test references, not production.
 
-Each function composes the torch primitives of :mod:`acfnet.functional` the obvious way (labels, log-softmax,
-weights, means), with the contract of the NumPy oracle of the same name (:mod:`acfnet.reference.losses`).
-The tests check the production paths against them as a second reference (float32, on shapes the float64
-oracle is too slow for), and ``python -m acfnet.bench losses`` uses them as its baseline. Production code
-uses :func:`acfnet.functional.stereo_focal_loss` and :func:`acfnet.objective.output.fused_output_loss`.
-
-This module imports torch, so :mod:`acfnet.reference` (NumPy only) does not import it.
+Each composes the torch primitives of :mod:`acfnet.functional` the obvious way (labels, log-softmax, weights,
+means), with the contract of the NumPy oracle of the same name (:mod:`acfnet.reference.losses`): the tests'
+float32 second reference and the baseline of ``python -m acfnet.bench losses`` (docs/losses.md, "The
+objective"). This module imports torch, so :mod:`acfnet.reference` (NumPy only) does not import it.
 """
 
 from __future__ import annotations
