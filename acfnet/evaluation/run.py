@@ -127,8 +127,7 @@ def evaluate_model(
                     noc_i = _match_size(batch["noc_mask"][index].to(device), padded_hw, pad, "noc_mask").bool()
                 elif batch.get("disp_right") is not None:
                     right_gt = _match_size(batch["disp_right"][index].to(device), padded_hw, pad, "disp_right")
-                    masks = occlusion_from_disparities_torch(gt_i, right_gt.float())
-                    occ_i, noc_i = masks.occluded, masks.non_occluded
+                    occ_i, noc_i = occlusion_from_disparities_torch(gt_i, right_gt.float())  # (occluded, non_occluded)
                 accumulator.update(pred_i, gt_i, noc_mask=noc_i, occ_mask=occ_i, sigma=sigma_i, name=names[index])
                 if make_plots and plotted < max_plot_samples:
                     plot_paths += _plot_one(
