@@ -208,15 +208,12 @@ class MetricAccumulator:
             )
         extras: dict[str, torch.Tensor | None] = {}
         for key, value in (("noc_mask", noc_mask), ("occ_mask", occ_mask), ("sigma", sigma)):
-            tensor = None
-            if value is not None:
-                tensor = _batched(value, key).to(gt_t.device)
-                if tensor.shape != gt_t.shape:
-                    raise ValueError(
-                        f"MetricAccumulator.update: {key} {tuple(tensor.shape)} does not match gt {tuple(gt_t.shape)}"
-                    )
-                tensor = tensor if key == "sigma" else tensor.bool()
-            extras[key] = tensor
+            tensor = None if value is None else _batched(value, key).to(gt_t.device)
+            if tensor is not None and tensor.shape != gt_t.shape:
+                raise ValueError(
+                    f"MetricAccumulator.update: {key} {tuple(tensor.shape)} does not match gt {tuple(gt_t.shape)}"
+                )
+            extras[key] = tensor if tensor is None or key == "sigma" else tensor.bool()
         pred_t = pred_t.to(gt_t.device)
         rows = []
         for index, sample_name in enumerate(self.sample_names(name, gt_t.shape[0])):
