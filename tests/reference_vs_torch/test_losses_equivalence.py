@@ -171,6 +171,26 @@ def test_output_and_multi_level_loss_match_oracle(variant: str) -> None:
     assert total_t == pytest.approx(total_n, rel=1e-10)
 
 
+def test_multi_level_loss_is_the_weighted_sum_of_the_output_losses() -> None:
+    """The oracle and the composed torch form share one level sum: check it against the sum written out."""
+    _, gt, _ = make_inputs(8)
+    outputs = []
+    for seed in range(3):
+        cost, _, _ = make_inputs(30 + seed)
+        logit = torch.randn(gt.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        outputs.append({"cost": cost, "confidence_logit": logit, "disp": AF.soft_argmin(cost) + 0.5 * seed})
+    kw = dict(variant="adaptive", alpha=2.0)
+    weights = (0.2, 0.7, 1.5)
+    numpy_outputs = [{key: np_(value) for key, value in out.items()} for out in outputs]
+    expected = sum(w * R.output_loss(o["cost"], np_(gt), confidence_logit=o["confidence_logit"], disp=o["disp"],
+                                     **kw)["total"] for w, o in zip(weights, numpy_outputs))
+    assert R.multi_level_loss(numpy_outputs, np_(gt), weights, **kw) == pytest.approx(expected, rel=1e-12)
+    total = C.multi_level_loss(outputs, gt, weights, **kw)
+    assert isinstance(total, torch.Tensor) and total.item() == pytest.approx(expected, rel=1e-10)
+    with pytest.raises(ValueError, match="3 outputs but 2 level weights"):
+        C.multi_level_loss(outputs, gt, weights[:2], **kw)
+
+
 def test_no_valid_pixel_gives_zero_loss_and_zero_gradients() -> None:
     cost, _, sigma = make_inputs(9, dtype=torch.float32)
     gt = torch.full(sigma.shape, float("nan"))
