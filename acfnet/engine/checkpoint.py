@@ -27,15 +27,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from acfnet.atomic import atomic_write_bytes, remove_durably, remove_stale_temp_files
+from acfnet.atomic import atomic_write_bytes, remove_durably
 from acfnet.errors import CheckpointError
 
 CHECKPOINT_FORMAT = "acfnet-checkpoint"
 CHECKPOINT_VERSION = 1
 SIDECAR_SUFFIX = ".sha256"
 _STEP_FILE = re.compile(r"^step-(\d+)\.pt$")
-#: The files the trainer writes into a checkpoint folder (step files, best.pt, their sidecars).
-_CHECKPOINT_FILES = r"(?:step-\d+|best)\.pt(?:\.sha256)?"
+#: The files the trainer writes into a checkpoint folder (step files, best.pt, their sidecars): the pattern
+#: :func:`acfnet.atomic.remove_stale_temp_files` deletes the temporaries of (``.best.pt.sha256.x9y8z7w6.tmp``).
+CHECKPOINT_FILES = r"(?:step-\d+|best)\.pt(?:\.sha256)?"
 #: The first byte of torch's legacy (pre-1.6, non-zip) format: a pickle's PROTO opcode. Any other file must be
 #: a zip archive (torch.save's format since torch 1.6) and is verified as one.
 _LEGACY_FORMAT_FIRST_BYTE = b"\x80"
@@ -181,13 +182,6 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     if not isinstance(payload, dict):
         raise CheckpointError(f"{target}: expected a dict checkpoint, found {type(payload).__name__}")
     return payload
-
-
-def remove_stale_checkpoint_temps(folder: str | os.PathLike[str]) -> list[Path]:
-    """Delete the temporary files of checkpoints (and sidecars) that a killed writer left in ``folder``
-    (``.step-00000010.pt.ab12cd34.tmp``, ``.best.pt.sha256.x9y8z7w6.tmp``); nothing else is touched. Call it
-    only while nothing writes into ``folder``. Returns the deleted paths."""
-    return remove_stale_temp_files(folder, _CHECKPOINT_FILES)
 
 
 # ------------------------------------------------------- Run folders: step files, keep-last-K, latest valid

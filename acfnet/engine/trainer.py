@@ -43,6 +43,7 @@ from acfnet.atomic import remove_stale_temp_files
 from acfnet.config import TrainConfig, dump_yaml, flatten, load_yaml_tree, to_dict
 from acfnet.data.loader import cap_num_workers, seed_worker
 from acfnet.engine.checkpoint import (
+    CHECKPOINT_FILES,
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     capture_rng_state,
@@ -50,7 +51,6 @@ from acfnet.engine.checkpoint import (
     load_checkpoint,
     load_model_state,
     prune_step_checkpoints,
-    remove_stale_checkpoint_temps,
     restore_rng_state,
     save_checkpoint,
     scan_step_checkpoints,
@@ -332,21 +332,15 @@ class Trainer:
         if self.runtime.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             run_files = "|".join(re.escape(name) for name in (CONFIG_FILE, METRICS_LOG))
-            stale_temps = [*remove_stale_checkpoint_temps(self.ckpt_dir),
-                           *remove_stale_temp_files(self.out_dir, run_files)]
-            for stale_temp in stale_temps:
-                LOGGER.warning("deleted %s, the temporary file of a write that was killed", stale_temp)
-            if not resume:
-                stamp = time.strftime("%Y%m%d-%H%M%S")
-                if self.ckpt_dir.exists() and any(self.ckpt_dir.iterdir()):
-                    stale = self.out_dir / f"{CHECKPOINT_DIR}.old-{stamp}"
-                    shutil.move(str(self.ckpt_dir), stale)
-                    LOGGER.warning("fresh start: moved the previous checkpoints of %s to %s", self.out_dir, stale)
-                log = self.out_dir / METRICS_LOG
-                if log.is_file():
-                    old_log = log.with_name(f"{log.stem}.old-{stamp}{log.suffix}")
-                    os.replace(log, old_log)
-                    LOGGER.warning("fresh start: moved the previous metrics log of %s to %s", self.out_dir, old_log)
+            for folder, names in ((self.ckpt_dir, CHECKPOINT_FILES), (self.out_dir, run_files)):
+                for stale_temp in remove_stale_temp_files(folder, names):
+                    LOGGER.warning("deleted %s, the temporary file of a write that was killed", stale_temp)
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            for old, what in ((self.ckpt_dir, "checkpoints"), (self.out_dir / METRICS_LOG, "metrics log")):
+                if not resume and (old.is_file() or (old.is_dir() and any(old.iterdir()))):
+                    aside = old.with_name(f"{old.stem}.old-{stamp}{old.suffix}")
+                    shutil.move(old, aside)
+                    LOGGER.warning("fresh start: moved the previous %s of %s to %s", what, self.out_dir, aside)
             dump_yaml(self.cfg, self.out_dir / CONFIG_FILE)
         self.runtime.barrier()
 

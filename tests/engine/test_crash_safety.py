@@ -150,7 +150,7 @@ def test_stale_temporaries_of_checkpoints_are_removed_and_nothing_else(tmp_path)
               ".best.pt.ABCDEFGH.tmp", ".best.pt.abcdefgh.tmp.keep"]
     for name in ours + others:
         (tmp_path / name).write_bytes(b"x")
-    removed = checkpoint_module.remove_stale_checkpoint_temps(tmp_path)
+    removed = remove_stale_temp_files(tmp_path, checkpoint_module.CHECKPOINT_FILES)
     assert sorted(p.name for p in removed) == sorted(ours)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(others)
     assert remove_stale_temp_files(tmp_path / "missing", r"x") == []
