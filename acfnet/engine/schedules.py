@@ -22,6 +22,9 @@ import functools
 from collections.abc import Sequence
 
 import torch
+from torch.optim.lr_scheduler import LambdaLR
+
+from acfnet.config import TrainConfig
 
 
 def milestone_steps(milestones_epochs: Sequence[int], steps_per_epoch: int) -> tuple[int, ...]:
@@ -40,21 +43,15 @@ def lr_factor(step: int, milestones: Sequence[int], gamma: float, warmup_steps: 
     return factor
 
 
-def build_scheduler(
-    optimizer: torch.optim.Optimizer,
-    *,
-    lr_milestones: Sequence[int],
-    lr_gamma: float,
-    warmup_steps: int,
-    steps_per_epoch: int,
-) -> torch.optim.lr_scheduler.LambdaLR:
-    """A per-step ``LambdaLR`` implementing :func:`lr_factor` with milestones given in epochs."""
+def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig, steps_per_epoch: int) -> LambdaLR:
+    """A per-step ``LambdaLR`` implementing :func:`lr_factor` with ``cfg.lr_milestones`` (in epochs),
+    ``cfg.lr_gamma`` and ``cfg.warmup_steps``."""
     # A partial (not a plain function, not an object with state): LambdaLR stores nothing of it in its
     # state_dict, so a resumed run always follows the schedule of its current config.
     schedule = functools.partial(
         lr_factor,
-        milestones=milestone_steps(lr_milestones, steps_per_epoch),
-        gamma=float(lr_gamma),
-        warmup_steps=int(warmup_steps),
+        milestones=milestone_steps(cfg.lr_milestones, steps_per_epoch),
+        gamma=float(cfg.lr_gamma),
+        warmup_steps=int(cfg.warmup_steps),
     )
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda=schedule)
+    return LambdaLR(optimizer, lr_lambda=schedule)

@@ -198,13 +198,7 @@ class Trainer:
             self.raw_model, step, self.runtime, freeze_bn=self.tcfg.freeze_bn, compiled=compiled
         )
         self.optimizer = build_optimizer(self.raw_model.parameters(), self.tcfg)
-        self.scheduler = build_scheduler(
-            self.optimizer,
-            lr_milestones=self.tcfg.lr_milestones,
-            lr_gamma=self.tcfg.lr_gamma,
-            warmup_steps=self.tcfg.warmup_steps,
-            steps_per_epoch=self.steps_per_epoch,
-        )
+        self.scheduler = build_scheduler(self.optimizer, self.tcfg, self.steps_per_epoch)
         self.scaler = torch.amp.GradScaler("cuda") if self.tcfg.precision == "fp16" else None
 
         self.step = 0

@@ -7,6 +7,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
+from acfnet.config import TrainConfig
 from acfnet.engine.schedules import build_scheduler, lr_factor, milestone_steps
 
 
@@ -14,7 +15,7 @@ def test_kitti_schedule_divides_by_three_at_epochs_100_and_300():
     # Paper: KITTI fine-tuning, lr 1e-3 ÷3 at epochs 100 and 300 (here 2 steps per epoch).
     param = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.RMSprop([param], lr=1e-3)
-    scheduler = build_scheduler(optimizer, lr_milestones=(100, 300), lr_gamma=1 / 3, warmup_steps=0, steps_per_epoch=2)
+    scheduler = build_scheduler(optimizer, TrainConfig(lr_milestones=(100, 300), lr_gamma=1 / 3), steps_per_epoch=2)
     lrs = []
     for _ in range(2 * 400):
         lrs.append(optimizer.param_groups[0]["lr"])
@@ -30,7 +31,7 @@ def test_kitti_schedule_divides_by_three_at_epochs_100_and_300():
 def test_constant_schedule_is_constant():
     param = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.RMSprop([param], lr=1e-3)
-    scheduler = build_scheduler(optimizer, lr_milestones=(), lr_gamma=1 / 3, warmup_steps=0, steps_per_epoch=7)
+    scheduler = build_scheduler(optimizer, TrainConfig(lr_milestones=(), lr_gamma=1 / 3), steps_per_epoch=7)
     for _ in range(50):
         assert optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
         optimizer.step()
@@ -46,7 +47,7 @@ def test_warmup_is_linear_then_flat():
 def test_scheduler_state_dict_holds_only_plain_data():
     param = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.RMSprop([param], lr=1e-3)
-    scheduler = build_scheduler(optimizer, lr_milestones=(1,), lr_gamma=0.5, warmup_steps=2, steps_per_epoch=3)
+    scheduler = build_scheduler(optimizer, TrainConfig(lr_milestones=(1,), lr_gamma=0.5, warmup_steps=2), 3)
     state = scheduler.state_dict()
     assert all(not callable(v) for v in state["lr_lambdas"])
 
