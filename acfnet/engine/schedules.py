@@ -1,18 +1,14 @@
 """Learning-rate schedules: step decay at epoch milestones (converted to steps) with an optional linear warm-up.
 
-The paper's schedules (Implementation details):
+The scheduler steps once per optimizer step, so the factor of 0-based optimizer step ``t`` (the update from the
+weights of step ``t`` to those of step ``t + 1``) is
 
-* Scene Flow: constant lr 1e-3 for 10 epochs → ``lr_milestones = ()``;
-* KITTI fine-tuning: 600 epochs, lr 1e-3 divided by 3 at epochs 100 and 300 →
-  ``lr_milestones = (100, 300)``, ``lr_gamma = 1/3``.
+    factor(t) = warmup(t) · gamma ** #{m : m · steps_per_epoch <= t},   warmup(t) = min(1, (t + 1) / warmup_steps)
 
-The scheduler steps once per optimizer step (not per epoch), so the factor for optimizer step ``t``
-(0-based: the update that turns the weights of step ``t`` into those of step ``t + 1``) is
-
-    factor(t) = warmup(t) · gamma ** #{m : milestone_step(m) <= t},   warmup(t) = min(1, (t + 1) / warmup_steps)
-
-with ``milestone_step(m) = m · steps_per_epoch``: the decay applies from the first step of epoch ``m``
-(epochs counted from 0), as PyTorch's ``MultiStepLR`` does when stepped per epoch.
+a milestone at epoch ``m`` applies from the first step of epoch ``m`` (0-based), as PyTorch's ``MultiStepLR``
+does when stepped per epoch. The paper's schedules: Scene Flow a constant lr 1e-3 (``lr_milestones = ()``); KITTI
+fine-tuning 600 epochs, lr 1e-3 divided by 3 at epochs 100 and 300 (``lr_milestones = (100, 300)``,
+``lr_gamma = 1/3``).
 """
 
 from __future__ import annotations
