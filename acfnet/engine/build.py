@@ -103,7 +103,7 @@ def train(
     all_hooks = list(hooks)
     if runtime.is_main and cfg.tracking.enabled:  # first: it flushes MLflow before others hear of a checkpoint
         all_hooks.insert(0, TrackingHook(Tracker(cfg.tracking, out_dir=out, run_name=cfg.name, resume=resume)))
-    trainer = Trainer(
+    return Trainer(
         cfg,
         model=model,
         loss_fn=loss_fn,
@@ -114,5 +114,4 @@ def train(
         hooks=all_hooks,
         runtime=runtime,
         num_workers=cfg.data.num_workers,
-    )
-    return trainer.run(resume=resume)
+    ).run(resume=resume)

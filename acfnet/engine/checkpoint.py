@@ -219,13 +219,12 @@ def scan_step_checkpoints(
 
 def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> list[Path]:
     """Delete all but the newest ``keep_last`` step checkpoints (and their sidecars); returns the deleted."""
-    removed = []
-    checkpoints = list_step_checkpoints(folder)
-    for _, path in checkpoints[: max(0, len(checkpoints) - keep_last)]:
+    checkpoints = [path for _, path in list_step_checkpoints(folder)]
+    stale = checkpoints[: max(0, len(checkpoints) - keep_last)]
+    for path in stale:
         path.unlink(missing_ok=True)
         sidecar_path(path).unlink(missing_ok=True)
-        removed.append(path)
-    return removed
+    return stale
 
 
 # --------------------------------- RNG state (python, numpy, torch CPU, CUDA) as weights_only-loadable data
@@ -233,7 +232,7 @@ def capture_rng_state() -> dict[str, Any]:
     """The state of every global RNG, as lists / ints / tensors (loadable with ``weights_only=True``)."""
     version, internal, gauss = random.getstate()
     key, pos_array, pos, has_gauss, cached = np.random.get_state(legacy=True)  # noqa: NPY002 (the global RNG)
-    state: dict[str, Any] = {
+    return {
         "python": {"version": version, "state": list(internal), "gauss": gauss},
         "numpy": {
             "key": key,
@@ -243,11 +242,8 @@ def capture_rng_state() -> dict[str, Any]:
             "cached_gaussian": float(cached),
         },
         "torch": torch.get_rng_state(),
-        "cuda": [],
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else [],
     }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
 
 
 def restore_rng_state(state: Mapping[str, Any]) -> None:

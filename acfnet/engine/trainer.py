@@ -285,9 +285,7 @@ class Trainer:
             raise CheckpointError(f"{path}: optimizer / scheduler state does not fit this run: {exc}") from None
         if self.scaler is not None and payload.get("scaler"):
             self.scaler.load_state_dict(payload["scaler"])
-        self.step = int(payload["step"])
-        self.epoch = int(payload["epoch"])
-        self.batch_in_epoch = int(payload["batch_in_epoch"])
+        self.step, self.epoch, self.batch_in_epoch = (int(payload[key]) for key in ("step", "epoch", "batch_in_epoch"))
         self.last_metrics = dict(payload.get("metrics") or {})
         best = payload.get("best")
         if best and best.get("metric") == self.tcfg.best_metric:
