@@ -25,9 +25,7 @@ DATASET_BENCHMARKS = {"motorcycle": "middlebury"}
 
 def default_benchmark(cfg: ExperimentConfig) -> str:
     """``eval.benchmark``, else the dataset's (:data:`DATASET_BENCHMARKS`, else the dataset name)."""
-    if cfg.eval.benchmark:
-        return cfg.eval.benchmark
-    return DATASET_BENCHMARKS.get(cfg.data.dataset, cfg.data.dataset)
+    return cfg.eval.benchmark or DATASET_BENCHMARKS.get(cfg.data.dataset, cfg.data.dataset)
 
 
 def evaluate_under(cfg: ExperimentConfig, model: nn.Module, loader: Any, device: torch.device, out_dir: Path,
