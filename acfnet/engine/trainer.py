@@ -455,10 +455,6 @@ class Trainer:
         self.scheduler.step()
         return {**values, "lr": lr, "grad_norm": grad_norm}
 
-    def _should_stop(self) -> bool:
-        stop = any([bool(hook.should_stop(self)) for hook in self.hooks])  # every hook is asked
-        return self.runtime.any_rank(stop)
-
     def run(self, resume: bool = True) -> TrainResult:
         """Train until ``total_steps`` (or a hook's ``should_stop``); resume from the latest valid checkpoint
         of ``out_dir`` when ``resume``. Hooks see ``before_train``, then ``after_train`` with the result, or
@@ -499,7 +495,8 @@ class Trainer:
                 last_step = self.step >= self.total_steps
                 if self.tcfg.eval_every and self.step % self.tcfg.eval_every == 0 and not last_step:
                     self.evaluate()
-                stopped = self._should_stop() and not last_step
+                stop = any([bool(hook.should_stop(self)) for hook in self.hooks])  # every hook is asked
+                stopped = self.runtime.any_rank(stop) and not last_step  # on every rank, also at the last step
                 periodic = bool(self.tcfg.checkpoint_every) and self.step % self.tcfg.checkpoint_every == 0
                 if (periodic or stopped) and not last_step:
                     self.save_checkpoint()
