@@ -25,9 +25,7 @@ DATASET_BENCHMARKS = {"motorcycle": "middlebury"}
 
 def default_benchmark(cfg: ExperimentConfig) -> str:
     """``eval.benchmark``, else the dataset's (:data:`DATASET_BENCHMARKS`, else the dataset name)."""
-    if cfg.eval.benchmark:
-        return cfg.eval.benchmark
-    return DATASET_BENCHMARKS.get(cfg.data.dataset, cfg.data.dataset)
+    return cfg.eval.benchmark or DATASET_BENCHMARKS.get(cfg.data.dataset, cfg.data.dataset)
 
 
 def evaluate_under(cfg: ExperimentConfig, model: nn.Module, loader: Any, device: torch.device, out_dir: Path,
@@ -103,7 +101,7 @@ def train(
     all_hooks = list(hooks)
     if runtime.is_main and cfg.tracking.enabled:  # first: it flushes MLflow before others hear of a checkpoint
         all_hooks.insert(0, TrackingHook(Tracker(cfg.tracking, out_dir=out, run_name=cfg.name, resume=resume)))
-    trainer = Trainer(
+    return Trainer(
         cfg,
         model=model,
         loss_fn=loss_fn,
@@ -114,5 +112,4 @@ def train(
         hooks=all_hooks,
         runtime=runtime,
         num_workers=cfg.data.num_workers,
-    )
-    return trainer.run(resume=resume)
+    ).run(resume=resume)

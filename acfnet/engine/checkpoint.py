@@ -27,15 +27,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from acfnet.atomic import atomic_write_bytes, remove_durably, remove_stale_temp_files
+from acfnet.atomic import atomic_write_bytes, remove_durably
 from acfnet.errors import CheckpointError
 
 CHECKPOINT_FORMAT = "acfnet-checkpoint"
 CHECKPOINT_VERSION = 1
 SIDECAR_SUFFIX = ".sha256"
 _STEP_FILE = re.compile(r"^step-(\d+)\.pt$")
-#: The files the trainer writes into a checkpoint folder (step files, best.pt, their sidecars).
-_CHECKPOINT_FILES = r"(?:step-\d+|best)\.pt(?:\.sha256)?"
+#: The files the trainer writes into a checkpoint folder (step files, best.pt, their sidecars): the pattern
+#: :func:`acfnet.atomic.remove_stale_temp_files` deletes the temporaries of (``.best.pt.sha256.x9y8z7w6.tmp``).
+CHECKPOINT_FILES = r"(?:step-\d+|best)\.pt(?:\.sha256)?"
 #: The first byte of torch's legacy (pre-1.6, non-zip) format: a pickle's PROTO opcode. Any other file must be
 #: a zip archive (torch.save's format since torch 1.6) and is verified as one.
 _LEGACY_FORMAT_FIRST_BYTE = b"\x80"
@@ -183,13 +184,6 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     return payload
 
 
-def remove_stale_checkpoint_temps(folder: str | os.PathLike[str]) -> list[Path]:
-    """Delete the temporary files of checkpoints (and sidecars) that a killed writer left in ``folder``
-    (``.step-00000010.pt.ab12cd34.tmp``, ``.best.pt.sha256.x9y8z7w6.tmp``); nothing else is touched. Call it
-    only while nothing writes into ``folder``. Returns the deleted paths."""
-    return remove_stale_temp_files(folder, _CHECKPOINT_FILES)
-
-
 # ------------------------------------------------------- Run folders: step files, keep-last-K, latest valid
 def step_checkpoint_name(step: int) -> str:
     """File name of the checkpoint after ``step`` optimizer steps."""
@@ -225,13 +219,12 @@ def scan_step_checkpoints(
 
 def prune_step_checkpoints(folder: str | os.PathLike[str], keep_last: int) -> list[Path]:
     """Delete all but the newest ``keep_last`` step checkpoints (and their sidecars); returns the deleted."""
-    removed = []
-    checkpoints = list_step_checkpoints(folder)
-    for _, path in checkpoints[: max(0, len(checkpoints) - keep_last)]:
+    checkpoints = [path for _, path in list_step_checkpoints(folder)]
+    stale = checkpoints[: max(0, len(checkpoints) - keep_last)]
+    for path in stale:
         path.unlink(missing_ok=True)
         sidecar_path(path).unlink(missing_ok=True)
-        removed.append(path)
-    return removed
+    return stale
 
 
 # --------------------------------- RNG state (python, numpy, torch CPU, CUDA) as weights_only-loadable data
@@ -239,7 +232,7 @@ def capture_rng_state() -> dict[str, Any]:
     """The state of every global RNG, as lists / ints / tensors (loadable with ``weights_only=True``)."""
     version, internal, gauss = random.getstate()
     key, pos_array, pos, has_gauss, cached = np.random.get_state(legacy=True)  # noqa: NPY002 (the global RNG)
-    state: dict[str, Any] = {
+    return {
         "python": {"version": version, "state": list(internal), "gauss": gauss},
         "numpy": {
             "key": key,
@@ -249,11 +242,8 @@ def capture_rng_state() -> dict[str, Any]:
             "cached_gaussian": float(cached),
         },
         "torch": torch.get_rng_state(),
-        "cuda": [],
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else [],
     }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
 
 
 def restore_rng_state(state: Mapping[str, Any]) -> None:

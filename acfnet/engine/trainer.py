@@ -43,6 +43,7 @@ from acfnet.atomic import remove_stale_temp_files
 from acfnet.config import TrainConfig, dump_yaml, flatten, load_yaml_tree, to_dict
 from acfnet.data.loader import cap_num_workers, seed_worker
 from acfnet.engine.checkpoint import (
+    CHECKPOINT_FILES,
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     capture_rng_state,
@@ -50,7 +51,6 @@ from acfnet.engine.checkpoint import (
     load_checkpoint,
     load_model_state,
     prune_step_checkpoints,
-    remove_stale_checkpoint_temps,
     restore_rng_state,
     save_checkpoint,
     scan_step_checkpoints,
@@ -198,13 +198,7 @@ class Trainer:
             self.raw_model, step, self.runtime, freeze_bn=self.tcfg.freeze_bn, compiled=compiled
         )
         self.optimizer = build_optimizer(self.raw_model.parameters(), self.tcfg)
-        self.scheduler = build_scheduler(
-            self.optimizer,
-            lr_milestones=self.tcfg.lr_milestones,
-            lr_gamma=self.tcfg.lr_gamma,
-            warmup_steps=self.tcfg.warmup_steps,
-            steps_per_epoch=self.steps_per_epoch,
-        )
+        self.scheduler = build_scheduler(self.optimizer, self.tcfg, self.steps_per_epoch)
         self.scaler = torch.amp.GradScaler("cuda") if self.tcfg.precision == "fp16" else None
 
         self.step = 0
@@ -291,9 +285,7 @@ class Trainer:
             raise CheckpointError(f"{path}: optimizer / scheduler state does not fit this run: {exc}") from None
         if self.scaler is not None and payload.get("scaler"):
             self.scaler.load_state_dict(payload["scaler"])
-        self.step = int(payload["step"])
-        self.epoch = int(payload["epoch"])
-        self.batch_in_epoch = int(payload["batch_in_epoch"])
+        self.step, self.epoch, self.batch_in_epoch = (int(payload[key]) for key in ("step", "epoch", "batch_in_epoch"))
         self.last_metrics = dict(payload.get("metrics") or {})
         best = payload.get("best")
         if best and best.get("metric") == self.tcfg.best_metric:
@@ -332,21 +324,15 @@ class Trainer:
         if self.runtime.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             run_files = "|".join(re.escape(name) for name in (CONFIG_FILE, METRICS_LOG))
-            stale_temps = [*remove_stale_checkpoint_temps(self.ckpt_dir),
-                           *remove_stale_temp_files(self.out_dir, run_files)]
-            for stale_temp in stale_temps:
-                LOGGER.warning("deleted %s, the temporary file of a write that was killed", stale_temp)
-            if not resume:
-                stamp = time.strftime("%Y%m%d-%H%M%S")
-                if self.ckpt_dir.exists() and any(self.ckpt_dir.iterdir()):
-                    stale = self.out_dir / f"{CHECKPOINT_DIR}.old-{stamp}"
-                    shutil.move(str(self.ckpt_dir), stale)
-                    LOGGER.warning("fresh start: moved the previous checkpoints of %s to %s", self.out_dir, stale)
-                log = self.out_dir / METRICS_LOG
-                if log.is_file():
-                    old_log = log.with_name(f"{log.stem}.old-{stamp}{log.suffix}")
-                    os.replace(log, old_log)
-                    LOGGER.warning("fresh start: moved the previous metrics log of %s to %s", self.out_dir, old_log)
+            for folder, names in ((self.ckpt_dir, CHECKPOINT_FILES), (self.out_dir, run_files)):
+                for stale_temp in remove_stale_temp_files(folder, names):
+                    LOGGER.warning("deleted %s, the temporary file of a write that was killed", stale_temp)
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            for old, what in ((self.ckpt_dir, "checkpoints"), (self.out_dir / METRICS_LOG, "metrics log")):
+                if not resume and (old.is_file() or (old.is_dir() and any(old.iterdir()))):
+                    aside = old.with_name(f"{old.stem}.old-{stamp}{old.suffix}")
+                    shutil.move(old, aside)
+                    LOGGER.warning("fresh start: moved the previous %s of %s to %s", what, self.out_dir, aside)
             dump_yaml(self.cfg, self.out_dir / CONFIG_FILE)
         self.runtime.barrier()
 
@@ -469,10 +455,6 @@ class Trainer:
         self.scheduler.step()
         return {**values, "lr": lr, "grad_norm": grad_norm}
 
-    def _should_stop(self) -> bool:
-        stop = any([bool(hook.should_stop(self)) for hook in self.hooks])  # every hook is asked
-        return self.runtime.any_rank(stop)
-
     def run(self, resume: bool = True) -> TrainResult:
         """Train until ``total_steps`` (or a hook's ``should_stop``); resume from the latest valid checkpoint
         of ``out_dir`` when ``resume``. Hooks see ``before_train``, then ``after_train`` with the result, or
@@ -513,7 +495,8 @@ class Trainer:
                 last_step = self.step >= self.total_steps
                 if self.tcfg.eval_every and self.step % self.tcfg.eval_every == 0 and not last_step:
                     self.evaluate()
-                stopped = self._should_stop() and not last_step
+                stop = any([bool(hook.should_stop(self)) for hook in self.hooks])  # every hook is asked
+                stopped = self.runtime.any_rank(stop) and not last_step  # on every rank, also at the last step
                 periodic = bool(self.tcfg.checkpoint_every) and self.step % self.tcfg.checkpoint_every == 0
                 if (periodic or stopped) and not last_step:
                     self.save_checkpoint()
