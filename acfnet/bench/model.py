@@ -1,26 +1,10 @@
 """``python -m acfnet.bench model``: latency, training-step time, peak memory, parameters and FLOPs.
 
-Cases (``--cases``, default all): variant ∈ {baseline, uniform, adaptive} × precision ∈ {fp32, bf16} ×
-mode ∈ {``infer`` at 384×1248 batch 1, ``train1`` / ``train3`` at 256×512 batch 1 / 3}, PSMNet backbone,
-paper widths, ``max_disp`` 192 (``--quick``: a tiny model at tiny sizes, for CI smoke tests).
-
-Each case runs in a **fresh subprocess** (one case's allocations cannot hide another's), grouped by mode and
-precision so that the variants a ratio compares run back to back; ``--rounds N`` repeats the list N times,
-interleaved, and merges each case's runs (median of all, highest peak).
-
-- time: :func:`~acfnet.bench.common.time_fn` (``--warmup`` untimed runs, median and min of ``--repeat``).
-  ``infer``: ``model.eval()`` forward under ``torch.no_grad``. ``train*``: forward + backward +
-  ``RMSprop.step`` with ``acfnet.engine.step.EagerHeadStep`` (``--train-path plain``: ``PlainStep``).
-- peak memory: CUDA ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats`` (model and
-  optimizer state included); CPU: growth of ``ru_maxrss`` from just before the first warm-up run, i.e. the
-  case's peak extra memory over the built model and inputs.
-- FLOPs: ``FlopCounterMode`` over one extra untimed run, on the plain path for training (the same
-  operations as ``EagerHeadStep``; matmul/conv-class ops). ``--no-flops`` skips it.
-
-Also measured, in its own subprocess: the concatenation cost volume, vectorised vs the official
-per-disparity loop, at the inference case's 1/4 resolution. The table prints the ratios adaptive/baseline,
-uniform/baseline and bf16/fp32 of the same run; ``--json PATH`` writes every number. Timings on a shared
-machine are indicative; compare ratios from one run, on one device.
+Cases ``variant:precision:mode`` (``--cases``; ``infer`` at 384×1248 batch 1, ``train1`` / ``train3`` at 256×512
+batch 1 / 3), PSMNet backbone, paper widths, ``max_disp`` 192, each in a fresh subprocess
+(:func:`~acfnet.bench.common.run_case_subprocess`: one case's allocations cannot hide another's); and the
+concatenation cost volume, vectorised vs the official per-disparity loop. How each figure is measured:
+docs/model.md, "Benchmark". Timings on a shared machine are indicative; compare ratios from one run, on one device.
 """
 
 from __future__ import annotations

@@ -1,11 +1,8 @@
 """The full-resolution heads: GC-Net's learned upsampling and the CENet (Eq. 5); the disparity head (Eq. 1)
-is :func:`acfnet.functional.soft_argmin`.
+is :func:`acfnet.functional.soft_argmin`, the PSMNet upsamplers are in :mod:`acfnet.models.upsample`.
 
-The PSMNet upsamplers live in :mod:`acfnet.models.upsample` (``FastDeconvUpsample``: the paper's learned
-``ConvTranspose3d(1→1, kernel 8, stride 4, padding 2, no bias)``; ``TrilinearUpsample``). They share the
-:class:`~acfnet.models.upsample.CostUpsampler` interface — ``forward(x, size)`` → ``[B, 1, D, H, W]`` and
-``upsample_rows(x, start, stop, size)`` → the exact output rows ``[start, stop)`` — which
-:class:`TransposedConvUpsample` (GC-Net's final layer) implements too, so the composer can run the
+:class:`TransposedConvUpsample` (GC-Net's final layer) implements their
+:class:`~acfnet.models.upsample.CostUpsampler` interface, ``upsample_rows`` included, so the composer can run the
 full-resolution stage over bands of rows (``ModelConfig.inference_chunk_rows``) for every backbone.
 """
 
@@ -77,10 +74,7 @@ class TransposedConvUpsample(CostUpsampler):
     def upsample_rows(self, x: torch.Tensor, start: int, stop: int,
                       size: Sequence[int] | None = None) -> torch.Tensor:
         """Output rows ``[start, stop)`` only, ``[B, 1, D, stop − start, W]``, exactly those of :meth:`forward`."""
-        depth, rows, width = self.output_size(x, size)
-        if not 0 <= start < stop <= rows:
-            raise ValueError(f"TransposedConvUpsample.upsample_rows: need 0 <= start < stop <= {rows}, "
-                             f"got [{start}, {stop})")
+        depth, _, width = self._checked_rows(x, start, stop, size)
         lo, hi = _transposed_conv_rows(start, stop, self.kernel, self.stride, self.padding, x.shape[-2])
         # On the input slice [lo, hi) with an output of stride·(hi − lo) rows, slice row z is global z + s·lo.
         band = self.deconv(x[..., lo:hi, :], output_size=[depth, self.stride * (hi - lo), width])

@@ -83,13 +83,6 @@ def named_counts(groups: Sequence[tuple[str, Sequence[str]]], limit: int = 8) ->
     return "; ".join(f"{len(items)} {what}: {first_few(items, limit)}" for what, items in groups if items)
 
 
-def is_official_layout(state: Mapping[str, torch.Tensor]) -> bool:
-    """True for the official key layout (``dres0…`` at top level), False for ours (``aggregation.dres0…``)."""
-    keys = list(strip_wrapper_prefixes(state))
-    return any(k.startswith(("dres", "classif")) for k in keys) and not any(k.startswith("aggregation.")
-                                                                           for k in keys)
-
-
 @dataclass
 class ImportReport:
     """What :func:`load_psmnet_into` did: tensors loaded, negated, and model tensors it left alone."""
@@ -115,7 +108,9 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
         raise CheckpointError(f"{source}: PSMNet weights need a model with backbone 'psmnet', got "
                               f"{model.cfg.backbone!r}")
     raw = _state_dict_of(state_dict, source)
-    official = is_official_layout(raw)
+    # the official layout has dres*/classif* at top level, ours below aggregation.
+    official = any(k.startswith(("dres", "classif")) for k in raw) and not any(k.startswith("aggregation.")
+                                                                              for k in raw)
     if official:
         mapped = {k if k.startswith("feature_extraction.") else f"aggregation.{k}": v for k, v in raw.items()}
     else:

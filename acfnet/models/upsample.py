@@ -77,6 +77,15 @@ class CostUpsampler(nn.Module):
         """Upsample ``x`` ``[B, 1, d, h, w]`` to a contiguous ``[B, 1, D, H, W]``."""
         raise NotImplementedError
 
+    def _checked_rows(self, x: torch.Tensor, start: int, stop: int,
+                      size: Sequence[int] | None) -> tuple[int, int, int]:
+        """:meth:`output_size`, after checking that ``[start, stop)`` is a non-empty range of its rows."""
+        full = self.output_size(x, size)
+        if not 0 <= start < stop <= full[1]:
+            raise ValueError(f"{type(self).__name__}.upsample_rows: need 0 <= start < stop <= {full[1]}, "
+                             f"got [{start}, {stop})")
+        return full
+
 
 # -------------------------------------------------- Learned transposed convolution, banded window matmuls
 
@@ -411,10 +420,7 @@ class FastDeconvUpsample(CostUpsampler):
     def upsample_rows(self, x: torch.Tensor, start: int, stop: int,
                       size: Sequence[int] | None = None) -> torch.Tensor:
         """Output rows ``[start, stop)`` (full resolution) as ``[B, 1, 4d, stop - start, 4w]``."""
-        full_rows = self.output_size(x, size)[1]
-        if not 0 <= start < stop <= full_rows:
-            raise ValueError(f"FastDeconvUpsample.upsample_rows: need 0 <= start < stop <= {full_rows}, "
-                             f"got [{start}, {stop})")
+        self._checked_rows(x, start, stop, size)
         s = self.stride
         first, last = start // s, -(-stop // s)
         band = self._aligned_rows(x, first, last, None)
@@ -493,10 +499,7 @@ class TrilinearUpsample(CostUpsampler):
     def upsample_rows(self, x: torch.Tensor, start: int, stop: int,
                       size: Sequence[int] | None = None) -> torch.Tensor:
         """Output rows ``[start, stop)`` as ``[B, 1, D, stop - start, W]``."""
-        depth, full_rows, width = self.output_size(x, size)
-        if not 0 <= start < stop <= full_rows:
-            raise ValueError(f"TrilinearUpsample.upsample_rows: need 0 <= start < stop <= {full_rows}, "
-                             f"got [{start}, {stop})")
+        depth, full_rows, width = self._checked_rows(x, start, stop, size)
         if (start, stop) == (0, full_rows):
             return self.forward(x, size)
         h = x.shape[3]
