@@ -214,12 +214,9 @@ def resolve_model(
         )
         return ResolvedModel(model_cfg, float(s), float(eps), None, [])
     ours = _config_options(model_cfg, s, eps)
-    conflicts: list[tuple[str, Any, Any]] = []
-    used: list[tuple[str, Any, Any]] = []
-    for key, recorded in record.options.items():
-        if ours[key] == recorded:
-            continue
-        (used if is_overridden(key, overridden) else conflicts).append((key, recorded, ours[key]))
+    differing = [(key, recorded, ours[key]) for key, recorded in record.options.items() if ours[key] != recorded]
+    used = [item for item in differing if is_overridden(item[0], overridden)]
+    conflicts = [item for item in differing if not is_overridden(item[0], overridden)]
     if conflicts:
         keys = ", ".join(key for key, _, _ in conflicts)
         pairs = "; ".join(f"{k}: checkpoint {format_value(a)}, config {format_value(b)}" for k, a, b in conflicts)
@@ -237,9 +234,9 @@ def resolve_model(
             "%s: %s=%s from the command line replaces the checkpoint's %s (the weights were trained with it)",
             checkpoint, key, format_value(value), format_value(recorded),
         )
-    built = dataclasses.replace(model_cfg, **{
-        key.split(".", 1)[1]: tuple(recorded) if isinstance(recorded, list) else recorded
-        for key, recorded in record.options.items() if key.startswith("model.") and not is_overridden(key, overridden)})
+    # (recorded lists become the config's tuples in ModelConfig.__post_init__)
+    built = dataclasses.replace(model_cfg, **{key.split(".", 1)[1]: recorded for key, recorded in record.options.items()
+                                              if key.startswith("model.") and not is_overridden(key, overridden)})
     built.validate()
     out_s = s if is_overridden("loss.s", overridden) or "loss.s" not in record.options else record.s
     out_eps = eps if is_overridden("loss.eps", overridden) or "loss.eps" not in record.options else record.eps
