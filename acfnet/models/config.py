@@ -96,9 +96,7 @@ class ModelConfig:
         """The effective upsampling mode: ``"deconv"`` or ``"trilinear"`` (``"auto"`` resolved)."""
         if self.upsample != "auto":
             return self.upsample
-        if self.backbone == "gcnet":
-            return "deconv"
-        return "trilinear" if self.variant == "baseline" else "deconv"
+        return "trilinear" if self.backbone == "psmnet" and self.variant == "baseline" else "deconv"
 
     @property
     def num_outputs(self) -> int:
