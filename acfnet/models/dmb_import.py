@@ -244,13 +244,12 @@ def convert_dmb_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[s
     files, whose weights fill only the backbone of the model being trained). ``s``, ``eps``: the σ of Eq. 5
     (DMB's ``cmn.alpha`` / ``cmn.beta``, 1 and 1 in both released configs).
     """
-    src_path, dst_path = Path(src), Path(dst)
+    src_path = Path(src)
     payload = _load_file(src_path)
     cfg = dmb_config(payload, str(src_path), spp_pools=spp_pools)
     model = build_model(cfg, s=s, eps=eps)
     load_dmb_into(model, payload, str(src_path))
-    save_converted(dst_path, model, cfg, {CONVERTED_FROM_KEY: str(src_path)})
-    return dst_path
+    return save_converted(dst, model, cfg, {CONVERTED_FROM_KEY: str(src_path)})
 
 
 def describe(converted: str | os.PathLike[str]) -> str:

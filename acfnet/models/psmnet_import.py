@@ -148,14 +148,15 @@ def _load_file(path: Path) -> Any:
                                      "download is refused the same way, so download it again if in doubt.")
 
 
-def save_converted(dst: Path, model: StereoModel, cfg: ModelConfig, origin: Mapping[str, str]) -> None:
+def save_converted(dst: str | os.PathLike[str], model: StereoModel, cfg: ModelConfig, origin: Mapping[str, str]
+                   ) -> Path:
     """Write (atomically) a converted file: ``format``, ``version``, ``model``, ``model_options``, ``model_config``
-    and the ``origin`` entry that names the source file."""
+    and the ``origin`` entry that names the source file; returns ``dst``."""
     buffer = io.BytesIO()
     torch.save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
                 MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps), "model_config": to_dict(cfg),
                 **origin}, buffer)
-    atomic_write_bytes(dst, buffer.getvalue())
+    return atomic_write_bytes(dst, buffer.getvalue())
 
 
 def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, max_disp: int = 192
@@ -166,13 +167,12 @@ def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLik
     trilinear``, ``model.align_corners: true``), so ``evaluate`` / ``kitti-submit`` build that model and
     ``train.init_checkpoint`` warns when fine-tuning changes it.
     """
-    src_path, dst_path = Path(src), Path(dst)
+    src_path = Path(src)
     payload = _load_file(src_path)
     cfg = psmnet_baseline_config(max_disp)
     model = build_model(cfg)
     report = load_psmnet_into(model, payload, str(src_path))
     if report.kept_own_init:
         raise CheckpointError(f"{src_path}: the baseline model kept tensors without weights: {report.kept_own_init}")
-    save_converted(dst_path, model, cfg, {"imported_from": str(src_path)})
-    return dst_path
+    return save_converted(dst, model, cfg, {"imported_from": str(src_path)})
 
