@@ -3,6 +3,7 @@ running one case in a fresh subprocess, tables."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -39,12 +40,10 @@ def machine_info(device: str = "cpu") -> dict[str, Any]:
 
 
 def cpu_model() -> str:
-    try:
+    with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
                 return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
     return platform.processor() or "unknown"
 
 
@@ -73,6 +72,19 @@ def time_fn(fn: Callable[[], object], device: str, repeat: int, warmup: int = 1)
 def max_rss_bytes() -> int:
     """This process's resident-set high-water mark (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def time_and_peak(fn: Callable[[], object], device: str, repeat: int, warmup: int = 1, *,
+                  over_allocated: bool = False) -> tuple[dict[str, Any], int]:
+    """:func:`time_fn` of ``fn`` and the peak memory in bytes while it ran: on CUDA ``max_memory_allocated``
+    after ``reset_peak_memory_stats`` (less what was allocated before, with ``over_allocated``), on the CPU the
+    growth of :func:`max_rss_bytes` (the peak extra memory over what exists when called)."""
+    cuda = device.startswith("cuda")
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(device)
+    base = (torch.cuda.memory_allocated(device) if over_allocated else 0) if cuda else max_rss_bytes()
+    timing = time_fn(fn, device, repeat, warmup)
+    return timing, (torch.cuda.max_memory_allocated(device) if cuda else max_rss_bytes()) - base
 
 
 def run_case_subprocess(target: str, case: dict[str, Any], timeout: float | None = None) -> dict[str, Any]:

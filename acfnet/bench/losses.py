@@ -21,14 +21,7 @@ from typing import Any
 import torch
 
 from acfnet.atomic import atomic_write_json
-from acfnet.bench.common import (
-    format_table,
-    machine_info,
-    max_rss_bytes,
-    run_case_subprocess,
-    synchronize,
-    time_fn,
-)
+from acfnet.bench.common import format_table, machine_info, run_case_subprocess, synchronize, time_and_peak
 from acfnet.functional import stereo_focal_loss
 from acfnet.objective.output import fused_output_loss
 from acfnet.reference import torch_composed
@@ -69,13 +62,7 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
     tiny = (3 * torch.randn(1, d, 4, 8, device=device)).requires_grad_(True)
     fn(tiny, torch.rand(1, 4, 8, device=device) * (d - 1), torch.ones(1, 4, 8, device=device), case["alpha"]).backward()
     del tiny
-    if device.startswith("cuda"):
-        torch.cuda.reset_peak_memory_stats()
-        base = torch.cuda.memory_allocated()
-    else:
-        base = max_rss_bytes()
-    timing = time_fn(step, device, repeat=case["repeat"], warmup=1)
-    peak = (torch.cuda.max_memory_allocated() if device.startswith("cuda") else max_rss_bytes()) - base
+    timing, peak = time_and_peak(step, device, case["repeat"], over_allocated=True)
     volume = b * d * h * w * 4
     return {**case, **timing, "peak_extra_bytes": peak, "peak_extra_volumes": peak / volume}
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.atomic import atomic_write_json
-from acfnet.bench.common import machine_info, max_rss_bytes, run_case_subprocess, time_fn
+from acfnet.bench.common import machine_info, run_case_subprocess, time_and_peak, time_fn
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 PRECISIONS = ("fp32", "bf16")
@@ -74,16 +74,8 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         optimizer.step()
 
     model.train(mode != "infer")
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    rss_before = max_rss_bytes()
-    timing = time_fn(step, spec["device"], spec["repeat"], spec["warmup"])
-    if device.type == "cuda":
-        peak_mib = torch.cuda.max_memory_allocated(device) / 2**20
-        memory_kind = "cuda max_memory_allocated"
-    else:
-        peak_mib = (max_rss_bytes() - rss_before) / 2**20
-        memory_kind = "cpu ru_maxrss growth"
+    timing, peak = time_and_peak(step, spec["device"], spec["repeat"], spec["warmup"])
+    memory_kind = "cuda max_memory_allocated" if device.type == "cuda" else "cpu ru_maxrss growth"
     train_path = None if mode == "infer" else ("plain" if plain else "eager")  # the timed path, not the counted one
     flops = None
     if spec.get("flops", True):
@@ -99,7 +91,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     return {
         "variant": spec["variant"], "precision": precision, "mode": mode, "batch": batch,
         "size": [height, width], "device": str(device), "median_s": timing["median_s"],
-        "min_s": timing["min_s"], "times_s": timing["times_s"], "peak_mib": peak_mib, "memory_kind": memory_kind,
+        "min_s": timing["min_s"], "times_s": timing["times_s"], "peak_mib": peak / 2**20, "memory_kind": memory_kind,
         "parameters": count_parameters(model), "flops": flops, "upsample": cfg.upsample_mode,
         "train_path": train_path,
     }
@@ -209,16 +201,13 @@ def _format_table(results: list[dict[str, Any]], ratios: dict[str, Any], cost_vo
                      f"{r['batch']:>2d} {r['median_s']:9.4f} {r['min_s']:8.4f} {r['peak_mib']:9.1f} "
                      f"{r['parameters']:>10,d} {gflop:>9s}")
     if ratios:
-        lines.append("")
-        lines.append("ratios (same run): time, memory")
+        lines += ["", "ratios (same run): time, memory"]
         for key, value in sorted(ratios.items()):
-            t = "-" if value["time"] is None else f"{value['time']:.3f}"
-            m = "-" if value["memory"] is None else f"{value['memory']:.3f}"
-            lines.append(f"  {key:34s} {t:>7s} {m:>7s}")
+            time_ratio, memory_ratio = ("-" if v is None else f"{v:.3f}" for v in (value["time"], value["memory"]))
+            lines.append(f"  {key:34s} {time_ratio:>7s} {memory_ratio:>7s}")
     if cost_volume is not None and "error" not in cost_volume:
-        lines.append("")
-        lines.append(f"cost volume {cost_volume['shape']} × {cost_volume['num_disp']} candidates "
-                     "(loop / vectorised in parentheses):")
+        lines += ["", f"cost volume {cost_volume['shape']} × {cost_volume['num_disp']} candidates "
+                      "(loop / vectorised in parentheses):"]
         for suffix, layout in (("", "contiguous"), ("_cl", "channels_last_3d")):
             lines.append(
                 f"  {layout:17s} forward: vectorised {cost_volume[f'vectorised{suffix}_s'] * 1e3:.2f} ms, loop "
@@ -268,8 +257,7 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else 2)
     model_values: dict[str, Any] = dict(QUICK_MODEL) if args.quick else {}
     model_values["channels_last"] = args.memory_format == "channels_last"
-    default_cases = QUICK_CASES if args.quick else "*:*:*"
-    cases = args.cases if args.cases is not None else _parse_cases(default_cases)
+    cases = args.cases if args.cases is not None else _parse_cases(QUICK_CASES if args.quick else "*:*:*")
     # Grouped by mode and precision, so that the variants a ratio compares run back to back (on a shared or
     # virtual machine, conditions drift over the minutes a full run takes).
     cases = sorted(cases, key=lambda c: (MODES.index(c[2]), PRECISIONS.index(c[1]), VARIANTS.index(c[0])))

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from acfnet.bench.common import max_rss_bytes, run_case_subprocess, time_fn
+from acfnet.bench.common import run_case_subprocess, time_and_peak
 from acfnet.models.upsample import FastDeconvUpsample
 
 IMPLS = ("FastDeconvUpsample", "ConvTranspose3d")
@@ -34,7 +34,6 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
                          if case["impl"] == "ConvTranspose3d" else FastDeconvUpsample())
     backward = bool(case["backward"])
     x = torch.randn(*case["shape"], requires_grad=backward)
-    baseline = max_rss_bytes()
 
     def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=case["precision"] == "bf16"), \
@@ -43,9 +42,8 @@ def run_case(case: dict[str, Any]) -> dict[str, Any]:
         if backward:
             out.float().sum().backward()
 
-    timing = time_fn(step, "cpu", int(case["repeat"]), warmup=1)
-    peak_mib = (max_rss_bytes() - baseline) / 2**20
-    return {"best_s": timing["min_s"], "median_s": timing["median_s"], "peak_rss_growth_mib": peak_mib}
+    timing, peak = time_and_peak(step, "cpu", int(case["repeat"]))
+    return {"best_s": timing["min_s"], "median_s": timing["median_s"], "peak_rss_growth_mib": peak / 2**20}
 
 
 def benchmark_upsample(shape: Sequence[int] = (1, 1, 48, 64, 128), repeat: int = 3, backward: bool = False,
