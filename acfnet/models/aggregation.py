@@ -17,10 +17,8 @@ and inside an hourglass (``x`` at 1/4, ``pre``/``post`` at 1/8, the bottleneck a
     post = ReLU(conv5(conv4(conv3(pre))) + presqu)   (+ pre when presqu is None)
     out  = conv6(post)
 
-Layouts: input volume ``[B, 2C, D/4, H/4, W/4]`` → three costs ``[B, 1, D/4, H/4, W/4]``. Our costs are
-**costs** (low = good): the importer negates the last convolution of ``classif1/2/3`` of released PSMNet
-weights, whose outputs are scores (``softmax(+score)``). Since the outputs are cumulative sums of the three
-classifier outputs, negating each of them negates every output.
+Layouts: input volume ``[B, 2C, D/4, H/4, W/4]`` → three costs ``[B, 1, D/4, H/4, W/4]``, **costs** (low = good)
+where released PSMNet weights give scores: :mod:`acfnet.models.psmnet_import` negates them.
 """
 
 from __future__ import annotations

@@ -5,10 +5,8 @@ column ``x − d``; columns with ``x < d`` (no right pixel) are zero in both hal
 code. Layouts: features ``[B, C, H', W']`` → volume ``[B, 2C, D', H', W']`` with ``D'`` candidates
 (``D/4`` for PSMNet at 1/4 resolution, ``D/2`` for GC-Net at 1/2).
 
-:func:`concat_cost_volume` is vectorised (no Python loop over disparities: one gather, or for
-``channels_last_3d`` one index_select, from the zero-padded left and right features).
-:func:`concat_cost_volume_loop` is the official per-disparity loop, kept as the
-reference for tests and the benchmark.
+:func:`concat_cost_volume` is vectorised (no Python loop over disparities); :func:`concat_cost_volume_loop` is
+the official per-disparity loop, kept as the reference for tests and the benchmark.
 """
 
 from __future__ import annotations

@@ -4,10 +4,8 @@ Module names and nesting follow the official PSMNet code (``submodule.py``) so t
 the official ones (``firstconv.0.0.weight``, ``layer2.0.downsample.1.running_var``, ``branch1.1.0.weight``,
 ``lastconv.2.weight``, …) and released checkpoints load one to one (see ``psmnet_import.py``).
 
-Where the official code differs from the paper's table we follow the code, since we import its weights:
-conv3_x / conv4_x use dilation 1 / 2 (the table says 2 / 4), the SPP branches use a 1×1 convolution (the
-table says 3×3), residual blocks have no ReLU after the addition, and the SPP concatenation order is
-``[conv2_16, conv4_3, branch_4, branch_3, branch_2, branch_1]``.
+Where the official code differs from the paper's table (dilations, SPP 1×1 convolutions, no ReLU after the residual
+sums, concatenation order) we follow the code, whose weights we import (docs/model.md lists the differences).
 
 Layouts: input image ``[B, 3, H, W]`` → features ``[B, C, H/4, W/4]`` with ``C = feature_channels`` (32).
 """
