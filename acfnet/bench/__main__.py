@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import importlib
+import pkgutil
 import sys
 
 #: Sub-command → ``module:function`` (imported only when chosen); the function takes the remaining arguments.
@@ -17,8 +17,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"usage: python -m acfnet.bench {{{','.join(COMMANDS)}}} [options]  (--help after the name for options)",
               file=sys.stdout if asked else sys.stderr)
         raise SystemExit(0 if asked else 2)
-    module, function = COMMANDS[argv[0]].split(":")
-    status = getattr(importlib.import_module(module), function)(argv[1:])
+    status = pkgutil.resolve_name(COMMANDS[argv[0]])(argv[1:])
     raise SystemExit(status if isinstance(status, int) else 0)
 
 

@@ -94,12 +94,10 @@ def run_case_subprocess(target: str, case: dict[str, Any], timeout: float | None
     The result travels through a temporary JSON file (output the case prints cannot corrupt it). A case that
     fails or runs past ``timeout`` seconds gives ``{**case, "error": ..., "stderr_tail": [...]}``.
     """
-    module, function = target.split(":")
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "result.json"
-        code = (f"import json; from {module} import {function}; "
-                f"case = json.loads({json.dumps(json.dumps(case))}); "
-                f"open({str(out)!r}, 'w').write(json.dumps({function}(case)))")
+        code = (f"import json, pkgutil; case = json.loads({json.dumps(json.dumps(case))}); "
+                f"open({str(out)!r}, 'w').write(json.dumps(pkgutil.resolve_name({target!r})(case)))")
         try:
             done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
                                   check=False)

@@ -18,6 +18,8 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from acfnet.atomic import atomic_write_json
 from acfnet.bench.common import machine_info, run_case_subprocess, time_and_peak, time_fn
 
@@ -35,8 +37,6 @@ QUICK_MODEL = {"max_disp": 16, "feature_channels": 4, "agg_channels": 4, "cenet_
 # ------------------------------------------------------------------------------------------------ one case
 def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one case in this process (called in the subprocess); returns its measurements."""
-    import torch
-
     from acfnet.engine.step import EagerHeadStep, PlainStep
     from acfnet.models.config import ModelConfig
     from acfnet.models.stereo import build_model, count_parameters, prepare_model
@@ -98,9 +98,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
-    """Vectorised vs per-disparity-loop cost volume at 1/4 resolution (forward, no grad)."""
-    import torch
-
+    """Vectorised vs per-disparity-loop cost volume at 1/4 resolution: forward (no grad), forward + backward."""
     from acfnet.models.cost_volume import concat_cost_volume, concat_cost_volume_loop
 
     if spec.get("threads"):
@@ -249,8 +247,6 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m acfnet.bench model``; returns the exit code (1 if a case failed)."""
     args = _parser().parse_args(argv)
     if args.device is None:
-        import torch
-
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
     sizes = dict(zip(("infer", "train"), args.sizes)) if args.sizes else dict(QUICK_SIZES if args.quick else FULL_SIZES)
     repeat = args.repeat if args.repeat is not None else (2 if args.quick else 5)
