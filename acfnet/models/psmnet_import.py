@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,7 @@ from acfnet.schema import to_dict
 SCORE_KEYS = ("classif1.2.weight", "classif2.2.weight", "classif3.2.weight")
 #: format tag of the files written by :func:`convert_psmnet_checkpoint`.
 CONVERTED_FORMAT = "acfnet-model"
+_WRAPPER_PREFIXES = re.compile(r"^(?:module\.|_orig_mod\.)+")
 
 
 def psmnet_baseline_config(max_disp: int = 192, **overrides: Any) -> ModelConfig:
@@ -52,12 +54,7 @@ def psmnet_baseline_config(max_disp: int = 192, **overrides: Any) -> ModelConfig
 def strip_wrapper_prefixes(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """``state`` with the key prefixes of nn.DataParallel / DistributedDataParallel (``module.``) and
     torch.compile (``_orig_mod.``) removed, in any number and order."""
-    out = {}
-    for key, value in state.items():
-        while key.startswith(("module.", "_orig_mod.")):
-            key = key.split(".", 1)[1]
-        out[key] = value
-    return out
+    return {_WRAPPER_PREFIXES.sub("", key): value for key, value in state.items()}
 
 
 def _state_dict_of(payload: Any, source: str, *, containers: tuple[str, ...] = ("state_dict", "model"),
@@ -68,7 +65,7 @@ def _state_dict_of(payload: Any, source: str, *, containers: tuple[str, ...] = (
     if isinstance(payload, Mapping):
         payload = next((payload[k] for k in containers if isinstance(payload.get(k), Mapping)), payload)
     if not isinstance(payload, Mapping) or not payload or \
-            not all(isinstance(v, torch.Tensor) for v in payload.values()):
+            not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in payload.items()):
         raise CheckpointError(f"{source}: no state dict found (expected {expected})")
     return strip_wrapper_prefixes(payload)
 

@@ -111,6 +111,19 @@ def test_mismatching_file_names_the_keys() -> None:
         load_psmnet_into(build_model(psmnet_baseline_config(64, backbone="gcnet")), {})
 
 
+def test_a_state_dict_with_a_non_string_key_is_refused_naming_the_file() -> None:
+    model = build_model(psmnet_baseline_config(64))
+    with pytest.raises(CheckpointError, match=r"psmnet\.tar: no state dict found"):
+        load_psmnet_into(model, {"state_dict": {0: torch.zeros(1), "dres0.0.0.weight": torch.zeros(1)}}, "psmnet.tar")
+
+
+def test_wrapper_prefixes_are_stripped_in_any_number_and_order() -> None:
+    from acfnet.models.psmnet_import import strip_wrapper_prefixes
+
+    state = {"module._orig_mod.module.a.b": 1, "_orig_mod.x": 2, "y.module.z": 3, "module.": 4, "modulex.w": 5}
+    assert strip_wrapper_prefixes(state) == {"a.b": 1, "x": 2, "y.module.z": 3, "": 4, "modulex.w": 5}
+
+
 def test_convert_and_initialise_adaptive(tmp_path: Path) -> None:
     state = _random_official_state()
     src, dst = tmp_path / "pretrained_sceneflow.tar", tmp_path / "psmnet.pt"
