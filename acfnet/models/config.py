@@ -10,7 +10,7 @@ and what would be valid; ``build_model`` calls it, so a bad config fails at cons
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Literal, get_args
+from typing import Annotated, Literal
 
 from annotated_types import MinLen
 
@@ -23,10 +23,6 @@ UpsampleMode = Literal["auto", "deconv", "trilinear"]
 CompileMode = Literal["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"]
 #: what PSMNet's third hourglass adds to its up-convolution (``presqu``): official PSMNet / the authors' AcfNet.
 Hourglass3Presqu = Literal["pre1", "pre2"]
-BACKBONES = get_args(Backbone)
-VARIANTS = get_args(Variant)
-UPSAMPLE_MODES = get_args(UpsampleMode)
-HOURGLASS3_PRESQU = get_args(Hourglass3Presqu)
 
 
 @dataclass

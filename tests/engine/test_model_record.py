@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import pytest
 import torch
@@ -16,7 +16,7 @@ from acfnet.engine.checkpoint import load_checkpoint, save_checkpoint
 from acfnet.engine.init_weights import load_initial_weights
 from acfnet.engine.trainer import Trainer
 from acfnet.errors import ConfigError
-from acfnet.models.config import BACKBONES, HOURGLASS3_PRESQU, UPSAMPLE_MODES, VARIANTS, ModelConfig
+from acfnet.models.config import Backbone, Hourglass3Presqu, ModelConfig, UpsampleMode, Variant
 from acfnet.models.psmnet_import import convert_psmnet_checkpoint
 from acfnet.models.record import (
     MODEL_OPTIONS_KEY,
@@ -49,8 +49,8 @@ def _record(cfg: ModelConfig, s: float = 1.0, eps: float = 1.0) -> ModelRecord:
 
 def _other_value(key: str, value: Any) -> Any:
     """A different valid value of ``key`` (a new ModelConfig field of these types is covered automatically)."""
-    choices = {"model.backbone": BACKBONES, "model.variant": VARIANTS, "model.upsample": UPSAMPLE_MODES[1:],
-               "model.hourglass3_presqu": HOURGLASS3_PRESQU}
+    choices = {"model.backbone": get_args(Backbone), "model.variant": get_args(Variant),
+               "model.upsample": get_args(UpsampleMode)[1:], "model.hourglass3_presqu": get_args(Hourglass3Presqu)}
     if key in choices:
         return next(c for c in choices[key] if c != value)
     if isinstance(value, bool):
