@@ -236,9 +236,8 @@ def convert_dmb_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[s
                            eps: float = 1.0, spp_pools: Sequence[int] | None = None) -> Path:
     """Convert a DMB AcfNet checkpoint to our checkpoint of the same model; returns ``dst``.
 
-    Reads ``src`` with ``torch.load(weights_only=True)`` (mmcv's ``meta`` holds only plain values: epoch,
-    iter, mmcv version, time; the optimizer state is tensors and numbers) and writes it with
-    :func:`~acfnet.models.psmnet_import.save_converted` and ``converted_from_dmb: src``: ``predict``,
+    Reads ``src`` with ``torch.load(weights_only=True)`` (mmcv's ``meta`` is plain data: docs/model.md) and
+    writes it with :func:`~acfnet.models.psmnet_import.save_converted` and ``converted_from_dmb: src``: ``predict``,
     ``evaluate``, ``kitti-submit`` build the recorded model, and ``train.init_checkpoint`` loads every tensor
     as from a checkpoint of ours (the file has no ``imported_from`` entry, which marks ``convert-psmnet``'s
     files, whose weights fill only the backbone of the model being trained). ``s``, ``eps``: the σ of Eq. 5

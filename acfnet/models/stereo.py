@@ -241,9 +241,8 @@ def prepare_model(model: StereoModel, device: torch.device | str = "cpu") -> nn.
             if param.dim() == 5:
                 param.data = param.data.contiguous(memory_format=torch.channels_last_3d)
         model.feature_extraction.to(memory_format=torch.channels_last)
-        if model.cenet is not None:
-            for cenet in model.cenet:
-                cenet.use_channels_last()
+        for cenet in model.cenet or ():
+            cenet.use_channels_last()
         for upsampler in model.upsample:  # the learned upsampling writes the cost in the CENet's layout
             if isinstance(upsampler, FastDeconvUpsample):
                 upsampler.use_channels_last()
