@@ -21,3 +21,20 @@ def test_a_failing_case_gives_the_case_back_with_the_error() -> None:
     assert row["shape"] == [1, 1, 2, 3] and row["impl"] == "FastDeconvUpsample"
     assert row["error"].startswith("subprocess failed (rc 1):")
     assert any("Error" in line for line in row["stderr_tail"])
+
+
+def test_time_and_peak_on_cuda_reads_the_allocator_around_the_timed_runs(monkeypatch) -> None:
+    """The CUDA branch without a GPU: the peak is max_memory_allocated after the reset, less the bytes allocated
+    before the runs only with over_allocated."""
+    import torch
+
+    from acfnet.bench.common import time_and_peak
+
+    calls: list[str] = []
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    monkeypatch.setattr(torch.cuda, "reset_peak_memory_stats", lambda device=None: calls.append(f"reset {device}"))
+    monkeypatch.setattr(torch.cuda, "memory_allocated", lambda device=None: 100)
+    monkeypatch.setattr(torch.cuda, "max_memory_allocated", lambda device=None: 1000)
+    timing, peak = time_and_peak(lambda: calls.append("run"), "cuda:0", repeat=2, warmup=1)
+    assert peak == 1000 and calls == ["reset cuda:0", "run", "run", "run"] and len(timing["times_s"]) == 2
+    assert time_and_peak(lambda: None, "cuda", repeat=1, over_allocated=True)[1] == 900
