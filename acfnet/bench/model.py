@@ -1,26 +1,10 @@
 """``python -m acfnet.bench model``: latency, training-step time, peak memory, parameters and FLOPs.
 
-Cases (``--cases``, default all): variant ∈ {baseline, uniform, adaptive} × precision ∈ {fp32, bf16} ×
-mode ∈ {``infer`` at 384×1248 batch 1, ``train1`` / ``train3`` at 256×512 batch 1 / 3}, PSMNet backbone,
-paper widths, ``max_disp`` 192 (``--quick``: a tiny model at tiny sizes, for CI smoke tests).
-
-Each case runs in a **fresh subprocess** (one case's allocations cannot hide another's), grouped by mode and
-precision so that the variants a ratio compares run back to back; ``--rounds N`` repeats the list N times,
-interleaved, and merges each case's runs (median of all, highest peak).
-
-- time: :func:`~acfnet.bench.common.time_fn` (``--warmup`` untimed runs, median and min of ``--repeat``).
-  ``infer``: ``model.eval()`` forward under ``torch.no_grad``. ``train*``: forward + backward +
-  ``RMSprop.step`` with ``acfnet.engine.step.EagerHeadStep`` (``--train-path plain``: ``PlainStep``).
-- peak memory: CUDA ``torch.cuda.max_memory_allocated`` after ``reset_peak_memory_stats`` (model and
-  optimizer state included); CPU: growth of ``ru_maxrss`` from just before the first warm-up run, i.e. the
-  case's peak extra memory over the built model and inputs.
-- FLOPs: ``FlopCounterMode`` over one extra untimed run, on the plain path for training (the same
-  operations as ``EagerHeadStep``; matmul/conv-class ops). ``--no-flops`` skips it.
-
-Also measured, in its own subprocess: the concatenation cost volume, vectorised vs the official
-per-disparity loop, at the inference case's 1/4 resolution. The table prints the ratios adaptive/baseline,
-uniform/baseline and bf16/fp32 of the same run; ``--json PATH`` writes every number. Timings on a shared
-machine are indicative; compare ratios from one run, on one device.
+Cases ``variant:precision:mode`` (``--cases``; ``infer`` at 384×1248 batch 1, ``train1`` / ``train3`` at 256×512
+batch 1 / 3), PSMNet backbone, paper widths, ``max_disp`` 192, each in a fresh subprocess
+(:func:`~acfnet.bench.common.run_case_subprocess`: one case's allocations cannot hide another's); and the
+concatenation cost volume, vectorised vs the official per-disparity loop. How each figure is measured:
+docs/model.md, "Benchmark". Timings on a shared machine are indicative; compare ratios from one run, on one device.
 """
 
 from __future__ import annotations
@@ -34,8 +18,10 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from acfnet.atomic import atomic_write_json
-from acfnet.bench.common import machine_info, max_rss_bytes, run_case_subprocess, time_fn
+from acfnet.bench.common import machine_info, run_case_subprocess, time_and_peak, time_fn
 
 VARIANTS = ("baseline", "uniform", "adaptive")
 PRECISIONS = ("fp32", "bf16")
@@ -51,8 +37,6 @@ QUICK_MODEL = {"max_disp": 16, "feature_channels": 4, "agg_channels": 4, "cenet_
 # ------------------------------------------------------------------------------------------------ one case
 def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     """Run one case in this process (called in the subprocess); returns its measurements."""
-    import torch
-
     from acfnet.engine.step import EagerHeadStep, PlainStep
     from acfnet.models.config import ModelConfig
     from acfnet.models.stereo import build_model, count_parameters, prepare_model
@@ -90,16 +74,8 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         optimizer.step()
 
     model.train(mode != "infer")
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    rss_before = max_rss_bytes()
-    timing = time_fn(step, spec["device"], spec["repeat"], spec["warmup"])
-    if device.type == "cuda":
-        peak_mib = torch.cuda.max_memory_allocated(device) / 2**20
-        memory_kind = "cuda max_memory_allocated"
-    else:
-        peak_mib = (max_rss_bytes() - rss_before) / 2**20
-        memory_kind = "cpu ru_maxrss growth"
+    timing, peak = time_and_peak(step, spec["device"], spec["repeat"], spec["warmup"])
+    memory_kind = "cuda max_memory_allocated" if device.type == "cuda" else "cpu ru_maxrss growth"
     train_path = None if mode == "infer" else ("plain" if plain else "eager")  # the timed path, not the counted one
     flops = None
     if spec.get("flops", True):
@@ -115,16 +91,14 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     return {
         "variant": spec["variant"], "precision": precision, "mode": mode, "batch": batch,
         "size": [height, width], "device": str(device), "median_s": timing["median_s"],
-        "min_s": timing["min_s"], "times_s": timing["times_s"], "peak_mib": peak_mib, "memory_kind": memory_kind,
+        "min_s": timing["min_s"], "times_s": timing["times_s"], "peak_mib": peak / 2**20, "memory_kind": memory_kind,
         "parameters": count_parameters(model), "flops": flops, "upsample": cfg.upsample_mode,
         "train_path": train_path,
     }
 
 
 def run_cost_volume(spec: dict[str, Any]) -> dict[str, Any]:
-    """Vectorised vs per-disparity-loop cost volume at 1/4 resolution (forward, no grad)."""
-    import torch
-
+    """Vectorised vs per-disparity-loop cost volume at 1/4 resolution: forward (no grad), forward + backward."""
     from acfnet.models.cost_volume import concat_cost_volume, concat_cost_volume_loop
 
     if spec.get("threads"):
@@ -225,16 +199,13 @@ def _format_table(results: list[dict[str, Any]], ratios: dict[str, Any], cost_vo
                      f"{r['batch']:>2d} {r['median_s']:9.4f} {r['min_s']:8.4f} {r['peak_mib']:9.1f} "
                      f"{r['parameters']:>10,d} {gflop:>9s}")
     if ratios:
-        lines.append("")
-        lines.append("ratios (same run): time, memory")
+        lines += ["", "ratios (same run): time, memory"]
         for key, value in sorted(ratios.items()):
-            t = "-" if value["time"] is None else f"{value['time']:.3f}"
-            m = "-" if value["memory"] is None else f"{value['memory']:.3f}"
-            lines.append(f"  {key:34s} {t:>7s} {m:>7s}")
+            time_ratio, memory_ratio = ("-" if v is None else f"{v:.3f}" for v in (value["time"], value["memory"]))
+            lines.append(f"  {key:34s} {time_ratio:>7s} {memory_ratio:>7s}")
     if cost_volume is not None and "error" not in cost_volume:
-        lines.append("")
-        lines.append(f"cost volume {cost_volume['shape']} × {cost_volume['num_disp']} candidates "
-                     "(loop / vectorised in parentheses):")
+        lines += ["", f"cost volume {cost_volume['shape']} × {cost_volume['num_disp']} candidates "
+                      "(loop / vectorised in parentheses):"]
         for suffix, layout in (("", "contiguous"), ("_cl", "channels_last_3d")):
             lines.append(
                 f"  {layout:17s} forward: vectorised {cost_volume[f'vectorised{suffix}_s'] * 1e3:.2f} ms, loop "
@@ -276,16 +247,13 @@ def main_model(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m acfnet.bench model``; returns the exit code (1 if a case failed)."""
     args = _parser().parse_args(argv)
     if args.device is None:
-        import torch
-
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
     sizes = dict(zip(("infer", "train"), args.sizes)) if args.sizes else dict(QUICK_SIZES if args.quick else FULL_SIZES)
     repeat = args.repeat if args.repeat is not None else (2 if args.quick else 5)
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else 2)
     model_values: dict[str, Any] = dict(QUICK_MODEL) if args.quick else {}
     model_values["channels_last"] = args.memory_format == "channels_last"
-    default_cases = QUICK_CASES if args.quick else "*:*:*"
-    cases = args.cases if args.cases is not None else _parse_cases(default_cases)
+    cases = args.cases if args.cases is not None else _parse_cases(QUICK_CASES if args.quick else "*:*:*")
     # Grouped by mode and precision, so that the variants a ratio compares run back to back (on a shared or
     # virtual machine, conditions drift over the minutes a full run takes).
     cases = sorted(cases, key=lambda c: (MODES.index(c[2]), PRECISIONS.index(c[1]), VARIANTS.index(c[0])))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,7 @@ from acfnet.schema import to_dict
 SCORE_KEYS = ("classif1.2.weight", "classif2.2.weight", "classif3.2.weight")
 #: format tag of the files written by :func:`convert_psmnet_checkpoint`.
 CONVERTED_FORMAT = "acfnet-model"
+_WRAPPER_PREFIXES = re.compile(r"^(?:module\.|_orig_mod\.)+")
 
 
 def psmnet_baseline_config(max_disp: int = 192, **overrides: Any) -> ModelConfig:
@@ -52,12 +54,7 @@ def psmnet_baseline_config(max_disp: int = 192, **overrides: Any) -> ModelConfig
 def strip_wrapper_prefixes(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """``state`` with the key prefixes of nn.DataParallel / DistributedDataParallel (``module.``) and
     torch.compile (``_orig_mod.``) removed, in any number and order."""
-    out = {}
-    for key, value in state.items():
-        while key.startswith(("module.", "_orig_mod.")):
-            key = key.split(".", 1)[1]
-        out[key] = value
-    return out
+    return {_WRAPPER_PREFIXES.sub("", key): value for key, value in state.items()}
 
 
 def _state_dict_of(payload: Any, source: str, *, containers: tuple[str, ...] = ("state_dict", "model"),
@@ -68,7 +65,7 @@ def _state_dict_of(payload: Any, source: str, *, containers: tuple[str, ...] = (
     if isinstance(payload, Mapping):
         payload = next((payload[k] for k in containers if isinstance(payload.get(k), Mapping)), payload)
     if not isinstance(payload, Mapping) or not payload or \
-            not all(isinstance(v, torch.Tensor) for v in payload.values()):
+            not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in payload.items()):
         raise CheckpointError(f"{source}: no state dict found (expected {expected})")
     return strip_wrapper_prefixes(payload)
 
@@ -81,13 +78,6 @@ def first_few(items: Sequence[str], limit: int = 8) -> str:
 def named_counts(groups: Sequence[tuple[str, Sequence[str]]], limit: int = 8) -> str:
     """``2 missing: a, b; 1 unexpected: c``: each non-empty ``(what, items)`` group counted, :func:`first_few` named."""
     return "; ".join(f"{len(items)} {what}: {first_few(items, limit)}" for what, items in groups if items)
-
-
-def is_official_layout(state: Mapping[str, torch.Tensor]) -> bool:
-    """True for the official key layout (``dres0…`` at top level), False for ours (``aggregation.dres0…``)."""
-    keys = list(strip_wrapper_prefixes(state))
-    return any(k.startswith(("dres", "classif")) for k in keys) and not any(k.startswith("aggregation.")
-                                                                           for k in keys)
 
 
 @dataclass
@@ -115,7 +105,9 @@ def load_psmnet_into(model: StereoModel, state_dict: Mapping[str, Any], source: 
         raise CheckpointError(f"{source}: PSMNet weights need a model with backbone 'psmnet', got "
                               f"{model.cfg.backbone!r}")
     raw = _state_dict_of(state_dict, source)
-    official = is_official_layout(raw)
+    # the official layout has dres*/classif* at top level, ours below aggregation.
+    official = any(k.startswith(("dres", "classif")) for k in raw) and not any(k.startswith("aggregation.")
+                                                                              for k in raw)
     if official:
         mapped = {k if k.startswith("feature_extraction.") else f"aggregation.{k}": v for k, v in raw.items()}
     else:
@@ -153,14 +145,15 @@ def _load_file(path: Path) -> Any:
                                      "download is refused the same way, so download it again if in doubt.")
 
 
-def save_converted(dst: Path, model: StereoModel, cfg: ModelConfig, origin: Mapping[str, str]) -> None:
+def save_converted(dst: str | os.PathLike[str], model: StereoModel, cfg: ModelConfig, origin: Mapping[str, str]
+                   ) -> Path:
     """Write (atomically) a converted file: ``format``, ``version``, ``model``, ``model_options``, ``model_config``
-    and the ``origin`` entry that names the source file."""
+    and the ``origin`` entry that names the source file; returns ``dst``."""
     buffer = io.BytesIO()
     torch.save({"format": CONVERTED_FORMAT, "version": 1, "model": model.state_dict(),
                 MODEL_OPTIONS_KEY: model_record(cfg, s=model.s, eps=model.eps), "model_config": to_dict(cfg),
                 **origin}, buffer)
-    atomic_write_bytes(dst, buffer.getvalue())
+    return atomic_write_bytes(dst, buffer.getvalue())
 
 
 def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, max_disp: int = 192
@@ -171,13 +164,12 @@ def convert_psmnet_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLik
     trilinear``, ``model.align_corners: true``), so ``evaluate`` / ``kitti-submit`` build that model and
     ``train.init_checkpoint`` warns when fine-tuning changes it.
     """
-    src_path, dst_path = Path(src), Path(dst)
+    src_path = Path(src)
     payload = _load_file(src_path)
     cfg = psmnet_baseline_config(max_disp)
     model = build_model(cfg)
     report = load_psmnet_into(model, payload, str(src_path))
     if report.kept_own_init:
         raise CheckpointError(f"{src_path}: the baseline model kept tensors without weights: {report.kept_own_init}")
-    save_converted(dst_path, model, cfg, {"imported_from": str(src_path)})
-    return dst_path
+    return save_converted(dst, model, cfg, {"imported_from": str(src_path)})
 
