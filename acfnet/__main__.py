@@ -7,12 +7,9 @@
     python -m acfnet convert-psmnet IN OUT [--max-disp 192]
     python -m acfnet convert-dmb IN OUT         (the authors' AcfNet weights, DenseMatchingBenchmark)
 
-``CONFIG`` is a YAML file or the name of a shipped config (``synthetic_acfnet_adaptive``); ``key=value``
-overrides use dotted keys (``train.lr=5e-4``) and may come anywhere on the line. ``COMMAND --help`` shows
-examples and the shipped configs. Errors the user can fix (a bad config, a missing or foreign
-checkpoint, images of different sizes, a diverged run) print one line ``error: …`` and exit with code 2;
-``--debug`` shows the traceback instead; Ctrl+C prints one line and exits with 130. ``predict`` checks its
-arguments (images, ``--out``, ``--device``, ``--precision``) before loading the model. See docs/training.md.
+``CONFIG`` is a YAML file or the name of a shipped config; ``key=value`` overrides use dotted keys and may come
+anywhere on the line. A user error prints one line ``error: …`` and exits with 2 (``--debug``: the traceback),
+Ctrl+C exits with 130. What each command checks and writes: docs/training.md, "Commands".
 """
 
 from __future__ import annotations
@@ -37,7 +34,7 @@ EXIT_USER_ERROR = 2
 # ----------------------------------------------------------------------------------------------------------
 # Sub-commands
 # ----------------------------------------------------------------------------------------------------------
-def cmd_train(args: argparse.Namespace) -> int:
+def cmd_train(args: argparse.Namespace) -> None:
     from acfnet.config import load_config
     from acfnet.engine.build import train
 
@@ -53,7 +50,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         "stopped_early": result.stopped_early,
     }
     print(json.dumps(summary, indent=2) if args.json else train_summary(cfg, summary))
-    return 0
 
 
 def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
@@ -74,7 +70,7 @@ def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
+def cmd_evaluate(args: argparse.Namespace) -> None:
     from acfnet.config import load_config
     from acfnet.engine.evaluate import evaluate
     from acfnet.evaluation.benchmarks import format_table
@@ -90,7 +86,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     table = format_table(metrics, benchmark=default_benchmark(cfg), title=f"{cfg.name}: {args.checkpoint}")
     print(json.dumps(metrics, indent=2, default=float) if args.json else table)
-    return 0
 
 
 def _pair_item(left_path: Path, right_path: Path, multiple: int) -> dict[str, Any]:
@@ -152,7 +147,7 @@ def _check_predict_args(args: argparse.Namespace) -> str:
     return device
 
 
-def cmd_predict(args: argparse.Namespace) -> int:
+def cmd_predict(args: argparse.Namespace) -> None:
     import numpy as np
     import torch
 
@@ -230,10 +225,9 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
     atomic_write_json(out / "prediction.json", info)
     print(f"wrote {', '.join(encodings)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
-    return 0
 
 
-def cmd_kitti_submit(args: argparse.Namespace) -> int:
+def cmd_kitti_submit(args: argparse.Namespace) -> None:
     import torch
 
     from acfnet.config import load_config
@@ -279,10 +273,9 @@ def cmd_kitti_submit(args: argparse.Namespace) -> int:
         atomic_write_bytes(archive, packed.getvalue())
         message += f" and {archive} (disp_0/ at the archive root, as the KITTI server expects)"
     print(message)
-    return 0
 
 
-def cmd_convert_psmnet(args: argparse.Namespace) -> int:
+def cmd_convert_psmnet(args: argparse.Namespace) -> None:
     from acfnet.models.psmnet_import import convert_psmnet_checkpoint
 
     out = convert_psmnet_checkpoint(args.src, args.dst, max_disp=args.max_disp)
@@ -290,15 +283,13 @@ def cmd_convert_psmnet(args: argparse.Namespace) -> int:
         f"wrote {out} (PSMNet baseline, max_disp={args.max_disp}, model.upsample=trilinear, model.align_corners=true, "
         f"recorded in the file); fine-tune with train.init_checkpoint={out} model.align_corners=true"
     )
-    return 0
 
 
-def cmd_convert_dmb(args: argparse.Namespace) -> int:
+def cmd_convert_dmb(args: argparse.Namespace) -> None:
     from acfnet.models.dmb_import import convert_dmb_checkpoint, describe
 
     out = convert_dmb_checkpoint(args.src, args.dst)
     print(f"wrote {out} ({describe(out)}); run it with predict / evaluate --checkpoint {out}")
-    return 0
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -319,68 +310,65 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def command(name: str, help: str, *examples: str, config: bool = True, **kwargs: Any) -> argparse.ArgumentParser:
+    def command(name: str, func: Any, help: str, *examples: str, config: bool = True, checkpoint: bool = False,
+                **kwargs: Any) -> argparse.ArgumentParser:
         sub = commands.add_parser(name, help=help, description=help, epilog=_epilog(*examples, configs=config),
                                   formatter_class=argparse.RawDescriptionHelpFormatter, **kwargs)
+        sub.set_defaults(func=func)
         sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                          help="show tracebacks instead of one-line errors")
         if config:
             sub.add_argument("config", help="a YAML file or the name of a shipped config (listed below)")
             sub.add_argument("overrides", nargs="*", metavar="key=value",
                              help="dotted config overrides, anywhere on the line (train.lr=5e-4)")
+        if checkpoint:
+            sub.add_argument("--checkpoint", required=True,
+                             help="a training checkpoint (.pt; it stores the config it was trained with)")
         return sub
 
-    checkpoint_help = "a training checkpoint (.pt; it stores the config it was trained with)"
-    train = command("train", "train a config (resumes from the latest checkpoint of --out)",
+    train = command("train", cmd_train, "train a config (resumes from the latest checkpoint of --out)",
                     "train synthetic_acfnet_adaptive train.max_steps=200 --out runs/try",
                     "train sceneflow_acfnet_adaptive --fresh train.lr=5e-4")
     train.add_argument("--out", default=None, help="run folder (default: the config's out_dir, runs/<name>)")
     train.add_argument("--fresh", "--no-resume", dest="fresh", action="store_true",
                        help="start from step 0 (previous checkpoints are moved to checkpoints.old-*)")
     train.add_argument("--json", action="store_true", help="print the result as JSON instead of a summary")
-    train.set_defaults(func=cmd_train)
 
-    evaluate = command("evaluate", "evaluate a checkpoint on a split of the config's dataset",
+    evaluate = command("evaluate", cmd_evaluate, "evaluate a checkpoint on a split of the config's dataset",
                        "evaluate sceneflow_acfnet_adaptive --checkpoint runs/x/checkpoints/best.pt",
-                       "evaluate kitti2015_acfnet_adaptive --checkpoint best.pt --split val eval.max_samples=20")
-    evaluate.add_argument("--checkpoint", required=True, help=checkpoint_help)
+                       "evaluate kitti2015_acfnet_adaptive --checkpoint best.pt --split val eval.max_samples=20",
+                       checkpoint=True)
     evaluate.add_argument("--split", choices=("train", "val", "test"), default=None,
                           help="which split of the config's dataset (default: eval.split)")
     evaluate.add_argument("--out", default=None,
                           help="folder for metrics and plots (default: <out_dir>/eval/<split>-<checkpoint>)")
     evaluate.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
-    evaluate.set_defaults(func=cmd_evaluate)
 
-    predict = command("predict", "disparity (+ confidence, sigma) of one image pair",
-                      "predict --checkpoint best.pt left.png right.png --out pred/ --device cpu", config=False)
-    predict.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    predict = command("predict", cmd_predict, "disparity (+ confidence, sigma) of one image pair",
+                      "predict --checkpoint best.pt left.png right.png --out pred/ --device cpu", config=False,
+                      checkpoint=True)
     predict.add_argument("left", help="the left image (PNG, JPEG, PPM ...)")
     predict.add_argument("right", help="the right image, of the same size")
     predict.add_argument("--out", required=True, help="output folder (created if missing)")
     predict.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default: auto)")
     predict.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"),
                          help="autocast precision of the forward pass (default: fp32)")
-    predict.set_defaults(func=cmd_predict)
 
-    submit = command("kitti-submit", "KITTI test-server submission (disp_0/*.png + zip)",
-                     "kitti-submit kitti2015_acfnet_adaptive --checkpoint best.pt --out submit/")
-    submit.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    submit = command("kitti-submit", cmd_kitti_submit, "KITTI test-server submission (disp_0/*.png + zip)",
+                     "kitti-submit kitti2015_acfnet_adaptive --checkpoint best.pt --out submit/", checkpoint=True)
     submit.add_argument("--out", required=True, help="output folder: disp_0/*.png and <dataset>_submission.zip")
     submit.add_argument("--no-zip", action="store_true", help="write only the disp_0/ folder")
-    submit.set_defaults(func=cmd_kitti_submit)
 
-    convert = command("convert-psmnet", "import an official PSMNet checkpoint (alias: convert)",
+    convert = command("convert-psmnet", cmd_convert_psmnet, "import an official PSMNet checkpoint (alias: convert)",
                       "convert-psmnet pretrained_sceneflow.tar psmnet.pt --max-disp 192", config=False,
                       aliases=["convert"])
     convert.add_argument("src", help="official stackhourglass checkpoint ({'state_dict': ...})")
     convert.add_argument("dst", help="output checkpoint of our PSMNet baseline")
     convert.add_argument("--max-disp", type=int, default=192, help="the checkpoint's max disparity (default: 192)")
-    convert.set_defaults(func=cmd_convert_psmnet)
-    dmb = command("convert-dmb", "import the authors' AcfNet checkpoint (DenseMatchingBenchmark)",
+    dmb = command("convert-dmb", cmd_convert_dmb, "import the authors' AcfNet checkpoint (DenseMatchingBenchmark)",
                   "convert-dmb sceneflow_acfnet.pth acfnet_dmb.pt", config=False)
     dmb.add_argument("src", help="DMB AcfNet checkpoint (mmcv: {'meta', 'state_dict', ['optimizer']})")
     dmb.add_argument("dst", help="output checkpoint of our AcfNet with the authors' options recorded")
-    dmb.set_defaults(func=cmd_convert_dmb)
     return parser
 
 
@@ -404,7 +392,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(parser, argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
-        return int(args.func(args) or 0)
+        args.func(args)
     except (AcfnetError, OSError) as exc:  # OSError: a file or folder that cannot be read / written
         if args.debug:
             raise
@@ -415,6 +403,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print("interrupted (Ctrl+C)", file=sys.stderr)
         return 130
+    return 0
 
 
 if __name__ == "__main__":
