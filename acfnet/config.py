@@ -57,15 +57,10 @@ DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 # -------------------------------------------------------------------------------- The engine's own sections
 @dataclass
 class TrainConfig:
-    """How to optimise (paper, "Implementation details": RMSprop, lr 1e-3, batch 3).
-
-    ``epochs`` and ``max_steps`` bound the run; at least one is set, and training stops at whichever comes
-    first. One *step* is one optimizer update of ``batch_size`` samples per process (global batch =
-    ``batch_size × world_size`` under DistributedDataParallel). ``lr_milestones`` are in **epochs** and
-    converted to steps with the number of steps per epoch; at each milestone the lr is multiplied by
-    ``lr_gamma`` (KITTI fine-tuning: milestones (100, 300), gamma 1/3). ``checkpoint_every`` /
-    ``eval_every`` are in steps; 0 means "only at the end of training". ``freeze_bn`` keeps every BatchNorm
-    layer in eval mode while training (its affine weight and bias still train). Every field: docs/configs.md.
+    """How to optimise (paper, "Implementation details": RMSprop, lr 1e-3, batch 3). Units: training stops at
+    whichever of ``epochs`` / ``max_steps`` comes first (one is set); a step is one optimizer update of
+    ``batch_size`` samples per process; ``lr_milestones`` are epochs, ``checkpoint_every`` / ``eval_every``
+    steps (0: only at the end). Every field: docs/configs.md, "train — TrainConfig".
     """
 
     epochs: PositiveInt | None = None
@@ -119,11 +114,8 @@ class TrainConfig:
 
 @dataclass
 class EvalConfig:
-    """Validation / test evaluation (``acfnet.evaluation.run.evaluate_model``).
-
-    ``benchmark`` selects the metric protocol (averaging, OCC/NOC, D1 …); ``None`` takes it from the dataset
-    (``data`` section). ``max_samples`` bounds the number of evaluated pairs (``None`` = the whole split).
-    """
+    """Validation / test evaluation (``acfnet.evaluation.run.evaluate_model``); ``benchmark: None`` takes the
+    metric protocol from the dataset, ``max_samples: None`` evaluates the whole split."""
 
     benchmark: str | None = None
     split: Literal["train", "val", "test"] = "val"
@@ -334,10 +326,8 @@ def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str
     """Merge ``override`` into a copy of ``base``: mappings recursively, everything else replaced."""
     merged = dict(base)
     for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
-            merged[key] = deep_merge(merged[key], value)
-        else:
-            merged[key] = value
+        both_mappings = isinstance(value, Mapping) and isinstance(merged.get(key), Mapping)
+        merged[key] = deep_merge(merged[key], value) if both_mappings else value
     return merged
 
 
@@ -395,24 +385,24 @@ def parse_override(text: str, origin: str | None = None) -> tuple[list[str], Any
     return key.split("."), value
 
 
-def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: str) -> list[str]:
-    """Set ``parts`` = ``value`` in ``tree``; returns the dotted sections the override created (they come
-    from ``origin`` too: an unknown ``train.bogus.x=1`` is blamed on the override, not on the file)."""
+def _apply_override(tree: dict[str, Any], parts: list[str], value: Any, origin: str, sources: Sources) -> None:
+    """Set ``parts`` = ``value`` in ``tree`` and record ``origin`` as the source of the key, of the keys of a
+    mapping value and of the sections the override created (an unknown ``train.bogus.x=1`` is blamed on the
+    override, not on the file)."""
     if parts[0] == "base":
         raise ConfigError("base", "cannot be overridden on the command line; edit the file", origin)
     node = tree
-    created: list[str] = []
     for depth, part in enumerate(parts[:-1], start=1):
         prefix = ".".join(parts[:depth])
         child = node.get(part)
         if child is None:
             child = node[part] = {}
-            created.append(prefix)
+            sources.by_key[prefix] = origin
         if not isinstance(child, dict):
             raise ConfigError(prefix, f"is a value ({child!r}), not a section; cannot set {'.'.join(parts)}", origin)
         node = child
     node[parts[-1]] = value
-    return created
+    sources.record_tree({".".join(parts): value}, origin)
 
 
 def from_dict(cls: Any, data: Mapping[str, Any], *, source: str | None = None, prefix: str = "") -> Any:
@@ -445,10 +435,7 @@ def load_config(
     for text in overrides:
         origin = (override_origins or {}).get(text.partition("=")[0].strip())
         parts, value = parse_override(text, origin)
-        origin = origin or f"command-line override {text!r}"
-        for created in _apply_override(tree, parts, value, origin):
-            sources.by_key[created] = origin
-        sources.record_tree({".".join(parts): value}, origin)  # the key, and the keys of a mapping value
+        _apply_override(tree, parts, value, origin or f"command-line override {text!r}", sources)
     tree.setdefault("name", resolved.stem)
     _experiment_namespace()
     return convert(ExperimentConfig, tree, sources=sources)
