@@ -303,19 +303,15 @@ def _kind(tp: Any) -> str:
 def _bounds(tp: Any) -> str:
     """`` >= 1`` from ``Annotated[int, Ge(1)]``-style metadata (`` > 0 and <= 1`` for two bounds, `` (or
     null)`` after those of ``X | None``): the fix to say, else ``""``."""
-    bounds: list[str] = []
     nullable = ""
     if typing.get_origin(tp) in (typing.Union, types.UnionType):  # Annotated[int, Ge(1)] | None
         options = [a for a in typing.get_args(tp) if a is not type(None)]
         nullable = " (or null)" if type(None) in typing.get_args(tp) else ""
         tp = options[0] if len(options) == 1 else tp
-    while typing.get_origin(tp) is typing.Annotated:
-        for meta in typing.get_args(tp)[1:]:
-            for attr, sign in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
-                bound = getattr(meta, attr, None)
-                if bound is not None:
-                    bounds.append(f"{sign} {bound:g}" if isinstance(bound, float) else f"{sign} {bound}")
-        tp = typing.get_args(tp)[0]
+    metadata = typing.get_args(tp)[1:] if typing.get_origin(tp) is typing.Annotated else ()  # nested ones are flat
+    signs = (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+    bounds = [f"{sign} {bound:g}" if isinstance(bound, float) else f"{sign} {bound}"
+              for meta in metadata for attr, sign in signs if (bound := getattr(meta, attr, None)) is not None]
     return f" {' and '.join(bounds)}{nullable}" if bounds else ""
 
 
