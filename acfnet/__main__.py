@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from acfnet.atomic import atomic_write_bytes, atomic_write_json
 from acfnet.errors import AcfnetError, CheckpointError, ConfigError, DataError
 
 EXIT_USER_ERROR = 2
@@ -72,6 +73,7 @@ def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from acfnet.config import load_config
+    from acfnet.engine.build import default_benchmark
     from acfnet.engine.evaluate import evaluate
     from acfnet.evaluation.benchmarks import format_table
     from acfnet.models.record import overridden_keys
@@ -82,8 +84,6 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(args.overrides),
         config_name=f"the config {args.config}",
     )
-    from acfnet.engine.build import default_benchmark
-
     table = format_table(metrics, benchmark=default_benchmark(cfg), title=f"{cfg.name}: {args.checkpoint}")
     print(json.dumps(metrics, indent=2, default=float) if args.json else table)
 
@@ -178,7 +178,7 @@ def cmd_predict(args: argparse.Namespace) -> None:
     disp = unpad(output["disp"][0].float().cpu(), pad).numpy()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    max_disp = loaded.model_config.max_disp
+    max_disp = model_cfg.max_disp
     write_pfm(out / "disparity.pfm", disp.astype(np.float32))
     write_kitti_disparity(out / "disparity.png", np.clip(disp, 0.0, None))
     write_image(out / "disparity_color.png", disp_to_color(disp, max_disp=float(max_disp - 1)))
@@ -211,7 +211,7 @@ def cmd_predict(args: argparse.Namespace) -> None:
         "right": str(args.right),
         "checkpoint": str(args.checkpoint),
         "step": loaded.step,
-        "model": {key: getattr(loaded.model_config, key) for key in ("backbone", "variant", "max_disp")},
+        "model": {key: getattr(model_cfg, key) for key in ("backbone", "variant", "max_disp")},
         "s": loaded.s,
         "eps": loaded.eps,
         "size": list(disp.shape),
@@ -221,8 +221,6 @@ def cmd_predict(args: argparse.Namespace) -> None:
         "seconds": seconds,
         "files": encodings,
     }
-    from acfnet.atomic import atomic_write_json
-
     atomic_write_json(out / "prediction.json", info)
     print(f"wrote {', '.join(encodings)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
 
@@ -264,8 +262,6 @@ def cmd_kitti_submit(args: argparse.Namespace) -> None:
     message = f"wrote {len(written)} disparity maps to {folder}"
     if not args.no_zip:
         archive = out / f"{cfg.data.dataset}_submission.zip"
-        from acfnet.atomic import atomic_write_bytes
-
         packed = io.BytesIO()  # a few MB of PNGs; written like every output: complete or not at all, and durable
         with zipfile.ZipFile(packed, "w", compression=zipfile.ZIP_DEFLATED) as bundle:
             for path in sorted(written):
