@@ -313,13 +313,8 @@ def _resolve_base(base: Any, child: Path) -> Path:
     shipped = SHIPPED_CONFIG_DIR / base
     if "/" not in base and is_existing_file(shipped):
         return shipped.resolve()
-    raise ConfigError(
-        "base",
-        f"base config {base!r} not found (looked for {candidate}"
-        + ("" if "/" in base else f" and the shipped {shipped}")
-        + ")",
-        str(child),
-    )
+    also = "" if "/" in base else f" and the shipped {shipped}"
+    raise ConfigError("base", f"base config {base!r} not found (looked for {candidate}{also})", str(child))
 
 
 def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:

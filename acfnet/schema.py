@@ -75,12 +75,8 @@ class Sources:
 
     def of(self, key: str) -> str | None:
         parts = _INDEX_RE.sub("", key).split(".")  # an item (data.crop[1]) comes from where its list came from
-        while parts:
-            found = self.by_key.get(".".join(parts))
-            if found is not None:
-                return found
-            parts.pop()
-        return self.default
+        keys = (".".join(parts[:end]) for end in range(len(parts), 0, -1))  # the key, then its parents
+        return next((self.by_key[k] for k in keys if k in self.by_key), self.default)
 
 
 # ---------------------------------------------------------------------------------------------- building
