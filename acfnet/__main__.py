@@ -291,24 +291,21 @@ def cmd_convert_dmb(args: argparse.Namespace) -> None:
 # ----------------------------------------------------------------------------------------------------------
 # Parser and entry point
 # ----------------------------------------------------------------------------------------------------------
-def _epilog(*examples: str, configs: bool = True) -> str:
-    """A sub-command's help epilog: its examples and, where it takes a CONFIG, the shipped config names."""
+def build_parser() -> argparse.ArgumentParser:
     from acfnet.config import shipped_configs
 
-    text = "examples:\n" + "".join(f"  python -m acfnet {example}\n" for example in examples)
-    names = ", ".join(p.stem for p in shipped_configs())
-    return text + (f"\nshipped configs (CONFIG): {names}\n" if configs else "")
-
-
-def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m acfnet", description="AcfNet: train, evaluate, predict.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    shipped = ", ".join(p.stem for p in shipped_configs())
 
     def command(name: str, func: Any, help: str, *examples: str, config: bool = True, checkpoint: bool = False,
                 **kwargs: Any) -> argparse.ArgumentParser:
-        sub = commands.add_parser(name, help=help, description=help, epilog=_epilog(*examples, configs=config),
+        """A sub-command; its help ends with its examples and, where it takes a CONFIG, the shipped config names."""
+        epilog = "examples:\n" + "".join(f"  python -m acfnet {example}\n" for example in examples)
+        epilog += f"\nshipped configs (CONFIG): {shipped}\n" if config else ""
+        sub = commands.add_parser(name, help=help, description=help, epilog=epilog,
                                   formatter_class=argparse.RawDescriptionHelpFormatter, **kwargs)
         sub.set_defaults(func=func)
         sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
