@@ -24,10 +24,13 @@ import time
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from acfnet.atomic import atomic_write_bytes, atomic_write_json
 from acfnet.errors import AcfnetError, CheckpointError, ConfigError, DataError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from acfnet.config import ExperimentConfig
 
 EXIT_USER_ERROR = 2
 
@@ -35,11 +38,9 @@ EXIT_USER_ERROR = 2
 # ----------------------------------------------------------------------------------------------------------
 # Sub-commands
 # ----------------------------------------------------------------------------------------------------------
-def cmd_train(args: argparse.Namespace) -> None:
-    from acfnet.config import load_config
+def cmd_train(args: argparse.Namespace, cfg: ExperimentConfig) -> None:
     from acfnet.engine.build import train
 
-    cfg = load_config(args.config, args.overrides)
     result = train(cfg, args.out, resume=not args.fresh)
     summary = {
         "out_dir": str(result.out_dir),
@@ -53,7 +54,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(json.dumps(summary, indent=2) if args.json else train_summary(cfg, summary))
 
 
-def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
+def train_summary(cfg: ExperimentConfig, summary: dict[str, Any]) -> str:
     """The few lines ``train`` ends with: steps, final and best metric, checkpoints, where MLflow logged."""
     from acfnet.engine.hooks.progress import metrics_line
     from acfnet.tracking import read_tracking_state
@@ -71,14 +72,12 @@ def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def cmd_evaluate(args: argparse.Namespace) -> None:
-    from acfnet.config import load_config
+def cmd_evaluate(args: argparse.Namespace, cfg: ExperimentConfig) -> None:
     from acfnet.engine.build import default_benchmark
     from acfnet.engine.evaluate import evaluate
     from acfnet.evaluation.benchmarks import format_table
     from acfnet.models.record import overridden_keys
 
-    cfg = load_config(args.config, args.overrides)
     # The model is the checkpoint's; only keys given here may change its recorded options (acfnet.models.record).
     metrics = evaluate(
         cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(args.overrides),
@@ -225,17 +224,15 @@ def cmd_predict(args: argparse.Namespace) -> None:
     print(f"wrote {', '.join(encodings)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
 
 
-def cmd_kitti_submit(args: argparse.Namespace) -> None:
+def cmd_kitti_submit(args: argparse.Namespace, cfg: ExperimentConfig) -> None:
     import torch
 
-    from acfnet.config import load_config
     from acfnet.data import build_dataset, make_loader, unpad_each, write_kitti_disparity
     from acfnet.engine.evaluate import build_checkpoint_model
     from acfnet.engine.runtime import setup_runtime
     from acfnet.models.record import overridden_keys
     from acfnet.precision import autocast
 
-    cfg = load_config(args.config, args.overrides)
     if cfg.data.dataset not in ("kitti2015", "kitti2012"):
         raise ConfigError("data.dataset", f"kitti-submit needs kitti2015 or kitti2012, got {cfg.data.dataset!r}")
     runtime = setup_runtime(cfg.train)
@@ -292,7 +289,7 @@ def cmd_convert_dmb(args: argparse.Namespace) -> None:
 # Parser and entry point
 # ----------------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    from acfnet.config import shipped_configs
+    from acfnet.config import load_config, shipped_configs
 
     parser = argparse.ArgumentParser(prog="python -m acfnet", description="AcfNet: train, evaluate, predict.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
@@ -302,12 +299,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     def command(name: str, func: Any, help: str, *examples: str, config: bool = True, checkpoint: bool = False,
                 **kwargs: Any) -> argparse.ArgumentParser:
-        """A sub-command; its help ends with its examples and, where it takes a CONFIG, the shipped config names."""
+        """A sub-command running ``func(args)``, or ``func(args, cfg)`` with the loaded CONFIG where it takes one; its
+        help ends with its examples and, where it takes a CONFIG, the shipped config names."""
         epilog = "examples:\n" + "".join(f"  python -m acfnet {example}\n" for example in examples)
         epilog += f"\nshipped configs (CONFIG): {shipped}\n" if config else ""
         sub = commands.add_parser(name, help=help, description=help, epilog=epilog,
                                   formatter_class=argparse.RawDescriptionHelpFormatter, **kwargs)
-        sub.set_defaults(func=func)
+        sub.set_defaults(func=(lambda args: func(args, load_config(args.config, args.overrides))) if config else func)
         sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                          help="show tracebacks instead of one-line errors")
         if config:

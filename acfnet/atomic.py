@@ -120,9 +120,8 @@ def remove_stale_temp_files(folder: str | os.PathLike[str], target_pattern: str)
     if not root.is_dir():
         return []
     temp = re.compile(rf"{re.escape(TEMP_PREFIX)}(?:{target_pattern})\.{_TEMP_RANDOM}{re.escape(TEMP_SUFFIX)}")
-    removed = []
-    for child in sorted(root.iterdir()):
-        if temp.fullmatch(child.name) and child.is_file() and not child.is_symlink():
-            child.unlink(missing_ok=True)
-            removed.append(child)
+    removed = [child for child in sorted(root.iterdir())
+               if temp.fullmatch(child.name) and child.is_file() and not child.is_symlink()]
+    for child in removed:
+        child.unlink(missing_ok=True)
     return removed
