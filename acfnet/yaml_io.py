@@ -92,18 +92,17 @@ def _children(node: Node, path: tuple[str, ...]) -> list[tuple[Node, tuple[str, 
         if key_node.tag == _MERGE_TAG:
             children.append((value_node, path))
             continue
-        name = key_node.value if isinstance(key_node, ScalarNode) else f"<{type(key_node).__name__}>"
         if isinstance(key_node, ScalarNode):
-            token = (key_node.tag, key_node.value)
+            name, token = key_node.value, (key_node.tag, key_node.value)
             if token in seen:
-                dotted = _dotted((*path, name))
                 raise YamlLimitError(
-                    dotted,
+                    _dotted((*path, name)),
                     f"duplicate key {name!r} at line {_line(key_node)} (first at line {_line(seen[token])}); "
                     "YAML would silently keep the last one: remove one of them",
                 )
             seen[token] = key_node
-        else:
+        else:  # a list or mapping as a key: its nodes count too
+            name = f"<{type(key_node).__name__}>"
             children.append((key_node, (*path, name)))
         children.append((value_node, (*path, name)))
     return children
