@@ -98,7 +98,7 @@ class Tracker:
     Use as ``tracker.start(params)`` … ``tracker.log_metrics({...}, step)`` … ``tracker.close("FINISHED")``
     (the training loop's TrackingHook closes with FAILED / KILLED on an error). ``out_dir`` receives
     ``tracking.json`` (the run id, for resuming); ``uri_base`` (default ``out_dir``) is the run folder whose
-    parent holds the default SQLite store.
+    parent holds the default SQLite store (an evaluation written elsewhere uses its training run's store).
     """
 
     def __init__(
@@ -116,8 +116,6 @@ class Tracker:
         self.run_name = cfg.run_name or run_name
         self.resume = resume
         self.flush_timeout_s = flush_timeout_s
-        # The default store lives beside the training run folder; `uri_base` lets an evaluation written
-        # elsewhere use the same store as its training run.
         self.uri, self.artifact_location = resolve_tracking_uri(cfg, uri_base if uri_base is not None else out_dir)
         self.run_id: str | None = None
         self.failed = False
