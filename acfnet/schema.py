@@ -234,16 +234,12 @@ def join_key(prefix: str, name: str) -> str:
 
 def _unwrap(tp: Any) -> Any:
     """``Annotated[X, ...]`` → ``X``; ``X | None`` → ``X``."""
-    while True:
-        if typing.get_origin(tp) is typing.Annotated:
-            tp = typing.get_args(tp)[0]
-            continue
-        if typing.get_origin(tp) in (typing.Union, types.UnionType):
-            options = [a for a in typing.get_args(tp) if a is not type(None)]
-            if len(options) == 1:
-                tp = options[0]
-                continue
-        return tp
+    if typing.get_origin(tp) is typing.Annotated:
+        return _unwrap(typing.get_args(tp)[0])
+    options = [a for a in typing.get_args(tp) if a is not type(None)]
+    if typing.get_origin(tp) in (typing.Union, types.UnionType) and len(options) == 1:
+        return _unwrap(options[0])
+    return tp
 
 
 def _fields(tp: Any) -> dict[str, Any]:
