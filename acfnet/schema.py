@@ -257,7 +257,7 @@ def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
     key, description, key_tp = "", None, Any
     for part in loc:
         bare = _unwrap(tp)
-        origin = typing.get_origin(bare)
+        origin, args = typing.get_origin(bare), typing.get_args(bare)
         if origin in (typing.Union, types.UnionType):
             continue  # a union's branch label
         if part == "[key]":  # pydantic's mark of a mapping's key: the key itself is wrong (it is already named)
@@ -268,11 +268,9 @@ def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
             tp, description = fields.get(part, (Any, None))
             key = join_key(key, part)
         elif origin in (dict, Mapping) or bare is dict:
-            args = typing.get_args(bare)
             key_tp, tp = args if len(args) == 2 else (Any, Any)
             key = join_key(key, str(part))
         elif isinstance(part, int):
-            args = typing.get_args(bare)
             if origin is tuple and args and args[-1] is not Ellipsis:
                 tp = args[part] if part < len(args) else Any
             else:
