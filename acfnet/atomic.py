@@ -39,12 +39,10 @@ _umask_lock = threading.Lock()
 
 def current_umask() -> int:
     """The process's file-mode creation mask (``umask``), read without changing it where Linux allows."""
-    try:
+    with contextlib.suppress(OSError, ValueError, IndexError):
         for line in Path("/proc/self/status").read_text().splitlines():
             if line.startswith("Umask:"):
                 return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
     with _umask_lock:  # elsewhere: set and restore, under a lock
         mask = os.umask(0o022)
         os.umask(mask)
