@@ -123,6 +123,7 @@ def check_output_folder(out: Path, flag: str) -> None:
 def _check_predict_args(args: argparse.Namespace) -> str:
     """Validate ``predict``'s arguments before the model is loaded; returns the resolved device name."""
     from acfnet.config import error_message
+    from acfnet.engine.runtime import resolve_device
     from acfnet.precision import check_precision
 
     for role, value in (("left", args.left), ("right", args.right)):
@@ -134,8 +135,6 @@ def _check_predict_args(args: argparse.Namespace) -> str:
     if not checkpoint.is_file():
         what = " (it is a folder; give the .pt file)" if checkpoint.is_dir() else ""
         raise CheckpointError(f"{checkpoint}: checkpoint not found{what}")
-    from acfnet.engine.runtime import resolve_device
-
     check_output_folder(Path(args.out), "--out")
     device = resolve_device(args.device, "--device", "command line")
     try:
