@@ -223,8 +223,7 @@ class Tracker:
             logging.getLogger(chatty).setLevel(logging.WARNING)
         from mlflow.tracking import MlflowClient
 
-        client = MlflowClient(tracking_uri=self.uri)
-        self._client = client
+        client = self._client = MlflowClient(tracking_uri=self.uri)
         run_id = self.cfg.run_id or (self._recorded_run_id() if self.resume else None)
         all_tags = {**git_commit_tags(), **{str(k): str(v) for k, v in self.cfg.tags.items()}, **tags}
         if self.cfg.parent_run_id:
