@@ -22,7 +22,7 @@ import os
 import sys
 import time
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -296,8 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     shipped = ", ".join(p.stem for p in shipped_configs())
 
-    def command(name: str, func: Any, help: str, *examples: str, config: bool = True, checkpoint: bool = False,
-                **kwargs: Any) -> argparse.ArgumentParser:
+    def command(name: str, func: Callable[..., None], help: str, *examples: str, config: bool = True,
+                checkpoint: bool = False, **kwargs: Any) -> argparse.ArgumentParser:
         """A sub-command running ``func(args)``, or ``func(args, cfg)`` with the loaded CONFIG where it takes one; its
         help ends with its examples and, where it takes a CONFIG, the shipped config names."""
         epilog = "examples:\n" + "".join(f"  python -m acfnet {example}\n" for example in examples)
