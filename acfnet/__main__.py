@@ -7,12 +7,9 @@
     python -m acfnet convert-psmnet IN OUT [--max-disp 192]
     python -m acfnet convert-dmb IN OUT         (the authors' AcfNet weights, DenseMatchingBenchmark)
 
-``CONFIG`` is a YAML file or the name of a shipped config (``synthetic_acfnet_adaptive``); ``key=value``
-overrides use dotted keys (``train.lr=5e-4``) and may come anywhere on the line. ``COMMAND --help`` shows
-examples and the shipped configs. Errors the user can fix (a bad config, a missing or foreign
-checkpoint, images of different sizes, a diverged run) print one line ``error: …`` and exit with code 2;
-``--debug`` shows the traceback instead; Ctrl+C prints one line and exits with 130. ``predict`` checks its
-arguments (images, ``--out``, ``--device``, ``--precision``) before loading the model. See docs/training.md.
+``CONFIG`` is a YAML file or the name of a shipped config; ``key=value`` overrides use dotted keys and may come
+anywhere on the line. A user error prints one line ``error: …`` and exits with 2 (``--debug``: the traceback),
+Ctrl+C exits with 130. What each command checks and writes: docs/training.md, "Commands".
 """
 
 from __future__ import annotations
@@ -25,11 +22,15 @@ import os
 import sys
 import time
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from acfnet.atomic import atomic_write_bytes, atomic_write_json
 from acfnet.errors import AcfnetError, CheckpointError, ConfigError, DataError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from acfnet.config import ExperimentConfig
 
 EXIT_USER_ERROR = 2
 
@@ -37,11 +38,9 @@ EXIT_USER_ERROR = 2
 # ----------------------------------------------------------------------------------------------------------
 # Sub-commands
 # ----------------------------------------------------------------------------------------------------------
-def cmd_train(args: argparse.Namespace) -> int:
-    from acfnet.config import load_config
+def cmd_train(args: argparse.Namespace, cfg: ExperimentConfig) -> None:
     from acfnet.engine.build import train
 
-    cfg = load_config(args.config, args.overrides)
     result = train(cfg, args.out, resume=not args.fresh)
     summary = {
         "out_dir": str(result.out_dir),
@@ -53,10 +52,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         "stopped_early": result.stopped_early,
     }
     print(json.dumps(summary, indent=2) if args.json else train_summary(cfg, summary))
-    return 0
 
 
-def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
+def train_summary(cfg: ExperimentConfig, summary: dict[str, Any]) -> str:
     """The few lines ``train`` ends with: steps, final and best metric, checkpoints, where MLflow logged."""
     from acfnet.engine.hooks.progress import metrics_line
     from acfnet.tracking import read_tracking_state
@@ -74,23 +72,19 @@ def train_summary(cfg: Any, summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    from acfnet.config import load_config
+def cmd_evaluate(args: argparse.Namespace, cfg: ExperimentConfig) -> None:
+    from acfnet.engine.build import default_benchmark
     from acfnet.engine.evaluate import evaluate
     from acfnet.evaluation.benchmarks import format_table
     from acfnet.models.record import overridden_keys
 
-    cfg = load_config(args.config, args.overrides)
     # The model is the checkpoint's; only keys given here may change its recorded options (acfnet.models.record).
     metrics = evaluate(
         cfg, args.checkpoint, args.out, split=args.split, overridden=overridden_keys(args.overrides),
         config_name=f"the config {args.config}",
     )
-    from acfnet.engine.build import default_benchmark
-
     table = format_table(metrics, benchmark=default_benchmark(cfg), title=f"{cfg.name}: {args.checkpoint}")
     print(json.dumps(metrics, indent=2, default=float) if args.json else table)
-    return 0
 
 
 def _pair_item(left_path: Path, right_path: Path, multiple: int) -> dict[str, Any]:
@@ -129,6 +123,7 @@ def check_output_folder(out: Path, flag: str) -> None:
 def _check_predict_args(args: argparse.Namespace) -> str:
     """Validate ``predict``'s arguments before the model is loaded; returns the resolved device name."""
     from acfnet.config import error_message
+    from acfnet.engine.runtime import resolve_device
     from acfnet.precision import check_precision
 
     for role, value in (("left", args.left), ("right", args.right)):
@@ -140,8 +135,6 @@ def _check_predict_args(args: argparse.Namespace) -> str:
     if not checkpoint.is_file():
         what = " (it is a folder; give the .pt file)" if checkpoint.is_dir() else ""
         raise CheckpointError(f"{checkpoint}: checkpoint not found{what}")
-    from acfnet.engine.runtime import resolve_device
-
     check_output_folder(Path(args.out), "--out")
     device = resolve_device(args.device, "--device", "command line")
     try:
@@ -152,7 +145,7 @@ def _check_predict_args(args: argparse.Namespace) -> str:
     return device
 
 
-def cmd_predict(args: argparse.Namespace) -> int:
+def cmd_predict(args: argparse.Namespace) -> None:
     import numpy as np
     import torch
 
@@ -183,7 +176,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     disp = unpad(output["disp"][0].float().cpu(), pad).numpy()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    max_disp = loaded.model_config.max_disp
+    max_disp = model_cfg.max_disp
     write_pfm(out / "disparity.pfm", disp.astype(np.float32))
     write_kitti_disparity(out / "disparity.png", np.clip(disp, 0.0, None))
     write_image(out / "disparity_color.png", disp_to_color(disp, max_disp=float(max_disp - 1)))
@@ -216,7 +209,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
         "right": str(args.right),
         "checkpoint": str(args.checkpoint),
         "step": loaded.step,
-        "model": {key: getattr(loaded.model_config, key) for key in ("backbone", "variant", "max_disp")},
+        "model": {key: getattr(model_cfg, key) for key in ("backbone", "variant", "max_disp")},
         "s": loaded.s,
         "eps": loaded.eps,
         "size": list(disp.shape),
@@ -226,24 +219,19 @@ def cmd_predict(args: argparse.Namespace) -> int:
         "seconds": seconds,
         "files": encodings,
     }
-    from acfnet.atomic import atomic_write_json
-
     atomic_write_json(out / "prediction.json", info)
     print(f"wrote {', '.join(encodings)} and prediction.json to {out} ({seconds:.2f} s on {loaded.device})")
-    return 0
 
 
-def cmd_kitti_submit(args: argparse.Namespace) -> int:
+def cmd_kitti_submit(args: argparse.Namespace, cfg: ExperimentConfig) -> None:
     import torch
 
-    from acfnet.config import load_config
     from acfnet.data import build_dataset, make_loader, unpad_each, write_kitti_disparity
     from acfnet.engine.evaluate import build_checkpoint_model
     from acfnet.engine.runtime import setup_runtime
     from acfnet.models.record import overridden_keys
     from acfnet.precision import autocast
 
-    cfg = load_config(args.config, args.overrides)
     if cfg.data.dataset not in ("kitti2015", "kitti2012"):
         raise ConfigError("data.dataset", f"kitti-submit needs kitti2015 or kitti2012, got {cfg.data.dataset!r}")
     runtime = setup_runtime(cfg.train)
@@ -270,8 +258,6 @@ def cmd_kitti_submit(args: argparse.Namespace) -> int:
     message = f"wrote {len(written)} disparity maps to {folder}"
     if not args.no_zip:
         archive = out / f"{cfg.data.dataset}_submission.zip"
-        from acfnet.atomic import atomic_write_bytes
-
         packed = io.BytesIO()  # a few MB of PNGs; written like every output: complete or not at all, and durable
         with zipfile.ZipFile(packed, "w", compression=zipfile.ZIP_DEFLATED) as bundle:
             for path in sorted(written):
@@ -279,10 +265,9 @@ def cmd_kitti_submit(args: argparse.Namespace) -> int:
         atomic_write_bytes(archive, packed.getvalue())
         message += f" and {archive} (disp_0/ at the archive root, as the KITTI server expects)"
     print(message)
-    return 0
 
 
-def cmd_convert_psmnet(args: argparse.Namespace) -> int:
+def cmd_convert_psmnet(args: argparse.Namespace) -> None:
     from acfnet.models.psmnet_import import convert_psmnet_checkpoint
 
     out = convert_psmnet_checkpoint(args.src, args.dst, max_disp=args.max_disp)
@@ -290,97 +275,90 @@ def cmd_convert_psmnet(args: argparse.Namespace) -> int:
         f"wrote {out} (PSMNet baseline, max_disp={args.max_disp}, model.upsample=trilinear, model.align_corners=true, "
         f"recorded in the file); fine-tune with train.init_checkpoint={out} model.align_corners=true"
     )
-    return 0
 
 
-def cmd_convert_dmb(args: argparse.Namespace) -> int:
+def cmd_convert_dmb(args: argparse.Namespace) -> None:
     from acfnet.models.dmb_import import convert_dmb_checkpoint, describe
 
     out = convert_dmb_checkpoint(args.src, args.dst)
     print(f"wrote {out} ({describe(out)}); run it with predict / evaluate --checkpoint {out}")
-    return 0
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Parser and entry point
 # ----------------------------------------------------------------------------------------------------------
-def _epilog(*examples: str, configs: bool = True) -> str:
-    """A sub-command's help epilog: its examples and, where it takes a CONFIG, the shipped config names."""
-    from acfnet.config import shipped_configs
-
-    text = "examples:\n" + "".join(f"  python -m acfnet {example}\n" for example in examples)
-    names = ", ".join(p.stem for p in shipped_configs())
-    return text + (f"\nshipped configs (CONFIG): {names}\n" if configs else "")
-
-
 def build_parser() -> argparse.ArgumentParser:
+    from acfnet.config import load_config, shipped_configs
+
     parser = argparse.ArgumentParser(prog="python -m acfnet", description="AcfNet: train, evaluate, predict.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    shipped = ", ".join(p.stem for p in shipped_configs())
 
-    def command(name: str, help: str, *examples: str, config: bool = True, **kwargs: Any) -> argparse.ArgumentParser:
-        sub = commands.add_parser(name, help=help, description=help, epilog=_epilog(*examples, configs=config),
+    def command(name: str, func: Callable[..., None], help: str, *examples: str, config: bool = True,
+                checkpoint: bool = False, **kwargs: Any) -> argparse.ArgumentParser:
+        """A sub-command running ``func(args)``, or ``func(args, cfg)`` with the loaded CONFIG where it takes one; its
+        help ends with its examples and, where it takes a CONFIG, the shipped config names."""
+        epilog = "examples:\n" + "".join(f"  python -m acfnet {example}\n" for example in examples)
+        epilog += f"\nshipped configs (CONFIG): {shipped}\n" if config else ""
+        sub = commands.add_parser(name, help=help, description=help, epilog=epilog,
                                   formatter_class=argparse.RawDescriptionHelpFormatter, **kwargs)
+        sub.set_defaults(func=(lambda args: func(args, load_config(args.config, args.overrides))) if config else func)
         sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                          help="show tracebacks instead of one-line errors")
         if config:
             sub.add_argument("config", help="a YAML file or the name of a shipped config (listed below)")
             sub.add_argument("overrides", nargs="*", metavar="key=value",
                              help="dotted config overrides, anywhere on the line (train.lr=5e-4)")
+        if checkpoint:
+            sub.add_argument("--checkpoint", required=True,
+                             help="a training checkpoint (.pt; it stores the config it was trained with)")
         return sub
 
-    checkpoint_help = "a training checkpoint (.pt; it stores the config it was trained with)"
-    train = command("train", "train a config (resumes from the latest checkpoint of --out)",
+    train = command("train", cmd_train, "train a config (resumes from the latest checkpoint of --out)",
                     "train synthetic_acfnet_adaptive train.max_steps=200 --out runs/try",
                     "train sceneflow_acfnet_adaptive --fresh train.lr=5e-4")
     train.add_argument("--out", default=None, help="run folder (default: the config's out_dir, runs/<name>)")
     train.add_argument("--fresh", "--no-resume", dest="fresh", action="store_true",
                        help="start from step 0 (previous checkpoints are moved to checkpoints.old-*)")
     train.add_argument("--json", action="store_true", help="print the result as JSON instead of a summary")
-    train.set_defaults(func=cmd_train)
 
-    evaluate = command("evaluate", "evaluate a checkpoint on a split of the config's dataset",
+    evaluate = command("evaluate", cmd_evaluate, "evaluate a checkpoint on a split of the config's dataset",
                        "evaluate sceneflow_acfnet_adaptive --checkpoint runs/x/checkpoints/best.pt",
-                       "evaluate kitti2015_acfnet_adaptive --checkpoint best.pt --split val eval.max_samples=20")
-    evaluate.add_argument("--checkpoint", required=True, help=checkpoint_help)
+                       "evaluate kitti2015_acfnet_adaptive --checkpoint best.pt --split val eval.max_samples=20",
+                       checkpoint=True)
     evaluate.add_argument("--split", choices=("train", "val", "test"), default=None,
                           help="which split of the config's dataset (default: eval.split)")
     evaluate.add_argument("--out", default=None,
                           help="folder for metrics and plots (default: <out_dir>/eval/<split>-<checkpoint>)")
     evaluate.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
-    evaluate.set_defaults(func=cmd_evaluate)
 
-    predict = command("predict", "disparity (+ confidence, sigma) of one image pair",
-                      "predict --checkpoint best.pt left.png right.png --out pred/ --device cpu", config=False)
-    predict.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    predict = command("predict", cmd_predict, "disparity (+ confidence, sigma) of one image pair",
+                      "predict --checkpoint best.pt left.png right.png --out pred/ --device cpu", config=False,
+                      checkpoint=True)
     predict.add_argument("left", help="the left image (PNG, JPEG, PPM ...)")
     predict.add_argument("right", help="the right image, of the same size")
     predict.add_argument("--out", required=True, help="output folder (created if missing)")
     predict.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N (default: auto)")
     predict.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"),
                          help="autocast precision of the forward pass (default: fp32)")
-    predict.set_defaults(func=cmd_predict)
 
-    submit = command("kitti-submit", "KITTI test-server submission (disp_0/*.png + zip)",
-                     "kitti-submit kitti2015_acfnet_adaptive --checkpoint best.pt --out submit/")
-    submit.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    submit = command("kitti-submit", cmd_kitti_submit, "KITTI test-server submission (disp_0/*.png + zip)",
+                     "kitti-submit kitti2015_acfnet_adaptive --checkpoint best.pt --out submit/", checkpoint=True)
     submit.add_argument("--out", required=True, help="output folder: disp_0/*.png and <dataset>_submission.zip")
     submit.add_argument("--no-zip", action="store_true", help="write only the disp_0/ folder")
-    submit.set_defaults(func=cmd_kitti_submit)
 
-    convert = command("convert-psmnet", "import an official PSMNet checkpoint (alias: convert)",
+    convert = command("convert-psmnet", cmd_convert_psmnet, "import an official PSMNet checkpoint (alias: convert)",
                       "convert-psmnet pretrained_sceneflow.tar psmnet.pt --max-disp 192", config=False,
                       aliases=["convert"])
     convert.add_argument("src", help="official stackhourglass checkpoint ({'state_dict': ...})")
     convert.add_argument("dst", help="output checkpoint of our PSMNet baseline")
     convert.add_argument("--max-disp", type=int, default=192, help="the checkpoint's max disparity (default: 192)")
-    convert.set_defaults(func=cmd_convert_psmnet)
-    dmb = command("convert-dmb", "import the authors' AcfNet checkpoint (DenseMatchingBenchmark)",
+    dmb = command("convert-dmb", cmd_convert_dmb, "import the authors' AcfNet checkpoint (DenseMatchingBenchmark)",
                   "convert-dmb sceneflow_acfnet.pth acfnet_dmb.pt", config=False)
     dmb.add_argument("src", help="DMB AcfNet checkpoint (mmcv: {'meta', 'state_dict', ['optimizer']})")
     dmb.add_argument("dst", help="output checkpoint of our AcfNet with the authors' options recorded")
-    dmb.set_defaults(func=cmd_convert_dmb)
     return parser
 
 
@@ -404,7 +382,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(parser, argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     try:
-        return int(args.func(args) or 0)
+        args.func(args)
     except (AcfnetError, OSError) as exc:  # OSError: a file or folder that cannot be read / written
         if args.debug:
             raise
@@ -415,6 +393,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print("interrupted (Ctrl+C)", file=sys.stderr)
         return 130
+    return 0
 
 
 if __name__ == "__main__":

@@ -39,12 +39,10 @@ _umask_lock = threading.Lock()
 
 def current_umask() -> int:
     """The process's file-mode creation mask (``umask``), read without changing it where Linux allows."""
-    try:
+    with contextlib.suppress(OSError, ValueError, IndexError):
         for line in Path("/proc/self/status").read_text().splitlines():
             if line.startswith("Umask:"):
                 return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
     with _umask_lock:  # elsewhere: set and restore, under a lock
         mask = os.umask(0o022)
         os.umask(mask)
@@ -120,9 +118,8 @@ def remove_stale_temp_files(folder: str | os.PathLike[str], target_pattern: str)
     if not root.is_dir():
         return []
     temp = re.compile(rf"{re.escape(TEMP_PREFIX)}(?:{target_pattern})\.{_TEMP_RANDOM}{re.escape(TEMP_SUFFIX)}")
-    removed = []
-    for child in sorted(root.iterdir()):
-        if temp.fullmatch(child.name) and child.is_file() and not child.is_symlink():
-            child.unlink(missing_ok=True)
-            removed.append(child)
+    removed = [child for child in sorted(root.iterdir())
+               if temp.fullmatch(child.name) and child.is_file() and not child.is_symlink()]
+    for child in removed:
+        child.unlink(missing_ok=True)
     return removed

@@ -75,12 +75,8 @@ class Sources:
 
     def of(self, key: str) -> str | None:
         parts = _INDEX_RE.sub("", key).split(".")  # an item (data.crop[1]) comes from where its list came from
-        while parts:
-            found = self.by_key.get(".".join(parts))
-            if found is not None:
-                return found
-            parts.pop()
-        return self.default
+        keys = (".".join(parts[:end]) for end in range(len(parts), 0, -1))  # the key, then its parents
+        return next((self.by_key[k] for k in keys if k in self.by_key), self.default)
 
 
 # ---------------------------------------------------------------------------------------------- building
@@ -238,16 +234,12 @@ def join_key(prefix: str, name: str) -> str:
 
 def _unwrap(tp: Any) -> Any:
     """``Annotated[X, ...]`` → ``X``; ``X | None`` → ``X``."""
-    while True:
-        if typing.get_origin(tp) is typing.Annotated:
-            tp = typing.get_args(tp)[0]
-            continue
-        if typing.get_origin(tp) in (typing.Union, types.UnionType):
-            options = [a for a in typing.get_args(tp) if a is not type(None)]
-            if len(options) == 1:
-                tp = options[0]
-                continue
-        return tp
+    if typing.get_origin(tp) is typing.Annotated:
+        return _unwrap(typing.get_args(tp)[0])
+    options = [a for a in typing.get_args(tp) if a is not type(None)]
+    if typing.get_origin(tp) in (typing.Union, types.UnionType) and len(options) == 1:
+        return _unwrap(options[0])
+    return tp
 
 
 def _fields(tp: Any) -> dict[str, Any]:
@@ -265,7 +257,7 @@ def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
     key, description, key_tp = "", None, Any
     for part in loc:
         bare = _unwrap(tp)
-        origin = typing.get_origin(bare)
+        origin, args = typing.get_origin(bare), typing.get_args(bare)
         if origin in (typing.Union, types.UnionType):
             continue  # a union's branch label
         if part == "[key]":  # pydantic's mark of a mapping's key: the key itself is wrong (it is already named)
@@ -276,11 +268,9 @@ def _walk(tp: Any, loc: tuple[Any, ...]) -> tuple[str, Any, str | None]:
             tp, description = fields.get(part, (Any, None))
             key = join_key(key, part)
         elif origin in (dict, Mapping) or bare is dict:
-            args = typing.get_args(bare)
             key_tp, tp = args if len(args) == 2 else (Any, Any)
             key = join_key(key, str(part))
         elif isinstance(part, int):
-            args = typing.get_args(bare)
             if origin is tuple and args and args[-1] is not Ellipsis:
                 tp = args[part] if part < len(args) else Any
             else:
@@ -303,19 +293,15 @@ def _kind(tp: Any) -> str:
 def _bounds(tp: Any) -> str:
     """`` >= 1`` from ``Annotated[int, Ge(1)]``-style metadata (`` > 0 and <= 1`` for two bounds, `` (or
     null)`` after those of ``X | None``): the fix to say, else ``""``."""
-    bounds: list[str] = []
     nullable = ""
     if typing.get_origin(tp) in (typing.Union, types.UnionType):  # Annotated[int, Ge(1)] | None
         options = [a for a in typing.get_args(tp) if a is not type(None)]
         nullable = " (or null)" if type(None) in typing.get_args(tp) else ""
         tp = options[0] if len(options) == 1 else tp
-    while typing.get_origin(tp) is typing.Annotated:
-        for meta in typing.get_args(tp)[1:]:
-            for attr, sign in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
-                bound = getattr(meta, attr, None)
-                if bound is not None:
-                    bounds.append(f"{sign} {bound:g}" if isinstance(bound, float) else f"{sign} {bound}")
-        tp = typing.get_args(tp)[0]
+    metadata = typing.get_args(tp)[1:] if typing.get_origin(tp) is typing.Annotated else ()  # nested ones are flat
+    signs = (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+    bounds = [f"{sign} {bound:g}" if isinstance(bound, float) else f"{sign} {bound}"
+              for meta in metadata for attr, sign in signs if (bound := getattr(meta, attr, None)) is not None]
     return f" {' and '.join(bounds)}{nullable}" if bounds else ""
 
 
