@@ -18,7 +18,7 @@ import numpy as np
 
 from acfnet.data.io import read_image, read_kitti_disparity
 from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
-from acfnet.data.split_files import available_splits, find_split_file, read_split_file
+from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
 
 __all__ = ["KITTI_FOLDERS", "KittiDataset"]
@@ -87,7 +87,10 @@ class KittiDataset(StereoDataset):
                 f"{describe_folder(folder / left_dir)} (root {self.root} holds {describe_folder(self.root)})"
             )
         every = sorted(left_names)
-        names = every if split in ("all", "test") else self._split_names(split)
+        listed = split_names(
+            self.dataset_name, split, ("all", "test"), f"KITTI {year}", "names such as 000012_10", _SPLIT_ALIASES
+        )
+        names = every if listed is None else listed
         select_names(every, names, f"KITTI {year} split '{split}' in {folder / left_dir}")
 
         required = [right_dir]
@@ -115,16 +118,6 @@ class KittiDataset(StereoDataset):
             f"KITTI {self.year}: expected {self.root / sub}/{left_dir}/ (split '{self.split}'), "
             f"found {describe_folder(self.root)} in {self.root}"
         )
-
-    def _split_names(self, split: str) -> list[str]:
-        path = find_split_file(self.dataset_name, split, _SPLIT_ALIASES)
-        if path is None:
-            known = ["train", "val", "all", "test", *available_splits(self.dataset_name)]
-            raise DataError(
-                f"KITTI {self.year}: unknown split '{split}'; use one of {', '.join(known)} or a path to a "
-                ".txt list of names such as 000012_10"
-            )
-        return read_split_file(path)
 
     def files(self, index: int) -> dict[str, Path]:
         """The files of sample ``index`` (``left``, ``right`` and, where present, ``disp_occ``/``disp_noc``)."""

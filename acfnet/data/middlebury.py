@@ -16,7 +16,7 @@ from typing import Any
 
 from acfnet.data.io import read_image, read_middlebury_calib, read_middlebury_disparity, read_middlebury_nocc_mask
 from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
-from acfnet.data.split_files import find_split_file, read_split_file
+from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
 
 __all__ = ["MIDDLEBURY_RESOLUTIONS", "MiddleburyDataset"]
@@ -84,15 +84,9 @@ class MiddleburyDataset(StereoDataset):
         for scene in scenes:
             if not (scene / "im1.png").is_file():
                 raise DataError(f"Middlebury scene {scene}: right image {scene / 'im1.png'} is missing")
-        names = [s.name for s in scenes]
-        if split not in ("train", "val", "test", "all"):
-            list_path = find_split_file("middlebury", split)
-            if list_path is None:
-                raise DataError(
-                    f"Middlebury: unknown split '{split}'; use train, val, test, all or a path to a .txt list of "
-                    "scene names"
-                )
-            order = select_names(names, read_split_file(list_path), f"Middlebury split '{split}' in {folder}")
+        listed = split_names("middlebury", split, ("train", "val", "test", "all"), "Middlebury", "scene names")
+        if listed is not None:
+            order = select_names([s.name for s in scenes], listed, f"Middlebury split '{split}' in {folder}")
             scenes = [scenes[i] for i in order]
         self._scenes = scenes
         self.names = [s.name for s in scenes]

@@ -16,7 +16,7 @@ from typing import Any
 
 from acfnet.data.io import read_disparity, read_image
 from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
-from acfnet.data.split_files import find_split_file, read_split_file
+from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
 
 __all__ = ["SCENEFLOW_PASSES", "SCENEFLOW_SPLITS", "SceneFlowDataset"]
@@ -88,19 +88,14 @@ class SceneFlowDataset(StereoDataset):
                 "and disparity/ (directly or under FlyingThings3D/, Monkaa/, Driving/); set data.root"
             )
         self._frames = f"frames_{pass_name}"
-        list_path = None if split in _SPLIT_SUBSETS else find_split_file("sceneflow", split)
-        if split not in _SPLIT_SUBSETS and list_path is None:
-            raise DataError(
-                f"Scene Flow: unknown split '{split}'; use one of {', '.join(SCENEFLOW_SPLITS)} or a path to a "
-                ".txt list of sample names such as TEST/A/0000/0006"
-            )
+        example = "sample names such as TEST/A/0000/0006"
+        listed = split_names("sceneflow", split, SCENEFLOW_SPLITS, "Scene Flow", example)
         wanted = _SPLIT_SUBSETS.get(split, _ALL_SUBSETS)
         scanned = {f"{subset}{'/' + part if part else ''}": self._scan(subset, part) for subset, part in wanted}
         found = {key: len(subset_entries) for key, subset_entries in scanned.items()}
         self._check_found(split, found)
         entries = [entry for subset_entries in scanned.values() for entry in subset_entries]
-        if list_path is not None:
-            listed = read_split_file(list_path)
+        if listed is not None:
             order = select_names([e[0] for e in entries], listed, f"Scene Flow split list '{split}'")
             entries = [entries[i] for i in order]
         self._entries = entries

@@ -11,11 +11,12 @@ and blank lines are ignored. A split can be named three ways:
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 from acfnet.errors import DataError
 
-__all__ = ["SPLITS_DIR", "available_splits", "find_split_file", "read_split_file"]
+__all__ = ["SPLITS_DIR", "available_splits", "read_split_file", "split_names"]
 
 SPLITS_DIR = Path(__file__).resolve().parent / "splits"
 
@@ -51,13 +52,27 @@ def available_splits(dataset: str) -> list[str]:
     return sorted(p.stem[len(prefix) :] for p in SPLITS_DIR.glob(f"{prefix}*.txt"))
 
 
-def find_split_file(dataset: str, split: str, aliases: dict[str, str] | None = None) -> Path | None:
-    """The list file for ``split``, or None when ``split`` is not a list (a built-in rule such as ``all``)."""
+def split_names(
+    dataset: str, split: str, builtin: Sequence[str], what: str, example: str, aliases: dict[str, str] | None = None
+) -> list[str] | None:
+    """The names the list ``split`` holds, or None when ``split`` is one of ``builtin`` (a rule such as ``all``).
+
+    ``what`` (``"KITTI 2015"``) and ``example`` (``"names such as 000012_10"``) word the unknown-split error.
+
+    Raises:
+        DataError: ``split`` is no list (naming the known splits), or its list is missing or invalid.
+    """
+    if split in builtin:
+        return None
     if split.endswith(".txt") or os.sep in split or "/" in split:
         path = Path(split).expanduser()
         if not path.is_file():
             raise DataError(f"split list {path} does not exist (data split given as a path)")
-        return path
-    stem = (aliases or {}).get(split, split)
-    candidate = SPLITS_DIR / f"{dataset}_{stem}.txt"
-    return candidate if candidate.is_file() else None
+    else:
+        path = SPLITS_DIR / f"{dataset}_{(aliases or {}).get(split, split)}.txt"
+        if not path.is_file():
+            known = [*builtin, *(aliases or {}), *available_splits(dataset)]
+            raise DataError(
+                f"{what}: unknown split '{split}'; use one of {', '.join(known)} or a path to a .txt list of {example}"
+            )
+    return read_split_file(path)
