@@ -236,19 +236,15 @@ _TEXTURE_PROBS = (0.45, 0.15, 0.12, 0.13, 0.15)
 _BACKGROUND_TEXTURE_PROBS = (0.6, 0.12, 0.12, 0.1, 0.06)  # a textureless background is rare but exists
 
 
-def _random_colours(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    c0 = rng.uniform(10, 245, 3)
-    for _ in range(8):
-        c1 = rng.uniform(0, 255, 3)
-        if np.abs(c1 - c0).mean() >= 50:
-            break
-    return c0, c1
-
-
 def _random_texture(rng: np.random.Generator, box: _Box, background: bool = False) -> _Field:
     """A random pattern blending two random colours: ``texture(x [N], y [N]) -> float32 [N, 3]`` in [0, 255]."""
     kind = str(rng.choice(tuple(_PATTERNS), p=_BACKGROUND_TEXTURE_PROBS if background else _TEXTURE_PROBS))
-    c0, c1 = (colour.astype(np.float32) for colour in _random_colours(rng))
+    first = rng.uniform(10, 245, 3)
+    for _ in range(8):  # a second colour that differs from the first
+        second = rng.uniform(0, 255, 3)
+        if np.abs(second - first).mean() >= 50:
+            break
+    c0, c1 = first.astype(np.float32), second.astype(np.float32)
     pattern = _PATTERNS[kind](rng, box)
     return lambda x, y: c0 + pattern(x, y).astype(np.float32)[:, None] * (c1 - c0)
 
@@ -312,16 +308,14 @@ def _build_scene(
     return layers
 
 
-def _right_columns(layer: _Layer, width: int) -> tuple[int, int]:
-    """Right-view column range (inclusive, clipped) that layer's support can reach."""
-    x0, x1, _, _ = layer.shape.bbox
-    dmin, dmax = layer.plane.range_over(layer.shape.bbox)
-    return max(math.floor(x0 - dmax) - 1, 0), min(math.ceil(x1 - dmin) + 1, width - 1)
-
-
-def _rows(layer: _Layer, height: int) -> tuple[int, int]:
-    _, _, y0, y1 = layer.shape.bbox
-    return max(math.floor(y0), 0), min(math.ceil(y1), height - 1)
+def _window(layer: _Layer, height: int, width: int, right: bool) -> tuple[int, int, int, int]:
+    """Rows ``r0, r1`` and columns ``c0, c1`` (inclusive, clipped) of the view that layer's support can reach."""
+    x0, x1, y0, y1 = layer.shape.bbox
+    rows = max(math.floor(y0), 0), min(math.ceil(y1), height - 1)
+    if not right:
+        return *rows, max(math.floor(x0), 0), min(math.ceil(x1), width - 1)
+    dmin, dmax = layer.plane.range_over(layer.shape.bbox)  # x_r = x_l − d, one column of slack each side
+    return *rows, max(math.floor(x0 - dmax) - 1, 0), min(math.ceil(x1 - dmin) + 1, width - 1)
 
 
 def _render(
@@ -333,11 +327,7 @@ def _render(
     x_left = np.broadcast_to(layers[0].plane.left_x(xs, ys) if right else xs, (height, width)).copy()
     layer_id = np.zeros((height, width), dtype=np.int16)
     for k, layer in enumerate(layers[1:], start=1):
-        r0, r1 = _rows(layer, height)
-        if right:
-            c0, c1 = _right_columns(layer, width)
-        else:
-            c0, c1 = max(math.floor(layer.shape.bbox[0]), 0), min(math.ceil(layer.shape.bbox[1]), width - 1)
+        r0, r1, c0, c1 = _window(layer, height, width, right)
         if r0 > r1 or c0 > c1:
             continue
         sub_y = ys[r0 : r1 + 1]
@@ -377,8 +367,7 @@ def _left_occlusion(layers: Sequence[_Layer], left_id: np.ndarray, left_disp: np
     x_right = xs - left_disp
     occluded = x_right < 0
     for j, layer in enumerate(layers[1:], start=1):
-        r0, r1 = _rows(layer, height)
-        c0, c1 = _right_columns(layer, width)
+        r0, r1, c0, c1 = _window(layer, height, width, right=True)
         if r0 > r1:
             continue
         band_xr = x_right[r0 : r1 + 1]
