@@ -200,13 +200,7 @@ def read_kitti_disparity(path: str | os.PathLike[str]) -> np.ndarray:
             f"{what} {path} must be a single-channel 16-bit PNG; found a {header.bit_depth}-bit "
             f"{header.format.upper()} with {header.channels} channel(s) (is this an image instead of a disparity map?)"
         )
-    raw = _decode_image(header, path, cv2.IMREAD_UNCHANGED, what)
-    if raw.ndim != 2 or raw.dtype != np.uint16:
-        channels = 1 if raw.ndim == 2 else raw.shape[2]
-        raise DataError(
-            f"{what} {path} must be single-channel 16-bit; found {raw.dtype} with {channels} "
-            "channel(s) (is this an image instead of a disparity map?)"
-        )
+    raw = _decode_image(header, path, cv2.IMREAD_UNCHANGED, what)  # 16-bit grey decodes to uint16 [H, W]
     # v / 256 is exact in float32; converting in place keeps the peak memory at 6 bytes per pixel.
     disp = raw.astype(np.float32)
     del raw
@@ -286,13 +280,11 @@ def read_middlebury_nocc_mask(path: str | os.PathLike[str]) -> np.ndarray:
     header = parse_image_header(_read_bytes(path, what), path, what)
     if header.bit_depth > 8:
         raise DataError(f"{what} {path} must be 8-bit (0/128/255), found a {header.bit_depth}-bit {header.format}")
-    mask = _decode_image(header, path, cv2.IMREAD_UNCHANGED, what)
+    mask = _decode_image(header, path, cv2.IMREAD_UNCHANGED, what)  # ≤ 8 bits decode to uint8
     if mask.ndim == 3:
         if not (mask[..., :3] == mask[..., :1]).all():
             raise DataError(f"Middlebury mask {path} must be grey (0/128/255), found a colour image")
         mask = mask[..., 0]
-    if mask.dtype != np.uint8:
-        raise DataError(f"Middlebury mask {path} must be 8-bit, found {mask.dtype}")
     return mask == 255
 
 

@@ -1,7 +1,9 @@
-"""Edges of the disparity I/O that mutation testing found untested: ``[H, W, 1]`` PFM writes and Middlebury
-masks stored as 3-channel grey PNGs."""
+"""Edges of the disparity I/O that mutation testing found untested (``[H, W, 1]`` PFM writes, Middlebury masks
+stored as 3-channel grey PNGs), and the decoder outputs the KITTI and mask readers rely on after their header checks."""
 
 from __future__ import annotations
+
+import zlib
 
 import cv2
 import numpy as np
@@ -62,3 +64,34 @@ def test_a_positive_pfm_scale_means_big_endian_whatever_its_size(tmp_path, scale
     rows_bottom_first = values[::-1].astype(">f4").tobytes()
     path.write_bytes(f"Pf\n3 2\n{scale}\n".encode() + rows_bottom_first)
     np.testing.assert_array_equal(read_pfm(path), values)
+
+
+@pytest.mark.parametrize("chunk", [b"tRNS", b"sBIT", b"gAMA"])
+def test_a_16_bit_grey_png_with_ancillary_chunks_reads_as_one_kitti_channel(tmp_path, chunk: bytes) -> None:
+    """read_kitti_disparity trusts OpenCV to decode any header-accepted PNG (16-bit grey) to uint16 [H, W]."""
+    from acfnet.data.image_headers import PNG_SIGNATURE
+    from acfnet.data.io import read_kitti_disparity
+    from tests.data.fuzz_readers import png_chunk
+
+    values = np.array([[0, 256, 512], [768, 1024, 65535]], dtype=">u2")
+    payloads = {b"tRNS": b"\x00\x00", b"sBIT": b"\x0c", b"gAMA": (45455).to_bytes(4, "big")}
+    rows = b"".join(b"\x00" + row.tobytes() for row in values)
+    ihdr = png_chunk(b"IHDR", (3).to_bytes(4, "big") + (2).to_bytes(4, "big") + bytes([16, 0, 0, 0, 0]))
+    png = PNG_SIGNATURE + ihdr + png_chunk(chunk, payloads[chunk]) + png_chunk(b"IDAT", zlib.compress(rows))
+    (tmp_path / "d.png").write_bytes(png + png_chunk(b"IEND", b""))
+    disp = read_kitti_disparity(tmp_path / "d.png")
+    assert disp.dtype == np.float32 and disp.shape == (2, 3)
+    np.testing.assert_array_equal(disp, np.where(values == 0, np.nan, values / 256.0).astype(np.float32))
+
+
+@pytest.mark.parametrize("mode", ["1", "L", "LA", "P", "RGB", "RGBA"])
+def test_every_8_bit_png_kind_reads_as_a_bool_mask(tmp_path, mode: str) -> None:
+    """read_middlebury_nocc_mask trusts OpenCV to decode any PNG of ≤ 8 bits to uint8 (grey, grey + alpha, palette)."""
+    from PIL import Image
+
+    grey = np.array([[255, 128, 0], [0, 255, 255]], np.uint8)
+    Image.fromarray(grey).convert(mode, dither=Image.Dither.NONE).save(tmp_path / "mask.png")
+    mask = read_middlebury_nocc_mask(tmp_path / "mask.png")
+    expected = grey == 255 if mode != "1" else grey >= 128  # 1-bit: 128 becomes white
+    assert mask.dtype == np.bool_ and mask.shape == (2, 3)
+    np.testing.assert_array_equal(mask, expected)
