@@ -78,46 +78,40 @@ class KittiDataset(StereoDataset):
                 f"(set data.root)"
             )
         has_truth = split != "test"
-        folder = self._split_folder(has_truth, left_dir)
+        sub = "training" if has_truth else "testing"
+        if (self.root / sub).is_dir():
+            folder = self.root / sub
+        elif has_truth and (self.root / left_dir).is_dir():
+            folder = self.root  # root points straight at training/
+        else:
+            raise DataError(
+                f"KITTI {year}: expected {self.root / sub}/{left_dir}/ (split '{split}'), "
+                f"found {describe_folder(self.root)} in {self.root}"
+            )
         self.folder = folder
-        left_names = _stems(folder / left_dir)
-        if not left_names:
+        stems = {name: _stems(folder / name) for name in KITTI_FOLDERS[year]}  # one scan per folder, not per name
+        if not stems[left_dir]:
             raise DataError(
                 f"KITTI {year}: expected *_10.png images in {folder / left_dir}, found "
                 f"{describe_folder(folder / left_dir)} (root {self.root} holds {describe_folder(self.root)})"
             )
-        every = sorted(left_names)
+        every = sorted(stems[left_dir])
         listed = split_names(
             self.dataset_name, split, ("all", "test"), f"KITTI {year}", "names such as 000012_10", _SPLIT_ALIASES
         )
         names = every if listed is None else listed
         select_names(every, names, f"KITTI {year} split '{split}' in {folder / left_dir}")
-
-        required = [right_dir]
-        if has_truth:
-            required.append(occ_dir if gt == "occ" else noc_dir)
-        for sub in required:
-            present = _stems(folder / sub)
-            missing = [n for n in names if n not in present]
+        gt_dir = occ_dir if gt == "occ" else noc_dir
+        for required in (right_dir, gt_dir) if has_truth else (right_dir,):
+            missing = [n for n in names if n not in stems[required]]
             if missing:
                 raise DataError(
-                    f"KITTI {year}: {len(missing)} file(s) missing in {folder / sub} (e.g. {missing[0]}.png); found "
-                    f"{describe_folder(folder / sub)}"
+                    f"KITTI {year}: {len(missing)} file(s) missing in {folder / required} (e.g. {missing[0]}.png); "
+                    f"found {describe_folder(folder / required)}"
                 )
-        self.has_noc = has_truth and set(names) <= _stems(folder / noc_dir)  # one folder scan, not one per name
-        self.has_occ = has_truth and set(names) <= _stems(folder / occ_dir)
+        self.has_noc = has_truth and set(names) <= stems[noc_dir]
+        self.has_occ = has_truth and set(names) <= stems[occ_dir]
         self.names = list(names)
-
-    def _split_folder(self, has_truth: bool, left_dir: str) -> Path:
-        sub = "training" if has_truth else "testing"
-        if (self.root / sub).is_dir():
-            return self.root / sub
-        if has_truth and (self.root / left_dir).is_dir():
-            return self.root  # root points straight at training/
-        raise DataError(
-            f"KITTI {self.year}: expected {self.root / sub}/{left_dir}/ (split '{self.split}'), "
-            f"found {describe_folder(self.root)} in {self.root}"
-        )
 
     def files(self, index: int) -> dict[str, Path]:
         """The files of sample ``index`` (``left``, ``right`` and, where present, ``disp_occ``/``disp_noc``)."""

@@ -218,7 +218,7 @@ def test_kitti_scans_each_folder_once(kitti_root, monkeypatch):
     monkeypatch.setattr(kitti, "_stems", counted_stems)
     dataset = Kitti2015Dataset(kitti_root, split="all")
     assert len(dataset) == KITTI_TRAIN > 2 and dataset.has_occ and dataset.has_noc
-    assert sorted(scans) == sorted(["image_2", "image_3", "disp_occ_0", "disp_occ_0", "disp_noc_0"])
+    assert sorted(scans) == sorted(["image_2", "image_3", "disp_occ_0", "disp_noc_0"])
 
 
 def test_unreadable_dataset_folder_is_a_data_error(kitti_root, monkeypatch):
