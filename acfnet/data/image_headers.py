@@ -257,12 +257,11 @@ def _jpeg_frame(data: bytes, position: int, length: int, path: Path, what: str) 
             f"{what} {path} is corrupt: JPEG frame header with precision {precision}, {components} components, "
             f"{length} bytes"
         )
-    samplings = [data[position + 9 + 3 * index] for index in range(components)]  # (h << 4) | v per component
-    for index, sampling in enumerate(samplings):
-        if not (1 <= (sampling >> 4) <= 4 and 1 <= (sampling & 0x0F) <= 4):
-            raise DataError(f"{what} {path} is corrupt: JPEG component {index} has sampling factors {sampling:#04x}")
+    factors = [divmod(data[position + 9 + 3 * index], 16) for index in range(components)]  # a byte (h << 4) | v
+    for index, (h, v) in enumerate(factors):
+        if not (1 <= h <= 4 and 1 <= v <= 4):
+            raise DataError(f"{what} {path} is corrupt: JPEG component {index} has sampling factors {16 * h + v:#04x}")
     check_pixel_count(width, height, path, what)
-    factors = [(sampling >> 4, sampling & 0x0F) for sampling in samplings]
     h_max, v_max = map(max, zip(*factors))
     # Each component is ceil(W·h/h_max) x ceil(H·v/v_max) samples, coded in 8x8 blocks.
     blocks = sum(
