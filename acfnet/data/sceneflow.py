@@ -122,19 +122,12 @@ class SceneFlowDataset(StereoDataset):
 
     def _sequences(self, subset: str, frames: Path, part: str) -> list[tuple[str, ...]]:
         """Relative sequence folders (as path parts) that contain ``left/`` images."""
-        if subset == "flyingthings3d":
-            return [
-                (part, letter, seq) for letter in _subdirs(frames / part) for seq in _subdirs(frames / part / letter)
-            ]
-        if subset == "driving":
-            return [
-                (focal, direction, speed)
-                for focal in _DRIVING_FOCALS
-                for direction in _subdirs(frames / focal)
-                for speed in _subdirs(frames / focal / direction)
-            ]
-        excluded = set(_FT3D_PARTS) | set(_DRIVING_FOCALS)
-        return [(scene,) for scene in _subdirs(frames) if scene not in excluded]
+        if subset == "monkaa":
+            return [(scene,) for scene in _subdirs(frames) if scene not in {*_FT3D_PARTS, *_DRIVING_FOCALS}]
+        sequences = [(part,)] if subset == "flyingthings3d" else [(focal,) for focal in _DRIVING_FOCALS]
+        for _ in range(2):  # FlyingThings3D: part/letter/sequence; Driving: focal/direction/speed
+            sequences = [(*rel, name) for rel in sequences for name in _subdirs(frames.joinpath(*rel))]
+        return sequences
 
     def _scan(self, subset: str, part: str) -> list[_Entry]:
         base = self._subset_base(subset)
