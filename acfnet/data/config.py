@@ -1,10 +1,8 @@
 """``DataConfig``: which dataset, where, which splits, and how samples are cropped / padded.
 
-Plain dataclasses with type hints and defaults: the schema layer (:mod:`acfnet.schema`, pydantic) converts YAML
-data into them from those hints, bounds and choices included. ``validate(prefix)`` applies the same types to values
-set in code and checks the rules between fields, raising full dotted keys (``data.crop``); it never touches the file
-system (configs are validated on machines that may not hold the data);
-:func:`acfnet.data.build_dataset` checks paths when it builds a dataset.
+Plain dataclasses whose type hints hold the bounds and choices (:mod:`acfnet.schema` converts YAML data by them).
+``validate(prefix)`` checks values set in code and the rules between fields, raising dotted keys (``data.crop``);
+it never touches the file system (a config may be validated where the data are not): ``build_dataset`` does.
 """
 
 import math

@@ -1,17 +1,12 @@
-"""Sample → tensor transforms as in PSMNet, and the batch ``collate``.
-
-* Training: a random crop (default 256×512, the same window in both views and all ground truth), then
-  ImageNet mean/std normalisation of the ``[0, 1]`` RGB images.
-* Test: normalisation, then padding on the **top** and **right** to a multiple of 16 (PSMNet pads with zeros
-  after normalisation); ``pad = (top, right)`` is recorded so that :func:`unpad` crops predictions back.
+"""Sample → tensor transforms as in PSMNet (training: a random crop, then ImageNet normalisation; test:
+normalisation, then zero padding on the top and right to a multiple of 16, which :func:`unpad` crops back;
+docs/datasets.md, "Transforms (PSMNet's)"), and the batch ``collate``.
 
 A transformed item is a dict (shapes of one item; :func:`collate` adds the batch dimension ``B``)::
 
     left, right: float32 [3, H, W] (ImageNet-normalised)   disp: float32 [H, W] (NaN = unknown, NaN in padding)
     disp_right:  float32 [H, W] (if the sample has one)    noc_mask: bool [H, W] (if any; False in padding)
     pad: int64 [2] (top, right)                             name: str
-
-Cropping keeps disparities valid: both views lose the same columns, so ``x_r = x_l − d`` still holds.
 """
 
 from __future__ import annotations
@@ -63,7 +58,9 @@ def normalize_image(rgb: np.ndarray) -> torch.Tensor:
 
 
 def crop_sample(sample: StereoSample, top: int, left: int, height: int, width: int) -> StereoSample:
-    """The window ``[top : top+height, left : left+width]`` of every array of ``sample`` (views, not copies)."""
+    """The window ``[top : top+height, left : left+width]`` of every array of ``sample`` (views, not copies).
+
+    Both views lose the same columns, so ``x_r = x_l − d`` still holds in the window."""
     rows, cols = slice(top, top + height), slice(left, left + width)
     arrays = {key: getattr(sample, key) for key in ("left", "right", "disp", "disp_right", "noc_mask")}
     return replace(sample, **{key: None if array is None else array[rows, cols] for key, array in arrays.items()})
@@ -72,9 +69,8 @@ def crop_sample(sample: StereoSample, top: int, left: int, height: int, width: i
 class RandomCrop:
     """Crop ``(height, width)`` at a uniformly random position, the same window for every array.
 
-    Offsets come from torch's default generator: inside DataLoader workers PyTorch seeds it per worker from
-    the loader's generator (reproducible with :func:`acfnet.data.loader.make_loader`'s ``seed``); with
-    ``num_workers=0`` seed it with ``torch.manual_seed``.
+    Offsets come from torch's default generator, which DataLoader workers seed from the loader's generator
+    (:func:`acfnet.data.loader.make_loader`'s ``seed``); with ``num_workers=0`` seed it with ``torch.manual_seed``.
     """
 
     def __init__(self, height: int, width: int) -> None:
