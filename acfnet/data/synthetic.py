@@ -480,12 +480,10 @@ class SyntheticStereoDataset(StereoDataset):
 # ------------------------------------------------------------------------------------------------- writers
 def _sceneflow_location(split: str, i: int) -> tuple[str, str, str]:
     """(subset, sequence path relative to frames_<pass>/, frame stem) for generated pair ``i``."""
-    if split == "test":
-        j = i // 3
-        return "FlyingThings3D", f"TEST/{'ABC'[i % 3]}/{j // 10:04d}", f"{6 + j % 10:04d}"
-    slot, j = i % 5, i // 5
+    period = 3 if split == "test" else 5  # test pairs go to FlyingThings3D TEST/A|B|C only
+    slot, j = i % period, i // period
     if slot < 3:
-        return "FlyingThings3D", f"TRAIN/{'ABC'[slot]}/{j // 10:04d}", f"{6 + j % 10:04d}"
+        return "FlyingThings3D", f"{split.upper()}/{'ABC'[slot]}/{j // 10:04d}", f"{6 + j % 10:04d}"
     if slot == 3:
         return "Monkaa", f"synthetic_scene_{j // 10:02d}", f"{j % 10:04d}"
     return "Driving", "15mm_focallength/scene_forwards/fast", f"{j + 1:04d}"
