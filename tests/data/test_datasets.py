@@ -313,3 +313,15 @@ def test_middlebury_layout(tmp_path):
     assert MiddleburyDataset(root, resolution="Q", split=str(listing)).names == ["Motorcycle"]
     with pytest.raises(DataError, match="does not exist"):
         MiddleburyDataset(tmp_path / "nope")
+    with pytest.raises(DataError, match=r"Middlebury: unknown split 'nope'; use one of train, val, test, all or"):
+        MiddleburyDataset(root, resolution="Q", split="nope")
+
+
+def test_unknown_split_names_the_known_ones(sceneflow_root, kitti_root):
+    """split_files.split_names words the error for every dataset: its rules, aliases and shipped lists."""
+    with pytest.raises(DataError, match=r"Scene Flow: unknown split 'x'; use one of train, test, val, .*, driving or"):
+        SceneFlowDataset(sceneflow_root, split="x")
+    with pytest.raises(DataError, match=r"KITTI 2015: unknown split 'x'; use one of all, test, train, val, psmnet"):
+        Kitti2015Dataset(kitti_root, split="x")
+    with pytest.raises(DataError, match="data split given as a path"):
+        Kitti2015Dataset(kitti_root, split="missing/list.txt")
