@@ -1,7 +1,7 @@
 """Named train/val splits, kept as text lists in ``acfnet/data/splits/<dataset>_<name>.txt``.
 
 A split list holds one sample name per line (``000160_10``, ``TEST/A/0000/0006``); ``#`` starts a comment
-and blank lines are ignored. A split can be named three ways:
+and blank lines are ignored. A split is a rule of its dataset (``all``) or names a list in one of three ways:
 
 * an alias of the dataset (``"train"`` → ``kitti2015_psmnet_train.txt``),
 * the bare name of a shipped list (``"psmnet_val"`` → ``splits/kitti2015_psmnet_val.txt``),
