@@ -3,11 +3,9 @@
 OpenCV sizes its output from the header alone: a tiny PNG that claims 32768x32768 pixels makes it allocate
 gigabytes before it finds the pixel data missing, and a header above its own limit raises a raw ``cv2.error``.
 So every image reader in :mod:`acfnet.data.io` first parses the header in Python, from the bytes already read,
-and refuses an image of more than :func:`max_image_pixels` pixels (2**25 by default,
-``$ACFNET_MAX_IMAGE_PIXELS``) or one whose file cannot hold the pixels it declares: a PNG's IDAT chunks at
-deflate's 1032:1 at most, a (Huffman-coded) JPEG at one bit per 8x8 block per component at least, a WebP's RIFF
-size. Animated PNG chunks are dropped before decoding; animated WebP and any other format are refused (the
-rules per format: docs/datasets.md, "Bad files").
+and refuses an image of more than :func:`max_image_pixels` pixels or one whose file cannot hold the pixels it
+declares (the bound per format: docs/datasets.md, "Bad files"). Animated PNG chunks are dropped before
+decoding; animated WebP and any other format are refused.
 """
 
 from __future__ import annotations

@@ -1,13 +1,11 @@
 """Synthetic stereo scenes with exact ground truth — no download needed (docs/datasets.md, "The synthetic generator").
 
-A scene is a stack of planar layers, back to front: a slanted background plane, then a few shapes (rotated
-rectangles, ellipses, star-shaped polygons). Layer ``k`` has a left-view disparity plane
-``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers); its support and texture are functions of left-view
-coordinates, and the right view at ``(x_r, y)`` shows the front-most layer whose support contains
-``x_l = (x_r + a + b_y·y) / (1 − b_x)`` (the solution of ``x_r = x_l − d_k(x_l, y)``), so both views sample the
-same texture at the same surface point. Layers get disjoint disparity bands in drawing order (a layer in front
-has the larger disparity), all ground truth lies in ``[0, max_disp − 1]`` and the occlusion mask is analytic.
-Sample ``i`` is deterministic in ``numpy.random.SeedSequence([seed, stream, i])`` (streams: train 0, val 1, test 2).
+A scene is a stack of planar layers, back to front, each with a left-view disparity plane
+``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers) and a support and texture in left-view coordinates;
+the right view at ``(x_r, y)`` shows the front-most layer whose support holds ``x_l = (x_r + a + b_y·y) / (1 − b_x)``
+(the solution of ``x_r = x_l − d_k(x_l, y)``), so both views sample one texture at one surface point, the gt lies
+in ``[0, max_disp − 1]`` and the occlusion mask is analytic. Sample ``i`` is deterministic in
+``numpy.random.SeedSequence([seed, stream, i])`` (streams: train 0, val 1, test 2).
 
 Command line: ``python -m acfnet.data.synthetic write --layout {sceneflow,kitti} --out DIR --num N`` and
 ``python -m acfnet.data.synthetic bench``.
@@ -280,6 +278,7 @@ def _random_shape(rng: np.random.Generator, height: int, width: int) -> _Shape:
 def _build_scene(
     rng: np.random.Generator, height: int, width: int, max_disp: int, min_shapes: int, max_shapes: int
 ) -> list[_Layer]:
+    """A background plane, then shapes in disjoint disparity bands in drawing order (the front one is nearest)."""
     d_top = float(max_disp - 1)
     # Background: fills the (extended) view; its right-view points have x_l up to W - 1 + d.
     bg_hi = d_top * rng.uniform(0.15, 0.5)
