@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from torch.utils.data import Dataset
 
 from acfnet.data.config import DataConfig
@@ -48,28 +50,18 @@ def build_dataset(cfg: DataConfig, split: str, max_disp: int | None = None) -> D
 
         return MotorcycleDataset(transform=transform)
     assert cfg.root is not None  # validate() requires it for the datasets below
+    common: dict[str, Any] = {"split": split_name, "transform": transform}  # every dataset read from disk
+    with_right = {**common, "load_right_disparity": cfg.load_right_disparity}  # the datasets with right disparity
     if kind == "sceneflow":
         from acfnet.data.sceneflow import SceneFlowDataset
 
-        return SceneFlowDataset(
-            cfg.root,
-            split=split_name,
-            pass_name=cfg.sceneflow_pass,
-            load_right_disparity=cfg.load_right_disparity,
-            transform=transform,
-        )
+        return SceneFlowDataset(cfg.root, pass_name=cfg.sceneflow_pass, **with_right)
     if kind in ("kitti2015", "kitti2012"):
         from acfnet.data.kitti import KittiDataset
 
-        return KittiDataset(cfg.root, year=int(kind[-4:]), split=split_name, gt=cfg.kitti_gt, transform=transform)
+        return KittiDataset(cfg.root, year=int(kind[-4:]), gt=cfg.kitti_gt, **common)
     if kind == "middlebury":
         from acfnet.data.middlebury import MiddleburyDataset
 
-        return MiddleburyDataset(
-            cfg.root,
-            resolution=cfg.middlebury_resolution,
-            split=split_name,
-            load_right_disparity=cfg.load_right_disparity,
-            transform=transform,
-        )
+        return MiddleburyDataset(cfg.root, resolution=cfg.middlebury_resolution, **with_right)
     raise DataError(f"unknown dataset {kind!r}")  # pragma: no cover - validate() rejects it first

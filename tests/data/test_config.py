@@ -107,6 +107,22 @@ def test_build_real_datasets_and_missing_roots(tmp_path, sceneflow_root, kitti_r
             build_dataset(_cfg(dataset=kind, root=str(missing)), "train")
 
 
+def test_build_passes_each_dataset_option(tmp_path, sceneflow_root, kitti_root):
+    """The data.* options of each dataset reach its constructor (pass, right disparity, gt map, resolution)."""
+    sceneflow = build_dataset(
+        _cfg(dataset="sceneflow", root=str(sceneflow_root), load_right_disparity=False, test_split="driving"), "test"
+    )
+    assert sceneflow.pass_name == "cleanpass" and not sceneflow.load_right_disparity
+    assert sceneflow.names[0].startswith("driving/") and "disp_right" not in sceneflow[0]
+    with pytest.raises(DataError, match="frames_finalpass"):
+        build_dataset(_cfg(dataset="sceneflow", root=str(sceneflow_root), sceneflow_pass="finalpass"), "test")
+    kitti = build_dataset(_cfg(dataset="kitti2015", root=str(kitti_root), kitti_gt="noc", train_split="all"), "train")
+    assert kitti.gt == "noc" and kitti.year == 2015 and len(kitti) == len(kitti.names) > 1
+    (tmp_path / "trainingQ").mkdir()
+    with pytest.raises(DataError, match="trainingQ"):
+        build_dataset(_cfg(dataset="middlebury", root=str(tmp_path), middlebury_resolution="Q"), "val")
+
+
 def test_build_motorcycle():
     pytest.importorskip("skimage", reason="scikit-image is not installed")
     dataset = build_dataset(_cfg(dataset="motorcycle"), "test")
