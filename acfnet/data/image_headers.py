@@ -289,8 +289,7 @@ def _webp_header(data: bytes, path: Path, what: str) -> ImageHeader:
     if kind == b"VP8 ":
         if data[23:26] != b"\x9d\x01\x2a":
             raise DataError(f"{what} {path} is corrupt: its lossy WebP (VP8) frame has no start code")
-        width = struct.unpack_from("<H", data, 26)[0] & 0x3FFF
-        height = struct.unpack_from("<H", data, 28)[0] & 0x3FFF
+        width, height = (value & 0x3FFF for value in struct.unpack_from("<HH", data, 26))  # 2 scale bits above
         channels = 3
     elif kind == b"VP8L":
         if data[20] != 0x2F:
