@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from acfnet.data.io import read_image, read_kitti_disparity
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_names, select_names
 from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
 
@@ -35,7 +35,7 @@ _FRAME_SUFFIX = "_10"
 def _stems(folder: Path) -> set[str]:
     """Stems of the annotated-frame PNGs (``*_10.png``) in ``folder`` (empty set when it does not exist)."""
     suffix = f"{_FRAME_SUFFIX}.png"
-    return {entry.name[:-4] for entry in folder_entries(folder) if entry.name.endswith(suffix) and entry.is_file()}
+    return {name[:-4] for name in folder_names(folder, only="files") if name.endswith(suffix)}
 
 
 class KittiDataset(StereoDataset):

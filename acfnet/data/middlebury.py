@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_image, read_middlebury_calib, read_middlebury_disparity, read_middlebury_nocc_mask
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_names, select_names
 from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
 
@@ -31,7 +31,7 @@ def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
 
 
 def _scene_dirs(folder: Path) -> list[Path]:
-    scenes = [folder / entry.name for entry in folder_entries(folder) if entry.is_dir()]
+    scenes = [folder / name for name in folder_names(folder, only="dirs")]
     return [scene for scene in scenes if (scene / "im0.png").is_file()]
 
 

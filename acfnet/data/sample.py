@@ -6,7 +6,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from torch.utils.data import Dataset
@@ -122,13 +122,14 @@ def select_names(available: Sequence[str], wanted: Sequence[str], what: str) -> 
     return [position[name] for name in wanted]
 
 
-def folder_entries(folder: Path) -> list[os.DirEntry[str]]:
-    """The entries of ``folder`` sorted by name; none when it does not exist or cannot be listed."""
+def folder_names(folder: Path, only: Literal["dirs", "files"] | None = None) -> list[str]:
+    """The sorted names in ``folder`` (``only`` its sub-folders or files); none when it is missing or unreadable."""
     try:
-        with os.scandir(folder) as entries:
-            return sorted(entries, key=lambda entry: entry.name)
+        with os.scandir(folder) as scan:
+            entries = sorted(scan, key=lambda entry: entry.name)
     except OSError:
         return []
+    return [entry.name for entry in entries if only is None or (entry.is_dir() if only == "dirs" else entry.is_file())]
 
 
 def describe_folder(folder: Path) -> str:

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_disparity, read_image
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_names, select_names
 from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
 
@@ -25,6 +25,7 @@ SCENEFLOW_PASSES = ("cleanpass", "finalpass")
 _IMAGE_SUFFIXES = (".png", ".webp")
 _FT3D_PARTS = ("TRAIN", "TEST")
 _DRIVING_FOCALS = ("15mm_focallength", "35mm_focallength")
+_NOT_MONKAA = {*_FT3D_PARTS, *_DRIVING_FOCALS}  # the top folders of frames_<pass>/ that are no Monkaa scene
 
 
 #: One pair: its name and its files (``left``, ``right``, ``disp`` and, where present, ``disp_right``).
@@ -40,14 +41,6 @@ _SPLIT_SUBSETS: dict[str, list[tuple[str, str]]] = {
 }
 SCENEFLOW_SPLITS = tuple(_SPLIT_SUBSETS)
 _ALL_SUBSETS = [("flyingthings3d", "TRAIN"), ("flyingthings3d", "TEST"), ("monkaa", ""), ("driving", "")]
-
-
-def _listdir(folder: Path) -> list[str]:
-    return [entry.name for entry in folder_entries(folder)]
-
-
-def _subdirs(folder: Path) -> list[str]:
-    return [entry.name for entry in folder_entries(folder) if entry.is_dir()]
 
 
 class SceneFlowDataset(StereoDataset):
@@ -105,28 +98,28 @@ class SceneFlowDataset(StereoDataset):
     # ----------------------------------------------------------------------------------------- discovery
     def _subset_base(self, subset: str) -> Path | None:
         """The folder holding ``frames_<pass>/`` and ``disparity/`` of ``subset``, or None."""
-        candidates = [self.root / name for name in _subdirs(self.root) if name.lower() == subset]
+        candidates = [self.root / name for name in folder_names(self.root, only="dirs") if name.lower() == subset]
         candidates.append(self.root)
         for base in candidates:
             frames = base / self._frames
             if not (frames.is_dir() and (base / "disparity").is_dir()):
                 continue
-            top = set(_subdirs(frames))
+            top = set(folder_names(frames, only="dirs"))
             if subset == "flyingthings3d" and top & set(_FT3D_PARTS):
                 return base
             if subset == "driving" and top & set(_DRIVING_FOCALS):
                 return base
-            if subset == "monkaa" and top - set(_FT3D_PARTS) - set(_DRIVING_FOCALS):
+            if subset == "monkaa" and top - _NOT_MONKAA:
                 return base
         return None
 
     def _sequences(self, subset: str, frames: Path, part: str) -> list[tuple[str, ...]]:
         """Relative sequence folders (as path parts) that contain ``left/`` images."""
         if subset == "monkaa":
-            return [(scene,) for scene in _subdirs(frames) if scene not in {*_FT3D_PARTS, *_DRIVING_FOCALS}]
+            return [(scene,) for scene in folder_names(frames, only="dirs") if scene not in _NOT_MONKAA]
         sequences = [(part,)] if subset == "flyingthings3d" else [(focal,) for focal in _DRIVING_FOCALS]
         for _ in range(2):  # FlyingThings3D: part/letter/sequence; Driving: focal/direction/speed
-            sequences = [(*rel, name) for rel in sequences for name in _subdirs(frames.joinpath(*rel))]
+            sequences = [(*rel, name) for rel in sequences for name in folder_names(frames.joinpath(*rel), only="dirs")]
         return sequences
 
     def _scan(self, subset: str, part: str) -> list[_Entry]:
@@ -139,10 +132,10 @@ class SceneFlowDataset(StereoDataset):
         for rel in self._sequences(subset, frames, part):
             image_dir = frames.joinpath(*rel)
             disp_dir = disparity.joinpath(*rel)
-            lefts = [n for n in _listdir(image_dir / "left") if n.endswith(_IMAGE_SUFFIXES)]
-            rights = set(_listdir(image_dir / "right"))
-            disp_lefts = set(_listdir(disp_dir / "left"))
-            disp_rights = set(_listdir(disp_dir / "right"))
+            lefts = [n for n in folder_names(image_dir / "left") if n.endswith(_IMAGE_SUFFIXES)]
+            rights = set(folder_names(image_dir / "right"))
+            disp_lefts = set(folder_names(disp_dir / "left"))
+            disp_rights = set(folder_names(disp_dir / "right"))
             prefix = "/".join(rel) if subset == "flyingthings3d" else f"{subset}/{'/'.join(rel)}"
             for image_name in lefts:
                 stem = image_name.rsplit(".", 1)[0]
