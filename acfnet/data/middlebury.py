@@ -31,8 +31,7 @@ def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
 
 
 def _scene_dirs(folder: Path) -> list[Path]:
-    scenes = [folder / name for name in folder_names(folder, only="dirs")]
-    return [scene for scene in scenes if (scene / "im0.png").is_file()]
+    return [folder / name for name in folder_names(folder, only="dirs") if (folder / name / "im0.png").is_file()]
 
 
 class MiddleburyDataset(StereoDataset):
