@@ -3,11 +3,9 @@
 OpenCV sizes its output from the header alone: a tiny PNG that claims 32768x32768 pixels makes it allocate
 gigabytes before it finds the pixel data missing, and a header above its own limit raises a raw ``cv2.error``.
 So every image reader in :mod:`acfnet.data.io` first parses the header in Python, from the bytes already read,
-and refuses an image of more than :func:`max_image_pixels` pixels (2**25 by default,
-``$ACFNET_MAX_IMAGE_PIXELS``) or one whose file cannot hold the pixels it declares: a PNG's IDAT chunks at
-deflate's 1032:1 at most, a (Huffman-coded) JPEG at one bit per 8x8 block per component at least, a WebP's RIFF
-size. Animated PNG chunks are dropped before decoding; animated WebP and any other format are refused (the
-rules per format: docs/datasets.md, "Bad files").
+and refuses an image of more than :func:`max_image_pixels` pixels or one whose file cannot hold the pixels it
+declares (the bound per format: docs/datasets.md, "Bad files"). Animated PNG chunks are dropped before
+decoding; animated WebP and any other format are refused.
 """
 
 from __future__ import annotations
@@ -257,12 +255,11 @@ def _jpeg_frame(data: bytes, position: int, length: int, path: Path, what: str) 
             f"{what} {path} is corrupt: JPEG frame header with precision {precision}, {components} components, "
             f"{length} bytes"
         )
-    samplings = [data[position + 9 + 3 * index] for index in range(components)]  # (h << 4) | v per component
-    for index, sampling in enumerate(samplings):
-        if not (1 <= (sampling >> 4) <= 4 and 1 <= (sampling & 0x0F) <= 4):
-            raise DataError(f"{what} {path} is corrupt: JPEG component {index} has sampling factors {sampling:#04x}")
+    factors = [divmod(data[position + 9 + 3 * index], 16) for index in range(components)]  # a byte (h << 4) | v
+    for index, (h, v) in enumerate(factors):
+        if not (1 <= h <= 4 and 1 <= v <= 4):
+            raise DataError(f"{what} {path} is corrupt: JPEG component {index} has sampling factors {16 * h + v:#04x}")
     check_pixel_count(width, height, path, what)
-    factors = [(sampling >> 4, sampling & 0x0F) for sampling in samplings]
     h_max, v_max = map(max, zip(*factors))
     # Each component is ceil(W·h/h_max) x ceil(H·v/v_max) samples, coded in 8x8 blocks.
     blocks = sum(
@@ -292,8 +289,7 @@ def _webp_header(data: bytes, path: Path, what: str) -> ImageHeader:
     if kind == b"VP8 ":
         if data[23:26] != b"\x9d\x01\x2a":
             raise DataError(f"{what} {path} is corrupt: its lossy WebP (VP8) frame has no start code")
-        width = struct.unpack_from("<H", data, 26)[0] & 0x3FFF
-        height = struct.unpack_from("<H", data, 28)[0] & 0x3FFF
+        width, height = (value & 0x3FFF for value in struct.unpack_from("<HH", data, 26))  # 2 scale bits above
         channels = 3
     elif kind == b"VP8L":
         if data[20] != 0x2F:

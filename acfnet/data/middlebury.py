@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_image, read_middlebury_calib, read_middlebury_disparity, read_middlebury_nocc_mask
-from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_entries, select_names
-from acfnet.data.split_files import find_split_file, read_split_file
+from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_names, select_names
+from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
 
 __all__ = ["MIDDLEBURY_RESOLUTIONS", "MiddleburyDataset"]
@@ -31,8 +31,7 @@ def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
 
 
 def _scene_dirs(folder: Path) -> list[Path]:
-    scenes = [folder / entry.name for entry in folder_entries(folder) if entry.is_dir()]
-    return [scene for scene in scenes if (scene / "im0.png").is_file()]
+    return [folder / name for name in folder_names(folder, only="dirs") if (folder / name / "im0.png").is_file()]
 
 
 class MiddleburyDataset(StereoDataset):
@@ -84,15 +83,9 @@ class MiddleburyDataset(StereoDataset):
         for scene in scenes:
             if not (scene / "im1.png").is_file():
                 raise DataError(f"Middlebury scene {scene}: right image {scene / 'im1.png'} is missing")
-        names = [s.name for s in scenes]
-        if split not in ("train", "val", "test", "all"):
-            list_path = find_split_file("middlebury", split)
-            if list_path is None:
-                raise DataError(
-                    f"Middlebury: unknown split '{split}'; use train, val, test, all or a path to a .txt list of "
-                    "scene names"
-                )
-            order = select_names(names, read_split_file(list_path), f"Middlebury split '{split}' in {folder}")
+        listed = split_names("middlebury", split, ("train", "val", "test", "all"), "Middlebury", "scene names")
+        if listed is not None:
+            order = select_names([s.name for s in scenes], listed, f"Middlebury split '{split}' in {folder}")
             scenes = [scenes[i] for i in order]
         self._scenes = scenes
         self.names = [s.name for s in scenes]

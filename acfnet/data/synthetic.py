@@ -1,13 +1,11 @@
 """Synthetic stereo scenes with exact ground truth — no download needed (docs/datasets.md, "The synthetic generator").
 
-A scene is a stack of planar layers, back to front: a slanted background plane, then a few shapes (rotated
-rectangles, ellipses, star-shaped polygons). Layer ``k`` has a left-view disparity plane
-``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers); its support and texture are functions of left-view
-coordinates, and the right view at ``(x_r, y)`` shows the front-most layer whose support contains
-``x_l = (x_r + a + b_y·y) / (1 − b_x)`` (the solution of ``x_r = x_l − d_k(x_l, y)``), so both views sample the
-same texture at the same surface point. Layers get disjoint disparity bands in drawing order (a layer in front
-has the larger disparity), all ground truth lies in ``[0, max_disp − 1]`` and the occlusion mask is analytic.
-Sample ``i`` is deterministic in ``numpy.random.SeedSequence([seed, stream, i])`` (streams: train 0, val 1, test 2).
+A scene is a stack of planar layers, back to front, each with a left-view disparity plane
+``d_k(x, y) = a + b_x·x + b_y·y`` (pixel centres at integers) and a support and texture in left-view coordinates;
+the right view at ``(x_r, y)`` shows the front-most layer whose support holds ``x_l = (x_r + a + b_y·y) / (1 − b_x)``
+(the solution of ``x_r = x_l − d_k(x_l, y)``), so both views sample one texture at one surface point, the gt lies
+in ``[0, max_disp − 1]`` and the occlusion mask is analytic. Sample ``i`` is deterministic in
+``numpy.random.SeedSequence([seed, stream, i])`` (streams: train 0, val 1, test 2).
 
 Command line: ``python -m acfnet.data.synthetic write --layout {sceneflow,kitti} --out DIR --num N`` and
 ``python -m acfnet.data.synthetic bench``.
@@ -236,19 +234,15 @@ _TEXTURE_PROBS = (0.45, 0.15, 0.12, 0.13, 0.15)
 _BACKGROUND_TEXTURE_PROBS = (0.6, 0.12, 0.12, 0.1, 0.06)  # a textureless background is rare but exists
 
 
-def _random_colours(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    c0 = rng.uniform(10, 245, 3)
-    for _ in range(8):
-        c1 = rng.uniform(0, 255, 3)
-        if np.abs(c1 - c0).mean() >= 50:
-            break
-    return c0, c1
-
-
 def _random_texture(rng: np.random.Generator, box: _Box, background: bool = False) -> _Field:
     """A random pattern blending two random colours: ``texture(x [N], y [N]) -> float32 [N, 3]`` in [0, 255]."""
     kind = str(rng.choice(tuple(_PATTERNS), p=_BACKGROUND_TEXTURE_PROBS if background else _TEXTURE_PROBS))
-    c0, c1 = (colour.astype(np.float32) for colour in _random_colours(rng))
+    first = rng.uniform(10, 245, 3)
+    for _ in range(8):  # a second colour that differs from the first
+        second = rng.uniform(0, 255, 3)
+        if np.abs(second - first).mean() >= 50:
+            break
+    c0, c1 = first.astype(np.float32), second.astype(np.float32)
     pattern = _PATTERNS[kind](rng, box)
     return lambda x, y: c0 + pattern(x, y).astype(np.float32)[:, None] * (c1 - c0)
 
@@ -284,6 +278,7 @@ def _random_shape(rng: np.random.Generator, height: int, width: int) -> _Shape:
 def _build_scene(
     rng: np.random.Generator, height: int, width: int, max_disp: int, min_shapes: int, max_shapes: int
 ) -> list[_Layer]:
+    """A background plane, then shapes in disjoint disparity bands in drawing order (the front one is nearest)."""
     d_top = float(max_disp - 1)
     # Background: fills the (extended) view; its right-view points have x_l up to W - 1 + d.
     bg_hi = d_top * rng.uniform(0.15, 0.5)
@@ -312,16 +307,14 @@ def _build_scene(
     return layers
 
 
-def _right_columns(layer: _Layer, width: int) -> tuple[int, int]:
-    """Right-view column range (inclusive, clipped) that layer's support can reach."""
-    x0, x1, _, _ = layer.shape.bbox
-    dmin, dmax = layer.plane.range_over(layer.shape.bbox)
-    return max(math.floor(x0 - dmax) - 1, 0), min(math.ceil(x1 - dmin) + 1, width - 1)
-
-
-def _rows(layer: _Layer, height: int) -> tuple[int, int]:
-    _, _, y0, y1 = layer.shape.bbox
-    return max(math.floor(y0), 0), min(math.ceil(y1), height - 1)
+def _window(layer: _Layer, height: int, width: int, right: bool) -> tuple[int, int, int, int]:
+    """Rows ``r0, r1`` and columns ``c0, c1`` (inclusive, clipped) of the view that layer's support can reach."""
+    x0, x1, y0, y1 = layer.shape.bbox
+    rows = max(math.floor(y0), 0), min(math.ceil(y1), height - 1)
+    if not right:
+        return *rows, max(math.floor(x0), 0), min(math.ceil(x1), width - 1)
+    dmin, dmax = layer.plane.range_over(layer.shape.bbox)  # x_r = x_l − d, one column of slack each side
+    return *rows, max(math.floor(x0 - dmax) - 1, 0), min(math.ceil(x1 - dmin) + 1, width - 1)
 
 
 def _render(
@@ -333,11 +326,7 @@ def _render(
     x_left = np.broadcast_to(layers[0].plane.left_x(xs, ys) if right else xs, (height, width)).copy()
     layer_id = np.zeros((height, width), dtype=np.int16)
     for k, layer in enumerate(layers[1:], start=1):
-        r0, r1 = _rows(layer, height)
-        if right:
-            c0, c1 = _right_columns(layer, width)
-        else:
-            c0, c1 = max(math.floor(layer.shape.bbox[0]), 0), min(math.ceil(layer.shape.bbox[1]), width - 1)
+        r0, r1, c0, c1 = _window(layer, height, width, right)
         if r0 > r1 or c0 > c1:
             continue
         sub_y = ys[r0 : r1 + 1]
@@ -377,8 +366,7 @@ def _left_occlusion(layers: Sequence[_Layer], left_id: np.ndarray, left_disp: np
     x_right = xs - left_disp
     occluded = x_right < 0
     for j, layer in enumerate(layers[1:], start=1):
-        r0, r1 = _rows(layer, height)
-        c0, c1 = _right_columns(layer, width)
+        r0, r1, c0, c1 = _window(layer, height, width, right=True)
         if r0 > r1:
             continue
         band_xr = x_right[r0 : r1 + 1]
@@ -491,12 +479,10 @@ class SyntheticStereoDataset(StereoDataset):
 # ------------------------------------------------------------------------------------------------- writers
 def _sceneflow_location(split: str, i: int) -> tuple[str, str, str]:
     """(subset, sequence path relative to frames_<pass>/, frame stem) for generated pair ``i``."""
-    if split == "test":
-        j = i // 3
-        return "FlyingThings3D", f"TEST/{'ABC'[i % 3]}/{j // 10:04d}", f"{6 + j % 10:04d}"
-    slot, j = i % 5, i // 5
+    period = 3 if split == "test" else 5  # test pairs go to FlyingThings3D TEST/A|B|C only
+    slot, j = i % period, i // period
     if slot < 3:
-        return "FlyingThings3D", f"TRAIN/{'ABC'[slot]}/{j // 10:04d}", f"{6 + j % 10:04d}"
+        return "FlyingThings3D", f"{split.upper()}/{'ABC'[slot]}/{j // 10:04d}", f"{6 + j % 10:04d}"
     if slot == 3:
         return "Monkaa", f"synthetic_scene_{j // 10:02d}", f"{j % 10:04d}"
     return "Driving", "15mm_focallength/scene_forwards/fast", f"{j + 1:04d}"
