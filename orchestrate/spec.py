@@ -311,24 +311,23 @@ def _parse_overrides(raw: Mapping[str, Any] | None, source: Path) -> dict[str, A
     return {key: _resolve_path_value(key, value, source) for key, value in (raw or {}).items()}
 
 
-def _parse_grid(raw: Mapping[str, list[Any]] | None, where: str, source: Path) -> list[Axis]:
-    axes = []
-    for key, values in (raw or {}).items():
-        full = f"{where}.{key}"
-        checked = [_resolve_path_value(key, v, source) for v in values]
-        _check_unique(checked, full, source)
-        axes.append(Axis(keys=(key,), values=tuple((v,) for v in checked), source_key=full))
-    return axes
-
-
-def _check_unique(values: Sequence[Any], where: str, source: Path) -> None:
+def _axis(columns: Mapping[str, list[Any]], where: str, source: Path, zipped: bool) -> Axis:
+    """An axis of ``columns`` (key -> its values, of equal lengths), path values made absolute, each value (a zip
+    group's: each row) once."""
+    resolved = {key: [_resolve_path_value(key, v, source) for v in values] for key, values in columns.items()}
+    rows = tuple(zip(*resolved.values()))
     seen: dict[str, int] = {}
-    for i, v in enumerate(values):
-        token = json.dumps(v, sort_keys=True)
+    for i, value in enumerate(list(row) if zipped else row[0] for row in rows):
+        token = json.dumps(value, sort_keys=True)
         if token in seen:
-            raise _err(f"{where}[{i}]", f"value {v!r} repeats {where}[{seen[token]}]; each grid value once "
+            raise _err(f"{where}[{i}]", f"value {value!r} repeats {where}[{seen[token]}]; each grid value once "
                        "(use 'seeds' for repetitions)", source)
         seen[token] = i
+    return Axis(keys=tuple(resolved), values=rows, source_key=where)
+
+
+def _parse_grid(raw: Mapping[str, list[Any]] | None, where: str, source: Path) -> list[Axis]:
+    return [_axis({key: values}, f"{where}.{key}", source, zipped=False) for key, values in (raw or {}).items()]
 
 
 def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
@@ -341,14 +340,10 @@ def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
         checked = _section(_AXES, group, gwhere, source)
         if not checked:
             raise _err(gwhere, "a zip group needs at least one key -> list of values", source)
-        columns = {key: [_resolve_path_value(key, v, source) for v in values] for key, values in checked.items()}
-        if len({len(column) for column in columns.values()}) != 1:
-            desc = ", ".join(f"{k}: {len(column)}" for k, column in columns.items())
+        if len({len(column) for column in checked.values()}) != 1:
+            desc = ", ".join(f"{k}: {len(column)}" for k, column in checked.items())
             raise _err(gwhere, f"zipped lists must have equal lengths, got {desc}", source)
-        keys = tuple(columns)
-        rows = list(zip(*columns.values()))
-        _check_unique([list(r) for r in rows], gwhere, source)
-        axes.append(Axis(keys=keys, values=tuple(rows), source_key=gwhere))
+        axes.append(_axis(checked, gwhere, source, zipped=True))
     return axes
 
 

@@ -141,6 +141,22 @@ def test_bad_sweep_files_name_key_and_file(tmp_path, label, data, key):
     assert str(path) in str(info.value)
 
 
+@pytest.mark.parametrize(("change", "message"), [
+    ({"grid": {"loss.sigma": [1.2, 0.8, 1.2]}},
+     "grid.loss.sigma[2] (in {path}): value 1.2 repeats grid.loss.sigma[0]; each grid value once (use 'seeds' for "
+     "repetitions)"),
+    ({"zip": {"model.backbone": ["a", "a"], "model.variant": ["x", "x"]}},
+     "zip[1] (in {path}): value ['a', 'x'] repeats zip[0]; each grid value once (use 'seeds' for repetitions)"),
+    ({"zip": [{"model.variant": ["x", "y"]}, {"model.backbone": ["a", "a"]}]},
+     "zip[1][1] (in {path}): value ['a'] repeats zip[1][0]; each grid value once (use 'seeds' for repetitions)"),
+], ids=["grid", "zip", "zip group of one key"])
+def test_a_repeated_grid_value_or_zip_row_is_named_with_its_first_position(tmp_path, change, message):
+    path = write_sweep(tmp_path, with_change(**change))
+    with pytest.raises(SweepError) as info:
+        load_sweep(path)
+    assert str(info.value) == message.format(path=path)
+
+
 def test_not_yaml_and_not_mapping(tmp_path):
     with pytest.raises(SweepError, match="not valid YAML"):
         load_sweep(write_sweep(tmp_path, "name: [unclosed\n"))
