@@ -9,35 +9,13 @@ processes, ``ray_constants.ENABLE_RAY_CLUSTER`` for this one, read when Ray is i
 
 from __future__ import annotations
 
-import contextlib
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 LOOPBACK = "127.0.0.1"
 #: Ray's single-machine switch (named for Windows / macOS, honoured on Linux too): loopback as the node IP.
 SINGLE_MACHINE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
-
-
-@contextlib.contextmanager
-def _single_machine_mode(env: Mapping[str, str]) -> Iterator[None]:
-    """For the block: ``env`` and :data:`SINGLE_MACHINE_ENV` in ``os.environ`` (Ray's processes inherit them) and
-    Ray's ``ENABLE_RAY_CLUSTER = False`` (so ``ray.init`` keeps ``127.0.0.1`` as node IP); then both restored."""
-    from ray._private import ray_constants
-
-    values = {**env, SINGLE_MACHINE_ENV: "0"}
-    saved, previous = {key: os.environ.get(key) for key in values}, ray_constants.ENABLE_RAY_CLUSTER
-    os.environ.update(values)
-    ray_constants.ENABLE_RAY_CLUSTER = False
-    try:
-        yield
-    finally:
-        ray_constants.ENABLE_RAY_CLUSTER = previous
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 def start_local_ray(
@@ -50,10 +28,24 @@ def start_local_ray(
     (after ``ray.shutdown()``) if Ray did not take 127.0.0.1 as the node IP.
     """
     import ray
+    from ray._private import ray_constants
 
-    with _single_machine_mode(env or {}):
+    # For ray.init: ``env`` and SINGLE_MACHINE_ENV in os.environ (Ray's processes inherit them) and Ray's
+    # ENABLE_RAY_CLUSTER = False (so ray.init keeps 127.0.0.1 as node IP); then both restored.
+    values = {**(env or {}), SINGLE_MACHINE_ENV: "0"}
+    saved, previous = {key: os.environ.get(key) for key in values}, ray_constants.ENABLE_RAY_CLUSTER
+    os.environ.update(values)
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
         ray.init(address="local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
                  log_to_driver=log_to_driver, _node_ip_address=LOOPBACK, **init_kwargs)
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = previous
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
     node_ip = ray.util.get_node_ip_address()
     if node_ip != LOOPBACK:
         ray.shutdown()
