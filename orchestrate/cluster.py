@@ -1,13 +1,8 @@
-"""Joining a Ray cluster safely: warn when the cluster is reached over the network without authentication, and
-pass the MLflow client's credentials on to the trials.
-
-:func:`warn_if_unauthenticated` prints one line when the driver joins a non-loopback address while Ray's token
-authentication (``RAY_AUTH_MODE=token``, Ray ≥ 2.52) is off or missing; loopback addresses (``127.0.0.0/8``,
-``::1``, ``localhost``) never warn, and a host name other than ``localhost`` counts as remote (it is not
-resolved). Trials on other nodes do not inherit the driver's environment: :func:`variables_set` picks the
-credential variables set here (MLflow's, :data:`TRACKING_CREDENTIAL_VARS`, and an object store's,
-:data:`orchestrate.storage.STORAGE_CREDENTIAL_VARS`) that the sweep passes on through the job's ``runtime_env``.
-See docs/sweeps.md, "On a cluster: tracking server and security".
+"""Joining a Ray cluster safely: warn when the cluster is reached over the network without authentication
+(:func:`warn_if_unauthenticated`: Ray's ``RAY_AUTH_MODE=token`` off or missing, loopback never warns), and pick
+the credential variables that the sweep passes on to trials on other nodes through the job's ``runtime_env``
+(:func:`variables_set`: MLflow's and an object store's, which trials there do not inherit). See docs/sweeps.md,
+"On a cluster: tracking server and security".
 """
 
 from __future__ import annotations

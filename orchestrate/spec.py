@@ -216,6 +216,8 @@ def _scalar(value: Any) -> Any:
     raise ConfigError("", f"value {value!r} must be a number, string, bool, null or a flat list of those")
 
 
+_BASE_FIX = ("name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped under acfnet/configs, or a path "
+             "relative to the sweep file)")
 _MAPPING = dict[str, Any] | None
 _KEY = Annotated[str, AfterValidator(_dotted_key)]
 _VALUE = Annotated[Any, AfterValidator(_scalar)]
@@ -256,8 +258,7 @@ class SweepFile(SmokeSection):
     ``base``, two retries by default) and its own; sections are checked by :func:`load_sweep`."""
 
     name: str
-    base: str = field(metadata={"doc": "name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
-                                       "under acfnet/configs, or a path relative to the sweep file)"})
+    base: str = field(metadata={"doc": _BASE_FIX})
     metric: Any = field(metadata={"doc": "e.g. 'metric: {name: val/epe, mode: min}'"})
     description: str | None = None
     retries: Annotated[int, Ge(0)] = 2
@@ -280,8 +281,7 @@ def _err(key: str, message: str, source: Path) -> SweepError:
 def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
     """``base`` relative to the sweep file, else a shipped config name under acfnet/configs."""
     if not isinstance(base, str) or not base or "\x00" in base:
-        raise _err(key, "missing: name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
-                   "under acfnet/configs, or a path relative to the sweep file)", source)
+        raise _err(key, f"missing: {_BASE_FIX}", source)
     candidates = [(source.parent / base).resolve(), (SHIPPED_CONFIGS / base).resolve()]
     if not base.endswith((".yaml", ".yml")):
         candidates.append((SHIPPED_CONFIGS / f"{base}.yaml").resolve())
