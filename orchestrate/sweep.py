@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 import uuid
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -29,10 +30,10 @@ from typing import Any
 from acfnet.errors import ConfigError
 from orchestrate.cluster import TRACKING_CREDENTIAL_VARS, variables_set, warn_if_unauthenticated
 from orchestrate.local_ray import start_local_ray
-from orchestrate.notices import kept_trials_notice, missing_data_warning
 from orchestrate.report import TrialRow, console_table, write_report
 from orchestrate.spec import (
     DEFAULT_MAX_TRIALS,
+    MISSING_DATA_FIX,
     ResolvedTrial,
     SweepSpec,
     expand_trials,
@@ -102,6 +103,22 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
     lines.append(f"{len(resolved)} trials ({len(resolved) // max(1, len(spec.seeds))} grid points × "
                  f"{len(spec.seeds)} seeds), {spec.resources.describe()} each")
     return "\n".join(lines)
+
+
+def missing_data_warning(spec: SweepSpec, resolved: Sequence[ResolvedTrial]) -> str | None:
+    """``--dry-run``'s warning when trials' dataset folders are missing (the real run refuses them), else None."""
+    problems = Counter(trial.missing_data for trial in resolved if trial.missing_data)
+    if not problems:
+        return None
+    lines = [f"warning: {problem} for {count} of {len(resolved)} trial(s)" for problem, count in problems.items()]
+    return "\n".join([*lines, f"  {MISSING_DATA_FIX}; the real run ({spec.source}) refuses to start until then."])
+
+
+def kept_trials_notice(count: int) -> str | None:
+    """What a re-run of a sweep says about the trials an earlier run finished (None when there are none)."""
+    if count < 1:
+        return None
+    return f"{count} trial{'s' if count != 1 else ''} finished earlier, kept; --fresh to start over"
 
 
 # ------------------------------------------------------------------------------------------------ Ray glue

@@ -8,9 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from orchestrate.notices import kept_trials_notice
 from orchestrate.spec import expand_trials, load_sweep
-from orchestrate.sweep import main, prepare, run_sweep
+from orchestrate.sweep import kept_trials_notice, main, prepare, run_sweep
 from tests.orchestrate.conftest import write_tiny_sweep
 from tests.orchestrate.test_rerun_failed import FakeTune, fake_tune  # noqa: F401 (a fixture)
 
