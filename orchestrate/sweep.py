@@ -37,8 +37,8 @@ from orchestrate.spec import (
     ResolvedTrial,
     SweepSpec,
     expand_trials,
-    format_override,
     load_sweep,
+    override_strings,
     resolve_trial_configs,
     tracking_overrides,
 )
@@ -90,12 +90,12 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
              f"  storage: {spec.storage}" + (f"   workdir: {spec.workdir}" if spec.workdir != spec.storage else ""),
              f"  mlflow: {spec.mlflow.tracking_uri} (experiment {spec.mlflow.experiment!r})"]
     if spec.overrides:
-        lines.append("  overrides (all trials): " + " ".join(format_override(k, v) for k, v in spec.overrides.items()))
+        lines.append("  overrides (all trials): " + " ".join(override_strings(spec.overrides)))
     lines.append("")
     width = max((len(r.plan.trial_id) for r in resolved), default=5)
     for item in resolved:
         plan = item.plan
-        grid = " ".join(format_override(k, v) for k, v in plan.point.items()) or "(base)"
+        grid = " ".join(override_strings(plan.point)) or "(base)"
         status = "  [finished]" if plan.trial_id in finished else ""
         lines.append(f"  {plan.index + 1:>3}. {plan.trial_id:<{width}}  {grid} train.seed={plan.seed}  "
                      f"[{spec.resources.describe()}]{status}")
