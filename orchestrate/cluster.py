@@ -73,8 +73,7 @@ def unauthenticated_join_warning(address: str, auth_mode: str | None) -> str | N
 
 def warn_if_unauthenticated(address: str, stream: TextIO | None = None) -> str | None:
     """Print :func:`unauthenticated_join_warning` for ``address`` (one line on stderr); returns it."""
-    message = unauthenticated_join_warning(address, ray_auth_mode())
-    if message:
+    if message := unauthenticated_join_warning(address, ray_auth_mode()):
         print(message, file=stream or sys.stderr, flush=True)
     return message
 

@@ -202,8 +202,7 @@ def _free_dead_attempts(payload: Mapping[str, Any]) -> None:
     so that this attempt's workers can be scheduled; says so on stderr."""
     from orchestrate.placement_groups import remove_orphaned_placement_groups
 
-    removed = remove_orphaned_placement_groups()
-    if removed:
+    if removed := remove_orphaned_placement_groups():
         print(f"trial {payload['trial_id']}: removed {len(removed)} placement group(s) left by a dead attempt's "
               f"workers: {', '.join(removed)}", file=sys.stderr, flush=True)
 
