@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -29,8 +30,9 @@ from typing import Any
 
 from acfnet.errors import ConfigError
 from orchestrate.cluster import TRACKING_CREDENTIAL_VARS, variables_set, warn_if_unauthenticated
+from orchestrate.console import RAY_INIT_NOISE, hidden_native_lines, quiet_logs
 from orchestrate.local_ray import start_local_ray
-from orchestrate.report import TrialRow, console_table, write_report
+from orchestrate.report import TrialRow, ablation_columns, console_table, group_rows, write_report
 from orchestrate.spec import (
     DEFAULT_MAX_TRIALS,
     MISSING_DATA_FIX,
@@ -168,8 +170,6 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
         return False
     address = address or os.environ.get("RAY_ADDRESS") or None
     env = trial_worker_env()
-    from orchestrate.console import RAY_INIT_NOISE, hidden_native_lines
-
     quiet = {} if verbose else {"logging_level": logging.WARNING}  # no "Started a local Ray instance." banner
     with hidden_native_lines(RAY_INIT_NOISE, enabled=not verbose):  # Ray's C++ auth-token line
         if address:
@@ -261,8 +261,6 @@ def run_sweep(
     ``wipe_out_dir_on_kill`` deleting their ``out_dir`` first (fault injection for tests; a restored experiment
     keeps the payloads it recorded)."""
     stream = stream or sys.stdout
-    from orchestrate.console import quiet_logs
-
     quiet_logs(verbose)
     timings: dict[str, float] = {}
     t0 = time.time()
@@ -375,10 +373,6 @@ def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mappin
 def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequence[TrialRow]) -> None:
     """The parent run gets each trial's value (``trial/<id>``), the best grid point's mean (``best/<metric>``) and
     the grid-point table (``report/ablation.json``); the experiment gets the sweep's runs view."""
-    import re
-
-    from orchestrate.report import ablation_columns, group_rows
-
     for row in rows:
         if row.status == "finished" and row.value is not None:
             key = re.sub(r"[^A-Za-z0-9_\-./: ]", ":", f"trial/{row.trial_id}")
