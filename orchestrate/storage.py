@@ -11,6 +11,7 @@ file system reads them from the environment (``AWS_ACCESS_KEY_ID`` ...), which t
 from __future__ import annotations
 
 import re
+import shutil
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit, urlunsplit
@@ -110,8 +111,6 @@ def delete_tree(location: Storage) -> bool:
     if not is_folder(location):
         return False
     if isinstance(location, Path):
-        import shutil
-
         shutil.rmtree(location)
     else:
         filesystem, path = open_uri(location)

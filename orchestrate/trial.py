@@ -15,6 +15,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import posixpath
+import re
 import shutil
 import sys
 import tempfile
@@ -24,6 +26,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from acfnet.config import load_config
 from acfnet.engine.checkpoint import list_step_checkpoints, sidecar_path
 from acfnet.engine.results import BEST_CHECKPOINT, CHECKPOINT_DIR
 from acfnet.errors import CheckpointError
@@ -96,9 +99,6 @@ def existing_checkpoint(checkpoint: Any) -> Any:
     from the newest one still in storage, which is later, not earlier, than the one named."""
     if checkpoint is None:
         return None
-    import posixpath
-    import re
-
     import pyarrow.fs as pafs
     from ray import tune
 
@@ -145,12 +145,6 @@ def _record_interval(out_dir: Path, start: float, end: float) -> None:
         os.fsync(handle.fileno())
 
 
-def _load_trial_config(payload: Mapping[str, Any]) -> Any:
-    from acfnet.config import load_config
-
-    return load_config(payload["base"], payload["overrides"])
-
-
 def run_trial(config: dict[str, Any]) -> None:
     """Ray Tune function trainable (``config["trial"]`` is the payload)."""
     if "torch" not in sys.modules:  # OpenMP reads it when torch loads (orchestrate.sweep.trial_worker_env's policy)
@@ -167,7 +161,7 @@ def run_trial(config: dict[str, Any]) -> None:
         from orchestrate.tune_glue import TuneReportHook
 
         events = TuneReportHook(payload, report_to_tune)
-        cfg = _load_trial_config(payload)
+        cfg = load_config(payload["base"], payload["overrides"])
         try:
             train(cfg, out_dir, resume=resume, hooks=[events])
         finally:
@@ -190,7 +184,8 @@ def _ddp_worker_loop(loop_config: dict[str, Any]) -> None:
 
     payload, queue = loop_config["payload"], loop_config["queue"]
     events = QueueReportHook(payload, queue)
-    train(_load_trial_config(payload), Path(payload["out_dir"]), resume=loop_config["resume"], hooks=[events])
+    cfg = load_config(payload["base"], payload["overrides"])
+    train(cfg, Path(payload["out_dir"]), resume=loop_config["resume"], hooks=[events])
     events.flush()
     rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
     if rank == 0:
