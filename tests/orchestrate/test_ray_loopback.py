@@ -224,3 +224,35 @@ def test_ddp_rendezvous_store_listens_on_the_master_address_only(tmp_path):
     # ...ours: the store is there, and every socket on its port is on the loopback.
     assert bound["rows"], "rank 0 hosts no store on MASTER_PORT"
     assert all(is_loopback(ipaddress.ip_address(r["address"])) for r in bound["rows"]), bound["rows"]
+
+
+@pytest.mark.parametrize("init_fails", [False, True], ids=["started", "ray.init raised"])
+def test_start_local_ray_sets_single_machine_mode_for_ray_init_only(monkeypatch, init_fails):
+    """During ``ray.init`` (replaced here: no Ray starts) the raylet's ``env`` and single-machine mode are set; after
+    it, started or not, the environment and ``ENABLE_RAY_CLUSTER`` are what they were."""
+    ray = pytest.importorskip("ray")
+    from ray._private import ray_constants
+
+    from orchestrate import local_ray
+
+    monkeypatch.setenv(local_ray.SINGLE_MACHINE_ENV, "1")
+    monkeypatch.delenv("ACFNET_TEST_RAYLET_VAR", raising=False)
+    before = ray_constants.ENABLE_RAY_CLUSTER
+    seen: dict = {}
+
+    def fake_init(**kwargs):
+        seen.update(env=dict(os.environ), cluster=ray_constants.ENABLE_RAY_CLUSTER, node_ip=kwargs["_node_ip_address"])
+        if init_fails:
+            raise RuntimeError("no Ray here")
+
+    monkeypatch.setattr(ray, "init", fake_init)
+    monkeypatch.setattr(ray.util, "get_node_ip_address", lambda: local_ray.LOOPBACK)
+    if init_fails:
+        with pytest.raises(RuntimeError, match="no Ray here"):
+            local_ray.start_local_ray(num_cpus=1, env={"ACFNET_TEST_RAYLET_VAR": "yes"})
+    else:
+        local_ray.start_local_ray(num_cpus=1, env={"ACFNET_TEST_RAYLET_VAR": "yes"})
+    assert seen["env"]["ACFNET_TEST_RAYLET_VAR"] == "yes" and seen["env"][local_ray.SINGLE_MACHINE_ENV] == "0"
+    assert seen["cluster"] is False and seen["node_ip"] == "127.0.0.1"
+    assert "ACFNET_TEST_RAYLET_VAR" not in os.environ and os.environ[local_ray.SINGLE_MACHINE_ENV] == "1"
+    assert ray_constants.ENABLE_RAY_CLUSTER == before
