@@ -216,6 +216,8 @@ def _scalar(value: Any) -> Any:
     raise ConfigError("", f"value {value!r} must be a number, string, bool, null or a flat list of those")
 
 
+_BASE_FIX = ("name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped under acfnet/configs, or a path "
+             "relative to the sweep file)")
 _MAPPING = dict[str, Any] | None
 _KEY = Annotated[str, AfterValidator(_dotted_key)]
 _VALUE = Annotated[Any, AfterValidator(_scalar)]
@@ -256,8 +258,7 @@ class SweepFile(SmokeSection):
     ``base``, two retries by default) and its own; sections are checked by :func:`load_sweep`."""
 
     name: str
-    base: str = field(metadata={"doc": "name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
-                                       "under acfnet/configs, or a path relative to the sweep file)"})
+    base: str = field(metadata={"doc": _BASE_FIX})
     metric: Any = field(metadata={"doc": "e.g. 'metric: {name: val/epe, mode: min}'"})
     description: str | None = None
     retries: Annotated[int, Ge(0)] = 2
@@ -280,8 +281,7 @@ def _err(key: str, message: str, source: Path) -> SweepError:
 def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
     """``base`` relative to the sweep file, else a shipped config name under acfnet/configs."""
     if not isinstance(base, str) or not base or "\x00" in base:
-        raise _err(key, "missing: name a training config (e.g. 'sceneflow_acfnet_uniform.yaml', shipped "
-                   "under acfnet/configs, or a path relative to the sweep file)", source)
+        raise _err(key, f"missing: {_BASE_FIX}", source)
     candidates = [(source.parent / base).resolve(), (SHIPPED_CONFIGS / base).resolve()]
     if not base.endswith((".yaml", ".yml")):
         candidates.append((SHIPPED_CONFIGS / f"{base}.yaml").resolve())
@@ -311,24 +311,23 @@ def _parse_overrides(raw: Mapping[str, Any] | None, source: Path) -> dict[str, A
     return {key: _resolve_path_value(key, value, source) for key, value in (raw or {}).items()}
 
 
-def _parse_grid(raw: Mapping[str, list[Any]] | None, where: str, source: Path) -> list[Axis]:
-    axes = []
-    for key, values in (raw or {}).items():
-        full = f"{where}.{key}"
-        checked = [_resolve_path_value(key, v, source) for v in values]
-        _check_unique(checked, full, source)
-        axes.append(Axis(keys=(key,), values=tuple((v,) for v in checked), source_key=full))
-    return axes
-
-
-def _check_unique(values: Sequence[Any], where: str, source: Path) -> None:
+def _axis(columns: Mapping[str, list[Any]], where: str, source: Path, zipped: bool) -> Axis:
+    """An axis of ``columns`` (key -> its values, of equal lengths), path values made absolute, each value (a zip
+    group's: each row) once."""
+    resolved = {key: [_resolve_path_value(key, v, source) for v in values] for key, values in columns.items()}
+    rows = tuple(zip(*resolved.values()))
     seen: dict[str, int] = {}
-    for i, v in enumerate(values):
-        token = json.dumps(v, sort_keys=True)
+    for i, value in enumerate(list(row) if zipped else row[0] for row in rows):
+        token = json.dumps(value, sort_keys=True)
         if token in seen:
-            raise _err(f"{where}[{i}]", f"value {v!r} repeats {where}[{seen[token]}]; each grid value once "
+            raise _err(f"{where}[{i}]", f"value {value!r} repeats {where}[{seen[token]}]; each grid value once "
                        "(use 'seeds' for repetitions)", source)
         seen[token] = i
+    return Axis(keys=tuple(resolved), values=rows, source_key=where)
+
+
+def _parse_grid(raw: Mapping[str, list[Any]] | None, where: str, source: Path) -> list[Axis]:
+    return [_axis({key: values}, f"{where}.{key}", source, zipped=False) for key, values in (raw or {}).items()]
 
 
 def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
@@ -341,14 +340,10 @@ def _parse_zip(raw: Any, where: str, source: Path) -> list[Axis]:
         checked = _section(_AXES, group, gwhere, source)
         if not checked:
             raise _err(gwhere, "a zip group needs at least one key -> list of values", source)
-        columns = {key: [_resolve_path_value(key, v, source) for v in values] for key, values in checked.items()}
-        if len({len(column) for column in columns.values()}) != 1:
-            desc = ", ".join(f"{k}: {len(column)}" for k, column in columns.items())
+        if len({len(column) for column in checked.values()}) != 1:
+            desc = ", ".join(f"{k}: {len(column)}" for k, column in checked.items())
             raise _err(gwhere, f"zipped lists must have equal lengths, got {desc}", source)
-        keys = tuple(columns)
-        rows = list(zip(*columns.values()))
-        _check_unique([list(r) for r in rows], gwhere, source)
-        axes.append(Axis(keys=keys, values=tuple(rows), source_key=gwhere))
+        axes.append(_axis(checked, gwhere, source, zipped=True))
     return axes
 
 

@@ -15,11 +15,13 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import signal
 import sys
 import threading
 import time
 import uuid
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -28,16 +30,17 @@ from typing import Any
 
 from acfnet.errors import ConfigError
 from orchestrate.cluster import TRACKING_CREDENTIAL_VARS, variables_set, warn_if_unauthenticated
+from orchestrate.console import RAY_INIT_NOISE, hidden_native_lines, quiet_logs
 from orchestrate.local_ray import start_local_ray
-from orchestrate.notices import kept_trials_notice, missing_data_warning
-from orchestrate.report import TrialRow, console_table, write_report
+from orchestrate.report import TrialRow, ablation_columns, console_table, group_rows, write_report
 from orchestrate.spec import (
     DEFAULT_MAX_TRIALS,
+    MISSING_DATA_FIX,
     ResolvedTrial,
     SweepSpec,
     expand_trials,
-    format_override,
     load_sweep,
+    override_strings,
     resolve_trial_configs,
     tracking_overrides,
 )
@@ -89,12 +92,12 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
              f"  storage: {spec.storage}" + (f"   workdir: {spec.workdir}" if spec.workdir != spec.storage else ""),
              f"  mlflow: {spec.mlflow.tracking_uri} (experiment {spec.mlflow.experiment!r})"]
     if spec.overrides:
-        lines.append("  overrides (all trials): " + " ".join(format_override(k, v) for k, v in spec.overrides.items()))
+        lines.append("  overrides (all trials): " + " ".join(override_strings(spec.overrides)))
     lines.append("")
     width = max((len(r.plan.trial_id) for r in resolved), default=5)
     for item in resolved:
         plan = item.plan
-        grid = " ".join(format_override(k, v) for k, v in plan.point.items()) or "(base)"
+        grid = " ".join(override_strings(plan.point)) or "(base)"
         status = "  [finished]" if plan.trial_id in finished else ""
         lines.append(f"  {plan.index + 1:>3}. {plan.trial_id:<{width}}  {grid} train.seed={plan.seed}  "
                      f"[{spec.resources.describe()}]{status}")
@@ -102,6 +105,22 @@ def describe_trials(spec: SweepSpec, resolved: Sequence[ResolvedTrial], finished
     lines.append(f"{len(resolved)} trials ({len(resolved) // max(1, len(spec.seeds))} grid points × "
                  f"{len(spec.seeds)} seeds), {spec.resources.describe()} each")
     return "\n".join(lines)
+
+
+def missing_data_warning(spec: SweepSpec, resolved: Sequence[ResolvedTrial]) -> str | None:
+    """``--dry-run``'s warning when trials' dataset folders are missing (the real run refuses them), else None."""
+    problems = Counter(trial.missing_data for trial in resolved if trial.missing_data)
+    if not problems:
+        return None
+    lines = [f"warning: {problem} for {count} of {len(resolved)} trial(s)" for problem, count in problems.items()]
+    return "\n".join([*lines, f"  {MISSING_DATA_FIX}; the real run ({spec.source}) refuses to start until then."])
+
+
+def kept_trials_notice(count: int) -> str | None:
+    """What a re-run of a sweep says about the trials an earlier run finished (None when there are none)."""
+    if count < 1:
+        return None
+    return f"{count} trial{'s' if count != 1 else ''} finished earlier, kept; --fresh to start over"
 
 
 # ------------------------------------------------------------------------------------------------ Ray glue
@@ -151,8 +170,6 @@ def _init_ray(address: str | None, num_cpus: int | None, num_gpus: float | None,
         return False
     address = address or os.environ.get("RAY_ADDRESS") or None
     env = trial_worker_env()
-    from orchestrate.console import RAY_INIT_NOISE, hidden_native_lines
-
     quiet = {} if verbose else {"logging_level": logging.WARNING}  # no "Started a local Ray instance." banner
     with hidden_native_lines(RAY_INIT_NOISE, enabled=not verbose):  # Ray's C++ auth-token line
         if address:
@@ -244,8 +261,6 @@ def run_sweep(
     ``wipe_out_dir_on_kill`` deleting their ``out_dir`` first (fault injection for tests; a restored experiment
     keeps the payloads it recorded)."""
     stream = stream or sys.stdout
-    from orchestrate.console import quiet_logs
-
     quiet_logs(verbose)
     timings: dict[str, float] = {}
     t0 = time.time()
@@ -358,10 +373,6 @@ def _finish(spec: SweepSpec, resolved: Sequence[ResolvedTrial], outcomes: Mappin
 def _log_parent_metrics(runs: Any, parent_id: str, spec: SweepSpec, rows: Sequence[TrialRow]) -> None:
     """The parent run gets each trial's value (``trial/<id>``), the best grid point's mean (``best/<metric>``) and
     the grid-point table (``report/ablation.json``); the experiment gets the sweep's runs view."""
-    import re
-
-    from orchestrate.report import ablation_columns, group_rows
-
     for row in rows:
         if row.status == "finished" and row.value is not None:
             key = re.sub(r"[^A-Za-z0-9_\-./: ]", ":", f"trial/{row.trial_id}")
