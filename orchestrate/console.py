@@ -39,11 +39,9 @@ ANSI_UP_AND_CLEAR = "\x1b[{n}F\x1b[J"  # cursor to the start of the line n lines
 @contextlib.contextmanager
 def hidden_native_lines(patterns: Sequence[str], *, enabled: bool = True) -> Iterator[None]:
     """Drop the lines containing one of ``patterns`` that anything in this process (C++ included) writes to
-    file descriptor 2 during the block; every other line is written to stderr afterwards, in order.
-
-    For Ray's core, which prints e.g. "Generated new authentication token and saved to ..." from C++ while
-    ``ray.init`` runs, before any log level applies. Processes started in the block inherit the capture as their
-    stderr only for what they write before it ends (Ray's own servers write to their log files)."""
+    file descriptor 2 during the block (:data:`RAY_INIT_NOISE`: no log level applies to it); every other line is
+    written to stderr afterwards, in order. Processes started in the block inherit the capture as their stderr only
+    for what they write before it ends (Ray's own servers write to their log files)."""
     if not enabled:
         yield
         return

@@ -1,11 +1,7 @@
 """``python -m orchestrate.evaluate SWEEP_FILE [--smoke] [--dataset NAME ...]`` — score every trial of a sweep.
 
-Each finished trial's final checkpoint (``--checkpoint best``: its ``best.pt``) goes through ``python -m acfnet
-evaluate``, one process each, on the held-out ``--split`` of its own dataset and zero-shot on every ``--dataset
-NAME``, into ``<workdir>/evaluation/<set>/<trial id>/`` (kept on a re-run with the same arguments). Per set, the
-grid points' mean ± sample std over seeds, every pair of points compared on EPE and bad-3 (Welch's t-test) and
-the mean sparsification curves go to ``<workdir>/evaluation/``; each trial's numbers to its MLflow child run
-(``<set>/<metric>``), the summary files to the parent run. See docs/sweeps.md, "Every trial on a test set".
+Each finished trial through ``python -m acfnet evaluate`` on each set, the grid points compared over seeds in
+``<workdir>/evaluation/`` and the numbers in the sweep's MLflow runs: see docs/sweeps.md, "Every trial on a test set".
 """
 
 from __future__ import annotations

@@ -1,13 +1,9 @@
 """How the MLflow 3.x UI shows a sweep: a training experiment, and a saved runs view of its ablation.
 
-:func:`mark_training` tags the experiment ``mlflow.experimentKind`` so that the UI opens its runs table, not its
-GenAI layout. :func:`publish_view` stores a *shared view* (the experiment tag ``mlflow.sharedViewState.<key>``,
-loaded by ``#/experiments/<id>/runs?viewStateShareKey=<key>``, :func:`runs_view_url`): the children of the sweep's
-parent run, flat (a shared view cannot expand a row), sorted by the metric, best first, with the grid keys, the
-seed, the metric, the evaluations' numbers and the duration as columns. It is derived from the store alone (the
-parent's ``sweep.metric`` / ``sweep.mode`` params, the children's ``grid.<key>`` tags), so any sweep that has run
-gets one. The tags and URL parameters were read from the UI that ``mlflow`` 3.18 bundles; see docs/sweeps.md,
-"The ablation in the MLflow UI".
+:func:`mark_training` makes the UI open the experiment's runs table, not its GenAI layout; :func:`publish_view`
+stores a *shared view* of the sweep's trials (loaded by :func:`runs_view_url`), derived from the store alone, so
+any sweep that has run gets one. Tags and URL parameters as the UI of ``mlflow`` 3.18 reads them; see
+docs/sweeps.md, "The ablation in the MLflow UI".
 """
 
 from __future__ import annotations
@@ -39,7 +35,9 @@ EVALUATION_COLUMNS = ("epe", "sparsification/ause")
 
 
 def publish_view(client: Any, experiment_id: str, parent_run_id: str) -> str:
-    """Store the sweep's runs view as an experiment tag (see the module docstring); returns its share key."""
+    """Store the sweep's runs view (experiment tag ``mlflow.sharedViewState.<key>``): the parent's children, flat
+    (a shared view cannot expand a row), best first; the grid keys, seed, metric, evaluations and duration as
+    columns (from the parent's ``sweep.*`` params and the children's ``grid.<key>`` tags). Returns its share key."""
     parent = client.get_run(parent_run_id)
     metric = parent.data.params.get("sweep.metric", "")
     children_filter = f"tags.`{TAG_PARENT}` = '{parent_run_id}'"

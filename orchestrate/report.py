@@ -73,17 +73,15 @@ def group_rows(spec: SweepSpec, rows: Sequence[TrialRow]) -> list[GroupRow]:
             group.values.append(row.value)
     better = min if spec.metric.mode == "min" else max
     for group in groups.values():
-        done = [t for t in group.trials if t.status == "finished" and t.value is not None]
-        group.best = better(done, key=lambda t: t.value) if done else None
+        done = (t for t in group.trials if t.status == "finished" and t.value is not None)
+        group.best = better(done, key=lambda t: t.value, default=None)
         group.trials.sort(key=lambda t: t.seed)
     sign = 1.0 if spec.metric.mode == "min" else -1.0
     return sorted(groups.values(), key=lambda g: (1, 0.0) if g.mean is None else (0, sign * g.mean))
 
 
-def _fmt(value: float | None, digits: int = 4) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "—"
-    return f"{value:.{digits}f}"
+def _fmt(value: float | None) -> str:
+    return "—" if value is None or math.isnan(value) else f"{value:.4f}"
 
 
 def metric_axis_label(name: str, mode: str | None = None) -> str:
@@ -126,11 +124,10 @@ def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
              f"{list(spec.seeds)}. Sweep file: `{spec.source}`. Storage: `{spec.storage}`.", "",
              markdown_table(["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"], points), "",
              "## Trials", "", markdown_table(["trial", "seed", metric, "status", "checkpoint", "MLflow run"], trials)]
-    failed = [r for r in rows if r.error]
-    if failed:
-        lines += ["", "## Errors", ""]
-        lines += [f"- `{row.trial_id}`: {markdown_cell((row.error or '').strip().splitlines()[-1][:500])}"
-                  for row in failed]
+    errors = [f"- `{row.trial_id}`: {markdown_cell(row.error.strip().splitlines()[-1][:500])}" for row in rows
+              if row.error]
+    if errors:
+        lines += ["", "## Errors", "", *errors]
     return "\n".join(lines) + "\n"
 
 

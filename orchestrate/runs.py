@@ -4,14 +4,13 @@ MLflow is the record of the runs: no run id is kept anywhere else. Every run is 
 new one is created:
 
     parent: orchestrate.role=parent, orchestrate.sweep=<name>, orchestrate.storage=<abs storage>,
-            orchestrate.sweep_uid=<the Tune experiment's id> (a --fresh start makes a new experiment with a new
-            id, hence new runs; the id is recorded in every trial's payload, i.e. in the Tune experiment)
+            orchestrate.sweep_uid=<the Tune experiment's id> (a --fresh start, a new experiment, gets new runs)
     child:  orchestrate.role=trial,  orchestrate.trial_id=<id>, mlflow.parentRunId=<parent run id>
 
-So retries (Ray restarts the trial process) and resumes (the same command run again) log into the same runs.
-Children are created ``SCHEDULED`` before Ray starts; the acfnet trainer attaches to its child (``tracking.run_id``)
-and logs params (the flattened resolved config) and metrics; at the end the driver sets every child ``FINISHED``,
-``FAILED`` (tag ``orchestrate.error``) or ``KILLED`` (interrupted; resumed later): no run stays ``RUNNING``.
+So retries and resumes log into the same runs. Children are created ``SCHEDULED`` before Ray starts, the trainer
+logs into its child (``tracking.run_id``), and the driver ends each ``FINISHED``, ``FAILED`` (tag
+``orchestrate.error``) or ``KILLED`` (interrupted): no run stays ``RUNNING`` (docs/sweeps.md, "The ablation in the
+MLflow UI").
 
 MLflow is imported inside the functions (``orchestrate.spec`` and ``--dry-run`` never import it).
 """
@@ -141,10 +140,9 @@ class SweepRuns:
 
     # --------------------------------------------------------------------------------------- what the UI shows
     def set_trial_times(self, run_id: str, out_dir: Path) -> bool:
-        """Give a child run (created when the sweep started, so that pending trials show) its trial's own span:
-        the first attempt's start and the last attempt's end in ``<out_dir>/orchestrate_intervals.jsonl``. MLflow's
-        API sets end times only: the start is written into the run's row of a database store (SQLite, PostgreSQL,
-        ...); behind an HTTP tracking server only the end is corrected. Returns True if the start time was set."""
+        """Give a child run its trial's own span: the first attempt's start and the last attempt's end in
+        ``<out_dir>/orchestrate_intervals.jsonl`` (the start only in a database store, :func:`_set_start_time`).
+        Returns True if the start time was set."""
         from orchestrate.trial import INTERVALS_FILE
 
         intervals = []

@@ -41,13 +41,10 @@ class InterruptRelay(tune.Callback):
     second-Ctrl+C abort, through ``TUNE_DISABLE_SIGINT_HANDLER``): this callback raises SIGUSR1 at the next step
     of Tune's loop, only when a Python handler (Tune's) is installed for it, so it can never kill the driver."""
 
-    def __init__(self) -> None:
-        self.relayed = False
+    relayed = False  # SIGUSR1 is raised once
 
     def on_step_begin(self, iteration: int, trials: list, **info: Any) -> None:
-        if not INTERRUPTED.is_set() or self.relayed:
-            return
-        if callable(signal.getsignal(signal.SIGUSR1)):
+        if INTERRUPTED.is_set() and not self.relayed and callable(signal.getsignal(signal.SIGUSR1)):
             self.relayed = True
             signal.raise_signal(signal.SIGUSR1)
 
@@ -170,10 +167,7 @@ class TuneReportHook(HookBase):
         this process after its first reported checkpoint, once (the marker file, outside ``out_dir``, records it);
         ``wipe_out_dir`` first deletes ``out_dir``, as if the node's disk were lost."""
         fault = self.payload.get("fault")
-        if not fault:
-            return
-        marker = Path(fault["marker"])
-        if marker.exists():
+        if not fault or (marker := Path(fault["marker"])).exists():
             return
         atomic_write_text(marker, f"killed at {time.time()}\n")
         if fault.get("wipe_out_dir"):
@@ -182,14 +176,10 @@ class TuneReportHook(HookBase):
 
 
 class RetryKeepsResultsJsonLogger(JsonLoggerCallback):
-    """Tune's ``result.json`` writer, minus one way it loses results.
-
-    Tune writes each trial's ``result.json`` in the driver's staging folder and copies it to ``storage`` only
-    now and then. When a trial restarts from a checkpoint (a retry after its process died), Tune's writer first
-    replaces the staging file by the copy in storage, so every result reported since the last copy is gone (and
-    with it points of the summary's curve). Within one driver the staging file is always the newer one, so it is
-    kept; only a driver that has none (an experiment restored by a new run of the command) fetches it from storage.
-    """
+    """Tune's ``result.json`` writer, except that a trial restarting from a checkpoint keeps the driver's staging
+    copy (always the newer one within a driver) instead of replacing it by the lagging copy in storage, which loses
+    the results reported since the last copy; a driver without one (a restored experiment) fetches it from storage.
+    See docs/sweeps.md, "No evaluation lost to a crash"."""
 
     def _restore_from_remote(self, file_name: str, trial: Any) -> None:
         if trial.local_path and (Path(trial.local_path) / file_name).is_file():

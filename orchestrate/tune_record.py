@@ -150,13 +150,10 @@ def trial_outcome(result: Any, status: str, metric: str, download_to: Path | Non
 def outcomes_of(spec: SweepSpec, grid: Any) -> dict[str, TrialOutcome]:
     """Every trial's outcome: ``grid`` (a ``ResultGrid``) gives results, the saved experiment state statuses."""
     recorded = recorded_trials(spec) or {}
-    outcomes = {}
-    for result in grid:
-        trial_id = result.config["trial"]["trial_id"] if result.config else None
-        if trial_id in recorded:
-            outcomes[trial_id] = trial_outcome(result, recorded[trial_id].status, spec.metric.name,
-                                               spec.trials_dir / trial_id / FINAL_CHECKPOINT_DIR)
-    return outcomes
+    results = {result.config["trial"]["trial_id"]: result for result in grid if result.config}
+    return {trial_id: trial_outcome(result, recorded[trial_id].status, spec.metric.name,
+                                    spec.trials_dir / trial_id / FINAL_CHECKPOINT_DIR)
+            for trial_id, result in results.items() if trial_id in recorded}
 
 
 def recorded_outcomes(spec: SweepSpec) -> dict[str, TrialOutcome]:

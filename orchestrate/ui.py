@@ -2,8 +2,7 @@
 
 The store of a sweep file is its ``mlflow.tracking_uri`` (``--smoke``: the smoke run's), that of a storage folder
 (or workdir) its ``mlflow.db``. The UI is bound to 127.0.0.1 (from another machine: ``ssh -L 5000:127.0.0.1:5000
-host``). Before the server starts, the sweep's latest run gets its runs view (:mod:`orchestrate.mlflow_view`) and
-its address is printed; ``--open`` opens it once the server answers, ``--print-url`` prints it and exits.
+host``); the address of the runs view of the sweep's latest run (:mod:`orchestrate.mlflow_view`) is printed first.
 """
 
 from __future__ import annotations
@@ -94,14 +93,13 @@ def open_when_up(url: str, port: int, timeout_s: float = 120.0) -> threading.Thr
 
 
 def free_port(preferred: int) -> int:
-    for port in (preferred, 0):
-        with socket.socket() as sock:
-            try:
-                sock.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return sock.getsockname()[1]
-    raise RuntimeError("no free port on 127.0.0.1")
+    """``preferred`` if it is free on 127.0.0.1, else a free port the system picks."""
+    with socket.socket() as sock:
+        try:
+            sock.bind(("127.0.0.1", preferred))
+        except OSError:
+            sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def ui_command(uri: str, artifacts: str | None, port: int) -> list[str]:

@@ -162,6 +162,19 @@ def test_open_waits_for_the_server_then_opens_the_view(monkeypatch):
     assert opened == ["http://view"]
 
 
+def test_the_ui_takes_its_preferred_port_when_free_and_another_one_when_taken():
+    import socket
+
+    from orchestrate import ui
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        other = ui.free_port(port)
+        assert other not in (port, 0)
+    assert ui.free_port(other) == other
+
+
 def test_the_runs_view_shows_the_evaluations_numbers_once_they_are_logged(sweep_runs):
     _, runs, parent, children = sweep_runs
     first = next(iter(children.values()))

@@ -240,6 +240,34 @@ def test_tunes_result_becomes_the_trials_outcome(tmp_path: Path) -> None:
         "interrupted")
 
 
+def test_the_result_grid_gives_the_outcome_of_every_recorded_trial_only(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each result of the grid is matched to its trial by the payload's id, with the status the experiment
+    recorded; a result without a config, or of a trial the experiment does not hold, is left out."""
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    import orchestrate.tune_record as tune_record
+    from orchestrate.spec import expand_trials, load_sweep
+
+    spec = load_sweep(write_tiny_sweep(tmp_path))
+    ids = [plan.trial_id for plan in expand_trials(spec)]
+    monkeypatch.setattr(tune_record, "recorded_trials", lambda spec: {
+        ids[0]: RecordedTrial({"trial_id": ids[0]}, "ERROR"), ids[1]: RecordedTrial({"trial_id": ids[1]}, "RUNNING")})
+
+    def result(trial_id: str | None, value: float) -> Any:
+        return SimpleNamespace(config={"trial": {"trial_id": trial_id}} if trial_id else {}, error=None,
+                               checkpoint=None, metrics_dataframe=pd.DataFrame({"step": [1], "val/epe": [value]}))
+
+    grid = [result(ids[1], 2.0), result(None, 9.0), result("not-a-trial", 8.0), result(ids[0], 1.0)]
+    outcomes = tune_record.outcomes_of(spec, grid)
+    assert list(outcomes) == [ids[1], ids[0]]
+    assert outcomes[ids[0]] == TrialOutcome("failed", 1.0, error="Tune recorded the trial as failed",
+                                            curve=[(1, 1.0)])
+    assert outcomes[ids[1]] == TrialOutcome("interrupted", 2.0, curve=[(1, 2.0)])
+
+
 def test_mlflow_runs_are_prepared_while_ray_starts_and_ray_stops_when_that_fails(
         fake_tune: FakeTune, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The driver creates the MLflow runs in a second thread while Ray starts (both wait on other processes); a

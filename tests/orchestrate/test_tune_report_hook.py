@@ -59,3 +59,42 @@ def test_a_missing_sweep_metric_names_the_sweep_file_and_stop_requests_reach_the
     assert hook.should_stop(trainer) is False  # type: ignore[arg-type]
     hook.stop_requested = True
     assert hook.should_stop(trainer) is True  # type: ignore[arg-type]
+
+
+def test_the_fault_injection_kills_once_after_wiping_the_out_dir_if_asked(tmp_path, monkeypatch):
+    from orchestrate import tune_glue
+
+    killed: list[tuple[int, int]] = []
+    monkeypatch.setattr(tune_glue.os, "kill", lambda pid, signum: killed.append((pid, signum)))
+    hook, _ = _hook(tmp_path / "out")
+    hook.maybe_kill_self()
+    assert killed == []  # no fault in the payload
+    marker = tmp_path / "faults" / "killed"
+    hook.payload = {**hook.payload, "fault": {"marker": str(marker), "wipe_out_dir": True}}
+    hook.maybe_kill_self()
+    assert killed == [(tune_glue.os.getpid(), tune_glue.signal.SIGKILL)]
+    assert marker.is_file() and not (tmp_path / "out").exists()
+    hook.maybe_kill_self()
+    assert len(killed) == 1  # the marker says it happened
+
+
+def test_the_interrupt_relay_raises_sigusr1_once_and_only_to_a_python_handler(monkeypatch):
+    import signal
+
+    from orchestrate import tune_glue
+
+    received: list[int] = []
+    monkeypatch.setattr(tune_glue, "INTERRUPTED", tune_glue.threading.Event())
+    relay = tune_glue.InterruptRelay()
+    previous = signal.signal(signal.SIGUSR1, signal.SIG_DFL)
+    try:
+        relay.on_step_begin(0, [])
+        tune_glue.INTERRUPTED.set()
+        relay.on_step_begin(1, [])  # the default action would kill the driver: nothing is raised
+        signal.signal(signal.SIGUSR1, lambda signum, frame: received.append(signum))
+        relay.on_step_begin(2, [])
+        relay.on_step_begin(3, [])
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
+    assert received == [signal.SIGUSR1]
+    assert tune_glue.InterruptRelay().relayed is False  # a new relay has not relayed
