@@ -83,13 +83,11 @@ def format_duration(seconds: float | None) -> str:
 
 def estimate_eta(durations: Sequence[float], running_elapsed: Sequence[float], pending: int,
                  concurrency: int) -> float | None:
-    """Seconds until every trial is done: with ``d`` the mean duration of the trials that finished in this run,
-    each running trial still needs ``max(0, d - e)`` (``e``: how long it has run) and each pending one ``d``, work
-    shared by ``concurrency`` trial slots (the most trials seen running at once, at least 1)::
+    """Seconds until every trial is done (None until a trial finished, 0 when nothing is left), with ``d`` the mean
+    duration of the trials that finished in this run, ``e`` how long a running one has run and ``concurrency`` the
+    most trials seen running at once (at least 1)::
 
-        eta = (sum(max(0, d - e) for e in running_elapsed) + pending * d) / concurrency
-
-    None (unknown) until a trial finished; 0 when nothing is left."""
+        eta = (sum(max(0, d - e) for e in running_elapsed) + pending * d) / concurrency"""
     if not running_elapsed and pending == 0:
         return 0.0
     if not durations:

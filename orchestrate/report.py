@@ -159,10 +159,8 @@ def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     table = [[str(rank), *(display_value(g.point.get(k)) for k in keys), _fmt(g.mean), _fmt(g.std), g.seeds,
               g.best.trial_id if g.best else "—", _short_path(g.best.checkpoint if g.best else None, root),
               (g.best.run_id if g.best else None) or "—"] for rank, g in enumerate(groups, 1)]
-    widths = [max(len(r[c]) for r in [header, *table]) for c in range(len(header))]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip()]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in table]
-    return "\n".join(lines)
+    widths = [max(map(len, column)) for column in zip(header, *table)]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [header, *table])
 
 
 def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, list[Any]]:

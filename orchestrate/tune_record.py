@@ -58,24 +58,20 @@ def recorded_trials(spec: SweepSpec) -> dict[str, RecordedTrial] | None:
 def check_unchanged(spec: SweepSpec, resolved: Sequence[ResolvedTrial], recorded: Mapping[str, RecordedTrial]) -> None:
     """Refuse to resume a sweep whose trials or trial configs differ from those its Tune experiment recorded (the
     experiment's checkpoints belong to the old ones, and a restored experiment runs exactly its recorded trials)."""
-    where = experiment_path(spec)
+    where, fix = experiment_path(spec), "Run with --fresh to start the sweep over, or set a new 'storage' folder"
     ids = {item.plan.trial_id for item in resolved}
     added, gone = sorted(ids - set(recorded)), sorted(set(recorded) - ids)
     if added or gone:
         raise ConfigError("grid", f"the sweep's trials changed since its experiment {where} ran (new: "
-                          f"{', '.join(added[:5]) or 'none'}; gone: {', '.join(gone[:5]) or 'none'}). Run with "
-                          "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
+                          f"{', '.join(added[:5]) or 'none'}; gone: {', '.join(gone[:5]) or 'none'}). {fix}",
+                          str(spec.source))
     for item in resolved:
         old = recorded[item.plan.trial_id].payload.get("config", {})
         changed = sorted(k for k in set(old) | set(item.flat) if old.get(k) != item.flat.get(k))
         if changed:
             details = "; ".join(f"{k}: {old.get(k)!r} -> {item.flat.get(k)!r}" for k in changed[:5])
-            raise ConfigError(
-                f"trial {item.plan.trial_id!r}",
-                f"its config changed since it ran in {where} ({details}). Run with --fresh to start the sweep "
-                "over, or set a new 'storage' folder",
-                str(spec.source),
-            )
+            raise ConfigError(f"trial {item.plan.trial_id!r}",
+                              f"its config changed since it ran in {where} ({details}). {fix}", str(spec.source))
 
 
 @dataclass(frozen=True)
