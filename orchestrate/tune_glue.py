@@ -126,11 +126,10 @@ class TuneReportHook(HookBase):
         if self._pending is not None and step > self._pending[0]:
             self.flush()
 
-    def after_eval(self, trainer: Trainer, metrics: Mapping[str, Any]) -> None:
-        """Hold the evaluation (validation metrics under ``val/``, as in MLflow) for reporting."""
+    def after_eval(self, trainer: Trainer, metrics: Mapping[str, float]) -> None:
+        """Hold the evaluation (the trainer's scalar metrics, under ``val/`` as in MLflow) for reporting."""
         self.flush()
-        clean = {(str(k) if str(k).startswith("val/") else f"val/{k}"): float(v)
-                 for k, v in metrics.items() if _is_number(v)}
+        clean = {(k if k.startswith("val/") else f"val/{k}"): float(v) for k, v in metrics.items()}
         if self.metric not in clean:
             raise KeyError(
                 f"trial {self.payload['trial_id']}: the sweep's metric {self.metric!r} is not among the "
@@ -195,12 +194,3 @@ class QueueReportHook(TuneReportHook):
 
     def maybe_kill_self(self) -> None:
         """No fault injection here: a data-parallel trial's fault kills the Tune trial's process (the relay)."""
-
-
-def _is_number(value: Any) -> bool:
-    try:
-        float(value)
-    except (TypeError, ValueError):
-        return False
-    return True
-
