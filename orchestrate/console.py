@@ -2,10 +2,9 @@
 :class:`orchestrate.tune_glue.ProgressTable`), its ETA (:func:`estimate_eta`), and Ray's and MLflow's start-up
 chatter hidden unless ``-v`` / ``--verbose`` (:func:`quiet_logs`, :func:`hidden_native_lines`). Imports no Ray.
 
-On a terminal (a TTY) the table redraws itself in place (ANSI "cursor up N lines" + "clear to end of screen";
-``rich`` is not a dependency); on anything else (a log file, a pipe, CI) it prints a new copy only when a row's
-status changed, or when results changed and the last copy is at least ``interval_s`` old — never the same table
-twice. See docs/sweeps.md, "Running, interrupting, resuming".
+On a terminal (a TTY) the table redraws itself in place (ANSI cursor-up and clear; ``rich`` is not a dependency);
+elsewhere it prints a new copy only when it changed: at once for a status, else at most every ``interval_s``
+(docs/sweeps.md, "Running, interrupting, resuming").
 """
 
 from __future__ import annotations

@@ -179,14 +179,6 @@ def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, lis
     return {name: [point[column] for point in points] for column, name in enumerate(header)}
 
 
-def _axis_positions(values: Sequence[Any]) -> tuple[list[float], list[str] | None]:
-    """Numeric axes plot at their values; others (strings, lists, zipped tuples) at 0, 1, 2 … with labels."""
-    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-        return [float(v) for v in values], None
-    labels = [display_value(v) for v in values]
-    return list(range(len(labels))), labels
-
-
 def _axis_value(row: Sequence[Any]) -> Any:
     """A position on an axis: the value of a single key, the values joined by ``/`` for a zip group."""
     return row[0] if len(row) == 1 else "/".join(map(str, row))
@@ -201,7 +193,10 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
     paths = []
     for axis in spec.axes:
         values = [_axis_value(v) for v in axis.values]
-        xs, labels = _axis_positions(values)
+        # numeric axes plot at their values; others (strings, lists, zipped tuples) at 0, 1, 2 … with labels
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        xs = [float(v) for v in values] if numeric else list(range(len(values)))
+        labels = None if numeric else [display_value(v) for v in values]
         fig = Figure(figsize=(5.5, 3.8), dpi=110)
         ax = fig.subplots()
         means_x, means_y, averaged = [], [], False
