@@ -36,7 +36,7 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     ("AUSE random", "sparsification/random_ause"),
     ("removed to halve EPE [%]", "sparsification/fraction_to_halve_epe"),
 )
-_PERCENT = {"bad1", "bad3", "d1", "sparsification/fraction_to_halve_epe"}
+_PERCENT = {key for title, key in COLUMNS if title.endswith("[%]")}
 #: The metrics on which every pair of grid points is compared (difference, seed spread, Welch's t-test).
 COMPARED = ("epe", "bad3")
 EVALUATION_DIR = "evaluation"

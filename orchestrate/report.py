@@ -148,9 +148,8 @@ def summary_csv(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
 
 
 def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
-    """The grid-point table for the terminal: rank, grid values (written as in the trial ids), mean ± std over
-    seeds, finished seeds, and the best seed's trial id, checkpoint (relative to the storage folder, the workdir for
-    a URI storage) and MLflow run id."""
+    """The grid-point table for the terminal, with the best seed's trial id, checkpoint (relative to the storage
+    folder, the workdir for a URI storage) and MLflow run id."""
     keys = spec.grid_keys
     groups = group_rows(spec, rows)
     header = ["rank", *(k.rsplit(".", 1)[-1] for k in keys), spec.metric.name, "± std", "seeds", "best trial",
