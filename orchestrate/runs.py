@@ -168,18 +168,13 @@ class SweepRuns:
         (:mod:`orchestrate.mlflow_view`)."""
         from orchestrate.mlflow_view import publish_view
 
-        folder, name = ABLATION_TABLE.rsplit("/", 1)
         if not self.has_artifact(parent_id, ABLATION_TABLE):
             self.client.log_table(parent_id, data=dict(table), artifact_file=ABLATION_TABLE)
         else:  # a resumed sweep: log_table would append its rows to the earlier table; replace the file instead
-            import tempfile
-
             import pandas as pd
 
-            with tempfile.TemporaryDirectory() as tmp:
-                path = Path(tmp) / name
-                pd.DataFrame(dict(table)).to_json(path, orient="split", index=False, date_format="iso")
-                self.client.log_artifact(parent_id, str(path), artifact_path=folder)
+            text = pd.DataFrame(dict(table)).to_json(orient="split", index=False, date_format="iso")
+            self.client.log_text(parent_id, text, ABLATION_TABLE)
         return publish_view(self.client, self.experiment_id, parent_id)
 
 
