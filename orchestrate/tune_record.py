@@ -8,7 +8,6 @@ experiment's files and start no Ray; Ray is imported only when an experiment fol
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,9 +88,8 @@ def _curve(frame: Any, metric: str) -> list[tuple[int, float]]:
     """``(step, metric)`` of every reported evaluation (a step reported again after a retry keeps its last)."""
     if frame is None or "step" not in getattr(frame, "columns", ()) or metric not in frame.columns:
         return []
-    by_step = {int(step): float(value) for step, value in zip(frame["step"], frame[metric])
-               if value is not None and not (isinstance(value, float) and math.isnan(value))}
-    return sorted(by_step.items())
+    reported = frame[["step", metric]].dropna(subset=[metric])  # None or NaN: no value at that step
+    return sorted({int(step): float(value) for step, value in zip(reported["step"], reported[metric])}.items())
 
 
 def _final_checkpoint(result: Any, download_to: Path | None = None) -> Path | None:
