@@ -2,10 +2,9 @@
 :class:`orchestrate.tune_glue.ProgressTable`), its ETA (:func:`estimate_eta`), and Ray's and MLflow's start-up
 chatter hidden unless ``-v`` / ``--verbose`` (:func:`quiet_logs`, :func:`hidden_native_lines`). Imports no Ray.
 
-On a terminal (a TTY) the table redraws itself in place (ANSI "cursor up N lines" + "clear to end of screen";
-``rich`` is not a dependency); on anything else (a log file, a pipe, CI) it prints a new copy only when a row's
-status changed, or when results changed and the last copy is at least ``interval_s`` old — never the same table
-twice. See docs/sweeps.md, "Running, interrupting, resuming".
+On a terminal (a TTY) the table redraws itself in place (ANSI cursor-up and clear; ``rich`` is not a dependency);
+elsewhere it prints a new copy only when it changed: at once for a status, else at most every ``interval_s``
+(docs/sweeps.md, "Running, interrupting, resuming").
 """
 
 from __future__ import annotations
@@ -39,11 +38,9 @@ ANSI_UP_AND_CLEAR = "\x1b[{n}F\x1b[J"  # cursor to the start of the line n lines
 @contextlib.contextmanager
 def hidden_native_lines(patterns: Sequence[str], *, enabled: bool = True) -> Iterator[None]:
     """Drop the lines containing one of ``patterns`` that anything in this process (C++ included) writes to
-    file descriptor 2 during the block; every other line is written to stderr afterwards, in order.
-
-    For Ray's core, which prints e.g. "Generated new authentication token and saved to ..." from C++ while
-    ``ray.init`` runs, before any log level applies. Processes started in the block inherit the capture as their
-    stderr only for what they write before it ends (Ray's own servers write to their log files)."""
+    file descriptor 2 during the block (:data:`RAY_INIT_NOISE`: no log level applies to it); every other line is
+    written to stderr afterwards, in order. Processes started in the block inherit the capture as their stderr only
+    for what they write before it ends (Ray's own servers write to their log files)."""
     if not enabled:
         yield
         return
@@ -85,13 +82,11 @@ def format_duration(seconds: float | None) -> str:
 
 def estimate_eta(durations: Sequence[float], running_elapsed: Sequence[float], pending: int,
                  concurrency: int) -> float | None:
-    """Seconds until every trial is done: with ``d`` the mean duration of the trials that finished in this run,
-    each running trial still needs ``max(0, d - e)`` (``e``: how long it has run) and each pending one ``d``, work
-    shared by ``concurrency`` trial slots (the most trials seen running at once, at least 1)::
+    """Seconds until every trial is done (None until a trial finished, 0 when nothing is left), with ``d`` the mean
+    duration of the trials that finished in this run, ``e`` how long a running one has run and ``concurrency`` the
+    most trials seen running at once (at least 1)::
 
-        eta = (sum(max(0, d - e) for e in running_elapsed) + pending * d) / concurrency
-
-    None (unknown) until a trial finished; 0 when nothing is left."""
+        eta = (sum(max(0, d - e) for e in running_elapsed) + pending * d) / concurrency"""
     if not running_elapsed and pending == 0:
         return 0.0
     if not durations:

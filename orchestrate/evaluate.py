@@ -1,11 +1,7 @@
 """``python -m orchestrate.evaluate SWEEP_FILE [--smoke] [--dataset NAME ...]`` — score every trial of a sweep.
 
-Each finished trial's final checkpoint (``--checkpoint best``: its ``best.pt``) goes through ``python -m acfnet
-evaluate``, one process each, on the held-out ``--split`` of its own dataset and zero-shot on every ``--dataset
-NAME``, into ``<workdir>/evaluation/<set>/<trial id>/`` (kept on a re-run with the same arguments). Per set, the
-grid points' mean ± sample std over seeds, every pair of points compared on EPE and bad-3 (Welch's t-test) and
-the mean sparsification curves go to ``<workdir>/evaluation/``; each trial's numbers to its MLflow child run
-(``<set>/<metric>``), the summary files to the parent run. See docs/sweeps.md, "Every trial on a test set".
+Each finished trial through ``python -m acfnet evaluate`` on each set, the grid points compared over seeds in
+``<workdir>/evaluation/`` and the numbers in the sweep's MLflow runs: see docs/sweeps.md, "Every trial on a test set".
 """
 
 from __future__ import annotations
@@ -40,7 +36,7 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     ("AUSE random", "sparsification/random_ause"),
     ("removed to halve EPE [%]", "sparsification/fraction_to_halve_epe"),
 )
-_PERCENT = {"bad1", "bad3", "d1", "sparsification/fraction_to_halve_epe"}
+_PERCENT = {key for title, key in COLUMNS if title.endswith("[%]")}
 #: The metrics on which every pair of grid points is compared (difference, seed spread, Welch's t-test).
 COMPARED = ("epe", "bad3")
 EVALUATION_DIR = "evaluation"

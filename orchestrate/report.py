@@ -73,17 +73,15 @@ def group_rows(spec: SweepSpec, rows: Sequence[TrialRow]) -> list[GroupRow]:
             group.values.append(row.value)
     better = min if spec.metric.mode == "min" else max
     for group in groups.values():
-        done = [t for t in group.trials if t.status == "finished" and t.value is not None]
-        group.best = better(done, key=lambda t: t.value) if done else None
+        done = (t for t in group.trials if t.status == "finished" and t.value is not None)
+        group.best = better(done, key=lambda t: t.value, default=None)
         group.trials.sort(key=lambda t: t.seed)
     sign = 1.0 if spec.metric.mode == "min" else -1.0
     return sorted(groups.values(), key=lambda g: (1, 0.0) if g.mean is None else (0, sign * g.mean))
 
 
-def _fmt(value: float | None, digits: int = 4) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "—"
-    return f"{value:.{digits}f}"
+def _fmt(value: float | None) -> str:
+    return "—" if value is None or math.isnan(value) else f"{value:.4f}"
 
 
 def metric_axis_label(name: str, mode: str | None = None) -> str:
@@ -126,11 +124,10 @@ def summary_markdown(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
              f"{list(spec.seeds)}. Sweep file: `{spec.source}`. Storage: `{spec.storage}`.", "",
              markdown_table(["rank", *keys, f"{metric} mean", "std", "seeds", "best trial"], points), "",
              "## Trials", "", markdown_table(["trial", "seed", metric, "status", "checkpoint", "MLflow run"], trials)]
-    failed = [r for r in rows if r.error]
-    if failed:
-        lines += ["", "## Errors", ""]
-        lines += [f"- `{row.trial_id}`: {markdown_cell((row.error or '').strip().splitlines()[-1][:500])}"
-                  for row in failed]
+    errors = [f"- `{row.trial_id}`: {markdown_cell(row.error.strip().splitlines()[-1][:500])}" for row in rows
+              if row.error]
+    if errors:
+        lines += ["", "## Errors", "", *errors]
     return "\n".join(lines) + "\n"
 
 
@@ -151,9 +148,8 @@ def summary_csv(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
 
 
 def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
-    """The grid-point table for the terminal: rank, grid values (written as in the trial ids), mean ± std over
-    seeds, finished seeds, and the best seed's trial id, checkpoint (relative to the storage folder, the workdir for
-    a URI storage) and MLflow run id."""
+    """The grid-point table for the terminal, with the best seed's trial id, checkpoint (relative to the storage
+    folder, the workdir for a URI storage) and MLflow run id."""
     keys = spec.grid_keys
     groups = group_rows(spec, rows)
     header = ["rank", *(k.rsplit(".", 1)[-1] for k in keys), spec.metric.name, "± std", "seeds", "best trial",
@@ -162,10 +158,8 @@ def console_table(spec: SweepSpec, rows: Sequence[TrialRow]) -> str:
     table = [[str(rank), *(display_value(g.point.get(k)) for k in keys), _fmt(g.mean), _fmt(g.std), g.seeds,
               g.best.trial_id if g.best else "—", _short_path(g.best.checkpoint if g.best else None, root),
               (g.best.run_id if g.best else None) or "—"] for rank, g in enumerate(groups, 1)]
-    widths = [max(len(r[c]) for r in [header, *table]) for c in range(len(header))]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)).rstrip()]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in table]
-    return "\n".join(lines)
+    widths = [max(map(len, column)) for column in zip(header, *table)]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in [header, *table])
 
 
 def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, list[Any]]:
@@ -184,14 +178,6 @@ def ablation_columns(spec: SweepSpec, rows: Sequence[TrialRow]) -> dict[str, lis
     return {name: [point[column] for point in points] for column, name in enumerate(header)}
 
 
-def _axis_positions(values: Sequence[Any]) -> tuple[list[float], list[str] | None]:
-    """Numeric axes plot at their values; others (strings, lists, zipped tuples) at 0, 1, 2 … with labels."""
-    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-        return [float(v) for v in values], None
-    labels = [display_value(v) for v in values]
-    return list(range(len(labels))), labels
-
-
 def _axis_value(row: Sequence[Any]) -> Any:
     """A position on an axis: the value of a single key, the values joined by ``/`` for a zip group."""
     return row[0] if len(row) == 1 else "/".join(map(str, row))
@@ -206,7 +192,10 @@ def plot_metric_vs_axes(spec: SweepSpec, rows: Sequence[TrialRow], out_dir: Path
     paths = []
     for axis in spec.axes:
         values = [_axis_value(v) for v in axis.values]
-        xs, labels = _axis_positions(values)
+        # numeric axes plot at their values; others (strings, lists, zipped tuples) at 0, 1, 2 … with labels
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        xs = [float(v) for v in values] if numeric else list(range(len(values)))
+        labels = None if numeric else [display_value(v) for v in values]
         fig = Figure(figsize=(5.5, 3.8), dpi=110)
         ax = fig.subplots()
         means_x, means_y, averaged = [], [], False

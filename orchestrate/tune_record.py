@@ -8,7 +8,6 @@ experiment's files and start no Ray; Ray is imported only when an experiment fol
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,24 +57,20 @@ def recorded_trials(spec: SweepSpec) -> dict[str, RecordedTrial] | None:
 def check_unchanged(spec: SweepSpec, resolved: Sequence[ResolvedTrial], recorded: Mapping[str, RecordedTrial]) -> None:
     """Refuse to resume a sweep whose trials or trial configs differ from those its Tune experiment recorded (the
     experiment's checkpoints belong to the old ones, and a restored experiment runs exactly its recorded trials)."""
-    where = experiment_path(spec)
+    where, fix = experiment_path(spec), "Run with --fresh to start the sweep over, or set a new 'storage' folder"
     ids = {item.plan.trial_id for item in resolved}
     added, gone = sorted(ids - set(recorded)), sorted(set(recorded) - ids)
     if added or gone:
         raise ConfigError("grid", f"the sweep's trials changed since its experiment {where} ran (new: "
-                          f"{', '.join(added[:5]) or 'none'}; gone: {', '.join(gone[:5]) or 'none'}). Run with "
-                          "--fresh to start the sweep over, or set a new 'storage' folder", str(spec.source))
+                          f"{', '.join(added[:5]) or 'none'}; gone: {', '.join(gone[:5]) or 'none'}). {fix}",
+                          str(spec.source))
     for item in resolved:
         old = recorded[item.plan.trial_id].payload.get("config", {})
         changed = sorted(k for k in set(old) | set(item.flat) if old.get(k) != item.flat.get(k))
         if changed:
             details = "; ".join(f"{k}: {old.get(k)!r} -> {item.flat.get(k)!r}" for k in changed[:5])
-            raise ConfigError(
-                f"trial {item.plan.trial_id!r}",
-                f"its config changed since it ran in {where} ({details}). Run with --fresh to start the sweep "
-                "over, or set a new 'storage' folder",
-                str(spec.source),
-            )
+            raise ConfigError(f"trial {item.plan.trial_id!r}",
+                              f"its config changed since it ran in {where} ({details}). {fix}", str(spec.source))
 
 
 @dataclass(frozen=True)
@@ -93,9 +88,8 @@ def _curve(frame: Any, metric: str) -> list[tuple[int, float]]:
     """``(step, metric)`` of every reported evaluation (a step reported again after a retry keeps its last)."""
     if frame is None or "step" not in getattr(frame, "columns", ()) or metric not in frame.columns:
         return []
-    by_step = {int(step): float(value) for step, value in zip(frame["step"], frame[metric])
-               if value is not None and not (isinstance(value, float) and math.isnan(value))}
-    return sorted(by_step.items())
+    reported = frame[["step", metric]].dropna(subset=[metric])  # None or NaN: no value at that step
+    return sorted({int(step): float(value) for step, value in zip(reported["step"], reported[metric])}.items())
 
 
 def _final_checkpoint(result: Any, download_to: Path | None = None) -> Path | None:
@@ -150,13 +144,10 @@ def trial_outcome(result: Any, status: str, metric: str, download_to: Path | Non
 def outcomes_of(spec: SweepSpec, grid: Any) -> dict[str, TrialOutcome]:
     """Every trial's outcome: ``grid`` (a ``ResultGrid``) gives results, the saved experiment state statuses."""
     recorded = recorded_trials(spec) or {}
-    outcomes = {}
-    for result in grid:
-        trial_id = result.config["trial"]["trial_id"] if result.config else None
-        if trial_id in recorded:
-            outcomes[trial_id] = trial_outcome(result, recorded[trial_id].status, spec.metric.name,
-                                               spec.trials_dir / trial_id / FINAL_CHECKPOINT_DIR)
-    return outcomes
+    results = {result.config["trial"]["trial_id"]: result for result in grid if result.config}
+    return {trial_id: trial_outcome(result, recorded[trial_id].status, spec.metric.name,
+                                    spec.trials_dir / trial_id / FINAL_CHECKPOINT_DIR)
+            for trial_id, result in results.items() if trial_id in recorded}
 
 
 def recorded_outcomes(spec: SweepSpec) -> dict[str, TrialOutcome]:
