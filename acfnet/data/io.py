@@ -83,9 +83,7 @@ def _decode_image(header: ImageHeader, path: Path, flags: int, what: str) -> np.
             f"{what} {path} could not be decoded ({len(header.data)} bytes{reason}): the file is truncated or "
             "corrupt; re-download or regenerate it"
         )
-    size = (header.height, header.width)
-    # OpenCV turns a JPEG by its EXIF orientation when decoding in colour: W and H may swap.
-    if decoded.shape[:2] != size and not (header.format == "jpeg" and decoded.shape[:2] == size[::-1]):
+    if decoded.shape[:2] != (header.height, header.width):
         raise DataError(
             f"{what} {path} decoded to {decoded.shape[0]}x{decoded.shape[1]} but its header declares "
             f"{header.height}x{header.width} (H x W); the file is corrupt"
@@ -236,10 +234,15 @@ def write_kitti_disparity(path: str | os.PathLike[str], disp: np.ndarray) -> Non
 
 # --------------------------------------------------------------------------------------------------- images
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read an 8-bit image (PNG, JPEG, WebP, …) as ``uint8 [H, W, 3]`` RGB (grey is replicated, alpha dropped)."""
+    """Read an 8-bit image (PNG, JPEG, WebP, …) as ``uint8 [H, W, 3]`` RGB (grey is replicated, alpha dropped).
+
+    The pixels are returned as stored: an EXIF orientation is ignored, since the disparity maps (PFM, KITTI PNG)
+    that pair with the image are stored unturned; OpenCV would otherwise turn the image and swap W and H.
+    """
     path = Path(path)
     header = parse_image_header(_read_bytes(path, "image"), path, "image")
-    bgr = _decode_image(header, path, cv2.IMREAD_COLOR, "image")  # IMREAD_COLOR: always uint8 [H, W, 3]
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION  # always uint8 [H, W, 3], as stored
+    bgr = _decode_image(header, path, flags, "image")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)  # in place: no second copy of a large image
 
 

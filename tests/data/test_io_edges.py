@@ -1,5 +1,6 @@
 """Edges of the disparity I/O that mutation testing found untested (``[H, W, 1]`` PFM writes, Middlebury masks
-stored as 3-channel grey PNGs), and the decoder outputs the KITTI and mask readers rely on after their header checks."""
+stored as 3-channel grey PNGs), the decoder outputs the KITTI and mask readers rely on after their header checks,
+and images with an EXIF orientation (read as stored)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from acfnet.data.io import read_middlebury_nocc_mask, read_pfm, write_pfm
+from acfnet.data.io import read_image, read_middlebury_nocc_mask, read_pfm, write_pfm
 from acfnet.errors import DataError
 
 
@@ -95,3 +96,19 @@ def test_every_8_bit_png_kind_reads_as_a_bool_mask(tmp_path, mode: str) -> None:
     expected = grey == 255 if mode != "1" else grey >= 128  # 1-bit: 128 becomes white
     assert mask.dtype == np.bool_ and mask.shape == (2, 3)
     np.testing.assert_array_equal(mask, expected)
+
+
+@pytest.mark.parametrize("suffix", [".png", ".jpg"])
+def test_an_image_with_an_exif_orientation_reads_as_stored(tmp_path, suffix: str) -> None:
+    """OpenCV turns an image by its EXIF orientation in colour mode: a PNG was then refused as 'corrupt' (its size
+    no longer matched the header) and a JPEG came back turned, W and H swapped against its disparity map."""
+    from PIL import Image
+
+    rgb = np.random.default_rng(0).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90° clockwise to display"
+    plain, turned = tmp_path / f"plain{suffix}", tmp_path / f"turned{suffix}"
+    Image.fromarray(rgb).save(plain, quality=100)
+    Image.fromarray(rgb).save(turned, quality=100, exif=exif.tobytes())
+    assert read_image(turned).shape == (5, 7, 3)
+    np.testing.assert_array_equal(read_image(turned), read_image(plain))
