@@ -327,12 +327,17 @@ class Trainer:
             for folder, names in ((self.ckpt_dir, CHECKPOINT_FILES), (self.out_dir, run_files)):
                 for stale_temp in remove_stale_temp_files(folder, names):
                     LOGGER.warning("deleted %s, the temporary file of a write that was killed", stale_temp)
-            stamp = time.strftime("%Y%m%d-%H%M%S")
-            for old, what in ((self.ckpt_dir, "checkpoints"), (self.out_dir / METRICS_LOG, "metrics log")):
-                if not resume and (old.is_file() or (old.is_dir() and any(old.iterdir()))):
-                    aside = old.with_name(f"{old.stem}.old-{stamp}{old.suffix}")
-                    shutil.move(old, aside)
-                    LOGGER.warning("fresh start: moved the previous %s of %s to %s", what, self.out_dir, aside)
+            if not resume:
+                stamp, log = time.strftime("%Y%m%d-%H%M%S"), self.out_dir / METRICS_LOG
+                # checkpoints/ if it holds anything, the log if it is a file; anything else of those names is not
+                # a run's to move: a FILE named checkpoints raises (NotADirectoryError), a folder metrics.jsonl stays
+                previous = ((self.ckpt_dir, "checkpoints", self.ckpt_dir.exists() and any(self.ckpt_dir.iterdir())),
+                            (log, "metrics log", log.is_file()))
+                for old, what, present in previous:
+                    if present:
+                        aside = old.with_name(f"{old.stem}.old-{stamp}{old.suffix}")
+                        shutil.move(old, aside)
+                        LOGGER.warning("fresh start: moved the previous %s of %s to %s", what, self.out_dir, aside)
             dump_yaml(self.cfg, self.out_dir / CONFIG_FILE)
         self.runtime.barrier()
 

@@ -205,6 +205,25 @@ def test_unusable_step_checkpoints_are_refused_and_best_is_kept(tmp_path):
     assert old_log.read_text() == log_text
 
 
+def test_fresh_start_moves_aside_only_a_run_s_checkpoint_folder_and_log_file(tmp_path):
+    """--fresh moves a non-empty checkpoints/ FOLDER and a metrics log FILE; a file named checkpoints is not a
+    run's checkpoints (refused, nothing moved) and a folder named metrics.jsonl stays where it is."""
+    cfg = fake_cfg(max_steps=2)
+    (tmp_path / "checkpoints").write_text("not a run's")
+    with pytest.raises(NotADirectoryError):
+        fake_trainer(cfg, tmp_path).run(resume=False)
+    assert (tmp_path / "checkpoints").read_text() == "not a run's" and not list(tmp_path.glob("*.old-*"))
+
+    run = tmp_path / "run"
+    (run / METRICS_LOG).mkdir(parents=True)
+    (run / METRICS_LOG / "keep").write_text("x")
+    (run / "checkpoints").mkdir()
+    with pytest.raises(OSError):  # the log cannot be written over a folder; the folder is left as it was
+        fake_trainer(cfg, run).run(resume=False)
+    assert (run / METRICS_LOG / "keep").read_text() == "x" and not list(run.glob("metrics.old-*"))
+    assert (run / "checkpoints").is_dir()  # an empty checkpoints/ is not moved aside
+
+
 def test_copying_best_to_a_step_name_resumes_from_it(tmp_path):
     """The other offered way out: best.pt is a full checkpoint; as step-00000006.pt the run resumes from it."""
     cfg = fake_cfg(max_steps=12, checkpoint_every=4, eval_every=3, keep_last=3)
