@@ -265,7 +265,8 @@ def extract_model_state(payload: Mapping[str, Any], source: str = "checkpoint") 
     """The model state dict of a checkpoint: ``payload["model"]`` (ours), ``payload["state_dict"]`` (PSMNet
     style) or the payload itself; wrapper prefixes (``module.``, ``_orig_mod.``) are stripped."""
     state = payload.get("model", payload.get("state_dict", payload))
-    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+    if not isinstance(state, Mapping) or \
+            not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
         raise CheckpointError(f"{source}: no model state dict found (expected a 'model' or 'state_dict' entry)")
     from acfnet.models.psmnet_import import strip_wrapper_prefixes
 

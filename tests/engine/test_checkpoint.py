@@ -155,6 +155,12 @@ def test_extract_strips_wrapper_prefixes():
         extract_model_state({"model": {"a": 1}})
 
 
+def test_extract_refuses_a_state_dict_with_a_non_string_key_naming_the_file():
+    """A non-string key is no state dict: CheckpointError naming the file, not a TypeError from the prefixes."""
+    with pytest.raises(CheckpointError, match=r"^run\.pt: no model state dict found"):
+        extract_model_state({"model": {0: torch.zeros(1), "conv.weight": torch.zeros(1)}}, "run.pt")
+
+
 def test_an_error_that_is_not_damage_propagates_from_the_zip_check(tmp_path, monkeypatch):
     """Only what a damaged archive raises makes a checkpoint 'corrupt'. Anything else (here MemoryError while
     the CRCs are read) must not: the scan would skip the newest good checkpoint, resume from an older one and
