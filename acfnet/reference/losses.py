@@ -6,8 +6,7 @@ Every loss is a mean over the valid pixels of the whole batch (``valid_mask``); 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -134,25 +133,23 @@ def multi_level_loss(
     outputs: Sequence[dict[str, np.ndarray]],
     disp_gt: np.ndarray,
     level_weights: Sequence[float],
-    *,
-    loss_of_output: Callable[..., dict[str, Any]] = output_loss,
     **kwargs: object,
 ) -> float:
     """The weighted sum of :func:`output_loss` over the outputs (first → last), e.g. weights (0.5, 0.7, 1.0).
 
     Each output is a dict with ``cost`` and optionally ``disp`` and ``confidence_logit``; ``kwargs`` go to
-    ``loss_of_output``: :func:`output_loss`, or its torch composition (:mod:`acfnet.reference.torch_composed`).
+    :func:`output_loss`.
     """
     if len(outputs) != len(level_weights):
         raise ValueError(f"{len(outputs)} outputs but {len(level_weights)} level weights")
     total = 0.0
     for weight, out in zip(level_weights, outputs):
-        terms = loss_of_output(
+        terms = output_loss(
             out["cost"],
             disp_gt,
             confidence_logit=out.get("confidence_logit"),
             disp=out.get("disp"),
             **kwargs,  # type: ignore[arg-type]
         )
-        total = total + weight * terms["total"]  # a float here, a tensor for the torch composition
+        total += weight * terms["total"]
     return total

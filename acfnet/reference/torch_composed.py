@@ -18,7 +18,6 @@ from acfnet.functional.disparity import soft_argmin
 from acfnet.functional.labels import unimodal_labels
 from acfnet.functional.losses import confidence_loss, prepare_focal_inputs, smooth_l1_loss, stereo_focal_loss
 from acfnet.objective.sigma import sigma_from_logit
-from acfnet.reference import losses as reference_losses
 
 
 def stereo_focal_loss_composed(
@@ -92,8 +91,18 @@ def multi_level_loss(
     level_weights: Sequence[float],
     **kwargs: object,
 ) -> torch.Tensor:
-    """Σ_i level_weights[i] · Eq. 7 over the outputs (first → last): the oracle's level sum of this module's
-    :func:`output_loss`."""
-    total = reference_losses.multi_level_loss(outputs, disp_gt, level_weights, loss_of_output=output_loss, **kwargs)
+    """Σ_i level_weights[i] · Eq. 7 over the outputs (first → last), composed, as in the oracle."""
+    if len(outputs) != len(level_weights):
+        raise ValueError(f"{len(outputs)} outputs but {len(level_weights)} level weights")
+    total: torch.Tensor | float = 0.0
+    for weight, out in zip(level_weights, outputs):
+        terms = output_loss(
+            out["cost"],
+            disp_gt,
+            confidence_logit=out.get("confidence_logit"),
+            disp=out.get("disp"),
+            **kwargs,  # type: ignore[arg-type]
+        )
+        total = total + weight * terms["total"]
     assert isinstance(total, torch.Tensor)
     return total

@@ -172,7 +172,7 @@ def test_output_and_multi_level_loss_match_oracle(variant: str) -> None:
 
 
 def test_multi_level_loss_is_the_weighted_sum_of_the_output_losses() -> None:
-    """The oracle and the composed torch form share one level sum: check it against the sum written out."""
+    """The oracle's level sum and the composed torch one each equal the weighted sum written out."""
     _, gt, _ = make_inputs(8)
     outputs = []
     for seed in range(3):
