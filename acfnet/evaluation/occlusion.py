@@ -1,10 +1,11 @@
 """Occlusion from ground truth: the left-right consistency check of docs/conventions.md ("Metrics").
 
-A left pixel with known ``d_L`` is **occluded** if ``x − d_L < 0`` or ``|d_L − d_R(y, round(x − d_L))| > 1`` px;
-**non-occluded** if it lands in the right image and the right ground truth agrees within 1 px; **unknown**
-(in neither mask) if ``d_L`` or the right disparity it lands on is unknown, or it lands past the right border
-(only for an invalid ``d_L < 0``). ``round`` is half-to-even in both versions, so NumPy and torch agree bit
-for bit (docs/evaluation.md, "Occlusion"). Layouts: ``[H, W]`` or ``[B, H, W]``; pixels, unknown = NaN.
+A left pixel with known ``d_L`` is **occluded** if ``x − d_L < 0`` or
+``|d_L − d_R(y, round(x − d_L))| > threshold`` (1 px); **non-occluded** if it lands in the right image and the
+right ground truth agrees within ``threshold``; **unknown** (in neither mask, still in ALL) if ``d_L`` or the
+right disparity it lands on is unknown, or it lands past the right border (only for an invalid ``d_L < 0``).
+``round`` is half-to-even in both versions, so NumPy and torch agree bit for bit (docs/evaluation.md,
+"Occlusion"). Layouts: ``[H, W]`` or ``[B, H, W]``; pixels, unknown = NaN.
 """
 
 from __future__ import annotations
