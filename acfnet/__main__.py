@@ -160,8 +160,7 @@ def cmd_predict(args: argparse.Namespace) -> None:
     batch = _pair_item(Path(args.left), Path(args.right), pad_multiple)
     model_cfg = loaded.model_config
     if model_cfg.backbone == "psmnet":
-        # PSMNet's SPP average-pools the 1/4-resolution features: refuse a too small pair with a clear message.
-        need = 4 * max(model_cfg.spp_pools)
+        need = model_cfg.spp_min_side
         height, width = batch["left"].shape[-2:]
         if min(height, width) < need:
             raise DataError(

@@ -54,6 +54,12 @@ PRECISIONS = get_args(Precision)  # acfnet.precision's too
 DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 
+def check_device_name(name: str, key: str, source: str | None = None) -> None:
+    """Raise ConfigError naming ``key`` (and ``source``) unless ``name`` matches :data:`DEVICE_RE`."""
+    if not DEVICE_RE.match(name):
+        raise ConfigError(key, f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {name!r}", source)
+
+
 # -------------------------------------------------------------------------------- The engine's own sections
 @dataclass
 class TrainConfig:
@@ -108,8 +114,7 @@ class TrainConfig:
             raise ConfigError(f"{prefix}.precision", "fp16 autocast needs CUDA; on CPU use 'bf16' or 'fp32'")
         if not self.best_metric:
             raise ConfigError(f"{prefix}.best_metric", "must name a validation metric, e.g. 'epe'")
-        if not DEVICE_RE.match(self.device):
-            raise ConfigError(f"{prefix}.device", f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+        check_device_name(self.device, f"{prefix}.device")
 
 
 @dataclass
@@ -250,16 +255,14 @@ def _validate_cross_fields(cfg: ExperimentConfig) -> None:
 
     check_against_model(loss, model)
     if model.backbone == "psmnet":
-        # PSMNet's SPP average-pools the 1/4-resolution features: the largest pool must fit the crop.
-        largest = max(model.spp_pools)
         sizes = {"data.crop": tuple(data.crop)}
         if data.dataset == "synthetic":
             sizes["data.synthetic"] = (data.synthetic.height, data.synthetic.width)
         for key, (height, width) in sizes.items():
-            if min(height, width) // 4 < largest:
+            if min(height, width) < model.spp_min_side:
                 raise ConfigError(
                     "model.spp_pools",
-                    f"the largest SPP pool ({largest}) exceeds the 1/4-resolution features of {key} "
+                    f"the largest SPP pool ({max(model.spp_pools)}) exceeds the 1/4-resolution features of {key} "
                     f"({height}x{width} → {height // 4}x{width // 4}); use pools ≤ {min(height, width) // 4}",
                 )
 

@@ -164,6 +164,16 @@ def test_out_of_range_values_are_refused_before_anything_runs(override, key, fra
     assert info.value.source == f"command-line override {override!r}"
 
 
+def test_the_spp_rule_is_the_models_min_side():
+    """data.crop and data.synthetic (64x128) must have each side >= ModelConfig.spp_min_side (4 x the largest
+    pool), the bound predict checks too: pool 16 fits exactly, 17 does not."""
+    cfg = load_config("synthetic_acfnet_adaptive", ["model.spp_pools=[16]"])
+    assert cfg.model.spp_min_side == 64 == min(cfg.data.crop)
+    with pytest.raises(ConfigError, match=r"largest SPP pool \(17\) exceeds .* use pools ≤ 16") as info:
+        load_config("synthetic_acfnet_adaptive", ["model.spp_pools=[17]"])
+    assert info.value.key == "model.spp_pools"
+
+
 @pytest.mark.parametrize("benchmark", ["kitti2016", ""])
 def test_an_eval_section_built_in_code_refuses_an_unknown_benchmark(benchmark):
     """The benchmark names are checked by EvalConfig itself, not only within a whole experiment."""

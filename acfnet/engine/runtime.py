@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from acfnet.config import DEVICE_RE, TrainConfig
+from acfnet.config import TrainConfig, check_device_name
 from acfnet.errors import ConfigError
 from acfnet.precision import check_precision
 
@@ -61,8 +61,7 @@ def resolve_device(name: str, key: str = "device", source: str | None = None) ->
     """``auto`` → ``cuda`` if available, else ``cpu``; ``cpu`` / ``cuda`` / ``cuda:N`` checked against this machine.
 
     Raises ConfigError naming ``key`` (and ``source``) for a malformed name or a device that is not there."""
-    if not DEVICE_RE.match(name):
-        raise ConfigError(key, f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {name!r}", source)
+    check_device_name(name, key, source)
     if name == "cpu":
         return name
     available = torch.cuda.is_available()

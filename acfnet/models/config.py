@@ -100,6 +100,12 @@ class ModelConfig:
         return 3 if self.backbone == "psmnet" else 1
 
     @property
+    def spp_min_side(self) -> int:
+        """PSMNet's smallest input side in pixels: its SPP average-pools the 1/4-resolution features, so the
+        largest of ``spp_pools`` must fit them (config validation and ``predict`` both check it)."""
+        return 4 * max(self.spp_pools)
+
+    @property
     def has_cenet(self) -> bool:
         """Whether the model carries a CENet per output (adaptive variant only)."""
         return self.variant == "adaptive"
