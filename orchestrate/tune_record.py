@@ -88,7 +88,7 @@ def _curve(frame: Any, metric: str) -> list[tuple[int, float]]:
     """``(step, metric)`` of every reported evaluation (a step reported again after a retry keeps its last)."""
     if frame is None or "step" not in getattr(frame, "columns", ()) or metric not in frame.columns:
         return []
-    reported = frame[["step", metric]].dropna(subset=[metric])  # None or NaN: no value at that step
+    reported = frame.dropna(subset=[metric])  # None or NaN: no value at that step (the metric may be "step")
     return sorted({int(step): float(value) for step, value in zip(reported["step"], reported[metric])}.items())
 
 

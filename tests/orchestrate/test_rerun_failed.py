@@ -240,6 +240,23 @@ def test_tunes_result_becomes_the_trials_outcome(tmp_path: Path) -> None:
         "interrupted")
 
 
+def test_a_trial_failed_by_a_metric_named_step_still_gets_its_outcome() -> None:
+    """A sweep metric named ``step`` (not a trainer metric: the trial's hook fails it, naming 'metric.name') is also
+    the column of the steps of Tune's results: the outcome still says why the trial failed, and its curve is that
+    column, as for any other metric."""
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    from orchestrate.tune_record import trial_outcome
+
+    frame = pd.DataFrame({"step": [2, 4], "start_step": [0, 0]})  # checkpoints reported without an evaluation
+    result = SimpleNamespace(error=KeyError("the sweep's metric 'step' is not among the evaluation metrics"),
+                             checkpoint=None, metrics_dataframe=frame)
+    outcome = trial_outcome(result, "ERROR", "step")
+    assert outcome == TrialOutcome("failed", 4.0, error=str(result.error), curve=[(2, 2.0), (4, 4.0)])
+
+
 def test_the_result_grid_gives_the_outcome_of_every_recorded_trial_only(tmp_path: Path,
                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """Each result of the grid is matched to its trial by the payload's id, with the status the experiment

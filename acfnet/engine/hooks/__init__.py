@@ -1,6 +1,6 @@
 """Hooks of the training loop: :class:`HookBase` (the declared interface, no-op defaults) and the hooks the
 trainer ships — :class:`MetricsLog` (``metrics.jsonl``), :class:`ProgressBar` (tqdm), :class:`TrackingHook`
-(MLflow). The Ray Tune reporting hook lives with the trial (:class:`orchestrate.trial.TrialEvents`).
+(MLflow). The Ray Tune reporting hook of a sweep's trials is :class:`orchestrate.tune_glue.TuneReportHook`.
 
 Importing it loads no MLflow (the tracker imports it on its own thread, on first use).
 """
