@@ -9,6 +9,7 @@ starts (Ray trials run in another working directory). Errors are :class:`SweepEr
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -26,6 +27,7 @@ from pydantic import AfterValidator
 
 from acfnet.config import SHIPPED_CONFIG_DIR as SHIPPED_CONFIGS
 from acfnet.config import is_existing_file, tracking_uri_problem
+from acfnet.data.paths import NO_HOME
 from acfnet.errors import ConfigError
 from acfnet.schema import Sources, convert, error_message, suggest
 from acfnet.yaml_io import load_yaml
@@ -294,27 +296,31 @@ def resolve_base(base: Any, source: Path, key: str = "base") -> Path:
                f"{', '.join(map(str, candidates))}. Shipped configs: {shipped}", source)
 
 
-def _beside(path: str | Path, source: Path) -> Path:
+def _beside(path: str | Path, source: Path, key: str) -> Path:
     """``path`` (``~`` expanded) made absolute against the sweep file's folder when relative."""
-    path = Path(path).expanduser()
+    try:
+        path = Path(path).expanduser()
+    except RuntimeError:  # '~user' with no home directory
+        raise _err(key, f"{str(path)!r}: {NO_HOME}", source) from None
     return path if path.is_absolute() else (source.parent / path).resolve()
 
 
-def _resolve_path_value(key: str, value: Any, source: Path) -> Any:
+def _resolve_path_value(key: str, value: Any, source: Path, where: str) -> Any:
     if isinstance(value, str) and value and _PATH_KEY_RE.search(key) and "://" not in value and "\x00" not in value:
-        return str(_beside(value, source))
+        return str(_beside(value, source, where))
     return value
 
 
-def _parse_overrides(raw: Mapping[str, Any] | None, source: Path) -> dict[str, Any]:
+def _parse_overrides(raw: Mapping[str, Any] | None, source: Path, where: str) -> dict[str, Any]:
     """``overrides`` (keys and values checked by the schema), path values made absolute."""
-    return {key: _resolve_path_value(key, value, source) for key, value in (raw or {}).items()}
+    return {key: _resolve_path_value(key, value, source, f"{where}.{key}") for key, value in (raw or {}).items()}
 
 
 def _axis(columns: Mapping[str, list[Any]], where: str, source: Path, zipped: bool) -> Axis:
     """An axis of ``columns`` (key -> its values, of equal lengths), path values made absolute, each value (a zip
     group's: each row) once."""
-    resolved = {key: [_resolve_path_value(key, v, source) for v in values] for key, values in columns.items()}
+    resolved = {key: [_resolve_path_value(key, v, source, f"{where}.{key}" if zipped else where) for v in values]
+                for key, values in columns.items()}
     rows = tuple(zip(*resolved.values()))
     seen: dict[str, int] = {}
     for i, value in enumerate(list(row) if zipped else row[0] for row in rows):
@@ -372,7 +378,7 @@ def _resolve_folder(raw: str, where: str, source: Path,
                     expected: str = "a local folder path (relative to the sweep file, or absolute)") -> Path:
     if not raw or "\x00" in raw or is_uri(raw):
         raise _err(where, f"expected {expected}, got {raw!r}", source)
-    return _beside(raw, source)
+    return _beside(raw, source, where)
 
 
 def _resolve_storage(raw: str | None, where: str, source: Path, default: Storage) -> Storage:
@@ -405,14 +411,14 @@ def _parse_mlflow(section: MlflowSection, source: Path, workdir: Path, name: str
     elif (problem := tracking_uri_problem(uri)) is not None:
         raise _err("mlflow.tracking_uri", problem, source)
     elif uri.startswith("sqlite:///"):
-        db = _beside(uri[len("sqlite:///"):], source)
+        db = _beside(uri[len("sqlite:///"):], source, "mlflow.tracking_uri")
         uri = f"sqlite:///{db}"
         artifacts = artifacts or (db.parent / "mlartifacts").as_uri()
     if artifacts is not None:
         if not artifacts or "\x00" in artifacts:
             raise _err("mlflow.artifact_location", f"expected a URI or folder, got {artifacts!r}", source)
         if "://" not in artifacts:
-            artifacts = _beside(artifacts, source).as_uri()
+            artifacts = _beside(artifacts, source, "mlflow.artifact_location").as_uri()
     experiment = f"acfnet-{name}" if section.experiment is None else section.experiment
     if not experiment:
         raise _err("mlflow.experiment", f"expected a name, got {experiment!r}", source)
@@ -440,7 +446,10 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
 
     A sweep of more than ``max_trials`` trials (default: the file's ``max_trials``, else
     :data:`DEFAULT_MAX_TRIALS`) is refused with its count, computed before any trial is built."""
-    source = Path(path).expanduser().resolve()
+    try:
+        source = Path(path).expanduser().resolve()
+    except RuntimeError:  # '~user' with no home directory
+        raise SweepError("<file>", f"sweep file {str(path)!r}: {NO_HOME}", str(path)) from None
     if not is_existing_file(source):
         folder = source.parent if any(source.parent.glob("*.yaml")) else SHIPPED_CONFIGS.parents[1] / "sweeps"
         names = sorted(p.name for p in folder.glob("*.yaml"))
@@ -462,7 +471,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
 
     name = top.name
     base = resolve_base(top.base, source)
-    overrides = _parse_overrides(top.overrides, source)
+    overrides = _parse_overrides(top.overrides, source, "overrides")
     grid_axes, zip_axes = _parse_grid(top.grid, "grid", source), _parse_zip(top.zip, "zip", source)
     seeds = _parse_seeds(top.seeds, "seeds", source)
     metric = _section(MetricSpec, {"name": top.metric} if isinstance(top.metric, str) else top.metric, "metric", source)
@@ -477,7 +486,7 @@ def load_sweep(path: str | Path, *, smoke: bool = False, max_trials: int | None 
 
     smoke_section = top.smoke or SmokeSection()
     smoke_set = set(raw.get("smoke") or {})  # the keys the smoke section gives (None = not given)
-    smoke_overrides = _parse_overrides(smoke_section.overrides, source)
+    smoke_overrides = _parse_overrides(smoke_section.overrides, source, "smoke.overrides")
     smoke_axes = _parse_grid(smoke_section.grid, "smoke.grid", source)
     smoke_zip = _parse_zip(smoke_section.zip, "smoke.zip", source)
     grid_keys = {a.keys[0] for a in grid_axes}
@@ -650,9 +659,12 @@ def tracking_overrides(spec: SweepSpec, plan: TrialPlan, run_id: str | None, par
 def _relative_path_fixes(flat: Mapping[str, str]) -> dict[str, str]:
     """Config values that are relative paths (relative to the working directory, as acfnet reads them): made
     absolute against the driver's working directory, since Ray trials run elsewhere."""
-    paths = {key: Path(value).expanduser() for key, value in flat.items()
-             if key != "out_dir" and not key.startswith("tracking.") and _PATH_KEY_RE.search(key)
-             and value not in ("", "null") and "://" not in value}
+    paths = {}
+    for key, value in flat.items():
+        if (key != "out_dir" and not key.startswith("tracking.") and _PATH_KEY_RE.search(key)
+                and value not in ("", "null") and "://" not in value):
+            with contextlib.suppress(RuntimeError):  # '~user' with no home: kept as given, reported missing
+                paths[key] = Path(value).expanduser()
     return {key: str(path.resolve()) for key, path in paths.items() if not path.is_absolute()}
 
 

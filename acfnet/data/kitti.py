@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from acfnet.data.io import read_image, read_kitti_disparity
+from acfnet.data.paths import expand_home
 from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_names, select_names
 from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
@@ -70,7 +71,7 @@ class KittiDataset(StereoDataset):
         self.dataset_name = f"kitti{year}"
         self.split = split
         self.gt = gt
-        self.root = Path(root).expanduser()
+        self.root = expand_home(root, "KITTI root")
         left_dir, right_dir, occ_dir, noc_dir = KITTI_FOLDERS[year]
         if not self.root.is_dir():
             raise DataError(

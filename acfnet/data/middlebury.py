@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_image, read_middlebury_calib, read_middlebury_disparity, read_middlebury_nocc_mask
+from acfnet.data.paths import expand_home
 from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_names, select_names
 from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
@@ -58,7 +59,7 @@ class MiddleburyDataset(StereoDataset):
         super().__init__(transform)
         if resolution not in MIDDLEBURY_RESOLUTIONS:
             raise DataError(f"Middlebury resolution must be one of F, H, Q; got {resolution!r}")
-        self.root = Path(root).expanduser()
+        self.root = expand_home(root, "Middlebury root")
         self.resolution = resolution
         self.load_right_disparity = load_right_disparity
         if not self.root.is_dir():

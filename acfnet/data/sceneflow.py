@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from acfnet.data.io import read_disparity, read_image
+from acfnet.data.paths import expand_home
 from acfnet.data.sample import StereoDataset, StereoSample, describe_folder, folder_names, select_names
 from acfnet.data.split_files import split_names
 from acfnet.errors import DataError
@@ -71,7 +72,7 @@ class SceneFlowDataset(StereoDataset):
         super().__init__(transform)
         if pass_name not in SCENEFLOW_PASSES:
             raise DataError(f"Scene Flow pass must be one of {SCENEFLOW_PASSES}, got {pass_name!r}")
-        self.root = Path(root).expanduser()
+        self.root = expand_home(root, "Scene Flow root")
         self.split = split
         self.pass_name = pass_name
         self.load_right_disparity = load_right_disparity

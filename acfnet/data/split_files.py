@@ -14,6 +14,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from acfnet.data.paths import expand_home
 from acfnet.errors import DataError
 
 __all__ = ["SPLITS_DIR", "available_splits", "read_split_file", "split_names"]
@@ -65,7 +66,7 @@ def split_names(
     if split in builtin:
         return None
     if split.endswith(".txt") or os.sep in split or "/" in split:
-        path = Path(split).expanduser()
+        path = expand_home(split, "split list")
         if not path.is_file():
             raise DataError(f"split list {path} does not exist (data split given as a path)")
     else:

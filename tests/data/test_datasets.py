@@ -325,3 +325,25 @@ def test_unknown_split_names_the_known_ones(sceneflow_root, kitti_root):
         Kitti2015Dataset(kitti_root, split="x")
     with pytest.raises(DataError, match="data split given as a path"):
         Kitti2015Dataset(kitti_root, split="missing/list.txt")
+
+
+NO_SUCH_USER = "~acfnet-no-such-user-7f3a"
+
+
+@pytest.mark.parametrize(
+    ("make", "what"),
+    [
+        (lambda: KittiDataset(f"{NO_SUCH_USER}/kitti", year=2015), "KITTI root"),
+        (lambda: MiddleburyDataset(f"{NO_SUCH_USER}/MiddEval3"), "Middlebury root"),
+        (lambda: SceneFlowDataset(f"{NO_SUCH_USER}/sceneflow"), "Scene Flow root"),
+    ],
+)
+def test_a_root_whose_tilde_names_no_user_is_a_data_error(make, what):
+    """``Path.expanduser`` raises a bare RuntimeError for ``~user`` with no home; the readers name the root."""
+    with pytest.raises(DataError, match=rf"{what} '{NO_SUCH_USER}/.*no home directory"):
+        make()
+
+
+def test_a_split_list_whose_tilde_names_no_user_is_a_data_error(kitti_root):
+    with pytest.raises(DataError, match=rf"split list '{NO_SUCH_USER}/train.txt'.*no home directory"):
+        KittiDataset(kitti_root, year=2015, split=f"{NO_SUCH_USER}/train.txt")

@@ -241,3 +241,43 @@ def test_the_arithmetic_count_equals_the_expanded_trials(tmp_path, lengths, seed
     if count > 1:
         with pytest.raises(SweepError, match=f"{count:,} trials .* exceed the limit of {count - 1:,}"):
             load_sweep(path, max_trials=count - 1)
+
+
+# ------------------------------------------------------------------------------------- '~user' with no home
+
+NO_SUCH_USER = "~acfnet-no-such-user-7f3a"
+
+
+@pytest.mark.parametrize(
+    ("fields", "key"),
+    [
+        ({"overrides": {"data.root": f"{NO_SUCH_USER}/kitti"}}, "overrides.data.root"),
+        ({"grid": {"data.root": [f"{NO_SUCH_USER}/kitti", "/data/kitti"]}}, "grid.data.root"),
+        ({"grid": {}, "zip": [{"data.root": [f"{NO_SUCH_USER}/kitti", "/data/kitti"], "loss.sigma": [1.0, 2.0]}]},
+         "zip[0].data.root"),
+        ({"storage": f"{NO_SUCH_USER}/runs"}, "storage"),
+        ({"mlflow": {"tracking_uri": f"sqlite:///{NO_SUCH_USER}/mlflow.db"}}, "mlflow.tracking_uri"),
+        ({"mlflow": {"artifact_location": f"{NO_SUCH_USER}/artifacts"}}, "mlflow.artifact_location"),
+    ],
+)
+def test_a_path_whose_tilde_names_no_user_is_a_sweep_error_naming_its_key(tmp_path, fields, key):
+    """``Path.expanduser`` raises a bare RuntimeError for ``~user`` with no home directory."""
+    path = write_tiny_sweep(tmp_path, **fields)
+    with pytest.raises(SweepError, match="no home directory") as info:
+        load_sweep(path)
+    assert info.value.key == key and str(path) in str(info.value)
+
+
+def test_a_sweep_file_whose_tilde_names_no_user_is_a_sweep_error():
+    with pytest.raises(SweepError, match=f"sweep file '{NO_SUCH_USER}/s.yaml'.*no home directory"):
+        load_sweep(f"{NO_SUCH_USER}/s.yaml")
+
+
+def test_a_base_config_root_whose_tilde_names_no_user_is_reported_missing(tmp_path):
+    path = write_tiny_sweep(tmp_path)
+    base = yaml.safe_load((tmp_path / "base.yaml").read_text())
+    base["data"] = {**base.get("data", {}), "dataset": "kitti2015", "root": f"{NO_SUCH_USER}/kitti"}
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(base))
+    spec = load_sweep(path)
+    resolved = resolve_trial_configs(spec, expand_trials(spec), check_data=False)
+    assert all(f"{NO_SUCH_USER}/kitti" in (trial.missing_data or "") for trial in resolved)
